@@ -1,0 +1,296 @@
+"""Typed configuration: dataclass defaults, YAML presets in ``configs/``, ``--set`` overrides.
+
+An unknown key or a value of the wrong type is a :class:`ConfigError` naming the key's dotted
+path (``backend.robust_kernel``). The resolved configuration is written next to every result
+(``config.resolved.yaml``) and can be passed back with ``--config`` to repeat a run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from .errors import ConfigError
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+ROBUST_KERNELS = ("none", "huber", "cauchy", "tukey", "geman_mcclure")
+BACKENDS = ("isam2", "chain", "batch")
+CORNER_REFINEMENTS = ("none", "subpix", "contour", "apriltag")
+
+
+@dataclass
+class DetectorConfig:
+    """OpenCV ArucoDetector settings. ``family: auto`` takes the sequence's tag family."""
+
+    family: str = "auto"
+    marker_border_bits: int = 1
+    corner_refinement: str = "subpix"
+    refinement_window: int = 5
+    refinement_max_iterations: int = 30
+    refinement_min_accuracy: float = 0.01
+    workers: int = 2
+    cache: bool = True
+
+
+@dataclass
+class ObservationConfig:
+    """From corners to a camera-from-tag pose with a 6x6 covariance.
+
+    ``pixel_sigma`` (px) is the corner noise that the reprojection Jacobian carries into pose
+    space; the sigma floors keep a very close tag from claiming impossible precision.
+    """
+
+    pixel_sigma: float = 1.0
+    min_sigma_rot: float = 1e-4
+    min_sigma_trans: float = 1e-4
+    max_reprojection_error_px: float = 4.0
+    min_tag_area_px: float = 100.0
+
+
+@dataclass
+class OdometryConfig:
+    """Odometry between-factors, noise as the odometry motion model (Probabilistic Robotics 5.4).
+
+    Per step with rotation ``dr`` (rad) and translation ``dt`` (m), as AMCL parametrises it:
+    ``sigma_rot = sqrt(alpha1 dr^2 + alpha2 dt^2)``, ``sigma_trans = sqrt(alpha3 dt^2 + alpha4 dr^2)``,
+    each floored. A planar robot also gets tight sigmas on z, roll and pitch.
+    """
+
+    use: bool = True
+    alpha1: float = 0.001
+    alpha2: float = 0.001
+    alpha3: float = 0.001
+    alpha4: float = 0.001
+    min_sigma_rot: float = 1e-3
+    min_sigma_trans: float = 2e-3
+    planar: bool = True
+    planar_sigma_z: float = 0.01
+    planar_sigma_roll_pitch: float = 0.01
+
+
+@dataclass
+class AnchorConfig:
+    """How the map frame is fixed (the gauge).
+
+    ``tag_id: null`` puts the first tag seen at the origin, as the paper does; otherwise the
+    named tag gets a prior at ``position``/``orientation`` (qx, qy, qz, qw) with these sigmas.
+    """
+
+    tag_id: int | None = None
+    position: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    orientation: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 1.0])
+    sigma_rot: float = 1e-6
+    sigma_trans: float = 1e-6
+
+
+@dataclass
+class BackendConfig:
+    """Which backend, and the factor-graph settings shared by isam2 and batch."""
+
+    name: str = "isam2"
+    robust_kernel: str = "huber"
+    robust_param: float = 1.345
+    relinearize_threshold: float = 0.01
+    relinearize_skip: int = 1
+    batch_max_iterations: int = 100
+    covariances: bool = True
+
+
+@dataclass
+class Config:
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    observation: ObservationConfig = field(default_factory=ObservationConfig)
+    odometry: OdometryConfig = field(default_factory=OdometryConfig)
+    anchor: AnchorConfig = field(default_factory=AnchorConfig)
+    backend: BackendConfig = field(default_factory=BackendConfig)
+
+    def validate(self) -> None:
+        b, o, d = self.backend, self.observation, self.detector
+        if b.name not in BACKENDS:
+            raise ConfigError(f"backend.name: '{b.name}' is not one of {', '.join(BACKENDS)}")
+        if b.robust_kernel not in ROBUST_KERNELS:
+            raise ConfigError(
+                f"backend.robust_kernel: '{b.robust_kernel}' is not one of {', '.join(ROBUST_KERNELS)}"
+            )
+        if d.corner_refinement not in CORNER_REFINEMENTS:
+            raise ConfigError(
+                f"detector.corner_refinement: '{d.corner_refinement}' is not one of {', '.join(CORNER_REFINEMENTS)}"
+            )
+        positive = {
+            "observation.pixel_sigma": o.pixel_sigma,
+            "observation.min_sigma_rot": o.min_sigma_rot,
+            "observation.min_sigma_trans": o.min_sigma_trans,
+            "backend.robust_param": b.robust_param,
+            "anchor.sigma_rot": self.anchor.sigma_rot,
+            "anchor.sigma_trans": self.anchor.sigma_trans,
+            "odometry.min_sigma_rot": self.odometry.min_sigma_rot,
+            "odometry.min_sigma_trans": self.odometry.min_sigma_trans,
+        }
+        for key, v in positive.items():
+            if not v > 0:
+                raise ConfigError(f"{key}: must be positive, got {v}")
+        if len(self.anchor.position) != 3 or len(self.anchor.orientation) != 4:
+            raise ConfigError("anchor: position needs 3 numbers and orientation 4 (qx, qy, qz, qw)")
+        if d.workers < 1:
+            raise ConfigError(f"detector.workers: must be at least 1, got {d.workers}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _coerce(value: Any, tp: Any, path: str) -> Any:
+    """Check ``value`` against the annotation ``tp``; ints are accepted where floats are due."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(value, a, path)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(errors[0] if errors else f"{path}: unexpected value {value!r}")
+    if origin is list:
+        (item,) = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{path}: expected a list, got {value!r}")
+        return [_coerce(v, item, f"{path}[{i}]") for i, v in enumerate(value)]
+    if dataclasses.is_dataclass(tp):
+        return _from_dict(tp, value, path)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{path}: expected true or false, got {value!r}")
+    if tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise ConfigError(f"{path}: expected a number, got {value!r}")
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise ConfigError(f"{path}: expected an integer, got {value!r}")
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise ConfigError(f"{path}: expected a string, got {value!r}")
+    raise ConfigError(f"{path}: unsupported type {_type_name(tp)}")
+
+
+def _from_dict(cls: Any, data: Any, path: str = "") -> Any:
+    where = path or "config"
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a mapping, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = [k for k in data if k not in names]
+    if unknown:
+        prefix = f"{path}." if path else ""
+        raise ConfigError(
+            f"{prefix}{unknown[0]}: unknown key (known: {', '.join(sorted(names))})"
+        )
+    kwargs = {}
+    for k, v in data.items():
+        kwargs[k] = _coerce(v, hints[k], f"{path}.{k}" if path else k)
+    return cls(**kwargs)
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def preset_names() -> list[str]:
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
+
+
+def resolve_config_path(name_or_path: str | Path) -> Path:
+    p = Path(name_or_path)
+    if p.suffix in (".yaml", ".yml") or p.exists():
+        if not p.is_file():
+            raise ConfigError(f"{p}: config file not found")
+        return p
+    candidate = CONFIG_DIR / f"{name_or_path}.yaml"
+    if candidate.is_file():
+        return candidate
+    raise ConfigError(
+        f"config '{name_or_path}': neither a file nor a preset (presets: {', '.join(preset_names()) or 'none'})"
+    )
+
+
+def parse_override(item: str) -> tuple[list[str], Any]:
+    """``backend.robust_kernel=cauchy`` -> (['backend', 'robust_kernel'], 'cauchy'); value as YAML."""
+    if "=" not in item:
+        raise ConfigError(f"--set {item}: expected key=value (for example backend.robust_kernel=cauchy)")
+    key, raw = item.split("=", 1)
+    key = key.strip()
+    if not key:
+        raise ConfigError(f"--set {item}: empty key")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError:
+        value = raw
+    return key.split("."), value
+
+
+def load_config(
+    name_or_path: str | Path | None = "default",
+    overrides: list[str] | None = None,
+    extra: dict[str, Any] | None = None,
+) -> Config:
+    """Defaults, then the preset or file, then ``extra`` (CLI flags), then ``--set`` overrides."""
+    data: dict[str, Any] = {}
+    if name_or_path is not None:
+        path = resolve_config_path(name_or_path)
+        try:
+            loaded = yaml.safe_load(path.read_text(encoding="utf-8"))
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{path}: malformed YAML ({str(exc).splitlines()[0]})") from None
+        if loaded is not None and not isinstance(loaded, dict):
+            raise ConfigError(f"{path}: expected a mapping at the top level")
+        data = _merge(data, loaded or {})
+        # Every error from this file names the file too.
+        try:
+            _from_dict(Config, data)
+        except ConfigError as exc:
+            raise ConfigError(f"{path}: {exc}") from None
+    if extra:
+        data = _merge(data, extra)
+    for item in overrides or []:
+        keys, value = parse_override(item)
+        node = data
+        for k in keys[:-1]:
+            node = node.setdefault(k, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {item}: '{k}' is not a section")
+        node[keys[-1]] = value
+    cfg = _from_dict(Config, data)
+    cfg.validate()
+    return cfg
+
+
+def config_from_dict(data: dict[str, Any]) -> Config:
+    cfg = _from_dict(Config, data)
+    cfg.validate()
+    return cfg

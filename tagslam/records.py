@@ -1,0 +1,176 @@
+"""Plain data records passed between pipeline stages, checked when made. numpy only.
+
+Every pose is a 4x4 ``T_a_b`` (see :mod:`tagslam.geometry`); every covariance is 6x6 in GTSAM's
+[rot; trans] order, in the right (body) tangent of the pose it belongs to.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .camera import CameraModel
+from .errors import DetectionError, ObservationError
+from .geometry import is_pose
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=np.float64)
+    a.setflags(write=False)
+    return a
+
+
+def check_covariance(cov: np.ndarray, where: str) -> np.ndarray:
+    """A symmetric positive-definite 6x6 matrix, or an ObservationError naming ``where``."""
+    cov = np.asarray(cov, dtype=np.float64)
+    if cov.shape != (6, 6) or not np.all(np.isfinite(cov)):
+        raise ObservationError(f"{where}: covariance must be a finite 6x6 matrix")
+    if not np.allclose(cov, cov.T, rtol=1e-6, atol=1e-12):
+        raise ObservationError(f"{where}: covariance is not symmetric")
+    if np.linalg.eigvalsh(0.5 * (cov + cov.T)).min() <= 0:
+        raise ObservationError(f"{where}: covariance is not positive definite")
+    return _frozen(0.5 * (cov + cov.T))
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One tag seen in one image: its id and its 4 corners in *distorted* pixels.
+
+    Corner order is OpenCV's: top-left, top-right, bottom-right, bottom-left of the upright
+    marker, i.e. tag-frame points (-s/2, s/2), (s/2, s/2), (s/2, -s/2), (-s/2, -s/2).
+    """
+
+    frame: int
+    tag_id: int
+    corners_px: np.ndarray
+
+    def __post_init__(self) -> None:
+        c = np.asarray(self.corners_px, dtype=np.float64)
+        where = f"frame {self.frame}, tag {self.tag_id}"
+        if c.shape != (4, 2):
+            raise DetectionError(f"{where}: a detection needs 4 corners (4x2), got shape {c.shape}")
+        if not np.all(np.isfinite(c)):
+            raise DetectionError(f"{where}: detection has NaN or infinite corners")
+        object.__setattr__(self, "corners_px", _frozen(c))
+
+    @property
+    def area_px(self) -> float:
+        x, y = self.corners_px[:, 0], self.corners_px[:, 1]
+        return float(0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+
+
+@dataclass(frozen=True)
+class Observation:
+    """A tag pose measured from one robot frame.
+
+    ``T_robot_tag`` is the measurement (``T_robot_cam @ T_cam_tag``); ``covariance`` is its 6x6
+    uncertainty in the right tangent of ``T_robot_tag`` ([rot; trans], tag frame), which is the
+    space GTSAM's ``BetweenFactorPose3(robot, tag)`` expresses its error in.
+    ``T_cam_tag_alt`` is the second IPPE solution (planar ambiguity), with its reprojection error.
+    """
+
+    frame: int
+    tag_id: int
+    camera: str
+    T_cam_tag: np.ndarray
+    T_robot_tag: np.ndarray
+    covariance: np.ndarray
+    reprojection_error_px: float
+    T_cam_tag_alt: np.ndarray | None = None
+    reprojection_error_alt_px: float = float("inf")
+    tag_size: float = 0.0
+
+    def __post_init__(self) -> None:
+        where = f"frame {self.frame}, tag {self.tag_id}"
+        for name in ("T_cam_tag", "T_robot_tag"):
+            T = np.asarray(getattr(self, name), dtype=np.float64)
+            if not is_pose(T, tol=1e-5):
+                raise ObservationError(f"{where}: {name} is not a rigid transform")
+            object.__setattr__(self, name, _frozen(T))
+        if self.T_cam_tag_alt is not None:
+            object.__setattr__(self, "T_cam_tag_alt", _frozen(self.T_cam_tag_alt))
+        object.__setattr__(self, "covariance", check_covariance(self.covariance, where))
+
+    @property
+    def ambiguity_ratio(self) -> float:
+        """Reprojection error of the best IPPE solution over the other's (1 = fully ambiguous)."""
+        if not np.isfinite(self.reprojection_error_alt_px) or self.reprojection_error_alt_px <= 0:
+            return 0.0
+        return float(self.reprojection_error_px / self.reprojection_error_alt_px)
+
+
+@dataclass(frozen=True)
+class FrameInfo:
+    """One frame of a sequence: its index (row in ``frames.csv``), stamp (s) and image file."""
+
+    index: int
+    stamp: float
+    image: Path | None = None
+
+
+@dataclass(frozen=True)
+class Odometry:
+    """Wheel odometry: ``T_odom_robot`` (Nx4x4) at increasing ``stamps`` (N, s)."""
+
+    stamps: np.ndarray
+    T_odom_robot: np.ndarray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "stamps", _frozen(self.stamps))
+        object.__setattr__(self, "T_odom_robot", _frozen(self.T_odom_robot))
+
+
+@dataclass(frozen=True)
+class TagSpec:
+    """What the sequence declares about its tags: family, default and per-id sizes (m)."""
+
+    family: str
+    default_size: float
+    sizes: dict[int, float] = field(default_factory=dict)
+
+    def size_of(self, tag_id: int) -> float:
+        return float(self.sizes.get(tag_id, self.default_size))
+
+
+@dataclass(frozen=True)
+class Sequence:
+    """A recorded or simulated sequence as tagslam reads it (see ``tagslam.sequence``)."""
+
+    root: Path
+    name: str
+    camera: CameraModel
+    tags: TagSpec
+    frames: tuple[FrameInfo, ...]
+    frame_rate: float
+    odometry: Odometry | None = None
+    detections_file: Path | None = None
+    groundtruth_dir: Path | None = None
+
+    @property
+    def has_images(self) -> bool:
+        return any(f.image is not None for f in self.frames)
+
+
+@dataclass
+class TagEstimate:
+    """A tag of the map: ``T_world_tag`` and, where the backend has one, its marginal covariance."""
+
+    tag_id: int
+    family: str
+    size: float
+    T_world_tag: np.ndarray
+    covariance: np.ndarray | None = None
+    observations: int = 0
+
+
+@dataclass
+class Estimates:
+    """What a backend returns: the tag map and the robot trajectory, in the map ('world') frame."""
+
+    tags: dict[int, TagEstimate]
+    T_world_robot: dict[int, np.ndarray]
+    graph_error: float | None = None
+    rejected: dict[str, int] = field(default_factory=dict)
+    left_out_tags: list[int] = field(default_factory=list)

@@ -1,0 +1,42 @@
+# tagslam default preset. Every key is optional; the values here are the defaults.
+# Units: m, rad, px. Pose covariances and sigmas in GTSAM's [rot; trans] order.
+detector:
+  family: auto              # auto = the sequence's tag family
+  marker_border_bits: 1
+  corner_refinement: subpix # none | subpix | contour | apriltag
+  refinement_window: 5
+  refinement_max_iterations: 30
+  refinement_min_accuracy: 0.01
+  workers: 2
+  cache: true
+observation:
+  pixel_sigma: 1.0          # corner noise (px) carried into pose space by the reprojection Jacobian
+  min_sigma_rot: 1.0e-4
+  min_sigma_trans: 1.0e-4
+  max_reprojection_error_px: 4.0
+  min_tag_area_px: 100.0
+odometry:
+  use: true
+  alpha1: 0.001             # rot from rot   (AMCL odom_alpha1, as variances per rad^2 / m^2)
+  alpha2: 0.001             # rot from trans
+  alpha3: 0.001             # trans from trans
+  alpha4: 0.001             # trans from rot
+  min_sigma_rot: 1.0e-3
+  min_sigma_trans: 2.0e-3
+  planar: true
+  planar_sigma_z: 0.01
+  planar_sigma_roll_pitch: 0.01
+anchor:
+  tag_id: null              # null: the first tag seen is the origin (the paper's choice)
+  position: [0.0, 0.0, 0.0]
+  orientation: [0.0, 0.0, 0.0, 1.0]
+  sigma_rot: 1.0e-6
+  sigma_trans: 1.0e-6
+backend:
+  name: isam2               # isam2 | chain | batch
+  robust_kernel: huber      # none | huber | cauchy | tukey | geman_mcclure
+  robust_param: 1.345
+  relinearize_threshold: 0.01
+  relinearize_skip: 1
+  batch_max_iterations: 100
+  covariances: true

@@ -1,0 +1,103 @@
+"""The paper's greedy tag chaining, kept faithful so every result can be compared with it.
+
+Goo et al., "Visual Localization through Fiduciary Markers and Particle Filter Drift
+Calculation", section 3.1: the first tag seen is the origin; each new tag is placed once from a
+co-visible tag already placed,
+
+    T_n = T_{n-1} M_{n-1}^-1 M_n            (T: world-from-tag, M: robot-from-tag measured now)
+
+and never revised; the robot pose is read off the last known tag, ``T_world_robot =
+T_{n-1} M_{n-1}^-1``. "Last known" is the most recently placed of the tags in view, which is
+the paper's previous tag in the chain. No covariances, no odometry: the chain has neither.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from ..config import Config
+from ..geometry import T_from_pos_quat, inv_T
+from ..records import Estimates, TagEstimate, TagSpec
+from .base import FrameInput, FrameOutput, pick_anchor
+
+log = logging.getLogger(__name__)
+
+
+class ChainBackend:
+    name = "chain"
+
+    def __init__(self, cfg: Config, tags: TagSpec) -> None:
+        self._cfg = cfg
+        self._tagspec = tags
+        self._T_world_tag: dict[int, np.ndarray] = {}
+        self._placed_order: dict[int, int] = {}  # tag id -> rank in placement order
+        self._n_obs: dict[int, int] = {}
+        self._T_world_robot: dict[int, np.ndarray] = {}
+        self._rejected: dict[str, int] = {}
+        self._seen: set[int] = set()
+        a = cfg.anchor
+        self._T_world_anchor = T_from_pos_quat(np.array(a.position), np.array(a.orientation))
+
+    def _count(self, reason: str, n: int = 1) -> None:
+        self._rejected[reason] = self._rejected.get(reason, 0) + n
+
+    def _place(self, tag_id: int, T_world_tag: np.ndarray) -> None:
+        self._T_world_tag[tag_id] = T_world_tag
+        self._placed_order[tag_id] = len(self._placed_order)
+
+    def add_frame(self, inp: FrameInput) -> FrameOutput:
+        t0 = time.perf_counter()
+        obs = inp.observations
+        for o in obs:
+            self._seen.add(o.tag_id)
+        new_tags: list[int] = []
+        if not self._T_world_tag:
+            anchor = pick_anchor(obs, self._cfg.anchor.tag_id)
+            if anchor is None:
+                self._count("before_anchor", len(obs))
+                return FrameOutput(inp.frame, None, _ms(t0), status="before_anchor")
+            self._place(anchor.tag_id, self._T_world_anchor.copy())
+            new_tags.append(anchor.tag_id)
+        known = [o for o in obs if o.tag_id in self._T_world_tag]
+        if not known:
+            self._count("no_known_tag", len(obs))
+            return FrameOutput(inp.frame, None, _ms(t0), status="not_connected")
+        ref = max(known, key=lambda o: self._placed_order[o.tag_id])
+        # T_{n-1} M_{n-1}^-1: the robot pose read off the last known tag.
+        T_world_robot = self._T_world_tag[ref.tag_id] @ inv_T(ref.T_robot_tag)
+        self._T_world_robot[inp.frame] = T_world_robot
+        for o in obs:
+            if o.tag_id not in self._T_world_tag:
+                # T_n = T_{n-1} M_{n-1}^-1 M_n, placed once and never revised.
+                self._place(o.tag_id, T_world_robot @ o.T_robot_tag)
+                new_tags.append(o.tag_id)
+            self._n_obs[o.tag_id] = self._n_obs.get(o.tag_id, 0) + 1
+        return FrameOutput(inp.frame, T_world_robot, _ms(t0), new_tags=new_tags)
+
+    def finish(self) -> Estimates:
+        tags = {
+            tid: TagEstimate(
+                tag_id=tid,
+                family=self._tagspec.family,
+                size=self._tagspec.size_of(tid),
+                T_world_tag=T,
+                covariance=None,
+                observations=self._n_obs.get(tid, 0),
+            )
+            for tid, T in self._T_world_tag.items()
+        }
+        left_out = sorted(self._seen - set(tags))
+        return Estimates(
+            tags=tags,
+            T_world_robot=dict(self._T_world_robot),
+            graph_error=None,
+            rejected=dict(self._rejected),
+            left_out_tags=left_out,
+        )
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1e3

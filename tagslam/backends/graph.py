@@ -1,0 +1,249 @@
+"""The factor graph shared by the isam2 and batch backends (the only place gtsam is used).
+
+Variables: ``x<frame>`` is ``T_world_robot`` of a frame, ``l<id>`` is ``T_world_tag`` of a tag.
+Factors:
+
+* one ``BetweenFactorPose3(x_f, l_id, T_robot_tag)`` per observation, with the observation's
+  6x6 covariance (right tangent of the measurement, [rot; trans]: the space GTSAM's
+  between-factor error ``Log(measured^-1 * x^-1 * l)`` lives in) and a robust kernel;
+* one ``PriorFactorPose3`` on the anchor tag (the gauge);
+* one ``BetweenFactorPose3(x_prev, x_f, T_odom_prev^-1 T_odom_f)`` per odometry step, with the
+  odometry motion model's sigmas.
+
+:class:`GraphBuilder` turns frames into new factors and initial values; the backends decide
+how to solve them (one iSAM2 update per frame, or one Levenberg-Marquardt solve at the end).
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from dataclasses import dataclass, field
+from typing import Callable
+
+import gtsam
+import numpy as np
+
+from ..config import Config, OdometryConfig
+from ..errors import GraphError
+from ..geometry import T_from_pos_quat, inv_T, rotation_angle, sigmas_rot_trans
+from ..records import Estimates, Observation, TagEstimate, TagSpec
+from .base import FrameInput, pick_anchor
+
+log = logging.getLogger(__name__)
+
+
+def X(frame: int) -> int:
+    return gtsam.symbol("x", frame)
+
+
+def L(tag_id: int) -> int:
+    return gtsam.symbol("l", tag_id)
+
+
+def pose3(T: np.ndarray) -> gtsam.Pose3:
+    return gtsam.Pose3(np.asarray(T, dtype=np.float64))
+
+
+def noise_from_sigmas(sigma_rot_rad: np.ndarray | float, sigma_trans_m: np.ndarray | float) -> gtsam.noiseModel.Base:
+    """Diagonal Pose3 noise from named rotation and translation sigmas ([rot; trans] inside)."""
+    return gtsam.noiseModel.Diagonal.Sigmas(sigmas_rot_trans(sigma_rot_rad, sigma_trans_m))
+
+
+def noise_from_covariance(cov_rot_trans: np.ndarray) -> gtsam.noiseModel.Base:
+    """Gaussian Pose3 noise from a 6x6 covariance already in GTSAM's [rot; trans] order."""
+    return gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov_rot_trans, dtype=np.float64))
+
+
+def robust(noise: gtsam.noiseModel.Base, kernel: str, param: float) -> gtsam.noiseModel.Base:
+    """Wrap a noise model in an M-estimator ('none' returns it unchanged)."""
+    m = gtsam.noiseModel.mEstimator
+    makers: dict[str, Callable[[float], object]] = {
+        "huber": m.Huber.Create,
+        "cauchy": m.Cauchy.Create,
+        "tukey": m.Tukey.Create,
+        "geman_mcclure": m.GemanMcClure.Create,
+    }
+    if kernel == "none":
+        return noise
+    return gtsam.noiseModel.Robust.Create(makers[kernel](param), noise)
+
+
+def odometry_noise(T_prev_cur: np.ndarray, cfg: OdometryConfig) -> gtsam.noiseModel.Base:
+    """Sigmas of one odometry step from the odometry motion model (AMCL's alpha1..alpha4).
+
+    The lateral sigma adds the heading error carried over the step (``dt * sigma_rot``).
+    """
+    dt = float(np.linalg.norm(T_prev_cur[:3, 3]))
+    dr = rotation_angle(T_prev_cur[:3, :3])
+    s_rot = max(np.sqrt(cfg.alpha1 * dr**2 + cfg.alpha2 * dt**2), cfg.min_sigma_rot)
+    s_trans = max(np.sqrt(cfg.alpha3 * dt**2 + cfg.alpha4 * dr**2), cfg.min_sigma_trans)
+    s_lat = float(np.hypot(s_trans, dt * s_rot))
+    if cfg.planar:
+        rp = cfg.planar_sigma_roll_pitch
+        return noise_from_sigmas(np.array([rp, rp, s_rot]), np.array([s_trans, s_lat, cfg.planar_sigma_z]))
+    return noise_from_sigmas(s_rot, np.array([s_trans, s_lat, s_lat]))
+
+
+_SYMBOL_RE = re.compile(r"Symbol:\s*([a-z])(\d+)")
+
+
+def explain_gtsam_error(exc: Exception) -> GraphError:
+    """Turn GTSAM's 'Indeterminant linear system ... (Symbol: l7)' into a sentence."""
+    msg = str(exc)
+    m = _SYMBOL_RE.search(msg)
+    if "Indeterminant" in msg or "indeterminant" in msg:
+        if m and m.group(1) == "l":
+            what = f"tag {m.group(2)}"
+            why = "it has too few observations to fix all 6 degrees of freedom, or its covariance is degenerate"
+        elif m and m.group(1) == "x":
+            what = f"the robot pose of frame {m.group(2)}"
+            why = "nothing ties it to the map (no usable tag observation and no odometry)"
+        else:
+            what, why = "a variable", "it is not constrained"
+        return GraphError(f"the factor graph is underdetermined near {what}: {why}")
+    return GraphError(f"GTSAM failed: {msg.splitlines()[0] if msg else type(exc).__name__}")
+
+
+@dataclass
+class FrameFactors:
+    """New factors and initial values for one frame, plus what was decided about it."""
+
+    graph: gtsam.NonlinearFactorGraph
+    values: gtsam.Values
+    T_world_robot_init: np.ndarray | None
+    new_tags: list[int] = field(default_factory=list)
+    status: str = "ok"
+
+
+class GraphBuilder:
+    """Turns frames into factors. ``estimate(key)`` gives the current estimate of a variable."""
+
+    def __init__(self, cfg: Config, tags: TagSpec) -> None:
+        self.cfg = cfg
+        self.tagspec = tags
+        self.tags_in_graph: set[int] = set()
+        self.frames_in_graph: list[int] = []
+        self.n_obs: dict[int, int] = {}
+        self.seen: set[int] = set()
+        self.rejected: dict[str, int] = {}
+        self.anchor_tag: int | None = None
+        self._last_frame: int | None = None
+        self._last_odom: np.ndarray | None = None
+        a = cfg.anchor
+        self._T_world_anchor = T_from_pos_quat(np.array(a.position), np.array(a.orientation))
+
+    def _count(self, reason: str, n: int = 1) -> None:
+        self.rejected[reason] = self.rejected.get(reason, 0) + n
+
+    def _obs_noise(self, o: Observation) -> gtsam.noiseModel.Base:
+        b = self.cfg.backend
+        return robust(noise_from_covariance(o.covariance), b.robust_kernel, b.robust_param)
+
+    def add_frame(self, inp: FrameInput, estimate: Callable[[int], np.ndarray]) -> FrameFactors:
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        obs = inp.observations
+        for o in obs:
+            self.seen.add(o.tag_id)
+        new_tags: list[int] = []
+
+        if self.anchor_tag is None:
+            anchor = pick_anchor(obs, self.cfg.anchor.tag_id)
+            if anchor is None:
+                self._count("before_anchor", len(obs))
+                return FrameFactors(graph, values, None, status="before_anchor")
+            self.anchor_tag = anchor.tag_id
+            a = self.cfg.anchor
+            graph.add(
+                gtsam.PriorFactorPose3(
+                    L(anchor.tag_id), pose3(self._T_world_anchor), noise_from_sigmas(a.sigma_rot, a.sigma_trans)
+                )
+            )
+            values.insert(L(anchor.tag_id), pose3(self._T_world_anchor))
+            self.tags_in_graph.add(anchor.tag_id)
+            new_tags.append(anchor.tag_id)
+            log.info("map anchored at tag %d (frame %d)", anchor.tag_id, inp.frame)
+
+        # Initial robot pose: from the best-constrained known tag, else from odometry.
+        known = [o for o in obs if o.tag_id in self.tags_in_graph]
+        T_init: np.ndarray | None = None
+        if known:
+            best = min(known, key=lambda o: float(np.trace(o.covariance[3:, 3:])))
+            T_tag = self._T_world_anchor if best.tag_id in new_tags else estimate(L(best.tag_id))
+            T_init = T_tag @ inv_T(best.T_robot_tag)
+        odo_link = None
+        if self._use_odometry(inp) and self._last_frame is not None:
+            odo_link = inv_T(self._last_odom) @ inp.T_odom_robot  # type: ignore[operator]
+            if T_init is None:
+                T_init = estimate(X(self._last_frame)) @ odo_link
+        if T_init is None:
+            self._count("not_connected", len(obs))
+            return FrameFactors(graph, values, None, new_tags=new_tags, status="not_connected")
+
+        values.insert(X(inp.frame), pose3(T_init))
+        if odo_link is not None:
+            graph.add(
+                gtsam.BetweenFactorPose3(
+                    X(self._last_frame), X(inp.frame), pose3(odo_link), odometry_noise(odo_link, self.cfg.odometry)
+                )
+            )
+        for o in obs:
+            if o.tag_id not in self.tags_in_graph:
+                values.insert(L(o.tag_id), pose3(T_init @ o.T_robot_tag))
+                self.tags_in_graph.add(o.tag_id)
+                new_tags.append(o.tag_id)
+            graph.add(gtsam.BetweenFactorPose3(X(inp.frame), L(o.tag_id), pose3(o.T_robot_tag), self._obs_noise(o)))
+            self.n_obs[o.tag_id] = self.n_obs.get(o.tag_id, 0) + 1
+        self.frames_in_graph.append(inp.frame)
+        self._last_frame = inp.frame
+        self._last_odom = inp.T_odom_robot
+        status = "ok" if obs else "odometry_only"
+        return FrameFactors(graph, values, T_init, new_tags=new_tags, status=status)
+
+    def _use_odometry(self, inp: FrameInput) -> bool:
+        return (
+            self.cfg.odometry.use
+            and inp.T_odom_robot is not None
+            and self._last_odom is not None
+        )
+
+    def estimates(
+        self,
+        values: gtsam.Values,
+        graph_error: float | None,
+        tag_covariance: Callable[[int], np.ndarray | None],
+    ) -> Estimates:
+        tags: dict[int, TagEstimate] = {}
+        for tid in sorted(self.tags_in_graph):
+            tags[tid] = TagEstimate(
+                tag_id=tid,
+                family=self.tagspec.family,
+                size=self.tagspec.size_of(tid),
+                T_world_tag=values.atPose3(L(tid)).matrix(),
+                covariance=tag_covariance(tid),
+                observations=self.n_obs.get(tid, 0),
+            )
+        traj = {f: values.atPose3(X(f)).matrix() for f in self.frames_in_graph}
+        single = sorted(t for t, n in self.n_obs.items() if n == 1)
+        if single:
+            log.warning(
+                "tag(s) %s seen in one frame only: their poses rest on a single observation",
+                ", ".join(map(str, single)),
+            )
+        return Estimates(
+            tags=tags,
+            T_world_robot=traj,
+            graph_error=graph_error,
+            rejected=dict(self.rejected),
+            left_out_tags=sorted(self.seen - self.tags_in_graph),
+        )
+
+
+def safe_marginal(fn: Callable[[int], np.ndarray], key: int, what: str) -> np.ndarray | None:
+    """A marginal covariance, or None with a warning when GTSAM cannot compute it."""
+    try:
+        return np.asarray(fn(key))
+    except RuntimeError as exc:
+        log.warning("no marginal covariance for %s: %s", what, explain_gtsam_error(exc))
+        return None

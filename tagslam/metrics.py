@@ -1,0 +1,184 @@
+"""Accuracy metrics against ground truth: pure functions on arrays.
+
+* **Tag map error**: the estimated tag positions aligned to the true ones by the SE(3) that best
+  fits them (Umeyama, no scale; the map frame of an estimate is arbitrary, e.g. the first
+  tag), then per tag ``|p_est - p_true|``: RMSE and max, m; rotation error in degrees.
+* **ATE**: absolute trajectory error of robot positions after SE(3) alignment (evo's APE on the
+  translation part, trajectories associated by stamp): RMSE, median, max, m.
+* **Drift, the paper's way** (Goo et al., section 4): at each marked stop k (or, where the
+  sequence has none, each time the true path has covered another ``step_m`` metres) the
+  robot position; the residual of each step is ``e_k = |(p_k - p_{k-1}) - (g_k - g_{k-1})|``
+  (estimated minus true displacement, after the same SE(3) alignment as ATE), the cumulative
+  error ``E = sum_k e_k``, and the error per metre travelled ``100 E / sum_k |g_k - g_{k-1}|``
+  in cm/m. The paper reports 20.3 cm/m for its chaining and 26.5 cm/m for AMCL.
+
+evo supplies the association, alignment and APE; nothing here re-implements them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .geometry import inv_T, rotation_angle
+
+
+@dataclass(frozen=True)
+class Alignment:
+    """``T_true_est``: maps points of the estimate's frame into the ground truth's."""
+
+    T_true_est: np.ndarray
+
+
+def align_points(est_xyz: np.ndarray, true_xyz: np.ndarray) -> np.ndarray:
+    """``T_true_est`` (4x4) from Umeyama's least-squares fit of Nx3 point sets (N >= 3)."""
+    from evo.core.geometry import umeyama_alignment
+
+    r, t, _ = umeyama_alignment(np.asarray(est_xyz, float).T, np.asarray(true_xyz, float).T, False)
+    T = np.eye(4)
+    T[:3, :3] = r
+    T[:3, 3] = t
+    return T
+
+
+def tag_map_error(
+    T_world_tag_est: dict[int, np.ndarray], T_world_tag_true: dict[int, np.ndarray]
+) -> dict[str, float | int | None]:
+    """Tag map error after SE(3) alignment on the shared tags (see module docstring)."""
+    ids = sorted(set(T_world_tag_est) & set(T_world_tag_true))
+    if len(ids) < 3:
+        return {"tags": len(ids), "position_rmse_m": None, "position_max_m": None, "rotation_rmse_deg": None}
+    est = np.array([T_world_tag_est[i][:3, 3] for i in ids])
+    true = np.array([T_world_tag_true[i][:3, 3] for i in ids])
+    T = align_points(est, true)
+    aligned = est @ T[:3, :3].T + T[:3, 3]
+    err = np.linalg.norm(aligned - true, axis=1)
+    rot = np.array(
+        [
+            np.degrees(rotation_angle(T_world_tag_true[i][:3, :3].T @ T[:3, :3] @ T_world_tag_est[i][:3, :3]))
+            for i in ids
+        ]
+    )
+    return {
+        "tags": len(ids),
+        "position_rmse_m": float(np.sqrt(np.mean(err**2))),
+        "position_max_m": float(err.max()),
+        "rotation_rmse_deg": float(np.sqrt(np.mean(rot**2))),
+        "rotation_max_deg": float(rot.max()),
+    }
+
+
+def _evo_traj(stamps: np.ndarray, poses: np.ndarray):  # noqa: ANN202 - evo type
+    from evo.core.trajectory import PoseTrajectory3D
+
+    return PoseTrajectory3D(poses_se3=[np.asarray(T) for T in poses], timestamps=np.asarray(stamps, float))
+
+
+def associate(
+    stamps_est: np.ndarray, stamps_true: np.ndarray, max_diff_s: float = 1e-3
+) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs ``(i_est, i_true)`` of stamps that agree within ``max_diff_s`` (nearest)."""
+    stamps_est = np.asarray(stamps_est, float)
+    stamps_true = np.asarray(stamps_true, float)
+    if len(stamps_est) == 0 or len(stamps_true) == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    order = np.argsort(stamps_true)
+    st = stamps_true[order]
+    j = np.clip(np.searchsorted(st, stamps_est), 1, len(st) - 1) if len(st) > 1 else np.zeros(len(stamps_est), int)
+    if len(st) > 1:
+        j = np.where(np.abs(st[j - 1] - stamps_est) <= np.abs(st[j] - stamps_est), j - 1, j)
+    ok = np.abs(st[j] - stamps_est) <= max_diff_s
+    return np.nonzero(ok)[0], order[j[ok]]
+
+
+def ate(
+    stamps_est: np.ndarray, T_est: np.ndarray, stamps_true: np.ndarray, T_true: np.ndarray
+) -> tuple[dict[str, float | int | None], np.ndarray]:
+    """ATE of positions after SE(3) alignment, with evo; returns (stats, T_true_est)."""
+    from evo.core import metrics
+
+    i_est, i_true = associate(stamps_est, stamps_true)
+    if len(i_est) < 3:
+        return {"poses": int(len(i_est)), "rmse_m": None, "median_m": None, "max_m": None}, np.eye(4)
+    est = _evo_traj(np.asarray(stamps_est)[i_est], np.asarray(T_est)[i_est])
+    ref = _evo_traj(np.asarray(stamps_true)[i_true], np.asarray(T_true)[i_true])
+    r, t, _ = est.align(ref, correct_scale=False)
+    T_align = np.eye(4)
+    T_align[:3, :3] = r
+    T_align[:3, 3] = t
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    s = ape.get_all_statistics()
+    return (
+        {"poses": int(len(i_est)), "rmse_m": float(s["rmse"]), "median_m": float(s["median"]), "max_m": float(s["max"])},
+        T_align,
+    )
+
+
+def checkpoints_every(stamps_true: np.ndarray, T_true: np.ndarray, step_m: float = 1.0) -> list[tuple[float, float]]:
+    """Stamps at which the true path has covered another ``step_m`` metres, as 0-length stops."""
+    p = np.asarray(T_true)[:, :3, 3]
+    d = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+    marks = []
+    next_mark = 0.0
+    for t, di in zip(stamps_true, d):
+        if di >= next_mark - 1e-9:
+            marks.append((float(t), float(t)))
+            next_mark += step_m
+    return marks
+
+
+def _mean_position(stamps: np.ndarray, positions: np.ndarray, window: tuple[float, float], tol: float = 1e-3) -> np.ndarray | None:
+    m = (stamps >= window[0] - tol) & (stamps <= window[1] + tol)
+    return positions[m].mean(axis=0) if m.any() else None
+
+
+def paper_drift(
+    stamps_est: np.ndarray,
+    T_est_aligned: np.ndarray,
+    stamps_true: np.ndarray,
+    T_true: np.ndarray,
+    stops: list[tuple[float, float]],
+) -> dict[str, object]:
+    """The paper's per-step residual, cumulative error and cm per metre (see module docstring).
+
+    ``stops`` are (start, end) stamp windows; the position at a stop is the mean over the frames
+    inside its window. Stops the estimate has no pose for are skipped (and counted).
+    """
+    pe = np.asarray(T_est_aligned)[:, :3, 3] if len(T_est_aligned) else np.zeros((0, 3))
+    pt = np.asarray(T_true)[:, :3, 3]
+    est_pts, true_pts, skipped = [], [], 0
+    for w in stops:
+        e = _mean_position(np.asarray(stamps_est), pe, w)
+        g = _mean_position(np.asarray(stamps_true), pt, w)
+        if e is None or g is None:
+            skipped += 1
+            continue
+        est_pts.append(e)
+        true_pts.append(g)
+    if len(est_pts) < 2:
+        return {"stops": len(est_pts), "stops_skipped": skipped, "cm_per_m": None}
+    E, G = np.array(est_pts), np.array(true_pts)
+    residual = np.linalg.norm(np.diff(E, axis=0) - np.diff(G, axis=0), axis=1)
+    travelled = float(np.linalg.norm(np.diff(G, axis=0), axis=1).sum())
+    cumulative = np.cumsum(residual)
+    return {
+        "stops": len(est_pts),
+        "stops_skipped": skipped,
+        "travelled_m": travelled,
+        "step_residual_m": residual.tolist(),
+        "cumulative_error_m": cumulative.tolist(),
+        "cm_per_m": float(100.0 * cumulative[-1] / travelled) if travelled > 0 else None,
+    }
+
+
+def apply_alignment(T_true_est: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """Express Nx4x4 poses of the estimate's frame in the ground truth's frame."""
+    return np.einsum("ij,njk->nik", T_true_est, np.asarray(poses).reshape(-1, 4, 4))
+
+
+def relative_pose_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    """(translation m, rotation deg) of ``T_a^-1 T_b``."""
+    D = inv_T(T_a) @ T_b
+    return float(np.linalg.norm(D[:3, 3])), float(np.degrees(rotation_angle(D[:3, :3])))

@@ -1,0 +1,69 @@
+"""Human-readable summaries of ``report.json`` dictionaries: one result, or several side by side."""
+
+from __future__ import annotations
+
+from typing import Any
+
+
+def _get(d: dict[str, Any], path: str) -> Any:
+    node: Any = d
+    for k in path.split("."):
+        if not isinstance(node, dict) or k not in node:
+            return None
+        node = node[k]
+    return node
+
+
+def _fmt(v: Any, scale: float = 1.0, digits: int = 2) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, (int, float)):
+        return f"{v * scale:.{digits}f}"
+    return str(v)
+
+
+# (label, report path, scale, digits)
+ROWS: list[tuple[str, str, float, int]] = [
+    ("frames with a pose", "counts.frames_with_pose", 1, 0),
+    ("tags in the map", "counts.tags", 1, 0),
+    ("observations used", "counts.observations_used", 1, 0),
+    ("tag map error RMSE (cm)", "groundtruth.tag_map.position_rmse_m", 100, 2),
+    ("tag map error max (cm)", "groundtruth.tag_map.position_max_m", 100, 2),
+    ("tag rotation RMSE (deg)", "groundtruth.tag_map.rotation_rmse_deg", 1, 2),
+    ("ATE RMSE (cm)", "groundtruth.ate.rmse_m", 100, 2),
+    ("drift, paper's metric (cm/m)", "groundtruth.drift.cm_per_m", 1, 2),
+    ("detection (ms/frame)", "timings.detection_ms_per_frame", 1, 2),
+    ("update median (ms/frame)", "timings.update_ms_median", 1, 3),
+    ("update p99 (ms/frame)", "timings.update_ms_p99", 1, 3),
+    ("total (s)", "timings.total_s", 1, 2),
+]
+
+
+def format_side_by_side(reports: list[dict[str, Any]], names: list[str] | None = None) -> str:
+    """A Markdown table with one column per report."""
+    names = names or [str(r.get("backend", "?")) for r in reports]
+    width = max(len(r[0]) for r in ROWS)
+    lines = [
+        "| " + "metric".ljust(width) + " | " + " | ".join(n.rjust(10) for n in names) + " |",
+        "|" + "-" * (width + 2) + "|" + "|".join("-" * 12 for _ in names) + "|",
+    ]
+    for label, path, scale, digits in ROWS:
+        vals = [_fmt(_get(r, path), scale, digits).rjust(10) for r in reports]
+        lines.append("| " + label.ljust(width) + " | " + " | ".join(vals) + " |")
+    return "\n".join(lines)
+
+
+def format_summary(report: dict[str, Any]) -> str:
+    """One screen about one result."""
+    c = report.get("counts", {})
+    lines = [
+        f"tagslam {report.get('backend')} on '{report.get('sequence')}': "
+        f"{c.get('frames_with_pose')}/{c.get('frames')} frames with a pose, {c.get('tags')} tags",
+        format_side_by_side([report]),
+    ]
+    rejected = c.get("rejected") or {}
+    if rejected:
+        lines.append("rejected: " + ", ".join(f"{k} {v}" for k, v in sorted(rejected.items())))
+    if c.get("left_out_tags"):
+        lines.append("left out (not connected to the map): tags " + ", ".join(map(str, c["left_out_tags"])))
+    return "\n".join(lines)

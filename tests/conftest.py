@@ -1,0 +1,29 @@
+"""Shared fixtures: a noise-free synthetic world built directly from records (no simulator)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+# Nothing in the tests may reach the internet or prompt: rerun's CLI asks about analytics.
+os.environ.setdefault("RERUN_ANALYTICS", "0")
+os.environ.setdefault("TAGSLAM_NO_PROGRESS", "1")
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = REPO.parent / "shared" / "data"
+
+
+def shared_data(*parts: str) -> Path:
+    """A path under ../shared/data, or skip the test with the reason."""
+    p = SHARED_DATA.joinpath(*parts)
+    if not p.exists():
+        pytest.skip(f"real data not available: {p} is absent (it lives in ../shared/data beside the repo)")
+    return p
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(12345)

@@ -1,0 +1,197 @@
+"""Every backend on the same observations: noise-free exactness, the paper's formula, graph errors.
+
+Observations are built directly from a known world (no detector), so the only error is what a
+backend adds.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from tagslam.backends import FrameInput, make_backend
+from tagslam.backends.graph import X, explain_gtsam_error, noise_from_covariance
+from tagslam.config import load_config
+from tagslam.errors import GraphError
+from tagslam.geometry import inv_T, local, make_T, rot_z, se3_exp
+from tagslam.records import Observation, TagSpec
+
+BACKENDS = ["chain", "isam2", "batch"]
+COV = np.diag([1e-4] * 3 + [1e-5] * 3)
+SPEC = TagSpec("tag36h11", 0.16)
+
+# tag frame -> world: tag x along world x, tag y up (world z), tag z out of the wall (-y)
+R_WALL = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])
+
+
+def wall_world(n_tags: int = 10, n_frames: int = 40, wobble: float = 0.05):
+    tags = {i + 3: make_T(R_WALL, [0.6 * i, 1.5, 0.4]) for i in range(n_tags)}
+    traj = {f: make_T(rot_z(wobble * np.sin(f)), [0.12 * f, 0.0, 0.0]) for f in range(n_frames)}
+    return tags, traj
+
+
+def observe_world(tags, traj, rng=None, sigma=0.0, reach=1.0, skip=()):
+    frames = []
+    for f, T_wr in traj.items():
+        obs = []
+        for tid, T_wt in tags.items():
+            if tid in skip or abs(T_wt[0, 3] - T_wr[0, 3]) >= reach:
+                continue
+            M = inv_T(T_wr) @ T_wt
+            if sigma > 0:
+                M = M @ se3_exp(rng.normal(size=6) * sigma)
+            obs.append(Observation(f, tid, "cam0", M, M, COV, 0.1))
+        frames.append(FrameInput(f, 0.1 * f, tuple(obs), None))
+    return frames
+
+
+def run(name, frames, **overrides):
+    sets = [f"{k}={v}" for k, v in overrides.items()]
+    cfg = load_config("default", overrides=sets, extra={"backend": {"name": name}})
+    b = make_backend(cfg, SPEC)
+    outs = [b.add_frame(fi) for fi in frames]
+    return b.finish(), outs
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+def test_noise_free_recovers_truth(name):
+    tags, traj = wall_world()
+    est, _ = run(name, observe_world(tags, traj))
+    T_first = tags[3]  # the first tag seen (lowest id in the first frame) is the origin
+    assert set(est.tags) == set(tags)
+    for tid, t in est.tags.items():
+        assert np.abs(t.T_world_tag - inv_T(T_first) @ tags[tid]).max() < 1e-6
+    for f, T in traj.items():
+        assert np.abs(est.T_world_robot[f] - inv_T(T_first) @ T).max() < 1e-6
+    if name != "chain":
+        assert est.graph_error is not None and est.graph_error < 1e-12
+        assert all(t.covariance is not None and t.covariance.shape == (6, 6) for t in est.tags.values())
+
+
+def test_chain_is_the_papers_formula():
+    """T_n = T_{n-1} M_{n-1}^-1 M_n with the first sighting, never revised; robot off the last known tag."""
+    rng = np.random.default_rng(3)
+    tags, traj = wall_world()
+    frames = observe_world(tags, traj, rng, sigma=0.01)
+    est, outs = run("chain", frames)
+    placed: dict[int, np.ndarray] = {}
+    order: list[int] = []
+    for fi in frames:
+        if not placed:
+            first = min(fi.observations, key=lambda o: o.tag_id)
+            placed[first.tag_id] = np.eye(4)
+            order.append(first.tag_id)
+        known = [o for o in fi.observations if o.tag_id in placed]
+        ref = max(known, key=lambda o: order.index(o.tag_id))
+        T_robot = placed[ref.tag_id] @ inv_T(ref.T_robot_tag)
+        assert np.array_equal(est.T_world_robot[fi.frame], T_robot)
+        for o in fi.observations:
+            if o.tag_id not in placed:
+                placed[o.tag_id] = placed[ref.tag_id] @ inv_T(ref.T_robot_tag) @ o.T_robot_tag
+                order.append(o.tag_id)
+    for tid, T in placed.items():
+        assert np.array_equal(est.tags[tid].T_world_tag, T)
+
+
+def test_graph_beats_chain_on_noisy_observations():
+    rng = np.random.default_rng(7)
+    tags, traj = wall_world(n_tags=20, n_frames=100, wobble=0.02)
+    frames = observe_world(tags, traj, rng, sigma=0.01)
+    errs = {}
+    for name in BACKENDS:
+        est, _ = run(name, frames)
+        d = [np.linalg.norm((inv_T(tags[3]) @ tags[t])[:3, 3] - e.T_world_tag[:3, 3]) for t, e in est.tags.items()]
+        errs[name] = float(np.sqrt(np.mean(np.square(d))))
+    assert errs["isam2"] < errs["chain"] / 2
+    assert errs["batch"] < errs["chain"] / 2
+    assert abs(errs["isam2"] - errs["batch"]) < 0.2 * errs["batch"] + 1e-4
+
+
+def test_between_factor_error_lives_in_the_measurements_right_tangent():
+    """GTSAM's BetweenFactorPose3 error is Log(measured^-1 x^-1 l): the covariance's space."""
+    rng = np.random.default_rng(1)
+    T_x, M = se3_exp(rng.normal(size=6)), se3_exp(rng.normal(size=6))
+    xi = rng.normal(size=6) * 0.01
+    T_l = T_x @ M @ se3_exp(xi)
+    f = gtsam.BetweenFactorPose3(1, 2, gtsam.Pose3(M), noise_from_covariance(np.eye(6)))
+    v = gtsam.Values()
+    v.insert(1, gtsam.Pose3(T_x))
+    v.insert(2, gtsam.Pose3(T_l))
+    assert np.allclose(f.unwhitenedError(v), xi, atol=1e-9)
+    assert np.allclose(local(M, inv_T(T_x) @ T_l), xi, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+def test_disconnected_tags_are_left_out_by_name(name):
+    tags, traj = wall_world()
+    frames = list(observe_world(tags, traj))
+    # a far group of tags seen only in two extra frames that see none of the map's tags
+    far = {100: make_T(R_WALL, [50, 1.5, 0.4]), 101: make_T(R_WALL, [50.5, 1.5, 0.4])}
+    T_far = make_T(np.eye(3), [50.2, 0, 0])
+    for k in range(2):
+        obs = tuple(Observation(100 + k, t, "c", inv_T(T_far) @ T, inv_T(T_far) @ T, COV, 0.1) for t, T in far.items())
+        frames.append(FrameInput(100 + k, 20.0 + k, obs, None))
+    est, outs = run(name, frames)
+    assert est.left_out_tags == [100, 101]
+    assert outs[-1].status == "not_connected" and outs[-1].T_world_robot is None
+    assert 100 not in est.tags
+
+
+@pytest.mark.parametrize("name", ["isam2", "batch"])
+def test_odometry_carries_frames_without_tags(name):
+    tags, traj = wall_world()
+    frames = []
+    for fi in observe_world(tags, traj):
+        T_odom = traj[fi.frame]  # perfect odometry, odom frame = world frame
+        obs = () if 15 <= fi.frame < 20 else fi.observations
+        frames.append(FrameInput(fi.frame, fi.stamp, obs, T_odom))
+    est, outs = run(name, frames)
+    assert [o.status for o in outs[15:20]] == ["odometry_only"] * 5
+    T0 = inv_T(tags[3])
+    for f in range(15, 20):
+        assert np.abs(est.T_world_robot[f] - T0 @ traj[f]).max() < 1e-5
+
+
+def test_chain_has_no_pose_without_a_known_tag():
+    tags, traj = wall_world()
+    frames = [FrameInput(f.frame, f.stamp, () if f.frame == 5 else f.observations, None) for f in observe_world(tags, traj)]
+    est, outs = run("chain", frames)
+    assert 5 not in est.T_world_robot and outs[5].status == "not_connected"
+
+
+def test_configured_anchor_tag_fixes_the_map_frame():
+    tags, traj = wall_world()
+    T_anchor = tags[6]
+    from tagslam.geometry import T_to_pos_quat
+
+    p, q = T_to_pos_quat(T_anchor)
+    for name in BACKENDS:
+        cfg = load_config(
+            "default",
+            extra={"backend": {"name": name}, "anchor": {"tag_id": 6, "position": p.tolist(), "orientation": q.tolist()}},
+        )
+        b = make_backend(cfg, SPEC)
+        for fi in observe_world(tags, traj):
+            b.add_frame(fi)
+        est = b.finish()
+        # frames before tag 6 is first seen have no pose; the map is in the world frame
+        for tid, t in est.tags.items():
+            assert np.abs(t.T_world_tag - tags[tid]).max() < 1e-6, name
+
+
+def test_indeterminant_error_names_the_tag():
+    msg = "Indeterminant linear system detected while working near variable 7782220156096217095 (Symbol: l7)."
+    e = explain_gtsam_error(RuntimeError(msg))
+    assert isinstance(e, GraphError) and "tag 7" in str(e) and "Symbol" not in str(e)
+    e = explain_gtsam_error(RuntimeError("Indeterminant linear system ... (Symbol: x12)."))
+    assert "frame 12" in str(e)
+
+
+def test_isam2_online_pose_equals_batch_on_exact_data():
+    tags, traj = wall_world()
+    frames = observe_world(tags, traj)
+    _, outs = run("isam2", frames)
+    for o in outs:
+        assert np.abs(o.T_world_robot - inv_T(tags[3]) @ traj[o.frame]).max() < 1e-6
+    assert X(3) != X(4)

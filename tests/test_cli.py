@@ -1,0 +1,163 @@
+"""The command line: help is instant, every preset runs, every bad input gets the project's error."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tagslam.cli import main
+from tagslam.config import preset_names
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def short_seq(tmp_path_factory) -> Path:
+    """A short rendered corridor, shared by the tests of this module (they copy it to modify it)."""
+    from tagslam.simulate import simulate
+
+    return simulate("corridor", tmp_path_factory.mktemp("seq") / "corridor", seed=3, frames=40)
+
+
+@pytest.fixture(scope="module")
+def short_det_seq(tmp_path_factory) -> Path:
+    from tagslam.simulate import simulate
+
+    return simulate("corridor", tmp_path_factory.mktemp("seqd") / "corridor", seed=3, frames=60, detections_only=True)
+
+
+def run_cli(*args: str) -> int:
+    return main([*map(str, args)])
+
+
+def test_help_is_instant_and_imports_nothing_heavy():
+    code = (
+        "import sys; from tagslam.cli import build_parser; build_parser().format_help(); "
+        "heavy = [m for m in ('gtsam', 'cv2', 'rerun', 'evo', 'matplotlib') if m in sys.modules]; "
+        "print(heavy)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+    r = subprocess.run([sys.executable, "-m", "tagslam", "--help"], capture_output=True, text=True)
+    assert r.returncode == 0 and "optimize" in r.stdout and "simulate" in r.stdout
+
+
+@pytest.mark.parametrize("preset", preset_names())
+def test_every_preset_runs(preset, short_seq, tmp_path, capsys):
+    for backend in ("isam2", "chain"):
+        out = tmp_path / f"{preset}-{backend}"
+        assert run_cli("optimize", short_seq, "--config", preset, "--backend", backend, "--out", out, "--no-progress") == 0
+        report = json.loads((out / "report.json").read_text())
+        assert report["backend"] == backend and report["counts"]["tags"] >= 3
+        for name in ("tags.yaml", "trajectory.tum", "config.resolved.yaml"):
+            assert (out / name).is_file()
+    assert "tag map error" in capsys.readouterr().out
+
+
+def test_resolved_config_repeats_the_run(short_det_seq, tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert run_cli("optimize", short_det_seq, "--set", "backend.robust_kernel=cauchy", "--out", a, "--no-progress") == 0
+    assert run_cli("optimize", short_det_seq, "--config", a / "config.resolved.yaml", "--out", b, "--no-progress") == 0
+    assert (a / "tags.yaml").read_text() == (b / "tags.yaml").read_text()
+    assert (a / "trajectory.tum").read_text() == (b / "trajectory.tum").read_text()
+
+
+def one_line_error(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    errors = [line for line in err if line.startswith("tagslam: error:")]
+    assert len(errors) == 1, err
+    assert "Traceback" not in "\n".join(err)
+    return errors[0]
+
+
+def test_missing_sequence_yaml(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    assert run_cli("optimize", tmp_path / "empty", "--out", tmp_path / "o") == 2
+    assert "sequence.yaml: file not found" in one_line_error(capsys)
+    assert not (tmp_path / "o").exists()
+
+
+def test_malformed_sequence_yaml(short_det_seq, tmp_path, capsys):
+    seq = shutil.copytree(short_det_seq, tmp_path / "s")
+    (seq / "sequence.yaml").write_text("camera: {intrinsics: [1, 2]\n")
+    assert run_cli("optimize", seq, "--out", tmp_path / "o") == 2
+    assert "sequence.yaml" in one_line_error(capsys)
+
+
+def test_tag_size_zero(short_det_seq, tmp_path, capsys):
+    seq = shutil.copytree(short_det_seq, tmp_path / "s")
+    text = (seq / "sequence.yaml").read_text()
+    import yaml
+
+    meta = yaml.safe_load(text)
+    meta["tags"]["size"] = 0.0
+    (seq / "sequence.yaml").write_text(yaml.safe_dump(meta))
+    assert run_cli("optimize", seq, "--out", tmp_path / "o") == 2
+    assert "tags.size must be positive" in one_line_error(capsys)
+
+
+def test_unknown_config_key(short_det_seq, tmp_path, capsys):
+    assert run_cli("optimize", short_det_seq, "--set", "backend.robustkernel=huber", "--out", tmp_path / "o") == 2
+    assert "backend.robustkernel: unknown key" in one_line_error(capsys)
+
+
+def test_out_is_not_a_result(short_det_seq, tmp_path, capsys):
+    (tmp_path / "o").mkdir()
+    (tmp_path / "o" / "precious.txt").write_text("keep me")
+    assert run_cli("optimize", short_det_seq, "--out", tmp_path / "o") == 2
+    assert "not a tagslam result" in one_line_error(capsys)
+    assert (tmp_path / "o" / "precious.txt").read_text() == "keep me"
+
+
+def test_unreadable_image_and_frame_without_tags_go_on(short_seq, tmp_path, capsys, caplog):
+    seq = shutil.copytree(short_seq, tmp_path / "s", ignore=shutil.ignore_patterns(".tagslam_cache"))
+    images = sorted((seq / "images").iterdir())
+    images[5].write_bytes(b"not an image")
+    import cv2
+    import numpy as np
+
+    cv2.imwrite(str(images[7]), np.full((480, 640), 128, np.uint8))  # a frame with no tags
+    assert run_cli("optimize", seq, "--out", tmp_path / "o", "--no-progress") == 0
+    report = json.loads((tmp_path / "o" / "report.json").read_text())
+    assert report["counts"]["unreadable_frames"] == 1
+    assert report["counts"]["frames_without_tags"] >= 2
+    assert images[5].name in caplog.text
+
+
+def test_nan_corners_and_single_sighting_and_disconnected_tags(short_det_seq, tmp_path, caplog):
+    seq = shutil.copytree(short_det_seq, tmp_path / "s")
+    det = seq / "detections.csv"
+    lines = det.read_text().splitlines()
+    frames = sorted({int(line.split(",")[0]) for line in lines[1:]})
+    last = frames[-1]
+    extra = [
+        f"{frames[3]},42,nan,100,150,100,150,150,100,150",  # NaN corners
+        f"{frames[4]},43,300,200,360,200,360,260,300,260",  # seen in one frame only, with known tags
+    ]
+    # A frame that sees two tags no other frame sees: a disconnected component.
+    (seq / "frames.csv").write_text((seq / "frames.csv").read_text() + f"{last + 1},{999.0},\n")
+    extra += [f"{last + 1},50,100,100,160,100,160,160,100,160", f"{last + 1},51,300,100,360,100,360,160,300,160"]
+    det.write_text("\n".join(lines + extra) + "\n")
+    assert run_cli("optimize", seq, "--backend", "isam2", "--set", "odometry.use=false", "--out", tmp_path / "o", "--no-progress") == 0
+    report = json.loads((tmp_path / "o" / "report.json").read_text())
+    assert report["counts"]["left_out_tags"] == [50, 51]
+    assert "tag 42: detection has NaN" in caplog.text
+    assert "43" in caplog.text and "one frame only" in caplog.text
+    assert "never co-visible" in caplog.text
+
+
+def test_simulate_refuses_nonempty_out(tmp_path, capsys):
+    (tmp_path / "x").mkdir()
+    (tmp_path / "x" / "f").write_text("")
+    assert run_cli("simulate", "corridor", "--out", tmp_path / "x", "--frames", "5") == 2
+    one_line_error(capsys)
+
+
+def test_simulate_unknown_scenario(tmp_path, capsys):
+    assert run_cli("simulate", "no-such-scenario", "--out", tmp_path / "x") == 2
+    assert "no-such-scenario" in one_line_error(capsys)

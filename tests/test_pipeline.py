@@ -1,0 +1,70 @@
+"""End to end on a seeded rendered corridor: images -> detections -> observations -> backends."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tagslam.config import load_config
+from tagslam.formats import read_tags_yaml, read_tum
+from tagslam.pipeline import optimize
+from tagslam.sequence import read_sequence
+
+
+@pytest.fixture(scope="module")
+def corridor(tmp_path_factory):
+    from tagslam.simulate import simulate
+
+    return read_sequence(simulate("corridor", tmp_path_factory.mktemp("c") / "corridor", seed=1, frames=160))
+
+
+@pytest.fixture(scope="module")
+def results(corridor, tmp_path_factory):
+    out = tmp_path_factory.mktemp("r")
+    res = {}
+    for name in ("chain", "isam2", "batch"):
+        cfg = load_config("default", extra={"backend": {"name": name}})
+        res[name] = optimize(corridor, cfg, out=out / name)
+    return res
+
+
+def test_every_backend_finishes_with_a_map_and_a_trajectory(results, corridor):
+    for name, r in results.items():
+        c = r.report["counts"]
+        assert c["tags"] >= 5, name
+        assert c["frames_with_pose"] >= 0.9 * len(corridor.frames), name
+        gt = r.report["groundtruth"]
+        assert gt["tag_map"]["position_rmse_m"] is not None
+        assert gt["ate"]["rmse_m"] < 0.10, (name, gt["ate"])
+
+
+def test_graph_map_is_better_than_chain(results):
+    err = {n: r.report["groundtruth"]["tag_map"]["position_rmse_m"] for n, r in results.items()}
+    assert err["isam2"] < err["chain"], err
+    assert err["batch"] < err["chain"], err
+
+
+def test_written_files_read_back(results):
+    r = results["isam2"]
+    tags = read_tags_yaml(r.out / "tags.yaml")
+    assert set(tags) == set(r.estimates.tags)
+    for tid, t in tags.items():
+        assert np.allclose(t.T_world_tag, r.estimates.tags[tid].T_world_tag, atol=1e-8)
+        assert t.covariance is not None and np.all(np.linalg.eigvalsh(t.covariance) > 0)
+    st, T = read_tum(r.out / "trajectory.tum")
+    assert len(st) == r.report["counts"]["frames_with_pose"]
+
+
+def test_detections_are_cached(corridor, tmp_path):
+    cfg = load_config("default")
+    first = optimize(corridor, cfg)
+    again = optimize(corridor, cfg)
+    assert again.report["timings"]["detection_source"] == "cache"
+    assert again.report["counts"]["detections"] == first.report["counts"]["detections"]
+
+
+def test_same_input_same_result(corridor):
+    cfg = load_config("default")
+    a, b = optimize(corridor, cfg), optimize(corridor, cfg)
+    for tid in a.estimates.tags:
+        assert np.array_equal(a.estimates.tags[tid].T_world_tag, b.estimates.tags[tid].T_world_tag)

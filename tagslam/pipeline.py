@@ -111,6 +111,7 @@ def optimize(
         "sequence": seq.name,
         "sequence_path": str(seq.root),
         "backend": cfg.backend.name,
+        "anchor_tag": est.anchor_tag,
         "counts": {
             "frames": len(seq.frames),
             "frames_with_pose": len(est.T_world_robot),

@@ -174,3 +174,4 @@ class Estimates:
     graph_error: float | None = None
     rejected: dict[str, int] = field(default_factory=dict)
     left_out_tags: list[int] = field(default_factory=list)
+    anchor_tag: int | None = None

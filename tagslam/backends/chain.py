@@ -96,6 +96,7 @@ class ChainBackend:
             graph_error=None,
             rejected=dict(self._rejected),
             left_out_tags=left_out,
+            anchor_tag=next(iter(self._placed_order), None),
         )
 
 

@@ -237,6 +237,7 @@ class GraphBuilder:
             graph_error=graph_error,
             rejected=dict(self.rejected),
             left_out_tags=sorted(self.seen - self.tags_in_graph),
+            anchor_tag=self.anchor_tag,
         )
 
 

@@ -17,10 +17,10 @@ observation:
   min_tag_area_px: 100.0
 odometry:
   use: true
-  alpha1: 0.001             # rot from rot   (AMCL odom_alpha1, as variances per rad^2 / m^2)
-  alpha2: 0.001             # rot from trans
-  alpha3: 0.001             # trans from trans
-  alpha4: 0.001             # trans from rot
+  alpha1: 0.002             # rot from rot   (AMCL odom_alpha1, as variances per rad^2 / m^2)
+  alpha2: 0.003             # rot from trans
+  alpha3: 0.003             # trans from trans
+  alpha4: 0.002             # trans from rot
   min_sigma_rot: 1.0e-3
   min_sigma_trans: 2.0e-3
   planar: true

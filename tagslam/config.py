@@ -64,10 +64,10 @@ class OdometryConfig:
     """
 
     use: bool = True
-    alpha1: float = 0.001
-    alpha2: float = 0.001
-    alpha3: float = 0.001
-    alpha4: float = 0.001
+    alpha1: float = 0.002
+    alpha2: float = 0.003
+    alpha3: float = 0.003
+    alpha4: float = 0.002
     min_sigma_rot: float = 1e-3
     min_sigma_trans: float = 2e-3
     planar: bool = True

@@ -261,22 +261,32 @@ def yaw_of(R: np.ndarray) -> float:
     return float(np.arctan2(R[1, 0], R[0, 0]))
 
 
+_I3 = np.eye(3)
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+
+
 def is_rotation(R: np.ndarray, tol: float = 1e-6) -> bool:
+    """Orthonormal with determinant +1, within ``tol`` (cheap: called for every record)."""
     R = np.asarray(R, dtype=np.float64)
-    if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+    if R.shape != (3, 3) or not np.isfinite(R).all():
         return False
-    return bool(
-        np.allclose(R.T @ R, np.eye(3), atol=tol) and abs(np.linalg.det(R) - 1.0) < tol
+    if float(np.abs(R.T @ R - _I3).max()) > tol:
+        return False
+    det = (
+        R[0, 0] * (R[1, 1] * R[2, 2] - R[1, 2] * R[2, 1])
+        - R[0, 1] * (R[1, 0] * R[2, 2] - R[1, 2] * R[2, 0])
+        + R[0, 2] * (R[1, 0] * R[2, 1] - R[1, 1] * R[2, 0])
     )
+    return abs(det - 1.0) < tol
 
 
 def is_pose(T: np.ndarray, tol: float = 1e-6) -> bool:
     T = np.asarray(T)
     return (
         T.shape == (4, 4)
-        and bool(np.all(np.isfinite(T)))
+        and bool(np.isfinite(T).all())
         and is_rotation(T[:3, :3], tol)
-        and bool(np.allclose(T[3], [0, 0, 0, 1]))
+        and float(np.abs(T[3] - _LAST_ROW).max()) <= 1e-12
     )
 
 

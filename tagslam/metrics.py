@@ -1,18 +1,25 @@
 """Accuracy metrics against ground truth: pure functions on arrays.
 
-* **Tag map error**: the estimated tag positions aligned to the true ones by the SE(3) that best
-  fits them (Umeyama, no scale; the map frame of an estimate is arbitrary, e.g. the first
-  tag), then per tag ``|p_est - p_true|``: RMSE and max, m; rotation error in degrees.
-* **ATE**: absolute trajectory error of robot positions after SE(3) alignment (evo's APE on the
-  translation part, trajectories associated by stamp): RMSE, median, max, m.
+An estimate lives in its own map frame (the first tag seen, or the anchor), so it is first
+brought into the ground truth's frame by one SE(3) alignment, stated in every report:
+
+* **Alignment** (``se3_tag_corners``): Umeyama's least-squares SE(3) (no scale) between the
+  estimated and true corner points of the shared tags (4 per tag). Corners rather than tag
+  centres, because the centres of a corridor's tags are collinear and leave the rotation about
+  that line undetermined. Where no tag is shared the trajectory positions are aligned instead
+  (``se3_trajectory``, evo), with a pose-axis fallback for straight-line paths.
+* **Tag map error**: per tag ``|p_est - p_true|`` after the alignment: RMSE and max, m;
+  rotation error in degrees.
+* **ATE**: robot positions associated by stamp (within 1 ms), after the same alignment; RMSE,
+  median and max from evo's APE on the translation part, m.
 * **Drift, the paper's way** (Goo et al., section 4): at each marked stop k (or, where the
   sequence has none, each time the true path has covered another ``step_m`` metres) the
   robot position; the residual of each step is ``e_k = |(p_k - p_{k-1}) - (g_k - g_{k-1})|``
-  (estimated minus true displacement, after the same SE(3) alignment as ATE), the cumulative
-  error ``E = sum_k e_k``, and the error per metre travelled ``100 E / sum_k |g_k - g_{k-1}|``
-  in cm/m. The paper reports 20.3 cm/m for its chaining and 26.5 cm/m for AMCL.
+  (estimated minus true displacement), the cumulative error ``E = sum_k e_k``, and the error
+  per metre travelled ``100 E / sum_k |g_k - g_{k-1}|`` in cm/m. The paper reports 20.3 cm/m
+  for its chaining and 26.5 cm/m for AMCL.
 
-evo supplies the association, alignment and APE; nothing here re-implements them.
+evo supplies the Umeyama fit and APE; nothing here re-implements them.
 """
 
 from __future__ import annotations
@@ -42,23 +49,40 @@ def align_points(est_xyz: np.ndarray, true_xyz: np.ndarray) -> np.ndarray:
     return T
 
 
-def tag_map_error(
-    T_world_tag_est: dict[int, np.ndarray], T_world_tag_true: dict[int, np.ndarray]
-) -> dict[str, float | int | None]:
-    """Tag map error after SE(3) alignment on the shared tags (see module docstring)."""
+def tag_corner_points(T_world_tag: np.ndarray, size: float) -> np.ndarray:
+    """The 4 corners (4x3, m) of a tag in the world, OpenCV order (TL, TR, BR, BL)."""
+    h = 0.5 * size
+    c = np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+    return c @ T_world_tag[:3, :3].T + T_world_tag[:3, 3]
+
+
+def align_tag_maps(
+    T_world_tag_est: dict[int, np.ndarray], T_world_tag_true: dict[int, np.ndarray], size: float = 0.2
+) -> np.ndarray | None:
+    """``T_true_est`` fitting the corner points of the shared tags; None when none is shared.
+
+    ``size`` only sets the spread of the points: it weighs rotation against translation, so one
+    common size is used for every tag.
+    """
     ids = sorted(set(T_world_tag_est) & set(T_world_tag_true))
-    if len(ids) < 3:
-        return {"tags": len(ids), "position_rmse_m": None, "position_max_m": None, "rotation_rmse_deg": None}
-    est = np.array([T_world_tag_est[i][:3, 3] for i in ids])
-    true = np.array([T_world_tag_true[i][:3, 3] for i in ids])
-    T = align_points(est, true)
-    aligned = est @ T[:3, :3].T + T[:3, 3]
-    err = np.linalg.norm(aligned - true, axis=1)
+    if not ids:
+        return None
+    est = np.concatenate([tag_corner_points(T_world_tag_est[i], size) for i in ids])
+    true = np.concatenate([tag_corner_points(T_world_tag_true[i], size) for i in ids])
+    return align_points(est, true)
+
+
+def tag_map_error(
+    T_world_tag_est: dict[int, np.ndarray], T_world_tag_true: dict[int, np.ndarray], T_true_est: np.ndarray
+) -> dict[str, float | int | None]:
+    """Tag position and rotation errors after the alignment ``T_true_est`` (module docstring)."""
+    ids = sorted(set(T_world_tag_est) & set(T_world_tag_true))
+    if not ids:
+        return {"tags": 0, "position_rmse_m": None, "position_max_m": None, "rotation_rmse_deg": None}
+    aligned = {i: T_true_est @ T_world_tag_est[i] for i in ids}
+    err = np.array([np.linalg.norm(aligned[i][:3, 3] - T_world_tag_true[i][:3, 3]) for i in ids])
     rot = np.array(
-        [
-            np.degrees(rotation_angle(T_world_tag_true[i][:3, :3].T @ T[:3, :3] @ T_world_tag_est[i][:3, :3]))
-            for i in ids
-        ]
+        [np.degrees(rotation_angle(T_world_tag_true[i][:3, :3].T @ aligned[i][:3, :3])) for i in ids]
     )
     return {
         "tags": len(ids),
@@ -92,28 +116,53 @@ def associate(
     return np.nonzero(ok)[0], order[j[ok]]
 
 
+def align_trajectories(T_est: np.ndarray, T_true: np.ndarray, axis_m: float = 1.0) -> np.ndarray:
+    """``T_true_est`` from associated poses: positions, plus points ``axis_m`` along each pose's
+    axes when the positions alone are degenerate (a straight line)."""
+    pe, pt = np.asarray(T_est)[:, :3, 3], np.asarray(T_true)[:, :3, 3]
+    if np.linalg.matrix_rank(np.cov(pt.T), tol=1e-8) >= 2:
+        return align_points(pe, pt)
+    axes = np.eye(3) * axis_m
+    pe = np.concatenate([pe] + [pe + np.asarray(T_est)[:, :3, :3] @ a for a in axes])
+    pt = np.concatenate([pt] + [pt + np.asarray(T_true)[:, :3, :3] @ a for a in axes])
+    return align_points(pe, pt)
+
+
 def ate(
-    stamps_est: np.ndarray, T_est: np.ndarray, stamps_true: np.ndarray, T_true: np.ndarray
-) -> tuple[dict[str, float | int | None], np.ndarray]:
-    """ATE of positions after SE(3) alignment, with evo; returns (stats, T_true_est)."""
+    stamps_est: np.ndarray,
+    T_est: np.ndarray,
+    stamps_true: np.ndarray,
+    T_true: np.ndarray,
+    T_true_est: np.ndarray | None = None,
+) -> tuple[dict[str, object], np.ndarray]:
+    """ATE of positions (evo APE) after ``T_true_est``, or a trajectory alignment when None.
+
+    Returns (stats, the alignment used).
+    """
     from evo.core import metrics
 
     i_est, i_true = associate(stamps_est, stamps_true)
-    if len(i_est) < 3:
-        return {"poses": int(len(i_est)), "rmse_m": None, "median_m": None, "max_m": None}, np.eye(4)
-    est = _evo_traj(np.asarray(stamps_est)[i_est], np.asarray(T_est)[i_est])
-    ref = _evo_traj(np.asarray(stamps_true)[i_true], np.asarray(T_true)[i_true])
-    r, t, _ = est.align(ref, correct_scale=False)
-    T_align = np.eye(4)
-    T_align[:3, :3] = r
-    T_align[:3, 3] = t
+    alignment = "se3_tag_corners" if T_true_est is not None else "se3_trajectory"
+    if len(i_est) < 2 or (T_true_est is None and len(i_est) < 3):
+        return {"poses": int(len(i_est)), "rmse_m": None, "median_m": None, "max_m": None, "alignment": alignment}, (
+            np.eye(4) if T_true_est is None else T_true_est
+        )
+    Te, Tt = np.asarray(T_est)[i_est], np.asarray(T_true)[i_true]
+    if T_true_est is None:
+        T_true_est = align_trajectories(Te, Tt)
+    est = _evo_traj(np.asarray(stamps_est)[i_est], apply_alignment(T_true_est, Te))
+    ref = _evo_traj(np.asarray(stamps_true)[i_true], Tt)
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((ref, est))
     s = ape.get_all_statistics()
-    return (
-        {"poses": int(len(i_est)), "rmse_m": float(s["rmse"]), "median_m": float(s["median"]), "max_m": float(s["max"])},
-        T_align,
-    )
+    stats = {
+        "poses": int(len(i_est)),
+        "rmse_m": float(s["rmse"]),
+        "median_m": float(s["median"]),
+        "max_m": float(s["max"]),
+        "alignment": alignment,
+    }
+    return stats, T_true_est
 
 
 def checkpoints_every(stamps_true: np.ndarray, T_true: np.ndarray, step_m: float = 1.0) -> list[tuple[float, float]]:

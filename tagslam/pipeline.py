@@ -26,7 +26,7 @@ from .backends import FrameInput, make_backend
 from .config import Config
 from .errors import ResultError
 from .formats import finite_or_none, read_tags_yaml, read_tum, write_json, write_tags_yaml, write_tum, write_yaml
-from .metrics import apply_alignment, ate, checkpoints_every, paper_drift, tag_map_error
+from .metrics import align_tag_maps, apply_alignment, ate, checkpoints_every, paper_drift, tag_map_error
 from .records import Estimates, Sequence
 from .sequence import odometry_at, read_stops_csv
 
@@ -161,19 +161,19 @@ def evaluate_against_groundtruth(result: Result) -> dict[str, Any] | None:
     if gt_dir is None:
         return None
     out: dict[str, Any] = {}
-    T_align = np.eye(4)
+    T_align = None
     tags_file = gt_dir / "tags.yaml"
     if tags_file.is_file():
-        true_tags = read_tags_yaml(tags_file)
-        out["tag_map"] = tag_map_error(
-            {t: e.T_world_tag for t, e in result.estimates.tags.items()},
-            {t: e.T_world_tag for t, e in true_tags.items()},
-        )
+        true = {t: e.T_world_tag for t, e in read_tags_yaml(tags_file).items()}
+        est = {t: e.T_world_tag for t, e in result.estimates.tags.items()}
+        T_align = align_tag_maps(est, true)
+        if T_align is not None:
+            out["tag_map"] = tag_map_error(est, true, T_align)
     traj_file = gt_dir / "trajectory.tum"
     if traj_file.is_file():
         st_true, T_true = read_tum(traj_file)
         st_est, T_est = trajectory_arrays(result)
-        out["ate"], T_align = ate(st_est, T_est, st_true, T_true)
+        out["ate"], T_align = ate(st_est, T_est, st_true, T_true, T_align)
         stops_file = gt_dir / "stops.csv"
         stops = read_stops_csv(stops_file) if stops_file.is_file() else checkpoints_every(st_true, T_true, 1.0)
         drift = paper_drift(st_est, apply_alignment(T_align, T_est), st_true, T_true, stops)

@@ -25,13 +25,17 @@ def _frozen(a: np.ndarray) -> np.ndarray:
 def check_covariance(cov: np.ndarray, where: str) -> np.ndarray:
     """A symmetric positive-definite 6x6 matrix, or an ObservationError naming ``where``."""
     cov = np.asarray(cov, dtype=np.float64)
-    if cov.shape != (6, 6) or not np.all(np.isfinite(cov)):
+    if cov.shape != (6, 6) or not np.isfinite(cov).all():
         raise ObservationError(f"{where}: covariance must be a finite 6x6 matrix")
-    if not np.allclose(cov, cov.T, rtol=1e-6, atol=1e-12):
+    scale = float(np.abs(cov).max())
+    if float(np.abs(cov - cov.T).max()) > 1e-6 * scale + 1e-15:
         raise ObservationError(f"{where}: covariance is not symmetric")
-    if np.linalg.eigvalsh(0.5 * (cov + cov.T)).min() <= 0:
-        raise ObservationError(f"{where}: covariance is not positive definite")
-    return _frozen(0.5 * (cov + cov.T))
+    sym = 0.5 * (cov + cov.T)
+    try:
+        np.linalg.cholesky(sym)
+    except np.linalg.LinAlgError:
+        raise ObservationError(f"{where}: covariance is not positive definite") from None
+    return _frozen(sym)
 
 
 @dataclass(frozen=True)

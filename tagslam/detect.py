@@ -18,10 +18,9 @@ import concurrent.futures as cf
 import hashlib
 import json
 import logging
-import multiprocessing
 import os
+import threading
 import time
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -148,18 +147,10 @@ def drop_duplicate_ids(dets: list[Detection]) -> tuple[list[Detection], int]:
     return kept, len(dets) - len(kept)
 
 
-# --- worker processes ---------------------------------------------------------------------
+# --- detection workers ------------------------------------------------------------------------
 
-_WORKER_DETECTOR: cv2.aruco.ArucoDetector | None = None
 # What a worker returns per frame: (frame, [(tag id, 4x2 corners)] or None if unreadable, why).
 _Raw = tuple[int, list[tuple[int, np.ndarray]] | None, str]
-
-
-def _init_worker(cfg: DetectorConfig, family: str) -> None:
-    global _WORKER_DETECTOR
-    # One OpenCV thread per worker process: the processes already fill the cores.
-    cv2.setNumThreads(1)
-    _WORKER_DETECTOR = make_detector(cfg, family)
 
 
 def read_gray(path: str | Path) -> tuple[np.ndarray | None, str]:
@@ -181,17 +172,16 @@ def read_gray(path: str | Path) -> tuple[np.ndarray | None, str]:
     return image, ""
 
 
-def _detect_file(job: tuple[int, str | None]) -> _Raw:
+def _detect_file(detector: cv2.aruco.ArucoDetector, job: tuple[int, str | None]) -> _Raw:
     """(frame, [(tag id, 4x2 corners), ...], "") or (frame, None, why) for an unreadable image."""
     frame, path = job
-    assert _WORKER_DETECTOR is not None
     if path is None:
         return frame, None, "no image"
     image, why = read_gray(path)
     if image is None:
         return frame, None, why
     try:
-        corners, ids, _ = _WORKER_DETECTOR.detectMarkers(image)
+        corners, ids, _ = detector.detectMarkers(image)
     except cv2.error as exc:
         return frame, None, f"OpenCV failed on it: {str(exc).strip().splitlines()[-1]}"
     if ids is None:
@@ -203,51 +193,37 @@ def _detect_file(job: tuple[int, str | None]) -> _Raw:
     return frame, found, ""
 
 
-# Spawning the workers (fresh interpreters importing OpenCV) costs ~0.3 s of wall time; at ~8
-# ms per 640x480 PNG frame, 2 workers break even at ~80 frames (measured): shorter sequences are
-# detected in fewer processes.
-MIN_FRAMES_PER_WORKER = 80
-
-
-def _run_in_process(
-    jobs: list[tuple[int, str | None]], cfg: DetectorConfig, family: str, bar: dict[str, Any]
-) -> list[_Raw]:
-    global _WORKER_DETECTOR
-    previous = _WORKER_DETECTOR
-    _WORKER_DETECTOR = make_detector(cfg, family)
-    try:
-        return [_detect_file(j) for j in tqdm(jobs, **bar)]
-    finally:
-        _WORKER_DETECTOR = previous
-
-
 def _run_detection(
     jobs: list[tuple[int, str | None]], cfg: DetectorConfig, family: str, progress: bool
 ) -> list[_Raw]:
-    workers = max(1, min(int(cfg.workers), -(-len(jobs) // MIN_FRAMES_PER_WORKER)))
-    bar: dict[str, Any] = dict(
-        total=len(jobs), desc="detect", unit="frame", disable=not progress, leave=False
-    )
-    if workers == 1:
-        return _run_in_process(jobs, cfg, family, bar)
-    make_detector(cfg, family)  # a configuration error is raised here, not in the workers
-    # "spawn", not fork: a forked child inherits OpenCV's thread pool without its threads, and
-    # reconfiguring it there (cv2.setNumThreads) hangs. Spawn re-imports the caller's main
-    # module, so a script that runs tagslam must guard its entry point (if __name__ == ...).
-    ctx = multiprocessing.get_context("spawn")
-    chunksize = max(1, min(32, len(jobs) // (workers * 8)))
+    """Detect in ``cfg.workers`` threads, one detector each.
+
+    Threads, not processes: OpenCV releases the GIL in imdecode and detectMarkers, so threads
+    fill the cores without spawning interpreters (which would re-import a caller's unguarded
+    main script) or forking OpenCV's thread pool (which hangs).
+    """
+    bar: dict[str, Any] = dict(total=len(jobs), desc="detect", unit="frame", disable=not progress, leave=False)
+    workers = max(1, int(cfg.workers))
+    if workers == 1 or len(jobs) < 2:
+        detector = make_detector(cfg, family)
+        return [_detect_file(detector, j) for j in tqdm(jobs, **bar)]
+    local = threading.local()
+    make_detector(cfg, family)  # a configuration error is raised here, not in the threads
+
+    def work(job: tuple[int, str | None]) -> _Raw:
+        if not hasattr(local, "detector"):
+            local.detector = make_detector(cfg, family)
+        return _detect_file(local.detector, job)
+
+    # One OpenCV thread per worker thread: the workers fill the cores, and OpenCV's own pool
+    # nested inside them only adds contention (measured: 2 workers, 5.3 -> 2.7 ms/frame).
+    previous = cv2.getNumThreads()
+    cv2.setNumThreads(1)
     try:
-        with cf.ProcessPoolExecutor(
-            max_workers=workers, mp_context=ctx, initializer=_init_worker, initargs=(cfg, family)
-        ) as pool:
-            return list(tqdm(pool.map(_detect_file, jobs, chunksize=chunksize), **bar))
-    except (BrokenProcessPool, OSError) as exc:
-        log.warning(
-            "detection worker processes failed (%s): detecting in this process instead "
-            "(a script calling tagslam needs an `if __name__ == \"__main__\":` guard)",
-            exc,
-        )
-        return _run_in_process(jobs, cfg, family, bar)
+        with cf.ThreadPoolExecutor(max_workers=workers) as pool:
+            return list(tqdm(pool.map(work, jobs), **bar))
+    finally:
+        cv2.setNumThreads(previous)
 
 
 # --- cache ----------------------------------------------------------------------------------

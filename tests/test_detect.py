@@ -230,35 +230,14 @@ def test_duplicate_ids_in_a_frame_are_dropped(tmp_path, caplog):
     assert any("frame 0" in r.getMessage() and "tag 3" in r.getMessage() for r in caplog.records)
 
 
-def test_worker_processes_give_the_same_detections(tmp_path, monkeypatch):
+def test_worker_threads_give_the_same_detections(tmp_path):
     images = [render(SCENE, seed=10 + i)[0] for i in range(4)]
     seq = make_image_seq(tmp_path / "seq", images)
     serial = detect_sequence(seq, DetectorConfig(workers=1, cache=False))
-    monkeypatch.setattr(detect_mod, "MIN_FRAMES_PER_WORKER", 1)
-
-    def no_fallback(*args, **kwargs):
-        raise AssertionError("the worker pool was not used")
-
-    monkeypatch.setattr(detect_mod, "_run_in_process", no_fallback)
     parallel = detect_sequence(seq, DetectorConfig(workers=2, cache=False))
     assert parallel.source == "images"
     assert_same_detections(serial, parallel, atol=1e-6)
     assert sum(len(v) for v in parallel.detections.values()) == 16
-
-
-def test_broken_worker_pool_falls_back_to_this_process(tmp_path, monkeypatch, caplog):
-    seq = make_image_seq(tmp_path / "seq", [render(SCENE, seed=20)[0], render(SCENE, seed=21)[0]])
-    monkeypatch.setattr(detect_mod, "MIN_FRAMES_PER_WORKER", 1)
-
-    class Broken:
-        def __init__(self, *args, **kwargs):
-            raise detect_mod.BrokenProcessPool("a worker died")
-
-    monkeypatch.setattr(detect_mod.cf, "ProcessPoolExecutor", Broken)
-    with caplog.at_level(logging.WARNING, logger="tagslam.detect"):
-        res = detect_sequence(seq, DetectorConfig(workers=2, cache=False))
-    assert [len(res.detections[i]) for i in (0, 1)] == [4, 4]
-    assert any("detecting in this process" in r.getMessage() for r in caplog.records)
 
 
 def test_detections_csv_when_there_are_no_images(tmp_path, caplog):

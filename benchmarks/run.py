@@ -180,7 +180,9 @@ def main(argv: list[str] | None = None) -> int:
 
 def big_corridor_overrides(n_tags: int) -> dict:
     """Scenario overrides for a corridor long enough to hold ``n_tags`` tags."""
-    raise NotImplementedError  # filled in against the simulator's scenario schema
+    from tagslam.simulate import long_corridor_overrides
+
+    return long_corridor_overrides(n_tags)
 
 
 if __name__ == "__main__":

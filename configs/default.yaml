@@ -38,5 +38,6 @@ backend:
   robust_param: 1.345
   relinearize_threshold: 0.01
   relinearize_skip: 1
+  factorization: qr         # qr | cholesky (iSAM2's; QR is the numerically safer)
   batch_max_iterations: 100
   covariances: true

@@ -23,6 +23,7 @@ CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 ROBUST_KERNELS = ("none", "huber", "cauchy", "tukey", "geman_mcclure")
 BACKENDS = ("isam2", "chain", "batch")
 CORNER_REFINEMENTS = ("none", "subpix", "contour", "apriltag")
+FACTORIZATIONS = ("qr", "cholesky")
 
 
 @dataclass
@@ -92,13 +93,19 @@ class AnchorConfig:
 
 @dataclass
 class BackendConfig:
-    """Which backend, and the factor-graph settings shared by isam2 and batch."""
+    """Which backend, and the factor-graph settings shared by isam2 and batch.
+
+    ``factorization`` is iSAM2's: QR by default, because incremental Cholesky was seen to fail
+    as "indeterminate" on a well-posed 200-tag corridor (4,100 frames) where QR did not, for
+    about twice the per-update cost (p99 1.1 -> 2.5 ms there).
+    """
 
     name: str = "isam2"
     robust_kernel: str = "huber"
     robust_param: float = 1.345
     relinearize_threshold: float = 0.01
     relinearize_skip: int = 1
+    factorization: str = "qr"
     batch_max_iterations: int = 100
     covariances: bool = True
 
@@ -118,6 +125,10 @@ class Config:
         if b.robust_kernel not in ROBUST_KERNELS:
             raise ConfigError(
                 f"backend.robust_kernel: '{b.robust_kernel}' is not one of {', '.join(ROBUST_KERNELS)}"
+            )
+        if b.factorization not in FACTORIZATIONS:
+            raise ConfigError(
+                f"backend.factorization: '{b.factorization}' is not one of {', '.join(FACTORIZATIONS)}"
             )
         if d.corner_refinement not in CORNER_REFINEMENTS:
             raise ConfigError(

@@ -90,15 +90,19 @@ _SYMBOL_RE = re.compile(r"Symbol:\s*([a-z])(\d+)")
 
 def explain_gtsam_error(exc: Exception) -> GraphError:
     """Turn GTSAM's 'Indeterminant linear system ... (Symbol: l7)' into a sentence."""
-    msg = str(exc)
+    msg = str(exc).strip()
     m = _SYMBOL_RE.search(msg)
-    if "Indeterminant" in msg or "indeterminant" in msg:
+    # GTSAM 4.2 spells it "Indeterminant", 4.3 "Indeterminate".
+    if "ndeterminant" in msg or "ndeterminate" in msg:
         if m and m.group(1) == "l":
             what = f"tag {m.group(2)}"
             why = "it has too few observations to fix all 6 degrees of freedom, or its covariance is degenerate"
         elif m and m.group(1) == "x":
             what = f"the robot pose of frame {m.group(2)}"
-            why = "nothing ties it to the map (no usable tag observation and no odometry)"
+            why = (
+                "nothing ties it to the map (no usable tag observation and no odometry), "
+                "or the system is too poorly conditioned (try --set backend.factorization=qr)"
+            )
         else:
             what, why = "a variable", "it is not constrained"
         return GraphError(f"the factor graph is underdetermined near {what}: {why}")

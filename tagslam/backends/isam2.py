@@ -28,6 +28,7 @@ class ISAM2Backend:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(cfg.backend.relinearize_threshold)
         params.relinearizeSkip = cfg.backend.relinearize_skip
+        params.setFactorization(cfg.backend.factorization.upper())
         self._isam = gtsam.ISAM2(params)
 
     def _estimate(self, key: int) -> np.ndarray:

@@ -18,9 +18,10 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import multiprocessing as mp
+import os
 import platform
 import resource
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -28,7 +29,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-BACKENDS = ("chain", "isam2", "batch")
+BACKENDS = ("isam2", "chain", "batch")  # isam2 first: it detects afresh, the others reuse the cache
 TARGETS = {
     "rendered pipeline frames/s (isam2, detection included)": ">= 60",
     "isam2 update p99 with 200 tags (ms)": "< 10",
@@ -72,9 +73,12 @@ def _job(args: tuple[str, str, str, bool]) -> dict:
 
 
 def run_in_fresh_process(args: tuple[str, str, str, bool]) -> dict:
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(1) as pool:
-        return pool.apply(_job, (args,))
+    """Run :func:`_job` in a new interpreter, so that its peak memory is its own."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--job", json.dumps(list(args))]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if out.returncode != 0:
+        raise RuntimeError(f"benchmark job {args} failed:\n{out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def simulate_once(scenario: str, seed: int, data_dir: Path, frames: int | None, detections_only: bool, overrides=None) -> Path:
@@ -128,7 +132,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help="150 frames per run")
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     p.add_argument("--data", default=str(ROOT / "benchmarks" / "data"), help="where simulated runs are kept")
+    p.add_argument("--job", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    if args.job:
+        seq_dir, backend, preset, fresh = json.loads(args.job)
+        print(json.dumps(_job((seq_dir, backend, preset, fresh))))
+        return 0
     logging.basicConfig(level=logging.WARNING)
     out, data = Path(args.out), Path(args.data)
     frames = 150 if args.quick else None
@@ -162,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
     fps = [r["frames_per_s"] for r in rows if r["backend"] == "isam2" and r["detection_source"] == "images"]
     meta = {
         "seeds": args.seeds,
-        "machine": f"{platform.machine()}, {mp.cpu_count()} cores, Python {platform.python_version()}",
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
         "targets": {
             "rendered pipeline frames/s (isam2, detection included)": ", ".join(f"{v:.1f}" for v in fps) or "-",
             "isam2 update p99 with 200 tags (ms)": fmt(big["update_ms_p99"], 1, 3),

@@ -3,7 +3,7 @@
 detector:
   family: auto              # auto = the sequence's tag family
   marker_border_bits: 1
-  corner_refinement: subpix # none | subpix | contour | apriltag
+  corner_refinement: edges  # edges | subpix | apriltag | contour | none (edges: line fit on each side)
   refinement_window: 5
   refinement_max_iterations: 30
   refinement_min_accuracy: 0.01
@@ -38,6 +38,6 @@ backend:
   robust_param: 1.345
   relinearize_threshold: 0.01
   relinearize_skip: 1
-  factorization: qr         # qr | cholesky (iSAM2's; QR is the numerically safer)
+  factorization: cholesky   # cholesky | qr (iSAM2's; falls back to QR if Cholesky fails)
   batch_max_iterations: 100
   covariances: true

@@ -22,17 +22,22 @@ CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
 ROBUST_KERNELS = ("none", "huber", "cauchy", "tukey", "geman_mcclure")
 BACKENDS = ("isam2", "chain", "batch")
-CORNER_REFINEMENTS = ("none", "subpix", "contour", "apriltag")
+CORNER_REFINEMENTS = ("none", "subpix", "contour", "apriltag", "edges")
 FACTORIZATIONS = ("qr", "cholesky")
 
 
 @dataclass
 class DetectorConfig:
-    """OpenCV ArucoDetector settings. ``family: auto`` takes the sequence's tag family."""
+    """OpenCV ArucoDetector settings. ``family: auto`` takes the sequence's tag family.
+
+    ``corner_refinement``: ``edges`` (default) refines OpenCV's sub-pixel corners by fitting a
+    line to each side of the square (:mod:`tagslam.corners`); ``subpix``, ``contour``,
+    ``apriltag`` and ``none`` are OpenCV's own (``apriltag`` shifted onto the pixel-centre grid).
+    """
 
     family: str = "auto"
     marker_border_bits: int = 1
-    corner_refinement: str = "subpix"
+    corner_refinement: str = "edges"
     refinement_window: int = 5
     refinement_max_iterations: int = 30
     refinement_min_accuracy: float = 0.01
@@ -95,9 +100,8 @@ class AnchorConfig:
 class BackendConfig:
     """Which backend, and the factor-graph settings shared by isam2 and batch.
 
-    ``factorization`` is iSAM2's: QR by default, because incremental Cholesky was seen to fail
-    as "indeterminate" on a well-posed 200-tag corridor (4,100 frames) where QR did not, for
-    about twice the per-update cost (p99 1.1 -> 2.5 ms there).
+    ``factorization`` is iSAM2's: Cholesky (fast), re-factorised with QR if it ever reports an
+    indeterminate system on a graph that is well posed (see ``backends/isam2.py``).
     """
 
     name: str = "isam2"
@@ -105,7 +109,7 @@ class BackendConfig:
     robust_param: float = 1.345
     relinearize_threshold: float = 0.01
     relinearize_skip: int = 1
-    factorization: str = "qr"
+    factorization: str = "cholesky"
     batch_max_iterations: int = 100
     covariances: bool = True
 

@@ -30,6 +30,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .config import CORNER_REFINEMENTS, DetectorConfig
+from .corners import refine_corners_from_edges
 from .errors import ConfigError, DetectionError
 from .families import aruco_dictionary
 from .formats import atomic_write_text
@@ -45,6 +46,8 @@ _REFINEMENT = {
     "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
     "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
     "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
+    # "edges": OpenCV's sub-pixel corners, then tagslam.corners' edge-line fit on top.
+    "edges": cv2.aruco.CORNER_REFINE_SUBPIX,
 }
 
 # Tuned for speed without changing accuracy: adaptive thresholding with windows 3 and 23 px
@@ -59,6 +62,45 @@ TUNED_PARAMETERS: dict[str, Any] = {
     "adaptiveThreshWinSizeMax": 23,
     "adaptiveThreshWinSizeStep": 20,
 }
+
+
+# OpenCV's CORNER_REFINE_APRILTAG returns corners shifted by +0.5 px in x and y against its
+# other refinements and the pixel-centre convention (the AprilTag library's origin is a pixel's
+# corner). Measured: +0.49/+0.46 px on 1,884 rendered corners against their exact projection,
+# +0.50/+0.45 px (median) against subpix on the dt_apriltags photos, +0.51/+0.64 on the
+# pytagmapper photos. Left in, it acts as a principal-point error; it is taken out here.
+APRILTAG_REFINEMENT_OFFSET_PX = 0.5
+
+
+def corner_offset_px(detector: cv2.aruco.ArucoDetector) -> float:
+    """What to subtract from this detector's corners to put them on the pixel-centre grid."""
+    method = detector.getDetectorParameters().cornerRefinementMethod
+    return APRILTAG_REFINEMENT_OFFSET_PX if method == cv2.aruco.CORNER_REFINE_APRILTAG else 0.0
+
+
+def edge_cells(cfg: DetectorConfig, detector: cv2.aruco.ArucoDetector) -> int:
+    """Cells across the black square when edge refinement is on, else 0."""
+    if cfg.corner_refinement != "edges":
+        return 0
+    return int(detector.getDictionary().markerSize) + 2 * int(cfg.marker_border_bits)
+
+
+def _markers(
+    detector: cv2.aruco.ArucoDetector, image: np.ndarray, offset: float, cells: int
+) -> list[tuple[int, np.ndarray]]:
+    """(id, 4x2 corners) of every marker, on the pixel-centre grid, edge-refined if ``cells``."""
+    corners, ids, _ = detector.detectMarkers(image)
+    if ids is None:
+        return []
+    out = []
+    for c, i in zip(corners, np.asarray(ids).reshape(-1)):
+        c = np.asarray(c, dtype=np.float64).reshape(4, 2) - offset
+        if cells:
+            refined = refine_corners_from_edges(image, c, cells)
+            if refined is not None:
+                c = refined
+        out.append((int(i), c))
+    return out
 
 
 def _resolve_family(cfg: DetectorConfig, family: str) -> str:
@@ -85,19 +127,17 @@ def make_detector(cfg: DetectorConfig, family: str) -> cv2.aruco.ArucoDetector:
 
 
 def detect_image(
-    detector: cv2.aruco.ArucoDetector, image_gray: np.ndarray, frame: int
+    detector: cv2.aruco.ArucoDetector, image_gray: np.ndarray, frame: int, refine_edges_cells: int | None = None
 ) -> list[Detection]:
     """All markers in one greyscale image, sorted by id, as OpenCV returns them.
 
     Corners are distorted pixels in OpenCV's order (TL, TR, BR, BL). An id seen twice is
     returned twice: :func:`detect_sequence` drops such pairs.
     """
-    corners, ids, _ = detector.detectMarkers(image_gray)
-    if ids is None:
-        return []
+    cells = 0 if refine_edges_cells is None else refine_edges_cells
     out = [
-        Detection(frame=frame, tag_id=int(i), corners_px=np.asarray(c, np.float64).reshape(4, 2))
-        for c, i in zip(corners, np.asarray(ids).reshape(-1))
+        Detection(frame=frame, tag_id=i, corners_px=c)
+        for i, c in _markers(detector, image_gray, corner_offset_px(detector), cells)
     ]
     out.sort(key=lambda d: d.tag_id)
     return out
@@ -172,7 +212,9 @@ def read_gray(path: str | Path) -> tuple[np.ndarray | None, str]:
     return image, ""
 
 
-def _detect_file(detector: cv2.aruco.ArucoDetector, job: tuple[int, str | None]) -> _Raw:
+def _detect_file(
+    detector: cv2.aruco.ArucoDetector, job: tuple[int, str | None], offset: float = 0.0, cells: int = 0
+) -> _Raw:
     """(frame, [(tag id, 4x2 corners), ...], "") or (frame, None, why) for an unreadable image."""
     frame, path = job
     if path is None:
@@ -181,16 +223,9 @@ def _detect_file(detector: cv2.aruco.ArucoDetector, job: tuple[int, str | None])
     if image is None:
         return frame, None, why
     try:
-        corners, ids, _ = detector.detectMarkers(image)
+        return frame, _markers(detector, image, offset, cells), ""
     except cv2.error as exc:
         return frame, None, f"OpenCV failed on it: {str(exc).strip().splitlines()[-1]}"
-    if ids is None:
-        return frame, [], ""
-    found = [
-        (int(i), np.asarray(c, dtype=np.float64).reshape(4, 2))
-        for c, i in zip(corners, np.asarray(ids).reshape(-1))
-    ]
-    return frame, found, ""
 
 
 def _run_detection(
@@ -206,14 +241,16 @@ def _run_detection(
     workers = max(1, int(cfg.workers))
     if workers == 1 or len(jobs) < 2:
         detector = make_detector(cfg, family)
-        return [_detect_file(detector, j) for j in tqdm(jobs, **bar)]
+        offset, cells = corner_offset_px(detector), edge_cells(cfg, detector)
+        return [_detect_file(detector, j, offset, cells) for j in tqdm(jobs, **bar)]
     local = threading.local()
-    make_detector(cfg, family)  # a configuration error is raised here, not in the threads
+    first = make_detector(cfg, family)  # a configuration error is raised here, not in the threads
+    offset, cells = corner_offset_px(first), edge_cells(cfg, first)
 
     def work(job: tuple[int, str | None]) -> _Raw:
         if not hasattr(local, "detector"):
             local.detector = make_detector(cfg, family)
-        return _detect_file(local.detector, job)
+        return _detect_file(local.detector, job, offset, cells)
 
     # One OpenCV thread per worker thread: the workers fill the cores, and OpenCV's own pool
     # nested inside them only adds contention (measured: 2 workers, 5.3 -> 2.7 ms/frame).
@@ -236,6 +273,7 @@ def detection_settings(cfg: DetectorConfig, family: str) -> dict[str, Any]:
     d.pop("cache", None)
     d["family"] = _resolve_family(cfg, family)
     d["tuned"] = dict(TUNED_PARAMETERS)
+    d["apriltag_offset_px"] = APRILTAG_REFINEMENT_OFFSET_PX
     d["opencv"] = cv2.__version__
     return d
 

@@ -1,7 +1,12 @@
-"""The same factor graph solved once, offline, with Levenberg-Marquardt: the reference.
+"""The same factor graph solved offline with Levenberg-Marquardt: the reference.
 
-Initial values come from the same frame-by-frame initialisation as isam2 (each new tag from
-the robot pose it was first seen from), without any intermediate optimisation.
+Initial values come from the same frame-by-frame initialisation as isam2 (each new robot pose
+from the best-constrained tag in view, each new tag from the robot pose it was first seen
+from). Chained over a whole run that is the paper's method, and LM started there can settle in
+a wrong minimum (seen: a loop driven twice, 82 cm tag map error against isam2's 7 cm). So the
+graph is re-solved whenever it has grown by ``RESOLVE_GROWTH`` since the last solve, and new
+variables are initialised from the latest solution; the total cost stays a small multiple of
+the final solve (a geometric series).
 """
 
 from __future__ import annotations
@@ -17,6 +22,10 @@ from .base import FrameInput, FrameOutput
 from .graph import GraphBuilder, L, explain_gtsam_error, safe_marginal
 
 
+RESOLVE_MIN_FRAMES = 20
+RESOLVE_GROWTH = 1.25
+
+
 class BatchBackend:
     name = "batch"
 
@@ -25,6 +34,8 @@ class BatchBackend:
         self._builder = GraphBuilder(cfg, tags)
         self._graph = gtsam.NonlinearFactorGraph()
         self._initial = gtsam.Values()
+        self._next_solve = RESOLVE_MIN_FRAMES
+        self._frames = 0
         self.solve_ms = 0.0
 
     def _estimate(self, key: int) -> np.ndarray:
@@ -35,16 +46,27 @@ class BatchBackend:
         ff = self._builder.add_frame(inp, self._estimate)
         self._graph.push_back(ff.graph)
         self._initial.insert(ff.values)
+        if ff.T_world_robot_init is not None:
+            self._frames += 1
+            if self._frames >= self._next_solve:
+                self._initial = self._solve()
+                self._next_solve = int(self._frames * RESOLVE_GROWTH) + 1
         return FrameOutput(inp.frame, ff.T_world_robot_init, _ms(t0), ff.new_tags, ff.status)
+
+    def _solve(self) -> gtsam.Values:
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(self._cfg.backend.batch_max_iterations)
+        try:
+            return gtsam.LevenbergMarquardtOptimizer(self._graph, self._initial, params).optimize()
+        except RuntimeError as exc:
+            raise explain_gtsam_error(exc) from None
 
     def finish(self) -> Estimates:
         t0 = time.perf_counter()
         if self._initial.size() == 0:
             return self._builder.estimates(self._initial, None, lambda tid: None)
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(self._cfg.backend.batch_max_iterations)
         try:
-            result = gtsam.LevenbergMarquardtOptimizer(self._graph, self._initial, params).optimize()
+            result = self._solve()
             marginals = gtsam.Marginals(self._graph, result) if self._cfg.backend.covariances else None
         except RuntimeError as exc:
             raise explain_gtsam_error(exc) from None

@@ -85,13 +85,13 @@ def odometry_noise(T_prev_cur: np.ndarray, cfg: OdometryConfig) -> gtsam.noiseMo
     return noise_from_sigmas(s_rot, np.array([s_trans, s_lat, s_lat]))
 
 
-_SYMBOL_RE = re.compile(r"Symbol:\s*([a-z])(\d+)")
+SYMBOL_RE = re.compile(r"Symbol:\s*([a-z])(\d+)")
 
 
 def explain_gtsam_error(exc: Exception) -> GraphError:
     """Turn GTSAM's 'Indeterminant linear system ... (Symbol: l7)' into a sentence."""
     msg = str(exc).strip()
-    m = _SYMBOL_RE.search(msg)
+    m = SYMBOL_RE.search(msg)
     # GTSAM 4.2 spells it "Indeterminant", 4.3 "Indeterminate".
     if "ndeterminant" in msg or "ndeterminate" in msg:
         if m and m.group(1) == "l":

@@ -8,6 +8,7 @@ smoothed estimate of the whole run.
 
 from __future__ import annotations
 
+import logging
 import time
 
 import gtsam
@@ -16,31 +17,76 @@ import numpy as np
 from ..config import Config
 from ..records import Estimates, TagSpec
 from .base import FrameInput, FrameOutput
-from .graph import GraphBuilder, L, X, explain_gtsam_error, safe_marginal
+from .graph import SYMBOL_RE, GraphBuilder, L, X, explain_gtsam_error, safe_marginal
+
+log = logging.getLogger(__name__)
 
 
 class ISAM2Backend:
+    """iSAM2 with the configured factorisation, and a QR re-factorisation when Cholesky fails.
+
+    Incremental Cholesky can report a well-posed but poorly conditioned system as
+    "indeterminate" (seen on a 200-tag, 4,100-frame corridor). QR does not, but costs up to
+    15x more per update on densely connected graphs (a room: p99 6 -> 94 ms). So the default
+    is Cholesky, and on such a failure the whole graph so far is handed to a fresh QR iSAM2
+    from the last linearisation point, once, with a warning; a system QR cannot solve either
+    is a :class:`~tagslam.errors.GraphError` naming the variable.
+    """
+
     name = "isam2"
 
     def __init__(self, cfg: Config, tags: TagSpec) -> None:
         self._cfg = cfg
         self._builder = GraphBuilder(cfg, tags)
+        self._factorization = cfg.backend.factorization
+        self._isam = self._make_isam(self._factorization)
+        # Everything added so far, to re-seed a QR iSAM2 if Cholesky fails.
+        self._all_factors = gtsam.NonlinearFactorGraph()
+        self._all_initial = gtsam.Values()
+        self.refactorized_at: int | None = None
+
+    def _make_isam(self, factorization: str) -> gtsam.ISAM2:
         params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(cfg.backend.relinearize_threshold)
-        params.relinearizeSkip = cfg.backend.relinearize_skip
-        params.setFactorization(cfg.backend.factorization.upper())
-        self._isam = gtsam.ISAM2(params)
+        params.setRelinearizeThreshold(self._cfg.backend.relinearize_threshold)
+        params.relinearizeSkip = self._cfg.backend.relinearize_skip
+        params.setFactorization(factorization.upper())
+        return gtsam.ISAM2(params)
 
     def _estimate(self, key: int) -> np.ndarray:
         return self._isam.calculateEstimatePose3(key).matrix()
+
+    def _refactorize_with_qr(self, frame: int, exc: RuntimeError) -> None:
+        m = SYMBOL_RE.search(str(exc))
+        near = f" near {m.group(1)}{m.group(2)}" if m else ""
+        log.warning(
+            "frame %d: iSAM2's Cholesky factorisation reported an indeterminate system%s; "
+            "re-solving the graph so far with QR and continuing with QR",
+            frame,
+            near,
+        )
+        theta = self._isam.getLinearizationPoint()
+        values = gtsam.Values()
+        for key in self._all_initial.keys():
+            values.insert(key, theta.atPose3(key) if theta.exists(key) else self._all_initial.atPose3(key))
+        self._factorization = "qr"
+        self._isam = self._make_isam("qr")
+        self._isam.update(self._all_factors, values)
+        self.refactorized_at = frame
 
     def add_frame(self, inp: FrameInput) -> FrameOutput:
         t0 = time.perf_counter()
         ff = self._builder.add_frame(inp, self._estimate)
         if ff.T_world_robot_init is None:  # nothing was added to the graph
             return FrameOutput(inp.frame, None, _ms(t0), ff.new_tags, ff.status)
+        self._all_factors.push_back(ff.graph)
+        self._all_initial.insert(ff.values)
         try:
-            self._isam.update(ff.graph, ff.values)
+            try:
+                self._isam.update(ff.graph, ff.values)
+            except RuntimeError as exc:
+                if self._factorization == "qr":
+                    raise
+                self._refactorize_with_qr(inp.frame, exc)
             T = self._estimate(X(inp.frame))
         except RuntimeError as exc:
             raise explain_gtsam_error(exc) from None

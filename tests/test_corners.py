@@ -1,0 +1,62 @@
+"""Edge-line corner refinement against the exact projection of rendered tags."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tagslam.camera import CameraModel
+from tagslam.config import DetectorConfig
+from tagslam.corners import refine_corners_from_edges
+from tagslam.detect import detect_image, edge_cells, make_detector
+from tagslam.geometry import make_T, rot_x, rot_y, transform_points
+from tagslam.render import MarkerRenderer, RenderOptions
+
+CAM = CameraModel("c", 640, 480, 525.0, 525.0, 319.5, 239.5)
+
+
+def scenes(rng, n=40):
+    for _ in range(n):
+        z = rng.uniform(0.6, 2.2)
+        T = make_T(rot_x(np.pi) @ rot_y(rng.uniform(-0.8, 0.8)) @ rot_x(rng.uniform(-0.5, 0.5)),
+                   [rng.uniform(-0.15, 0.15) * z, rng.uniform(-0.1, 0.1) * z, z])
+        yield T
+
+
+def corner_errors(refinement: str, blur: float) -> np.ndarray:
+    rng = np.random.default_rng(4)
+    renderer = MarkerRenderer(CAM, "tag36h11", RenderOptions(blur_sigma=blur), seed=1)
+    cfg = DetectorConfig(corner_refinement=refinement)
+    det = make_detector(cfg, "tag36h11")
+    h = 0.08
+    P = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]])
+    errs = []
+    for T in scenes(rng):
+        img = renderer.render(np.array([7]), np.array([0.16]), T[None], rng=rng)
+        found = detect_image(det, img, 0, edge_cells(cfg, det))
+        if found:
+            truth, _ = CAM.project(transform_points(T, P))
+            errs.append(found[0].corners_px - truth)
+    return np.array(errs)
+
+
+def test_edges_beat_subpix_and_are_unbiased():
+    for blur in (0.5, 1.0):
+        sub, edges = corner_errors("subpix", blur), corner_errors("edges", blur)
+        assert len(edges) >= 30
+        rms_sub, rms_edges = np.sqrt((sub**2).mean()), np.sqrt((edges**2).mean())
+        assert rms_edges < 0.6 * rms_sub, (blur, rms_sub, rms_edges)
+        # the mean error of each corner index: an inward pull shows as opposite signs per corner
+        assert np.abs(edges.mean(axis=0)).max() < 0.08, (blur, edges.mean(axis=0))
+        assert rms_edges < 0.2, (blur, rms_edges)
+
+
+def test_apriltag_refinement_is_put_on_the_pixel_centre_grid():
+    err = corner_errors("apriltag", 0.7)
+    assert np.abs(err.reshape(-1, 2).mean(axis=0)).max() < 0.1
+
+
+def test_refinement_gives_up_on_tiny_or_flat_input():
+    img = np.full((100, 100), 128, np.uint8)
+    square = np.array([[40.0, 40], [60, 40], [60, 60], [40, 60]])
+    assert refine_corners_from_edges(img, square, 8) is None  # no edges at all
+    assert refine_corners_from_edges(img, square / 10, 8) is None  # 2 px tag

@@ -10,17 +10,17 @@ detector:
   workers: 2
   cache: true
 observation:
-  pixel_sigma: 1.0          # corner noise (px) carried into pose space by the reprojection Jacobian
+  pixel_sigma: 0.5          # corner noise (px) carried into pose space by the reprojection Jacobian
   min_sigma_rot: 1.0e-4
   min_sigma_trans: 1.0e-4
   max_reprojection_error_px: 4.0
   min_tag_area_px: 100.0
 odometry:
   use: true
-  alpha1: 0.002             # rot from rot   (AMCL odom_alpha1, as variances per rad^2 / m^2)
-  alpha2: 0.003             # rot from trans
-  alpha3: 0.003             # trans from trans
-  alpha4: 0.002             # trans from rot
+  alpha1: 0.008             # rot from rot   (AMCL odom_alpha1, as variances per rad^2 / m^2)
+  alpha2: 0.012             # rot from trans
+  alpha3: 0.012             # trans from trans
+  alpha4: 0.008             # trans from rot
   min_sigma_rot: 1.0e-3
   min_sigma_trans: 2.0e-3
   planar: true

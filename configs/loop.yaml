@@ -3,10 +3,10 @@
 # worst per-frame update there (p99 38 -> 21 ms, seed 1) without losing accuracy.
 odometry:
   use: true
-  alpha1: 0.002
-  alpha2: 0.003
-  alpha3: 0.003
-  alpha4: 0.002
+  alpha1: 0.008
+  alpha2: 0.012
+  alpha3: 0.012
+  alpha4: 0.008
   planar: true
 backend:
   name: isam2

@@ -53,7 +53,7 @@ class ObservationConfig:
     space; the sigma floors keep a very close tag from claiming impossible precision.
     """
 
-    pixel_sigma: float = 1.0
+    pixel_sigma: float = 0.5
     min_sigma_rot: float = 1e-4
     min_sigma_trans: float = 1e-4
     max_reprojection_error_px: float = 4.0
@@ -66,14 +66,18 @@ class OdometryConfig:
 
     Per step with rotation ``dr`` (rad) and translation ``dt`` (m), as AMCL parametrises it:
     ``sigma_rot = sqrt(alpha1 dr^2 + alpha2 dt^2)``, ``sigma_trans = sqrt(alpha3 dt^2 + alpha4 dr^2)``,
-    each floored. A planar robot also gets tight sigmas on z, roll and pitch.
+    each floored. A planar robot also gets tight sigmas on z, roll and pitch. The defaults are
+    4x the simulator's alphas (2x its random sigmas): wheel odometry also drifts systematically
+    (the simulator's 0.3 deg/m heading bias, real wheels' unequal diameters), which a factor
+    with only the random part's sigma would overweight (corridor seed 3: tag map 1.85 cm with
+    the simulator's alphas, 0.70 cm with these).
     """
 
     use: bool = True
-    alpha1: float = 0.002
-    alpha2: float = 0.003
-    alpha3: float = 0.003
-    alpha4: float = 0.002
+    alpha1: float = 0.008
+    alpha2: float = 0.012
+    alpha3: float = 0.012
+    alpha4: float = 0.008
     min_sigma_rot: float = 1e-3
     min_sigma_trans: float = 2e-3
     planar: bool = True

@@ -8,6 +8,7 @@ path (``backend.robust_kernel``). The resolved configuration is written next to 
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -164,41 +165,53 @@ class Config:
         return dataclasses.asdict(self)
 
 
-def _type_name(tp: Any) -> str:
-    return getattr(tp, "__name__", str(tp))
-
-
 def _coerce(value: Any, tp: Any, path: str) -> Any:
-    """Check ``value`` against the annotation ``tp``; ints are accepted where floats are due."""
+    """Check ``value`` against the annotation ``tp``; errors name the key's path."""
     origin = typing.get_origin(tp)
+    if tp is Any:
+        return value
     if origin in (typing.Union, types.UnionType):
         args = typing.get_args(tp)
-        if value is None and type(None) in args:
-            return None
+        if value is None:
+            if type(None) in args:
+                return None
+            raise ConfigError(f"{path}: must not be empty (null)")
         errors = []
-        for a in args:
-            if a is type(None):
-                continue
+        # Try str last so that a number stays a number.
+        for a in sorted((a for a in args if a is not type(None)), key=lambda a: a is str):
             try:
                 return _coerce(value, a, path)
             except ConfigError as exc:
                 errors.append(str(exc))
-        raise ConfigError(errors[0] if errors else f"{path}: unexpected value {value!r}")
+        names = " or ".join(getattr(a, "__name__", str(a)) for a in args if a is not type(None))
+        raise ConfigError(f"{path}: expected {names}, got {value!r}")
     if origin is list:
         (item,) = typing.get_args(tp)
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{path}: expected a list, got {value!r}")
         return [_coerce(v, item, f"{path}[{i}]") for i, v in enumerate(value)]
+    if origin is dict:
+        kt, vt = typing.get_args(tp)
+        if value is None:
+            return {}
+        if not isinstance(value, dict):
+            raise ConfigError(f"{path}: expected a mapping, got {value!r}")
+        out = {}
+        for k, v in value.items():
+            if kt is int and isinstance(k, str) and k.strip().lstrip("-").isdigit():
+                k = int(k)
+            out[_coerce(k, kt, f"{path} key")] = _coerce(v, vt, f"{path}.{k}")
+        return out
     if dataclasses.is_dataclass(tp):
-        return _from_dict(tp, value, path)
+        return dataclass_from_dict(tp, value, path)
     if tp is bool:
         if isinstance(value, bool):
             return value
         raise ConfigError(f"{path}: expected true or false, got {value!r}")
     if tp is float:
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
             return float(value)
-        raise ConfigError(f"{path}: expected a number, got {value!r}")
+        raise ConfigError(f"{path}: expected a finite number, got {value!r}")
     if tp is int:
         if isinstance(value, int) and not isinstance(value, bool):
             return value
@@ -207,34 +220,29 @@ def _coerce(value: Any, tp: Any, path: str) -> Any:
         if isinstance(value, str):
             return value
         raise ConfigError(f"{path}: expected a string, got {value!r}")
-    raise ConfigError(f"{path}: unsupported type {_type_name(tp)}")
+    raise ConfigError(f"{path}: unsupported type {tp}")
 
 
-def _from_dict(cls: Any, data: Any, path: str = "") -> Any:
-    where = path or "config"
+def dataclass_from_dict(cls: Any, data: Any, path: str = "", root: str = "config") -> Any:
+    """A dataclass from a mapping, checking every key and type; errors name the key's path."""
     if data is None:
         data = {}
     if not isinstance(data, dict):
-        raise ConfigError(f"{where}: expected a mapping, got {data!r}")
+        raise ConfigError(f"{path or root}: expected a mapping, got {data!r}")
     hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = [k for k in data if k not in names]
-    if unknown:
-        prefix = f"{path}." if path else ""
-        raise ConfigError(
-            f"{prefix}{unknown[0]}: unknown key (known: {', '.join(sorted(names))})"
-        )
-    kwargs = {}
-    for k, v in data.items():
-        kwargs[k] = _coerce(v, hints[k], f"{path}.{k}" if path else k)
-    return cls(**kwargs)
+    names = [f.name for f in dataclasses.fields(cls)]
+    prefix = f"{path}." if path else ""
+    for k in data:
+        if k not in names:
+            raise ConfigError(f"{prefix}{k}: unknown key (known: {', '.join(names)})")
+    return cls(**{k: _coerce(v, hints[k], f"{prefix}{k}") for k, v in data.items()})
 
 
-def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+def merge_dicts(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for k, v in over.items():
         if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _merge(out[k], v)
+            out[k] = merge_dicts(out[k], v)
         else:
             out[k] = v
     return out
@@ -288,14 +296,14 @@ def load_config(
             raise ConfigError(f"{path}: malformed YAML ({str(exc).splitlines()[0]})") from None
         if loaded is not None and not isinstance(loaded, dict):
             raise ConfigError(f"{path}: expected a mapping at the top level")
-        data = _merge(data, loaded or {})
+        data = merge_dicts(data, loaded or {})
         # Every error from this file names the file too.
         try:
-            _from_dict(Config, data)
+            dataclass_from_dict(Config, data)
         except ConfigError as exc:
             raise ConfigError(f"{path}: {exc}") from None
     if extra:
-        data = _merge(data, extra)
+        data = merge_dicts(data, extra)
     for item in overrides or []:
         keys, value = parse_override(item)
         node = data
@@ -304,12 +312,12 @@ def load_config(
             if not isinstance(node, dict):
                 raise ConfigError(f"--set {item}: '{k}' is not a section")
         node[keys[-1]] = value
-    cfg = _from_dict(Config, data)
+    cfg = dataclass_from_dict(Config, data)
     cfg.validate()
     return cfg
 
 
 def config_from_dict(data: dict[str, Any]) -> Config:
-    cfg = _from_dict(Config, data)
+    cfg = dataclass_from_dict(Config, data)
     cfg.validate()
     return cfg

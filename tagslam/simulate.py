@@ -137,8 +137,6 @@ import logging
 import math
 import os
 import shutil
-import types
-import typing
 import uuid
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -149,6 +147,7 @@ import numpy as np
 import yaml
 
 from .camera import CameraModel
+from .config import dataclass_from_dict, merge_dicts
 from .errors import CalibrationError, ConfigError, SequenceError
 from .formats import write_tags_yaml, write_tum, write_yaml
 from .geometry import inv_T, make_T, rot_z, rpy_to_R, so3_exp
@@ -294,88 +293,6 @@ class Scenario:
     detections: DetectionsSpec = field(default_factory=DetectionsSpec)
     render: RenderOptions = field(default_factory=RenderOptions)
     simulation: dict[str, Any] | None = None
-
-
-def _coerce(value: Any, tp: Any, path: str) -> Any:
-    """Check ``value`` against the annotation ``tp``; errors name the key's path."""
-    origin = typing.get_origin(tp)
-    if tp is Any:
-        return value
-    if origin in (typing.Union, types.UnionType):
-        args = typing.get_args(tp)
-        if value is None:
-            if type(None) in args:
-                return None
-            raise ConfigError(f"{path}: must not be empty (null)")
-        errors = []
-        # Try str last so that a number stays a number.
-        for a in sorted((a for a in args if a is not type(None)), key=lambda a: a is str):
-            try:
-                return _coerce(value, a, path)
-            except ConfigError as exc:
-                errors.append(str(exc))
-        names = " or ".join(getattr(a, "__name__", str(a)) for a in args if a is not type(None))
-        raise ConfigError(f"{path}: expected {names}, got {value!r}")
-    if origin is list:
-        (item,) = typing.get_args(tp)
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{path}: expected a list, got {value!r}")
-        return [_coerce(v, item, f"{path}[{i}]") for i, v in enumerate(value)]
-    if origin is dict:
-        kt, vt = typing.get_args(tp)
-        if value is None:
-            return {}
-        if not isinstance(value, dict):
-            raise ConfigError(f"{path}: expected a mapping, got {value!r}")
-        out = {}
-        for k, v in value.items():
-            if kt is int and isinstance(k, str) and k.strip().lstrip("-").isdigit():
-                k = int(k)
-            out[_coerce(k, kt, f"{path} key")] = _coerce(v, vt, f"{path}.{k}")
-        return out
-    if dataclasses.is_dataclass(tp):
-        return _from_dict(tp, value, path)
-    if tp is bool:
-        if isinstance(value, bool):
-            return value
-        raise ConfigError(f"{path}: expected true or false, got {value!r}")
-    if tp is float:
-        if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
-            return float(value)
-        raise ConfigError(f"{path}: expected a finite number, got {value!r}")
-    if tp is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-        raise ConfigError(f"{path}: expected an integer, got {value!r}")
-    if tp is str:
-        if isinstance(value, str):
-            return value
-        raise ConfigError(f"{path}: expected a string, got {value!r}")
-    raise ConfigError(f"{path}: unsupported type {tp}")
-
-
-def _from_dict(cls: Any, data: Any, path: str = "") -> Any:
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path or 'scenario'}: expected a mapping, got {data!r}")
-    hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
-    prefix = f"{path}." if path else ""
-    for k in data:
-        if k not in names:
-            raise ConfigError(f"{prefix}{k}: unknown key (known: {', '.join(names)})")
-    return cls(**{k: _coerce(v, hints[k], f"{prefix}{k}") for k, v in data.items()})
-
-
-def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _merge(out[k], v)
-        else:
-            out[k] = v
-    return out
 
 
 def _numbers(values: list[float], n: int, key: str) -> list[float]:
@@ -538,9 +455,9 @@ def load_scenario(scenario: str | Path, overrides: dict[str, Any] | None = None)
     if overrides:
         if not isinstance(overrides, dict):
             raise ConfigError(f"overrides: expected a nested mapping, got {overrides!r}")
-        data = _merge(data, overrides)
+        data = merge_dicts(data, overrides)
     try:
-        s = _from_dict(Scenario, data)
+        s = dataclass_from_dict(Scenario, data, root="scenario")
         _validate(s)
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None

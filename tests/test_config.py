@@ -29,7 +29,7 @@ def test_unknown_key_names_its_path(tmp_path):
 def test_wrong_type_names_its_path(tmp_path):
     p = tmp_path / "c.yaml"
     p.write_text("observation:\n  pixel_sigma: lots\n")
-    with pytest.raises(ConfigError, match=r"observation\.pixel_sigma: expected a number"):
+    with pytest.raises(ConfigError, match=r"observation\.pixel_sigma: expected a finite number"):
         load_config(p)
 
 

@@ -26,15 +26,7 @@ from tagslam.errors import ConfigError, DetectionError
 from tagslam.families import aruco_dictionary
 from tagslam.records import FrameInfo, Sequence, TagSpec
 
-SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-
-
-def shared_data(name: str) -> Path:
-    """A folder of ../shared/data (beside the repository), or skip with the reason."""
-    p = SHARED_DATA / name
-    if not p.is_dir():
-        pytest.skip(f"real data not available: {p} is absent (../shared/data beside the repo)")
-    return p
+from conftest import shared_data
 
 
 # --- synthetic renders -----------------------------------------------------------------------

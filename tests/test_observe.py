@@ -23,15 +23,7 @@ from tagslam.observe import (
 )
 from tagslam.records import Detection, FrameInfo, Observation, Sequence, TagSpec
 
-SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-
-
-def shared_data(name: str) -> Path:
-    """A folder of ../shared/data (beside the repository), or skip with the reason."""
-    p = SHARED_DATA / name
-    if not p.is_dir():
-        pytest.skip(f"real data not available: {p} is absent (../shared/data beside the repo)")
-    return p
+from conftest import shared_data
 
 TAG_SIZE = 0.16
 # Floors far below the Jacobian's figures, so the Monte Carlo tests the Jacobian alone.

@@ -188,12 +188,14 @@ def check_output_dir(out: Path) -> None:
         raise ResultError(f"{out}: exists and is not a directory")
     if out.is_dir() and any(out.iterdir()) and not (out / "report.json").is_file():
         raise ResultError(f"{out}: not empty and not a tagslam result; choose another --out")
-    parent = out.parent if not out.exists() else out
-    probe = parent
-    while not probe.exists():
-        probe = probe.parent
-    if not os.access(probe, os.W_OK):
-        raise ResultError(f"{out}: cannot write here (permission denied)")
+    # Try it, rather than trust os.access (root passes it everywhere, /proc included).
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".probe", dir=out.parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise ResultError(f"{out}: cannot write the result here ({exc.strerror or exc})") from None
 
 
 def write_result(result: Result, out: Path) -> None:

@@ -161,3 +161,8 @@ def test_simulate_refuses_nonempty_out(tmp_path, capsys):
 def test_simulate_unknown_scenario(tmp_path, capsys):
     assert run_cli("simulate", "no-such-scenario", "--out", tmp_path / "x") == 2
     assert "no-such-scenario" in one_line_error(capsys)
+
+
+def test_unwritable_out_fails_before_processing(short_det_seq, capsys):
+    assert run_cli("optimize", short_det_seq, "--out", "/proc/tagslam-result") == 2
+    assert "cannot write the result here" in one_line_error(capsys)

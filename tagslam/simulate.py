@@ -966,9 +966,12 @@ def simulate(
         log.info("%s: trajectory of %.1f s cut at %d frames", scn.name, duration, n)
     T_world_cam = traj.T_world_robot @ camera.T_robot_cam
 
-    out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.parent / f".{out.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    tmp.mkdir()
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp.mkdir()
+    except OSError as exc:
+        raise SequenceError(f"{out}: cannot write the sequence here ({exc.strerror or exc})") from None
     try:
         mode = "detections" if detections_only else "images"
         counts = _write_observations(

@@ -166,3 +166,8 @@ def test_simulate_unknown_scenario(tmp_path, capsys):
 def test_unwritable_out_fails_before_processing(short_det_seq, capsys):
     assert run_cli("optimize", short_det_seq, "--out", "/proc/tagslam-result") == 2
     assert "cannot write the result here" in one_line_error(capsys)
+
+
+def test_simulate_unwritable_out(capsys):
+    assert run_cli("simulate", "corridor", "--out", "/proc/tagslam-seq", "--frames", "3") == 2
+    assert "cannot write the sequence here" in one_line_error(capsys)

@@ -164,9 +164,12 @@ def main(argv: list[str] | None = None) -> int:
             for r in rows if r["scenario"] == scn and r["backend"] == "isam2"
             for c in rows if c["scenario"] == scn and c["backend"] == "chain" and c["seed"] == r["seed"]
         ]
+        vals = [(a, b) for a, b in vals if a is not None and b]
         if not vals:
             return "-"
-        return ", ".join(f"{a / b:.3f}" for a, b in vals if a is not None and b)
+        per_seed = ", ".join(f"{a / b:.3f}" for a, b in vals)
+        mean = sum(a for a, _ in vals) / sum(b for _, b in vals)
+        return f"{per_seed} per seed; {mean:.3f} of the means"
 
     fps = [r["frames_per_s"] for r in rows if r["backend"] == "isam2" and r["detection_source"] == "images"]
     meta = {

@@ -11,25 +11,12 @@ import argparse
 import logging
 import sys
 from pathlib import Path
-from typing import Any
 
 log = logging.getLogger("tagslam")
 
 
-def _nested_overrides(items: list[str]) -> dict[str, Any]:
-    from .config import parse_override
-
-    out: dict[str, Any] = {}
-    for item in items:
-        keys, value = parse_override(item)
-        node = out
-        for k in keys[:-1]:
-            node = node.setdefault(k, {})
-        node[keys[-1]] = value
-    return out
-
-
 def cmd_simulate(args: argparse.Namespace) -> int:
+    from .config import overrides_to_dict
     from .simulate import simulate
 
     out = simulate(
@@ -39,7 +26,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         frames=args.frames,
         detections_only=args.detections_only,
         overwrite=args.overwrite,
-        overrides=_nested_overrides(args.set) or None,
+        overrides=overrides_to_dict(args.set) or None,
         progress=not args.no_progress,
     )
     print(f"wrote sequence {out}")

@@ -281,6 +281,20 @@ def parse_override(item: str) -> tuple[list[str], Any]:
     return key.split("."), value
 
 
+def overrides_to_dict(items: list[str]) -> dict[str, Any]:
+    """``["a.b=1", "a.c=x"]`` -> ``{"a": {"b": 1, "c": "x"}}`` (configs and scenarios alike)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        keys, value = parse_override(item)
+        node = out
+        for k in keys[:-1]:
+            node = node.setdefault(k, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {item}: '{k}' is set to a value above, not a section")
+        node[keys[-1]] = value
+    return out
+
+
 def load_config(
     name_or_path: str | Path | None = "default",
     overrides: list[str] | None = None,
@@ -304,20 +318,8 @@ def load_config(
             raise ConfigError(f"{path}: {exc}") from None
     if extra:
         data = merge_dicts(data, extra)
-    for item in overrides or []:
-        keys, value = parse_override(item)
-        node = data
-        for k in keys[:-1]:
-            node = node.setdefault(k, {})
-            if not isinstance(node, dict):
-                raise ConfigError(f"--set {item}: '{k}' is not a section")
-        node[keys[-1]] = value
-    cfg = dataclass_from_dict(Config, data)
-    cfg.validate()
-    return cfg
-
-
-def config_from_dict(data: dict[str, Any]) -> Config:
+    if overrides:
+        data = merge_dicts(data, overrides_to_dict(overrides))
     cfg = dataclass_from_dict(Config, data)
     cfg.validate()
     return cfg

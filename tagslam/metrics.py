@@ -24,18 +24,9 @@ evo supplies the Umeyama fit and APE; nothing here re-implements them.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-from .geometry import inv_T, rotation_angle
-
-
-@dataclass(frozen=True)
-class Alignment:
-    """``T_true_est``: maps points of the estimate's frame into the ground truth's."""
-
-    T_true_est: np.ndarray
+from .geometry import rotation_angle
 
 
 def align_points(est_xyz: np.ndarray, true_xyz: np.ndarray) -> np.ndarray:
@@ -225,9 +216,3 @@ def paper_drift(
 def apply_alignment(T_true_est: np.ndarray, poses: np.ndarray) -> np.ndarray:
     """Express Nx4x4 poses of the estimate's frame in the ground truth's frame."""
     return np.einsum("ij,njk->nik", T_true_est, np.asarray(poses).reshape(-1, 4, 4))
-
-
-def relative_pose_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
-    """(translation m, rotation deg) of ``T_a^-1 T_b``."""
-    D = inv_T(T_a) @ T_b
-    return float(np.linalg.norm(D[:3, 3])), float(np.degrees(rotation_angle(D[:3, :3])))

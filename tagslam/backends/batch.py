@@ -36,7 +36,6 @@ class BatchBackend:
         self._initial = gtsam.Values()
         self._next_solve = RESOLVE_MIN_FRAMES
         self._frames = 0
-        self.solve_ms = 0.0
 
     def _estimate(self, key: int) -> np.ndarray:
         return self._initial.atPose3(key).matrix()
@@ -62,7 +61,6 @@ class BatchBackend:
             raise explain_gtsam_error(exc) from None
 
     def finish(self) -> Estimates:
-        t0 = time.perf_counter()
         if self._initial.size() == 0:
             return self._builder.estimates(self._initial, None, lambda tid: None)
         try:
@@ -70,7 +68,6 @@ class BatchBackend:
             marginals = gtsam.Marginals(self._graph, result) if self._cfg.backend.covariances else None
         except RuntimeError as exc:
             raise explain_gtsam_error(exc) from None
-        self.solve_ms = _ms(t0)
 
         def cov(tid: int) -> np.ndarray | None:
             if marginals is None:

@@ -43,7 +43,6 @@ class ISAM2Backend:
         # Everything added so far, to re-seed a QR iSAM2 if Cholesky fails.
         self._all_factors = gtsam.NonlinearFactorGraph()
         self._all_initial = gtsam.Values()
-        self.refactorized_at: int | None = None
 
     def _make_isam(self, factorization: str) -> gtsam.ISAM2:
         params = gtsam.ISAM2Params()
@@ -71,7 +70,6 @@ class ISAM2Backend:
         self._factorization = "qr"
         self._isam = self._make_isam("qr")
         self._isam.update(self._all_factors, values)
-        self.refactorized_at = frame
 
     def add_frame(self, inp: FrameInput) -> FrameOutput:
         t0 = time.perf_counter()

@@ -33,7 +33,7 @@ anchor:
   sigma_rot: 1.0e-6
   sigma_trans: 1.0e-6
 backend:
-  name: isam2               # isam2 | chain | batch
+  name: isam2               # isam2 | chain | batch | odometry
   robust_kernel: huber      # none | huber | cauchy | tukey | geman_mcclure
   robust_param: 1.345
   relinearize_threshold: 0.01

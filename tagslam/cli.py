@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -50,13 +51,38 @@ def cmd_optimize(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         cache_dir=Path(args.cache_dir) if args.cache_dir else None,
         overwrite_cache=args.overwrite,
+        plots=not args.no_plots,
     )
     print(format_summary(result.report))
-    print(f"wrote {out}/ (tags.yaml, trajectory.tum, report.json, config.resolved.yaml)")
+    extra_files = ", evaluation.json and plots" if result.evaluation is not None else ""
+    print(f"wrote {out}/ (tags.yaml, trajectory.tum, report.json, config.resolved.yaml{extra_files})")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from .evaluate import evaluate_result, format_markdown
+
+    gt = Path(args.groundtruth) if args.groundtruth else None
+    ev = evaluate_result(Path(args.result), gt, align=args.align, plots=not args.no_plots)
+    print(format_markdown([ev]), end="")
+    what = "evaluation.json and plots" if not args.no_plots else "evaluation.json"
+    print(f"wrote {what} to {args.result}/")
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from .evaluate import compare_results
+
+    gt = Path(args.groundtruth) if args.groundtruth else None
+    _, md, out = compare_results([Path(r) for r in args.results], gt, Path(args.out) if args.out else None, args.align)
+    print(md, end="")
+    print(f"wrote {out}/ (compare.md, compare.json, plots)")
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .config import BACKENDS
+
     p = argparse.ArgumentParser(
         prog="tagslam",
         description="Fiducial-marker SLAM: a jointly optimised tag map and trajectory (GTSAM iSAM2), "
@@ -64,9 +90,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
     p.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
-    sub = p.add_subparsers(dest="command", required=True)
+    # The same two flags after the command (tagslam optimize seq -q); SUPPRESS keeps the global ones.
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+    common.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+    commands = p.add_subparsers(dest="command", required=True)
 
-    s = sub.add_parser("simulate", help="generate a seeded synthetic sequence with ground truth")
+    def command(name: str, help: str) -> argparse.ArgumentParser:  # noqa: A002 - argparse's word
+        return commands.add_parser(name, help=help, parents=[common])
+
+    s = command("simulate", "generate a seeded synthetic sequence with ground truth")
     s.add_argument("scenario", help="scenario name (corridor, loop, room) or path to a scenario YAML")
     s.add_argument("--out", required=True, help="sequence folder to write")
     s.add_argument("--seed", type=int, default=1)
@@ -77,16 +110,33 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-progress", action="store_true")
     s.set_defaults(func=cmd_simulate)
 
-    o = sub.add_parser("optimize", help="build the tag map and trajectory of a sequence")
+    o = command("optimize", "build the tag map and trajectory of a sequence")
     o.add_argument("sequence", help="sequence folder (tagslam format, see README)")
     o.add_argument("--out", help="result folder (default: <sequence>-<backend>)")
-    o.add_argument("--backend", choices=["isam2", "chain", "batch"], help="overrides backend.name")
+    o.add_argument("--backend", choices=list(BACKENDS), help="overrides backend.name")
     o.add_argument("--config", default="default", help="preset name in configs/ or a YAML file")
     o.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value")
     o.add_argument("--cache-dir", help="where detections are cached (default <sequence>/.tagslam_cache)")
     o.add_argument("--overwrite", action="store_true", help="redo detection even if cached")
     o.add_argument("--no-progress", action="store_true")
+    o.add_argument("--no-plots", action="store_true", help="with ground truth: write evaluation.json but no PNGs")
     o.set_defaults(func=cmd_optimize)
+
+    gt_help = "sequence folder (or its groundtruth/) with the truth (default: the result's own sequence)"
+    align_help = "auto: none when the map was anchored with a given pose, else se3 (default auto)"
+    e = command("evaluate", "metrics and plots of one result against ground truth")
+    e.add_argument("result", help="result folder written by tagslam optimize")
+    e.add_argument("--groundtruth", help=gt_help)
+    e.add_argument("--align", choices=["auto", "se3", "none"], default="auto", help=align_help)
+    e.add_argument("--no-plots", action="store_true")
+    e.set_defaults(func=cmd_evaluate)
+
+    c = command("compare", "several results of one sequence: one table, overlaid plots")
+    c.add_argument("results", nargs="+", help="result folders of the same sequence")
+    c.add_argument("--groundtruth", help=gt_help)
+    c.add_argument("--out", help="folder for compare.md/json and plots (default <sequence>-compare next to the first)")
+    c.add_argument("--align", choices=["auto", "se3", "none"], default="auto", help=align_help)
+    c.set_defaults(func=cmd_compare)
     return p
 
 
@@ -107,6 +157,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("tagslam: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # stdout closed early (| head): not an error of ours
+        sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - Python flushes stdout at exit
+        return 0
 
 
 if __name__ == "__main__":

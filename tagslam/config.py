@@ -22,7 +22,7 @@ from .errors import ConfigError
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
 ROBUST_KERNELS = ("none", "huber", "cauchy", "tukey", "geman_mcclure")
-BACKENDS = ("isam2", "chain", "batch")
+BACKENDS = ("isam2", "chain", "batch", "odometry")
 CORNER_REFINEMENTS = ("none", "subpix", "contour", "apriltag", "edges")
 FACTORIZATIONS = ("qr", "cholesky")
 

@@ -148,13 +148,14 @@ class DetectionResult:
     """Detections per frame (every frame index of the sequence is a key, maybe with ``[]``).
 
     ``ms_per_frame`` is the wall time of detection (reading the images, detecting, process
-    start-up) divided by the number of frames with an image; 0 when the detections were read
-    from ``detections.csv`` or the cache. ``source`` is "images", "detections.csv" or "cache".
+    start-up) divided by the number of frames with an image; from the cache, the time measured
+    when the cache was written; None for ``detections.csv``. ``source`` is "images",
+    "detections.csv" or "cache".
     ``duplicate_ids`` counts detections dropped because their id appeared twice in a frame.
     """
 
     detections: dict[int, list[Detection]]
-    ms_per_frame: float = 0.0
+    ms_per_frame: float | None = None
     unreadable_frames: list[int] = field(default_factory=list)
     source: str = "images"
     duplicate_ids: int = 0
@@ -318,6 +319,8 @@ def _read_cache(seq: Sequence, csv_path: Path, meta_path: Path, key: str) -> Det
         found = read_detections_csv(csv_path, frames)
         unreadable = [int(i) for i in meta.get("unreadable_frames", [])]
         duplicates = int(meta.get("duplicate_ids", 0))
+        ms = meta.get("ms_per_frame")
+        ms = float(ms) if isinstance(ms, (int, float)) else None
     except (OSError, ValueError, TypeError, AttributeError, DetectionError) as exc:
         log.warning("detection cache %s is unusable (%s): detecting again", csv_path, exc)
         return None
@@ -325,7 +328,7 @@ def _read_cache(seq: Sequence, csv_path: Path, meta_path: Path, key: str) -> Det
         f.index: sorted(found.get(f.index, []), key=lambda d: d.tag_id) for f in seq.frames
     }
     log.info("detections read from the cache %s", csv_path)
-    return DetectionResult(detections, 0.0, unreadable, "cache", duplicates)
+    return DetectionResult(detections, ms, unreadable, "cache", duplicates)
 
 
 def _write_cache(
@@ -385,7 +388,7 @@ def detect_sequence(
             kept, n = drop_duplicate_ids(found.get(i, []))
             detections[i] = sorted(kept, key=lambda d: d.tag_id)
             dropped += n
-        return DetectionResult(detections, 0.0, [], "detections.csv", dropped)
+        return DetectionResult(detections, None, [], "detections.csv", dropped)
 
     cache_dir = Path(cache_dir) if cache_dir is not None else Path(seq.root) / ".tagslam_cache"
     key = cache_key(seq, cfg)

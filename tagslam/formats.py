@@ -25,9 +25,11 @@ import io
 import json
 import math
 import os
+import shutil
 import tempfile
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 import yaml
@@ -37,6 +39,40 @@ from .geometry import T_from_pos_quat, T_to_pos_quat
 from .records import TagEstimate
 
 TAGS_FORMAT = "tagslam-tags/1"
+
+
+def check_output_dir(out: Path, marker: str = "report.json", what: str = "a tagslam result") -> None:
+    """Refuse a folder that holds something other than ``what`` (recognised by ``marker``), or
+    that cannot be written; before any work, so that a bad ``--out`` costs nothing."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ResultError(f"{out}: exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()) and not (out / marker).is_file():
+        raise ResultError(f"{out}: not empty and not {what}; choose another --out")
+    # Try it, rather than trust os.access (root passes it everywhere, /proc included).
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".probe", dir=out.parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise ResultError(f"{out}: cannot write here ({exc.strerror or exc})") from None
+
+
+@contextmanager
+def staging_folder(out: Path) -> Iterator[Path]:
+    """A fresh folder next to ``out`` to write into; its files are moved into ``out`` only when
+    the block finishes without an error, so an interrupted write leaves ``out`` as it was."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        yield stage
+        out.mkdir(parents=True, exist_ok=True)
+        for p in sorted(stage.iterdir()):
+            os.replace(p, out / p.name)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
 
 
 def atomic_write_text(path: Path, text: str) -> None:

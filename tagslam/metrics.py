@@ -11,7 +11,14 @@ brought into the ground truth's frame by one SE(3) alignment, stated in every re
 * **Tag map error**: per tag ``|p_est - p_true|`` after the alignment: RMSE and max, m;
   rotation error in degrees.
 * **ATE**: robot positions associated by stamp (within 1 ms), after the same alignment; RMSE,
-  median and max from evo's APE on the translation part, m.
+  median and max from evo's APE on the translation part, m. No alignment at all when the map
+  was anchored with a given pose (:mod:`tagslam.evaluate` decides).
+* **RPE** (evo): relative poses between pairs of associated poses ``delta_m`` = 1 m apart along
+  the truth, their translation error (m, per metre travelled) and rotation error (deg); and
+  pairs whose true heading differs by ``delta_deg`` = 10 deg, rotation error per degree turned.
+  Relative poses need no alignment.
+* **Final position error**: ``|p_est - p_true|`` at the last associated pose, after alignment,
+  and as a percentage of the true path length.
 * **Drift, the paper's way** (Goo et al., section 4): at each marked stop k (or, where the
   sequence has none, each time the true path has covered another ``step_m`` metres) the
   robot position; the residual of each step is ``e_k = |(p_k - p_{k-1}) - (g_k - g_{k-1})|``
@@ -119,6 +126,21 @@ def align_trajectories(T_est: np.ndarray, T_true: np.ndarray, axis_m: float = 1.
     return align_points(pe, pt)
 
 
+def ate_from_associated(stamps: np.ndarray, T_est_aligned: np.ndarray, T_true: np.ndarray) -> dict[str, object]:
+    """ATE of associated, already aligned positions (evo APE, translation part): RMSE, median, max."""
+    from evo.core import metrics
+
+    n = len(stamps)
+    if n < 2:
+        return {"poses": int(n), "rmse_m": None, "median_m": None, "max_m": None}
+    est = _evo_traj(stamps, T_est_aligned)
+    ref = _evo_traj(stamps, T_true)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    s = ape.get_all_statistics()
+    return {"poses": int(n), "rmse_m": float(s["rmse"]), "median_m": float(s["median"]), "max_m": float(s["max"])}
+
+
 def ate(
     stamps_est: np.ndarray,
     T_est: np.ndarray,
@@ -126,34 +148,90 @@ def ate(
     T_true: np.ndarray,
     T_true_est: np.ndarray | None = None,
 ) -> tuple[dict[str, object], np.ndarray]:
-    """ATE of positions (evo APE) after ``T_true_est``, or a trajectory alignment when None.
+    """ATE of positions after ``T_true_est``, or a trajectory alignment when None.
 
     Returns (stats, the alignment used).
     """
-    from evo.core import metrics
-
     i_est, i_true = associate(stamps_est, stamps_true)
     alignment = "se3_tag_corners" if T_true_est is not None else "se3_trajectory"
     if len(i_est) < 2 or (T_true_est is None and len(i_est) < 3):
-        return {"poses": int(len(i_est)), "rmse_m": None, "median_m": None, "max_m": None, "alignment": alignment}, (
-            np.eye(4) if T_true_est is None else T_true_est
-        )
+        stats = {"poses": int(len(i_est)), "rmse_m": None, "median_m": None, "max_m": None, "alignment": alignment}
+        return stats, (np.eye(4) if T_true_est is None else T_true_est)
     Te, Tt = np.asarray(T_est)[i_est], np.asarray(T_true)[i_true]
     if T_true_est is None:
         T_true_est = align_trajectories(Te, Tt)
-    est = _evo_traj(np.asarray(stamps_est)[i_est], apply_alignment(T_true_est, Te))
-    ref = _evo_traj(np.asarray(stamps_true)[i_true], Tt)
-    ape = metrics.APE(metrics.PoseRelation.translation_part)
-    ape.process_data((ref, est))
-    s = ape.get_all_statistics()
-    stats = {
-        "poses": int(len(i_est)),
-        "rmse_m": float(s["rmse"]),
-        "median_m": float(s["median"]),
-        "max_m": float(s["max"]),
-        "alignment": alignment,
-    }
+    stats = ate_from_associated(np.asarray(stamps_est)[i_est], apply_alignment(T_true_est, Te), Tt)
+    stats["alignment"] = alignment
     return stats, T_true_est
+
+
+def rpe(
+    stamps: np.ndarray, T_est: np.ndarray, T_true: np.ndarray, delta_m: float = 1.0, delta_deg: float = 10.0
+) -> dict[str, dict[str, float | int | None]]:
+    """Relative pose error (evo RPE) of associated poses; needs no alignment.
+
+    ``per_m``: pairs ``delta_m`` metres apart along the truth; the translation error (m) and the
+    rotation error (deg) of the relative pose, RMSE/median/max. ``per_deg``: pairs whose true
+    heading differs by ``delta_deg``; rotation error (deg) RMSE and that RMSE per degree turned.
+    A trajectory too short or too straight for any pair gives None.
+    """
+    from evo.core import metrics
+    from evo.core.filters import FilterException
+
+    def run(relation, delta: float, unit) -> dict[str, float] | None:  # noqa: ANN001 - evo enums
+        if len(stamps) < 2:
+            return None
+        m = metrics.RPE(relation, delta=delta, delta_unit=unit, all_pairs=False)
+        try:
+            m.process_data((_evo_traj(stamps, T_true), _evo_traj(stamps, T_est)))
+        except (FilterException, metrics.MetricsException):
+            return None
+        if len(m.error) == 0:
+            return None
+        s = m.get_all_statistics()
+        return {"pairs": int(len(m.error)), "rmse": float(s["rmse"]), "median": float(s["median"]), "max": float(s["max"])}
+
+    tr = run(metrics.PoseRelation.translation_part, delta_m, metrics.Unit.meters)
+    rot = run(metrics.PoseRelation.rotation_angle_deg, delta_m, metrics.Unit.meters)
+    rd = run(metrics.PoseRelation.rotation_angle_deg, delta_deg, metrics.Unit.degrees)
+    g = lambda d, k: None if d is None else d[k]  # noqa: E731
+    return {
+        "per_m": {
+            "delta_m": delta_m,
+            "pairs": g(tr, "pairs") or 0,
+            "trans_rmse_m": g(tr, "rmse"),
+            "trans_median_m": g(tr, "median"),
+            "trans_max_m": g(tr, "max"),
+            "rot_rmse_deg": g(rot, "rmse"),
+            "rot_median_deg": g(rot, "median"),
+            "rot_max_deg": g(rot, "max"),
+        },
+        "per_deg": {
+            "delta_deg": delta_deg,
+            "pairs": g(rd, "pairs") or 0,
+            "rot_rmse_deg": g(rd, "rmse"),
+            "rot_max_deg": g(rd, "max"),
+            "rot_rmse_deg_per_deg": None if rd is None else rd["rmse"] / delta_deg,
+        },
+    }
+
+
+def distance_along(positions: np.ndarray) -> np.ndarray:
+    """Cumulative path length (N,) of Nx3 positions, from 0 at the first."""
+    p = np.asarray(positions, float).reshape(-1, 3)
+    if len(p) == 0:
+        return np.zeros(0)
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+
+
+def final_position_error(T_est_aligned: np.ndarray, T_true: np.ndarray) -> dict[str, float | None]:
+    """``|p_est - p_true|`` at the last associated pose, and as a percentage of the true path
+    length over the associated poses."""
+    if len(T_true) < 2:
+        return {"error_m": None, "distance_m": None, "percent_of_distance": None}
+    err = float(np.linalg.norm(np.asarray(T_est_aligned)[-1, :3, 3] - np.asarray(T_true)[-1, :3, 3]))
+    dist = float(distance_along(np.asarray(T_true)[:, :3, 3])[-1])
+    return {"error_m": err, "distance_m": dist, "percent_of_distance": 100.0 * err / dist if dist > 0 else None}
 
 
 def checkpoints_every(stamps_true: np.ndarray, T_true: np.ndarray, step_m: float = 1.0) -> list[tuple[float, float]]:
@@ -183,12 +261,14 @@ def paper_drift(
 ) -> dict[str, object]:
     """The paper's per-step residual, cumulative error and cm per metre (see module docstring).
 
+    ``series`` holds the checkpoints used: their mid stamps and estimated and true positions.
+
     ``stops`` are (start, end) stamp windows; the position at a stop is the mean over the frames
     inside its window. Stops the estimate has no pose for are skipped (and counted).
     """
     pe = np.asarray(T_est_aligned)[:, :3, 3] if len(T_est_aligned) else np.zeros((0, 3))
     pt = np.asarray(T_true)[:, :3, 3]
-    est_pts, true_pts, skipped = [], [], 0
+    est_pts, true_pts, used, skipped = [], [], [], 0
     for w in stops:
         e = _mean_position(np.asarray(stamps_est), pe, w)
         g = _mean_position(np.asarray(stamps_true), pt, w)
@@ -197,8 +277,10 @@ def paper_drift(
             continue
         est_pts.append(e)
         true_pts.append(g)
+        used.append(0.5 * (w[0] + w[1]))
+    series = {"stamps": used, "est": [p.tolist() for p in est_pts], "true": [p.tolist() for p in true_pts]}
     if len(est_pts) < 2:
-        return {"stops": len(est_pts), "stops_skipped": skipped, "cm_per_m": None}
+        return {"stops": len(est_pts), "stops_skipped": skipped, "cm_per_m": None, "series": series}
     E, G = np.array(est_pts), np.array(true_pts)
     residual = np.linalg.norm(np.diff(E, axis=0) - np.diff(G, axis=0), axis=1)
     travelled = float(np.linalg.norm(np.diff(G, axis=0), axis=1).sum())
@@ -210,6 +292,7 @@ def paper_drift(
         "step_residual_m": residual.tolist(),
         "cumulative_error_m": cumulative.tolist(),
         "cm_per_m": float(100.0 * cumulative[-1] / travelled) if travelled > 0 else None,
+        "series": series,
     }
 
 

@@ -1,7 +1,7 @@
 """The whole chain, and the only module that knows it:
 
-    sequence -> detections -> observations -> backend (chain | isam2 | batch) -> estimates
-             -> report (+ metrics when the sequence has ground truth) -> files
+    sequence -> detections -> observations -> backend (isam2 | batch | chain | odometry)
+             -> estimates -> report (+ evaluation and plots with ground truth) -> files
 
 Each stage is a plain function of its own module; :func:`optimize` calls them in order and
 :func:`write_result` writes a result folder all at once (a staging folder renamed into place).
@@ -10,9 +10,6 @@ Each stage is a plain function of its own module; :func:`optimize` calls them in
 from __future__ import annotations
 
 import logging
-import os
-import shutil
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,11 +21,20 @@ from tqdm import tqdm
 from . import __version__
 from .backends import FrameInput, make_backend
 from .config import Config
-from .errors import ResultError
-from .formats import finite_or_none, read_tags_yaml, read_tum, write_json, write_tags_yaml, write_tum, write_yaml
-from .metrics import align_tag_maps, apply_alignment, ate, checkpoints_every, paper_drift, tag_map_error
+from .errors import ConfigError, ResultError
+from .evaluate import (
+    EVALUATION_FILE,
+    PLOT_FILES,
+    Estimate,
+    Evaluation,
+    evaluate,
+    load_groundtruth,
+    sequence_digest,
+    write_evaluation,
+)
+from .formats import check_output_dir, finite_or_none, staging_folder, write_json, write_tags_yaml, write_tum, write_yaml
 from .records import Estimates, Sequence
-from .sequence import odometry_at, read_stops_csv
+from .sequence import odometry_at
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +52,7 @@ class Result:
     report: dict[str, Any]
     out: Path | None = None
     frame_status: dict[int, str] = field(default_factory=dict)
+    evaluation: Evaluation | None = None
 
     def stamps(self, frames: list[int]) -> np.ndarray:
         by_index = {f.index: f.stamp for f in self.sequence.frames}
@@ -64,14 +71,22 @@ def optimize(
     progress: bool = False,
     cache_dir: Path | None = None,
     overwrite_cache: bool = False,
+    plots: bool = True,
 ) -> Result:
-    """Detect, observe, run the configured backend, evaluate, and (with ``out``) write the result."""
+    """Detect, observe, run the configured backend, evaluate, and (with ``out``) write the result.
+
+    With ground truth and ``out``, the evaluation (``evaluation.json`` and, with ``plots``, the
+    PNGs of :mod:`tagslam.plots`) is written into the result folder too.
+    """
     from .detect import detect_sequence
     from .observe import make_observations
 
     t_start = time.perf_counter()
     if out is not None:
         check_output_dir(Path(out))
+    if cfg.backend.name == "odometry" and (seq.odometry is None or not cfg.odometry.use):
+        why = "has no odometry.csv" if seq.odometry is None else "odometry, but odometry.use is false"
+        raise ConfigError(f"{seq.root}: backend 'odometry' needs odometry; the sequence {why}")
     det = detect_sequence(seq, cfg.detector, cache_dir=cache_dir, overwrite=overwrite_cache, progress=progress)
     t_obs = time.perf_counter()
     obs = make_observations(det.detections, seq, cfg.observation)
@@ -110,8 +125,12 @@ def optimize(
         "tagslam_version": __version__,
         "sequence": seq.name,
         "sequence_path": str(seq.root),
+        "sequence_digest": sequence_digest(np.array([f.stamp for f in seq.frames])),
         "backend": cfg.backend.name,
         "anchor_tag": est.anchor_tag,
+        # anchor_pose: the user named the anchor tag and its pose, so the map is in their world
+        # frame and evaluation needs no alignment; first_tag: the map frame is the first tag seen.
+        "map_frame": "anchor_pose" if cfg.anchor.tag_id is not None else "first_tag",
         "counts": {
             "frames": len(seq.frames),
             "frames_with_pose": len(est.T_world_robot),
@@ -138,13 +157,13 @@ def optimize(
         "graph_error": finite_or_none(est.graph_error),
     }
     result = Result(seq, cfg, est, online, report, frame_status=status)
-    gt = evaluate_against_groundtruth(result)
-    if gt is not None:
-        report["groundtruth"] = gt
+    result.evaluation = evaluate_against_groundtruth(result)
+    if result.evaluation is not None:
+        report["groundtruth"] = {k: v for k, v in result.evaluation.metrics.items() if k != "method"}
     report["timings"]["total_s"] = time.perf_counter() - t_start
     if out is not None:
-        write_result(result, Path(out))
         result.out = Path(out)
+        write_result(result, Path(out), plots=plots)
     return result
 
 
@@ -155,59 +174,44 @@ def trajectory_arrays(result: Result, online: bool = False) -> tuple[np.ndarray,
     return result.stamps(frames), poses
 
 
-def evaluate_against_groundtruth(result: Result) -> dict[str, Any] | None:
-    """Tag map error, ATE and the paper's drift, when the sequence has ground truth."""
+def as_estimate(result: Result) -> Estimate:
+    """The result as :mod:`tagslam.evaluate` takes it."""
+    stamps, T = trajectory_arrays(result)
+    return Estimate(
+        method=result.config.backend.name,
+        tags=result.estimates.tags,
+        stamps=stamps,
+        T_world_robot=T,
+        anchored=result.config.anchor.tag_id is not None,
+        sequence=result.sequence.name,
+        sequence_digest=result.report.get("sequence_digest"),
+        path=result.out,
+    )
+
+
+def evaluate_against_groundtruth(result: Result) -> Evaluation | None:
+    """The evaluation of :mod:`tagslam.evaluate`, when the sequence has a ground-truth trajectory."""
     gt_dir = result.sequence.groundtruth_dir
-    if gt_dir is None:
+    if gt_dir is None or not (gt_dir / "trajectory.tum").is_file():
         return None
-    out: dict[str, Any] = {}
-    T_align = None
-    tags_file = gt_dir / "tags.yaml"
-    if tags_file.is_file():
-        true = {t: e.T_world_tag for t, e in read_tags_yaml(tags_file).items()}
-        est = {t: e.T_world_tag for t, e in result.estimates.tags.items()}
-        T_align = align_tag_maps(est, true)
-        if T_align is not None:
-            out["tag_map"] = tag_map_error(est, true, T_align)
-    traj_file = gt_dir / "trajectory.tum"
-    if traj_file.is_file():
-        st_true, T_true = read_tum(traj_file)
-        st_est, T_est = trajectory_arrays(result)
-        out["ate"], T_align = ate(st_est, T_est, st_true, T_true, T_align)
-        stops_file = gt_dir / "stops.csv"
-        stops = read_stops_csv(stops_file) if stops_file.is_file() else checkpoints_every(st_true, T_true, 1.0)
-        drift = paper_drift(st_est, apply_alignment(T_align, T_est), st_true, T_true, stops)
-        drift["checkpoints"] = "stops" if stops_file.is_file() else "every 1 m"
-        out["drift"] = drift
-    return out or None
+    gt = load_groundtruth(gt_dir)
+    est = as_estimate(result)
+    if len(est.stamps) == 0:
+        log.warning("%s: no robot pose was estimated; nothing to evaluate", result.sequence.root)
+        return None
+    return evaluate(est, gt)
 
 
-def check_output_dir(out: Path) -> None:
-    """Refuse to write into a folder that holds something other than a tagslam result."""
-    if out.exists() and not out.is_dir():
-        raise ResultError(f"{out}: exists and is not a directory")
-    if out.is_dir() and any(out.iterdir()) and not (out / "report.json").is_file():
-        raise ResultError(f"{out}: not empty and not a tagslam result; choose another --out")
-    # Try it, rather than trust os.access (root passes it everywhere, /proc included).
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".probe", dir=out.parent)
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as exc:
-        raise ResultError(f"{out}: cannot write the result here ({exc.strerror or exc})") from None
-
-
-def write_result(result: Result, out: Path) -> None:
-    """Write tags.yaml, trajectory.tum, trajectory_online.tum, report.json, config.resolved.yaml.
+def write_result(result: Result, out: Path, plots: bool = True) -> None:
+    """Write tags.yaml, trajectory.tum, trajectory_online.tum, report.json, config.resolved.yaml,
+    and with an evaluation, evaluation.json and the plots.
 
     All files are written into a staging folder next to ``out`` and moved in only when every
-    one of them was written, so an interrupted run leaves the previous result as it was.
+    one of them was written, so an interrupted run leaves the previous result as it was; an
+    evaluation file of a previous result that this one does not have is removed.
     """
     check_output_dir(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with staging_folder(out) as stage:
         write_tags_yaml(stage / "tags.yaml", result.estimates.tags.values())
         st, T = trajectory_arrays(result)
         write_tum(stage / "trajectory.tum", st, T)
@@ -215,8 +219,10 @@ def write_result(result: Result, out: Path) -> None:
         write_tum(stage / "trajectory_online.tum", st, T)
         write_json(stage / "report.json", result.report)
         write_yaml(stage / "config.resolved.yaml", result.config.to_dict())
-        out.mkdir(parents=True, exist_ok=True)
-        for name in RESULT_FILES:
-            os.replace(stage / name, out / name)
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
+        written = set(RESULT_FILES)
+        if result.evaluation is not None:
+            gt = load_groundtruth(result.sequence.groundtruth_dir)  # type: ignore[arg-type]
+            written |= {p.name for p in write_evaluation(stage, result.evaluation, gt, plots=plots)}
+    for name in (EVALUATION_FILE, *PLOT_FILES):
+        if name not in written and (out / name).is_file():
+            (out / name).unlink()

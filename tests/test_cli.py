@@ -51,7 +51,7 @@ def test_help_is_instant_and_imports_nothing_heavy():
 def test_every_preset_runs(preset, short_seq, tmp_path, capsys):
     for backend in ("isam2", "chain"):
         out = tmp_path / f"{preset}-{backend}"
-        assert run_cli("optimize", short_seq, "--config", preset, "--backend", backend, "--out", out, "--no-progress") == 0
+        assert run_cli("optimize", short_seq, "--config", preset, "--backend", backend, "--out", out, "--no-progress", "--no-plots") == 0
         report = json.loads((out / "report.json").read_text())
         assert report["backend"] == backend and report["counts"]["tags"] >= 3
         for name in ("tags.yaml", "trajectory.tum", "config.resolved.yaml"):
@@ -165,7 +165,7 @@ def test_simulate_unknown_scenario(tmp_path, capsys):
 
 def test_unwritable_out_fails_before_processing(short_det_seq, capsys):
     assert run_cli("optimize", short_det_seq, "--out", "/proc/tagslam-result") == 2
-    assert "cannot write the result here" in one_line_error(capsys)
+    assert "cannot write here" in one_line_error(capsys)
 
 
 def test_simulate_unwritable_out(capsys):

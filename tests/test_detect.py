@@ -181,7 +181,7 @@ def test_detect_sequence_cache_and_unreadable_images(tmp_path, caplog):
     assert json.loads(meta_path.read_text())["unreadable_frames"] == [1, 2]
 
     again = detect_sequence(seq, DetectorConfig(workers=3))  # workers do not change the key
-    assert again.source == "cache" and again.ms_per_frame == 0.0
+    assert again.source == "cache" and again.ms_per_frame == pytest.approx(first.ms_per_frame)  # measured then
     assert again.unreadable_frames == [1, 2]
     assert_same_detections(first, again)
 
@@ -257,7 +257,7 @@ def test_detections_csv_when_there_are_no_images(tmp_path, caplog):
     )
     with caplog.at_level(logging.WARNING):
         res = detect_sequence(seq, DetectorConfig())
-    assert res.source == "detections.csv" and res.ms_per_frame == 0.0
+    assert res.source == "detections.csv" and res.ms_per_frame is None
     assert {f: [d.tag_id for d in v] for f, v in res.detections.items()} == {0: [4], 1: [], 2: [5]}
     assert res.duplicate_ids == 2
     assert any("NaN" in r.getMessage() for r in caplog.records)

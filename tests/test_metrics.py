@@ -65,3 +65,64 @@ def test_checkpoints_every_metre():
 def test_no_shared_stamps_gives_no_number():
     stats, _ = ate(np.array([100.0, 101.0, 102.0]), np.array([np.eye(4)] * 3), np.arange(3.0), np.array([np.eye(4)] * 3))
     assert stats["rmse_m"] is None and stats["poses"] == 0
+
+
+# --- issue 3: ATE alignment, RPE, known drift, final error ------------------------------------
+
+from tagslam.metrics import ate_from_associated, distance_along, final_position_error, rpe  # noqa: E402
+
+
+def straight(n=41, step=0.25):
+    """A 10 m straight path along x, one pose per 0.25 m, one stamp per pose."""
+    return np.arange(n) * 1.0, np.array([make_T(np.eye(3), [step * k, 0, 0]) for k in range(n)])
+
+
+def test_rigidly_transformed_trajectory_has_zero_ate_after_se3_and_not_without(rng):
+    stamps = np.arange(60) * 0.1
+    T_true = np.array([make_T(rot_z(0.05 * k), [np.cos(0.1 * k), np.sin(0.1 * k), 0]) for k in range(60)])
+    G = se3_exp(np.array([0.1, -0.2, 0.3, 1.0, 2.0, -0.5]))
+    T_est = np.einsum("ij,njk->nik", G, T_true)
+    aligned, _ = ate(stamps, T_est, stamps, T_true)
+    assert aligned["rmse_m"] < 1e-9
+    unaligned = ate_from_associated(stamps, T_est, T_true)
+    assert unaligned["rmse_m"] > 0.5
+
+
+def test_ate_statistics_by_hand():
+    stamps, T_true = straight(5)
+    offsets = [0.0, 0.1, 0.0, 0.3, 0.0]  # y offsets, m
+    T_est = np.array([make_T(np.eye(3), T[:3, 3] + [0, d, 0]) for T, d in zip(T_true, offsets)])
+    s = ate_from_associated(stamps, T_est, T_true)
+    assert abs(s["rmse_m"] - np.sqrt((0.01 + 0.09) / 5)) < 1e-12
+    assert abs(s["max_m"] - 0.3) < 1e-12 and s["median_m"] == 0.0
+
+
+def test_known_scale_drift_gives_known_rpe_and_cm_per_m():
+    # Every metre estimated as 1.02 m: 2 cm of error per metre, the paper's metric says 2 cm/m.
+    stamps, T_true = straight()
+    T_est = T_true.copy()
+    T_est[:, 0, 3] *= 1.02
+    r = rpe(stamps, T_est, T_true)
+    assert r["per_m"]["pairs"] >= 9
+    assert abs(r["per_m"]["trans_rmse_m"] - 0.02) < 1e-9 and r["per_m"]["rot_rmse_deg"] < 1e-9
+    assert r["per_deg"]["pairs"] == 0 and r["per_deg"]["rot_rmse_deg"] is None  # never turns
+    stops = [(t, t) for t in stamps[::4]]  # every metre
+    d = paper_drift(stamps, T_est, stamps, T_true, stops)
+    assert abs(d["cm_per_m"] - 2.0) < 1e-9 and d["travelled_m"] == 10.0
+    f = final_position_error(T_est, T_true)
+    assert abs(f["error_m"] - 0.2) < 1e-9 and abs(f["percent_of_distance"] - 2.0) < 1e-9
+
+
+def test_known_heading_drift_gives_known_rpe_per_degree():
+    # Turning on the spot, 1 deg per pose; the estimate turns 1.1 deg: 10% rotation error.
+    stamps = np.arange(61) * 1.0
+    T_true = np.array([make_T(rot_z(np.radians(k)), [0, 0, 0]) for k in range(61)])
+    T_est = np.array([make_T(rot_z(np.radians(1.1 * k)), [0, 0, 0]) for k in range(61)])
+    r = rpe(stamps, T_est, T_true, delta_deg=10.0)["per_deg"]
+    assert r["pairs"] >= 5
+    assert abs(r["rot_rmse_deg"] - 1.0) < 1e-6 and abs(r["rot_rmse_deg_per_deg"] - 0.1) < 1e-7
+
+
+def test_distance_along():
+    p = np.array([[0, 0, 0], [3, 4, 0], [3, 4, 1.0]])
+    assert np.allclose(distance_along(p), [0, 5, 6])

@@ -1,12 +1,12 @@
 """Backends behind one interface (:class:`~tagslam.backends.base.Backend`).
 
 ``chain`` is the paper's tag chaining (numpy only); ``isam2`` and ``batch`` solve the factor
-graph with GTSAM. gtsam is imported only when a graph backend is made.
+graph with GTSAM; ``odometry`` is the dead-reckoning baseline. gtsam is imported only when a graph backend is made.
 """
 
 from __future__ import annotations
 
-from ..config import Config
+from ..config import BACKENDS, Config
 from ..records import TagSpec
 from .base import Backend, FrameInput, FrameOutput
 
@@ -25,9 +25,13 @@ def make_backend(cfg: Config, tags: TagSpec) -> Backend:
         from .batch import BatchBackend
 
         return BatchBackend(cfg, tags)
+    if name == "odometry":
+        from .odometry import OdometryBackend
+
+        return OdometryBackend(cfg, tags)
     from ..errors import ConfigError
 
-    raise ConfigError(f"backend.name: '{name}' is not one of isam2, chain, batch")
+    raise ConfigError(f"backend.name: '{name}' is not one of {', '.join(BACKENDS)}")
 
 
 __all__ = ["Backend", "FrameInput", "FrameOutput", "make_backend"]

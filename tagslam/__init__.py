@@ -22,6 +22,8 @@ _LAZY = {
     "simulate": ("tagslam.simulate", "simulate"),
     "detect_sequence": ("tagslam.detect", "detect_sequence"),
     "make_observations": ("tagslam.observe", "make_observations"),
+    "evaluate_result": ("tagslam.evaluate", "evaluate_result"),
+    "compare_results": ("tagslam.evaluate", "compare_results"),
     "TagslamError": ("tagslam.errors", "TagslamError"),
 }
 

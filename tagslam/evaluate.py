@@ -48,13 +48,13 @@ from .metrics import (
     rpe,
     tag_map_error,
 )
+from .plots import PLOT_FILES, write_plots  # light: plots imports matplotlib only when drawing
 from .records import TagEstimate
 
 log = logging.getLogger(__name__)
 
 ALIGNMENTS = ("auto", "se3", "none")
 EVALUATION_FILE = "evaluation.json"
-PLOT_FILES = ("localization.png", "step_residual.png", "cumulative_error.png", "map_topdown.png", "error_vs_distance.png")
 
 
 @dataclass(frozen=True)
@@ -319,8 +319,6 @@ def compare_results(
     Writes ``compare.md``, ``compare.json`` and the overlaid plots into ``out`` (default
     ``<first result's folder>/../<sequence>-compare``). Returns (evaluations, markdown, out).
     """
-    from .plots import write_plots
-
     if len(results) < 2:
         raise ResultError("compare needs at least two result folders")
     if len({Path(r).resolve() for r in results}) != len(results):
@@ -359,8 +357,6 @@ def write_evaluation(out: Path, evaluation: Evaluation, gt: GroundTruth, plots: 
     doc = {"groundtruth": str(gt.root), **evaluation.metrics}
     write_json(out / EVALUATION_FILE, doc)
     if plots:
-        from .plots import write_plots
-
         written += write_plots(out, gt, [evaluation])
     return written
 

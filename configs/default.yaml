@@ -32,6 +32,12 @@ anchor:
   orientation: [0.0, 0.0, 0.0, 1.0]
   sigma_rot: 1.0e-6
   sigma_trans: 1.0e-6
+tags:
+  size: null                # m; null = the sequence's default tag size
+  sizes: {}                 # per id, e.g. {7: 0.2}
+  ignore: []                # ids whose detections are dropped
+  known: []                 # pose priors, e.g. [{id: 0, position: [0, 0, 0], orientation: [0, 0, 0, 1],
+                            #   sigma_rot: 0.001, sigma_trans: 0.001}]; they fix the map frame
 backend:
   name: isam2               # isam2 | chain | batch | odometry
   robust_kernel: huber      # none | huber | cauchy | tukey | geman_mcclure

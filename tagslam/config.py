@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 from .errors import ConfigError
@@ -102,6 +103,36 @@ class AnchorConfig:
 
 
 @dataclass
+class KnownTag:
+    """A tag whose pose in the world is known (surveyed, or a TagSLAM pose prior).
+
+    It enters the graph as a ``PriorFactorPose3`` with these sigmas (rad, m); known tags fix the
+    map frame, so no tag is made the origin. ``orientation`` is (qx, qy, qz, qw).
+    """
+
+    id: int | None = None
+    position: list[float] | None = None
+    orientation: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 1.0])
+    sigma_rot: float = 1e-3
+    sigma_trans: float = 1e-3
+
+
+@dataclass
+class TagsConfig:
+    """What the configuration says about the tags, over what the sequence says.
+
+    ``size`` replaces the sequence's default tag size, ``sizes`` sets it per id (m, edge of the
+    black square); detections of ids in ``ignore`` are dropped (counted as ``ignored_tag``);
+    ``known`` tags get pose priors (see :class:`KnownTag`).
+    """
+
+    size: float | None = None
+    sizes: dict[int, float] = field(default_factory=dict)
+    ignore: list[int] = field(default_factory=list)
+    known: list[KnownTag] = field(default_factory=list)
+
+
+@dataclass
 class BackendConfig:
     """Which backend, and the factor-graph settings shared by isam2 and batch.
 
@@ -125,6 +156,7 @@ class Config:
     observation: ObservationConfig = field(default_factory=ObservationConfig)
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     anchor: AnchorConfig = field(default_factory=AnchorConfig)
+    tags: TagsConfig = field(default_factory=TagsConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)
 
     def validate(self) -> None:
@@ -160,6 +192,46 @@ class Config:
             raise ConfigError("anchor: position needs 3 numbers and orientation 4 (qx, qy, qz, qw)")
         if d.workers < 1:
             raise ConfigError(f"detector.workers: must be at least 1, got {d.workers}")
+        t = self.tags
+        if t.size is not None and not t.size > 0:
+            raise ConfigError(f"tags.size: must be positive, got {t.size}")
+        for tid, size in t.sizes.items():
+            if not size > 0:
+                raise ConfigError(f"tags.sizes.{tid}: must be positive, got {size}")
+        seen: set[int] = set()
+        for i, k in enumerate(t.known):
+            where = f"tags.known[{i}]"
+            if k.id is None or k.position is None:
+                raise ConfigError(f"{where}: needs an 'id' and a 'position' [x, y, z]")
+            if k.id in seen:
+                raise ConfigError(f"{where}: tag {k.id} is known twice")
+            seen.add(k.id)
+            if len(k.position) != 3 or len(k.orientation) != 4:
+                raise ConfigError(f"{where} (tag {k.id}): position needs 3 numbers and orientation 4 (qx, qy, qz, qw)")
+            if abs(float(np.linalg.norm(k.orientation)) - 1.0) > 1e-3:
+                raise ConfigError(f"{where} (tag {k.id}): orientation is not a unit quaternion")
+            if not (k.sigma_rot > 0 and k.sigma_trans > 0):
+                raise ConfigError(f"{where} (tag {k.id}): sigma_rot and sigma_trans must be positive")
+            if k.id in t.ignore:
+                raise ConfigError(f"{where}: tag {k.id} is both known and in tags.ignore")
+        if self.anchor.tag_id is not None and t.known:
+            raise ConfigError("anchor.tag_id and tags.known both fix the map frame: use one of them")
+
+    def known_tag_poses(self) -> dict[int, np.ndarray]:
+        """``T_world_tag`` of every known tag, by id."""
+        from .geometry import T_from_pos_quat
+
+        return {
+            int(k.id): T_from_pos_quat(np.array(k.position), np.array(k.orientation))  # type: ignore[arg-type]
+            for k in self.tags.known
+        }
+
+    @property
+    def map_frame(self) -> str:
+        """``anchor_pose``, ``known_tags`` (both: the user's world frame) or ``first_tag``."""
+        if self.anchor.tag_id is not None:
+            return "anchor_pose"
+        return "known_tags" if self.tags.known else "first_tag"
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

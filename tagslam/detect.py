@@ -149,8 +149,8 @@ class DetectionResult:
 
     ``ms_per_frame`` is the wall time of detection (reading the images, detecting, process
     start-up) divided by the number of frames with an image; from the cache, the time measured
-    when the cache was written; None for ``detections.csv``. ``source`` is "images",
-    "detections.csv" or "cache".
+    when the cache was written; None for detections made elsewhere. ``source`` is "images",
+    "detections.csv", "cache" or "recorded" (``Sequence.detections``, e.g. a bag's tag topics).
     ``duplicate_ids`` counts detections dropped because their id appeared twice in a frame.
     """
 
@@ -170,21 +170,22 @@ def drop_duplicate_ids(dets: list[Detection]) -> tuple[list[Detection], int]:
 
     Returns the kept detections and how many were dropped; logs a warning per frame and tag.
     """
-    counts: dict[int, int] = {}
+    counts: dict[tuple[str, int], int] = {}
     for d in dets:
-        counts[d.tag_id] = counts.get(d.tag_id, 0) + 1
-    dup = {i for i, n in counts.items() if n > 1}
+        counts[(d.camera, d.tag_id)] = counts.get((d.camera, d.tag_id), 0) + 1
+    dup = {k for k, n in counts.items() if n > 1}
     if not dup:
         return dets, 0
-    for i in sorted(dup):
+    for cam, i in sorted(dup):
         log.warning(
-            "frame %d: tag %d detected %d times in one image, all dropped (a duplicate tag, or a "
+            "frame %d%s: tag %d detected %d times in one image, all dropped (a duplicate tag, or a "
             "false detection)",
             dets[0].frame,
+            f", camera {cam}" if cam else "",
             i,
-            counts[i],
+            counts[(cam, i)],
         )
-    kept = [d for d in dets if d.tag_id not in dup]
+    kept = [d for d in dets if (d.camera, d.tag_id) not in dup]
     return kept, len(dets) - len(kept)
 
 
@@ -375,6 +376,14 @@ def detect_sequence(
     of them, whatever the source.
     """
     frame_indices = [f.index for f in seq.frames]
+    if seq.detections is not None:  # made before (a bag's detection topics)
+        detections = {}
+        dropped = 0
+        for i in frame_indices:
+            kept, n = drop_duplicate_ids(seq.detections.get(i, []))
+            detections[i] = sorted(kept, key=lambda d: (d.tag_id, d.camera))
+            dropped += n
+        return DetectionResult(detections, None, [], "recorded", dropped)
     if not seq.has_images:
         if seq.detections_file is None:
             raise DetectionError(

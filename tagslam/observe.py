@@ -101,18 +101,8 @@ def _so3_exp_batch(omega: np.ndarray) -> np.ndarray:
 
 
 def _distortion_jacobian(camera: CameraModel, xy: np.ndarray) -> np.ndarray:
-    """d(distorted normalised)/d(normalised) for Nx2 points -> Nx2x2 (radial-tangential)."""
-    k1, k2, p1, p2, k3 = camera.distortion
-    x, y = xy[:, 0], xy[:, 1]
-    r2 = x * x + y * y
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    dradial_dr2 = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
-    J = np.empty((len(xy), 2, 2))
-    J[:, 0, 0] = radial + 2.0 * x * x * dradial_dr2 + 2.0 * p1 * y + 6.0 * p2 * x
-    J[:, 0, 1] = 2.0 * x * y * dradial_dr2 + 2.0 * p1 * x + 2.0 * p2 * y
-    J[:, 1, 0] = 2.0 * x * y * dradial_dr2 + 2.0 * p1 * x + 2.0 * p2 * y
-    J[:, 1, 1] = radial + 2.0 * y * y * dradial_dr2 + 6.0 * p1 * y + 2.0 * p2 * x
-    return J
+    """d(distorted normalised)/d(normalised) for Nx2 points -> Nx2x2 (the camera's own model)."""
+    return camera.distortion_jacobian(xy)
 
 
 def _project_batch(
@@ -409,7 +399,7 @@ class ObservationResult:
 def make_observations(
     detections: dict[int, list[Detection]], seq: Sequence, cfg: ObservationConfig
 ) -> ObservationResult:
-    """Observe every detection with ``seq.camera`` and the tag sizes of ``seq.tags``.
+    """Observe every detection with its camera (``Detection.camera``) and the tag sizes of ``seq.tags``.
 
     A tag whose size is zero or unknown is an :class:`ObservationError` naming it (raised before
     any work). Rejected detections are counted by reason in ``rejected``.
@@ -423,19 +413,24 @@ def make_observations(
     for frame in detections:
         observations.setdefault(frame, [])
     rejected: dict[str, int] = {}
-    if flat:
-        corners = np.stack([d.corners_px for d in flat])
-        sizes = np.array([sizes_by_id[d.tag_id] for d in flat])
-        s = _solve_batch(corners, sizes, seq.camera, cfg)
-        for i, det in enumerate(flat):
+    by_camera: dict[str, list[Detection]] = {}
+    for d in flat:
+        by_camera.setdefault(d.camera, []).append(d)
+    for cam_name in sorted(by_camera):
+        dets = by_camera[cam_name]
+        camera = seq.camera_for(cam_name)
+        corners = np.stack([d.corners_px for d in dets])
+        sizes = np.array([sizes_by_id[d.tag_id] for d in dets])
+        s = _solve_batch(corners, sizes, camera, cfg)
+        for i, det in enumerate(dets):
             why = str(s.reason[i])
             if why:
                 rejected[why] = rejected.get(why, 0) + 1
                 log.debug("frame %d, tag %d: observation rejected (%s)", det.frame, det.tag_id, why)
                 continue
-            observations[det.frame].append(
-                _build_observation(det, seq.camera, sizes_by_id[det.tag_id], s, i)
-            )
+            observations[det.frame].append(_build_observation(det, camera, sizes_by_id[det.tag_id], s, i))
+    for obs in observations.values():
+        obs.sort(key=lambda o: (o.tag_id, o.camera))
     n_obs = sum(len(v) for v in observations.values())
     if rejected:
         log.info(

@@ -9,6 +9,7 @@ Each stage is a plain function of its own module; :func:`optimize` calls them in
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -20,6 +21,7 @@ from tqdm import tqdm
 
 from . import __version__
 from .backends import FrameInput, make_backend
+from .backends.base import covisibility_groups
 from .config import Config
 from .errors import ConfigError, ResultError
 from .evaluate import (
@@ -33,7 +35,7 @@ from .evaluate import (
     write_evaluation,
 )
 from .formats import check_output_dir, finite_or_none, staging_folder, write_json, write_tags_yaml, write_tum, write_yaml
-from .records import Estimates, Sequence
+from .records import Detection, Estimates, Sequence, TagSpec
 from .sequence import odometry_at
 
 log = logging.getLogger(__name__)
@@ -87,10 +89,13 @@ def optimize(
     if cfg.backend.name == "odometry" and (seq.odometry is None or not cfg.odometry.use):
         why = "has no odometry.csv" if seq.odometry is None else "odometry, but odometry.use is false"
         raise ConfigError(f"{seq.root}: backend 'odometry' needs odometry; the sequence {why}")
+    seq = apply_tags_config(seq, cfg)
     det = detect_sequence(seq, cfg.detector, cache_dir=cache_dir, overwrite=overwrite_cache, progress=progress)
+    detections, n_ignored = drop_ignored(det.detections, set(cfg.tags.ignore))
     t_obs = time.perf_counter()
-    obs = make_observations(det.detections, seq, cfg.observation)
+    obs = make_observations(detections, seq, cfg.observation)
     obs_ms = (time.perf_counter() - t_obs) * 1e3
+    groups = covisibility_groups(obs.observations)
 
     backend = make_backend(cfg, seq.tags)
     online: dict[int, np.ndarray] = {}
@@ -120,6 +125,15 @@ def optimize(
         rejected[k] = rejected.get(k, 0) + v
     if det.duplicate_ids:
         rejected["duplicate_id_in_frame"] = rejected.get("duplicate_id_in_frame", 0) + det.duplicate_ids
+    if n_ignored:
+        rejected["ignored_tag"] = n_ignored
+    known = set(cfg.known_tag_poses())
+    if len(groups) > 1:
+        log.warning(
+            "the tags fall into %d groups never seen in one frame: %s",
+            len(groups),
+            "; ".join(_group_text(g, known, est.tags) for g in groups),
+        )
     frames_no_tags = sum(1 for f in seq.frames if not det.detections.get(f.index))
     report: dict[str, Any] = {
         "tagslam_version": __version__,
@@ -128,9 +142,13 @@ def optimize(
         "sequence_digest": sequence_digest(np.array([f.stamp for f in seq.frames])),
         "backend": cfg.backend.name,
         "anchor_tag": est.anchor_tag,
-        # anchor_pose: the user named the anchor tag and its pose, so the map is in their world
-        # frame and evaluation needs no alignment; first_tag: the map frame is the first tag seen.
-        "map_frame": "anchor_pose" if cfg.anchor.tag_id is not None else "first_tag",
+        # anchor_pose / known_tags: the user gave the anchor tag's pose or known tag poses, so the
+        # map is in their world frame and evaluation needs no alignment; first_tag: the map frame
+        # is the first tag seen.
+        "map_frame": cfg.map_frame,
+        "covisibility_groups": [
+            {"tags": g, "known_tags": sorted(known & set(g)), "in_map": sorted(set(g) & set(est.tags))} for g in groups
+        ],
         "counts": {
             "frames": len(seq.frames),
             "frames_with_pose": len(est.T_world_robot),
@@ -167,6 +185,30 @@ def optimize(
     return result
 
 
+def apply_tags_config(seq: Sequence, cfg: Config) -> Sequence:
+    """The sequence with the configuration's tag sizes (``tags.size``, ``tags.sizes``) applied."""
+    t = cfg.tags
+    if t.size is None and not t.sizes:
+        return seq
+    spec = TagSpec(seq.tags.family, t.size if t.size is not None else seq.tags.default_size, {**seq.tags.sizes, **t.sizes})
+    return dataclasses.replace(seq, tags=spec)
+
+
+def drop_ignored(detections: dict[int, list[Detection]], ignore: set[int]) -> tuple[dict[int, list[Detection]], int]:
+    """Detections without the ids of ``tags.ignore``, and how many were dropped."""
+    if not ignore:
+        return detections, 0
+    kept = {f: [d for d in ds if d.tag_id not in ignore] for f, ds in detections.items()}
+    return kept, sum(len(ds) for ds in detections.values()) - sum(len(ds) for ds in kept.values())
+
+
+def _group_text(group: list[int], known: set[int], in_map: dict[int, Any]) -> str:
+    ids = ", ".join(map(str, group[:8])) + (", ..." if len(group) > 8 else "")
+    how = "known tags " + ", ".join(map(str, sorted(known & set(group)))) if known & set(group) else "no known tag"
+    placed = "in the map" if set(group) & set(in_map) else "left out"
+    return f"[{ids}] ({how}, {placed})"
+
+
 def trajectory_arrays(result: Result, online: bool = False) -> tuple[np.ndarray, np.ndarray]:
     traj = result.T_world_robot_online if online else result.estimates.T_world_robot
     frames = sorted(traj)
@@ -182,7 +224,7 @@ def as_estimate(result: Result) -> Estimate:
         tags=result.estimates.tags,
         stamps=stamps,
         T_world_robot=T,
-        anchored=result.config.anchor.tag_id is not None,
+        anchored=result.config.map_frame != "first_tag",
         sequence=result.sequence.name,
         sequence_digest=result.report.get("sequence_digest"),
         path=result.out,

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from .camera import CameraModel
-from .errors import DetectionError, ObservationError
+from .errors import DetectionError, ObservationError, SequenceError
 from .geometry import is_pose
 
 
@@ -44,11 +44,13 @@ class Detection:
 
     Corner order is OpenCV's: top-left, top-right, bottom-right, bottom-left of the upright
     marker, i.e. tag-frame points (-s/2, s/2), (s/2, s/2), (s/2, -s/2), (-s/2, -s/2).
+    ``camera`` names the camera of a multi-camera sequence; "" is the sequence's first camera.
     """
 
     frame: int
     tag_id: int
     corners_px: np.ndarray
+    camera: str = ""
 
     def __post_init__(self) -> None:
         c = np.asarray(self.corners_px, dtype=np.float64)
@@ -140,7 +142,15 @@ class TagSpec:
 
 @dataclass(frozen=True)
 class Sequence:
-    """A recorded or simulated sequence as tagslam reads it (see ``tagslam.sequence``)."""
+    """A recorded or simulated sequence as tagslam reads it (see ``tagslam.sequence``).
+
+    ``camera`` is the first (or only) camera; ``cameras`` all of them, each with its own
+    ``T_robot_cam`` (a rig). A frame is one robot instant: the images of several cameras with
+    the same stamp are one frame, so they share one robot pose. ``detections`` holds detections
+    already made (a bag's detection topics); otherwise they come from ``detections_file`` or
+    the images. ``baselines`` are other estimates of the robot's track recorded with the data
+    (e.g. ``/amcl_pose``), by name: (stamps, T_world_robot).
+    """
 
     root: Path
     name: str
@@ -151,10 +161,33 @@ class Sequence:
     odometry: Odometry | None = None
     detections_file: Path | None = None
     groundtruth_dir: Path | None = None
+    cameras: tuple[CameraModel, ...] = ()
+    detections: dict[int, list[Detection]] | None = field(default=None, compare=False, repr=False)
+    baselines: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if not self.cameras:
+            object.__setattr__(self, "cameras", (self.camera,))
+        elif self.cameras[0] is not self.camera:
+            raise SequenceError(f"{self.root}: cameras[0] must be the sequence's camera '{self.camera.name}'")
+        names = [c.name for c in self.cameras]
+        if len(set(names)) != len(names):
+            raise SequenceError(f"{self.root}: camera names must be unique, got {names}")
 
     @property
     def has_images(self) -> bool:
         return any(f.image is not None for f in self.frames)
+
+    def camera_for(self, name: str) -> CameraModel:
+        """The camera called ``name`` ("" is the first); a SequenceError for an unknown name."""
+        if not name:
+            return self.camera
+        for c in self.cameras:
+            if c.name == name:
+                return c
+        raise SequenceError(
+            f"{self.root}: no camera '{name}' in the sequence (it has {', '.join(c.name for c in self.cameras)})"
+        )
 
 
 @dataclass

@@ -5,7 +5,8 @@ A sequence folder holds::
     sequence.yaml             camera (intrinsics, distortion, T_robot_cam), tags, frame rate
     frames.csv                frame,stamp,image         (image relative to the folder, or empty)
     images/                   the images, when the sequence has them
-    detections.csv            frame,tag_id,u0,v0,...,u3,v3   (distorted px; detections-only runs)
+    detections.csv            frame,tag_id,u0,v0,...,u3,v3[,camera]   (distorted px; detections-only
+                              runs; camera: a camera name of a rig, empty or absent = the first)
     odometry.csv              stamp,x,y,z,qx,qy,qz,qw   (T_odom_robot)
     groundtruth/trajectory.tum   T_world_robot per frame stamp
     groundtruth/tags.yaml        T_world_tag, the same schema optimize writes
@@ -28,6 +29,9 @@ A sequence folder holds::
       family: tag36h11
       size: 0.16                            # m, default edge of the black square
       sizes: {7: 0.2}                       # optional per-tag sizes
+
+A rig has ``cameras:``, a list of such camera mappings (each with its own ``T_robot_cam``),
+instead of ``camera:``.
 """
 
 from __future__ import annotations
@@ -170,7 +174,12 @@ def read_sequence(root: Path) -> Sequence:
     fmt = meta.get("format", SEQUENCE_FORMAT)
     if fmt != SEQUENCE_FORMAT:
         raise SequenceError(f"{meta_path}: format '{fmt}' is not {SEQUENCE_FORMAT}")
-    camera = camera_from_dict(_get(meta, "camera", meta_path, ""), meta_path)
+    if "cameras" in meta:
+        if not isinstance(meta["cameras"], list) or not meta["cameras"]:
+            raise SequenceError(f"{meta_path}: 'cameras' must be a non-empty list of camera mappings")
+        cameras = tuple(camera_from_dict(c, meta_path) for c in meta["cameras"])
+    else:
+        cameras = (camera_from_dict(_get(meta, "camera", meta_path, ""), meta_path),)
     tags = tagspec_from_dict(_get(meta, "tags", meta_path, ""), meta_path)
     try:
         frame_rate = float(meta.get("frame_rate", 10.0))
@@ -184,7 +193,8 @@ def read_sequence(root: Path) -> Sequence:
     return Sequence(
         root=root,
         name=str(meta.get("name", root.name)),
-        camera=camera,
+        camera=cameras[0],
+        cameras=cameras,
         tags=tags,
         frames=tuple(frames),
         frame_rate=frame_rate,
@@ -284,7 +294,7 @@ def read_detections_csv(path: Path, frame_indices: set[int] | None = None) -> di
             log.warning("%s:%d: detection of tag %d in unknown frame %d, skipped", path, lineno, tag_id, frame)
             continue
         try:
-            det = Detection(frame=frame, tag_id=tag_id, corners_px=corners)
+            det = Detection(frame=frame, tag_id=tag_id, corners_px=corners, camera=(row.get("camera") or "").strip())
         except DetectionError as exc:
             log.warning("%s:%d: %s, skipped", path, lineno, exc)
             continue
@@ -293,21 +303,34 @@ def read_detections_csv(path: Path, frame_indices: set[int] | None = None) -> di
 
 
 def write_detections_csv(path: Path, detections: Iterable[Detection]) -> None:
+    """Detections as CSV; the ``camera`` column is written only when some detection names one."""
+    dets = list(detections)
+    with_camera = any(d.camera for d in dets)
     write_csv(
         path,
-        DETECTION_COLUMNS,
-        ([d.frame, d.tag_id] + [f"{v:.4f}" for v in d.corners_px.reshape(-1)] for d in detections),
+        DETECTION_COLUMNS + (["camera"] if with_camera else []),
+        (
+            [d.frame, d.tag_id] + [f"{v:.4f}" for v in d.corners_px.reshape(-1)] + ([d.camera] if with_camera else [])
+            for d in dets
+        ),
     )
 
 
 def write_sequence_yaml(
-    path: Path, name: str, camera: CameraModel, tags: TagSpec, frame_rate: float, extra: dict | None = None
+    path: Path,
+    name: str,
+    camera: CameraModel | tuple[CameraModel, ...],
+    tags: TagSpec,
+    frame_rate: float,
+    extra: dict | None = None,
 ) -> None:
+    """``sequence.yaml``; several cameras (a rig) are written as ``cameras:``."""
+    cams = camera if isinstance(camera, tuple) else (camera,)
     data: dict[str, Any] = {
         "format": SEQUENCE_FORMAT,
         "name": name,
         "frame_rate": float(frame_rate),
-        "camera": camera_to_dict(camera),
+        **({"camera": camera_to_dict(cams[0])} if len(cams) == 1 else {"cameras": [camera_to_dict(c) for c in cams]}),
         "tags": {"family": tags.family, "size": tags.default_size, "sizes": dict(tags.sizes)},
     }
     if extra:

@@ -195,3 +195,69 @@ def test_isam2_online_pose_equals_batch_on_exact_data():
     for o in outs:
         assert np.abs(o.T_world_robot - inv_T(tags[3]) @ traj[o.frame]).max() < 1e-6
     assert X(3) != X(4)
+
+
+# --- known tags (issue 4): priors fix the map frame; groups tied only by priors ---------------
+
+
+def known_cfg_extra(tags, ids, sigma=1e-4):
+    from tagslam.geometry import T_to_pos_quat
+
+    known = []
+    for i in ids:
+        p, q = T_to_pos_quat(tags[i])
+        known.append({"id": i, "position": p.tolist(), "orientation": q.tolist(), "sigma_rot": sigma, "sigma_trans": sigma})
+    return {"tags": {"known": known}}
+
+
+def run_extra(name, frames, extra):
+    cfg = load_config("default", extra={**extra, "backend": {"name": name}})
+    b = make_backend(cfg, SPEC)
+    outs = [b.add_frame(fi) for fi in frames]
+    return b.finish(), outs
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+def test_known_tags_put_the_map_in_their_frame(name):
+    """With a known tag the estimate is in the world frame itself: no alignment, no origin tag."""
+    tags, traj = wall_world()
+    G = make_T(rot_z(0.7), [5.0, -2.0, 0.0])  # the building frame: not the first tag's
+    tags = {i: G @ T for i, T in tags.items()}
+    traj = {f: G @ T for f, T in traj.items()}
+    est, _ = run_extra(name, observe_world(tags, traj), known_cfg_extra(tags, [5]))
+    for tid, t in est.tags.items():
+        assert np.abs(local(tags[tid], t.T_world_tag)).max() < 1e-6, (name, tid)
+    for f, T in est.T_world_robot.items():
+        assert np.abs(local(traj[f], T)).max() < 1e-6, (name, f)
+
+
+def test_groups_never_seen_together_are_each_placed_by_their_known_tag():
+    """Two walls 20 m apart, never in one frame, no odometry: each is placed by its own known
+    tag, and a third group without one is left out rather than linked by invention."""
+    tags = {i: make_T(R_WALL, [0.6 * i, 1.5, 0.4]) for i in range(5)}
+    tags |= {10 + i: make_T(R_WALL, [20 + 0.6 * i, 1.5, 0.4]) for i in range(5)}
+    tags |= {30 + i: make_T(R_WALL, [40 + 0.6 * i, 1.5, 0.4]) for i in range(5)}
+    traj = {f: make_T(np.eye(3), [0.1 * f, 0.0, 0.0]) for f in range(30)}
+    traj |= {100 + f: make_T(np.eye(3), [20 + 0.1 * f, 0.0, 0.0]) for f in range(30)}
+    traj |= {200 + f: make_T(np.eye(3), [40 + 0.1 * f, 0.0, 0.0]) for f in range(30)}
+    frames = observe_world(tags, traj)
+    from tagslam.backends.base import covisibility_groups
+
+    groups = covisibility_groups({fi.frame: list(fi.observations) for fi in frames})
+    assert groups == [[0, 1, 2, 3, 4], [10, 11, 12, 13, 14], [30, 31, 32, 33, 34]]
+    est, outs = run_extra("isam2", frames, known_cfg_extra(tags, [2, 12]))
+    assert sorted(est.tags) == [0, 1, 2, 3, 4, 10, 11, 12, 13, 14]
+    assert est.left_out_tags == [30, 31, 32, 33, 34]
+    for tid, t in est.tags.items():
+        assert np.abs(local(tags[tid], t.T_world_tag)).max() < 1e-6, tid
+    assert {o.status for o in outs if o.frame >= 200} == {"not_connected"}
+
+
+def test_known_and_anchor_together_is_a_config_error():
+    from tagslam.errors import ConfigError
+
+    tags, _ = wall_world()
+    with pytest.raises(ConfigError, match="use one of them"):
+        load_config("default", overrides=["anchor.tag_id=3"], extra=known_cfg_extra(tags, [4]))
+    with pytest.raises(ConfigError, match=r"tags.known\[0\]: needs an 'id' and a 'position'"):
+        load_config("default", extra={"tags": {"known": [{"id": 3}]}})

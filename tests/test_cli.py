@@ -171,3 +171,16 @@ def test_unwritable_out_fails_before_processing(short_det_seq, capsys):
 def test_simulate_unwritable_out(capsys):
     assert run_cli("simulate", "corridor", "--out", "/proc/tagslam-seq", "--frames", "3") == 2
     assert "cannot write the sequence here" in one_line_error(capsys)
+
+
+def test_ignored_tags_and_config_sizes(short_det_seq, tmp_path):
+    out = tmp_path / "ign"
+    assert run_cli("optimize", short_det_seq, "--out", out, "--no-progress", "--no-plots",
+                   "--set", "tags.ignore=[0, 1]", "--set", "tags.sizes={2: 0.32}") == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["counts"]["rejected"]["ignored_tag"] > 0
+    from tagslam.formats import read_tags_yaml
+
+    tags = read_tags_yaml(out / "tags.yaml")
+    assert 0 not in tags and 1 not in tags and tags[2].size == 0.32
+    assert report["covisibility_groups"][0]["in_map"]

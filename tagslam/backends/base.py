@@ -13,6 +13,8 @@ from typing import Protocol
 
 import numpy as np
 
+from ..config import Config
+from ..geometry import T_from_pos_quat
 from ..records import Estimates, Observation
 
 
@@ -45,16 +47,55 @@ class Backend(Protocol):
     def finish(self) -> Estimates: ...
 
 
-def pick_anchor(observations: tuple[Observation, ...], anchor_tag: int | None) -> Observation | None:
-    """The observation that fixes the map frame: the configured tag, or the first tag seen.
+def pick_anchor(
+    observations: tuple[Observation, ...], anchor_tag: int | None, known: dict[int, np.ndarray] | None = None
+) -> Observation | None:
+    """The observation that fixes the map frame: the configured tag; with known tags, the first
+    known tag seen; else the first tag seen.
 
     "First tag seen" within one frame is the lowest id, so that the choice is deterministic.
     """
     if not observations:
         return None
-    if anchor_tag is None:
-        return min(observations, key=lambda o: o.tag_id)
-    for o in observations:
-        if o.tag_id == anchor_tag:
-            return o
-    return None
+    if anchor_tag is not None:
+        return next((o for o in observations if o.tag_id == anchor_tag), None)
+    if known:
+        return min((o for o in observations if o.tag_id in known), key=lambda o: o.tag_id, default=None)
+    return min(observations, key=lambda o: o.tag_id)
+
+
+def anchor_pose(cfg: Config, tag_id: int) -> np.ndarray:
+    """``T_world_tag`` the anchor tag is given: its known pose, or the configured anchor pose."""
+    known = cfg.known_tag_poses()
+    if tag_id in known:
+        return known[tag_id]
+    a = cfg.anchor
+    return T_from_pos_quat(np.array(a.position), np.array(a.orientation))
+
+
+def covisibility_groups(observations: dict[int, list[Observation]]) -> list[list[int]]:
+    """Tags joined by being seen in one frame, as sorted id lists, largest group first.
+
+    Groups never seen together can only be tied by priors (known tags) or odometry; nothing
+    else links them, and no backend invents a link.
+    """
+    parent: dict[int, int] = {}
+
+    def find(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for obs in observations.values():
+        ids = sorted({o.tag_id for o in obs})
+        for t in ids:
+            parent.setdefault(t, t)
+        for t in ids[1:]:
+            ra, rb = find(ids[0]), find(t)
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
+    groups: dict[int, list[int]] = {}
+    for t in parent:
+        groups.setdefault(find(t), []).append(t)
+    return sorted((sorted(g) for g in groups.values()), key=lambda g: (-len(g), g[0]))

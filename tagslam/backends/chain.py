@@ -9,6 +9,8 @@ co-visible tag already placed,
 and never revised; the robot pose is read off the last known tag, ``T_world_robot =
 T_{n-1} M_{n-1}^-1``. "Last known" is the most recently placed of the tags in view, which is
 the paper's previous tag in the chain. No covariances, no odometry: the chain has neither.
+Known tags (``tags.known``) are placed at their known pose when first seen, and the first of
+them seen is the origin's replacement: the chain then runs in the known tags' frame.
 """
 
 from __future__ import annotations
@@ -19,9 +21,9 @@ import time
 import numpy as np
 
 from ..config import Config
-from ..geometry import T_from_pos_quat, inv_T
+from ..geometry import inv_T
 from ..records import Estimates, TagEstimate, TagSpec
-from .base import FrameInput, FrameOutput, pick_anchor
+from .base import FrameInput, FrameOutput, anchor_pose, pick_anchor
 
 log = logging.getLogger(__name__)
 
@@ -38,8 +40,7 @@ class ChainBackend:
         self._T_world_robot: dict[int, np.ndarray] = {}
         self._rejected: dict[str, int] = {}
         self._seen: set[int] = set()
-        a = cfg.anchor
-        self._T_world_anchor = T_from_pos_quat(np.array(a.position), np.array(a.orientation))
+        self._known = cfg.known_tag_poses()
 
     def _count(self, reason: str, n: int = 1) -> None:
         self._rejected[reason] = self._rejected.get(reason, 0) + n
@@ -55,12 +56,16 @@ class ChainBackend:
             self._seen.add(o.tag_id)
         new_tags: list[int] = []
         if not self._T_world_tag:
-            anchor = pick_anchor(obs, self._cfg.anchor.tag_id)
+            anchor = pick_anchor(obs, self._cfg.anchor.tag_id, self._known)
             if anchor is None:
                 self._count("before_anchor", len(obs))
                 return FrameOutput(inp.frame, None, _ms(t0), status="before_anchor")
-            self._place(anchor.tag_id, self._T_world_anchor.copy())
+            self._place(anchor.tag_id, anchor_pose(self._cfg, anchor.tag_id))
             new_tags.append(anchor.tag_id)
+        for o in obs:  # a known tag is placed at its known pose, not chained
+            if o.tag_id in self._known and o.tag_id not in self._T_world_tag:
+                self._place(o.tag_id, self._known[o.tag_id])
+                new_tags.append(o.tag_id)
         known = [o for o in obs if o.tag_id in self._T_world_tag]
         if not known:
             self._count("no_known_tag", len(obs))

@@ -6,7 +6,9 @@ Factors:
 * one ``BetweenFactorPose3(x_f, l_id, T_robot_tag)`` per observation, with the observation's
   6x6 covariance (right tangent of the measurement, [rot; trans]: the space GTSAM's
   between-factor error ``Log(measured^-1 * x^-1 * l)`` lives in) and a robust kernel;
-* one ``PriorFactorPose3`` on the anchor tag (the gauge);
+* one ``PriorFactorPose3`` on the anchor tag (the gauge), or one on each known tag
+  (``tags.known``: their poses fix the map frame, and each group of tags seen together that
+  holds a known tag is placed by it);
 * one ``BetweenFactorPose3(x_prev, x_f, T_odom_prev^-1 T_odom_f)`` per odometry step, with the
   odometry motion model's sigmas.
 
@@ -26,9 +28,9 @@ import numpy as np
 
 from ..config import Config, OdometryConfig
 from ..errors import GraphError
-from ..geometry import T_from_pos_quat, inv_T, rotation_angle, sigmas_rot_trans
+from ..geometry import inv_T, rotation_angle, sigmas_rot_trans
 from ..records import Estimates, Observation, TagEstimate, TagSpec
-from .base import FrameInput, pick_anchor
+from .base import FrameInput, anchor_pose, pick_anchor
 
 log = logging.getLogger(__name__)
 
@@ -134,8 +136,9 @@ class GraphBuilder:
         self.anchor_tag: int | None = None
         self._last_frame: int | None = None
         self._last_odom: np.ndarray | None = None
-        a = cfg.anchor
-        self._T_world_anchor = T_from_pos_quat(np.array(a.position), np.array(a.orientation))
+        self._known = cfg.known_tag_poses()
+        self._known_sigmas = {int(k.id): (k.sigma_rot, k.sigma_trans) for k in cfg.tags.known}  # type: ignore[arg-type]
+        self._T_new: dict[int, np.ndarray] = {}  # initial poses of the tags added in this frame
 
     def _count(self, reason: str, n: int = 1) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + n
@@ -152,29 +155,34 @@ class GraphBuilder:
             self.seen.add(o.tag_id)
         new_tags: list[int] = []
 
-        if self.anchor_tag is None:
+        self._T_new = {}
+        if self.anchor_tag is None and not self._known:
             anchor = pick_anchor(obs, self.cfg.anchor.tag_id)
             if anchor is None:
                 self._count("before_anchor", len(obs))
                 return FrameFactors(graph, values, None, status="before_anchor")
             self.anchor_tag = anchor.tag_id
             a = self.cfg.anchor
-            graph.add(
-                gtsam.PriorFactorPose3(
-                    L(anchor.tag_id), pose3(self._T_world_anchor), noise_from_sigmas(a.sigma_rot, a.sigma_trans)
-                )
-            )
-            values.insert(L(anchor.tag_id), pose3(self._T_world_anchor))
-            self.tags_in_graph.add(anchor.tag_id)
+            self._add_tag_prior(graph, values, anchor.tag_id, anchor_pose(self.cfg, anchor.tag_id), a.sigma_rot, a.sigma_trans)
             new_tags.append(anchor.tag_id)
             log.info("map anchored at tag %d (frame %d)", anchor.tag_id, inp.frame)
+        for o in obs:  # known tags seen for the first time: their prior places them
+            if o.tag_id in self._known and o.tag_id not in self.tags_in_graph:
+                self._add_tag_prior(graph, values, o.tag_id, self._known[o.tag_id], *self._known_sigmas[o.tag_id])
+                new_tags.append(o.tag_id)
+                if self.anchor_tag is None:
+                    self.anchor_tag = o.tag_id
+                    log.info("first known tag %d seen (frame %d)", o.tag_id, inp.frame)
+        if not self.tags_in_graph:
+            self._count("before_anchor", len(obs))
+            return FrameFactors(graph, values, None, status="before_anchor")
 
         # Initial robot pose: from the best-constrained known tag, else from odometry.
         known = [o for o in obs if o.tag_id in self.tags_in_graph]
         T_init: np.ndarray | None = None
         if known:
             best = min(known, key=lambda o: float(np.trace(o.covariance[3:, 3:])))
-            T_tag = self._T_world_anchor if best.tag_id in new_tags else estimate(L(best.tag_id))
+            T_tag = self._T_new[best.tag_id] if best.tag_id in self._T_new else estimate(L(best.tag_id))
             T_init = T_tag @ inv_T(best.T_robot_tag)
         odo_link = None
         if self._use_odometry(inp) and self._last_frame is not None:
@@ -204,6 +212,14 @@ class GraphBuilder:
         self._last_odom = inp.T_odom_robot
         status = "ok" if obs else "odometry_only"
         return FrameFactors(graph, values, T_init, new_tags=new_tags, status=status)
+
+    def _add_tag_prior(
+        self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, tag_id: int, T: np.ndarray, s_rot: float, s_trans: float
+    ) -> None:
+        graph.add(gtsam.PriorFactorPose3(L(tag_id), pose3(T), noise_from_sigmas(s_rot, s_trans)))
+        values.insert(L(tag_id), pose3(T))
+        self.tags_in_graph.add(tag_id)
+        self._T_new[tag_id] = T
 
     def _use_odometry(self, inp: FrameInput) -> bool:
         return (

@@ -1,7 +1,7 @@
 """Odometry only: the dead-reckoning baseline, for sequences that have wheel odometry.
 
-The map frame is fixed like the other backends' (the anchor tag, or the first tag seen, gets
-the anchor pose): at that frame ``T_world_odom = T_world_anchor (T_odom_robot T_robot_anchor)^-1``.
+The map frame is fixed like the other backends' (the anchor tag, the first known tag, or the
+first tag seen, gets its pose): at that frame ``T_world_odom = T_world_anchor (T_odom_robot T_robot_anchor)^-1``.
 From then on the robot pose is the odometry, ``T_world_robot = T_world_odom T_odom_robot``, and
 each tag is placed once from its first sighting, ``T_world_tag = T_world_robot T_robot_tag``.
 Nothing is ever corrected: this is what the wheels alone would have given the paper's robot
@@ -16,9 +16,9 @@ import numpy as np
 
 from ..config import Config
 from ..errors import ConfigError
-from ..geometry import T_from_pos_quat, inv_T
+from ..geometry import inv_T
 from ..records import Estimates, TagEstimate, TagSpec
-from .base import FrameInput, FrameOutput, pick_anchor
+from .base import FrameInput, FrameOutput, anchor_pose, pick_anchor
 
 
 class OdometryBackend:
@@ -27,8 +27,7 @@ class OdometryBackend:
     def __init__(self, cfg: Config, tags: TagSpec) -> None:
         self._cfg = cfg
         self._tagspec = tags
-        a = cfg.anchor
-        self._T_world_anchor = T_from_pos_quat(np.array(a.position), np.array(a.orientation))
+        self._known = cfg.known_tag_poses()
         self._T_world_odom: np.ndarray | None = None
         self._anchor_tag: int | None = None
         self._T_world_tag: dict[int, np.ndarray] = {}
@@ -47,17 +46,18 @@ class OdometryBackend:
         self._frames_with_odometry += 1
         new_tags: list[int] = []
         if self._T_world_odom is None:
-            anchor = pick_anchor(inp.observations, self._cfg.anchor.tag_id)
+            anchor = pick_anchor(inp.observations, self._cfg.anchor.tag_id, self._known)
             if anchor is None:
                 self._rejected["before_anchor"] = self._rejected.get("before_anchor", 0) + len(inp.observations)
                 return FrameOutput(inp.frame, None, _ms(t0), status="before_anchor")
-            self._T_world_odom = self._T_world_anchor @ inv_T(inp.T_odom_robot @ anchor.T_robot_tag)
+            T_world_anchor = anchor_pose(self._cfg, anchor.tag_id)
+            self._T_world_odom = T_world_anchor @ inv_T(inp.T_odom_robot @ anchor.T_robot_tag)
             self._anchor_tag = anchor.tag_id
         T_world_robot = self._T_world_odom @ inp.T_odom_robot
         self._T_world_robot[inp.frame] = T_world_robot
         for o in inp.observations:
             if o.tag_id not in self._T_world_tag:
-                self._T_world_tag[o.tag_id] = T_world_robot @ o.T_robot_tag
+                self._T_world_tag[o.tag_id] = self._known.get(o.tag_id, T_world_robot @ o.T_robot_tag)
                 new_tags.append(o.tag_id)
             self._n_obs[o.tag_id] = self._n_obs.get(o.tag_id, 0) + 1
         status = "odometry_only" if not inp.observations else "ok"

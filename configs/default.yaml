@@ -38,6 +38,15 @@ tags:
   ignore: []                # ids whose detections are dropped
   known: []                 # pose priors, e.g. [{id: 0, position: [0, 0, 0], orientation: [0, 0, 0, 1],
                             #   sigma_rot: 0.001, sigma_trans: 0.001}]; they fix the map frame
+input:                      # recordings: bags, TagSLAM setups, image folders, videos
+  tag_topics: []            # recorded detections; [] = every tag-detection topic
+  image_topics: []          # images to detect, when there is no tag topic; [] = every image topic
+  odometry_topic: null      # null = the bag's only odometry topic; "" = none
+  baseline_topics: null     # pose tracks to evaluate beside tagslam (e.g. [/amcl_pose]); null = all
+  robot_frame: base_link    # frame of /tf_static camera extrinsics and of the odometry's robot
+  sync_tolerance_s: 0.0     # cameras' messages this close are one frame; 0 = exact stamps
+  corner_order: auto        # of recorded detections: auto (by message type) | opencv | apriltag
+  frame_rate: null          # Hz, image folders and videos without stamps
 backend:
   name: isam2               # isam2 | chain | batch | odometry
   robust_kernel: huber      # none | huber | cauchy | tukey | geman_mcclure
@@ -47,3 +56,4 @@ backend:
   factorization: cholesky   # cholesky | qr (iSAM2's; falls back to QR if Cholesky fails)
   batch_max_iterations: 100
   covariances: true
+  revisit_unplaced: true    # frames seen before their tags joined the map are placed once they do

@@ -34,16 +34,40 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _source_options(args: argparse.Namespace):  # noqa: ANN202 - SourceOptions, imported lazily
+    from .sources import SourceOptions
+
+    return SourceOptions(
+        camera=Path(args.camera) if getattr(args, "camera", None) else None,
+        family=getattr(args, "family", None),
+        tag_size=getattr(args, "tag_size", None),
+    )
+
+
+def _open(args: argparse.Namespace):  # noqa: ANN202 - (Sequence, Config)
+    """The sequence and the config: defaults, preset, a TagSLAM setup's own, CLI flags, --set."""
+    from .config import load_config, merge_dicts
+    from .sources import open_source
+
+    extra: dict = {}
+    if getattr(args, "backend", None):
+        extra["backend"] = {"name": args.backend}
+    if getattr(args, "tag_size", None):
+        extra["tags"] = {"size": args.tag_size}
+    cfg = load_config(args.config, overrides=args.set, extra=extra or None)
+    seq, setup_cfg = open_source(Path(args.sequence), cfg, _source_options(args))
+    if setup_cfg:
+        cfg = load_config(args.config, overrides=args.set, extra=merge_dicts(setup_cfg, extra))
+    return seq, cfg
+
+
 def cmd_optimize(args: argparse.Namespace) -> int:
-    from .config import load_config
     from .pipeline import optimize
-    from .sequence import read_sequence
     from .summary import format_summary
 
-    extra = {"backend": {"name": args.backend}} if args.backend else None
-    cfg = load_config(args.config, overrides=args.set, extra=extra)
-    seq = read_sequence(Path(args.sequence))
-    out = Path(args.out) if args.out else Path(f"{Path(args.sequence).resolve()}-{cfg.backend.name}")
+    seq, cfg = _open(args)
+    src = Path(args.sequence).resolve()
+    out = Path(args.out) if args.out else src.parent / f"{src.stem if src.is_file() else src.name}-{cfg.backend.name}"
     result = optimize(
         seq,
         cfg,
@@ -56,6 +80,27 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     print(format_summary(result.report))
     extra_files = ", evaluation.json and plots" if result.evaluation is not None else ""
     print(f"wrote {out}/ (tags.yaml, trajectory.tum, report.json, config.resolved.yaml{extra_files})")
+    return 0
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    from .sources import inspect_source
+
+    print(inspect_source(Path(args.path), _source_options(args), args.config, args.set))
+    return 0
+
+
+def cmd_convert_config(args: argparse.Namespace) -> int:
+    from .formats import atomic_write_text
+    from .tagslam_setup import read_tagslam_setup, setup_config_yaml
+
+    setup = read_tagslam_setup(Path(args.setup))
+    text = setup_config_yaml(setup)
+    if args.out:
+        atomic_write_text(Path(args.out), text)
+        print(f"wrote {args.out}")
+    else:
+        print(text, end="")
     return 0
 
 
@@ -111,16 +156,34 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_simulate)
 
     o = command("optimize", "build the tag map and trajectory of a sequence")
-    o.add_argument("sequence", help="sequence folder (tagslam format, see README)")
+    o.add_argument(
+        "sequence",
+        help="a tagslam sequence folder, a TagSLAM setup folder, a ROS1 .bag, a ROS2 bag folder or an .mcap",
+    )
     o.add_argument("--out", help="result folder (default: <sequence>-<backend>)")
     o.add_argument("--backend", choices=list(BACKENDS), help="overrides backend.name")
     o.add_argument("--config", default="default", help="preset name in configs/ or a YAML file")
     o.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value")
+    o.add_argument("--camera", help="calibration file (Kalibr camchain, TagSLAM cameras.yaml, ROS camera_info, OpenCV)")
+    o.add_argument("--family", help="tag family of a recording (default tag36h11)")
+    o.add_argument("--tag-size", type=float, help="tag size in m (edge of the black square); sets tags.size")
     o.add_argument("--cache-dir", help="where detections are cached (default <sequence>/.tagslam_cache)")
     o.add_argument("--overwrite", action="store_true", help="redo detection even if cached")
     o.add_argument("--no-progress", action="store_true")
     o.add_argument("--no-plots", action="store_true", help="with ground truth: write evaluation.json but no PNGs")
     o.set_defaults(func=cmd_optimize)
+
+    i = command("inspect", "what a recording holds, and what tagslam would use of it")
+    i.add_argument("path", help="a bag, an .mcap, a ROS2 bag folder, a TagSLAM setup or a tagslam sequence folder")
+    i.add_argument("--camera", help="calibration file, as for optimize")
+    i.add_argument("--config", default="default", help="preset or YAML whose input: section chooses topics")
+    i.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    i.set_defaults(func=cmd_inspect)
+
+    cc = command("convert-config", "write the tagslam config equivalent to a TagSLAM setup")
+    cc.add_argument("setup", help="TagSLAM setup folder (tagslam.yaml, cameras.yaml, camera_poses.yaml)")
+    cc.add_argument("--out", help="YAML file to write (default: print it)")
+    cc.set_defaults(func=cmd_convert_config)
 
     gt_help = "sequence folder (or its groundtruth/) with the truth (default: the result's own sequence)"
     align_help = "auto: none when the map was anchored with a given pose, else se3 (default auto)"

@@ -103,6 +103,32 @@ class AnchorConfig:
 
 
 @dataclass
+class InputConfig:
+    """How a recording is read: a bag, a TagSLAM setup, an image folder or a video.
+
+    Empty lists and nulls choose automatically (``tagslam inspect`` says what it would use).
+    ``tag_topics``: recorded detections (every tag-detection topic when empty; images are then
+    not detected); ``image_topics``: images tagslam detects itself, used when there is no tag
+    topic; ``odometry_topic``: null takes the bag's only odometry topic, "" none;
+    ``baseline_topics``: pose tracks recorded with the data (e.g. ``/amcl_pose``), evaluated
+    beside tagslam's (null: every pose topic, [] none); ``robot_frame``: the frame /tf_static
+    camera extrinsics and odometry are expressed in; ``sync_tolerance_s``: messages of several
+    cameras this close in stamp are one frame (0: exact stamps); ``corner_order``: the corner
+    order of recorded detections (see ``tagslam.corner_orders``); ``frame_rate``: Hz for image
+    folders and videos without stamps.
+    """
+
+    tag_topics: list[str] = field(default_factory=list)
+    image_topics: list[str] = field(default_factory=list)
+    odometry_topic: str | None = None
+    baseline_topics: list[str] | None = None
+    robot_frame: str = "base_link"
+    sync_tolerance_s: float = 0.0
+    corner_order: str = "auto"
+    frame_rate: float | None = None
+
+
+@dataclass
 class KnownTag:
     """A tag whose pose in the world is known (surveyed, or a TagSLAM pose prior).
 
@@ -138,6 +164,9 @@ class BackendConfig:
 
     ``factorization`` is iSAM2's: Cholesky (fast), re-factorised with QR if it ever reports an
     indeterminate system on a graph that is well posed (see ``backends/isam2.py``).
+    ``revisit_unplaced``: a frame whose tags are not in the map yet when it comes (before the
+    first known tag is seen, say) is kept and placed as soon as one of its tags joins the map,
+    so the final trajectory has it (the online one does not).
     """
 
     name: str = "isam2"
@@ -148,6 +177,7 @@ class BackendConfig:
     factorization: str = "cholesky"
     batch_max_iterations: int = 100
     covariances: bool = True
+    revisit_unplaced: bool = True
 
 
 @dataclass
@@ -157,6 +187,7 @@ class Config:
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     anchor: AnchorConfig = field(default_factory=AnchorConfig)
     tags: TagsConfig = field(default_factory=TagsConfig)
+    input: InputConfig = field(default_factory=InputConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)
 
     def validate(self) -> None:
@@ -214,6 +245,15 @@ class Config:
                 raise ConfigError(f"{where} (tag {k.id}): sigma_rot and sigma_trans must be positive")
             if k.id in t.ignore:
                 raise ConfigError(f"{where}: tag {k.id} is both known and in tags.ignore")
+        i = self.input
+        if not i.sync_tolerance_s >= 0:
+            raise ConfigError(f"input.sync_tolerance_s: must be 0 or more, got {i.sync_tolerance_s}")
+        if i.frame_rate is not None and not i.frame_rate > 0:
+            raise ConfigError(f"input.frame_rate: must be positive, got {i.frame_rate}")
+        from .corner_orders import CORNER_ORDERS
+
+        if i.corner_order not in CORNER_ORDERS:
+            raise ConfigError(f"input.corner_order: '{i.corner_order}' is not one of {', '.join(CORNER_ORDERS)}")
         if self.anchor.tag_id is not None and t.known:
             raise ConfigError("anchor.tag_id and tags.known both fix the map frame: use one of them")
 

@@ -23,7 +23,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable, Iterator
 
 import cv2
 import numpy as np
@@ -192,7 +192,7 @@ def drop_duplicate_ids(dets: list[Detection]) -> tuple[list[Detection], int]:
 # --- detection workers ------------------------------------------------------------------------
 
 # What a worker returns per frame: (frame, [(tag id, 4x2 corners)] or None if unreadable, why).
-_Raw = tuple[int, list[tuple[int, np.ndarray]] | None, str]
+_Raw = tuple[int, str, "list[tuple[int, np.ndarray]] | None", str]  # frame, camera, markers, why
 
 
 def read_gray(path: str | Path) -> tuple[np.ndarray | None, str]:
@@ -214,55 +214,74 @@ def read_gray(path: str | Path) -> tuple[np.ndarray | None, str]:
     return image, ""
 
 
-def _detect_file(
-    detector: cv2.aruco.ArucoDetector, job: tuple[int, str | None], offset: float = 0.0, cells: int = 0
-) -> _Raw:
-    """(frame, [(tag id, 4x2 corners), ...], "") or (frame, None, why) for an unreadable image."""
-    frame, path = job
-    if path is None:
-        return frame, None, "no image"
-    image, why = read_gray(path)
-    if image is None:
-        return frame, None, why
+# A detection job: (frame, camera, image file path or decoded greyscale image or None, why None).
+_Job = tuple[int, str, "str | np.ndarray | None", str]
+_CHUNK = 64  # images decoded ahead of the detectors: bounds memory on a long bag or video
+
+
+def _detect_job(detector: cv2.aruco.ArucoDetector, job: _Job, offset: float = 0.0, cells: int = 0) -> _Raw:
+    """(frame, camera, [(tag id, 4x2 corners), ...], "") or (frame, camera, None, why)."""
+    frame, camera, source, why = job
+    if source is None:
+        return frame, camera, None, why or "no image"
+    if isinstance(source, np.ndarray):
+        image = source
+    else:
+        image, why = read_gray(source)
+        if image is None:
+            return frame, camera, None, why
     try:
-        return frame, _markers(detector, image, offset, cells), ""
+        return frame, camera, _markers(detector, image, offset, cells), ""
     except cv2.error as exc:
-        return frame, None, f"OpenCV failed on it: {str(exc).strip().splitlines()[-1]}"
+        return frame, camera, None, f"OpenCV failed on it: {str(exc).strip().splitlines()[-1]}"
+
+
+def _chunks(jobs: Iterable[_Job], n: int) -> Iterator[list[_Job]]:
+    chunk: list[_Job] = []
+    for j in jobs:
+        chunk.append(j)
+        if len(chunk) == n:
+            yield chunk
+            chunk = []
+    if chunk:
+        yield chunk
 
 
 def _run_detection(
-    jobs: list[tuple[int, str | None]], cfg: DetectorConfig, family: str, progress: bool
+    jobs: Iterable[_Job], total: int, cfg: DetectorConfig, family: str, progress: bool
 ) -> list[_Raw]:
-    """Detect in ``cfg.workers`` threads, one detector each.
+    """Detect in ``cfg.workers`` threads, one detector each, a chunk of images at a time.
 
     Threads, not processes: OpenCV releases the GIL in imdecode and detectMarkers, so threads
     fill the cores without spawning interpreters (which would re-import a caller's unguarded
     main script) or forking OpenCV's thread pool (which hangs).
     """
-    bar: dict[str, Any] = dict(total=len(jobs), desc="detect", unit="frame", disable=not progress, leave=False)
+    bar: dict[str, Any] = dict(total=total, desc="detect", unit="frame", disable=not progress, leave=False)
     workers = max(1, int(cfg.workers))
-    if workers == 1 or len(jobs) < 2:
-        detector = make_detector(cfg, family)
-        offset, cells = corner_offset_px(detector), edge_cells(cfg, detector)
-        return [_detect_file(detector, j, offset, cells) for j in tqdm(jobs, **bar)]
-    local = threading.local()
     first = make_detector(cfg, family)  # a configuration error is raised here, not in the threads
     offset, cells = corner_offset_px(first), edge_cells(cfg, first)
+    if workers == 1:
+        return [_detect_job(first, j, offset, cells) for j in tqdm(jobs, **bar)]
+    local = threading.local()
 
-    def work(job: tuple[int, str | None]) -> _Raw:
+    def work(job: _Job) -> _Raw:
         if not hasattr(local, "detector"):
             local.detector = make_detector(cfg, family)
-        return _detect_file(local.detector, job, offset, cells)
+        return _detect_job(local.detector, job, offset, cells)
 
     # One OpenCV thread per worker thread: the workers fill the cores, and OpenCV's own pool
     # nested inside them only adds contention (measured: 2 workers, 5.3 -> 2.7 ms/frame).
     previous = cv2.getNumThreads()
     cv2.setNumThreads(1)
+    out: list[_Raw] = []
     try:
-        with cf.ThreadPoolExecutor(max_workers=workers) as pool:
-            return list(tqdm(pool.map(work, jobs), **bar))
+        with cf.ThreadPoolExecutor(max_workers=workers) as pool, tqdm(**bar) as pbar:
+            for chunk in _chunks(jobs, _CHUNK):
+                out.extend(pool.map(work, chunk))
+                pbar.update(len(chunk))
     finally:
         cv2.setNumThreads(previous)
+    return out
 
 
 # --- cache ----------------------------------------------------------------------------------
@@ -296,11 +315,14 @@ def _image_id(root: Path, image: Path | None) -> list[Any]:
 
 
 def cache_key(seq: Sequence, cfg: DetectorConfig) -> str:
-    """SHA-1 of the detection settings and of every frame's (index, image path, size, mtime_ns)."""
-    payload = {
-        "settings": detection_settings(cfg, seq.tags.family),
-        "images": [[f.index, *_image_id(seq.root, f.image)] for f in seq.frames],
-    }
+    """SHA-1 of the detection settings and of every frame's (index, image path, size, mtime_ns);
+    for an image stream, of its ``source_id`` (file, size, mtime, topics) and frame stamps."""
+    payload: dict[str, Any] = {"settings": detection_settings(cfg, seq.tags.family)}
+    if seq.image_stream is not None:  # a bag or a video: named by its file and what is read of it
+        payload["source"] = seq.source_id
+        payload["frames"] = [[f.index, round(f.stamp, 9)] for f in seq.frames]
+    else:
+        payload["images"] = [[f.index, *_image_id(seq.root, f.image)] for f in seq.frames]
     blob = json.dumps(payload, sort_keys=True, separators=(",", ":")).encode("utf-8")
     return hashlib.sha1(blob).hexdigest()
 
@@ -407,30 +429,41 @@ def detect_sequence(
         if cached is not None:
             return cached
 
-    jobs = [(f.index, None if f.image is None else os.fspath(f.image)) for f in seq.frames]
+    jobs: Iterable[_Job]
+    if seq.image_stream is not None:
+        jobs, n_images = seq.image_stream(), seq.image_count
+    else:
+        jobs = [(f.index, "", None if f.image is None else os.fspath(f.image), "") for f in seq.frames]
+        n_images = sum(1 for f in seq.frames if f.image is not None)
     by_frame = {f.index: f for f in seq.frames}
     t0 = time.perf_counter()
-    raw = _run_detection(jobs, cfg, seq.tags.family, progress)
+    raw = _run_detection(jobs, n_images, cfg, seq.tags.family, progress)
     elapsed = time.perf_counter() - t0
 
-    detections = {}
-    unreadable: list[int] = []
-    dropped = 0
-    for frame, found_raw, why in raw:
+    detections: dict[int, list[Detection]] = {i: [] for i in frame_indices}
+    found: dict[int, list[Detection]] = {}
+    unreadable: set[int] = set()
+    n_bad = 0
+    for frame, camera, found_raw, why in raw:
         if found_raw is None:
-            image = by_frame[frame].image
-            if image is None:
+            image = by_frame[frame].image if frame in by_frame else None
+            if seq.image_stream is not None:
+                n_bad += 1
+                log.debug("frame %d, camera %s: image skipped (%s)", frame, camera or seq.camera.name, why)
+            elif image is None:
                 log.warning("frame %d has no image: no detections", frame)
             else:
                 log.warning("frame %d: cannot read image %s (%s): skipped", frame, image, why)
-            unreadable.append(frame)
-            detections[frame] = []
+            unreadable.add(frame)
             continue
-        dets = [Detection(frame=frame, tag_id=i, corners_px=c) for i, c in found_raw]
+        found.setdefault(frame, []).extend(Detection(frame, i, c, camera) for i, c in found_raw)
+    if n_bad:
+        log.warning("%s: %d image(s) could not be decoded and were skipped", seq.root, n_bad)
+    dropped = 0
+    for frame, dets in found.items():
         kept, n = drop_duplicate_ids(dets)
         dropped += n
-        detections[frame] = sorted(kept, key=lambda d: d.tag_id)
-    n_images = sum(1 for f in seq.frames if f.image is not None)
+        detections[frame] = sorted(kept, key=lambda d: (d.tag_id, d.camera))
     result = DetectionResult(
         detections=detections,
         ms_per_frame=1e3 * elapsed / max(n_images, 1),

@@ -361,8 +361,8 @@ def _check_size(tag_id: int, tag_size: float) -> float:
     s = float(tag_size)
     if not np.isfinite(s) or s <= 0:
         raise ObservationError(
-            f"tag {tag_id}: size is {s:g} m (zero or unknown); give it a positive size in "
-            f"sequence.yaml (tags.size or tags.sizes: {{{tag_id}: <edge in m>}})"
+            f"tag {tag_id}: size is {s:g} m (zero or unknown); give it one: --tag-size, or tags.size "
+            f"or tags.sizes: {{{tag_id}: <edge in m>}} in the config or the sequence.yaml"
         )
     return s
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -149,7 +150,9 @@ class Sequence:
     the same stamp are one frame, so they share one robot pose. ``detections`` holds detections
     already made (a bag's detection topics); otherwise they come from ``detections_file`` or
     the images. ``baselines`` are other estimates of the robot's track recorded with the data
-    (e.g. ``/amcl_pose``), by name: (stamps, T_world_robot).
+    (e.g. ``/amcl_pose``), by name: (stamps, T_world_robot). ``image_stream`` yields the
+    decoded images of a bag or video in frame order, ``(frame, camera, grey or None, why)``,
+    ``image_count`` of them; ``source_id`` names that source for the detection cache.
     """
 
     root: Path
@@ -164,6 +167,11 @@ class Sequence:
     cameras: tuple[CameraModel, ...] = ()
     detections: dict[int, list[Detection]] | None = field(default=None, compare=False, repr=False)
     baselines: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, compare=False, repr=False)
+    image_stream: Callable[[], Iterator[tuple[int, str, np.ndarray | None, str]]] | None = field(
+        default=None, compare=False, repr=False
+    )
+    image_count: int = 0
+    source_id: str = ""
 
     def __post_init__(self) -> None:
         if not self.cameras:
@@ -176,7 +184,7 @@ class Sequence:
 
     @property
     def has_images(self) -> bool:
-        return any(f.image is not None for f in self.frames)
+        return self.image_stream is not None or any(f.image is not None for f in self.frames)
 
     def camera_for(self, name: str) -> CameraModel:
         """The camera called ``name`` ("" is the first); a SequenceError for an unknown name."""

@@ -22,7 +22,7 @@ A sequence folder holds::
       width: 640
       height: 480
       intrinsics: [fx, fy, cx, cy]          # px
-      distortion_model: radtan
+      distortion_model: radtan             # or equidistant (Kannala-Brandt, [k1, k2, k3, k4])
       distortion: [k1, k2, p1, p2, k3]      # OpenCV order
       T_robot_cam: {position: [x, y, z], orientation: [qx, qy, qz, qw]}
     tags:
@@ -97,7 +97,7 @@ def camera_to_dict(cam: CameraModel) -> dict[str, Any]:
         "width": cam.width,
         "height": cam.height,
         "intrinsics": [cam.fx, cam.fy, cam.cx, cam.cy],
-        "distortion_model": "radtan",
+        "distortion_model": cam.distortion_model,
         "distortion": list(cam.distortion),
         "T_robot_cam": pose_to_dict(cam.T_robot_cam),
     }
@@ -107,10 +107,10 @@ def camera_from_dict(d: Any, path: Path) -> CameraModel:
     if not isinstance(d, dict):
         raise SequenceError(f"{path}: 'camera' must be a mapping")
     fx, fy, cx, cy = _numbers(_get(d, "intrinsics", path, "camera."), 4, path, "camera.intrinsics")
-    model = d.get("distortion_model", "radtan")
-    if model not in ("radtan", "plumb_bob", "none"):
-        raise SequenceError(f"{path}: camera.distortion_model '{model}' is not supported (radtan)")
-    dist = _numbers(d.get("distortion", [0, 0, 0, 0, 0]), (4, 5), path, "camera.distortion")
+    model = str(d.get("distortion_model", "radtan"))
+    if model == "none":
+        model = "radtan"
+    dist = _numbers(d.get("distortion", []), (0, 4, 5), path, "camera.distortion")
     T = pose_from_dict(d["T_robot_cam"], path, "camera.T_robot_cam") if "T_robot_cam" in d else np.eye(4)
     try:
         width = int(_get(d, "width", path, "camera."))
@@ -130,6 +130,7 @@ def camera_from_dict(d: Any, path: Path) -> CameraModel:
             cy=cy,
             distortion=tuple(dist),
             T_robot_cam=T,
+            distortion_model=model,
         )
     except CalibrationError as exc:
         raise SequenceError(f"{path}: {exc}") from None

@@ -78,7 +78,7 @@ def one_line_error(capsys) -> str:
 def test_missing_sequence_yaml(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert run_cli("optimize", tmp_path / "empty", "--out", tmp_path / "o") == 2
-    assert "sequence.yaml: file not found" in one_line_error(capsys)
+    assert "no sequence.yaml, tagslam.yaml or bag here" in one_line_error(capsys)
     assert not (tmp_path / "o").exists()
 
 

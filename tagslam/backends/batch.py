@@ -45,6 +45,10 @@ class BatchBackend:
         ff = self._builder.add_frame(inp, self._estimate)
         self._graph.push_back(ff.graph)
         self._initial.insert(ff.values)
+        if ff.new_tags:  # frames kept for later that these tags now place
+            for _, old in self._builder.revisit(self._estimate):
+                self._graph.push_back(old.graph)
+                self._initial.insert(old.values)
         if ff.T_world_robot_init is not None:
             self._frames += 1
             if self._frames >= self._next_solve:

@@ -18,10 +18,11 @@ how to solve them (one iSAM2 update per frame, or one Levenberg-Marquardt solve 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import re
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Iterator
 
 import gtsam
 import numpy as np
@@ -139,6 +140,7 @@ class GraphBuilder:
         self._known = cfg.known_tag_poses()
         self._known_sigmas = {int(k.id): (k.sigma_rot, k.sigma_trans) for k in cfg.tags.known}  # type: ignore[arg-type]
         self._T_new: dict[int, np.ndarray] = {}  # initial poses of the tags added in this frame
+        self.pending: dict[int, tuple[FrameInput, str]] = {}  # frames not placed yet, and why
 
     def _count(self, reason: str, n: int = 1) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + n
@@ -148,6 +150,31 @@ class GraphBuilder:
         return robust(noise_from_covariance(o.covariance), b.robust_kernel, b.robust_param)
 
     def add_frame(self, inp: FrameInput, estimate: Callable[[int], np.ndarray]) -> FrameFactors:
+        """Factors of a frame as it comes. A frame none of whose tags is in the map yet (and that
+        odometry does not place) is kept, to be placed by :meth:`revisit` once one of them is."""
+        ff = self._frame_factors(inp, estimate, odometry=True)
+        if ff.T_world_robot_init is None and inp.observations and self.cfg.backend.revisit_unplaced:
+            self.pending[inp.frame] = (dataclasses.replace(inp, T_odom_robot=None), ff.status)
+        return ff
+
+    def revisit(self, estimate: Callable[[int], np.ndarray]) -> Iterator[tuple[int, FrameFactors]]:
+        """Factors of kept frames that a tag of the map now places, one frame at a time (the
+        caller solves between two, so that each starts from the current estimate); the tags they
+        add may place more. Their odometry is not used: the frames around them may be missing."""
+        placed = True
+        while placed and self.pending:
+            placed = False
+            for frame in sorted(self.pending):
+                inp, reason = self.pending[frame]
+                if not any(o.tag_id in self.tags_in_graph for o in inp.observations):
+                    continue
+                del self.pending[frame]
+                self._count(reason, -len(inp.observations))
+                ff = self._frame_factors(inp, estimate, odometry=False)
+                placed = True
+                yield frame, ff
+
+    def _frame_factors(self, inp: FrameInput, estimate: Callable[[int], np.ndarray], odometry: bool) -> FrameFactors:
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         obs = inp.observations
@@ -185,7 +212,7 @@ class GraphBuilder:
             T_tag = self._T_new[best.tag_id] if best.tag_id in self._T_new else estimate(L(best.tag_id))
             T_init = T_tag @ inv_T(best.T_robot_tag)
         odo_link = None
-        if self._use_odometry(inp) and self._last_frame is not None:
+        if odometry and self._use_odometry(inp) and self._last_frame is not None:
             odo_link = inv_T(self._last_odom) @ inp.T_odom_robot  # type: ignore[operator]
             if T_init is None:
                 T_init = estimate(X(self._last_frame)) @ odo_link
@@ -208,8 +235,9 @@ class GraphBuilder:
             graph.add(gtsam.BetweenFactorPose3(X(inp.frame), L(o.tag_id), pose3(o.T_robot_tag), self._obs_noise(o)))
             self.n_obs[o.tag_id] = self.n_obs.get(o.tag_id, 0) + 1
         self.frames_in_graph.append(inp.frame)
-        self._last_frame = inp.frame
-        self._last_odom = inp.T_odom_robot
+        if odometry and inp.T_odom_robot is not None:  # the last frame odometry can link to
+            self._last_frame = inp.frame
+            self._last_odom = inp.T_odom_robot
         status = "ok" if obs else "odometry_only"
         return FrameFactors(graph, values, T_init, new_tags=new_tags, status=status)
 

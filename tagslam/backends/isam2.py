@@ -17,7 +17,7 @@ import numpy as np
 from ..config import Config
 from ..records import Estimates, TagSpec
 from .base import FrameInput, FrameOutput
-from .graph import SYMBOL_RE, GraphBuilder, L, X, explain_gtsam_error, safe_marginal
+from .graph import SYMBOL_RE, FrameFactors, GraphBuilder, L, X, explain_gtsam_error, safe_marginal
 
 log = logging.getLogger(__name__)
 
@@ -71,11 +71,7 @@ class ISAM2Backend:
         self._isam = self._make_isam("qr")
         self._isam.update(self._all_factors, values)
 
-    def add_frame(self, inp: FrameInput) -> FrameOutput:
-        t0 = time.perf_counter()
-        ff = self._builder.add_frame(inp, self._estimate)
-        if ff.T_world_robot_init is None:  # nothing was added to the graph
-            return FrameOutput(inp.frame, None, _ms(t0), ff.new_tags, ff.status)
+    def _update(self, frame: int, ff: FrameFactors) -> None:
         self._all_factors.push_back(ff.graph)
         self._all_initial.insert(ff.values)
         try:
@@ -84,7 +80,20 @@ class ISAM2Backend:
             except RuntimeError as exc:
                 if self._factorization == "qr":
                     raise
-                self._refactorize_with_qr(inp.frame, exc)
+                self._refactorize_with_qr(frame, exc)
+        except RuntimeError as exc:
+            raise explain_gtsam_error(exc) from None
+
+    def add_frame(self, inp: FrameInput) -> FrameOutput:
+        t0 = time.perf_counter()
+        ff = self._builder.add_frame(inp, self._estimate)
+        if ff.T_world_robot_init is None:  # nothing was added to the graph
+            return FrameOutput(inp.frame, None, _ms(t0), ff.new_tags, ff.status)
+        self._update(inp.frame, ff)
+        if ff.new_tags:  # frames kept for later that these tags now place
+            for frame, old in self._builder.revisit(self._estimate):
+                self._update(frame, old)
+        try:
             T = self._estimate(X(inp.frame))
         except RuntimeError as exc:
             raise explain_gtsam_error(exc) from None

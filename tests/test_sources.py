@@ -1,0 +1,91 @@
+"""Recordings as input: the same simulated run from its folder and from ROS1, ROS2 and MCAP bags."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bag_writer import write_sequence_bag
+from tagslam.cli import main
+from tagslam.formats import read_tags_yaml, read_tum
+from tagslam.geometry import local
+
+
+def run_cli(*args: object) -> int:
+    return main([*map(str, args)])
+
+
+def one_line_error(capsys) -> str:
+    err = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln.startswith("tagslam: error:")]
+    assert len(err) == 1, err
+    return err[0]
+
+
+@pytest.fixture(scope="module")
+def folder_run(tmp_path_factory):
+    from tagslam.simulate import simulate
+
+    root = tmp_path_factory.mktemp("src")
+    seq = simulate("corridor", root / "corridor", seed=4, frames=160, detections_only=True)
+    out = root / "from-folder"
+    assert run_cli("-q", "optimize", seq, "--out", out, "--no-progress", "--no-plots") == 0
+    return seq, out
+
+
+@pytest.mark.parametrize("kind", ["ros1", "ros2-sqlite3", "ros2-mcap", "mcap"])
+def test_bag_gives_the_same_estimates_as_the_folder(folder_run, tmp_path, kind):
+    seq, ref = folder_run
+    if kind == "mcap":  # rosbags writes MCAP inside a ROS2 folder; the file stands alone too
+        bag = tmp_path / "run.mcap"
+        shutil.copy(next(write_sequence_bag(seq, tmp_path / "mcap_bag", "ros2-mcap").glob("*.mcap")), bag)
+    else:
+        bag = write_sequence_bag(seq, tmp_path / ("run.bag" if kind == "ros1" else "run_bag"), kind)
+    out = tmp_path / "from-bag"
+    size = json.loads(json.dumps(__import__("yaml").safe_load((seq / "sequence.yaml").read_text())))["tags"]["size"]
+    assert run_cli("-q", "optimize", bag, "--tag-size", size, "--out", out, "--no-progress", "--no-plots") == 0
+    a, b = read_tags_yaml(ref / "tags.yaml"), read_tags_yaml(out / "tags.yaml")
+    assert sorted(a) == sorted(b)
+    for tid in a:  # same corners, camera, extrinsic and odometry: the same answer
+        assert np.abs(local(a[tid].T_world_tag, b[tid].T_world_tag)).max() < 1e-6, tid
+    sa, Ta = read_tum(ref / "trajectory.tum")
+    sb, Tb = read_tum(out / "trajectory.tum")
+    assert len(sa) == len(sb) and np.allclose(sb - sb[0], sa - sa[0], atol=1e-6)
+    assert np.abs(Ta[:, :3, 3] - Tb[:, :3, 3]).max() < 1e-6
+    report = json.loads((out / "report.json").read_text())
+    assert report["timings"]["detection_source"] == "recorded"
+
+
+def test_bag_without_usable_topics_lists_what_it_has(tmp_path, capsys, folder_run):
+    seq, _ = folder_run
+    bag = write_sequence_bag(seq, tmp_path / "run.bag", "ros1")
+    assert run_cli("optimize", bag, "--set", "input.tag_topics=[/nope]", "--tag-size", 0.16, "--out", tmp_path / "o") == 2
+    err = one_line_error(capsys)
+    assert "no tag detection topic '/nope'" in err and "/cam0/tags (apriltag_msgs/msg/ApriltagArrayStamped)" in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_bag_without_tag_size_names_the_tag(tmp_path, capsys, folder_run):
+    seq, _ = folder_run
+    bag = write_sequence_bag(seq, tmp_path / "run.bag", "ros1")
+    assert run_cli("optimize", bag, "--out", tmp_path / "o", "--no-progress") == 2
+    assert "tag" in one_line_error(capsys)
+
+
+def test_inspect_a_bag(tmp_path, capsys, folder_run):
+    seq, _ = folder_run
+    bag = write_sequence_bag(seq, tmp_path / "run.bag", "ros1")
+    assert run_cli("inspect", bag) == 0
+    out = capsys.readouterr().out
+    assert "/cam0/tags" in out and "tagslam would use" in out and "odometry yes" in out
+
+
+def test_group_stamps_exact_and_approximate():
+    from tagslam.sources import group_stamps
+
+    stamps = [1.0, 1.0, 1.01, 2.0, 2.004, 3.0]
+    assert group_stamps(stamps, 0.0) == [[0, 1], [2], [3], [4], [5]]
+    assert group_stamps(stamps, 0.02) == [[0, 1, 2], [3, 4], [5]]

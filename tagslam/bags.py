@@ -648,6 +648,14 @@ def iter_images(
         yield stamp, frame_id, img, reason
 
 
+def image_stamps(path: Path, topic: str) -> list[tuple[float, str]]:
+    """``(stamp s, frame_id)`` of every image message on ``topic``, without decoding any image."""
+    out = []
+    for _, t_ns, msg in _read(Path(path), topic, IMAGE_TYPES + COMPRESSED_IMAGE_TYPES):
+        out.append(_stamp_frame(msg, t_ns))
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # Camera info, odometry, poses, transforms
 

@@ -167,7 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--camera", help="calibration file (Kalibr camchain, TagSLAM cameras.yaml, ROS camera_info, OpenCV)")
     o.add_argument("--family", help="tag family of a recording (default tag36h11)")
     o.add_argument("--tag-size", type=float, help="tag size in m (edge of the black square); sets tags.size")
-    o.add_argument("--cache-dir", help="where detections are cached (default <sequence>/.tagslam_cache)")
+    o.add_argument("--cache-dir", help="where detections are cached (default <sequence>/.tagslam_cache for a tagslam sequence, else ~/.cache/tagslam)")
     o.add_argument("--overwrite", action="store_true", help="redo detection even if cached")
     o.add_argument("--no-progress", action="store_true")
     o.add_argument("--no-plots", action="store_true", help="with ground truth: write evaluation.json but no PNGs")

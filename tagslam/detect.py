@@ -327,6 +327,18 @@ def cache_key(seq: Sequence, cfg: DetectorConfig) -> str:
     return hashlib.sha1(blob).hexdigest()
 
 
+def default_cache_dir(seq: Sequence) -> Path:
+    """``<sequence>/.tagslam_cache`` for a tagslam sequence folder; for anything else (a bag, a
+    video, someone's photo folder) a folder under ``$XDG_CACHE_HOME/tagslam`` (``~/.cache``),
+    so that tagslam never writes into a user's recordings."""
+    root = Path(seq.root)
+    if root.is_dir() and (root / "sequence.yaml").is_file():
+        return root / ".tagslam_cache"
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "tagslam"
+    digest = hashlib.sha1(os.fspath(root.resolve()).encode()).hexdigest()[:16]
+    return base / f"{root.name}-{digest}"
+
+
 def cache_paths(cache_dir: Path, key: str) -> tuple[Path, Path]:
     return cache_dir / f"detections-{key}.csv", cache_dir / f"detections-{key}.json"
 
@@ -392,7 +404,7 @@ def detect_sequence(
 
     With images: each is read as greyscale and detected in ``cfg.workers`` processes; an
     unreadable or missing image is a warning and its frame is listed in ``unreadable_frames``.
-    The cache lives in ``cache_dir`` (default ``seq.root / ".tagslam_cache"``); ``overwrite``
+    The cache lives in ``cache_dir`` (default :func:`default_cache_dir`); ``overwrite``
     skips reading it and rewrites it; ``cfg.cache`` false neither reads nor writes it. A cache
     directory that cannot be written is a warning. Ids seen twice in one frame are dropped, all
     of them, whatever the source.
@@ -421,7 +433,7 @@ def detect_sequence(
             dropped += n
         return DetectionResult(detections, None, [], "detections.csv", dropped)
 
-    cache_dir = Path(cache_dir) if cache_dir is not None else Path(seq.root) / ".tagslam_cache"
+    cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir(seq)
     key = cache_key(seq, cfg)
     csv_path, meta_path = cache_paths(cache_dir, key)
     if cfg.cache and not overwrite:

@@ -440,3 +440,41 @@ def make_observations(
             ", ".join(f"{k} {v}" for k, v in sorted(rejected.items())),
         )
     return ObservationResult(observations=observations, rejected=rejected)
+
+
+def map_reprojection_error(
+    detections: dict[int, list[Detection]],
+    seq: Sequence,
+    T_world_robot: dict[int, np.ndarray],
+    tags: dict[int, tuple[np.ndarray, float]],
+) -> dict[str, float | int | None]:
+    """How well the final map and trajectory explain the detected corners: every corner of every
+    detection whose frame and tag were estimated, projected through
+    ``T_cam_tag = T_robot_cam^-1 T_world_robot^-1 T_world_tag``; the pixel distance's RMS,
+    median, 95th percentile and max. ``tags``: id -> (T_world_tag, size)."""
+    errs: list[np.ndarray] = []
+    for frame, dets in detections.items():
+        T_wr = T_world_robot.get(frame)
+        if T_wr is None:
+            continue
+        T_rw = np.linalg.inv(T_wr)
+        for d in dets:
+            if d.tag_id not in tags:
+                continue
+            cam = seq.camera_for(d.camera)
+            T_wt, size = tags[d.tag_id]
+            T_ct = np.linalg.inv(cam.T_robot_cam) @ T_rw @ T_wt
+            p = tag_corners(size) @ T_ct[:3, :3].T + T_ct[:3, 3]
+            uv, in_front = cam.project(p)
+            if in_front.all():
+                errs.append(np.linalg.norm(uv - d.corners_px, axis=1))
+    if not errs:
+        return {"corners": 0, "rms_px": None, "median_px": None, "p95_px": None, "max_px": None}
+    e = np.concatenate(errs)
+    return {
+        "corners": int(e.size),
+        "rms_px": float(np.sqrt(np.mean(e**2))),
+        "median_px": float(np.median(e)),
+        "p95_px": float(np.percentile(e, 95)),
+        "max_px": float(e.max()),
+    }

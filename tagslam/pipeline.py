@@ -81,7 +81,7 @@ def optimize(
     PNGs of :mod:`tagslam.plots`) is written into the result folder too.
     """
     from .detect import detect_sequence
-    from .observe import make_observations
+    from .observe import make_observations, map_reprojection_error
 
     t_start = time.perf_counter()
     if out is not None:
@@ -173,6 +173,10 @@ def optimize(
             "total_s": time.perf_counter() - t_start,
         },
         "graph_error": finite_or_none(est.graph_error),
+        # how well the final map and trajectory explain the detected corners (px)
+        "reprojection": map_reprojection_error(
+            detections, seq, est.T_world_robot, {t: (e.T_world_tag, e.size) for t, e in est.tags.items()}
+        ),
     }
     result = Result(seq, cfg, est, online, report, frame_status=status)
     result.evaluation = evaluate_against_groundtruth(result)

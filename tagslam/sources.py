@@ -3,8 +3,14 @@
     tagslam sequence folder (sequence.yaml)       -> tagslam.sequence.read_sequence
     TagSLAM setup folder (tagslam.yaml + a bag)   -> tagslam.tagslam_setup + the bag's detections
     ROS1 .bag, ROS2 bag folder, .mcap             -> tag detection topics, else image topics
-    folder of images                              -> images (stamps: frames.csv, names, frame rate)
+    folder of images                              -> images (stamps: stamps.csv, names, frame rate)
     video file                                    -> its frames, decoded by OpenCV
+
+An image folder or a video needs ``--camera`` (a calibration file). Image stamps come from a
+``stamps.csv`` (``image,stamp``) in the folder, else from the file names when each holds a
+number that looks like a time (>= 1e9: seconds; >= 1e15: nanoseconds), else from
+``input.frame_rate`` (10 Hz when unset) in natural name order. A video's stamps are its frame
+index over its frame rate (``input.frame_rate`` overrides the file's).
 
 No ROS is needed: bags are read with ``rosbags`` (:mod:`tagslam.bags`). What is read is set
 by ``input:`` in the config (:class:`~tagslam.config.InputConfig`); ``tagslam inspect`` says
@@ -39,6 +45,9 @@ from .records import Detection, FrameInfo, Odometry, Sequence, TagSpec
 log = logging.getLogger(__name__)
 
 DEFAULT_FAMILY = "tag36h11"
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp"}
+VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg"}
+DEFAULT_FRAME_RATE = 10.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,12 +77,19 @@ def open_source(path: Path, cfg: Config, options: SourceOptions | None = None) -
         return sequence_from_bag(setup.bag, cfg, options, setup=setup), setup.config
     if is_bag(path):
         return sequence_from_bag(path, cfg, options), {}
+    if path.is_file() and path.suffix.lower() in VIDEO_SUFFIXES:
+        return sequence_from_video(path, cfg, options), {}
+    if path.is_dir() and image_files(path):
+        return sequence_from_images(path, cfg, options), {}
     if path.is_dir():
         raise SequenceError(
             f"{path}: no sequence.yaml, tagslam.yaml or bag here (expected a tagslam sequence folder, "
             "a TagSLAM setup folder or a ROS2 bag folder)"
         )
-    raise SequenceError(f"{path}: not a sequence tagslam reads (a ROS1 .bag, an .mcap file, or a folder)")
+    raise SequenceError(
+        f"{path}: not a sequence tagslam reads (a ROS1 .bag, an .mcap file, a video "
+        f"({', '.join(sorted(VIDEO_SUFFIXES))}), or a folder)"
+    )
 
 
 # --- bags ---------------------------------------------------------------------------------------
@@ -315,7 +331,201 @@ def _baselines(bag: Path, info: Any, cfg: Config) -> dict[str, tuple[np.ndarray,
 
 
 def _sequence_from_bag_images(bag: Path, info: Any, topics: list[str], cfg: Config, options: SourceOptions, setup: Any) -> Sequence:
-    raise SequenceError(f"{bag}: detecting tags in a bag's images ({', '.join(topics)}) is not supported yet; record tag detections")
+    """A bag's image topics, detected by tagslam (streamed: no image is written to disk)."""
+    from .bags import image_stamps, iter_images
+    from .families import check_family
+
+    have = {t.topic for t in info.topics}
+    for t in topics:
+        if t not in have:
+            listing = ", ".join(f"{x.topic} ({x.msgtype})" for x in info.topics)
+            raise SequenceError(f"{bag}: no image topic '{t}'; it has: {listing}")
+    cameras = _cameras_for_topics(bag, topics, info, cfg, options, setup)
+    stamps = [(st, t) for t in topics for st, _ in image_stamps(bag, t)]
+    if not stamps:
+        raise SequenceError(f"{bag}: the image topics {', '.join(topics)} have no messages")
+    groups = group_stamps([st for st, _ in stamps], cfg.input.sync_tolerance_s)
+    frame_of: dict[tuple[str, int], int] = {}  # (topic, message index on it) -> frame
+    index_on_topic: list[int] = []
+    counters: dict[str, int] = {}
+    for st, t in stamps:
+        index_on_topic.append(counters.get(t, 0))
+        counters[t] = counters.get(t, 0) + 1
+    frames = []
+    for k, g in enumerate(groups):
+        frames.append(FrameInfo(k, stamps[g[0]][0]))
+        for i in g:
+            frame_of[(stamps[i][1], index_on_topic[i])] = k
+
+    def stream():  # noqa: ANN202 - Iterator of image jobs
+        for t in topics:
+            cam = cameras[t]
+            for n, (_, _, img, why) in enumerate(iter_images(bag, t)):
+                if img is not None and img.shape[:2] != (cam.height, cam.width):
+                    raise CalibrationError(
+                        f"{bag} {t}: images are {img.shape[1]}x{img.shape[0]} but camera {cam.name} is calibrated "
+                        f"for {cam.width}x{cam.height}"
+                    )
+                yield frame_of[(t, n)], cam.name, img, why or ""
+
+    cams = tuple({cameras[t].name: cameras[t] for t in topics}.values())
+    return Sequence(
+        root=Path(bag),
+        name=Path(bag).stem if Path(bag).is_file() else Path(bag).name,
+        camera=cams[0],
+        cameras=cams,
+        tags=TagSpec(check_family(options.family or DEFAULT_FAMILY), options.tag_size or 0.0),
+        frames=tuple(frames),
+        frame_rate=_rate(frames),
+        odometry=_odometry(bag, info, cfg, setup),
+        baselines=_baselines(bag, info, cfg),
+        image_stream=stream,
+        image_count=len(stamps),
+        source_id=_source_id(bag, topics),
+    )
+
+
+# --- image folders and videos -------------------------------------------------------------------
+
+
+def _natural_key(p: Path) -> list[Any]:
+    import re
+
+    return [int(x) if x.isdigit() else x for x in re.split(r"(\d+)", p.name)]
+
+
+def image_files(folder: Path) -> list[Path]:
+    """The images of a folder (by suffix), in natural name order (img2 before img10)."""
+    return sorted((p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=_natural_key)
+
+
+def _camera_for_images(options: SourceOptions, where: Path, first_image: Path | None = None) -> CameraModel:
+    """The one camera of ``--camera``; a plain-text 3x3 K is accepted too, sized by the first image."""
+    if options.camera is None:
+        raise CalibrationError(f"{where}: images need a calibration: give --camera FILE")
+    from .calibration import camera_from_matrix_txt, read_calibration
+
+    if first_image is not None and _is_matrix_txt(Path(options.camera)):
+        from .detect import read_gray
+
+        img, why = read_gray(first_image)
+        if img is None:
+            raise SequenceError(f"{first_image}: cannot read it to size the camera ({why})")
+        log.info("%s: a bare K, no distortion; image size %dx%d from %s", options.camera, img.shape[1], img.shape[0], first_image.name)
+        return camera_from_matrix_txt(Path(options.camera), img.shape[1], img.shape[0])
+    cams = read_calibration(options.camera)
+    if len(cams) != 1:
+        raise CalibrationError(f"{options.camera}: holds {len(cams)} cameras ({', '.join(cams)}); give a file with one")
+    return next(iter(cams.values()))
+
+
+def _is_matrix_txt(path: Path) -> bool:
+    try:
+        vals = path.read_text(encoding="utf-8").split()
+        [float(v) for v in vals]
+    except (OSError, UnicodeDecodeError, ValueError):
+        return False
+    return len(vals) == 9
+
+
+def _stamps_from_names(files: list[Path]) -> np.ndarray | None:
+    import re
+
+    nums = []
+    for f in files:
+        found = re.findall(r"\d+(?:\.\d+)?", f.stem)
+        if not found:
+            return None
+        nums.append(float(max(found, key=len)))
+    a = np.array(nums)
+    if len(a) < 2 or np.any(np.diff(a) <= 0) or a.min() < 1e9:
+        return None
+    return a * 1e-9 if a.min() >= 1e15 else a
+
+
+def sequence_from_images(folder: Path, cfg: Config, options: SourceOptions) -> Sequence:
+    """An image folder (see the module docstring for its stamps)."""
+    from .families import check_family
+    from .formats import parse_float, read_csv
+
+    files = image_files(folder)
+    camera = _camera_for_images(options, folder, files[0])
+    stamps_csv = folder / "stamps.csv"
+    if stamps_csv.is_file():
+        rows = read_csv(stamps_csv, ["image", "stamp"])
+        by_name = {r["image"]: parse_float(r["stamp"], stamps_csv, i, "stamp") for i, r in enumerate(rows, start=2)}
+        missing = [f.name for f in files if f.name not in by_name]
+        if missing:
+            raise SequenceError(f"{stamps_csv}: no stamp for {missing[0]} ({len(missing)} image(s) without one)")
+        pairs = sorted(((by_name[f.name], f) for f in files), key=lambda x: x[0])
+        stamps, files = np.array([p[0] for p in pairs]), [p[1] for p in pairs]
+        how = "stamps.csv"
+    else:
+        stamps = _stamps_from_names(files)
+        how = "file names"
+        if stamps is None:
+            rate = cfg.input.frame_rate or DEFAULT_FRAME_RATE
+            stamps, how = np.arange(len(files)) / rate, f"{rate:g} Hz"
+    log.info("%s: %d images, stamps from %s", folder, len(files), how)
+    frames = tuple(FrameInfo(i, float(t), f) for i, (t, f) in enumerate(zip(stamps, files)))
+    return Sequence(
+        root=Path(folder),
+        name=Path(folder).name,
+        camera=camera,
+        tags=TagSpec(check_family(options.family or DEFAULT_FAMILY), options.tag_size or 0.0),
+        frames=frames,
+        frame_rate=_rate(list(frames)),
+    )
+
+
+def sequence_from_video(video: Path, cfg: Config, options: SourceOptions) -> Sequence:
+    """A video file, decoded by OpenCV; frames that do not decode are skipped and counted."""
+    import cv2
+
+    from .families import check_family
+
+    camera = _camera_for_images(options, video)
+    cap = cv2.VideoCapture(str(video))
+    if not cap.isOpened():
+        raise SequenceError(f"{video}: OpenCV cannot open this video")
+    fps = cfg.input.frame_rate or float(cap.get(cv2.CAP_PROP_FPS) or 0.0) or DEFAULT_FRAME_RATE
+    n = 0
+    while cap.grab():  # count without decoding: the container's frame count can be wrong
+        n += 1
+    cap.release()
+    if n == 0:
+        raise SequenceError(f"{video}: no frame could be read")
+    frames = tuple(FrameInfo(i, i / fps) for i in range(n))
+
+    def stream():  # noqa: ANN202 - Iterator of image jobs
+        cap = cv2.VideoCapture(str(video))
+        try:
+            for i in range(n):
+                ok, img = cap.read()
+                if not ok or img is None:
+                    yield i, "", None, "frame did not decode"
+                    continue
+                grey = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+                if grey.shape[:2] != (camera.height, camera.width):
+                    raise CalibrationError(
+                        f"{video}: frames are {grey.shape[1]}x{grey.shape[0]} but camera {camera.name} is "
+                        f"calibrated for {camera.width}x{camera.height}"
+                    )
+                yield i, "", grey, ""
+        finally:
+            cap.release()
+
+    return Sequence(
+        root=Path(video),
+        name=Path(video).stem,
+        camera=camera,
+        tags=TagSpec(check_family(options.family or DEFAULT_FAMILY), options.tag_size or 0.0),
+        frames=frames,
+        frame_rate=fps,
+        image_stream=stream,
+        image_count=n,
+        source_id=_source_id(video, [f"fps={fps}"]),
+    )
 
 
 # --- inspect ------------------------------------------------------------------------------------

@@ -27,6 +27,7 @@ ROWS: list[tuple[str, str, float, int]] = [
     ("frames with a pose", "counts.frames_with_pose", 1, 0),
     ("tags in the map", "counts.tags", 1, 0),
     ("observations used", "counts.observations_used", 1, 0),
+    ("reprojection RMS (px)", "reprojection.rms_px", 1, 3),
     ("tag map error RMSE (cm)", "groundtruth.tag_map.position_rmse_m", 100, 2),
     ("tag map error max (cm)", "groundtruth.tag_map.position_max_m", 100, 2),
     ("tag rotation RMSE (deg)", "groundtruth.tag_map.rotation_rmse_deg", 1, 2),
@@ -51,7 +52,10 @@ def format_side_by_side(reports: list[dict[str, Any]], names: list[str] | None =
         "|" + "-" * (width + 2) + "|" + "|".join("-" * 12 for _ in names) + "|",
     ]
     for label, path, scale, digits in ROWS:
-        vals = [_fmt(_get(r, path), scale, digits).rjust(10) for r in reports]
+        raw = [_get(r, path) for r in reports]
+        if path.startswith("groundtruth.") and all(v is None for v in raw):
+            continue  # no ground truth: no rows of dashes
+        vals = [_fmt(v, scale, digits).rjust(10) for v in raw]
         lines.append("| " + label.ljust(width) + " | " + " | ".join(vals) + " |")
     return "\n".join(lines)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +12,8 @@ import pytest
 # Nothing in the tests may reach the internet or prompt: rerun's CLI asks about analytics.
 os.environ.setdefault("RERUN_ANALYTICS", "0")
 os.environ.setdefault("TAGSLAM_NO_PROGRESS", "1")
+# Detection caches of recordings go under $XDG_CACHE_HOME: keep the tests' out of the user's.
+os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="tagslam-tests-cache-")
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"

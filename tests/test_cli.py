@@ -47,7 +47,8 @@ def test_help_is_instant_and_imports_nothing_heavy():
     assert r.returncode == 0 and "optimize" in r.stdout and "simulate" in r.stdout
 
 
-@pytest.mark.parametrize("preset", preset_names())
+# aprilgrid is for Kalibr's 2-bit-border targets (tests/test_detect.py); the corridor has 1-bit tags.
+@pytest.mark.parametrize("preset", [p for p in preset_names() if p != "aprilgrid"])
 def test_every_preset_runs(preset, short_seq, tmp_path, capsys):
     for backend in ("isam2", "chain"):
         out = tmp_path / f"{preset}-{backend}"

@@ -18,6 +18,7 @@ from tagslam.detect import (
     DetectionResult,
     cache_key,
     cache_paths,
+    default_cache_dir,
     detect_image,
     detect_sequence,
     make_detector,
@@ -176,7 +177,7 @@ def test_detect_sequence_cache_and_unreadable_images(tmp_path, caplog):
     assert sum("frame 2" in m and "0002.png" in m for m in msgs) == 1
 
     key = cache_key(seq, cfg)
-    csv_path, meta_path = cache_paths(tmp_path / "seq" / ".tagslam_cache", key)
+    csv_path, meta_path = cache_paths(default_cache_dir(seq), key)  # not a tagslam folder: ~/.cache
     assert csv_path.is_file() and meta_path.is_file()
     assert json.loads(meta_path.read_text())["unreadable_frames"] == [1, 2]
 
@@ -320,3 +321,27 @@ def test_real_pytagmapper_photos_agree_with_the_authors_detections():
     assert np.median(errors_plain) < 0.1 and errors_plain.max() < 3.0
     # Sub-pixel refinement moves the corners (their integer corners are 1-2 px off the edges).
     assert np.median(errors_refined) < 2.0 and errors_refined.max() < 8.0
+
+
+def test_aprilgrid_preset_detects_two_bit_border_tags():
+    """Kalibr's AprilGrid tags have a 2-bit border: the preset finds them with corners on the
+    black square's corners; the 1-bit default does not find them."""
+    from tagslam.config import load_config
+    from tagslam.families import aruco_dictionary
+
+    d = aruco_dictionary("tag36h11")
+    cell = 20
+    tag = cv2.aruco.generateImageMarker(d, 7, (6 + 4) * cell, borderBits=2)  # 6x6 bits + 2+2 border
+    img = np.full((480, 640), 255, np.uint8)
+    x0, y0 = 200, 120
+    img[y0 : y0 + tag.shape[0], x0 : x0 + tag.shape[1]] = tag
+    img = cv2.GaussianBlur(img, (0, 0), 0.8)
+    cfg = load_config("aprilgrid").detector
+    found = detect_image(make_detector(cfg, "tag36h11"), img, 0)
+    assert [f.tag_id for f in found] == [7]
+    n = tag.shape[0]  # pixels x0 .. x0+n-1: edges at x0-0.5 and x0+n-0.5 (pixel centres are integers)
+    lo, hi = np.array([x0, y0]) - 0.5, np.array([x0, y0]) + n - 0.5
+    expect = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
+    assert np.abs(found[0].corners_px - expect).max() < 0.5
+    default = load_config("default").detector
+    assert [f.tag_id for f in detect_image(make_detector(default, "tag36h11"), img, 0)] != [7]

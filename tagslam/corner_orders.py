@@ -11,13 +11,16 @@ it). Each order here was established against an independent pose:
 * ``opencv``: OpenCV's ArucoDetector (and tagslam's own detections); checked by the simulator,
   whose rendered tags have a known pose (``tests/test_detect.py``).
 * ``apriltag``: the AprilTag detectors TagSLAM records (MIT and UMich, in
-  ``apriltag_msgs/ApriltagArrayStamped``) and AprilTag 3 / apriltag_ros (``apriltag_msgs/
-  AprilTagDetectionArray``): counter-clockwise in the image from the bottom-left, i.e. the
-  tag-frame points ``(-s/2, -s/2), (s/2, -s/2), (s/2, s/2), (-s/2, s/2)``. Checked on TagSLAM's
-  own test data: with this order tagslam's tag poses agree with TagSLAM's ``reference.bag``
-  (``tests/test_tagslam_data.py``), and with the other seven they do not.
+  ``apriltag_msgs/ApriltagArrayStamped``): counter-clockwise in the image from the bottom-left,
+  i.e. the tag-frame points ``(-s/2, -s/2), (s/2, -s/2), (s/2, s/2), (-s/2, s/2)``. Checked on
+  TagSLAM's own test data: with this order tagslam's tag poses agree with TagSLAM's
+  ``reference.bag`` to 0.04-0.6 cm (``tests/test_tagslam_data.py``); with the three other
+  reversed orders tags land 1.2-2 m off, and the four unreversed ones face away from the camera.
 
-``auto`` picks by message type (:data:`BY_MESSAGE_TYPE`).
+``auto`` picks by message type (:data:`BY_MESSAGE_TYPE`). apriltag_ros' ROS2
+``AprilTagDetectionArray`` (AprilTag 3) is taken to use the same order, which is what the
+AprilTag 3 library documents (counter-clockwise), but no recording with an independent pose was
+at hand to check it: a warning says so, and ``input.corner_order`` overrides it.
 """
 
 from __future__ import annotations
@@ -37,10 +40,21 @@ BY_MESSAGE_TYPE = {
 }
 
 
+UNVERIFIED = {"apriltag_msgs/msg/AprilTagDetectionArray"}
+
+
 def order_for(name: str, msgtype: str | None = None) -> str:
     """The concrete order: ``name``, or for ``auto`` the one of ``msgtype`` (else ``opencv``)."""
     if name != "auto":
         return name
+    if msgtype in UNVERIFIED:
+        import logging
+
+        logging.getLogger(__name__).warning(
+            "%s: corner order taken as 'apriltag' (AprilTag 3's documented order), not checked against "
+            "an independent pose; set input.corner_order if tags come out turned by 90 or 180 degrees",
+            msgtype,
+        )
     return BY_MESSAGE_TYPE.get(msgtype or "", "opencv")
 
 

@@ -163,11 +163,16 @@ RESULT_REQUIRED = ("tags.yaml", "trajectory.tum")
 
 
 def load_result(path: Path) -> Estimate:
-    """An :class:`Estimate` from a result folder written by ``tagslam optimize``.
+    """An :class:`Estimate` from a result folder written by ``tagslam optimize``, or from a
+    bare TUM trajectory (a baseline such as the ``baseline_amcl_pose.tum`` a bag's
+    ``/amcl_pose`` gives; it has no tags, so it is aligned by its trajectory).
 
-    The method name is the resolved config's ``backend.name``.
+    The method name is the resolved config's ``backend.name`` (a TUM file's: its name).
     """
     path = Path(path)
+    if path.is_file() and path.suffix == ".tum":  # a bare trajectory: a baseline (e.g. AMCL's)
+        stamps, T = read_tum(path, error=ResultError)
+        return Estimate(method=path.stem.removeprefix("baseline_"), tags={}, stamps=stamps, T_world_robot=T, path=path)
     if not path.is_dir():
         raise ResultError(f"{path}: result folder not found")
     for name in RESULT_REQUIRED:

@@ -266,6 +266,9 @@ def write_result(result: Result, out: Path, plots: bool = True) -> None:
         write_json(stage / "report.json", result.report)
         write_yaml(stage / "config.resolved.yaml", result.config.to_dict())
         written = set(RESULT_FILES)
+        for name, (st, T) in result.sequence.baselines.items():  # e.g. /amcl_pose, for compare
+            write_tum(stage / f"baseline_{name}.tum", st, T)
+            written.add(f"baseline_{name}.tum")
         if result.evaluation is not None:
             gt = load_groundtruth(result.sequence.groundtruth_dir)  # type: ignore[arg-type]
             written |= {p.name for p in write_evaluation(stage, result.evaluation, gt, plots=plots)}

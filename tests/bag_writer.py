@@ -29,8 +29,9 @@ def _ns(stamp: float) -> int:
     return T0 * 1_000_000_000 + int(round(stamp * 1e9))
 
 
-def write_sequence_bag(seq_dir: Path, out: Path, kind: str) -> Path:
-    """``kind``: ``ros1``, ``ros2-sqlite3`` or ``ros2-mcap``."""
+def write_sequence_bag(seq_dir: Path, out: Path, kind: str, amcl_sigma_m: float | None = None) -> Path:
+    """``kind``: ``ros1``, ``ros2-sqlite3`` or ``ros2-mcap``. With ``amcl_sigma_m``, also an
+    ``/amcl_pose`` track: the ground truth with that much (seeded) position noise."""
     seq = read_sequence(seq_dir)
     ros1 = kind == "ros1"
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
@@ -96,6 +97,17 @@ def write_sequence_bag(seq_dir: Path, out: Path, kind: str) -> Path:
             pc = m("geometry_msgs/msg/PoseWithCovariance", pose=pose(T), covariance=np.zeros(36))
             msgs.append(("/odom", "nav_msgs/msg/Odometry", ns,
                          m("nav_msgs/msg/Odometry", header=header(ns, "odom"), child_frame_id="base_link", pose=pc, twist=twist)))
+    if amcl_sigma_m is not None:
+        from tagslam.formats import read_tum
+
+        rng = np.random.default_rng(3)
+        for t, T in zip(*read_tum(seq_dir / "groundtruth" / "trajectory.tum")):
+            T = T.copy()
+            T[:2, 3] += rng.normal(0.0, amcl_sigma_m, 2)
+            ns = _ns(float(t))
+            pc = m("geometry_msgs/msg/PoseWithCovariance", pose=pose(T), covariance=np.zeros(36))
+            msgs.append(("/amcl_pose", "geometry_msgs/msg/PoseWithCovarianceStamped", ns,
+                         m("geometry_msgs/msg/PoseWithCovarianceStamped", header=header(ns, "map"), pose=pc)))
     msgs.sort(key=lambda x: x[2])
     if ros1:
         with Writer1(out) as w:

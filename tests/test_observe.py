@@ -315,3 +315,44 @@ def test_real_dt_apriltags_poses_are_plausible():
             assert o.reprojection_error_px < 1.5
             n += 1
     assert n >= 12
+
+
+def test_rig_each_detection_is_observed_with_its_own_camera(camera):
+    """A rig: one tag seen by two cameras of different intrinsics, distortion model and mount
+    gives the same T_robot_tag through each; the detection's camera name picks the camera."""
+    import dataclasses
+
+    fisheye = CameraModel(
+        name="cam1", width=800, height=600, fx=300.0, fy=300.0, cx=400.0, cy=300.0,
+        distortion=(0.01, -0.005, 0.001, 0.0), distortion_model="equidistant",
+        T_robot_cam=g.make_T(g.rpy_to_R(-np.pi / 2, 0.0, np.pi / 2), [-0.2, 0.05, 0.4]),  # looking back
+    )
+    T_robot_tag = g.make_T(g.rpy_to_R(np.pi / 2, 0.0, -np.pi / 2), [1.5, 0.1, 0.5])  # ahead, facing back
+    T_robot_tag_b = g.make_T(g.rpy_to_R(np.pi / 2, 0.0, np.pi / 2), [-1.5, -0.1, 0.5])  # behind
+    dets = []
+    for cam, T_rt in ((camera, T_robot_tag), (fisheye, T_robot_tag_b)):
+        T_ct = np.linalg.inv(cam.T_robot_cam) @ T_rt
+        uv, ok = cam.project(tag_corners(TAG_SIZE) @ T_ct[:3, :3].T + T_ct[:3, 3])
+        assert ok.all() and cam.in_image(uv).all()
+        dets.append(Detection(0, 5 if cam is camera else 6, uv, cam.name))
+    seq = Sequence(Path("."), "rig", camera, TagSpec("tag36h11", TAG_SIZE), (FrameInfo(0, 0.0),), 10.0,
+                   cameras=(camera, fisheye))
+    obs = {o.tag_id: o for o in make_observations({0: dets}, seq, CFG_NO_FLOOR).observations[0]}
+    assert obs[5].camera == "cam0" and obs[6].camera == "cam1"
+    assert np.abs(g.local(T_robot_tag, obs[5].T_robot_tag)).max() < 1e-6
+    assert np.abs(g.local(T_robot_tag_b, obs[6].T_robot_tag)).max() < 1e-6
+    with pytest.raises(Exception, match="no camera 'cam9'"):
+        make_observations({0: [dataclasses.replace(dets[0], camera="cam9")]}, seq, CFG_NO_FLOOR)
+
+
+def test_rig_sequence_folder_round_trip(tmp_path, camera):
+    from tagslam.sequence import read_sequence, write_frames_csv, write_sequence_yaml
+
+    cam1 = CameraModel("cam1", 800, 600, 300.0, 300.0, 400.0, 300.0, (0.01, 0.0, 0.0, 0.0),
+                       T_robot_cam=np.eye(4), distortion_model="equidistant")
+    write_sequence_yaml(tmp_path / "sequence.yaml", "rig", (camera, cam1), TagSpec("tag36h11", 0.1), 10.0)
+    write_frames_csv(tmp_path / "frames.csv", [FrameInfo(0, 0.0)], tmp_path)
+    seq = read_sequence(tmp_path)
+    assert [c.name for c in seq.cameras] == ["cam0", "cam1"]
+    assert seq.camera_for("cam1").distortion_model == "equidistant"
+    assert np.allclose(seq.camera_for("cam0").T_robot_cam, camera.T_robot_cam)

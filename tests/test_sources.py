@@ -89,3 +89,28 @@ def test_group_stamps_exact_and_approximate():
     stamps = [1.0, 1.0, 1.01, 2.0, 2.004, 3.0]
     assert group_stamps(stamps, 0.0) == [[0, 1], [2], [3], [4], [5]]
     assert group_stamps(stamps, 0.02) == [[0, 1, 2], [3, 4], [5]]
+
+
+def test_a_bags_pose_track_is_kept_and_compared(folder_run, tmp_path, capsys):
+    """The paper's comparison: AMCL's /amcl_pose beside tagslam, against the truth."""
+    seq, _ = folder_run
+    bag = write_sequence_bag(seq, tmp_path / "run.bag", "ros1", amcl_sigma_m=0.05)
+    out = tmp_path / "res"
+    assert run_cli("-q", "optimize", bag, "--tag-size", 0.16, "--out", out, "--no-progress", "--no-plots") == 0
+    baseline = out / "baseline_amcl_pose.tum"
+    assert baseline.is_file()
+    # the bag's stamps are offset by its epoch; the truth of the folder is not: shift it
+    gt = tmp_path / "gt"
+    gt.mkdir()
+    st, T = read_tum(seq / "groundtruth" / "trajectory.tum")
+    from tagslam.formats import write_tum
+
+    write_tum(gt / "trajectory.tum", st + 1_700_000_000, T)
+    cmp_dir = tmp_path / "cmp"
+    assert run_cli("compare", out, baseline, "--groundtruth", gt, "--out", cmp_dir) == 0
+    rows = {m["method"]: m for m in json.loads((cmp_dir / "compare.json").read_text())["methods"]}
+    assert set(rows) == {"isam2", "amcl_pose"}
+    assert rows["amcl_pose"]["alignment"] == "se3_trajectory"
+    assert 0.04 < rows["amcl_pose"]["ate"]["rmse_m"] < 0.10  # 5 cm per axis in x, y: ~7 cm
+    assert rows["isam2"]["ate"]["rmse_m"] < rows["amcl_pose"]["ate"]["rmse_m"]
+    capsys.readouterr()

@@ -455,7 +455,7 @@ _ROLE_LABELS = {
 
 
 def format_bag_info(info: BagInfo) -> str:
-    """A table (topic, type, count, rate, role), then one ``tagslam would use:`` line per role.
+    """A table (topic, type, count, rate, role), then one ``usable as`` line per role.
 
     The rate is the topic's count over the bag's span (record time), so it is an average.
     """
@@ -481,9 +481,9 @@ def format_bag_info(info: BagInfo) -> str:
         if topics:
             used = True
             names = ", ".join(f"{t.topic} ({t.count})" for t in topics)
-            lines.append(f"tagslam would use: {_ROLE_LABELS[role]}: {names}")
+            lines.append(f"usable as {_ROLE_LABELS[role]}: {names}")
     if not used:
-        lines.append("tagslam would use: nothing (no images, tag detections, odometry or tf)")
+        lines.append("usable as: nothing (no images, tag detections, odometry or tf)")
     return "\n".join(lines)
 
 

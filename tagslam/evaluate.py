@@ -48,7 +48,7 @@ from .metrics import (
     rpe,
     tag_map_error,
 )
-from .plots import PLOT_FILES, write_plots  # light: plots imports matplotlib only when drawing
+from .plots import write_plots  # light: plots imports matplotlib only when drawing
 from .records import TagEstimate
 
 log = logging.getLogger(__name__)

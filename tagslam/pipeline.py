@@ -23,10 +23,9 @@ from . import __version__
 from .backends import FrameInput, make_backend
 from .backends.base import covisibility_groups
 from .config import Config
-from .errors import ConfigError, ResultError
+from .errors import ConfigError
 from .evaluate import (
     EVALUATION_FILE,
-    PLOT_FILES,
     Estimate,
     Evaluation,
     evaluate,
@@ -35,6 +34,7 @@ from .evaluate import (
     write_evaluation,
 )
 from .formats import check_output_dir, finite_or_none, staging_folder, write_json, write_tags_yaml, write_tum, write_yaml
+from .plots import PLOT_FILES
 from .records import Detection, Estimates, Sequence, TagSpec
 from .sequence import odometry_at
 
@@ -122,7 +122,8 @@ def optimize(
     n_obs = sum(len(v) for v in obs.observations.values())
     rejected = dict(obs.rejected)
     for k, v in est.rejected.items():
-        rejected[k] = rejected.get(k, 0) + v
+        if v:  # a frame placed later (revisited) takes its count back
+            rejected[k] = rejected.get(k, 0) + v
     if det.duplicate_ids:
         rejected["duplicate_id_in_frame"] = rejected.get("duplicate_id_in_frame", 0) + det.duplicate_ids
     if n_ignored:

@@ -208,7 +208,7 @@ def group_stamps(stamps: list[float], tolerance_s: float) -> list[list[int]]:
 def sequence_from_bag(bag: Path, cfg: Config, options: SourceOptions, setup: Any = None) -> Sequence:
     """A sequence from a bag: its tag detection topics (or its images), odometry, baselines."""
     from .bags import inspect_bag, read_tag_detections
-    from .families import check_family, family_size
+    from .families import family_size
 
     info = inspect_bag(bag)
     inp = cfg.input
@@ -233,8 +233,8 @@ def sequence_from_bag(bag: Path, cfg: Config, options: SourceOptions, setup: Any
 
     cameras = _cameras_for_topics(bag, tag_topics, info, cfg, options, setup)
     tag_topics = [t for t in tag_topics if t in cameras]
-    family = check_family(options.family or DEFAULT_FAMILY)
-    n_ids = family_size(family)
+    spec = _tagspec(options)
+    n_ids = family_size(spec.family)
 
     msgs: list[tuple[float, str, list[tuple[int, np.ndarray]]]] = []  # stamp, topic, detections
     for t in tag_topics:
@@ -264,16 +264,15 @@ def sequence_from_bag(bag: Path, cfg: Config, options: SourceOptions, setup: Any
     if bad_ids:
         log.warning(
             "%s: detections of ids not in %s (%d ids) skipped: %s",
-            bag, family, n_ids, ", ".join(f"{i} ({n}x)" for i, n in sorted(bad_ids.items())),
+            bag, spec.family, n_ids, ", ".join(f"{i} ({n}x)" for i, n in sorted(bad_ids.items())),
         )
     cams = tuple({cameras[t].name: cameras[t] for t in tag_topics}.values())
-    size = options.tag_size or 0.0
     return Sequence(
         root=Path(bag),
         name=setup.root.name if setup is not None else (Path(bag).stem if Path(bag).is_file() else Path(bag).name),
         camera=cams[0],
         cameras=cams,
-        tags=TagSpec(family, size),
+        tags=spec,
         frames=tuple(frames),
         frame_rate=_rate(frames),
         odometry=_odometry(bag, info, cfg, setup),
@@ -281,6 +280,14 @@ def sequence_from_bag(bag: Path, cfg: Config, options: SourceOptions, setup: Any
         baselines=_baselines(bag, info, cfg),
         source_id=_source_id(bag, tag_topics),
     )
+
+
+def _tagspec(options: SourceOptions) -> TagSpec:
+    """A recording's tags: ``--family`` (default tag36h11) and ``--tag-size`` (0: unknown, which
+    observation refuses by name unless the config's ``tags.size`` sets it)."""
+    from .families import check_family
+
+    return TagSpec(check_family(options.family or DEFAULT_FAMILY), options.tag_size or 0.0)
 
 
 def _rate(frames: list[FrameInfo]) -> float:
@@ -333,7 +340,6 @@ def _baselines(bag: Path, info: Any, cfg: Config) -> dict[str, tuple[np.ndarray,
 def _sequence_from_bag_images(bag: Path, info: Any, topics: list[str], cfg: Config, options: SourceOptions, setup: Any) -> Sequence:
     """A bag's image topics, detected by tagslam (streamed: no image is written to disk)."""
     from .bags import image_stamps, iter_images
-    from .families import check_family
 
     have = {t.topic for t in info.topics}
     for t in topics:
@@ -374,7 +380,7 @@ def _sequence_from_bag_images(bag: Path, info: Any, topics: list[str], cfg: Conf
         name=Path(bag).stem if Path(bag).is_file() else Path(bag).name,
         camera=cams[0],
         cameras=cams,
-        tags=TagSpec(check_family(options.family or DEFAULT_FAMILY), options.tag_size or 0.0),
+        tags=_tagspec(options),
         frames=tuple(frames),
         frame_rate=_rate(frames),
         odometry=_odometry(bag, info, cfg, setup),
@@ -445,7 +451,6 @@ def _stamps_from_names(files: list[Path]) -> np.ndarray | None:
 
 def sequence_from_images(folder: Path, cfg: Config, options: SourceOptions) -> Sequence:
     """An image folder (see the module docstring for its stamps)."""
-    from .families import check_family
     from .formats import parse_float, read_csv
 
     files = image_files(folder)
@@ -472,7 +477,7 @@ def sequence_from_images(folder: Path, cfg: Config, options: SourceOptions) -> S
         root=Path(folder),
         name=Path(folder).name,
         camera=camera,
-        tags=TagSpec(check_family(options.family or DEFAULT_FAMILY), options.tag_size or 0.0),
+        tags=_tagspec(options),
         frames=frames,
         frame_rate=_rate(list(frames)),
     )
@@ -482,7 +487,6 @@ def sequence_from_video(video: Path, cfg: Config, options: SourceOptions) -> Seq
     """A video file, decoded by OpenCV; frames that do not decode are skipped and counted."""
     import cv2
 
-    from .families import check_family
 
     camera = _camera_for_images(options, video)
     cap = cv2.VideoCapture(str(video))
@@ -519,7 +523,7 @@ def sequence_from_video(video: Path, cfg: Config, options: SourceOptions) -> Seq
         root=Path(video),
         name=Path(video).stem,
         camera=camera,
-        tags=TagSpec(check_family(options.family or DEFAULT_FAMILY), options.tag_size or 0.0),
+        tags=_tagspec(options),
         frames=frames,
         frame_rate=fps,
         image_stream=stream,
@@ -573,7 +577,7 @@ def inspect_source(path: Path, options: SourceOptions, config: str = "default", 
     info = inspect_bag(path_bag)
     lines.append(format_bag_info(info))
     try:
-        seq, _ = open_source(path, cfg, options)
+        seq = sequence_from_bag(path_bag, cfg, options, setup=setup)
     except (SequenceError, CalibrationError) as exc:
         lines += ["", f"tagslam cannot use it as it is: {exc}"]
         return "\n".join(lines)

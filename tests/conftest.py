@@ -30,3 +30,19 @@ def shared_data(*parts: str) -> Path:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+def run_cli(*args: object) -> int:
+    """``tagslam ARGS`` in this process; returns the exit code."""
+    from tagslam.cli import main
+
+    return main([*map(str, args)])
+
+
+def one_line_error(capsys) -> str:
+    """The one ``tagslam: error:`` line the last command printed (and no traceback)."""
+    err = capsys.readouterr().err.strip().splitlines()
+    errors = [line for line in err if line.startswith("tagslam: error:")]
+    assert len(errors) == 1, err
+    assert "Traceback" not in "\n".join(err)
+    return errors[0]

@@ -418,8 +418,8 @@ def test_inspect_lists_roles_and_counts(bags: dict, kind: str) -> None:
     assert [t.topic for t in info.by_role("tag_detections")] == ["/tags"]
     text = format_bag_info(info)
     assert "sensor_msgs/msg/Imu" in text and "rate Hz" in text
-    assert "tagslam would use: tag detections: /tags (3)" in text
-    used = [ln for ln in text.splitlines() if ln.startswith("tagslam would use")]
+    assert "usable as tag detections: /tags (3)" in text
+    used = [ln for ln in text.splitlines() if ln.startswith("usable as")]
     assert len(used) == 8 and not any("/imu" in ln for ln in used)
     with pytest.raises(ValueError):
         info.by_role("lidar")

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from tagslam.cli import main
+from conftest import one_line_error, run_cli
 from tagslam.config import preset_names
 
 REPO = Path(__file__).resolve().parents[1]
@@ -29,10 +29,6 @@ def short_det_seq(tmp_path_factory) -> Path:
     from tagslam.simulate import simulate
 
     return simulate("corridor", tmp_path_factory.mktemp("seqd") / "corridor", seed=3, frames=60, detections_only=True)
-
-
-def run_cli(*args: str) -> int:
-    return main([*map(str, args)])
 
 
 def test_help_is_instant_and_imports_nothing_heavy():
@@ -66,14 +62,6 @@ def test_resolved_config_repeats_the_run(short_det_seq, tmp_path):
     assert run_cli("optimize", short_det_seq, "--config", a / "config.resolved.yaml", "--out", b, "--no-progress") == 0
     assert (a / "tags.yaml").read_text() == (b / "tags.yaml").read_text()
     assert (a / "trajectory.tum").read_text() == (b / "trajectory.tum").read_text()
-
-
-def one_line_error(capsys) -> str:
-    err = capsys.readouterr().err.strip().splitlines()
-    errors = [line for line in err if line.startswith("tagslam: error:")]
-    assert len(errors) == 1, err
-    assert "Traceback" not in "\n".join(err)
-    return errors[0]
 
 
 def test_missing_sequence_yaml(tmp_path, capsys):

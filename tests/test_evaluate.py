@@ -10,19 +10,11 @@ import cv2
 import numpy as np
 import pytest
 
+from conftest import one_line_error, run_cli
 from tagslam.cli import main
-from tagslam.evaluate import PLOT_FILES, evaluate, load_groundtruth, load_result
+from tagslam.evaluate import evaluate, load_groundtruth, load_result
+from tagslam.plots import PLOT_FILES
 from tagslam.formats import read_tags_yaml
-
-
-def run_cli(*args: object) -> int:
-    return main([*map(str, args)])
-
-
-def one_line_error(capsys) -> str:
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("tagslam: error: ") and "\n" not in err, err
-    return err
 
 
 @pytest.fixture(scope="module")

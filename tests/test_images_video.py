@@ -12,20 +12,9 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import shared_data
-from tagslam.cli import main
+from conftest import one_line_error, run_cli, shared_data
 from tagslam.formats import read_tags_yaml, read_tum
 from tagslam.geometry import local
-
-
-def run_cli(*args: object) -> int:
-    return main([*map(str, args)])
-
-
-def one_line_error(capsys) -> str:
-    err = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln.startswith("tagslam: error:")]
-    assert len(err) == 1, err
-    return err[0]
 
 
 def camera_info_yaml(cam, path: Path) -> Path:

@@ -4,25 +4,15 @@ from __future__ import annotations
 
 import json
 import shutil
-from pathlib import Path
+
 
 import numpy as np
 import pytest
 
 from bag_writer import write_sequence_bag
-from tagslam.cli import main
+from conftest import one_line_error, run_cli
 from tagslam.formats import read_tags_yaml, read_tum
 from tagslam.geometry import local
-
-
-def run_cli(*args: object) -> int:
-    return main([*map(str, args)])
-
-
-def one_line_error(capsys) -> str:
-    err = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln.startswith("tagslam: error:")]
-    assert len(err) == 1, err
-    return err[0]
 
 
 @pytest.fixture(scope="module")

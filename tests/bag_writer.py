@@ -1,7 +1,7 @@
 """Writes a simulated tagslam sequence (detections-only) into a ROS bag, for round-trip tests.
 
 Topics: ``/cam0/tags`` (TagSLAM's ROS1 ``apriltag_msgs/ApriltagArrayStamped``, or apriltag_ros'
-ROS2 ``AprilTagDetectionArray``; corners in the AprilTag order, as those detectors write them),
+ROS2 ``AprilTagDetectionArray``; corners in each detector's order, as it writes them),
 ``/cam0/camera_info``, ``/odom`` (``nav_msgs/Odometry``, odom -> base_link) and ``/tf_static``
 (base_link -> cam0_optical, the camera's ``T_robot_cam``).
 """
@@ -17,7 +17,7 @@ from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from tagslam.corner_orders import CORNER_ORDERS
+from tagslam.corner_orders import from_opencv
 from tagslam.geometry import T_to_pos_quat
 from tagslam.sequence import read_detections_csv, read_sequence
 from test_bags import APRILTAG_ARRAY_STAMPED_MD5, APRILTAG_ARRAY_STAMPED_ROS1, APRILTAG_ROS2, TAGS_ROS1, TAGS_ROS2
@@ -54,7 +54,6 @@ def write_sequence_bag(seq_dir: Path, out: Path, kind: str, amcl_sigma_m: float 
                  orientation=m("geometry_msgs/msg/Quaternion", x=q[0], y=q[1], z=q[2], w=q[3]))
 
     msgs: list[tuple[str, str, int, Any]] = []
-    inverse = np.argsort(CORNER_ORDERS["apriltag"])  # OpenCV order -> the detector's
     dets = read_detections_csv(seq.detections_file)
     for f in seq.frames:
         ns = _ns(f.stamp)
@@ -62,14 +61,14 @@ def write_sequence_bag(seq_dir: Path, out: Path, kind: str, amcl_sigma_m: float 
         if ros1:
             pt = lambda x, y: m("geometry_msgs/msg/Point", x=float(x), y=float(y), z=0.0)  # noqa: E731
             tags = [m("apriltag_msgs/msg/Apriltag", id=d.tag_id, family="", hamming=0, border=1, bits=6,
-                      center=pt(*d.corners_px.mean(axis=0)), corners=[pt(x, y) for x, y in d.corners_px[inverse]])
+                      center=pt(*d.corners_px.mean(axis=0)), corners=[pt(x, y) for x, y in from_opencv(d.corners_px, "apriltag")])
                     for d in found]
             msgs.append(("/cam0/tags", TAGS_ROS1, ns, m(TAGS_ROS1, header=header(ns, "cam0_optical"), apriltags=tags)))
         else:
             pt = lambda x, y: m("apriltag_msgs/msg/Point", x=float(x), y=float(y))  # noqa: E731
             tags = [m("apriltag_msgs/msg/AprilTagDetection", family="36h11", id=d.tag_id, hamming=0, goodness=0.0,
                       decision_margin=50.0, centre=pt(*d.corners_px.mean(axis=0)),
-                      corners=[pt(x, y) for x, y in d.corners_px[inverse]], homography=np.zeros(9))
+                      corners=[pt(x, y) for x, y in from_opencv(d.corners_px, "apriltag3")], homography=np.zeros(9))
                     for d in found]
             msgs.append(("/cam0/tags", TAGS_ROS2, ns, m(TAGS_ROS2, header=header(ns, "cam0_optical"), detections=tags)))
     cam = seq.camera

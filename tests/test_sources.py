@@ -104,3 +104,56 @@ def test_a_bags_pose_track_is_kept_and_compared(folder_run, tmp_path, capsys):
     assert 0.04 < rows["amcl_pose"]["ate"]["rmse_m"] < 0.10  # 5 cm per axis in x, y: ~7 cm
     assert rows["isam2"]["ate"]["rmse_m"] < rows["amcl_pose"]["ate"]["rmse_m"]
     capsys.readouterr()
+
+
+def test_two_tag_topics_with_one_stamp_are_one_rig_frame(folder_run, tmp_path):
+    """Two cameras' detection topics with the same header stamps: one frame each stamp, one
+    robot pose, each camera with its own extrinsic from /tf_static. Here cam1 is a copy of cam0
+    (same mount), so the map must be the single camera's."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag1 import Writer
+
+    seq, _ = folder_run
+    single = write_sequence_bag(seq, tmp_path / "one.bag", "ros1")
+    rig = tmp_path / "rig.bag"
+    with AnyReader([single]) as r, Writer(rig) as w:
+        conns = {}
+        for c in r.connections:
+            conns[c.topic] = w.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data, md5sum=c.digest)
+            if c.topic in ("/cam0/tags", "/cam0/camera_info"):
+                twin = c.topic.replace("cam0", "cam1")
+                conns[twin] = w.add_connection(twin, c.msgtype, msgdef=c.msgdef.data, md5sum=c.digest)
+        for c, t, raw in r.messages():
+            w.write(conns[c.topic], t, raw)
+            if c.topic in ("/cam0/tags", "/cam0/camera_info"):
+                w.write(conns[c.topic.replace("cam0", "cam1")], t, raw)
+    out1, out2 = tmp_path / "o1", tmp_path / "o2"
+    for bag, out in ((single, out1), (rig, out2)):
+        assert run_cli("-q", "optimize", bag, "--tag-size", 0.16, "--out", out, "--no-progress", "--no-plots",
+                       "--set", "odometry.use=false") == 0
+    r1, r2 = (json.loads((o / "report.json").read_text()) for o in (out1, out2))
+    assert r2["counts"]["frames"] == r1["counts"]["frames"]  # the twin messages joined their frames
+    assert r2["counts"]["observations_used"] == 2 * r1["counts"]["observations_used"]
+    a, b = read_tags_yaml(out1 / "tags.yaml"), read_tags_yaml(out2 / "tags.yaml")
+    for tid in a:  # the same corners twice: the same maximum-likelihood map
+        assert np.abs(local(a[tid].T_world_tag, b[tid].T_world_tag)).max() < 1e-5, tid
+
+
+def test_ids_outside_the_family_are_skipped_with_a_warning(folder_run, tmp_path, caplog):
+    import logging
+
+    from tagslam.config import load_config
+    from tagslam.sources import SourceOptions, open_source
+
+    seq, _ = folder_run
+    copy = tmp_path / "seq"
+    shutil.copytree(seq, copy)
+    lines = (copy / "detections.csv").read_text().splitlines()
+    first = lines[1].split(",")
+    lines.append(",".join([first[0], "9999", *first[2:]]))  # tag36h11 has 587 ids
+    (copy / "detections.csv").write_text("\n".join(lines) + "\n")
+    bag = write_sequence_bag(copy, tmp_path / "run.bag", "ros1")
+    with caplog.at_level(logging.WARNING):
+        s, _ = open_source(bag, load_config("default"), SourceOptions(tag_size=0.16))
+    assert all(d.tag_id != 9999 for ds in s.detections.values() for d in ds)
+    assert any("not in tag36h11" in r.getMessage() and "9999 (1x)" in r.getMessage() for r in caplog.records)

@@ -26,7 +26,9 @@ it). Each order here was established against an independent pose:
   (``tests/test_corner_orders.py``).
 
 ``auto`` picks by message type (:data:`BY_MESSAGE_TYPE`); a type whose detector has not been
-checked (Isaac ROS's) falls back to ``opencv`` with a warning.
+checked (Isaac ROS's) falls back to ``opencv`` with a warning. TagSLAM's UMich detector writes
+the same message type as its MIT one; no UMich recording was at hand to check whether its order
+is MIT's or AprilTag 3's: if its tags come out turned by 180 degrees, set ``apriltag3``.
 """
 
 from __future__ import annotations

@@ -15,6 +15,7 @@ observation:
   min_sigma_trans: 1.0e-4
   max_reprojection_error_px: 4.0
   min_tag_area_px: 100.0
+  ambiguity_ratio: 0.3      # best/other IPPE reprojection error at or above this: ambiguous (1: off)
 odometry:
   use: true
   alpha1: 0.008             # rot from rot   (AMCL odom_alpha1, as variances per rad^2 / m^2)
@@ -57,3 +58,7 @@ backend:
   batch_max_iterations: 100
   covariances: true
   revisit_unplaced: true    # frames seen before their tags joined the map are placed once they do
+  ambiguity_min_deg: 5.0    # ambiguous solutions closer than this: keep the best fitting one
+  polish: true              # isam2: re-solve the whole graph with LM from its estimate at the end
+  polish_max_factors: 30000 # skip the polish on larger graphs (its cost grows with the graph)
+  ambiguity_continuity_s: 1.0  # an ambiguous tag alone in view: the solution nearest the pose this recent

@@ -53,6 +53,10 @@ class ObservationConfig:
 
     ``pixel_sigma`` (px) is the corner noise that the reprojection Jacobian carries into pose
     space; the sigma floors keep a very close tag from claiming impossible precision.
+    ``ambiguity_ratio``: an observation whose best IPPE solution's reprojection error is at least
+    this share of the other's is ambiguous (planar ambiguity); the graph backends then take the
+    solution that agrees with what they already know, or leave it out (see ``backends/graph.py``);
+    1 turns this off.
     """
 
     pixel_sigma: float = 0.5
@@ -60,6 +64,7 @@ class ObservationConfig:
     min_sigma_trans: float = 1e-4
     max_reprojection_error_px: float = 4.0
     min_tag_area_px: float = 100.0
+    ambiguity_ratio: float = 0.3
 
 
 @dataclass
@@ -178,6 +183,10 @@ class BackendConfig:
     batch_max_iterations: int = 100
     covariances: bool = True
     revisit_unplaced: bool = True
+    ambiguity_continuity_s: float = 1.0
+    ambiguity_min_deg: float = 5.0
+    polish: bool = True
+    polish_max_factors: int = 30000
 
 
 @dataclass

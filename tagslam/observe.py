@@ -15,7 +15,9 @@ Per detection (vectorised over all detections of a sequence where it matters):
 3. The best solution is refined by a few Gauss-Newton steps on the same reprojection error (IPPE
    is a closed form from the homography, not the least-squares pose; the refinement makes the
    estimate the one whose covariance step 4 describes: without it the Monte Carlo NEES of a
-   close frontal tag is ~7.3 instead of 6). The alternative stays IPPE's.
+   close frontal tag is ~7.3 instead of 6). The alternative is refined the same way (a backend
+   may take it instead, see ``observation.ambiguity_ratio``); should it then fit better, the two
+   change places.
 4. Covariance, first order (Hartley & Zisserman 2004, sec. 5.2, backward propagation):
    ``Sigma = pixel_sigma^2 (J^T J)^-1`` with ``J`` (8x6) the derivative of the 4 distorted
    corner pixels with respect to a *right* perturbation ``T_cam_tag * Exp(xi)``,
@@ -213,6 +215,40 @@ def _shoelace_area(corners: np.ndarray) -> np.ndarray:
     )
 
 
+def _gauss_newton(
+    camera: CameraModel, Rb: np.ndarray, tb: np.ndarray, err: np.ndarray, pts: np.ndarray, c: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A few Gauss-Newton steps on the reprojection error of M poses (R (M,3,3), t (M,3), their
+    RMS errors (M,), inf where unusable); a step is kept only where it lowers the error."""
+    ahead = np.isfinite(err)
+    # Gauss-Newton on the reprojection error, right perturbation: T <- T Exp(-(J^T J)^-1 J^T r).
+    # The translation step is taken to first order (t += R v): the fixed point is the same.
+    for _ in range(_REFINE_ITERATIONS):
+        if not ahead.any():
+            break
+        a = np.flatnonzero(ahead)
+        uv_b, _, J = _project_batch(camera, Rb[a], tb[a], pts[a], "right")
+        assert J is not None
+        r = (uv_b - c[a]).reshape(len(a), 8)
+        H = np.einsum("nki,nkj->nij", J, J)
+        g = np.einsum("nki,nk->ni", J, r)
+        ok = np.linalg.cond(H) < 1e12
+        a, H, g = a[ok], H[ok], g[ok]
+        if len(a) == 0:
+            break
+        step = -np.linalg.solve(H, g[..., None])[..., 0]
+        R_new = Rb[a] @ _so3_exp_batch(step[:, :3])
+        t_new = tb[a] + np.einsum("nij,nj->ni", Rb[a], step[:, 3:])
+        with np.errstate(all="ignore"):
+            uv_new, _, _ = _project_batch(camera, R_new, t_new, pts[a], None)
+            err_new = _rms(uv_new, c[a])
+        better = np.isfinite(err_new) & (err_new <= err[a])
+        b = a[better]
+        Rb[b], tb[b], err[b] = R_new[better], t_new[better], err_new[better]
+
+    return Rb, tb, err
+
+
 def _solve_batch(
     corners_px: np.ndarray, sizes: np.ndarray, camera: CameraModel, cfg: ObservationConfig
 ) -> _Solved:
@@ -271,32 +307,15 @@ def _solve_batch(
     rows = np.arange(M)[:, None]
     R, t, err = R[rows, order], t[rows, order], err[rows, order]
 
-    Rb, tb = R[:, 0].copy(), t[:, 0].copy()
-    ahead = np.isfinite(err[:, 0])
-    # Gauss-Newton on the reprojection error, right perturbation: T <- T Exp(-(J^T J)^-1 J^T r).
-    # The translation step is taken to first order (t += R v): the fixed point is the same.
-    for _ in range(_REFINE_ITERATIONS):
-        if not ahead.any():
-            break
-        a = np.flatnonzero(ahead)
-        uv_b, _, J = _project_batch(camera, Rb[a], tb[a], pts[a], "right")
-        assert J is not None
-        r = (uv_b - c[a]).reshape(len(a), 8)
-        H = np.einsum("nki,nkj->nij", J, J)
-        g = np.einsum("nki,nk->ni", J, r)
-        ok = np.linalg.cond(H) < 1e12
-        a, H, g = a[ok], H[ok], g[ok]
-        if len(a) == 0:
-            break
-        step = -np.linalg.solve(H, g[..., None])[..., 0]
-        R_new = Rb[a] @ _so3_exp_batch(step[:, :3])
-        t_new = tb[a] + np.einsum("nij,nj->ni", Rb[a], step[:, 3:])
-        with np.errstate(all="ignore"):
-            uv_new, _, _ = _project_batch(camera, R_new, t_new, pts[a], None)
-            err_new = _rms(uv_new, c[a])
-        better = np.isfinite(err_new) & (err_new <= err[a, 0])
-        b = a[better]
-        Rb[b], tb[b], err[b, 0] = R_new[better], t_new[better], err_new[better]
+    # Both solutions are refined: the alternative is the measurement whenever a backend resolves
+    # an ambiguity in its favour, so it must be the least-squares pose of its basin too.
+    Rb, tb, err[:, 0] = _gauss_newton(camera, R[:, 0].copy(), t[:, 0].copy(), err[:, 0].copy(), pts, c)
+    R_alt, t_alt, err[:, 1] = _gauss_newton(camera, R[:, 1].copy(), t[:, 1].copy(), err[:, 1].copy(), pts, c)
+    swap = err[:, 1] < err[:, 0]  # refined, the other one fits better: it is the best
+    Rb[swap], R_alt[swap] = R_alt[swap].copy(), Rb[swap].copy()
+    tb[swap], t_alt[swap] = t_alt[swap].copy(), tb[swap].copy()
+    err[swap] = err[swap][:, ::-1]
+    R[:, 1], t[:, 1] = R_alt, t_alt
 
     z = np.einsum("mj,mpj->mp", Rb[:, 2], pts) + tb[:, 2:3]
     why = np.full(M, "", dtype=object)
@@ -355,6 +374,28 @@ def _build_observation(
         reprojection_error_alt_px=float(s.error_alt_px[i]) if has_alt else float("inf"),
         tag_size=float(tag_size),
     )
+
+
+def _with_ambiguity(o: Observation, camera: CameraModel, cfg: ObservationConfig) -> Observation:
+    """Mark ``o`` ambiguous when its two IPPE solutions reproject about equally well (ratio of
+    errors >= ``cfg.ambiguity_ratio``) and the other one is a real pose (in front of the camera
+    and facing it), with the other's covariance computed the same way as the best's."""
+    if o.T_cam_tag_alt is None or o.ambiguity_ratio < cfg.ambiguity_ratio:
+        return o
+    T = o.T_cam_tag_alt
+    if T[2, 3] <= 0 or float(T[:3, 2] @ T[:3, 3]) >= 0.0:  # behind, or seen from behind
+        return o
+    try:
+        info = corner_jacobian(camera, T, o.tag_size).T @ corner_jacobian(camera, T, o.tag_size)
+        if not np.isfinite(info).all() or np.linalg.cond(info) >= 1e14:
+            return o
+        C = cfg.pixel_sigma**2 * np.linalg.inv(info)
+    except np.linalg.LinAlgError:
+        return o
+    C += np.diag([cfg.min_sigma_rot**2] * 3 + [cfg.min_sigma_trans**2] * 3)
+    import dataclasses
+
+    return dataclasses.replace(o, covariance_alt=0.5 * (C + C.T), ambiguous=True)
 
 
 def _check_size(tag_id: int, tag_size: float) -> float:
@@ -428,7 +469,8 @@ def make_observations(
                 rejected[why] = rejected.get(why, 0) + 1
                 log.debug("frame %d, tag %d: observation rejected (%s)", det.frame, det.tag_id, why)
                 continue
-            observations[det.frame].append(_build_observation(det, camera, sizes_by_id[det.tag_id], s, i))
+            o = _build_observation(det, camera, sizes_by_id[det.tag_id], s, i)
+            observations[det.frame].append(_with_ambiguity(o, camera, cfg))
     for obs in observations.values():
         obs.sort(key=lambda o: (o.tag_id, o.camera))
     n_obs = sum(len(v) for v in observations.values())

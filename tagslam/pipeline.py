@@ -174,6 +174,13 @@ def optimize(
             "total_s": time.perf_counter() - t_start,
         },
         "graph_error": finite_or_none(est.graph_error),
+        # planar ambiguity: observations flagged (observation.ambiguity_ratio), and what the
+        # backend did with those of the frames it placed (the chain, as the paper, ignores it)
+        "polish": est.polish or None,
+        "ambiguity": {
+            "flagged": sum(o.ambiguous for v in obs.observations.values() for o in v),
+            **est.ambiguity,
+        },
         # how well the final map and trajectory explain the detected corners (px)
         "reprojection": map_reprojection_error(
             detections, seq, est.T_world_robot, {t: (e.T_world_tag, e.size) for t, e in est.tags.items()}

@@ -75,7 +75,9 @@ class Observation:
     ``T_robot_tag`` is the measurement (``T_robot_cam @ T_cam_tag``); ``covariance`` is its 6x6
     uncertainty in the right tangent of ``T_robot_tag`` ([rot; trans], tag frame), which is the
     space GTSAM's ``BetweenFactorPose3(robot, tag)`` expresses its error in.
-    ``T_cam_tag_alt`` is the second IPPE solution (planar ambiguity), with its reprojection error.
+    ``T_cam_tag_alt`` is the second IPPE solution (planar ambiguity), with its reprojection error;
+    ``ambiguous`` observations (the two errors close, ``observation.ambiguity_ratio``) also carry
+    the alternative's covariance, so that a backend can take either (:meth:`flipped`).
     """
 
     frame: int
@@ -88,6 +90,8 @@ class Observation:
     T_cam_tag_alt: np.ndarray | None = None
     reprojection_error_alt_px: float = float("inf")
     tag_size: float = 0.0
+    covariance_alt: np.ndarray | None = None
+    ambiguous: bool = False
 
     def __post_init__(self) -> None:
         where = f"frame {self.frame}, tag {self.tag_id}"
@@ -99,6 +103,34 @@ class Observation:
         if self.T_cam_tag_alt is not None:
             object.__setattr__(self, "T_cam_tag_alt", _frozen(self.T_cam_tag_alt))
         object.__setattr__(self, "covariance", check_covariance(self.covariance, where))
+        if self.covariance_alt is not None:
+            object.__setattr__(self, "covariance_alt", check_covariance(self.covariance_alt, where + " (alternative)"))
+        if self.ambiguous and (self.T_cam_tag_alt is None or self.covariance_alt is None):
+            raise ObservationError(f"{where}: an ambiguous observation needs its alternative pose and covariance")
+
+    @property
+    def T_robot_tag_alt(self) -> np.ndarray | None:
+        """The other IPPE solution in the robot frame (``T_robot_cam`` is the same for both)."""
+        if self.T_cam_tag_alt is None:
+            return None
+        return self.T_robot_tag @ np.linalg.inv(self.T_cam_tag) @ self.T_cam_tag_alt
+
+    def flipped(self) -> "Observation":
+        """The same detection with the other IPPE solution taken as the measurement."""
+        import dataclasses
+
+        if self.T_cam_tag_alt is None or self.covariance_alt is None:
+            raise ObservationError(f"frame {self.frame}, tag {self.tag_id}: no alternative pose to flip to")
+        return dataclasses.replace(
+            self,
+            T_cam_tag=self.T_cam_tag_alt,
+            T_robot_tag=self.T_robot_tag_alt,
+            covariance=self.covariance_alt,
+            reprojection_error_px=self.reprojection_error_alt_px,
+            T_cam_tag_alt=self.T_cam_tag,
+            reprojection_error_alt_px=self.reprojection_error_px,
+            covariance_alt=self.covariance,
+        )
 
     @property
     def ambiguity_ratio(self) -> float:
@@ -220,3 +252,5 @@ class Estimates:
     rejected: dict[str, int] = field(default_factory=dict)
     left_out_tags: list[int] = field(default_factory=list)
     anchor_tag: int | None = None
+    ambiguity: dict[str, int] = field(default_factory=dict)  # what the backend did with ambiguous poses
+    polish: dict[str, object] = field(default_factory=dict)  # isam2's final LM re-solve, if any

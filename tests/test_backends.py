@@ -261,3 +261,69 @@ def test_known_and_anchor_together_is_a_config_error():
         load_config("default", overrides=["anchor.tag_id=3"], extra=known_cfg_extra(tags, [4]))
     with pytest.raises(ConfigError, match=r"tags.known\[0\]: needs an 'id' and a 'position'"):
         load_config("default", extra={"tags": {"known": [{"id": 3}]}})
+
+
+# --- planar ambiguity (issue 5): both IPPE solutions, the right one chosen or none -------------
+
+from tagslam.geometry import rot_x, rot_y  # noqa: E402
+
+
+def ambiguous(o: Observation, wrong_first: bool, axis_angle: tuple[str, float]) -> Observation:
+    """``o`` as an ambiguous observation: the true pose and a wrong one (the tag turned about
+    its own x or y axis, as the planar ambiguity does), the wrong one first if asked."""
+    axis, deg = axis_angle
+    R = rot_x(np.radians(deg)) if axis == "x" else rot_y(np.radians(deg))
+    wrong = o.T_robot_tag @ make_T(R, [0, 0, 0])
+    best, alt = (wrong, o.T_robot_tag) if wrong_first else (o.T_robot_tag, wrong)
+    return Observation(o.frame, o.tag_id, "cam0", best, best, COV, 0.1, T_cam_tag_alt=alt,
+                       reprojection_error_alt_px=0.11, tag_size=0.16, covariance_alt=COV, ambiguous=True)
+
+
+@pytest.mark.parametrize("name", ["isam2", "batch"])
+def test_ambiguous_sightings_of_a_mapped_tag_take_the_solution_the_map_predicts(name):
+    tags, traj = wall_world()
+    frames = observe_world(tags, traj)
+    out = []
+    for k, fi in enumerate(frames):  # tag 6: every sighting ambiguous, the wrong one first in half
+        obs = tuple(ambiguous(o, k % 2 == 0, ("y", 25.0)) if o.tag_id == 6 else o for o in fi.observations)
+        out.append(FrameInput(fi.frame, fi.stamp, obs, None))
+    est, _ = run(name, out)
+    assert np.abs(local(inv_T(tags[3]) @ tags[6], est.tags[6].T_world_tag)).max() < 1e-6  # tag 3 is the origin
+    a = est.ambiguity
+    assert a["switched"] > 0 and a["kept_best"] > 0 and a["switched"] + a["kept_best"] == a["ambiguous"]
+
+
+def test_a_new_tag_seen_ambiguously_is_not_guessed_but_settled_by_two_views():
+    """A tag first seen only ambiguously does not join on a guess; two views, whose wrong
+    solutions disagree (each mirrored about its own line of sight), settle it."""
+    tags, traj = wall_world()
+    frames = observe_world(tags, traj)
+    out = []
+    for fi in frames:
+        obs = []
+        for o in fi.observations:
+            if o.tag_id == 9:  # tilt the wrong solution a different way in every frame
+                axis = ("x", 20.0) if fi.frame % 3 == 0 else (("y", -22.0) if fi.frame % 3 == 1 else ("x", -18.0))
+                o = ambiguous(o, fi.frame % 2 == 1, axis)
+            obs.append(o)
+        out.append(FrameInput(fi.frame, fi.stamp, tuple(obs), None))
+    est, _ = run("isam2", out)
+    assert np.abs(local(inv_T(tags[3]) @ tags[9], est.tags[9].T_world_tag)).max() < 1e-6
+    assert est.ambiguity["resolved_later"] >= 2 and est.ambiguity["unresolved"] == 0
+
+    once = [out[0]] + [FrameInput(fi.frame, fi.stamp, tuple(o for o in fi.observations if o.tag_id != 9), None)
+                       for fi in out[1:]]
+    first9 = next(i for i, fi in enumerate(out) if any(o.tag_id == 9 for o in fi.observations))
+    once[first9] = out[first9]  # tag 9 sighted exactly once, ambiguously
+    est, _ = run("isam2", once)
+    assert 9 not in est.tags and 9 in est.left_out_tags
+    assert est.ambiguity["unresolved"] == 1 and est.rejected["ambiguous_unresolved"] == 1
+
+
+def test_the_chain_ignores_the_alternative_as_the_paper_does():
+    tags, traj = wall_world()
+    frames = observe_world(tags, traj)
+    out = [FrameInput(fi.frame, fi.stamp, tuple(ambiguous(o, False, ("y", 25.0)) if o.tag_id == 6 else o
+                                                for o in fi.observations), None) for fi in frames]
+    est, _ = run("chain", out)  # the paper's chain ignores the alternative
+    assert np.abs(local(inv_T(tags[3]) @ tags[6], est.tags[6].T_world_tag)).max() < 1e-6

@@ -126,7 +126,8 @@ def test_nan_corners_and_single_sighting_and_disconnected_tags(short_det_seq, tm
     last = frames[-1]
     extra = [
         f"{frames[3]},42,nan,100,150,100,150,150,100,150",  # NaN corners
-        f"{frames[4]},43,300,200,360,200,360,260,300,260",  # seen in one frame only, with known tags
+        f"{frames[4]},43,300,200,362,196,362,264,300,260",  # seen in one frame only, with known tags
+        f"{frames[5]},44,420,200,480,200,480,260,420,260",  # frontal square: ambiguous, once, new
     ]
     # A frame that sees two tags no other frame sees: a disconnected component.
     (seq / "frames.csv").write_text((seq / "frames.csv").read_text() + f"{last + 1},{999.0},\n")
@@ -134,9 +135,15 @@ def test_nan_corners_and_single_sighting_and_disconnected_tags(short_det_seq, tm
     det.write_text("\n".join(lines + extra) + "\n")
     assert run_cli("optimize", seq, "--backend", "isam2", "--set", "odometry.use=false", "--out", tmp_path / "o", "--no-progress") == 0
     report = json.loads((tmp_path / "o" / "report.json").read_text())
-    assert report["counts"]["left_out_tags"] == [50, 51]
+    # 43 and 44 are seen once, as small near-frontal squares: a sighting whose two IPPE solutions
+    # fit about equally well, of a tag never seen again, is left out (counted), not guessed
+    left = set(report["counts"]["left_out_tags"])
+    ambiguous_once = left - {50, 51}
+    assert {50, 51} <= left and ambiguous_once and ambiguous_once <= {43, 44}
+    assert report["ambiguity"]["unresolved"] == len(ambiguous_once) == report["counts"]["rejected"]["ambiguous_unresolved"]
     assert "tag 42: detection has NaN" in caplog.text
-    assert "43" in caplog.text and "one frame only" in caplog.text
+    placed_once = {43, 44} - ambiguous_once
+    assert all(str(t) in caplog.text for t in placed_once) and "one frame only" in caplog.text
     assert "never co-visible" in caplog.text
 
 

@@ -83,9 +83,11 @@ def test_same_backend_twice_is_told_apart_by_folder(runs, tmp_path):
 
 
 def test_anchored_map_is_evaluated_without_alignment(runs, tmp_path):
-    """Anchor a tag at its true pose: the map is then in the truth's frame and ATE needs no fit."""
+    """Anchor a tag at its true pose: the map is then in the truth's frame and ATE needs no fit.
+    A middle tag: the whole map's heading hangs on the anchor's, and from an end tag 1 degree is
+    already 10 cm at the far end."""
     true = read_tags_yaml(runs["seq"] / "groundtruth" / "tags.yaml")
-    tid = min(true)
+    tid = sorted(true)[len(true) // 3]
     T = true[tid].T_world_tag
     from tagslam.geometry import T_to_pos_quat
 

@@ -135,8 +135,8 @@ def test_two_tag_topics_with_one_stamp_are_one_rig_frame(folder_run, tmp_path):
     assert r2["counts"]["frames"] == r1["counts"]["frames"]  # the twin messages joined their frames
     assert r2["counts"]["observations_used"] == 2 * r1["counts"]["observations_used"]
     a, b = read_tags_yaml(out1 / "tags.yaml"), read_tags_yaml(out2 / "tags.yaml")
-    for tid in a:  # the same corners twice: the same maximum-likelihood map
-        assert np.abs(local(a[tid].T_world_tag, b[tid].T_world_tag)).max() < 1e-5, tid
+    for tid in a:  # the same corners twice: the same maximum-likelihood map (to LM's tolerance)
+        assert np.abs(local(a[tid].T_world_tag, b[tid].T_world_tag)).max() < 2e-4, tid
 
 
 def test_ids_outside_the_family_are_skipped_with_a_warning(folder_run, tmp_path, caplog):

@@ -141,6 +141,10 @@ class GraphBuilder:
         self._known_sigmas = {int(k.id): (k.sigma_rot, k.sigma_trans) for k in cfg.tags.known}  # type: ignore[arg-type]
         self._T_new: dict[int, np.ndarray] = {}  # initial poses of the tags added in this frame
         self.pending: dict[int, tuple[FrameInput, str]] = {}  # frames not placed yet, and why
+        self._last_placed: tuple[int, float] | None = None  # (frame, stamp)
+        self.ambiguity = {"ambiguous": 0, "kept_best": 0, "switched": 0, "unresolved": 0}
+        # ambiguous sightings of tags not in the map yet, with their frame's robot pose
+        self.deferred: dict[int, list[tuple[Observation, np.ndarray]]] = {}
 
     def _count(self, reason: str, n: int = 1) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + n
@@ -171,6 +175,9 @@ class GraphBuilder:
                 del self.pending[frame]
                 self._count(reason, -len(inp.observations))
                 ff = self._frame_factors(inp, estimate, odometry=False)
+                if ff.T_world_robot_init is None:  # its known tags do not place it yet (ambiguous)
+                    self.pending[frame] = (inp, ff.status)
+                    continue
                 placed = True
                 yield frame, ff
 
@@ -183,8 +190,10 @@ class GraphBuilder:
         new_tags: list[int] = []
 
         self._T_new = {}
+        clear = tuple(o for o in obs if not o.ambiguous)
+        ambiguous = [o for o in obs if o.ambiguous]
         if self.anchor_tag is None and not self._known:
-            anchor = pick_anchor(obs, self.cfg.anchor.tag_id)
+            anchor = pick_anchor(clear, self.cfg.anchor.tag_id)  # an ambiguous pose cannot fix the frame
             if anchor is None:
                 self._count("before_anchor", len(obs))
                 return FrameFactors(graph, values, None, status="before_anchor")
@@ -204,8 +213,9 @@ class GraphBuilder:
             self._count("before_anchor", len(obs))
             return FrameFactors(graph, values, None, status="before_anchor")
 
-        # Initial robot pose: from the best-constrained known tag, else from odometry.
-        known = [o for o in obs if o.tag_id in self.tags_in_graph]
+        # Initial robot pose: from the best-constrained known tag, else from odometry, else from
+        # an ambiguous known tag's solution nearest the last pose (a camera does not flip).
+        known = [o for o in clear if o.tag_id in self.tags_in_graph]
         T_init: np.ndarray | None = None
         if known:
             best = min(known, key=lambda o: float(np.trace(o.covariance[3:, 3:])))
@@ -216,9 +226,19 @@ class GraphBuilder:
             odo_link = inv_T(self._last_odom) @ inp.T_odom_robot  # type: ignore[operator]
             if T_init is None:
                 T_init = estimate(X(self._last_frame)) @ odo_link
+        if T_init is None and ambiguous and odometry:  # live frames only: a revisited one is not next to the last
+            T_init = self._pose_by_continuity(ambiguous, inp.stamp, estimate)
         if T_init is None:
+            # Nothing of this frame enters the graph: neither may the tags it would have added
+            # (a known tag seen only ambiguously, say); they join with the first frame placed.
+            for t in new_tags:
+                self.tags_in_graph.discard(t)
+                self._T_new.pop(t, None)
+            if self.anchor_tag in new_tags:
+                self.anchor_tag = None
             self._count("not_connected", len(obs))
-            return FrameFactors(graph, values, None, new_tags=new_tags, status="not_connected")
+            return FrameFactors(graph, values, None, status="not_connected")
+        used = list(clear) + self._resolve(ambiguous, T_init, estimate)
 
         values.insert(X(inp.frame), pose3(T_init))
         if odo_link is not None:
@@ -227,19 +247,125 @@ class GraphBuilder:
                     X(self._last_frame), X(inp.frame), pose3(odo_link), odometry_noise(odo_link, self.cfg.odometry)
                 )
             )
-        for o in obs:
+        for o in used:
             if o.tag_id not in self.tags_in_graph:
-                values.insert(L(o.tag_id), pose3(T_init @ o.T_robot_tag))
+                self._T_new[o.tag_id] = T_init @ o.T_robot_tag
+                values.insert(L(o.tag_id), pose3(self._T_new[o.tag_id]))
                 self.tags_in_graph.add(o.tag_id)
                 new_tags.append(o.tag_id)
             graph.add(gtsam.BetweenFactorPose3(X(inp.frame), L(o.tag_id), pose3(o.T_robot_tag), self._obs_noise(o)))
             self.n_obs[o.tag_id] = self.n_obs.get(o.tag_id, 0) + 1
+        for tid in sorted({o.tag_id for o in obs} & set(self.deferred)):
+            new = self._settle_deferred(tid, graph, values, estimate)
+            new_tags += [tid] if new else []
         self.frames_in_graph.append(inp.frame)
+        if odometry:  # a live frame, not a revisited one
+            self._last_placed = (inp.frame, inp.stamp)
         if odometry and inp.T_odom_robot is not None:  # the last frame odometry can link to
             self._last_frame = inp.frame
             self._last_odom = inp.T_odom_robot
         status = "ok" if obs else "odometry_only"
         return FrameFactors(graph, values, T_init, new_tags=new_tags, status=status)
+
+    def _tag_estimate(self, tag_id: int, estimate: Callable[[int], np.ndarray]) -> np.ndarray:
+        return self._T_new[tag_id] if tag_id in self._T_new else estimate(L(tag_id))
+
+    def _pose_by_continuity(
+        self, ambiguous: list[Observation], stamp: float, estimate: Callable[[int], np.ndarray]
+    ) -> np.ndarray | None:
+        """The robot pose one of the two solutions of an ambiguous known tag gives, whichever
+        turns the robot less from the last placed frame (within ``ambiguity_continuity_s``)."""
+        if self._last_placed is None or not 0.0 <= stamp - self._last_placed[1] <= self.cfg.backend.ambiguity_continuity_s:
+            return None
+        candidates = [o for o in ambiguous if o.tag_id in self.tags_in_graph]
+        if not candidates:
+            return None
+        o = min(candidates, key=lambda o: float(np.trace(o.covariance[3:, 3:])))
+        T_last = estimate(X(self._last_placed[0]))
+        T_tag = self._tag_estimate(o.tag_id, estimate)
+        poses = [T_tag @ inv_T(o.T_robot_tag), T_tag @ inv_T(o.T_robot_tag_alt)]  # type: ignore[arg-type]
+        return min(poses, key=lambda T: rotation_angle(T_last[:3, :3].T @ T[:3, :3]))
+
+    def _resolve(
+        self, ambiguous: list[Observation], T_world_robot: np.ndarray, estimate: Callable[[int], np.ndarray]
+    ) -> list[Observation]:
+        """Each ambiguous observation of a tag in the map as the solution nearer the pose its
+        tag and this robot pose predict, unless the two are within ``ambiguity_min_deg`` of each
+        other (then the best-fitting one); one of a tag not in the map yet is left out (it must
+        not initialise the tag) and counted."""
+        out = []
+        min_angle = np.radians(self.cfg.backend.ambiguity_min_deg)
+        for o in ambiguous:
+            self.ambiguity["ambiguous"] += 1
+            if o.tag_id not in self.tags_in_graph:
+                self.deferred.setdefault(o.tag_id, []).append((o, T_world_robot))
+                continue
+            R_alt = o.T_robot_tag_alt[:3, :3]  # type: ignore[index]
+            if rotation_angle(o.T_robot_tag[:3, :3].T @ R_alt) < min_angle:
+                # two solutions this close: the prediction's own error could pick either, and
+                # picking the one nearer the current estimate would feed that estimate's bias
+                self.ambiguity["kept_best"] += 1
+                out.append(o)
+                continue
+            T_pred = inv_T(T_world_robot) @ self._tag_estimate(o.tag_id, estimate)
+            d_best = rotation_angle(T_pred[:3, :3].T @ o.T_robot_tag[:3, :3])
+            d_alt = rotation_angle(T_pred[:3, :3].T @ R_alt)
+            if d_alt < d_best:
+                self.ambiguity["switched"] += 1
+                out.append(o.flipped())
+            else:
+                self.ambiguity["kept_best"] += 1
+                out.append(o)
+        return out
+
+    def _settle_deferred(
+        self, tag_id: int, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, estimate: Callable[[int], np.ndarray]
+    ) -> bool:
+        """Ambiguous sightings of a tag that was not in the map when they came: once the tag is
+        in it, each takes the solution nearer the tag's estimate; before that, once two of them
+        agree on one solution each (the wrong ones of different views disagree: each mirrors the
+        tag about its own line of sight), the tag is initialised from them. Their factors join
+        the graph then. Returns whether the tag was added here."""
+        views = self.deferred[tag_id]
+        min_angle = np.radians(self.cfg.backend.ambiguity_min_deg)
+        if tag_id in self.tags_in_graph:
+            T_tag = self._tag_estimate(tag_id, estimate)
+            flips = []
+            for o, T_wr in views:
+                T_pred = inv_T(T_wr) @ T_tag
+                d_best = rotation_angle(T_pred[:3, :3].T @ o.T_robot_tag[:3, :3])
+                d_alt = rotation_angle(T_pred[:3, :3].T @ o.T_robot_tag_alt[:3, :3])  # type: ignore[index]
+                flips.append(d_alt < d_best)
+            added = False
+        else:
+            if len(views) < 2:
+                return False
+            cands = [[T_wr @ o.T_robot_tag, T_wr @ o.T_robot_tag_alt] for o, T_wr in views]  # type: ignore[operator]
+            scores = []
+            for s0 in (0, 1):
+                ref = cands[0][s0]
+                picks = [min((0, 1), key=lambda j: rotation_angle(ref[:3, :3].T @ c[j][:3, :3])) for c in cands[1:]]
+                spread = [rotation_angle(ref[:3, :3].T @ c[j][:3, :3]) for c, j in zip(cands[1:], picks)]
+                scores.append((float(np.mean(spread)), [s0, *picks]))
+            (good, picks), (bad, _) = sorted(scores, key=lambda x: x[0])
+            if not (good < max(min_angle, 0.5 * bad)):
+                return False  # the views do not tell the solutions apart yet
+            flips = [bool(j) for j in picks]
+            chosen = [o.flipped() if f else o for (o, _), f in zip(views, flips)]
+            first = min(range(len(views)), key=lambda k: float(np.trace(chosen[k].covariance[3:, 3:])))
+            T_tag = views[first][1] @ chosen[first].T_robot_tag
+            values.insert(L(tag_id), pose3(T_tag))
+            self.tags_in_graph.add(tag_id)
+            self._T_new[tag_id] = T_tag
+            added = True
+        for (o, _), flip in zip(views, flips):
+            o = o.flipped() if flip else o
+            graph.add(gtsam.BetweenFactorPose3(X(o.frame), L(tag_id), pose3(o.T_robot_tag), self._obs_noise(o)))
+            self.n_obs[tag_id] = self.n_obs.get(tag_id, 0) + 1
+            self.ambiguity["switched" if flip else "kept_best"] += 1
+            self.ambiguity["resolved_later"] = self.ambiguity.get("resolved_later", 0) + 1
+        del self.deferred[tag_id]
+        return added
 
     def _add_tag_prior(
         self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, tag_id: int, T: np.ndarray, s_rot: float, s_trans: float
@@ -273,6 +399,11 @@ class GraphBuilder:
                 observations=self.n_obs.get(tid, 0),
             )
         traj = {f: values.atPose3(X(f)).matrix() for f in self.frames_in_graph}
+        left = sum(len(v) for v in self.deferred.values())
+        if left:
+            self.ambiguity["unresolved"] += left
+            self._count("ambiguous_unresolved", left)
+            self.deferred.clear()
         single = sorted(t for t, n in self.n_obs.items() if n == 1)
         if single:
             log.warning(
@@ -286,6 +417,7 @@ class GraphBuilder:
             rejected=dict(self.rejected),
             left_out_tags=sorted(self.seen - self.tags_in_graph),
             anchor_tag=self.anchor_tag,
+            ambiguity=dict(self.ambiguity),
         )
 
 

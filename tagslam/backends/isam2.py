@@ -43,6 +43,7 @@ class ISAM2Backend:
         # Everything added so far, to re-seed a QR iSAM2 if Cholesky fails.
         self._all_factors = gtsam.NonlinearFactorGraph()
         self._all_initial = gtsam.Values()
+        self.polish: dict = {}
 
     def _make_isam(self, factorization: str) -> gtsam.ISAM2:
         params = gtsam.ISAM2Params()
@@ -100,18 +101,56 @@ class ISAM2Backend:
         return FrameOutput(inp.frame, T, _ms(t0), ff.new_tags, ff.status)
 
     def finish(self) -> Estimates:
+        """The smoothed estimate; with ``backend.polish``, re-solved once more with
+        Levenberg-Marquardt from it over the whole graph (iSAM2 takes one Gauss-Newton step per
+        update and relinearises only past its threshold, so late or tiny tags may not settle).
+        ``self.polish`` says what that changed."""
         try:
             values = self._isam.calculateEstimate()
         except RuntimeError as exc:
             raise explain_gtsam_error(exc) from None
-        error = float(self._isam.getFactorsUnsafe().error(values)) if values.size() else None
+        graph = self._isam.getFactorsUnsafe()
+        error = float(graph.error(values)) if values.size() else None
+        marginals = None
+        b = self._cfg.backend
+        n_factors = int(self._all_factors.size())
+        if b.polish and values.size() and n_factors <= b.polish_max_factors:
+            params = gtsam.LevenbergMarquardtParams()
+            params.setMaxIterations(b.batch_max_iterations)
+            try:
+                polished = gtsam.LevenbergMarquardtOptimizer(self._all_factors, values, params).optimize()
+                after = float(self._all_factors.error(polished))
+            except RuntimeError as exc:
+                log.warning("final polish failed (%s): keeping the iSAM2 estimate", explain_gtsam_error(exc))
+                polished, after = None, None
+            if polished is not None and after < float(self._all_factors.error(values)):
+                shift = max(
+                    (float(np.linalg.norm(polished.atPose3(L(t)).translation() - values.atPose3(L(t)).translation()))
+                     for t in self._builder.tags_in_graph),
+                    default=0.0,
+                )
+                self.polish = {"ran": True, "error_before": error, "error_after": after, "max_tag_shift_m": shift}
+                values, error = polished, after
+                if b.covariances:
+                    try:
+                        marginals = gtsam.Marginals(self._all_factors, values)
+                    except RuntimeError as exc:
+                        log.warning("no marginals after the polish (%s)", explain_gtsam_error(exc))
+            else:
+                self.polish = {"ran": True, "error_before": error, "error_after": error, "max_tag_shift_m": 0.0}
+        elif b.polish:
+            self.polish = {"ran": False, "why": f"{n_factors} factors > backend.polish_max_factors"}
 
         def cov(tid: int) -> np.ndarray | None:
-            if not self._cfg.backend.covariances:
+            if not b.covariances:
                 return None
+            if marginals is not None:
+                return safe_marginal(marginals.marginalCovariance, L(tid), f"tag {tid}")
             return safe_marginal(self._isam.marginalCovariance, L(tid), f"tag {tid}")
 
-        return self._builder.estimates(values, error, cov)
+        est = self._builder.estimates(values, error, cov)
+        est.polish = dict(self.polish)
+        return est
 
 
 def _ms(t0: float) -> float:

@@ -236,7 +236,7 @@ def camera_from_matrix_txt(path: Path, width: int, height: int, name: str = "cam
     if K.shape != (3, 3):
         raise CalibrationError(f"{path}: K must be 3x3, got shape {K.shape[0]}x{K.shape[1]}")
     intrinsics = _K_intrinsics(path, K, "K")
-    return _camera(path, name, int(width), int(height), intrinsics, (), RADTAN, np.eye(4))
+    return make_camera(path, name, int(width), int(height), intrinsics, (), RADTAN, np.eye(4))
 
 
 def read_camera_poses(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray | None]]:
@@ -349,7 +349,7 @@ def _read_camchain(path: Path, data: dict) -> dict[str, CameraCalibration]:
                 no_extrinsics.append(name)
         T_robot_cam[:3, :3] = orthonormalize(T_robot_cam[:3, :3])
 
-        camera = _camera(path, name, int(w), int(h), intrinsics, coeffs, dist_model, T_robot_cam)
+        camera = make_camera(path, name, int(w), int(h), intrinsics, coeffs, dist_model, T_robot_cam)
         extra = {k: v for k, v in d.items() if k not in _CAMCHAIN_USED}
         for k in extra:
             if k not in _CAMCHAIN_KNOWN_UNUSED:
@@ -400,7 +400,7 @@ def _read_camera_info(path: Path, data: dict) -> dict[str, CameraCalibration]:
     coeffs = _numbers(path, _require(path, dist, "data", "distortion_coefficients"), where, None)
     coeffs = _trim_coefficients(path, coeffs, model, where)
     intrinsics = _K_intrinsics(path, K, "camera_matrix")
-    camera = _camera(path, name, int(w), int(h), intrinsics, coeffs, model, np.eye(4))
+    camera = make_camera(path, name, int(w), int(h), intrinsics, coeffs, model, np.eye(4))
     extra = {k: v for k, v in data.items() if k not in _CAMERA_INFO_USED}
     _warn_unknown(
         path,
@@ -485,7 +485,7 @@ def _read_opencv(path: Path) -> dict[str, CameraCalibration]:
         _, n_node = node("camera_name")
         name = (n_node.string() if n_node is not None and n_node.isString() else "") or "cam0"
         intrinsics = _K_intrinsics(path, K, k_name or "K")
-        camera = _camera(path, name, int(w), int(h), intrinsics, coeffs, model, np.eye(4))
+        camera = make_camera(path, name, int(w), int(h), intrinsics, coeffs, model, np.eye(4))
         extra = {k: _fs_value(fs.getNode(k)) for k in keys if k not in _OPENCV_USED}
     finally:
         fs.release()
@@ -585,7 +585,7 @@ def _trim_coefficients(path: Path, coeffs: list[float], model: str, where: str) 
     return coeffs
 
 
-def _camera(
+def make_camera(
     path: Path,
     name: str,
     width: int,
@@ -595,6 +595,7 @@ def _camera(
     model: str,
     T_robot_cam: np.ndarray,
 ) -> CameraModel:
+    """A CameraModel, or a one-line CalibrationError that names ``path``."""
     fx, fy, cx, cy = intrinsics
     try:
         return CameraModel(

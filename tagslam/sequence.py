@@ -117,23 +117,9 @@ def camera_from_dict(d: Any, path: Path) -> CameraModel:
         height = int(_get(d, "height", path, "camera."))
     except (TypeError, ValueError):
         raise SequenceError(f"{path}: camera.width and camera.height must be integers") from None
-    from .errors import CalibrationError
+    from .calibration import make_camera
 
-    try:
-        return CameraModel(
-            name=str(d.get("name", "cam0")),
-            width=width,
-            height=height,
-            fx=fx,
-            fy=fy,
-            cx=cx,
-            cy=cy,
-            distortion=tuple(dist),
-            T_robot_cam=T,
-            distortion_model=model,
-        )
-    except CalibrationError as exc:
-        raise SequenceError(f"{path}: {exc}") from None
+    return make_camera(path, str(d.get("name", "cam0")), width, height, (fx, fy, cx, cy), tuple(dist), model, T)
 
 
 def tagspec_from_dict(d: Any, path: Path) -> TagSpec:

@@ -9,7 +9,7 @@ same 1 px corner noise, but with different noise models (TagSLAM's corner factor
 pose factors from the corner Jacobian) and kernels. Their answers should then differ by a fraction
 of the estimate's own uncertainty: we require every tag within 3 of tagslam's marginal standard
 deviations (largest axis) plus 1 mm of rounding, and within 1 degree. Measured (2026-12): test_1
-0.55 cm (1.2 sigma), test_16 0.04 cm (0.1 sigma).
+0.64 cm (1.5 sigma), test_16 0.04 cm (0.1 sigma).
 """
 
 from __future__ import annotations
@@ -72,7 +72,7 @@ def test_tag_poses_agree_with_tagslam(results, case):
     i, j = associate(stamps, rs)
     assert len(i) >= 0.95 * len(rs)
     rmse = float(np.sqrt(np.mean(np.sum((T[i, :3, 3] - RT[j, :3, 3]) ** 2, axis=1))))
-    assert rmse < 0.03, (case, rmse)  # measured 1.8 cm (test_1), 0.2 cm (test_16)
+    assert rmse < 0.03, (case, rmse)  # measured 1.7 cm (test_1), 0.4 cm (test_16)
 
 
 def test_rig_without_extrinsic_is_named_and_left_out(results, caplog):

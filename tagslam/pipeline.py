@@ -28,6 +28,7 @@ from .evaluate import (
     EVALUATION_FILE,
     Estimate,
     Evaluation,
+    GroundTruth,
     evaluate,
     load_groundtruth,
     sequence_digest,
@@ -55,6 +56,7 @@ class Result:
     out: Path | None = None
     frame_status: dict[int, str] = field(default_factory=dict)
     evaluation: Evaluation | None = None
+    groundtruth: GroundTruth | None = None
 
     def stamps(self, frames: list[int]) -> np.ndarray:
         by_index = {f.index: f.stamp for f in self.sequence.frames}
@@ -187,7 +189,7 @@ def optimize(
         ),
     }
     result = Result(seq, cfg, est, online, report, frame_status=status)
-    result.evaluation = evaluate_against_groundtruth(result)
+    result.evaluation, result.groundtruth = evaluate_against_groundtruth(result)
     if result.evaluation is not None:
         report["groundtruth"] = {k: v for k, v in result.evaluation.metrics.items() if k != "method"}
     report["timings"]["total_s"] = time.perf_counter() - t_start
@@ -243,17 +245,18 @@ def as_estimate(result: Result) -> Estimate:
     )
 
 
-def evaluate_against_groundtruth(result: Result) -> Evaluation | None:
-    """The evaluation of :mod:`tagslam.evaluate`, when the sequence has a ground-truth trajectory."""
+def evaluate_against_groundtruth(result: Result) -> tuple[Evaluation | None, GroundTruth | None]:
+    """The evaluation of :mod:`tagslam.evaluate` and the ground truth it used, when the sequence
+    has a ground-truth trajectory; ``(None, None)`` otherwise."""
     gt_dir = result.sequence.groundtruth_dir
     if gt_dir is None or not (gt_dir / "trajectory.tum").is_file():
-        return None
+        return None, None
     gt = load_groundtruth(gt_dir)
     est = as_estimate(result)
     if len(est.stamps) == 0:
         log.warning("%s: no robot pose was estimated; nothing to evaluate", result.sequence.root)
-        return None
-    return evaluate(est, gt)
+        return None, gt
+    return evaluate(est, gt), gt
 
 
 def write_result(result: Result, out: Path, plots: bool = True) -> None:
@@ -277,9 +280,8 @@ def write_result(result: Result, out: Path, plots: bool = True) -> None:
         for name, (st, T) in result.sequence.baselines.items():  # e.g. /amcl_pose, for compare
             write_tum(stage / f"baseline_{name}.tum", st, T)
             written.add(f"baseline_{name}.tum")
-        if result.evaluation is not None:
-            gt = load_groundtruth(result.sequence.groundtruth_dir)  # type: ignore[arg-type]
-            written |= {p.name for p in write_evaluation(stage, result.evaluation, gt, plots=plots)}
+        if result.evaluation is not None and result.groundtruth is not None:
+            written |= {p.name for p in write_evaluation(stage, result.evaluation, result.groundtruth, plots=plots)}
     for name in (EVALUATION_FILE, *PLOT_FILES):
         if name not in written and (out / name).is_file():
             (out / name).unlink()

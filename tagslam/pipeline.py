@@ -176,6 +176,7 @@ def optimize(
             "total_s": time.perf_counter() - t_start,
         },
         "graph_error": finite_or_none(est.graph_error),
+        "least_constrained_tags": least_constrained(est, 5),
         # planar ambiguity: observations flagged (observation.ambiguity_ratio), and what the
         # backend did with those of the frames it placed (the chain, as the paper, ignores it)
         "polish": est.polish or None,
@@ -197,6 +198,18 @@ def optimize(
         result.out = Path(out)
         write_result(result, Path(out), plots=plots)
     return result
+
+
+def least_constrained(est: Estimates, n: int) -> list[dict[str, Any]]:
+    """The ``n`` tags with the largest marginal position sigma (largest axis, m), worst first."""
+    rows = []
+    for t, e in est.tags.items():
+        if e.covariance is None:
+            continue
+        sigma = float(np.sqrt(max(np.linalg.eigvalsh(np.asarray(e.covariance)[3:, 3:]).max(), 0.0)))
+        rot = float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(np.asarray(e.covariance)[:3, :3]).max(), 0.0))))
+        rows.append({"tag": t, "sigma_position_m": sigma, "sigma_rotation_deg": rot, "observations": e.observations})
+    return sorted(rows, key=lambda r: -r["sigma_position_m"])[:n]
 
 
 def apply_tags_config(seq: Sequence, cfg: Config) -> Sequence:

@@ -71,6 +71,18 @@ def format_summary(report: dict[str, Any]) -> str:
     rejected = c.get("rejected") or {}
     if rejected:
         lines.append("rejected: " + ", ".join(f"{k} {v}" for k, v in sorted(rejected.items())))
+    weak = report.get("least_constrained_tags") or []
+    if weak:
+        lines.append(
+            "least constrained tags (largest position sigma): "
+            + ", ".join(f"{w['tag']} ({100 * w['sigma_position_m']:.1f} cm, {w['observations']} obs)" for w in weak[:3])
+        )
+    amb = report.get("ambiguity") or {}
+    if amb.get("flagged"):
+        lines.append(
+            f"ambiguous poses: {amb['flagged']} flagged; {amb.get('switched', 0)} took the other solution, "
+            f"{amb.get('unresolved', 0)} left out"
+        )
     if c.get("left_out_tags"):
         lines.append("left out (not connected to the map): tags " + ", ".join(map(str, c["left_out_tags"])))
     return "\n".join(lines)

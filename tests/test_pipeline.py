@@ -69,3 +69,10 @@ def test_same_input_same_result(corridor):
     a, b = optimize(corridor, cfg), optimize(corridor, cfg)
     for tid in a.estimates.tags:
         assert np.array_equal(a.estimates.tags[tid].T_world_tag, b.estimates.tags[tid].T_world_tag)
+
+
+def test_report_names_the_least_constrained_tags(results):
+    weak = results["isam2"].report["least_constrained_tags"]
+    sig = [w["sigma_position_m"] for w in weak]
+    assert 1 <= len(weak) <= 5 and sig == sorted(sig, reverse=True) and sig[0] > 0
+    assert results["chain"].report["least_constrained_tags"] == []  # the chain has no covariances

@@ -159,7 +159,7 @@ def test_pytagmapper_table_is_mapped_with_a_small_reprojection_error(tmp_path):
 
 def test_dt_apriltags_frames_are_detected_and_each_pose_fits(tmp_path):
     """10 rectified frames; the tags move between frames (the same pair's distance varies
-    0.1-0.9 m), so they are no map: each frame's tag poses are checked on their own."""
+    0.1-1.5 m), so they are no map: each frame's tag poses are checked on their own."""
     src = shared_data("dt_apriltags")
     import yaml
 

@@ -15,7 +15,7 @@ observation:
   min_sigma_trans: 1.0e-4
   max_reprojection_error_px: 4.0
   min_tag_area_px: 100.0
-  ambiguity_ratio: 0.3      # best/other IPPE reprojection error at or above this: ambiguous (1: off)
+  ambiguity_ratio: 1.0      # best/other IPPE reprojection error at or above this: ambiguous (1: off; 0.3 helps at <= 0.3 px, hurts at 1 px: README)
 odometry:
   use: true
   alpha1: 0.008             # rot from rot   (AMCL odom_alpha1, as variances per rad^2 / m^2)

@@ -64,7 +64,7 @@ class ObservationConfig:
     min_sigma_trans: float = 1e-4
     max_reprojection_error_px: float = 4.0
     min_tag_area_px: float = 100.0
-    ambiguity_ratio: float = 0.3
+    ambiguity_ratio: float = 1.0
 
 
 @dataclass

@@ -133,7 +133,8 @@ def test_nan_corners_and_single_sighting_and_disconnected_tags(short_det_seq, tm
     (seq / "frames.csv").write_text((seq / "frames.csv").read_text() + f"{last + 1},{999.0},\n")
     extra += [f"{last + 1},50,100,100,160,100,160,160,100,160", f"{last + 1},51,300,100,360,100,360,160,300,160"]
     det.write_text("\n".join(lines + extra) + "\n")
-    assert run_cli("optimize", seq, "--backend", "isam2", "--set", "odometry.use=false", "--out", tmp_path / "o", "--no-progress") == 0
+    assert run_cli("optimize", seq, "--backend", "isam2", "--set", "odometry.use=false", "--set", "observation.ambiguity_ratio=0.3",
+                   "--out", tmp_path / "o", "--no-progress") == 0
     report = json.loads((tmp_path / "o" / "report.json").read_text())
     # 43 and 44 are seen once, as small near-frontal squares: a sighting whose two IPPE solutions
     # fit about equally well, of a tag never seen again, is left out (counted), not guessed

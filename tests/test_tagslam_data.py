@@ -9,7 +9,7 @@ same 1 px corner noise, but with different noise models (TagSLAM's corner factor
 pose factors from the corner Jacobian) and kernels. Their answers should then differ by a fraction
 of the estimate's own uncertainty: we require every tag within 3 of tagslam's marginal standard
 deviations (largest axis) plus 1 mm of rounding, and within 1 degree. Measured (2026-12): test_1
-0.64 cm (1.5 sigma), test_16 0.04 cm (0.1 sigma).
+0.53 cm (1.1 sigma), test_16 0.03 cm (0.1 sigma).
 """
 
 from __future__ import annotations

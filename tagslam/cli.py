@@ -29,8 +29,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
         overrides=overrides_to_dict(args.set) or None,
         progress=not args.no_progress,
+        faults=args.faults,
     )
-    print(f"wrote sequence {out}")
+    print(f"wrote sequence {out}" + (f" (faults in {out / 'faults.json'})" if (out / "faults.json").is_file() else ""))
     return 0
 
 
@@ -152,6 +153,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--detections-only", action="store_true", help="project corners with pixel noise, no images")
     s.add_argument("--overwrite", action="store_true", help="replace an existing sequence folder")
     s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario value")
+    s.add_argument(
+        "--faults",
+        metavar="SPEC",
+        help="inject faults, e.g. 'wrong_id=0.05,flip=0.1,moved_tag=1,duplicate_id=1,blur=0.05,dark=0.02,"
+        "drop=0.05,dup_in_frame=0.02,odom_slip=3' (rates of detections/frames, counts); see tagslam.faults",
+    )
     s.add_argument("--no-progress", action="store_true")
     s.set_defaults(func=cmd_simulate)
 

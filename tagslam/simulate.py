@@ -10,6 +10,8 @@ truth beside it::
     groundtruth/stops.csv              the marked stop positions (scenarios with stops)
     groundtruth/scenario.resolved.yaml the scenario as run, with seed and mode; it can be
                                        passed back as ``scenario`` to repeat the run
+    faults.json                        with ``faults``: every injected fault (tagslam.faults);
+                                       groundtruth/ then still holds the true, unfaulted world
 
 Frames: world in metres, z up; robot REP-103 (x forward, y left, z up); camera OpenCV optical;
 tag frame at the centre of the black square, x right, y up, z out of the face (size = edge of
@@ -125,6 +127,8 @@ Scenario YAML schema (every key optional; defaults in brackets; unknown keys are
       jpeg_quality: null               # 1..100: save JPEG instead of PNG
     simulation: {}                     # informational (seed, mode, ...): written in
                                        # scenario.resolved.yaml, ignored when read
+    faults: null                       # {key: value} of tagslam.faults (wrong_id: 0.05, ...);
+                                       # the ``faults`` argument / --faults overrides it per key
 
 ``overrides`` (a nested dict) are merged into the scenario before it is checked; lists are
 replaced whole.
@@ -149,7 +153,8 @@ import yaml
 from .camera import CameraModel
 from .config import dataclass_from_dict, merge_dicts
 from .errors import CalibrationError, ConfigError, SequenceError
-from .formats import write_tags_yaml, write_tum, write_yaml
+from .faults import FAULTS_FILE, FaultPlan, FaultSpec, plan_faults, resolve_fault_spec
+from .formats import write_json, write_tags_yaml, write_tum, write_yaml
 from .geometry import inv_T, make_T, rot_z, rpy_to_R, so3_exp
 from .records import Detection, FrameInfo, TagEstimate, TagSpec
 from .render import RenderOptions
@@ -171,6 +176,7 @@ R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 # Purposes of the random streams: SeedSequence(seed, spawn_key=(purpose, ...)).
 _RNG_WORLD, _RNG_TRAJECTORY, _RNG_ODOMETRY, _RNG_PIXELS, _RNG_RENDER, _RNG_FRAME = range(6)
+_RNG_FAULTS = 6  # tagslam.faults: its own streams, so a faulted run's clean part is unchanged
 _CHUNK_FRAMES = 1024
 
 
@@ -293,6 +299,7 @@ class Scenario:
     detections: DetectionsSpec = field(default_factory=DetectionsSpec)
     render: RenderOptions = field(default_factory=RenderOptions)
     simulation: dict[str, Any] | None = None
+    faults: dict[str, Any] | None = None
 
 
 def _numbers(values: list[float], n: int, key: str) -> list[float]:
@@ -497,6 +504,8 @@ def scenario_to_dict(s: Scenario) -> dict[str, Any]:
     d["trajectory"] = {k: v for k, v in d["trajectory"].items() if v is not None}
     if d.get("simulation") is None:
         d.pop("simulation", None)
+    if d.get("faults") is None:
+        d.pop("faults", None)
     return d
 
 
@@ -934,6 +943,7 @@ def simulate(
     overwrite: bool = False,
     overrides: dict | None = None,
     progress: bool = False,
+    faults: str | dict | FaultSpec | None = None,
 ) -> Path:
     """Simulate ``scenario`` into the sequence folder ``out`` and return its path.
 
@@ -941,7 +951,9 @@ def simulate(
     unchanged). ``detections_only`` writes ``detections.csv`` (exact projection plus
     ``detections.pixel_sigma`` Gaussian noise) instead of rendering images. The folder is
     written beside ``out`` and renamed into place at the end; an existing non-empty ``out`` is
-    an error unless ``overwrite``.
+    an error unless ``overwrite``. ``faults`` (a :mod:`tagslam.faults` SPEC string, a mapping or
+    a FaultSpec, over the scenario's ``faults:``) injects faults and writes ``faults.json``;
+    without any, the output is that of the clean run.
     """
     out = Path(out)
     if frames is not None and frames < 1:
@@ -951,6 +963,10 @@ def simulate(
     seed = int(seed)
     src = scenario_path(scenario)
     scn = load_scenario(src, overrides)
+    fault_spec = resolve_fault_spec(scn.faults, faults)
+    if fault_spec.odom_slip and not (scn.odometry.enabled and scn.trajectory.type == "path"):
+        raise ConfigError(f"faults.odom_slip: scenario {scn.name} has no wheel odometry to slip")
+    scn.faults = fault_spec.to_dict() if fault_spec.active else None
     _check_out(out, overwrite)
     if frames is not None:
         scn.max_frames = min(scn.max_frames, frames)
@@ -974,10 +990,10 @@ def simulate(
         raise SequenceError(f"{out}: cannot write the sequence here ({exc.strerror or exc})") from None
     try:
         mode = "detections" if detections_only else "images"
-        counts = _write_observations(
-            tmp, scn, world, camera, traj, T_world_cam, seed, detections_only, progress
+        counts, plan = _write_observations(
+            tmp, scn, world, camera, traj, T_world_cam, seed, detections_only, progress, fault_spec
         )
-        _write_common(tmp, scn, world, camera, traj, seed, counts, mode, src, frames)
+        _write_common(tmp, scn, world, camera, traj, seed, counts, mode, src, frames, plan)
         if out.exists():
             trash = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
             out.rename(trash)
@@ -1010,8 +1026,10 @@ def _write_observations(
     seed: int,
     detections_only: bool,
     progress: bool,
-) -> np.ndarray:
-    """frames.csv, images/ or detections.csv, groundtruth/corners.csv; returns visible counts (N,)."""
+    fault_spec: FaultSpec | None = None,
+) -> tuple[np.ndarray, FaultPlan | None]:
+    """frames.csv, images/ or detections.csv, groundtruth/corners.csv; returns visible counts
+    (N,) and the fault plan (None without faults). corners.csv is the clean world's."""
     n = len(traj.stamps)
     counts = np.zeros(len(world.tag_ids), int)
     exact_rows: list[Detection] = []
@@ -1031,13 +1049,26 @@ def _write_observations(
                 noisy = uv[f_local, j] + noise[f_local, j]
                 noisy_rows.append(Detection(frame=f, tag_id=tag_id, corners_px=noisy))
     write_detections_csv(root / "groundtruth" / "corners.csv", exact_rows)
+    plan = None
+    if fault_spec is not None and fault_spec.active:
+        plan = plan_faults(
+            fault_spec,
+            np.random.SeedSequence(seed, spawn_key=(_RNG_FAULTS,)),
+            world,
+            camera,
+            T_world_cam,
+            traj.T_world_robot,
+            traj.stamps,
+            scn.detections,
+            exact_rows,
+        )
     if detections_only:
-        write_detections_csv(root / "detections.csv", noisy_rows)
+        write_detections_csv(root / "detections.csv", plan.detections(noisy_rows) if plan else noisy_rows)
         infos = [FrameInfo(index=i, stamp=float(t), image=None) for i, t in enumerate(traj.stamps)]
     else:
-        infos = _render_images(root, scn, world, camera, traj, T_world_cam, seed, progress)
-    write_frames_csv(root / "frames.csv", infos, root)
-    return counts
+        infos = _render_images(root, scn, world, camera, traj, T_world_cam, seed, progress, plan)
+    write_frames_csv(root / "frames.csv", plan.frames(infos) if plan else infos, root)
+    return counts, plan
 
 
 def _render_images(
@@ -1049,6 +1080,7 @@ def _render_images(
     T_world_cam: np.ndarray,
     seed: int,
     progress: bool,
+    plan: FaultPlan | None = None,
 ) -> list[FrameInfo]:
     from tqdm import tqdm
 
@@ -1073,11 +1105,18 @@ def _render_images(
                 range(sl.stop - sl.start), desc="render", unit="frame", disable=not progress, leave=False
             ):
                 f = sl.start + f_local
+                if plan is not None and not plan.keeps_frame(f):
+                    continue  # a dropped frame: no image
                 keep = unoccluded[f_local]
                 T_cam_tag = inv_T(T_world_cam[f]) @ world.T_world_tag[keep]
                 stamp = float(traj.stamps[f])
                 rng = _rng(seed, _RNG_FRAME, f)
-                img = renderer.render(world.tag_ids[keep], world.sizes[keep], T_cam_tag, stamp, rng)
+                ids, sizes = world.tag_ids[keep], world.sizes[keep]
+                if plan is not None:
+                    ids, sizes, T_cam_tag = plan.render_tags(f, ids, sizes, T_cam_tag)
+                img = renderer.render(ids, sizes, T_cam_tag, stamp, rng)
+                if plan is not None:
+                    img = plan.image(f, img, scn.render.noise_sigma)
                 path = images / f"{f:06d}{ext}"
                 pending.append(pool.submit(save, path, img))
                 if len(pending) > 8:  # bound the images waiting to be encoded
@@ -1099,6 +1138,7 @@ def _write_common(
     mode: str,
     src: Path,
     frames: int | None,
+    plan: FaultPlan | None = None,
 ) -> None:
     sizes = {
         int(i): float(s)
@@ -1116,6 +1156,8 @@ def _write_common(
     )
     if scn.odometry.enabled and traj.planar_xy_yaw is not None:
         T_odom_robot = simulate_odometry(traj.planar_xy_yaw, scn.odometry, _rng(seed, _RNG_ODOMETRY))
+        if plan is not None:
+            T_odom_robot = plan.odometry(T_odom_robot)
         write_odometry_csv(root / "odometry.csv", traj.stamps, T_odom_robot)
     gt = root / "groundtruth"
     write_tum(gt / "trajectory.tum", traj.stamps, traj.T_world_robot)
@@ -1147,3 +1189,5 @@ def _write_common(
         "source": str(src),
     }
     write_yaml(gt / "scenario.resolved.yaml", resolved)
+    if plan is not None:
+        write_json(root / FAULTS_FILE, {"seed": seed, **plan.to_json()})

@@ -1,15 +1,18 @@
-"""Tag detection: OpenCV's ArUco detector over a sequence's images, cached per settings.
+"""Tag detection over a sequence's images, cached per settings.
 
-Corners are returned as OpenCV gives them: top-left, top-right, bottom-right, bottom-left of the
-upright marker, in *distorted* pixels (origin at the centre of the top-left pixel), which is
+Two engines (``detector.engine``): OpenCV's ArUco detector (every family), and the AprilTag 3
+library (:mod:`tagslam.detect_apriltag3`, optional, AprilTag families only). Whichever found
+them, corners are returned in OpenCV's order: top-left, top-right, bottom-right, bottom-left of
+the upright marker, in *distorted* pixels (origin at the centre of the top-left pixel), which is
 the order :mod:`tagslam.observe` hands to ``SOLVEPNP_IPPE_SQUARE``.
 
 Detections are cached per sequence and detector settings (hloc's "skip what exists"):
 ``<cache_dir>/detections-<key>.csv`` in the ``detections.csv`` format plus a JSON sidecar
 ``detections-<key>.json`` (unreadable frames, dropped duplicates). The key is the SHA-1 of the
-settings that change what is detected (family, border bits, corner refinement, the tuned
-thresholding below, the OpenCV version) and of every image's relative path, size and
-``mtime_ns``: touching an image or changing a setting re-detects; changing ``workers`` does not.
+settings that change what is detected (engine, family, border bits, corner refinement, the
+engine's own parameters and version: for OpenCV the tuned thresholding below) and of every
+image's relative path, size and ``mtime_ns``: touching an image or changing a setting
+re-detects; changing ``workers`` does not.
 """
 
 from __future__ import annotations
@@ -30,9 +33,13 @@ import numpy as np
 from tqdm import tqdm
 
 from .config import CORNER_REFINEMENTS, DetectorConfig
+from .corner_orders import CORNER_ORDERS
 from .corners import refine_corners_from_edges
+from .detect_apriltag3 import AprilTag3Detector
+from .detect_apriltag3 import ORDER as APRILTAG3_ORDER
+from .detect_apriltag3 import library_version as apriltag3_version
 from .errors import ConfigError, DetectionError
-from .families import aruco_dictionary
+from .families import aruco_dictionary, check_family
 from .formats import atomic_write_text
 from .records import Detection, Sequence
 from .sequence import read_detections_csv, write_detections_csv
@@ -72,29 +79,47 @@ TUNED_PARAMETERS: dict[str, Any] = {
 APRILTAG_REFINEMENT_OFFSET_PX = 0.5
 
 
-def corner_offset_px(detector: cv2.aruco.ArucoDetector) -> float:
-    """What to subtract from this detector's corners to put them on the pixel-centre grid."""
+# What make_detector returns: one per worker thread, neither is thread-safe.
+Detector = cv2.aruco.ArucoDetector | AprilTag3Detector
+
+
+def corner_offset_px(detector: Detector) -> float:
+    """What to subtract from this detector's corners to put them on the pixel-centre grid
+    (AprilTag 3's are converted by :mod:`tagslam.detect_apriltag3` already)."""
+    if isinstance(detector, AprilTag3Detector):
+        return 0.0
     method = detector.getDetectorParameters().cornerRefinementMethod
     return APRILTAG_REFINEMENT_OFFSET_PX if method == cv2.aruco.CORNER_REFINE_APRILTAG else 0.0
 
 
-def edge_cells(cfg: DetectorConfig, detector: cv2.aruco.ArucoDetector) -> int:
+def edge_cells(cfg: DetectorConfig, detector: Detector) -> int:
     """Cells across the black square when edge refinement is on, else 0."""
     if cfg.corner_refinement != "edges":
         return 0
+    if isinstance(detector, AprilTag3Detector):  # AprilTag 3 reads 1-bit borders only
+        return int(aruco_dictionary(detector.family).markerSize) + 2
     return int(detector.getDictionary().markerSize) + 2 * int(cfg.marker_border_bits)
 
 
-def _markers(
-    detector: cv2.aruco.ArucoDetector, image: np.ndarray, offset: float, cells: int
-) -> list[tuple[int, np.ndarray]]:
-    """(id, 4x2 corners) of every marker, on the pixel-centre grid, edge-refined if ``cells``."""
+def _raw_markers(detector: Detector, image: np.ndarray, offset: float) -> list[tuple[int, np.ndarray]]:
+    """(id, 4x2 corners) as the engine found them, in OpenCV's order on the pixel-centre grid."""
+    if isinstance(detector, AprilTag3Detector):
+        return detector.detect(image)
     corners, ids, _ = detector.detectMarkers(image)
     if ids is None:
         return []
+    return [
+        (int(i), np.asarray(c, dtype=np.float64).reshape(4, 2) - offset)
+        for c, i in zip(corners, np.asarray(ids).reshape(-1))
+    ]
+
+
+def _markers(
+    detector: Detector, image: np.ndarray, offset: float, cells: int
+) -> list[tuple[int, np.ndarray]]:
+    """(id, 4x2 corners) of every marker, on the pixel-centre grid, edge-refined if ``cells``."""
     out = []
-    for c, i in zip(corners, np.asarray(ids).reshape(-1)):
-        c = np.asarray(c, dtype=np.float64).reshape(4, 2) - offset
+    for i, c in _raw_markers(detector, image, offset):
         if cells:
             refined = refine_corners_from_edges(image, c, cells)
             if refined is not None:
@@ -107,14 +132,23 @@ def _resolve_family(cfg: DetectorConfig, family: str) -> str:
     return family if cfg.family == "auto" else cfg.family
 
 
-def make_detector(cfg: DetectorConfig, family: str) -> cv2.aruco.ArucoDetector:
-    """An ``ArucoDetector`` for ``family`` (the sequence's; ``cfg.family`` wins unless "auto")."""
+def make_detector(cfg: DetectorConfig, family: str) -> Detector:
+    """A detector for ``family`` (the sequence's; ``cfg.family`` wins unless "auto"): an
+    ``ArucoDetector``, or for ``engine: apriltag3`` an :class:`AprilTag3Detector`.
+
+    A setting the engine cannot take (a non-AprilTag family for apriltag3, the package not
+    installed) is a one-line :class:`ConfigError`.
+    """
     fam = _resolve_family(cfg, family)
     if cfg.corner_refinement not in _REFINEMENT:
         raise ConfigError(
             f"detector.corner_refinement: '{cfg.corner_refinement}' is not one of "
             f"{', '.join(CORNER_REFINEMENTS)}"
         )
+    if cfg.engine == "apriltag3":
+        check_family(fam)
+        return AprilTag3Detector(cfg, fam)
+    cfg.check(fam)
     params = cv2.aruco.DetectorParameters()
     for name, value in TUNED_PARAMETERS.items():
         setattr(params, name, value)
@@ -127,12 +161,13 @@ def make_detector(cfg: DetectorConfig, family: str) -> cv2.aruco.ArucoDetector:
 
 
 def detect_image(
-    detector: cv2.aruco.ArucoDetector, image_gray: np.ndarray, frame: int, refine_edges_cells: int | None = None
+    detector: Detector, image_gray: np.ndarray, frame: int, refine_edges_cells: int | None = None
 ) -> list[Detection]:
-    """All markers in one greyscale image, sorted by id, as OpenCV returns them.
+    """All markers in one greyscale image, sorted by id, edge-refined if ``refine_edges_cells``
+    (see :func:`edge_cells`).
 
-    Corners are distorted pixels in OpenCV's order (TL, TR, BR, BL). An id seen twice is
-    returned twice: :func:`detect_sequence` drops such pairs.
+    Corners are distorted pixels in OpenCV's order (TL, TR, BR, BL), whichever the engine. An
+    id seen twice is returned twice: :func:`detect_sequence` drops such pairs.
     """
     cells = 0 if refine_edges_cells is None else refine_edges_cells
     out = [
@@ -219,7 +254,7 @@ _Job = tuple[int, str, "str | np.ndarray | None", str]
 _CHUNK = 64  # images decoded ahead of the detectors: bounds memory on a long bag or video
 
 
-def _detect_job(detector: cv2.aruco.ArucoDetector, job: _Job, offset: float = 0.0, cells: int = 0) -> _Raw:
+def _detect_job(detector: Detector, job: _Job, offset: float = 0.0, cells: int = 0) -> _Raw:
     """(frame, camera, [(tag id, 4x2 corners), ...], "") or (frame, camera, None, why)."""
     frame, camera, source, why = job
     if source is None:
@@ -288,15 +323,32 @@ def _run_detection(
 
 
 def detection_settings(cfg: DetectorConfig, family: str) -> dict[str, Any]:
-    """The settings that change what is detected (everything but ``workers`` and ``cache``)."""
+    """The settings that change what is detected: the engine's, not ``workers`` and ``cache``.
+
+    OpenCV's are what they were before there was a choice of engine (so its caches stay valid);
+    AprilTag 3's leave out OpenCV's refinement settings and add its own, the library's version
+    and the corner conversion.
+    """
     d = asdict(cfg)
-    d.pop("workers", None)
-    d.pop("cache", None)
+    for name in ("workers", "cache", "engine", *_APRILTAG3_FIELDS):
+        d.pop(name, None)
     d["family"] = _resolve_family(cfg, family)
+    d["opencv"] = cv2.__version__  # edge refinement samples the image with cv2.remap
+    if cfg.engine == "apriltag3":
+        for name in _OPENCV_FIELDS:
+            d.pop(name, None)
+        d["engine"] = cfg.engine
+        d.update({name: getattr(cfg, name) for name in _APRILTAG3_FIELDS})
+        d["apriltag3_version"] = apriltag3_version()
+        d["apriltag3_order"] = list(CORNER_ORDERS[APRILTAG3_ORDER] or ())
+        return d
     d["tuned"] = dict(TUNED_PARAMETERS)
     d["apriltag_offset_px"] = APRILTAG_REFINEMENT_OFFSET_PX
-    d["opencv"] = cv2.__version__
     return d
+
+
+_APRILTAG3_FIELDS = ("quad_decimate", "quad_sigma", "refine_edges", "decode_sharpening")
+_OPENCV_FIELDS = ("refinement_window", "refinement_max_iterations", "refinement_min_accuracy")
 
 
 def _image_id(root: Path, image: Path | None) -> list[Any]:

@@ -1,0 +1,228 @@
+"""Detection engines (OpenCV, AprilTag 3) and corner refinements on rendered tags of known pose.
+
+Images come from the simulator's renderer (:class:`tagslam.render.MarkerRenderer`) at 320x240,
+so that the exact corners are the projection of each tag's black square. AprilTag 3 tests skip
+when pupil-apriltags (the ``apriltag3`` / ``test`` extra) is not installed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from tagslam.camera import CameraModel
+from tagslam.config import APRILTAG3_FAMILIES, CORNER_REFINEMENTS, DetectorConfig, load_config
+from tagslam.detect import (
+    cache_key,
+    detect_image,
+    detect_sequence,
+    detection_settings,
+    edge_cells,
+    make_detector,
+)
+from tagslam.errors import ConfigError, TagslamError
+from tagslam.geometry import make_T, rot_x, rot_y
+from tagslam.records import FrameInfo, Sequence, TagSpec
+from tagslam.render import MarkerRenderer, RenderOptions
+
+from conftest import shared_data
+
+HAVE_APRILTAG3 = importlib.util.find_spec("pupil_apriltags") is not None
+needs_apriltag3 = pytest.mark.skipif(
+    not HAVE_APRILTAG3, reason="pupil-apriltags (the apriltag3 extra) is not installed"
+)
+
+CAMERA = CameraModel("cam", 320, 240, 300.0, 300.0, 159.5, 119.5, distortion=(0.04, -0.08, 0.001, -0.001, 0.0))
+SIZE = 0.1  # m, black square
+# (id, x, y, z, turn about y, tilt about x): three tags 20-60 px across, seen obliquely
+POSES = [(3, -0.17, -0.06, 0.75, 0.35, 0.0), (11, 0.12, -0.05, 0.8, -0.5, 0.2), (26, 0.0, 0.12, 0.9, 0.1, -0.45)]
+
+
+def rendered(family: str = "tag36h11", seed: int = 0) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+    """A 320x240 image of three tags (blur 0.7 px, noise) and their exact corners, OpenCV order."""
+    Ts, ids = [], []
+    for tag_id, x, y, z, turn, tilt in POSES:
+        R = rot_x(np.pi) @ rot_y(turn) @ rot_x(tilt)  # tag z towards the camera, tag y up
+        Ts.append(make_T(R, np.array([x, y, z])))
+        ids.append(tag_id)
+    T_cam_tag = np.array(Ts)
+    image = MarkerRenderer(CAMERA, family, RenderOptions(), seed=seed).render(
+        np.array(ids), np.full(len(ids), SIZE), T_cam_tag, 0.0, np.random.default_rng(seed)
+    )
+    s = SIZE / 2
+    square = np.array([[-s, s, 0, 1], [s, s, 0, 1], [s, -s, 0, 1], [-s, -s, 0, 1]]).T
+    truth = {}
+    for tag_id, T in zip(ids, T_cam_tag):
+        uv, _ = CAMERA.project((T @ square)[:3].T)
+        truth[tag_id] = uv
+    return image, truth
+
+
+def errors_px(cfg: DetectorConfig, family: str, image: np.ndarray, truth: dict[int, np.ndarray]) -> np.ndarray:
+    """Per-corner errors (px) of the detections; every true tag must be found, no other."""
+    detector = make_detector(cfg, family)
+    dets = detect_image(detector, image, 0, edge_cells(cfg, detector))
+    assert sorted(d.tag_id for d in dets) == sorted(truth), [d.tag_id for d in dets]
+    return np.concatenate([np.linalg.norm(d.corners_px - truth[d.tag_id], axis=1) for d in dets])
+
+
+@needs_apriltag3
+@pytest.mark.parametrize("family", APRILTAG3_FAMILIES)
+def test_apriltag3_corners_come_in_tagslams_order_and_pixels(family):
+    """AprilTag 3's corners, converted, land on the exact ones: same order (TL, TR, BR, BL) and
+    the pixel-centre convention (its own is 0.5 px off), for each family it offers."""
+    image, truth = rendered(family)
+    e = errors_px(DetectorConfig(engine="apriltag3", corner_refinement="none", quad_decimate=1.0), family, image, truth)
+    assert e.max() < 0.5 and np.median(e) < 0.25, np.round(e, 2)
+
+
+# Measured worst corners on these 32-41 px tags (seeds 0, 1): none 1.13, contour 1.43, subpix
+# 1.89 (cornerSubPix wanders on small oblique tags), apriltag 0.58, edges 0.34 px.
+LIMITS_PX = {"none": 1.5, "contour": 1.8, "subpix": 2.3, "apriltag": 0.8, "edges": 0.5}
+
+
+@pytest.mark.parametrize("refinement", CORNER_REFINEMENTS)
+def test_every_opencv_refinement_runs(refinement):
+    image, truth = rendered()
+    e = errors_px(DetectorConfig(corner_refinement=refinement), "tag36h11", image, truth)
+    assert e.max() < LIMITS_PX[refinement], (refinement, np.round(e, 2))
+
+
+@needs_apriltag3
+@pytest.mark.parametrize("refinement", ["none", "edges"])
+@pytest.mark.parametrize("decimate", [1.0, 2.0])
+def test_every_apriltag3_refinement_runs(refinement, decimate):
+    image, truth = rendered(seed=1)
+    cfg = DetectorConfig(engine="apriltag3", corner_refinement=refinement, quad_decimate=decimate)
+    e = errors_px(cfg, "tag36h11", image, truth)
+    assert e.max() < 0.5, (refinement, decimate, np.round(e, 2))
+
+
+def _one_line(exc: pytest.ExceptionInfo) -> str:
+    msg = str(exc.value)
+    assert isinstance(exc.value, TagslamError) and "\n" not in msg and msg
+    return msg
+
+
+@pytest.mark.parametrize(
+    ("settings", "family", "words"),
+    [
+        (dict(engine="apriltag3"), "aruco_original", ("aruco_original", "engine: opencv")),
+        (dict(engine="apriltag3"), "4x4_50", ("4x4_50", "tag36h11")),
+        (dict(engine="apriltag3", family="tag36h10"), "tag36h11", ("tag36h10",)),
+        (dict(engine="apriltag3", corner_refinement="subpix"), "tag36h11", ("subpix", "edges or none")),
+        (dict(engine="apriltag3", marker_border_bits=2), "tag36h11", ("marker_border_bits", "1-bit")),
+        (dict(engine="apriltag3", quad_decimate=0.5), "tag36h11", ("quad_decimate",)),
+        (dict(engine="magic"), "tag36h11", ("detector.engine", "opencv, apriltag3")),
+    ],
+)
+def test_bad_engine_settings_are_one_line_errors(settings, family, words):
+    with pytest.raises(ConfigError) as exc:
+        make_detector(DetectorConfig(**settings), family)
+    msg = _one_line(exc)
+    assert all(w in msg for w in words), msg
+
+
+def test_bad_engine_settings_in_a_config_file_fail_when_loaded():
+    with pytest.raises(ConfigError) as exc:
+        load_config("default", ["detector.engine=apriltag3", "detector.family=aruco_original"])
+    assert "aruco_original" in _one_line(exc)
+    with pytest.raises(ConfigError) as exc:
+        load_config("aprilgrid", ["detector.engine=apriltag3"])  # 2-bit borders
+    assert "marker_border_bits" in _one_line(exc)
+    cfg = load_config("default", ["detector.engine=apriltag3", "detector.quad_decimate=2"]).detector
+    assert (cfg.engine, cfg.quad_decimate, cfg.refine_edges) == ("apriltag3", 2.0, True)
+
+
+def test_apriltag3_without_the_package_says_what_to_install(monkeypatch):
+    monkeypatch.setitem(sys.modules, "pupil_apriltags", None)  # import now raises ImportError
+    with pytest.raises(ConfigError) as exc:
+        make_detector(DetectorConfig(engine="apriltag3"), "tag36h11")
+    msg = _one_line(exc)
+    assert "pupil-apriltags" in msg and "tagslam[apriltag3]" in msg and "engine: opencv" in msg
+
+
+def test_defaults_match_the_default_preset():
+    assert load_config("default").detector == DetectorConfig()
+
+
+# --- the cache key and the sequence stage ----------------------------------------------------
+
+
+def image_sequence(root: Path, images: list[np.ndarray]) -> Sequence:
+    (root / "images").mkdir(parents=True, exist_ok=True)
+    frames = []
+    for i, im in enumerate(images):
+        p = root / "images" / f"{i:04d}.png"
+        cv2.imwrite(str(p), im)
+        frames.append(FrameInfo(index=i, stamp=0.1 * i, image=p))
+    return Sequence(
+        root=root, name="engines", camera=CAMERA, tags=TagSpec(family="tag36h11", default_size=SIZE),
+        frames=tuple(frames), frame_rate=10.0,
+    )
+
+
+def test_cache_key_follows_the_engine_and_only_its_own_settings(tmp_path):
+    seq = image_sequence(tmp_path / "s", [rendered()[0]])
+    opencv, at3 = DetectorConfig(), DetectorConfig(engine="apriltag3")
+    assert cache_key(seq, opencv) != cache_key(seq, at3)
+    # each engine's key moves with its own parameters, not with the other's
+    assert cache_key(seq, dataclasses.replace(at3, quad_decimate=2.0)) != cache_key(seq, at3)
+    assert cache_key(seq, dataclasses.replace(at3, refine_edges=False)) != cache_key(seq, at3)
+    assert cache_key(seq, dataclasses.replace(at3, refinement_window=9)) == cache_key(seq, at3)
+    assert cache_key(seq, dataclasses.replace(opencv, quad_decimate=2.0)) == cache_key(seq, opencv)
+    assert cache_key(seq, dataclasses.replace(opencv, refinement_window=9)) != cache_key(seq, opencv)
+    assert cache_key(seq, dataclasses.replace(at3, workers=1)) == cache_key(seq, at3)
+    # OpenCV's settings are what they were before engines: its existing caches stay valid
+    assert "engine" not in detection_settings(opencv, "tag36h11")
+    assert "quad_decimate" not in detection_settings(opencv, "tag36h11")
+    assert json.loads(json.dumps(detection_settings(at3, "tag36h11")["apriltag3_order"])) == [[1, 0, 3, 2], -0.5]
+
+
+@needs_apriltag3
+def test_detect_sequence_with_apriltag3_in_threads_and_from_the_cache(tmp_path):
+    images = [rendered(seed=s)[0] for s in range(3)]
+    truth = rendered()[1]
+    seq = image_sequence(tmp_path / "s", images)
+    cfg = DetectorConfig(engine="apriltag3", workers=2)
+    first = detect_sequence(seq, cfg, cache_dir=tmp_path / "cache")
+    assert first.source == "images" and first.count == 3 * len(truth)
+    one = detect_sequence(seq, dataclasses.replace(cfg, workers=1, cache=False))
+    again = detect_sequence(seq, cfg, cache_dir=tmp_path / "cache")
+    assert again.source == "cache"
+    for other in (one, again):
+        for f in first.detections:
+            for a, b in zip(first.detections[f], other.detections[f]):
+                assert a.tag_id == b.tag_id
+                np.testing.assert_allclose(a.corners_px, b.corners_px, atol=1e-4)
+    opencv = detect_sequence(seq, DetectorConfig(), cache_dir=tmp_path / "cache")
+    assert opencv.source == "images"  # another engine: not the apriltag3 cache
+
+
+# --- real photographs ------------------------------------------------------------------------
+
+
+@needs_apriltag3
+def test_real_dt_apriltags_photos_both_engines_agree():
+    """On real photos both engines find the same tags where both find them, with corners in the
+    same order and within a pixel of each other (the photos have no ground truth)."""
+    root = shared_data("dt_apriltags")
+    at3 = make_detector(DetectorConfig(engine="apriltag3", corner_refinement="none", quad_decimate=1.0), "tag36h11")
+    cfg = DetectorConfig()
+    ocv = make_detector(cfg, "tag36h11")
+    diffs = []
+    for name in ("test_image_multiple_01.png", "test_image_multiple_03.png"):
+        image = cv2.imread(str(root / name), cv2.IMREAD_GRAYSCALE)
+        a = {d.tag_id: d.corners_px for d in detect_image(at3, image, 0)}
+        b = {d.tag_id: d.corners_px for d in detect_image(ocv, image, 0, edge_cells(cfg, ocv))}
+        common = set(a) & set(b)
+        assert len(common) >= 4, (name, sorted(a), sorted(b))
+        diffs.extend(np.linalg.norm(a[i] - b[i], axis=1).max() for i in common)
+    assert np.median(diffs) < 0.5 and max(diffs) < 1.5, np.round(diffs, 2)

@@ -37,6 +37,9 @@ def run(args: list[str]) -> tuple[float, int, str]:
     return time.perf_counter() - t0, p.returncode, p.stderr.strip().splitlines()[-1] if p.returncode else ""
 
 
+SETS: list[str] = []  # --set overrides passed to every TagSLAM case
+
+
 def tagslam_case(case: Path, out: Path) -> dict:
     import numpy as np
 
@@ -50,7 +53,7 @@ def tagslam_case(case: Path, out: Path) -> dict:
     for t in inspect_bag(bag).by_role("tag_detections"):
         n += sum(1 for _ in read_tag_detections(bag, t.topic))
     decode_s = time.perf_counter() - t0
-    wall, rc, err = run(["optimize", str(case), "--out", str(out), "--no-progress", "--no-plots"])
+    wall, rc, err = run(["optimize", str(case), "--out", str(out), "--no-progress", "--no-plots", *SETS])
     row = {"case": case.name, "messages": n, "decode_msgs_per_s": n / decode_s if decode_s else None, "wall_s": wall}
     if rc:
         return {**row, "error": err}
@@ -65,6 +68,9 @@ def tagslam_case(case: Path, out: Path) -> dict:
         "tags": rep["counts"]["tags"],
         "reference_tags": len(ref),
         "tag_vs_reference_max_cm": 100 * max(d) if d else None,
+        "tag_vs_reference_median_cm": 100 * float(np.median(d)) if d else None,
+        "rejected": rep["counts"]["rejected"],
+        "switched": (rep.get("ambiguity") or {}).get("switched", 0),
         "reprojection_rms_px": rep["reprojection"]["rms_px"],
         "update_ms_p99": rep["timings"]["update_ms_p99"],
         "frames_per_s": rep["counts"]["frames"] / wall,
@@ -148,7 +154,9 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     p.add_argument("--work", default=str(ROOT / "benchmarks" / "data" / "real"))
+    p.add_argument("--set", action="append", default=[], help="a config override for every tagslam case")
     args = p.parse_args()
+    SETS.extend(x for kv in args.set for x in ("--set", kv))
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     rows, skipped = [], []
@@ -172,18 +180,20 @@ def main() -> int:
         f"{machine}. Each case is one `tagslam optimize` process (isam2, default config), wall time "
         "including start-up. TagSLAM cases: tag positions against TagSLAM's own `reference.bag` "
         "(its result, not ground truth); decode = reading the detection bag with rosbags.", "",
-        "| case | frames (with pose) | tags | vs TagSLAM max (cm) | reprojection RMS (px) | decode (msgs/s) "
-        "| detection (ms/frame) | wall (s) | frames/s |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| case | frames (with pose) | tags | vs TagSLAM median / max (cm) | reprojection RMS (px) | rejected "
+        "| other IPPE solution taken | decode (msgs/s) | detection (ms/frame) | wall (s) | frames/s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         if "error" in r:
-            lines.append(f"| {r['case']} | failed: {r['error']} |  |  |  |  |  |  |  |")
+            lines.append(f"| {r['case']} | failed: {r['error']} |  |  |  |  |  |  |  |  |  |")
             continue
         fw = f"{r.get('frames', '-')} ({r.get('frames_with_pose', '-')})" if "frames_with_pose" in r else fmt(r.get("frames"))
         lines.append(
-            f"| {r['case']} | {fw} | {fmt(r.get('tags'))} | {fmt(r.get('tag_vs_reference_max_cm'))} "
-            f"| {fmt(r.get('reprojection_rms_px'), 3)} | {fmt(r.get('decode_msgs_per_s'), 0)} "
+            f"| {r['case']} | {fw} | {fmt(r.get('tags'))} | {fmt(r.get('tag_vs_reference_median_cm'))} / "
+            f"{fmt(r.get('tag_vs_reference_max_cm'))} | {fmt(r.get('reprojection_rms_px'), 3)} "
+            f"| {', '.join(f'{k} {v}' for k, v in sorted((r.get('rejected') or {}).items())) or '-'} "
+            f"| {fmt(r.get('switched'))} | {fmt(r.get('decode_msgs_per_s'), 0)} "
             f"| {fmt(r.get('detection_ms_per_frame'))} | {fmt(r['wall_s'])} | {fmt(r.get('frames_per_s'), 1)} |"
         )
     if skipped:

@@ -2,11 +2,16 @@
 # Units: m, rad, px. Pose covariances and sigmas in GTSAM's [rot; trans] order.
 detector:
   family: auto              # auto = the sequence's tag family
+  engine: opencv            # opencv | apriltag3 (pip install 'tagslam[apriltag3]'; tag36h11, tag25h9, tag16h5)
   marker_border_bits: 1
-  corner_refinement: edges  # edges | subpix | apriltag | contour | none (edges: line fit on each side)
-  refinement_window: 5
+  corner_refinement: edges  # edges | subpix | apriltag | contour | none (edges: line fit on each side; apriltag3: edges | none)
+  refinement_window: 5      # refinement_*: OpenCV's subpix / contour / apriltag
   refinement_max_iterations: 30
   refinement_min_accuracy: 0.01
+  quad_decimate: 1.0        # apriltag3: quads searched on an image this many times smaller (2: ~3x faster, misses small tags)
+  quad_sigma: 0.0           # apriltag3: blur (px) before the quad search; negative sharpens
+  refine_edges: true        # apriltag3: its own edge refinement of the quads
+  decode_sharpening: 0.25   # apriltag3
   workers: 2
   cache: true
 observation:
@@ -15,6 +20,7 @@ observation:
   min_sigma_trans: 1.0e-4
   max_reprojection_error_px: 4.0
   min_tag_area_px: 100.0
+  min_view_angle_deg: 0.0   # line of sight closer than this to the tag's plane: rejected (steep_view); 0 = off
   ambiguity_ratio: 1.0      # best/other IPPE reprojection error at or above this: ambiguous (1: off; 0.3 helps at <= 0.3 px, hurts at 1 px: README)
 odometry:
   use: true
@@ -59,6 +65,20 @@ backend:
   covariances: true
   revisit_unplaced: true    # frames seen before their tags joined the map are placed once they do
   ambiguity_min_deg: 5.0    # ambiguous solutions closer than this: keep the best fitting one
+  odometry_kernel: none     # robust kernel of odometry factors (none | huber | cauchy | tukey | geman_mcclure)
+  odometry_kernel_param: 1.345
+  prior_kernel: none        # ... of tag priors (anchor, tags.known)
+  prior_kernel_param: 1.345
+  gate_chi2: 27.86          # chi-square (6 dof, p 0.9999) gate of each observation against the frame's consensus; 0 = off
+  gate_min_sigma_rot: 2.0e-3    # rad, floor of a map tag's uncertainty in the gate
+  gate_min_sigma_trans: 5.0e-3  # m
+  gate_max_slip_m: 0.5      # one tag against odometry: a disagreement up to this is an odometry slip (the tag wins)
+  gate_max_slip_deg: 30.0
+  new_tag_sightings: 2      # a new tag joins the map once this many sightings from different frames agree
+  marginal_refresh_frames: 50   # isam2: a tag's marginal covariance in the gate is recomputed this often
   polish: true              # isam2: re-solve the whole graph with LM from its estimate at the end
   polish_max_factors: 30000 # skip the polish on larger graphs (its cost grows with the graph)
   ambiguity_continuity_s: 1.0  # an ambiguous tag alone in view: the solution nearest the pose this recent
+  factor_model: pose        # pose | corners (isam2/batch: re-solve with each detection's 4 corner residuals, as TagSLAM)
+  corners_max_iterations: 50        # corners: Levenberg-Marquardt iterations at most
+  corners_relative_tolerance: 1.0e-5  # corners: stop when the cost falls by less than this fraction (GTSAM's LM default)

@@ -25,26 +25,81 @@ CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 ROBUST_KERNELS = ("none", "huber", "cauchy", "tukey", "geman_mcclure")
 BACKENDS = ("isam2", "chain", "batch", "odometry")
 CORNER_REFINEMENTS = ("none", "subpix", "contour", "apriltag", "edges")
+DETECTOR_ENGINES = ("opencv", "apriltag3")
+# The AprilTag families both AprilTag 3 and OpenCV know (OpenCV draws and names them elsewhere).
+APRILTAG3_FAMILIES = ("tag36h11", "tag25h9", "tag16h5")
+APRILTAG3_REFINEMENTS = ("edges", "none")  # tagslam's line fit on top of AprilTag 3's, or not
 FACTORIZATIONS = ("qr", "cholesky")
 
 
 @dataclass
 class DetectorConfig:
-    """OpenCV ArucoDetector settings. ``family: auto`` takes the sequence's tag family.
+    """Tag detector settings. ``family: auto`` takes the sequence's tag family.
 
-    ``corner_refinement``: ``edges`` (default) refines OpenCV's sub-pixel corners by fitting a
-    line to each side of the square (:mod:`tagslam.corners`); ``subpix``, ``contour``,
-    ``apriltag`` and ``none`` are OpenCV's own (``apriltag`` shifted onto the pixel-centre grid).
+    ``engine``: ``opencv`` (OpenCV's ArucoDetector, every family) or ``apriltag3`` (the AprilTag 3
+    library from the optional ``pupil-apriltags`` package; tag36h11, tag25h9, tag16h5 with a
+    1-bit border). See ``benchmarks/results/corners.md`` for their corner errors and speed.
+
+    ``corner_refinement``: ``edges`` (default) refines the detector's corners by fitting a line
+    to each side of the square (:mod:`tagslam.corners`; with opencv, on top of its sub-pixel
+    corners); ``subpix``, ``contour``, ``apriltag`` and ``none`` are OpenCV's own (``apriltag``
+    shifted onto the pixel-centre grid). With ``apriltag3`` only ``edges`` and ``none`` (its
+    own corners) apply. ``refinement_*`` are OpenCV's.
+
+    AprilTag 3's own settings (apriltag.h): ``quad_decimate`` finds quads on an image this many
+    times smaller (faster; corners are then fitted on the full image if ``refine_edges``),
+    ``quad_sigma`` Gaussian blur (px) before the quad search (negative: sharpen),
+    ``decode_sharpening`` sharpening of the decoded bits.
     """
 
     family: str = "auto"
+    engine: str = "opencv"
     marker_border_bits: int = 1
     corner_refinement: str = "edges"
     refinement_window: int = 5
     refinement_max_iterations: int = 30
     refinement_min_accuracy: float = 0.01
+    # 1, not the library's 2: on dt_apriltags' real 640x480 photos (tags of 20-40 px) decimating
+    # by 2 finds 32 of the 51 tags that 1 finds, for ~3x less time (benchmarks/results/corners.md);
+    # on the rendered sequences both find the same tags with the same corners.
+    quad_decimate: float = 1.0
+    quad_sigma: float = 0.0
+    refine_edges: bool = True
+    decode_sharpening: float = 0.25
     workers: int = 2
     cache: bool = True
+
+    def check(self, family: str | None = None) -> None:
+        """ConfigError unless these settings can be used (for ``family`` if given, else for
+        ``self.family`` unless that is ``auto``)."""
+        if self.engine not in DETECTOR_ENGINES:
+            raise ConfigError(f"detector.engine: '{self.engine}' is not one of {', '.join(DETECTOR_ENGINES)}")
+        if self.corner_refinement not in CORNER_REFINEMENTS:
+            raise ConfigError(
+                f"detector.corner_refinement: '{self.corner_refinement}' is not one of {', '.join(CORNER_REFINEMENTS)}"
+            )
+        if self.engine != "apriltag3":
+            return
+        fam = family if family is not None else self.family
+        if fam != "auto" and fam not in APRILTAG3_FAMILIES:
+            raise ConfigError(
+                f"detector.engine: apriltag3 does not detect tag family '{fam}' (it detects "
+                f"{', '.join(APRILTAG3_FAMILIES)}): set detector.engine: opencv"
+            )
+        if self.corner_refinement not in APRILTAG3_REFINEMENTS:
+            raise ConfigError(
+                f"detector.corner_refinement: '{self.corner_refinement}' is OpenCV's; with detector.engine "
+                f"apriltag3 use {' or '.join(APRILTAG3_REFINEMENTS)} (AprilTag 3's own is detector.refine_edges)"
+            )
+        if self.marker_border_bits != 1:
+            raise ConfigError(
+                f"detector.marker_border_bits: apriltag3 reads tags with a 1-bit border only, got "
+                f"{self.marker_border_bits} (a Kalibr AprilGrid's 2-bit tags): set detector.engine: opencv"
+            )
+        if not self.quad_decimate >= 1.0:
+            raise ConfigError(f"detector.quad_decimate: must be at least 1, got {self.quad_decimate}")
+        if not self.decode_sharpening >= 0.0:
+            raise ConfigError(f"detector.decode_sharpening: must be 0 or more, got {self.decode_sharpening}")
 
 
 @dataclass
@@ -64,6 +119,7 @@ class ObservationConfig:
     min_sigma_trans: float = 1e-4
     max_reprojection_error_px: float = 4.0
     min_tag_area_px: float = 100.0
+    min_view_angle_deg: float = 0.0
     ambiguity_ratio: float = 1.0
 
 
@@ -185,8 +241,25 @@ class BackendConfig:
     revisit_unplaced: bool = True
     ambiguity_continuity_s: float = 1.0
     ambiguity_min_deg: float = 5.0
+    odometry_kernel: str = "none"
+    odometry_kernel_param: float = 1.345
+    prior_kernel: str = "none"
+    prior_kernel_param: float = 1.345
+    gate_chi2: float = 27.86
+    gate_min_sigma_rot: float = 2.0e-3
+    gate_min_sigma_trans: float = 5.0e-3
+    gate_max_slip_m: float = 0.5
+    gate_max_slip_deg: float = 30.0
+    new_tag_sightings: int = 2
+    marginal_refresh_frames: int = 50
     polish: bool = True
     polish_max_factors: int = 30000
+    # factor_model: "pose" (one pose factor per detection, covariance from the reprojection
+    # Jacobian) or "corners" (isam2/batch re-solve at the end with each detection's 4 corner
+    # reprojection residuals instead, as TagSLAM; see backends/reprojection.py).
+    factor_model: str = "pose"
+    corners_max_iterations: int = 50
+    corners_relative_tolerance: float = 1e-5
 
 
 @dataclass
@@ -207,19 +280,30 @@ class Config:
             raise ConfigError(
                 f"backend.robust_kernel: '{b.robust_kernel}' is not one of {', '.join(ROBUST_KERNELS)}"
             )
+        for key, kernel in (("odometry_kernel", b.odometry_kernel), ("prior_kernel", b.prior_kernel)):
+            if kernel not in ROBUST_KERNELS:
+                raise ConfigError(f"backend.{key}: '{kernel}' is not one of {', '.join(ROBUST_KERNELS)}")
+        if not b.gate_chi2 >= 0:
+            raise ConfigError(f"backend.gate_chi2: must be 0 (off) or more, got {b.gate_chi2}")
+        if b.new_tag_sightings < 1:
+            raise ConfigError(f"backend.new_tag_sightings: must be at least 1, got {b.new_tag_sightings}")
+        if not 0 <= o.min_view_angle_deg < 90:
+            raise ConfigError(f"observation.min_view_angle_deg: must be in [0, 90), got {o.min_view_angle_deg}")
         if b.factorization not in FACTORIZATIONS:
             raise ConfigError(
                 f"backend.factorization: '{b.factorization}' is not one of {', '.join(FACTORIZATIONS)}"
             )
-        if d.corner_refinement not in CORNER_REFINEMENTS:
-            raise ConfigError(
-                f"detector.corner_refinement: '{d.corner_refinement}' is not one of {', '.join(CORNER_REFINEMENTS)}"
-            )
+        d.check()
         positive = {
             "observation.pixel_sigma": o.pixel_sigma,
             "observation.min_sigma_rot": o.min_sigma_rot,
             "observation.min_sigma_trans": o.min_sigma_trans,
             "backend.robust_param": b.robust_param,
+            "backend.odometry_kernel_param": b.odometry_kernel_param,
+            "backend.prior_kernel_param": b.prior_kernel_param,
+            "backend.gate_min_sigma_rot": b.gate_min_sigma_rot,
+            "backend.gate_min_sigma_trans": b.gate_min_sigma_trans,
+            "backend.marginal_refresh_frames": b.marginal_refresh_frames,
             "anchor.sigma_rot": self.anchor.sigma_rot,
             "anchor.sigma_trans": self.anchor.sigma_trans,
             "odometry.min_sigma_rot": self.odometry.min_sigma_rot,

@@ -35,6 +35,7 @@ from .formats import (
     staging_folder,
     write_json,
 )
+from .geometry import inv_T
 from .metrics import (
     align_tag_maps,
     align_trajectories,
@@ -46,6 +47,7 @@ from .metrics import (
     final_position_error,
     paper_drift,
     rpe,
+    nees,
     tag_map_error,
 )
 from .plots import write_plots  # light: plots imports matplotlib only when drawing
@@ -230,6 +232,30 @@ def _tag_cov_xyz(tag: TagEstimate, T_true_est: np.ndarray) -> np.ndarray | None:
     return R @ np.asarray(tag.covariance)[3:6, 3:6] @ R.T
 
 
+def map_gauge(est: Estimate, gt: GroundTruth) -> tuple[np.ndarray, int | None]:
+    """``T_est_true`` that carries the truth into the gauge the estimate's covariances are in,
+    and the tag that fixes it: with a user-given map frame, the identity; else the anchor (the
+    tag with the smallest covariance: its prior holds it to 1e-6), whose estimate and truth
+    then coincide, so every other tag's error is relative to it, as its marginal is."""
+    if est.anchored:
+        return np.eye(4), None
+    cands = [t for t, e in est.tags.items() if e.covariance is not None and t in gt.T_world_tag]
+    if not cands:
+        return np.eye(4), None
+    g = min(cands, key=lambda t: float(np.trace(np.asarray(est.tags[t].covariance))))
+    return est.tags[g].T_world_tag @ inv_T(gt.T_world_tag[g]), g
+
+
+def tag_nees(est: Estimate, gt: GroundTruth) -> dict[str, Any]:
+    """NEES of the tag poses in the map's gauge (:func:`map_gauge`; the gauge tag left out)."""
+    T_est_true, g = map_gauge(est, gt)
+    tags = {t: e for t, e in est.tags.items() if t != g and e.covariance is not None}
+    out = nees({t: e.T_world_tag for t, e in tags.items()}, {t: e.covariance for t, e in tags.items()},  # type: ignore[misc]
+               gt.T_world_tag, T_est_true)
+    out["gauge_tag"] = g
+    return out
+
+
 def evaluate(est: Estimate, gt: GroundTruth, align: str = "auto", step_m: float = 1.0) -> Evaluation:
     """All metrics of one estimate against the ground truth (README, "Metrics").
 
@@ -265,6 +291,7 @@ def evaluate(est: Estimate, gt: GroundTruth, align: str = "auto", step_m: float 
     metrics: dict[str, Any] = {"method": est.method, "alignment": alignment}
     if gt.T_world_tag:
         metrics["tag_map"] = tag_map_error(est_tags, gt.T_world_tag, T_align)
+        metrics["tag_nees"] = tag_nees(est, gt)
     Te_al = apply_alignment(T_align, Te)
     metrics["ate"] = ate_from_associated(stamps, Te_al, Tt)
     metrics["ate"]["alignment"] = alignment

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import rotation_angle
+from .geometry import inv_T, rotation_angle, se3_log
 
 
 def align_points(est_xyz: np.ndarray, true_xyz: np.ndarray) -> np.ndarray:
@@ -88,6 +88,36 @@ def tag_map_error(
         "position_max_m": float(err.max()),
         "rotation_rmse_deg": float(np.sqrt(np.mean(rot**2))),
         "rotation_max_deg": float(rot.max()),
+    }
+
+
+def nees(
+    T_est: dict[int, np.ndarray], cov_est: dict[int, np.ndarray], T_true: dict[int, np.ndarray], T_est_true: np.ndarray
+) -> dict[str, float | int | None]:
+    """Normalised estimation error squared of poses with a covariance (right tangent,
+    [rot; trans]): ``e = Log(T_est^-1 T_est_true T_true)``, ``NEES = e^T C^-1 e``. Consistent
+    covariances give a mean of 6 (the dof); ``band_95`` is the mean's 95 % band for that many
+    independent poses (mean of chi-square(6) has a standard deviation of sqrt(12 / n)); errors
+    of poses solved together are correlated, so it is a guide, not a test."""
+    ids = sorted(k for k in set(T_est) & set(T_true) & set(cov_est) if cov_est[k] is not None)
+    vals = []
+    for k in ids:
+        e = se3_log(inv_T(T_est[k]) @ T_est_true @ T_true[k])
+        try:
+            vals.append(float(e @ np.linalg.solve(np.asarray(cov_est[k]), e)))
+        except np.linalg.LinAlgError:
+            continue
+    if not vals:
+        return {"poses": 0, "mean": None, "median": None, "p95": None, "expected": 6.0, "band_95": None}
+    v = np.array(vals)
+    half = 2.0 * np.sqrt(12.0 / len(v))
+    return {
+        "poses": len(v),
+        "mean": float(v.mean()),
+        "median": float(np.median(v)),  # of chi-square(6): 5.35
+        "p95": float(np.percentile(v, 95)),  # of chi-square(6): 12.6
+        "expected": 6.0,
+        "band_95": [float(max(6.0 - half, 0.0)), float(6.0 + half)],
     }
 
 

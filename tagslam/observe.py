@@ -41,7 +41,8 @@ Rejections are short reason strings (the ``REJECT_*`` constants), counted by
 :func:`make_observations`: ``small_area`` (below ``min_tag_area_px``), ``pnp_failed``,
 ``behind_camera`` (a corner at z <= 0), ``facing_away`` (the camera behind the tag's face: what
 corners in the mirrored order give), ``reprojection_error`` (best RMS above
-``max_reprojection_error_px``), ``degenerate_covariance`` (singular ``J^T J``).
+``max_reprojection_error_px``), ``steep_view`` (the line of sight closer to the tag's plane than
+``min_view_angle_deg``), ``degenerate_covariance`` (singular ``J^T J``).
 """
 
 from __future__ import annotations
@@ -65,6 +66,7 @@ REJECT_BEHIND_CAMERA = "behind_camera"
 REJECT_FACING_AWAY = "facing_away"
 REJECT_REPROJECTION = "reprojection_error"
 REJECT_DEGENERATE = "degenerate_covariance"
+REJECT_STEEP_VIEW = "steep_view"
 
 # Tag-frame corners of a tag of edge 1 m, in OpenCV's ArUco order (TL, TR, BR, BL), which is
 # the object-point order SOLVEPNP_IPPE_SQUARE requires.
@@ -202,6 +204,7 @@ class _Solved:
     error_px: np.ndarray  # (N,)
     error_alt_px: np.ndarray  # (N,), inf where there is no alternative
     covariance: np.ndarray  # (N,6,6)
+    covariance_alt: np.ndarray | None = None  # (N,6,6), NaN where the alternative is not a real pose
 
 
 def _rms(uv: np.ndarray, corners: np.ndarray) -> np.ndarray:
@@ -262,6 +265,7 @@ def _solve_batch(
         error_px=np.full(N, np.inf),
         error_alt_px=np.full(N, np.inf),
         covariance=np.full((N, 6, 6), np.nan),
+        covariance_alt=np.full((N, 6, 6), np.nan),
     )
     reason = out.reason
     reason[_shoelace_area(corners_px) < cfg.min_tag_area_px] = REJECT_SMALL_AREA
@@ -325,21 +329,34 @@ def _solve_batch(
     # turned over; this is where they end.
     facing_away = np.einsum("mi,mi->m", Rb[:, :, 2], tb) >= 0.0
     why[(why == "") & facing_away] = REJECT_FACING_AWAY
+    if cfg.min_view_angle_deg > 0:
+        # angle between the line of sight (tag centre to camera) and the tag's plane
+        sin_view = -np.einsum("mi,mi->m", Rb[:, :, 2], tb) / np.maximum(np.linalg.norm(tb, axis=1), 1e-12)
+        steep = sin_view < np.sin(np.radians(cfg.min_view_angle_deg))
+        why[(why == "") & steep] = REJECT_STEEP_VIEW
     why[(why == "") & ~(err[:, 0] <= cfg.max_reprojection_error_px)] = REJECT_REPROJECTION
 
     ok = np.flatnonzero(why == "")
     cov = np.full((M, 6, 6), np.nan)
+    cov_alt = np.full((M, 6, 6), np.nan)
     if len(ok):
-        _, _, J = _project_batch(camera, Rb[ok], tb[ok], pts[ok], "right")
-        assert J is not None
-        info = np.einsum("nki,nkj->nij", J, J)
-        # A singular or numerically singular information matrix (a degenerate view) is rejected.
-        well = np.isfinite(info).all(axis=(1, 2))
-        well[well] = np.linalg.cond(info[well]) < 1e14
-        floor = np.diag([cfg.min_sigma_rot**2] * 3 + [cfg.min_sigma_trans**2] * 3)
-        C = cfg.pixel_sigma**2 * np.linalg.inv(info[well]) + floor
-        cov[ok[well]] = 0.5 * (C + np.swapaxes(C, 1, 2))
+        C, well = _pose_covariance(camera, Rb[ok], tb[ok], pts[ok], cfg)
+        cov[ok[well]] = C
         why[ok[~well]] = REJECT_DEGENERATE
+        # The other solution's, where it is a real pose (in front, facing the camera, fitting
+        # within max_reprojection_error_px): a backend may take it instead (the gate).
+        z_alt = np.einsum("mj,mpj->mp", R[:, 1, 2], pts) + t[:, 1, 2:3]
+        real = (
+            has_alt
+            & (z_alt > 1e-9).all(axis=1)
+            & (np.einsum("mi,mi->m", R[:, 1, :, 2], t[:, 1]) < 0.0)
+            & (err[:, 1] <= cfg.max_reprojection_error_px)
+            & (why == "")
+        )
+        alt = np.flatnonzero(real)
+        if len(alt):
+            C, well = _pose_covariance(camera, R[alt, 1], t[alt, 1], pts[alt], cfg)
+            cov_alt[alt[well]] = C
     reason[live] = why
 
     T = np.tile(np.eye(4), (M, 1, 1))
@@ -350,7 +367,24 @@ def _solve_batch(
     out.T_cam_tag[live], out.T_cam_tag_alt[live] = T, T_alt
     out.error_px[live], out.error_alt_px[live] = err[:, 0], np.where(has_alt, err[:, 1], np.inf)
     out.covariance[live] = cov
+    out.covariance_alt[live] = cov_alt  # type: ignore[index]
     return out
+
+
+def _pose_covariance(
+    camera: CameraModel, R: np.ndarray, t: np.ndarray, pts: np.ndarray, cfg: ObservationConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel noise through the reprojection Jacobian, floored: the covariances of the poses
+    whose information matrix is well conditioned, and which those are (a singular or
+    numerically singular one is a degenerate view)."""
+    _, _, J = _project_batch(camera, R, t, pts, "right")
+    assert J is not None
+    info = np.einsum("nki,nkj->nij", J, J)
+    well = np.isfinite(info).all(axis=(1, 2))
+    well[well] = np.linalg.cond(info[well]) < 1e14
+    floor = np.diag([cfg.min_sigma_rot**2] * 3 + [cfg.min_sigma_trans**2] * 3)
+    C = cfg.pixel_sigma**2 * np.linalg.inv(info[well]) + floor
+    return 0.5 * (C + np.swapaxes(C, 1, 2)), well
 
 
 def _build_observation(
@@ -373,29 +407,19 @@ def _build_observation(
         T_cam_tag_alt=alt if has_alt else None,
         reprojection_error_alt_px=float(s.error_alt_px[i]) if has_alt else float("inf"),
         tag_size=float(tag_size),
+        corners_px=det.corners_px,
+        covariance_alt=s.covariance_alt[i] if has_alt and s.covariance_alt is not None and np.isfinite(s.covariance_alt[i]).all() else None,
     )
 
 
 def _with_ambiguity(o: Observation, camera: CameraModel, cfg: ObservationConfig) -> Observation:
     """Mark ``o`` ambiguous when its two IPPE solutions reproject about equally well (ratio of
-    errors >= ``cfg.ambiguity_ratio``) and the other one is a real pose (in front of the camera
-    and facing it), with the other's covariance computed the same way as the best's."""
-    if o.T_cam_tag_alt is None or o.ambiguity_ratio < cfg.ambiguity_ratio:
+    errors >= ``cfg.ambiguity_ratio``) and the other one is a real pose (it has a covariance)."""
+    if o.covariance_alt is None or o.ambiguity_ratio < cfg.ambiguity_ratio:
         return o
-    T = o.T_cam_tag_alt
-    if T[2, 3] <= 0 or float(T[:3, 2] @ T[:3, 3]) >= 0.0:  # behind, or seen from behind
-        return o
-    try:
-        info = corner_jacobian(camera, T, o.tag_size).T @ corner_jacobian(camera, T, o.tag_size)
-        if not np.isfinite(info).all() or np.linalg.cond(info) >= 1e14:
-            return o
-        C = cfg.pixel_sigma**2 * np.linalg.inv(info)
-    except np.linalg.LinAlgError:
-        return o
-    C += np.diag([cfg.min_sigma_rot**2] * 3 + [cfg.min_sigma_trans**2] * 3)
     import dataclasses
 
-    return dataclasses.replace(o, covariance_alt=0.5 * (C + C.T), ambiguous=True)
+    return dataclasses.replace(o, ambiguous=True)
 
 
 def _check_size(tag_id: int, tag_size: float) -> float:

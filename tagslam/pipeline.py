@@ -100,6 +100,8 @@ def optimize(
     groups = covisibility_groups(obs.observations)
 
     backend = make_backend(cfg, seq.tags)
+    if hasattr(backend, "cameras"):  # backend.factor_model 'corners' reprojects through them
+        backend.cameras = {c.name: c for c in seq.cameras}
     online: dict[int, np.ndarray] = {}
     status: dict[int, str] = {}
     update_ms: list[float] = []
@@ -115,10 +117,17 @@ def optimize(
     est = backend.finish()
     finish_s = time.perf_counter() - t_finish
 
-    if est.left_out_tags:
+    if est.unconfirmed_tags:
+        log.warning(
+            "tag(s) %s left out: fewer than backend.new_tag_sightings=%d sightings agreed on their pose",
+            ", ".join(map(str, est.unconfirmed_tags)),
+            cfg.backend.new_tag_sightings,
+        )
+    disconnected = sorted(set(est.left_out_tags) - set(est.unconfirmed_tags))
+    if disconnected:
         log.warning(
             "tag(s) %s never co-visible with the anchored map (a disconnected component): left out",
-            ", ".join(map(str, est.left_out_tags)),
+            ", ".join(map(str, disconnected)),
         )
     n_det = sum(len(v) for v in det.detections.values())
     n_obs = sum(len(v) for v in obs.observations.values())
@@ -164,7 +173,13 @@ def optimize(
             "rejected": rejected,
             "tags": len(est.tags),
             "left_out_tags": est.left_out_tags,
+            "unconfirmed_tags": est.unconfirmed_tags,
         },
+        # the chi-square gate (backend.gate_chi2): observations checked and rejected, odometry
+        # steps rejected (slips), new tags confirmed by agreeing sightings
+        "gate": est.gate or None,
+        # tags whose rejected sightings agree on another place: moved, or one id on two tags
+        "suspect_tags": est.suspects,
         "timings": {
             "detection_source": det.source,
             "detection_ms_per_frame": finite_or_none(det.ms_per_frame),

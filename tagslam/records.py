@@ -92,6 +92,7 @@ class Observation:
     tag_size: float = 0.0
     covariance_alt: np.ndarray | None = None
     ambiguous: bool = False
+    corners_px: np.ndarray | None = None  # the detection's 4x2 distorted corners (OpenCV order)
 
     def __post_init__(self) -> None:
         where = f"frame {self.frame}, tag {self.tag_id}"
@@ -102,6 +103,8 @@ class Observation:
             object.__setattr__(self, name, _frozen(T))
         if self.T_cam_tag_alt is not None:
             object.__setattr__(self, "T_cam_tag_alt", _frozen(self.T_cam_tag_alt))
+        if self.corners_px is not None:
+            object.__setattr__(self, "corners_px", _frozen(self.corners_px))
         object.__setattr__(self, "covariance", check_covariance(self.covariance, where))
         if self.covariance_alt is not None:
             object.__setattr__(self, "covariance_alt", check_covariance(self.covariance_alt, where + " (alternative)"))
@@ -254,3 +257,6 @@ class Estimates:
     anchor_tag: int | None = None
     ambiguity: dict[str, int] = field(default_factory=dict)  # what the backend did with ambiguous poses
     polish: dict[str, object] = field(default_factory=dict)  # isam2's final LM re-solve, if any
+    gate: dict[str, int] = field(default_factory=dict)  # the chi-square gate's counts
+    suspects: list[dict[str, object]] = field(default_factory=list)  # tags that moved or share an id
+    unconfirmed_tags: list[int] = field(default_factory=list)  # left out: too few agreeing sightings

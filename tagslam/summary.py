@@ -78,11 +78,26 @@ def format_summary(report: dict[str, Any]) -> str:
             + ", ".join(f"{w['tag']} ({100 * w['sigma_position_m']:.1f} cm, {w['observations']} obs)" for w in weak[:3])
         )
     amb = report.get("ambiguity") or {}
-    if amb.get("flagged"):
+    if amb.get("flagged") or amb.get("switched"):
         lines.append(
-            f"ambiguous poses: {amb['flagged']} flagged; {amb.get('switched', 0)} took the other solution, "
-            f"{amb.get('unresolved', 0)} left out"
+            f"planar ambiguity: {amb.get('flagged', 0)} flagged; {amb.get('switched', 0)} took the other IPPE "
+            f"solution (the one the frame's other sources agree with), {amb.get('unresolved', 0)} left out"
         )
-    if c.get("left_out_tags"):
-        lines.append("left out (not connected to the map): tags " + ", ".join(map(str, c["left_out_tags"])))
+    gate = report.get("gate") or {}
+    if gate.get("rejected") or gate.get("odometry_rejected") or gate.get("first_sightings_rejected"):
+        lines.append(
+            f"chi-square gate: {gate.get('rejected', 0)} of {gate.get('checked', 0)} observations rejected, "
+            f"{gate.get('odometry_rejected', 0)} odometry steps (slips), {gate.get('first_sightings_rejected', 0)} "
+            f"sightings of new tags, {gate.get('frames_inconsistent', 0)} frames left out as inconsistent"
+        )
+    for t in report.get("suspect_tags") or []:
+        what = "one id on two physical tags" if t["kind"] == "duplicate_id" else f"moved at frame {t['frame']}"
+        here, there = (", ".join(f"{x:.2f}" for x in t[k]) for k in ("map_position", "other_position"))
+        lines.append(f"tag {t['tag']}: {what}: map place ({here}), {t['sightings']} sightings at ({there}), rejected")
+    unconfirmed = set(c.get("unconfirmed_tags") or [])
+    if unconfirmed:
+        lines.append("left out (too few agreeing sightings): tags " + ", ".join(map(str, sorted(unconfirmed))))
+    disconnected = [t for t in c.get("left_out_tags") or [] if t not in unconfirmed]
+    if disconnected:
+        lines.append("left out (not connected to the map): tags " + ", ".join(map(str, disconnected)))
     return "\n".join(lines)

@@ -285,7 +285,9 @@ def test_ambiguous_sightings_of_a_mapped_tag_take_the_solution_the_map_predicts(
     frames = observe_world(tags, traj)
     out = []
     for k, fi in enumerate(frames):  # tag 6: every sighting ambiguous, the wrong one first in half
-        obs = tuple(ambiguous(o, k % 2 == 0, ("y", 25.0)) if o.tag_id == 6 else o for o in fi.observations)
+        # (and mirrored a different way in every third view, as the wrong solution of each view is)
+        wrong = ("y", 25.0) if k % 3 else ("x", -20.0)
+        obs = tuple(ambiguous(o, k % 2 == 0, wrong) if o.tag_id == 6 else o for o in fi.observations)
         out.append(FrameInput(fi.frame, fi.stamp, obs, None))
     est, _ = run(name, out)
     assert np.abs(local(inv_T(tags[3]) @ tags[6], est.tags[6].T_world_tag)).max() < 1e-6  # tag 3 is the origin

@@ -136,16 +136,20 @@ def test_nan_corners_and_single_sighting_and_disconnected_tags(short_det_seq, tm
     assert run_cli("optimize", seq, "--backend", "isam2", "--set", "odometry.use=false", "--set", "observation.ambiguity_ratio=0.3",
                    "--out", tmp_path / "o", "--no-progress") == 0
     report = json.loads((tmp_path / "o" / "report.json").read_text())
-    # 43 and 44 are seen once, as small near-frontal squares: a sighting whose two IPPE solutions
-    # fit about equally well, of a tag never seen again, is left out (counted), not guessed
-    left = set(report["counts"]["left_out_tags"])
+    # 43 and 44 are seen once, from one frame. A tag joins the map live only once two sightings
+    # agree on its pose (backend.new_tag_sightings); one seen from one frame only joins at the
+    # end, from that frame, unless the sighting is ambiguous (44 or 43, small near-frontal
+    # squares whose two IPPE solutions fit about equally well): that one is left out, counted.
+    c = report["counts"]
+    left = set(c["left_out_tags"])
     ambiguous_once = left - {50, 51}
-    assert {50, 51} <= left and ambiguous_once and ambiguous_once <= {43, 44}
-    assert report["ambiguity"]["unresolved"] == len(ambiguous_once) == report["counts"]["rejected"]["ambiguous_unresolved"]
+    assert {50, 51} <= left and len(ambiguous_once) == 1 and ambiguous_once <= {43, 44}
+    assert c["unconfirmed_tags"] == sorted(ambiguous_once)
+    assert report["ambiguity"]["unresolved"] == c["rejected"]["ambiguous_unresolved"] == 1
     assert "tag 42: detection has NaN" in caplog.text
-    placed_once = {43, 44} - ambiguous_once
-    assert all(str(t) in caplog.text for t in placed_once) and "one frame only" in caplog.text
-    assert "never co-visible" in caplog.text
+    placed_once = ({43, 44} - ambiguous_once).pop()
+    assert f"tag(s) {placed_once} seen in one frame only" in caplog.text
+    assert "50, 51 never co-visible" in caplog.text
 
 
 def test_simulate_refuses_nonempty_out(tmp_path, capsys):

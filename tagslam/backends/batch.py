@@ -20,6 +20,7 @@ from ..config import Config
 from ..records import Estimates, TagSpec
 from .base import FrameInput, FrameOutput
 from .graph import GraphBuilder, L, explain_gtsam_error, safe_marginal
+from .reprojection import refine_if_corners
 
 
 RESOLVE_MIN_FRAMES = 20
@@ -36,12 +37,19 @@ class BatchBackend:
         self._initial = gtsam.Values()
         self._next_solve = RESOLVE_MIN_FRAMES
         self._frames = 0
+        # backend.factor_model 'corners': the camera models by name (the caller sets them) and
+        # every observation given, for the corner refinement at the end (backends/reprojection.py)
+        self.cameras: dict = {}
+        self._observations: list = []
+        self.corner_refinement: dict = {}
 
     def _estimate(self, key: int) -> np.ndarray:
         return self._initial.atPose3(key).matrix()
 
     def add_frame(self, inp: FrameInput) -> FrameOutput:
         t0 = time.perf_counter()
+        if self._cfg.backend.factor_model == "corners":
+            self._observations.extend(inp.observations)
         ff = self._builder.add_frame(inp, self._estimate)
         self._graph.push_back(ff.graph)
         self._initial.insert(ff.values)
@@ -64,12 +72,23 @@ class BatchBackend:
         except RuntimeError as exc:
             raise explain_gtsam_error(exc) from None
 
+    def _flush(self) -> None:
+        """Tags seen from one frame only join at the end, with the kept frames they place."""
+        while (ff := self._builder.flush(self._estimate)) is not None:
+            self._graph.push_back(ff.graph)
+            self._initial.insert(ff.values)
+            for _, old in self._builder.revisit(self._estimate):
+                self._graph.push_back(old.graph)
+                self._initial.insert(old.values)
+
     def finish(self) -> Estimates:
+        self._flush()
         if self._initial.size() == 0:
             return self._builder.estimates(self._initial, None, lambda tid: None)
         try:
             result = self._solve()
-            marginals = gtsam.Marginals(self._graph, result) if self._cfg.backend.covariances else None
+            pose_cov = self._cfg.backend.covariances and not (self._cfg.backend.factor_model == "corners" and self.cameras)
+            marginals = gtsam.Marginals(self._graph, result) if pose_cov else None
         except RuntimeError as exc:
             raise explain_gtsam_error(exc) from None
 
@@ -78,7 +97,18 @@ class BatchBackend:
                 return None
             return safe_marginal(marginals.marginalCovariance, L(tid), f"tag {tid}")
 
-        return self._builder.estimates(result, float(self._graph.error(result)), cov)
+        refined = refine_if_corners(self._cfg, self._graph, result, self._observations, self.cameras)
+        if refined is None:
+            return self._builder.estimates(result, float(self._graph.error(result)), cov)
+        self.corner_refinement = refined.info
+        fn = refined.marginal_covariance
+
+        def corner_cov(tid: int) -> np.ndarray | None:
+            return safe_marginal(fn, L(tid), f"tag {tid}") if fn is not None else None
+
+        est = self._builder.estimates(refined.values, refined.error, corner_cov)
+        est.polish = {"corner_refinement": refined.info}
+        return est
 
 
 def _ms(t0: float) -> float:

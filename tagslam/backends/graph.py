@@ -29,11 +29,17 @@ import numpy as np
 
 from ..config import Config, OdometryConfig
 from ..errors import GraphError
-from ..geometry import inv_T, rotation_angle, sigmas_rot_trans
+from ..geometry import adjoint, inv_T, rotation_angle, sigmas_rot_trans
 from ..records import Estimates, Observation, TagEstimate, TagSpec
 from .base import FrameInput, anchor_pose, pick_anchor
+from .gate import Consensus, Hypothesis, Sighting, agreeing_sightings, consensus, robot_from_tag, tag_from_robot
 
 log = logging.getLogger(__name__)
+
+PROBATION_MAX = 20  # sightings of a tag not in the map kept while they disagree
+SUSPECT_MIN = 3  # gate-rejected sightings that must agree to call a tag moved or duplicated
+SUSPECT_RADIUS_M = 0.1
+SUSPECT_DUPLICATE_M = 2.0  # a tag this far from its map place is another tag with the same id
 
 
 def X(frame: int) -> int:
@@ -88,6 +94,11 @@ def odometry_noise(T_prev_cur: np.ndarray, cfg: OdometryConfig) -> gtsam.noiseMo
     return noise_from_sigmas(s_rot, np.array([s_trans, s_lat, s_lat]))
 
 
+def covariance_of(noise: gtsam.noiseModel.Base) -> np.ndarray:
+    """The covariance of a Gaussian or diagonal noise model."""
+    return np.asarray(noise.covariance())
+
+
 SYMBOL_RE = re.compile(r"Symbol:\s*([a-z])(\d+)")
 
 
@@ -123,12 +134,27 @@ class FrameFactors:
     status: str = "ok"
 
 
-class GraphBuilder:
-    """Turns frames into factors. ``estimate(key)`` gives the current estimate of a variable."""
+@dataclass
+class Suspect:
+    """A tag of the map whose rejected sightings agree on another place: moved, or one id on two
+    physical tags (``kind``), with both places and the frame the other place was first seen."""
 
-    def __init__(self, cfg: Config, tags: TagSpec) -> None:
+    tag_id: int
+    kind: str  # moved | duplicate_id
+    frame: int
+    map_position: np.ndarray
+    other_position: np.ndarray
+    sightings: int
+
+
+class GraphBuilder:
+    """Turns frames into factors. ``estimate(key)`` gives the current estimate of a variable;
+    ``marginal(key)``, if given, its marginal covariance (the gate's map uncertainty)."""
+
+    def __init__(self, cfg: Config, tags: TagSpec, marginal: Callable[[int], np.ndarray] | None = None) -> None:
         self.cfg = cfg
         self.tagspec = tags
+        self.marginal = marginal
         self.tags_in_graph: set[int] = set()
         self.frames_in_graph: list[int] = []
         self.n_obs: dict[int, int] = {}
@@ -142,9 +168,21 @@ class GraphBuilder:
         self._T_new: dict[int, np.ndarray] = {}  # initial poses of the tags added in this frame
         self.pending: dict[int, tuple[FrameInput, str]] = {}  # frames not placed yet, and why
         self._last_placed: tuple[int, float] | None = None  # (frame, stamp)
-        self.ambiguity = {"ambiguous": 0, "kept_best": 0, "switched": 0, "unresolved": 0}
-        # ambiguous sightings of tags not in the map yet, with their frame's robot pose
-        self.deferred: dict[int, list[tuple[Observation, np.ndarray]]] = {}
+        self._C_last: np.ndarray | None = None  # robot covariance the last live frame was placed with
+        self.ambiguity = {"ambiguous": 0, "kept_best": 0, "switched": 0, "unresolved": 0, "resolved_later": 0}
+        self.gate = {"checked": 0, "rejected": 0, "odometry_rejected": 0, "frames_all_rejected": 0,
+                     "frames_inconsistent": 0, "new_tags_confirmed": 0, "first_sightings_rejected": 0}
+        # sightings of tags not in the map yet: (observation, its candidate tag poses)
+        self.probation: dict[int, list[tuple[Observation, Sighting]]] = {}
+        self._tag_cov: dict[int, tuple[int, np.ndarray]] = {}  # tag -> (frames placed when computed, cov)
+        self._C_tag_init: dict[int, np.ndarray] = {}  # a tag's covariance carried from where it was placed
+        self._gate_rejects: dict[int, list[tuple[int, np.ndarray]]] = {}  # tag -> (frame, implied T_world_tag)
+        self._accepted_frames: dict[int, list[int]] = {}
+        self.used_observations: list[Observation] = []  # as they entered the graph (flipped if so)
+        b = cfg.backend
+        self._gate_on = b.gate_chi2 > 0
+        self._chi2 = b.gate_chi2 if self._gate_on else float("inf")
+        self._floor = np.diag([b.gate_min_sigma_rot**2] * 3 + [b.gate_min_sigma_trans**2] * 3)
 
     def _count(self, reason: str, n: int = 1) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + n
@@ -181,53 +219,69 @@ class GraphBuilder:
                 placed = True
                 yield frame, ff
 
+    # --- the map's uncertainty, as the gate sees it ---------------------------------------------
+
+    def _tag_covariance(self, tag_id: int) -> np.ndarray:
+        """A tag's marginal covariance (refreshed every ``marginal_refresh_frames``), its prior's
+        for a known tag, or what was carried to it when it was placed; never below the floor."""
+        if tag_id == self.anchor_tag and tag_id not in self._known:
+            return self._floor
+        if tag_id in self._known:
+            s_rot, s_trans = self._known_sigmas[tag_id]
+            return np.diag([s_rot**2] * 3 + [s_trans**2] * 3) + self._floor
+        n = len(self.frames_in_graph)
+        cached = self._tag_cov.get(tag_id)
+        if cached is not None and n - cached[0] < self.cfg.backend.marginal_refresh_frames:
+            return cached[1]
+        C = None
+        if self.marginal is not None and tag_id not in self._T_new:
+            try:
+                C = np.asarray(self.marginal(L(tag_id)))
+            except RuntimeError:
+                C = None
+        if C is None:
+            C = self._C_tag_init.get(tag_id, np.zeros((6, 6)))
+        C = C + self._floor
+        self._tag_cov[tag_id] = (n, C)
+        return C
+
+    def _tag_estimate(self, tag_id: int, estimate: Callable[[int], np.ndarray]) -> np.ndarray:
+        return self._T_new[tag_id] if tag_id in self._T_new else estimate(L(tag_id))
+
+    def _robot_hypothesis(self, o: Observation, estimate: Callable[[int], np.ndarray], index: int, alt: bool = False) -> Hypothesis:
+        M, C = (o.T_robot_tag_alt, o.covariance_alt) if alt else (o.T_robot_tag, o.covariance)
+        T, C_r = robot_from_tag(self._tag_estimate(o.tag_id, estimate), self._tag_covariance(o.tag_id), M, C)  # type: ignore[arg-type]
+        return Hypothesis(T, C_r, o.tag_id, index, int(alt))
+
+    # --- one frame ------------------------------------------------------------------------------
+
     def _frame_factors(self, inp: FrameInput, estimate: Callable[[int], np.ndarray], odometry: bool) -> FrameFactors:
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         obs = inp.observations
         for o in obs:
             self.seen.add(o.tag_id)
-        new_tags: list[int] = []
-
         self._T_new = {}
-        clear = tuple(o for o in obs if not o.ambiguous)
-        ambiguous = [o for o in obs if o.ambiguous]
-        if self.anchor_tag is None and not self._known:
-            anchor = pick_anchor(clear, self.cfg.anchor.tag_id)  # an ambiguous pose cannot fix the frame
-            if anchor is None:
-                self._count("before_anchor", len(obs))
-                return FrameFactors(graph, values, None, status="before_anchor")
-            self.anchor_tag = anchor.tag_id
-            a = self.cfg.anchor
-            self._add_tag_prior(graph, values, anchor.tag_id, anchor_pose(self.cfg, anchor.tag_id), a.sigma_rot, a.sigma_trans)
-            new_tags.append(anchor.tag_id)
-            log.info("map anchored at tag %d (frame %d)", anchor.tag_id, inp.frame)
-        for o in obs:  # known tags seen for the first time: their prior places them
-            if o.tag_id in self._known and o.tag_id not in self.tags_in_graph:
-                self._add_tag_prior(graph, values, o.tag_id, self._known[o.tag_id], *self._known_sigmas[o.tag_id])
-                new_tags.append(o.tag_id)
-                if self.anchor_tag is None:
-                    self.anchor_tag = o.tag_id
-                    log.info("first known tag %d seen (frame %d)", o.tag_id, inp.frame)
-        if not self.tags_in_graph:
+        new_tags = self._place_priors(inp, graph, values)
+        if new_tags is None:
             self._count("before_anchor", len(obs))
             return FrameFactors(graph, values, None, status="before_anchor")
 
-        # Initial robot pose: from the best-constrained known tag, else from odometry, else from
-        # an ambiguous known tag's solution nearest the last pose (a camera does not flip).
-        known = [o for o in clear if o.tag_id in self.tags_in_graph]
-        T_init: np.ndarray | None = None
-        if known:
-            best = min(known, key=lambda o: float(np.trace(o.covariance[3:, 3:])))
-            T_tag = self._T_new[best.tag_id] if best.tag_id in self._T_new else estimate(L(best.tag_id))
-            T_init = T_tag @ inv_T(best.T_robot_tag)
+        in_map = [o for o in obs if o.tag_id in self.tags_in_graph]
+        hyps = []
+        for i, o in enumerate(in_map):
+            hyps.append(self._robot_hypothesis(o, estimate, i))
+            if o.covariance_alt is not None and (o.ambiguous or self._gate_on):
+                hyps.append(self._robot_hypothesis(o, estimate, i, alt=True))
         odo_link = None
         if odometry and self._use_odometry(inp) and self._last_frame is not None:
             odo_link = inv_T(self._last_odom) @ inp.T_odom_robot  # type: ignore[operator]
-            if T_init is None:
-                T_init = estimate(X(self._last_frame)) @ odo_link
-        if T_init is None and ambiguous and odometry:  # live frames only: a revisited one is not next to the last
-            T_init = self._pose_by_continuity(ambiguous, inp.stamp, estimate)
+            C_odo = covariance_of(odometry_noise(odo_link, self.cfg.odometry))
+            C_last = self._C_last if self._C_last is not None else np.zeros((6, 6))
+            Ad = adjoint(inv_T(odo_link))
+            hyps.append(Hypothesis(estimate(X(self._last_frame)) @ odo_link, Ad @ C_last @ Ad.T + C_odo, None))
+
+        T_init, C_init, agree, inconsistent = self._place_robot(hyps, in_map, inp, estimate, odometry)
         if T_init is None:
             # Nothing of this frame enters the graph: neither may the tags it would have added
             # (a known tag seen only ambiguously, say); they join with the first frame placed.
@@ -236,141 +290,262 @@ class GraphBuilder:
                 self._T_new.pop(t, None)
             if self.anchor_tag in new_tags:
                 self.anchor_tag = None
-            self._count("not_connected", len(obs))
-            return FrameFactors(graph, values, None, status="not_connected")
-        used = list(clear) + self._resolve(ambiguous, T_init, estimate)
+            status = "inconsistent" if inconsistent else "not_connected"
+            if inconsistent:
+                self.gate["frames_inconsistent"] += 1
+            self._count(status, len(obs))
+            return FrameFactors(graph, values, None, status=status)
+        if odo_link is not None and agree is not None and not agree.odometry:
+            odo_link = None  # the odometry step disagrees with the tags: a slip
+            self.gate["odometry_rejected"] += 1
+            self._count("odometry_step_rejected")
+        kept = self._gate_observations(in_map, agree, T_init, inp.frame)
+        if in_map and not kept:
+            self.gate["frames_all_rejected"] += 1
 
         values.insert(X(inp.frame), pose3(T_init))
         if odo_link is not None:
-            graph.add(
-                gtsam.BetweenFactorPose3(
-                    X(self._last_frame), X(inp.frame), pose3(odo_link), odometry_noise(odo_link, self.cfg.odometry)
-                )
-            )
-        for o in used:
-            if o.tag_id not in self.tags_in_graph:
-                self._T_new[o.tag_id] = T_init @ o.T_robot_tag
-                values.insert(L(o.tag_id), pose3(self._T_new[o.tag_id]))
-                self.tags_in_graph.add(o.tag_id)
-                new_tags.append(o.tag_id)
-            graph.add(gtsam.BetweenFactorPose3(X(inp.frame), L(o.tag_id), pose3(o.T_robot_tag), self._obs_noise(o)))
-            self.n_obs[o.tag_id] = self.n_obs.get(o.tag_id, 0) + 1
-        for tid in sorted({o.tag_id for o in obs} & set(self.deferred)):
-            new = self._settle_deferred(tid, graph, values, estimate)
-            new_tags += [tid] if new else []
+            b = self.cfg.backend
+            noise = robust(odometry_noise(odo_link, self.cfg.odometry), b.odometry_kernel, b.odometry_kernel_param)
+            graph.add(gtsam.BetweenFactorPose3(X(self._last_frame), X(inp.frame), pose3(odo_link), noise))
+        for o in kept:
+            self._add_observation(graph, o)
+        new = [o for o in obs if o.tag_id not in self.tags_in_graph]
+        support = (len(agree.solutions) + int(agree.odometry)) if agree is not None else 1
+        new_tags += self._sight_new_tags(new, T_init, C_init, inp.frame, graph, values, estimate, support)
+
         self.frames_in_graph.append(inp.frame)
         if odometry:  # a live frame, not a revisited one
             self._last_placed = (inp.frame, inp.stamp)
+            self._C_last = C_init
         if odometry and inp.T_odom_robot is not None:  # the last frame odometry can link to
             self._last_frame = inp.frame
             self._last_odom = inp.T_odom_robot
         status = "ok" if obs else "odometry_only"
         return FrameFactors(graph, values, T_init, new_tags=new_tags, status=status)
 
-    def _tag_estimate(self, tag_id: int, estimate: Callable[[int], np.ndarray]) -> np.ndarray:
-        return self._T_new[tag_id] if tag_id in self._T_new else estimate(L(tag_id))
+    def _place_priors(self, inp: FrameInput, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> list[int] | None:
+        """The anchor (first frame with a clear tag) or known tags seen for the first time, with
+        their priors; None while nothing fixes the map frame."""
+        obs = inp.observations
+        new_tags: list[int] = []
+        if self.anchor_tag is None and not self._known:
+            anchor = pick_anchor(tuple(o for o in obs if not o.ambiguous), self.cfg.anchor.tag_id)
+            if anchor is None:  # an ambiguous pose cannot fix the frame
+                return None
+            self.anchor_tag = anchor.tag_id
+            a = self.cfg.anchor
+            self._add_tag_prior(graph, values, anchor.tag_id, anchor_pose(self.cfg, anchor.tag_id), a.sigma_rot, a.sigma_trans, "none")
+            new_tags.append(anchor.tag_id)
+            log.info("map anchored at tag %d (frame %d)", anchor.tag_id, inp.frame)
+        for o in obs:  # known tags seen for the first time: their prior places them
+            if o.tag_id in self._known and o.tag_id not in self.tags_in_graph:
+                b = self.cfg.backend
+                self._add_tag_prior(graph, values, o.tag_id, self._known[o.tag_id], *self._known_sigmas[o.tag_id], b.prior_kernel)
+                new_tags.append(o.tag_id)
+                if self.anchor_tag is None:
+                    self.anchor_tag = o.tag_id
+                    log.info("first known tag %d seen (frame %d)", o.tag_id, inp.frame)
+        if not self.tags_in_graph:
+            return None
+        return new_tags
 
-    def _pose_by_continuity(
-        self, ambiguous: list[Observation], stamp: float, estimate: Callable[[int], np.ndarray]
-    ) -> np.ndarray | None:
+    def _place_robot(
+        self,
+        hyps: list[Hypothesis],
+        in_map: list[Observation],
+        inp: FrameInput,
+        estimate: Callable[[int], np.ndarray],
+        odometry: bool,
+    ) -> tuple[np.ndarray | None, np.ndarray, Consensus | None, bool]:
+        """The frame's initial robot pose and covariance from the consensus of its hypotheses,
+        the consensus (None: everything of the frame agrees, as placed by continuity), and
+        whether the sources disagreed beyond telling."""
+        b = self.cfg.backend
+        flagged = [o for o in in_map if o.ambiguous]
+        if hyps:
+            c = consensus(hyps, self._chi2, b.gate_max_slip_m, b.gate_max_slip_deg, prefer_best=not flagged)
+            if c is not None:
+                return hyps[c.best].T_world_robot, hyps[c.best].covariance, c, False
+            if not flagged:
+                return None, np.zeros((6, 6)), None, True
+        if flagged and odometry and len(flagged) == len(in_map):  # live frames only: a revisited one is not next to the last
+            h = self._pose_by_continuity(flagged, inp.stamp, estimate)
+            if h is not None:
+                return h.T_world_robot, h.covariance, Consensus(-1, {h.index: h.solution}, False, False), False
+        return None, np.zeros((6, 6)), None, False
+
+    def _pose_by_continuity(self, ambiguous: list[Observation], stamp: float, estimate: Callable[[int], np.ndarray]) -> Hypothesis | None:
         """The robot pose one of the two solutions of an ambiguous known tag gives, whichever
         turns the robot less from the last placed frame (within ``ambiguity_continuity_s``)."""
         if self._last_placed is None or not 0.0 <= stamp - self._last_placed[1] <= self.cfg.backend.ambiguity_continuity_s:
             return None
-        candidates = [o for o in ambiguous if o.tag_id in self.tags_in_graph]
-        if not candidates:
-            return None
-        o = min(candidates, key=lambda o: float(np.trace(o.covariance[3:, 3:])))
+        o = min(ambiguous, key=lambda o: float(np.trace(o.covariance[3:, 3:])))
+        i = ambiguous.index(o)
         T_last = estimate(X(self._last_placed[0]))
-        T_tag = self._tag_estimate(o.tag_id, estimate)
-        poses = [T_tag @ inv_T(o.T_robot_tag), T_tag @ inv_T(o.T_robot_tag_alt)]  # type: ignore[arg-type]
-        return min(poses, key=lambda T: rotation_angle(T_last[:3, :3].T @ T[:3, :3]))
+        hs = [self._robot_hypothesis(o, estimate, i), self._robot_hypothesis(o, estimate, i, alt=True)]
+        return min(hs, key=lambda h: rotation_angle(T_last[:3, :3].T @ h.T_world_robot[:3, :3]))
 
-    def _resolve(
-        self, ambiguous: list[Observation], T_world_robot: np.ndarray, estimate: Callable[[int], np.ndarray]
+    def _gate_observations(
+        self, in_map: list[Observation], agree: Consensus | None, T_init: np.ndarray, frame: int
     ) -> list[Observation]:
-        """Each ambiguous observation of a tag in the map as the solution nearer the pose its
-        tag and this robot pose predict, unless the two are within ``ambiguity_min_deg`` of each
-        other (then the best-fitting one); one of a tag not in the map yet is left out (it must
-        not initialise the tag) and counted."""
-        out = []
-        min_angle = np.radians(self.cfg.backend.ambiguity_min_deg)
-        for o in ambiguous:
-            self.ambiguity["ambiguous"] += 1
-            if o.tag_id not in self.tags_in_graph:
-                self.deferred.setdefault(o.tag_id, []).append((o, T_world_robot))
+        """The observations of map tags that agree with the frame's robot pose, each as the
+        solution that agrees (the other IPPE solution if that one does: counted as switched).
+        The others are rejected (``gate_chi2``) and remembered, to tell a moved tag."""
+        kept = []
+        for i, o in enumerate(in_map):
+            self.gate["checked"] += 1
+            self.ambiguity["ambiguous"] += int(o.ambiguous)
+            sol = agree.solutions.get(i) if agree is not None else None
+            if sol is not None:
+                if sol == 1:
+                    self.ambiguity["switched"] += 1
+                    o = o.flipped()
+                elif o.ambiguous:
+                    self.ambiguity["kept_best"] += 1
+                kept.append(o)
+                self._accepted_frames.setdefault(o.tag_id, []).append(frame)
                 continue
-            R_alt = o.T_robot_tag_alt[:3, :3]  # type: ignore[index]
-            if rotation_angle(o.T_robot_tag[:3, :3].T @ R_alt) < min_angle:
-                # two solutions this close: the prediction's own error could pick either, and
-                # picking the one nearer the current estimate would feed that estimate's bias
-                self.ambiguity["kept_best"] += 1
-                out.append(o)
+            if o.ambiguous:
+                self.ambiguity["unresolved"] += 1
+                self._count("ambiguous_unresolved")
                 continue
-            T_pred = inv_T(T_world_robot) @ self._tag_estimate(o.tag_id, estimate)
-            d_best = rotation_angle(T_pred[:3, :3].T @ o.T_robot_tag[:3, :3])
-            d_alt = rotation_angle(T_pred[:3, :3].T @ R_alt)
-            if d_alt < d_best:
-                self.ambiguity["switched"] += 1
-                out.append(o.flipped())
-            else:
-                self.ambiguity["kept_best"] += 1
-                out.append(o)
-        return out
+            self.gate["rejected"] += 1
+            self._count("gate_chi2")
+            self._gate_rejects.setdefault(o.tag_id, []).append((frame, T_init @ o.T_robot_tag))
+            log.debug("frame %d, tag %d: observation rejected by the chi-square gate", frame, o.tag_id)
+        return kept
 
-    def _settle_deferred(
-        self, tag_id: int, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, estimate: Callable[[int], np.ndarray]
-    ) -> bool:
-        """Ambiguous sightings of a tag that was not in the map when they came: once the tag is
-        in it, each takes the solution nearer the tag's estimate; before that, once two of them
-        agree on one solution each (the wrong ones of different views disagree: each mirrors the
-        tag about its own line of sight), the tag is initialised from them. Their factors join
-        the graph then. Returns whether the tag was added here."""
-        views = self.deferred[tag_id]
-        min_angle = np.radians(self.cfg.backend.ambiguity_min_deg)
-        if tag_id in self.tags_in_graph:
-            T_tag = self._tag_estimate(tag_id, estimate)
-            flips = []
-            for o, T_wr in views:
-                T_pred = inv_T(T_wr) @ T_tag
-                d_best = rotation_angle(T_pred[:3, :3].T @ o.T_robot_tag[:3, :3])
-                d_alt = rotation_angle(T_pred[:3, :3].T @ o.T_robot_tag_alt[:3, :3])  # type: ignore[index]
-                flips.append(d_alt < d_best)
-            added = False
-        else:
-            if len(views) < 2:
-                return False
-            cands = [[T_wr @ o.T_robot_tag, T_wr @ o.T_robot_tag_alt] for o, T_wr in views]  # type: ignore[operator]
-            scores = []
-            for s0 in (0, 1):
-                ref = cands[0][s0]
-                picks = [min((0, 1), key=lambda j: rotation_angle(ref[:3, :3].T @ c[j][:3, :3])) for c in cands[1:]]
-                spread = [rotation_angle(ref[:3, :3].T @ c[j][:3, :3]) for c, j in zip(cands[1:], picks)]
-                scores.append((float(np.mean(spread)), [s0, *picks]))
-            (good, picks), (bad, _) = sorted(scores, key=lambda x: x[0])
-            if not (good < max(min_angle, 0.5 * bad)):
-                return False  # the views do not tell the solutions apart yet
-            flips = [bool(j) for j in picks]
-            chosen = [o.flipped() if f else o for (o, _), f in zip(views, flips)]
-            first = min(range(len(views)), key=lambda k: float(np.trace(chosen[k].covariance[3:, 3:])))
-            T_tag = views[first][1] @ chosen[first].T_robot_tag
-            values.insert(L(tag_id), pose3(T_tag))
-            self.tags_in_graph.add(tag_id)
-            self._T_new[tag_id] = T_tag
-            added = True
-        for (o, _), flip in zip(views, flips):
-            o = o.flipped() if flip else o
-            graph.add(gtsam.BetweenFactorPose3(X(o.frame), L(tag_id), pose3(o.T_robot_tag), self._obs_noise(o)))
-            self.n_obs[tag_id] = self.n_obs.get(tag_id, 0) + 1
-            self.ambiguity["switched" if flip else "kept_best"] += 1
-            self.ambiguity["resolved_later"] = self.ambiguity.get("resolved_later", 0) + 1
-        del self.deferred[tag_id]
+    def _add_observation(self, graph: gtsam.NonlinearFactorGraph, o: Observation) -> None:
+        self.used_observations.append(o)
+        graph.add(gtsam.BetweenFactorPose3(X(o.frame), L(o.tag_id), pose3(o.T_robot_tag), self._obs_noise(o)))
+        self.n_obs[o.tag_id] = self.n_obs.get(o.tag_id, 0) + 1
+
+    # --- tags not in the map yet ----------------------------------------------------------------
+
+    def _sight_new_tags(
+        self,
+        new: list[Observation],
+        T_init: np.ndarray,
+        C_init: np.ndarray,
+        frame: int,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        estimate: Callable[[int], np.ndarray],
+        support: int = 1,
+    ) -> list[int]:
+        """Sightings of tags not in the map: each is kept on probation until
+        ``new_tag_sightings`` of them from different frames agree on the tag's pose (two for an
+        ambiguous one, whose wrong solutions of different views disagree); then the tag joins
+        the map from the agreeing ones, and the others are rejected. Returns the tags added."""
+        added = []
+        need = self.cfg.backend.new_tag_sightings
+        for o in new:
+            cands = [tag_from_robot(T_init, C_init, o.T_robot_tag, o.covariance)]
+            other = self._tag_at(cands[0][0][:3, 3], o.tag_size, estimate) if self._gate_on else None
+            if other is not None:  # where a tag of the map is: a wrong id
+                self._count("same_place_as_other_tag")
+                self.gate["first_sightings_rejected"] += 1
+                log.debug("frame %d: tag %d seen where tag %d is: rejected", frame, o.tag_id, other)
+                continue
+            if o.ambiguous:
+                self.ambiguity["ambiguous"] += 1
+                cands.append(tag_from_robot(T_init, C_init, o.T_robot_tag_alt, o.covariance_alt))  # type: ignore[arg-type]
+            self.probation.setdefault(o.tag_id, []).append((o, Sighting(frame, tuple(cands), o.ambiguous, support)))
+        for tid in sorted({o.tag_id for o in new} & set(self.probation)):
+            entries = self.probation[tid]
+            sightings = [s for _, s in entries]
+            if need == 1 and not any(s.ambiguous for s in sightings):
+                members = [(len(entries) - 1, 0)]
+            else:
+                members = agreeing_sightings(sightings, self._chi2)
+                if members is None or len(members) < max(need, 2 if any(sightings[k].ambiguous for k, _ in members) else 1):
+                    if len(entries) > PROBATION_MAX:
+                        self._count("first_sighting_rejected", len(entries) - PROBATION_MAX)
+                        self.gate["first_sightings_rejected"] += len(entries) - PROBATION_MAX
+                        del entries[: len(entries) - PROBATION_MAX]
+                    continue
+            ref, sol = members[0]
+            T_tag, C_tag = sightings[ref].candidates[sol]
+            values.insert(L(tid), pose3(T_tag))
+            self.tags_in_graph.add(tid)
+            self._T_new[tid] = T_tag
+            self._C_tag_init[tid] = C_tag
+            added.append(tid)
+            if len(entries) > 1 or need > 1:
+                self.gate["new_tags_confirmed"] += 1
+            chosen = {k: s for k, s in members}
+            for k, (o, s) in enumerate(entries):
+                if k not in chosen:
+                    self._count("first_sighting_rejected")
+                    self.gate["first_sightings_rejected"] += 1
+                    continue
+                if s.ambiguous:
+                    self.ambiguity["switched" if chosen[k] else "kept_best"] += 1
+                    self.ambiguity["resolved_later"] += 1
+                self._add_observation(graph, o.flipped() if chosen[k] else o)
+                self._accepted_frames.setdefault(tid, []).append(s.frame)
+            del self.probation[tid]
         return added
 
+    def _tag_at(self, p_world: np.ndarray, size: float, estimate: Callable[[int], np.ndarray]) -> int | None:
+        """A tag of the map whose centre is within half a tag of ``p_world``, if any."""
+        for tid in self.tags_in_graph:
+            if np.linalg.norm(self._tag_estimate(tid, estimate)[:3, 3] - p_world) < 0.5 * max(size, self.tagspec.size_of(tid)):
+                return tid
+        return None
+
+    def flush(self, estimate: Callable[[int], np.ndarray]) -> FrameFactors | None:
+        """At the end of the run: the tags still on probation whose sightings never disagreed
+        (seen from one placed frame only: photos of a table, say) join the map from their
+        best-constrained sighting, unless a tag of the map is where it puts them; ambiguous or
+        disagreeing ones stay out, and so does every one of a run with odometry. The caller then
+        revisits the kept frames they place, and flushes again."""
+        if self._last_odom is not None:
+            # a robot with odometry films each tag from many frames: one seen from a single frame
+            # is far likelier a misread id than a tag (measured: the simulator's wrong ids)
+            return None
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        self._T_new = {}
+        added = []
+        for tid in sorted(self.probation):
+            entries = self.probation[tid]
+            if any(s.ambiguous for _, s in entries) or len({s.frame for _, s in entries}) > 1:
+                continue
+            o, s = min(entries, key=lambda e: float(np.trace(e[1].candidates[0][1][3:, 3:])))
+            T_tag, C_tag = s.candidates[0]
+            other = self._tag_at(T_tag[:3, 3], o.tag_size, estimate) if self._gate_on else None
+            if other is not None:  # where a tag of the map is now: a wrong id
+                self._count("same_place_as_other_tag", len(entries))
+                self.gate["first_sightings_rejected"] += len(entries)
+                del self.probation[tid]
+                continue
+            values.insert(L(tid), pose3(T_tag))
+            self.tags_in_graph.add(tid)
+            self._T_new[tid] = T_tag
+            self._C_tag_init[tid] = C_tag
+            for o, s in entries:
+                self._add_observation(graph, o)
+                self._accepted_frames.setdefault(tid, []).append(s.frame)
+            del self.probation[tid]
+            added.append(tid)
+        if not added:
+            return None
+        log.info("tag(s) %s seen from one frame only: placed from it at the end", ", ".join(map(str, added)))
+        return FrameFactors(graph, values, np.eye(4), new_tags=added, status="flushed")
+
     def _add_tag_prior(
-        self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, tag_id: int, T: np.ndarray, s_rot: float, s_trans: float
+        self,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        tag_id: int,
+        T: np.ndarray,
+        s_rot: float,
+        s_trans: float,
+        kernel: str,
     ) -> None:
-        graph.add(gtsam.PriorFactorPose3(L(tag_id), pose3(T), noise_from_sigmas(s_rot, s_trans)))
+        noise = robust(noise_from_sigmas(s_rot, s_trans), kernel, self.cfg.backend.prior_kernel_param)
+        graph.add(gtsam.PriorFactorPose3(L(tag_id), pose3(T), noise))
         values.insert(L(tag_id), pose3(T))
         self.tags_in_graph.add(tag_id)
         self._T_new[tag_id] = T
@@ -381,6 +556,40 @@ class GraphBuilder:
             and inp.T_odom_robot is not None
             and self._last_odom is not None
         )
+
+    # --- the end --------------------------------------------------------------------------------
+
+    def suspects(self, values: gtsam.Values) -> list[Suspect]:
+        """Tags whose gate-rejected sightings agree with each other on a place away from the
+        map's: ``moved`` when the map place is not seen again after it, else ``duplicate_id``."""
+        out = []
+        for tid, rej in sorted(self._gate_rejects.items()):
+            if len(rej) < SUSPECT_MIN or not values.exists(L(tid)):
+                continue
+            p = np.array([T[:3, 3] for _, T in rej])
+            near = np.linalg.norm(p[:, None] - p[None], axis=2) < SUSPECT_RADIUS_M
+            k = int(np.argmax(near.sum(axis=1)))
+            members = np.flatnonzero(near[k])
+            if len(members) < SUSPECT_MIN:
+                continue
+            other = np.median(p[members], axis=0)
+            here = values.atPose3(L(tid)).translation()
+            if np.linalg.norm(other - here) < SUSPECT_RADIUS_M:
+                continue
+            first = min(rej[m][0] for m in members)
+            later = sum(1 for f in self._accepted_frames.get(tid, []) if f > first)
+            # seen again at its map place after: two tags; metres away: nobody carries a tag that
+            # far (a one-way pass never comes back to tell)
+            far = float(np.linalg.norm(other - here)) > SUSPECT_DUPLICATE_M
+            kind = "duplicate_id" if later > 0.2 * len(members) or far else "moved"
+            out.append(Suspect(tid, kind, first, np.asarray(here), other, len(members)))
+            log.warning(
+                "tag %d: %d sightings from frame %d on place it at (%.2f, %.2f, %.2f), %.2f m from its "
+                "map place (%.2f, %.2f, %.2f): %s; they were rejected",
+                tid, len(members), first, *other, float(np.linalg.norm(other - here)), *here,
+                "one id on two tags" if kind == "duplicate_id" else "the tag moved",
+            )
+        return out
 
     def estimates(
         self,
@@ -399,11 +608,16 @@ class GraphBuilder:
                 observations=self.n_obs.get(tid, 0),
             )
         traj = {f: values.atPose3(X(f)).matrix() for f in self.frames_in_graph}
-        left = sum(len(v) for v in self.deferred.values())
+        left = sum(len(v) for v in self.probation.values())
+        unconfirmed = sorted(self.probation)
         if left:
-            self.ambiguity["unresolved"] += left
-            self._count("ambiguous_unresolved", left)
-            self.deferred.clear()
+            amb = sum(1 for v in self.probation.values() for _, s in v if s.ambiguous)
+            self.ambiguity["unresolved"] += amb
+            if amb:
+                self._count("ambiguous_unresolved", amb)
+            if left - amb:
+                self._count("new_tag_unconfirmed", left - amb)
+            self.probation.clear()
         single = sorted(t for t, n in self.n_obs.items() if n == 1)
         if single:
             log.warning(
@@ -418,6 +632,14 @@ class GraphBuilder:
             left_out_tags=sorted(self.seen - self.tags_in_graph),
             anchor_tag=self.anchor_tag,
             ambiguity=dict(self.ambiguity),
+            gate=dict(self.gate),
+            unconfirmed_tags=unconfirmed,
+            suspects=[
+                {"tag": s.tag_id, "kind": s.kind, "frame": s.frame, "sightings": s.sightings,
+                 "map_position": [round(float(x), 4) for x in s.map_position],
+                 "other_position": [round(float(x), 4) for x in s.other_position]}
+                for s in self.suspects(values)
+            ],
         )
 
 

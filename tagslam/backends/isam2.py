@@ -18,6 +18,7 @@ from ..config import Config
 from ..records import Estimates, TagSpec
 from .base import FrameInput, FrameOutput
 from .graph import SYMBOL_RE, FrameFactors, GraphBuilder, L, X, explain_gtsam_error, safe_marginal
+from .reprojection import refine_if_corners
 
 log = logging.getLogger(__name__)
 
@@ -37,13 +38,17 @@ class ISAM2Backend:
 
     def __init__(self, cfg: Config, tags: TagSpec) -> None:
         self._cfg = cfg
-        self._builder = GraphBuilder(cfg, tags)
+        self._builder = GraphBuilder(cfg, tags, marginal=self._marginal)
         self._factorization = cfg.backend.factorization
         self._isam = self._make_isam(self._factorization)
         # Everything added so far, to re-seed a QR iSAM2 if Cholesky fails.
         self._all_factors = gtsam.NonlinearFactorGraph()
         self._all_initial = gtsam.Values()
         self.polish: dict = {}
+        # backend.factor_model 'corners': the camera models by name (the caller sets them) and
+        # every observation given, for the corner refinement at the end (backends/reprojection.py)
+        self.cameras: dict = {}
+        self._observations: list = []
 
     def _make_isam(self, factorization: str) -> gtsam.ISAM2:
         params = gtsam.ISAM2Params()
@@ -54,6 +59,9 @@ class ISAM2Backend:
 
     def _estimate(self, key: int) -> np.ndarray:
         return self._isam.calculateEstimatePose3(key).matrix()
+
+    def _marginal(self, key: int) -> np.ndarray:
+        return np.asarray(self._isam.marginalCovariance(key))
 
     def _refactorize_with_qr(self, frame: int, exc: RuntimeError) -> None:
         m = SYMBOL_RE.search(str(exc))
@@ -87,6 +95,8 @@ class ISAM2Backend:
 
     def add_frame(self, inp: FrameInput) -> FrameOutput:
         t0 = time.perf_counter()
+        if self._cfg.backend.factor_model == "corners":
+            self._observations.extend(inp.observations)
         ff = self._builder.add_frame(inp, self._estimate)
         if ff.T_world_robot_init is None:  # nothing was added to the graph
             return FrameOutput(inp.frame, None, _ms(t0), ff.new_tags, ff.status)
@@ -100,11 +110,19 @@ class ISAM2Backend:
             raise explain_gtsam_error(exc) from None
         return FrameOutput(inp.frame, T, _ms(t0), ff.new_tags, ff.status)
 
+    def _flush(self) -> None:
+        """Tags seen from one frame only join at the end, with the kept frames they place."""
+        while (ff := self._builder.flush(self._estimate)) is not None:
+            self._update(-1, ff)
+            for frame, old in self._builder.revisit(self._estimate):
+                self._update(frame, old)
+
     def finish(self) -> Estimates:
         """The smoothed estimate; with ``backend.polish``, re-solved once more with
         Levenberg-Marquardt from it over the whole graph (iSAM2 takes one Gauss-Newton step per
         update and relinearises only past its threshold, so late or tiny tags may not settle).
         ``self.polish`` says what that changed."""
+        self._flush()
         try:
             values = self._isam.calculateEstimate()
         except RuntimeError as exc:
@@ -141,9 +159,17 @@ class ISAM2Backend:
         elif b.polish:
             self.polish = {"ran": False, "why": f"{n_factors} factors > backend.polish_max_factors"}
 
+        refined = refine_if_corners(self._cfg, self._all_factors, values, self._observations, self.cameras)
+        if refined is not None:
+            values, error = refined.values, refined.error
+            self.polish["corner_refinement"] = refined.info
+
         def cov(tid: int) -> np.ndarray | None:
             if not b.covariances:
                 return None
+            if refined is not None:
+                fn = refined.marginal_covariance
+                return safe_marginal(fn, L(tid), f"tag {tid}") if fn is not None else None
             if marginals is not None:
                 return safe_marginal(marginals.marginalCovariance, L(tid), f"tag {tid}")
             return safe_marginal(self._isam.marginalCovariance, L(tid), f"tag {tid}")

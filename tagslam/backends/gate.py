@@ -1,0 +1,195 @@
+"""Consistency checks of observations before they enter the graph (numpy only).
+
+Every quantity is a pose with a 6x6 covariance in its right tangent, [rot; trans] (GTSAM's).
+
+* A tag of the map seen from a frame gives a **robot-pose hypothesis**
+  ``T_world_robot = T_world_tag M^-1`` (``M = T_robot_tag``, the measurement); odometry gives
+  one more, the last robot pose moved by the odometry step.
+* :func:`consensus` picks the largest set of mutually consistent hypotheses (squared
+  Mahalanobis distance of their difference below the chi-square threshold, 6 dof); the
+  observations outside it are rejected by the chi-square gate.
+* A tag not in the map yet gives a **tag-pose hypothesis** ``T_world_tag = T_world_robot M``
+  per sighting; :func:`agreeing_sightings` finds sightings that agree, so that one bad first
+  sighting (a wrong id, a flipped pose) cannot place a tag.
+
+Covariances carried (first order; ``Ad`` is :func:`tagslam.geometry.adjoint`):
+
+* ``M Exp(d)``, ``T_world_tag Exp(e)``: ``T_world_robot`` moves by ``Exp(-Ad_M d)`` and
+  ``Exp(Ad_M e)``, so its covariance is ``Ad_M (C_tag + C_obs) Ad_M^T``;
+* ``T_world_robot Exp(e)``: ``T_world_tag`` moves by ``Exp(Ad_{M^-1} e)``, so a sighting's tag
+  pose has ``Ad_{M^-1} C_robot Ad_{M^-1}^T + C_obs``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry import adjoint, inv_T, rotation_angle, se3_log
+
+
+@dataclass(frozen=True)
+class Hypothesis:
+    """A robot pose one source implies: solution ``solution`` (0: the best-fitting IPPE pose,
+    1: the other) of the frame's observation ``index`` of tag ``tag_id``, or odometry
+    (``tag_id`` None, ``index`` -1)."""
+
+    T_world_robot: np.ndarray
+    covariance: np.ndarray
+    tag_id: int | None
+    index: int = -1
+    solution: int = 0
+
+
+def mahalanobis2(T_a: np.ndarray, C_a: np.ndarray, T_b: np.ndarray, C_b: np.ndarray) -> float:
+    """Squared Mahalanobis distance of ``Log(T_a^-1 T_b)`` under ``C_a + C_b`` (inf if singular)."""
+    xi = se3_log(inv_T(T_a) @ T_b)
+    try:
+        return float(xi @ np.linalg.solve(C_a + C_b, xi))
+    except np.linalg.LinAlgError:
+        return float("inf")
+
+
+def robot_from_tag(
+    T_world_tag: np.ndarray, C_tag: np.ndarray, T_robot_tag: np.ndarray, C_obs: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The robot pose a map tag and its observation imply, with its covariance."""
+    Ad = adjoint(T_robot_tag)
+    return T_world_tag @ inv_T(T_robot_tag), Ad @ (C_tag + C_obs) @ Ad.T
+
+
+def tag_from_robot(
+    T_world_robot: np.ndarray, C_robot: np.ndarray, T_robot_tag: np.ndarray, C_obs: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The tag pose a robot pose and an observation imply, with its covariance."""
+    Ad = adjoint(inv_T(T_robot_tag))
+    return T_world_robot @ T_robot_tag, Ad @ C_robot @ Ad.T + C_obs
+
+
+def within_slip(T_a: np.ndarray, T_b: np.ndarray, max_m: float, max_deg: float) -> bool:
+    """Whether two robot poses differ by no more than an odometry slip."""
+    d = inv_T(T_a) @ T_b
+    return float(np.linalg.norm(d[:3, 3])) <= max_m and np.degrees(rotation_angle(d[:3, :3])) <= max_deg
+
+
+@dataclass(frozen=True)
+class Consensus:
+    """The hypothesis the frame is placed from, and the sources that agree with it: the
+    solution taken of each agreeing observation, and whether odometry agrees."""
+
+    best: int  # index into the hypotheses
+    solutions: dict[int, int]  # observation index -> solution (0 or 1) of those that agree
+    odometry: bool
+    conflict: bool  # some source disagreed
+
+
+def consensus(
+    hyps: list[Hypothesis], chi2: float, max_slip_m: float, max_slip_deg: float, prefer_best: bool = True
+) -> Consensus | None:
+    """The largest set of mutually consistent sources (observations, each with one of its
+    solutions, and odometry), or None when two sets of tags of equal size disagree and nothing
+    tells which is right.
+
+    Ties: a set of tags against odometry alone wins when the two differ by no more than an
+    odometry slip (wheels slip; tags stay), and loses otherwise (a jump of metres is a wrong or
+    duplicated id, not a slip); the two solutions of one observation alone: the best-fitting
+    one if ``prefer_best``, else None. The best-constrained tag of the winning set places the
+    robot (the smallest translation covariance), odometry only when no tag agrees.
+    """
+    n = len(hyps)
+    if n == 0:
+        return None
+    D = np.zeros((n, n))
+    for i in range(n):
+        for j in range(i + 1, n):
+            D[i, j] = D[j, i] = mahalanobis2(hyps[i].T_world_robot, hyps[i].covariance, hyps[j].T_world_robot, hyps[j].covariance)
+    trace = np.array([float(np.trace(h.covariance[3:, 3:])) for h in hyps])
+
+    def support(i: int) -> tuple[dict[int, int], bool]:
+        """Per source, the hypothesis of it that agrees best with ``i`` (its own for ``i``)."""
+        sol: dict[int, tuple[float, int]] = {}
+        odo = hyps[i].tag_id is None
+        for j in range(n):
+            h = hyps[j]
+            if j != i and D[i, j] >= chi2:
+                continue
+            if h.tag_id is None:
+                odo = True
+            elif h.index == hyps[i].index and hyps[i].tag_id is not None:
+                sol[h.index] = (-1.0, hyps[i].solution)
+            elif h.index not in sol or D[i, j] < sol[h.index][0]:
+                sol[h.index] = (D[i, j], h.solution)
+        return {k: v[1] for k, v in sol.items()}, odo
+
+    sup = [support(i) for i in range(n)]
+    size = np.array([len(s) + int(o) for s, o in sup])
+    top = [i for i in range(n) if size[i] == size.max()]
+    groups: dict[tuple, int] = {}  # distinct agreeing sets among the largest, with their best member
+    for i in top:
+        key = (tuple(sorted(sup[i][0].items())), sup[i][1])
+        if key not in groups or (len(sup[i][0]), -trace[i]) > (len(sup[groups[key]][0]), -trace[groups[key]]):
+            groups[key] = i
+    reps = list(groups.values())
+    if len(reps) > 1:
+        odo_sets = [i for i in reps if sup[i][1]]
+        tag_sets = [i for i in reps if not sup[i][1]]
+        if len(tag_sets) == 1 and len(odo_sets) == 1 and not set(sup[tag_sets[0]][0]) & set(sup[odo_sets[0]][0]):
+            t, o = tag_sets[0], odo_sets[0]
+            slip = within_slip(hyps[t].T_world_robot, hyps[o].T_world_robot, max_slip_m, max_slip_deg)
+            reps = [t if slip else o]
+        else:
+            # as many sources one way as another (often the same tags, solved two ways): the
+            # set with more best-fitting solutions (if ``prefer_best``), then the more coherent
+            def spread(i: int) -> float:
+                members = [j for j in range(n) if (hyps[j].tag_id is None and sup[i][1])
+                           or (hyps[j].tag_id is not None and sup[i][0].get(hyps[j].index) == hyps[j].solution)]
+                return float(sum(D[a, b] for a in members for b in members if a < b))
+
+            def zeros(i: int) -> int:
+                return sum(1 for v in sup[i][0].values() if v == 0) if prefer_best else 0
+
+            ranked = sorted(reps, key=lambda i: (-zeros(i), spread(i)))
+            a, b = ranked[0], ranked[1]
+            if zeros(a) == zeros(b) and spread(b) - spread(a) < 1e-9:
+                return None  # one tag against another, or an ambiguous tag alone: cannot tell
+            reps = [a]
+    w = reps[0]
+    members = [j for j in range(n) if (hyps[j].tag_id is not None and sup[w][0].get(hyps[j].index) == hyps[j].solution)]
+    best = min(members, key=lambda j: trace[j]) if members else w
+    sources = len({h.index for h in hyps if h.tag_id is not None}) + int(any(h.tag_id is None for h in hyps))
+    return Consensus(best=best, solutions=sup[w][0], odometry=sup[w][1], conflict=size[w] < sources)
+
+
+@dataclass(frozen=True)
+class Sighting:
+    """A tag not in the map yet, seen from a placed frame: its candidate tag poses (the
+    measurement's, and the other IPPE solution's for an ambiguous one)."""
+
+    frame: int
+    candidates: tuple[tuple[np.ndarray, np.ndarray], ...]  # (T_world_tag, covariance) per solution
+    ambiguous: bool
+    support: int = 1  # sources (tags, odometry) that agreed on the frame's robot pose
+
+
+def agreeing_sightings(sightings: list[Sighting], chi2: float) -> list[tuple[int, int]] | None:
+    """The sightings that agree on one tag pose, as ``[(sighting, solution), ...]`` with the
+    reference first, or None while no two do (two cameras of one frame are two sightings). The reference is the
+    sighting's solution with the most others agreeing, the best-constrained one on ties."""
+    best: tuple[tuple[int, float], list[tuple[int, int]]] | None = None
+    for i, si in enumerate(sightings):
+        for a, (T_a, C_a) in enumerate(si.candidates):
+            members = [(i, a)]
+            for j, sj in enumerate(sightings):
+                if j == i:
+                    continue
+                d = [mahalanobis2(T_a, C_a, T_b, C_b) for T_b, C_b in sj.candidates]
+                k = int(np.argmin(d))
+                if d[k] < chi2:
+                    members.append((j, k))
+            if len(members) < 2:
+                continue
+            key = (len(members), -float(np.trace(C_a[3:, 3:])))
+            if best is None or key > best[0]:
+                best = (key, members)
+    return None if best is None else best[1]

@@ -1,0 +1,527 @@
+"""Corner-reprojection refinement: the graph re-solved with each detection's 4 corners.
+
+The pose model (``backend.factor_model: pose``) turns each detection into one
+``BetweenFactorPose3(x_frame, l_tag, T_robot_tag)`` whose 6x6 covariance is the first-order image
+of the pixel noise (:mod:`tagslam.observe`). That is exact only to first order and at the
+measured pose; TagSLAM (Pfrommer & Daniilidis 2019) puts the corners themselves in the graph.
+``factor_model: corners`` does the same after the backend's own solve, as a refinement:
+
+* the observation factors (``BetweenFactorPose3`` between an ``x`` and an ``l`` key) are taken
+  out of the backend's graph, everything else (anchor and known-tag priors, odometry) stays;
+* each detection contributes its 8 corner residuals ``r = pi(T_cam_tag p_i) - c_i`` (px, through
+  the camera's distortion model), ``T_cam_tag = T_robot_cam^-1 T_world_robot^-1 T_world_tag``,
+  ``p_i`` the tag-frame corners (TL, TR, BR, BL = (-s/2, s/2), (s/2, s/2), (s/2, -s/2),
+  (-s/2, -s/2)), with isotropic noise ``observation.pixel_sigma``;
+* Levenberg-Marquardt from the backend's estimate: each iteration computes every residual and
+  its two 8x6 Jacobians in numpy, vectorised over the detections, and hands GTSAM's sparse
+  multifrontal solver ``kept.linearize(values)`` plus one ``JacobianFactor(x, A_x, l, A_l, b)``
+  per detection and a ``sqrt(lambda) I`` damping factor per variable; the step is retracted
+  with ``Values.retract`` (``T Exp(xi)``, xi = [rot; trans] in the body frame, GTSAM's tangent).
+
+Jacobians, right perturbations ``T_world_robot Exp(xi_x)`` and ``T_world_tag Exp(xi_l)``, with
+``p_r = T_robot_tag p`` (robot frame) and ``p_c = T_cam_robot p_r`` (camera frame)::
+
+    dp_c/dxi_l = R_cam_tag [-[p]x, I]        dp_c/dxi_x = R_cam_robot [[p_r]x, -I]
+
+(from ``Exp(xi) q ~ q + omega x q + v``), chained with ``d pi / d p_c`` (pinhole, then
+``CameraModel.distortion_jacobian``).
+
+The robust kernel (``backend.robust_kernel``/``robust_param``) acts on each whitened pixel
+coordinate by iteratively reweighted least squares: one coordinate is one Gaussian measurement,
+so ``huber`` at 1.345 keeps its 95 % efficiency (on a corner's 2D norm, or on a detection's 8D
+one, the same threshold would down-weight most clean corners). Steps are accepted on the total
+cost (kept graph error plus the kernel's ``rho`` summed over the coordinates).
+
+Tag covariances are the marginals of the final linear system (the corner factors are not
+nonlinear GTSAM factors, so ``gtsam.Marginals`` takes that ``GaussianFactorGraph``); like the
+pose model's they are 6x6 in the right tangent of ``T_world_tag``, [rot; trans].
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Callable
+
+import gtsam
+import numpy as np
+
+from ..camera import CameraModel
+from ..config import Config
+from ..errors import ConfigError, GraphError
+from ..records import Observation
+from .graph import explain_gtsam_error
+
+log = logging.getLogger(__name__)
+
+FACTOR_MODELS = ("pose", "corners")
+
+# Tag-frame corners of a tag of edge 1 m in detection order (TL, TR, BR, BL), as observe.py.
+_UNIT_CORNERS = np.array([[-0.5, 0.5, 0.0], [0.5, 0.5, 0.0], [0.5, -0.5, 0.0], [-0.5, -0.5, 0.0]])
+_MIN_DEPTH_M = 1e-6
+_LAMBDA_INITIAL = 1e-5  # GTSAM's LevenbergMarquardtParams defaults (whitened units)
+_LAMBDA_MIN = 1e-9
+_LAMBDA_MAX = 1e10
+
+
+@dataclass
+class CornerSet:
+    """N detections as arrays: what the corner residuals of one graph need.
+
+    ``x_keys``/``l_keys`` (N,) are the gtsam keys of each detection's robot pose and tag;
+    ``camera_index`` (N,) indexes ``cameras`` and ``T_cam_robot`` (C,4,4); ``points_tag``
+    (N,4,3) the tag-frame corners (m); ``corners_px`` (N,4,2) the detected distorted pixels.
+    """
+
+    x_keys: np.ndarray
+    l_keys: np.ndarray
+    camera_index: np.ndarray
+    points_tag: np.ndarray
+    corners_px: np.ndarray
+    cameras: list[CameraModel]
+    T_cam_robot: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.x_keys)
+
+
+@dataclass
+class CornerRefinement:
+    """What :func:`refine_with_corners` returns.
+
+    ``values``: the refined estimate (every variable of the input); ``error``: the final total
+    cost (kept factors' error plus the corners' robust cost, whitened: not comparable with the
+    pose model's graph error); ``info``: what happened (iterations, costs, corner RMS before and
+    after, time); ``marginal_covariance(key)`` the 6x6 marginal in the right tangent of that
+    variable, [rot; trans] (raises RuntimeError where GTSAM cannot compute one).
+    """
+
+    values: gtsam.Values
+    error: float
+    info: dict = field(default_factory=dict)
+    marginal_covariance: Callable[[int], np.ndarray] | None = None
+
+
+# --- geometry, vectorised over detections ----------------------------------------------------
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """``[v]_x`` for ``v`` of shape (..., 3) -> (..., 3, 3)."""
+    S = np.zeros(v.shape + (3,))
+    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
+    return S
+
+
+def _inv_T_batch(T: np.ndarray) -> np.ndarray:
+    R_t = np.swapaxes(T[..., :3, :3], -1, -2)
+    out = np.zeros_like(T)
+    out[..., :3, :3] = R_t
+    out[..., :3, 3] = -(R_t @ T[..., :3, 3, None])[..., 0]
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def corner_residuals(
+    cs: CornerSet, T_world_robot: np.ndarray, T_world_tag: np.ndarray, jacobians: bool = True
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Corner residuals of every detection and their Jacobians (see the module notes).
+
+    ``T_world_robot``/``T_world_tag`` (N,4,4) are each detection's robot pose and tag pose.
+    Returns ``r`` (N,8) = predicted - detected pixels (u0, v0, ..., u3, v3), ``valid`` (N,) (all
+    four corners in front of the camera; ``r`` is NaN elsewhere) and, with ``jacobians``,
+    ``A_x``, ``A_l`` (N,8,6): dr/dxi for ``T_world_robot Exp(xi)`` and ``T_world_tag Exp(xi)``,
+    xi = [rot; trans].
+    """
+    N = len(cs)
+    T_robot_tag = _inv_T_batch(T_world_robot) @ T_world_tag
+    T_cr = cs.T_cam_robot[cs.camera_index]  # (N,4,4)
+    p = cs.points_tag
+    p_r = p @ np.swapaxes(T_robot_tag[:, :3, :3], 1, 2) + T_robot_tag[:, None, :3, 3]  # (N,4,3)
+    p_c = p_r @ np.swapaxes(T_cr[:, :3, :3], 1, 2) + T_cr[:, None, :3, 3]
+    z = p_c[..., 2]
+    valid = (z > _MIN_DEPTH_M).all(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_z = np.where(z > _MIN_DEPTH_M, 1.0 / z, np.nan)
+    xy = p_c[..., :2] * inv_z[..., None]  # (N,4,2) normalised
+    uv = np.full((N, 4, 2), np.nan)
+    Jd = np.full((N, 4, 2, 2), np.nan) if jacobians else None
+    for c, cam in enumerate(cs.cameras):  # the distortion model is per camera
+        idx = np.flatnonzero((cs.camera_index == c) & valid)
+        if len(idx) == 0:
+            continue
+        flat = xy[idx].reshape(-1, 2)
+        xy_d = cam.distort_normalized(flat).reshape(-1, 4, 2)
+        uv[idx] = xy_d * np.array([cam.fx, cam.fy]) + np.array([cam.cx, cam.cy])
+        if Jd is not None:
+            Jd[idx] = np.array([cam.fx, cam.fy])[:, None] * cam.distortion_jacobian(flat).reshape(
+                -1, 4, 2, 2
+            )
+    r = (uv - cs.corners_px).reshape(N, 8)
+    if not jacobians:
+        return r, valid, None, None
+    # d(normalised)/d(p_c), the pinhole: [[1/z, 0, -x/z], [0, 1/z, -y/z]]
+    dn_dp = np.zeros((N, 4, 2, 3))
+    dn_dp[..., 0, 0] = inv_z
+    dn_dp[..., 1, 1] = inv_z
+    dn_dp[..., 0, 2] = -xy[..., 0] * inv_z
+    dn_dp[..., 1, 2] = -xy[..., 1] * inv_z
+    duv_dpc = Jd @ dn_dp  # (N,4,2,3); Jd already holds the focal lengths
+    R_cr = T_cr[:, None, :3, :3]
+    R_ct = (T_cr[:, :3, :3] @ T_robot_tag[:, :3, :3])[:, None]
+    dpc_dl = np.empty((N, 4, 3, 6))
+    dpc_dl[..., :3] = -R_ct @ _skew(p)
+    dpc_dl[..., 3:] = R_ct
+    dpc_dx = np.empty((N, 4, 3, 6))
+    dpc_dx[..., :3] = R_cr @ _skew(p_r)
+    dpc_dx[..., 3:] = -R_cr
+    A_x = (duv_dpc @ dpc_dx).reshape(N, 8, 6)
+    A_l = (duv_dpc @ dpc_dl).reshape(N, 8, 6)
+    return r, valid, A_x, A_l
+
+
+def robust_weights(e: np.ndarray, kernel: str, k: float) -> tuple[np.ndarray, np.ndarray]:
+    """IRLS weights ``w = rho'(e)/e`` and costs ``rho(e)`` of whitened residuals ``e``.
+
+    ``rho`` as GTSAM's mEstimators define it (``e^2/2`` for ``none``), so that the corners' cost
+    adds to ``NonlinearFactorGraph.error`` on the same scale.
+    """
+    a = np.abs(e)
+    if kernel == "none":
+        return np.ones_like(e), 0.5 * e * e
+    if kernel == "huber":
+        inl = a <= k
+        w = np.where(inl, 1.0, k / np.maximum(a, 1e-300))
+        return w, np.where(inl, 0.5 * e * e, k * a - 0.5 * k * k)
+    if kernel == "cauchy":
+        q = (e / k) ** 2
+        return 1.0 / (1.0 + q), 0.5 * k * k * np.log1p(q)
+    if kernel == "tukey":
+        inl = a <= k
+        q = (e / k) ** 2
+        w = np.where(inl, (1.0 - q) ** 2, 0.0)
+        return w, np.where(inl, k * k / 6.0 * (1.0 - (1.0 - q) ** 3), k * k / 6.0)
+    if kernel == "geman_mcclure":
+        c2 = k * k
+        return c2 * c2 / (c2 + e * e) ** 2, 0.5 * c2 * e * e / (c2 + e * e)
+    raise GraphError(f"backend.robust_kernel: '{kernel}' is not supported by the corner refinement")
+
+
+# --- the graph -------------------------------------------------------------------------------
+
+
+def _is_observation_factor(f: object) -> tuple[int, int] | None:
+    """(x key, l key) of a ``BetweenFactorPose3`` between a robot pose and a tag, else None."""
+    if not isinstance(f, gtsam.BetweenFactorPose3):
+        return None
+    k1, k2 = f.keys()
+    c1, c2 = chr(gtsam.Symbol(k1).chr()), chr(gtsam.Symbol(k2).chr())
+    if (c1, c2) == ("x", "l"):
+        return k1, k2
+    if (c1, c2) == ("l", "x"):
+        return k2, k1
+    return None
+
+
+def _camera_for(cameras: Mapping[str, CameraModel], name: str) -> CameraModel | None:
+    if name in cameras:
+        return cameras[name]
+    if not name and cameras:  # "" is the sequence's first camera
+        return next(iter(cameras.values()))
+    return None
+
+
+def _same(T: np.ndarray | None, measured: np.ndarray) -> bool:
+    return T is not None and float(np.abs(T - measured).max()) < 1e-6
+
+
+def split_graph(
+    graph: gtsam.NonlinearFactorGraph,
+    observations: Iterable[Observation],
+    cameras: Mapping[str, CameraModel],
+) -> tuple[gtsam.NonlinearFactorGraph, CornerSet, int]:
+    """The graph without the observation factors that corners replace, and those corners.
+
+    Each ``BetweenFactorPose3(x_f, l_t)`` is matched to the observation of frame f and tag t
+    whose ``T_robot_tag`` (or its other IPPE solution: the backend may have flipped it) is the
+    factor's measurement; a factor with no such observation, no corners or no camera model
+    stays as it is. Returns (kept graph, corners, number of pose factors kept).
+    """
+    by_pair: dict[tuple[int, int], list[Observation]] = {}
+    for o in observations:
+        by_pair.setdefault((o.frame, o.tag_id), []).append(o)
+    cam_list: list[CameraModel] = []
+    cam_index: dict[str, int] = {}
+    kept = gtsam.NonlinearFactorGraph()
+    x_keys, l_keys, cams, pts, corners = [], [], [], [], []
+    n_pose_kept = 0
+    for i in range(graph.size()):
+        f = graph.at(i)
+        if f is None:
+            continue
+        xl = _is_observation_factor(f)
+        if xl is None:
+            kept.add(f)
+            continue
+        x_key, l_key = xl
+        pair = (int(gtsam.Symbol(x_key).index()), int(gtsam.Symbol(l_key).index()))
+        measured = f.measured().matrix()
+        match = None
+        for j, o in enumerate(by_pair.get(pair, ())):
+            flipped = o.T_cam_tag_alt is not None and _same(o.T_robot_tag_alt, measured)
+            if _same(o.T_robot_tag, measured) or flipped:
+                match = j
+                break
+        o = by_pair[pair].pop(match) if match is not None else None
+        cam = _camera_for(cameras, o.camera) if o is not None else None
+        if o is None or o.corners_px is None or cam is None or not o.tag_size > 0:
+            kept.add(f)
+            n_pose_kept += 1
+            continue
+        if cam.name not in cam_index:
+            cam_index[cam.name] = len(cam_list)
+            cam_list.append(cam)
+        x_keys.append(x_key)
+        l_keys.append(l_key)
+        cams.append(cam_index[cam.name])
+        pts.append(_UNIT_CORNERS * o.tag_size)
+        corners.append(np.asarray(o.corners_px, dtype=np.float64).reshape(4, 2))
+    T_cam_robot = np.array([np.linalg.inv(c.T_robot_cam) for c in cam_list]).reshape(-1, 4, 4)
+    cs = CornerSet(
+        x_keys=np.array(x_keys, dtype=np.int64),
+        l_keys=np.array(l_keys, dtype=np.int64),
+        camera_index=np.array(cams, dtype=np.int64),
+        points_tag=np.array(pts).reshape(-1, 4, 3),
+        corners_px=np.array(corners).reshape(-1, 4, 2),
+        cameras=cam_list,
+        T_cam_robot=T_cam_robot,
+    )
+    return kept, cs, n_pose_kept
+
+
+def _subset(cs: CornerSet, keep: np.ndarray) -> CornerSet:
+    return CornerSet(
+        cs.x_keys[keep], cs.l_keys[keep], cs.camera_index[keep], cs.points_tag[keep], cs.corners_px[keep],
+        cs.cameras, cs.T_cam_robot,
+    )
+
+
+class _Problem:
+    """The kept nonlinear factors plus the corner residuals, at a linearisation point."""
+
+    def __init__(
+        self, kept: gtsam.NonlinearFactorGraph, cs: CornerSet, pixel_sigma: float, kernel: str, k: float
+    ) -> None:
+        self.kept, self.cs, self.sigma, self.kernel, self.k = kept, cs, pixel_sigma, kernel, k
+        keys = np.unique(np.concatenate([cs.x_keys, cs.l_keys]))
+        self.keys = keys
+        pos = {int(key): i for i, key in enumerate(keys)}
+        self.xi = np.array([pos[int(k_)] for k_ in cs.x_keys], dtype=np.int64)
+        self.li = np.array([pos[int(k_)] for k_ in cs.l_keys], dtype=np.int64)
+        self.unit8 = gtsam.noiseModel.Unit.Create(8)
+        self._rows: np.ndarray | None = None
+
+    def poses(self, values: gtsam.Values) -> np.ndarray:
+        """(K,4,4) poses of ``self.keys``, read in one call (``extractPose3``: rows of R row-major
+        then t, in ``values.keys()`` order, which is sorted) where every value is a Pose3."""
+        P = gtsam.utilities.extractPose3(values)
+        if self._rows is None:
+            all_keys = np.array(values.keys(), dtype=np.int64)
+            ok = len(P) == len(all_keys) and bool(np.all(np.diff(all_keys) > 0))
+            self._rows = np.searchsorted(all_keys, self.keys) if ok else np.array([], dtype=np.int64)
+        if len(self._rows) != len(self.keys):  # other value types present: one by one
+            return np.array([values.atPose3(int(k)).matrix() for k in self.keys]).reshape(-1, 4, 4)
+        P = P[self._rows]
+        T = np.zeros((len(P), 4, 4))
+        T[:, :3, :3] = P[:, :9].reshape(-1, 3, 3)
+        T[:, :3, 3] = P[:, 9:]
+        T[:, 3, 3] = 1.0
+        return T
+
+    def corner_cost(self, values: gtsam.Values) -> tuple[float, np.ndarray]:
+        """The corners' robust cost and the raw residuals (N,8) px; inf if one goes behind."""
+        T = self.poses(values)
+        r, valid, _, _ = corner_residuals(self.cs, T[self.xi], T[self.li], jacobians=False)
+        if not valid.all():
+            return float("inf"), r
+        _, rho = robust_weights(r / self.sigma, self.kernel, self.k)
+        return float(rho.sum()), r
+
+    def cost(self, values: gtsam.Values) -> float:
+        return float(self.kept.error(values)) + self.corner_cost(values)[0]
+
+    def linearize(self, values: gtsam.Values) -> gtsam.GaussianFactorGraph:
+        """``kept.linearize(values)`` plus one whitened, reweighted JacobianFactor per detection."""
+        lin = self.kept.linearize(values)
+        T = self.poses(values)
+        r, _, A_x, A_l = corner_residuals(self.cs, T[self.xi], T[self.li], jacobians=True)
+        e = r / self.sigma
+        w, _ = robust_weights(e, self.kernel, self.k)
+        s = np.sqrt(w) / self.sigma  # (N,8): whitening and IRLS weight of each row
+        A_x = A_x * s[..., None]  # type: ignore[index]
+        A_l = A_l * s[..., None]  # type: ignore[index]
+        b = -r * s  # JacobianFactor error is A dx - b, and the residual is r + A dx
+        unit, xk, lk = self.unit8, self.cs.x_keys.tolist(), self.cs.l_keys.tolist()
+        for n in range(len(self.cs)):  # constructing the factors; the maths above is vectorised
+            lin.push_back(gtsam.JacobianFactor(xk[n], A_x[n], lk[n], A_l[n], b[n], unit))
+        return lin
+
+
+def _damped(
+    lin: gtsam.GaussianFactorGraph, keys: Iterable[int], lam: float
+) -> gtsam.GaussianFactorGraph:
+    """``lin`` plus ``sqrt(lam) I`` on every variable (Levenberg-Marquardt's damping)."""
+    g = lin.clone()
+    A = np.sqrt(lam) * np.eye(6)
+    zero = np.zeros(6)
+    unit = gtsam.noiseModel.Unit.Create(6)
+    for key in keys:
+        g.push_back(gtsam.JacobianFactor(int(key), A, zero, unit))
+    return g
+
+
+def _rms(r: np.ndarray) -> float | None:
+    """RMS corner error (px per corner, as observe.py's), over finite residuals."""
+    d = np.linalg.norm(r.reshape(-1, 2), axis=1)
+    d = d[np.isfinite(d)]
+    return float(np.sqrt(np.mean(d**2))) if d.size else None
+
+
+def refine_with_corners(
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    observations: Iterable[Observation],
+    cameras: Mapping[str, CameraModel],
+    cfg: Config,
+    covariances: bool = True,
+) -> CornerRefinement:
+    """Re-solve ``graph`` from ``values`` with corner residuals instead of the observation factors.
+
+    ``graph`` is the backend's whole graph (pose factors ``x_f -> l_t`` plus priors and
+    odometry), ``values`` its solution (the starting point), ``observations`` every observation
+    the backend was given (matched to the factors, see :func:`split_graph`), ``cameras`` the
+    camera models by name. Settings: ``observation.pixel_sigma`` (px), ``backend.robust_kernel``
+    and ``robust_param`` (per whitened pixel coordinate), ``backend.corners_max_iterations`` and
+    ``corners_relative_tolerance``. A :class:`GraphError` if GTSAM cannot solve a step.
+    """
+    t0 = time.perf_counter()
+    b = cfg.backend
+    kept, cs, n_pose_kept = split_graph(graph, observations, cameras)
+    if n_pose_kept:
+        log.warning(
+            "corner refinement: %d observation factor(s) have no corners or camera model; "
+            "they stay pose factors",
+            n_pose_kept,
+        )
+    keys0 = np.concatenate([cs.x_keys, cs.l_keys])
+    T0 = np.array([values.atPose3(int(k)).matrix() for k in keys0]).reshape(-1, 4, 4)
+    _, valid0, _, _ = corner_residuals(cs, T0[: len(cs)], T0[len(cs) :], jacobians=False)
+    if not valid0.all():  # behind the camera at the start: cannot be linearised there
+        log.warning(
+            "corner refinement: %d detection(s) behind the camera at the start are left out",
+            int((~valid0).sum()),
+        )
+        cs = _subset(cs, valid0)
+    info: dict = {"detections": len(cs), "pose_factors_kept": n_pose_kept, "iterations": 0}
+    if len(cs) == 0:
+        info.update(ran=False, why="no observation with corners and a camera model")
+        return CornerRefinement(values, float(graph.error(values)), info, None)
+
+    prob = _Problem(kept, cs, cfg.observation.pixel_sigma, b.robust_kernel, b.robust_param)
+    all_keys = [int(k) for k in values.keys()]
+    cost = prob.cost(values)
+    c0, r0 = prob.corner_cost(values)
+    info.update(ran=True, cost_before=cost, corner_rms_px_before=_rms(r0))
+    # Levenberg-Marquardt as GTSAM's (lambda I, from 1e-5, x10 per rejected step, /10 per
+    # accepted one). Some damping is needed even where Gauss-Newton would converge: undamped,
+    # the weakly constrained directions of a long corridor make its steps overshoot.
+    lam = _LAMBDA_INITIAL
+    ordering = None
+    converged = False
+    try:
+        for it in range(b.corners_max_iterations):
+            lin = prob.linearize(values)
+            if ordering is None:
+                ordering = gtsam.Ordering.ColamdGaussianFactorGraph(lin)
+            accepted = False
+            while lam <= _LAMBDA_MAX:
+                delta = _damped(lin, all_keys, lam).optimize(ordering)
+                trial = values.retract(delta)
+                new_cost = prob.cost(trial)
+                if np.isfinite(new_cost) and new_cost <= cost:
+                    accepted = True
+                    break
+                lam *= 10.0
+            info["iterations"] = it + 1
+            if not accepted:
+                converged = True  # no step lowers the cost: at the minimum to machine precision
+                break
+            rel = (cost - new_cost) / max(cost, 1e-300)
+            log.debug("corner refinement: iteration %d, cost %.6g -> %.6g, lambda %.3g",
+                      it + 1, cost, new_cost, lam)
+            values, cost = trial, new_cost
+            lam = max(lam / 10.0, _LAMBDA_MIN)
+            if rel < b.corners_relative_tolerance:
+                converged = True
+                break
+    except RuntimeError as exc:
+        raise explain_gtsam_error(exc) from None
+
+    c1, r1 = prob.corner_cost(values)
+    info.update(
+        cost_after=cost,
+        corner_cost_before=c0,
+        corner_cost_after=c1,
+        corner_rms_px_after=_rms(r1),
+        converged=converged,
+        final_lambda=lam,
+    )
+    info["solve_s"] = time.perf_counter() - t0
+    marginal = None
+    if covariances:
+        try:
+            # the Bayes tree of the final system, factored once; marginalCovariance reads it per tag
+            marginals = gtsam.Marginals(prob.linearize(values), values)
+            marginal = marginals.marginalCovariance
+        except RuntimeError as exc:
+            log.warning("corner refinement: no marginals (%s)", explain_gtsam_error(exc))
+    info["seconds"] = time.perf_counter() - t0
+    log.info(
+        "corner refinement: %d detections, %d iterations, corner RMS %.3f -> %.3f px, %.2f s",
+        len(cs),
+        info["iterations"],
+        info["corner_rms_px_before"] or float("nan"),
+        info["corner_rms_px_after"] or float("nan"),
+        info["seconds"],
+    )
+    return CornerRefinement(values, cost, info, marginal)
+
+
+def refine_if_corners(
+    cfg: Config,
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    observations: Iterable[Observation],
+    cameras: Mapping[str, CameraModel],
+) -> CornerRefinement | None:
+    """The isam2/batch hook: :func:`refine_with_corners` when ``backend.factor_model`` is
+    ``corners``, else None. The backend must have been given the camera models (its
+    ``cameras`` attribute, by name); without them the pose-factor solution stays, with a warning.
+    """
+    model = cfg.backend.factor_model
+    if model not in FACTOR_MODELS:
+        raise ConfigError(f"backend.factor_model: '{model}' is not one of {', '.join(FACTOR_MODELS)}")
+    if model != "corners" or values.size() == 0:
+        return None
+    if not cameras:
+        log.warning(
+            "backend.factor_model is 'corners' but the backend was given no camera models "
+            "(its 'cameras' attribute): keeping the pose-factor solution"
+        )
+        return None
+    return refine_with_corners(
+        graph, values, observations, cameras, cfg, covariances=cfg.backend.covariances
+    )

@@ -1,0 +1,132 @@
+"""The chi-square gate, the consensus of a frame's sources, new tags on probation, and the
+faults of the simulator each caught and counted (issue 5)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tagslam.backends.gate import Hypothesis, Sighting, agreeing_sightings, consensus, robot_from_tag, tag_from_robot
+from tagslam.config import load_config
+from tagslam.geometry import make_T, rot_z, se3_exp
+from tagslam.pipeline import optimize
+from tagslam.sequence import read_sequence
+from tagslam.simulate import simulate
+
+CHI2 = 27.86
+C = np.diag([1e-4] * 3 + [1e-4] * 3)  # 1 cm, 0.6 deg
+
+
+def hyp(x: float, tag: int | None, index: int, solution: int = 0, yaw: float = 0.0) -> Hypothesis:
+    return Hypothesis(make_T(rot_z(yaw), [x, 0.0, 0.0]), C, tag, index, solution)
+
+
+def test_the_largest_agreeing_set_places_the_frame_and_the_others_are_left_out():
+    # three tags agree, one (a wrong id) puts the robot 2 m away
+    c = consensus([hyp(0.0, 1, 0), hyp(0.005, 2, 1), hyp(-0.004, 3, 2), hyp(2.0, 4, 3)], CHI2, 0.5, 30.0)
+    assert c is not None and c.solutions == {0: 0, 1: 0, 2: 0} and c.conflict
+    # a tag's other IPPE solution is what agrees: it is taken
+    c = consensus([hyp(0.0, 1, 0), hyp(0.3, 2, 1, 0), hyp(0.002, 2, 1, 1)], CHI2, 0.5, 30.0)
+    assert c is not None and c.solutions == {0: 0, 1: 1}
+
+
+def test_one_tag_against_odometry_wins_a_slip_and_loses_a_jump():
+    slip = consensus([hyp(0.0, 1, 0), hyp(0.2, None, -1)], CHI2, 0.5, 30.0)
+    assert slip is not None and slip.solutions == {0: 0} and not slip.odometry  # wheels slip
+    jump = consensus([hyp(0.0, 1, 0), hyp(3.0, None, -1)], CHI2, 0.5, 30.0)
+    assert jump is not None and jump.solutions == {} and jump.odometry  # a tag 3 m off: a misread id
+
+
+def test_two_tags_that_disagree_alone_cannot_be_told_apart():
+    assert consensus([hyp(0.0, 1, 0), hyp(1.0, 2, 1)], CHI2, 0.5, 30.0) is None
+
+
+def test_covariances_carried_between_robot_and_tag_are_first_order_right():
+    rng = np.random.default_rng(0)
+    T_world_tag, M = make_T(rot_z(0.3), [2.0, 1.0, 0.5]), make_T(rot_z(-0.2), [1.0, 0.2, 0.1])
+    C_obs = np.diag([1e-4, 2e-4, 3e-4, 1e-4, 4e-4, 2e-4])
+    T_wr, C_wr = robot_from_tag(T_world_tag, np.zeros((6, 6)), M, C_obs)
+    from tagslam.geometry import inv_T, se3_log
+
+    xs = np.array([se3_log(inv_T(T_wr) @ T_world_tag @ inv_T(M @ se3_exp(rng.multivariate_normal(np.zeros(6), C_obs))))
+                   for _ in range(4000)])
+    assert np.allclose(np.cov(xs.T), C_wr, atol=4e-5)
+    T_wt, C_wt = tag_from_robot(T_wr, C_wr, M, C_obs)
+    assert np.allclose(T_wt, T_world_tag) and np.all(np.linalg.eigvalsh(C_wt - C_obs) > -1e-12)
+
+
+def test_a_new_tag_joins_only_where_two_sightings_agree():
+    T = make_T(np.eye(3), [1.0, 0.0, 0.0])
+    bad = make_T(np.eye(3), [1.5, 0.0, 0.0])
+    s = [Sighting(1, ((bad, C),), False), Sighting(2, ((T, C),), False), Sighting(3, ((T, C),), False)]
+    members = agreeing_sightings(s, CHI2)
+    assert members is not None and sorted(k for k, _ in members) == [1, 2]  # the bad first one is out
+    assert agreeing_sightings(s[:1], CHI2) is None
+
+
+# --- on the simulator's faults ---------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def corridors(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("gate")
+    specs = {
+        "clean": None,
+        "ids_flips": "wrong_id=0.05,flip=0.10",
+        "moved": "moved_tag=1",
+        "slips": "odom_slip=3",
+        "frames": "dup_in_frame=0.02,dark=0.02,drop=0.05",
+    }
+    return {k: simulate("corridor", root / k, seed=1, frames=600, detections_only=True, faults=v) for k, v in specs.items()}
+
+
+def run(seq: Path, backend: str):
+    r = optimize(read_sequence(seq), load_config("corridor", [f"backend.name={backend}"]))
+    return r.report, r.report["groundtruth"]["tag_map"]["position_rmse_m"]
+
+
+def test_wrong_ids_and_flips_leave_the_isam2_map_within_1_5x_of_clean_while_the_chain_degrades(corridors):
+    _, clean = run(corridors["clean"], "isam2")
+    report, faulty = run(corridors["ids_flips"], "isam2")
+    assert faulty < 1.5 * clean, (faulty, clean)  # measured 1.3x (seed 1, 600 frames)
+    rej = report["counts"]["rejected"]
+    assert rej["gate_chi2"] > 20 and rej["same_place_as_other_tag"] > 10
+    assert report["ambiguity"]["switched"] > 20  # flipped poses taken as their other solution
+    _, chain_clean = run(corridors["clean"], "chain")
+    _, chain_faulty = run(corridors["ids_flips"], "chain")
+    assert chain_faulty > 2.0 * chain_clean  # the paper's chain takes every sighting as it comes
+
+
+def test_a_moved_tag_is_flagged_with_the_frame_it_moved_and_kept_out_of_the_map(corridors):
+    fault = next(f for f in json.loads((corridors["moved"] / "faults.json").read_text())["faults"] if f["kind"] == "moved_tag")
+    report, err = run(corridors["moved"], "isam2")
+    (s,) = report["suspect_tags"]
+    assert s["tag"] == fault["tag_id"] and s["kind"] == "moved" and abs(s["frame"] - fault["frame"]) <= 3
+    _, clean = run(corridors["clean"], "isam2")
+    assert err < 1.5 * clean
+
+
+def test_odometry_slips_and_frame_faults_are_counted(corridors):
+    report, _ = run(corridors["slips"], "isam2")
+    assert report["counts"]["rejected"]["odometry_step_rejected"] >= 1 and report["gate"]["odometry_rejected"] >= 1
+    report, _ = run(corridors["frames"], "isam2")
+    c = report["counts"]
+    assert c["rejected"]["duplicate_id_in_frame"] > 0 and c["frames_without_tags"] > 0
+
+
+def test_the_gate_off_takes_every_observation(corridors):
+    r = optimize(read_sequence(corridors["ids_flips"]), load_config("corridor", ["backend.gate_chi2=0"]))
+    assert "gate_chi2" not in r.report["counts"]["rejected"] and r.report["gate"]["rejected"] == 0
+
+
+def test_tag_covariances_are_about_honest_on_the_clean_room(tmp_path):
+    """NEES of the tag poses in the anchor's gauge (expected 6): measured mean 11.2, median 6.8
+    on this room (47 tags); a model off by 4x in variance would put the median near 1.5 or 27.
+    (The corridor is worse: 13-125, see the README's "Honest uncertainty".)"""
+    seq = simulate("room", tmp_path / "room", seed=1, frames=300, detections_only=True)
+    r = optimize(read_sequence(seq), load_config("room"))
+    n = r.report["groundtruth"]["tag_nees"]
+    assert n["poses"] > 40 and 3.0 < n["median"] < 12.0

@@ -1,0 +1,223 @@
+"""The corner-reprojection refinement (backend.factor_model: corners): Jacobians, solve, marginals.
+
+The scene is a wall of tags seen by one side-looking camera on a robot driving along it; the
+detections are the true corners projected through the camera model (plus seeded noise), and
+the observations come from them through :func:`tagslam.observe.observe_detection`.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import gtsam
+import numpy as np
+import pytest
+
+from tagslam.backends import FrameInput, make_backend
+from tagslam.backends.reprojection import CornerSet, corner_residuals, refine_with_corners, split_graph
+from tagslam.camera import CameraModel
+from tagslam.config import load_config
+from tagslam.errors import ConfigError
+from tagslam.geometry import inv_T, make_T, rot_z, se3_exp
+from tagslam.observe import observe_detection, tag_corners
+from tagslam.records import Detection, TagSpec
+
+SIZE = 0.16
+SPEC = TagSpec("tag36h11", SIZE)
+# tag frame in the world (columns): x along +x, y up (+z), z out of the wall towards the robot (-y)
+R_WALL = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
+# camera optical frame in the robot frame: x = +x, y down (-z), z forward = +y (the wall)
+R_ROBOT_CAM = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])
+
+
+def camera(model: str = "radtan") -> CameraModel:
+    dist = (0.05, -0.1, 0.001, -0.001, 0.0) if model == "radtan" else (0.02, -0.01, 0.003, -0.001)
+    return CameraModel(
+        "cam0", 640, 480, 500.0, 505.0, 321.0, 238.0, dist, make_T(R_ROBOT_CAM, [0.05, 0.1, 0.4]), model
+    )
+
+
+def wall_world(n_tags: int = 6, n_frames: int = 30):
+    tags = {i + 3: make_T(R_WALL, [0.5 * i, 1.5, 0.4 + 0.1 * (i % 2)]) for i in range(n_tags)}
+    traj = {f: make_T(rot_z(0.05 * np.sin(f)), [0.1 * f, 0.02 * np.cos(f), 0.0]) for f in range(n_frames)}
+    return tags, traj
+
+
+def observe(tags, traj, cam: CameraModel, sigma_px: float, seed: int = 0) -> list[FrameInput]:
+    cfg = load_config("default")
+    rng = np.random.default_rng(seed)
+    frames = []
+    for f, T_wr in traj.items():
+        obs = []
+        for tid, T_wt in tags.items():
+            T_ct = inv_T(cam.T_robot_cam) @ inv_T(T_wr) @ T_wt
+            p = tag_corners(SIZE) @ T_ct[:3, :3].T + T_ct[:3, 3]
+            uv, front = cam.project(p)
+            if not front.all() or not cam.in_image(uv, 5.0).all():
+                continue
+            o = observe_detection(Detection(f, tid, uv + rng.normal(size=uv.shape) * sigma_px, "cam0"), cam, SIZE,
+                                  cfg.observation)
+            if not isinstance(o, str):
+                obs.append(o)
+        frames.append(FrameInput(f, 0.1 * f, tuple(obs), None))
+    return frames
+
+
+def run(name: str, frames: list[FrameInput], cam: CameraModel | None, *sets: str):
+    cfg = load_config("default", overrides=[f"backend.name={name}", *sets])
+    b = make_backend(cfg, SPEC)
+    if cam is not None:
+        b.cameras = {cam.name: cam}
+    for fi in frames:
+        b.add_frame(fi)
+    return b.finish()
+
+
+@pytest.mark.parametrize("model", ["radtan", "equidistant"])
+def test_jacobians_match_numeric_differences_of_gtsam_retract(model):
+    """A_x, A_l are dr/dxi of T Exp(xi) as Pose3.retract perturbs it ([rot; trans], body frame)."""
+    cam = camera(model)
+    rng = np.random.default_rng(7)
+    tags, traj = wall_world(3, 4)
+    T_wr = np.array([traj[f] @ se3_exp(rng.normal(size=6) * 0.02) for f in (0, 1, 2)])
+    T_wt = np.array([tags[t] for t in (3, 4, 5)])
+    cs = CornerSet(
+        x_keys=np.arange(3), l_keys=np.arange(3), camera_index=np.zeros(3, dtype=np.int64),
+        points_tag=np.repeat(tag_corners(SIZE)[None], 3, axis=0), corners_px=np.zeros((3, 4, 2)),
+        cameras=[cam], T_cam_robot=inv_T(cam.T_robot_cam)[None],
+    )
+    r, valid, A_x, A_l = corner_residuals(cs, T_wr, T_wt)
+    assert valid.all() and np.isfinite(r).all()
+    eps = 1e-6
+    for which, T, A in (("x", T_wr, A_x), ("l", T_wt, A_l)):
+        num = np.zeros_like(A)
+        for j in range(6):
+            d = np.zeros(6)
+            d[j] = eps
+            Tp = np.array([gtsam.Pose3(t).retract(d).matrix() for t in T])
+            Tm = np.array([gtsam.Pose3(t).retract(-d).matrix() for t in T])
+            args_p = (Tp, T_wt) if which == "x" else (T_wr, Tp)
+            args_m = (Tm, T_wt) if which == "x" else (T_wr, Tm)
+            num[:, :, j] = (corner_residuals(cs, *args_p, False)[0] - corner_residuals(cs, *args_m, False)[0]) / (2 * eps)
+        assert np.abs(A - num).max() < 1e-4 * max(1.0, np.abs(num).max()), which
+
+
+def test_refinement_lowers_corner_error_and_keeps_the_anchor():
+    cam = camera("radtan")
+    tags, traj = wall_world()
+    frames = observe(tags, traj, cam, sigma_px=1.0, seed=1)
+    est = run("isam2", frames, cam, "backend.factor_model=corners", "observation.pixel_sigma=1.0")
+    info = est.polish["corner_refinement"]
+    assert info["ran"] and info["pose_factors_kept"] == 0
+    assert info["detections"] == sum(t.observations for t in est.tags.values())  # those in the graph
+    assert info["corner_rms_px_after"] < info["corner_rms_px_before"]
+    assert info["cost_after"] < info["cost_before"]
+    assert 1 <= info["iterations"] <= 50 and np.isfinite(info["seconds"])
+    # the anchor (tag 3, the first seen) keeps the configured pose: the identity
+    assert est.anchor_tag == 3
+    assert np.abs(est.tags[3].T_world_tag - np.eye(4)).max() < 1e-5
+    for t in est.tags.values():
+        assert t.covariance is not None and t.covariance.shape == (6, 6)
+        assert np.all(np.linalg.eigvalsh(t.covariance) > 0)
+
+
+@pytest.mark.parametrize("name", ["isam2", "batch"])
+@pytest.mark.parametrize("model", ["radtan", "equidistant"])
+def test_clean_corners_recover_the_truth(name, model):
+    """0.01 px corners: tags within 1 mm of the truth, robot poses within 5 mm (the pose model is
+    as far off: a 16 cm tag 1.5 m away at 0.01 px has ~0.3 mm of depth error, which the 0.4 m
+    camera mount, the chain along the wall and a last frame with one tag in view amplify)."""
+    cam = camera(model)
+    tags, traj = wall_world()
+    frames = observe(tags, traj, cam, sigma_px=0.01, seed=2)
+    est = run(name, frames, cam, "backend.factor_model=corners", "observation.pixel_sigma=0.01")
+    assert est.polish["corner_refinement"]["converged"]
+    T0 = inv_T(tags[3])
+    for tid, t in est.tags.items():
+        assert np.linalg.norm(t.T_world_tag[:3, 3] - (T0 @ tags[tid])[:3, 3]) < 1e-3, tid
+    for f, T in est.T_world_robot.items():
+        assert np.linalg.norm(T[:3, 3] - (T0 @ traj[f])[:3, 3]) < 5e-3, f
+
+
+@pytest.mark.parametrize("model", ["radtan", "equidistant"])
+def test_noise_free_corners_converge_to_the_truth_from_a_perturbed_start(model):
+    cam = camera(model)
+    tags, traj = wall_world()
+    frames = observe(tags, traj, cam, sigma_px=0.0)
+    cfg = load_config("default", overrides=["backend.name=batch"])
+    b = make_backend(cfg, SPEC)
+    for fi in frames:
+        b.add_frame(fi)
+    b.finish()
+    rng = np.random.default_rng(4)
+    start = gtsam.Values()
+    truth = {}
+    T0 = inv_T(tags[3])
+    for key in b._initial.keys():
+        sym = gtsam.Symbol(key)
+        T = T0 @ (traj if chr(sym.chr()) == "x" else tags)[sym.index()]
+        truth[key] = T
+        kick = np.concatenate([rng.normal(size=3) * 0.01, rng.normal(size=3) * 0.01])  # ~0.6 deg, 1 cm
+        start.insert(key, gtsam.Pose3(T @ (se3_exp(kick) if key != gtsam.symbol("l", 3) else np.eye(4))))
+    obs = [o for fi in frames for o in fi.observations]
+    res = refine_with_corners(b._graph, start, obs, {"cam0": cam}, cfg)
+    assert res.info["converged"] and res.info["corner_rms_px_after"] < 1e-6
+    for key, T in truth.items():
+        assert np.abs(res.values.atPose3(key).matrix() - T).max() < 1e-6
+
+
+def test_pose_mode_is_unchanged_and_missing_cameras_fall_back(caplog):
+    cam = camera()
+    tags, traj = wall_world(4, 12)
+    frames = observe(tags, traj, cam, sigma_px=0.5)
+    pose = run("batch", frames, cam)
+    assert "corner_refinement" not in (pose.polish or {})
+    with caplog.at_level(logging.WARNING, logger="tagslam.backends.reprojection"):
+        fallback = run("batch", frames, None, "backend.factor_model=corners")
+    assert "no camera models" in caplog.text
+    for tid in pose.tags:
+        assert np.allclose(pose.tags[tid].T_world_tag, fallback.tags[tid].T_world_tag)
+    with pytest.raises(ConfigError, match="factor_model"):
+        run("batch", frames, cam, "backend.factor_model=pixels")
+
+
+def test_observations_without_corners_keep_their_pose_factor():
+    cam = camera()
+    tags, traj = wall_world(4, 12)
+    frames = observe(tags, traj, cam, sigma_px=0.5)
+    cfg = load_config("default", overrides=["backend.name=batch"])
+    b = make_backend(cfg, SPEC)
+    for fi in frames:
+        b.add_frame(fi)
+    b.finish()
+    import dataclasses
+
+    obs = [o for fi in frames for o in fi.observations]
+    stripped = [dataclasses.replace(o, corners_px=None) if o.frame == 4 else o for o in obs]
+    kept, cs, n_pose = split_graph(b._graph, stripped, {"cam0": cam})
+    n_frame4 = sum(o.frame == 4 for o in obs)
+    assert n_pose == n_frame4 > 0 and len(cs) == len(obs) - n_frame4
+    # the kept graph is the priors, odometry (none here) and those pose factors
+    assert kept.size() == b._graph.size() - len(cs)
+    res = refine_with_corners(b._graph, b._initial, stripped, {"cam0": cam}, cfg)
+    assert res.info["pose_factors_kept"] == n_frame4 and res.info["cost_after"] <= res.info["cost_before"]
+
+
+def test_marginals_of_a_gaussian_graph_are_the_inverse_hessian_blocks():
+    """gtsam.Marginals(GaussianFactorGraph, Values), as the refinement uses it, on a tiny system."""
+    rng = np.random.default_rng(3)
+    k1, k2 = gtsam.symbol("x", 1), gtsam.symbol("l", 2)
+    g = gtsam.GaussianFactorGraph()
+    unit = gtsam.noiseModel.Unit.Create(8)
+    for _ in range(3):
+        g.push_back(gtsam.JacobianFactor(k1, rng.normal(size=(8, 6)), k2, rng.normal(size=(8, 6)), rng.normal(size=8), unit))
+    g.push_back(gtsam.JacobianFactor(k2, 10.0 * np.eye(6), np.zeros(6), gtsam.noiseModel.Unit.Create(6)))
+    values = gtsam.Values()
+    values.insert(k1, gtsam.Pose3())
+    values.insert(k2, gtsam.Pose3())
+    H, _ = g.hessian()
+    C = np.linalg.inv(H)
+    m = gtsam.Marginals(g, values)
+    # hessian() orders the variables by key: l2 < x1
+    assert np.allclose(m.marginalCovariance(k2), C[:6, :6], atol=1e-9)
+    assert np.allclose(m.marginalCovariance(k1), C[6:, 6:], atol=1e-9)

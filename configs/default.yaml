@@ -79,6 +79,6 @@ backend:
   polish: true              # isam2: re-solve the whole graph with LM from its estimate at the end
   polish_max_factors: 30000 # skip the polish on larger graphs (its cost grows with the graph)
   ambiguity_continuity_s: 1.0  # an ambiguous tag alone in view: the solution nearest the pose this recent
-  factor_model: pose        # pose | corners (isam2/batch: re-solve with each detection's 4 corner residuals, as TagSLAM)
+  factor_model: corners     # corners | pose (corners: isam2/batch re-solve at the end with each detection's 4 corner residuals, as TagSLAM)
   corners_max_iterations: 50        # corners: Levenberg-Marquardt iterations at most
   corners_relative_tolerance: 1.0e-5  # corners: stop when the cost falls by less than this fraction (GTSAM's LM default)

@@ -254,10 +254,12 @@ class BackendConfig:
     marginal_refresh_frames: int = 50
     polish: bool = True
     polish_max_factors: int = 30000
-    # factor_model: "pose" (one pose factor per detection, covariance from the reprojection
-    # Jacobian) or "corners" (isam2/batch re-solve at the end with each detection's 4 corner
-    # reprojection residuals instead, as TagSLAM; see backends/reprojection.py).
-    factor_model: str = "pose"
+    # factor_model: "corners" (isam2/batch re-solve at the end with each detection's 4 corner
+    # reprojection residuals instead of its pose factor, as TagSLAM; backends/reprojection.py) or
+    # "pose" (the pose factors only: one per detection, covariance from the reprojection
+    # Jacobian). Corners by default: tag map 2-4x smaller on the corridor and tag NEES near 6
+    # where the pose factors' is 10-21 (README, "Outliers, ambiguity and uncertainty").
+    factor_model: str = "corners"
     corners_max_iterations: int = 50
     corners_relative_tolerance: float = 1e-5
 
@@ -283,6 +285,8 @@ class Config:
         for key, kernel in (("odometry_kernel", b.odometry_kernel), ("prior_kernel", b.prior_kernel)):
             if kernel not in ROBUST_KERNELS:
                 raise ConfigError(f"backend.{key}: '{kernel}' is not one of {', '.join(ROBUST_KERNELS)}")
+        if b.factor_model not in ("pose", "corners"):
+            raise ConfigError(f"backend.factor_model: '{b.factor_model}' is not one of pose, corners")
         if not b.gate_chi2 >= 0:
             raise ConfigError(f"backend.gate_chi2: must be 0 (off) or more, got {b.gate_chi2}")
         if b.new_tag_sightings < 1:

@@ -31,10 +31,12 @@ from .evaluate import (
     GroundTruth,
     evaluate,
     load_groundtruth,
+    map_gauge,
     sequence_digest,
     write_evaluation,
 )
 from .formats import check_output_dir, finite_or_none, staging_folder, write_json, write_tags_yaml, write_tum, write_yaml
+from .metrics import associate, nees
 from .plots import PLOT_FILES
 from .records import Detection, Estimates, Sequence, TagSpec
 from .sequence import odometry_at
@@ -284,7 +286,22 @@ def evaluate_against_groundtruth(result: Result) -> tuple[Evaluation | None, Gro
     if len(est.stamps) == 0:
         log.warning("%s: no robot pose was estimated; nothing to evaluate", result.sequence.root)
         return None, gt
-    return evaluate(est, gt), gt
+    ev = evaluate(est, gt)
+    if result.estimates.robot_covariances and gt.T_world_tag:
+        ev.metrics["robot_nees"] = robot_nees(result, est, gt)
+    return ev, gt
+
+
+def robot_nees(result: Result, est: Estimate, gt: GroundTruth) -> dict[str, Any]:
+    """NEES of the robot poses that carry a marginal covariance (a sample of the frames), in the
+    map's gauge, as the tags' (:func:`tagslam.evaluate.tag_nees`)."""
+    T_est_true, _ = map_gauge(est, gt)
+    stamp = {f.index: f.stamp for f in result.sequence.frames}
+    frames = sorted(result.estimates.robot_covariances)
+    i_est, i_true = associate(np.array([stamp[f] for f in frames]), gt.stamps)
+    pairs = {frames[i]: gt.T_world_robot[j] for i, j in zip(i_est, i_true)}
+    T = {f: result.estimates.T_world_robot[f] for f in pairs}
+    return nees(T, {f: result.estimates.robot_covariances[f] for f in pairs}, pairs, T_est_true)
 
 
 def write_result(result: Result, out: Path, plots: bool = True) -> None:

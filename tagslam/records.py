@@ -260,3 +260,4 @@ class Estimates:
     gate: dict[str, int] = field(default_factory=dict)  # the chi-square gate's counts
     suspects: list[dict[str, object]] = field(default_factory=list)  # tags that moved or share an id
     unconfirmed_tags: list[int] = field(default_factory=list)  # left out: too few agreeing sightings
+    robot_covariances: dict[int, np.ndarray] = field(default_factory=dict)  # frame -> 6x6, a sample

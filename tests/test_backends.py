@@ -191,9 +191,13 @@ def test_indeterminant_error_names_the_tag():
 def test_isam2_online_pose_equals_batch_on_exact_data():
     tags, traj = wall_world()
     frames = observe_world(tags, traj)
-    _, outs = run("isam2", frames)
-    for o in outs:
+    est, outs = run("isam2", frames)
+    # the map is anchored once a tag is seen in a second frame (a misread id is one frame's):
+    # the first frame has no online pose, and is placed at the end like any kept frame
+    assert outs[0].T_world_robot is None and outs[0].status == "before_anchor"
+    for o in outs[1:]:
         assert np.abs(o.T_world_robot - inv_T(tags[3]) @ traj[o.frame]).max() < 1e-6
+    assert np.abs(est.T_world_robot[0] - inv_T(tags[3]) @ traj[0]).max() < 1e-6
     assert X(3) != X(4)
 
 

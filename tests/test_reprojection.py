@@ -108,14 +108,17 @@ def test_refinement_lowers_corner_error_and_keeps_the_anchor():
     frames = observe(tags, traj, cam, sigma_px=1.0, seed=1)
     est = run("isam2", frames, cam, "backend.factor_model=corners", "observation.pixel_sigma=1.0")
     info = est.polish["corner_refinement"]
-    assert info["ran"] and info["pose_factors_kept"] == 0
-    assert info["detections"] == sum(t.observations for t in est.tags.values())  # those in the graph
+    # every observation in the graph: as corners, or kept as a pose factor (one that took its
+    # other IPPE solution and fits it poorly: its corners are not trusted)
+    assert info["ran"] and info["pose_factors_kept"] <= 2
+    n = info["detections"] + info["pose_factors_kept"]
+    assert n == sum(t.observations for t in est.tags.values())
     assert info["corner_rms_px_after"] < info["corner_rms_px_before"]
     assert info["cost_after"] < info["cost_before"]
     assert 1 <= info["iterations"] <= 50 and np.isfinite(info["seconds"])
-    # the anchor (tag 3, the first seen) keeps the configured pose: the identity
-    assert est.anchor_tag == 3
-    assert np.abs(est.tags[3].T_world_tag - np.eye(4)).max() < 1e-5
+    # the anchor (the best-measured tag of the first frame) keeps the configured pose: the identity
+    assert est.anchor_tag in (3, 4)
+    assert np.abs(est.tags[est.anchor_tag].T_world_tag - np.eye(4)).max() < 1e-5
     for t in est.tags.values():
         assert t.covariance is not None and t.covariance.shape == (6, 6)
         assert np.all(np.linalg.eigvalsh(t.covariance) > 0)
@@ -132,7 +135,7 @@ def test_clean_corners_recover_the_truth(name, model):
     frames = observe(tags, traj, cam, sigma_px=0.01, seed=2)
     est = run(name, frames, cam, "backend.factor_model=corners", "observation.pixel_sigma=0.01")
     assert est.polish["corner_refinement"]["converged"]
-    T0 = inv_T(tags[3])
+    T0 = inv_T(tags[est.anchor_tag])  # the map frame: the anchor tag
     for tid, t in est.tags.items():
         assert np.linalg.norm(t.T_world_tag[:3, 3] - (T0 @ tags[tid])[:3, 3]) < 1e-3, tid
     for f, T in est.T_world_robot.items():
@@ -152,13 +155,14 @@ def test_noise_free_corners_converge_to_the_truth_from_a_perturbed_start(model):
     rng = np.random.default_rng(4)
     start = gtsam.Values()
     truth = {}
-    T0 = inv_T(tags[3])
+    anchor = b._builder.anchor_tag
+    T0 = inv_T(tags[anchor])
     for key in b._initial.keys():
         sym = gtsam.Symbol(key)
         T = T0 @ (traj if chr(sym.chr()) == "x" else tags)[sym.index()]
         truth[key] = T
         kick = np.concatenate([rng.normal(size=3) * 0.01, rng.normal(size=3) * 0.01])  # ~0.6 deg, 1 cm
-        start.insert(key, gtsam.Pose3(T @ (se3_exp(kick) if key != gtsam.symbol("l", 3) else np.eye(4))))
+        start.insert(key, gtsam.Pose3(T @ (se3_exp(kick) if key != gtsam.symbol("l", anchor) else np.eye(4))))
     obs = [o for fi in frames for o in fi.observations]
     res = refine_with_corners(b._graph, start, obs, {"cam0": cam}, cfg)
     assert res.info["converged"] and res.info["corner_rms_px_after"] < 1e-6
@@ -170,9 +174,9 @@ def test_pose_mode_is_unchanged_and_missing_cameras_fall_back(caplog):
     cam = camera()
     tags, traj = wall_world(4, 12)
     frames = observe(tags, traj, cam, sigma_px=0.5)
-    pose = run("batch", frames, cam)
+    pose = run("batch", frames, cam, "backend.factor_model=pose")
     assert "corner_refinement" not in (pose.polish or {})
-    with caplog.at_level(logging.WARNING, logger="tagslam.backends.reprojection"):
+    with caplog.at_level(logging.DEBUG, logger="tagslam.backends.reprojection"):
         fallback = run("batch", frames, None, "backend.factor_model=corners")
     assert "no camera models" in caplog.text
     for tid in pose.tags:

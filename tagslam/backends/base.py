@@ -48,12 +48,18 @@ class Backend(Protocol):
 
 
 def pick_anchor(
-    observations: tuple[Observation, ...], anchor_tag: int | None, known: dict[int, np.ndarray] | None = None
+    observations: tuple[Observation, ...],
+    anchor_tag: int | None,
+    known: dict[int, np.ndarray] | None = None,
+    best_constrained: bool = False,
 ) -> Observation | None:
     """The observation that fixes the map frame: the configured tag; with known tags, the first
     known tag seen; else the first tag seen.
 
-    "First tag seen" within one frame is the lowest id, so that the choice is deterministic.
+    "First tag seen" within one frame is the lowest id (the paper's choice, the chain's), or with
+    ``best_constrained`` the tag of that frame measured with the smallest rotation covariance
+    (the graph's: every later pose descends from this one sighting, and a far, frontal tag's can
+    be 15 degrees off, seen on the corridor); ties go to the lowest id, so either is deterministic.
     """
     if not observations:
         return None
@@ -61,6 +67,8 @@ def pick_anchor(
         return next((o for o in observations if o.tag_id == anchor_tag), None)
     if known:
         return min((o for o in observations if o.tag_id in known), key=lambda o: o.tag_id, default=None)
+    if best_constrained:
+        return min(observations, key=lambda o: (float(np.trace(o.covariance[:3, :3])), o.tag_id))
     return min(observations, key=lambda o: o.tag_id)
 
 

@@ -37,10 +37,9 @@ class BatchBackend:
         self._initial = gtsam.Values()
         self._next_solve = RESOLVE_MIN_FRAMES
         self._frames = 0
-        # backend.factor_model 'corners': the camera models by name (the caller sets them) and
-        # every observation given, for the corner refinement at the end (backends/reprojection.py)
+        # backend.factor_model 'corners': the camera models by name (the caller sets them), for
+        # the corner refinement at the end (backends/reprojection.py)
         self.cameras: dict = {}
-        self._observations: list = []
         self.corner_refinement: dict = {}
 
     def _estimate(self, key: int) -> np.ndarray:
@@ -48,8 +47,6 @@ class BatchBackend:
 
     def add_frame(self, inp: FrameInput) -> FrameOutput:
         t0 = time.perf_counter()
-        if self._cfg.backend.factor_model == "corners":
-            self._observations.extend(inp.observations)
         ff = self._builder.add_frame(inp, self._estimate)
         self._graph.push_back(ff.graph)
         self._initial.insert(ff.values)
@@ -84,27 +81,31 @@ class BatchBackend:
     def finish(self) -> Estimates:
         self._flush()
         if self._initial.size() == 0:
-            return self._builder.estimates(self._initial, None, lambda tid: None)
+            return self._builder.estimates(self._initial, None, lambda key, what: None)
         try:
             result = self._solve()
+            self._graph, turned_values, turned = self._builder.turned_over(self._graph, result)
+            if turned:  # tags that entered flipped: solved again with them turned over
+                self._initial = turned_values
+                result = self._solve()
             pose_cov = self._cfg.backend.covariances and not (self._cfg.backend.factor_model == "corners" and self.cameras)
             marginals = gtsam.Marginals(self._graph, result) if pose_cov else None
         except RuntimeError as exc:
             raise explain_gtsam_error(exc) from None
 
-        def cov(tid: int) -> np.ndarray | None:
+        def cov(key: int, what: str) -> np.ndarray | None:
             if marginals is None:
                 return None
-            return safe_marginal(marginals.marginalCovariance, L(tid), f"tag {tid}")
+            return safe_marginal(marginals.marginalCovariance, key, what)
 
-        refined = refine_if_corners(self._cfg, self._graph, result, self._observations, self.cameras)
+        refined = refine_if_corners(self._cfg, self._graph, result, self._builder.corner_observations(), self.cameras)
         if refined is None:
             return self._builder.estimates(result, float(self._graph.error(result)), cov)
         self.corner_refinement = refined.info
         fn = refined.marginal_covariance
 
-        def corner_cov(tid: int) -> np.ndarray | None:
-            return safe_marginal(fn, L(tid), f"tag {tid}") if fn is not None else None
+        def corner_cov(key: int, what: str) -> np.ndarray | None:
+            return safe_marginal(fn, key, what) if fn is not None and self._cfg.backend.covariances else None
 
         est = self._builder.estimates(refined.values, refined.error, corner_cov)
         est.polish = {"corner_refinement": refined.info}

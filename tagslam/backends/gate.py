@@ -174,9 +174,8 @@ class Sighting:
 
 def agreeing_sightings(sightings: list[Sighting], chi2: float) -> list[tuple[int, int]] | None:
     """The sightings that agree on one tag pose, as ``[(sighting, solution), ...]`` with the
-    reference first, or None while no two do (two cameras of one frame are two sightings). The reference is the
-    sighting's solution with the most others agreeing, the best-constrained one on ties."""
-    best: tuple[tuple[int, float], list[tuple[int, int]]] | None = None
+    reference first, or None while no two do (two cameras of one frame are two sightings).""" 
+    best: tuple[tuple[int, int, float], list[tuple[int, int]]] | None = None
     for i, si in enumerate(sightings):
         for a, (T_a, C_a) in enumerate(si.candidates):
             members = [(i, a)]
@@ -189,7 +188,9 @@ def agreeing_sightings(sightings: list[Sighting], chi2: float) -> list[tuple[int
                     members.append((j, k))
             if len(members) < 2:
                 continue
-            key = (len(members), -float(np.trace(C_a[3:, 3:])))
+            # the wrong solutions of nearby views can agree too: then the set taking more
+            # best-fitting solutions
+            key = (len(members), sum(1 for _, b in members if b == 0), -float(np.trace(C_a[3:, 3:])))
             if best is None or key > best[0]:
                 best = (key, members)
     return None if best is None else best[1]

@@ -37,6 +37,9 @@ from .gate import Consensus, Hypothesis, Sighting, agreeing_sightings, consensus
 log = logging.getLogger(__name__)
 
 PROBATION_MAX = 20  # sightings of a tag not in the map kept while they disagree
+ANCHOR_WINDOW = 5  # frames with tags an anchor waits for a tag seen twice
+TURN_MIN_OBS = 6  # observations a tag needs before its orientation is reconsidered at the end
+ROBOT_COVARIANCES = 100  # frames whose robot-pose marginal the result carries
 SUSPECT_MIN = 3  # gate-rejected sightings that must agree to call a tag moved or duplicated
 SUSPECT_RADIUS_M = 0.1
 SUSPECT_DUPLICATE_M = 2.0  # a tag this far from its map place is another tag with the same id
@@ -178,6 +181,7 @@ class GraphBuilder:
         self._C_tag_init: dict[int, np.ndarray] = {}  # a tag's covariance carried from where it was placed
         self._gate_rejects: dict[int, list[tuple[int, np.ndarray]]] = {}  # tag -> (frame, implied T_world_tag)
         self._accepted_frames: dict[int, list[int]] = {}
+        self._recent_ids: list[set[int]] = []  # tag ids of the last frames before the anchor
         self.used_observations: list[Observation] = []  # as they entered the graph (flipped if so)
         b = cfg.backend
         self._gate_on = b.gate_chi2 > 0
@@ -330,8 +334,17 @@ class GraphBuilder:
         obs = inp.observations
         new_tags: list[int] = []
         if self.anchor_tag is None and not self._known:
-            anchor = pick_anchor(tuple(o for o in obs if not o.ambiguous), self.cfg.anchor.tag_id)
-            if anchor is None:  # an ambiguous pose cannot fix the frame
+            # the anchor fixes the map frame for good: it must be a tag seen in an earlier frame
+            # too (a misread id is one frame's), unless nothing repeats in ANCHOR_WINDOW frames
+            clear = [o for o in obs if not o.ambiguous]  # an ambiguous pose cannot fix the frame
+            before = set().union(*self._recent_ids)
+            confirmed = [o for o in clear if o.tag_id in before]
+            if self._gate_on and self.cfg.backend.new_tag_sightings > 1 and len(self._recent_ids) < ANCHOR_WINDOW:
+                clear = confirmed
+            anchor = pick_anchor(tuple(clear), self.cfg.anchor.tag_id, best_constrained=True)
+            if anchor is None:
+                if obs:
+                    self._recent_ids = (self._recent_ids + [{o.tag_id for o in obs}])[-ANCHOR_WINDOW:]
                 return None
             self.anchor_tag = anchor.tag_id
             a = self.cfg.anchor
@@ -559,6 +572,60 @@ class GraphBuilder:
 
     # --- the end --------------------------------------------------------------------------------
 
+    def corner_observations(self) -> list[Observation]:
+        """The observations in the graph whose corners the corner refinement may use: all but
+        those that took their other IPPE solution and fit it worse than 2 ``pixel_sigma`` RMS (or
+        twice the median fit, if that is larger)
+        (corners that fit a pose the frame disagreed with better than the one it agreed with: a
+        flipped or misread quad); their pose factor stays."""
+        errors = [o.reprojection_error_px for o in self.used_observations]
+        sigma = max(self.cfg.observation.pixel_sigma, float(np.median(errors)) if errors else 0.0)
+        return [
+            o for o in self.used_observations
+            if not (o.reprojection_error_px > o.reprojection_error_alt_px and o.reprojection_error_px > 2.0 * sigma)
+        ]
+
+    def turned_over(
+        self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values
+    ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, list[int]]:
+        """``graph`` with the tags whose observations mostly took their *other* IPPE solution
+        turned over: their observation factors rebuilt from the best-fitting solutions and their
+        poses re-initialised from them. Such a tag entered the map from sightings that were all
+        flipped the same way (nearby views flip alike), and the gate then kept choosing the
+        solutions that agree with it (seen: a room tag 47 degrees off, 42 observations). Returns
+        the new graph and values and the tags turned over (none: ``graph`` and ``values``)."""
+        by_tag: dict[int, list[Observation]] = {}
+        for o in self.used_observations:
+            by_tag.setdefault(o.tag_id, []).append(o)
+        turn = []
+        for tid, obs in sorted(by_tag.items()):
+            switched = sum(1 for o in obs if o.reprojection_error_px > o.reprojection_error_alt_px)
+            if (len(obs) >= TURN_MIN_OBS and switched > 0.5 * len(obs) and tid != self.anchor_tag
+                    and tid not in self._known and all(o.T_cam_tag_alt is not None and o.covariance_alt is not None for o in obs)):
+                turn.append(tid)
+        if not turn:
+            return graph, values, []
+        keys = {L(t) for t in turn}
+        out = gtsam.NonlinearFactorGraph()
+        for i in range(graph.size()):
+            f = graph.at(i)
+            if f is None:
+                continue
+            if isinstance(f, gtsam.BetweenFactorPose3) and f.keys()[1] in keys and chr(gtsam.Symbol(f.keys()[0]).chr()) == "x":
+                continue
+            out.add(f)
+        new_values = gtsam.Values(values)
+        for tid in turn:
+            obs = [o.flipped() if o.reprojection_error_px > o.reprojection_error_alt_px else o for o in by_tag[tid]]
+            for o in obs:
+                out.add(gtsam.BetweenFactorPose3(X(o.frame), L(tid), pose3(o.T_robot_tag), self._obs_noise(o)))
+            best = min(obs, key=lambda o: float(np.trace(o.covariance[3:, 3:])))
+            T = values.atPose3(X(best.frame)).matrix() @ best.T_robot_tag
+            new_values.update(L(tid), pose3(T))
+            self.ambiguity["tags_turned_over"] = self.ambiguity.get("tags_turned_over", 0) + 1
+        log.info("tag(s) %s turned over: most of their observations fit the other IPPE solution", ", ".join(map(str, turn)))
+        return out, new_values, turn
+
     def suspects(self, values: gtsam.Values) -> list[Suspect]:
         """Tags whose gate-rejected sightings agree with each other on a place away from the
         map's: ``moved`` when the map place is not seen again after it, else ``duplicate_id``."""
@@ -595,8 +662,11 @@ class GraphBuilder:
         self,
         values: gtsam.Values,
         graph_error: float | None,
-        tag_covariance: Callable[[int], np.ndarray | None],
+        marginal: Callable[[int, str], np.ndarray | None],
     ) -> Estimates:
+        """The result; ``marginal(key, what)`` gives a variable's marginal covariance (None if
+        there is none): every tag's, and the robot's at up to ``ROBOT_COVARIANCES`` frames spread
+        over the run (for the robot-pose NEES; all of them would cost a marginal per frame)."""
         tags: dict[int, TagEstimate] = {}
         for tid in sorted(self.tags_in_graph):
             tags[tid] = TagEstimate(
@@ -604,10 +674,13 @@ class GraphBuilder:
                 family=self.tagspec.family,
                 size=self.tagspec.size_of(tid),
                 T_world_tag=values.atPose3(L(tid)).matrix(),
-                covariance=tag_covariance(tid),
+                covariance=marginal(L(tid), f"tag {tid}"),
                 observations=self.n_obs.get(tid, 0),
             )
         traj = {f: values.atPose3(X(f)).matrix() for f in self.frames_in_graph}
+        frames = sorted(traj)
+        step = max(1, -(-len(frames) // ROBOT_COVARIANCES))
+        robot_cov = {f: c for f in frames[::step] if (c := marginal(X(f), f"the robot at frame {f}")) is not None}
         left = sum(len(v) for v in self.probation.values())
         unconfirmed = sorted(self.probation)
         if left:
@@ -634,6 +707,7 @@ class GraphBuilder:
             ambiguity=dict(self.ambiguity),
             gate=dict(self.gate),
             unconfirmed_tags=unconfirmed,
+            robot_covariances=robot_cov,
             suspects=[
                 {"tag": s.tag_id, "kind": s.kind, "frame": s.frame, "sightings": s.sightings,
                  "map_position": [round(float(x), 4) for x in s.map_position],

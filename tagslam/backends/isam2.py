@@ -45,10 +45,9 @@ class ISAM2Backend:
         self._all_factors = gtsam.NonlinearFactorGraph()
         self._all_initial = gtsam.Values()
         self.polish: dict = {}
-        # backend.factor_model 'corners': the camera models by name (the caller sets them) and
-        # every observation given, for the corner refinement at the end (backends/reprojection.py)
+        # backend.factor_model 'corners': the camera models by name (the caller sets them), for
+        # the corner refinement at the end (backends/reprojection.py)
         self.cameras: dict = {}
-        self._observations: list = []
 
     def _make_isam(self, factorization: str) -> gtsam.ISAM2:
         params = gtsam.ISAM2Params()
@@ -95,8 +94,6 @@ class ISAM2Backend:
 
     def add_frame(self, inp: FrameInput) -> FrameOutput:
         t0 = time.perf_counter()
-        if self._cfg.backend.factor_model == "corners":
-            self._observations.extend(inp.observations)
         ff = self._builder.add_frame(inp, self._estimate)
         if ff.T_world_robot_init is None:  # nothing was added to the graph
             return FrameOutput(inp.frame, None, _ms(t0), ff.new_tags, ff.status)
@@ -132,7 +129,11 @@ class ISAM2Backend:
         marginals = None
         b = self._cfg.backend
         n_factors = int(self._all_factors.size())
+        turned: list[int] = []
         if b.polish and values.size() and n_factors <= b.polish_max_factors:
+            self._all_factors, values, turned = self._builder.turned_over(self._all_factors, values)
+            if turned:
+                error = float(self._all_factors.error(values))
             params = gtsam.LevenbergMarquardtParams()
             params.setMaxIterations(b.batch_max_iterations)
             try:
@@ -147,7 +148,8 @@ class ISAM2Backend:
                      for t in self._builder.tags_in_graph),
                     default=0.0,
                 )
-                self.polish = {"ran": True, "error_before": error, "error_after": after, "max_tag_shift_m": shift}
+                self.polish = {"ran": True, "error_before": error, "error_after": after, "max_tag_shift_m": shift,
+                               "tags_turned_over": turned}
                 values, error = polished, after
                 if b.covariances:
                     try:
@@ -159,20 +161,20 @@ class ISAM2Backend:
         elif b.polish:
             self.polish = {"ran": False, "why": f"{n_factors} factors > backend.polish_max_factors"}
 
-        refined = refine_if_corners(self._cfg, self._all_factors, values, self._observations, self.cameras)
+        refined = refine_if_corners(self._cfg, self._all_factors, values, self._builder.corner_observations(), self.cameras)
         if refined is not None:
             values, error = refined.values, refined.error
             self.polish["corner_refinement"] = refined.info
 
-        def cov(tid: int) -> np.ndarray | None:
+        def cov(key: int, what: str) -> np.ndarray | None:
             if not b.covariances:
                 return None
             if refined is not None:
                 fn = refined.marginal_covariance
-                return safe_marginal(fn, L(tid), f"tag {tid}") if fn is not None else None
+                return safe_marginal(fn, key, what) if fn is not None else None
             if marginals is not None:
-                return safe_marginal(marginals.marginalCovariance, L(tid), f"tag {tid}")
-            return safe_marginal(self._isam.marginalCovariance, L(tid), f"tag {tid}")
+                return safe_marginal(marginals.marginalCovariance, key, what)
+            return safe_marginal(self._isam.marginalCovariance, key, what)
 
         est = self._builder.estimates(values, error, cov)
         est.polish = dict(self.polish)

@@ -390,6 +390,45 @@ def _rms(r: np.ndarray) -> float | None:
     return float(np.sqrt(np.mean(d**2))) if d.size else None
 
 
+def _levenberg_marquardt(
+    prob: "_Problem", values: gtsam.Values, cost: float, all_keys: list[int], b, info: dict  # noqa: ANN001
+) -> tuple[gtsam.Values, float, bool, float]:
+    """Levenberg-Marquardt as GTSAM's (lambda I, from 1e-5, x10 per rejected step, /10 per
+    accepted one). Some damping is needed even where Gauss-Newton would converge: undamped, the
+    weakly constrained directions of a long corridor make its steps overshoot."""
+    lam = _LAMBDA_INITIAL
+    ordering = None
+    converged = False
+    try:
+        for it in range(b.corners_max_iterations):
+            lin = prob.linearize(values)
+            if ordering is None:
+                ordering = gtsam.Ordering.ColamdGaussianFactorGraph(lin)
+            accepted = False
+            while lam <= _LAMBDA_MAX:
+                delta = _damped(lin, all_keys, lam).optimize(ordering)
+                trial = values.retract(delta)
+                new_cost = prob.cost(trial)
+                if np.isfinite(new_cost) and new_cost <= cost:
+                    accepted = True
+                    break
+                lam *= 10.0
+            info["iterations"] = info.get("iterations", 0) + 1
+            if not accepted:
+                converged = True  # no step lowers the cost: at the minimum to machine precision
+                break
+            rel = (cost - new_cost) / max(cost, 1e-300)
+            log.debug("corner refinement: iteration %d, cost %.6g -> %.6g, lambda %.3g", it + 1, cost, new_cost, lam)
+            values, cost = trial, new_cost
+            lam = max(lam / 10.0, _LAMBDA_MIN)
+            if rel < b.corners_relative_tolerance:
+                converged = True
+                break
+    except RuntimeError as exc:
+        raise explain_gtsam_error(exc) from None
+    return values, cost, converged, lam
+
+
 def refine_with_corners(
     graph: gtsam.NonlinearFactorGraph,
     values: gtsam.Values,
@@ -412,7 +451,7 @@ def refine_with_corners(
     kept, cs, n_pose_kept = split_graph(graph, observations, cameras)
     if n_pose_kept:
         log.warning(
-            "corner refinement: %d observation factor(s) have no corners or camera model; "
+            "corner refinement: %d observation factor(s) without corners, camera model or trusted corners; "
             "they stay pose factors",
             n_pose_kept,
         )
@@ -435,40 +474,7 @@ def refine_with_corners(
     cost = prob.cost(values)
     c0, r0 = prob.corner_cost(values)
     info.update(ran=True, cost_before=cost, corner_rms_px_before=_rms(r0))
-    # Levenberg-Marquardt as GTSAM's (lambda I, from 1e-5, x10 per rejected step, /10 per
-    # accepted one). Some damping is needed even where Gauss-Newton would converge: undamped,
-    # the weakly constrained directions of a long corridor make its steps overshoot.
-    lam = _LAMBDA_INITIAL
-    ordering = None
-    converged = False
-    try:
-        for it in range(b.corners_max_iterations):
-            lin = prob.linearize(values)
-            if ordering is None:
-                ordering = gtsam.Ordering.ColamdGaussianFactorGraph(lin)
-            accepted = False
-            while lam <= _LAMBDA_MAX:
-                delta = _damped(lin, all_keys, lam).optimize(ordering)
-                trial = values.retract(delta)
-                new_cost = prob.cost(trial)
-                if np.isfinite(new_cost) and new_cost <= cost:
-                    accepted = True
-                    break
-                lam *= 10.0
-            info["iterations"] = it + 1
-            if not accepted:
-                converged = True  # no step lowers the cost: at the minimum to machine precision
-                break
-            rel = (cost - new_cost) / max(cost, 1e-300)
-            log.debug("corner refinement: iteration %d, cost %.6g -> %.6g, lambda %.3g",
-                      it + 1, cost, new_cost, lam)
-            values, cost = trial, new_cost
-            lam = max(lam / 10.0, _LAMBDA_MIN)
-            if rel < b.corners_relative_tolerance:
-                converged = True
-                break
-    except RuntimeError as exc:
-        raise explain_gtsam_error(exc) from None
+    values, cost, converged, lam = _levenberg_marquardt(prob, values, cost, all_keys, b, info)
 
     c1, r1 = prob.corner_cost(values)
     info.update(
@@ -517,7 +523,7 @@ def refine_if_corners(
     if model != "corners" or values.size() == 0:
         return None
     if not cameras:
-        log.warning(
+        log.debug(
             "backend.factor_model is 'corners' but the backend was given no camera models "
             "(its 'cameras' attribute): keeping the pose-factor solution"
         )

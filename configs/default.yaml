@@ -21,7 +21,7 @@ observation:
   max_reprojection_error_px: 4.0
   min_tag_area_px: 100.0
   min_view_angle_deg: 0.0   # line of sight closer than this to the tag's plane: rejected (steep_view); 0 = off
-  ambiguity_ratio: 1.0      # best/other IPPE reprojection error at or above this: ambiguous (1: off; 0.3 helps at <= 0.3 px, hurts at 1 px: README)
+  ambiguity_ratio: 1.0      # best/other IPPE reprojection error at or above this: flagged ambiguous, never places a frame alone (1: none)
 odometry:
   use: true
   alpha1: 0.008             # rot from rot   (AMCL odom_alpha1, as variances per rad^2 / m^2)
@@ -64,7 +64,6 @@ backend:
   batch_max_iterations: 100
   covariances: true
   revisit_unplaced: true    # frames seen before their tags joined the map are placed once they do
-  ambiguity_min_deg: 5.0    # ambiguous solutions closer than this: keep the best fitting one
   odometry_kernel: none     # robust kernel of odometry factors (none | huber | cauchy | tukey | geman_mcclure)
   odometry_kernel_param: 1.345
   prior_kernel: none        # ... of tag priors (anchor, tags.known)

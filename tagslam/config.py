@@ -108,10 +108,12 @@ class ObservationConfig:
 
     ``pixel_sigma`` (px) is the corner noise that the reprojection Jacobian carries into pose
     space; the sigma floors keep a very close tag from claiming impossible precision.
-    ``ambiguity_ratio``: an observation whose best IPPE solution's reprojection error is at least
-    this share of the other's is ambiguous (planar ambiguity); the graph backends then take the
-    solution that agrees with what they already know, or leave it out (see ``backends/graph.py``);
-    1 turns this off.
+    Every observation keeps the other IPPE solution too, and the graph backends' chi-square gate
+    takes whichever agrees with the frame (``backends/gate.py``). ``ambiguity_ratio``: an
+    observation whose best solution's reprojection error is at least this share of the other's
+    is flagged as ambiguous besides: it never places a frame alone, and a new tag seen only so
+    needs two agreeing views; 1 flags none. ``min_view_angle_deg``: a line of sight closer than
+    this to the tag's plane is rejected (``steep_view``); 0 rejects none.
     """
 
     pixel_sigma: float = 0.5
@@ -240,7 +242,6 @@ class BackendConfig:
     covariances: bool = True
     revisit_unplaced: bool = True
     ambiguity_continuity_s: float = 1.0
-    ambiguity_min_deg: float = 5.0
     odometry_kernel: str = "none"
     odometry_kernel_param: float = 1.345
     prior_kernel: str = "none"

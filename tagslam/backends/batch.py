@@ -19,7 +19,7 @@ import numpy as np
 from ..config import Config
 from ..records import Estimates, TagSpec
 from .base import FrameInput, FrameOutput
-from .graph import GraphBuilder, L, explain_gtsam_error, safe_marginal
+from .graph import GraphBuilder, explain_gtsam_error, safe_marginal
 from .reprojection import refine_if_corners
 
 

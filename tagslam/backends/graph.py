@@ -37,6 +37,7 @@ from .gate import Consensus, Hypothesis, Sighting, agreeing_sightings, consensus
 log = logging.getLogger(__name__)
 
 PROBATION_MAX = 20  # sightings of a tag not in the map kept while they disagree
+NEAR_M = 1.0  # a tag first placed this close may be where a new sighting is (drift since included)
 ANCHOR_WINDOW = 5  # frames with tags an anchor waits for a tag seen twice
 TURN_MIN_OBS = 6  # observations a tag needs before its orientation is reconsidered at the end
 ROBOT_COVARIANCES = 100  # frames whose robot-pose marginal the result carries
@@ -182,6 +183,7 @@ class GraphBuilder:
         self._gate_rejects: dict[int, list[tuple[int, np.ndarray]]] = {}  # tag -> (frame, implied T_world_tag)
         self._accepted_frames: dict[int, list[int]] = {}
         self._recent_ids: list[set[int]] = []  # tag ids of the last frames before the anchor
+        self._p_init: dict[int, np.ndarray] = {}  # where each tag of the map was first placed
         self.used_observations: list[Observation] = []  # as they entered the graph (flipped if so)
         b = cfg.backend
         self._gate_on = b.gate_chi2 > 0
@@ -277,10 +279,11 @@ class GraphBuilder:
             hyps.append(self._robot_hypothesis(o, estimate, i))
             if o.covariance_alt is not None and (o.ambiguous or self._gate_on):
                 hyps.append(self._robot_hypothesis(o, estimate, i, alt=True))
-        odo_link = None
+        odo_link, odo_noise = None, None
         if odometry and self._use_odometry(inp) and self._last_frame is not None:
             odo_link = inv_T(self._last_odom) @ inp.T_odom_robot  # type: ignore[operator]
-            C_odo = covariance_of(odometry_noise(odo_link, self.cfg.odometry))
+            odo_noise = odometry_noise(odo_link, self.cfg.odometry)
+            C_odo = covariance_of(odo_noise)
             C_last = self._C_last if self._C_last is not None else np.zeros((6, 6))
             Ad = adjoint(inv_T(odo_link))
             hyps.append(Hypothesis(estimate(X(self._last_frame)) @ odo_link, Ad @ C_last @ Ad.T + C_odo, None))
@@ -291,6 +294,7 @@ class GraphBuilder:
             # (a known tag seen only ambiguously, say); they join with the first frame placed.
             for t in new_tags:
                 self.tags_in_graph.discard(t)
+                self._p_init.pop(t, None)
                 self._T_new.pop(t, None)
             if self.anchor_tag in new_tags:
                 self.anchor_tag = None
@@ -310,13 +314,12 @@ class GraphBuilder:
         values.insert(X(inp.frame), pose3(T_init))
         if odo_link is not None:
             b = self.cfg.backend
-            noise = robust(odometry_noise(odo_link, self.cfg.odometry), b.odometry_kernel, b.odometry_kernel_param)
+            noise = robust(odo_noise, b.odometry_kernel, b.odometry_kernel_param)
             graph.add(gtsam.BetweenFactorPose3(X(self._last_frame), X(inp.frame), pose3(odo_link), noise))
         for o in kept:
             self._add_observation(graph, o)
         new = [o for o in obs if o.tag_id not in self.tags_in_graph]
-        support = (len(agree.solutions) + int(agree.odometry)) if agree is not None else 1
-        new_tags += self._sight_new_tags(new, T_init, C_init, inp.frame, graph, values, estimate, support)
+        new_tags += self._sight_new_tags(new, T_init, C_init, inp.frame, graph, values, estimate)
 
         self.frames_in_graph.append(inp.frame)
         if odometry:  # a live frame, not a revisited one
@@ -445,7 +448,6 @@ class GraphBuilder:
         graph: gtsam.NonlinearFactorGraph,
         values: gtsam.Values,
         estimate: Callable[[int], np.ndarray],
-        support: int = 1,
     ) -> list[int]:
         """Sightings of tags not in the map: each is kept on probation until
         ``new_tag_sightings`` of them from different frames agree on the tag's pose (two for an
@@ -464,7 +466,7 @@ class GraphBuilder:
             if o.ambiguous:
                 self.ambiguity["ambiguous"] += 1
                 cands.append(tag_from_robot(T_init, C_init, o.T_robot_tag_alt, o.covariance_alt))  # type: ignore[arg-type]
-            self.probation.setdefault(o.tag_id, []).append((o, Sighting(frame, tuple(cands), o.ambiguous, support)))
+            self.probation.setdefault(o.tag_id, []).append((o, Sighting(frame, tuple(cands), o.ambiguous)))
         for tid in sorted({o.tag_id for o in new} & set(self.probation)):
             entries = self.probation[tid]
             sightings = [s for _, s in entries]
@@ -482,6 +484,7 @@ class GraphBuilder:
             T_tag, C_tag = sightings[ref].candidates[sol]
             values.insert(L(tid), pose3(T_tag))
             self.tags_in_graph.add(tid)
+            self._p_init[tid] = T_tag[:3, 3].copy()
             self._T_new[tid] = T_tag
             self._C_tag_init[tid] = C_tag
             added.append(tid)
@@ -502,8 +505,13 @@ class GraphBuilder:
         return added
 
     def _tag_at(self, p_world: np.ndarray, size: float, estimate: Callable[[int], np.ndarray]) -> int | None:
-        """A tag of the map whose centre is within half a tag of ``p_world``, if any."""
-        for tid in self.tags_in_graph:
+        """A tag of the map whose centre is within half a tag of ``p_world``, if any (the
+        candidates are those first placed within a metre, then checked at their estimates)."""
+        if not self._p_init:
+            return None
+        ids = list(self._p_init)
+        near = np.linalg.norm(np.array([self._p_init[t] for t in ids]) - p_world, axis=1) < NEAR_M
+        for tid in (t for t, ok in zip(ids, near) if ok):
             if np.linalg.norm(self._tag_estimate(tid, estimate)[:3, 3] - p_world) < 0.5 * max(size, self.tagspec.size_of(tid)):
                 return tid
         return None
@@ -535,6 +543,7 @@ class GraphBuilder:
                 continue
             values.insert(L(tid), pose3(T_tag))
             self.tags_in_graph.add(tid)
+            self._p_init[tid] = T_tag[:3, 3].copy()
             self._T_new[tid] = T_tag
             self._C_tag_init[tid] = C_tag
             for o, s in entries:
@@ -561,6 +570,7 @@ class GraphBuilder:
         graph.add(gtsam.PriorFactorPose3(L(tag_id), pose3(T), noise))
         values.insert(L(tag_id), pose3(T))
         self.tags_in_graph.add(tag_id)
+        self._p_init[tag_id] = np.asarray(T)[:3, 3].copy()
         self._T_new[tag_id] = T
 
     def _use_odometry(self, inp: FrameInput) -> bool:

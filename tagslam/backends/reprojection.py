@@ -406,7 +406,11 @@ def _levenberg_marquardt(
                 ordering = gtsam.Ordering.ColamdGaussianFactorGraph(lin)
             accepted = False
             while lam <= _LAMBDA_MAX:
-                delta = _damped(lin, all_keys, lam).optimize(ordering)
+                try:
+                    delta = _damped(lin, all_keys, lam).optimize(ordering)
+                except RuntimeError:  # too little damping for a poorly conditioned system
+                    lam *= 10.0
+                    continue
                 trial = values.retract(delta)
                 new_cost = prob.cost(trial)
                 if np.isfinite(new_cost) and new_cost <= cost:
@@ -490,7 +494,13 @@ def refine_with_corners(
     if covariances:
         try:
             # the Bayes tree of the final system, factored once; marginalCovariance reads it per tag
-            marginals = gtsam.Marginals(prob.linearize(values), values)
+            lin = prob.linearize(values)
+            try:
+                marginals = gtsam.Marginals(lin, values)
+            except RuntimeError:
+                # numerically indeterminate (a 1000-tag corridor): a whisper of damping, a prior of
+                # 1000 sigma on every variable, conditions it without moving the marginals
+                marginals = gtsam.Marginals(_damped(lin, [int(k) for k in values.keys()], 1e-6), values)
             marginal = marginals.marginalCovariance
         except RuntimeError as exc:
             log.warning("corner refinement: no marginals (%s)", explain_gtsam_error(exc))

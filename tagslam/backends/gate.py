@@ -140,6 +140,15 @@ def consensus(
         return None
     D = pairwise_mahalanobis2(np.array([h.T_world_robot for h in hyps]), np.array([h.covariance for h in hyps]))
     trace = np.array([float(np.trace(h.covariance[3:, 3:])) for h in hyps])
+    first = np.array([h.solution == 0 for h in hyps])
+    if D[np.ix_(first, first)].max(initial=0.0) < chi2:
+        # the common frame: every best-fitting solution and odometry agree (the other solutions
+        # could only tie with them, and best-fitting ones win ties)
+        tags = [j for j in range(n) if first[j] and hyps[j].tag_id is not None]
+        odo = any(h.tag_id is None for h in hyps)
+        if tags and (prefer_best or not any(D[j, k] < chi2 for j in tags for k in range(n) if not first[k])):
+            best = min(tags, key=lambda j: trace[j])
+            return Consensus(best=best, solutions={hyps[j].index: 0 for j in tags}, odometry=odo, conflict=False)
 
     def support(i: int) -> tuple[dict[int, int], bool]:
         """Per source, the hypothesis of it that agrees best with ``i`` (its own for ``i``)."""

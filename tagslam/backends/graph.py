@@ -254,10 +254,13 @@ class GraphBuilder:
     def _tag_estimate(self, tag_id: int, estimate: Callable[[int], np.ndarray]) -> np.ndarray:
         return self._T_new[tag_id] if tag_id in self._T_new else estimate(L(tag_id))
 
-    def _robot_hypothesis(self, o: Observation, estimate: Callable[[int], np.ndarray], index: int, alt: bool = False) -> Hypothesis:
-        M, C = (o.T_robot_tag_alt, o.covariance_alt) if alt else (o.T_robot_tag, o.covariance)
-        T, C_r = robot_from_tag(self._tag_estimate(o.tag_id, estimate), self._tag_covariance(o.tag_id), M, C)  # type: ignore[arg-type]
-        return Hypothesis(T, C_r, o.tag_id, index, int(alt))
+    def _robot_hypotheses(self, o: Observation, estimate: Callable[[int], np.ndarray], index: int, both: bool) -> list[Hypothesis]:
+        """The robot pose ``o``'s measured solution implies (and with ``both`` its other one's)."""
+        T_tag, C_tag = self._tag_estimate(o.tag_id, estimate), self._tag_covariance(o.tag_id)
+        out = [Hypothesis(*robot_from_tag(T_tag, C_tag, o.T_robot_tag, o.covariance), o.tag_id, index, 0)]
+        if both:
+            out.append(Hypothesis(*robot_from_tag(T_tag, C_tag, o.T_robot_tag_alt, o.covariance_alt), o.tag_id, index, 1))  # type: ignore[arg-type]
+        return out
 
     # --- one frame ------------------------------------------------------------------------------
 
@@ -276,9 +279,7 @@ class GraphBuilder:
         in_map = [o for o in obs if o.tag_id in self.tags_in_graph]
         hyps = []
         for i, o in enumerate(in_map):
-            hyps.append(self._robot_hypothesis(o, estimate, i))
-            if o.covariance_alt is not None and (o.ambiguous or self._gate_on):
-                hyps.append(self._robot_hypothesis(o, estimate, i, alt=True))
+            hyps += self._robot_hypotheses(o, estimate, i, o.covariance_alt is not None and (o.ambiguous or self._gate_on))
         odo_link, odo_noise = None, None
         if odometry and self._use_odometry(inp) and self._last_frame is not None:
             odo_link = inv_T(self._last_odom) @ inp.T_odom_robot  # type: ignore[operator]
@@ -399,7 +400,7 @@ class GraphBuilder:
         o = min(ambiguous, key=lambda o: float(np.trace(o.covariance[3:, 3:])))
         i = ambiguous.index(o)
         T_last = estimate(X(self._last_placed[0]))
-        hs = [self._robot_hypothesis(o, estimate, i), self._robot_hypothesis(o, estimate, i, alt=True)]
+        hs = self._robot_hypotheses(o, estimate, i, both=True)
         return min(hs, key=lambda h: rotation_angle(T_last[:3, :3].T @ h.T_world_robot[:3, :3]))
 
     def _gate_observations(

@@ -32,6 +32,43 @@ def skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
+def skew_batch(v: np.ndarray) -> np.ndarray:
+    """:func:`skew` for ``v`` of shape (..., 3) -> (..., 3, 3)."""
+    v = np.asarray(v, dtype=np.float64)
+    S = np.zeros(v.shape + (3,))
+    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
+    return S
+
+
+def inv_T_batch(T: np.ndarray) -> np.ndarray:
+    """:func:`inv_T` of poses of shape (..., 4, 4)."""
+    R_t = np.swapaxes(T[..., :3, :3], -1, -2)
+    out = np.zeros_like(T)
+    out[..., :3, :3] = R_t
+    out[..., :3, 3] = -(R_t @ T[..., :3, 3, None])[..., 0]
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def se3_log_batch(T: np.ndarray) -> np.ndarray:
+    """:func:`se3_log` of (M,4,4) poses, (M,6) [omega; v]. Near a half turn the axis is only
+    roughly right (fine for a gate: such a difference is far outside any covariance)."""
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    cos = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    theta = np.arccos(cos)
+    vee = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    sin = np.sin(theta)
+    small = theta < 1e-6
+    omega = vee * np.where(small, 0.5, theta / (2.0 * np.where(sin > 1e-9, sin, 1e-9)))[:, None]
+    K = skew_batch(omega)
+    th2 = np.where(small, 1.0, theta**2)
+    c = np.where(small, 1.0 / 12.0, (1.0 - theta * sin / (2.0 * np.maximum(1.0 - cos, _EPS))) / th2)
+    V_inv = np.eye(3)[None] - 0.5 * K + c[:, None, None] * (K @ K)
+    return np.concatenate([omega, np.einsum("mij,mj->mi", V_inv, t)], axis=1)
+
+
 def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """A 4x4 pose from a 3x3 rotation and a translation (m)."""
     T = np.eye(4)

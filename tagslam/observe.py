@@ -56,6 +56,7 @@ import numpy as np
 from .camera import CameraModel
 from .config import ObservationConfig
 from .errors import ObservationError
+from .geometry import skew_batch
 from .records import Detection, Observation, Sequence
 
 log = logging.getLogger(__name__)
@@ -84,19 +85,10 @@ def tag_corners(tag_size: float) -> np.ndarray:
 # --- batched small-matrix helpers ------------------------------------------------------------
 
 
-def _skew_batch(v: np.ndarray) -> np.ndarray:
-    """``[v]_x`` for ``v`` of shape (..., 3) -> (..., 3, 3)."""
-    S = np.zeros(v.shape + (3,))
-    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
-    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
-    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
-    return S
-
-
 def _so3_exp_batch(omega: np.ndarray) -> np.ndarray:
     """Rodrigues' formula for rotation vectors of shape (..., 3) -> (..., 3, 3)."""
     theta = np.linalg.norm(omega, axis=-1)[..., None, None]
-    K = _skew_batch(omega)
+    K = skew_batch(omega)
     small = theta < 1e-8
     safe = np.where(small, 1.0, theta)
     a = np.where(small, 1.0, np.sin(safe) / safe)
@@ -146,11 +138,11 @@ def _project_batch(
     dp_dxi = np.zeros((M, P, 3, 6))
     if perturbation == "right":
         # p = R (Exp(omega) q + v) + t  =>  dp/domega = -R [q]x, dp/dv = R
-        dp_dxi[..., :3] = -R[:, None] @ _skew_batch(points_tag)
+        dp_dxi[..., :3] = -R[:, None] @ skew_batch(points_tag)
         dp_dxi[..., 3:] = R[:, None]
     elif perturbation == "left":
         # p = Exp(omega) p0 + v  =>  dp/domega = -[p0]x, dp/dv = I
-        dp_dxi[..., :3] = -_skew_batch(p)
+        dp_dxi[..., :3] = -skew_batch(p)
         dp_dxi[..., 3:] = np.eye(3)
     else:
         raise ValueError(f"perturbation must be 'right' or 'left', got {perturbation!r}")

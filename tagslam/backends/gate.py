@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import adjoint, inv_T, rotation_angle, se3_log
+from ..geometry import adjoint, inv_T, inv_T_batch, rotation_angle, se3_log, se3_log_batch
 
 
 @dataclass(frozen=True)
@@ -51,26 +51,6 @@ def mahalanobis2(T_a: np.ndarray, C_a: np.ndarray, T_b: np.ndarray, C_b: np.ndar
         return float("inf")
 
 
-def _se3_log_batch(T: np.ndarray) -> np.ndarray:
-    """``Log`` of (M,4,4) poses, (M,6) [omega; v]. Near a half turn the axis is only roughly
-    right, which a gate does not mind: such a difference is far outside any covariance."""
-    R, t = T[:, :3, :3], T[:, :3, 3]
-    cos = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
-    theta = np.arccos(cos)
-    vee = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
-    sin = np.sin(theta)
-    small = theta < 1e-6
-    scale = np.where(small, 0.5, theta / (2.0 * np.where(sin > 1e-9, sin, 1e-9)))
-    omega = vee * scale[:, None]
-    K = np.zeros((len(T), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -omega[:, 2], omega[:, 1], -omega[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = omega[:, 2], -omega[:, 1], omega[:, 0]
-    th2 = np.where(small, 1.0, theta**2)
-    c = np.where(small, 1.0 / 12.0, (1.0 - theta * sin / (2.0 * np.maximum(1.0 - cos, 1e-12))) / th2)
-    V_inv = np.eye(3)[None] - 0.5 * K + c[:, None, None] * (K @ K)
-    return np.concatenate([omega, np.einsum("mij,mj->mi", V_inv, t)], axis=1)
-
-
 def pairwise_mahalanobis2(T: np.ndarray, C: np.ndarray) -> np.ndarray:
     """(n,n) :func:`mahalanobis2` of every pair of (n,4,4) poses with (n,6,6) covariances."""
     n = len(T)
@@ -78,8 +58,7 @@ def pairwise_mahalanobis2(T: np.ndarray, C: np.ndarray) -> np.ndarray:
     if n < 2:
         return D
     i, j = np.triu_indices(n, 1)
-    Ti_inv = np.linalg.inv(T[i])
-    xi = _se3_log_batch(Ti_inv @ T[j])
+    xi = se3_log_batch(inv_T_batch(T[i]) @ T[j])
     S = C[i] + C[j]
     try:
         d = np.einsum("mi,mi->m", xi, np.linalg.solve(S, xi[:, :, None])[:, :, 0])

@@ -103,6 +103,19 @@ def covariance_of(noise: gtsam.noiseModel.Base) -> np.ndarray:
     return np.asarray(noise.covariance())
 
 
+def observation_factor_keys(f: object) -> tuple[int, int] | None:
+    """(x key, l key) of a ``BetweenFactorPose3`` between a robot pose and a tag, else None."""
+    if not isinstance(f, gtsam.BetweenFactorPose3):
+        return None
+    k1, k2 = f.keys()
+    c1, c2 = chr(gtsam.Symbol(k1).chr()), chr(gtsam.Symbol(k2).chr())
+    if (c1, c2) == ("x", "l"):
+        return k1, k2
+    if (c1, c2) == ("l", "x"):
+        return k2, k1
+    return None
+
+
 SYMBOL_RE = re.compile(r"Symbol:\s*([a-z])(\d+)")
 
 
@@ -622,7 +635,8 @@ class GraphBuilder:
             f = graph.at(i)
             if f is None:
                 continue
-            if isinstance(f, gtsam.BetweenFactorPose3) and f.keys()[1] in keys and chr(gtsam.Symbol(f.keys()[0]).chr()) == "x":
+            xl = observation_factor_keys(f)
+            if xl is not None and xl[1] in keys:
                 continue
             out.add(f)
         new_values = gtsam.Values(values)

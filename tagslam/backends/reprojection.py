@@ -51,8 +51,9 @@ import numpy as np
 from ..camera import CameraModel
 from ..config import Config
 from ..errors import ConfigError, GraphError
+from ..geometry import inv_T_batch, skew_batch
 from ..records import Observation
-from .graph import explain_gtsam_error
+from .graph import explain_gtsam_error, observation_factor_keys
 
 log = logging.getLogger(__name__)
 
@@ -107,24 +108,6 @@ class CornerRefinement:
 # --- geometry, vectorised over detections ----------------------------------------------------
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    """``[v]_x`` for ``v`` of shape (..., 3) -> (..., 3, 3)."""
-    S = np.zeros(v.shape + (3,))
-    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
-    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
-    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
-    return S
-
-
-def _inv_T_batch(T: np.ndarray) -> np.ndarray:
-    R_t = np.swapaxes(T[..., :3, :3], -1, -2)
-    out = np.zeros_like(T)
-    out[..., :3, :3] = R_t
-    out[..., :3, 3] = -(R_t @ T[..., :3, 3, None])[..., 0]
-    out[..., 3, 3] = 1.0
-    return out
-
-
 def corner_residuals(
     cs: CornerSet, T_world_robot: np.ndarray, T_world_tag: np.ndarray, jacobians: bool = True
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
@@ -137,7 +120,7 @@ def corner_residuals(
     xi = [rot; trans].
     """
     N = len(cs)
-    T_robot_tag = _inv_T_batch(T_world_robot) @ T_world_tag
+    T_robot_tag = inv_T_batch(T_world_robot) @ T_world_tag
     T_cr = cs.T_cam_robot[cs.camera_index]  # (N,4,4)
     p = cs.points_tag
     p_r = p @ np.swapaxes(T_robot_tag[:, :3, :3], 1, 2) + T_robot_tag[:, None, :3, 3]  # (N,4,3)
@@ -173,10 +156,10 @@ def corner_residuals(
     R_cr = T_cr[:, None, :3, :3]
     R_ct = (T_cr[:, :3, :3] @ T_robot_tag[:, :3, :3])[:, None]
     dpc_dl = np.empty((N, 4, 3, 6))
-    dpc_dl[..., :3] = -R_ct @ _skew(p)
+    dpc_dl[..., :3] = -R_ct @ skew_batch(p)
     dpc_dl[..., 3:] = R_ct
     dpc_dx = np.empty((N, 4, 3, 6))
-    dpc_dx[..., :3] = R_cr @ _skew(p_r)
+    dpc_dx[..., :3] = R_cr @ skew_batch(p_r)
     dpc_dx[..., 3:] = -R_cr
     A_x = (duv_dpc @ dpc_dx).reshape(N, 8, 6)
     A_l = (duv_dpc @ dpc_dl).reshape(N, 8, 6)
@@ -211,19 +194,6 @@ def robust_weights(e: np.ndarray, kernel: str, k: float) -> tuple[np.ndarray, np
 
 
 # --- the graph -------------------------------------------------------------------------------
-
-
-def _is_observation_factor(f: object) -> tuple[int, int] | None:
-    """(x key, l key) of a ``BetweenFactorPose3`` between a robot pose and a tag, else None."""
-    if not isinstance(f, gtsam.BetweenFactorPose3):
-        return None
-    k1, k2 = f.keys()
-    c1, c2 = chr(gtsam.Symbol(k1).chr()), chr(gtsam.Symbol(k2).chr())
-    if (c1, c2) == ("x", "l"):
-        return k1, k2
-    if (c1, c2) == ("l", "x"):
-        return k2, k1
-    return None
 
 
 def _camera_for(cameras: Mapping[str, CameraModel], name: str) -> CameraModel | None:
@@ -262,7 +232,7 @@ def split_graph(
         f = graph.at(i)
         if f is None:
             continue
-        xl = _is_observation_factor(f)
+        xl = observation_factor_keys(f)
         if xl is None:
             kept.add(f)
             continue

@@ -139,3 +139,14 @@ def test_covariances_are_honest_on_clean_sequences(tmp_path, scenario, frames, s
     tags, robot = r.report["groundtruth"]["tag_nees"], r.report["groundtruth"]["robot_nees"]
     assert tags["poses"] > 25 and robot["poses"] > 50
     assert 2.0 < tags["mean"] < 9.0 and 2.0 < robot["mean"] < 9.0, (tags, robot)
+
+
+@pytest.mark.parametrize("kernel,param", [("tukey", 4.685), ("geman_mcclure", 1.0), ("cauchy", 1.0)])
+def test_every_robust_kernel_solves_the_clean_corridor(corridors, kernel, param):
+    # Tukey's weight is zero past its threshold: built with it, a tag whose factors start out
+    # large had no constraint left (a GraphError on this clean corridor); it is now applied in
+    # the final solve, from the converged estimate (backends/graph.py REDESCENDING)
+    sets = ("backend.factor_model=pose", f"backend.robust_kernel={kernel}", f"backend.robust_param={param}")
+    _, huber = run(corridors["clean"], "isam2", "backend.factor_model=pose")
+    _, err = run(corridors["clean"], "isam2", *sets)
+    assert err < 1.5 * huber, (err, huber)  # measured: tukey 1.60 cm against huber 2.09 (seed 1)

@@ -19,7 +19,7 @@ import numpy as np
 from ..config import Config
 from ..records import Estimates, TagSpec
 from .base import FrameInput, FrameOutput
-from .graph import GraphBuilder, explain_gtsam_error, safe_marginal
+from .graph import GraphBuilder, explain_gtsam_error, safe_marginal, with_final_kernels
 from .reprojection import refine_if_corners
 
 
@@ -84,6 +84,10 @@ class BatchBackend:
             return self._builder.estimates(self._initial, None, lambda key, what: None)
         try:
             result = self._solve()
+            final = with_final_kernels(self._graph, self._cfg.backend)
+            if final is not self._graph:  # a redescending kernel: from the converged estimate
+                self._graph, self._initial = final, result
+                result = self._solve()
             self._graph, turned_values, turned = self._builder.turned_over(self._graph, result)
             if turned:  # tags that entered flipped: solved again with them turned over
                 self._initial = turned_values

@@ -27,7 +27,7 @@ from typing import Callable, Iterator
 import gtsam
 import numpy as np
 
-from ..config import Config, OdometryConfig
+from ..config import BackendConfig, Config, OdometryConfig
 from ..errors import GraphError
 from ..geometry import adjoint, inv_T, rotation_angle, sigmas_rot_trans
 from ..records import Estimates, Observation, TagEstimate, TagSpec
@@ -80,6 +80,44 @@ def robust(noise: gtsam.noiseModel.Base, kernel: str, param: float) -> gtsam.noi
     if kernel == "none":
         return noise
     return gtsam.noiseModel.Robust.Create(makers[kernel](param), noise)
+
+
+# Kernels whose weight falls to zero past their threshold. Such a kernel cannot be used while the
+# graph is built: a factor is linearised where its frame or tag was first placed, and a
+# whitened residual that is large there (tiny pose covariances make it so) gets no weight, so a
+# tag whose factors all start out large is left unconstrained (seen: the clean corridor fails
+# with Tukey at c = 4.685 and at c = 20). The incremental pass uses Huber instead, and the final
+# Levenberg-Marquardt solve, which starts from that converged estimate, the kernel asked for.
+REDESCENDING = ("tukey",)
+
+
+def building_kernel(kernel: str, param: float) -> tuple[str, float]:
+    """The kernel and parameter to build the graph with (see :data:`REDESCENDING`)."""
+    return ("huber", 1.345) if kernel in REDESCENDING else (kernel, param)
+
+
+def with_final_kernels(graph: gtsam.NonlinearFactorGraph, b: BackendConfig) -> gtsam.NonlinearFactorGraph:
+    """``graph`` with the observation and odometry factors re-wrapped in the kernels asked for,
+    where those are redescending (built with Huber, see :data:`REDESCENDING`); else ``graph``."""
+    obs_k, odo_k = b.robust_kernel in REDESCENDING, b.odometry_kernel in REDESCENDING
+    if not (obs_k or odo_k):
+        return graph
+    out = gtsam.NonlinearFactorGraph()
+    for i in range(graph.size()):
+        f = graph.at(i)
+        if f is None:
+            continue
+        if isinstance(f, gtsam.BetweenFactorPose3):
+            is_obs = observation_factor_keys(f) is not None
+            kernel, param = (b.robust_kernel, b.robust_param) if is_obs else (b.odometry_kernel, b.odometry_kernel_param)
+            if kernel in REDESCENDING:
+                noise = f.noiseModel()
+                base = noise.noise() if isinstance(noise, gtsam.noiseModel.Robust) else noise
+                k1, k2 = f.keys()
+                out.add(gtsam.BetweenFactorPose3(k1, k2, f.measured(), robust(base, kernel, param)))
+                continue
+        out.add(f)
+    return out
 
 
 def odometry_noise(T_prev_cur: np.ndarray, cfg: OdometryConfig) -> gtsam.noiseModel.Base:
@@ -208,7 +246,7 @@ class GraphBuilder:
 
     def _obs_noise(self, o: Observation) -> gtsam.noiseModel.Base:
         b = self.cfg.backend
-        return robust(noise_from_covariance(o.covariance), b.robust_kernel, b.robust_param)
+        return robust(noise_from_covariance(o.covariance), *building_kernel(b.robust_kernel, b.robust_param))
 
     def add_frame(self, inp: FrameInput, estimate: Callable[[int], np.ndarray]) -> FrameFactors:
         """Factors of a frame as it comes. A frame none of whose tags is in the map yet (and that
@@ -328,7 +366,7 @@ class GraphBuilder:
         values.insert(X(inp.frame), pose3(T_init))
         if odo_link is not None:
             b = self.cfg.backend
-            noise = robust(odo_noise, b.odometry_kernel, b.odometry_kernel_param)
+            noise = robust(odo_noise, *building_kernel(b.odometry_kernel, b.odometry_kernel_param))
             graph.add(gtsam.BetweenFactorPose3(X(self._last_frame), X(inp.frame), pose3(odo_link), noise))
         for o in kept:
             self._add_observation(graph, o)

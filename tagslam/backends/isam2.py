@@ -17,7 +17,7 @@ import numpy as np
 from ..config import Config
 from ..records import Estimates, TagSpec
 from .base import FrameInput, FrameOutput
-from .graph import SYMBOL_RE, FrameFactors, GraphBuilder, L, X, explain_gtsam_error, safe_marginal
+from .graph import SYMBOL_RE, FrameFactors, GraphBuilder, L, X, explain_gtsam_error, safe_marginal, with_final_kernels
 from .reprojection import refine_if_corners
 
 log = logging.getLogger(__name__)
@@ -132,7 +132,9 @@ class ISAM2Backend:
         turned: list[int] = []
         if b.polish and values.size() and n_factors <= b.polish_max_factors:
             self._all_factors, values, turned = self._builder.turned_over(self._all_factors, values)
-            if turned:
+            final = with_final_kernels(self._all_factors, b)
+            if turned or final is not self._all_factors:
+                self._all_factors = final
                 error = float(self._all_factors.error(values))
             params = gtsam.LevenbergMarquardtParams()
             params.setMaxIterations(b.batch_max_iterations)

@@ -81,3 +81,8 @@ backend:
   factor_model: corners     # corners | pose (corners: isam2/batch re-solve at the end with each detection's 4 corner residuals, as TagSLAM)
   corners_max_iterations: 50        # corners: Levenberg-Marquardt iterations at most
   corners_relative_tolerance: 1.0e-5  # corners: stop when the cost falls by less than this fraction (GTSAM's LM default)
+localize:                   # tagslam localize: robot poses against a saved map
+  lag_s: 2.0                # fixed-lag smoother window (s); older poses are marginalised
+  map_uncertainty: prior    # prior: map tags' stored covariances count | fixed: tags exact
+  add_new_tags: false       # place tags not in the map (written to tags.yaml, not used to localize)
+  covariances: true         # keep each pose's marginal covariance (NEES with ground truth)

@@ -34,6 +34,12 @@ world:
       end: [20.0, 1.5]
       facing: right               # of the start->end direction: -y, into the corridor
       heights: [0.4]
+  structure:                      # the rest of the building, untagged (the laser's map):
+    - {name: left_west, start: [0.0, 1.5], end: [2.0, 1.5]}     # the tag wall's extensions,
+    - {name: left_east, start: [20.0, 1.5], end: [22.0, 1.5]}   # so the corridor runs 0..22 m
+    - {name: right, start: [0.0, -1.5], end: [22.0, -1.5]}
+    - {name: west_end, start: [0.0, -1.5], end: [0.0, 1.5]}
+    - {name: east_end, start: [22.0, -1.5], end: [22.0, 1.5]}
 trajectory:
   type: path
   path:
@@ -62,3 +68,12 @@ render:
   noise_sigma: 2.0
   shot_noise: 0.015
   jpeg_quality: null              # e.g. 90 to save JPEG
+laser:                            # simulate --with-laser: a 2D scanner like the paper's robot's
+  beams: 181
+  fov_deg: 180.0                  # centred forward
+  range_min: 0.05                 # m
+  range_max: 8.0                  # m: the end walls are out of reach in mid-corridor
+  noise_sigma: 0.01               # m
+  dropout: 0.0
+  mount: {position: [0.0, 0.0, 0.3], yaw_deg: 0.0}
+  map_resolution: 0.05            # m per cell of map/map.pgm

@@ -34,6 +34,8 @@ world:
     - {name: west, start: [-1.5, -7.5], end: [-1.5, 1.5], facing: right, heights: [0.4]}
   occluders:
     - [[1.5, -1.5], [8.5, -1.5], [8.5, -4.5], [1.5, -4.5]]   # the inner block
+  structure: []                  # the laser's map: the outer (tag) walls close the loop, and
+                                  # the inner block's edges are walls too
 trajectory:
   type: path
   path:
@@ -63,3 +65,12 @@ render:
   blur_sigma: 0.7
   noise_sigma: 2.0
   jpeg_quality: null
+laser:                            # simulate --with-laser
+  beams: 181
+  fov_deg: 180.0
+  range_min: 0.05
+  range_max: 8.0
+  noise_sigma: 0.01
+  dropout: 0.0
+  mount: {position: [0.0, 0.0, 0.3], yaw_deg: 0.0}
+  map_resolution: 0.05

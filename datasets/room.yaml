@@ -46,6 +46,7 @@ trajectory:
     components: 3
 odometry:
   enabled: false
+# No laser: a hand-held camera is no planar robot, so simulate --with-laser refuses this scenario.
 detections:
   pixel_sigma: 0.5
   min_side_px: 12.0

@@ -30,8 +30,33 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         overrides=overrides_to_dict(args.set) or None,
         progress=not args.no_progress,
         faults=args.faults,
+        with_laser=args.with_laser,
+        world_seed=args.world_seed,
     )
     print(f"wrote sequence {out}" + (f" (faults in {out / 'faults.json'})" if (out / "faults.json").is_file() else ""))
+    return 0
+
+
+def cmd_baseline_mcl(args: argparse.Namespace) -> int:
+    from .config import overrides_to_dict
+    from .mcl import format_mcl_summary, mcl_config, run_mcl
+
+    cfg = mcl_config(overrides_to_dict(args.set), initial_pose=args.initial_pose)
+    src = Path(args.sequence).resolve()
+    out = Path(args.out) if args.out else src.parent / f"{src.name}-mcl"
+    result = run_mcl(
+        Path(args.sequence),
+        out,
+        cfg,
+        map_yaml=Path(args.map) if args.map else None,
+        seed=args.seed,
+        progress=not args.no_progress,
+        plots=not args.no_plots,
+    )
+    print(format_mcl_summary(result.report))
+    extra = ", evaluation.json and plots" if result.evaluation is not None and not args.no_plots else (
+        ", evaluation.json" if result.evaluation is not None else "")
+    print(f"wrote {out}/ (trajectory.tum, tags.yaml, report.json, config.resolved.yaml, mcl_updates.csv{extra})")
     return 0
 
 
@@ -69,6 +94,14 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     seq, cfg = _open(args)
     src = Path(args.sequence).resolve()
     out = Path(args.out) if args.out else src.parent / f"{src.stem if src.is_file() else src.name}-{cfg.backend.name}"
+    target, rec = None, None
+    if args.rerun:  # checked before any work: a bad save path or a strict unreachable viewer stops here
+        from .viewer import open_recording, parse_rerun_option
+
+        logging.getLogger("numexpr").setLevel(logging.WARNING)  # rerun's pandas announces its threads at INFO
+
+        target = parse_rerun_option(args.rerun, out=out, strict=args.rerun_strict)
+        rec = open_recording(target)
     result = optimize(
         seq,
         cfg,
@@ -77,10 +110,70 @@ def cmd_optimize(args: argparse.Namespace) -> int:
         cache_dir=Path(args.cache_dir) if args.cache_dir else None,
         overwrite_cache=args.overwrite,
         plots=not args.no_plots,
+        rerun=rec,
+        rerun_into_result=target.into_result if target is not None and rec is not None else None,
     )
+    if rec is not None and target is not None and not target.into_result:
+        from .viewer import close_recording
+
+        close_recording(rec)
     print(format_summary(result.report))
     extra_files = ", evaluation.json and plots" if result.evaluation is not None else ""
+    extra_files += f", {target.into_result}" if target is not None and rec is not None and target.into_result else ""
     print(f"wrote {out}/ (tags.yaml, trajectory.tum, report.json, config.resolved.yaml{extra_files})")
+    if rec is not None and target is not None and target.mode == "save" and not target.into_result:
+        print(f"wrote {target.path} (tagslam view {target.path} opens it)")
+    return 0
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from .viewer import view_results
+
+    logging.getLogger("numexpr").setLevel(logging.WARNING)  # rerun's pandas announces its threads at INFO
+    saved = view_results([Path(r) for r in args.results], save=Path(args.save) if args.save else None,
+                         connect=args.connect, relog=args.relog)
+    if saved is not None:
+        print(f"wrote {saved}")
+    return 0
+
+
+def cmd_localize(args: argparse.Namespace) -> int:
+    from .localize import localize
+    from .summary import format_localize_summary
+
+    if args.add_new_tags:
+        args.set = [*args.set, "localize.add_new_tags=true"]
+    seq, cfg = _open(args)
+    src = Path(args.sequence).resolve()
+    out = Path(args.out) if args.out else src.parent / f"{src.stem if src.is_file() else src.name}-localize"
+    result = localize(
+        seq,
+        cfg,
+        Path(args.map),
+        out=out,
+        progress=not args.no_progress,
+        cache_dir=Path(args.cache_dir) if args.cache_dir else None,
+        overwrite_cache=args.overwrite,
+        plots=not args.no_plots,
+    )
+    print(format_localize_summary(result.report))
+    print(f"wrote {out}/ (trajectory.tum, trajectory_online.tum, latency.csv, tags.yaml, report.json)")
+    return 0
+
+
+def cmd_merge_maps(args: argparse.Namespace) -> int:
+    from .maps import merge_map_files
+
+    tags, steps = merge_map_files([Path(m) for m in args.maps], Path(args.out), args.max_residual)
+    for st in steps:
+        rms = st["fit_rms_m"]
+        print(
+            f"{st['map']}: aligned on {len(st['shared_tags']) - len(st['conflicting_tags'])} shared tag(s)"
+            + (f", corner RMS {100 * rms:.2f} cm" if rms is not None else "")
+            + f"; {len(st['added_tags'])} tag(s) added"
+            + (f"; tag(s) {', '.join(map(str, st['conflicting_tags']))} disagree, first map's kept" if st["conflicting_tags"] else "")
+        )
+    print(f"wrote {args.out}/ (tags.yaml: {len(tags)} tags, merge.json)")
     return 0
 
 
@@ -126,6 +219,19 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def input_options(p: argparse.ArgumentParser) -> None:
+    """The options of the commands that read a sequence or recording (optimize, localize)."""
+    p.add_argument("--config", default="default", help="preset name in configs/ or a YAML file")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value (e.g. backend.robust_kernel=cauchy)")
+    p.add_argument("--camera", help="calibration file (Kalibr camchain, TagSLAM cameras.yaml, ROS camera_info, OpenCV)")
+    p.add_argument("--family", help="tag family of a recording (default tag36h11)")
+    p.add_argument("--tag-size", type=float, help="tag size in m (edge of the black square); sets tags.size")
+    p.add_argument("--cache-dir", help="where detections are cached (default <sequence>/.tagslam_cache for a tagslam sequence, else ~/.cache/tagslam)")
+    p.add_argument("--overwrite", action="store_true", help="redo detection even if cached")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-plots", action="store_true", help="with ground truth: write evaluation.json but no PNGs")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .config import BACKENDS
 
@@ -149,6 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("scenario", help="scenario name (corridor, loop, room) or path to a scenario YAML")
     s.add_argument("--out", required=True, help="sequence folder to write")
     s.add_argument("--seed", type=int, default=1)
+    s.add_argument("--world-seed", type=int, default=None,
+                   help="seed of the tags' placement alone (default: --seed): another run through the same building")
     s.add_argument("--frames", type=int, default=None, help="stop after N frames")
     s.add_argument("--detections-only", action="store_true", help="project corners with pixel noise, no images")
     s.add_argument("--overwrite", action="store_true", help="replace an existing sequence folder")
@@ -159,8 +267,28 @@ def build_parser() -> argparse.ArgumentParser:
         help="inject faults, e.g. 'wrong_id=0.05,flip=0.1,moved_tag=1,duplicate_id=1,blur=0.05,dark=0.02,"
         "drop=0.05,dup_in_frame=0.02,odom_slip=3' (rates of detections/frames, counts); see tagslam.faults",
     )
+    s.add_argument("--with-laser", action="store_true", help="also a planar laser (laser/) and its occupancy map (map/)")
     s.add_argument("--no-progress", action="store_true")
     s.set_defaults(func=cmd_simulate)
+
+    bl = command("baseline", "baseline localizers to compare tag localization with")
+    baselines = bl.add_subparsers(dest="baseline", required=True)
+    m = baselines.add_parser(
+        "mcl", help="AMCL-style laser particle filter on the sequence's laser, odometry and map", parents=[common]
+    )
+    m.add_argument("sequence", help="a sequence folder with laser/ and map/ (tagslam simulate ... --with-laser)")
+    m.add_argument("--out", help="result folder (default: <sequence>-mcl)")
+    m.add_argument("--map", help="a ROS map_server map.yaml (default: <sequence>/map/map.yaml)")
+    m.add_argument(
+        "--initial-pose",
+        metavar="X,Y,YAW",
+        help="start pose (m, m, rad; write --initial-pose=-1,0,0 for a negative x); default: the ground truth's",
+    )
+    m.add_argument("--seed", type=int, default=1)
+    m.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override an MclConfig value (tagslam.mcl)")
+    m.add_argument("--no-progress", action="store_true")
+    m.add_argument("--no-plots", action="store_true", help="with ground truth: write evaluation.json but no PNGs")
+    m.set_defaults(func=cmd_baseline_mcl)
 
     o = command("optimize", "build the tag map and trajectory of a sequence")
     o.add_argument(
@@ -169,16 +297,31 @@ def build_parser() -> argparse.ArgumentParser:
     )
     o.add_argument("--out", help="result folder (default: <sequence>-<backend>)")
     o.add_argument("--backend", choices=list(BACKENDS), help="overrides backend.name")
-    o.add_argument("--config", default="default", help="preset name in configs/ or a YAML file")
-    o.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value")
-    o.add_argument("--camera", help="calibration file (Kalibr camchain, TagSLAM cameras.yaml, ROS camera_info, OpenCV)")
-    o.add_argument("--family", help="tag family of a recording (default tag36h11)")
-    o.add_argument("--tag-size", type=float, help="tag size in m (edge of the black square); sets tags.size")
-    o.add_argument("--cache-dir", help="where detections are cached (default <sequence>/.tagslam_cache for a tagslam sequence, else ~/.cache/tagslam)")
-    o.add_argument("--overwrite", action="store_true", help="redo detection even if cached")
-    o.add_argument("--no-progress", action="store_true")
-    o.add_argument("--no-plots", action="store_true", help="with ground truth: write evaluation.json but no PNGs")
+    input_options(o)
+    o.add_argument(
+        "--rerun",
+        nargs="+",
+        metavar=("MODE", "TARGET"),
+        help="stream the run to the rerun viewer: spawn | save [PATH] (default <out>/recording.rrd) | "
+        "connect [URL] (default rerun+http://127.0.0.1:9876/proxy)",
+    )
+    o.add_argument("--rerun-strict", action="store_true", help="stop if the viewer cannot be reached (default: warn, run without it)")
     o.set_defaults(func=cmd_optimize)
+
+    lo = command("localize", "robot poses of a sequence against a saved tag map (fixed-lag smoother)")
+    lo.add_argument("sequence", help="a sequence or recording, as for optimize")
+    lo.add_argument("--map", required=True, help="the map: a tags.yaml written by optimize or merge-maps (or its folder)")
+    lo.add_argument("--out", help="result folder (default: <sequence>-localize)")
+    lo.add_argument("--add-new-tags", action="store_true", help="place tags that are not in the map (written to tags.yaml)")
+    input_options(lo)
+    lo.set_defaults(func=cmd_localize)
+
+    mm = command("merge-maps", "merge tag maps of overlapping areas, aligned on their shared tags")
+    mm.add_argument("maps", nargs="+", help="tags.yaml files (or result folders); all go into the first's frame")
+    mm.add_argument("--out", required=True, help="folder to write tags.yaml and merge.json into")
+    mm.add_argument("--max-residual", type=float, default=0.05, metavar="M",
+                    help="a shared tag whose corners disagree by more (RMS, m) after the fit is left out of it (default 0.05)")
+    mm.set_defaults(func=cmd_merge_maps)
 
     i = command("inspect", "what a recording holds, and what tagslam would use of it")
     i.add_argument("path", help="a bag, an .mcap, a ROS2 bag folder, a TagSLAM setup or a tagslam sequence folder")
@@ -207,6 +350,13 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", help="folder for compare.md/json and plots (default <sequence>-compare next to the first)")
     c.add_argument("--align", choices=["auto", "se3", "none"], default="auto", help=align_help)
     c.set_defaults(func=cmd_compare)
+
+    v = command("view", "open a result in the rerun viewer (its recording.rrd, or re-logged from its files)")
+    v.add_argument("results", nargs="+", help="result folders or .rrd files; several go into one recording, each under its backend's name")
+    v.add_argument("--save", metavar="PATH", help="write the recording to PATH (.rrd) instead of opening the viewer")
+    v.add_argument("--connect", metavar="URL", nargs="?", const="rerun+http://127.0.0.1:9876/proxy", help="send it to a running viewer")
+    v.add_argument("--relog", action="store_true", help="re-log from the result files even where there is a recording")
+    v.set_defaults(func=cmd_view)
     return p
 
 

@@ -266,6 +266,25 @@ class BackendConfig:
 
 
 @dataclass
+class LocalizeConfig:
+    """``tagslam localize``: robot poses against a saved map (``tagslam/localize.py``).
+
+    ``lag_s``: the fixed-lag smoother's window (s); older poses are marginalised, so the cost
+    of a frame is bounded. ``map_uncertainty``: ``prior`` adds each map tag's stored marginal
+    covariance to its observations' (tags without one are exact), ``fixed`` holds every tag
+    exact. ``add_new_tags``: place tags not in the map from the localized poses and write them
+    to the result's tags.yaml (they are not used to localize). ``covariances``: keep each pose's
+    marginal (for the NEES with ground truth). The gate, robust kernel and odometry noise are
+    the ``backend`` and ``odometry`` sections'.
+    """
+
+    lag_s: float = 2.0
+    map_uncertainty: str = "prior"
+    add_new_tags: bool = False
+    covariances: bool = True
+
+
+@dataclass
 class Config:
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     observation: ObservationConfig = field(default_factory=ObservationConfig)
@@ -274,6 +293,7 @@ class Config:
     tags: TagsConfig = field(default_factory=TagsConfig)
     input: InputConfig = field(default_factory=InputConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)
+    localize: LocalizeConfig = field(default_factory=LocalizeConfig)
 
     def validate(self) -> None:
         b, o, d = self.backend, self.observation, self.detector
@@ -288,6 +308,10 @@ class Config:
                 raise ConfigError(f"backend.{key}: '{kernel}' is not one of {', '.join(ROBUST_KERNELS)}")
         if b.factor_model not in ("pose", "corners"):
             raise ConfigError(f"backend.factor_model: '{b.factor_model}' is not one of pose, corners")
+        if self.localize.map_uncertainty not in ("prior", "fixed"):
+            raise ConfigError(f"localize.map_uncertainty: '{self.localize.map_uncertainty}' is not one of prior, fixed")
+        if not self.localize.lag_s > 0:
+            raise ConfigError(f"localize.lag_s: must be positive, got {self.localize.lag_s}")
         if not b.gate_chi2 >= 0:
             raise ConfigError(f"backend.gate_chi2: must be 0 (off) or more, got {b.gate_chi2}")
         if b.new_tag_sightings < 1:

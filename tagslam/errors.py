@@ -38,3 +38,7 @@ class GraphError(TagslamError):
 
 class ResultError(TagslamError):
     """A result directory or file is missing or malformed."""
+
+
+class ViewerError(TagslamError):
+    """The rerun viewer cannot be reached (no listener at the URL, no display to open it on)."""

@@ -9,7 +9,8 @@ the series the plots draw (:mod:`tagslam.plots`).
 and ``tagslam compare`` for several results of one sequence; all three use the same code.
 
 Alignment: ``auto`` is ``none`` when the result's map frame was fixed by the user (an anchor
-tag with a given pose, or known tags: the estimate is then already in the world frame) and ``se3`` otherwise
+tag with a given pose, known tags, or a given occupancy map (:mod:`tagslam.mcl`): the estimate is
+then already in the world frame) and ``se3`` otherwise
 (the map frame is the first tag seen). ``se3`` fits the shared tags' corners, or the
 trajectory when no tag is shared (see :mod:`tagslam.metrics`).
 """
@@ -162,6 +163,9 @@ def load_groundtruth(path: Path) -> GroundTruth:
 
 
 RESULT_REQUIRED = ("tags.yaml", "trajectory.tum")
+# Map frames in the world's frame already: an anchor tag's given pose, known tags, or a given
+# occupancy map (tagslam.mcl, whose map is the world's).
+ANCHORED_MAP_FRAMES = ("anchor_pose", "known_tags", "given_map")
 
 
 def load_result(path: Path) -> Estimate:
@@ -191,8 +195,8 @@ def load_result(path: Path) -> Estimate:
     cfg: dict[str, Any] = {}
     if (path / "config.resolved.yaml").is_file():
         cfg = read_yaml(path / "config.resolved.yaml", error=ResultError) or {}
-    method = str((cfg.get("backend") or {}).get("name") or report.get("backend") or path.name)
-    anchored = report.get("map_frame") in ("anchor_pose", "known_tags") if "map_frame" in report else (
+    method = str(report.get("method") or (cfg.get("backend") or {}).get("name") or report.get("backend") or path.name)
+    anchored = report.get("map_frame") in ANCHORED_MAP_FRAMES if "map_frame" in report else (
         (cfg.get("anchor") or {}).get("tag_id") is not None
     )
     return Estimate(

@@ -29,7 +29,7 @@ import shutil
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 import yaml
@@ -49,14 +49,19 @@ def check_output_dir(out: Path, marker: str = "report.json", what: str = "a tags
         raise ResultError(f"{out}: exists and is not a directory")
     if out.is_dir() and any(out.iterdir()) and not (out / marker).is_file():
         raise ResultError(f"{out}: not empty and not {what}; choose another --out")
-    # Try it, rather than trust os.access (root passes it everywhere, /proc included).
+    probe_writable(out, lambda why: ResultError(f"{out}: cannot write here ({why})"))
+
+
+def probe_writable(path: Path, error: Callable[[str], Exception]) -> None:
+    """Create ``path``'s parent and a file in it, then remove the file; ``error(why)`` if that
+    fails. Tried, rather than trusting os.access (root passes it everywhere, /proc included)."""
     try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".probe", dir=out.parent)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=path.parent)
         os.close(fd)
         os.unlink(probe)
     except OSError as exc:
-        raise ResultError(f"{out}: cannot write here ({exc.strerror or exc})") from None
+        raise error(str(exc.strerror or exc)) from None
 
 
 @contextmanager

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,7 +36,7 @@ from .evaluate import (
     sequence_digest,
     write_evaluation,
 )
-from .formats import check_output_dir, finite_or_none, staging_folder, write_json, write_tags_yaml, write_tum, write_yaml
+from .formats import check_output_dir, finite_or_none, staging_folder, write_csv, write_json, write_tags_yaml, write_tum, write_yaml
 from .metrics import associate, nees
 from .plots import PLOT_FILES
 from .records import Detection, Estimates, Sequence, TagSpec
@@ -57,8 +58,14 @@ class Result:
     report: dict[str, Any]
     out: Path | None = None
     frame_status: dict[int, str] = field(default_factory=dict)
+    method: str | None = None  # the result's name in evaluations (default: backend.name)
+    # extra CSV tables written with the result: file name -> (header, rows)
+    tables: dict[str, tuple[list[str], list[list[Any]]]] = field(default_factory=dict)
     evaluation: Evaluation | None = None
     groundtruth: GroundTruth | None = None
+    # finished files moved into the result folder under these names when it is written (the
+    # rerun recording of --rerun save <out>/...)
+    files: dict[str, Path] = field(default_factory=dict)
 
     def stamps(self, frames: list[int]) -> np.ndarray:
         by_index = {f.index: f.stamp for f in self.sequence.frames}
@@ -78,11 +85,21 @@ def optimize(
     cache_dir: Path | None = None,
     overwrite_cache: bool = False,
     plots: bool = True,
+    rerun: Any | None = None,
+    rerun_root: str = "",
+    rerun_into_result: str | None = None,
+    rerun_options: Any | None = None,
 ) -> Result:
     """Detect, observe, run the configured backend, evaluate, and (with ``out``) write the result.
 
     With ground truth and ``out``, the evaluation (``evaluation.json`` and, with ``plots``, the
     PNGs of :mod:`tagslam.plots`) is written into the result folder too.
+
+    With ``rerun`` (a ``rerun.RecordingStream``), the run is streamed to it as it is built
+    (:class:`tagslam.viewer.RerunSink`, entity paths under ``rerun_root``, ``rerun_options`` a
+    :class:`tagslam.viewer.StreamOptions`); without, nothing of the viewer is imported. With
+    ``rerun_into_result`` (a file name), the stream is saved into the result folder under that
+    name with the other files, and closed when the run ends.
     """
     from .detect import detect_sequence
     from .observe import make_observations, map_reprojection_error
@@ -102,6 +119,15 @@ def optimize(
     groups = covisibility_groups(obs.observations)
 
     backend = make_backend(cfg, seq.tags)
+    sink, rec_part = None, None
+    if rerun is not None:
+        from .viewer import RerunSink
+
+        if rerun_into_result is not None:
+            if out is None:
+                raise ConfigError("a rerun recording saved into the result needs a result folder (out)")
+            rec_part = Path(out).parent / f".{Path(out).name}.{rerun_into_result}.part"
+        sink = RerunSink(rerun, seq, root=rerun_root, options=rerun_options, save_to=rec_part)
     if hasattr(backend, "cameras"):  # backend.factor_model 'corners' reprojects through them
         backend.cameras = {c.name: c for c in seq.cameras}
     online: dict[int, np.ndarray] = {}
@@ -115,9 +141,15 @@ def optimize(
         status[f.index] = o.status
         if o.T_world_robot is not None:
             online[f.index] = o.T_world_robot
+        if sink is not None:
+            dets = detections.get(f.index, [])
+            why = rejected_detections(dets, obs.observations.get(f.index, []), seq, cfg) if dets else None
+            sink.log_frame(f, o, dets, why, backend)
     t_finish = time.perf_counter()
     est = backend.finish()
     finish_s = time.perf_counter() - t_finish
+    if sink is not None:
+        sink.log_final(est)
 
     if est.unconfirmed_tags:
         log.warning(
@@ -206,15 +238,44 @@ def optimize(
             detections, seq, est.T_world_robot, {t: (e.T_world_tag, e.size) for t, e in est.tags.items()}
         ),
     }
+    if sink is not None:
+        report["timings"]["viewer"] = sink.stats.as_dict()
     result = Result(seq, cfg, est, online, report, frame_status=status)
     result.evaluation, result.groundtruth = evaluate_against_groundtruth(result)
     if result.evaluation is not None:
         report["groundtruth"] = {k: v for k, v in result.evaluation.metrics.items() if k != "method"}
     report["timings"]["total_s"] = time.perf_counter() - t_start
-    if out is not None:
-        result.out = Path(out)
-        write_result(result, Path(out), plots=plots)
+    try:
+        if rec_part is not None:
+            from .viewer import close_recording
+
+            close_recording(rerun)  # the file is complete only now
+            result.files[rerun_into_result] = rec_part  # type: ignore[index]
+        if out is not None:
+            result.out = Path(out)
+            write_result(result, Path(out), plots=plots)
+    finally:
+        if rec_part is not None:
+            rec_part.unlink(missing_ok=True)  # moved into the result, or the run failed
     return result
+
+
+def rejected_detections(
+    dets: list[Detection], observations: list[Any], seq: Sequence, cfg: Config
+) -> dict[tuple[int, str], str]:
+    """Why the detections of a frame that made no observation were dropped, by (tag id, camera
+    name): the observation stage's reason (for the viewer; re-solves only those)."""
+    from .observe import observe_detection
+
+    have = {(o.tag_id, o.camera) for o in observations}
+    why: dict[tuple[int, str], str] = {}
+    for d in dets:
+        cam = seq.camera_for(d.camera)
+        if (d.tag_id, cam.name) in have:
+            continue
+        r = observe_detection(d, cam, seq.tags.size_of(d.tag_id), cfg.observation)
+        why[(d.tag_id, cam.name)] = r if isinstance(r, str) else "not_observed"
+    return why
 
 
 def least_constrained(est: Estimates, n: int) -> list[dict[str, Any]]:
@@ -264,11 +325,11 @@ def as_estimate(result: Result) -> Estimate:
     """The result as :mod:`tagslam.evaluate` takes it."""
     stamps, T = trajectory_arrays(result)
     return Estimate(
-        method=result.config.backend.name,
+        method=result.method or result.config.backend.name,
         tags=result.estimates.tags,
         stamps=stamps,
         T_world_robot=T,
-        anchored=result.config.map_frame != "first_tag",
+        anchored=result.report.get("map_frame", result.config.map_frame) != "first_tag",
         sequence=result.sequence.name,
         sequence_digest=result.report.get("sequence_digest"),
         path=result.out,
@@ -306,11 +367,12 @@ def robot_nees(result: Result, est: Estimate, gt: GroundTruth) -> dict[str, Any]
 
 def write_result(result: Result, out: Path, plots: bool = True) -> None:
     """Write tags.yaml, trajectory.tum, trajectory_online.tum, report.json, config.resolved.yaml,
-    and with an evaluation, evaluation.json and the plots.
+    with an evaluation, evaluation.json and the plots, and ``result.files`` (a recording).
 
     All files are written into a staging folder next to ``out`` and moved in only when every
     one of them was written, so an interrupted run leaves the previous result as it was; an
-    evaluation file of a previous result that this one does not have is removed.
+    evaluation file or a recording (.rrd) of a previous result that this one does not have is
+    removed.
     """
     check_output_dir(out)
     with staging_folder(out) as stage:
@@ -322,11 +384,18 @@ def write_result(result: Result, out: Path, plots: bool = True) -> None:
         write_json(stage / "report.json", result.report)
         write_yaml(stage / "config.resolved.yaml", result.config.to_dict())
         written = set(RESULT_FILES)
+        for name, (header, rows) in result.tables.items():
+            write_csv(stage / name, header, rows)
+            written.add(name)
         for name, (st, T) in result.sequence.baselines.items():  # e.g. /amcl_pose, for compare
             write_tum(stage / f"baseline_{name}.tum", st, T)
             written.add(f"baseline_{name}.tum")
+        for name, path in result.files.items():  # finished elsewhere (a rerun recording)
+            shutil.move(path, stage / name)
+            written.add(name)
         if result.evaluation is not None and result.groundtruth is not None:
             written |= {p.name for p in write_evaluation(stage, result.evaluation, result.groundtruth, plots=plots)}
-    for name in (EVALUATION_FILE, *PLOT_FILES):
+    stale_recordings = [p.name for p in out.glob("*.rrd")]  # `tagslam view` would show them
+    for name in (EVALUATION_FILE, *PLOT_FILES, *stale_recordings):
         if name not in written and (out / name).is_file():
             (out / name).unlink()

@@ -12,6 +12,9 @@ truth beside it::
                                        passed back as ``scenario`` to repeat the run
     faults.json                        with ``faults``: every injected fault (tagslam.faults);
                                        groundtruth/ then still holds the true, unfaulted world
+    laser/scans.csv, laser/laser.yaml  with ``with_laser``: a planar laser's ranges at every
+    map/map.pgm, map/map.yaml          pose stamp and the occupancy map of the walls (ROS
+                                       map_server), see :mod:`tagslam.laser`
 
 Frames: world in metres, z up; robot REP-103 (x forward, y left, z up); camera OpenCV optical;
 tag frame at the centre of the black square, x right, y up, z out of the face (size = edge of
@@ -23,7 +26,7 @@ Visible tags are what ``detections.csv`` holds and what ``observations`` counts.
 
 Randomness: ``numpy.random.default_rng`` on ``SeedSequence(seed, spawn_key=(purpose, ...))``,
 one stream per purpose (tag placement, trajectory, odometry, pixel noise, rendering set-up, and
-one per rendered frame). Per-frame draws are sequential within their stream, so truncating a
+one per rendered frame, two for the laser). Per-frame draws are sequential within their stream, so truncating a
 run with ``frames`` leaves every earlier frame byte-identical; the same seed gives the same
 files.
 
@@ -69,6 +72,10 @@ Scenario YAML schema (every key optional; defaults in brackets; unknown keys are
           end_margin: null             # overrides tags.end_margin
       occluders: []                    # polygons [[x, y], ...] (m), infinitely tall, that hide
                                        # tags behind them
+      structure: []                    # plain walls without tags, [{name, start, end}, ...]
+                                       # (m, world xy): with the tag walls and the occluders'
+                                       # edges they make the laser's occupancy map (simulate
+                                       # --with-laser); they hide no tags from the camera
     trajectory:
       type: path                       # path (planar robot) | handheld (6-DoF)
       path:                            # used when type is path
@@ -125,6 +132,16 @@ Scenario YAML schema (every key optional; defaults in brackets; unknown keys are
       shot_noise: 0.015                # grey levels^2 per grey level
       max_view_angle_deg: 80.0         # tags more oblique than this are not drawn
       jpeg_quality: null               # 1..100: save JPEG instead of PNG
+    laser:                             # the planar laser of simulate --with-laser
+      beams: 181                       # (path trajectories only; see tagslam.laser)
+      fov_deg: 180.0                   # centred on the laser's x axis
+      range_min: 0.05                  # m
+      range_max: 8.0                   # m; a beam that hits nothing reads range_max
+      noise_sigma: 0.01                # m, Gaussian range noise
+      dropout: 0.0                     # rate of beams that read range_max
+      mount: {position: [0.0, 0.0, 0.3], yaw_deg: 0.0}   # T_robot_laser, level
+      map_resolution: 0.05             # m per cell of map/map.pgm
+      map_margin: 0.5                  # m of unknown cells around the walls
     simulation: {}                     # informational (seed, mode, ...): written in
                                        # scenario.resolved.yaml, ignored when read
     faults: null                       # {key: value} of tagslam.faults (wrong_id: 0.05, ...);
@@ -156,6 +173,7 @@ from .errors import CalibrationError, ConfigError, SequenceError
 from .faults import FAULTS_FILE, FaultPlan, FaultSpec, plan_faults, resolve_fault_spec
 from .formats import write_json, write_tags_yaml, write_tum, write_yaml
 from .geometry import inv_T, make_T, rot_z, rpy_to_R, so3_exp
+from .laser import LaserSpec
 from .records import Detection, FrameInfo, TagEstimate, TagSpec
 from .render import RenderOptions
 from .sequence import (
@@ -177,6 +195,7 @@ R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 # Purposes of the random streams: SeedSequence(seed, spawn_key=(purpose, ...)).
 _RNG_WORLD, _RNG_TRAJECTORY, _RNG_ODOMETRY, _RNG_PIXELS, _RNG_RENDER, _RNG_FRAME = range(6)
 _RNG_FAULTS = 6  # tagslam.faults: its own streams, so a faulted run's clean part is unchanged
+_RNG_LASER = 7  # (7, 0) range noise, (7, 1) dropouts: the laser changes no other output
 _CHUNK_FRAMES = 1024
 
 
@@ -212,9 +231,17 @@ class WallSpec:
 
 
 @dataclass
+class SegmentSpec:
+    start: list[float] | None = None
+    end: list[float] | None = None
+    name: str = ""
+
+
+@dataclass
 class WorldSpec:
     walls: list[WallSpec] = field(default_factory=list)
     occluders: list[list[list[float]]] = field(default_factory=list)
+    structure: list[SegmentSpec] = field(default_factory=list)
 
 
 @dataclass
@@ -298,6 +325,7 @@ class Scenario:
     odometry: OdometrySpec = field(default_factory=OdometrySpec)
     detections: DetectionsSpec = field(default_factory=DetectionsSpec)
     render: RenderOptions = field(default_factory=RenderOptions)
+    laser: LaserSpec = field(default_factory=LaserSpec)
     simulation: dict[str, Any] | None = None
     faults: dict[str, Any] | None = None
 
@@ -311,6 +339,16 @@ def _numbers(values: list[float], n: int, key: str) -> list[float]:
 def _positive(value: float, key: str, allow_zero: bool = False) -> None:
     if not (value >= 0 if allow_zero else value > 0):
         raise ConfigError(f"{key}: must be {'non-negative' if allow_zero else 'positive'}, got {value}")
+
+
+def _check_segment(seg: WallSpec | SegmentSpec, key: str) -> None:
+    """A wall's ``start`` and ``end``: two [x, y] points, apart."""
+    for part in ("start", "end"):
+        if getattr(seg, part) is None:
+            raise ConfigError(f"{key}.{part}: missing (m, world [x, y])")
+        _numbers(getattr(seg, part), 2, f"{key}.{part}")
+    if np.hypot(seg.end[0] - seg.start[0], seg.end[1] - seg.start[1]) < 1e-6:
+        raise ConfigError(f"{key}: start and end are the same point")
 
 
 def _validate(s: Scenario) -> None:
@@ -345,14 +383,9 @@ def _validate(s: Scenario) -> None:
         raise ConfigError("world.walls: a scenario needs at least one wall with tags")
     for i, w in enumerate(s.world.walls):
         key = f"world.walls[{i}]"
-        for part in ("start", "end"):
-            if getattr(w, part) is None:
-                raise ConfigError(f"{key}.{part}: missing (m, world [x, y])")
-            _numbers(getattr(w, part), 2, f"{key}.{part}")
+        _check_segment(w, key)
         if w.facing not in ("left", "right"):
             raise ConfigError(f"{key}.facing: '{w.facing}' is not left or right")
-        if np.hypot(w.end[0] - w.start[0], w.end[1] - w.start[1]) < 1e-6:
-            raise ConfigError(f"{key}: start and end are the same point")
         if not w.heights:
             raise ConfigError(f"{key}.heights: needs at least one height (m)")
         if w.spacing is not None:
@@ -364,6 +397,9 @@ def _validate(s: Scenario) -> None:
     for i, poly in enumerate(s.world.occluders):
         if len(poly) < 3 or any(len(p) != 2 for p in poly):
             raise ConfigError(f"world.occluders[{i}]: needs a polygon of at least 3 [x, y] points")
+    for i, seg in enumerate(s.world.structure):
+        _check_segment(seg, f"world.structure[{i}]")
+    s.laser.check("laser")
     tr = s.trajectory
     if tr.type not in ("path", "handheld"):
         raise ConfigError(f"trajectory.type: '{tr.type}' is not path or handheld")
@@ -598,6 +634,13 @@ def build_world(s: Scenario, rng: np.random.Generator) -> World:
         T_world_tag=T_world_tag,
         occluder_edges=np.array(edges, float).reshape(-1, 2, 2),
     )
+
+
+def laser_segments(s: Scenario, world: World) -> np.ndarray:
+    """(S, 2, 2) the walls a laser sees: tag walls, ``world.structure``, occluder edges (m)."""
+    segs = [[w.start, w.end] for w in s.world.walls] + [[g.start, g.end] for g in s.world.structure]
+    out = np.array(segs, float).reshape(-1, 2, 2)
+    return np.concatenate([out, world.occluder_edges.reshape(-1, 2, 2)], axis=0)
 
 
 def camera_model(s: Scenario) -> CameraModel:
@@ -944,8 +987,14 @@ def simulate(
     overrides: dict | None = None,
     progress: bool = False,
     faults: str | dict | FaultSpec | None = None,
+    with_laser: bool = False,
+    world_seed: int | None = None,
 ) -> Path:
     """Simulate ``scenario`` into the sequence folder ``out`` and return its path.
+
+    ``world_seed`` (default: ``seed``) draws the tags' hand-placement errors alone, so two runs
+    with one ``world_seed`` and different seeds are two drives through one building (a mapping
+    run and a run to localize against its map).
 
     ``frames`` caps the number of frames (the trajectory is cut there, earlier frames are
     unchanged). ``detections_only`` writes ``detections.csv`` (exact projection plus
@@ -953,7 +1002,9 @@ def simulate(
     written beside ``out`` and renamed into place at the end; an existing non-empty ``out`` is
     an error unless ``overwrite``. ``faults`` (a :mod:`tagslam.faults` SPEC string, a mapping or
     a FaultSpec, over the scenario's ``faults:``) injects faults and writes ``faults.json``;
-    without any, the output is that of the clean run.
+    without any, the output is that of the clean run. ``with_laser`` also writes ``laser/`` and
+    ``map/`` (:mod:`tagslam.laser`; planar robots only), from random streams of its own, so
+    every other file is byte-identical to the run without it.
     """
     out = Path(out)
     if frames is not None and frames < 1:
@@ -961,18 +1012,28 @@ def simulate(
     if not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ConfigError(f"seed: must be a non-negative integer, got {seed!r}")
     seed = int(seed)
+    if world_seed is None:
+        world_seed = seed
+    if not isinstance(world_seed, (int, np.integer)) or world_seed < 0:
+        raise ConfigError(f"world_seed: must be a non-negative integer, got {world_seed!r}")
+    world_seed = int(world_seed)
     src = scenario_path(scenario)
     scn = load_scenario(src, overrides)
     fault_spec = resolve_fault_spec(scn.faults, faults)
     if fault_spec.odom_slip and not (scn.odometry.enabled and scn.trajectory.type == "path"):
         raise ConfigError(f"faults.odom_slip: scenario {scn.name} has no wheel odometry to slip")
     scn.faults = fault_spec.to_dict() if fault_spec.active else None
+    if with_laser and scn.trajectory.type != "path":
+        raise ConfigError(
+            f"scenario {scn.name}: --with-laser needs a planar robot (trajectory.type: path), "
+            f"this one is {scn.trajectory.type}"
+        )
     _check_out(out, overwrite)
     if frames is not None:
         scn.max_frames = min(scn.max_frames, frames)
 
     camera = camera_model(scn)
-    world = build_world(scn, _rng(seed, _RNG_WORLD))
+    world = build_world(scn, _rng(world_seed, _RNG_WORLD))
     if scn.trajectory.type == "path":
         traj, duration = path_trajectory(scn)
     else:
@@ -993,7 +1054,9 @@ def simulate(
         counts, plan = _write_observations(
             tmp, scn, world, camera, traj, T_world_cam, seed, detections_only, progress, fault_spec
         )
-        _write_common(tmp, scn, world, camera, traj, seed, counts, mode, src, frames, plan)
+        _write_common(tmp, scn, world, camera, traj, seed, counts, mode, src, frames, plan, with_laser, world_seed)
+        if with_laser:
+            _write_laser(tmp, scn, world, traj, seed)
         if out.exists():
             trash = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
             out.rename(trash)
@@ -1139,6 +1202,8 @@ def _write_common(
     src: Path,
     frames: int | None,
     plan: FaultPlan | None = None,
+    with_laser: bool = False,
+    world_seed: int | None = None,
 ) -> None:
     sizes = {
         int(i): float(s)
@@ -1183,11 +1248,55 @@ def _write_common(
     resolved = scenario_to_dict(scn)
     resolved["simulation"] = {
         "seed": seed,
+        **({"world_seed": world_seed} if world_seed is not None and world_seed != seed else {}),
         "mode": mode,
         "frames": len(traj.stamps),
         "frames_requested": frames,
         "source": str(src),
+        **({"with_laser": True} if with_laser else {}),
     }
     write_yaml(gt / "scenario.resolved.yaml", resolved)
     if plan is not None:
         write_json(root / FAULTS_FILE, {"seed": seed, **plan.to_json()})
+
+
+def _write_laser(root: Path, scn: Scenario, world: World, traj: Trajectory, seed: int) -> None:
+    """laser/scans.csv, laser/laser.yaml, map/map.pgm, map/map.yaml (see :mod:`tagslam.laser`)."""
+    from .laser import (
+        LASER_DIR,
+        LASER_FILE,
+        MAP_DIR,
+        SCANS_FILE,
+        rasterize_walls,
+        simulate_scans,
+        write_laser_spec,
+        write_occupancy_map,
+        write_scans,
+    )
+
+    segments = laser_segments(scn, world)
+    info = scn.laser.info()
+    ranges = simulate_scans(
+        traj.T_world_robot, info, segments, _rng(seed, _RNG_LASER, 0), _rng(seed, _RNG_LASER, 1)
+    )
+    (root / LASER_DIR).mkdir()
+    write_scans(root / LASER_DIR / SCANS_FILE, traj.stamps, ranges)
+    write_laser_spec(root / LASER_DIR / LASER_FILE, info)
+    grid = rasterize_walls(
+        segments,
+        scn.laser.map_resolution,
+        traj.T_world_robot[0, :2, 3],
+        scn.laser.map_margin,
+        where=f"scenario {scn.name}",
+    )
+    write_occupancy_map(root / MAP_DIR, grid)
+    log.info(
+        "%s: laser of %d beams at %d stamps, map %dx%d cells of %.3f m",
+        scn.name,
+        info.beams,
+        len(traj.stamps),
+        grid.cells.shape[1],
+        grid.cells.shape[0],
+        grid.resolution,
+    )
+

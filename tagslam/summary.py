@@ -101,3 +101,44 @@ def format_summary(report: dict[str, Any]) -> str:
     if disconnected:
         lines.append("left out (not connected to the map): tags " + ", ".join(map(str, disconnected)))
     return "\n".join(lines)
+
+
+LOCALIZE_ROWS: list[tuple[str, str, float, int]] = [
+    ("frames with a pose", "counts.frames_with_pose", 1, 0),
+    ("frames on map tags", "counts.frames_ok", 1, 0),
+    ("frames on odometry only", "counts.frames_odometry_only", 1, 0),
+    ("ATE RMSE (cm)", "groundtruth.ate.rmse_m", 100, 2),
+    ("drift, paper's metric (cm/m)", "groundtruth.drift.cm_per_m", 1, 2),
+    ("final error (% of distance)", "groundtruth.final_position.percent_of_distance", 1, 2),
+    ("update median (ms/frame)", "timings.update_ms_median", 1, 3),
+    ("update p99 (ms/frame)", "timings.update_ms_p99", 1, 3),
+    ("total (s)", "timings.total_s", 1, 2),
+]
+
+
+def format_localize_summary(report: dict[str, Any]) -> str:
+    """One screen about one localization result."""
+    c = report.get("counts", {})
+    lines = [
+        f"tagslam localize on '{report.get('sequence')}' against {report.get('map_tags')} map tags: "
+        f"{c.get('frames_with_pose')}/{c.get('frames')} frames with a pose"
+    ]
+    for label, path, scale, digits in LOCALIZE_ROWS:
+        v = _get(report, path)
+        if v is not None or not path.startswith("groundtruth."):
+            lines.append(f"  {label}: {_fmt(v, scale, digits)}")
+    lost = {k: c.get(f"frames_{k}") for k in ("inconsistent", "lost", "not_localized") if c.get(f"frames_{k}")}
+    if lost:
+        lines.append("frames without map tags to use: " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in lost.items()))
+    rejected = c.get("rejected") or {}
+    if rejected:
+        lines.append("rejected: " + ", ".join(f"{k} {v}" for k, v in sorted(rejected.items())))
+    new = report.get("tags_not_in_map") or []
+    if new:
+        added = [t["id"] for t in new if t.get("added")]
+        lines.append(
+            "tags not in the map: " + ", ".join(f"{t['id']} ({t['sightings']} sightings)" for t in new[:10])
+            + (f" ... ({len(new)} in all)" if len(new) > 10 else "")
+            + (f"; added: {', '.join(map(str, added))}" if added else "")
+        )
+    return "\n".join(lines)

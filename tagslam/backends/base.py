@@ -9,7 +9,7 @@ A backend is fed the frames of a sequence in time order (as they would arrive li
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Iterable, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -37,6 +37,11 @@ class FrameOutput:
     update_ms: float
     new_tags: list[int] = field(default_factory=list)
     status: str = "ok"  # ok | odometry_only | not_connected | before_anchor
+    # The frame's observations that entered the estimate (as they entered: the other IPPE
+    # solution if it was taken), and those that did not, with why (for the viewer; the
+    # reasons are those of Estimates.rejected, plus 'new_tag_pending': kept on probation).
+    used: tuple[Observation, ...] = ()
+    rejected: tuple[tuple[Observation, str], ...] = ()
 
 
 class Backend(Protocol):
@@ -45,6 +50,26 @@ class Backend(Protocol):
     def add_frame(self, inp: FrameInput) -> FrameOutput: ...
 
     def finish(self) -> Estimates: ...
+
+
+@runtime_checkable
+class LiveEstimates(Protocol):
+    """What a viewer may ask a backend between two frames (isam2, batch and chain answer it).
+
+    None of it changes the estimate. ``T_world_tag`` / ``T_world_robot`` are 4x4; with
+    ``ids`` / ``frames`` only those (of the map or the graph), else all: O(map + frames).
+    ``current_tag_covariances`` are the 6x6 [rot; trans] covariances the backend already has
+    at hand (the gate's cached marginals), never computed for the asking.
+    ``current_graph_error`` evaluates the whole graph: O(factors).
+    """
+
+    def current_tags(self, ids: Iterable[int] | None = None) -> dict[int, np.ndarray]: ...
+
+    def current_robot_poses(self, frames: Iterable[int] | None = None) -> dict[int, np.ndarray]: ...
+
+    def current_tag_covariances(self) -> dict[int, np.ndarray]: ...
+
+    def current_graph_error(self) -> float | None: ...
 
 
 def pick_anchor(

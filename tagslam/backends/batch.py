@@ -12,6 +12,7 @@ the final solve (a geometric series).
 from __future__ import annotations
 
 import time
+from typing import Iterable
 
 import gtsam
 import numpy as np
@@ -20,6 +21,7 @@ from ..config import Config
 from ..records import Estimates, TagSpec
 from .base import FrameInput, FrameOutput
 from .graph import GraphBuilder, explain_gtsam_error, safe_marginal, with_final_kernels
+from .graph import cached_tag_covariances, frame_decisions, live_robot_poses, live_tags
 from .reprojection import refine_if_corners
 
 
@@ -47,7 +49,11 @@ class BatchBackend:
 
     def add_frame(self, inp: FrameInput) -> FrameOutput:
         t0 = time.perf_counter()
+        n_used = len(self._builder.used_observations)
         ff = self._builder.add_frame(inp, self._estimate)
+        t_d = time.perf_counter()
+        used, rejected = frame_decisions(self._builder, inp, ff, n_used)  # before revisit() changes them
+        t0 += time.perf_counter() - t_d  # bookkeeping for the viewer, not the update's time
         self._graph.push_back(ff.graph)
         self._initial.insert(ff.values)
         if ff.new_tags:  # frames kept for later that these tags now place
@@ -59,7 +65,22 @@ class BatchBackend:
             if self._frames >= self._next_solve:
                 self._initial = self._solve()
                 self._next_solve = int(self._frames * RESOLVE_GROWTH) + 1
-        return FrameOutput(inp.frame, ff.T_world_robot_init, _ms(t0), ff.new_tags, ff.status)
+        return FrameOutput(inp.frame, ff.T_world_robot_init, _ms(t0), ff.new_tags, ff.status, used, rejected)
+
+    # --- what a viewer may ask between frames (base.LiveEstimates): the latest solution, with
+    # the poses added since initialised from it; changes nothing -------------------------------
+
+    def current_tags(self, ids: Iterable[int] | None = None) -> dict[int, np.ndarray]:
+        return live_tags(self._builder, self._estimate, ids)
+
+    def current_robot_poses(self, frames: Iterable[int] | None = None) -> dict[int, np.ndarray]:
+        return live_robot_poses(self._builder, self._estimate, frames)
+
+    def current_tag_covariances(self) -> dict[int, np.ndarray]:
+        return cached_tag_covariances(self._builder)
+
+    def current_graph_error(self) -> float | None:
+        return float(self._graph.error(self._initial)) if self._initial.size() else None
 
     def _solve(self) -> gtsam.Values:
         params = gtsam.LevenbergMarquardtParams()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
+from typing import Callable, Iterable
 
 import gtsam
 import numpy as np
@@ -18,6 +19,7 @@ from ..config import Config
 from ..records import Estimates, TagSpec
 from .base import FrameInput, FrameOutput
 from .graph import SYMBOL_RE, FrameFactors, GraphBuilder, L, X, explain_gtsam_error, safe_marginal, with_final_kernels
+from .graph import cached_tag_covariances, frame_decisions, live_robot_poses, live_tags
 from .reprojection import refine_if_corners
 
 log = logging.getLogger(__name__)
@@ -94,9 +96,13 @@ class ISAM2Backend:
 
     def add_frame(self, inp: FrameInput) -> FrameOutput:
         t0 = time.perf_counter()
+        n_used = len(self._builder.used_observations)
         ff = self._builder.add_frame(inp, self._estimate)
+        t_d = time.perf_counter()
+        used, rejected = frame_decisions(self._builder, inp, ff, n_used)  # before revisit() changes them
+        t0 += time.perf_counter() - t_d  # bookkeeping for the viewer, not the update's time
         if ff.T_world_robot_init is None:  # nothing was added to the graph
-            return FrameOutput(inp.frame, None, _ms(t0), ff.new_tags, ff.status)
+            return FrameOutput(inp.frame, None, _ms(t0), ff.new_tags, ff.status, used, rejected)
         self._update(inp.frame, ff)
         if ff.new_tags:  # frames kept for later that these tags now place
             for frame, old in self._builder.revisit(self._estimate):
@@ -105,7 +111,28 @@ class ISAM2Backend:
             T = self._estimate(X(inp.frame))
         except RuntimeError as exc:
             raise explain_gtsam_error(exc) from None
-        return FrameOutput(inp.frame, T, _ms(t0), ff.new_tags, ff.status)
+        return FrameOutput(inp.frame, T, _ms(t0), ff.new_tags, ff.status, used, rejected)
+
+    # --- what a viewer may ask between frames (base.LiveEstimates); changes nothing ------------
+
+    def current_tags(self, ids: Iterable[int] | None = None) -> dict[int, np.ndarray]:
+        return live_tags(self._builder, self._estimate if ids is not None else self._all_estimates(), ids)
+
+    def current_robot_poses(self, frames: Iterable[int] | None = None) -> dict[int, np.ndarray]:
+        return live_robot_poses(self._builder, self._estimate if frames is not None else self._all_estimates(), frames)
+
+    def _all_estimates(self) -> Callable[[int], np.ndarray]:
+        """One ``calculateEstimate`` for all (a key at a time costs ~20x more each)."""
+        values = self._isam.calculateEstimate()
+        return lambda key: values.atPose3(key).matrix()
+
+    def current_tag_covariances(self) -> dict[int, np.ndarray]:
+        return cached_tag_covariances(self._builder)
+
+    def current_graph_error(self) -> float | None:
+        if not self._builder.frames_in_graph:
+            return None
+        return float(self._isam.getFactorsUnsafe().error(self._isam.calculateEstimate()))
 
     def _flush(self) -> None:
         """Tags seen from one frame only join at the end, with the kept frames they place."""

@@ -40,58 +40,109 @@ def refine_corners_from_edges(
     window's centre, i.e. toward the starting corners; a second pass from the first pass's
     lines removes most of that pull (measured: inward bias 0.08 -> see tests).
     """
+    out, ok = refine_corners_batch(image_gray, np.asarray(corners_px, dtype=np.float64).reshape(1, 4, 2), cells,
+                                   max_half_width_px, iterations)
+    return out[0] if ok[0] else None
+
+
+def refine_corners_batch(
+    image_gray: np.ndarray,
+    corners_px: np.ndarray,
+    cells: int,
+    max_half_width_px: float = 2.5,
+    iterations: int = 2,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`refine_corners_from_edges` of every marker of one image at once: ``corners_px``
+    (N,4,2) -> (refined (N,4,2), ok (N,) bool); where not ok the refined corners are NaN."""
     image = image_gray if image_gray.dtype == np.float32 else image_gray.astype(np.float32)
-    start = np.asarray(corners_px, dtype=np.float64).reshape(4, 2)
-    c = start
+    start = np.asarray(corners_px, dtype=np.float64).reshape(-1, 4, 2)
+    c = start.copy()
+    ok = np.ones(len(start), dtype=bool)
     for _ in range(iterations):
-        c = _refine_once(image, c, cells, max_half_width_px)
-        if c is None or np.abs(c - start).max() > max(2.0, 0.5 * cells):
-            return None  # the refinement wandered off: keep the detector's corners
-    return c
+        c, ok_now = _refine_once(image, c, ok, cells, max_half_width_px)
+        ok &= ok_now
+        # the refinement wandered off: keep the detector's corners
+        ok &= ~(np.abs(np.nan_to_num(c, nan=np.inf) - start).max(axis=(1, 2)) > max(2.0, 0.5 * cells))
+    c[~ok] = np.nan
+    return c, ok
 
 
-def _refine_once(image: np.ndarray, c: np.ndarray, cells: int, max_half_width_px: float) -> np.ndarray | None:
-    side = np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)  # side k: corner k -> k+1
-    if side.min() < 8.0:
-        return None
-    half = float(min(max_half_width_px, 0.35 * side.min() / cells))
-    if half < 0.75:
-        return None
-    offsets = np.linspace(-half, half, int(np.ceil(2 * half / 0.25)) + 1)  # across the edge, px
-    a, b = c, np.roll(c, -1, axis=0)
-    d = (b - a) / side[:, None]
+def _refine_once(
+    image: np.ndarray, c: np.ndarray, ok: np.ndarray, cells: int, max_half_width_px: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """One pass over the markers still ``ok``: (new corners (N,4,2), ok (N,))."""
+    out = np.full_like(c, np.nan)
+    ok = ok.copy()
+    with np.errstate(invalid="ignore"):
+        side = np.linalg.norm(np.roll(c, -1, axis=1) - c, axis=2)  # (N,4), side k: corner k -> k+1
+        ok &= side.min(axis=1) >= 8.0
+    half = np.minimum(max_half_width_px, 0.35 * np.nan_to_num(side.min(axis=1)) / cells)
+    ok &= half >= 0.75
+    # the samples across the edge, every 0.25 px; a marker with fewer than the most repeats its
+    # last one, which adds a zero gradient: the same result as sampling it alone
+    width = np.where(ok, np.ceil(2 * half / 0.25).astype(int) + 1, 0)
+    idx = np.flatnonzero(ok)
+    if len(idx):
+        w, h = width[idx], half[idx]
+        j = np.arange(int(w.max()))[None, :]
+        start, step = -h[:, None], (2 * h / (w - 1))[:, None]
+        offsets = np.where(j < w[:, None] - 1, j * step + start, h[:, None])  # np.linspace's arithmetic
+        res, good = _refine_group(image, c[idx], offsets)
+        out[idx] = res
+        ok[idx] &= good
+    return out, ok
+
+
+def _refine_group(image: np.ndarray, c: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The markers ``c`` (n,4,2) sampled at ``offsets`` (n,W) px across their edges."""
+    n, w = len(c), offsets.shape[1]
+    a, b = c, np.roll(c, -1, axis=1)
+    side = np.linalg.norm(b - a, axis=2)
+    d = (b - a) / side[..., None]
     # Outward normal: corners run clockwise on screen (y down), so the outside is to the left
     # of each side's direction, i.e. (dy, -dx).
-    n = np.stack([d[:, 1], -d[:, 0]], axis=1)
-    base = a[:, None, :] + (b - a)[:, None, :] * _T[None, :, None]  # (4, S, 2)
-    pts = base[:, :, None, :] + offsets[None, None, :, None] * n[:, None, None, :]  # (4, S, W, 2)
-    map_xy = pts.reshape(-1, len(offsets), 2).astype(np.float32)
+    nrm = np.stack([d[..., 1], -d[..., 0]], axis=-1)  # (n,4,2)
+    base = a[:, :, None, :] + (b - a)[:, :, None, :] * _T[None, None, :, None]  # (n,4,S,2)
+    pts = base[:, :, :, None, :] + offsets[:, None, None, :, None] * nrm[:, :, None, None, :]  # (n,4,S,W,2)
+    map_xy = pts.reshape(-1, w, 2).astype(np.float32)
     prof = cv2.remap(
         image, map_xy[..., 0], map_xy[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
-    ).reshape(4, len(_T), len(offsets))
-    grad = np.diff(prof, axis=2)  # dark inside -> bright outside: positive across the edge
-    grad = np.clip(grad, 0.0, None)
-    mass = grad.sum(axis=2)
-    strong = mass > 0.25 * np.median(mass[mass > 0]) if np.any(mass > 0) else mass > 0
-    mid = 0.5 * (offsets[1:] + offsets[:-1])
+    ).reshape(n, 4, len(_T), w)
+    grad = np.clip(np.diff(prof, axis=3), 0.0, None)  # dark inside -> bright outside: positive
+    mass = grad.sum(axis=3)  # (n,4,S)
+    med = _median_of_positive(mass.reshape(n, -1))
+    strong = mass > 0.25 * med[:, None, None]
+    mid = 0.5 * (offsets[:, 1:] + offsets[:, :-1])  # (n, W-1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        s = (grad * mid).sum(axis=2) / mass  # centroid of the gradient, px along the normal
-    edge = base + s[..., None] * n[:, None, :]
-    lines = []
-    for k in range(4):
-        ok = strong[k] & np.isfinite(s[k])
-        if ok.sum() < 4:
-            return None
-        p = edge[k][ok]
-        centre = p.mean(axis=0)
-        _, _, vt = np.linalg.svd(p - centre)
-        lines.append((centre, vt[0]))  # point, direction
-    out = np.empty((4, 2))
-    for k in range(4):
-        (p1, d1), (p2, d2) = lines[k - 1], lines[k]  # corner k joins side k-1 and side k
-        A = np.array([d1, -d2]).T
-        if abs(np.linalg.det(A)) < 1e-6:
-            return None
-        t = np.linalg.solve(A, p2 - p1)
-        out[k] = p1 + t[0] * d1
-    return out
+        s = (grad * mid[:, None, None, :]).sum(axis=3) / mass  # centroid of the gradient, px
+    edge = base + s[..., None] * nrm[:, :, None, :]  # (n,4,S,2)
+    use = strong & np.isfinite(s)
+    good = (use.sum(axis=2) >= 4).all(axis=1)
+    # a total-least-squares line through each side's edge points: the principal axis
+    wgt = use[..., None].astype(np.float64)
+    cnt = np.maximum(wgt.sum(axis=2), 1.0)
+    centre = np.nan_to_num(edge * wgt).sum(axis=2) / cnt  # (n,4,2)
+    dev = np.nan_to_num((edge - centre[:, :, None, :]) * wgt)
+    scatter = np.einsum("nksi,nksj->nkij", dev, dev)
+    direction = np.linalg.eigh(scatter)[1][..., :, -1]  # (n,4,2), the largest eigenvalue's
+    # corner k joins side k-1 and side k
+    p1, d1 = np.roll(centre, 1, axis=1), np.roll(direction, 1, axis=1)
+    p2, d2 = centre, direction
+    A = np.stack([d1, -d2], axis=-1)  # (n,4,2,2), columns d1 and -d2
+    det = np.linalg.det(A)
+    good &= (np.abs(det) >= 1e-6).all(axis=1)
+    A = np.where(good[:, None, None, None], A, np.eye(2))
+    t = np.linalg.solve(A, (p2 - p1)[..., None])[..., 0]
+    out = p1 + t[..., :1] * d1
+    out[~good] = np.nan
+    return out, good
+
+
+def _median_of_positive(x: np.ndarray) -> np.ndarray:
+    """Per row of (n,m) ``x``, the median of its positive entries (inf where there is none)."""
+    v = np.sort(np.where(x > 0, x, np.inf), axis=1)
+    k = (x > 0).sum(axis=1)
+    rows = np.arange(len(x))
+    lo, hi = v[rows, np.maximum((k - 1) // 2, 0)], v[rows, np.maximum(k // 2, 0) if x.shape[1] else 0]
+    hi = np.where(k % 2 == 1, lo, hi)
+    return np.where(k > 0, 0.5 * (lo + hi), np.inf)

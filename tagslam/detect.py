@@ -34,7 +34,7 @@ from tqdm import tqdm
 
 from .config import CORNER_REFINEMENTS, DetectorConfig
 from .corner_orders import CORNER_ORDERS
-from .corners import refine_corners_from_edges
+from .corners import refine_corners_batch
 from .detect_apriltag3 import AprilTag3Detector
 from .detect_apriltag3 import ORDER as APRILTAG3_ORDER
 from .detect_apriltag3 import library_version as apriltag3_version
@@ -118,14 +118,11 @@ def _markers(
     detector: Detector, image: np.ndarray, offset: float, cells: int
 ) -> list[tuple[int, np.ndarray]]:
     """(id, 4x2 corners) of every marker, on the pixel-centre grid, edge-refined if ``cells``."""
-    out = []
-    for i, c in _raw_markers(detector, image, offset):
-        if cells:
-            refined = refine_corners_from_edges(image, c, cells)
-            if refined is not None:
-                c = refined
-        out.append((int(i), c))
-    return out
+    raw = _raw_markers(detector, image, offset)
+    if not cells or not raw:
+        return raw
+    refined, ok = refine_corners_batch(image, np.array([c for _, c in raw]), cells)
+    return [(int(i), refined[k] if ok[k] else c) for k, (i, c) in enumerate(raw)]
 
 
 def _resolve_family(cfg: DetectorConfig, family: str) -> str:

@@ -6,7 +6,7 @@ import numpy as np
 
 from tagslam.camera import CameraModel
 from tagslam.config import DetectorConfig
-from tagslam.corners import refine_corners_from_edges
+from tagslam.corners import refine_corners_batch, refine_corners_from_edges
 from tagslam.detect import detect_image, edge_cells, make_detector
 from tagslam.geometry import make_T, rot_x, rot_y, transform_points
 from tagslam.render import MarkerRenderer, RenderOptions
@@ -60,3 +60,19 @@ def test_refinement_gives_up_on_tiny_or_flat_input():
     square = np.array([[40.0, 40], [60, 40], [60, 60], [40, 60]])
     assert refine_corners_from_edges(img, square, 8) is None  # no edges at all
     assert refine_corners_from_edges(img, square / 10, 8) is None  # 2 px tag
+
+
+def test_one_image_s_markers_are_refined_at_once_as_each_alone():
+    rng = np.random.default_rng(7)
+    renderer = MarkerRenderer(CAM, "tag36h11", RenderOptions(blur_sigma=0.7), seed=1)
+    poses = [make_T(rot_x(np.pi) @ rot_y(0.3 * k - 0.3), [0.35 * k - 0.35, 0.0, 1.0 + 0.3 * k]) for k in range(3)]
+    img = renderer.render(np.array([1, 2, 3]), np.full(3, 0.16), np.array(poses), rng=rng)
+    h = 0.08
+    P = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]])
+    start = np.array([CAM.project(transform_points(T, P))[0] for T in poses]) + rng.normal(0, 0.3, (3, 4, 2))
+    flat = np.array([[10.0, 10], [12, 10], [12, 12], [10, 12]])  # 2 px: refused, and alone in that
+    batch, ok = refine_corners_batch(img, np.concatenate([start, flat[None]]), 8)
+    assert ok.tolist() == [True, True, True, False] and np.isnan(batch[3]).all()
+    for k in range(3):
+        alone = refine_corners_from_edges(img, start[k], 8)
+        assert alone is not None and np.abs(alone - batch[k]).max() < 1e-9

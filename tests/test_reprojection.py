@@ -225,3 +225,19 @@ def test_marginals_of_a_gaussian_graph_are_the_inverse_hessian_blocks():
     # hessian() orders the variables by key: l2 < x1
     assert np.allclose(m.marginalCovariance(k2), C[:6, :6], atol=1e-9)
     assert np.allclose(m.marginalCovariance(k1), C[6:, 6:], atol=1e-9)
+
+
+def test_a_tag_settled_in_its_mirror_pose_is_turned_over(tmp_path):
+    # room, seed 7: tag 117 (small and frontal in its views) fits its corners about as well in
+    # both planar poses and settled 24 degrees off, its marginal claiming half a degree (NEES
+    # 2400); the mirror check turns it over (rotation RMSE of the map 3.5 -> 0.37 deg, measured)
+    from tagslam.config import load_config
+    from tagslam.pipeline import optimize
+    from tagslam.sequence import read_sequence
+    from tagslam.simulate import simulate
+
+    seq = read_sequence(simulate("room", tmp_path / "room", seed=7, frames=600, detections_only=True))
+    r = optimize(seq, load_config("default"))
+    assert 117 in r.report["polish"]["corner_refinement"]["tags_mirrored"]
+    tm = r.report["groundtruth"]["tag_map"]
+    assert tm["rotation_max_deg"] < 3.0 and r.report["groundtruth"]["tag_nees"]["mean"] < 12.0

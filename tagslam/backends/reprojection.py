@@ -83,6 +83,7 @@ class CornerSet:
     corners_px: np.ndarray
     cameras: list[CameraModel]
     T_cam_robot: np.ndarray
+    observations: tuple[Observation, ...] = ()  # each detection's, when known (the mirror check)
 
     def __len__(self) -> int:
         return len(self.x_keys)
@@ -227,6 +228,7 @@ def split_graph(
     cam_index: dict[str, int] = {}
     kept = gtsam.NonlinearFactorGraph()
     x_keys, l_keys, cams, pts, corners = [], [], [], [], []
+    matched: list[Observation] = []
     n_pose_kept = 0
     for i in range(graph.size()):
         f = graph.at(i)
@@ -259,6 +261,7 @@ def split_graph(
         cams.append(cam_index[cam.name])
         pts.append(_UNIT_CORNERS * o.tag_size)
         corners.append(np.asarray(o.corners_px, dtype=np.float64).reshape(4, 2))
+        matched.append(o)
     T_cam_robot = np.array([np.linalg.inv(c.T_robot_cam) for c in cam_list]).reshape(-1, 4, 4)
     cs = CornerSet(
         x_keys=np.array(x_keys, dtype=np.int64),
@@ -268,14 +271,16 @@ def split_graph(
         corners_px=np.array(corners).reshape(-1, 4, 2),
         cameras=cam_list,
         T_cam_robot=T_cam_robot,
+        observations=tuple(matched),
     )
     return kept, cs, n_pose_kept
 
 
 def _subset(cs: CornerSet, keep: np.ndarray) -> CornerSet:
+    obs = tuple(o for o, k in zip(cs.observations, keep) if k) if cs.observations else ()
     return CornerSet(
         cs.x_keys[keep], cs.l_keys[keep], cs.camera_index[keep], cs.points_tag[keep], cs.corners_px[keep],
-        cs.cameras, cs.T_cam_robot,
+        cs.cameras, cs.T_cam_robot, obs,
     )
 
 
@@ -403,6 +408,90 @@ def _levenberg_marquardt(
     return values, cost, converged, lam
 
 
+MIRROR_MIN_DETECTIONS = 6
+MIRROR_MIN_DEG = 5.0
+_MIRROR_GN_STEPS = 5
+
+
+def _turn_mirrored_tags(prob: "_Problem", values: gtsam.Values) -> tuple[gtsam.Values, list[int]] | None:
+    """Tags that fit their corners better turned over, with the values so changed (None: none).
+
+    A small or frontal tag fits its corners about as well in both planar poses (the IPPE
+    ambiguity), so the map can settle in the wrong one: its sightings agree with each other
+    there and nothing pulls it out, since the cost has a minimum in each (seen: a room tag 24
+    degrees off with 68 detections, its marginal claiming half a degree). For each tag with
+    ``MIRROR_MIN_DETECTIONS`` or more, the mirror is the mean of the tag poses its detections'
+    *other* IPPE solutions give from the robot poses found (the one farther from the tag's
+    estimate); the tag alone is refined there by Gauss-Newton on its corners, robot poses held,
+    and it is turned over when that fits its corners better than where it is.
+    """
+    from ..geometry import mean_pose, retract, rotation_angle
+
+    cs = prob.cs
+    if not cs.observations:
+        return None
+    T = prob.poses(values)
+    T_x, T_l = T[prob.xi], T[prob.li]
+    out = None
+    turned = []
+    for key in np.unique(cs.l_keys):
+        idx = np.flatnonzero(cs.l_keys == key)
+        if len(idx) < MIRROR_MIN_DETECTIONS:
+            continue
+        T_tag = T_l[idx[0]]
+        others = []
+        for i in idx:
+            o = cs.observations[i]
+            if o.T_cam_tag_alt is None:
+                continue
+            a, b = T_x[i] @ o.T_robot_tag, T_x[i] @ o.T_robot_tag_alt  # type: ignore[operator]
+            da = rotation_angle(np.linalg.inv(a)[:3, :3] @ T_tag[:3, :3])
+            db = rotation_angle(np.linalg.inv(b)[:3, :3] @ T_tag[:3, :3])
+            others.append(b if db > da else a)
+        if len(others) < MIRROR_MIN_DETECTIONS:
+            continue
+        M = mean_pose(others)
+        if np.degrees(rotation_angle(M[:3, :3].T @ T_tag[:3, :3])) < MIRROR_MIN_DEG:
+            continue
+        sub = _subset(cs, np.isin(np.arange(len(cs)), idx))
+        here = _tag_cost(prob, sub, T_x[idx], T_tag)
+        for _ in range(_MIRROR_GN_STEPS):
+            M = _tag_step(prob, sub, T_x[idx], M, retract)
+        there = _tag_cost(prob, sub, T_x[idx], M)
+        if there < here:
+            if out is None:
+                out = gtsam.Values(values)
+            out.update(int(key), gtsam.Pose3(M))
+            turned.append(int(gtsam.Symbol(int(key)).index()))
+            log.info("tag %d turned over: its corners fit the other planar pose better (cost %.1f -> %.1f)",
+                     turned[-1], here, there)
+    return (out, turned) if out is not None else None
+
+
+def _tag_cost(prob: "_Problem", sub: CornerSet, T_x: np.ndarray, T_tag: np.ndarray) -> float:
+    r, valid, _, _ = corner_residuals(sub, T_x, np.broadcast_to(T_tag, T_x.shape), jacobians=False)
+    if not valid.all():
+        return float("inf")
+    return float(robust_weights(r / prob.sigma, prob.kernel, prob.k)[1].sum())
+
+
+def _tag_step(prob: "_Problem", sub: CornerSet, T_x: np.ndarray, T_tag: np.ndarray, retract) -> np.ndarray:  # noqa: ANN001
+    """One Gauss-Newton step of one tag's pose on its corners, the robot poses held."""
+    r, valid, _, A_l = corner_residuals(sub, T_x, np.broadcast_to(T_tag, T_x.shape).copy(), jacobians=True)
+    if not valid.all():
+        return T_tag
+    w, _ = robust_weights(r / prob.sigma, prob.kernel, prob.k)
+    A = A_l.reshape(-1, 6)  # type: ignore[union-attr]
+    wr = (w / prob.sigma**2).reshape(-1)
+    H = A.T @ (A * wr[:, None])
+    g = A.T @ (wr * r.reshape(-1))
+    try:
+        dx = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
+    except np.linalg.LinAlgError:
+        return T_tag
+    return retract(T_tag, dx)
+
+
 def refine_with_corners(
     graph: gtsam.NonlinearFactorGraph,
     values: gtsam.Values,
@@ -449,6 +538,10 @@ def refine_with_corners(
     c0, r0 = prob.corner_cost(values)
     info.update(ran=True, cost_before=cost, corner_rms_px_before=_rms(r0))
     values, cost, converged, lam = _levenberg_marquardt(prob, values, cost, all_keys, b, info)
+    mirrored = _turn_mirrored_tags(prob, values)
+    if mirrored:
+        values, cost, converged, lam = _levenberg_marquardt(prob, mirrored[0], prob.cost(mirrored[0]), all_keys, b, info)
+        info["tags_mirrored"] = mirrored[1]
 
     c1, r1 = prob.corner_cost(values)
     info.update(

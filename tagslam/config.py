@@ -265,6 +265,9 @@ class BackendConfig:
     corners_relative_tolerance: float = 1e-5
 
 
+MAP_UNCERTAINTY = ("prior", "fixed")
+
+
 @dataclass
 class LocalizeConfig:
     """``tagslam localize``: robot poses against a saved map (``tagslam/localize.py``).
@@ -308,8 +311,8 @@ class Config:
                 raise ConfigError(f"backend.{key}: '{kernel}' is not one of {', '.join(ROBUST_KERNELS)}")
         if b.factor_model not in ("pose", "corners"):
             raise ConfigError(f"backend.factor_model: '{b.factor_model}' is not one of pose, corners")
-        if self.localize.map_uncertainty not in ("prior", "fixed"):
-            raise ConfigError(f"localize.map_uncertainty: '{self.localize.map_uncertainty}' is not one of prior, fixed")
+        if self.localize.map_uncertainty not in MAP_UNCERTAINTY:
+            raise ConfigError(f"localize.map_uncertainty: '{self.localize.map_uncertainty}' is not one of {', '.join(MAP_UNCERTAINTY)}")
         if not self.localize.lag_s > 0:
             raise ConfigError(f"localize.lag_s: must be positive, got {self.localize.lag_s}")
         if not b.gate_chi2 >= 0:

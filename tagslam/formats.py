@@ -53,11 +53,17 @@ def check_output_dir(out: Path, marker: str = "report.json", what: str = "a tags
 
 
 def probe_writable(path: Path, error: Callable[[str], Exception]) -> None:
-    """Create ``path``'s parent and a file in it, then remove the file; ``error(why)`` if that
-    fails. Tried, rather than trusting os.access (root passes it everywhere, /proc included)."""
+    """Create a file where ``path`` will go (in its parent, or in the nearest folder above it that
+    exists: nothing is created that the run would leave behind if it failed), then remove it;
+    ``error(why)`` if that fails. Tried, rather than trusting os.access (root passes it
+    everywhere, /proc included)."""
+    folder = path.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=path.parent)
+        if not folder.is_dir():
+            raise NotADirectoryError(20, "Not a directory")
+        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=folder)
         os.close(fd)
         os.unlink(probe)
     except OSError as exc:

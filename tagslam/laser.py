@@ -335,16 +335,16 @@ def read_occupancy_map(path: Path) -> OccupancyMap:
     ox, oy, oyaw = (_finite_number(v, path, "origin") for v in origin)
     if abs(oyaw) > 1e-9:
         raise SequenceError(f"{path}: 'origin' yaw {oyaw} is not 0; rotated maps are not supported")
-    negate = int(data.get("negate", 0))
-    if negate not in (0, 1):
+    negate = data.get("negate", 0)
+    if negate not in (0, 1):  # also a word such as "yes": an error naming the key, not a traceback
         raise SequenceError(f"{path}: 'negate' must be 0 or 1, got {negate}")
     occ_t = _finite_number(data.get("occupied_thresh", OCCUPIED_THRESH), path, "occupied_thresh")
     free_t = _finite_number(data.get("free_thresh", FREE_THRESH), path, "free_thresh")
     if not 0 <= free_t <= occ_t <= 1:
         raise SequenceError(f"{path}: needs 0 <= free_thresh <= occupied_thresh <= 1, got {free_t}, {occ_t}")
     mode = str(data.get("mode", "trinary"))
-    if mode not in ("trinary", "scale"):
-        raise SequenceError(f"{path}: 'mode' {mode!r} is not supported (trinary or scale)")
+    if mode != "trinary":
+        raise SequenceError(f"{path}: 'mode' {mode!r} is not supported (only trinary: occupied, free, unknown)")
     img_path = Path(str(data["image"]))
     if not img_path.is_absolute():
         img_path = path.parent / img_path

@@ -44,6 +44,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .backends.fixed_lag import STATUSES, Localizer
+from .backends.graph import sample_frames
 from .config import Config
 from .errors import ResultError
 from .maps import format_ids, load_map, map_frame_of
@@ -118,7 +119,7 @@ def localize(
         log.info("tag(s) not in the map: %s", ", ".join(str(t["id"]) for t in not_in_map))
     tags = {**map_tags, **res.added_tags}
     est = Estimates(tags=tags, T_world_robot=res.T_world_robot, rejected=res.rejected, gate=res.gate,
-                    robot_covariances=res.robot_covariances if len(res.robot_covariances) <= 100 else {})
+                    robot_covariances=sample_frames(res.robot_covariances))
     map_frame = map_frame_of(map_path)
     report: dict[str, Any] = {
         "tagslam_version": __version__,
@@ -154,9 +155,6 @@ def localize(
         ["frame", "stamp", "update_ms", "status"],
         [[f.index, f"{f.stamp:.9f}", f"{res.update_ms[f.index]:.4f}", res.status[f.index]] for f in seq.frames],
     )
-    if len(res.robot_covariances) > 100:  # the NEES of a sample, as optimize does
-        keep = sorted(res.robot_covariances)[:: max(1, len(res.robot_covariances) // 100)][:100]
-        est.robot_covariances = {f: res.robot_covariances[f] for f in keep}
     result.evaluation, result.groundtruth = evaluate_against_groundtruth(result)
     if result.evaluation is not None:
         report["groundtruth"] = {k: v for k, v in result.evaluation.metrics.items() if k != "method"}

@@ -28,7 +28,7 @@ import numpy as np
 
 from .errors import ResultError
 from .formats import check_output_dir, read_tags_yaml, staging_folder, write_json, write_tags_yaml
-from .geometry import T_to_pos_quat, interpolate_pose, retract, se3_log
+from .geometry import T_to_pos_quat, interpolate_pose, local, retract
 from .metrics import align_points, tag_corner_points
 from .records import TagEstimate
 
@@ -79,7 +79,7 @@ def _fit(first: dict[int, TagEstimate], second: dict[int, TagEstimate], ids: lis
 
 def _fuse(a: TagEstimate, b: TagEstimate) -> TagEstimate:
     """``a`` and ``b`` (already in ``a``'s frame) fused."""
-    xi = se3_log(np.linalg.inv(a.T_world_tag) @ b.T_world_tag)
+    xi = local(a.T_world_tag, b.T_world_tag)
     obs = a.observations + b.observations
     if a.covariance is not None and b.covariance is not None:
         try:
@@ -165,13 +165,16 @@ def load_map(path: Path) -> dict[int, TagEstimate]:
 
 
 def map_frame_of(path: Path) -> str:
-    """The map frame of the result a map file belongs to (its ``report.json``), else first_tag."""
+    """The map frame of the result a map file belongs to (its ``report.json``, or the
+    ``merge.json`` of a merged map: the first map's), else first_tag."""
     path = Path(path)
-    report = (path if path.is_dir() else path.parent) / "report.json"
-    try:
-        return str(json.loads(report.read_text(encoding="utf-8")).get("map_frame") or "first_tag")
-    except (OSError, ValueError):
-        return "first_tag"
+    folder = path if path.is_dir() else path.parent
+    for name in ("report.json", "merge.json"):
+        try:
+            return str(json.loads((folder / name).read_text(encoding="utf-8")).get("map_frame") or "first_tag")
+        except (OSError, ValueError):
+            continue
+    return "first_tag"
 
 
 def merge_map_files(paths: list[Path], out: Path, max_residual_m: float = MAX_RESIDUAL_M) -> tuple[dict[int, TagEstimate], list[dict[str, Any]]]:
@@ -190,5 +193,5 @@ def merge_map_files(paths: list[Path], out: Path, max_residual_m: float = MAX_RE
         steps.append({"map": str(f), **m.report()})
     with staging_folder(out) as stage:
         write_tags_yaml(stage / "tags.yaml", tags.values())
-        write_json(stage / "merge.json", {"first": str(files[0]), "frame": "the first map's", "steps": steps})
+        write_json(stage / "merge.json", {"first": str(files[0]), "map_frame": map_frame_of(files[0]), "steps": steps})
     return tags, steps

@@ -76,6 +76,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from .errors import ConfigError, SequenceError
+from .geometry import make_T, rot_z, yaw_of
 from .laser import LASER_DIR, LASER_FILE, MAP_DIR, MAP_YAML, SCANS_FILE, LaserInfo, OccupancyMap
 
 if TYPE_CHECKING:
@@ -326,7 +327,7 @@ class ParticleFilter:
         self.range_max = cfg.laser_max_range if cfg.laser_max_range > 0 else laser.range_max
         self.range_min = max(laser.range_min, cfg.laser_min_range)
         T = laser.T_robot_laser
-        self.mount = np.array([T[0, 3], T[1, 3], math.atan2(T[1, 0], T[0, 0])])
+        self.mount = np.array([T[0, 3], T[1, 3], yaw_of(T[:3, :3])])
 
     @property
     def count(self) -> int:
@@ -490,12 +491,11 @@ def _hypothesis_cells(h: Hypothesis | None) -> list[str]:
 
 
 def _planar(T: np.ndarray) -> np.ndarray:
-    return np.array([T[0, 3], T[1, 3], math.atan2(T[1, 0], T[0, 0])])
+    return np.array([T[0, 3], T[1, 3], yaw_of(T[:3, :3])])
 
 
 def _T_planar(x: float, y: float, yaw: float) -> np.ndarray:
     """T_map_robot (4x4) of a planar pose."""
-    from .geometry import make_T, rot_z
 
     return make_T(rot_z(yaw), [x, y, 0.0])
 

@@ -127,137 +127,148 @@ def optimize(
             if out is None:
                 raise ConfigError("a rerun recording saved into the result needs a result folder (out)")
             rec_part = Path(out).parent / f".{Path(out).name}.{rerun_into_result}.part"
+            rec_part.parent.mkdir(parents=True, exist_ok=True)  # where the result's staging folder goes too
         sink = RerunSink(rerun, seq, root=rerun_root, options=rerun_options, save_to=rec_part)
-    if hasattr(backend, "cameras"):  # backend.factor_model 'corners' reprojects through them
-        backend.cameras = {c.name: c for c in seq.cameras}
-    online: dict[int, np.ndarray] = {}
-    status: dict[int, str] = {}
-    update_ms: list[float] = []
-    use_odo = cfg.odometry.use and seq.odometry is not None
-    for f in tqdm(seq.frames, desc=f"{cfg.backend.name}", unit="frame", disable=not progress, leave=False):
-        T_odom = odometry_at(seq.odometry, f.stamp) if use_odo else None  # type: ignore[arg-type]
-        o = backend.add_frame(FrameInput(f.index, f.stamp, tuple(obs.observations.get(f.index, ())), T_odom))
-        update_ms.append(o.update_ms)
-        status[f.index] = o.status
-        if o.T_world_robot is not None:
-            online[f.index] = o.T_world_robot
-        if sink is not None:
-            dets = detections.get(f.index, [])
-            why = rejected_detections(dets, obs.observations.get(f.index, []), seq, cfg) if dets else None
-            sink.log_frame(f, o, dets, why, backend)
-    t_finish = time.perf_counter()
-    est = backend.finish()
-    finish_s = time.perf_counter() - t_finish
-    if sink is not None:
-        sink.log_final(est)
-
-    if est.unconfirmed_tags:
-        log.warning(
-            "tag(s) %s left out: fewer than backend.new_tag_sightings=%d sightings agreed on their pose",
-            ", ".join(map(str, est.unconfirmed_tags)),
-            cfg.backend.new_tag_sightings,
-        )
-    disconnected = sorted(set(est.left_out_tags) - set(est.unconfirmed_tags))
-    if disconnected:
-        log.warning(
-            "tag(s) %s never co-visible with the anchored map (a disconnected component): left out",
-            ", ".join(map(str, disconnected)),
-        )
-    n_det = sum(len(v) for v in det.detections.values())
-    n_obs = sum(len(v) for v in obs.observations.values())
-    rejected = dict(obs.rejected)
-    for k, v in est.rejected.items():
-        if v:  # a frame placed later (revisited) takes its count back
-            rejected[k] = rejected.get(k, 0) + v
-    if det.duplicate_ids:
-        rejected["duplicate_id_in_frame"] = rejected.get("duplicate_id_in_frame", 0) + det.duplicate_ids
-    if n_ignored:
-        rejected["ignored_tag"] = n_ignored
-    known = set(cfg.known_tag_poses())
-    if len(groups) > 1:
-        log.warning(
-            "the tags fall into %d groups never seen in one frame: %s",
-            len(groups),
-            "; ".join(_group_text(g, known, est.tags) for g in groups),
-        )
-    frames_no_tags = sum(1 for f in seq.frames if not det.detections.get(f.index))
-    report: dict[str, Any] = {
-        "tagslam_version": __version__,
-        "sequence": seq.name,
-        "sequence_path": str(seq.root),
-        "sequence_digest": sequence_digest(np.array([f.stamp for f in seq.frames])),
-        "backend": cfg.backend.name,
-        "anchor_tag": est.anchor_tag,
-        # anchor_pose / known_tags: the user gave the anchor tag's pose or known tag poses, so the
-        # map is in their world frame and evaluation needs no alignment; first_tag: the map frame
-        # is the first tag seen.
-        "map_frame": cfg.map_frame,
-        "covisibility_groups": [
-            {"tags": g, "known_tags": sorted(known & set(g)), "in_map": sorted(set(g) & set(est.tags))} for g in groups
-        ],
-        "counts": {
-            "frames": len(seq.frames),
-            "frames_with_pose": len(est.T_world_robot),
-            "frames_without_tags": frames_no_tags,
-            "frames_odometry_only": sum(1 for s in status.values() if s == "odometry_only"),
-            "unreadable_frames": len(det.unreadable_frames),
-            "detections": n_det,
-            "observations": n_obs,
-            "observations_used": n_obs - sum(est.rejected.values()),
-            "rejected": rejected,
-            "tags": len(est.tags),
-            "left_out_tags": est.left_out_tags,
-            "unconfirmed_tags": est.unconfirmed_tags,
-        },
-        # the chi-square gate (backend.gate_chi2): observations checked and rejected, odometry
-        # steps rejected (slips), new tags confirmed by agreeing sightings
-        "gate": est.gate or None,
-        # tags whose rejected sightings agree on another place: moved, or one id on two tags
-        "suspect_tags": est.suspects,
-        "timings": {
-            "detection_source": det.source,
-            "detection_ms_per_frame": finite_or_none(det.ms_per_frame),
-            "observation_ms_per_frame": obs_ms / max(len(seq.frames), 1),
-            "update_ms_median": _percentile(update_ms, 50),
-            "update_ms_p99": _percentile(update_ms, 99),
-            "update_ms_max": max(update_ms) if update_ms else None,
-            "finish_s": finish_s,
-            "total_s": time.perf_counter() - t_start,
-        },
-        "graph_error": finite_or_none(est.graph_error),
-        "least_constrained_tags": least_constrained(est, 5),
-        # planar ambiguity: observations flagged (observation.ambiguity_ratio), and what the
-        # backend did with those of the frames it placed (the chain, as the paper, ignores it)
-        "polish": est.polish or None,
-        "ambiguity": {
-            "flagged": sum(o.ambiguous for v in obs.observations.values() for o in v),
-            **est.ambiguity,
-        },
-        # how well the final map and trajectory explain the detected corners (px)
-        "reprojection": map_reprojection_error(
-            detections, seq, est.T_world_robot, {t: (e.T_world_tag, e.size) for t, e in est.tags.items()}
-        ),
-    }
-    if sink is not None:
-        report["timings"]["viewer"] = sink.stats.as_dict()
-    result = Result(seq, cfg, est, online, report, frame_status=status)
-    result.evaluation, result.groundtruth = evaluate_against_groundtruth(result)
-    if result.evaluation is not None:
-        report["groundtruth"] = {k: v for k, v in result.evaluation.metrics.items() if k != "method"}
-    report["timings"]["total_s"] = time.perf_counter() - t_start
     try:
-        if rec_part is not None:
+        if hasattr(backend, "cameras"):  # backend.factor_model 'corners' reprojects through them
+            backend.cameras = {c.name: c for c in seq.cameras}
+        online: dict[int, np.ndarray] = {}
+        status: dict[int, str] = {}
+        update_ms: list[float] = []
+        use_odo = cfg.odometry.use and seq.odometry is not None
+        for f in tqdm(seq.frames, desc=f"{cfg.backend.name}", unit="frame", disable=not progress, leave=False):
+            T_odom = odometry_at(seq.odometry, f.stamp) if use_odo else None  # type: ignore[arg-type]
+            o = backend.add_frame(FrameInput(f.index, f.stamp, tuple(obs.observations.get(f.index, ())), T_odom))
+            update_ms.append(o.update_ms)
+            status[f.index] = o.status
+            if o.T_world_robot is not None:
+                online[f.index] = o.T_world_robot
+            if sink is not None:
+                dets = detections.get(f.index, [])
+                why = rejected_detections(dets, obs.observations.get(f.index, []), seq, cfg) if dets else None
+                sink.log_frame(f, o, dets, why, backend)
+        t_finish = time.perf_counter()
+        est = backend.finish()
+        finish_s = time.perf_counter() - t_finish
+        if sink is not None:
+            sink.log_final(est)
+
+        if est.unconfirmed_tags:
+            log.warning(
+                "tag(s) %s left out: fewer than backend.new_tag_sightings=%d sightings agreed on their pose",
+                ", ".join(map(str, est.unconfirmed_tags)),
+                cfg.backend.new_tag_sightings,
+            )
+        disconnected = sorted(set(est.left_out_tags) - set(est.unconfirmed_tags))
+        if disconnected:
+            log.warning(
+                "tag(s) %s never co-visible with the anchored map (a disconnected component): left out",
+                ", ".join(map(str, disconnected)),
+            )
+        n_det = sum(len(v) for v in det.detections.values())
+        n_obs = sum(len(v) for v in obs.observations.values())
+        rejected = dict(obs.rejected)
+        for k, v in est.rejected.items():
+            if v:  # a frame placed later (revisited) takes its count back
+                rejected[k] = rejected.get(k, 0) + v
+        if det.duplicate_ids:
+            rejected["duplicate_id_in_frame"] = rejected.get("duplicate_id_in_frame", 0) + det.duplicate_ids
+        if n_ignored:
+            rejected["ignored_tag"] = n_ignored
+        known = set(cfg.known_tag_poses())
+        if len(groups) > 1:
+            log.warning(
+                "the tags fall into %d groups never seen in one frame: %s",
+                len(groups),
+                "; ".join(_group_text(g, known, est.tags) for g in groups),
+            )
+        frames_no_tags = sum(1 for f in seq.frames if not det.detections.get(f.index))
+        report: dict[str, Any] = {
+            "tagslam_version": __version__,
+            "sequence": seq.name,
+            "sequence_path": str(seq.root),
+            "sequence_digest": sequence_digest(np.array([f.stamp for f in seq.frames])),
+            "backend": cfg.backend.name,
+            "anchor_tag": est.anchor_tag,
+            # anchor_pose / known_tags: the user gave the anchor tag's pose or known tag poses, so the
+            # map is in their world frame and evaluation needs no alignment; first_tag: the map frame
+            # is the first tag seen.
+            "map_frame": cfg.map_frame,
+            "covisibility_groups": [
+                {"tags": g, "known_tags": sorted(known & set(g)), "in_map": sorted(set(g) & set(est.tags))} for g in groups
+            ],
+            "counts": {
+                "frames": len(seq.frames),
+                "frames_with_pose": len(est.T_world_robot),
+                "frames_without_tags": frames_no_tags,
+                "frames_odometry_only": sum(1 for s in status.values() if s == "odometry_only"),
+                "unreadable_frames": len(det.unreadable_frames),
+                "detections": n_det,
+                "observations": n_obs,
+                "observations_used": n_obs - sum(est.rejected.values()),
+                "rejected": rejected,
+                "tags": len(est.tags),
+                "left_out_tags": est.left_out_tags,
+                "unconfirmed_tags": est.unconfirmed_tags,
+            },
+            # the chi-square gate (backend.gate_chi2): observations checked and rejected, odometry
+            # steps rejected (slips), new tags confirmed by agreeing sightings
+            "gate": est.gate or None,
+            # tags whose rejected sightings agree on another place: moved, or one id on two tags
+            "suspect_tags": est.suspects,
+            "timings": {
+                "detection_source": det.source,
+                "detection_ms_per_frame": finite_or_none(det.ms_per_frame),
+                "observation_ms_per_frame": obs_ms / max(len(seq.frames), 1),
+                "update_ms_median": _percentile(update_ms, 50),
+                "update_ms_p99": _percentile(update_ms, 99),
+                "update_ms_max": max(update_ms) if update_ms else None,
+                "finish_s": finish_s,
+                "total_s": time.perf_counter() - t_start,
+            },
+            "graph_error": finite_or_none(est.graph_error),
+            "least_constrained_tags": least_constrained(est, 5),
+            # planar ambiguity: observations flagged (observation.ambiguity_ratio), and what the
+            # backend did with those of the frames it placed (the chain, as the paper, ignores it)
+            "polish": est.polish or None,
+            "ambiguity": {
+                "flagged": sum(o.ambiguous for v in obs.observations.values() for o in v),
+                **est.ambiguity,
+            },
+            # how well the final map and trajectory explain the detected corners (px)
+            "reprojection": map_reprojection_error(
+                detections, seq, est.T_world_robot, {t: (e.T_world_tag, e.size) for t, e in est.tags.items()}
+            ),
+        }
+        if sink is not None:
+            report["timings"]["viewer"] = sink.stats.as_dict()
+        result = Result(seq, cfg, est, online, report, frame_status=status)
+        result.evaluation, result.groundtruth = evaluate_against_groundtruth(result)
+        if result.evaluation is not None:
+            report["groundtruth"] = {k: v for k, v in result.evaluation.metrics.items() if k != "method"}
+        report["timings"]["total_s"] = time.perf_counter() - t_start
+        try:
+            if rec_part is not None:
+                from .viewer import close_recording
+
+                close_recording(rerun)  # the file is complete only now
+                result.files[rerun_into_result] = rec_part  # type: ignore[index]
+            if out is not None:
+                result.out = Path(out)
+                write_result(result, Path(out), plots=plots)
+        finally:
+            if rec_part is not None:
+                rec_part.unlink(missing_ok=True)  # moved into the result, or the run failed
+        return result
+    except BaseException:
+        if rec_part is not None:  # a failed run leaves no half-written recording behind
             from .viewer import close_recording
 
-            close_recording(rerun)  # the file is complete only now
-            result.files[rerun_into_result] = rec_part  # type: ignore[index]
-        if out is not None:
-            result.out = Path(out)
-            write_result(result, Path(out), plots=plots)
-    finally:
-        if rec_part is not None:
-            rec_part.unlink(missing_ok=True)  # moved into the result, or the run failed
-    return result
+            try:
+                close_recording(rerun)
+            finally:
+                rec_part.unlink(missing_ok=True)
+        raise
 
 
 def rejected_detections(

@@ -210,6 +210,8 @@ def open_recording(target: RerunTarget, recording_id: str | None = None) -> rr.R
     try:
         if target.into_result:
             return _bare_stream(recording_id)
+        if target.mode == "save" and target.path is not None:
+            target.path.parent.mkdir(parents=True, exist_ok=True)  # checked writable before
         return recording_from_script_args(script_args(target), recording_id=recording_id)
     except ViewerError as exc:
         if target.strict:

@@ -170,3 +170,14 @@ def test_merge_maps_cli_writes_tags_and_report(tmp_path, capsys):
     assert rep["steps"][0]["shared_tags"] == [3, 4]
     assert run_cli("merge-maps", tmp_path / "a.yaml", tmp_path / "missing.yaml", "--out", tmp_path / "n") == 2
     assert "missing.yaml" in one_line_error(capsys)
+
+
+def test_without_odometry_a_frame_past_the_map_is_lost_not_unlocalized(runs, tmp_path):
+    tags = load_map(runs["map"])
+    half = {t: e for t, e in tags.items() if e.T_world_tag[0, 3] < tags[min(tags)].T_world_tag[0, 3] + 6.0}
+    write_tags_yaml(tmp_path / "half.yaml", half.values())
+    r = localize(read_sequence(runs["second"]), load_config("corridor", ["odometry.use=false"]), tmp_path / "half.yaml")
+    c = r.report["counts"]
+    assert c["frames_lost"] > 20 and c["frames_odometry_only"] == 0
+    first = min(f for f, s in r.frame_status.items() if s == "ok")
+    assert all(s != "not_localized" for f, s in r.frame_status.items() if f > first)

@@ -303,3 +303,17 @@ def test_screenshot_of_the_web_viewer_is_not_blank():
     if chromium is None:
         pytest.skip("no Chromium installed and nothing may be downloaded: the web-viewer screenshot is not checked")
     pytest.skip(f"{chromium} found, but the web-viewer screenshot check is not written yet (it was made where no Chromium was)")
+
+
+def test_a_run_that_fails_leaves_no_half_written_recording(loop_seq, tmp_path, monkeypatch, capsys):
+    from tagslam.backends.chain import ChainBackend
+    from tagslam.errors import GraphError
+
+    def boom(self, inp):
+        raise GraphError("frame 3: made to fail")
+
+    monkeypatch.setattr(ChainBackend, "add_frame", boom)
+    out = tmp_path / "res"
+    assert run_cli("optimize", loop_seq, "--backend", "chain", "--out", out, "--rerun", "save", "--no-progress") == 2
+    assert "made to fail" in one_line_error(capsys)
+    assert not out.exists() and not list(tmp_path.glob(".*"))

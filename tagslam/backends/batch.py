@@ -105,13 +105,15 @@ class BatchBackend:
             return self._builder.estimates(self._initial, None, lambda key, what: None)
         try:
             result = self._solve()
-            final = with_final_kernels(self._graph, self._cfg.backend)
-            if final is not self._graph:  # a redescending kernel: from the converged estimate
-                self._graph, self._initial = final, result
-                result = self._solve()
             self._graph, turned_values, turned = self._builder.turned_over(self._graph, result)
             if turned:  # tags that entered flipped: solved again with them turned over
                 self._initial = turned_values
+                result = self._solve()
+            # a redescending kernel, from the converged estimate (after turned_over, which
+            # rebuilds factors with the building kernel)
+            final = with_final_kernels(self._graph, self._cfg.backend)
+            if final is not self._graph:
+                self._graph, self._initial = final, result
                 result = self._solve()
             pose_cov = self._cfg.backend.covariances and not (self._cfg.backend.factor_model == "corners" and self.cameras)
             marginals = gtsam.Marginals(self._graph, result) if pose_cov else None

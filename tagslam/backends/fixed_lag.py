@@ -5,6 +5,7 @@ See :mod:`tagslam.localize` for what it does with each frame; this module holds 
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -13,19 +14,19 @@ import gtsam
 import numpy as np
 
 from ..config import Config
-from ..errors import ConfigError
 from ..geometry import adjoint, inv_T, mean_pose, sigmas_rot_trans
 from ..records import Observation, TagEstimate
 from .gate import Hypothesis, Sighting, agreeing_sightings, consensus, robot_from_tag, tag_from_robot
-from .graph import X, building_kernel, covariance_of, explain_gtsam_error, noise_from_covariance, odometry_noise, pose3, robust
+from .graph import REDESCENDING, X, building_kernel, covariance_of, explain_gtsam_error, noise_from_covariance, odometry_noise, pose3, robust
 
-MAP_UNCERTAINTY = ("prior", "fixed")
+log = logging.getLogger(__name__)
+
 STATUSES = ("ok", "odometry_only", "inconsistent", "lost", "not_localized")
 
 
 @dataclass
 class Localized:
-    """What :func:`run_localizer` returns."""
+    """What :class:`Localizer` gathers over a run (its ``out``)."""
 
     T_world_robot: dict[int, np.ndarray]  # smoothed over the lag
     T_world_robot_online: dict[int, np.ndarray]
@@ -42,11 +43,9 @@ class Localizer:
     """Frame-by-frame localization against fixed map tags with a fixed-lag smoother."""
 
     def __init__(self, cfg: Config, map_tags: dict[int, TagEstimate]) -> None:
-        lc = cfg.localize
-        if lc.map_uncertainty not in MAP_UNCERTAINTY:
-            raise ConfigError(f"localize.map_uncertainty: '{lc.map_uncertainty}' is not one of {', '.join(MAP_UNCERTAINTY)}")
-        if not lc.lag_s > 0:
-            raise ConfigError(f"localize.lag_s: must be positive, got {lc.lag_s}")
+        lc = cfg.localize  # checked by Config.validate
+        if cfg.backend.robust_kernel in REDESCENDING:
+            log.warning("backend.robust_kernel %s: localize has no final solve to apply it in; it uses Huber", cfg.backend.robust_kernel)
         self.cfg = cfg
         self.map = map_tags
         b = cfg.backend
@@ -63,6 +62,7 @@ class Localizer:
         self._stamp: dict[int, float] = {}
         self._last: tuple[int, np.ndarray | None] | None = None  # (frame, T_odom) of the last pose
         self._C_last = np.zeros((6, 6))
+        self._localized_once = False
         self.out = Localized({}, {}, {}, {}, {}, {k: 0 for k in ("checked", "rejected", "odometry_rejected", "frames_inconsistent")}, [])
         self._sightings: dict[int, list[Sighting]] = {}
         self._first_frame: dict[int, int] = {}
@@ -101,9 +101,8 @@ class Localizer:
 
         if known:
             self.out.gate["checked"] += len(known)
+        # the gate off (gate_chi2 0): every observation's best solution, and odometry
         agree = consensus(hyps, b.gate_chi2, b.gate_max_slip_m, b.gate_max_slip_deg) if (hyps and b.gate_chi2 > 0) else None
-        if hyps and b.gate_chi2 <= 0:  # the gate off: every observation's best solution, and odometry
-            agree = None
         kept: list[tuple[Observation, int]] = []
         if known:
             if b.gate_chi2 <= 0:
@@ -121,10 +120,8 @@ class Localizer:
             self._count("inconsistent" if agree is None and b.gate_chi2 > 0 else "gate_chi2", n_rej)
 
         if not kept and odo_link is None:
-            if self._last is None:
-                return "not_localized"
             self._last = None  # lost: the next map tag starts again
-            return "lost"
+            return "lost" if self._localized_once else "not_localized"
 
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
@@ -170,6 +167,7 @@ class Localizer:
         if self.cfg.localize.covariances:
             self.out.robot_covariances[frame] = self._C_last
         self._last = (frame, T_odom)
+        self._localized_once = True
         for o in obs:
             if o.tag_id not in self.map:
                 self._sight(o, frame, T_now)
@@ -190,7 +188,10 @@ class Localizer:
         for tid in sorted(self._first_frame):
             s = self._sightings.get(tid, [])
             entry: dict[str, Any] = {"id": tid, "first_frame": self._first_frame[tid], "sightings": len(s)}
-            members = agreeing_sightings(s, b.gate_chi2 or float("inf")) if len(s) >= 2 else None
+            if len(s) >= 2:
+                members = agreeing_sightings(s, b.gate_chi2 or float("inf"))
+            else:  # one sighting: enough only where backend.new_tag_sightings is 1
+                members = [(0, 0)] if s else None
             frames = {s[k].frame for k, _ in members} if members else set()
             if self.cfg.localize.add_new_tags and members and len(frames) >= b.new_tag_sightings:
                 Ts = [s[k].candidates[sol][0] for k, sol in members]

@@ -22,7 +22,7 @@ import dataclasses
 import logging
 import re
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Iterator
+from typing import Any, Callable, Iterable, Iterator
 
 import gtsam
 import numpy as np
@@ -44,6 +44,13 @@ ROBOT_COVARIANCES = 100  # frames whose robot-pose marginal the result carries
 SUSPECT_MIN = 3  # gate-rejected sightings that must agree to call a tag moved or duplicated
 SUSPECT_RADIUS_M = 0.1
 SUSPECT_DUPLICATE_M = 2.0  # a tag this far from its map place is another tag with the same id
+
+
+def sample_frames(by_frame: dict[int, Any] | list[int], n: int = ROBOT_COVARIANCES) -> Any:
+    """At most ``n`` of the frames, spread evenly over the run (a dict stays a dict)."""
+    frames = sorted(by_frame)
+    keep = frames[:: max(1, -(-len(frames) // n))]
+    return {f: by_frame[f] for f in keep} if isinstance(by_frame, dict) else keep
 
 
 def X(frame: int) -> int:
@@ -741,9 +748,7 @@ class GraphBuilder:
                 observations=self.n_obs.get(tid, 0),
             )
         traj = {f: values.atPose3(X(f)).matrix() for f in self.frames_in_graph}
-        frames = sorted(traj)
-        step = max(1, -(-len(frames) // ROBOT_COVARIANCES))
-        robot_cov = {f: c for f in frames[::step] if (c := marginal(X(f), f"the robot at frame {f}")) is not None}
+        robot_cov = {f: c for f in sample_frames(traj) if (c := marginal(X(f), f"the robot at frame {f}")) is not None}
         left = sum(len(v) for v in self.probation.values())
         unconfirmed = sorted(self.probation)
         if left:

@@ -18,7 +18,7 @@ import numpy as np
 from ..config import Config
 from ..records import Estimates, TagSpec
 from .base import FrameInput, FrameOutput
-from .graph import SYMBOL_RE, FrameFactors, GraphBuilder, L, X, explain_gtsam_error, safe_marginal, with_final_kernels
+from .graph import REDESCENDING, SYMBOL_RE, FrameFactors, GraphBuilder, L, X, explain_gtsam_error, safe_marginal, with_final_kernels
 from .graph import cached_tag_covariances, frame_decisions, live_robot_poses, live_tags
 from .reprojection import refine_if_corners
 
@@ -189,6 +189,11 @@ class ISAM2Backend:
                 self.polish = {"ran": True, "error_before": error, "error_after": error, "max_tag_shift_m": 0.0}
         elif b.polish:
             self.polish = {"ran": False, "why": f"{n_factors} factors > backend.polish_max_factors"}
+        if not self.polish.get("ran") and (b.robust_kernel in REDESCENDING or b.odometry_kernel in REDESCENDING):
+            log.warning(
+                "backend.robust_kernel/odometry_kernel %s is applied in the final polish, which did not run "
+                "(backend.polish off or the graph too large): the estimate is Huber's", b.robust_kernel)
+            self.polish["redescending_kernel_applied"] = False
 
         refined = refine_if_corners(self._cfg, self._all_factors, values, self._builder.corner_observations(), self.cameras)
         if refined is not None:

@@ -445,15 +445,15 @@ def _turn_mirrored_tags(prob: "_Problem", values: gtsam.Values) -> tuple[gtsam.V
             if o.T_cam_tag_alt is None:
                 continue
             a, b = T_x[i] @ o.T_robot_tag, T_x[i] @ o.T_robot_tag_alt  # type: ignore[operator]
-            da = rotation_angle(np.linalg.inv(a)[:3, :3] @ T_tag[:3, :3])
-            db = rotation_angle(np.linalg.inv(b)[:3, :3] @ T_tag[:3, :3])
+            da = rotation_angle(a[:3, :3].T @ T_tag[:3, :3])
+            db = rotation_angle(b[:3, :3].T @ T_tag[:3, :3])
             others.append(b if db > da else a)
         if len(others) < MIRROR_MIN_DETECTIONS:
             continue
         M = mean_pose(others)
         if np.degrees(rotation_angle(M[:3, :3].T @ T_tag[:3, :3])) < MIRROR_MIN_DEG:
             continue
-        sub = _subset(cs, np.isin(np.arange(len(cs)), idx))
+        sub = _subset(cs, cs.l_keys == key)
         here = _tag_cost(prob, sub, T_x[idx], T_tag)
         for _ in range(_MIRROR_GN_STEPS):
             M = _tag_step(prob, sub, T_x[idx], M, retract)

@@ -88,35 +88,47 @@ def _open(args: argparse.Namespace):  # noqa: ANN202 - (Sequence, Config)
 
 
 def cmd_optimize(args: argparse.Namespace) -> int:
+    import dataclasses
+
     from .pipeline import optimize
     from .summary import format_summary
 
     seq, cfg = _open(args)
     src = Path(args.sequence).resolve()
     out = Path(args.out) if args.out else src.parent / f"{src.stem if src.is_file() else src.name}-{cfg.backend.name}"
-    target, rec = None, None
+    target, rec, final = None, None, None
     if args.rerun:  # checked before any work: a bad save path or a strict unreachable viewer stops here
         from .viewer import open_recording, parse_rerun_option
 
         logging.getLogger("numexpr").setLevel(logging.WARNING)  # rerun's pandas announces its threads at INFO
 
         target = parse_rerun_option(args.rerun, out=out, strict=args.rerun_strict)
+        final = target.path if target.mode == "save" and not target.into_result else None
+        if final is not None:  # written beside, moved into place once the run is done
+            target = dataclasses.replace(target, path=final.parent / f".{final.stem}.part.rrd")
         rec = open_recording(target)
-    result = optimize(
-        seq,
-        cfg,
-        out=out,
-        progress=not args.no_progress,
-        cache_dir=Path(args.cache_dir) if args.cache_dir else None,
-        overwrite_cache=args.overwrite,
-        plots=not args.no_plots,
-        rerun=rec,
-        rerun_into_result=target.into_result if target is not None and rec is not None else None,
-    )
-    if rec is not None and target is not None and not target.into_result:
-        from .viewer import close_recording
+    try:
+        result = optimize(
+            seq,
+            cfg,
+            out=out,
+            progress=not args.no_progress,
+            cache_dir=Path(args.cache_dir) if args.cache_dir else None,
+            overwrite_cache=args.overwrite,
+            plots=not args.no_plots,
+            rerun=rec,
+            rerun_into_result=target.into_result if target is not None and rec is not None else None,
+        )
+    finally:
+        if rec is not None and target is not None and not target.into_result:
+            from .viewer import close_recording
 
-        close_recording(rec)
+            close_recording(rec)
+            if final is not None and sys.exc_info()[0] is not None:  # the run failed: no partial file
+                target.path.unlink(missing_ok=True)  # type: ignore[union-attr]
+    if rec is not None and target is not None and target.mode == "save" and not target.into_result:
+        os.replace(target.path, final)  # type: ignore[arg-type]
+        target = dataclasses.replace(target, path=final)
     print(format_summary(result.report))
     extra_files = ", evaluation.json and plots" if result.evaluation is not None else ""
     extra_files += f", {target.into_result}" if target is not None and rec is not None and target.into_result else ""

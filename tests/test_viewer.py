@@ -317,3 +317,21 @@ def test_a_run_that_fails_leaves_no_half_written_recording(loop_seq, tmp_path, m
     assert run_cli("optimize", loop_seq, "--backend", "chain", "--out", out, "--rerun", "save", "--no-progress") == 2
     assert "made to fail" in one_line_error(capsys)
     assert not out.exists() and not list(tmp_path.glob(".*"))
+
+
+def test_a_failed_run_leaves_no_partial_recording_at_an_explicit_save_path(loop_seq, tmp_path, monkeypatch, capsys):
+    from tagslam.backends.chain import ChainBackend
+    from tagslam.errors import GraphError
+
+    def boom(self, inp):
+        raise GraphError("frame 3: made to fail")
+
+    rrd = tmp_path / "rec" / "run.rrd"
+    assert run_cli("optimize", loop_seq, "--backend", "chain", "--out", tmp_path / "ok", "--rerun", "save", rrd,
+                   "--no-progress", "--no-plots") == 0
+    assert rrd.is_file() and not list(rrd.parent.glob(".*"))
+    monkeypatch.setattr(ChainBackend, "add_frame", boom)
+    rrd2 = tmp_path / "rec" / "failed.rrd"
+    assert run_cli("optimize", loop_seq, "--backend", "chain", "--out", tmp_path / "res", "--rerun", "save", rrd2, "--no-progress") == 2
+    assert "made to fail" in one_line_error(capsys)
+    assert not rrd2.exists() and not list(rrd2.parent.glob(".*"))

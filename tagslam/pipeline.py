@@ -129,6 +129,8 @@ def optimize(
             rec_part = Path(out).parent / f".{Path(out).name}.{rerun_into_result}.part"
             rec_part.parent.mkdir(parents=True, exist_ok=True)  # where the result's staging folder goes too
         sink = RerunSink(rerun, seq, root=rerun_root, options=rerun_options, save_to=rec_part)
+        if hasattr(backend, "report_decisions"):
+            backend.report_decisions = True  # the observations used and rejected, per frame
     try:
         if hasattr(backend, "cameras"):  # backend.factor_model 'corners' reprojects through them
             backend.cameras = {c.name: c for c in seq.cameras}

@@ -42,6 +42,8 @@ class BatchBackend:
         # backend.factor_model 'corners': the camera models by name (the caller sets them), for
         # the corner refinement at the end (backends/reprojection.py)
         self.cameras: dict = {}
+        # FrameOutput.used/rejected filled in (the pipeline sets it when a viewer streams)
+        self.report_decisions = False
         self.corner_refinement: dict = {}
 
     def _estimate(self, key: int) -> np.ndarray:
@@ -51,9 +53,11 @@ class BatchBackend:
         t0 = time.perf_counter()
         n_used = len(self._builder.used_observations)
         ff = self._builder.add_frame(inp, self._estimate)
-        t_d = time.perf_counter()
-        used, rejected = frame_decisions(self._builder, inp, ff, n_used)  # before revisit() changes them
-        t0 += time.perf_counter() - t_d  # bookkeeping for the viewer, not the update's time
+        used, rejected = (), ()
+        if self.report_decisions:  # for a viewer; before revisit() changes them, not in the update's time
+            t_d = time.perf_counter()
+            used, rejected = frame_decisions(self._builder, inp, ff, n_used)
+            t0 += time.perf_counter() - t_d
         self._graph.push_back(ff.graph)
         self._initial.insert(ff.values)
         if ff.new_tags:  # frames kept for later that these tags now place

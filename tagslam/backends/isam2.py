@@ -50,6 +50,8 @@ class ISAM2Backend:
         # backend.factor_model 'corners': the camera models by name (the caller sets them), for
         # the corner refinement at the end (backends/reprojection.py)
         self.cameras: dict = {}
+        # FrameOutput.used/rejected filled in (the pipeline sets it when a viewer streams)
+        self.report_decisions = False
 
     def _make_isam(self, factorization: str) -> gtsam.ISAM2:
         params = gtsam.ISAM2Params()
@@ -98,9 +100,11 @@ class ISAM2Backend:
         t0 = time.perf_counter()
         n_used = len(self._builder.used_observations)
         ff = self._builder.add_frame(inp, self._estimate)
-        t_d = time.perf_counter()
-        used, rejected = frame_decisions(self._builder, inp, ff, n_used)  # before revisit() changes them
-        t0 += time.perf_counter() - t_d  # bookkeeping for the viewer, not the update's time
+        used, rejected = (), ()
+        if self.report_decisions:  # for a viewer; before revisit() changes them, not in the update's time
+            t_d = time.perf_counter()
+            used, rejected = frame_decisions(self._builder, inp, ff, n_used)
+            t0 += time.perf_counter() - t_d
         if ff.T_world_robot_init is None:  # nothing was added to the graph
             return FrameOutput(inp.frame, None, _ms(t0), ff.new_tags, ff.status, used, rejected)
         self._update(inp.frame, ff)

@@ -163,3 +163,8 @@ def localize(
         result.out = Path(out)
         write_result(result, Path(out), plots=plots)
     return result
+
+
+from . import callable_module as _callable_module  # noqa: E402 - after the function it names
+
+_callable_module(__name__, "localize")  # tagslam.localize(...) after the module loaded (see there)

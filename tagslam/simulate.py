@@ -1300,3 +1300,7 @@ def _write_laser(root: Path, scn: Scenario, world: World, traj: Trajectory, seed
         grid.resolution,
     )
 
+
+from . import callable_module as _callable_module  # noqa: E402 - after the function it names
+
+_callable_module(__name__, "simulate")  # tagslam.simulate(...) after the module loaded (see there)

@@ -185,3 +185,21 @@ def test_ignored_tags_and_config_sizes(short_det_seq, tmp_path):
     tags = read_tags_yaml(out / "tags.yaml")
     assert 0 not in tags and 1 not in tags and tags[2].size == 0.32
     assert report["covisibility_groups"][0]["in_map"]
+
+
+def test_the_package_functions_stay_functions_after_their_modules_load():
+    # tagslam.simulate and tagslam.localize share their names with submodules: the second
+    # access must not find the module (the README's Python example calls simulate twice)
+    import subprocess
+    import sys
+
+    code = (
+        "import tagslam\n"
+        "import tagslam.simulate as sim\n"
+        "assert callable(sim.simulate) and hasattr(sim, 'load_scenario')  # the module stays a module\n"
+        "for name in ('simulate', 'localize', 'optimize', 'merge_maps', 'run_mcl'):\n"
+        "    a = getattr(tagslam, name); b = getattr(tagslam, name)\n"
+        "    assert callable(a) and callable(b), name\n"
+        "tagslam.simulate('corridor', __import__('pathlib').Path(__import__('tempfile').mkdtemp()) / 's', frames=2, detections_only=True)\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)

@@ -118,6 +118,17 @@ def read_yaml(path: Path, error: type[Exception] = SequenceError) -> Any:
         raise error(f"{path}:{where}: malformed YAML ({problem})") from None
 
 
+def read_format_yaml(path: Path, fmt: str, error: type[Exception] = SequenceError) -> dict[str, Any]:
+    """A YAML file that must be a mapping of format ``fmt`` (its ``format`` key, if it has one)."""
+    data = read_yaml(path, error)
+    if not isinstance(data, dict):
+        raise error(f"{path}: expected a mapping ({fmt})")
+    found = data.get("format", fmt)
+    if found != fmt:
+        raise error(f"{path}: format '{found}' is not {fmt}")
+    return data
+
+
 def write_json(path: Path, data: Any) -> None:
     atomic_write_text(path, json.dumps(data, indent=2, allow_nan=False, default=_json_default) + "\n")
 

@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from .errors import ConfigError, SequenceError
-from .formats import atomic_write_text, read_yaml, write_yaml
+from .formats import atomic_write_text, read_format_yaml, read_yaml, write_yaml
 from .geometry import make_T, rot_z
 
 log = logging.getLogger(__name__)
@@ -459,12 +459,7 @@ def read_laser_spec(path: Path) -> LaserInfo:
     from .sequence import pose_from_dict
 
     path = Path(path)
-    data = read_yaml(path)
-    if not isinstance(data, dict):
-        raise SequenceError(f"{path}: expected a mapping ({LASER_FORMAT})")
-    fmt = data.get("format", LASER_FORMAT)
-    if fmt != LASER_FORMAT:
-        raise SequenceError(f"{path}: format '{fmt}' is not {LASER_FORMAT}")
+    data = read_format_yaml(path, LASER_FORMAT)
     for key in ("beams", "angle_min", "angle_increment", "range_min", "range_max"):
         if key not in data:
             raise SequenceError(f"{path}: missing key '{key}'")

@@ -45,7 +45,7 @@ import numpy as np
 
 from .camera import CameraModel
 from .errors import DetectionError, SequenceError
-from .formats import parse_float, read_csv, read_yaml, write_csv, write_yaml
+from .formats import parse_float, read_csv, read_format_yaml, write_csv, write_yaml
 from .geometry import T_from_pos_quat, T_to_pos_quat, interpolate_pose
 from .records import Detection, FrameInfo, Odometry, Sequence, TagSpec
 
@@ -155,12 +155,7 @@ def read_sequence(root: Path) -> Sequence:
     meta_path = root / "sequence.yaml"
     if not meta_path.is_file():
         raise SequenceError(f"{meta_path}: file not found (is {root} a tagslam sequence folder?)")
-    meta = read_yaml(meta_path)
-    if not isinstance(meta, dict):
-        raise SequenceError(f"{meta_path}: expected a mapping ({SEQUENCE_FORMAT})")
-    fmt = meta.get("format", SEQUENCE_FORMAT)
-    if fmt != SEQUENCE_FORMAT:
-        raise SequenceError(f"{meta_path}: format '{fmt}' is not {SEQUENCE_FORMAT}")
+    meta = read_format_yaml(meta_path, SEQUENCE_FORMAT)
     if "cameras" in meta:
         if not isinstance(meta["cameras"], list) or not meta["cameras"]:
             raise SequenceError(f"{meta_path}: 'cameras' must be a non-empty list of camera mappings")

@@ -9,7 +9,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tagslam.backends.gate import Hypothesis, Sighting, agreeing_sightings, consensus, robot_from_tag, tag_from_robot
+from tagslam.backends.gate import (
+    Hypothesis,
+    Sighting,
+    agreeing_sightings,
+    consensus,
+    placing_sightings,
+    robot_from_tag,
+    tag_from_robot,
+)
 from tagslam.config import load_config
 from tagslam.geometry import make_T, rot_z, se3_exp
 from tagslam.pipeline import optimize
@@ -40,6 +48,19 @@ def test_one_tag_against_odometry_wins_a_slip_and_loses_a_jump():
     assert jump is not None and jump.solutions == {} and jump.odometry  # a tag 3 m off: a misread id
 
 
+def test_one_tag_solved_two_ways_against_odometry_is_judged_by_the_slip():
+    # a tag that entered the map mirrored puts the robot metres off by both its solutions:
+    # odometry places the frame (it once lost to the best-fitting solution, and a new tag
+    # placed from there landed 2.5 m off on the faulted loop)
+    far = [hyp(2.0, 1, 0, 0, yaw=1.4), hyp(2.4, 1, 0, 1, yaw=1.6), hyp(0.0, None, -1)]
+    c = consensus(far, CHI2, 0.5, 30.0)
+    assert c is not None and c.solutions == {} and c.odometry
+    # within a slip of odometry, the tag's solution that is within it wins (the wheels slipped)
+    near = [hyp(2.0, 1, 0, 0, yaw=1.4), hyp(0.2, 1, 0, 1), hyp(0.0, None, -1)]
+    c = consensus(near, CHI2, 0.5, 30.0)
+    assert c is not None and c.solutions == {0: 1} and not c.odometry
+
+
 def test_two_tags_that_disagree_alone_cannot_be_told_apart():
     assert consensus([hyp(0.0, 1, 0), hyp(1.0, 2, 1)], CHI2, 0.5, 30.0) is None
 
@@ -67,6 +88,25 @@ def test_a_new_tag_joins_only_where_two_sightings_agree():
     assert agreeing_sightings(s[:1], CHI2) is None
 
 
+def test_both_solutions_of_first_sightings_vote_and_only_best_fitting_ones_place_the_tag():
+    truth = make_T(np.eye(3), [1.0, 0.0, 0.0])
+    mirror = make_T(rot_z(0.8), [1.0, 0.0, 0.0])
+    s = [
+        Sighting(1, ((truth, C), (mirror, C)), False, (0.0, 6.6)),  # a near view: clear
+        Sighting(2, ((mirror, C), (truth, C)), False, (0.0, 1.3)),  # a far one: its best is the mirror
+        Sighting(3, ((mirror, C), (truth, C)), False, (0.0, 3.0)),  # a flipped one
+    ]
+    # by their best solutions alone, the far and the flipped views placed the tag on the mirror;
+    # with both, as many agree on the truth, and its set fits the corners better (4.3 < 6.6 px^2)
+    members = agreeing_sightings(s, CHI2)
+    assert members is not None and sorted(members) == [(0, 0), (1, 1), (2, 1)]
+    # but one sighting agreeing by its best solution does not place a tag; a second one does
+    assert placing_sightings(s, CHI2, need=2) is None
+    s.append(Sighting(4, ((truth, C), (mirror, C)), False, (0.0, 5.0)))
+    members = placing_sightings(s, CHI2, need=2)
+    assert members is not None and sorted(members) == [(0, 0), (1, 1), (2, 1), (3, 0)]
+
+
 # --- on the simulator's faults ---------------------------------------------------------------
 
 
@@ -89,21 +129,38 @@ def run(seq: Path, backend: str, *sets: str):
 
 
 def test_wrong_ids_and_flips_leave_the_isam2_map_within_1_5x_of_clean_while_the_chain_degrades(corridors):
-    # the pose-factor graph: measured 2.08 -> 2.43 cm (1.17x; seed 1, 600 frames)
-    _, clean = run(corridors["clean"], "isam2", "backend.factor_model=pose")
-    _, faulty = run(corridors["ids_flips"], "isam2", "backend.factor_model=pose")
-    assert faulty < 1.5 * clean, (faulty, clean)
-    # with the corner refinement (the default) the clean map is 4x better, and the faulted one
-    # still better than the pose factors' clean one: measured 0.46 -> 0.79 cm
+    # the default, corner refinement: measured 0.40 -> 0.52 cm (1.29x; seed 1, 600 frames; seeds
+    # 2-5 1.17, 1.26, 0.93, 1.16x). Before the first sightings weighed both solutions and the
+    # rejected observations were taken back at the end, 0.46 -> 0.80 cm (1.76x)
     _, corners_clean = run(corridors["clean"], "isam2")
     report, corners_faulty = run(corridors["ids_flips"], "isam2")
-    assert corners_clean < 0.5 * clean and corners_faulty < clean and corners_faulty < 2.0 * corners_clean
+    assert corners_faulty < 1.5 * corners_clean, (corners_faulty, corners_clean)
     rej = report["counts"]["rejected"]
     assert rej["gate_chi2"] > 20 and rej["same_place_as_other_tag"] > 10
     assert report["ambiguity"]["switched"] > 20  # flipped poses taken as their other solution
+    assert report["gate"]["readmitted"] > 20  # rejected as they came, agreeing with the end
+    # the pose-factor graph: measured 2.05 -> 2.06 cm; the corners' clean map is 5x better
+    _, clean = run(corridors["clean"], "isam2", "backend.factor_model=pose")
+    _, faulty = run(corridors["ids_flips"], "isam2", "backend.factor_model=pose")
+    assert faulty < 1.5 * clean and corners_clean < 0.5 * clean, (faulty, clean, corners_clean)
     _, chain_clean = run(corridors["clean"], "chain")
     _, chain_faulty = run(corridors["ids_flips"], "chain")
     assert chain_faulty > 2.0 * chain_clean  # the paper's chain takes every sighting as it comes
+
+
+def test_misread_ids_of_a_bigger_tag_are_caught_in_a_hand_held_room(tmp_path):
+    # the room's south wall has 0.24 m tags, the others 0.20 m: a south tag read as another id
+    # is solved 17 % short, too far from its own place for the "where a mapped tag is" check
+    # (seen: such a quad seen once placed tag 138 4.7 m off at the end and skewed the map,
+    # 0.80 -> 126 cm); that check now scales the quad to each candidate's size
+    clean = simulate("room", tmp_path / "clean", seed=3, frames=80, detections_only=True)
+    faulty = simulate("room", tmp_path / "faulty", seed=3, frames=80, detections_only=True,
+                      faults="wrong_id=0.05,flip=0.10")
+    r_clean = optimize(read_sequence(clean), load_config("room"))
+    r = optimize(read_sequence(faulty), load_config("room"))
+    err, err_clean = (x.report["groundtruth"]["tag_map"]["position_rmse_m"] for x in (r, r_clean))
+    assert err < 1.5 * err_clean, (err, err_clean)  # measured 0.82 against 0.80 cm
+    assert r.report["counts"]["rejected"]["same_place_as_other_tag"] >= 3
 
 
 def test_a_moved_tag_is_flagged_with_the_frame_it_moved_and_kept_out_of_the_map(corridors):

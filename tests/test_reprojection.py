@@ -227,10 +227,51 @@ def test_marginals_of_a_gaussian_graph_are_the_inverse_hessian_blocks():
     assert np.allclose(m.marginalCovariance(k1), C[6:, 6:], atol=1e-9)
 
 
-def test_a_tag_settled_in_its_mirror_pose_is_turned_over(tmp_path):
-    # room, seed 7: tag 117 (small and frontal in its views) fits its corners about as well in
-    # both planar poses and settled 24 degrees off, its marginal claiming half a degree (NEES
-    # 2400); the mirror check turns it over (rotation RMSE of the map 3.5 -> 0.37 deg, measured)
+def test_a_tag_settled_in_its_mirror_pose_is_turned_over():
+    # a far, small tag fits its corners about as well in both planar poses, so the map can
+    # settle in the wrong one and nothing pulls it out (seen: a room tag 24 degrees off with 68
+    # detections, its marginal claiming half a degree); the mirror check turns it back
+    from tagslam.backends.reprojection import _Problem, _turn_mirrored_tags
+
+    cam = camera()
+    tags = {3: make_T(R_WALL, [0.0, 1.5, 0.4]), 4: make_T(R_WALL, [0.6, 2.5, 0.45])}  # 4: farther
+    traj = {f: make_T(rot_z(0.02 * np.sin(f)), [0.05 * f, 0.0, 0.0]) for f in range(12)}
+    frames = observe(tags, traj, cam, sigma_px=0.05)
+    cfg = load_config("default", overrides=["backend.name=batch", "backend.factor_model=pose"])
+    b = make_backend(cfg, SPEC)
+    for fi in frames:
+        b.add_frame(fi)
+    b.finish()
+    obs = [o for fi in frames for o in fi.observations]
+    far = [o for o in obs if o.tag_id == 4 and o.T_robot_tag_alt is not None]
+    assert len(far) >= 6
+    values = gtsam.Values(b._initial)
+    T_anchor = inv_T(tags[b._builder.anchor_tag])
+    for f, T in traj.items():
+        values.update(gtsam.symbol("x", f), gtsam.Pose3(T_anchor @ T))
+    values.update(gtsam.symbol("l", 3), gtsam.Pose3(T_anchor @ tags[3]))
+    o = far[0]  # tag 4 where one view's other solution puts it
+    mirrored = T_anchor @ traj[o.frame] @ o.T_robot_tag_alt
+    values.update(gtsam.symbol("l", 4), gtsam.Pose3(mirrored))
+    kept, cs, _ = split_graph(b._graph, obs, {"cam0": cam})
+    prob = _Problem(kept, cs, 0.05, "huber", 1.345)  # whitened by the noise the corners have
+    out = _turn_mirrored_tags(prob, values)
+    assert out is not None and out[1] == [4]
+    T = out[0].atPose3(gtsam.symbol("l", 4)).matrix()
+    from tagslam.geometry import rotation_angle
+
+    truth = T_anchor @ tags[4]
+    assert np.degrees(rotation_angle(T[:3, :3].T @ truth[:3, :3])) < 1.0
+    assert np.degrees(rotation_angle(mirrored[:3, :3].T @ truth[:3, :3])) > 5.0
+    # where it already is right, nothing is turned
+    values.update(gtsam.symbol("l", 4), gtsam.Pose3(truth))
+    assert _turn_mirrored_tags(prob, values) is None
+
+
+def test_the_room_that_settled_a_tag_in_its_mirror_now_maps_right(tmp_path):
+    # room, seed 7: tag 117 (small and frontal in its views) once settled 24 degrees off (NEES
+    # 2400); first sightings now weigh both solutions (backends/gate.py), and it enters right
+    # (measured: map rotation max 0.69 deg, tag NEES mean 3.6)
     from tagslam.config import load_config
     from tagslam.pipeline import optimize
     from tagslam.sequence import read_sequence
@@ -238,6 +279,5 @@ def test_a_tag_settled_in_its_mirror_pose_is_turned_over(tmp_path):
 
     seq = read_sequence(simulate("room", tmp_path / "room", seed=7, frames=600, detections_only=True))
     r = optimize(seq, load_config("default"))
-    assert 117 in r.report["polish"]["corner_refinement"]["tags_mirrored"]
     tm = r.report["groundtruth"]["tag_map"]
     assert tm["rotation_max_deg"] < 3.0 and r.report["groundtruth"]["tag_nees"]["mean"] < 12.0

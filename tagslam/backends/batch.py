@@ -115,6 +115,10 @@ class BatchBackend:
                 result = self._solve()
             # a redescending kernel, from the converged estimate (after turned_over, which
             # rebuilds factors with the building kernel)
+            if self._builder.readmitted(self._graph, result):
+                # observations the gate rejected as they came, taken back: solved with them
+                self._initial = result
+                result = self._solve()
             final = with_final_kernels(self._graph, self._cfg.backend)
             if final is not self._graph:
                 self._graph, self._initial = final, result

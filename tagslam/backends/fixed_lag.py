@@ -16,7 +16,7 @@ import numpy as np
 from ..config import Config
 from ..geometry import adjoint, inv_T, mean_pose, sigmas_rot_trans
 from ..records import Observation, TagEstimate
-from .gate import Hypothesis, Sighting, agreeing_sightings, consensus, robot_from_tag, tag_from_robot
+from .gate import Hypothesis, Sighting, agreeing_sightings, consensus, robot_from_tag, sighting_of
 from .graph import REDESCENDING, X, building_kernel, covariance_of, explain_gtsam_error, noise_from_covariance, odometry_noise, pose3, robust
 
 log = logging.getLogger(__name__)
@@ -177,10 +177,7 @@ class Localizer:
         return self.out.T_world_robot[self._last[0]]  # type: ignore[index]
 
     def _sight(self, o: Observation, frame: int, T_world_robot: np.ndarray) -> None:
-        cands = [tag_from_robot(T_world_robot, self._C_last, o.T_robot_tag, o.covariance)]
-        if o.T_cam_tag_alt is not None and o.covariance_alt is not None:
-            cands.append(tag_from_robot(T_world_robot, self._C_last, o.T_robot_tag_alt, o.covariance_alt))  # type: ignore[arg-type]
-        self._sightings.setdefault(o.tag_id, []).append(Sighting(frame, tuple(cands), o.ambiguous))
+        self._sightings.setdefault(o.tag_id, []).append(sighting_of(o, frame, T_world_robot, self._C_last))
 
     def finish(self, sizes: dict[int, float], family: str) -> Localized:
         """The tags not in the map, and with ``localize.add_new_tags`` those placed."""

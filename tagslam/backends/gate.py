@@ -9,8 +9,9 @@ Every quantity is a pose with a 6x6 covariance in its right tangent, [rot; trans
   Mahalanobis distance of their difference below the chi-square threshold, 6 dof); the
   observations outside it are rejected by the chi-square gate.
 * A tag not in the map yet gives a **tag-pose hypothesis** ``T_world_tag = T_world_robot M``
-  per sighting; :func:`agreeing_sightings` finds sightings that agree, so that one bad first
-  sighting (a wrong id, a flipped pose) cannot place a tag.
+  per solution of each sighting; :func:`agreeing_sightings` finds sightings that agree, and
+  :func:`placing_sightings` says when they may place the tag, so that one bad first sighting (a
+  wrong id, a flipped pose) cannot.
 
 Covariances carried (first order; ``Ad`` is :func:`tagslam.geometry.adjoint`):
 
@@ -23,10 +24,14 @@ Covariances carried (first order; ``Ad`` is :func:`tagslam.geometry.adjoint`):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..geometry import adjoint, inv_T, inv_T_batch, rotation_angle, se3_log, se3_log_batch
+
+if TYPE_CHECKING:
+    from ..records import Observation
 
 
 @dataclass(frozen=True)
@@ -157,10 +162,16 @@ def consensus(
     if len(reps) > 1:
         odo_sets = [i for i in reps if sup[i][1]]
         tag_sets = [i for i in reps if not sup[i][1]]
-        if len(tag_sets) == 1 and len(odo_sets) == 1 and not set(sup[tag_sets[0]][0]) & set(sup[odo_sets[0]][0]):
-            t, o = tag_sets[0], odo_sets[0]
-            slip = within_slip(hyps[t].T_world_robot, hyps[o].T_world_robot, max_slip_m, max_slip_deg)
-            reps = [t if slip else o]
+        observed = {frozenset(sup[i][0]) for i in tag_sets}
+        if len(odo_sets) == 1 and len(observed) == 1 and not next(iter(observed)) & set(sup[odo_sets[0]][0]):
+            # the same tags (one set, or its observations solved two ways) against odometry
+            o = odo_sets[0]
+            near = [t for t in tag_sets if within_slip(hyps[t].T_world_robot, hyps[o].T_world_robot, max_slip_m, max_slip_deg)]
+            if near:
+                zeros_of = lambda i: sum(1 for v in sup[i][0].values() if v == 0) if prefer_best else 0  # noqa: E731
+                reps = [min(near, key=lambda t: (-zeros_of(t), D[t, o]))]
+            else:
+                reps = [o]
         else:
             # as many sources one way as another (often the same tags, solved two ways): the
             # set with more best-fitting solutions (if ``prefer_best``), then the more coherent
@@ -186,18 +197,76 @@ def consensus(
 
 @dataclass(frozen=True)
 class Sighting:
-    """A tag not in the map yet, seen from a placed frame: its candidate tag poses (the
-    measurement's, and the other IPPE solution's for an ambiguous one)."""
+    """A tag not in the map yet, seen from a placed frame: its candidate tag poses, one per
+    IPPE solution the observation has (the best-fitting first), and how much worse each fits
+    the detected corners than the best (``misfit``: the excess sum of squared corner errors,
+    px^2; 0 for the best). ``ambiguous``: the observation was flagged so
+    (``observation.ambiguity_ratio``)."""
 
     frame: int
     candidates: tuple[tuple[np.ndarray, np.ndarray], ...]  # (T_world_tag, covariance) per solution
     ambiguous: bool
+    misfit: tuple[float, ...] = ()
+
+
+def sighting_of(
+    o: "Observation", frame: int, T_world_robot: np.ndarray, C_robot: np.ndarray, both: bool = True
+) -> Sighting:
+    """The :class:`Sighting` of a tag not in the map that ``o`` makes from a placed robot pose:
+    its measured solution's tag pose and, with ``both`` (and where it has one), the other's."""
+    cands = [tag_from_robot(T_world_robot, C_robot, o.T_robot_tag, o.covariance)]
+    misfit = [0.0]
+    if both and o.T_robot_tag_alt is not None and o.covariance_alt is not None:
+        cands.append(tag_from_robot(T_world_robot, C_robot, o.T_robot_tag_alt, o.covariance_alt))
+        misfit.append(4.0 * (o.reprojection_error_alt_px**2 - o.reprojection_error_px**2))
+    return Sighting(frame, tuple(cands), o.ambiguous, tuple(misfit))
 
 
 def agreeing_sightings(sightings: list[Sighting], chi2: float) -> list[tuple[int, int]] | None:
     """The sightings that agree on one tag pose, as ``[(sighting, solution), ...]`` with the
-    reference first, or None while no two do (two cameras of one frame are two sightings)."""
-    best: tuple[tuple[int, int, float], list[tuple[int, int]]] | None = None
+    reference first, or None while no two do (two cameras of one frame are two sightings).
+
+    Every solution of every sighting is tried as the reference. The wrong solutions of nearby
+    views agree with each other too (the mirror pose moves little between them), so of the
+    largest agreeing sets the one whose chosen solutions fit their corners best wins (least
+    summed ``misfit``).
+    """
+    sets = _agreeing_sets(sightings, chi2)
+    return max(sets, key=lambda s: s[0])[1] if sets else None
+
+
+def placing_sightings(
+    sightings: list[Sighting], chi2: float, need: int, misfit_tol: float = 0.0
+) -> list[tuple[int, int]] | None:
+    """The agreeing set (:func:`agreeing_sightings`) that may place a new tag, or None while
+    none may yet. It must hold ``need`` sightings (two if one is flagged ambiguous) that agree
+    *decisively* (:func:`decides`): the other solutions may join a set, not make one. A flipped
+    sighting and a clean one agree on the mirror as well as on the truth (the clean view's other
+    solution is the mirror), and only another view tells which.
+    """
+    sets = _agreeing_sets(sightings, chi2)
+    if not sets:
+        return None
+    members = max(sets, key=lambda s: s[0])[1]
+    n = sum(1 for k, b in members if decides(sightings[k], b, misfit_tol))
+    if n < max(need, 2 if any(sightings[k].ambiguous for k, _ in members) else 1):
+        return None
+    return members
+
+
+def decides(s: Sighting, solution: int, misfit_tol: float) -> bool:
+    """Whether ``s`` agreeing by ``solution`` is evidence for that pose: its best-fitting
+    solution, a flagged ambiguous sighting, or one whose two solutions fit its corners alike
+    (``misfit`` within ``misfit_tol``, px^2: the excess of the other is within the noise)."""
+    return solution == 0 or s.ambiguous or _misfit(s, solution) <= misfit_tol
+
+
+def _agreeing_sets(
+    sightings: list[Sighting], chi2: float
+) -> list[tuple[tuple[int, float, float], list[tuple[int, int]], np.ndarray, np.ndarray]]:
+    """For each solution of each sighting as the reference: (rank key, members, its pose and
+    covariance), where it gathers two or more sightings."""
+    out = []
     for i, si in enumerate(sightings):
         for a, (T_a, C_a) in enumerate(si.candidates):
             members = [(i, a)]
@@ -210,9 +279,12 @@ def agreeing_sightings(sightings: list[Sighting], chi2: float) -> list[tuple[int
                     members.append((j, k))
             if len(members) < 2:
                 continue
-            # the wrong solutions of nearby views can agree too: then the set taking more
-            # best-fitting solutions
-            key = (len(members), sum(1 for _, b in members if b == 0), -float(np.trace(C_a[3:, 3:])))
-            if best is None or key > best[0]:
-                best = (key, members)
-    return None if best is None else best[1]
+            misfit = sum(_misfit(sightings[m], b) for m, b in members)
+            out.append(((len(members), -misfit, -float(np.trace(C_a[3:, 3:]))), members, T_a, C_a))
+    return out
+
+
+def _misfit(s: Sighting, solution: int) -> float:
+    if solution < len(s.misfit):
+        return s.misfit[solution]
+    return 0.0 if solution == 0 else 1.0  # unknown: the other solution counts as fitting worse

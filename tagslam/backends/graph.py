@@ -32,7 +32,7 @@ from ..errors import GraphError
 from ..geometry import adjoint, inv_T, rotation_angle, sigmas_rot_trans
 from ..records import Estimates, Observation, TagEstimate, TagSpec
 from .base import FrameInput, anchor_pose, pick_anchor
-from .gate import Consensus, Hypothesis, Sighting, agreeing_sightings, consensus, robot_from_tag, tag_from_robot
+from .gate import Consensus, Hypothesis, Sighting, consensus, decides, placing_sightings, robot_from_tag, sighting_of
 
 log = logging.getLogger(__name__)
 
@@ -239,6 +239,7 @@ class GraphBuilder:
         self._tag_cov: dict[int, tuple[int, np.ndarray]] = {}  # tag -> (frames placed when computed, cov)
         self._C_tag_init: dict[int, np.ndarray] = {}  # a tag's covariance carried from where it was placed
         self._gate_rejects: dict[int, list[tuple[int, np.ndarray]]] = {}  # tag -> (frame, implied T_world_tag)
+        self._rejected_obs: list[tuple[Observation, str]] = []  # observations of map tags rejected, and why
         self._accepted_frames: dict[int, list[int]] = {}
         self._recent_ids: list[set[int]] = []  # tag ids of the last frames before the anchor
         self._p_init: dict[int, np.ndarray] = {}  # where each tag of the map was first placed
@@ -247,6 +248,9 @@ class GraphBuilder:
         self._gate_on = b.gate_chi2 > 0
         self._chi2 = b.gate_chi2 if self._gate_on else float("inf")
         self._floor = np.diag([b.gate_min_sigma_rot**2] * 3 + [b.gate_min_sigma_trans**2] * 3)
+        # two solutions of a sighting fit alike when the excess of the other is within the
+        # corner noise (px^2 over the 4 corners; that sum's spread is 4 sigma^2)
+        self._misfit_tol = cfg.observation.pixel_sigma**2
 
     def _count(self, reason: str, n: int = 1) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + n
@@ -367,6 +371,7 @@ class GraphBuilder:
             self.gate["odometry_rejected"] += 1
             self._count("odometry_step_rejected")
         kept = self._gate_observations(in_map, agree, T_init, inp.frame)
+        kept, T_init = self._drop_misread_ids(kept, hyps, agree, T_init, estimate)
         if in_map and not kept:
             self.gate["frames_all_rejected"] += 1
 
@@ -463,10 +468,11 @@ class GraphBuilder:
 
     def _gate_observations(
         self, in_map: list[Observation], agree: Consensus | None, T_init: np.ndarray, frame: int
-    ) -> list[Observation]:
+    ) -> list[tuple[int, Observation]]:
         """The observations of map tags that agree with the frame's robot pose, each as the
-        solution that agrees (the other IPPE solution if that one does: counted as switched).
-        The others are rejected (``gate_chi2``) and remembered, to tell a moved tag."""
+        solution that agrees (the other IPPE solution if that one does: counted as switched),
+        with its index in ``in_map``. The others are rejected (``gate_chi2``) and remembered, to
+        tell a moved tag."""
         kept = []
         for i, o in enumerate(in_map):
             self.gate["checked"] += 1
@@ -478,18 +484,65 @@ class GraphBuilder:
                     o = o.flipped()
                 elif o.ambiguous:
                     self.ambiguity["kept_best"] += 1
-                kept.append(o)
+                kept.append((i, o))
                 self._accepted_frames.setdefault(o.tag_id, []).append(frame)
                 continue
             if o.ambiguous:
                 self.ambiguity["unresolved"] += 1
                 self._count("ambiguous_unresolved")
+                self._rejected_obs.append((o, "ambiguous_unresolved"))
                 continue
             self.gate["rejected"] += 1
             self._count("gate_chi2")
             self._gate_rejects.setdefault(o.tag_id, []).append((frame, T_init @ o.T_robot_tag))
+            self._rejected_obs.append((o, "gate_chi2"))
             log.debug("frame %d, tag %d: observation rejected by the chi-square gate", frame, o.tag_id)
         return kept
+
+    def _drop_misread_ids(
+        self,
+        kept: list[tuple[int, Observation]],
+        hyps: list[Hypothesis],
+        agree: Consensus | None,
+        T_init: np.ndarray,
+        estimate: Callable[[int], np.ndarray],
+    ) -> tuple[list[Observation], np.ndarray]:
+        """``kept`` (``(index in the frame, observation)``) without the observations that are
+        another map tag misread: placed from the frame's best-constrained *other* agreeing
+        source, the quad is where a different tag of the map is (within half a tag) and a tag or
+        more from its own id's place. The gate alone misses these where the map has drifted: the
+        tags' marginals then span decimetres, though neighbours are known to centimetres
+        relative to each other (seen: a neighbour's quad read as tag 4 passing the gate 65 cm
+        before a loop closed, 670 px off after). Returns the observations kept and the robot
+        pose (re-placed if it came from one dropped)."""
+        if agree is None or not kept or not self._gate_on:
+            return [o for _, o in kept], T_init
+        members = [j for j, h in enumerate(hyps) if (h.tag_id is None and agree.odometry)
+                   or (h.tag_id is not None and agree.solutions.get(h.index) == h.solution)]
+
+        def best_of(js: list[int]) -> int:
+            return min(js, key=lambda j: float(np.trace(hyps[j].covariance[3:, 3:])))
+
+        out, dropped = [], set()
+        for i, o in kept:
+            others = [j for j in members if hyps[j].tag_id is None or hyps[j].index != i]
+            if others:
+                T_world_robot = hyps[best_of(others)].T_world_robot
+                p = (T_world_robot @ o.T_robot_tag)[:3, 3]
+                other = self._tag_at(p, o.tag_size, estimate, _camera_in_world(T_world_robot, o))
+                own = float(np.linalg.norm(self._tag_estimate(o.tag_id, estimate)[:3, 3] - p))
+                if other is not None and other != o.tag_id and own > max(o.tag_size, self.tagspec.size_of(o.tag_id)):
+                    self._count("same_place_as_other_tag")
+                    self.gate["rejected"] += 1
+                    dropped.add(i)
+                    log.debug("frame %d: tag %d seen where tag %d is: a misread id, rejected", o.frame, o.tag_id, other)
+                    continue
+            out.append(o)
+        if dropped and 0 <= agree.best < len(hyps) and hyps[agree.best].tag_id is not None and hyps[agree.best].index in dropped:
+            rest = [j for j in members if hyps[j].tag_id is None or hyps[j].index not in dropped]
+            if rest:
+                T_init = hyps[best_of(rest)].T_world_robot
+        return out, T_init
 
     def _add_observation(self, graph: gtsam.NonlinearFactorGraph, o: Observation) -> None:
         self.used_observations.append(o)
@@ -515,31 +568,33 @@ class GraphBuilder:
         added = []
         need = self.cfg.backend.new_tag_sightings
         for o in new:
-            cands = [tag_from_robot(T_init, C_init, o.T_robot_tag, o.covariance)]
-            other = self._tag_at(cands[0][0][:3, 3], o.tag_size, estimate) if self._gate_on else None
+            # both IPPE solutions, as the gate of map tags does: a far view's best one can be the
+            # mirror (seen: a clean first sighting 97 degrees off, 0.70 px against 0.90)
+            sighting = sighting_of(o, frame, T_init, C_init, both=o.ambiguous or self._gate_on)
+            other = (self._tag_at(sighting.candidates[0][0][:3, 3], o.tag_size, estimate, _camera_in_world(T_init, o))
+                     if self._gate_on else None)
             if other is not None:  # where a tag of the map is: a wrong id
                 self._count("same_place_as_other_tag")
                 self.gate["first_sightings_rejected"] += 1
                 log.debug("frame %d: tag %d seen where tag %d is: rejected", frame, o.tag_id, other)
                 continue
-            if o.ambiguous:
-                self.ambiguity["ambiguous"] += 1
-                cands.append(tag_from_robot(T_init, C_init, o.T_robot_tag_alt, o.covariance_alt))  # type: ignore[arg-type]
-            self.probation.setdefault(o.tag_id, []).append((o, Sighting(frame, tuple(cands), o.ambiguous)))
+            self.ambiguity["ambiguous"] += int(o.ambiguous)
+            self.probation.setdefault(o.tag_id, []).append((o, sighting))
         for tid in sorted({o.tag_id for o in new} & set(self.probation)):
             entries = self.probation[tid]
             sightings = [s for _, s in entries]
             if need == 1 and not any(s.ambiguous for s in sightings):
                 members = [(len(entries) - 1, 0)]
             else:
-                members = agreeing_sightings(sightings, self._chi2)
-                if members is None or len(members) < max(need, 2 if any(sightings[k].ambiguous for k, _ in members) else 1):
+                members = placing_sightings(sightings, self._chi2, need, self._misfit_tol)
+                if members is None:
                     if len(entries) > PROBATION_MAX:
                         self._count("first_sighting_rejected", len(entries) - PROBATION_MAX)
                         self.gate["first_sightings_rejected"] += len(entries) - PROBATION_MAX
                         del entries[: len(entries) - PROBATION_MAX]
                     continue
-            ref, sol = members[0]
+            # placed from a sighting by its best-fitting solution (or a flagged one): those decide
+            ref, sol = next(((k, b) for k, b in members if decides(sightings[k], b, self._misfit_tol)), members[0])
             T_tag, C_tag = sightings[ref].candidates[sol]
             values.insert(L(tid), pose3(T_tag))
             self.tags_in_graph.add(tid)
@@ -551,27 +606,42 @@ class GraphBuilder:
                 self.gate["new_tags_confirmed"] += 1
             chosen = {k: s for k, s in members}
             for k, (o, s) in enumerate(entries):
-                if k not in chosen:
+                if k not in chosen or not decides(s, chosen[k], self._misfit_tol):
+                    # disagreeing, or agreeing only by the solution that fits its corners worse (a
+                    # misread id can, seen: a loop tag then pulled 27 m off): held back, to be
+                    # taken back at the end if the final map agrees with it (readmitted)
                     self._count("first_sighting_rejected")
                     self.gate["first_sightings_rejected"] += 1
+                    self._rejected_obs.append((o, "first_sighting_rejected"))
                     continue
-                if s.ambiguous:
-                    self.ambiguity["switched" if chosen[k] else "kept_best"] += 1
-                    self.ambiguity["resolved_later"] += 1
+                if chosen[k]:
+                    self.ambiguity["switched"] += 1
+                elif s.ambiguous:
+                    self.ambiguity["kept_best"] += 1
+                self.ambiguity["resolved_later"] += int(s.ambiguous)
                 self._add_observation(graph, o.flipped() if chosen[k] else o)
                 self._accepted_frames.setdefault(tid, []).append(s.frame)
             del self.probation[tid]
         return added
 
-    def _tag_at(self, p_world: np.ndarray, size: float, estimate: Callable[[int], np.ndarray]) -> int | None:
+    def _tag_at(
+        self, p_world: np.ndarray, size: float, estimate: Callable[[int], np.ndarray], camera: np.ndarray | None = None
+    ) -> int | None:
         """A tag of the map whose centre is within half a tag of ``p_world``, if any (the
-        candidates are those first placed within a metre, then checked at their estimates)."""
+        candidates are those first placed within a metre, then checked at their estimates).
+
+        ``p_world`` is where a quad read as a tag of edge ``size`` puts it; with ``camera`` (the
+        camera's position, world) it is scaled along the line of sight to each candidate's own
+        size first: a misread quad of a bigger tag is solved that much closer (seen: a 0.24 m tag
+        read as a 0.20 m one, 41 cm short, which then placed a tag 4.5 m from where it is)."""
         if not self._p_init:
             return None
         ids = list(self._p_init)
-        near = np.linalg.norm(np.array([self._p_init[t] for t in ids]) - p_world, axis=1) < NEAR_M
-        for tid in (t for t, ok in zip(ids, near) if ok):
-            if np.linalg.norm(self._tag_estimate(tid, estimate)[:3, 3] - p_world) < 0.5 * max(size, self.tagspec.size_of(tid)):
+        for tid in ids:
+            q = p_world if camera is None or not size > 0 else camera + (p_world - camera) * (self.tagspec.size_of(tid) / size)
+            if np.linalg.norm(self._p_init[tid] - q) >= NEAR_M:
+                continue
+            if np.linalg.norm(self._tag_estimate(tid, estimate)[:3, 3] - q) < 0.5 * max(size, self.tagspec.size_of(tid)):
                 return tid
         return None
 
@@ -594,7 +664,9 @@ class GraphBuilder:
                 continue
             o, s = min(entries, key=lambda e: float(np.trace(e[1].candidates[0][1][3:, 3:])))
             T_tag, C_tag = s.candidates[0]
-            other = self._tag_at(T_tag[:3, 3], o.tag_size, estimate) if self._gate_on else None
+            T_world_robot = estimate(X(s.frame))  # the frame as it is now, as the map is
+            p = (T_world_robot @ o.T_robot_tag)[:3, 3]
+            other = self._tag_at(p, o.tag_size, estimate, _camera_in_world(T_world_robot, o)) if self._gate_on else None
             if other is not None:  # where a tag of the map is now: a wrong id
                 self._count("same_place_as_other_tag", len(entries))
                 self.gate["first_sightings_rejected"] += len(entries)
@@ -696,6 +768,61 @@ class GraphBuilder:
         log.info("tag(s) %s turned over: most of their observations fit the other IPPE solution", ", ".join(map(str, turn)))
         return out, new_values, turn
 
+    def readmitted(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> int:
+        """Observations rejected as they came (``gate_chi2``, ``ambiguous_unresolved``,
+        ``first_sighting_rejected``) that agree with the estimate ``values`` of the whole run,
+        added to ``graph``; returns how many.
+
+        The gate judges each observation against the map of that moment. A tag that entered the
+        map wrong (its first views flipped alike) and was corrected later (:meth:`turned_over`,
+        the sightings that followed) had its good observations rejected meanwhile: seen, 40 of a
+        corridor tag's 65, weakening the chain of tags there. Each is taken back, as the solution
+        that agrees, when its factor's squared Mahalanobis residual at ``values`` is below the
+        gate's threshold under the observation's covariance alone (the estimate's own
+        uncertainty left out: stricter than the live gate). A moved tag's or a second tag's
+        sightings disagree with the map place and stay out.
+        """
+        if not self._gate_on or not self._rejected_obs:
+            return 0
+        keep: list[tuple[Observation, str]] = []
+        back: list[tuple[Observation, str]] = []
+        for o, reason in self._rejected_obs:
+            if not (values.exists(X(o.frame)) and values.exists(L(o.tag_id))):
+                keep.append((o, reason))
+                continue
+            T_robot_tag = inv_T(values.atPose3(X(o.frame)).matrix()) @ values.atPose3(L(o.tag_id)).matrix()
+            sols = [(o, o.covariance)]
+            if o.T_robot_tag_alt is not None and o.covariance_alt is not None:
+                sols.append((o.flipped(), o.covariance_alt))
+            d2 = [_residual2(T_robot_tag, s.T_robot_tag, C + self._floor) for s, C in sols]
+            k = int(np.argmin(d2))
+            if d2[k] < self._chi2:
+                back.append((sols[k][0], reason))
+                if k == 1:
+                    self.ambiguity["switched"] += 1
+            else:
+                keep.append((o, reason))
+        if not back:
+            return 0
+        self._rejected_obs = keep
+        gone = {(o.frame, o.tag_id) for o, _ in back}
+        for tid in {t for _, t in gone}:
+            self._gate_rejects[tid] = [(f, T) for f, T in self._gate_rejects.get(tid, []) if (f, tid) not in gone]
+        for o, reason in back:
+            self._count(reason, -1)
+            if reason == "gate_chi2":
+                self.gate["rejected"] -= 1
+            elif reason == "first_sighting_rejected":
+                self.gate["first_sightings_rejected"] -= 1
+            else:
+                self.ambiguity["unresolved"] -= 1
+            self._add_observation(graph, o)
+            self._accepted_frames.setdefault(o.tag_id, []).append(o.frame)
+        self.rejected = {k: v for k, v in self.rejected.items() if v}
+        self.gate["readmitted"] = self.gate.get("readmitted", 0) + len(back)
+        log.info("%d observation(s) rejected as they came agree with the final estimate: taken back", len(back))
+        return len(back)
+
     def suspects(self, values: gtsam.Values) -> list[Suspect]:
         """Tags whose gate-rejected sightings agree with each other on a place away from the
         map's: ``moved`` when the map place is not seen again after it, else ``duplicate_id``."""
@@ -783,6 +910,22 @@ class GraphBuilder:
                 for s in self.suspects(values)
             ],
         )
+
+
+def _camera_in_world(T_world_robot: np.ndarray, o: Observation) -> np.ndarray:
+    """Where the camera that made ``o`` was (world), from the robot pose."""
+    return (T_world_robot @ o.T_robot_tag @ inv_T(o.T_cam_tag))[:3, 3]
+
+
+def _residual2(T_robot_tag_est: np.ndarray, T_robot_tag_meas: np.ndarray, C: np.ndarray) -> float:
+    """Squared Mahalanobis norm of a between factor's residual ``Log(M^-1 T_est)`` under ``C``."""
+    from ..geometry import se3_log
+
+    e = se3_log(inv_T(T_robot_tag_meas) @ T_robot_tag_est)
+    try:
+        return float(e @ np.linalg.solve(C, e))
+    except np.linalg.LinAlgError:
+        return float("inf")
 
 
 def safe_marginal(fn: Callable[[int], np.ndarray], key: int, what: str) -> np.ndarray | None:

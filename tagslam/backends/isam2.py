@@ -175,6 +175,16 @@ class ISAM2Backend:
             except RuntimeError as exc:
                 log.warning("final polish failed (%s): keeping the iSAM2 estimate", explain_gtsam_error(exc))
                 polished, after = None, None
+            if polished is not None and self._builder.readmitted(self._all_factors, polished):
+                # observations the live gate rejected, taken back: solved once more with them
+                self._all_factors = with_final_kernels(self._all_factors, b)
+                error = float(self._all_factors.error(values))
+                try:
+                    polished = gtsam.LevenbergMarquardtOptimizer(self._all_factors, polished, params).optimize()
+                    after = float(self._all_factors.error(polished))
+                except RuntimeError as exc:
+                    log.warning("final polish failed (%s): keeping the iSAM2 estimate", explain_gtsam_error(exc))
+                    polished, after = None, None
             if polished is not None and after < float(self._all_factors.error(values)):
                 shift = max(
                     (float(np.linalg.norm(polished.atPose3(L(t)).translation() - values.atPose3(L(t)).translation()))

@@ -410,6 +410,9 @@ def _levenberg_marquardt(
 
 MIRROR_MIN_DETECTIONS = 6
 MIRROR_MIN_DEG = 5.0
+# how much better (whitened cost, a log-likelihood ratio) the mirror must fit to turn a tag: a
+# frontal tag fits both poses alike, and a gain of 0.1 turned a dozen loop tags for nothing
+MIRROR_MIN_GAIN = 5.0
 _MIRROR_GN_STEPS = 5
 
 
@@ -423,7 +426,8 @@ def _turn_mirrored_tags(prob: "_Problem", values: gtsam.Values) -> tuple[gtsam.V
     ``MIRROR_MIN_DETECTIONS`` or more, the mirror is the mean of the tag poses its detections'
     *other* IPPE solutions give from the robot poses found (the one farther from the tag's
     estimate); the tag alone is refined there by Gauss-Newton on its corners, robot poses held,
-    and it is turned over when that fits its corners better than where it is.
+    and it is turned over when that fits its corners better than where it is by
+    ``MIRROR_MIN_GAIN``.
     """
     from ..geometry import mean_pose, retract, rotation_angle
 
@@ -458,7 +462,7 @@ def _turn_mirrored_tags(prob: "_Problem", values: gtsam.Values) -> tuple[gtsam.V
         for _ in range(_MIRROR_GN_STEPS):
             M = _tag_step(prob, sub, T_x[idx], M, retract)
         there = _tag_cost(prob, sub, T_x[idx], M)
-        if there < here:
+        if there < here - MIRROR_MIN_GAIN:
             if out is None:
                 out = gtsam.Values(values)
             out.update(int(key), gtsam.Pose3(M))

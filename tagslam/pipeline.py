@@ -161,7 +161,8 @@ def optimize(
                 ", ".join(map(str, est.unconfirmed_tags)),
                 cfg.backend.new_tag_sightings,
             )
-        disconnected = sorted(set(est.left_out_tags) - set(est.unconfirmed_tags))
+        duplicated = {int(s["tag"]) for s in est.suspects if s["kind"] == "duplicate_id"}  # type: ignore[call-overload]
+        disconnected = sorted(set(est.left_out_tags) - set(est.unconfirmed_tags) - duplicated)
         if disconnected:
             log.warning(
                 "tag(s) %s never co-visible with the anchored map (a disconnected component): left out",

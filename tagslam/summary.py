@@ -93,11 +93,13 @@ def format_summary(report: dict[str, Any]) -> str:
     for t in report.get("suspect_tags") or []:
         what = "one id on two physical tags" if t["kind"] == "duplicate_id" else f"moved at frame {t['frame']}"
         here, there = (", ".join(f"{x:.2f}" for x in t[k]) for k in ("map_position", "other_position"))
-        lines.append(f"tag {t['tag']}: {what}: map place ({here}), {t['sightings']} sightings at ({there}), rejected")
+        place, fate = ("first place", "left out of the map") if t["kind"] == "duplicate_id" else ("map place", "rejected")
+        lines.append(f"tag {t['tag']}: {what}: {place} ({here}), {t['sightings']} sightings at ({there}), {fate}")
+    duplicated = {t["tag"] for t in report.get("suspect_tags") or [] if t["kind"] == "duplicate_id"}
     unconfirmed = set(c.get("unconfirmed_tags") or [])
     if unconfirmed:
         lines.append("left out (too few agreeing sightings): tags " + ", ".join(map(str, sorted(unconfirmed))))
-    disconnected = [t for t in c.get("left_out_tags") or [] if t not in unconfirmed]
+    disconnected = [t for t in c.get("left_out_tags") or [] if t not in unconfirmed and t not in duplicated]
     if disconnected:
         lines.append("left out (not connected to the map): tags " + ", ".join(map(str, disconnected)))
     return "\n".join(lines)

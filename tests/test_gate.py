@@ -117,6 +117,7 @@ def corridors(tmp_path_factory) -> dict[str, Path]:
         "clean": None,
         "ids_flips": "wrong_id=0.05,flip=0.10",
         "moved": "moved_tag=1",
+        "duplicate": "duplicate_id=1",
         "slips": "odom_slip=3",
         "frames": "dup_in_frame=0.02,dark=0.02,drop=0.05",
     }
@@ -170,6 +171,20 @@ def test_a_moved_tag_is_flagged_with_the_frame_it_moved_and_kept_out_of_the_map(
     assert s["tag"] == fault["tag_id"] and s["kind"] == "moved" and abs(s["frame"] - fault["frame"]) <= 3
     _, clean = run(corridors["clean"], "isam2")
     assert err < 1.5 * clean
+
+
+def test_one_id_on_two_tags_is_reported_with_both_places_and_kept_out_of_the_map(corridors):
+    fault = next(f for f in json.loads((corridors["duplicate"] / "faults.json").read_text())["faults"]
+                 if f["kind"] == "duplicate_id")
+    r = optimize(read_sequence(corridors["duplicate"]), load_config("corridor"))
+    (s,) = r.report["suspect_tags"]
+    assert s["tag"] == fault["tag_id"] and s["kind"] == "duplicate_id"
+    assert np.linalg.norm(np.subtract(s["map_position"], s["other_position"])) > 2.0
+    # nobody can tell which of the two is "the" tag, nor could a robot seeing the id later
+    assert fault["tag_id"] not in r.estimates.tags and fault["tag_id"] in r.report["counts"]["left_out_tags"]
+    _, clean = run(corridors["clean"], "isam2")
+    err = r.report["groundtruth"]["tag_map"]["position_rmse_m"]
+    assert err < 1.5 * clean, (err, clean)  # measured 0.59 against 0.40 cm (the copy first: 124 cm)
 
 
 def test_odometry_slips_and_frame_faults_are_counted(corridors):

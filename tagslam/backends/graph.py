@@ -849,9 +849,9 @@ class GraphBuilder:
             out.append(Suspect(tid, kind, first, np.asarray(here), other, len(members)))
             log.warning(
                 "tag %d: %d sightings from frame %d on place it at (%.2f, %.2f, %.2f), %.2f m from its "
-                "map place (%.2f, %.2f, %.2f): %s; they were rejected",
+                "map place (%.2f, %.2f, %.2f): %s",
                 tid, len(members), first, *other, float(np.linalg.norm(other - here)), *here,
-                "one id on two tags" if kind == "duplicate_id" else "the tag moved",
+                "one id on two tags, left out of the map" if kind == "duplicate_id" else "the tag moved; they were rejected",
             )
         return out
 
@@ -864,8 +864,12 @@ class GraphBuilder:
         """The result; ``marginal(key, what)`` gives a variable's marginal covariance (None if
         there is none): every tag's, and the robot's at up to ``ROBOT_COVARIANCES`` frames spread
         over the run (for the robot-pose NEES; all of them would cost a marginal per frame)."""
+        suspects = self.suspects(values)
+        # one id on two physical tags: which is "the" tag nobody can tell, and a robot seeing the
+        # id later cannot know which it sees; the id stays out of the map (both places reported)
+        duplicated = {s.tag_id for s in suspects if s.kind == "duplicate_id"}
         tags: dict[int, TagEstimate] = {}
-        for tid in sorted(self.tags_in_graph):
+        for tid in sorted(self.tags_in_graph - duplicated):
             tags[tid] = TagEstimate(
                 tag_id=tid,
                 family=self.tagspec.family,
@@ -897,7 +901,7 @@ class GraphBuilder:
             T_world_robot=traj,
             graph_error=graph_error,
             rejected=dict(self.rejected),
-            left_out_tags=sorted(self.seen - self.tags_in_graph),
+            left_out_tags=sorted((self.seen - self.tags_in_graph) | duplicated),
             anchor_tag=self.anchor_tag,
             ambiguity=dict(self.ambiguity),
             gate=dict(self.gate),
@@ -907,7 +911,7 @@ class GraphBuilder:
                 {"tag": s.tag_id, "kind": s.kind, "frame": s.frame, "sightings": s.sightings,
                  "map_position": [round(float(x), 4) for x in s.map_position],
                  "other_position": [round(float(x), 4) for x in s.other_position]}
-                for s in self.suspects(values)
+                for s in suspects
             ],
         )
 

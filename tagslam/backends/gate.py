@@ -167,9 +167,12 @@ def consensus(
             # the same tags (one set, or its observations solved two ways) against odometry
             o = odo_sets[0]
             near = [t for t in tag_sets if within_slip(hyps[t].T_world_robot, hyps[o].T_world_robot, max_slip_m, max_slip_deg)]
-            if near:
-                zeros_of = lambda i: sum(1 for v in sup[i][0].values() if v == 0) if prefer_best else 0  # noqa: E731
-                reps = [min(near, key=lambda t: (-zeros_of(t), D[t, o]))]
+            if near:  # more best-fitting solutions (if prefer_best), then the nearer
+                def rank(t: int) -> tuple[int, float]:
+                    zeros = sum(1 for v in sup[t][0].values() if v == 0) if prefer_best else 0
+                    return -zeros, float(D[t, o])
+
+                reps = [min(near, key=rank)]
             else:
                 reps = [o]
         else:
@@ -232,7 +235,7 @@ def agreeing_sightings(sightings: list[Sighting], chi2: float) -> list[tuple[int
     summed ``misfit``).
     """
     sets = _agreeing_sets(sightings, chi2)
-    return max(sets, key=lambda s: s[0])[1] if sets else None
+    return max(sets, key=lambda s: s[0])[1] if sets else None  # the first of equal keys
 
 
 def placing_sightings(
@@ -244,10 +247,9 @@ def placing_sightings(
     sighting and a clean one agree on the mirror as well as on the truth (the clean view's other
     solution is the mirror), and only another view tells which.
     """
-    sets = _agreeing_sets(sightings, chi2)
-    if not sets:
+    members = agreeing_sightings(sightings, chi2)
+    if members is None:
         return None
-    members = max(sets, key=lambda s: s[0])[1]
     n = sum(1 for k, b in members if decides(sightings[k], b, misfit_tol))
     if n < max(need, 2 if any(sightings[k].ambiguous for k, _ in members) else 1):
         return None
@@ -261,11 +263,9 @@ def decides(s: Sighting, solution: int, misfit_tol: float) -> bool:
     return solution == 0 or s.ambiguous or _misfit(s, solution) <= misfit_tol
 
 
-def _agreeing_sets(
-    sightings: list[Sighting], chi2: float
-) -> list[tuple[tuple[int, float, float], list[tuple[int, int]], np.ndarray, np.ndarray]]:
-    """For each solution of each sighting as the reference: (rank key, members, its pose and
-    covariance), where it gathers two or more sightings."""
+def _agreeing_sets(sightings: list[Sighting], chi2: float) -> list[tuple[tuple[int, float, float], list[tuple[int, int]]]]:
+    """For each solution of each sighting as the reference that gathers two or more sightings:
+    (rank key: size, then least summed misfit, then the tighter reference; the members)."""
     out = []
     for i, si in enumerate(sightings):
         for a, (T_a, C_a) in enumerate(si.candidates):
@@ -280,7 +280,7 @@ def _agreeing_sets(
             if len(members) < 2:
                 continue
             misfit = sum(_misfit(sightings[m], b) for m, b in members)
-            out.append(((len(members), -misfit, -float(np.trace(C_a[3:, 3:]))), members, T_a, C_a))
+            out.append(((len(members), -misfit, -float(np.trace(C_a[3:, 3:]))), members))
     return out
 
 

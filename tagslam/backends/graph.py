@@ -29,7 +29,7 @@ import numpy as np
 
 from ..config import BackendConfig, Config, OdometryConfig
 from ..errors import GraphError
-from ..geometry import adjoint, inv_T, rotation_angle, sigmas_rot_trans
+from ..geometry import adjoint, inv_T, rotation_angle, se3_log, sigmas_rot_trans
 from ..records import Estimates, Observation, TagEstimate, TagSpec
 from .base import FrameInput, anchor_pose, pick_anchor
 from .gate import Consensus, Hypothesis, Sighting, consensus, decides, placing_sightings, robot_from_tag, sighting_of
@@ -637,11 +637,15 @@ class GraphBuilder:
         if not self._p_init:
             return None
         ids = list(self._p_init)
-        for tid in ids:
-            q = p_world if camera is None or not size > 0 else camera + (p_world - camera) * (self.tagspec.size_of(tid) / size)
-            if np.linalg.norm(self._p_init[tid] - q) >= NEAR_M:
-                continue
-            if np.linalg.norm(self._tag_estimate(tid, estimate)[:3, 3] - q) < 0.5 * max(size, self.tagspec.size_of(tid)):
+        P = np.array([self._p_init[t] for t in ids])
+        sizes = np.array([self.tagspec.size_of(t) for t in ids])
+        if camera is None or not size > 0:
+            Q = np.broadcast_to(p_world, P.shape)
+        else:
+            Q = camera + (p_world - camera) * (sizes / size)[:, None]
+        for k in np.flatnonzero(np.linalg.norm(P - Q, axis=1) < NEAR_M):
+            tid = ids[k]
+            if np.linalg.norm(self._tag_estimate(tid, estimate)[:3, 3] - Q[k]) < 0.5 * max(size, sizes[k]):
                 return tid
         return None
 
@@ -923,8 +927,6 @@ def _camera_in_world(T_world_robot: np.ndarray, o: Observation) -> np.ndarray:
 
 def _residual2(T_robot_tag_est: np.ndarray, T_robot_tag_meas: np.ndarray, C: np.ndarray) -> float:
     """Squared Mahalanobis norm of a between factor's residual ``Log(M^-1 T_est)`` under ``C``."""
-    from ..geometry import se3_log
-
     e = se3_log(inv_T(T_robot_tag_meas) @ T_robot_tag_est)
     try:
         return float(e @ np.linalg.solve(C, e))

@@ -153,7 +153,7 @@ def test_pytagmapper_table_is_mapped_with_a_small_reprojection_error(tmp_path):
     assert report["counts"]["tags"] == 11 and report["counts"]["frames_with_pose"] == 15
     # the upstream author's own detections: 41 in the 15 photos
     assert report["counts"]["observations_used"] == 41
-    # measured 1.21 px median, 1.92 px RMS: no distortion model for a phone lens at 1920x1080
+    # measured 0.73 px median, 1.49 px RMS: no distortion model for a phone lens at 1920x1080
     assert report["reprojection"]["median_px"] < 1.5 and report["reprojection"]["rms_px"] < 2.5
 
 

@@ -169,22 +169,21 @@ class ISAM2Backend:
                 error = float(self._all_factors.error(values))
             params = gtsam.LevenbergMarquardtParams()
             params.setMaxIterations(b.batch_max_iterations)
-            try:
-                polished = gtsam.LevenbergMarquardtOptimizer(self._all_factors, values, params).optimize()
-                after = float(self._all_factors.error(polished))
-            except RuntimeError as exc:
-                log.warning("final polish failed (%s): keeping the iSAM2 estimate", explain_gtsam_error(exc))
-                polished, after = None, None
+
+            def solve(start: gtsam.Values) -> tuple[gtsam.Values | None, float | None]:
+                try:
+                    out = gtsam.LevenbergMarquardtOptimizer(self._all_factors, start, params).optimize()
+                    return out, float(self._all_factors.error(out))
+                except RuntimeError as exc:
+                    log.warning("final polish failed (%s): keeping the iSAM2 estimate", explain_gtsam_error(exc))
+                    return None, None
+
+            polished, after = solve(values)
             if polished is not None and self._builder.readmitted(self._all_factors, polished):
                 # observations the live gate rejected, taken back: solved once more with them
                 self._all_factors = with_final_kernels(self._all_factors, b)
                 error = float(self._all_factors.error(values))
-                try:
-                    polished = gtsam.LevenbergMarquardtOptimizer(self._all_factors, polished, params).optimize()
-                    after = float(self._all_factors.error(polished))
-                except RuntimeError as exc:
-                    log.warning("final polish failed (%s): keeping the iSAM2 estimate", explain_gtsam_error(exc))
-                    polished, after = None, None
+                polished, after = solve(polished)
             if polished is not None and after < float(self._all_factors.error(values)):
                 shift = max(
                     (float(np.linalg.norm(polished.atPose3(L(t)).translation() - values.atPose3(L(t)).translation()))

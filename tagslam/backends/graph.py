@@ -243,6 +243,7 @@ class GraphBuilder:
         self._accepted_frames: dict[int, list[int]] = {}
         self._recent_ids: list[set[int]] = []  # tag ids of the last frames before the anchor
         self._p_init: dict[int, np.ndarray] = {}  # where each tag of the map was first placed
+        self._p_init_arrays: tuple[list[int], np.ndarray, np.ndarray] | None = None  # its ids, positions, sizes
         self.used_observations: list[Observation] = []  # as they entered the graph (flipped if so)
         b = cfg.backend
         self._gate_on = b.gate_chi2 > 0
@@ -357,7 +358,7 @@ class GraphBuilder:
             # (a known tag seen only ambiguously, say); they join with the first frame placed.
             for t in new_tags:
                 self.tags_in_graph.discard(t)
-                self._p_init.pop(t, None)
+                self._placed_at(t, None)
                 self._T_new.pop(t, None)
             if self.anchor_tag in new_tags:
                 self.anchor_tag = None
@@ -598,7 +599,7 @@ class GraphBuilder:
             T_tag, C_tag = sightings[ref].candidates[sol]
             values.insert(L(tid), pose3(T_tag))
             self.tags_in_graph.add(tid)
-            self._p_init[tid] = T_tag[:3, 3].copy()
+            self._placed_at(tid, T_tag[:3, 3])
             self._T_new[tid] = T_tag
             self._C_tag_init[tid] = C_tag
             added.append(tid)
@@ -624,6 +625,14 @@ class GraphBuilder:
             del self.probation[tid]
         return added
 
+    def _placed_at(self, tag_id: int, p_world: np.ndarray | None) -> None:
+        """Remember where a tag was first placed (None: forget it, its frame was not placed)."""
+        if p_world is None:
+            self._p_init.pop(tag_id, None)
+        else:
+            self._p_init[tag_id] = np.array(p_world, dtype=float)
+        self._p_init_arrays = None
+
     def _tag_at(
         self, p_world: np.ndarray, size: float, estimate: Callable[[int], np.ndarray], camera: np.ndarray | None = None
     ) -> int | None:
@@ -636,9 +645,11 @@ class GraphBuilder:
         read as a 0.20 m one, 41 cm short, which then placed a tag 4.5 m from where it is)."""
         if not self._p_init:
             return None
-        ids = list(self._p_init)
-        P = np.array([self._p_init[t] for t in ids])
-        sizes = np.array([self.tagspec.size_of(t) for t in ids])
+        if self._p_init_arrays is None:  # rebuilt only when a tag is placed or taken back
+            ids_ = list(self._p_init)
+            self._p_init_arrays = (ids_, np.array([self._p_init[t] for t in ids_]),
+                                   np.array([self.tagspec.size_of(t) for t in ids_]))
+        ids, P, sizes = self._p_init_arrays
         if camera is None or not size > 0:
             Q = np.broadcast_to(p_world, P.shape)
         else:
@@ -678,7 +689,7 @@ class GraphBuilder:
                 continue
             values.insert(L(tid), pose3(T_tag))
             self.tags_in_graph.add(tid)
-            self._p_init[tid] = T_tag[:3, 3].copy()
+            self._placed_at(tid, T_tag[:3, 3])
             self._T_new[tid] = T_tag
             self._C_tag_init[tid] = C_tag
             for o, s in entries:
@@ -705,7 +716,7 @@ class GraphBuilder:
         graph.add(gtsam.PriorFactorPose3(L(tag_id), pose3(T), noise))
         values.insert(L(tag_id), pose3(T))
         self.tags_in_graph.add(tag_id)
-        self._p_init[tag_id] = np.asarray(T)[:3, 3].copy()
+        self._placed_at(tag_id, np.asarray(T)[:3, 3])
         self._T_new[tag_id] = T
 
     def _use_odometry(self, inp: FrameInput) -> bool:

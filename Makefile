@@ -4,21 +4,35 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo test bench clean
+.PHONY: install demo test lint format wheel-check bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m tagslam.demo
+	$(VENV)/bin/tagslam demo
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# the style gate: lint, formatting and types, at zero findings
+lint: $(STAMP)
+	$(VENV)/bin/ruff check tagslam tests benchmarks
+	$(VENV)/bin/ruff format --check tagslam tests benchmarks
+	$(VENV)/bin/mypy
+
+format: $(STAMP)
+	$(VENV)/bin/ruff check --fix tagslam tests benchmarks
+	$(VENV)/bin/ruff format tagslam tests benchmarks
+
+# the wheel, installed into a fresh venv, used from a folder outside the checkout
+wheel-check: $(STAMP)
+	PYTHON=$(PY) .ci/wheel-check
 
 bench: $(STAMP)
 	$(PY) benchmarks/run.py --suite standard

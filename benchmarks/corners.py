@@ -6,7 +6,7 @@
 
 Every configuration (engine x refinement, and AprilTag 3's own settings) runs on the same images:
 
-* **Rendered** sequences (``tagslam.simulate``: the corridor, the hand-held room with JPEG, and
+* **Rendered** sequences (``tagslam.sim.simulate``: the corridor, the hand-held room with JPEG, and
   the corridor with heavier blur, noise and JPEG), against the simulator's exact corners
   (``groundtruth/corners.csv``: the distorted projection of each tag's black square; a tag
   listed there may be hidden behind another, the same for every configuration). Errors are
@@ -54,8 +54,8 @@ sys.path.insert(0, str(ROOT))
 DATA = ROOT.parent / "shared" / "data"
 RESULTS = ROOT / "benchmarks" / "results"
 
-from tagslam.config import DetectorConfig, load_config  # noqa: E402
-from tagslam.detect import detect_image, edge_cells, make_detector  # noqa: E402
+from tagslam.core.config import DetectorConfig, load_config  # noqa: E402
+from tagslam.detection.detect import detect_image, edge_cells, make_detector  # noqa: E402
 
 log = logging.getLogger("corners")
 
@@ -155,8 +155,8 @@ def compare(found: list[dict[int, np.ndarray]], truth: list[dict[int, np.ndarray
 
 
 def rendered_sets(frames: int, work: Path) -> list[tuple[str, str, list[np.ndarray], list[dict[int, np.ndarray]]]]:
-    from tagslam.sequence import read_detections_csv, read_sequence
-    from tagslam.simulate import simulate
+    from tagslam.io.sequence import read_detections_csv, read_sequence
+    from tagslam.sim.simulate import simulate
 
     out = []
     for name, scenario, seed, overrides in RENDERED:
@@ -184,7 +184,7 @@ def aprilgrid_images(
     ``n_views`` random homographies into 960x720 images: 4x supersampled, area-averaged, blurred
     (sigma 0.7-1.2 px) and noisy (sigma 2). Returns the images and the exact corners (TL, TR, BR,
     BL of each tag's black square, pixel-centre coordinates)."""
-    from tagslam.families import aruco_dictionary
+    from tagslam.detection.aruco import aruco_dictionary
 
     rng = np.random.default_rng(seed)
     dictionary = aruco_dictionary("tag36h11")
@@ -514,8 +514,9 @@ def main() -> int:
     logging.getLogger("tagslam").setLevel(logging.WARNING)
     cv2.setNumThreads(1)
     try:
-        import pupil_apriltags  # noqa: F401
         from importlib.metadata import version
+
+        import pupil_apriltags  # noqa: F401
 
         pupil = version("pupil-apriltags")
         configs = CONFIGS

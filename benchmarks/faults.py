@@ -7,14 +7,14 @@
     python benchmarks/faults.py --tables-only                    # faults.md from faults.json
 
 For each scenario x fault case x seed a detections-only sequence is simulated with
-``tagslam.simulate.simulate(..., faults=SPEC)`` (cached in ``benchmarks/data/faults/`` under a
+``tagslam.sim.simulate.simulate(..., faults=SPEC)`` (cached in ``benchmarks/data/faults/`` under a
 name that hashes the scenario file, the spec, the seed and the simulator's source), then
 ``tagslam.pipeline.optimize`` runs each backend on it with the scenario's config preset and
 ``observation.pixel_sigma`` equal to the simulated corner noise. Jobs run ``--jobs`` at a time,
 each in a worker process.
 
 The error is measured against ``groundtruth/``, i.e. the true *unfaulted* world: a moved tag's
-pose before the move, a duplicated id's original tag (see :mod:`tagslam.faults`). Writes
+pose before the move, a duplicated id's original tag (see :mod:`tagslam.sim.faults`). Writes
 ``benchmarks/results/faults.json`` (every run, with ``report["counts"]["rejected"]``) and
 ``faults.md``: tag map position RMSE (cm) and drift (cm/m, the paper's measure) per fault case
 x backend, medians over the seeds, and the rejection counts.
@@ -45,7 +45,7 @@ DATA_DIR = ROOT / "benchmarks" / "data" / "faults"
 RESULTS_DIR = ROOT / "benchmarks" / "results"
 PIXEL_SIGMA = 0.5  # px, the scenarios' detections.pixel_sigma
 
-# Each fault alone at the level of tagslam.faults' example, then all together.
+# Each fault alone at the level of tagslam.sim.faults' example, then all together.
 CASES: dict[str, str] = {
     "none": "",
     "wrong_id": "wrong_id=0.05",
@@ -79,7 +79,7 @@ def sequence_path(scenario: str, case: str, seed: int) -> Path:
 
 
 def simulate_job(scenario: str, case: str, seed: int, resimulate: bool) -> dict[str, Any]:
-    from tagslam.simulate import simulate
+    from tagslam.sim.simulate import simulate
 
     out = sequence_path(scenario, case, seed)
     t0 = time.perf_counter()
@@ -98,9 +98,9 @@ def run_job(scenario: str, case: str, seed: int, backend: str, path: str) -> dic
     logging.getLogger("tagslam").setLevel(logging.ERROR)
     row: dict[str, Any] = {"scenario": scenario, "case": case, "seed": seed, "backend": backend}
     try:
-        from tagslam.config import load_config
-        from tagslam.pipeline import optimize
-        from tagslam.sequence import read_sequence
+        from tagslam.core.config import load_config
+        from tagslam.io.sequence import read_sequence
+        from tagslam.pipeline.optimize import optimize
 
         seq = read_sequence(Path(path))
         cfg = load_config(

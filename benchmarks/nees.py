@@ -40,10 +40,10 @@ FRAMES = {"corridor": 900, "room": 600, "loop": 800}
 def job(scenario: str, seed: int, frames: int, sets: list[str]) -> dict[str, Any]:
     logging.basicConfig(level=logging.ERROR)
     logging.getLogger("tagslam").setLevel(logging.ERROR)
-    from tagslam.config import load_config
-    from tagslam.pipeline import optimize
-    from tagslam.sequence import read_sequence
-    from tagslam.simulate import simulate
+    from tagslam.core.config import load_config
+    from tagslam.io.sequence import read_sequence
+    from tagslam.pipeline.optimize import optimize
+    from tagslam.sim.simulate import simulate
 
     out = DATA_DIR / f"{scenario}-s{seed}-f{frames}"
     if not (out / "sequence.yaml").is_file():

@@ -69,7 +69,7 @@ def _quiet() -> None:
 
 
 def _metrics(result: Path, gt: Path) -> dict[str, Any]:
-    from tagslam.evaluate import evaluate_result
+    from tagslam.eval.evaluate import evaluate_result
 
     m = evaluate_result(result, gt, plots=False).metrics
     return {
@@ -84,11 +84,11 @@ def _metrics(result: Path, gt: Path) -> dict[str, Any]:
 def case_job(scenario: str, seed: int, resimulate: bool) -> list[dict[str, Any]]:
     """Both runs of one scenario and seed, every method on the evaluation run."""
     _quiet()
-    from tagslam.config import load_config
-    from tagslam.localize import localize
-    from tagslam.pipeline import optimize
-    from tagslam.sequence import read_sequence
-    from tagslam.simulate import simulate
+    from tagslam.core.config import load_config
+    from tagslam.io.sequence import read_sequence
+    from tagslam.pipeline.localize import localize
+    from tagslam.pipeline.optimize import optimize
+    from tagslam.sim.simulate import simulate
 
     root = DATA_DIR / f"{scenario}-s{seed}"
     mapping, evaluation = root / "mapping", root / "evaluation"
@@ -133,11 +133,11 @@ def case_job(scenario: str, seed: int, resimulate: bool) -> list[dict[str, Any]]
 def latency_job(frames: int) -> dict[str, Any]:
     """localize on a long loop (lap after lap) against the map of a first lap: latency by third."""
     _quiet()
-    from tagslam.config import load_config
-    from tagslam.localize import localize
-    from tagslam.pipeline import optimize
-    from tagslam.sequence import read_sequence
-    from tagslam.simulate import simulate
+    from tagslam.core.config import load_config
+    from tagslam.io.sequence import read_sequence
+    from tagslam.pipeline.localize import localize
+    from tagslam.pipeline.optimize import optimize
+    from tagslam.sim.simulate import simulate
 
     root = DATA_DIR / f"long-loop-{frames}"
     mapping, long = root / "mapping", root / "long"

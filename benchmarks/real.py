@@ -43,9 +43,9 @@ SETS: list[str] = []  # --set overrides passed to every TagSLAM case
 def tagslam_case(case: Path, out: Path) -> dict:
     import numpy as np
 
-    from tagslam.bags import inspect_bag, read_tag_detections
-    from tagslam.formats import read_tags_yaml
-    from tagslam.tagslam_setup import reference_tag_poses
+    from tagslam.io.bags import inspect_bag, read_tag_detections
+    from tagslam.io.formats import read_tags_yaml
+    from tagslam.io.tagslam_setup import reference_tag_poses
 
     bag = case / "tag_detections.bag"
     t0 = time.perf_counter()
@@ -103,8 +103,8 @@ def image_bag_case(work: Path) -> dict:
     from rosbags.rosbag1 import Writer
     from rosbags.typesys import Stores, get_typestore
 
-    from tagslam.sequence import read_sequence
-    from tagslam.simulate import simulate
+    from tagslam.io.sequence import read_sequence
+    from tagslam.sim.simulate import simulate
 
     seq_dir = work / "corridor"
     if not (seq_dir / "sequence.yaml").is_file():

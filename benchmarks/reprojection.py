@@ -54,7 +54,7 @@ MODELS = ("pose", "corners")
 
 def optimize_with_cameras(seq: Any, cfg: Any) -> Any:
     """``pipeline.optimize`` with the sequence's camera models handed to the backend."""
-    import tagslam.pipeline as pipeline
+    import tagslam.pipeline.optimize as pipeline
     from tagslam.backends import make_backend
 
     def make(cfg_: Any, tags: Any) -> Any:
@@ -72,7 +72,7 @@ def optimize_with_cameras(seq: Any, cfg: Any) -> Any:
 
 
 def run_one(seq: Any, preset: str, sets: list[str], method: str, model: str, extra: dict | None = None) -> dict:
-    from tagslam.config import load_config, merge_dicts
+    from tagslam.core.config import load_config, merge_dicts
 
     over = merge_dicts(extra or {}, {"backend": {"name": method, "factor_model": model}})
     cfg = load_config(preset, overrides=sets, extra=over)
@@ -130,7 +130,7 @@ def sequences(kind: str, noise: list[float], seeds: list[int], data_dir: Path) -
 
 
 def speed_block(data_dir: Path) -> list[dict]:
-    from tagslam.sequence import read_sequence
+    from tagslam.io.sequence import read_sequence
 
     rows = []
     for labels, spec in sequences("speed", [], [], data_dir):
@@ -145,7 +145,7 @@ def speed_block(data_dir: Path) -> list[dict]:
 
 
 def accuracy_block(data_dir: Path, noise: list[float], seeds: list[int], methods: list[str]) -> list[dict]:
-    from tagslam.sequence import read_sequence
+    from tagslam.io.sequence import read_sequence
 
     rows = []
     for labels, spec in sequences("accuracy", noise, seeds, data_dir):
@@ -165,9 +165,9 @@ def accuracy_block(data_dir: Path, noise: list[float], seeds: list[int], methods
 
 
 def real_block(methods: list[str]) -> tuple[list[dict], list[str]]:
-    from tagslam.config import load_config
-    from tagslam.sources import SourceOptions, open_source
-    from tagslam.tagslam_setup import reference_tag_poses
+    from tagslam.core.config import load_config
+    from tagslam.io.sources import SourceOptions, open_source
+    from tagslam.io.tagslam_setup import reference_tag_poses
 
     cases = sorted((DATA / "tagslam_test").glob("test_*"), key=lambda c: int(c.name.split("_")[1]))
     if not cases:

@@ -54,6 +54,8 @@ from typing import Any
 
 import yaml
 
+from tagslam.sim.scenario import long_corridor_overrides
+
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "benchmarks"
 SUITES_DIR = BENCH / "suites"
@@ -252,7 +254,7 @@ def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
 
 
 def tag_sweep_spec(n_tags: int, seed: int, sigma: float, family: str | None) -> SeqSpec:
-    from tagslam.simulate import long_corridor_overrides
+    
 
     over = _merge(long_corridor_overrides(n_tags), {"detections": {"pixel_sigma": sigma}})
     if family:
@@ -276,7 +278,7 @@ def child_main(payload: dict[str, Any]) -> dict[str, Any]:
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     if payload["kind"] == "simulate":
-        from tagslam.simulate import simulate
+        from tagslam.sim.simulate import simulate
 
         t0 = time.perf_counter()
         out = simulate(
@@ -286,9 +288,9 @@ def child_main(payload: dict[str, Any]) -> dict[str, Any]:
         )
         return {"path": str(out), "simulate_s": time.perf_counter() - t0}
 
-    import tagslam.pipeline as pipeline
-    from tagslam.config import load_config
-    from tagslam.sequence import read_sequence
+    import tagslam.pipeline.optimize as pipeline
+    from tagslam.core.config import load_config
+    from tagslam.io.sequence import read_sequence
 
     # Time the evaluation against ground truth apart: a real run has none, so it is not part of
     # the pipeline's time.
@@ -460,8 +462,8 @@ def sequence_frames(path: Path) -> int | None:
 
 def backend_available(method: str) -> bool:
     """Whether the config accepts ``backend.name = method`` (the odometry baseline may be new)."""
-    from tagslam.config import load_config
-    from tagslam.errors import ConfigError
+    from tagslam.core.config import load_config
+    from tagslam.core.errors import ConfigError
 
     try:
         load_config("default", extra={"backend": {"name": method}})
@@ -477,7 +479,7 @@ def needs_odometry(method: str) -> bool:
 
 @functools.lru_cache(maxsize=None)
 def preset_uses_odometry(preset: str) -> bool:
-    from tagslam.config import load_config
+    from tagslam.core.config import load_config
 
     return bool(load_config(preset).odometry.use)
 

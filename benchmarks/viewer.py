@@ -36,11 +36,11 @@ sys.path.insert(0, str(ROOT))
 
 import rerun as rr  # noqa: E402 - a script: the path first
 
-from tagslam.config import load_config  # noqa: E402
-from tagslam.pipeline import optimize  # noqa: E402
-from tagslam.sequence import read_sequence  # noqa: E402
-from tagslam.simulate import simulate  # noqa: E402
-from tagslam.viewer import close_recording, recording_from_script_args  # noqa: E402
+from tagslam.core.config import load_config  # noqa: E402
+from tagslam.io.sequence import read_sequence  # noqa: E402
+from tagslam.pipeline.optimize import optimize  # noqa: E402
+from tagslam.sim.simulate import simulate  # noqa: E402
+from tagslam.viz.viewer import close_recording, recording_from_script_args  # noqa: E402
 
 log = logging.getLogger("benchmarks.viewer")
 DATA = ROOT / "benchmarks" / "data"

@@ -1,7 +1,20 @@
 """tagslam: fiducial-marker SLAM with a jointly optimised factor graph (GTSAM iSAM2).
 
-Heavy modules (gtsam, OpenCV, rerun) are imported lazily, so ``import tagslam`` is quick.
-The stage functions are re-exported here for notebook use::
+The stages are subpackages, each importing only those below it (``tests/test_layout.py``):
+
+    core/          records, geometry and conventions, typed configuration, errors (numpy only)
+    io/            files and recordings: sequences, calibrations, bags, TagSLAM setups, results
+    detection/     images -> tag detections -> camera-from-tag observations (OpenCV)
+    backends/      observations -> tag map and trajectory (isam2 | batch | chain | odometry; gtsam)
+    eval/          metrics, evaluation against ground truth, plots, summaries
+    sim/           the seeded simulator: worlds, trajectories, rendered images, faults, laser
+    localization/  saved maps (load, merge) and the particle-filter baseline
+    viz/           the rerun sink (the one place rerun is imported)
+    pipeline/      the only modules that know the whole chain: optimize, localize, mcl
+    cli/           the ``tagslam`` command, one module per subcommand
+
+The functions a notebook needs are importable from here; heavy modules (gtsam, OpenCV, rerun)
+load only when one of them is first used, so ``import tagslam`` is quick::
 
     import tagslam
     seq = tagslam.read_sequence("runs/corridor")
@@ -10,54 +23,48 @@ The stage functions are re-exported here for notebook use::
 
 from __future__ import annotations
 
+import importlib
 from typing import Any
 
-__version__ = "0.1.0"
-
-_LAZY = {
-    "read_sequence": ("tagslam.sequence", "read_sequence"),
-    "load_config": ("tagslam.config", "load_config"),
-    "Config": ("tagslam.config", "Config"),
-    "optimize": ("tagslam.pipeline", "optimize"),
-    "simulate": ("tagslam.simulate", "simulate"),
-    "detect_sequence": ("tagslam.detect", "detect_sequence"),
-    "make_observations": ("tagslam.observe", "make_observations"),
-    "evaluate_result": ("tagslam.evaluate", "evaluate_result"),
-    "compare_results": ("tagslam.evaluate", "compare_results"),
-    "localize": ("tagslam.localize", "localize"),
-    "load_map": ("tagslam.maps", "load_map"),
-    "merge_maps": ("tagslam.maps", "merge_maps"),
-    "run_mcl": ("tagslam.mcl", "run_mcl"),
-    "TagslamError": ("tagslam.errors", "TagslamError"),
+# public name -> (module, attribute); resolved on first use (PEP 562)
+_API = {
+    "read_sequence": ("tagslam.io.sequence", "read_sequence"),
+    "load_config": ("tagslam.core.config", "load_config"),
+    "Config": ("tagslam.core.config", "Config"),
+    "optimize": ("tagslam.pipeline.optimize", "optimize"),
+    "simulate": ("tagslam.sim.simulate", "simulate"),
+    "detect_sequence": ("tagslam.detection.detect", "detect_sequence"),
+    "make_observations": ("tagslam.detection.observe", "make_observations"),
+    "evaluate_result": ("tagslam.eval.evaluate", "evaluate_result"),
+    "compare_results": ("tagslam.eval.evaluate", "compare_results"),
+    "localize": ("tagslam.pipeline.localize", "localize"),
+    "load_map": ("tagslam.localization.maps", "load_map"),
+    "merge_maps": ("tagslam.localization.maps", "merge_maps"),
+    "run_mcl": ("tagslam.pipeline.mcl", "run_mcl"),
+    "TagslamError": ("tagslam.core.errors", "TagslamError"),
 }
 
-__all__ = list(_LAZY) + ["__version__"]
+__all__ = [*_API, "__version__"]
+
+
+def package_version() -> str:
+    """The installed distribution's version; the one place it is written is pyproject.toml."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("tagslam")
+    except PackageNotFoundError:  # a source tree on sys.path without an install
+        return "0+unknown"
 
 
 def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        import importlib
-
-        module, attr = _LAZY[name]
+    if name == "__version__":  # read when asked: importlib.metadata costs 0.2 s at import
+        return package_version()
+    if name in _API:
+        module, attr = _API[name]
         return getattr(importlib.import_module(module), attr)
     raise AttributeError(f"module 'tagslam' has no attribute {name!r}")
 
 
-def callable_module(module_name: str, function_name: str) -> None:
-    """Make the module ``module_name`` callable as its function ``function_name``.
-
-    ``tagslam.simulate`` and ``tagslam.localize`` name both a function of the API and a submodule:
-    once the submodule is imported, ``tagslam.simulate`` *is* the module (the import binds it
-    there), so the API's second call would call a module. Calling the module calls the function,
-    and ``import tagslam.simulate as sim`` still gives the module.
-    """
-    import sys
-    import types
-
-    module = sys.modules[module_name]
-
-    class _CallableModule(types.ModuleType):
-        def __call__(self, *args: Any, **kwargs: Any) -> Any:
-            return getattr(self, function_name)(*args, **kwargs)
-
-    module.__class__ = _CallableModule
+def __dir__() -> list[str]:
+    return sorted(__all__)

@@ -1,5 +1,5 @@
 import sys
 
-from .cli import main
+from tagslam.cli.main import main
 
 sys.exit(main())

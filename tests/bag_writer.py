@@ -16,11 +16,17 @@ from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from test_bags import (
+    APRILTAG_ARRAY_STAMPED_MD5,
+    APRILTAG_ARRAY_STAMPED_ROS1,
+    APRILTAG_ROS2,
+    TAGS_ROS1,
+    TAGS_ROS2,
+)
 
-from tagslam.corner_orders import from_opencv
-from tagslam.geometry import T_to_pos_quat
-from tagslam.sequence import read_detections_csv, read_sequence
-from test_bags import APRILTAG_ARRAY_STAMPED_MD5, APRILTAG_ARRAY_STAMPED_ROS1, APRILTAG_ROS2, TAGS_ROS1, TAGS_ROS2
+from tagslam.core.corner_orders import from_opencv
+from tagslam.core.geometry import T_to_pos_quat
+from tagslam.io.sequence import read_detections_csv, read_sequence
 
 T0 = 1_700_000_000  # a plausible epoch for the header stamps
 
@@ -97,7 +103,7 @@ def write_sequence_bag(seq_dir: Path, out: Path, kind: str, amcl_sigma_m: float 
             msgs.append(("/odom", "nav_msgs/msg/Odometry", ns,
                          m("nav_msgs/msg/Odometry", header=header(ns, "odom"), child_frame_id="base_link", pose=pc, twist=twist)))
     if amcl_sigma_m is not None:
-        from tagslam.formats import read_tum
+        from tagslam.io.formats import read_tum
 
         rng = np.random.default_rng(3)
         for t, T in zip(*read_tum(seq_dir / "groundtruth" / "trajectory.tum")):

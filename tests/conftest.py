@@ -34,7 +34,7 @@ def rng() -> np.random.Generator:
 
 def run_cli(*args: object) -> int:
     """``tagslam ARGS`` in this process; returns the exit code."""
-    from tagslam.cli import main
+    from tagslam.cli.main import main
 
     return main([*map(str, args)])
 

@@ -12,10 +12,10 @@ import pytest
 
 from tagslam.backends import FrameInput, make_backend
 from tagslam.backends.graph import X, explain_gtsam_error, noise_from_covariance
-from tagslam.config import load_config
-from tagslam.errors import GraphError
-from tagslam.geometry import inv_T, local, make_T, rot_z, se3_exp
-from tagslam.records import Observation, TagSpec
+from tagslam.core.config import load_config
+from tagslam.core.errors import GraphError
+from tagslam.core.geometry import inv_T, local, make_T, rot_z, se3_exp
+from tagslam.core.records import Observation, TagSpec
 
 BACKENDS = ["chain", "isam2", "batch"]
 COV = np.diag([1e-4] * 3 + [1e-5] * 3)
@@ -163,7 +163,7 @@ def test_chain_has_no_pose_without_a_known_tag():
 def test_configured_anchor_tag_fixes_the_map_frame():
     tags, traj = wall_world()
     T_anchor = tags[6]
-    from tagslam.geometry import T_to_pos_quat
+    from tagslam.core.geometry import T_to_pos_quat
 
     p, q = T_to_pos_quat(T_anchor)
     for name in BACKENDS:
@@ -205,7 +205,7 @@ def test_isam2_online_pose_equals_batch_on_exact_data():
 
 
 def known_cfg_extra(tags, ids, sigma=1e-4):
-    from tagslam.geometry import T_to_pos_quat
+    from tagslam.core.geometry import T_to_pos_quat
 
     known = []
     for i in ids:
@@ -258,7 +258,7 @@ def test_groups_never_seen_together_are_each_placed_by_their_known_tag():
 
 
 def test_known_and_anchor_together_is_a_config_error():
-    from tagslam.errors import ConfigError
+    from tagslam.core.errors import ConfigError
 
     tags, _ = wall_world()
     with pytest.raises(ConfigError, match="use one of them"):
@@ -269,7 +269,7 @@ def test_known_and_anchor_together_is_a_config_error():
 
 # --- planar ambiguity (issue 5): both IPPE solutions, the right one chosen or none -------------
 
-from tagslam.geometry import rot_x, rot_y  # noqa: E402
+from tagslam.core.geometry import rot_x, rot_y  # noqa: E402
 
 
 def ambiguous(o: Observation, wrong_first: bool, axis_angle: tuple[str, float]) -> Observation:

@@ -20,12 +20,15 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
+from conftest import shared_data
 from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from tagslam.bags import (
+from tagslam.core.errors import SequenceError
+from tagslam.core.geometry import T_from_pos_quat
+from tagslam.io.bags import (
     ROLES,
     format_bag_info,
     inspect_bag,
@@ -38,10 +41,6 @@ from tagslam.bags import (
     read_tag_detections,
     read_transforms,
 )
-from tagslam.errors import SequenceError
-from tagslam.geometry import T_from_pos_quat
-
-from conftest import shared_data
 
 # The definition TagSLAM's ROS1 bags carry for their detections (from
 # ../shared/data/tagslam_test/test_1/tag_detections.bag, comments trimmed).
@@ -463,7 +462,7 @@ def test_camera_info(bags: dict, kind: str) -> None:
 @pytest.mark.parametrize("kind", STORAGES)
 def test_odometry_pose_and_tf(bags: dict, kind: str, caplog: pytest.LogCaptureFixture) -> None:
     path, truth = bags[kind]
-    with caplog.at_level(logging.WARNING, logger="tagslam.bags"):
+    with caplog.at_level(logging.WARNING, logger="tagslam.io.bags"):
         stamps, T, frame, child = read_odometry(path, "/odom")
     assert (frame, child) == ("odom", "base_link")
     np.testing.assert_array_equal(stamps, [s for s, _ in truth.odom])
@@ -521,7 +520,7 @@ def test_detection_with_three_corners_is_skipped_and_reported_once(
     for i, dets in messages:
         content.add("/tags", TAGS_ROS1, i, content.tag_msg(i, dets))
     path = write_ros1(tmp_path / "variant.bag", content)
-    with caplog.at_level(logging.WARNING, logger="tagslam.bags"):
+    with caplog.at_level(logging.WARNING, logger="tagslam.io.bags"):
         got = list(read_tag_detections(path, "/tags"))
     assert [[d[0] for d in dets] for _, _, dets in got] == [[1], [], [1]]
     np.testing.assert_array_equal(got[0][2][0][1], corners4)
@@ -534,7 +533,7 @@ def test_detection_with_three_corners_is_skipped_and_reported_once(
 def test_image_encodings() -> None:
     from types import SimpleNamespace
 
-    from tagslam.bags import _grey_from_image
+    from tagslam.io.bags import _grey_from_image
 
     rng = np.random.default_rng(11)
     h, w = 3, 4
@@ -592,7 +591,7 @@ def test_odometry_out_of_order_and_zero_quaternion(
                         twist=twist)
         content.messages.append(("/odom", "nav_msgs/msg/Odometry", 10**9 * (10 + k), msg))
     path = write_ros1(tmp_path / "odom.bag", content)
-    with caplog.at_level(logging.WARNING, logger="tagslam.bags"):
+    with caplog.at_level(logging.WARNING, logger="tagslam.io.bags"):
         stamps, T, frame, child = read_odometry(path, "/odom")
     np.testing.assert_array_equal(stamps, [stamp_s(1), stamp_s(2), stamp_s(3)])
     assert (frame, child) == ("odom", "base_link")  # tf2 drops the leading slash

@@ -9,18 +9,17 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from conftest import shared_data
 
-from tagslam import geometry as g
-from tagslam.calibration import (
+from tagslam.core import geometry as g
+from tagslam.core.errors import CalibrationError
+from tagslam.io.calibration import (
     CameraCalibration,
     camera_from_matrix_txt,
     read_calibration,
     read_calibration_details,
     read_camera_poses,
 )
-from tagslam.errors import CalibrationError
-
-from conftest import shared_data
 
 TAGSLAM_TESTS = ("test_1", "test_2", "test_7", "test_16", "test_22")
 
@@ -109,7 +108,7 @@ def test_kalibr_imu_camchain_puts_the_robot_at_the_imu(tmp_path: Path) -> None:
 
 def test_kalibr_camera_without_extrinsics_is_identity_and_logged(tmp_path: Path, caplog) -> None:
     path = write_yaml(tmp_path / "c.yaml", {"cam0": kalibr_cam(0), "cam1": kalibr_cam(1)})
-    with caplog.at_level(logging.WARNING, logger="tagslam.calibration"):
+    with caplog.at_level(logging.WARNING, logger="tagslam.io.calibration"):
         cams = read_calibration(path)
     assert np.array_equal(cams["cam1"].T_robot_cam, np.eye(4))
     assert any("cam1" in r.message and "T_cn_cnm1" in r.message for r in caplog.records)
@@ -150,7 +149,7 @@ def test_tagslam_cameras_yaml_topics_and_extra_keys(tmp_path: Path, caplog) -> N
     cam1 = kalibr_cam(1) | {"tagtopic": "/cam1/tags", "rig_body": "rig", "wiggle_rotation": 0.01}
     cam1["serial"] = "16061369"
     path = write_yaml(tmp_path / "cameras.yaml", {"cam0": cam0, "cam1": cam1})
-    with caplog.at_level(logging.WARNING, logger="tagslam.calibration"):
+    with caplog.at_level(logging.WARNING, logger="tagslam.io.calibration"):
         details = read_calibration_details(path)
     d1 = details["cam1"]
     assert isinstance(d1, CameraCalibration)
@@ -193,7 +192,7 @@ def test_real_tagslam_test_16_is_radtan() -> None:
 
 def test_real_tagslam_test_7_has_four_cameras_and_warns_once(caplog) -> None:
     path = shared_data("tagslam_test", "test_7", "cameras.yaml")
-    with caplog.at_level(logging.WARNING, logger="tagslam.calibration"):
+    with caplog.at_level(logging.WARNING, logger="tagslam.io.calibration"):
         details = read_calibration_details(path)
     assert list(details) == ["cam0", "cam1", "cam2", "cam3"]
     assert details["cam2"].extra == {"wiggle_rotation": 0.01, "wiggle_translation": 0.01}
@@ -295,7 +294,7 @@ def camera_info(model: str, coeffs: list[float], name: str | None = "narrow_ster
 def test_ros_camera_info_plumb_bob(tmp_path: Path, caplog) -> None:
     coeffs = [-0.2, 0.05, 0.001, -0.002, 0.0]
     path = write_yaml(tmp_path / "ost.yaml", camera_info("plumb_bob", coeffs))
-    with caplog.at_level(logging.WARNING, logger="tagslam.calibration"):
+    with caplog.at_level(logging.WARNING, logger="tagslam.io.calibration"):
         details = read_calibration_details(path)
     assert not caplog.records  # rectification / projection are known: kept, not warned about
     cam = details["narrow_stereo"].camera

@@ -6,10 +6,10 @@ import cv2
 import numpy as np
 import pytest
 
-from tagslam import geometry as g
-from tagslam.camera import CameraModel
-from tagslam.errors import CalibrationError
-from tagslam.observe import _distortion_jacobian
+from tagslam.core import geometry as g
+from tagslam.core.camera import CameraModel
+from tagslam.core.errors import CalibrationError
+from tagslam.detection.observe import _distortion_jacobian
 
 # The calibrations of the TagSLAM test sets: test_16 (radtan, strong barrel), test_1 and
 # test_22 (equidistant; test_22 is a RealSense T265 fisheye that sees past 90 deg off-axis).

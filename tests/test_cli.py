@@ -9,9 +9,9 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from conftest import one_line_error, run_cli
-from tagslam.config import preset_names
+
+from tagslam.core.config import preset_names
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -19,21 +19,21 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def short_seq(tmp_path_factory) -> Path:
     """A short rendered corridor, shared by the tests of this module (they copy it to modify it)."""
-    from tagslam.simulate import simulate
+    from tagslam.sim.simulate import simulate
 
     return simulate("corridor", tmp_path_factory.mktemp("seq") / "corridor", seed=3, frames=40)
 
 
 @pytest.fixture(scope="module")
 def short_det_seq(tmp_path_factory) -> Path:
-    from tagslam.simulate import simulate
+    from tagslam.sim.simulate import simulate
 
     return simulate("corridor", tmp_path_factory.mktemp("seqd") / "corridor", seed=3, frames=60, detections_only=True)
 
 
 def test_help_is_instant_and_imports_nothing_heavy():
     code = (
-        "import sys; from tagslam.cli import build_parser; build_parser().format_help(); "
+        "import sys; from tagslam.cli.main import build_parser; build_parser().format_help(); "
         "heavy = [m for m in ('gtsam', 'cv2', 'rerun', 'evo', 'matplotlib') if m in sys.modules]; "
         "print(heavy)"
     )
@@ -180,7 +180,7 @@ def test_ignored_tags_and_config_sizes(short_det_seq, tmp_path):
                    "--set", "tags.ignore=[0, 1]", "--set", "tags.sizes={2: 0.32}") == 0
     report = json.loads((out / "report.json").read_text())
     assert report["counts"]["rejected"]["ignored_tag"] > 0
-    from tagslam.formats import read_tags_yaml
+    from tagslam.io.formats import read_tags_yaml
 
     tags = read_tags_yaml(out / "tags.yaml")
     assert 0 not in tags and 1 not in tags and tags[2].size == 0.32
@@ -195,7 +195,7 @@ def test_the_package_functions_stay_functions_after_their_modules_load():
 
     code = (
         "import tagslam\n"
-        "import tagslam.simulate as sim\n"
+        "import tagslam.sim.simulate as sim\n"
         "assert callable(sim.simulate) and hasattr(sim, 'load_scenario')  # the module stays a module\n"
         "for name in ('simulate', 'localize', 'optimize', 'merge_maps', 'run_mcl'):\n"
         "    a = getattr(tagslam, name); b = getattr(tagslam, name)\n"

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from tagslam.config import CONFIG_DIR, Config, load_config, preset_names
-from tagslam.errors import ConfigError
+from tagslam.core.config import CONFIG_DIR, Config, load_config, preset_names
+from tagslam.core.errors import ConfigError
 
 
 def test_every_preset_loads():

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tagslam.corner_orders import CORNER_ORDERS, from_opencv, order_for, to_opencv
+from tagslam.core.corner_orders import CORNER_ORDERS, from_opencv, order_for, to_opencv
 
 # the 8 orders of a square's corners: 4 cyclic shifts, each possibly reversed
 SQUARE_ORDERS = [p for p in itertools.permutations(range(4)) if all((p[(i + 1) % 4] - p[i]) % 4 in (1, 3) for i in range(4))]
@@ -25,8 +25,8 @@ def test_round_trip_and_auto():
 
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory):
-    from tagslam.sequence import read_detections_csv, read_sequence
-    from tagslam.simulate import simulate
+    from tagslam.io.sequence import read_detections_csv, read_sequence
+    from tagslam.sim.simulate import simulate
 
     seq = read_sequence(simulate("corridor", tmp_path_factory.mktemp("co") / "c", seed=2, frames=40))
     return seq, read_detections_csv(seq.groundtruth_dir / "corners.csv")
@@ -56,8 +56,8 @@ def test_apriltag3_order_against_the_simulators_true_corners(rendered):
 
 
 def test_opencv_order_against_the_simulators_true_corners(rendered):
-    from tagslam.config import DetectorConfig
-    from tagslam.detect import detect_image, edge_cells, make_detector
+    from tagslam.core.config import DetectorConfig
+    from tagslam.detection.detect import detect_image, edge_cells, make_detector
 
     seq, truth = rendered
     cfg = DetectorConfig()

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from tagslam.camera import CameraModel
-from tagslam.config import DetectorConfig
-from tagslam.corners import refine_corners_batch, refine_corners_from_edges
-from tagslam.detect import detect_image, edge_cells, make_detector
-from tagslam.geometry import make_T, rot_x, rot_y, transform_points
-from tagslam.render import MarkerRenderer, RenderOptions
+from tagslam.core.camera import CameraModel
+from tagslam.core.config import DetectorConfig
+from tagslam.core.geometry import make_T, rot_x, rot_y, transform_points
+from tagslam.detection.corners import refine_corners_batch, refine_corners_from_edges
+from tagslam.detection.detect import detect_image, edge_cells, make_detector
+from tagslam.sim.render import MarkerRenderer, RenderOptions
 
 CAM = CameraModel("c", 640, 480, 525.0, 525.0, 319.5, 239.5)
 

@@ -10,11 +10,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import shared_data
 
-import tagslam.detect as detect_mod
-from tagslam.camera import CameraModel
-from tagslam.config import DetectorConfig
-from tagslam.detect import (
+import tagslam.detection.detect as detect_mod
+from tagslam.core.camera import CameraModel
+from tagslam.core.config import DetectorConfig
+from tagslam.core.errors import ConfigError, DetectionError
+from tagslam.detection.aruco import aruco_dictionary
+from tagslam.core.records import FrameInfo, Sequence, TagSpec
+from tagslam.detection.detect import (
     DetectionResult,
     cache_key,
     cache_paths,
@@ -23,12 +27,6 @@ from tagslam.detect import (
     detect_sequence,
     make_detector,
 )
-from tagslam.errors import ConfigError, DetectionError
-from tagslam.families import aruco_dictionary
-from tagslam.records import FrameInfo, Sequence, TagSpec
-
-from conftest import shared_data
-
 
 # --- synthetic renders -----------------------------------------------------------------------
 
@@ -164,7 +162,7 @@ def test_detect_sequence_cache_and_unreadable_images(tmp_path, caplog):
     img3, _ = render(SCENE[:2], seed=2)
     seq = make_image_seq(tmp_path / "seq", [img0, None, b"this is not a png", img3])
     cfg = DetectorConfig(workers=1)
-    with caplog.at_level(logging.WARNING, logger="tagslam.detect"):
+    with caplog.at_level(logging.WARNING, logger="tagslam.detection.detect"):
         first = detect_sequence(seq, cfg)
     assert first.source == "images" and first.ms_per_frame > 0
     assert first.unreadable_frames == [1, 2]
@@ -207,7 +205,7 @@ def test_explicit_cache_dir_and_an_unwritable_one(tmp_path, caplog):
 
     blocker = tmp_path / "a_file"
     blocker.write_text("not a directory")
-    with caplog.at_level(logging.WARNING, logger="tagslam.detect"):
+    with caplog.at_level(logging.WARNING, logger="tagslam.detection.detect"):
         res = detect_sequence(seq, DetectorConfig(workers=1), cache_dir=blocker / "cache")
     assert res.source == "images" and [d.tag_id for d in res.detections[0]] == [0]
     assert any("cannot write the detection cache" in r.getMessage() for r in caplog.records)
@@ -216,7 +214,7 @@ def test_explicit_cache_dir_and_an_unwritable_one(tmp_path, caplog):
 def test_duplicate_ids_in_a_frame_are_dropped(tmp_path, caplog):
     img, _ = render([(3, (60, 60), 100), (3, (400, 60), 100), (8, (230, 300), 100)], seed=5)
     seq = make_image_seq(tmp_path / "seq", [img])
-    with caplog.at_level(logging.WARNING, logger="tagslam.detect"):
+    with caplog.at_level(logging.WARNING, logger="tagslam.detection.detect"):
         res = detect_sequence(seq, DetectorConfig(workers=1, cache=False))
     assert [d.tag_id for d in res.detections[0]] == [8]
     assert res.duplicate_ids == 2
@@ -326,8 +324,8 @@ def test_real_pytagmapper_photos_agree_with_the_authors_detections():
 def test_aprilgrid_preset_detects_two_bit_border_tags():
     """Kalibr's AprilGrid tags have a 2-bit border: the preset finds them with corners on the
     black square's corners; the 1-bit default does not find them."""
-    from tagslam.config import load_config
-    from tagslam.families import aruco_dictionary
+    from tagslam.core.config import load_config
+    from tagslam.detection.aruco import aruco_dictionary
 
     d = aruco_dictionary("tag36h11")
     cell = 20
@@ -345,3 +343,10 @@ def test_aprilgrid_preset_detects_two_bit_border_tags():
     assert np.abs(found[0].corners_px - expect).max() < 0.5
     default = load_config("default").detector
     assert [f.tag_id for f in detect_image(make_detector(default, "tag36h11"), img, 0)] != [7]
+
+
+def test_the_family_table_holds_opencvs_id_counts():
+    from tagslam.core.families import FAMILIES, family_size
+
+    for family in FAMILIES:
+        assert family_size(family) == aruco_dictionary(family).bytesList.shape[0], family

@@ -1,6 +1,6 @@
 """Detection engines (OpenCV, AprilTag 3) and corner refinements on rendered tags of known pose.
 
-Images come from the simulator's renderer (:class:`tagslam.render.MarkerRenderer`) at 320x240,
+Images come from the simulator's renderer (:class:`tagslam.sim.render.MarkerRenderer`) at 320x240,
 so that the exact corners are the projection of each tag's black square. AprilTag 3 tests skip
 when pupil-apriltags (the ``apriltag3`` / ``test`` extra) is not installed.
 """
@@ -16,10 +16,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import shared_data
 
-from tagslam.camera import CameraModel
-from tagslam.config import APRILTAG3_FAMILIES, CORNER_REFINEMENTS, DetectorConfig, load_config
-from tagslam.detect import (
+from tagslam.core.camera import CameraModel
+from tagslam.core.config import APRILTAG3_FAMILIES, CORNER_REFINEMENTS, DetectorConfig, load_config
+from tagslam.core.errors import ConfigError, TagslamError
+from tagslam.core.geometry import make_T, rot_x, rot_y
+from tagslam.core.records import FrameInfo, Sequence, TagSpec
+from tagslam.detection.detect import (
     cache_key,
     detect_image,
     detect_sequence,
@@ -27,12 +31,7 @@ from tagslam.detect import (
     edge_cells,
     make_detector,
 )
-from tagslam.errors import ConfigError, TagslamError
-from tagslam.geometry import make_T, rot_x, rot_y
-from tagslam.records import FrameInfo, Sequence, TagSpec
-from tagslam.render import MarkerRenderer, RenderOptions
-
-from conftest import shared_data
+from tagslam.sim.render import MarkerRenderer, RenderOptions
 
 HAVE_APRILTAG3 = importlib.util.find_spec("pupil_apriltags") is not None
 needs_apriltag3 = pytest.mark.skipif(

@@ -9,18 +9,18 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
 from conftest import one_line_error, run_cli
-from tagslam.cli import main
-from tagslam.evaluate import evaluate, load_groundtruth, load_result
-from tagslam.plots import PLOT_FILES
-from tagslam.formats import read_tags_yaml
+
+from tagslam.cli.main import main
+from tagslam.eval.evaluate import evaluate, load_groundtruth, load_result
+from tagslam.eval.plots import PLOT_FILES
+from tagslam.io.formats import read_tags_yaml
 
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory) -> dict[str, Path]:
     """A short detections-only corridor and its isam2, chain and odometry results."""
-    from tagslam.simulate import simulate
+    from tagslam.sim.simulate import simulate
 
     root = tmp_path_factory.mktemp("eval")
     seq = simulate("corridor", root / "corridor", seed=2, frames=220, detections_only=True)
@@ -89,7 +89,7 @@ def test_anchored_map_is_evaluated_without_alignment(runs, tmp_path):
     true = read_tags_yaml(runs["seq"] / "groundtruth" / "tags.yaml")
     tid = sorted(true)[len(true) // 3]
     T = true[tid].T_world_tag
-    from tagslam.geometry import T_to_pos_quat
+    from tagslam.core.geometry import T_to_pos_quat
 
     p, q = T_to_pos_quat(T)
     out = tmp_path / "anchored"
@@ -140,7 +140,7 @@ def test_result_missing_a_file(runs, tmp_path, capsys, missing):
 
 
 def test_compare_refuses_results_of_different_sequences(runs, tmp_path, capsys):
-    from tagslam.simulate import simulate
+    from tagslam.sim.simulate import simulate
 
     other = simulate("corridor", tmp_path / "other", seed=5, frames=120, detections_only=True)
     res = tmp_path / "other-chain"
@@ -159,7 +159,7 @@ def test_compare_needs_two_and_a_real_groundtruth(runs, tmp_path, capsys):
 
 
 def test_odometry_backend_needs_odometry(tmp_path, capsys):
-    from tagslam.simulate import simulate
+    from tagslam.sim.simulate import simulate
 
     seq = simulate("room", tmp_path / "room", seed=1, frames=30, detections_only=True)
     assert run_cli("optimize", seq, "--backend", "odometry", "--out", tmp_path / "r", "--no-progress") == 2
@@ -169,8 +169,8 @@ def test_odometry_backend_needs_odometry(tmp_path, capsys):
 
 def test_odometry_baseline_is_dead_reckoning(runs):
     """Its trajectory is the odometry, moved rigidly into the map frame: relative motion equal."""
-    from tagslam.formats import read_tum
-    from tagslam.sequence import read_odometry_csv
+    from tagslam.io.formats import read_tum
+    from tagslam.io.sequence import read_odometry_csv
 
     st, T = read_tum(runs["odometry"] / "trajectory.tum")
     odo = read_odometry_csv(runs["seq"] / "odometry.csv")

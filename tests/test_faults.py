@@ -9,16 +9,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-
 from conftest import one_line_error, run_cli
-from tagslam import simulate as sim
-from tagslam.config import load_config
-from tagslam.errors import ConfigError
-from tagslam.faults import FaultSpec, parse_fault_spec, project_tag
-from tagslam.formats import read_tags_yaml, read_tum
-from tagslam.geometry import inv_T, rotation_angle, yaw_of
-from tagslam.observe import make_observations
-from tagslam.sequence import pose_from_dict, read_detections_csv, read_odometry_csv, read_sequence
+
+from tagslam.core.config import load_config
+from tagslam.core.errors import ConfigError
+from tagslam.core.geometry import inv_T, rotation_angle, yaw_of
+from tagslam.core.resources import DATASETS_DIR
+from tagslam.detection.observe import make_observations
+from tagslam.io.formats import read_tags_yaml, read_tum
+from tagslam.io.sequence import (
+    pose_from_dict,
+    read_detections_csv,
+    read_odometry_csv,
+    read_sequence,
+)
+from tagslam.sim import simulate as sim
+from tagslam.sim.faults import FaultSpec, parse_fault_spec, project_tag
 
 ALL = "wrong_id=0.05,flip=0.10,moved_tag=1,duplicate_id=1,blur=0.05,dark=0.02,drop=0.05,dup_in_frame=0.02,odom_slip=3"
 
@@ -286,7 +292,7 @@ def test_odometry_slips_appear_in_odometry_csv(faulted, clean):
 
 
 def test_scenario_yaml_faults_and_cli(tmp_path):
-    scn = yaml.safe_load((sim.DATASETS_DIR / "corridor.yaml").read_text())
+    scn = yaml.safe_load((DATASETS_DIR / "corridor.yaml").read_text())
     scn["faults"] = {"drop": 0.1}
     path = tmp_path / "scn.yaml"
     path.write_text(yaml.safe_dump(scn))

@@ -5,15 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tagslam.camera import CameraModel
-from tagslam.errors import CalibrationError, DetectionError, ResultError, SequenceError
-from tagslam.formats import read_tags_yaml, read_tum, write_tags_yaml, write_tum
-from tagslam.geometry import make_T, rot_z, se3_exp
-from tagslam.records import Detection, FrameInfo, TagEstimate, TagSpec
-from tagslam.sequence import (
+from tagslam.core.camera import CameraModel
+from tagslam.core.errors import CalibrationError, DetectionError, ResultError, SequenceError
+from tagslam.core.geometry import make_T, rot_z, se3_exp
+from tagslam.core.records import Detection, FrameInfo, TagEstimate, TagSpec
+from tagslam.io.formats import read_tags_yaml, read_tum, write_tags_yaml, write_tum
+from tagslam.io.sequence import (
     odometry_at,
     read_detections_csv,
-    read_odometry_csv,
     read_sequence,
     write_detections_csv,
     write_frames_csv,

@@ -18,11 +18,11 @@ from tagslam.backends.gate import (
     robot_from_tag,
     tag_from_robot,
 )
-from tagslam.config import load_config
-from tagslam.geometry import make_T, rot_z, se3_exp
-from tagslam.pipeline import optimize
-from tagslam.sequence import read_sequence
-from tagslam.simulate import simulate
+from tagslam.core.config import load_config
+from tagslam.core.geometry import make_T, rot_z, se3_exp
+from tagslam.io.sequence import read_sequence
+from tagslam.pipeline.optimize import optimize
+from tagslam.sim.simulate import simulate
 
 CHI2 = 27.86
 C = np.diag([1e-4] * 3 + [1e-4] * 3)  # 1 cm, 0.6 deg
@@ -70,7 +70,7 @@ def test_covariances_carried_between_robot_and_tag_are_first_order_right():
     T_world_tag, M = make_T(rot_z(0.3), [2.0, 1.0, 0.5]), make_T(rot_z(-0.2), [1.0, 0.2, 0.1])
     C_obs = np.diag([1e-4, 2e-4, 3e-4, 1e-4, 4e-4, 2e-4])
     T_wr, C_wr = robot_from_tag(T_world_tag, np.zeros((6, 6)), M, C_obs)
-    from tagslam.geometry import inv_T, se3_log
+    from tagslam.core.geometry import inv_T, se3_log
 
     xs = np.array([se3_log(inv_T(T_wr) @ T_world_tag @ inv_T(M @ se3_exp(rng.multivariate_normal(np.zeros(6), C_obs))))
                    for _ in range(4000)])

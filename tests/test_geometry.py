@@ -6,7 +6,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from tagslam import geometry as g
+from tagslam.core import geometry as g
 
 
 def random_poses(rng: np.random.Generator, n: int = 100) -> list[np.ndarray]:

@@ -11,10 +11,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
 from conftest import one_line_error, run_cli, shared_data
-from tagslam.formats import read_tags_yaml, read_tum
-from tagslam.geometry import local
+
+from tagslam.core.geometry import local
+from tagslam.io.formats import read_tags_yaml, read_tum
 
 
 def camera_info_yaml(cam, path: Path) -> Path:
@@ -30,8 +30,8 @@ def camera_info_yaml(cam, path: Path) -> Path:
 
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory):
-    from tagslam.sequence import read_sequence
-    from tagslam.simulate import simulate
+    from tagslam.io.sequence import read_sequence
+    from tagslam.sim.simulate import simulate
 
     root = tmp_path_factory.mktemp("imgs")
     seq_dir = simulate("corridor", root / "corridor", seed=6, frames=60)
@@ -74,8 +74,8 @@ def test_image_folder_stamps_from_names_and_rate(rendered, tmp_path):
     for f in seq.frames[:5]:
         shutil.copy(f.image, by_name / f"{1_700_000_000_000_000_000 + int(f.stamp * 1e9)}.png")  # ns
         shutil.copy(f.image, by_rate / f"img{f.index}.png")  # img2 before img10
-    from tagslam.config import load_config
-    from tagslam.sources import SourceOptions, open_source
+    from tagslam.core.config import load_config
+    from tagslam.io.sources import SourceOptions, open_source
 
     opts = SourceOptions(camera=cam, tag_size=0.16)
     s, _ = open_source(by_name, load_config("default"), opts)
@@ -163,11 +163,11 @@ def test_dt_apriltags_frames_are_detected_and_each_pose_fits(tmp_path):
     src = shared_data("dt_apriltags")
     import yaml
 
-    from tagslam.config import load_config
-    from tagslam.detect import detect_sequence
-    from tagslam.observe import make_observations
-    from tagslam.pipeline import apply_tags_config
-    from tagslam.sources import SourceOptions, open_source
+    from tagslam.core.config import load_config
+    from tagslam.detection.detect import detect_sequence
+    from tagslam.detection.observe import make_observations
+    from tagslam.io.sources import SourceOptions, open_source
+    from tagslam.pipeline.optimize import apply_tags_config
 
     info = yaml.safe_load((src / "test_info.yaml").read_text())["multiple_tags_test"]
     cam = tmp_path / "cam.yaml"

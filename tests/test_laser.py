@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import yaml
 
-from tagslam import simulate as sim
-from tagslam.errors import ConfigError, SequenceError
-from tagslam.formats import read_tum
-from tagslam.geometry import make_T, rot_z
-from tagslam.laser import (
+from tagslam.core.errors import ConfigError, SequenceError
+from tagslam.core.geometry import make_T, rot_z
+from tagslam.io.formats import read_tum
+from tagslam.sim import simulate as sim
+from tagslam.sim.laser import (
     FREE,
     OCCUPIED,
     UNKNOWN,
@@ -27,6 +27,7 @@ from tagslam.laser import (
     write_occupancy_map,
     write_scans,
 )
+from tagslam.sim.scenario import load_scenario
 
 
 def test_a_beam_at_a_known_wall_reads_its_distance():
@@ -182,8 +183,8 @@ def test_laser_needs_a_planar_robot_and_a_well_formed_scenario(tmp_path):
         sim.simulate("room", tmp_path / "room", frames=5, detections_only=True, with_laser=True)
     assert not (tmp_path / "room").exists()
     with pytest.raises(ConfigError, match=r"world\.structure\[0\]\.end: missing"):
-        sim.load_scenario("corridor", {"world": {"structure": [{"start": [0.0, 0.0]}]}})
+        load_scenario("corridor", {"world": {"structure": [{"start": [0.0, 0.0]}]}})
     with pytest.raises(ConfigError, match=r"laser\.beams: needs at least 2"):
-        sim.load_scenario("corridor", {"laser": {"beams": 1}})
+        load_scenario("corridor", {"laser": {"beams": 1}})
     with pytest.raises(ConfigError, match=r"laser\.fovv: unknown key"):
-        sim.load_scenario("corridor", {"laser": {"fovv": 90}})
+        load_scenario("corridor", {"laser": {"fovv": 90}})

@@ -7,18 +7,18 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import one_line_error, run_cli
-from tagslam.config import load_config
-from tagslam.errors import ConfigError, ResultError
-from tagslam.formats import read_tags_yaml, write_tags_yaml
-from tagslam.geometry import make_T, rot_z
-from tagslam.localize import localize
-from tagslam.maps import load_map, merge_maps
-from tagslam.pipeline import optimize
-from tagslam.records import TagEstimate
-from tagslam.sequence import read_sequence
-from tagslam.simulate import simulate
+
+from tagslam.core.config import load_config
+from tagslam.core.errors import ConfigError, ResultError
+from tagslam.core.geometry import make_T, rot_z
+from tagslam.core.records import TagEstimate
+from tagslam.io.formats import read_tags_yaml, write_tags_yaml
+from tagslam.io.sequence import read_sequence
+from tagslam.localization.maps import load_map, merge_maps
+from tagslam.pipeline.localize import localize
+from tagslam.pipeline.optimize import optimize
+from tagslam.sim.simulate import simulate
 
 # The same building driven again (world_seed: the tags where they were) with another seed (other
 # pixel noise, another odometry drift), speed and line.
@@ -46,7 +46,7 @@ def test_localize_recovers_a_second_run_against_the_first_runs_map(runs):
     rows = (out / "latency.csv").read_text().splitlines()
     assert rows[0] == "frame,stamp,update_ms,status" and len(rows) == c["frames"] + 1
     # evaluate/compare read it as a result named 'localize'
-    from tagslam.evaluate import load_result
+    from tagslam.eval.evaluate import load_result
 
     assert load_result(out).method == "localize"
 

@@ -10,22 +10,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-
 from conftest import one_line_error, run_cli
-from tagslam import simulate as sim
-from tagslam.errors import ConfigError
-from tagslam.evaluate import load_result
-from tagslam.formats import read_csv, read_tum
-from tagslam.mcl import (
+
+from tagslam.core.errors import ConfigError
+from tagslam.eval.evaluate import load_result
+from tagslam.io.formats import read_csv, read_tum
+from tagslam.localization.mcl import (
     MclConfig,
     ParticleFilter,
     bin_codes,
     cluster_labels,
     kld_limit,
     mcl_config,
-    run_mcl,
     systematic_indices,
 )
+from tagslam.pipeline.mcl import run_mcl
+from tagslam.sim import simulate as sim
 
 
 @pytest.fixture(scope="module")

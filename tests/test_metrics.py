@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from tagslam.geometry import make_T, rot_z, se3_exp
-from tagslam.metrics import align_tag_maps, ate, checkpoints_every, paper_drift, tag_map_error
+from tagslam.core.geometry import make_T, rot_z, se3_exp
+from tagslam.eval.metrics import align_tag_maps, ate, checkpoints_every, paper_drift, tag_map_error
 
 R_WALL = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])
 
@@ -69,7 +69,7 @@ def test_no_shared_stamps_gives_no_number():
 
 # --- issue 3: ATE alignment, RPE, known drift, final error ------------------------------------
 
-from tagslam.metrics import ate_from_associated, distance_along, final_position_error, rpe  # noqa: E402
+from tagslam.eval.metrics import ate_from_associated, distance_along, final_position_error, rpe  # noqa: E402
 
 
 def straight(n=41, step=0.25):

@@ -6,12 +6,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import shared_data
 
-from tagslam import geometry as g
-from tagslam.camera import CameraModel
-from tagslam.config import ObservationConfig
-from tagslam.errors import DetectionError, ObservationError
-from tagslam.observe import (
+from tagslam.core import geometry as g
+from tagslam.core.camera import CameraModel
+from tagslam.core.config import ObservationConfig
+from tagslam.core.errors import DetectionError, ObservationError
+from tagslam.core.records import Detection, FrameInfo, Observation, Sequence, TagSpec
+from tagslam.detection.observe import (
     REJECT_FACING_AWAY,
     REJECT_REPROJECTION,
     REJECT_SMALL_AREA,
@@ -21,9 +23,6 @@ from tagslam.observe import (
     pnp_covariance,
     tag_corners,
 )
-from tagslam.records import Detection, FrameInfo, Observation, Sequence, TagSpec
-
-from conftest import shared_data
 
 TAG_SIZE = 0.16
 # Floors far below the Jacobian's figures, so the Monte Carlo tests the Jacobian alone.
@@ -295,8 +294,8 @@ def test_real_dt_apriltags_poses_are_plausible():
     import cv2
     import yaml
 
-    from tagslam.config import DetectorConfig
-    from tagslam.detect import detect_image, make_detector
+    from tagslam.core.config import DetectorConfig
+    from tagslam.detection.detect import detect_image, make_detector
 
     root = shared_data("dt_apriltags")
     info = yaml.safe_load((root / "test_info.yaml").read_text())["multiple_tags_test"]
@@ -346,7 +345,7 @@ def test_rig_each_detection_is_observed_with_its_own_camera(camera):
 
 
 def test_rig_sequence_folder_round_trip(tmp_path, camera):
-    from tagslam.sequence import read_sequence, write_frames_csv, write_sequence_yaml
+    from tagslam.io.sequence import read_sequence, write_frames_csv, write_sequence_yaml
 
     cam1 = CameraModel("cam1", 800, 600, 300.0, 300.0, 400.0, 300.0, (0.01, 0.0, 0.0, 0.0),
                        T_robot_cam=np.eye(4), distortion_model="equidistant")

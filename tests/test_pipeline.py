@@ -5,15 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tagslam.config import load_config
-from tagslam.formats import read_tags_yaml, read_tum
-from tagslam.pipeline import optimize
-from tagslam.sequence import read_sequence
+from tagslam.core.config import load_config
+from tagslam.io.formats import read_tags_yaml, read_tum
+from tagslam.io.sequence import read_sequence
+from tagslam.pipeline.optimize import optimize
 
 
 @pytest.fixture(scope="module")
 def corridor(tmp_path_factory):
-    from tagslam.simulate import simulate
+    from tagslam.sim.simulate import simulate
 
     return read_sequence(simulate("corridor", tmp_path_factory.mktemp("c") / "corridor", seed=1, frames=160))
 

@@ -7,9 +7,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from tagslam.evaluate import Evaluation, GroundTruth, Track
-from tagslam.geometry import make_T
-from tagslam.plots import PLOT_FILES, _nice_factor, _travel_axes, write_plots
+from tagslam.core.geometry import make_T
+from tagslam.eval.evaluate import Evaluation, GroundTruth, Track
+from tagslam.eval.plots import PLOT_FILES, _nice_factor, _travel_axes, write_plots
 
 R_FACING_MINUS_Y = np.array([[-1.0, 0, 0], [0, 0, -1], [0, -1, 0]])  # columns: tag x, y, z
 

@@ -9,18 +9,13 @@ import cv2
 import numpy as np
 import pytest
 
-from tagslam.camera import CameraModel
-from tagslam.families import aruco_dictionary
-from tagslam.geometry import inv_T, make_T, rot_x, rot_y
-from tagslam.render import MarkerRenderer, RenderOptions
-from tagslam.simulate import (
-    build_world,
-    camera_model,
-    handheld_trajectory,
-    load_scenario,
-    path_trajectory,
-    project_tags,
-)
+from tagslam.core.camera import CameraModel
+from tagslam.detection.aruco import aruco_dictionary
+from tagslam.core.geometry import inv_T, make_T, rot_x, rot_y
+from tagslam.sim.render import MarkerRenderer, RenderOptions
+from tagslam.sim.scenario import load_scenario
+from tagslam.sim.trajectory import handheld_trajectory, path_trajectory
+from tagslam.sim.world import build_world, camera_model, project_tags
 
 PINHOLE = CameraModel("pinhole", 640, 480, 525.0, 525.0, 319.5, 239.5)
 CLEAN = RenderOptions(

@@ -2,7 +2,7 @@
 
 The scene is a wall of tags seen by one side-looking camera on a robot driving along it; the
 detections are the true corners projected through the camera model (plus seeded noise), and
-the observations come from them through :func:`tagslam.observe.observe_detection`.
+the observations come from them through :func:`tagslam.detection.observe.observe_detection`.
 """
 
 from __future__ import annotations
@@ -14,13 +14,18 @@ import numpy as np
 import pytest
 
 from tagslam.backends import FrameInput, make_backend
-from tagslam.backends.reprojection import CornerSet, corner_residuals, refine_with_corners, split_graph
-from tagslam.camera import CameraModel
-from tagslam.config import load_config
-from tagslam.errors import ConfigError
-from tagslam.geometry import inv_T, make_T, rot_z, se3_exp
-from tagslam.observe import observe_detection, tag_corners
-from tagslam.records import Detection, TagSpec
+from tagslam.backends.reprojection import (
+    CornerSet,
+    corner_residuals,
+    refine_with_corners,
+    split_graph,
+)
+from tagslam.core.camera import CameraModel
+from tagslam.core.config import load_config
+from tagslam.core.errors import ConfigError
+from tagslam.core.geometry import inv_T, make_T, rot_z, se3_exp
+from tagslam.core.records import Detection, TagSpec
+from tagslam.detection.observe import observe_detection, tag_corners
 
 SIZE = 0.16
 SPEC = TagSpec("tag36h11", SIZE)
@@ -258,7 +263,7 @@ def test_a_tag_settled_in_its_mirror_pose_is_turned_over():
     out = _turn_mirrored_tags(prob, values)
     assert out is not None and out[1] == [4]
     T = out[0].atPose3(gtsam.symbol("l", 4)).matrix()
-    from tagslam.geometry import rotation_angle
+    from tagslam.core.geometry import rotation_angle
 
     truth = T_anchor @ tags[4]
     assert np.degrees(rotation_angle(T[:3, :3].T @ truth[:3, :3])) < 1.0
@@ -272,10 +277,10 @@ def test_the_room_that_settled_a_tag_in_its_mirror_now_maps_right(tmp_path):
     # room, seed 7: tag 117 (small and frontal in its views) once settled 24 degrees off (NEES
     # 2400); first sightings now weigh both solutions (backends/gate.py), and it enters right
     # (measured: map rotation max 0.69 deg, tag NEES mean 3.6)
-    from tagslam.config import load_config
-    from tagslam.pipeline import optimize
-    from tagslam.sequence import read_sequence
-    from tagslam.simulate import simulate
+    from tagslam.core.config import load_config
+    from tagslam.io.sequence import read_sequence
+    from tagslam.pipeline.optimize import optimize
+    from tagslam.sim.simulate import simulate
 
     seq = read_sequence(simulate("room", tmp_path / "room", seed=7, frames=600, detections_only=True))
     r = optimize(seq, load_config("default"))

@@ -8,11 +8,20 @@ import numpy as np
 import pytest
 import yaml
 
-from tagslam import simulate as sim
-from tagslam.errors import ConfigError, SequenceError, TagslamError
-from tagslam.formats import read_tags_yaml, read_tum
-from tagslam.geometry import inv_T, transform_points
-from tagslam.sequence import read_detections_csv, read_sequence, read_stops_csv
+from tagslam.core.errors import ConfigError, SequenceError, TagslamError
+from tagslam.core.geometry import inv_T, transform_points
+from tagslam.core.resources import DATASETS_DIR
+from tagslam.io.formats import read_tags_yaml, read_tum
+from tagslam.io.sequence import read_detections_csv, read_sequence, read_stops_csv
+from tagslam.sim import simulate as sim
+from tagslam.sim.scenario import (
+    OdometrySpec,
+    list_scenarios,
+    load_scenario,
+    long_corridor_overrides,
+)
+from tagslam.sim.trajectory import simulate_odometry
+from tagslam.sim.world import build_world
 
 
 def files_of(root: Path) -> dict[str, bytes]:
@@ -32,9 +41,9 @@ def corridor(tmp_path_factory) -> Path:
 
 
 def test_scenarios_are_listed_and_unknown_names_rejected():
-    assert {"corridor", "loop", "room"} <= set(sim.list_scenarios())
+    assert {"corridor", "loop", "room"} <= set(list_scenarios())
     with pytest.raises(ConfigError, match="corridor"):
-        sim.load_scenario("no_such_scenario")
+        load_scenario("no_such_scenario")
 
 
 def test_corridor_folder_reads_back_as_a_sequence(corridor):
@@ -140,11 +149,11 @@ def test_odometry_drifts_but_not_wildly(corridor):
 
 def test_motion_model_noise_matches_its_alphas():
     """One straight step per draw: translation noise sd = sqrt(a3) * trans, rotation sqrt(a2) * trans."""
-    spec = sim.OdometrySpec(alphas=[0.0, 0.004, 0.01, 0.0])
+    spec = OdometrySpec(alphas=[0.0, 0.004, 0.01, 0.0])
     n = 4000
     xy_yaw = np.zeros((n, 3))
     xy_yaw[:, 0] = 0.1 * np.arange(n)
-    T = sim.simulate_odometry(xy_yaw, spec, np.random.default_rng(3))
+    T = simulate_odometry(xy_yaw, spec, np.random.default_rng(3))
     rel = np.array([inv_T(T[i]) @ T[i + 1] for i in range(n - 1)])
     trans = np.linalg.norm(rel[:, :2, 3], axis=1)
     yaw = np.arctan2(rel[:, 1, 0], rel[:, 0, 0])
@@ -244,8 +253,8 @@ def test_images_mode_writes_images_that_match_frames_csv(tmp_path):
 
 def test_spacing_presets_and_numbers(tmp_path):
     def n_tags(spacing):
-        s = sim.load_scenario("corridor", {"tags": {"spacing": spacing}})
-        return len(sim.build_world(s, np.random.default_rng(0)).tag_ids)
+        s = load_scenario("corridor", {"tags": {"spacing": spacing}})
+        return len(build_world(s, np.random.default_rng(0)).tag_ids)
 
     assert n_tags("dense") > n_tags("default") > n_tags("sparse") > 10
     assert n_tags(2.0) == 9  # 17.4 m of wall between the end margins: 9 tags 2 m apart
@@ -258,23 +267,23 @@ def test_spacing_presets_and_numbers(tmp_path):
 
 def test_unknown_and_malformed_keys_name_their_path(tmp_path):
     with pytest.raises(ConfigError, match=r"tags\.spacingg: unknown key"):
-        sim.load_scenario("corridor", {"tags": {"spacingg": 1.0}})
+        load_scenario("corridor", {"tags": {"spacingg": 1.0}})
     bad = tmp_path / "bad.yaml"
-    text = (sim.DATASETS_DIR / "corridor.yaml").read_text().replace("facing: right", "facingg: right")
+    text = (DATASETS_DIR / "corridor.yaml").read_text().replace("facing: right", "facingg: right")
     bad.write_text(text)
     with pytest.raises(ConfigError, match=r"bad\.yaml: world\.walls\[0\]\.facingg: unknown key"):
-        sim.load_scenario(bad)
+        load_scenario(bad)
     with pytest.raises(ConfigError, match=r"tags\.size: expected a finite number"):
-        sim.load_scenario("corridor", {"tags": {"size": "big"}})
+        load_scenario("corridor", {"tags": {"size": "big"}})
     with pytest.raises(ConfigError, match=r"render\.blur_sigma"):
-        sim.load_scenario("corridor", {"render": {"blur_sigma": -1.0}})
+        load_scenario("corridor", {"render": {"blur_sigma": -1.0}})
     with pytest.raises(ConfigError, match=r"odometry\.enabled"):
-        sim.load_scenario("room", {"odometry": {"enabled": True}})
+        load_scenario("room", {"odometry": {"enabled": True}})
     with pytest.raises(ConfigError, match=r"ids up to"):
         sim.simulate("corridor", tmp_path / "x", detections_only=True, overrides={"tags": {"first_id": 580}})
     bad.write_text("tags: [1, 2\n")
     with pytest.raises(ConfigError, match="malformed YAML"):
-        sim.load_scenario(bad)
+        load_scenario(bad)
 
 
 def test_non_empty_output_is_refused_unless_overwrite(tmp_path):
@@ -314,7 +323,7 @@ def test_tag_corner_zero_is_top_left_in_the_image(corridor):
 
 def test_long_corridor_overrides_hold_the_asked_number_of_tags(tmp_path):
     out = sim.simulate(
-        "corridor", tmp_path / "long", detections_only=True, overrides=sim.long_corridor_overrides(60)
+        "corridor", tmp_path / "long", detections_only=True, overrides=long_corridor_overrides(60)
     )
     tags = read_tags_yaml(out / "groundtruth" / "tags.yaml")
     assert len(tags) == 60 and all(t.observations > 0 for t in tags.values())
@@ -326,4 +335,4 @@ def test_a_folder_named_like_the_scenario_does_not_shadow_it(tmp_path, monkeypat
     sim.simulate("corridor", Path("corridor"), frames=3, detections_only=True)
     sim.simulate("corridor", Path("corridor"), frames=3, detections_only=True, overwrite=True)
     with pytest.raises(ConfigError, match="scenario file not found"):
-        sim.load_scenario("missing.yaml")
+        load_scenario("missing.yaml")

@@ -5,19 +5,18 @@ from __future__ import annotations
 import json
 import shutil
 
-
 import numpy as np
 import pytest
-
 from bag_writer import write_sequence_bag
 from conftest import one_line_error, run_cli
-from tagslam.formats import read_tags_yaml, read_tum
-from tagslam.geometry import local
+
+from tagslam.core.geometry import local
+from tagslam.io.formats import read_tags_yaml, read_tum
 
 
 @pytest.fixture(scope="module")
 def folder_run(tmp_path_factory):
-    from tagslam.simulate import simulate
+    from tagslam.sim.simulate import simulate
 
     root = tmp_path_factory.mktemp("src")
     seq = simulate("corridor", root / "corridor", seed=4, frames=160, detections_only=True)
@@ -74,7 +73,7 @@ def test_inspect_a_bag(tmp_path, capsys, folder_run):
 
 
 def test_group_stamps_exact_and_approximate():
-    from tagslam.sources import group_stamps
+    from tagslam.io.sources import group_stamps
 
     stamps = [1.0, 1.0, 1.01, 2.0, 2.004, 3.0]
     assert group_stamps(stamps, 0.0) == [[0, 1], [2], [3], [4], [5]]
@@ -93,7 +92,7 @@ def test_a_bags_pose_track_is_kept_and_compared(folder_run, tmp_path, capsys):
     gt = tmp_path / "gt"
     gt.mkdir()
     st, T = read_tum(seq / "groundtruth" / "trajectory.tum")
-    from tagslam.formats import write_tum
+    from tagslam.io.formats import write_tum
 
     write_tum(gt / "trajectory.tum", st + 1_700_000_000, T)
     cmp_dir = tmp_path / "cmp"
@@ -142,8 +141,8 @@ def test_two_tag_topics_with_one_stamp_are_one_rig_frame(folder_run, tmp_path):
 def test_ids_outside_the_family_are_skipped_with_a_warning(folder_run, tmp_path, caplog):
     import logging
 
-    from tagslam.config import load_config
-    from tagslam.sources import SourceOptions, open_source
+    from tagslam.core.config import load_config
+    from tagslam.io.sources import SourceOptions, open_source
 
     seq, _ = folder_run
     copy = tmp_path / "seq"

@@ -18,12 +18,12 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import shared_data
-from tagslam.cli import main
-from tagslam.formats import read_tags_yaml, read_tum
-from tagslam.geometry import rotation_angle
-from tagslam.metrics import associate
+
+from tagslam.cli.main import main
+from tagslam.core.geometry import rotation_angle
+from tagslam.eval.metrics import associate
+from tagslam.io.formats import read_tags_yaml, read_tum
 
 CASES = ["test_1", "test_2", "test_7", "test_16", "test_22"]
 
@@ -42,7 +42,7 @@ def results(tmp_path_factory):
 
 @pytest.mark.parametrize("case", CASES)
 def test_every_case_runs_and_maps_every_reference_tag(results, case):
-    from tagslam.tagslam_setup import reference_tag_poses
+    from tagslam.io.tagslam_setup import reference_tag_poses
 
     src, dst = results[case]
     report = json.loads((dst / "report.json").read_text())
@@ -56,7 +56,7 @@ def test_every_case_runs_and_maps_every_reference_tag(results, case):
 
 @pytest.mark.parametrize("case", ["test_1", "test_16"])
 def test_tag_poses_agree_with_tagslam(results, case):
-    from tagslam.tagslam_setup import reference_tag_poses, reference_trajectory
+    from tagslam.io.tagslam_setup import reference_tag_poses, reference_trajectory
 
     src, dst = results[case]
     ref = reference_tag_poses(src / "reference.bag")
@@ -78,7 +78,7 @@ def test_tag_poses_agree_with_tagslam(results, case):
 def test_rig_without_extrinsic_is_named_and_left_out(results, caplog):
     import logging
 
-    from tagslam.tagslam_setup import read_tagslam_setup
+    from tagslam.io.tagslam_setup import read_tagslam_setup
 
     with caplog.at_level(logging.WARNING):
         setup = read_tagslam_setup(shared_data("tagslam_test", "test_2"))
@@ -90,7 +90,7 @@ def test_convert_config_and_inspect(capsys, tmp_path):
     src = shared_data("tagslam_test", "test_22")
     out = tmp_path / "converted.yaml"
     assert main(["convert-config", str(src), "--out", str(out)]) == 0
-    from tagslam.config import load_config
+    from tagslam.core.config import load_config
 
     cfg = load_config(out)
     assert [k.id for k in cfg.tags.known] == [3] and cfg.tags.size == 0.42

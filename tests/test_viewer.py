@@ -15,16 +15,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import one_line_error, run_cli
 
 rr = pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
 
-from tagslam.config import load_config  # noqa: E402
-from tagslam.pipeline import optimize  # noqa: E402
-from tagslam.sequence import read_sequence  # noqa: E402
-from tagslam import viewer  # noqa: E402
+from tagslam.core.config import load_config  # noqa: E402
+from tagslam.io.sequence import read_sequence  # noqa: E402
+from tagslam.pipeline.optimize import optimize  # noqa: E402
+from tagslam.viz import viewer  # noqa: E402
 
 FRAMES = 120
 
@@ -68,7 +67,7 @@ def last_pose(entity: dict[str, list]) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def loop_seq(tmp_path_factory) -> Path:
-    from tagslam.simulate import simulate
+    from tagslam.sim.simulate import simulate
 
     return simulate("loop", tmp_path_factory.mktemp("viewer") / "loop", seed=1, frames=FRAMES, detections_only=True)
 
@@ -166,7 +165,7 @@ def test_a_correction_of_the_past_logs_the_smoothed_trajectory(loop_seq, tmp_pat
 
 
 def test_rendered_images_are_logged(tmp_path):
-    from tagslam.simulate import simulate
+    from tagslam.sim.simulate import simulate
 
     seq_dir = simulate("corridor", tmp_path / "c", seed=3, frames=12)
     rrd = tmp_path / "r.rrd"
@@ -307,7 +306,7 @@ def test_screenshot_of_the_web_viewer_is_not_blank():
 
 def test_a_run_that_fails_leaves_no_half_written_recording(loop_seq, tmp_path, monkeypatch, capsys):
     from tagslam.backends.chain import ChainBackend
-    from tagslam.errors import GraphError
+    from tagslam.core.errors import GraphError
 
     def boom(self, inp):
         raise GraphError("frame 3: made to fail")
@@ -321,7 +320,7 @@ def test_a_run_that_fails_leaves_no_half_written_recording(loop_seq, tmp_path, m
 
 def test_a_failed_run_leaves_no_partial_recording_at_an_explicit_save_path(loop_seq, tmp_path, monkeypatch, capsys):
     from tagslam.backends.chain import ChainBackend
-    from tagslam.errors import GraphError
+    from tagslam.core.errors import GraphError
 
     def boom(self, inp):
         raise GraphError("frame 3: made to fail")

@@ -6,30 +6,30 @@ graph with GTSAM; ``odometry`` is the dead-reckoning baseline. gtsam is imported
 
 from __future__ import annotations
 
-from ..config import BACKENDS, Config
-from ..records import TagSpec
-from .base import Backend, FrameInput, FrameOutput
+from tagslam.backends.base import Backend, FrameInput, FrameOutput
+from tagslam.core.config import BACKENDS, Config
+from tagslam.core.records import TagSpec
 
 
 def make_backend(cfg: Config, tags: TagSpec) -> Backend:
     name = cfg.backend.name
     if name == "chain":
-        from .chain import ChainBackend
+        from tagslam.backends.chain import ChainBackend
 
         return ChainBackend(cfg, tags)
     if name == "isam2":
-        from .isam2 import ISAM2Backend
+        from tagslam.backends.isam2 import ISAM2Backend
 
         return ISAM2Backend(cfg, tags)
     if name == "batch":
-        from .batch import BatchBackend
+        from tagslam.backends.batch import BatchBackend
 
         return BatchBackend(cfg, tags)
     if name == "odometry":
-        from .odometry import OdometryBackend
+        from tagslam.backends.odometry import OdometryBackend
 
         return OdometryBackend(cfg, tags)
-    from ..errors import ConfigError
+    from tagslam.core.errors import ConfigError
 
     raise ConfigError(f"backend.name: '{name}' is not one of {', '.join(BACKENDS)}")
 

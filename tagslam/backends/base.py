@@ -3,7 +3,7 @@
 A backend is fed the frames of a sequence in time order (as they would arrive live) through
 :meth:`Backend.add_frame`, each with its observations and, when the sequence has odometry,
 ``T_odom_robot`` at the frame's stamp. :meth:`Backend.finish` returns the
-:class:`~tagslam.records.Estimates`: the tag map and the trajectory in the map frame.
+:class:`~tagslam.core.records.Estimates`: the tag map and the trajectory in the map frame.
 """
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ from typing import Iterable, Protocol, runtime_checkable
 
 import numpy as np
 
-from ..config import Config
-from ..geometry import T_from_pos_quat
-from ..records import Estimates, Observation
+from tagslam.core.config import Config
+from tagslam.core.geometry import T_from_pos_quat
+from tagslam.core.records import Estimates, Observation
 
 
 @dataclass(frozen=True)

@@ -17,13 +17,20 @@ from typing import Iterable
 import gtsam
 import numpy as np
 
-from ..config import Config
-from ..records import Estimates, TagSpec
-from .base import FrameInput, FrameOutput
-from .graph import GraphBuilder, explain_gtsam_error, safe_marginal, with_final_kernels
-from .graph import cached_tag_covariances, frame_decisions, live_robot_poses, live_tags
-from .reprojection import refine_if_corners
-
+from tagslam.backends.base import FrameInput, FrameOutput
+from tagslam.backends.graph import (
+    GraphBuilder,
+    cached_tag_covariances,
+    explain_gtsam_error,
+    frame_decisions,
+    live_robot_poses,
+    live_tags,
+    safe_marginal,
+    with_final_kernels,
+)
+from tagslam.backends.reprojection import refine_if_corners
+from tagslam.core.config import Config
+from tagslam.core.records import Estimates, TagSpec
 
 RESOLVE_MIN_FRAMES = 20
 RESOLVE_GROWTH = 1.25

@@ -21,10 +21,10 @@ from typing import Iterable
 
 import numpy as np
 
-from ..config import Config
-from ..geometry import inv_T
-from ..records import Estimates, TagEstimate, TagSpec
-from .base import FrameInput, FrameOutput, anchor_pose, pick_anchor
+from tagslam.backends.base import FrameInput, FrameOutput, anchor_pose, pick_anchor
+from tagslam.core.config import Config
+from tagslam.core.geometry import inv_T
+from tagslam.core.records import Estimates, TagEstimate, TagSpec
 
 log = logging.getLogger(__name__)
 

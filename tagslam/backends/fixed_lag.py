@@ -1,6 +1,6 @@
 """The localization backend: robot poses against fixed map tags in GTSAM's fixed-lag smoother.
 
-See :mod:`tagslam.localize` for what it does with each frame; this module holds the graph part.
+See :mod:`tagslam.pipeline.localize` for what it does with each frame; this module holds the graph part.
 """
 
 from __future__ import annotations
@@ -13,11 +13,28 @@ from typing import Any
 import gtsam
 import numpy as np
 
-from ..config import Config
-from ..geometry import adjoint, inv_T, mean_pose, sigmas_rot_trans
-from ..records import Observation, TagEstimate
-from .gate import Hypothesis, Sighting, agreeing_sightings, consensus, robot_from_tag, sighting_of
-from .graph import REDESCENDING, X, building_kernel, covariance_of, explain_gtsam_error, noise_from_covariance, odometry_noise, pose3, robust
+from tagslam.backends.gate import (
+    Hypothesis,
+    Sighting,
+    agreeing_sightings,
+    consensus,
+    robot_from_tag,
+    sighting_of,
+)
+from tagslam.backends.graph import (
+    REDESCENDING,
+    X,
+    building_kernel,
+    covariance_of,
+    explain_gtsam_error,
+    noise_from_covariance,
+    odometry_noise,
+    pose3,
+    robust,
+)
+from tagslam.core.config import Config
+from tagslam.core.geometry import adjoint, inv_T, mean_pose, sigmas_rot_trans
+from tagslam.core.records import Observation, TagEstimate
 
 log = logging.getLogger(__name__)
 

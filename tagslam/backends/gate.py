@@ -13,7 +13,7 @@ Every quantity is a pose with a 6x6 covariance in its right tangent, [rot; trans
   :func:`placing_sightings` says when they may place the tag, so that one bad first sighting (a
   wrong id, a flipped pose) cannot.
 
-Covariances carried (first order; ``Ad`` is :func:`tagslam.geometry.adjoint`):
+Covariances carried (first order; ``Ad`` is :func:`tagslam.core.geometry.adjoint`):
 
 * ``M Exp(d)``, ``T_world_tag Exp(e)``: ``T_world_robot`` moves by ``Exp(-Ad_M d)`` and
   ``Exp(Ad_M e)``, so its covariance is ``Ad_M (C_tag + C_obs) Ad_M^T``;
@@ -28,10 +28,17 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..geometry import adjoint, inv_T, inv_T_batch, rotation_angle, se3_log, se3_log_batch
+from tagslam.core.geometry import (
+    adjoint,
+    inv_T,
+    inv_T_batch,
+    rotation_angle,
+    se3_log,
+    se3_log_batch,
+)
 
 if TYPE_CHECKING:
-    from ..records import Observation
+    from tagslam.core.records import Observation
 
 
 @dataclass(frozen=True)

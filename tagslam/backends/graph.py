@@ -27,12 +27,21 @@ from typing import Any, Callable, Iterable, Iterator
 import gtsam
 import numpy as np
 
-from ..config import BackendConfig, Config, OdometryConfig
-from ..errors import GraphError
-from ..geometry import adjoint, inv_T, rotation_angle, se3_log, sigmas_rot_trans
-from ..records import Estimates, Observation, TagEstimate, TagSpec
-from .base import FrameInput, anchor_pose, pick_anchor
-from .gate import Consensus, Hypothesis, Sighting, consensus, decides, placing_sightings, robot_from_tag, sighting_of
+from tagslam.backends.base import FrameInput, anchor_pose, pick_anchor
+from tagslam.backends.gate import (
+    Consensus,
+    Hypothesis,
+    Sighting,
+    consensus,
+    decides,
+    placing_sightings,
+    robot_from_tag,
+    sighting_of,
+)
+from tagslam.core.config import BackendConfig, Config, OdometryConfig
+from tagslam.core.errors import GraphError
+from tagslam.core.geometry import adjoint, inv_T, rotation_angle, se3_log, sigmas_rot_trans
+from tagslam.core.records import Estimates, Observation, TagEstimate, TagSpec
 
 log = logging.getLogger(__name__)
 
@@ -954,7 +963,7 @@ def safe_marginal(fn: Callable[[int], np.ndarray], key: int, what: str) -> np.nd
         return None
 
 
-# --- what a viewer may ask (tagslam.viewer); read from the builder's state, changing nothing ----
+# --- what a viewer may ask (tagslam.viz.viewer); read from the builder's state, changing nothing ----
 
 
 def frame_decisions(

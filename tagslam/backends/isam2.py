@@ -15,12 +15,25 @@ from typing import Callable, Iterable
 import gtsam
 import numpy as np
 
-from ..config import Config
-from ..records import Estimates, TagSpec
-from .base import FrameInput, FrameOutput
-from .graph import REDESCENDING, SYMBOL_RE, FrameFactors, GraphBuilder, L, X, explain_gtsam_error, safe_marginal, with_final_kernels
-from .graph import cached_tag_covariances, frame_decisions, live_robot_poses, live_tags
-from .reprojection import refine_if_corners
+from tagslam.backends.base import FrameInput, FrameOutput
+from tagslam.backends.graph import (
+    REDESCENDING,
+    SYMBOL_RE,
+    FrameFactors,
+    GraphBuilder,
+    L,
+    X,
+    cached_tag_covariances,
+    explain_gtsam_error,
+    frame_decisions,
+    live_robot_poses,
+    live_tags,
+    safe_marginal,
+    with_final_kernels,
+)
+from tagslam.backends.reprojection import refine_if_corners
+from tagslam.core.config import Config
+from tagslam.core.records import Estimates, TagSpec
 
 log = logging.getLogger(__name__)
 
@@ -33,7 +46,7 @@ class ISAM2Backend:
     15x more per update on densely connected graphs (a room: p99 6 -> 94 ms). So the default
     is Cholesky, and on such a failure the whole graph so far is handed to a fresh QR iSAM2
     from the last linearisation point, once, with a warning; a system QR cannot solve either
-    is a :class:`~tagslam.errors.GraphError` naming the variable.
+    is a :class:`~tagslam.core.errors.GraphError` naming the variable.
     """
 
     name = "isam2"

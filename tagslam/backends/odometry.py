@@ -14,11 +14,11 @@ import time
 
 import numpy as np
 
-from ..config import Config
-from ..errors import ConfigError
-from ..geometry import inv_T
-from ..records import Estimates, TagEstimate, TagSpec
-from .base import FrameInput, FrameOutput, anchor_pose, pick_anchor
+from tagslam.backends.base import FrameInput, FrameOutput, anchor_pose, pick_anchor
+from tagslam.core.config import Config
+from tagslam.core.errors import ConfigError
+from tagslam.core.geometry import inv_T
+from tagslam.core.records import Estimates, TagEstimate, TagSpec
 
 
 class OdometryBackend:

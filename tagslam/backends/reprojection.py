@@ -2,7 +2,7 @@
 
 The pose model (``backend.factor_model: pose``) turns each detection into one
 ``BetweenFactorPose3(x_frame, l_tag, T_robot_tag)`` whose 6x6 covariance is the first-order image
-of the pixel noise (:mod:`tagslam.observe`). That is exact only to first order and at the
+of the pixel noise (:mod:`tagslam.detection.observe`). That is exact only to first order and at the
 measured pose; TagSLAM (Pfrommer & Daniilidis 2019) puts the corners themselves in the graph.
 ``factor_model: corners`` does the same after the backend's own solve, as a refinement:
 
@@ -48,12 +48,12 @@ from typing import Callable
 import gtsam
 import numpy as np
 
-from ..camera import CameraModel
-from ..config import Config
-from ..errors import ConfigError, GraphError
-from ..geometry import inv_T_batch, skew_batch
-from ..records import Observation
-from .graph import explain_gtsam_error, observation_factor_keys
+from tagslam.backends.graph import explain_gtsam_error, observation_factor_keys
+from tagslam.core.camera import CameraModel
+from tagslam.core.config import Config
+from tagslam.core.errors import ConfigError, GraphError
+from tagslam.core.geometry import inv_T_batch, mean_pose, retract, rotation_angle, skew_batch
+from tagslam.core.records import Observation
 
 log = logging.getLogger(__name__)
 
@@ -429,7 +429,6 @@ def _turn_mirrored_tags(prob: "_Problem", values: gtsam.Values) -> tuple[gtsam.V
     and it is turned over when that fits its corners better than where it is by
     ``MIRROR_MIN_GAIN``.
     """
-    from ..geometry import mean_pose, retract, rotation_angle
 
     cs = prob.cs
     if not cs.observations:

@@ -1,0 +1,527 @@
+"""Tag detection over a sequence's images, cached per settings.
+
+Two engines (``detector.engine``): OpenCV's ArUco detector (every family), and the AprilTag 3
+library (:mod:`tagslam.detection.apriltag3`, optional, AprilTag families only). Whichever found
+them, corners are returned in OpenCV's order: top-left, top-right, bottom-right, bottom-left of
+the upright marker, in *distorted* pixels (origin at the centre of the top-left pixel), which is
+the order :mod:`tagslam.detection.observe` hands to ``SOLVEPNP_IPPE_SQUARE``.
+
+Detections are cached per sequence and detector settings (hloc's "skip what exists"):
+``<cache_dir>/detections-<key>.csv`` in the ``detections.csv`` format plus a JSON sidecar
+``detections-<key>.json`` (unreadable frames, dropped duplicates). The key is the SHA-1 of the
+settings that change what is detected (engine, family, border bits, corner refinement, the
+engine's own parameters and version: for OpenCV the tuned thresholding below) and of every
+image's relative path, size and ``mtime_ns``: touching an image or changing a setting
+re-detects; changing ``workers`` does not.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import hashlib
+import json
+import logging
+import os
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Iterator
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from tagslam.core.config import CORNER_REFINEMENTS, DetectorConfig
+from tagslam.core.corner_orders import CORNER_ORDERS
+from tagslam.core.errors import ConfigError, DetectionError
+from tagslam.core.families import check_family
+from tagslam.core.records import Detection, Sequence
+from tagslam.detection.apriltag3 import ORDER as APRILTAG3_ORDER
+from tagslam.detection.apriltag3 import AprilTag3Detector
+from tagslam.detection.apriltag3 import library_version as apriltag3_version
+from tagslam.detection.aruco import aruco_dictionary
+from tagslam.detection.corners import refine_corners_batch
+from tagslam.io.formats import atomic_write_text
+from tagslam.io.images import read_gray
+from tagslam.io.sequence import read_detections_csv, write_detections_csv
+
+log = logging.getLogger(__name__)
+
+CACHE_FORMAT = "tagslam-detections-cache/1"
+
+_REFINEMENT = {
+    "none": cv2.aruco.CORNER_REFINE_NONE,
+    "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
+    "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
+    "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
+    # "edges": OpenCV's sub-pixel corners, then tagslam.detection.corners' edge-line fit on top.
+    "edges": cv2.aruco.CORNER_REFINE_SUBPIX,
+}
+
+# Tuned for speed without changing accuracy: adaptive thresholding with windows 3 and 23 px
+# instead of OpenCV's 3, 13, 23. On the dt_apriltags photos (640x480, tag36h11) the same tags
+# are found at ~60% of the time (3.6 -> 2.2 ms/frame, one thread); on 150 synthetic 640x480
+# scenes with 900 tags of 16-140 px, recall 789 vs 790 with OpenCV's defaults. Corners come
+# from the sub-pixel refinement on the grey image, not from the threshold: on 960 rendered
+# corners the error to the truth is the same (mean 0.154 px, max 0.31 px); on the photos the
+# corners moved by < 0.4 px. These values are part of the cache key.
+TUNED_PARAMETERS: dict[str, Any] = {
+    "adaptiveThreshWinSizeMin": 3,
+    "adaptiveThreshWinSizeMax": 23,
+    "adaptiveThreshWinSizeStep": 20,
+}
+
+
+# OpenCV's CORNER_REFINE_APRILTAG returns corners shifted by +0.5 px in x and y against its
+# other refinements and the pixel-centre convention (the AprilTag library's origin is a pixel's
+# corner). Measured: +0.49/+0.46 px on 1,884 rendered corners against their exact projection,
+# +0.50/+0.45 px (median) against subpix on the dt_apriltags photos, +0.51/+0.64 on the
+# pytagmapper photos. Left in, it acts as a principal-point error; it is taken out here.
+APRILTAG_REFINEMENT_OFFSET_PX = 0.5
+
+
+# What make_detector returns: one per worker thread, neither is thread-safe.
+Detector = cv2.aruco.ArucoDetector | AprilTag3Detector
+
+
+def corner_offset_px(detector: Detector) -> float:
+    """What to subtract from this detector's corners to put them on the pixel-centre grid
+    (AprilTag 3's are converted by :mod:`tagslam.detection.apriltag3` already)."""
+    if isinstance(detector, AprilTag3Detector):
+        return 0.0
+    method = detector.getDetectorParameters().cornerRefinementMethod
+    return APRILTAG_REFINEMENT_OFFSET_PX if method == cv2.aruco.CORNER_REFINE_APRILTAG else 0.0
+
+
+def edge_cells(cfg: DetectorConfig, detector: Detector) -> int:
+    """Cells across the black square when edge refinement is on, else 0."""
+    if cfg.corner_refinement != "edges":
+        return 0
+    if isinstance(detector, AprilTag3Detector):  # AprilTag 3 reads 1-bit borders only
+        return int(aruco_dictionary(detector.family).markerSize) + 2
+    return int(detector.getDictionary().markerSize) + 2 * int(cfg.marker_border_bits)
+
+
+def _raw_markers(detector: Detector, image: np.ndarray, offset: float) -> list[tuple[int, np.ndarray]]:
+    """(id, 4x2 corners) as the engine found them, in OpenCV's order on the pixel-centre grid."""
+    if isinstance(detector, AprilTag3Detector):
+        return detector.detect(image)
+    corners, ids, _ = detector.detectMarkers(image)
+    if ids is None:
+        return []
+    return [
+        (int(i), np.asarray(c, dtype=np.float64).reshape(4, 2) - offset)
+        for c, i in zip(corners, np.asarray(ids).reshape(-1))
+    ]
+
+
+def _markers(
+    detector: Detector, image: np.ndarray, offset: float, cells: int
+) -> list[tuple[int, np.ndarray]]:
+    """(id, 4x2 corners) of every marker, on the pixel-centre grid, edge-refined if ``cells``."""
+    raw = _raw_markers(detector, image, offset)
+    if not cells or not raw:
+        return raw
+    refined, ok = refine_corners_batch(image, np.array([c for _, c in raw]), cells)
+    return [(int(i), refined[k] if ok[k] else c) for k, (i, c) in enumerate(raw)]
+
+
+def _resolve_family(cfg: DetectorConfig, family: str) -> str:
+    return family if cfg.family == "auto" else cfg.family
+
+
+def make_detector(cfg: DetectorConfig, family: str) -> Detector:
+    """A detector for ``family`` (the sequence's; ``cfg.family`` wins unless "auto"): an
+    ``ArucoDetector``, or for ``engine: apriltag3`` an :class:`AprilTag3Detector`.
+
+    A setting the engine cannot take (a non-AprilTag family for apriltag3, the package not
+    installed) is a one-line :class:`ConfigError`.
+    """
+    fam = _resolve_family(cfg, family)
+    if cfg.corner_refinement not in _REFINEMENT:
+        raise ConfigError(
+            f"detector.corner_refinement: '{cfg.corner_refinement}' is not one of "
+            f"{', '.join(CORNER_REFINEMENTS)}"
+        )
+    if cfg.engine == "apriltag3":
+        check_family(fam)
+        return AprilTag3Detector(cfg, fam)
+    cfg.check(fam)
+    params = cv2.aruco.DetectorParameters()
+    for name, value in TUNED_PARAMETERS.items():
+        setattr(params, name, value)
+    params.markerBorderBits = int(cfg.marker_border_bits)
+    params.cornerRefinementMethod = _REFINEMENT[cfg.corner_refinement]
+    params.cornerRefinementWinSize = int(cfg.refinement_window)
+    params.cornerRefinementMaxIterations = int(cfg.refinement_max_iterations)
+    params.cornerRefinementMinAccuracy = float(cfg.refinement_min_accuracy)
+    return cv2.aruco.ArucoDetector(aruco_dictionary(fam), params)
+
+
+def detect_image(
+    detector: Detector, image_gray: np.ndarray, frame: int, refine_edges_cells: int | None = None
+) -> list[Detection]:
+    """All markers in one greyscale image, sorted by id, edge-refined if ``refine_edges_cells``
+    (see :func:`edge_cells`).
+
+    Corners are distorted pixels in OpenCV's order (TL, TR, BR, BL), whichever the engine. An
+    id seen twice is returned twice: :func:`detect_sequence` drops such pairs.
+    """
+    cells = 0 if refine_edges_cells is None else refine_edges_cells
+    out = [
+        Detection(frame=frame, tag_id=i, corners_px=c)
+        for i, c in _markers(detector, image_gray, corner_offset_px(detector), cells)
+    ]
+    out.sort(key=lambda d: d.tag_id)
+    return out
+
+
+@dataclass
+class DetectionResult:
+    """Detections per frame (every frame index of the sequence is a key, maybe with ``[]``).
+
+    ``ms_per_frame`` is the wall time of detection (reading the images, detecting, process
+    start-up) divided by the number of frames with an image; from the cache, the time measured
+    when the cache was written; None for detections made elsewhere. ``source`` is "images",
+    "detections.csv", "cache" or "recorded" (``Sequence.detections``, e.g. a bag's tag topics).
+    ``duplicate_ids`` counts detections dropped because their id appeared twice in a frame.
+    """
+
+    detections: dict[int, list[Detection]]
+    ms_per_frame: float | None = None
+    unreadable_frames: list[int] = field(default_factory=list)
+    source: str = "images"
+    duplicate_ids: int = 0
+
+    @property
+    def count(self) -> int:
+        return sum(len(v) for v in self.detections.values())
+
+
+def drop_duplicate_ids(dets: list[Detection]) -> tuple[list[Detection], int]:
+    """Remove every detection whose id appears more than once (which one is right is unknowable).
+
+    Returns the kept detections and how many were dropped; logs a warning per frame and tag.
+    """
+    counts: dict[tuple[str, int], int] = {}
+    for d in dets:
+        counts[(d.camera, d.tag_id)] = counts.get((d.camera, d.tag_id), 0) + 1
+    dup = {k for k, n in counts.items() if n > 1}
+    if not dup:
+        return dets, 0
+    for cam, i in sorted(dup):
+        log.warning(
+            "frame %d%s: tag %d detected %d times in one image, all dropped (a duplicate tag, or a "
+            "false detection)",
+            dets[0].frame,
+            f", camera {cam}" if cam else "",
+            i,
+            counts[(cam, i)],
+        )
+    kept = [d for d in dets if (d.camera, d.tag_id) not in dup]
+    return kept, len(dets) - len(kept)
+
+
+# --- detection workers ------------------------------------------------------------------------
+
+# What a worker returns per frame: (frame, [(tag id, 4x2 corners)] or None if unreadable, why).
+_Raw = tuple[int, str, "list[tuple[int, np.ndarray]] | None", str]  # frame, camera, markers, why
+
+
+# A detection job: (frame, camera, image file path or decoded greyscale image or None, why None).
+_Job = tuple[int, str, "str | np.ndarray | None", str]
+_CHUNK = 64  # images decoded ahead of the detectors: bounds memory on a long bag or video
+
+
+def _detect_job(detector: Detector, job: _Job, offset: float = 0.0, cells: int = 0) -> _Raw:
+    """(frame, camera, [(tag id, 4x2 corners), ...], "") or (frame, camera, None, why)."""
+    frame, camera, source, why = job
+    if source is None:
+        return frame, camera, None, why or "no image"
+    if isinstance(source, np.ndarray):
+        image = source
+    else:
+        image, why = read_gray(source)
+        if image is None:
+            return frame, camera, None, why
+    try:
+        return frame, camera, _markers(detector, image, offset, cells), ""
+    except cv2.error as exc:
+        return frame, camera, None, f"OpenCV failed on it: {str(exc).strip().splitlines()[-1]}"
+
+
+def _chunks(jobs: Iterable[_Job], n: int) -> Iterator[list[_Job]]:
+    chunk: list[_Job] = []
+    for j in jobs:
+        chunk.append(j)
+        if len(chunk) == n:
+            yield chunk
+            chunk = []
+    if chunk:
+        yield chunk
+
+
+def _run_detection(
+    jobs: Iterable[_Job], total: int, cfg: DetectorConfig, family: str, progress: bool
+) -> list[_Raw]:
+    """Detect in ``cfg.workers`` threads, one detector each, a chunk of images at a time.
+
+    Threads, not processes: OpenCV releases the GIL in imdecode and detectMarkers, so threads
+    fill the cores without spawning interpreters (which would re-import a caller's unguarded
+    main script) or forking OpenCV's thread pool (which hangs).
+    """
+    bar: dict[str, Any] = dict(total=total, desc="detect", unit="frame", disable=not progress, leave=False)
+    workers = max(1, int(cfg.workers))
+    first = make_detector(cfg, family)  # a configuration error is raised here, not in the threads
+    offset, cells = corner_offset_px(first), edge_cells(cfg, first)
+    if workers == 1:
+        return [_detect_job(first, j, offset, cells) for j in tqdm(jobs, **bar)]
+    local = threading.local()
+
+    def work(job: _Job) -> _Raw:
+        if not hasattr(local, "detector"):
+            local.detector = make_detector(cfg, family)
+        return _detect_job(local.detector, job, offset, cells)
+
+    # One OpenCV thread per worker thread: the workers fill the cores, and OpenCV's own pool
+    # nested inside them only adds contention (measured: 2 workers, 5.3 -> 2.7 ms/frame).
+    previous = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    out: list[_Raw] = []
+    try:
+        with cf.ThreadPoolExecutor(max_workers=workers) as pool, tqdm(**bar) as pbar:
+            for chunk in _chunks(jobs, _CHUNK):
+                out.extend(pool.map(work, chunk))
+                pbar.update(len(chunk))
+    finally:
+        cv2.setNumThreads(previous)
+    return out
+
+
+# --- cache ----------------------------------------------------------------------------------
+
+
+def detection_settings(cfg: DetectorConfig, family: str) -> dict[str, Any]:
+    """The settings that change what is detected: the engine's, not ``workers`` and ``cache``.
+
+    OpenCV's are what they were before there was a choice of engine (so its caches stay valid);
+    AprilTag 3's leave out OpenCV's refinement settings and add its own, the library's version
+    and the corner conversion.
+    """
+    d = asdict(cfg)
+    for name in ("workers", "cache", "engine", *_APRILTAG3_FIELDS):
+        d.pop(name, None)
+    d["family"] = _resolve_family(cfg, family)
+    d["opencv"] = cv2.__version__  # edge refinement samples the image with cv2.remap
+    if cfg.engine == "apriltag3":
+        for name in _OPENCV_FIELDS:
+            d.pop(name, None)
+        d["engine"] = cfg.engine
+        d.update({name: getattr(cfg, name) for name in _APRILTAG3_FIELDS})
+        d["apriltag3_version"] = apriltag3_version()
+        d["apriltag3_order"] = list(CORNER_ORDERS[APRILTAG3_ORDER] or ())
+        return d
+    d["tuned"] = dict(TUNED_PARAMETERS)
+    d["apriltag_offset_px"] = APRILTAG_REFINEMENT_OFFSET_PX
+    return d
+
+
+_APRILTAG3_FIELDS = ("quad_decimate", "quad_sigma", "refine_edges", "decode_sharpening")
+_OPENCV_FIELDS = ("refinement_window", "refinement_max_iterations", "refinement_min_accuracy")
+
+
+def _image_id(root: Path, image: Path | None) -> list[Any]:
+    if image is None:
+        return [None, -1, -1]
+    p = Path(image)
+    try:
+        rel = p.relative_to(root).as_posix()
+    except ValueError:
+        rel = p.as_posix()
+    try:
+        st = p.stat()
+        return [rel, st.st_size, st.st_mtime_ns]
+    except OSError:
+        return [rel, -1, -1]
+
+
+def cache_key(seq: Sequence, cfg: DetectorConfig) -> str:
+    """SHA-1 of the detection settings and of every frame's (index, image path, size, mtime_ns);
+    for an image stream, of its ``source_id`` (file, size, mtime, topics) and frame stamps."""
+    payload: dict[str, Any] = {"settings": detection_settings(cfg, seq.tags.family)}
+    if seq.image_stream is not None:  # a bag or a video: named by its file and what is read of it
+        payload["source"] = seq.source_id
+        payload["frames"] = [[f.index, round(f.stamp, 9)] for f in seq.frames]
+    else:
+        payload["images"] = [[f.index, *_image_id(seq.root, f.image)] for f in seq.frames]
+    blob = json.dumps(payload, sort_keys=True, separators=(",", ":")).encode("utf-8")
+    return hashlib.sha1(blob).hexdigest()
+
+
+def default_cache_dir(seq: Sequence) -> Path:
+    """``<sequence>/.tagslam_cache`` for a tagslam sequence folder; for anything else (a bag, a
+    video, someone's photo folder) a folder under ``$XDG_CACHE_HOME/tagslam`` (``~/.cache``),
+    so that tagslam never writes into a user's recordings."""
+    root = Path(seq.root)
+    if root.is_dir() and (root / "sequence.yaml").is_file():
+        return root / ".tagslam_cache"
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "tagslam"
+    digest = hashlib.sha1(os.fspath(root.resolve()).encode()).hexdigest()[:16]
+    return base / f"{root.name}-{digest}"
+
+
+def cache_paths(cache_dir: Path, key: str) -> tuple[Path, Path]:
+    return cache_dir / f"detections-{key}.csv", cache_dir / f"detections-{key}.json"
+
+
+def _read_cache(seq: Sequence, csv_path: Path, meta_path: Path, key: str) -> DetectionResult | None:
+    if not (csv_path.is_file() and meta_path.is_file()):
+        return None
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+        if meta.get("format") != CACHE_FORMAT or meta.get("key") != key:
+            return None
+        frames = {f.index for f in seq.frames}
+        found = read_detections_csv(csv_path, frames)
+        unreadable = [int(i) for i in meta.get("unreadable_frames", [])]
+        duplicates = int(meta.get("duplicate_ids", 0))
+        ms = meta.get("ms_per_frame")
+        ms = float(ms) if isinstance(ms, (int, float)) else None
+    except (OSError, ValueError, TypeError, AttributeError, DetectionError) as exc:
+        log.warning("detection cache %s is unusable (%s): detecting again", csv_path, exc)
+        return None
+    detections = {
+        f.index: sorted(found.get(f.index, []), key=lambda d: d.tag_id) for f in seq.frames
+    }
+    log.info("detections read from the cache %s", csv_path)
+    return DetectionResult(detections, ms, unreadable, "cache", duplicates)
+
+
+def _write_cache(
+    csv_path: Path, meta_path: Path, key: str, result: DetectionResult, seq: Sequence
+) -> None:
+    try:
+        rows = [d for f in sorted(result.detections) for d in result.detections[f]]
+        write_detections_csv(csv_path, rows)
+        # The sidecar is written last: a cache without it is incomplete and not read.
+        meta = {
+            "format": CACHE_FORMAT,
+            "key": key,
+            "sequence": seq.name,
+            "frames": len(seq.frames),
+            "unreadable_frames": result.unreadable_frames,
+            "duplicate_ids": result.duplicate_ids,
+            "ms_per_frame": result.ms_per_frame,
+        }
+        atomic_write_text(meta_path, json.dumps(meta, indent=2) + "\n")
+    except OSError as exc:
+        log.warning(
+            "cannot write the detection cache in %s (%s): going on without it", csv_path.parent, exc
+        )
+
+
+# --- the stage ------------------------------------------------------------------------------
+
+
+def detect_sequence(
+    seq: Sequence,
+    cfg: DetectorConfig,
+    *,
+    cache_dir: Path | None = None,
+    overwrite: bool = False,
+    progress: bool = False,
+) -> DetectionResult:
+    """Detections of every frame of ``seq``: from its images (cached), else its ``detections.csv``.
+
+    With images: each is read as greyscale and detected in ``cfg.workers`` processes; an
+    unreadable or missing image is a warning and its frame is listed in ``unreadable_frames``.
+    The cache lives in ``cache_dir`` (default :func:`default_cache_dir`); ``overwrite``
+    skips reading it and rewrites it; ``cfg.cache`` false neither reads nor writes it. A cache
+    directory that cannot be written is a warning. Ids seen twice in one frame are dropped, all
+    of them, whatever the source.
+    """
+    frame_indices = [f.index for f in seq.frames]
+    if seq.detections is not None:  # made before (a bag's detection topics)
+        detections = {}
+        dropped = 0
+        for i in frame_indices:
+            kept, n = drop_duplicate_ids(seq.detections.get(i, []))
+            detections[i] = sorted(kept, key=lambda d: (d.tag_id, d.camera))
+            dropped += n
+        return DetectionResult(detections, None, [], "recorded", dropped)
+    if not seq.has_images:
+        if seq.detections_file is None:
+            raise DetectionError(
+                f"{seq.root}: sequence '{seq.name}' has neither images (frames.csv 'image' column) "
+                "nor a detections.csv"
+            )
+        found = read_detections_csv(seq.detections_file, set(frame_indices))
+        detections: dict[int, list[Detection]] = {}
+        dropped = 0
+        for i in frame_indices:
+            kept, n = drop_duplicate_ids(found.get(i, []))
+            detections[i] = sorted(kept, key=lambda d: d.tag_id)
+            dropped += n
+        return DetectionResult(detections, None, [], "detections.csv", dropped)
+
+    cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir(seq)
+    key = cache_key(seq, cfg)
+    csv_path, meta_path = cache_paths(cache_dir, key)
+    if cfg.cache and not overwrite:
+        cached = _read_cache(seq, csv_path, meta_path, key)
+        if cached is not None:
+            return cached
+
+    jobs: Iterable[_Job]
+    if seq.image_stream is not None:
+        jobs, n_images = seq.image_stream(), seq.image_count
+    else:
+        jobs = [(f.index, "", None if f.image is None else os.fspath(f.image), "") for f in seq.frames]
+        n_images = sum(1 for f in seq.frames if f.image is not None)
+    by_frame = {f.index: f for f in seq.frames}
+    t0 = time.perf_counter()
+    raw = _run_detection(jobs, n_images, cfg, seq.tags.family, progress)
+    elapsed = time.perf_counter() - t0
+
+    detections: dict[int, list[Detection]] = {i: [] for i in frame_indices}
+    found: dict[int, list[Detection]] = {}
+    unreadable: set[int] = set()
+    n_bad = 0
+    for frame, camera, found_raw, why in raw:
+        if found_raw is None:
+            image = by_frame[frame].image if frame in by_frame else None
+            if seq.image_stream is not None:
+                n_bad += 1
+                log.debug("frame %d, camera %s: image skipped (%s)", frame, camera or seq.camera.name, why)
+            elif image is None:
+                log.warning("frame %d has no image: no detections", frame)
+            else:
+                log.warning("frame %d: cannot read image %s (%s): skipped", frame, image, why)
+            unreadable.add(frame)
+            continue
+        found.setdefault(frame, []).extend(Detection(frame, i, c, camera) for i, c in found_raw)
+    if n_bad:
+        log.warning("%s: %d image(s) could not be decoded and were skipped", seq.root, n_bad)
+    dropped = 0
+    for frame, dets in found.items():
+        kept, n = drop_duplicate_ids(dets)
+        dropped += n
+        detections[frame] = sorted(kept, key=lambda d: (d.tag_id, d.camera))
+    result = DetectionResult(
+        detections=detections,
+        ms_per_frame=1e3 * elapsed / max(n_images, 1),
+        unreadable_frames=sorted(unreadable),
+        source="images",
+        duplicate_ids=dropped,
+    )
+    log.info(
+        "%d detections in %d frames (%.2f ms/frame, %d worker(s))",
+        result.count,
+        len(frame_indices),
+        result.ms_per_frame,
+        cfg.workers,
+    )
+    if cfg.cache or overwrite:
+        _write_cache(csv_path, meta_path, key, result, seq)
+    return result

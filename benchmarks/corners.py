@@ -63,24 +63,57 @@ log = logging.getLogger("corners")
 # ("none") or with tagslam's edge fit on top, at quad_decimate 1 (tagslam's default) and 2 (the
 # library's).
 CONFIGS: list[tuple[str, dict[str, Any]]] = [
-    ("opencv / none", dict(engine="opencv", corner_refinement="none")),
-    ("opencv / subpix", dict(engine="opencv", corner_refinement="subpix")),
-    ("opencv / contour", dict(engine="opencv", corner_refinement="contour")),
-    ("opencv / apriltag", dict(engine="opencv", corner_refinement="apriltag")),
-    ("opencv / edges", dict(engine="opencv", corner_refinement="edges")),
-    ("apriltag3 / none, refine_edges off", dict(engine="apriltag3", corner_refinement="none", quad_decimate=1.0, refine_edges=False)),
-    ("apriltag3 / none, decimate 2", dict(engine="apriltag3", corner_refinement="none", quad_decimate=2.0)),
-    ("apriltag3 / edges, decimate 2", dict(engine="apriltag3", corner_refinement="edges", quad_decimate=2.0)),
-    ("apriltag3 / none", dict(engine="apriltag3", corner_refinement="none", quad_decimate=1.0)),
-    ("apriltag3 / edges", dict(engine="apriltag3", corner_refinement="edges", quad_decimate=1.0)),
-    ("apriltag3 / edges, quad_sigma 0.8", dict(engine="apriltag3", corner_refinement="edges", quad_decimate=1.0, quad_sigma=0.8)),
+    ("opencv / none", {"engine": "opencv", "corner_refinement": "none"}),
+    ("opencv / subpix", {"engine": "opencv", "corner_refinement": "subpix"}),
+    ("opencv / contour", {"engine": "opencv", "corner_refinement": "contour"}),
+    ("opencv / apriltag", {"engine": "opencv", "corner_refinement": "apriltag"}),
+    ("opencv / edges", {"engine": "opencv", "corner_refinement": "edges"}),
+    (
+        "apriltag3 / none, refine_edges off",
+        {
+            "engine": "apriltag3",
+            "corner_refinement": "none",
+            "quad_decimate": 1.0,
+            "refine_edges": False,
+        },
+    ),
+    (
+        "apriltag3 / none, decimate 2",
+        {"engine": "apriltag3", "corner_refinement": "none", "quad_decimate": 2.0},
+    ),
+    (
+        "apriltag3 / edges, decimate 2",
+        {"engine": "apriltag3", "corner_refinement": "edges", "quad_decimate": 2.0},
+    ),
+    (
+        "apriltag3 / none",
+        {"engine": "apriltag3", "corner_refinement": "none", "quad_decimate": 1.0},
+    ),
+    (
+        "apriltag3 / edges",
+        {"engine": "apriltag3", "corner_refinement": "edges", "quad_decimate": 1.0},
+    ),
+    (
+        "apriltag3 / edges, quad_sigma 0.8",
+        {
+            "engine": "apriltag3",
+            "corner_refinement": "edges",
+            "quad_decimate": 1.0,
+            "quad_sigma": 0.8,
+        },
+    ),
 ]
 
 # (name, scenario, seed, render overrides)
 RENDERED: list[tuple[str, str, int, dict[str, Any]]] = [
     ("corridor", "corridor", 1, {}),
     ("room (hand-held, JPEG 92)", "room", 1, {}),
-    ("corridor, blur 1.4, noise 4, JPEG 80", "corridor", 2, {"render": {"blur_sigma": 1.4, "noise_sigma": 4.0, "jpeg_quality": 80}}),
+    (
+        "corridor, blur 1.4, noise 4, JPEG 80",
+        "corridor",
+        2,
+        {"render": {"blur_sigma": 1.4, "noise_sigma": 4.0, "jpeg_quality": 80}},
+    ),
 ]
 
 GROSS_PX = 2.0  # a corner this far from the truth is a wrong corner, not a noisy one
@@ -89,7 +122,14 @@ GROSS_PX = 2.0  # a corner this far from the truth is a wrong corner, not a nois
 def corner_stats(errors: list[float] | np.ndarray) -> dict[str, Any]:
     e = np.asarray(errors, dtype=float)
     if e.size == 0:
-        return {"corners": 0, "rmse_px": None, "median_px": None, "p95_px": None, "max_px": None, "gross": 0}
+        return {
+            "corners": 0,
+            "rmse_px": None,
+            "median_px": None,
+            "p95_px": None,
+            "max_px": None,
+            "gross": 0,
+        }
     return {
         "corners": int(e.size),
         "rmse_px": float(np.sqrt(np.mean(e**2))),
@@ -131,7 +171,9 @@ def run_config(
     return found, float(np.min(means))
 
 
-def compare(found: list[dict[int, np.ndarray]], truth: list[dict[int, np.ndarray]]) -> dict[str, Any]:
+def compare(
+    found: list[dict[int, np.ndarray]], truth: list[dict[int, np.ndarray]]
+) -> dict[str, Any]:
     errors: list[float] = []
     n_true = sum(len(t) for t in truth)
     matched = outside = 0
@@ -154,13 +196,22 @@ def compare(found: list[dict[int, np.ndarray]], truth: list[dict[int, np.ndarray
 # --- rendered sequences ---------------------------------------------------------------------
 
 
-def rendered_sets(frames: int, work: Path) -> list[tuple[str, str, list[np.ndarray], list[dict[int, np.ndarray]]]]:
+def rendered_sets(
+    frames: int, work: Path
+) -> list[tuple[str, str, list[np.ndarray], list[dict[int, np.ndarray]]]]:
     from tagslam.io.sequence import read_detections_csv, read_sequence
     from tagslam.sim.simulate import simulate
 
     out = []
     for name, scenario, seed, overrides in RENDERED:
-        path = simulate(scenario, work / f"{scenario}-{seed}", seed=seed, frames=frames, overrides=overrides or None, overwrite=True)
+        path = simulate(
+            scenario,
+            work / f"{scenario}-{seed}",
+            seed=seed,
+            frames=frames,
+            overrides=overrides or None,
+            overwrite=True,
+        )
         seq = read_sequence(path)
         truth_rows = read_detections_csv(seq.groundtruth_dir / "corners.csv")
         images, truth = [], []
@@ -198,10 +249,14 @@ def aprilgrid_images(
         for c in range(cols):
             tid = r * cols + c
             x0, y0 = margin + c * (tag_px + gap), margin + r * (tag_px + gap)
-            flat[y0 : y0 + tag_px, x0 : x0 + tag_px] = cv2.aruco.generateImageMarker(dictionary, tid, tag_px, borderBits=2)
+            flat[y0 : y0 + tag_px, x0 : x0 + tag_px] = cv2.aruco.generateImageMarker(
+                dictionary, tid, tag_px, borderBits=2
+            )
             # pixels x0 .. x0+n-1: edges at x0-0.5 and x0+n-0.5
             lo, hi = np.array([x0, y0]) - 0.5, np.array([x0, y0]) + tag_px - 0.5
-            corners_flat[tid] = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
+            corners_flat[tid] = np.array(
+                [[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]]
+            )
     for r in range(rows + 1 if squares else 0):
         for c in range(cols + 1):
             x0, y0 = margin - gap + c * (tag_px + gap), margin - gap + r * (tag_px + gap)
@@ -213,11 +268,19 @@ def aprilgrid_images(
         # The grid fills 55-75% of the image width, under a random perspective.
         scale = rng.uniform(0.55, 0.75) * w / W
         centre = np.array([w / 2, h / 2]) + rng.uniform(-60, 60, 2)
-        dst = (src - np.array([W, H]) / 2) * scale + centre + rng.uniform(-0.12, 0.12, (4, 2)) * W * scale
-        Hm = cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32)).astype(np.float64)
+        dst = (
+            (src - np.array([W, H]) / 2) * scale
+            + centre
+            + rng.uniform(-0.12, 0.12, (4, 2)) * W * scale
+        )
+        Hm = cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32)).astype(
+            np.float64
+        )
         # to the supersampled canvas: u_ss = ss (u + 0.5) - 0.5
         S = np.array([[ss, 0, 0.5 * ss - 0.5], [0, ss, 0.5 * ss - 0.5], [0, 0, 1.0]])
-        big = cv2.warpPerspective(flat, S @ Hm, (w * ss, h * ss), flags=cv2.INTER_LINEAR, borderValue=255)
+        big = cv2.warpPerspective(
+            flat, S @ Hm, (w * ss, h * ss), flags=cv2.INTER_LINEAR, borderValue=255
+        )
         img = cv2.resize(big.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
         img = 0.05 * 255 + img * 0.8  # black 0.05, white 0.85 reflectance
         img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.7, 1.2))
@@ -230,11 +293,13 @@ def aprilgrid_images(
 # --- real photos ----------------------------------------------------------------------------
 
 
-def _ippe(corners_px: np.ndarray, size: float, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+def _ippe(
+    corners_px: np.ndarray, size: float, K: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, float]:
     """Camera-from-tag (rvec, tvec) of the best IPPE_SQUARE solution and its reprojection RMS."""
     s = size / 2
     obj = np.array([[-s, s, 0], [s, s, 0], [s, -s, 0], [-s, -s, 0]], np.float64)
-    n, rvecs, tvecs, errs = cv2.solvePnPGeneric(
+    _n, rvecs, tvecs, errs = cv2.solvePnPGeneric(
         obj, corners_px.astype(np.float64), K, None, flags=cv2.SOLVEPNP_IPPE_SQUARE
     )
     k = int(np.argmin(np.asarray(errs).reshape(-1)))
@@ -247,7 +312,9 @@ def _ippe_both(corners_px: np.ndarray, size: float, K: np.ndarray) -> list[np.nd
 
     s = size / 2
     obj = np.array([[-s, s, 0], [s, s, 0], [s, -s, 0], [-s, -s, 0]], np.float64)
-    _, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj, corners_px.astype(np.float64), K, None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    _, rvecs, tvecs, _ = cv2.solvePnPGeneric(
+        obj, corners_px.astype(np.float64), K, None, flags=cv2.SOLVEPNP_IPPE_SQUARE
+    )
     out = []
     for r, t in zip(rvecs, tvecs):
         T = np.eye(4)
@@ -257,9 +324,7 @@ def _ippe_both(corners_px: np.ndarray, size: float, K: np.ndarray) -> list[np.nd
     return out
 
 
-def bundle_adjust(
-    obs: dict[tuple[int, int], np.ndarray], size: float, K: np.ndarray
-) -> np.ndarray:
+def bundle_adjust(obs: dict[tuple[int, int], np.ndarray], size: float, K: np.ndarray) -> np.ndarray:
     """Per-corner reprojection residual norms (px) after fitting one rigid map of tags (size
     ``size``) and one pose per image to ``obs`` {(image, tag): 4x2 corners}; Huber loss (1 px)
     so that one bad corner does not spread over the map.
@@ -308,7 +373,9 @@ def bundle_adjust(
             break
         i = max(ready, key=lambda i: sum(t in T_w_tag for t in seen_by[i]))
         seen = seen_by[i]
-        starts = [T_w_tag[t] @ np.linalg.inv(c) for t in seen if t in T_w_tag for c in cands[(i, t)]]
+        starts = [
+            T_w_tag[t] @ np.linalg.inv(c) for t in seen if t in T_w_tag for c in cands[(i, t)]
+        ]
         scored = [(score(i, T_wc, seen), k) for k, T_wc in enumerate(starts)]
         best_known = min(sc[0] for sc, _ in scored)
         # among the starts that reproject the known tags within 2 px of the best, the flattest
@@ -324,7 +391,9 @@ def bundle_adjust(
     def pack(Tm: np.ndarray) -> np.ndarray:
         return np.concatenate([Rotation.from_matrix(Tm[:3, :3]).as_rotvec(), Tm[:3, 3]])
 
-    x0 = np.concatenate([pack(np.linalg.inv(T_w_cam[i])) for i in images] + [pack(T_w_tag[t]) for t in free_tags])
+    x0 = np.concatenate(
+        [pack(np.linalg.inv(T_w_cam[i])) for i in images] + [pack(T_w_tag[t]) for t in free_tags]
+    )
     im_index = {i: k for k, i in enumerate(images)}
     tag_index = {t: k for k, t in enumerate(free_tags)}
     meas = np.stack([obs[k] for k in keys])
@@ -348,7 +417,12 @@ def bundle_adjust(
     # of px over the map), then Huber from there.
     fit = least_squares(residuals, x0, x_scale="jac", max_nfev=500)
     fit = least_squares(residuals, fit.x, loss="huber", f_scale=1.0, x_scale="jac", max_nfev=500)
-    log.debug("BA: start %.2f px, end %.2f px, %s", np.sqrt(np.mean(residuals(x0) ** 2)), np.sqrt(np.mean(fit.fun**2)), fit.message)
+    log.debug(
+        "BA: start %.2f px, end %.2f px, %s",
+        np.sqrt(np.mean(residuals(x0) ** 2)),
+        np.sqrt(np.mean(fit.fun**2)),
+        fit.message,
+    )
     return np.linalg.norm(fit.fun.reshape(-1, 2), axis=1)
 
 
@@ -367,18 +441,22 @@ def pytagmapper(configs: list[tuple[str, DetectorConfig]], repeats: int) -> dict
             continue  # DICT_ARUCO_ORIGINAL: not an AprilTag family
         f, ms = run_config(cfg, "aruco_original", images, repeats)
         found[label] = (f, ms)
-    common = set.intersection(*({(k, i) for k, d in enumerate(f) for i in d} for f, _ in found.values()))
+    common = set.intersection(
+        *({(k, i) for k, d in enumerate(f) for i in d} for f, _ in found.values())
+    )
     for label, (f, ms) in found.items():
         obs = {key: f[key[0]][key[1]] for key in common}
         res = bundle_adjust(obs, size, K)
-        rows.append({
-            "config": label,
-            "tags_found": sum(len(d) for d in f),
-            "ms_per_image": ms,
-            "ba_rms_px": float(np.sqrt(np.mean(res**2))),
-            "ba_median_px": float(np.median(res)),
-            "ba_p95_px": float(np.percentile(res, 95)),
-        })
+        rows.append(
+            {
+                "config": label,
+                "tags_found": sum(len(d) for d in f),
+                "ms_per_image": ms,
+                "ba_rms_px": float(np.sqrt(np.mean(res**2))),
+                "ba_median_px": float(np.median(res)),
+                "ba_p95_px": float(np.percentile(res, 95)),
+            }
+        )
         log.info("pytagmapper %s: %s", label, rows[-1])
     return {"images": len(images), "common_observations": len(common), "rows": rows}
 
@@ -394,17 +472,21 @@ def dt_apriltags(configs: list[tuple[str, DetectorConfig]], repeats: int) -> dic
     size = float(info["tag_size"])
     images = [cv2.imread(str(root / name), cv2.IMREAD_GRAYSCALE) for name in info["files"]]
     found = {label: run_config(cfg, "tag36h11", images, repeats) for label, cfg in configs}
-    common = set.intersection(*({(k, i) for k, d in enumerate(f) for i in d} for f, _ in found.values()))
+    common = set.intersection(
+        *({(k, i) for k, d in enumerate(f) for i in d} for f, _ in found.values())
+    )
     rows = []
     for label, (f, ms) in found.items():
         res = np.array([_ippe(f[k][i], size, K)[2] for k, i in sorted(common)])
-        rows.append({
-            "config": label,
-            "tags_found": sum(len(d) for d in f),
-            "ms_per_image": ms,
-            "square_rms_px": float(np.sqrt(np.mean(res**2))),
-            "square_median_px": float(np.median(res)),
-        })
+        rows.append(
+            {
+                "config": label,
+                "tags_found": sum(len(d) for d in f),
+                "ms_per_image": ms,
+                "square_rms_px": float(np.sqrt(np.mean(res**2))),
+                "square_median_px": float(np.median(res)),
+            }
+        )
         log.info("dt_apriltags %s: %s", label, rows[-1])
     return {"images": len(images), "common_observations": len(common), "rows": rows}
 
@@ -505,7 +587,9 @@ def markdown(report: dict[str, Any]) -> str:
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--frames", type=int, default=100, help="frames per rendered sequence")
     p.add_argument("--repeats", type=int, default=3, help="timing passes (the fastest is reported)")
     p.add_argument("--out", type=Path, default=RESULTS)
@@ -540,8 +624,25 @@ def main() -> int:
             for label, cfg in cfgs:
                 found, ms = run_config(cfg, family, images, args.repeats)
                 rows.append({"config": label, **compare(found, truth), "ms_per_image": ms})
-                log.info("%s, %s: %s", name, label, json.dumps({k: rows[-1][k] for k in ("rmse_px", "median_px", "detection_rate", "ms_per_image")}))
-            report["rendered"].append({"name": name, "images": len(images), "tags_true": rows[0]["tags_true"], "rows": rows})
+                log.info(
+                    "%s, %s: %s",
+                    name,
+                    label,
+                    json.dumps(
+                        {
+                            k: rows[-1][k]
+                            for k in ("rmse_px", "median_px", "detection_rate", "ms_per_image")
+                        }
+                    ),
+                )
+            report["rendered"].append(
+                {
+                    "name": name,
+                    "images": len(images),
+                    "tags_true": rows[0]["tags_true"],
+                    "rows": rows,
+                }
+            )
 
     images, truth = aprilgrid_images()
     preset = load_config("aprilgrid").detector
@@ -550,7 +651,11 @@ def main() -> int:
         ("aprilgrid preset (opencv / edges)", {}, None),
         ("aprilgrid preset, subpix", {"corner_refinement": "subpix"}, None),
         ("aprilgrid preset, none", {"corner_refinement": "none"}, None),
-        ("aprilgrid preset, subpix, polygonalApproxAccuracyRate 0.1", {"corner_refinement": "subpix"}, 0.1),
+        (
+            "aprilgrid preset, subpix, polygonalApproxAccuracyRate 0.1",
+            {"corner_refinement": "subpix"},
+            0.1,
+        ),
         ("aprilgrid preset, edges, polygonalApproxAccuracyRate 0.1", {}, 0.1),
     ):
         cfg = dataclasses.replace(preset, **over)

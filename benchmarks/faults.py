@@ -85,10 +85,19 @@ def simulate_job(scenario: str, case: str, seed: int, resimulate: bool) -> dict[
     t0 = time.perf_counter()
     if resimulate or not (out / "sequence.yaml").is_file():
         logging.getLogger("tagslam").setLevel(logging.ERROR)
-        simulate(scenario, out, seed=seed, detections_only=True, overwrite=True, faults=CASES[case] or None)
+        simulate(
+            scenario,
+            out,
+            seed=seed,
+            detections_only=True,
+            overwrite=True,
+            faults=CASES[case] or None,
+        )
     counts = {}
     if (out / "faults.json").is_file():
-        counts = {k: v for k, v in json.loads((out / "faults.json").read_text())["counts"].items() if v}
+        counts = {
+            k: v for k, v in json.loads((out / "faults.json").read_text())["counts"].items() if v
+        }
     return {"path": str(out), "simulate_s": time.perf_counter() - t0, "injected": counts}
 
 
@@ -111,7 +120,7 @@ def run_job(scenario: str, case: str, seed: int, backend: str, path: str) -> dic
         t0 = time.perf_counter()
         res = optimize(seq, cfg)
         row["total_s"] = time.perf_counter() - t0
-    except Exception as exc:  # noqa: BLE001 - a benchmark records the failure and goes on
+    except Exception as exc:
         row["error"] = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
         return row
     rep = res.report
@@ -183,13 +192,24 @@ def format_markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
                     m, d = f"{m} FAIL {fail}", f"{d} FAIL {fail}"
                 cells += [m, d]
             lines.append("| " + " | ".join(cells) + " |")
-        lines += ["", f"Rejections ({scn}; report counts.rejected, mean per run over the seeds):", ""]
-        lines += ["| faults | injected (seed mean) | " + " | ".join(backends) + " |", "|" + "---|" * (2 + len(backends))]
+        lines += [
+            "",
+            f"Rejections ({scn}; report counts.rejected, mean per run over the seeds):",
+            "",
+        ]
+        lines += [
+            "| faults | injected (seed mean) | " + " | ".join(backends) + " |",
+            "|" + "---|" * (2 + len(backends)),
+        ]
         for c in cases:
             inj = meta["injected"].get(scn, {}).get(c, {})
             cells = [f"`{c}`", ", ".join(f"{k} {v:.3g}" for k, v in sorted(inj.items())) or "-"]
             for b in backends:
-                good = [r for r in rows if (r["scenario"], r["case"], r["backend"]) == (scn, c, b) and "error" not in r]
+                good = [
+                    r
+                    for r in rows
+                    if (r["scenario"], r["case"], r["backend"]) == (scn, c, b) and "error" not in r
+                ]
                 tot: dict[str, float] = {}
                 for r in good:
                     for k, v in (r.get("rejected") or {}).items():
@@ -200,7 +220,10 @@ def format_markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
     errors = [r for r in rows if "error" in r]
     if errors:
         lines += ["## Failures", ""]
-        lines += [f"- {r['scenario']} {r['case']} seed {r['seed']} {r['backend']}: {r['error']}" for r in errors]
+        lines += [
+            f"- {r['scenario']} {r['case']} seed {r['seed']} {r['backend']}: {r['error']}"
+            for r in errors
+        ]
         lines.append("")
     lines.append(
         f"Wall time {meta['wall_s'] / 60:.1f} min on {meta['cpus']} CPUs ({meta['jobs']} jobs); "
@@ -217,8 +240,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--backends", nargs="+", default=["chain", "isam2", "batch"])
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--resimulate", action="store_true", help="rewrite the cached sequences")
-    p.add_argument("--out", default=str(RESULTS_DIR / "faults"), help="results path without extension")
-    p.add_argument("--tables-only", action="store_true", help="rewrite the .md from the .json, run nothing")
+    p.add_argument(
+        "--out", default=str(RESULTS_DIR / "faults"), help="results path without extension"
+    )
+    p.add_argument(
+        "--tables-only", action="store_true", help="rewrite the .md from the .json, run nothing"
+    )
     args = p.parse_args(argv)
     out = Path(args.out)
     if args.tables_only:
@@ -234,23 +261,44 @@ def main(argv: list[str] | None = None) -> int:
     ctx = multiprocessing.get_context("spawn")
     injected: dict[str, dict[str, dict[str, float]]] = {}
     with ProcessPoolExecutor(max_workers=args.jobs, mp_context=ctx) as pool:
-        sims = list(pool.map(simulate_job, *zip(*[(s, c, seed, args.resimulate) for s, c, seed in combos])))
+        sims = list(
+            pool.map(simulate_job, *zip(*[(s, c, seed, args.resimulate) for s, c, seed in combos]))
+        )
         for (s, c, _), r in zip(combos, sims):
             acc = injected.setdefault(s, {}).setdefault(c, {})
             for k, v in r["injected"].items():
                 acc[k] = acc.get(k, 0.0) + v / len(args.seeds)
         log.info("%d sequences ready in %.0f s", len(sims), time.perf_counter() - t0)
         paths = {combo: r["path"] for combo, r in zip(combos, sims)}
-        jobs = [(s, c, seed, b, paths[(s, c, seed)]) for s, c, seed in combos for b in args.backends]
+        jobs = [
+            (s, c, seed, b, paths[(s, c, seed)]) for s, c, seed in combos for b in args.backends
+        ]
         rows = []
         for i, row in enumerate(pool.map(run_job, *zip(*jobs)), start=1):
             rows.append(row)
             if "error" in row:
-                log.error("[%d/%d] %s %s s%d %s: FAILED %s", i, len(jobs), row["scenario"], row["case"], row["seed"], row["backend"], row["error"])
+                log.error(
+                    "[%d/%d] %s %s s%d %s: FAILED %s",
+                    i,
+                    len(jobs),
+                    row["scenario"],
+                    row["case"],
+                    row["seed"],
+                    row["backend"],
+                    row["error"],
+                )
             else:
                 log.info(
-                    "[%d/%d] %s %s s%d %s: map %s cm, drift %s cm/m, %.1f s", i, len(jobs), row["scenario"], row["case"],
-                    row["seed"], row["backend"], _fmt(row["tag_map_rmse_m"], 100), _fmt(row["drift_cm_per_m"], 1, 2), row["total_s"],
+                    "[%d/%d] %s %s s%d %s: map %s cm, drift %s cm/m, %.1f s",
+                    i,
+                    len(jobs),
+                    row["scenario"],
+                    row["case"],
+                    row["seed"],
+                    row["backend"],
+                    _fmt(row["tag_map_rmse_m"], 100),
+                    _fmt(row["drift_cm_per_m"], 1, 2),
+                    row["total_s"],
                 )
     meta = {
         "scenarios": args.scenarios,

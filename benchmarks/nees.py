@@ -80,13 +80,18 @@ def table(data: dict[str, Any]) -> str:
             v = [r[key] for r in rs if r.get(key) is not None]
             se = statistics.stdev(v) / len(v) ** 0.5 if len(v) > 1 else float("nan")
             cells.append(f"{statistics.mean(v):.2f} +- {se:.2f}" if v else "-")
-        per = [" / ".join(f"{r[k]:.1f}" if r.get(k) is not None else "-" for r in rs) for k in ("tag_nees", "robot_nees")]
+        per = [
+            " / ".join(f"{r[k]:.1f}" if r.get(k) is not None else "-" for r in rs)
+            for k in ("tag_nees", "robot_nees")
+        ]
         lines.append(f"| {sc} | {cells[0]} | {cells[1]} | {per[0]} | {per[1]} |")
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--scenarios", nargs="+", default=list(FRAMES))
     ap.add_argument("--seeds", nargs="+", type=int, default=list(range(1, 11)))
     ap.add_argument("--sets", nargs="*", default=[], metavar="KEY=VALUE")
@@ -94,10 +99,19 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        futs = [pool.submit(job, sc, s, FRAMES.get(sc, 600), args.sets) for sc in args.scenarios for s in args.seeds]
+        futs = [
+            pool.submit(job, sc, s, FRAMES.get(sc, 600), args.sets)
+            for sc in args.scenarios
+            for s in args.seeds
+        ]
         rows = [f.result() for f in futs]
-    data = {"scenarios": args.scenarios, "seeds": args.seeds, "sets": args.sets, "rows": rows,
-            "elapsed_s": time.perf_counter() - t0}
+    data = {
+        "scenarios": args.scenarios,
+        "seeds": args.seeds,
+        "sets": args.sets,
+        "rows": rows,
+        "elapsed_s": time.perf_counter() - t0,
+    }
     RESULTS_DIR.mkdir(parents=True, exist_ok=True)
     (RESULTS_DIR / "nees.json").write_text(json.dumps(data, indent=1))
     md = table(data)

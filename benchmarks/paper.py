@@ -95,8 +95,15 @@ def case_job(scenario: str, seed: int, resimulate: bool) -> list[dict[str, Any]]
     if resimulate or not (mapping / "sequence.yaml").is_file():
         simulate(scenario, mapping, seed=seed, detections_only=True, overwrite=True)
     if resimulate or not (evaluation / "sequence.yaml").is_file():
-        simulate(scenario, evaluation, seed=seed + EVAL_SEED_OFFSET, world_seed=seed, detections_only=True,
-                 overwrite=True, with_laser=True)
+        simulate(
+            scenario,
+            evaluation,
+            seed=seed + EVAL_SEED_OFFSET,
+            world_seed=seed,
+            detections_only=True,
+            overwrite=True,
+            with_laser=True,
+        )
     out = root / "results"
     rows = []
     cfg = load_config(preset_for(scenario))
@@ -114,17 +121,36 @@ def case_job(scenario: str, seed: int, resimulate: bool) -> list[dict[str, Any]]
                 row["frames_odometry_only"] = r.report["counts"]["frames_odometry_only"]
                 row["map_s"] = map_s
             elif method == "mcl":
-                cmd = [sys.executable, "-m", "tagslam", "-q", "baseline", "mcl", str(evaluation),
-                       "--out", str(out / method), "--no-progress"]
+                cmd = [
+                    sys.executable,
+                    "-m",
+                    "tagslam",
+                    "-q",
+                    "baseline",
+                    "mcl",
+                    str(evaluation),
+                    "--out",
+                    str(out / method),
+                    "--no-progress",
+                ]
                 p = subprocess.run(cmd, capture_output=True, text=True)
                 if p.returncode:
-                    raise RuntimeError(p.stderr.strip().splitlines()[-1] if p.stderr.strip() else f"exit {p.returncode}")
+                    raise RuntimeError(
+                        p.stderr.strip().splitlines()[-1]
+                        if p.stderr.strip()
+                        else f"exit {p.returncode}"
+                    )
             else:
-                r = optimize(seq, load_config(preset_for(scenario), extra={"backend": {"name": method}}), out=out / method, plots=False)
+                r = optimize(
+                    seq,
+                    load_config(preset_for(scenario), extra={"backend": {"name": method}}),
+                    out=out / method,
+                    plots=False,
+                )
                 row["update_ms_p99"] = r.report["timings"]["update_ms_p99"]
             row["total_s"] = time.perf_counter() - t0
             row.update(_metrics(out / method, evaluation))
-        except Exception as exc:  # noqa: BLE001 - a benchmark records the failure and goes on
+        except Exception as exc:
             row["error"] = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
         rows.append(row)
     return rows
@@ -145,8 +171,15 @@ def latency_job(frames: int) -> dict[str, Any]:
         simulate("loop", mapping, seed=1, detections_only=True, overwrite=True)
     if not (long / "sequence.yaml").is_file():
         laps = frames // 400 + 1  # a lap of the loop is 32 m at 0.8 m/s: 400 frames
-        simulate("loop", long, seed=2, world_seed=1, detections_only=True, overwrite=True,
-                 overrides={"max_frames": frames, "trajectory": {"path": {"laps": laps}}})
+        simulate(
+            "loop",
+            long,
+            seed=2,
+            world_seed=1,
+            detections_only=True,
+            overwrite=True,
+            overrides={"max_frames": frames, "trajectory": {"path": {"laps": laps}}},
+        )
     cfg = load_config("loop")
     optimize(read_sequence(mapping), cfg, out=root / "map", plots=False)
     r = localize(read_sequence(long), cfg, root / "map" / "tags.yaml", plots=False)
@@ -185,15 +218,25 @@ def tables(data: dict[str, Any]) -> str:
     ]
     for scenario in sorted({r["scenario"] for r in rows}):
         seeds = sorted({r["seed"] for r in rows if r["scenario"] == scenario})
-        lines += [f"## {scenario} (seeds {', '.join(map(str, seeds))})", "",
-                  "| method | error per metre (cm/m) | ATE RMSE (cm) | the paper's (cm/m) |", "|---|---|---|---|"]
+        lines += [
+            f"## {scenario} (seeds {', '.join(map(str, seeds))})",
+            "",
+            "| method | error per metre (cm/m) | ATE RMSE (cm) | the paper's (cm/m) |",
+            "|---|---|---|---|",
+        ]
         for method in METHODS:
             rs = [r for r in rows if r["scenario"] == scenario and r["method"] == method]
             errs = [r for r in rs if "error" in r]
             d = [r["drift_cm_per_m"] for r in rs if r.get("drift_cm_per_m") is not None]
             a = [r["ate_rmse_m"] for r in rs if r.get("ate_rmse_m") is not None]
-            dcell = f"{statistics.median(d):.2f} ({' / '.join(f'{x:.2f}' for x in d)})" if d else "-"
-            acell = f"{100 * statistics.median(a):.2f} ({' / '.join(f'{100 * x:.2f}' for x in a)})" if a else "-"
+            dcell = (
+                f"{statistics.median(d):.2f} ({' / '.join(f'{x:.2f}' for x in d)})" if d else "-"
+            )
+            acell = (
+                f"{100 * statistics.median(a):.2f} ({' / '.join(f'{100 * x:.2f}' for x in a)})"
+                if a
+                else "-"
+            )
             if errs:
                 dcell += f" — {len(errs)} failed: {errs[0]['error']}"
             paper = {"chain": "20.3 (tag chain)", "mcl": "26.5 (AMCL)"}.get(method, "")
@@ -209,8 +252,12 @@ def tables(data: dict[str, Any]) -> str:
             "",
             "| | first third | second third | last third | whole run |",
             "|---|---|---|---|---|",
-            "| median (ms) | " + " | ".join(f"{x:.3f}" for x in lat["thirds_median_ms"]) + f" | {lat['median_ms']:.3f} |",
-            "| p99 (ms) | " + " | ".join(f"{x:.3f}" for x in lat["thirds_p99_ms"]) + f" | {lat['p99_ms']:.3f} |",
+            "| median (ms) | "
+            + " | ".join(f"{x:.3f}" for x in lat["thirds_median_ms"])
+            + f" | {lat['median_ms']:.3f} |",
+            "| p99 (ms) | "
+            + " | ".join(f"{x:.3f}" for x in lat["thirds_p99_ms"])
+            + f" | {lat['p99_ms']:.3f} |",
             "",
             f"Slope of a line fitted to the per-frame latency: {lat['slope_ms_per_1000_frames']:+.4f} ms per 1000 frames; "
             f"smoother window at most {lat['window_max']} poses; max {lat['max_ms']:.2f} ms. "
@@ -221,11 +268,15 @@ def tables(data: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--scenarios", nargs="+", default=["corridor", "loop"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3])
     ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--long-frames", type=int, default=6000, help="frames of the latency run (0: skip it)")
+    ap.add_argument(
+        "--long-frames", type=int, default=6000, help="frames of the latency run (0: skip it)"
+    )
     ap.add_argument("--resimulate", action="store_true")
     ap.add_argument("--tables-only", action="store_true")
     args = ap.parse_args(argv)
@@ -238,13 +289,24 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         rows: list[dict[str, Any]] = []
         with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-            futs = [pool.submit(case_job, s, seed, args.resimulate) for s in args.scenarios for seed in args.seeds]
+            futs = [
+                pool.submit(case_job, s, seed, args.resimulate)
+                for s in args.scenarios
+                for seed in args.seeds
+            ]
             for f in futs:
                 got = f.result()
                 rows += got
                 for r in got:
-                    log.info("%s s%d %-8s %s cm/m  ATE %s cm%s", r["scenario"], r["seed"], r["method"],
-                             _fmt(r.get("drift_cm_per_m")), _fmt(r.get("ate_rmse_m"), 100), f"  ({r['error']})" if "error" in r else "")
+                    log.info(
+                        "%s s%d %-8s %s cm/m  ATE %s cm%s",
+                        r["scenario"],
+                        r["seed"],
+                        r["method"],
+                        _fmt(r.get("drift_cm_per_m")),
+                        _fmt(r.get("ate_rmse_m"), 100),
+                        f"  ({r['error']})" if "error" in r else "",
+                    )
         latency = None
         if args.long_frames:
             with ProcessPoolExecutor(max_workers=1) as pool:  # alone, for its timings

@@ -30,21 +30,35 @@ def tables(results: Path) -> list[str]:
     scaling = section(md, "Scaling")
     exponents = scaling[next(k for k, line in enumerate(scaling) if "| exponent" in line) :]
     out = [
-        md[2], "",
-        "### Targets", "", *[x for x in section(md, "Targets") if x.startswith("|")], "",
-        "### Accuracy at medium noise (0.3 px), mean (min-max) over 3 seeds", "",
+        md[2],
+        "",
+        "### Targets",
+        "",
+        *[x for x in section(md, "Targets") if x.startswith("|")],
+        "",
+        "### Accuracy at medium noise (0.3 px), mean (min-max) over 3 seeds",
+        "",
         *[x for x in acc if x.startswith(("| scenario", "|---"))][:2],
-        *[x for x in acc if x.startswith("| ") and "medium" in x], "",
-        "### Speed: rendered 640x480 images, detection included, one job at a time", "",
-        *[x for x in section(md, "Speed") if x.startswith("|")], "",
-        "### Scaling: time ~ n^k (detections-only, one job at a time)", "",
-        *[x for x in exponents if x.startswith("|")], "",
+        *[x for x in acc if x.startswith("| ") and "medium" in x],
+        "",
+        "### Speed: rendered 640x480 images, detection included, one job at a time",
+        "",
+        *[x for x in section(md, "Speed") if x.startswith("|")],
+        "",
+        "### Scaling: time ~ n^k (detections-only, one job at a time)",
+        "",
+        *[x for x in exponents if x.startswith("|")],
+        "",
         *[x for x in scaling if x.startswith("- ")],
     ]
     real = results / "real.md"
     if real.is_file():
-        out += ["", "### Real recordings (`benchmarks/real.py`)", "",
-                *[x for x in real.read_text(encoding="utf-8").splitlines() if x.startswith("|")]]
+        out += [
+            "",
+            "### Real recordings (`benchmarks/real.py`)",
+            "",
+            *[x for x in real.read_text(encoding="utf-8").splitlines() if x.startswith("|")],
+        ]
     return out
 
 

@@ -33,8 +33,14 @@ DATA = ROOT.parent / "shared" / "data"
 
 def run(args: list[str]) -> tuple[float, int, str]:
     t0 = time.perf_counter()
-    p = subprocess.run([sys.executable, "-m", "tagslam", "-q", *args], capture_output=True, text=True, check=False)
-    return time.perf_counter() - t0, p.returncode, p.stderr.strip().splitlines()[-1] if p.returncode else ""
+    p = subprocess.run(
+        [sys.executable, "-m", "tagslam", "-q", *args], capture_output=True, text=True, check=False
+    )
+    return (
+        time.perf_counter() - t0,
+        p.returncode,
+        p.stderr.strip().splitlines()[-1] if p.returncode else "",
+    )
 
 
 SETS: list[str] = []  # --set overrides passed to every TagSLAM case
@@ -53,14 +59,25 @@ def tagslam_case(case: Path, out: Path) -> dict:
     for t in inspect_bag(bag).by_role("tag_detections"):
         n += sum(1 for _ in read_tag_detections(bag, t.topic))
     decode_s = time.perf_counter() - t0
-    wall, rc, err = run(["optimize", str(case), "--out", str(out), "--no-progress", "--no-plots", *SETS])
-    row = {"case": case.name, "messages": n, "decode_msgs_per_s": n / decode_s if decode_s else None, "wall_s": wall}
+    wall, rc, err = run(
+        ["optimize", str(case), "--out", str(out), "--no-progress", "--no-plots", *SETS]
+    )
+    row = {
+        "case": case.name,
+        "messages": n,
+        "decode_msgs_per_s": n / decode_s if decode_s else None,
+        "wall_s": wall,
+    }
     if rc:
         return {**row, "error": err}
     rep = json.loads((out / "report.json").read_text())
     ref = reference_tag_poses(case / "reference.bag")
     est = read_tags_yaml(out / "tags.yaml")
-    d = [float(np.linalg.norm(est[i].T_world_tag[:3, 3] - T[:3, 3])) for i, T in ref.items() if i in est]
+    d = [
+        float(np.linalg.norm(est[i].T_world_tag[:3, 3] - T[:3, 3]))
+        for i, T in ref.items()
+        if i in est
+    ]
     return {
         **row,
         "frames": rep["counts"]["frames"],
@@ -79,8 +96,21 @@ def tagslam_case(case: Path, out: Path) -> dict:
 
 def photos_case(src: Path, out: Path) -> dict:
     size = (src / "tag_side_length.txt").read_text().split()[0]
-    args = ["optimize", str(src), "--camera", str(src / "camera_matrix.txt"), "--family", "aruco_original",
-            "--tag-size", size, "--out", str(out), "--no-progress", "--no-plots", "--overwrite"]
+    args = [
+        "optimize",
+        str(src),
+        "--camera",
+        str(src / "camera_matrix.txt"),
+        "--family",
+        "aruco_original",
+        "--tag-size",
+        size,
+        "--out",
+        str(out),
+        "--no-progress",
+        "--no-plots",
+        "--overwrite",
+    ]
     wall, rc, err = run(args)
     if rc:
         return {"case": src.name, "wall_s": wall, "error": err}
@@ -115,12 +145,19 @@ def image_bag_case(work: Path) -> dict:
     if bag.exists():
         bag.unlink()
     with Writer(bag) as w:
-        conn = w.add_connection("/cam0/image_raw/compressed", "sensor_msgs/msg/CompressedImage", typestore=ts)
+        conn = w.add_connection(
+            "/cam0/image_raw/compressed", "sensor_msgs/msg/CompressedImage", typestore=ts
+        )
         for f in seq.frames:
-            ns = int(round((1_700_000_000 + f.stamp) * 1e9))
-            hdr = ts.types["std_msgs/msg/Header"](seq=f.index, stamp=ts.types["builtin_interfaces/msg/Time"](
-                sec=ns // 10**9, nanosec=ns % 10**9), frame_id="cam0")
-            msg = ts.types["sensor_msgs/msg/CompressedImage"](header=hdr, format="png", data=np.fromfile(f.image, np.uint8))
+            ns = round((1_700_000_000 + f.stamp) * 1e9)
+            hdr = ts.types["std_msgs/msg/Header"](
+                seq=f.index,
+                stamp=ts.types["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9),
+                frame_id="cam0",
+            )
+            msg = ts.types["sensor_msgs/msg/CompressedImage"](
+                header=hdr, format="png", data=np.fromfile(f.image, np.uint8)
+            )
             w.write(conn, ns, ts.serialize_ros1(msg, "sensor_msgs/msg/CompressedImage"))
     cam = seq.camera
     cam_file = work / "camera.yaml"
@@ -130,8 +167,21 @@ def image_bag_case(work: Path) -> dict:
         f"distortion_model: plumb_bob\ndistortion_coefficients: {{rows: 1, cols: 5, data: {list(cam.distortion)}}}\n"
     )
     out = work / "corridor_images-isam2"
-    wall, rc, err = run(["optimize", str(bag), "--camera", str(cam_file), "--tag-size", str(seq.tags.default_size),
-                         "--out", str(out), "--no-progress", "--no-plots", "--overwrite"])
+    wall, rc, err = run(
+        [
+            "optimize",
+            str(bag),
+            "--camera",
+            str(cam_file),
+            "--tag-size",
+            str(seq.tags.default_size),
+            "--out",
+            str(out),
+            "--no-progress",
+            "--no-plots",
+            "--overwrite",
+        ]
+    )
     if rc:
         return {"case": "corridor as a bag of PNGs", "wall_s": wall, "error": err}
     rep = json.loads((out / "report.json").read_text())
@@ -151,10 +201,14 @@ def fmt(v: object, digits: int = 2) -> str:
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     p.add_argument("--work", default=str(ROOT / "benchmarks" / "data" / "real"))
-    p.add_argument("--set", action="append", default=[], help="a config override for every tagslam case")
+    p.add_argument(
+        "--set", action="append", default=[], help="a config override for every tagslam case"
+    )
     args = p.parse_args()
     SETS.extend(x for kv in args.set for x in ("--set", kv))
     work = Path(args.work)
@@ -176,10 +230,12 @@ def main() -> int:
 
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
     lines = [
-        "# Real recordings", "",
+        "# Real recordings",
+        "",
         f"{machine}. Each case is one `tagslam optimize` process (isam2, default config), wall time "
         "including start-up. TagSLAM cases: tag positions against TagSLAM's own `reference.bag` "
-        "(its result, not ground truth); decode = reading the detection bag with rosbags.", "",
+        "(its result, not ground truth); decode = reading the detection bag with rosbags.",
+        "",
         "| case | frames (with pose) | tags | vs TagSLAM median / max (cm) | reprojection RMS (px) | rejected "
         "| other IPPE solution taken | decode (msgs/s) | detection (ms/frame) | wall (s) | frames/s |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
@@ -188,7 +244,11 @@ def main() -> int:
         if "error" in r:
             lines.append(f"| {r['case']} | failed: {r['error']} |  |  |  |  |  |  |  |  |  |")
             continue
-        fw = f"{r.get('frames', '-')} ({r.get('frames_with_pose', '-')})" if "frames_with_pose" in r else fmt(r.get("frames"))
+        fw = (
+            f"{r.get('frames', '-')} ({r.get('frames_with_pose', '-')})"
+            if "frames_with_pose" in r
+            else fmt(r.get("frames"))
+        )
         lines.append(
             f"| {r['case']} | {fw} | {fmt(r.get('tags'))} | {fmt(r.get('tag_vs_reference_median_cm'))} / "
             f"{fmt(r.get('tag_vs_reference_max_cm'))} | {fmt(r.get('reprojection_rms_px'), 3)} "
@@ -200,7 +260,9 @@ def main() -> int:
         lines += ["", "Skipped: " + "; ".join(skipped)]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "real.json").write_text(json.dumps({"machine": machine, "rows": rows, "skipped": skipped}, indent=2) + "\n")
+    (out / "real.json").write_text(
+        json.dumps({"machine": machine, "rows": rows, "skipped": skipped}, indent=2) + "\n"
+    )
     (out / "real.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 1 if any("error" in r for r in rows) else 0

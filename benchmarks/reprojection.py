@@ -71,7 +71,9 @@ def optimize_with_cameras(seq: Any, cfg: Any) -> Any:
         pipeline.make_backend = original  # type: ignore[assignment]
 
 
-def run_one(seq: Any, preset: str, sets: list[str], method: str, model: str, extra: dict | None = None) -> dict:
+def run_one(
+    seq: Any, preset: str, sets: list[str], method: str, model: str, extra: dict | None = None
+) -> dict:
     from tagslam.core.config import load_config, merge_dicts
 
     over = merge_dicts(extra or {}, {"backend": {"name": method, "factor_model": model}})
@@ -97,8 +99,18 @@ def run_one(seq: Any, preset: str, sets: list[str], method: str, model: str, ext
         "ate_rmse_m": (gt.get("ate") or {}).get("rmse_m"),
         "reprojection_rms_px": rep["reprojection"]["rms_px"],
         "reprojection_median_px": rep["reprojection"]["median_px"],
-        "refine": {k: info.get(k) for k in ("detections", "iterations", "seconds", "converged",
-                                            "corner_rms_px_before", "corner_rms_px_after", "pose_factors_kept")},
+        "refine": {
+            k: info.get(k)
+            for k in (
+                "detections",
+                "iterations",
+                "seconds",
+                "converged",
+                "corner_rms_px_before",
+                "corner_rms_px_after",
+                "pose_factors_kept",
+            )
+        },
         "_result": res,
     }
 
@@ -107,7 +119,9 @@ def _clean(row: dict) -> dict:
     return {k: v for k, v in row.items() if not k.startswith("_")}
 
 
-def sequences(kind: str, noise: list[float], seeds: list[int], data_dir: Path) -> list[tuple[dict, Any]]:
+def sequences(
+    kind: str, noise: list[float], seeds: list[int], data_dir: Path
+) -> list[tuple[dict, Any]]:
     """(labels, SeqSpec) of the standard suite's sequences this block needs, simulated if missing."""
     import run as suite_run
 
@@ -140,11 +154,15 @@ def speed_block(data_dir: Path) -> list[dict]:
             r = _clean(run_one(seq, labels["preset"], sets, "isam2", model))
             r["sequence"] = spec.path(data_dir).name
             rows.append(r)
-            log.info("speed %s %s: finish %.2f s %s", r["sequence"], model, r["finish_s"], r["refine"])
+            log.info(
+                "speed %s %s: finish %.2f s %s", r["sequence"], model, r["finish_s"], r["refine"]
+            )
     return rows
 
 
-def accuracy_block(data_dir: Path, noise: list[float], seeds: list[int], methods: list[str]) -> list[dict]:
+def accuracy_block(
+    data_dir: Path, noise: list[float], seeds: list[int], methods: list[str]
+) -> list[dict]:
     from tagslam.io.sequence import read_sequence
 
     rows = []
@@ -154,12 +172,21 @@ def accuracy_block(data_dir: Path, noise: list[float], seeds: list[int], methods
         for method in methods:
             for model in MODELS:
                 r = _clean(run_one(seq, labels["preset"], sets, method, model))
-                r.update(scenario=labels["scenario"], pixel_sigma=labels["pixel_sigma"], seed=labels["seed"])
+                r.update(
+                    scenario=labels["scenario"],
+                    pixel_sigma=labels["pixel_sigma"],
+                    seed=labels["seed"],
+                )
                 rows.append(r)
                 log.info(
                     "accuracy %s %.1f px s%d %s %s: map %.2f mm, drift %.3f cm/m",
-                    r["scenario"], r["pixel_sigma"], r["seed"], method, model,
-                    1e3 * (r["tag_map_rmse_m"] or np.nan), r["drift_cm_per_m"] or np.nan,
+                    r["scenario"],
+                    r["pixel_sigma"],
+                    r["seed"],
+                    method,
+                    model,
+                    1e3 * (r["tag_map_rmse_m"] or np.nan),
+                    r["drift_cm_per_m"] or np.nan,
                 )
     return rows
 
@@ -181,11 +208,16 @@ def real_block(methods: list[str]) -> tuple[list[dict], list[str]]:
                 try:
                     r = run_one(seq, "default", [], method, model, extra=setup_cfg)
                 except Exception as exc:  # a failed case is a row, not the end of the benchmark
-                    rows.append({"case": case.name, "method": method, "model": model, "error": str(exc)})
+                    rows.append(
+                        {"case": case.name, "method": method, "model": model, "error": str(exc)}
+                    )
                     continue
                 est = r["_result"].estimates
-                d = [float(np.linalg.norm(est.tags[i].T_world_tag[:3, 3] - T[:3, 3])) for i, T in ref.items()
-                     if i in est.tags]
+                d = [
+                    float(np.linalg.norm(est.tags[i].T_world_tag[:3, 3] - T[:3, 3]))
+                    for i, T in ref.items()
+                    if i in est.tags
+                ]
                 r = _clean(r)
                 r.update(
                     case=case.name,
@@ -195,8 +227,14 @@ def real_block(methods: list[str]) -> tuple[list[dict], list[str]]:
                     vs_reference_max_cm=100 * max(d) if d else None,
                 )
                 rows.append(r)
-                log.info("real %s %s %s: median %.3f max %.3f cm", case.name, method, model,
-                         r["vs_reference_median_cm"] or np.nan, r["vs_reference_max_cm"] or np.nan)
+                log.info(
+                    "real %s %s %s: median %.3f max %.3f cm",
+                    case.name,
+                    method,
+                    model,
+                    r["vs_reference_median_cm"] or np.nan,
+                    r["vs_reference_max_cm"] or np.nan,
+                )
     return rows, []
 
 
@@ -242,7 +280,9 @@ def markdown(result: dict) -> str:
             p, c = m.get("pose", {}), m.get("corners", {})
             ref = c.get("refine") or {}
             it = ref.get("iterations") or 0
-            per_it = 1e3 * ref["seconds"] / (it + 1) if ref.get("seconds") and it else None  # +1: marginals
+            per_it = (
+                1e3 * ref["seconds"] / (it + 1) if ref.get("seconds") and it else None
+            )  # +1: marginals
             lines.append(
                 f"| {name.rsplit('-', 1)[0]} | {c.get('frames', '-')} | {c.get('tags', '-')} | {ref.get('detections', '-')} "
                 f"| {it} | {fmt(ref.get('seconds'))} | {fmt(per_it, digits=0)} | {fmt(p.get('finish_s'))} "
@@ -262,11 +302,20 @@ def markdown(result: dict) -> str:
             "| rot pose | rot corners | drift pose | drift corners | ATE pose | ATE corners | wins | refinement (s) |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
-        keys = sorted({(r["scenario"], r["pixel_sigma"], r["method"]) for r in acc},
-                      key=lambda k: (["corridor", "loop", "room"].index(k[0]) if k[0] in ("corridor", "loop", "room")
-                                     else 9, k[1], k[2]))
+        keys = sorted(
+            {(r["scenario"], r["pixel_sigma"], r["method"]) for r in acc},
+            key=lambda k: (
+                ["corridor", "loop", "room"].index(k[0])
+                if k[0] in ("corridor", "loop", "room")
+                else 9,
+                k[1],
+                k[2],
+            ),
+        )
         for sc, sig, meth in keys:
-            rs = [r for r in acc if (r["scenario"], r["pixel_sigma"], r["method"]) == (sc, sig, meth)]
+            rs = [
+                r for r in acc if (r["scenario"], r["pixel_sigma"], r["method"]) == (sc, sig, meth)
+            ]
             p = [r for r in rs if r["model"] == "pose"]
             c = [r for r in rs if r["model"] == "corners"]
 
@@ -274,9 +323,14 @@ def markdown(result: dict) -> str:
                 return _mean([r.get(key) for r in rows])
 
             pairs = {(r["seed"]): r for r in p}
-            wins = sum(1 for r in c if r["seed"] in pairs and r["tag_map_rmse_m"] is not None
-                       and pairs[r["seed"]]["tag_map_rmse_m"] is not None
-                       and r["tag_map_rmse_m"] < pairs[r["seed"]]["tag_map_rmse_m"])
+            wins = sum(
+                1
+                for r in c
+                if r["seed"] in pairs
+                and r["tag_map_rmse_m"] is not None
+                and pairs[r["seed"]]["tag_map_rmse_m"] is not None
+                and r["tag_map_rmse_m"] < pairs[r["seed"]]["tag_map_rmse_m"]
+            )
             lines.append(
                 f"| {sc} | {sig:g} | {meth} | {fmt(m(p, 'tag_map_rmse_m'), 1e3)} | {fmt(m(c, 'tag_map_rmse_m'), 1e3)} "
                 f"| {fmt(m(p, 'tag_map_max_m'), 1e3)} | {fmt(m(c, 'tag_map_max_m'), 1e3)} "
@@ -304,7 +358,10 @@ def markdown(result: dict) -> str:
                 m = {r["model"]: r for r in real if r["case"] == case and r["method"] == meth}
                 p, c = m.get("pose", {}), m.get("corners", {})
                 if "error" in p or "error" in c:
-                    lines.append(f"| {case} | {meth} | failed: {p.get('error') or c.get('error')} |" + " |" * 9)
+                    lines.append(
+                        f"| {case} | {meth} | failed: {p.get('error') or c.get('error')} |"
+                        + " |" * 9
+                    )
                     continue
                 lines.append(
                     f"| {case} | {meth} | {c.get('tags')} ({c.get('compared_tags')}/{c.get('reference_tags')}) "
@@ -322,10 +379,23 @@ def markdown(result: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--blocks", nargs="+", default=["speed", "accuracy", "real"], choices=["speed", "accuracy", "real"])
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--blocks",
+        nargs="+",
+        default=["speed", "accuracy", "real"],
+        choices=["speed", "accuracy", "real"],
+    )
     p.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3])
-    p.add_argument("--noise", nargs="+", type=float, default=[0.3, 1.0], help="pixel sigmas of the suite (0.1 0.3 1)")
+    p.add_argument(
+        "--noise",
+        nargs="+",
+        type=float,
+        default=[0.3, 1.0],
+        help="pixel sigmas of the suite (0.1 0.3 1)",
+    )
     p.add_argument("--methods", nargs="+", default=["isam2", "batch"])
     p.add_argument("--data", default=str(BENCH / "data"))
     p.add_argument("--out", default=str(BENCH / "results"))
@@ -337,11 +407,14 @@ def main(argv: list[str] | None = None) -> int:
     data_dir = Path(args.data)
     result: dict[str, Any] = {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-                   f"Python {platform.python_version()}",
-        "command": "python benchmarks/reprojection.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        f"Python {platform.python_version()}",
+        "command": "python benchmarks/reprojection.py "
+        + " ".join(argv if argv is not None else sys.argv[1:]),
         "skipped": [],
         # graph.py builds the pose graph both models start from; it changes often, so say which
-        "graph_py_sha1": hashlib.sha1((ROOT / "tagslam" / "backends" / "graph.py").read_bytes()).hexdigest()[:10],
+        "graph_py_sha1": hashlib.sha1(
+            (ROOT / "tagslam" / "backends" / "graph.py").read_bytes()
+        ).hexdigest()[:10],
     }
     if "speed" in args.blocks:
         result["speed"] = speed_block(data_dir)

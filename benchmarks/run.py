@@ -133,7 +133,9 @@ class Suite:
 def _keys(d: dict[str, Any], allowed: Iterable[str], where: str) -> None:
     extra = sorted(set(d) - set(allowed))
     if extra:
-        raise SystemExit(f"suite {where}: unknown key(s) {', '.join(extra)} (known: {', '.join(allowed)})")
+        raise SystemExit(
+            f"suite {where}: unknown key(s) {', '.join(extra)} (known: {', '.join(allowed)})"
+        )
 
 
 def _sweep(d: dict[str, Any] | None, where: str) -> SweepSpec | None:
@@ -166,7 +168,9 @@ def load_suite(name_or_path: str) -> Suite:
         acc = AccuracySpec(**acc)
         for n in acc.noise:
             if n not in levels:
-                raise SystemExit(f"suite accuracy.noise: '{n}' is not in noise_levels ({', '.join(levels)})")
+                raise SystemExit(
+                    f"suite accuracy.noise: '{n}' is not in noise_levels ({', '.join(levels)})"
+                )
     ren = d.get("rendered")
     if ren:
         _keys(ren, ("scenarios", "methods", "seeds", "frames"), "rendered")
@@ -221,7 +225,9 @@ class SeqSpec:
 
     def key(self) -> str:
         scenario_file = DATASETS_DIR / f"{self.scenario}.yaml"
-        text = scenario_file.read_text(encoding="utf-8") if scenario_file.is_file() else self.scenario
+        text = (
+            scenario_file.read_text(encoding="utf-8") if scenario_file.is_file() else self.scenario
+        )
         blob = json.dumps(
             [text, self.seed, self.detections_only, self.frames, self.overrides], sort_keys=True
         )
@@ -241,9 +247,17 @@ class SeqSpec:
         return frames * (1.0 if self.detections_only else 40.0)
 
 
-def _spec(scenario: str, seed: int, label: str, detections_only: bool, frames: int | None,
-          overrides: dict[str, Any]) -> SeqSpec:
-    return SeqSpec(scenario, seed, label, detections_only, frames, json.dumps(overrides, sort_keys=True))
+def _spec(
+    scenario: str,
+    seed: int,
+    label: str,
+    detections_only: bool,
+    frames: int | None,
+    overrides: dict[str, Any],
+) -> SeqSpec:
+    return SeqSpec(
+        scenario, seed, label, detections_only, frames, json.dumps(overrides, sort_keys=True)
+    )
 
 
 def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
@@ -254,7 +268,6 @@ def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
 
 
 def tag_sweep_spec(n_tags: int, seed: int, sigma: float, family: str | None) -> SeqSpec:
-    
 
     over = _merge(long_corridor_overrides(n_tags), {"detections": {"pixel_sigma": sigma}})
     if family:
@@ -265,7 +278,11 @@ def tag_sweep_spec(n_tags: int, seed: int, sigma: float, family: str | None) -> 
 def frame_sweep_spec(scenario: str, n_frames: int, seed: int, sigma: float) -> SeqSpec:
     # The loop is about 390 frames a lap: enough laps for n_frames, cut at n_frames.
     laps = math.ceil(n_frames / 300) + 1
-    over = {"max_frames": n_frames, "trajectory": {"path": {"laps": laps}}, "detections": {"pixel_sigma": sigma}}
+    over = {
+        "max_frames": n_frames,
+        "trajectory": {"path": {"laps": laps}},
+        "detections": {"pixel_sigma": sigma},
+    }
     return _spec(scenario, seed, f"frames{n_frames}-px{sigma:g}", True, n_frames, over)
 
 
@@ -282,8 +299,13 @@ def child_main(payload: dict[str, Any]) -> dict[str, Any]:
 
         t0 = time.perf_counter()
         out = simulate(
-            payload["scenario"], Path(payload["out"]), seed=payload["seed"], frames=payload["frames"],
-            detections_only=payload["detections_only"], overwrite=True, overrides=payload["overrides"],
+            payload["scenario"],
+            Path(payload["out"]),
+            seed=payload["seed"],
+            frames=payload["frames"],
+            detections_only=payload["detections_only"],
+            overwrite=True,
+            overrides=payload["overrides"],
             progress=False,
         )
         return {"path": str(out), "simulate_s": time.perf_counter() - t0}
@@ -298,6 +320,7 @@ def child_main(payload: dict[str, Any]) -> dict[str, Any]:
     eval_cpu: list[float] = []
     evaluate = getattr(pipeline, "evaluate_against_groundtruth", None)
     if evaluate is not None:
+
         def timed(*a: Any, **k: Any) -> Any:
             t, c = time.perf_counter(), time.process_time()
             try:
@@ -309,7 +332,9 @@ def child_main(payload: dict[str, Any]) -> dict[str, Any]:
         pipeline.evaluate_against_groundtruth = timed  # type: ignore[assignment]
 
     seq = read_sequence(Path(payload["seq"]))
-    cfg = load_config(payload["preset"], overrides=payload["set"], extra={"backend": {"name": payload["method"]}})
+    cfg = load_config(
+        payload["preset"], overrides=payload["set"], extra={"backend": {"name": payload["method"]}}
+    )
     t0, c0 = time.perf_counter(), time.process_time()
     res = pipeline.optimize(seq, cfg, overwrite_cache=payload["fresh_detection"])
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
@@ -358,9 +383,14 @@ def run_child(payload: dict[str, Any], timeout_s: float) -> dict[str, Any]:
     env = dict(os.environ, MPLBACKEND="Agg")
     t0 = time.perf_counter()
     try:
-        out = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env, check=False)
+        out = subprocess.run(
+            cmd, capture_output=True, text=True, timeout=timeout_s, env=env, check=False
+        )
     except subprocess.TimeoutExpired:
-        return {"error": f"timed out after {timeout_s:.0f} s", "process_s": time.perf_counter() - t0}
+        return {
+            "error": f"timed out after {timeout_s:.0f} s",
+            "process_s": time.perf_counter() - t0,
+        }
     process_s = time.perf_counter() - t0
     last = out.stdout.strip().splitlines()[-1] if out.stdout.strip() else ""
     try:
@@ -387,34 +417,64 @@ class Job:
 
     def describe(self) -> str:
         parts = [f"{k}={v}" for k, v in self.labels.items() if k not in ("block",)]
-        return " ".join(parts + [self.method])
+        return " ".join([*parts, self.method])
 
 
-def run_jobs(jobs: list[Job], data_dir: Path, workers: int, timeout_s: float) -> list[dict[str, Any]]:
+def run_jobs(
+    jobs: list[Job], data_dir: Path, workers: int, timeout_s: float
+) -> list[dict[str, Any]]:
     """Each job in its own process, ``workers`` at a time (1: strictly one after the other)."""
     rows: list[dict[str, Any] | None] = [None] * len(jobs)
     done = [0]
     lock = threading.Lock()
-    order = sorted(range(len(jobs)), key=lambda i: -jobs[i].cost) if workers > 1 else list(range(len(jobs)))
+    order = (
+        sorted(range(len(jobs)), key=lambda i: -jobs[i].cost)
+        if workers > 1
+        else list(range(len(jobs)))
+    )
 
     def one(i: int) -> None:
         j = jobs[i]
         payload = {
-            "kind": "run", "seq": str(j.seq.path(data_dir)), "method": j.method, "preset": j.preset,
-            "set": j.sets, "fresh_detection": j.fresh_detection,
+            "kind": "run",
+            "seq": str(j.seq.path(data_dir)),
+            "method": j.method,
+            "preset": j.preset,
+            "set": j.sets,
+            "fresh_detection": j.fresh_detection,
         }
         r = run_child(payload, timeout_s)
-        row = {"block": j.block, **j.labels, "method": j.method, "preset": j.preset, "sequence": j.seq.path(data_dir).name, **r}
+        row = {
+            "block": j.block,
+            **j.labels,
+            "method": j.method,
+            "preset": j.preset,
+            "sequence": j.seq.path(data_dir).name,
+            **r,
+        }
         rows[i] = row
         with lock:
             done[0] += 1
             if "error" in r:
-                log.error("[%s %d/%d] %s: FAILED: %s", j.block, done[0], len(jobs), j.describe(), r["error"])
+                log.error(
+                    "[%s %d/%d] %s: FAILED: %s",
+                    j.block,
+                    done[0],
+                    len(jobs),
+                    j.describe(),
+                    r["error"],
+                )
             else:
                 log.info(
                     "[%s %d/%d] %s: tag map %s cm, drift %s cm/m, update p99 %s ms, %s s",
-                    j.block, done[0], len(jobs), j.describe(), fmt(r.get("tag_map_rmse_m"), 100),
-                    fmt(r.get("drift_cm_per_m")), fmt(r.get("update_ms_p99"), 1, 2), fmt(r.get("total_s"), 1, 1),
+                    j.block,
+                    done[0],
+                    len(jobs),
+                    j.describe(),
+                    fmt(r.get("tag_map_rmse_m"), 100),
+                    fmt(r.get("drift_cm_per_m")),
+                    fmt(r.get("update_ms_p99"), 1, 2),
+                    fmt(r.get("total_s"), 1, 1),
                 )
 
     if workers <= 1:
@@ -426,19 +486,30 @@ def run_jobs(jobs: list[Job], data_dir: Path, workers: int, timeout_s: float) ->
     return [r for r in rows if r is not None]
 
 
-def prepare_data(specs: Iterable[SeqSpec], data_dir: Path, workers: int, timeout_s: float,
-                 resimulate: bool) -> dict[SeqSpec, str | None]:
+def prepare_data(
+    specs: Iterable[SeqSpec], data_dir: Path, workers: int, timeout_s: float, resimulate: bool
+) -> dict[SeqSpec, str | None]:
     """Simulate what is not cached yet, ``workers`` at a time; returns spec -> error or None."""
     unique = sorted(set(specs), key=lambda s: -s.cost())
     todo = [s for s in unique if resimulate or not (s.path(data_dir) / "sequence.yaml").is_file()]
-    log.info("data: %d sequences, %d cached, %d to simulate", len(unique), len(unique) - len(todo), len(todo))
-    errors: dict[SeqSpec, str | None] = {s: None for s in unique}
+    log.info(
+        "data: %d sequences, %d cached, %d to simulate",
+        len(unique),
+        len(unique) - len(todo),
+        len(todo),
+    )
+    errors: dict[SeqSpec, str | None] = dict.fromkeys(unique)
     data_dir.mkdir(parents=True, exist_ok=True)
 
     def one(s: SeqSpec) -> None:
         payload = {
-            "kind": "simulate", "scenario": s.scenario, "out": str(s.path(data_dir)), "seed": s.seed,
-            "frames": s.frames, "detections_only": s.detections_only, "overrides": s.overrides,
+            "kind": "simulate",
+            "scenario": s.scenario,
+            "out": str(s.path(data_dir)),
+            "seed": s.seed,
+            "frames": s.frames,
+            "detections_only": s.detections_only,
+            "overrides": s.overrides,
         }
         r = run_child(payload, timeout_s)
         if "error" in r:
@@ -477,7 +548,7 @@ def needs_odometry(method: str) -> bool:
     return method == "odometry"
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def preset_uses_odometry(preset: str) -> bool:
     from tagslam.core.config import load_config
 
@@ -498,14 +569,32 @@ def accuracy_jobs(suite: Suite, seeds: list[int], methods_ok: set[str]) -> list[
             for spacing in spec.spacings:
                 for seed in seeds:
                     over = {"detections": {"pixel_sigma": sigma}, "tags": {"spacing": spacing}}
-                    seq = _spec(scenario, seed, f"det-{spacing}-px{sigma:g}", True, spec.frames, over)
+                    seq = _spec(
+                        scenario, seed, f"det-{spacing}-px{sigma:g}", True, spec.frames, over
+                    )
                     for method in spec.methods:
                         if method not in methods_ok:
                             continue
-                        labels = {"scenario": scenario, "noise": noise, "pixel_sigma": sigma, "spacing": spacing, "seed": seed}
+                        labels = {
+                            "scenario": scenario,
+                            "noise": noise,
+                            "pixel_sigma": sigma,
+                            "spacing": spacing,
+                            "seed": seed,
+                        }
                         cost = METHOD_COST.get(method, 2.0) * SCENARIO_COST.get(scenario, 1.0)
-                        jobs.append(Job("accuracy", labels, seq, method, preset,
-                                        [f"observation.pixel_sigma={sigma}"], False, cost))
+                        jobs.append(
+                            Job(
+                                "accuracy",
+                                labels,
+                                seq,
+                                method,
+                                preset,
+                                [f"observation.pixel_sigma={sigma}"],
+                                False,
+                                cost,
+                            )
+                        )
     return jobs
 
 
@@ -519,7 +608,9 @@ def rendered_jobs(suite: Suite, seeds: list[int], methods_ok: set[str]) -> list[
             for method in spec.methods:
                 if method in methods_ok:
                     labels = {"scenario": scenario, "spacing": "default", "seed": seed}
-                    jobs.append(Job("rendered", labels, seq, method, preset_for(scenario), [], True))
+                    jobs.append(
+                        Job("rendered", labels, seq, method, preset_for(scenario), [], True)
+                    )
     return jobs
 
 
@@ -540,8 +631,24 @@ def scaling_jobs(suite: Suite, methods_ok: set[str]) -> list[Job]:
             for method in sweep.methods:
                 if method not in methods_ok or size > sweep.max_size.get(method, size):
                     continue
-                labels = {"sweep": sweep_name, "size": size, "scenario": seq.scenario, "seed": spec.seed}
-                jobs.append(Job("scaling", labels, seq, method, preset_for(seq.scenario), sets, False, float(size)))
+                labels = {
+                    "sweep": sweep_name,
+                    "size": size,
+                    "scenario": seq.scenario,
+                    "seed": spec.seed,
+                }
+                jobs.append(
+                    Job(
+                        "scaling",
+                        labels,
+                        seq,
+                        method,
+                        preset_for(seq.scenario),
+                        sets,
+                        False,
+                        float(size),
+                    )
+                )
     return jobs
 
 
@@ -575,17 +682,24 @@ def scaling_summary(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     out = []
     for sweep in ("tags", "frames"):
         for method in sorted({r["method"] for r in rows if r.get("sweep") == sweep}):
-            rs = sorted(ok(r for r in rows if r.get("sweep") == sweep and r["method"] == method), key=lambda r: r["size"])
+            rs = sorted(
+                ok(r for r in rows if r.get("sweep") == sweep and r["method"] == method),
+                key=lambda r: r["size"],
+            )
             if not rs:
                 continue
             xs = [float(r["size"]) for r in rs]
             entry = {
-                "sweep": sweep, "method": method, "sizes": [r["size"] for r in rs],
+                "sweep": sweep,
+                "method": method,
+                "sizes": [r["size"] for r in rs],
                 "exponent_total_s": fit_exponent(xs, [r.get("total_s") for r in rs]),
                 "exponent_update_p99": fit_exponent(xs, [r.get("update_ms_p99") for r in rs]),
                 "exponent_update_median": fit_exponent(xs, [r.get("update_ms_median") for r in rs]),
                 "last_total_s": rs[-1].get("total_s"),
-                "local_exponent_total_s": fit_exponent(xs[-2:], [r.get("total_s") for r in rs[-2:]]),
+                "local_exponent_total_s": fit_exponent(
+                    xs[-2:], [r.get("total_s") for r in rs[-2:]]
+                ),
             }
             out.append(entry)
     return out
@@ -613,19 +727,29 @@ def extrapolations(fits: list[dict[str, Any]], suite: Suite) -> list[str]:
     return notes
 
 
-def _target(name: str, threshold: str, measured: str, met: bool | None, **extra: Any) -> dict[str, Any]:
+def _target(
+    name: str, threshold: str, measured: str, met: bool | None, **extra: Any
+) -> dict[str, Any]:
     return {"target": name, "threshold": threshold, "measured": measured, "met": met, **extra}
 
 
-def evaluate_targets(rows: list[dict[str, Any]], suite: Suite, wall_s: float) -> list[dict[str, Any]]:
+def evaluate_targets(
+    rows: list[dict[str, Any]], suite: Suite, wall_s: float
+) -> list[dict[str, Any]]:
     targets: list[dict[str, Any]] = []
     acc = [r for r in rows if r["block"] == "accuracy"]
     medium = suite.noise_levels.get("medium")
     spacings = sorted({r["spacing"] for r in acc})
     # 1. corridor, medium noise: isam2 drift under 1 cm/m, every seed and the mean.
     for spacing in spacings:
-        rs = [r for r in acc if r["scenario"] == "corridor" and r["noise"] == "medium" and r["spacing"] == spacing
-              and r["method"] == "isam2"]
+        rs = [
+            r
+            for r in acc
+            if r["scenario"] == "corridor"
+            and r["noise"] == "medium"
+            and r["spacing"] == spacing
+            and r["method"] == "isam2"
+        ]
         name = f"corridor, medium noise ({medium:g} px), {spacing} tags: isam2 drift (cm/m)"
         d = {r["seed"]: r.get("drift_cm_per_m") for r in rs}
         vals = [v for v in d.values() if v is not None]
@@ -633,14 +757,24 @@ def evaluate_targets(rows: list[dict[str, Any]], suite: Suite, wall_s: float) ->
             continue
         m = mean(vals)
         met = bool(vals) and len(vals) == len(rs) and max(vals) < DRIFT_MAX_CM_PER_M
-        targets.append(_target(
-            name, f"< {DRIFT_MAX_CM_PER_M:g} every seed and mean (paper's chain: {PAPER_CHAIN_DRIFT_CM_PER_M} cm/m)",
-            f"mean {fmt(m)}; per seed " + ", ".join(f"s{s}: {fmt(v)}" for s, v in sorted(d.items())), met,
-            mean=m, per_seed=d,
-        ))
+        targets.append(
+            _target(
+                name,
+                f"< {DRIFT_MAX_CM_PER_M:g} every seed and mean (paper's chain: {PAPER_CHAIN_DRIFT_CM_PER_M} cm/m)",
+                f"mean {fmt(m)}; per seed "
+                + ", ".join(f"s{s}: {fmt(v)}" for s, v in sorted(d.items())),
+                met,
+                mean=m,
+                per_seed=d,
+            )
+        )
     # 2. loop: isam2 tag map RMSE at most a fifth of chain's, ratio of the means and per seed.
     for spacing in spacings:
-        sel = [r for r in acc if r["scenario"] == "loop" and r["noise"] == "medium" and r["spacing"] == spacing]
+        sel = [
+            r
+            for r in acc
+            if r["scenario"] == "loop" and r["noise"] == "medium" and r["spacing"] == spacing
+        ]
         iv = {r["seed"]: r.get("tag_map_rmse_m") for r in ok(sel) if r["method"] == "isam2"}
         cv = {r["seed"]: r.get("tag_map_rmse_m") for r in ok(sel) if r["method"] == "chain"}
         seeds = sorted(s for s in iv if s in cv and iv[s] is not None and cv[s])
@@ -649,35 +783,68 @@ def evaluate_targets(rows: list[dict[str, Any]], suite: Suite, wall_s: float) ->
         per_seed = {s: iv[s] / cv[s] for s in seeds}
         ratio = (sum(iv[s] for s in seeds) / sum(cv[s] for s in seeds)) if seeds else None
         n_expected = len({r["seed"] for r in sel})
-        met = ratio is not None and len(seeds) == n_expected and ratio <= LOOP_RATIO_MAX and max(per_seed.values()) <= LOOP_RATIO_MAX
-        targets.append(_target(
-            f"loop, medium noise ({medium:g} px), {spacing} tags: isam2 / chain tag map RMSE",
-            "<= 1/5 = 0.2 (ratio of the means and every seed)",
-            f"ratio of means {fmt(ratio, 1, 3)} (isam2 {fmt(mean([iv[s] for s in seeds]), 100)} cm, chain "
-            f"{fmt(mean([cv[s] for s in seeds]), 100)} cm); per seed " + ", ".join(f"s{s}: {per_seed[s]:.3f}" for s in seeds),
-            met, ratio_of_means=ratio, per_seed=per_seed,
-        ))
+        met = (
+            ratio is not None
+            and len(seeds) == n_expected
+            and ratio <= LOOP_RATIO_MAX
+            and max(per_seed.values()) <= LOOP_RATIO_MAX
+        )
+        targets.append(
+            _target(
+                f"loop, medium noise ({medium:g} px), {spacing} tags: isam2 / chain tag map RMSE",
+                "<= 1/5 = 0.2 (ratio of the means and every seed)",
+                f"ratio of means {fmt(ratio, 1, 3)} (isam2 {fmt(mean([iv[s] for s in seeds]), 100)} cm, chain "
+                f"{fmt(mean([cv[s] for s in seeds]), 100)} cm); per seed "
+                + ", ".join(f"s{s}: {per_seed[s]:.3f}" for s in seeds),
+                met,
+                ratio_of_means=ratio,
+                per_seed=per_seed,
+            )
+        )
     # 3. issue 2: the rendered pipeline's frames/s for isam2, detection included.
     ren = [r for r in rows if r["block"] == "rendered" and r["method"] == "isam2"]
     if ren:
         fps = {f"{r['scenario']} s{r['seed']}": r.get("frames_per_s") for r in ren}
         vals = [v for v in fps.values() if v is not None]
         met = bool(vals) and len(vals) == len(ren) and min(vals) >= RENDERED_FPS_MIN
-        targets.append(_target(
-            "rendered pipeline frames/s, isam2, detection included (every rendered run)", f">= {RENDERED_FPS_MIN:g}",
-            ", ".join(f"{k}: {fmt(v, 1, 1)}" for k, v in fps.items()), met, per_run=fps,
-        ))
+        targets.append(
+            _target(
+                "rendered pipeline frames/s, isam2, detection included (every rendered run)",
+                f">= {RENDERED_FPS_MIN:g}",
+                ", ".join(f"{k}: {fmt(v, 1, 1)}" for k, v in fps.items()),
+                met,
+                per_run=fps,
+            )
+        )
     # 4. issue 2: isam2's per-update p99 with 200 tags.
-    p200 = [r for r in rows if r["block"] == "scaling" and r.get("sweep") == "tags" and r["size"] == 200 and r["method"] == "isam2"]
+    p200 = [
+        r
+        for r in rows
+        if r["block"] == "scaling"
+        and r.get("sweep") == "tags"
+        and r["size"] == 200
+        and r["method"] == "isam2"
+    ]
     if p200:
         v = p200[0].get("update_ms_p99")
-        targets.append(_target(
-            f"isam2 update p99 with 200 tags (ms; detections-only corridor, {p200[0].get('frames')} frames)",
-            f"< {P99_200_TAGS_MAX_MS:g}", fmt(v, 1, 2), v is not None and v < P99_200_TAGS_MAX_MS, value=v,
-        ))
-    targets.append(_target(
-        "suite wall time (min)", f"< {SUITE_MAX_S / 60:g}", f"{wall_s / 60:.1f}", wall_s < SUITE_MAX_S, value_s=wall_s,
-    ))
+        targets.append(
+            _target(
+                f"isam2 update p99 with 200 tags (ms; detections-only corridor, {p200[0].get('frames')} frames)",
+                f"< {P99_200_TAGS_MAX_MS:g}",
+                fmt(v, 1, 2),
+                v is not None and v < P99_200_TAGS_MAX_MS,
+                value=v,
+            )
+        )
+    targets.append(
+        _target(
+            "suite wall time (min)",
+            f"< {SUITE_MAX_S / 60:g}",
+            f"{wall_s / 60:.1f}",
+            wall_s < SUITE_MAX_S,
+            value_s=wall_s,
+        )
+    )
     return targets
 
 
@@ -754,7 +921,7 @@ def markdown(result: dict[str, Any]) -> str:
             fr, tg = values(rs, "frames"), values(rs, "tags")
             L.append(
                 f"| {sc} | {noise} {suite_levels.get(noise, 0):g} | {spacing} | {method} | {int(mean(fr)) if fr else '-'} "
-                f"| {int(round(mean(tg))) if tg else '-'} | {agg(rs, 'tag_map_rmse_m', 100)} | {agg(rs, 'ate_rmse_m', 100)} "
+                f"| {round(mean(tg)) if tg else '-'} | {agg(rs, 'tag_map_rmse_m', 100)} | {agg(rs, 'ate_rmse_m', 100)} "
                 f"| {agg(rs, 'drift_cm_per_m')} | {agg(rs, 'rpe_1m_trans_rmse_m', 100)} | {seeds_cell(rs)} |"
             )
         L.append("")
@@ -774,7 +941,10 @@ def markdown(result: dict[str, Any]) -> str:
         ]
         for r in ren:
             if "error" in r:
-                L.append(f"| {r['scenario']} | {r['seed']} | {r['method']} | **FAILED**: {r['error']} |" + " |" * 11)
+                L.append(
+                    f"| {r['scenario']} | {r['seed']} | {r['method']} | **FAILED**: {r['error']} |"
+                    + " |" * 11
+                )
                 continue
             L.append(
                 f"| {r['scenario']} | {r['seed']} | {r['method']} | {r.get('frames')} | {r.get('tags')} "
@@ -792,7 +962,8 @@ def markdown(result: dict[str, Any]) -> str:
             "",
             "Tags: a straight corridor holding n tags (`long_corridor_overrides`; the corridor, and so the "
             "number of frames, grows with n), tag family `"
-            + str(meta.get("scaling_family") or "scenario's") + "` for enough ids. Frames: the loop (72 tags) "
+            + str(meta.get("scaling_family") or "scenario's")
+            + "` for enough ids. Frames: the loop (72 tags) "
             "driven as many laps as needed and cut at n frames. Exponent k: slope of the log-log fit "
             "(`np.polyfit`), time ∝ n^k. Total = detections read + observations + every update + final "
             "solve with marginals (`backend.covariances` true: the final solve is a small part, see finish).",
@@ -802,7 +973,10 @@ def markdown(result: dict[str, Any]) -> str:
         ]
         for r in sorted(sca, key=lambda r: (r["sweep"] != "tags", r["method"], r["size"])):
             if "error" in r:
-                L.append(f"| {r['sweep']} | {r['size']} | {r['method']} | **FAILED**: {r['error']} |" + " |" * 8)
+                L.append(
+                    f"| {r['sweep']} | {r['size']} | {r['method']} | **FAILED**: {r['error']} |"
+                    + " |" * 8
+                )
                 continue
             L.append(
                 f"| {r['sweep']} | {r['size']} | {r['method']} | {r.get('frames')} | {r.get('tags')} | {fmt(r.get('total_s'), 1, 2)} "
@@ -828,7 +1002,20 @@ def markdown(result: dict[str, Any]) -> str:
     if failed:
         L += ["## Failed jobs", ""]
         for r in failed:
-            what = ", ".join(f"{k}={r[k]}" for k in ("block", "scenario", "noise", "spacing", "sweep", "size", "seed", "method") if k in r)
+            what = ", ".join(
+                f"{k}={r[k]}"
+                for k in (
+                    "block",
+                    "scenario",
+                    "noise",
+                    "spacing",
+                    "sweep",
+                    "size",
+                    "seed",
+                    "method",
+                )
+                if k in r
+            )
             L.append(f"- {what}: `{r['error']}`")
         L.append("")
     if meta.get("figures"):
@@ -843,7 +1030,9 @@ def _unique(items: Iterable[tuple]) -> list[tuple]:
     return list(seen)
 
 
-def _figure(width: float, height: float, ncols: int, nrows: int = 1) -> tuple[Any, Any, Callable[[Path], None]]:
+def _figure(
+    width: float, height: float, ncols: int, nrows: int = 1
+) -> tuple[Any, Any, Callable[[Path], None]]:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -872,14 +1061,19 @@ def plot_accuracy(rows: list[dict[str, Any]], levels: dict[str, float], path: Pa
     if not scenarios:
         return False
     methods = [m for (m,) in _unique((r["method"],) for r in acc)]
-    fig, axes, save = _figure(5.0 * len(scenarios), 4.2, len(scenarios))
+    _fig, axes, save = _figure(5.0 * len(scenarios), 4.2, len(scenarios))
     for ax, (sc,) in zip(axes[0], scenarios):
         groups = _unique((r["noise"], r["spacing"]) for r in acc if r["scenario"] == sc)
         width = 0.8 / max(len(methods), 1)
         for k, m in enumerate(methods):
             xs, ys, lo, hi = [], [], [], []
             for g, (noise, spacing) in enumerate(groups):
-                v = [r["tag_map_rmse_m"] * 100 for r in acc if (r["scenario"], r["noise"], r["spacing"], r["method"]) == (sc, noise, spacing, m)]
+                v = [
+                    r["tag_map_rmse_m"] * 100
+                    for r in acc
+                    if (r["scenario"], r["noise"], r["spacing"], r["method"])
+                    == (sc, noise, spacing, m)
+                ]
                 if v:
                     xs.append(g + (k - (len(methods) - 1) / 2) * width)
                     ys.append(float(np.mean(v)))
@@ -904,16 +1098,27 @@ def plot_scaling(rows: list[dict[str, Any]], fits: list[dict[str, Any]], path: P
     sweeps = [s for s in ("tags", "frames") if any(r["sweep"] == s for r in sca)]
     if not sweeps:
         return False
-    cols = [("total_s", "total time (s)", "exponent_total_s"), ("update_ms_p99", "update p99 (ms)", "exponent_update_p99")]
-    fig, axes, save = _figure(11.0, 4.2 * len(sweeps), 2, len(sweeps))
+    cols = [
+        ("total_s", "total time (s)", "exponent_total_s"),
+        ("update_ms_p99", "update p99 (ms)", "exponent_update_p99"),
+    ]
+    _fig, axes, save = _figure(11.0, 4.2 * len(sweeps), 2, len(sweeps))
     for i, sweep in enumerate(sweeps):
         for j, (key, label, ek) in enumerate(cols):
             ax = axes[i][j]
             for k, m in enumerate(sorted({r["method"] for r in sca if r["sweep"] == sweep})):
-                rs = sorted((r for r in sca if r["sweep"] == sweep and r["method"] == m and r.get(key)), key=lambda r: r["size"])
+                rs = sorted(
+                    (r for r in sca if r["sweep"] == sweep and r["method"] == m and r.get(key)),
+                    key=lambda r: r["size"],
+                )
                 e = next((f[ek] for f in fits if f["sweep"] == sweep and f["method"] == m), None)
-                ax.loglog([r["size"] for r in rs], [r[key] for r in rs], "o-", color=f"C{k}",
-                          label=f"{m} (k = {fmt(e)})")
+                ax.loglog(
+                    [r["size"] for r in rs],
+                    [r[key] for r in rs],
+                    "o-",
+                    color=f"C{k}",
+                    label=f"{m} (k = {fmt(e)})",
+                )
             ax.set_xlabel("tags" if sweep == "tags" else "frames")
             ax.set_ylabel(label)
             ax.set_title(f"{label} vs {sweep}")
@@ -925,8 +1130,20 @@ def plot_scaling(rows: list[dict[str, Any]], fits: list[dict[str, Any]], path: P
 
 def git_commit() -> str:
     try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
         return head + (" (with uncommitted changes)" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
@@ -948,11 +1165,19 @@ def machine() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--suite", default="standard", help="a suite name in benchmarks/suites/ or a YAML path")
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--suite", default="standard", help="a suite name in benchmarks/suites/ or a YAML path"
+    )
     p.add_argument("--seeds", type=int, nargs="+", help="override the suite's seeds")
-    p.add_argument("--jobs", type=int, help="parallel workers for the accuracy block (default: the suite's, 2)")
-    p.add_argument("--blocks", nargs="+", choices=BLOCKS, default=list(BLOCKS), help="run only these blocks")
+    p.add_argument(
+        "--jobs", type=int, help="parallel workers for the accuracy block (default: the suite's, 2)"
+    )
+    p.add_argument(
+        "--blocks", nargs="+", choices=BLOCKS, default=list(BLOCKS), help="run only these blocks"
+    )
     p.add_argument("--out", default=str(BENCH / "results"), help="results folder")
     p.add_argument("--data", default=str(BENCH / "data"), help="cache of simulated sequences")
     p.add_argument("--resimulate", action="store_true", help="simulate again even when cached")
@@ -963,7 +1188,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             print(json.dumps(child_main(json.loads(args.job))))
             return 0
-        except Exception as exc:  # noqa: BLE001 - reported to the parent as the row's error
+        except Exception as exc:
             msg = (str(exc).strip().splitlines() or [""])[0]
             print(json.dumps({"error": f"{type(exc).__name__}: {msg}"}))
             import traceback
@@ -992,7 +1217,9 @@ def main(argv: list[str] | None = None) -> int:
                 all_methods |= set(sw.methods)
     methods_ok = {m for m in all_methods if backend_available(m)}
     for m in sorted(all_methods - methods_ok):
-        notes.append(f"method `{m}` skipped: the installed tagslam does not accept `backend.name: {m}`.")
+        notes.append(
+            f"method `{m}` skipped: the installed tagslam does not accept `backend.name: {m}`."
+        )
 
     jobs: dict[str, list[Job]] = {}
     if "accuracy" in blocks:
@@ -1005,7 +1232,11 @@ def main(argv: list[str] | None = None) -> int:
     # Simulate every sequence first (cached ones are skipped), `workers` at a time.
     t_data = time.perf_counter()
     specs = [j.seq for js in jobs.values() for j in js]
-    n_cached = sum(1 for s in set(specs) if (s.path(data_dir) / "sequence.yaml").is_file() and not args.resimulate)
+    n_cached = sum(
+        1
+        for s in set(specs)
+        if (s.path(data_dir) / "sequence.yaml").is_file() and not args.resimulate
+    )
     sim_errors = prepare_data(specs, data_dir, workers, suite.job_timeout_s, args.resimulate)
     data_s = time.perf_counter() - t_data
 
@@ -1017,10 +1248,20 @@ def main(argv: list[str] | None = None) -> int:
         for j in js:
             seq_path = j.seq.path(data_dir)
             if sim_errors.get(j.seq):
-                rows.append({"block": block, **j.labels, "method": j.method, "preset": j.preset,
-                             "sequence": seq_path.name, "error": sim_errors[j.seq]})
+                rows.append(
+                    {
+                        "block": block,
+                        **j.labels,
+                        "method": j.method,
+                        "preset": j.preset,
+                        "sequence": seq_path.name,
+                        "error": sim_errors[j.seq],
+                    }
+                )
                 continue
-            if needs_odometry(j.method) and not ((seq_path / "odometry.csv").is_file() and preset_uses_odometry(j.preset)):
+            if needs_odometry(j.method) and not (
+                (seq_path / "odometry.csv").is_file() and preset_uses_odometry(j.preset)
+            ):
                 skipped.add((j.seq.scenario, j.method))
                 continue
             keep.append(j)
@@ -1033,7 +1274,9 @@ def main(argv: list[str] | None = None) -> int:
     for block in BLOCKS:
         if block not in jobs:
             continue
-        n_workers = workers if block == "accuracy" or (block == "scaling" and scaling_parallel) else 1
+        n_workers = (
+            workers if block == "accuracy" or (block == "scaling" and scaling_parallel) else 1
+        )
         log.info("%s: %d jobs, %d at a time", block, len(jobs[block]), n_workers)
         t_block = time.perf_counter()
         rows += run_jobs(jobs[block], data_dir, n_workers, suite.job_timeout_s)
@@ -1051,11 +1294,20 @@ def main(argv: list[str] | None = None) -> int:
                         f"the other methods go to n = {sw.sizes[-1]}."
                     )
         for r in rows:
-            if r["block"] == "scaling" and r.get("sweep") == "frames" and "error" not in r and r.get("frames") != r["size"]:
-                scaling_notes.append(f"frames sweep n = {r['size']}: the sequence has {r.get('frames')} frames.")
+            if (
+                r["block"] == "scaling"
+                and r.get("sweep") == "frames"
+                and "error" not in r
+                and r.get("frames") != r["size"]
+            ):
+                scaling_notes.append(
+                    f"frames sweep n = {r['size']}: the sequence has {r.get('frames')} frames."
+                )
         scaling_notes += extrapolations(scaling_summary(rows), suite)
         if scaling_parallel:
-            scaling_notes.append(f"the scaling jobs ran {workers} at a time (suite setting `scaling.parallel`).")
+            scaling_notes.append(
+                f"the scaling jobs ran {workers} at a time (suite setting `scaling.parallel`)."
+            )
         else:
             scaling_notes.append("the scaling jobs ran one at a time.")
 
@@ -1063,8 +1315,11 @@ def main(argv: list[str] | None = None) -> int:
     result: dict[str, Any] = {
         "meta": {
             "suite": suite.name,
-            "suite_file": str(suite.path.relative_to(ROOT)) if suite.path.is_relative_to(ROOT) else str(suite.path),
-            "command": "python benchmarks/run.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+            "suite_file": str(suite.path.relative_to(ROOT))
+            if suite.path.is_relative_to(ROOT)
+            else str(suite.path),
+            "command": "python benchmarks/run.py "
+            + " ".join(argv if argv is not None else sys.argv[1:]),
             "machine": machine(),
             "load_average_before": load_before,
             "load_average_after": os.getloadavg(),
@@ -1075,7 +1330,9 @@ def main(argv: list[str] | None = None) -> int:
             "noise_levels": suite.noise_levels,
             "presets": {s: preset_for(s) for s in ("corridor", "loop", "room")},
             "scaling_parallel": scaling_parallel,
-            "scaling_family": suite.scaling.tags.family if suite.scaling and suite.scaling.tags else None,
+            "scaling_family": suite.scaling.tags.family
+            if suite.scaling and suite.scaling.tags
+            else None,
             "scaling_notes": scaling_notes,
             "notes": notes,
             "wall_s": wall_s,
@@ -1104,7 +1361,13 @@ def main(argv: list[str] | None = None) -> int:
     (out_dir / f"{stem}.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
     md = markdown(result)
     (out_dir / f"{stem}.md").write_text(md)
-    log.info("wrote %s and %s (%s) in %.1f min", out_dir / f"{stem}.json", out_dir / f"{stem}.md", ", ".join(figs), wall_s / 60)
+    log.info(
+        "wrote %s and %s (%s) in %.1f min",
+        out_dir / f"{stem}.json",
+        out_dir / f"{stem}.md",
+        ", ".join(figs),
+        wall_s / 60,
+    )
     print(md)
     failed = result["meta"]["failed_jobs"]
     if failed:

@@ -51,11 +51,15 @@ def sequence(scenario: str, seed: int, frames: int | None, rendered: bool) -> Pa
     name = f"viewer-{scenario}-s{seed}-f{frames or 'all'}{'-rendered' if rendered else ''}"
     path = DATA / name
     if not (path / "sequence.yaml").is_file():
-        simulate(scenario, path, seed=seed, frames=frames, detections_only=not rendered, overwrite=True)
+        simulate(
+            scenario, path, seed=seed, frames=frames, detections_only=not rendered, overwrite=True
+        )
     return path
 
 
-def one_run(seq_dir: Path, backend: str, stream_args: argparse.Namespace | None, tmp: Path) -> dict[str, Any]:
+def one_run(
+    seq_dir: Path, backend: str, stream_args: argparse.Namespace | None, tmp: Path
+) -> dict[str, Any]:
     seq = read_sequence(seq_dir)
     cfg = load_config("default", extra={"backend": {"name": backend}})
     rec, rrd = None, None
@@ -78,8 +82,14 @@ def one_run(seq_dir: Path, backend: str, stream_args: argparse.Namespace | None,
     }
     v = result.report["timings"].get("viewer")
     if v is not None:
-        row.update({"viewer_ms_per_frame": v["ms_per_frame"], "refreshes": v["refreshes"], "corrections": v["corrections"],
-                    "refresh_ms_total": v["refresh_ms_total"]})
+        row.update(
+            {
+                "viewer_ms_per_frame": v["ms_per_frame"],
+                "refreshes": v["refreshes"],
+                "corrections": v["corrections"],
+                "refresh_ms_total": v["refresh_ms_total"],
+            }
+        )
     if rrd is not None:
         row["rrd_mb"] = rrd.stat().st_size / 1e6
         rrd.unlink()
@@ -87,15 +97,23 @@ def one_run(seq_dir: Path, backend: str, stream_args: argparse.Namespace | None,
 
 
 def median_of(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    return {k: statistics.median(r[k] for r in rows) for k in rows[0] if isinstance(rows[0][k], (int, float))}
+    return {
+        k: statistics.median(r[k] for r in rows)
+        for k in rows[0]
+        if isinstance(rows[0][k], (int, float))
+    }
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scenario", default="loop")
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--frames", type=int, default=None, help="stop the scenario after N frames (default: all)")
-    p.add_argument("--rendered", action="store_true", help="rendered images (the sink logs them too)")
+    p.add_argument(
+        "--frames", type=int, default=None, help="stop the scenario after N frames (default: all)"
+    )
+    p.add_argument(
+        "--rendered", action="store_true", help="rendered images (the sink logs them too)"
+    )
     p.add_argument("--backends", nargs="+", default=["isam2", "chain"])
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", default=str(RESULTS / "viewer"), help="results path without extension")
@@ -104,11 +122,19 @@ def main() -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
 
     seq_dir = sequence(args.scenario, args.seed, args.frames, args.rendered)
-    stream_args = argparse.Namespace(**{k: getattr(args, k) for k in ("headless", "connect", "serve", "url", "save", "stdout")})
+    stream_args = argparse.Namespace(
+        **{k: getattr(args, k) for k in ("headless", "connect", "serve", "url", "save", "stdout")}
+    )
     results: dict[str, Any] = {
-        "scenario": args.scenario, "seed": args.seed, "frames_cap": args.frames, "rendered": args.rendered,
-        "repeats": args.repeats, "python": platform.python_version(), "rerun_sdk": rr.__version__,
-        "machine": platform.machine(), "backends": {},
+        "scenario": args.scenario,
+        "seed": args.seed,
+        "frames_cap": args.frames,
+        "rendered": args.rendered,
+        "repeats": args.repeats,
+        "python": platform.python_version(),
+        "rerun_sdk": rr.__version__,
+        "machine": platform.machine(),
+        "backends": {},
     }
     with tempfile.TemporaryDirectory(prefix="tagslam-viewer-bench-") as tmp_s:
         tmp = Path(tmp_s)
@@ -120,9 +146,17 @@ def main() -> int:
                 off.append(one_run(seq_dir, b, None, tmp))
                 on.append(one_run(seq_dir, b, stream_args, tmp))
             m_off, m_on = median_of(off), median_of(on)
-            results["backends"][b] = {"without": m_off, "with": m_on, "runs_without": off, "runs_with": on,
-                                      "slowdown": m_off["fps"] / m_on["fps"]}
-            print(f"{b}: {m_off['fps']:.0f} frames/s without, {m_on['fps']:.0f} with (x{m_off['fps'] / m_on['fps']:.2f})", flush=True)
+            results["backends"][b] = {
+                "without": m_off,
+                "with": m_on,
+                "runs_without": off,
+                "runs_with": on,
+                "slowdown": m_off["fps"] / m_on["fps"],
+            }
+            print(
+                f"{b}: {m_off['fps']:.0f} frames/s without, {m_on['fps']:.0f} with (x{m_off['fps'] / m_on['fps']:.2f})",
+                flush=True,
+            )
 
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -23,7 +23,9 @@ def shared_data(*parts: str) -> Path:
     """A path under ../shared/data, or skip the test with the reason."""
     p = SHARED_DATA.joinpath(*parts)
     if not p.exists():
-        pytest.skip(f"real data not available: {p} is absent (it lives in ../shared/data beside the repo)")
+        pytest.skip(
+            f"real data not available: {p} is absent (it lives in ../shared/data beside the repo)"
+        )
     return p
 
 

@@ -66,7 +66,9 @@ def test_noise_free_recovers_truth(name):
         assert np.abs(est.T_world_robot[f] - inv_T(T_first) @ T).max() < 1e-6
     if name != "chain":
         assert est.graph_error is not None and est.graph_error < 1e-12
-        assert all(t.covariance is not None and t.covariance.shape == (6, 6) for t in est.tags.values())
+        assert all(
+            t.covariance is not None and t.covariance.shape == (6, 6) for t in est.tags.values()
+        )
 
 
 def test_chain_is_the_papers_formula():
@@ -74,7 +76,7 @@ def test_chain_is_the_papers_formula():
     rng = np.random.default_rng(3)
     tags, traj = wall_world()
     frames = observe_world(tags, traj, rng, sigma=0.01)
-    est, outs = run("chain", frames)
+    est, _outs = run("chain", frames)
     placed: dict[int, np.ndarray] = {}
     order: list[int] = []
     for fi in frames:
@@ -101,7 +103,10 @@ def test_graph_beats_chain_on_noisy_observations():
     errs = {}
     for name in BACKENDS:
         est, _ = run(name, frames)
-        d = [np.linalg.norm((inv_T(tags[3]) @ tags[t])[:3, 3] - e.T_world_tag[:3, 3]) for t, e in est.tags.items()]
+        d = [
+            np.linalg.norm((inv_T(tags[3]) @ tags[t])[:3, 3] - e.T_world_tag[:3, 3])
+            for t, e in est.tags.items()
+        ]
         errs[name] = float(np.sqrt(np.mean(np.square(d))))
     assert errs["isam2"] < errs["chain"] / 2
     assert errs["batch"] < errs["chain"] / 2
@@ -130,7 +135,10 @@ def test_disconnected_tags_are_left_out_by_name(name):
     far = {100: make_T(R_WALL, [50, 1.5, 0.4]), 101: make_T(R_WALL, [50.5, 1.5, 0.4])}
     T_far = make_T(np.eye(3), [50.2, 0, 0])
     for k in range(2):
-        obs = tuple(Observation(100 + k, t, "c", inv_T(T_far) @ T, inv_T(T_far) @ T, COV, 0.1) for t, T in far.items())
+        obs = tuple(
+            Observation(100 + k, t, "c", inv_T(T_far) @ T, inv_T(T_far) @ T, COV, 0.1)
+            for t, T in far.items()
+        )
         frames.append(FrameInput(100 + k, 20.0 + k, obs, None))
     est, outs = run(name, frames)
     assert est.left_out_tags == [100, 101]
@@ -155,7 +163,10 @@ def test_odometry_carries_frames_without_tags(name):
 
 def test_chain_has_no_pose_without_a_known_tag():
     tags, traj = wall_world()
-    frames = [FrameInput(f.frame, f.stamp, () if f.frame == 5 else f.observations, None) for f in observe_world(tags, traj)]
+    frames = [
+        FrameInput(f.frame, f.stamp, () if f.frame == 5 else f.observations, None)
+        for f in observe_world(tags, traj)
+    ]
     est, outs = run("chain", frames)
     assert 5 not in est.T_world_robot and outs[5].status == "not_connected"
 
@@ -169,7 +180,10 @@ def test_configured_anchor_tag_fixes_the_map_frame():
     for name in BACKENDS:
         cfg = load_config(
             "default",
-            extra={"backend": {"name": name}, "anchor": {"tag_id": 6, "position": p.tolist(), "orientation": q.tolist()}},
+            extra={
+                "backend": {"name": name},
+                "anchor": {"tag_id": 6, "position": p.tolist(), "orientation": q.tolist()},
+            },
         )
         b = make_backend(cfg, SPEC)
         for fi in observe_world(tags, traj):
@@ -210,7 +224,15 @@ def known_cfg_extra(tags, ids, sigma=1e-4):
     known = []
     for i in ids:
         p, q = T_to_pos_quat(tags[i])
-        known.append({"id": i, "position": p.tolist(), "orientation": q.tolist(), "sigma_rot": sigma, "sigma_trans": sigma})
+        known.append(
+            {
+                "id": i,
+                "position": p.tolist(),
+                "orientation": q.tolist(),
+                "sigma_rot": sigma,
+                "sigma_trans": sigma,
+            }
+        )
     return {"tags": {"known": known}}
 
 
@@ -279,8 +301,20 @@ def ambiguous(o: Observation, wrong_first: bool, axis_angle: tuple[str, float]) 
     R = rot_x(np.radians(deg)) if axis == "x" else rot_y(np.radians(deg))
     wrong = o.T_robot_tag @ make_T(R, [0, 0, 0])
     best, alt = (wrong, o.T_robot_tag) if wrong_first else (o.T_robot_tag, wrong)
-    return Observation(o.frame, o.tag_id, "cam0", best, best, COV, 0.1, T_cam_tag_alt=alt,
-                       reprojection_error_alt_px=0.11, tag_size=0.16, covariance_alt=COV, ambiguous=True)
+    return Observation(
+        o.frame,
+        o.tag_id,
+        "cam0",
+        best,
+        best,
+        COV,
+        0.1,
+        T_cam_tag_alt=alt,
+        reprojection_error_alt_px=0.11,
+        tag_size=0.16,
+        covariance_alt=COV,
+        ambiguous=True,
+    )
 
 
 @pytest.mark.parametrize("name", ["isam2", "batch"])
@@ -291,12 +325,20 @@ def test_ambiguous_sightings_of_a_mapped_tag_take_the_solution_the_map_predicts(
     for k, fi in enumerate(frames):  # tag 6: every sighting ambiguous, the wrong one first in half
         # (and mirrored a different way in every third view, as the wrong solution of each view is)
         wrong = ("y", 25.0) if k % 3 else ("x", -20.0)
-        obs = tuple(ambiguous(o, k % 2 == 0, wrong) if o.tag_id == 6 else o for o in fi.observations)
+        obs = tuple(
+            ambiguous(o, k % 2 == 0, wrong) if o.tag_id == 6 else o for o in fi.observations
+        )
         out.append(FrameInput(fi.frame, fi.stamp, obs, None))
     est, _ = run(name, out)
-    assert np.abs(local(inv_T(tags[3]) @ tags[6], est.tags[6].T_world_tag)).max() < 1e-6  # tag 3 is the origin
+    assert (
+        np.abs(local(inv_T(tags[3]) @ tags[6], est.tags[6].T_world_tag)).max() < 1e-6
+    )  # tag 3 is the origin
     a = est.ambiguity
-    assert a["switched"] > 0 and a["kept_best"] > 0 and a["switched"] + a["kept_best"] == a["ambiguous"]
+    assert (
+        a["switched"] > 0
+        and a["kept_best"] > 0
+        and a["switched"] + a["kept_best"] == a["ambiguous"]
+    )
 
 
 def test_a_new_tag_seen_ambiguously_is_not_guessed_but_settled_by_two_views():
@@ -309,7 +351,11 @@ def test_a_new_tag_seen_ambiguously_is_not_guessed_but_settled_by_two_views():
         obs = []
         for o in fi.observations:
             if o.tag_id == 9:  # tilt the wrong solution a different way in every frame
-                axis = ("x", 20.0) if fi.frame % 3 == 0 else (("y", -22.0) if fi.frame % 3 == 1 else ("x", -18.0))
+                axis = (
+                    ("x", 20.0)
+                    if fi.frame % 3 == 0
+                    else (("y", -22.0) if fi.frame % 3 == 1 else ("x", -18.0))
+                )
                 o = ambiguous(o, fi.frame % 2 == 1, axis)
             obs.append(o)
         out.append(FrameInput(fi.frame, fi.stamp, tuple(obs), None))
@@ -317,8 +363,10 @@ def test_a_new_tag_seen_ambiguously_is_not_guessed_but_settled_by_two_views():
     assert np.abs(local(inv_T(tags[3]) @ tags[9], est.tags[9].T_world_tag)).max() < 1e-6
     assert est.ambiguity["resolved_later"] >= 2 and est.ambiguity["unresolved"] == 0
 
-    once = [out[0]] + [FrameInput(fi.frame, fi.stamp, tuple(o for o in fi.observations if o.tag_id != 9), None)
-                       for fi in out[1:]]
+    once = [out[0]] + [
+        FrameInput(fi.frame, fi.stamp, tuple(o for o in fi.observations if o.tag_id != 9), None)
+        for fi in out[1:]
+    ]
     first9 = next(i for i, fi in enumerate(out) if any(o.tag_id == 9 for o in fi.observations))
     once[first9] = out[first9]  # tag 9 sighted exactly once, ambiguously
     est, _ = run("isam2", once)
@@ -329,7 +377,16 @@ def test_a_new_tag_seen_ambiguously_is_not_guessed_but_settled_by_two_views():
 def test_the_chain_ignores_the_alternative_as_the_paper_does():
     tags, traj = wall_world()
     frames = observe_world(tags, traj)
-    out = [FrameInput(fi.frame, fi.stamp, tuple(ambiguous(o, False, ("y", 25.0)) if o.tag_id == 6 else o
-                                                for o in fi.observations), None) for fi in frames]
+    out = [
+        FrameInput(
+            fi.frame,
+            fi.stamp,
+            tuple(
+                ambiguous(o, False, ("y", 25.0)) if o.tag_id == 6 else o for o in fi.observations
+            ),
+            None,
+        )
+        for fi in frames
+    ]
     est, _ = run("chain", out)  # the paper's chain ignores the alternative
     assert np.abs(local(inv_T(tags[3]) @ tags[6], est.tags[6].T_world_tag)).max() < 1e-6

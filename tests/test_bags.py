@@ -20,12 +20,12 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
-from conftest import shared_data
 from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
+from conftest import shared_data
 from tagslam.core.errors import SequenceError
 from tagslam.core.geometry import T_from_pos_quat
 from tagslam.io.bags import (
@@ -194,7 +194,11 @@ class Content:
         return self.m(
             "sensor_msgs/msg/Image",
             header=self.header(i, "cam0_optical"),
-            height=h, width=w, encoding=enc, is_bigendian=0, step=step,
+            height=h,
+            width=w,
+            encoding=enc,
+            is_bigendian=0,
+            step=step,
             data=np.ascontiguousarray(data, dtype=np.uint8).reshape(-1),
         )
 
@@ -205,35 +209,53 @@ class Content:
         mono = rng.integers(0, 256, size=(4, 6), dtype=np.uint8)
         padded = np.full((4, 8), 255, np.uint8)
         padded[:, :6] = mono
-        self.add("/cam/image_raw", "sensor_msgs/msg/Image", 0,
-                 self.image(0, "mono8", 4, 6, 8, padded))
+        self.add(
+            "/cam/image_raw", "sensor_msgs/msg/Image", 0, self.image(0, "mono8", 4, 6, 8, padded)
+        )
         tr.images.append((stamp_s(0), "cam0_optical", mono))
         rgb = rng.integers(0, 256, size=(4, 6, 3), dtype=np.uint8)
         self.add("/cam/image_raw", "sensor_msgs/msg/Image", 1, self.image(1, "rgb8", 4, 6, 18, rgb))
         tr.images.append((stamp_s(1), "cam0_optical", cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)))
         m16 = rng.integers(0, 4096, size=(4, 6)).astype("<u2")
         m16[0, 0] = 4095
-        self.add("/cam/image_raw", "sensor_msgs/msg/Image", 2,
-                 self.image(2, "mono16", 4, 6, 12, m16.view(np.uint8)))
+        self.add(
+            "/cam/image_raw",
+            "sensor_msgs/msg/Image",
+            2,
+            self.image(2, "mono16", 4, 6, 12, m16.view(np.uint8)),
+        )
         tr.images.append((stamp_s(2), "cam0_optical", (m16 >> 4).astype(np.uint8)))
         bayer = np.zeros((8, 8), np.uint8)  # RGGB mosaic of a uniform (R, G, B) = (200, 100, 50)
         bayer[0::2, 0::2], bayer[1::2, 1::2] = 200, 50
         bayer[0::2, 1::2] = bayer[1::2, 0::2] = 100
-        self.add("/cam/image_raw", "sensor_msgs/msg/Image", 3,
-                 self.image(3, "bayer_rggb8", 8, 8, 8, bayer))
+        self.add(
+            "/cam/image_raw",
+            "sensor_msgs/msg/Image",
+            3,
+            self.image(3, "bayer_rggb8", 8, 8, 8, bayer),
+        )
         tr.images.append((stamp_s(3), "cam0_optical", None))  # checked by value below
-        self.add("/cam/image_raw", "sensor_msgs/msg/Image", 4,
-                 self.image(4, "32FC1", 2, 2, 8, np.zeros(16, np.uint8)))
+        self.add(
+            "/cam/image_raw",
+            "sensor_msgs/msg/Image",
+            4,
+            self.image(4, "32FC1", 2, 2, 8, np.zeros(16, np.uint8)),
+        )
         tr.images.append((stamp_s(4), "cam0_optical", None))
 
         # Compressed: a real PNG (lossless, so exact) and a payload that is not an image.
         grey = rng.integers(0, 256, size=(16, 16), dtype=np.uint8)
         ok, png = cv2.imencode(".png", grey)
         assert ok
-        for i, (fmt, payload) in enumerate([("png", png.reshape(-1)),
-                                            ("jpeg", np.frombuffer(b"\xff\xd8garbage", np.uint8))]):
-            msg = self.m("sensor_msgs/msg/CompressedImage", header=self.header(10 + i, "cam0"),
-                         format=fmt, data=np.array(payload, dtype=np.uint8))
+        for i, (fmt, payload) in enumerate(
+            [("png", png.reshape(-1)), ("jpeg", np.frombuffer(b"\xff\xd8garbage", np.uint8))]
+        ):
+            msg = self.m(
+                "sensor_msgs/msg/CompressedImage",
+                header=self.header(10 + i, "cam0"),
+                format=fmt,
+                data=np.array(payload, dtype=np.uint8),
+            )
             self.add("/cam/image_raw/compressed", "sensor_msgs/msg/CompressedImage", 10 + i, msg)
         tr.compressed = [(stamp_s(10), grey), (stamp_s(11), None)]
 
@@ -243,27 +265,49 @@ class Content:
         P = np.hstack([tr.K, np.zeros((3, 1))])
         for i in (20, 21):
             names = ("D", "K", "R", "P") if self.ros1 else ("d", "k", "r", "p")
-            roi = self.m("sensor_msgs/msg/RegionOfInterest", x_offset=0, y_offset=0, height=0,
-                         width=0, do_rectify=False)
-            kw = dict(zip(names, [np.array(tr.D), tr.K.reshape(-1), np.eye(3).reshape(-1),
-                                  P.reshape(-1)]))
-            msg = self.m("sensor_msgs/msg/CameraInfo", header=self.header(i, "cam0"), height=480,
-                         width=640, distortion_model="plumb_bob", binning_x=0, binning_y=0,
-                         roi=roi, **kw)
+            roi = self.m(
+                "sensor_msgs/msg/RegionOfInterest",
+                x_offset=0,
+                y_offset=0,
+                height=0,
+                width=0,
+                do_rectify=False,
+            )
+            kw = dict(
+                zip(names, [np.array(tr.D), tr.K.reshape(-1), np.eye(3).reshape(-1), P.reshape(-1)])
+            )
+            msg = self.m(
+                "sensor_msgs/msg/CameraInfo",
+                header=self.header(i, "cam0"),
+                height=480,
+                width=640,
+                distortion_model="plumb_bob",
+                binning_x=0,
+                binning_y=0,
+                roi=roi,
+                **kw,
+            )
             self.add("/cam/camera_info", "sensor_msgs/msg/CameraInfo", i, msg)
 
         # Odometry: three poses, then one repeating the last stamp (dropped).
         twist = self.m(
             "geometry_msgs/msg/TwistWithCovariance",
-            twist=self.m("geometry_msgs/msg/Twist",
-                         linear=self.m("geometry_msgs/msg/Vector3", x=0.0, y=0.0, z=0.0),
-                         angular=self.m("geometry_msgs/msg/Vector3", x=0.0, y=0.0, z=0.0)),
+            twist=self.m(
+                "geometry_msgs/msg/Twist",
+                linear=self.m("geometry_msgs/msg/Vector3", x=0.0, y=0.0, z=0.0),
+                angular=self.m("geometry_msgs/msg/Vector3", x=0.0, y=0.0, z=0.0),
+            ),
             covariance=np.zeros(36),
         )
         for k, i in enumerate((30, 31, 32, 32)):
             p, q, T = self.random_pose()
-            msg = self.m("nav_msgs/msg/Odometry", header=self.header(i, "odom"),
-                         child_frame_id="base_link", pose=self.pose_cov(p, q), twist=twist)
+            msg = self.m(
+                "nav_msgs/msg/Odometry",
+                header=self.header(i, "odom"),
+                child_frame_id="base_link",
+                pose=self.pose_cov(p, q),
+                twist=twist,
+            )
             self.add("/odom", "nav_msgs/msg/Odometry", i, msg)
             if k < 3:
                 tr.odom.append((stamp_s(i), T))
@@ -271,8 +315,11 @@ class Content:
         # AMCL-style pose track.
         for i in (40, 41):
             p, q, T = self.random_pose()
-            msg = self.m("geometry_msgs/msg/PoseWithCovarianceStamped",
-                         header=self.header(i, "map"), pose=self.pose_cov(p, q))
+            msg = self.m(
+                "geometry_msgs/msg/PoseWithCovarianceStamped",
+                header=self.header(i, "map"),
+                pose=self.pose_cov(p, q),
+            )
             self.add("/amcl_pose", "geometry_msgs/msg/PoseWithCovarianceStamped", i, msg)
             tr.amcl.append((stamp_s(i), T))
 
@@ -286,23 +333,34 @@ class Content:
         # ROS1 bags: /tf as TagSLAM records it (tf/tfMessage), /tf_static as tf2 does.
         tf_type = "tf/msg/tfMessage" if self.ros1 else "tf2_msgs/msg/TFMessage"
         self.add("/tf", tf_type, 50, self.m(tf_type, transforms=tfs))
-        for i, pairs in ((60, (("base_link", "cam0"), ("base_link", "imu"))),
-                         (61, (("base_link", "cam0"),))):
+        for i, pairs in (
+            (60, (("base_link", "cam0"), ("base_link", "imu"))),
+            (61, (("base_link", "cam0"),)),
+        ):
             tfs = []
             for parent, child in pairs:
                 p, q, T = self.random_pose()
                 tfs.append(self.transform(i, parent, child, p, q))
                 tr.tf_static[(parent, child)] = T
-            self.add("/tf_static", "tf2_msgs/msg/TFMessage", i,
-                     self.m("tf2_msgs/msg/TFMessage", transforms=tfs))
+            self.add(
+                "/tf_static",
+                "tf2_msgs/msg/TFMessage",
+                i,
+                self.m("tf2_msgs/msg/TFMessage", transforms=tfs),
+            )
 
         # An Imu: a topic tagslam ignores (and the wrong type for every reader).
         v3 = self.m("geometry_msgs/msg/Vector3", x=0.0, y=0.0, z=9.81)
-        imu = self.m("sensor_msgs/msg/Imu", header=self.header(70, "imu"),
-                     orientation=self.m("geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=0.0, w=1.0),
-                     orientation_covariance=np.zeros(9), angular_velocity=v3,
-                     angular_velocity_covariance=np.zeros(9), linear_acceleration=v3,
-                     linear_acceleration_covariance=np.zeros(9))
+        imu = self.m(
+            "sensor_msgs/msg/Imu",
+            header=self.header(70, "imu"),
+            orientation=self.m("geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=0.0, w=1.0),
+            orientation_covariance=np.zeros(9),
+            angular_velocity=v3,
+            angular_velocity_covariance=np.zeros(9),
+            linear_acceleration=v3,
+            linear_acceleration_covariance=np.zeros(9),
+        )
         self.add("/imu", "sensor_msgs/msg/Imu", 70, imu)
 
         # Tag detections: TagSLAM's ROS1 type, or apriltag_ros' ROS2 type.
@@ -316,17 +374,32 @@ class Content:
         if self.ros1:
             pt = lambda x, y: self.m("geometry_msgs/msg/Point", x=x, y=y, z=0.0)  # noqa: E731
             tags = [
-                self.m("apriltag_msgs/msg/Apriltag", id=tid, family="tag36h11", hamming=0,
-                       border=1, bits=6, center=pt(*c.mean(axis=0)),
-                       corners=[pt(x, y) for x, y in c])
+                self.m(
+                    "apriltag_msgs/msg/Apriltag",
+                    id=tid,
+                    family="tag36h11",
+                    hamming=0,
+                    border=1,
+                    bits=6,
+                    center=pt(*c.mean(axis=0)),
+                    corners=[pt(x, y) for x, y in c],
+                )
                 for tid, c in dets
             ]
             return self.m(TAGS_ROS1, header=self.header(i, "cam0"), apriltags=tags)
         pt = lambda x, y: self.m("apriltag_msgs/msg/Point", x=x, y=y)  # noqa: E731
         tags = [
-            self.m("apriltag_msgs/msg/AprilTagDetection", family="36h11", id=tid, hamming=0,
-                   goodness=0.0, decision_margin=50.0, centre=pt(*c.mean(axis=0)),
-                   corners=[pt(x, y) for x, y in c], homography=np.zeros(9))
+            self.m(
+                "apriltag_msgs/msg/AprilTagDetection",
+                family="36h11",
+                id=tid,
+                hamming=0,
+                goodness=0.0,
+                decision_margin=50.0,
+                centre=pt(*c.mean(axis=0)),
+                corners=[pt(x, y) for x, y in c],
+                homography=np.zeros(9),
+            )
             for tid, c in dets
         ]
         return self.m(TAGS_ROS2, header=self.header(i, "cam0"), detections=tags)
@@ -367,8 +440,11 @@ def bags(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, Trut
     ros2 = Content(ros1=False).build()
     out: dict[str, tuple[Path, Truth]] = {}
     out["ros1"] = (
-        write_ros1(root / "synthetic.bag", ros1,
-                   {TAGS_ROS1: (APRILTAG_ARRAY_STAMPED_ROS1, APRILTAG_ARRAY_STAMPED_MD5)}),
+        write_ros1(
+            root / "synthetic.bag",
+            ros1,
+            {TAGS_ROS1: (APRILTAG_ARRAY_STAMPED_ROS1, APRILTAG_ARRAY_STAMPED_MD5)},
+        ),
         ros1.truth,
     )
     out["ros2-sqlite3"] = (write_ros2(root / "sqlite_bag", ros2, StoragePlugin.SQLITE3), ros2.truth)
@@ -539,8 +615,14 @@ def test_image_encodings() -> None:
     h, w = 3, 4
 
     def msg(enc: str, data: np.ndarray, step: int, big: int = 0) -> SimpleNamespace:
-        return SimpleNamespace(encoding=enc, height=h, width=w, step=step, is_bigendian=big,
-                               data=np.ascontiguousarray(data).view(np.uint8).reshape(-1))
+        return SimpleNamespace(
+            encoding=enc,
+            height=h,
+            width=w,
+            step=step,
+            is_bigendian=big,
+            data=np.ascontiguousarray(data).view(np.uint8).reshape(-1),
+        )
 
     c3 = rng.integers(0, 256, size=(h, w, 3), dtype=np.uint8)
     c4 = rng.integers(0, 256, size=(h, w, 4), dtype=np.uint8)
@@ -578,17 +660,23 @@ def test_odometry_out_of_order_and_zero_quaternion(
     p = np.array([1.0, 2.0, 3.0])
     twist = content.m(
         "geometry_msgs/msg/TwistWithCovariance",
-        twist=content.m("geometry_msgs/msg/Twist",
-                        linear=content.m("geometry_msgs/msg/Vector3", x=0.0, y=0.0, z=0.0),
-                        angular=content.m("geometry_msgs/msg/Vector3", x=0.0, y=0.0, z=0.0)),
+        twist=content.m(
+            "geometry_msgs/msg/Twist",
+            linear=content.m("geometry_msgs/msg/Vector3", x=0.0, y=0.0, z=0.0),
+            angular=content.m("geometry_msgs/msg/Vector3", x=0.0, y=0.0, z=0.0),
+        ),
         covariance=np.zeros(36),
     )
     # Recorded in the order 3, 1, 2, then one with an all-zero quaternion.
     unit, zero = [0, 0, 0, 1.0], [0, 0, 0, 0.0]
     for k, (i, q) in enumerate(((3, unit), (1, unit), (2, unit), (4, zero))):
-        msg = content.m("nav_msgs/msg/Odometry", header=content.header(i, "/odom"),
-                        child_frame_id="/base_link", pose=content.pose_cov(p, np.array(q)),
-                        twist=twist)
+        msg = content.m(
+            "nav_msgs/msg/Odometry",
+            header=content.header(i, "/odom"),
+            child_frame_id="/base_link",
+            pose=content.pose_cov(p, np.array(q)),
+            twist=twist,
+        )
         content.messages.append(("/odom", "nav_msgs/msg/Odometry", 10**9 * (10 + k), msg))
     path = write_ros1(tmp_path / "odom.bag", content)
     with caplog.at_level(logging.WARNING, logger="tagslam.io.bags"):
@@ -607,15 +695,16 @@ def strip_definitions(bag: Path, keep_prefix: str | None) -> None:
         if keep_prefix is None:
             con.execute("DELETE FROM message_definitions")
         else:
-            con.execute("DELETE FROM message_definitions WHERE topic_type NOT LIKE ?",
-                        (keep_prefix + "%",))
+            con.execute(
+                "DELETE FROM message_definitions WHERE topic_type NOT LIKE ?", (keep_prefix + "%",)
+            )
 
 
 def test_ros2_bag_without_definitions_uses_humble(tmp_path: Path, bags: dict) -> None:
     content = Content(ros1=False).build()
     path = write_ros2(tmp_path / "humble", content, StoragePlugin.SQLITE3)
     strip_definitions(path, keep_prefix=None)
-    stamps, T, _, _ = read_odometry(path, "/odom")
+    stamps, _T, _, _ = read_odometry(path, "/odom")
     np.testing.assert_array_equal(stamps, [s for s, _ in content.truth.odom])
     assert inspect_bag(path).by_role("tag_detections")[0].topic == "/tags"
     # The custom detection type has no definition anywhere.
@@ -639,8 +728,11 @@ def test_ros2_bag_with_some_definitions(tmp_path: Path) -> None:
 def test_bag_without_tf_static_has_no_static_transforms(tmp_path: Path) -> None:
     content = Content(ros1=True).build()
     content.messages = [m for m in content.messages if m[0] != "/tf_static"]
-    path = write_ros1(tmp_path / "no_static.bag", content,
-                      {TAGS_ROS1: (APRILTAG_ARRAY_STAMPED_ROS1, APRILTAG_ARRAY_STAMPED_MD5)})
+    path = write_ros1(
+        tmp_path / "no_static.bag",
+        content,
+        {TAGS_ROS1: (APRILTAG_ARRAY_STAMPED_ROS1, APRILTAG_ARRAY_STAMPED_MD5)},
+    )
     assert read_static_transforms(path) == {}
 
 
@@ -716,8 +808,10 @@ def test_corrupt_message_in_an_intact_bag(tmp_path: Path) -> None:
     path = write_ros2(tmp_path / "cut", content, StoragePlugin.SQLITE3)
     (db,) = path.glob("*.db3")
     with sqlite3.connect(db) as con:
-        con.execute("UPDATE messages SET data = substr(data, 1, 10) WHERE topic_id = "
-                    "(SELECT id FROM topics WHERE name = '/odom')")
+        con.execute(
+            "UPDATE messages SET data = substr(data, 1, 10) WHERE topic_id = "
+            "(SELECT id FROM topics WHERE name = '/odom')"
+        )
     with pytest.raises(SequenceError) as exc:
         read_odometry(path, "/odom")
     assert_one_line(exc.value, path, "/odom")
@@ -779,7 +873,7 @@ def test_real_tagslam_odometry_role() -> None:
     info = inspect_bag(path)
     assert [t.topic for t in info.by_role("odometry")] == ["/camera/odom/sample"]
     assert [t.topic for t in info.by_role("tag_detections")] == ["/detector/tags/left"]
-    stamps, T, frame, _ = read_odometry(path, "/camera/odom/sample")
+    stamps, T, _frame, _ = read_odometry(path, "/camera/odom/sample")
     assert len(stamps) == 115 and T.shape == (115, 4, 4)
 
 
@@ -789,6 +883,6 @@ def test_real_tagslam_reference_tf() -> None:
     print("test_1 reference /tf:", sorted(pairs.items()))
     assert {("map", "perch"), ("map", "rig"), ("rig", "cam0")} <= pairs.keys()
     assert {f"tag_{i}" for i in range(4)} <= {c for p, c in pairs if p == "perch"}
-    stamps, T, frame, _ = read_odometry(path, "/tagslam/odom/body_rig")
+    stamps, _T, frame, _ = read_odometry(path, "/tagslam/odom/body_rig")
     assert frame == "map" and len(stamps) == 228
     assert read_static_transforms(path) == {}

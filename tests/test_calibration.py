@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 import pytest
 import yaml
-from conftest import shared_data
 
+from conftest import shared_data
 from tagslam.core import geometry as g
 from tagslam.core.errors import CalibrationError
 from tagslam.io.calibration import (

@@ -9,8 +9,8 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import one_line_error, run_cli
 
+from conftest import one_line_error, run_cli
 from tagslam.core.config import preset_names
 
 REPO = Path(__file__).resolve().parents[1]
@@ -28,7 +28,13 @@ def short_seq(tmp_path_factory) -> Path:
 def short_det_seq(tmp_path_factory) -> Path:
     from tagslam.sim.simulate import simulate
 
-    return simulate("corridor", tmp_path_factory.mktemp("seqd") / "corridor", seed=3, frames=60, detections_only=True)
+    return simulate(
+        "corridor",
+        tmp_path_factory.mktemp("seqd") / "corridor",
+        seed=3,
+        frames=60,
+        detections_only=True,
+    )
 
 
 def test_help_is_instant_and_imports_nothing_heavy():
@@ -48,7 +54,21 @@ def test_help_is_instant_and_imports_nothing_heavy():
 def test_every_preset_runs(preset, short_seq, tmp_path, capsys):
     for backend in ("isam2", "chain"):
         out = tmp_path / f"{preset}-{backend}"
-        assert run_cli("optimize", short_seq, "--config", preset, "--backend", backend, "--out", out, "--no-progress", "--no-plots") == 0
+        assert (
+            run_cli(
+                "optimize",
+                short_seq,
+                "--config",
+                preset,
+                "--backend",
+                backend,
+                "--out",
+                out,
+                "--no-progress",
+                "--no-plots",
+            )
+            == 0
+        )
         report = json.loads((out / "report.json").read_text())
         assert report["backend"] == backend and report["counts"]["tags"] >= 3
         for name in ("tags.yaml", "trajectory.tum", "config.resolved.yaml"):
@@ -58,8 +78,30 @@ def test_every_preset_runs(preset, short_seq, tmp_path, capsys):
 
 def test_resolved_config_repeats_the_run(short_det_seq, tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
-    assert run_cli("optimize", short_det_seq, "--set", "backend.robust_kernel=cauchy", "--out", a, "--no-progress") == 0
-    assert run_cli("optimize", short_det_seq, "--config", a / "config.resolved.yaml", "--out", b, "--no-progress") == 0
+    assert (
+        run_cli(
+            "optimize",
+            short_det_seq,
+            "--set",
+            "backend.robust_kernel=cauchy",
+            "--out",
+            a,
+            "--no-progress",
+        )
+        == 0
+    )
+    assert (
+        run_cli(
+            "optimize",
+            short_det_seq,
+            "--config",
+            a / "config.resolved.yaml",
+            "--out",
+            b,
+            "--no-progress",
+        )
+        == 0
+    )
     assert (a / "tags.yaml").read_text() == (b / "tags.yaml").read_text()
     assert (a / "trajectory.tum").read_text() == (b / "trajectory.tum").read_text()
 
@@ -91,7 +133,17 @@ def test_tag_size_zero(short_det_seq, tmp_path, capsys):
 
 
 def test_unknown_config_key(short_det_seq, tmp_path, capsys):
-    assert run_cli("optimize", short_det_seq, "--set", "backend.robustkernel=huber", "--out", tmp_path / "o") == 2
+    assert (
+        run_cli(
+            "optimize",
+            short_det_seq,
+            "--set",
+            "backend.robustkernel=huber",
+            "--out",
+            tmp_path / "o",
+        )
+        == 2
+    )
     assert "backend.robustkernel: unknown key" in one_line_error(capsys)
 
 
@@ -104,7 +156,9 @@ def test_out_is_not_a_result(short_det_seq, tmp_path, capsys):
 
 
 def test_unreadable_image_and_frame_without_tags_go_on(short_seq, tmp_path, capsys, caplog):
-    seq = shutil.copytree(short_seq, tmp_path / "s", ignore=shutil.ignore_patterns(".tagslam_cache"))
+    seq = shutil.copytree(
+        short_seq, tmp_path / "s", ignore=shutil.ignore_patterns(".tagslam_cache")
+    )
     images = sorted((seq / "images").iterdir())
     images[5].write_bytes(b"not an image")
     import cv2
@@ -131,10 +185,27 @@ def test_nan_corners_and_single_sighting_and_disconnected_tags(short_det_seq, tm
     ]
     # A frame that sees two tags no other frame sees: a disconnected component.
     (seq / "frames.csv").write_text((seq / "frames.csv").read_text() + f"{last + 1},{999.0},\n")
-    extra += [f"{last + 1},50,100,100,160,100,160,160,100,160", f"{last + 1},51,300,100,360,100,360,160,300,160"]
+    extra += [
+        f"{last + 1},50,100,100,160,100,160,160,100,160",
+        f"{last + 1},51,300,100,360,100,360,160,300,160",
+    ]
     det.write_text("\n".join(lines + extra) + "\n")
-    assert run_cli("optimize", seq, "--backend", "isam2", "--set", "odometry.use=false", "--set", "observation.ambiguity_ratio=0.3",
-                   "--out", tmp_path / "o", "--no-progress") == 0
+    assert (
+        run_cli(
+            "optimize",
+            seq,
+            "--backend",
+            "isam2",
+            "--set",
+            "odometry.use=false",
+            "--set",
+            "observation.ambiguity_ratio=0.3",
+            "--out",
+            tmp_path / "o",
+            "--no-progress",
+        )
+        == 0
+    )
     report = json.loads((tmp_path / "o" / "report.json").read_text())
     # 43 and 44 are seen once, from one frame. A tag joins the map live only once two sightings
     # agree on its pose (backend.new_tag_sightings); one seen from one frame only joins at the
@@ -176,8 +247,21 @@ def test_simulate_unwritable_out(capsys):
 
 def test_ignored_tags_and_config_sizes(short_det_seq, tmp_path):
     out = tmp_path / "ign"
-    assert run_cli("optimize", short_det_seq, "--out", out, "--no-progress", "--no-plots",
-                   "--set", "tags.ignore=[0, 1]", "--set", "tags.sizes={2: 0.32}") == 0
+    assert (
+        run_cli(
+            "optimize",
+            short_det_seq,
+            "--out",
+            out,
+            "--no-progress",
+            "--no-plots",
+            "--set",
+            "tags.ignore=[0, 1]",
+            "--set",
+            "tags.sizes={2: 0.32}",
+        )
+        == 0
+    )
     report = json.loads((out / "report.json").read_text())
     assert report["counts"]["rejected"]["ignored_tag"] > 0
     from tagslam.io.formats import read_tags_yaml

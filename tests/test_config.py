@@ -34,7 +34,9 @@ def test_wrong_type_names_its_path(tmp_path):
 
 
 def test_set_overrides_and_validation():
-    cfg = load_config("default", overrides=["backend.robust_kernel=cauchy", "observation.pixel_sigma=0.5"])
+    cfg = load_config(
+        "default", overrides=["backend.robust_kernel=cauchy", "observation.pixel_sigma=0.5"]
+    )
     assert cfg.backend.robust_kernel == "cauchy"
     assert cfg.observation.pixel_sigma == 0.5
     with pytest.raises(ConfigError, match="backend.robust_kernel"):

@@ -11,7 +11,11 @@ import pytest
 from tagslam.core.corner_orders import CORNER_ORDERS, from_opencv, order_for, to_opencv
 
 # the 8 orders of a square's corners: 4 cyclic shifts, each possibly reversed
-SQUARE_ORDERS = [p for p in itertools.permutations(range(4)) if all((p[(i + 1) % 4] - p[i]) % 4 in (1, 3) for i in range(4))]
+SQUARE_ORDERS = [
+    p
+    for p in itertools.permutations(range(4))
+    if all((p[(i + 1) % 4] - p[i]) % 4 in (1, 3) for i in range(4))
+]
 
 
 def test_round_trip_and_auto():
@@ -28,14 +32,18 @@ def rendered(tmp_path_factory):
     from tagslam.io.sequence import read_detections_csv, read_sequence
     from tagslam.sim.simulate import simulate
 
-    seq = read_sequence(simulate("corridor", tmp_path_factory.mktemp("co") / "c", seed=2, frames=40))
+    seq = read_sequence(
+        simulate("corridor", tmp_path_factory.mktemp("co") / "c", seed=2, frames=40)
+    )
     return seq, read_detections_csv(seq.groundtruth_dir / "corners.csv")
 
 
 def test_apriltag3_order_against_the_simulators_true_corners(rendered):
     """Run the AprilTag 3 library on rendered tags whose true corners are known: every
     detection matches them with the 'apriltag3' order and offset, and with no other order."""
-    pupil = pytest.importorskip("pupil_apriltags", reason="pupil-apriltags (the test extra) is not installed")
+    pupil = pytest.importorskip(
+        "pupil_apriltags", reason="pupil-apriltags (the test extra) is not installed"
+    )
     seq, truth = rendered
     det = pupil.Detector(families="tag36h11")
     perm, offset = CORNER_ORDERS["apriltag3"]

@@ -17,8 +17,10 @@ CAM = CameraModel("c", 640, 480, 525.0, 525.0, 319.5, 239.5)
 def scenes(rng, n=40):
     for _ in range(n):
         z = rng.uniform(0.6, 2.2)
-        T = make_T(rot_x(np.pi) @ rot_y(rng.uniform(-0.8, 0.8)) @ rot_x(rng.uniform(-0.5, 0.5)),
-                   [rng.uniform(-0.15, 0.15) * z, rng.uniform(-0.1, 0.1) * z, z])
+        T = make_T(
+            rot_x(np.pi) @ rot_y(rng.uniform(-0.8, 0.8)) @ rot_x(rng.uniform(-0.5, 0.5)),
+            [rng.uniform(-0.15, 0.15) * z, rng.uniform(-0.1, 0.1) * z, z],
+        )
         yield T
 
 
@@ -65,11 +67,16 @@ def test_refinement_gives_up_on_tiny_or_flat_input():
 def test_one_image_s_markers_are_refined_at_once_as_each_alone():
     rng = np.random.default_rng(7)
     renderer = MarkerRenderer(CAM, "tag36h11", RenderOptions(blur_sigma=0.7), seed=1)
-    poses = [make_T(rot_x(np.pi) @ rot_y(0.3 * k - 0.3), [0.35 * k - 0.35, 0.0, 1.0 + 0.3 * k]) for k in range(3)]
+    poses = [
+        make_T(rot_x(np.pi) @ rot_y(0.3 * k - 0.3), [0.35 * k - 0.35, 0.0, 1.0 + 0.3 * k])
+        for k in range(3)
+    ]
     img = renderer.render(np.array([1, 2, 3]), np.full(3, 0.16), np.array(poses), rng=rng)
     h = 0.08
     P = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]])
-    start = np.array([CAM.project(transform_points(T, P))[0] for T in poses]) + rng.normal(0, 0.3, (3, 4, 2))
+    start = np.array([CAM.project(transform_points(T, P))[0] for T in poses]) + rng.normal(
+        0, 0.3, (3, 4, 2)
+    )
     flat = np.array([[10.0, 10], [12, 10], [12, 12], [10, 12]])  # 2 px: refused, and alone in that
     batch, ok = refine_corners_batch(img, np.concatenate([start, flat[None]]), 8)
     assert ok.tolist() == [True, True, True, False] and np.isnan(batch[3]).all()

@@ -10,14 +10,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import shared_data
 
 import tagslam.detection.detect as detect_mod
+from conftest import shared_data
 from tagslam.core.camera import CameraModel
 from tagslam.core.config import DetectorConfig
 from tagslam.core.errors import ConfigError, DetectionError
-from tagslam.detection.aruco import aruco_dictionary
 from tagslam.core.records import FrameInfo, Sequence, TagSpec
+from tagslam.detection.aruco import aruco_dictionary
 from tagslam.detection.detect import (
     DetectionResult,
     cache_key,
@@ -158,7 +158,7 @@ def assert_same_detections(a: DetectionResult, b: DetectionResult, atol: float =
 
 
 def test_detect_sequence_cache_and_unreadable_images(tmp_path, caplog):
-    img0, truth0 = render(SCENE, seed=1)
+    img0, _truth0 = render(SCENE, seed=1)
     img3, _ = render(SCENE[:2], seed=2)
     seq = make_image_seq(tmp_path / "seq", [img0, None, b"this is not a png", img3])
     cfg = DetectorConfig(workers=1)
@@ -180,7 +180,9 @@ def test_detect_sequence_cache_and_unreadable_images(tmp_path, caplog):
     assert json.loads(meta_path.read_text())["unreadable_frames"] == [1, 2]
 
     again = detect_sequence(seq, DetectorConfig(workers=3))  # workers do not change the key
-    assert again.source == "cache" and again.ms_per_frame == pytest.approx(first.ms_per_frame)  # measured then
+    assert again.source == "cache" and again.ms_per_frame == pytest.approx(
+        first.ms_per_frame
+    )  # measured then
     assert again.unreadable_frames == [1, 2]
     assert_same_detections(first, again)
 
@@ -337,7 +339,9 @@ def test_aprilgrid_preset_detects_two_bit_border_tags():
     cfg = load_config("aprilgrid").detector
     found = detect_image(make_detector(cfg, "tag36h11"), img, 0)
     assert [f.tag_id for f in found] == [7]
-    n = tag.shape[0]  # pixels x0 .. x0+n-1: edges at x0-0.5 and x0+n-0.5 (pixel centres are integers)
+    n = tag.shape[
+        0
+    ]  # pixels x0 .. x0+n-1: edges at x0-0.5 and x0+n-0.5 (pixel centres are integers)
     lo, hi = np.array([x0, y0]) - 0.5, np.array([x0, y0]) + n - 0.5
     expect = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
     assert np.abs(found[0].corners_px - expect).max() < 0.5

@@ -16,8 +16,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import shared_data
 
+from conftest import shared_data
 from tagslam.core.camera import CameraModel
 from tagslam.core.config import APRILTAG3_FAMILIES, CORNER_REFINEMENTS, DetectorConfig, load_config
 from tagslam.core.errors import ConfigError, TagslamError
@@ -38,10 +38,16 @@ needs_apriltag3 = pytest.mark.skipif(
     not HAVE_APRILTAG3, reason="pupil-apriltags (the apriltag3 extra) is not installed"
 )
 
-CAMERA = CameraModel("cam", 320, 240, 300.0, 300.0, 159.5, 119.5, distortion=(0.04, -0.08, 0.001, -0.001, 0.0))
+CAMERA = CameraModel(
+    "cam", 320, 240, 300.0, 300.0, 159.5, 119.5, distortion=(0.04, -0.08, 0.001, -0.001, 0.0)
+)
 SIZE = 0.1  # m, black square
 # (id, x, y, z, turn about y, tilt about x): three tags 20-60 px across, seen obliquely
-POSES = [(3, -0.17, -0.06, 0.75, 0.35, 0.0), (11, 0.12, -0.05, 0.8, -0.5, 0.2), (26, 0.0, 0.12, 0.9, 0.1, -0.45)]
+POSES = [
+    (3, -0.17, -0.06, 0.75, 0.35, 0.0),
+    (11, 0.12, -0.05, 0.8, -0.5, 0.2),
+    (26, 0.0, 0.12, 0.9, 0.1, -0.45),
+]
 
 
 def rendered(family: str = "tag36h11", seed: int = 0) -> tuple[np.ndarray, dict[int, np.ndarray]]:
@@ -64,7 +70,9 @@ def rendered(family: str = "tag36h11", seed: int = 0) -> tuple[np.ndarray, dict[
     return image, truth
 
 
-def errors_px(cfg: DetectorConfig, family: str, image: np.ndarray, truth: dict[int, np.ndarray]) -> np.ndarray:
+def errors_px(
+    cfg: DetectorConfig, family: str, image: np.ndarray, truth: dict[int, np.ndarray]
+) -> np.ndarray:
     """Per-corner errors (px) of the detections; every true tag must be found, no other."""
     detector = make_detector(cfg, family)
     dets = detect_image(detector, image, 0, edge_cells(cfg, detector))
@@ -78,7 +86,12 @@ def test_apriltag3_corners_come_in_tagslams_order_and_pixels(family):
     """AprilTag 3's corners, converted, land on the exact ones: same order (TL, TR, BR, BL) and
     the pixel-centre convention (its own is 0.5 px off), for each family it offers."""
     image, truth = rendered(family)
-    e = errors_px(DetectorConfig(engine="apriltag3", corner_refinement="none", quad_decimate=1.0), family, image, truth)
+    e = errors_px(
+        DetectorConfig(engine="apriltag3", corner_refinement="none", quad_decimate=1.0),
+        family,
+        image,
+        truth,
+    )
     assert e.max() < 0.5 and np.median(e) < 0.25, np.round(e, 2)
 
 
@@ -113,13 +126,21 @@ def _one_line(exc: pytest.ExceptionInfo) -> str:
 @pytest.mark.parametrize(
     ("settings", "family", "words"),
     [
-        (dict(engine="apriltag3"), "aruco_original", ("aruco_original", "engine: opencv")),
-        (dict(engine="apriltag3"), "4x4_50", ("4x4_50", "tag36h11")),
-        (dict(engine="apriltag3", family="tag36h10"), "tag36h11", ("tag36h10",)),
-        (dict(engine="apriltag3", corner_refinement="subpix"), "tag36h11", ("subpix", "edges or none")),
-        (dict(engine="apriltag3", marker_border_bits=2), "tag36h11", ("marker_border_bits", "1-bit")),
-        (dict(engine="apriltag3", quad_decimate=0.5), "tag36h11", ("quad_decimate",)),
-        (dict(engine="magic"), "tag36h11", ("detector.engine", "opencv, apriltag3")),
+        ({"engine": "apriltag3"}, "aruco_original", ("aruco_original", "engine: opencv")),
+        ({"engine": "apriltag3"}, "4x4_50", ("4x4_50", "tag36h11")),
+        ({"engine": "apriltag3", "family": "tag36h10"}, "tag36h11", ("tag36h10",)),
+        (
+            {"engine": "apriltag3", "corner_refinement": "subpix"},
+            "tag36h11",
+            ("subpix", "edges or none"),
+        ),
+        (
+            {"engine": "apriltag3", "marker_border_bits": 2},
+            "tag36h11",
+            ("marker_border_bits", "1-bit"),
+        ),
+        ({"engine": "apriltag3", "quad_decimate": 0.5}, "tag36h11", ("quad_decimate",)),
+        ({"engine": "magic"}, "tag36h11", ("detector.engine", "opencv, apriltag3")),
     ],
 )
 def test_bad_engine_settings_are_one_line_errors(settings, family, words):
@@ -163,8 +184,12 @@ def image_sequence(root: Path, images: list[np.ndarray]) -> Sequence:
         cv2.imwrite(str(p), im)
         frames.append(FrameInfo(index=i, stamp=0.1 * i, image=p))
     return Sequence(
-        root=root, name="engines", camera=CAMERA, tags=TagSpec(family="tag36h11", default_size=SIZE),
-        frames=tuple(frames), frame_rate=10.0,
+        root=root,
+        name="engines",
+        camera=CAMERA,
+        tags=TagSpec(family="tag36h11", default_size=SIZE),
+        frames=tuple(frames),
+        frame_rate=10.0,
     )
 
 
@@ -177,12 +202,17 @@ def test_cache_key_follows_the_engine_and_only_its_own_settings(tmp_path):
     assert cache_key(seq, dataclasses.replace(at3, refine_edges=False)) != cache_key(seq, at3)
     assert cache_key(seq, dataclasses.replace(at3, refinement_window=9)) == cache_key(seq, at3)
     assert cache_key(seq, dataclasses.replace(opencv, quad_decimate=2.0)) == cache_key(seq, opencv)
-    assert cache_key(seq, dataclasses.replace(opencv, refinement_window=9)) != cache_key(seq, opencv)
+    assert cache_key(seq, dataclasses.replace(opencv, refinement_window=9)) != cache_key(
+        seq, opencv
+    )
     assert cache_key(seq, dataclasses.replace(at3, workers=1)) == cache_key(seq, at3)
     # OpenCV's settings are what they were before engines: its existing caches stay valid
     assert "engine" not in detection_settings(opencv, "tag36h11")
     assert "quad_decimate" not in detection_settings(opencv, "tag36h11")
-    assert json.loads(json.dumps(detection_settings(at3, "tag36h11")["apriltag3_order"])) == [[1, 0, 3, 2], -0.5]
+    assert json.loads(json.dumps(detection_settings(at3, "tag36h11")["apriltag3_order"])) == [
+        [1, 0, 3, 2],
+        -0.5,
+    ]
 
 
 @needs_apriltag3
@@ -213,7 +243,9 @@ def test_real_dt_apriltags_photos_both_engines_agree():
     """On real photos both engines find the same tags where both find them, with corners in the
     same order and within a pixel of each other (the photos have no ground truth)."""
     root = shared_data("dt_apriltags")
-    at3 = make_detector(DetectorConfig(engine="apriltag3", corner_refinement="none", quad_decimate=1.0), "tag36h11")
+    at3 = make_detector(
+        DetectorConfig(engine="apriltag3", corner_refinement="none", quad_decimate=1.0), "tag36h11"
+    )
     cfg = DetectorConfig()
     ocv = make_detector(cfg, "tag36h11")
     diffs = []

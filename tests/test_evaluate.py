@@ -9,8 +9,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import one_line_error, run_cli
 
+from conftest import one_line_error, run_cli
 from tagslam.cli.main import main
 from tagslam.eval.evaluate import evaluate, load_groundtruth, load_result
 from tagslam.eval.plots import PLOT_FILES
@@ -27,7 +27,21 @@ def runs(tmp_path_factory) -> dict[str, Path]:
     out = {"seq": seq}
     for backend in ("isam2", "chain", "odometry"):
         out[backend] = root / f"corridor-{backend}"
-        assert main(["optimize", str(seq), "--backend", backend, "--out", str(out[backend]), "--no-progress", "-q"]) == 0
+        assert (
+            main(
+                [
+                    "optimize",
+                    str(seq),
+                    "--backend",
+                    backend,
+                    "--out",
+                    str(out[backend]),
+                    "--no-progress",
+                    "-q",
+                ]
+            )
+            == 0
+        )
     return out
 
 
@@ -62,7 +76,19 @@ def test_evaluate_command_matches_the_report(runs, tmp_path, capsys):
 
 def test_compare_two_results(runs, tmp_path, capsys):
     out = tmp_path / "cmp"
-    assert run_cli("compare", runs["isam2"], runs["chain"], runs["odometry"], "--groundtruth", runs["seq"], "--out", out) == 0
+    assert (
+        run_cli(
+            "compare",
+            runs["isam2"],
+            runs["chain"],
+            runs["odometry"],
+            "--groundtruth",
+            runs["seq"],
+            "--out",
+            out,
+        )
+        == 0
+    )
     md = (out / "compare.md").read_text()
     assert "| isam2 |" in md and "| chain |" in md and "| odometry |" in md
     doc = json.loads((out / "compare.json").read_text())
@@ -78,7 +104,9 @@ def test_same_backend_twice_is_told_apart_by_folder(runs, tmp_path):
     other = tmp_path / "corridor-isam2-again"
     shutil.copytree(runs["isam2"], other)
     assert run_cli("compare", runs["isam2"], other, "--out", tmp_path / "cmp") == 0
-    names = [m["method"] for m in json.loads((tmp_path / "cmp" / "compare.json").read_text())["methods"]]
+    names = [
+        m["method"] for m in json.loads((tmp_path / "cmp" / "compare.json").read_text())["methods"]
+    ]
     assert names == ["isam2 (corridor-isam2)", "isam2 (corridor-isam2-again)"]
 
 
@@ -93,7 +121,11 @@ def test_anchored_map_is_evaluated_without_alignment(runs, tmp_path):
 
     p, q = T_to_pos_quat(T)
     out = tmp_path / "anchored"
-    sets = [f"anchor.tag_id={tid}", f"anchor.position=[{p[0]},{p[1]},{p[2]}]", f"anchor.orientation=[{q[0]},{q[1]},{q[2]},{q[3]}]"]
+    sets = [
+        f"anchor.tag_id={tid}",
+        f"anchor.position=[{p[0]},{p[1]},{p[2]}]",
+        f"anchor.orientation=[{q[0]},{q[1]},{q[2]},{q[3]}]",
+    ]
     args = ["optimize", runs["seq"], "--out", out, "--no-progress", "-q", "--no-plots"]
     for s in sets:
         args += ["--set", s]
@@ -102,7 +134,9 @@ def test_anchored_map_is_evaluated_without_alignment(runs, tmp_path):
     assert ev["alignment"] == "none"
     assert ev["ate"]["rmse_m"] < 0.10  # unaligned, yet close: the anchor put it in the world frame
     se3 = evaluate(load_result(out), load_groundtruth(runs["seq"]), align="se3").metrics
-    assert se3["alignment"] == "se3_tag_corners" and se3["ate"]["rmse_m"] <= ev["ate"]["rmse_m"] + 1e-9
+    assert (
+        se3["alignment"] == "se3_tag_corners" and se3["ate"]["rmse_m"] <= ev["ate"]["rmse_m"] + 1e-9
+    )
 
 
 # --- bad input ----------------------------------------------------------------------------------
@@ -112,7 +146,12 @@ def test_groundtruth_without_overlapping_stamps(runs, tmp_path, capsys):
     gt = tmp_path / "gt"
     gt.mkdir()
     lines = (runs["seq"] / "groundtruth" / "trajectory.tum").read_text().splitlines()
-    shifted = [ln if ln.startswith("#") else " ".join([f"{float(ln.split()[0]) + 1000:.6f}", *ln.split()[1:]]) for ln in lines]
+    shifted = [
+        ln
+        if ln.startswith("#")
+        else " ".join([f"{float(ln.split()[0]) + 1000:.6f}", *ln.split()[1:]])
+        for ln in lines
+    ]
     (gt / "trajectory.tum").write_text("\n".join(shifted) + "\n")
     assert run_cli("evaluate", runs["isam2"], "--groundtruth", gt) == 2
     assert "no pose within 1 ms of a ground-truth stamp" in one_line_error(capsys)
@@ -144,7 +183,20 @@ def test_compare_refuses_results_of_different_sequences(runs, tmp_path, capsys):
 
     other = simulate("corridor", tmp_path / "other", seed=5, frames=120, detections_only=True)
     res = tmp_path / "other-chain"
-    assert run_cli("optimize", other, "--backend", "chain", "--out", res, "--no-progress", "-q", "--no-plots") == 0
+    assert (
+        run_cli(
+            "optimize",
+            other,
+            "--backend",
+            "chain",
+            "--out",
+            res,
+            "--no-progress",
+            "-q",
+            "--no-plots",
+        )
+        == 0
+    )
     out = tmp_path / "cmp"
     assert run_cli("compare", runs["isam2"], res, "--groundtruth", runs["seq"], "--out", out) == 2
     assert "a result of another sequence" in one_line_error(capsys)
@@ -154,7 +206,9 @@ def test_compare_refuses_results_of_different_sequences(runs, tmp_path, capsys):
 def test_compare_needs_two_and_a_real_groundtruth(runs, tmp_path, capsys):
     assert run_cli("compare", runs["isam2"]) == 2
     assert "at least two" in one_line_error(capsys)
-    assert run_cli("compare", runs["isam2"], runs["chain"], "--groundtruth", tmp_path / "nowhere") == 2
+    assert (
+        run_cli("compare", runs["isam2"], runs["chain"], "--groundtruth", tmp_path / "nowhere") == 2
+    )
     assert "ground truth not found" in one_line_error(capsys)
 
 
@@ -162,7 +216,10 @@ def test_odometry_backend_needs_odometry(tmp_path, capsys):
     from tagslam.sim.simulate import simulate
 
     seq = simulate("room", tmp_path / "room", seed=1, frames=30, detections_only=True)
-    assert run_cli("optimize", seq, "--backend", "odometry", "--out", tmp_path / "r", "--no-progress") == 2
+    assert (
+        run_cli("optimize", seq, "--backend", "odometry", "--out", tmp_path / "r", "--no-progress")
+        == 2
+    )
     assert "backend 'odometry' needs odometry" in one_line_error(capsys)
     assert not (tmp_path / "r").exists()
 

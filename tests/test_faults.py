@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from conftest import one_line_error, run_cli
 
+from conftest import one_line_error, run_cli
 from tagslam.core.config import load_config
 from tagslam.core.errors import ConfigError
 from tagslam.core.geometry import inv_T, rotation_angle, yaw_of
@@ -30,11 +30,17 @@ ALL = "wrong_id=0.05,flip=0.10,moved_tag=1,duplicate_id=1,blur=0.05,dark=0.02,dr
 
 
 def files_of(root: Path) -> dict[str, bytes]:
-    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        p.relative_to(root).as_posix(): p.read_bytes()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 def faults_of(root: Path, kind: str) -> list[dict]:
-    return [e for e in json.loads((root / "faults.json").read_text())["faults"] if e["kind"] == kind]
+    return [
+        e for e in json.loads((root / "faults.json").read_text())["faults"] if e["kind"] == kind
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +50,9 @@ def clean(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def faulted(tmp_path_factory) -> Path:
-    return sim.simulate("corridor", tmp_path_factory.mktemp("faulted") / "seq", detections_only=True, faults=ALL)
+    return sim.simulate(
+        "corridor", tmp_path_factory.mktemp("faulted") / "seq", detections_only=True, faults=ALL
+    )
 
 
 def touched_frames(root: Path, tag_id: int) -> set[int]:
@@ -54,7 +62,10 @@ def touched_frames(root: Path, tag_id: int) -> set[int]:
         e["frame"]
         for e in events
         if e["kind"] == "blur"
-        or (e["kind"] in ("wrong_id", "flip", "dup_in_frame") and tag_id in (e["tag_id"], e.get("reported_id")))
+        or (
+            e["kind"] in ("wrong_id", "flip", "dup_in_frame")
+            and tag_id in (e["tag_id"], e.get("reported_id"))
+        )
     }
 
 
@@ -98,14 +109,19 @@ def test_bad_specs_are_config_errors_naming_the_key(text, names):
 
 def test_cli_bad_spec_is_one_line_and_writes_nothing(tmp_path, capsys):
     out = tmp_path / "seq"
-    assert run_cli("simulate", "corridor", "--out", out, "--detections-only", "--faults", "flip=2") == 2
+    assert (
+        run_cli("simulate", "corridor", "--out", out, "--detections-only", "--faults", "flip=2")
+        == 2
+    )
     assert "faults.flip" in one_line_error(capsys)
     assert not out.exists() and not list(tmp_path.iterdir())
 
 
 def test_odometry_slip_needs_odometry(tmp_path):
     with pytest.raises(ConfigError, match="odom_slip"):
-        sim.simulate("room", tmp_path / "room", detections_only=True, frames=20, faults="odom_slip=1")
+        sim.simulate(
+            "room", tmp_path / "room", detections_only=True, frames=20, faults="odom_slip=1"
+        )
     assert not (tmp_path / "room").exists()
 
 
@@ -122,13 +138,27 @@ def test_no_faults_is_the_clean_run(tmp_path, clean):
 def test_the_clean_part_of_a_faulted_run_is_unchanged(tmp_path, clean):
     out = sim.simulate("corridor", tmp_path / "slip", detections_only=True, faults="odom_slip=2")
     a, b = files_of(clean), files_of(out)
-    for name in ("detections.csv", "frames.csv", "groundtruth/tags.yaml", "groundtruth/corners.csv", "groundtruth/trajectory.tum"):
+    for name in (
+        "detections.csv",
+        "frames.csv",
+        "groundtruth/tags.yaml",
+        "groundtruth/corners.csv",
+        "groundtruth/trajectory.tum",
+    ):
         assert a[name] == b[name], name
     assert a["odometry.csv"] != b["odometry.csv"]
     # A wrong id changes the id of its rows and nothing else.
     out = sim.simulate("corridor", tmp_path / "wrong", detections_only=True, faults="wrong_id=0.05")
-    clean_rows = [(d.frame, d.tag_id, d.corners_px.tobytes()) for v in read_detections_csv(clean / "detections.csv").values() for d in v]
-    rows = [(d.frame, d.tag_id, d.corners_px.tobytes()) for v in read_detections_csv(out / "detections.csv").values() for d in v]
+    clean_rows = [
+        (d.frame, d.tag_id, d.corners_px.tobytes())
+        for v in read_detections_csv(clean / "detections.csv").values()
+        for d in v
+    ]
+    rows = [
+        (d.frame, d.tag_id, d.corners_px.tobytes())
+        for v in read_detections_csv(out / "detections.csv").values()
+        for d in v
+    ]
     changed = [(a, b) for a, b in zip(clean_rows, rows) if a != b]
     assert len(rows) == len(clean_rows) and len(changed) == len(faults_of(out, "wrong_id"))
     assert all(a[0] == b[0] and a[2] == b[2] and a[1] != b[1] for a, b in changed)
@@ -170,7 +200,9 @@ def test_wrong_ids_carry_another_existing_id(faulted, clean):
     clean_det = read_detections_csv(clean / "detections.csv")
     world = [e for e in events if e["source"] == "world"]
     lost = sum(e["tag_id"] not in [d.tag_id for d in det[e["frame"]]] for e in world)
-    assert lost >= 0.9 * len(world) and all(e["tag_id"] in [d.tag_id for d in clean_det[e["frame"]]] for e in world)
+    assert lost >= 0.9 * len(world) and all(
+        e["tag_id"] in [d.tag_id for d in clean_det[e["frame"]]] for e in world
+    )
 
 
 def test_flipped_detections_observe_a_tilted_pose(faulted):
@@ -254,14 +286,20 @@ def test_dropped_dark_blurred_frames(faulted, clean):
     assert drops and not frames & set(drops) and not set(det) & set(drops) and 0 not in drops
     n_all = len(read_tum(faulted / "groundtruth" / "trajectory.tum")[0])
     assert len(frames) == n_all - len(drops)
-    assert len(read_odometry_csv(faulted / "odometry.csv").stamps) == n_all  # odometry keeps its rows
+    assert (
+        len(read_odometry_csv(faulted / "odometry.csv").stamps) == n_all
+    )  # odometry keeps its rows
     for e in faults_of(faulted, "dark"):
         assert e["frame"] in frames and not det.get(e["frame"])
     errs = []
     for e in faults_of(faulted, "blur"):
         assert e["frame"] in frames
         ref = {d.tag_id: d.corners_px for d in clean_det.get(e["frame"], [])}
-        errs += [np.sqrt(np.mean((d.corners_px - ref[d.tag_id]) ** 2)) for d in det.get(e["frame"], []) if d.tag_id in ref]
+        errs += [
+            np.sqrt(np.mean((d.corners_px - ref[d.tag_id]) ** 2))
+            for d in det.get(e["frame"], [])
+            if d.tag_id in ref
+        ]
     assert len(errs) >= 10 and 2.0 < np.median(errs) < 4.5  # blur_px = 3 more noise per coordinate
 
 
@@ -276,7 +314,10 @@ def test_duplicate_detection_in_one_frame(faulted):
 
 
 def test_odometry_slips_appear_in_odometry_csv(faulted, clean):
-    odo, ref = read_odometry_csv(faulted / "odometry.csv"), read_odometry_csv(clean / "odometry.csv")
+    odo, ref = (
+        read_odometry_csv(faulted / "odometry.csv"),
+        read_odometry_csv(clean / "odometry.csv"),
+    )
     slips = {e["frame"]: e for e in faults_of(faulted, "odom_slip")}
     assert len(slips) == 3
     for f in range(1, len(odo.stamps)):
@@ -299,8 +340,21 @@ def test_scenario_yaml_faults_and_cli(tmp_path):
     a = sim.simulate(path, tmp_path / "a", detections_only=True, frames=100)
     assert len(faults_of(a, "drop")) == 10
     # --faults adds to (and per key overrides) the scenario's faults.
-    assert run_cli("simulate", path, "--out", tmp_path / "b", "--detections-only", "--frames", 100,
-                   "--faults", "drop=0.2,wrong_id=0.1", "--no-progress") == 0
+    assert (
+        run_cli(
+            "simulate",
+            path,
+            "--out",
+            tmp_path / "b",
+            "--detections-only",
+            "--frames",
+            100,
+            "--faults",
+            "drop=0.2,wrong_id=0.1",
+            "--no-progress",
+        )
+        == 0
+    )
     b = tmp_path / "b"
     assert len(faults_of(b, "drop")) == 20 and faults_of(b, "wrong_id")
     scn["faults"] = {"flop": 0.1}
@@ -325,7 +379,11 @@ def test_rendered_sequence_with_faults(tmp_path):
         assert img.mean() < 0.1 * ref.mean()
     events = json.loads((out / "faults.json").read_text())["faults"]
     physical = [e["frame"] for e in events if e["kind"] in ("moved_tag", "duplicate_id")]
-    untouched = [f for f in range(min(physical, default=30)) if f not in {e["frame"] for e in events}]
+    untouched = [
+        f for f in range(min(physical, default=30)) if f not in {e["frame"] for e in events}
+    ]
     assert untouched
     for f in untouched:  # frames without a fault (before any physical one) render as before
-        assert (out / "images" / f"{f:06d}.png").read_bytes() == (clean / "images" / f"{f:06d}.png").read_bytes()
+        assert (out / "images" / f"{f:06d}.png").read_bytes() == (
+            clean / "images" / f"{f:06d}.png"
+        ).read_bytes()

@@ -20,7 +20,17 @@ from tagslam.io.sequence import (
     write_sequence_yaml,
 )
 
-CAM = CameraModel("cam0", 640, 480, 525.0, 525.0, 319.5, 239.5, (0.05, -0.1, 0.001, -0.001, 0.0), make_T(rot_z(0.3), [0.1, 0, 0.4]))
+CAM = CameraModel(
+    "cam0",
+    640,
+    480,
+    525.0,
+    525.0,
+    319.5,
+    239.5,
+    (0.05, -0.1, 0.001, -0.001, 0.0),
+    make_T(rot_z(0.3), [0.1, 0, 0.4]),
+)
 
 
 def test_tum_roundtrip(tmp_path, rng):
@@ -53,18 +63,26 @@ def test_tags_yaml_roundtrip_and_bad_entry(tmp_path, rng):
         assert np.allclose(b.T_world_tag, t.T_world_tag, atol=1e-8)
         assert np.allclose(b.covariance, t.covariance)
         assert (b.size, b.family, b.observations) == (t.size, t.family, t.observations)
-    (tmp_path / "bad.yaml").write_text("tags:\n  - id: 4\n    position: [1, 2]\n    orientation: [0, 0, 0, 1]\n")
+    (tmp_path / "bad.yaml").write_text(
+        "tags:\n  - id: 4\n    position: [1, 2]\n    orientation: [0, 0, 0, 1]\n"
+    )
     with pytest.raises(ResultError, match=r"bad\.yaml: tag 4: malformed entry"):
         read_tags_yaml(tmp_path / "bad.yaml")
 
 
 def make_sequence(root, with_odometry=True):
     root.mkdir(parents=True, exist_ok=True)
-    write_sequence_yaml(root / "sequence.yaml", "unit", CAM, TagSpec("tag36h11", 0.16, {7: 0.2}), 10.0)
+    write_sequence_yaml(
+        root / "sequence.yaml", "unit", CAM, TagSpec("tag36h11", 0.16, {7: 0.2}), 10.0
+    )
     frames = [FrameInfo(i, 0.1 * i, None) for i in range(5)]
     write_frames_csv(root / "frames.csv", frames, root)
     if with_odometry:
-        write_odometry_csv(root / "odometry.csv", [0.0, 0.2, 0.4], [make_T(np.eye(3), [x, 0, 0]) for x in (0, 1, 2)])
+        write_odometry_csv(
+            root / "odometry.csv",
+            [0.0, 0.2, 0.4],
+            [make_T(np.eye(3), [x, 0, 0]) for x in (0, 1, 2)],
+        )
     return root
 
 
@@ -72,7 +90,10 @@ def test_sequence_roundtrip(tmp_path):
     seq = read_sequence(make_sequence(tmp_path / "s"))
     assert seq.name == "unit" and len(seq.frames) == 5
     assert seq.tags.size_of(7) == 0.2 and seq.tags.size_of(1) == 0.16
-    assert np.allclose(seq.camera.T_robot_cam, CAM.T_robot_cam) and seq.camera.distortion == CAM.distortion
+    assert (
+        np.allclose(seq.camera.T_robot_cam, CAM.T_robot_cam)
+        and seq.camera.distortion == CAM.distortion
+    )
     T = odometry_at(seq.odometry, 0.1)
     assert np.allclose(T[:3, 3], [0.5, 0, 0])
     assert odometry_at(seq.odometry, 9.0) is None
@@ -102,7 +123,10 @@ def test_bad_frames_csv(tmp_path):
 
 
 def test_detections_csv_nan_rows_are_skipped(tmp_path, caplog):
-    dets = [Detection(0, 3, np.arange(8.0).reshape(4, 2)), Detection(1, 4, np.arange(8.0).reshape(4, 2) + 1)]
+    dets = [
+        Detection(0, 3, np.arange(8.0).reshape(4, 2)),
+        Detection(1, 4, np.arange(8.0).reshape(4, 2) + 1),
+    ]
     p = tmp_path / "detections.csv"
     write_detections_csv(p, dets)
     p.write_text(p.read_text() + "1,5,nan,1,2,3,4,5,6,7\n")

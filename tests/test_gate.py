@@ -34,7 +34,9 @@ def hyp(x: float, tag: int | None, index: int, solution: int = 0, yaw: float = 0
 
 def test_the_largest_agreeing_set_places_the_frame_and_the_others_are_left_out():
     # three tags agree, one (a wrong id) puts the robot 2 m away
-    c = consensus([hyp(0.0, 1, 0), hyp(0.005, 2, 1), hyp(-0.004, 3, 2), hyp(2.0, 4, 3)], CHI2, 0.5, 30.0)
+    c = consensus(
+        [hyp(0.0, 1, 0), hyp(0.005, 2, 1), hyp(-0.004, 3, 2), hyp(2.0, 4, 3)], CHI2, 0.5, 30.0
+    )
     assert c is not None and c.solutions == {0: 0, 1: 0, 2: 0} and c.conflict
     # a tag's other IPPE solution is what agrees: it is taken
     c = consensus([hyp(0.0, 1, 0), hyp(0.3, 2, 1, 0), hyp(0.002, 2, 1, 1)], CHI2, 0.5, 30.0)
@@ -45,7 +47,9 @@ def test_one_tag_against_odometry_wins_a_slip_and_loses_a_jump():
     slip = consensus([hyp(0.0, 1, 0), hyp(0.2, None, -1)], CHI2, 0.5, 30.0)
     assert slip is not None and slip.solutions == {0: 0} and not slip.odometry  # wheels slip
     jump = consensus([hyp(0.0, 1, 0), hyp(3.0, None, -1)], CHI2, 0.5, 30.0)
-    assert jump is not None and jump.solutions == {} and jump.odometry  # a tag 3 m off: a misread id
+    assert (
+        jump is not None and jump.solutions == {} and jump.odometry
+    )  # a tag 3 m off: a misread id
 
 
 def test_one_tag_solved_two_ways_against_odometry_is_judged_by_the_slip():
@@ -72,8 +76,16 @@ def test_covariances_carried_between_robot_and_tag_are_first_order_right():
     T_wr, C_wr = robot_from_tag(T_world_tag, np.zeros((6, 6)), M, C_obs)
     from tagslam.core.geometry import inv_T, se3_log
 
-    xs = np.array([se3_log(inv_T(T_wr) @ T_world_tag @ inv_T(M @ se3_exp(rng.multivariate_normal(np.zeros(6), C_obs))))
-                   for _ in range(4000)])
+    xs = np.array(
+        [
+            se3_log(
+                inv_T(T_wr)
+                @ T_world_tag
+                @ inv_T(M @ se3_exp(rng.multivariate_normal(np.zeros(6), C_obs)))
+            )
+            for _ in range(4000)
+        ]
+    )
     assert np.allclose(np.cov(xs.T), C_wr, atol=4e-5)
     T_wt, C_wt = tag_from_robot(T_wr, C_wr, M, C_obs)
     assert np.allclose(T_wt, T_world_tag) and np.all(np.linalg.eigvalsh(C_wt - C_obs) > -1e-12)
@@ -82,9 +94,16 @@ def test_covariances_carried_between_robot_and_tag_are_first_order_right():
 def test_a_new_tag_joins_only_where_two_sightings_agree():
     T = make_T(np.eye(3), [1.0, 0.0, 0.0])
     bad = make_T(np.eye(3), [1.5, 0.0, 0.0])
-    s = [Sighting(1, ((bad, C),), False), Sighting(2, ((T, C),), False), Sighting(3, ((T, C),), False)]
+    s = [
+        Sighting(1, ((bad, C),), False),
+        Sighting(2, ((T, C),), False),
+        Sighting(3, ((T, C),), False),
+    ]
     members = agreeing_sightings(s, CHI2)
-    assert members is not None and sorted(k for k, _ in members) == [1, 2]  # the bad first one is out
+    assert members is not None and sorted(k for k, _ in members) == [
+        1,
+        2,
+    ]  # the bad first one is out
     assert agreeing_sightings(s[:1], CHI2) is None
 
 
@@ -93,7 +112,9 @@ def test_both_solutions_of_first_sightings_vote_and_only_best_fitting_ones_place
     mirror = make_T(rot_z(0.8), [1.0, 0.0, 0.0])
     s = [
         Sighting(1, ((truth, C), (mirror, C)), False, (0.0, 6.6)),  # a near view: clear
-        Sighting(2, ((mirror, C), (truth, C)), False, (0.0, 1.3)),  # a far one: its best is the mirror
+        Sighting(
+            2, ((mirror, C), (truth, C)), False, (0.0, 1.3)
+        ),  # a far one: its best is the mirror
         Sighting(3, ((mirror, C), (truth, C)), False, (0.0, 3.0)),  # a flipped one
     ]
     # by their best solutions alone, the far and the flipped views placed the tag on the mirror;
@@ -121,7 +142,10 @@ def corridors(tmp_path_factory) -> dict[str, Path]:
         "slips": "odom_slip=3",
         "frames": "dup_in_frame=0.02,dark=0.02,drop=0.05",
     }
-    return {k: simulate("corridor", root / k, seed=1, frames=600, detections_only=True, faults=v) for k, v in specs.items()}
+    return {
+        k: simulate("corridor", root / k, seed=1, frames=600, detections_only=True, faults=v)
+        for k, v in specs.items()
+    }
 
 
 def run(seq: Path, backend: str, *sets: str):
@@ -129,7 +153,9 @@ def run(seq: Path, backend: str, *sets: str):
     return r.report, r.report["groundtruth"]["tag_map"]["position_rmse_m"]
 
 
-def test_wrong_ids_and_flips_leave_the_isam2_map_within_1_5x_of_clean_while_the_chain_degrades(corridors):
+def test_wrong_ids_and_flips_leave_the_isam2_map_within_1_5x_of_clean_while_the_chain_degrades(
+    corridors,
+):
     # the default, corner refinement: measured 0.40 -> 0.52 cm (1.29x; seed 1, 600 frames; seeds
     # 2-5 1.17, 1.26, 0.93, 1.16x). Before the first sightings weighed both solutions and the
     # rejected observations were taken back at the end, 0.46 -> 0.80 cm (1.76x)
@@ -155,8 +181,14 @@ def test_misread_ids_of_a_bigger_tag_are_caught_in_a_hand_held_room(tmp_path):
     # (seen: such a quad seen once placed tag 138 4.7 m off at the end and skewed the map,
     # 0.80 -> 126 cm); that check now scales the quad to each candidate's size
     clean = simulate("room", tmp_path / "clean", seed=3, frames=80, detections_only=True)
-    faulty = simulate("room", tmp_path / "faulty", seed=3, frames=80, detections_only=True,
-                      faults="wrong_id=0.05,flip=0.10")
+    faulty = simulate(
+        "room",
+        tmp_path / "faulty",
+        seed=3,
+        frames=80,
+        detections_only=True,
+        faults="wrong_id=0.05,flip=0.10",
+    )
     r_clean = optimize(read_sequence(clean), load_config("room"))
     r = optimize(read_sequence(faulty), load_config("room"))
     err, err_clean = (x.report["groundtruth"]["tag_map"]["position_rmse_m"] for x in (r, r_clean))
@@ -165,23 +197,37 @@ def test_misread_ids_of_a_bigger_tag_are_caught_in_a_hand_held_room(tmp_path):
 
 
 def test_a_moved_tag_is_flagged_with_the_frame_it_moved_and_kept_out_of_the_map(corridors):
-    fault = next(f for f in json.loads((corridors["moved"] / "faults.json").read_text())["faults"] if f["kind"] == "moved_tag")
+    fault = next(
+        f
+        for f in json.loads((corridors["moved"] / "faults.json").read_text())["faults"]
+        if f["kind"] == "moved_tag"
+    )
     report, err = run(corridors["moved"], "isam2")
     (s,) = report["suspect_tags"]
-    assert s["tag"] == fault["tag_id"] and s["kind"] == "moved" and abs(s["frame"] - fault["frame"]) <= 3
+    assert (
+        s["tag"] == fault["tag_id"]
+        and s["kind"] == "moved"
+        and abs(s["frame"] - fault["frame"]) <= 3
+    )
     _, clean = run(corridors["clean"], "isam2")
     assert err < 1.5 * clean
 
 
 def test_one_id_on_two_tags_is_reported_with_both_places_and_kept_out_of_the_map(corridors):
-    fault = next(f for f in json.loads((corridors["duplicate"] / "faults.json").read_text())["faults"]
-                 if f["kind"] == "duplicate_id")
+    fault = next(
+        f
+        for f in json.loads((corridors["duplicate"] / "faults.json").read_text())["faults"]
+        if f["kind"] == "duplicate_id"
+    )
     r = optimize(read_sequence(corridors["duplicate"]), load_config("corridor"))
     (s,) = r.report["suspect_tags"]
     assert s["tag"] == fault["tag_id"] and s["kind"] == "duplicate_id"
     assert np.linalg.norm(np.subtract(s["map_position"], s["other_position"])) > 2.0
     # nobody can tell which of the two is "the" tag, nor could a robot seeing the id later
-    assert fault["tag_id"] not in r.estimates.tags and fault["tag_id"] in r.report["counts"]["left_out_tags"]
+    assert (
+        fault["tag_id"] not in r.estimates.tags
+        and fault["tag_id"] in r.report["counts"]["left_out_tags"]
+    )
     _, clean = run(corridors["clean"], "isam2")
     err = r.report["groundtruth"]["tag_map"]["position_rmse_m"]
     assert err < 1.5 * clean, (err, clean)  # measured 0.59 against 0.40 cm (the copy first: 124 cm)
@@ -189,14 +235,19 @@ def test_one_id_on_two_tags_is_reported_with_both_places_and_kept_out_of_the_map
 
 def test_odometry_slips_and_frame_faults_are_counted(corridors):
     report, _ = run(corridors["slips"], "isam2")
-    assert report["counts"]["rejected"]["odometry_step_rejected"] >= 1 and report["gate"]["odometry_rejected"] >= 1
+    assert (
+        report["counts"]["rejected"]["odometry_step_rejected"] >= 1
+        and report["gate"]["odometry_rejected"] >= 1
+    )
     report, _ = run(corridors["frames"], "isam2")
     c = report["counts"]
     assert c["rejected"]["duplicate_id_in_frame"] > 0 and c["frames_without_tags"] > 0
 
 
 def test_the_gate_off_takes_every_observation(corridors):
-    r = optimize(read_sequence(corridors["ids_flips"]), load_config("corridor", ["backend.gate_chi2=0"]))
+    r = optimize(
+        read_sequence(corridors["ids_flips"]), load_config("corridor", ["backend.gate_chi2=0"])
+    )
     assert "gate_chi2" not in r.report["counts"]["rejected"] and r.report["gate"]["rejected"] == 0
 
 
@@ -213,12 +264,18 @@ def test_covariances_are_honest_on_clean_sequences(tmp_path, scenario, frames, s
     assert 2.0 < tags["mean"] < 9.0 and 2.0 < robot["mean"] < 9.0, (tags, robot)
 
 
-@pytest.mark.parametrize("kernel,param", [("tukey", 4.685), ("geman_mcclure", 1.0), ("cauchy", 1.0)])
+@pytest.mark.parametrize(
+    "kernel,param", [("tukey", 4.685), ("geman_mcclure", 1.0), ("cauchy", 1.0)]
+)
 def test_every_robust_kernel_solves_the_clean_corridor(corridors, kernel, param):
     # Tukey's weight is zero past its threshold: built with it, a tag whose factors start out
     # large had no constraint left (a GraphError on this clean corridor); it is now applied in
     # the final solve, from the converged estimate (backends/graph.py REDESCENDING)
-    sets = ("backend.factor_model=pose", f"backend.robust_kernel={kernel}", f"backend.robust_param={param}")
+    sets = (
+        "backend.factor_model=pose",
+        f"backend.robust_kernel={kernel}",
+        f"backend.robust_param={param}",
+    )
     _, huber = run(corridors["clean"], "isam2", "backend.factor_model=pose")
     _, err = run(corridors["clean"], "isam2", *sets)
     assert err < 1.5 * huber, (err, huber)  # measured: tukey 1.60 cm against huber 2.09 (seed 1)

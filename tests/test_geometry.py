@@ -36,7 +36,9 @@ def test_exp_log_match_gtsam_pose3(rng):
         assert np.allclose(g.retract(A, xi), gtsam.Pose3(A).retract(xi).matrix(), atol=1e-10)
 
 
-@pytest.mark.parametrize("angle", [0.0, 1e-9, 1e-5, 0.5, np.pi / 2, np.pi - 1e-3, np.pi - 1e-7, np.pi])
+@pytest.mark.parametrize(
+    "angle", [0.0, 1e-9, 1e-5, 0.5, np.pi / 2, np.pi - 1e-3, np.pi - 1e-7, np.pi]
+)
 def test_so3_log_near_zero_and_pi(angle, rng):
     for _ in range(10):
         axis = rng.normal(size=3)

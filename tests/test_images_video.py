@@ -11,8 +11,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import one_line_error, run_cli, shared_data
 
+from conftest import one_line_error, run_cli, shared_data
 from tagslam.core.geometry import local
 from tagslam.io.formats import read_tags_yaml, read_tum
 
@@ -37,7 +37,20 @@ def rendered(tmp_path_factory):
     seq_dir = simulate("corridor", root / "corridor", seed=6, frames=60)
     seq = read_sequence(seq_dir)
     ref = root / "ref"
-    assert run_cli("-q", "optimize", seq_dir, "--out", ref, "--no-progress", "--no-plots", "--set", "odometry.use=false") == 0
+    assert (
+        run_cli(
+            "-q",
+            "optimize",
+            seq_dir,
+            "--out",
+            ref,
+            "--no-progress",
+            "--no-plots",
+            "--set",
+            "odometry.use=false",
+        )
+        == 0
+    )
     return seq, ref, camera_info_yaml(seq.camera, root / "camera.yaml"), root
 
 
@@ -59,7 +72,22 @@ def test_image_folder_with_stamps_csv(rendered, tmp_path):
     (folder / "stamps.csv").write_text("\n".join(rows) + "\n")
     out = tmp_path / "out"
     size = seq.tags.default_size
-    assert run_cli("-q", "optimize", folder, "--camera", cam, "--tag-size", size, "--out", out, "--no-progress", "--no-plots") == 0
+    assert (
+        run_cli(
+            "-q",
+            "optimize",
+            folder,
+            "--camera",
+            cam,
+            "--tag-size",
+            size,
+            "--out",
+            out,
+            "--no-progress",
+            "--no-plots",
+        )
+        == 0
+    )
     same_tag_map(ref, out)
     stamps, _ = read_tum(out / "trajectory.tum")
     assert np.allclose(stamps, [f.stamp for f in seq.frames])
@@ -72,14 +100,18 @@ def test_image_folder_stamps_from_names_and_rate(rendered, tmp_path):
     by_name.mkdir()
     by_rate.mkdir()
     for f in seq.frames[:5]:
-        shutil.copy(f.image, by_name / f"{1_700_000_000_000_000_000 + int(f.stamp * 1e9)}.png")  # ns
+        shutil.copy(
+            f.image, by_name / f"{1_700_000_000_000_000_000 + int(f.stamp * 1e9)}.png"
+        )  # ns
         shutil.copy(f.image, by_rate / f"img{f.index}.png")  # img2 before img10
     from tagslam.core.config import load_config
     from tagslam.io.sources import SourceOptions, open_source
 
     opts = SourceOptions(camera=cam, tag_size=0.16)
     s, _ = open_source(by_name, load_config("default"), opts)
-    assert np.allclose(np.diff([f.stamp for f in s.frames]), np.diff([f.stamp for f in seq.frames[:5]]), atol=1e-6)
+    assert np.allclose(
+        np.diff([f.stamp for f in s.frames]), np.diff([f.stamp for f in seq.frames[:5]]), atol=1e-6
+    )
     s, _ = open_source(by_rate, load_config("default", overrides=["input.frame_rate=4"]), opts)
     assert [f.image.name for f in s.frames] == [f"img{i}.png" for i in range(5)]
     assert np.allclose([f.stamp for f in s.frames], np.arange(5) / 4.0)
@@ -88,16 +120,40 @@ def test_image_folder_stamps_from_names_and_rate(rendered, tmp_path):
 def test_lossless_video_gives_the_same_map(rendered, tmp_path):
     seq, ref, cam, _ = rendered
     video = tmp_path / "walk.avi"
-    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"FFV1"), seq.frame_rate, (seq.camera.width, seq.camera.height), False)
+    w = cv2.VideoWriter(
+        str(video),
+        cv2.VideoWriter_fourcc(*"FFV1"),
+        seq.frame_rate,
+        (seq.camera.width, seq.camera.height),
+        False,
+    )
     assert w.isOpened()
     for f in seq.frames:
         w.write(cv2.imread(str(f.image), cv2.IMREAD_GRAYSCALE))
     w.release()
     out = tmp_path / "out"
-    assert run_cli("-q", "optimize", video, "--camera", cam, "--tag-size", seq.tags.default_size, "--out", out, "--no-progress", "--no-plots") == 0
+    assert (
+        run_cli(
+            "-q",
+            "optimize",
+            video,
+            "--camera",
+            cam,
+            "--tag-size",
+            seq.tags.default_size,
+            "--out",
+            out,
+            "--no-progress",
+            "--no-plots",
+        )
+        == 0
+    )
     same_tag_map(ref, out)
     report = json.loads((out / "report.json").read_text())
-    assert report["counts"]["frames"] == len(seq.frames) and report["timings"]["detection_source"] == "images"
+    assert (
+        report["counts"]["frames"] == len(seq.frames)
+        and report["timings"]["detection_source"] == "images"
+    )
 
 
 def test_images_need_a_camera_and_the_right_size(rendered, tmp_path, capsys):
@@ -112,7 +168,20 @@ def test_images_need_a_camera_and_the_right_size(rendered, tmp_path, capsys):
     for _ in range(3):
         w.write(np.zeros((240, 320), np.uint8))
     w.release()
-    assert run_cli("optimize", video, "--camera", cam, "--tag-size", 0.16, "--out", tmp_path / "o", "--no-progress") == 2
+    assert (
+        run_cli(
+            "optimize",
+            video,
+            "--camera",
+            cam,
+            "--tag-size",
+            0.16,
+            "--out",
+            tmp_path / "o",
+            "--no-progress",
+        )
+        == 2
+    )
     assert "frames are 320x240 but camera cam0 is calibrated for 640x480" in one_line_error(capsys)
 
 
@@ -125,17 +194,36 @@ def test_bag_of_images_is_detected_like_the_folder(rendered, tmp_path):
     ts = get_typestore(Stores.ROS1_NOETIC)
     bag = tmp_path / "images.bag"
     with Writer(bag) as w:
-        conn = w.add_connection("/cam0/image_raw/compressed", "sensor_msgs/msg/CompressedImage", typestore=ts)
+        conn = w.add_connection(
+            "/cam0/image_raw/compressed", "sensor_msgs/msg/CompressedImage", typestore=ts
+        )
         for f in seq.frames:
-            ns = int(round((1_700_000_000 + f.stamp) * 1e9))
+            ns = round((1_700_000_000 + f.stamp) * 1e9)
             hdr = ts.types["std_msgs/msg/Header"](
-                seq=f.index, stamp=ts.types["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9), frame_id="cam0"
+                seq=f.index,
+                stamp=ts.types["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9),
+                frame_id="cam0",
             )
             png = np.fromfile(f.image, dtype=np.uint8)
             msg = ts.types["sensor_msgs/msg/CompressedImage"](header=hdr, format="png", data=png)
             w.write(conn, ns, ts.serialize_ros1(msg, "sensor_msgs/msg/CompressedImage"))
     out = tmp_path / "out"
-    assert run_cli("-q", "optimize", bag, "--camera", cam, "--tag-size", seq.tags.default_size, "--out", out, "--no-progress", "--no-plots") == 0
+    assert (
+        run_cli(
+            "-q",
+            "optimize",
+            bag,
+            "--camera",
+            cam,
+            "--tag-size",
+            seq.tags.default_size,
+            "--out",
+            out,
+            "--no-progress",
+            "--no-plots",
+        )
+        == 0
+    )
     same_tag_map(ref, out)
 
 
@@ -147,8 +235,24 @@ def test_pytagmapper_table_is_mapped_with_a_small_reprojection_error(tmp_path):
     src = shared_data("pytagmapper_table")
     size = float((src / "tag_side_length.txt").read_text().split()[0])
     out = tmp_path / "table"
-    assert run_cli("-q", "optimize", src, "--camera", src / "camera_matrix.txt", "--family", "aruco_original",
-                   "--tag-size", size, "--out", out, "--no-progress", "--no-plots") == 0
+    assert (
+        run_cli(
+            "-q",
+            "optimize",
+            src,
+            "--camera",
+            src / "camera_matrix.txt",
+            "--family",
+            "aruco_original",
+            "--tag-size",
+            size,
+            "--out",
+            out,
+            "--no-progress",
+            "--no-plots",
+        )
+        == 0
+    )
     report = json.loads((out / "report.json").read_text())
     assert report["counts"]["tags"] == 11 and report["counts"]["frames_with_pose"] == 15
     # the upstream author's own detections: 41 in the 15 photos

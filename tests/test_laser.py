@@ -32,13 +32,19 @@ from tagslam.sim.scenario import load_scenario
 
 def test_a_beam_at_a_known_wall_reads_its_distance():
     wall = np.array([[[5.0, -5.0], [5.0, 5.0]]])  # x = 5, from y = -5 to 5
-    r = cast_rays(np.array([[1.0, 0.0]]), np.array([[0.0, math.pi / 4, math.pi / 2, math.pi]]), wall)
+    r = cast_rays(
+        np.array([[1.0, 0.0]]), np.array([[0.0, math.pi / 4, math.pi / 2, math.pi]]), wall
+    )
     assert r[0, 0] == pytest.approx(4.0, abs=1e-12)
     assert r[0, 1] == pytest.approx(4.0 * math.sqrt(2.0), abs=1e-12)
     assert np.isinf(r[0, 2]) and np.isinf(r[0, 3])  # parallel to the wall; away from it
     # Through the laser's mount (0.2 m ahead of the robot, turned 90 deg left), noise-free.
-    laser = LaserInfo(3, -0.5, 0.5, 0.05, 8.0, 0.0, 0.0, make_T(rot_z(math.pi / 2), [0.2, 0.0, 0.3]))
-    T_world_robot = make_T(rot_z(-math.pi / 2), [1.0, 0.0, 0.0])[None]  # facing -y: the laser faces +x
+    laser = LaserInfo(
+        3, -0.5, 0.5, 0.05, 8.0, 0.0, 0.0, make_T(rot_z(math.pi / 2), [0.2, 0.0, 0.3])
+    )
+    T_world_robot = make_T(rot_z(-math.pi / 2), [1.0, 0.0, 0.0])[
+        None
+    ]  # facing -y: the laser faces +x
     rng = np.random.default_rng(0)
     ranges = simulate_scans(T_world_robot, laser, wall, rng, rng)
     # Laser at (1, -0.2): beams at -0.5, 0, 0.5 rad from +x.
@@ -98,7 +104,9 @@ def test_map_yaml_without_resolution_or_readable_image_is_a_one_line_error(tmp_p
     assert "\n" not in msg and str(bad) in msg and "'resolution'" in msg
     no_image = tmp_path / "no_image.yaml"
     no_image.write_text(yaml.safe_dump({**meta, "image": "missing.pgm"}))
-    with pytest.raises(SequenceError, match=r"no_image\.yaml: 'image' 'missing\.pgm' cannot be read"):
+    with pytest.raises(
+        SequenceError, match=r"no_image\.yaml: 'image' 'missing\.pgm' cannot be read"
+    ):
         read_occupancy_map(no_image)
     (tmp_path / "junk.pgm").write_bytes(b"not an image")
     junk = tmp_path / "junk.yaml"
@@ -132,7 +140,9 @@ def test_nan_and_inf_ranges_are_counted_and_read_as_max_range(tmp_path):
 def corridor_pair(tmp_path_factory) -> tuple[Path, Path]:
     root = tmp_path_factory.mktemp("laser")
     plain = sim.simulate("corridor", root / "plain", seed=3, frames=120, detections_only=True)
-    laser = sim.simulate("corridor", root / "laser", seed=3, frames=120, detections_only=True, with_laser=True)
+    laser = sim.simulate(
+        "corridor", root / "laser", seed=3, frames=120, detections_only=True, with_laser=True
+    )
     return plain, laser
 
 
@@ -144,7 +154,11 @@ def test_the_laser_changes_no_other_output(corridor_pair):
         if name == "groundtruth/scenario.resolved.yaml":  # says with_laser: true
             continue
         assert (plain / name).read_bytes() == (laser / name).read_bytes(), name
-    extra = sorted(p.relative_to(laser).as_posix() for p in laser.rglob("*") if p.is_file() and not (plain / p.relative_to(laser)).exists())
+    extra = sorted(
+        p.relative_to(laser).as_posix()
+        for p in laser.rglob("*")
+        if p.is_file() and not (plain / p.relative_to(laser)).exists()
+    )
     assert extra == ["laser/laser.yaml", "laser/scans.csv", "map/map.pgm", "map/map.yaml"]
     resolved = yaml.safe_load((laser / "groundtruth" / "scenario.resolved.yaml").read_text())
     assert resolved["simulation"]["with_laser"] is True
@@ -173,7 +187,9 @@ def test_scans_see_the_corridor_walls(corridor_pair, tmp_path):
     assert grid.value_at(np.array([10.0, 0.0])) == FREE  # the corridor's centre
     assert grid.value_at(np.array([10.0, 2.0])) == UNKNOWN  # behind the wall
     # Truncating the run keeps the first scans.
-    short = sim.simulate("corridor", tmp_path / "short", seed=3, frames=60, detections_only=True, with_laser=True)
+    short = sim.simulate(
+        "corridor", tmp_path / "short", seed=3, frames=60, detections_only=True, with_laser=True
+    )
     first = read_scans(short / "laser" / "scans.csv", 8.0, 181)
     np.testing.assert_array_equal(first.ranges, scans.ranges[:60])
 

@@ -151,7 +151,9 @@ def test_imports_point_down_the_stages():
         if src is None or dst is None or not i.target.startswith("tagslam."):
             continue
         if STAGES.index(dst) > STAGES.index(src):
-            wrong.append(f"{MODULES[i.source].relative_to(PACKAGE.parent)}:{i.line} imports {i.target}")
+            wrong.append(
+                f"{MODULES[i.source].relative_to(PACKAGE.parent)}:{i.line} imports {i.target}"
+            )
     assert not wrong, "imports up the stages:\n" + "\n".join(wrong)
 
 
@@ -181,7 +183,9 @@ def long_functions(limit: int) -> list[str]:
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
                 n = (node.end_lineno or node.lineno) - node.lineno + 1
                 if n > limit:
-                    out.append(f"{path.relative_to(PACKAGE.parent)}:{node.lineno} {node.name} ({n} lines)")
+                    out.append(
+                        f"{path.relative_to(PACKAGE.parent)}:{node.lineno} {node.name} ({n} lines)"
+                    )
     return out
 
 

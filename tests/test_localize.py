@@ -7,8 +7,8 @@ import json
 
 import numpy as np
 import pytest
-from conftest import one_line_error, run_cli
 
+from conftest import one_line_error, run_cli
 from tagslam.core.config import load_config
 from tagslam.core.errors import ConfigError, ResultError
 from tagslam.core.geometry import make_T, rot_z
@@ -29,13 +29,33 @@ SECOND_RUN = {"trajectory": {"path": {"speed": 0.4, "waypoints": [[2.0, 0.2], [1
 def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("loc")
     mapping = simulate("corridor", root / "mapping", seed=1, frames=400, detections_only=True)
-    second = simulate("corridor", root / "second", seed=2, world_seed=1, frames=400, detections_only=True, overrides=SECOND_RUN)
+    second = simulate(
+        "corridor",
+        root / "second",
+        seed=2,
+        world_seed=1,
+        frames=400,
+        detections_only=True,
+        overrides=SECOND_RUN,
+    )
     m = optimize(read_sequence(mapping), load_config("corridor"), out=root / "map", plots=False)
-    return {"root": root, "mapping": mapping, "second": second, "map": root / "map" / "tags.yaml", "map_result": m}
+    return {
+        "root": root,
+        "mapping": mapping,
+        "second": second,
+        "map": root / "map" / "tags.yaml",
+        "map_result": m,
+    }
 
 
 def test_localize_recovers_a_second_run_against_the_first_runs_map(runs):
-    r = localize(read_sequence(runs["second"]), load_config("corridor"), runs["map"], out=runs["root"] / "loc", plots=False)
+    r = localize(
+        read_sequence(runs["second"]),
+        load_config("corridor"),
+        runs["map"],
+        out=runs["root"] / "loc",
+        plots=False,
+    )
     c, gt = r.report["counts"], r.report["groundtruth"]
     assert c["frames_with_pose"] == c["frames"] and c["frames_ok"] > 0.95 * c["frames"]
     # the map is good to ~0.5 cm and each frame sees 2-4 tags at 1.5 m: measured 1.1 cm
@@ -53,7 +73,9 @@ def test_localize_recovers_a_second_run_against_the_first_runs_map(runs):
 
 def test_one_world_seed_is_one_building(runs, tmp_path):
     def poses(seq):
-        return {t: e.T_world_tag for t, e in read_tags_yaml(seq / "groundtruth" / "tags.yaml").items()}
+        return {
+            t: e.T_world_tag for t, e in read_tags_yaml(seq / "groundtruth" / "tags.yaml").items()
+        }
 
     a, b = poses(runs["mapping"]), poses(runs["second"])
     assert a.keys() == b.keys() and all(np.array_equal(a[t], b[t]) for t in a)
@@ -71,12 +93,24 @@ def test_the_map_file_round_trips(runs):
     assert load_map(runs["map"].parent).keys() == tags.keys()  # a result folder works too
 
 
-def test_frames_without_map_tags_coast_on_odometry_and_new_tags_are_listed_and_placed(runs, tmp_path):
+def test_frames_without_map_tags_coast_on_odometry_and_new_tags_are_listed_and_placed(
+    runs, tmp_path
+):
     tags = load_map(runs["map"])
-    half = {t: e for t, e in tags.items() if e.T_world_tag[0, 3] < tags[min(tags)].T_world_tag[0, 3] + 6.0}
+    half = {
+        t: e
+        for t, e in tags.items()
+        if e.T_world_tag[0, 3] < tags[min(tags)].T_world_tag[0, 3] + 6.0
+    }
     write_tags_yaml(tmp_path / "half.yaml", half.values())
     cfg = load_config("corridor", ["localize.add_new_tags=true"])
-    r = localize(read_sequence(runs["second"]), cfg, tmp_path / "half.yaml", out=tmp_path / "loc", plots=False)
+    r = localize(
+        read_sequence(runs["second"]),
+        cfg,
+        tmp_path / "half.yaml",
+        out=tmp_path / "loc",
+        plots=False,
+    )
     c = r.report["counts"]
     assert c["frames_odometry_only"] > 20 and c["frames_with_pose"] == c["frames"]
     odo = [f for f, s in r.frame_status.items() if s == "odometry_only"]
@@ -93,9 +127,23 @@ def test_frames_without_map_tags_coast_on_odometry_and_new_tags_are_listed_and_p
 
 def test_the_cost_per_frame_stays_bounded(runs, tmp_path):
     # a detections-only run three times as long: the smoother's window must not grow with it
-    long = simulate("corridor", tmp_path / "long", seed=3, world_seed=1, detections_only=True,
-                    overrides={**SECOND_RUN, "max_frames": 2000, "trajectory": {"path": {
-                        "speed": 0.4, "waypoints": [[2.0, 0.2], [18.0, 0.2], [2.0, 0.2], [18.0, 0.2]]}}})
+    long = simulate(
+        "corridor",
+        tmp_path / "long",
+        seed=3,
+        world_seed=1,
+        detections_only=True,
+        overrides={
+            **SECOND_RUN,
+            "max_frames": 2000,
+            "trajectory": {
+                "path": {
+                    "speed": 0.4,
+                    "waypoints": [[2.0, 0.2], [18.0, 0.2], [2.0, 0.2], [18.0, 0.2]],
+                }
+            },
+        },
+    )
     r = localize(read_sequence(long), load_config("corridor"), runs["map"], plots=False)
     lag_frames = load_config("corridor").localize.lag_s * 10.0  # 10 Hz
     assert r.report["gate"]["window_max"] <= lag_frames + 2
@@ -116,7 +164,18 @@ def test_bad_maps_and_sequences_get_one_line_errors(runs, tmp_path, capsys):
         load_map(bad)
     other = [dataclasses.replace(e, tag_id=t + 1000) for t, e in load_map(runs["map"]).items()]
     write_tags_yaml(tmp_path / "other.yaml", other)
-    assert run_cli("localize", runs["second"], "--map", tmp_path / "other.yaml", "--out", tmp_path / "x", "--no-progress") == 2
+    assert (
+        run_cli(
+            "localize",
+            runs["second"],
+            "--map",
+            tmp_path / "other.yaml",
+            "--out",
+            tmp_path / "x",
+            "--no-progress",
+        )
+        == 2
+    )
     assert "share no id with the map" in one_line_error(capsys)
     assert not (tmp_path / "x").exists()
     with pytest.raises(ConfigError, match="localize.map_uncertainty"):
@@ -129,7 +188,8 @@ def test_bad_maps_and_sequences_get_one_line_errors(runs, tmp_path, capsys):
 def _map(n: int = 8) -> dict[int, TagEstimate]:
     C = np.diag([1e-6] * 3 + [1e-5] * 3)
     return {
-        i: TagEstimate(i, "tag36h11", 0.16, make_T(rot_z(0.1 * i), [0.6 * i, 1.5, 0.4]), C, 10) for i in range(n)
+        i: TagEstimate(i, "tag36h11", 0.16, make_T(rot_z(0.1 * i), [0.6 * i, 1.5, 0.4]), C, 10)
+        for i in range(n)
     }
 
 
@@ -137,7 +197,10 @@ def test_merge_maps_aligns_on_shared_tags_and_fuses_them():
     truth = _map()
     T_second_first = make_T(rot_z(0.7), [3.0, -2.0, 0.1])  # the second map has its own frame
     first = {i: truth[i] for i in range(5)}
-    second = {i: dataclasses.replace(truth[i], T_world_tag=T_second_first @ truth[i].T_world_tag) for i in range(3, 8)}
+    second = {
+        i: dataclasses.replace(truth[i], T_world_tag=T_second_first @ truth[i].T_world_tag)
+        for i in range(3, 8)
+    }
     m = merge_maps(first, second)
     assert m.shared == [3, 4] and m.added == [5, 6, 7] and not m.conflicting
     assert np.allclose(m.T_first_second, np.linalg.inv(T_second_first), atol=1e-9)
@@ -151,7 +214,9 @@ def test_a_shared_tag_that_moved_between_runs_is_reported_and_left_out_of_the_fi
     truth = _map()
     first = {i: truth[i] for i in range(6)}
     second = {i: truth[i] for i in range(2, 8)}
-    second[4] = dataclasses.replace(second[4], T_world_tag=make_T(np.eye(3), [0.3, 0, 0]) @ second[4].T_world_tag)
+    second[4] = dataclasses.replace(
+        second[4], T_world_tag=make_T(np.eye(3), [0.3, 0, 0]) @ second[4].T_world_tag
+    )
     m = merge_maps(first, second)
     assert m.conflicting == [4] and m.residual_m[4] > 0.25
     assert np.allclose(m.tags[4].T_world_tag, first[4].T_world_tag)  # the first map's kept
@@ -164,19 +229,35 @@ def test_merge_maps_cli_writes_tags_and_report(tmp_path, capsys):
     truth = _map()
     write_tags_yaml(tmp_path / "a.yaml", [truth[i] for i in range(5)])
     write_tags_yaml(tmp_path / "b.yaml", [truth[i] for i in range(3, 8)])
-    assert run_cli("merge-maps", tmp_path / "a.yaml", tmp_path / "b.yaml", "--out", tmp_path / "m") == 0
+    assert (
+        run_cli("merge-maps", tmp_path / "a.yaml", tmp_path / "b.yaml", "--out", tmp_path / "m")
+        == 0
+    )
     assert set(read_tags_yaml(tmp_path / "m" / "tags.yaml")) == set(range(8))
     rep = json.loads((tmp_path / "m" / "merge.json").read_text())
     assert rep["steps"][0]["shared_tags"] == [3, 4]
-    assert run_cli("merge-maps", tmp_path / "a.yaml", tmp_path / "missing.yaml", "--out", tmp_path / "n") == 2
+    assert (
+        run_cli(
+            "merge-maps", tmp_path / "a.yaml", tmp_path / "missing.yaml", "--out", tmp_path / "n"
+        )
+        == 2
+    )
     assert "missing.yaml" in one_line_error(capsys)
 
 
 def test_without_odometry_a_frame_past_the_map_is_lost_not_unlocalized(runs, tmp_path):
     tags = load_map(runs["map"])
-    half = {t: e for t, e in tags.items() if e.T_world_tag[0, 3] < tags[min(tags)].T_world_tag[0, 3] + 6.0}
+    half = {
+        t: e
+        for t, e in tags.items()
+        if e.T_world_tag[0, 3] < tags[min(tags)].T_world_tag[0, 3] + 6.0
+    }
     write_tags_yaml(tmp_path / "half.yaml", half.values())
-    r = localize(read_sequence(runs["second"]), load_config("corridor", ["odometry.use=false"]), tmp_path / "half.yaml")
+    r = localize(
+        read_sequence(runs["second"]),
+        load_config("corridor", ["odometry.use=false"]),
+        tmp_path / "half.yaml",
+    )
     c = r.report["counts"]
     assert c["frames_lost"] > 20 and c["frames_odometry_only"] == 0
     first = min(f for f, s in r.frame_status.items() if s == "ok")

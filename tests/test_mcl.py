@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from conftest import one_line_error, run_cli
 
+from conftest import one_line_error, run_cli
 from tagslam.core.errors import ConfigError
 from tagslam.eval.evaluate import load_result
 from tagslam.io.formats import read_csv, read_tum
@@ -31,12 +31,25 @@ from tagslam.sim import simulate as sim
 @pytest.fixture(scope="module")
 def short_corridor(tmp_path_factory) -> Path:
     """The corridor's first 25 s: 7 m driven along x from x = 2 m, the end walls out of range."""
-    return sim.simulate("corridor", tmp_path_factory.mktemp("mcl") / "short", seed=1, frames=250, detections_only=True, with_laser=True)
+    return sim.simulate(
+        "corridor",
+        tmp_path_factory.mktemp("mcl") / "short",
+        seed=1,
+        frames=250,
+        detections_only=True,
+        with_laser=True,
+    )
 
 
 @pytest.fixture(scope="module")
 def full_corridor(tmp_path_factory) -> Path:
-    return sim.simulate("corridor", tmp_path_factory.mktemp("mcl") / "full", seed=1, detections_only=True, with_laser=True)
+    return sim.simulate(
+        "corridor",
+        tmp_path_factory.mktemp("mcl") / "full",
+        seed=1,
+        detections_only=True,
+        with_laser=True,
+    )
 
 
 def _errors(seq: Path, res) -> tuple[np.ndarray, np.ndarray]:
@@ -84,7 +97,10 @@ def test_dead_start_recovers_by_random_particles(full_corridor):
     assert not r["initial_pose"]["known_start"] and r["recovery_enabled"]
     rec = r["recoveries"]
     assert rec and r["counts"]["recoveries"] == len(rec)
-    assert all(isinstance(x["frame"], int) and x["injected"] > 0 and x["cause"] == "likelihood_drop" for x in rec)
+    assert all(
+        isinstance(x["frame"], int) and x["injected"] > 0 and x["cause"] == "likelihood_drop"
+        for x in rec
+    )
     e, eyaw = _errors(full_corridor, res)
     first = int(np.searchsorted(res.stamps, rec[0]["stamp"]))
     assert abs(math.degrees(eyaw[first - 1])) > 150  # dead until the first recovery
@@ -103,7 +119,9 @@ def test_same_seed_same_result_and_nan_ranges_are_counted(short_corridor, tmp_pa
     cfg = mcl_config({"max_particles": 500})
     a = run_mcl(short_corridor, tmp_path / "a", cfg, seed=4, plots=False)
     b = run_mcl(short_corridor, tmp_path / "b", cfg, seed=4, plots=False)
-    assert (tmp_path / "a" / "trajectory.tum").read_bytes() == (tmp_path / "b" / "trajectory.tum").read_bytes()
+    assert (tmp_path / "a" / "trajectory.tum").read_bytes() == (
+        tmp_path / "b" / "trajectory.tum"
+    ).read_bytes()
     c = run_mcl(short_corridor, None, cfg, seed=5)
     assert not np.array_equal(a.T_world_robot, c.T_world_robot)
     # NaN and inf ranges are read as max range and counted.
@@ -142,9 +160,19 @@ def test_bad_inputs_are_one_line_errors(short_corridor, tmp_path, capsys):
     assert run_cli("baseline", "mcl", short_corridor, "--out", tmp_path / "o3", "--map", bad) == 2
     err = one_line_error(capsys)
     assert str(bad) in err and "'resolution'" in err
-    assert run_cli("baseline", "mcl", short_corridor, "--out", tmp_path / "o4", "--set", "max_particle=10") == 2
+    assert (
+        run_cli(
+            "baseline", "mcl", short_corridor, "--out", tmp_path / "o4", "--set", "max_particle=10"
+        )
+        == 2
+    )
     assert "mcl.max_particle: unknown key" in one_line_error(capsys)
-    assert run_cli("baseline", "mcl", short_corridor, "--out", tmp_path / "o5", "--initial-pose", "1,2") == 2
+    assert (
+        run_cli(
+            "baseline", "mcl", short_corridor, "--out", tmp_path / "o5", "--initial-pose", "1,2"
+        )
+        == 2
+    )
     assert "--initial-pose" in one_line_error(capsys)
     with pytest.raises(ConfigError, match=r"mcl\.max_particles: must be at least min_particles"):
         mcl_config({"max_particles": 50})
@@ -153,9 +181,35 @@ def test_bad_inputs_are_one_line_errors(short_corridor, tmp_path, capsys):
 
 def test_tagslam_evaluate_and_compare_take_an_mcl_result(tmp_path, capsys):
     seq = tmp_path / "corridor"
-    assert run_cli("simulate", "corridor", "--out", seq, "--frames", 120, "--detections-only", "--with-laser", "--no-progress") == 0
+    assert (
+        run_cli(
+            "simulate",
+            "corridor",
+            "--out",
+            seq,
+            "--frames",
+            120,
+            "--detections-only",
+            "--with-laser",
+            "--no-progress",
+        )
+        == 0
+    )
     out = tmp_path / "corridor-mcl"
-    assert run_cli("baseline", "mcl", seq, "--out", out, "--set", "max_particles=1000", "--no-plots", "--no-progress") == 0
+    assert (
+        run_cli(
+            "baseline",
+            "mcl",
+            seq,
+            "--out",
+            out,
+            "--set",
+            "max_particles=1000",
+            "--no-plots",
+            "--no-progress",
+        )
+        == 0
+    )
     assert "mcl on corridor" in capsys.readouterr().out
     report = json.loads((out / "report.json").read_text())
     assert report["method"] == report["backend"] == "mcl" and report["map_frame"] == "given_map"
@@ -171,7 +225,22 @@ def test_tagslam_evaluate_and_compare_take_an_mcl_result(tmp_path, capsys):
     assert ev["ate"]["rmse_m"] < 0.3
     # compare: same sequence (the frames' digest), names kept apart by folder.
     other = tmp_path / "corridor-mcl-seed2"
-    assert run_cli("baseline", "mcl", seq, "--out", other, "--seed", 2, "--set", "max_particles=1000", "--no-plots", "--no-progress") == 0
+    assert (
+        run_cli(
+            "baseline",
+            "mcl",
+            seq,
+            "--out",
+            other,
+            "--seed",
+            2,
+            "--set",
+            "max_particles=1000",
+            "--no-plots",
+            "--no-progress",
+        )
+        == 0
+    )
     capsys.readouterr()
     assert run_cli("compare", out, other, "--out", tmp_path / "cmp") == 0
     assert "| mcl (corridor-mcl) |" in capsys.readouterr().out
@@ -187,7 +256,9 @@ def test_resampling_primitives():
     idx = systematic_indices(np.array([0.5, 0.25, 0.25, 0.0]), 1000, rng)
     np.testing.assert_array_equal(np.bincount(idx, minlength=4), [500, 250, 250, 0])
     # Two blobs 3 m apart: two clusters; the estimate is the heavier's mean.
-    poses = np.concatenate([np.zeros((30, 3)), np.tile([3.0, 0.0, 0.5], (10, 1))]) + rng.normal(0, 0.02, (40, 3))
+    poses = np.concatenate([np.zeros((30, 3)), np.tile([3.0, 0.0, 0.5], (10, 1))]) + rng.normal(
+        0, 0.02, (40, 3)
+    )
     assert len(np.unique(cluster_labels(bin_codes(poses, cfg)))) == 2
     pf = ParticleFilter.__new__(ParticleFilter)
     pf.cfg, pf.poses = cfg, poses

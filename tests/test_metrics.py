@@ -29,7 +29,7 @@ def test_straight_line_trajectory_aligns(rng):
     T_true = np.array([make_T(np.eye(3), [0.1 * k, 0, 0]) for k in range(50)])
     G = se3_exp(rng.normal(size=6))
     T_est = np.einsum("ij,njk->nik", G, T_true)
-    stats, A = ate(stamps, T_est, stamps, T_true)
+    stats, _A = ate(stamps, T_est, stamps, T_true)
     assert stats["rmse_m"] < 1e-9 and stats["alignment"] == "se3_trajectory"
     stats, _ = ate(stamps, T_est, stamps, T_true, np.linalg.inv(G))
     assert stats["rmse_m"] < 1e-9 and stats["alignment"] == "se3_tag_corners"
@@ -63,7 +63,12 @@ def test_checkpoints_every_metre():
 
 
 def test_no_shared_stamps_gives_no_number():
-    stats, _ = ate(np.array([100.0, 101.0, 102.0]), np.array([np.eye(4)] * 3), np.arange(3.0), np.array([np.eye(4)] * 3))
+    stats, _ = ate(
+        np.array([100.0, 101.0, 102.0]),
+        np.array([np.eye(4)] * 3),
+        np.arange(3.0),
+        np.array([np.eye(4)] * 3),
+    )
     assert stats["rmse_m"] is None and stats["poses"] == 0
 
 
@@ -79,7 +84,9 @@ def straight(n=41, step=0.25):
 
 def test_rigidly_transformed_trajectory_has_zero_ate_after_se3_and_not_without(rng):
     stamps = np.arange(60) * 0.1
-    T_true = np.array([make_T(rot_z(0.05 * k), [np.cos(0.1 * k), np.sin(0.1 * k), 0]) for k in range(60)])
+    T_true = np.array(
+        [make_T(rot_z(0.05 * k), [np.cos(0.1 * k), np.sin(0.1 * k), 0]) for k in range(60)]
+    )
     G = se3_exp(np.array([0.1, -0.2, 0.3, 1.0, 2.0, -0.5]))
     T_est = np.einsum("ij,njk->nik", G, T_true)
     aligned, _ = ate(stamps, T_est, stamps, T_true)

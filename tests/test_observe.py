@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import shared_data
 
+from conftest import shared_data
 from tagslam.core import geometry as g
 from tagslam.core.camera import CameraModel
 from tagslam.core.config import ObservationConfig
@@ -322,11 +322,22 @@ def test_rig_each_detection_is_observed_with_its_own_camera(camera):
     import dataclasses
 
     fisheye = CameraModel(
-        name="cam1", width=800, height=600, fx=300.0, fy=300.0, cx=400.0, cy=300.0,
-        distortion=(0.01, -0.005, 0.001, 0.0), distortion_model="equidistant",
-        T_robot_cam=g.make_T(g.rpy_to_R(-np.pi / 2, 0.0, np.pi / 2), [-0.2, 0.05, 0.4]),  # looking back
+        name="cam1",
+        width=800,
+        height=600,
+        fx=300.0,
+        fy=300.0,
+        cx=400.0,
+        cy=300.0,
+        distortion=(0.01, -0.005, 0.001, 0.0),
+        distortion_model="equidistant",
+        T_robot_cam=g.make_T(
+            g.rpy_to_R(-np.pi / 2, 0.0, np.pi / 2), [-0.2, 0.05, 0.4]
+        ),  # looking back
     )
-    T_robot_tag = g.make_T(g.rpy_to_R(np.pi / 2, 0.0, -np.pi / 2), [1.5, 0.1, 0.5])  # ahead, facing back
+    T_robot_tag = g.make_T(
+        g.rpy_to_R(np.pi / 2, 0.0, -np.pi / 2), [1.5, 0.1, 0.5]
+    )  # ahead, facing back
     T_robot_tag_b = g.make_T(g.rpy_to_R(np.pi / 2, 0.0, np.pi / 2), [-1.5, -0.1, 0.5])  # behind
     dets = []
     for cam, T_rt in ((camera, T_robot_tag), (fisheye, T_robot_tag_b)):
@@ -334,8 +345,15 @@ def test_rig_each_detection_is_observed_with_its_own_camera(camera):
         uv, ok = cam.project(tag_corners(TAG_SIZE) @ T_ct[:3, :3].T + T_ct[:3, 3])
         assert ok.all() and cam.in_image(uv).all()
         dets.append(Detection(0, 5 if cam is camera else 6, uv, cam.name))
-    seq = Sequence(Path("."), "rig", camera, TagSpec("tag36h11", TAG_SIZE), (FrameInfo(0, 0.0),), 10.0,
-                   cameras=(camera, fisheye))
+    seq = Sequence(
+        Path("."),
+        "rig",
+        camera,
+        TagSpec("tag36h11", TAG_SIZE),
+        (FrameInfo(0, 0.0),),
+        10.0,
+        cameras=(camera, fisheye),
+    )
     obs = {o.tag_id: o for o in make_observations({0: dets}, seq, CFG_NO_FLOOR).observations[0]}
     assert obs[5].camera == "cam0" and obs[6].camera == "cam1"
     assert np.abs(g.local(T_robot_tag, obs[5].T_robot_tag)).max() < 1e-6
@@ -347,9 +365,21 @@ def test_rig_each_detection_is_observed_with_its_own_camera(camera):
 def test_rig_sequence_folder_round_trip(tmp_path, camera):
     from tagslam.io.sequence import read_sequence, write_frames_csv, write_sequence_yaml
 
-    cam1 = CameraModel("cam1", 800, 600, 300.0, 300.0, 400.0, 300.0, (0.01, 0.0, 0.0, 0.0),
-                       T_robot_cam=np.eye(4), distortion_model="equidistant")
-    write_sequence_yaml(tmp_path / "sequence.yaml", "rig", (camera, cam1), TagSpec("tag36h11", 0.1), 10.0)
+    cam1 = CameraModel(
+        "cam1",
+        800,
+        600,
+        300.0,
+        300.0,
+        400.0,
+        300.0,
+        (0.01, 0.0, 0.0, 0.0),
+        T_robot_cam=np.eye(4),
+        distortion_model="equidistant",
+    )
+    write_sequence_yaml(
+        tmp_path / "sequence.yaml", "rig", (camera, cam1), TagSpec("tag36h11", 0.1), 10.0
+    )
     write_frames_csv(tmp_path / "frames.csv", [FrameInfo(0, 0.0)], tmp_path)
     seq = read_sequence(tmp_path)
     assert [c.name for c in seq.cameras] == ["cam0", "cam1"]

@@ -15,7 +15,9 @@ from tagslam.pipeline.optimize import optimize
 def corridor(tmp_path_factory):
     from tagslam.sim.simulate import simulate
 
-    return read_sequence(simulate("corridor", tmp_path_factory.mktemp("c") / "corridor", seed=1, frames=160))
+    return read_sequence(
+        simulate("corridor", tmp_path_factory.mktemp("c") / "corridor", seed=1, frames=160)
+    )
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +54,7 @@ def test_written_files_read_back(results):
     for tid, t in tags.items():
         assert np.allclose(t.T_world_tag, r.estimates.tags[tid].T_world_tag, atol=1e-8)
         assert t.covariance is not None and np.all(np.linalg.eigvalsh(t.covariance) > 0)
-    st, T = read_tum(r.out / "trajectory.tum")
+    st, _T = read_tum(r.out / "trajectory.tum")
     assert len(st) == r.report["counts"]["frames_with_pose"]
 
 

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from tagslam.core.camera import CameraModel
-from tagslam.detection.aruco import aruco_dictionary
 from tagslam.core.geometry import inv_T, make_T, rot_x, rot_y
+from tagslam.detection.aruco import aruco_dictionary
 from tagslam.sim.render import MarkerRenderer, RenderOptions
 from tagslam.sim.scenario import load_scenario
 from tagslam.sim.trajectory import handheld_trajectory, path_trajectory
@@ -51,7 +51,11 @@ def scenario_frames(name: str, frames: list[int], seed: int = 1):
         keep = unoccluded[k]
         T_cam_tag = inv_T(T_world_cam[k]) @ world.T_world_tag[keep]
         img = renderer.render(
-            world.tag_ids[keep], world.sizes[keep], T_cam_tag, float(traj.stamps[f]), np.random.default_rng(f)
+            world.tag_ids[keep],
+            world.sizes[keep],
+            T_cam_tag,
+            float(traj.stamps[f]),
+            np.random.default_rng(f),
         )
         exact = {int(world.tag_ids[j]): uv[k, j] for j in np.nonzero(visible[k])[0]}
         out.append((img, exact))
@@ -82,7 +86,9 @@ def test_detected_corners_match_the_projection_in_opencv_order(name, frames):
             truth = exact[int(tag_id)]
             dist = np.linalg.norm(c[:, None, :] - truth[None, :, :], axis=2)
             # Same order: each detected corner is nearest to the projected corner of its index.
-            assert np.array_equal(dist.argmin(axis=1), np.arange(4)), f"tag {tag_id}: corner order differs"
+            assert np.array_equal(dist.argmin(axis=1), np.arange(4)), (
+                f"tag {tag_id}: corner order differs"
+            )
             errors.extend(np.diag(dist))
             found += 1
         assert found >= 0.8 * len(exact)
@@ -105,7 +111,10 @@ def test_edges_land_at_subpixel_positions():
         refl = r.render_reflectance(np.array([0]), np.array([size]), T[None])
         row = refl[236:243].mean(axis=0)
         u_edge = PINHOLE.fx * (dx - size / 2) / z + PINHOLE.cx  # left edge of the black square
-        a, b = int(np.floor(u_edge)) - 4, int(np.floor(u_edge)) + 3  # pixels a..b-1 (quiet zone | black)
+        a, b = (
+            int(np.floor(u_edge)) - 4,
+            int(np.floor(u_edge)) + 3,
+        )  # pixels a..b-1 (quiet zone | black)
         covered = ((CLEAN.white - row[a:b]) / (CLEAN.white - CLEAN.black)).sum()
         assert abs((b - 0.5) - covered - u_edge) < 0.05
 
@@ -116,7 +125,9 @@ def test_same_generator_same_image_and_noise_statistics():
     r = MarkerRenderer(PINHOLE, "tag36h11", opts, seed=4)
     args = (np.array([7]), np.array([0.16]), T[None], 3.0)
     a = r.render(*args, rng=np.random.default_rng(1))
-    b = MarkerRenderer(PINHOLE, "tag36h11", opts, seed=4).render(*args, rng=np.random.default_rng(1))
+    b = MarkerRenderer(PINHOLE, "tag36h11", opts, seed=4).render(
+        *args, rng=np.random.default_rng(1)
+    )
     c = r.render(*args, rng=np.random.default_rng(2))
     clean = r.render(*args, rng=None)
     assert np.array_equal(a, b)
@@ -158,9 +169,13 @@ def test_quiet_zone_and_marker_bitmap():
 
 def test_jpeg_and_png_encoding():
     T = make_T(FACING, [0.0, 0.0, 1.0])
-    img = MarkerRenderer(PINHOLE, "tag36h11", RenderOptions(), seed=0).render(np.array([1]), np.array([0.16]), T[None])
+    img = MarkerRenderer(PINHOLE, "tag36h11", RenderOptions(), seed=0).render(
+        np.array([1]), np.array([0.16]), T[None]
+    )
     png, ext = MarkerRenderer(PINHOLE, "tag36h11", RenderOptions(), seed=0).encode(img)
-    assert ext == ".png" and np.array_equal(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE), img)
+    assert ext == ".png" and np.array_equal(
+        cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE), img
+    )
     jr = MarkerRenderer(PINHOLE, "tag36h11", RenderOptions(jpeg_quality=90), seed=0)
     jpg, ext = jr.encode(img)
     assert ext == ".jpg" == jr.extension

@@ -38,13 +38,25 @@ R_ROBOT_CAM = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])
 def camera(model: str = "radtan") -> CameraModel:
     dist = (0.05, -0.1, 0.001, -0.001, 0.0) if model == "radtan" else (0.02, -0.01, 0.003, -0.001)
     return CameraModel(
-        "cam0", 640, 480, 500.0, 505.0, 321.0, 238.0, dist, make_T(R_ROBOT_CAM, [0.05, 0.1, 0.4]), model
+        "cam0",
+        640,
+        480,
+        500.0,
+        505.0,
+        321.0,
+        238.0,
+        dist,
+        make_T(R_ROBOT_CAM, [0.05, 0.1, 0.4]),
+        model,
     )
 
 
 def wall_world(n_tags: int = 6, n_frames: int = 30):
     tags = {i + 3: make_T(R_WALL, [0.5 * i, 1.5, 0.4 + 0.1 * (i % 2)]) for i in range(n_tags)}
-    traj = {f: make_T(rot_z(0.05 * np.sin(f)), [0.1 * f, 0.02 * np.cos(f), 0.0]) for f in range(n_frames)}
+    traj = {
+        f: make_T(rot_z(0.05 * np.sin(f)), [0.1 * f, 0.02 * np.cos(f), 0.0])
+        for f in range(n_frames)
+    }
     return tags, traj
 
 
@@ -60,8 +72,12 @@ def observe(tags, traj, cam: CameraModel, sigma_px: float, seed: int = 0) -> lis
             uv, front = cam.project(p)
             if not front.all() or not cam.in_image(uv, 5.0).all():
                 continue
-            o = observe_detection(Detection(f, tid, uv + rng.normal(size=uv.shape) * sigma_px, "cam0"), cam, SIZE,
-                                  cfg.observation)
+            o = observe_detection(
+                Detection(f, tid, uv + rng.normal(size=uv.shape) * sigma_px, "cam0"),
+                cam,
+                SIZE,
+                cfg.observation,
+            )
             if not isinstance(o, str):
                 obs.append(o)
         frames.append(FrameInput(f, 0.1 * f, tuple(obs), None))
@@ -87,9 +103,13 @@ def test_jacobians_match_numeric_differences_of_gtsam_retract(model):
     T_wr = np.array([traj[f] @ se3_exp(rng.normal(size=6) * 0.02) for f in (0, 1, 2)])
     T_wt = np.array([tags[t] for t in (3, 4, 5)])
     cs = CornerSet(
-        x_keys=np.arange(3), l_keys=np.arange(3), camera_index=np.zeros(3, dtype=np.int64),
-        points_tag=np.repeat(tag_corners(SIZE)[None], 3, axis=0), corners_px=np.zeros((3, 4, 2)),
-        cameras=[cam], T_cam_robot=inv_T(cam.T_robot_cam)[None],
+        x_keys=np.arange(3),
+        l_keys=np.arange(3),
+        camera_index=np.zeros(3, dtype=np.int64),
+        points_tag=np.repeat(tag_corners(SIZE)[None], 3, axis=0),
+        corners_px=np.zeros((3, 4, 2)),
+        cameras=[cam],
+        T_cam_robot=inv_T(cam.T_robot_cam)[None],
     )
     r, valid, A_x, A_l = corner_residuals(cs, T_wr, T_wt)
     assert valid.all() and np.isfinite(r).all()
@@ -103,7 +123,9 @@ def test_jacobians_match_numeric_differences_of_gtsam_retract(model):
             Tm = np.array([gtsam.Pose3(t).retract(-d).matrix() for t in T])
             args_p = (Tp, T_wt) if which == "x" else (T_wr, Tp)
             args_m = (Tm, T_wt) if which == "x" else (T_wr, Tm)
-            num[:, :, j] = (corner_residuals(cs, *args_p, False)[0] - corner_residuals(cs, *args_m, False)[0]) / (2 * eps)
+            num[:, :, j] = (
+                corner_residuals(cs, *args_p, False)[0] - corner_residuals(cs, *args_m, False)[0]
+            ) / (2 * eps)
         assert np.abs(A - num).max() < 1e-4 * max(1.0, np.abs(num).max()), which
 
 
@@ -166,8 +188,12 @@ def test_noise_free_corners_converge_to_the_truth_from_a_perturbed_start(model):
         sym = gtsam.Symbol(key)
         T = T0 @ (traj if chr(sym.chr()) == "x" else tags)[sym.index()]
         truth[key] = T
-        kick = np.concatenate([rng.normal(size=3) * 0.01, rng.normal(size=3) * 0.01])  # ~0.6 deg, 1 cm
-        start.insert(key, gtsam.Pose3(T @ (se3_exp(kick) if key != gtsam.symbol("l", anchor) else np.eye(4))))
+        kick = np.concatenate(
+            [rng.normal(size=3) * 0.01, rng.normal(size=3) * 0.01]
+        )  # ~0.6 deg, 1 cm
+        start.insert(
+            key, gtsam.Pose3(T @ (se3_exp(kick) if key != gtsam.symbol("l", anchor) else np.eye(4)))
+        )
     obs = [o for fi in frames for o in fi.observations]
     res = refine_with_corners(b._graph, start, obs, {"cam0": cam}, cfg)
     assert res.info["converged"] and res.info["corner_rms_px_after"] < 1e-6
@@ -209,7 +235,10 @@ def test_observations_without_corners_keep_their_pose_factor():
     # the kept graph is the priors, odometry (none here) and those pose factors
     assert kept.size() == b._graph.size() - len(cs)
     res = refine_with_corners(b._graph, b._initial, stripped, {"cam0": cam}, cfg)
-    assert res.info["pose_factors_kept"] == n_frame4 and res.info["cost_after"] <= res.info["cost_before"]
+    assert (
+        res.info["pose_factors_kept"] == n_frame4
+        and res.info["cost_after"] <= res.info["cost_before"]
+    )
 
 
 def test_marginals_of_a_gaussian_graph_are_the_inverse_hessian_blocks():
@@ -219,8 +248,14 @@ def test_marginals_of_a_gaussian_graph_are_the_inverse_hessian_blocks():
     g = gtsam.GaussianFactorGraph()
     unit = gtsam.noiseModel.Unit.Create(8)
     for _ in range(3):
-        g.push_back(gtsam.JacobianFactor(k1, rng.normal(size=(8, 6)), k2, rng.normal(size=(8, 6)), rng.normal(size=8), unit))
-    g.push_back(gtsam.JacobianFactor(k2, 10.0 * np.eye(6), np.zeros(6), gtsam.noiseModel.Unit.Create(6)))
+        g.push_back(
+            gtsam.JacobianFactor(
+                k1, rng.normal(size=(8, 6)), k2, rng.normal(size=(8, 6)), rng.normal(size=8), unit
+            )
+        )
+    g.push_back(
+        gtsam.JacobianFactor(k2, 10.0 * np.eye(6), np.zeros(6), gtsam.noiseModel.Unit.Create(6))
+    )
     values = gtsam.Values()
     values.insert(k1, gtsam.Pose3())
     values.insert(k2, gtsam.Pose3())
@@ -282,7 +317,9 @@ def test_the_room_that_settled_a_tag_in_its_mirror_now_maps_right(tmp_path):
     from tagslam.pipeline.optimize import optimize
     from tagslam.sim.simulate import simulate
 
-    seq = read_sequence(simulate("room", tmp_path / "room", seed=7, frames=600, detections_only=True))
+    seq = read_sequence(
+        simulate("room", tmp_path / "room", seed=7, frames=600, detections_only=True)
+    )
     r = optimize(seq, load_config("default"))
     tm = r.report["groundtruth"]["tag_map"]
     assert tm["rotation_max_deg"] < 3.0 and r.report["groundtruth"]["tag_nees"]["mean"] < 12.0

@@ -25,7 +25,11 @@ from tagslam.sim.world import build_world
 
 
 def files_of(root: Path) -> dict[str, bytes]:
-    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        p.relative_to(root).as_posix(): p.read_bytes()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 def counts_per_frame(root: Path) -> np.ndarray:
@@ -37,7 +41,9 @@ def counts_per_frame(root: Path) -> np.ndarray:
 @pytest.fixture(scope="module")
 def corridor(tmp_path_factory) -> Path:
     """The whole default corridor, detections only (fast)."""
-    return sim.simulate("corridor", tmp_path_factory.mktemp("sim") / "corridor", detections_only=True)
+    return sim.simulate(
+        "corridor", tmp_path_factory.mktemp("sim") / "corridor", detections_only=True
+    )
 
 
 def test_scenarios_are_listed_and_unknown_names_rejected():
@@ -60,7 +66,13 @@ def test_corridor_folder_reads_back_as_a_sequence(corridor):
     assert cam.T_robot_cam[2, 3] == pytest.approx(0.4)
     z_robot = cam.T_robot_cam[:3, 2]
     assert np.degrees(np.arctan2(z_robot[1], z_robot[0])) == pytest.approx(70.0)
-    for name in ("trajectory.tum", "tags.yaml", "corners.csv", "stops.csv", "scenario.resolved.yaml"):
+    for name in (
+        "trajectory.tum",
+        "tags.yaml",
+        "corners.csv",
+        "stops.csv",
+        "scenario.resolved.yaml",
+    ):
         assert (corridor / "groundtruth" / name).is_file()
 
 
@@ -69,7 +81,9 @@ def test_corridor_world_and_route(corridor):
     ids = sorted(tags)
     assert ids == list(range(len(ids))) and len(ids) >= 25
     xs = [tags[i].T_world_tag[0, 3] for i in ids]
-    assert np.all(np.diff(xs) > 0.5) and xs[0] >= 0.0 and xs[-1] <= 20.0  # ids in order along the wall
+    assert (
+        np.all(np.diff(xs) > 0.5) and xs[0] >= 0.0 and xs[-1] <= 20.0
+    )  # ids in order along the wall
     for t in tags.values():
         assert t.T_world_tag[1, 3] == pytest.approx(1.5)
         assert np.allclose(t.T_world_tag[:3, 2], [0, -1, 0], atol=1e-9)  # facing into the corridor
@@ -126,7 +140,9 @@ def test_room_is_handheld_without_odometry(tmp_path):
     assert counts_per_frame(out).min() >= 2
     # Larger tags on one wall: per-tag sizes in sequence.yaml and tags.yaml agree.
     tags = read_tags_yaml(out / "groundtruth" / "tags.yaml")
-    assert seq.tags.sizes and all(seq.tags.size_of(i) == pytest.approx(t.size) for i, t in tags.items())
+    assert seq.tags.sizes and all(
+        seq.tags.size_of(i) == pytest.approx(t.size) for i, t in tags.items()
+    )
     assert min(tags) == 100
 
 
@@ -164,7 +180,11 @@ def test_motion_model_noise_matches_its_alphas():
 
 def test_detections_are_the_projection_of_the_ground_truth(tmp_path):
     exact = sim.simulate(
-        "corridor", tmp_path / "exact", frames=80, detections_only=True, overrides={"detections": {"pixel_sigma": 0.0}}
+        "corridor",
+        tmp_path / "exact",
+        frames=80,
+        detections_only=True,
+        overrides={"detections": {"pixel_sigma": 0.0}},
     )
     noisy = sim.simulate("corridor", tmp_path / "noisy", frames=80, detections_only=True)
     seq = read_sequence(exact)
@@ -173,7 +193,9 @@ def test_detections_are_the_projection_of_the_ground_truth(tmp_path):
     _, T_world_robot = read_tum(exact / "groundtruth" / "trajectory.tum")
     det_exact = read_detections_csv(exact / "detections.csv")
     det_noisy = read_detections_csv(noisy / "detections.csv")
-    assert (exact / "detections.csv").read_bytes() == (exact / "groundtruth" / "corners.csv").read_bytes()
+    assert (exact / "detections.csv").read_bytes() == (
+        exact / "groundtruth" / "corners.csv"
+    ).read_bytes()
     residuals = []
     for f, dets in det_exact.items():
         T_cam_world = inv_T(T_world_robot[f] @ cam.T_robot_cam)
@@ -247,7 +269,9 @@ def test_images_mode_writes_images_that_match_frames_csv(tmp_path):
     assert seq.has_images and seq.detections_file is None
     assert [f.image.name for f in seq.frames] == ["000000.jpg", "000001.jpg"]
     assert all(f.image.is_file() for f in seq.frames)
-    png = sim.simulate("room", tmp_path / "png", frames=1, overrides={"render": {"jpeg_quality": None}})
+    png = sim.simulate(
+        "room", tmp_path / "png", frames=1, overrides={"render": {"jpeg_quality": None}}
+    )
     assert (png / "images" / "000000.png").is_file()
 
 
@@ -261,7 +285,12 @@ def test_spacing_presets_and_numbers(tmp_path):
     with pytest.raises(ConfigError, match=r"tags\.spacing: 'roomy' is not"):
         n_tags("roomy")
     # Sparse tags still leave two in view in the corridor.
-    out = sim.simulate("corridor", tmp_path / "sparse", detections_only=True, overrides={"tags": {"spacing": "sparse"}})
+    out = sim.simulate(
+        "corridor",
+        tmp_path / "sparse",
+        detections_only=True,
+        overrides={"tags": {"spacing": "sparse"}},
+    )
     assert np.mean(counts_per_frame(out) >= 2) > 0.95
 
 
@@ -280,7 +309,9 @@ def test_unknown_and_malformed_keys_name_their_path(tmp_path):
     with pytest.raises(ConfigError, match=r"odometry\.enabled"):
         load_scenario("room", {"odometry": {"enabled": True}})
     with pytest.raises(ConfigError, match=r"ids up to"):
-        sim.simulate("corridor", tmp_path / "x", detections_only=True, overrides={"tags": {"first_id": 580}})
+        sim.simulate(
+            "corridor", tmp_path / "x", detections_only=True, overrides={"tags": {"first_id": 580}}
+        )
     bad.write_text("tags: [1, 2\n")
     with pytest.raises(ConfigError, match="malformed YAML"):
         load_scenario(bad)

@@ -7,9 +7,9 @@ import shutil
 
 import numpy as np
 import pytest
+
 from bag_writer import write_sequence_bag
 from conftest import one_line_error, run_cli
-
 from tagslam.core.geometry import local
 from tagslam.io.formats import read_tags_yaml, read_tum
 
@@ -30,12 +30,21 @@ def test_bag_gives_the_same_estimates_as_the_folder(folder_run, tmp_path, kind):
     seq, ref = folder_run
     if kind == "mcap":  # rosbags writes MCAP inside a ROS2 folder; the file stands alone too
         bag = tmp_path / "run.mcap"
-        shutil.copy(next(write_sequence_bag(seq, tmp_path / "mcap_bag", "ros2-mcap").glob("*.mcap")), bag)
+        shutil.copy(
+            next(write_sequence_bag(seq, tmp_path / "mcap_bag", "ros2-mcap").glob("*.mcap")), bag
+        )
     else:
         bag = write_sequence_bag(seq, tmp_path / ("run.bag" if kind == "ros1" else "run_bag"), kind)
     out = tmp_path / "from-bag"
-    size = json.loads(json.dumps(__import__("yaml").safe_load((seq / "sequence.yaml").read_text())))["tags"]["size"]
-    assert run_cli("-q", "optimize", bag, "--tag-size", size, "--out", out, "--no-progress", "--no-plots") == 0
+    size = json.loads(
+        json.dumps(__import__("yaml").safe_load((seq / "sequence.yaml").read_text()))
+    )["tags"]["size"]
+    assert (
+        run_cli(
+            "-q", "optimize", bag, "--tag-size", size, "--out", out, "--no-progress", "--no-plots"
+        )
+        == 0
+    )
     a, b = read_tags_yaml(ref / "tags.yaml"), read_tags_yaml(out / "tags.yaml")
     assert sorted(a) == sorted(b)
     for tid in a:  # same corners, camera, extrinsic and odometry: the same answer
@@ -51,9 +60,24 @@ def test_bag_gives_the_same_estimates_as_the_folder(folder_run, tmp_path, kind):
 def test_bag_without_usable_topics_lists_what_it_has(tmp_path, capsys, folder_run):
     seq, _ = folder_run
     bag = write_sequence_bag(seq, tmp_path / "run.bag", "ros1")
-    assert run_cli("optimize", bag, "--set", "input.tag_topics=[/nope]", "--tag-size", 0.16, "--out", tmp_path / "o") == 2
+    assert (
+        run_cli(
+            "optimize",
+            bag,
+            "--set",
+            "input.tag_topics=[/nope]",
+            "--tag-size",
+            0.16,
+            "--out",
+            tmp_path / "o",
+        )
+        == 2
+    )
     err = one_line_error(capsys)
-    assert "no tag detection topic '/nope'" in err and "/cam0/tags (apriltag_msgs/msg/ApriltagArrayStamped)" in err
+    assert (
+        "no tag detection topic '/nope'" in err
+        and "/cam0/tags (apriltag_msgs/msg/ApriltagArrayStamped)" in err
+    )
     assert not (tmp_path / "o").exists()
 
 
@@ -85,7 +109,12 @@ def test_a_bags_pose_track_is_kept_and_compared(folder_run, tmp_path, capsys):
     seq, _ = folder_run
     bag = write_sequence_bag(seq, tmp_path / "run.bag", "ros1", amcl_sigma_m=0.05)
     out = tmp_path / "res"
-    assert run_cli("-q", "optimize", bag, "--tag-size", 0.16, "--out", out, "--no-progress", "--no-plots") == 0
+    assert (
+        run_cli(
+            "-q", "optimize", bag, "--tag-size", 0.16, "--out", out, "--no-progress", "--no-plots"
+        )
+        == 0
+    )
     baseline = out / "baseline_amcl_pose.tum"
     assert baseline.is_file()
     # the bag's stamps are offset by its epoch; the truth of the folder is not: shift it
@@ -118,18 +147,36 @@ def test_two_tag_topics_with_one_stamp_are_one_rig_frame(folder_run, tmp_path):
     with AnyReader([single]) as r, Writer(rig) as w:
         conns = {}
         for c in r.connections:
-            conns[c.topic] = w.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data, md5sum=c.digest)
+            conns[c.topic] = w.add_connection(
+                c.topic, c.msgtype, msgdef=c.msgdef.data, md5sum=c.digest
+            )
             if c.topic in ("/cam0/tags", "/cam0/camera_info"):
                 twin = c.topic.replace("cam0", "cam1")
-                conns[twin] = w.add_connection(twin, c.msgtype, msgdef=c.msgdef.data, md5sum=c.digest)
+                conns[twin] = w.add_connection(
+                    twin, c.msgtype, msgdef=c.msgdef.data, md5sum=c.digest
+                )
         for c, t, raw in r.messages():
             w.write(conns[c.topic], t, raw)
             if c.topic in ("/cam0/tags", "/cam0/camera_info"):
                 w.write(conns[c.topic.replace("cam0", "cam1")], t, raw)
     out1, out2 = tmp_path / "o1", tmp_path / "o2"
     for bag, out in ((single, out1), (rig, out2)):
-        assert run_cli("-q", "optimize", bag, "--tag-size", 0.16, "--out", out, "--no-progress", "--no-plots",
-                       "--set", "odometry.use=false") == 0
+        assert (
+            run_cli(
+                "-q",
+                "optimize",
+                bag,
+                "--tag-size",
+                0.16,
+                "--out",
+                out,
+                "--no-progress",
+                "--no-plots",
+                "--set",
+                "odometry.use=false",
+            )
+            == 0
+        )
     r1, r2 = (json.loads((o / "report.json").read_text()) for o in (out1, out2))
     assert r2["counts"]["frames"] == r1["counts"]["frames"]  # the twin messages joined their frames
     assert r2["counts"]["observations_used"] == 2 * r1["counts"]["observations_used"]
@@ -155,4 +202,7 @@ def test_ids_outside_the_family_are_skipped_with_a_warning(folder_run, tmp_path,
     with caplog.at_level(logging.WARNING):
         s, _ = open_source(bag, load_config("default"), SourceOptions(tag_size=0.16))
     assert all(d.tag_id != 9999 for ds in s.detections.values() for d in ds)
-    assert any("not in tag36h11" in r.getMessage() and "9999 (1x)" in r.getMessage() for r in caplog.records)
+    assert any(
+        "not in tag36h11" in r.getMessage() and "9999 (1x)" in r.getMessage()
+        for r in caplog.records
+    )

@@ -18,8 +18,8 @@ import json
 
 import numpy as np
 import pytest
-from conftest import shared_data
 
+from conftest import shared_data
 from tagslam.cli.main import main
 from tagslam.core.geometry import rotation_angle
 from tagslam.eval.metrics import associate
@@ -66,7 +66,10 @@ def test_tag_poses_agree_with_tagslam(results, case):
         sigma = float(np.sqrt(np.linalg.eigvalsh(t.covariance[3:, 3:]).max()))
         d = float(np.linalg.norm(t.T_world_tag[:3, 3] - T_ref[:3, 3]))
         assert d <= 3 * sigma + 1e-3, (case, tid, d, sigma)
-        assert np.degrees(rotation_angle(T_ref[:3, :3].T @ t.T_world_tag[:3, :3])) < 1.0, (case, tid)
+        assert np.degrees(rotation_angle(T_ref[:3, :3].T @ t.T_world_tag[:3, :3])) < 1.0, (
+            case,
+            tid,
+        )
     stamps, T = read_tum(dst / "trajectory.tum")
     rs, RT = reference_trajectory(src / "reference.bag")
     i, j = associate(stamps, rs)

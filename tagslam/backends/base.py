@@ -8,8 +8,9 @@ A backend is fed the frames of a sequence in time order (as they would arrive li
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Iterable, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -91,7 +92,9 @@ def pick_anchor(
     if anchor_tag is not None:
         return next((o for o in observations if o.tag_id == anchor_tag), None)
     if known:
-        return min((o for o in observations if o.tag_id in known), key=lambda o: o.tag_id, default=None)
+        return min(
+            (o for o in observations if o.tag_id in known), key=lambda o: o.tag_id, default=None
+        )
     if best_constrained:
         return min(observations, key=lambda o: (float(np.trace(o.covariance[:3, :3])), o.tag_id))
     return min(observations, key=lambda o: o.tag_id)

@@ -12,7 +12,7 @@ the final solve (a geometric series).
 from __future__ import annotations
 
 import time
-from typing import Iterable
+from collections.abc import Iterable
 
 import gtsam
 import numpy as np
@@ -61,7 +61,9 @@ class BatchBackend:
         n_used = len(self._builder.used_observations)
         ff = self._builder.add_frame(inp, self._estimate)
         used, rejected = (), ()
-        if self.report_decisions:  # for a viewer; before revisit() changes them, not in the update's time
+        if (
+            self.report_decisions
+        ):  # for a viewer; before revisit() changes them, not in the update's time
             t_d = time.perf_counter()
             used, rejected = frame_decisions(self._builder, inp, ff, n_used)
             t0 += time.perf_counter() - t_d
@@ -76,7 +78,9 @@ class BatchBackend:
             if self._frames >= self._next_solve:
                 self._initial = self._solve()
                 self._next_solve = int(self._frames * RESOLVE_GROWTH) + 1
-        return FrameOutput(inp.frame, ff.T_world_robot_init, _ms(t0), ff.new_tags, ff.status, used, rejected)
+        return FrameOutput(
+            inp.frame, ff.T_world_robot_init, _ms(t0), ff.new_tags, ff.status, used, rejected
+        )
 
     # --- what a viewer may ask between frames (base.LiveEstimates): the latest solution, with
     # the poses added since initialised from it; changes nothing -------------------------------
@@ -130,7 +134,9 @@ class BatchBackend:
             if final is not self._graph:
                 self._graph, self._initial = final, result
                 result = self._solve()
-            pose_cov = self._cfg.backend.covariances and not (self._cfg.backend.factor_model == "corners" and self.cameras)
+            pose_cov = self._cfg.backend.covariances and not (
+                self._cfg.backend.factor_model == "corners" and self.cameras
+            )
             marginals = gtsam.Marginals(self._graph, result) if pose_cov else None
         except RuntimeError as exc:
             raise explain_gtsam_error(exc) from None
@@ -140,14 +146,20 @@ class BatchBackend:
                 return None
             return safe_marginal(marginals.marginalCovariance, key, what)
 
-        refined = refine_if_corners(self._cfg, self._graph, result, self._builder.corner_observations(), self.cameras)
+        refined = refine_if_corners(
+            self._cfg, self._graph, result, self._builder.corner_observations(), self.cameras
+        )
         if refined is None:
             return self._builder.estimates(result, float(self._graph.error(result)), cov)
         self.corner_refinement = refined.info
         fn = refined.marginal_covariance
 
         def corner_cov(key: int, what: str) -> np.ndarray | None:
-            return safe_marginal(fn, key, what) if fn is not None and self._cfg.backend.covariances else None
+            return (
+                safe_marginal(fn, key, what)
+                if fn is not None and self._cfg.backend.covariances
+                else None
+            )
 
         est = self._builder.estimates(refined.values, refined.error, corner_cov)
         est.polish = {"corner_refinement": refined.info}

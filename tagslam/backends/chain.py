@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import logging
 import time
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 
@@ -60,7 +60,13 @@ class ChainBackend:
             anchor = pick_anchor(obs, self._cfg.anchor.tag_id, self._known)
             if anchor is None:
                 self._count("before_anchor", len(obs))
-                return FrameOutput(inp.frame, None, _ms(t0), status="before_anchor", rejected=tuple((o, "before_anchor") for o in obs))
+                return FrameOutput(
+                    inp.frame,
+                    None,
+                    _ms(t0),
+                    status="before_anchor",
+                    rejected=tuple((o, "before_anchor") for o in obs),
+                )
             self._place(anchor.tag_id, anchor_pose(self._cfg, anchor.tag_id))
             new_tags.append(anchor.tag_id)
         for o in obs:  # a known tag is placed at its known pose, not chained
@@ -70,7 +76,13 @@ class ChainBackend:
         known = [o for o in obs if o.tag_id in self._T_world_tag]
         if not known:
             self._count("no_known_tag", len(obs))
-            return FrameOutput(inp.frame, None, _ms(t0), status="not_connected", rejected=tuple((o, "no_known_tag") for o in obs))
+            return FrameOutput(
+                inp.frame,
+                None,
+                _ms(t0),
+                status="not_connected",
+                rejected=tuple((o, "no_known_tag") for o in obs),
+            )
         ref = max(known, key=lambda o: self._placed_order[o.tag_id])
         # T_{n-1} M_{n-1}^-1: the robot pose read off the last known tag.
         T_world_robot = self._T_world_tag[ref.tag_id] @ inv_T(ref.T_robot_tag)
@@ -90,7 +102,11 @@ class ChainBackend:
         return {t: self._T_world_tag[t] for t in tags}
 
     def current_robot_poses(self, frames: Iterable[int] | None = None) -> dict[int, np.ndarray]:
-        return dict(self._T_world_robot) if frames is None else {f: self._T_world_robot[f] for f in frames}
+        return (
+            dict(self._T_world_robot)
+            if frames is None
+            else {f: self._T_world_robot[f] for f in frames}
+        )
 
     def current_tag_covariances(self) -> dict[int, np.ndarray]:
         return {}  # the chain has none

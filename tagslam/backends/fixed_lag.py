@@ -62,13 +62,20 @@ class Localizer:
     def __init__(self, cfg: Config, map_tags: dict[int, TagEstimate]) -> None:
         lc = cfg.localize  # checked by Config.validate
         if cfg.backend.robust_kernel in REDESCENDING:
-            log.warning("backend.robust_kernel %s: localize has no final solve to apply it in; it uses Huber", cfg.backend.robust_kernel)
+            log.warning(
+                "backend.robust_kernel %s: localize has no final solve to apply it in; it uses Huber",
+                cfg.backend.robust_kernel,
+            )
         self.cfg = cfg
         self.map = map_tags
         b = cfg.backend
         self._floor = np.diag(sigmas_rot_trans(b.gate_min_sigma_rot, b.gate_min_sigma_trans) ** 2)
         self._C_tag = {
-            t: (e.covariance if (e.covariance is not None and lc.map_uncertainty == "prior") else np.zeros((6, 6)))
+            t: (
+                e.covariance
+                if (e.covariance is not None and lc.map_uncertainty == "prior")
+                else np.zeros((6, 6))
+            )
             for t, e in map_tags.items()
         }
         params = gtsam.ISAM2Params()
@@ -80,7 +87,15 @@ class Localizer:
         self._last: tuple[int, np.ndarray | None] | None = None  # (frame, T_odom) of the last pose
         self._C_last = np.zeros((6, 6))
         self._localized_once = False
-        self.out = Localized({}, {}, {}, {}, {}, {k: 0 for k in ("checked", "rejected", "odometry_rejected", "frames_inconsistent")}, [])
+        self.out = Localized(
+            {},
+            {},
+            {},
+            {},
+            {},
+            dict.fromkeys(("checked", "rejected", "odometry_rejected", "frames_inconsistent"), 0),
+            [],
+        )
         self._sightings: dict[int, list[Sighting]] = {}
         self._first_frame: dict[int, int] = {}
 
@@ -88,7 +103,9 @@ class Localizer:
         if n:
             self.out.rejected[reason] = self.out.rejected.get(reason, 0) + n
 
-    def add_frame(self, frame: int, stamp: float, obs: list[Observation], T_odom: np.ndarray | None) -> str:
+    def add_frame(
+        self, frame: int, stamp: float, obs: list[Observation], T_odom: np.ndarray | None
+    ) -> str:
         """Localize one frame; returns its status (one of :data:`STATUSES`)."""
         t0 = time.perf_counter()
         status = self._add(frame, stamp, obs, T_odom)
@@ -96,7 +113,9 @@ class Localizer:
         self.out.update_ms[frame] = (time.perf_counter() - t0) * 1e3
         return status
 
-    def _add(self, frame: int, stamp: float, obs: list[Observation], T_odom: np.ndarray | None) -> str:
+    def _add(
+        self, frame: int, stamp: float, obs: list[Observation], T_odom: np.ndarray | None
+    ) -> str:
         b = self.cfg.backend
         known = [o for o in obs if o.tag_id in self.map]
         for o in obs:
@@ -105,27 +124,46 @@ class Localizer:
         hyps: list[Hypothesis] = []
         for i, o in enumerate(known):
             T_tag, C_tag = self.map[o.tag_id].T_world_tag, self._C_tag[o.tag_id] + self._floor
-            hyps.append(Hypothesis(*robot_from_tag(T_tag, C_tag, o.T_robot_tag, o.covariance), o.tag_id, i, 0))
+            hyps.append(
+                Hypothesis(
+                    *robot_from_tag(T_tag, C_tag, o.T_robot_tag, o.covariance), o.tag_id, i, 0
+                )
+            )
             if o.T_cam_tag_alt is not None and o.covariance_alt is not None and b.gate_chi2 > 0:
-                hyps.append(Hypothesis(*robot_from_tag(T_tag, C_tag, o.T_robot_tag_alt, o.covariance_alt), o.tag_id, i, 1))  # type: ignore[arg-type]
+                hyps.append(
+                    Hypothesis(
+                        *robot_from_tag(T_tag, C_tag, o.T_robot_tag_alt, o.covariance_alt),
+                        o.tag_id,
+                        i,
+                        1,
+                    )
+                )  # type: ignore[arg-type]
         odo_link = None
         if self._last is not None and T_odom is not None and self._last[1] is not None:
             odo_link = inv_T(self._last[1]) @ T_odom
             odo_noise = odometry_noise(odo_link, self.cfg.odometry)
             Ad = adjoint(inv_T(odo_link))
             T_pred = self._T_current() @ odo_link
-            hyps.append(Hypothesis(T_pred, Ad @ self._C_last @ Ad.T + covariance_of(odo_noise), None))
+            hyps.append(
+                Hypothesis(T_pred, Ad @ self._C_last @ Ad.T + covariance_of(odo_noise), None)
+            )
 
         if known:
             self.out.gate["checked"] += len(known)
         # the gate off (gate_chi2 0): every observation's best solution, and odometry
-        agree = consensus(hyps, b.gate_chi2, b.gate_max_slip_m, b.gate_max_slip_deg) if (hyps and b.gate_chi2 > 0) else None
+        agree = (
+            consensus(hyps, b.gate_chi2, b.gate_max_slip_m, b.gate_max_slip_deg)
+            if (hyps and b.gate_chi2 > 0)
+            else None
+        )
         kept: list[tuple[Observation, int]] = []
         if known:
             if b.gate_chi2 <= 0:
                 kept = [(o, 0) for o in known]
             elif agree is not None:
-                kept = [(o, agree.solutions[i]) for i, o in enumerate(known) if i in agree.solutions]
+                kept = [
+                    (o, agree.solutions[i]) for i, o in enumerate(known) if i in agree.solutions
+                ]
                 if odo_link is not None and not agree.odometry and kept:
                     odo_link = None
                     self.out.gate["odometry_rejected"] += 1
@@ -147,16 +185,22 @@ class Localizer:
         T_init = None
         for o, sol in kept:
             T_tag, C_tag = self.map[o.tag_id].T_world_tag, self._C_tag[o.tag_id]
-            M, C_obs = (o.T_robot_tag, o.covariance) if sol == 0 else (o.T_robot_tag_alt, o.covariance_alt)
+            M, C_obs = (
+                (o.T_robot_tag, o.covariance) if sol == 0 else (o.T_robot_tag_alt, o.covariance_alt)
+            )
             T_hyp, C_hyp = robot_from_tag(T_tag, C_tag, M, C_obs)  # type: ignore[arg-type]
-            noise = robust(noise_from_covariance(C_hyp), *building_kernel(b.robust_kernel, b.robust_param))
+            noise = robust(
+                noise_from_covariance(C_hyp), *building_kernel(b.robust_kernel, b.robust_param)
+            )
             graph.add(gtsam.PriorFactorPose3(X(frame), pose3(T_hyp), noise))
             if sol == 1:
                 self.out.gate["switched"] = self.out.gate.get("switched", 0) + 1
             if C_best is None or np.trace(C_hyp[3:, 3:]) < np.trace(C_best[3:, 3:]):
                 C_best, T_init = C_hyp, T_hyp
         if odo_link is not None:
-            graph.add(gtsam.BetweenFactorPose3(X(self._last[0]), X(frame), pose3(odo_link), odo_noise))  # type: ignore[index]
+            graph.add(
+                gtsam.BetweenFactorPose3(X(self._last[0]), X(frame), pose3(odo_link), odo_noise)
+            )  # type: ignore[index]
             if T_init is None:
                 T_init = self._T_current() @ odo_link
         values.insert(X(frame), pose3(T_init))
@@ -194,14 +238,20 @@ class Localizer:
         return self.out.T_world_robot[self._last[0]]  # type: ignore[index]
 
     def _sight(self, o: Observation, frame: int, T_world_robot: np.ndarray) -> None:
-        self._sightings.setdefault(o.tag_id, []).append(sighting_of(o, frame, T_world_robot, self._C_last))
+        self._sightings.setdefault(o.tag_id, []).append(
+            sighting_of(o, frame, T_world_robot, self._C_last)
+        )
 
     def finish(self, sizes: dict[int, float], family: str) -> Localized:
         """The tags not in the map, and with ``localize.add_new_tags`` those placed."""
         b = self.cfg.backend
         for tid in sorted(self._first_frame):
             s = self._sightings.get(tid, [])
-            entry: dict[str, Any] = {"id": tid, "first_frame": self._first_frame[tid], "sightings": len(s)}
+            entry: dict[str, Any] = {
+                "id": tid,
+                "first_frame": self._first_frame[tid],
+                "sightings": len(s),
+            }
             if len(s) >= 2:
                 members = agreeing_sightings(s, b.gate_chi2 or float("inf"))
             else:  # one sighting: enough only where backend.new_tag_sightings is 1
@@ -210,12 +260,14 @@ class Localizer:
             if self.cfg.localize.add_new_tags and members and len(frames) >= b.new_tag_sightings:
                 Ts = [s[k].candidates[sol][0] for k, sol in members]
                 C = np.mean([s[k].candidates[sol][1] for k, sol in members], axis=0) / len(members)
-                self.out.added_tags[tid] = TagEstimate(tid, family, float(sizes.get(tid, 0.0)), mean_pose(Ts), C, len(members))
+                self.out.added_tags[tid] = TagEstimate(
+                    tid, family, float(sizes.get(tid, 0.0)), mean_pose(Ts), C, len(members)
+                )
                 entry["added"] = True
-                entry["position"] = [round(float(x), 6) for x in self.out.added_tags[tid].T_world_tag[:3, 3]]
+                entry["position"] = [
+                    round(float(x), 6) for x in self.out.added_tags[tid].T_world_tag[:3, 3]
+                ]
             else:
                 entry["added"] = False
             self.out.tags_not_in_map.append(entry)
         return self.out
-
-

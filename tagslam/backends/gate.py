@@ -99,7 +99,10 @@ def tag_from_robot(
 def within_slip(T_a: np.ndarray, T_b: np.ndarray, max_m: float, max_deg: float) -> bool:
     """Whether two robot poses differ by no more than an odometry slip."""
     d = inv_T(T_a) @ T_b
-    return float(np.linalg.norm(d[:3, 3])) <= max_m and np.degrees(rotation_angle(d[:3, :3])) <= max_deg
+    return (
+        float(np.linalg.norm(d[:3, 3])) <= max_m
+        and np.degrees(rotation_angle(d[:3, :3])) <= max_deg
+    )
 
 
 @dataclass(frozen=True)
@@ -114,7 +117,11 @@ class Consensus:
 
 
 def consensus(
-    hyps: list[Hypothesis], chi2: float, max_slip_m: float, max_slip_deg: float, prefer_best: bool = True
+    hyps: list[Hypothesis],
+    chi2: float,
+    max_slip_m: float,
+    max_slip_deg: float,
+    prefer_best: bool = True,
 ) -> Consensus | None:
     """The largest set of mutually consistent sources (observations, each with one of its
     solutions, and odometry), or None when two sets of tags of equal size disagree and nothing
@@ -129,7 +136,9 @@ def consensus(
     n = len(hyps)
     if n == 0:
         return None
-    D = pairwise_mahalanobis2(np.array([h.T_world_robot for h in hyps]), np.array([h.covariance for h in hyps]))
+    D = pairwise_mahalanobis2(
+        np.array([h.T_world_robot for h in hyps]), np.array([h.covariance for h in hyps])
+    )
     trace = np.array([float(np.trace(h.covariance[3:, 3:])) for h in hyps])
     first = np.array([h.solution == 0 for h in hyps])
     if D[np.ix_(first, first)].max(initial=0.0) < chi2:
@@ -137,9 +146,13 @@ def consensus(
         # could only tie with them, and best-fitting ones win ties)
         tags = [j for j in range(n) if first[j] and hyps[j].tag_id is not None]
         odo = any(h.tag_id is None for h in hyps)
-        if tags and (prefer_best or not any(D[j, k] < chi2 for j in tags for k in range(n) if not first[k])):
+        if tags and (
+            prefer_best or not any(D[j, k] < chi2 for j in tags for k in range(n) if not first[k])
+        ):
             best = min(tags, key=lambda j: trace[j])
-            return Consensus(best=best, solutions={hyps[j].index: 0 for j in tags}, odometry=odo, conflict=False)
+            return Consensus(
+                best=best, solutions={hyps[j].index: 0 for j in tags}, odometry=odo, conflict=False
+            )
 
     def support(i: int) -> tuple[dict[int, int], bool]:
         """Per source, the hypothesis of it that agrees best with ``i`` (its own for ``i``)."""
@@ -160,21 +173,37 @@ def consensus(
     sup = [support(i) for i in range(n)]
     size = np.array([len(s) + int(o) for s, o in sup])
     top = [i for i in range(n) if size[i] == size.max()]
-    groups: dict[tuple, int] = {}  # distinct agreeing sets among the largest, with their best member
+    groups: dict[
+        tuple, int
+    ] = {}  # distinct agreeing sets among the largest, with their best member
     for i in top:
         key = (tuple(sorted(sup[i][0].items())), sup[i][1])
-        if key not in groups or (len(sup[i][0]), -trace[i]) > (len(sup[groups[key]][0]), -trace[groups[key]]):
+        if key not in groups or (len(sup[i][0]), -trace[i]) > (
+            len(sup[groups[key]][0]),
+            -trace[groups[key]],
+        ):
             groups[key] = i
     reps = list(groups.values())
     if len(reps) > 1:
         odo_sets = [i for i in reps if sup[i][1]]
         tag_sets = [i for i in reps if not sup[i][1]]
         observed = {frozenset(sup[i][0]) for i in tag_sets}
-        if len(odo_sets) == 1 and len(observed) == 1 and not next(iter(observed)) & set(sup[odo_sets[0]][0]):
+        if (
+            len(odo_sets) == 1
+            and len(observed) == 1
+            and not next(iter(observed)) & set(sup[odo_sets[0]][0])
+        ):
             # the same tags (one set, or its observations solved two ways) against odometry
             o = odo_sets[0]
-            near = [t for t in tag_sets if within_slip(hyps[t].T_world_robot, hyps[o].T_world_robot, max_slip_m, max_slip_deg)]
+            near = [
+                t
+                for t in tag_sets
+                if within_slip(
+                    hyps[t].T_world_robot, hyps[o].T_world_robot, max_slip_m, max_slip_deg
+                )
+            ]
             if near:  # more best-fitting solutions (if prefer_best), then the nearer
+
                 def rank(t: int) -> tuple[int, float]:
                     zeros = sum(1 for v in sup[t][0].values() if v == 0) if prefer_best else 0
                     return -zeros, float(D[t, o])
@@ -186,8 +215,15 @@ def consensus(
             # as many sources one way as another (often the same tags, solved two ways): the
             # set with more best-fitting solutions (if ``prefer_best``), then the more coherent
             def spread(i: int) -> float:
-                members = [j for j in range(n) if (hyps[j].tag_id is None and sup[i][1])
-                           or (hyps[j].tag_id is not None and sup[i][0].get(hyps[j].index) == hyps[j].solution)]
+                members = [
+                    j
+                    for j in range(n)
+                    if (hyps[j].tag_id is None and sup[i][1])
+                    or (
+                        hyps[j].tag_id is not None
+                        and sup[i][0].get(hyps[j].index) == hyps[j].solution
+                    )
+                ]
                 return float(sum(D[a, b] for a in members for b in members if a < b))
 
             def zeros(i: int) -> int:
@@ -199,9 +235,15 @@ def consensus(
                 return None  # one tag against another, or an ambiguous tag alone: cannot tell
             reps = [a]
     w = reps[0]
-    members = [j for j in range(n) if (hyps[j].tag_id is not None and sup[w][0].get(hyps[j].index) == hyps[j].solution)]
+    members = [
+        j
+        for j in range(n)
+        if (hyps[j].tag_id is not None and sup[w][0].get(hyps[j].index) == hyps[j].solution)
+    ]
     best = min(members, key=lambda j: trace[j]) if members else w
-    sources = len({h.index for h in hyps if h.tag_id is not None}) + int(any(h.tag_id is None for h in hyps))
+    sources = len({h.index for h in hyps if h.tag_id is not None}) + int(
+        any(h.tag_id is None for h in hyps)
+    )
     return Consensus(best=best, solutions=sup[w][0], odometry=sup[w][1], conflict=size[w] < sources)
 
 
@@ -220,7 +262,7 @@ class Sighting:
 
 
 def sighting_of(
-    o: "Observation", frame: int, T_world_robot: np.ndarray, C_robot: np.ndarray, both: bool = True
+    o: Observation, frame: int, T_world_robot: np.ndarray, C_robot: np.ndarray, both: bool = True
 ) -> Sighting:
     """The :class:`Sighting` of a tag not in the map that ``o`` makes from a placed robot pose:
     its measured solution's tag pose and, with ``both`` (and where it has one), the other's."""
@@ -270,7 +312,9 @@ def decides(s: Sighting, solution: int, misfit_tol: float) -> bool:
     return solution == 0 or s.ambiguous or _misfit(s, solution) <= misfit_tol
 
 
-def _agreeing_sets(sightings: list[Sighting], chi2: float) -> list[tuple[tuple[int, float, float], list[tuple[int, int]]]]:
+def _agreeing_sets(
+    sightings: list[Sighting], chi2: float
+) -> list[tuple[tuple[int, float, float], list[tuple[int, int]]]]:
     """For each solution of each sighting as the reference that gathers two or more sightings:
     (rank key: size, then least summed misfit, then the tighter reference; the members)."""
     out = []

@@ -21,8 +21,9 @@ from __future__ import annotations
 import dataclasses
 import logging
 import re
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -74,7 +75,9 @@ def pose3(T: np.ndarray) -> gtsam.Pose3:
     return gtsam.Pose3(np.asarray(T, dtype=np.float64))
 
 
-def noise_from_sigmas(sigma_rot_rad: np.ndarray | float, sigma_trans_m: np.ndarray | float) -> gtsam.noiseModel.Base:
+def noise_from_sigmas(
+    sigma_rot_rad: np.ndarray | float, sigma_trans_m: np.ndarray | float
+) -> gtsam.noiseModel.Base:
     """Diagonal Pose3 noise from named rotation and translation sigmas ([rot; trans] inside)."""
     return gtsam.noiseModel.Diagonal.Sigmas(sigmas_rot_trans(sigma_rot_rad, sigma_trans_m))
 
@@ -112,7 +115,9 @@ def building_kernel(kernel: str, param: float) -> tuple[str, float]:
     return ("huber", 1.345) if kernel in REDESCENDING else (kernel, param)
 
 
-def with_final_kernels(graph: gtsam.NonlinearFactorGraph, b: BackendConfig) -> gtsam.NonlinearFactorGraph:
+def with_final_kernels(
+    graph: gtsam.NonlinearFactorGraph, b: BackendConfig
+) -> gtsam.NonlinearFactorGraph:
     """``graph`` with the observation and odometry factors re-wrapped in the kernels asked for,
     where those are redescending (built with Huber, see :data:`REDESCENDING`); else ``graph``."""
     obs_k, odo_k = b.robust_kernel in REDESCENDING, b.odometry_kernel in REDESCENDING
@@ -125,7 +130,11 @@ def with_final_kernels(graph: gtsam.NonlinearFactorGraph, b: BackendConfig) -> g
             continue
         if isinstance(f, gtsam.BetweenFactorPose3):
             is_obs = observation_factor_keys(f) is not None
-            kernel, param = (b.robust_kernel, b.robust_param) if is_obs else (b.odometry_kernel, b.odometry_kernel_param)
+            kernel, param = (
+                (b.robust_kernel, b.robust_param)
+                if is_obs
+                else (b.odometry_kernel, b.odometry_kernel_param)
+            )
             if kernel in REDESCENDING:
                 noise = f.noiseModel()
                 base = noise.noise() if isinstance(noise, gtsam.noiseModel.Robust) else noise
@@ -148,7 +157,9 @@ def odometry_noise(T_prev_cur: np.ndarray, cfg: OdometryConfig) -> gtsam.noiseMo
     s_lat = float(np.hypot(s_trans, dt * s_rot))
     if cfg.planar:
         rp = cfg.planar_sigma_roll_pitch
-        return noise_from_sigmas(np.array([rp, rp, s_rot]), np.array([s_trans, s_lat, cfg.planar_sigma_z]))
+        return noise_from_sigmas(
+            np.array([rp, rp, s_rot]), np.array([s_trans, s_lat, cfg.planar_sigma_z])
+        )
     return noise_from_sigmas(s_rot, np.array([s_trans, s_lat, s_lat]))
 
 
@@ -222,7 +233,9 @@ class GraphBuilder:
     """Turns frames into factors. ``estimate(key)`` gives the current estimate of a variable;
     ``marginal(key)``, if given, its marginal covariance (the gate's map uncertainty)."""
 
-    def __init__(self, cfg: Config, tags: TagSpec, marginal: Callable[[int], np.ndarray] | None = None) -> None:
+    def __init__(
+        self, cfg: Config, tags: TagSpec, marginal: Callable[[int], np.ndarray] | None = None
+    ) -> None:
         self.cfg = cfg
         self.tagspec = tags
         self.marginal = marginal
@@ -239,20 +252,45 @@ class GraphBuilder:
         self._T_new: dict[int, np.ndarray] = {}  # initial poses of the tags added in this frame
         self.pending: dict[int, tuple[FrameInput, str]] = {}  # frames not placed yet, and why
         self._last_placed: tuple[int, float] | None = None  # (frame, stamp)
-        self._C_last: np.ndarray | None = None  # robot covariance the last live frame was placed with
-        self.ambiguity = {"ambiguous": 0, "kept_best": 0, "switched": 0, "unresolved": 0, "resolved_later": 0}
-        self.gate = {"checked": 0, "rejected": 0, "odometry_rejected": 0, "frames_all_rejected": 0,
-                     "frames_inconsistent": 0, "new_tags_confirmed": 0, "first_sightings_rejected": 0}
+        self._C_last: np.ndarray | None = (
+            None  # robot covariance the last live frame was placed with
+        )
+        self.ambiguity = {
+            "ambiguous": 0,
+            "kept_best": 0,
+            "switched": 0,
+            "unresolved": 0,
+            "resolved_later": 0,
+        }
+        self.gate = {
+            "checked": 0,
+            "rejected": 0,
+            "odometry_rejected": 0,
+            "frames_all_rejected": 0,
+            "frames_inconsistent": 0,
+            "new_tags_confirmed": 0,
+            "first_sightings_rejected": 0,
+        }
         # sightings of tags not in the map yet: (observation, its candidate tag poses)
         self.probation: dict[int, list[tuple[Observation, Sighting]]] = {}
-        self._tag_cov: dict[int, tuple[int, np.ndarray]] = {}  # tag -> (frames placed when computed, cov)
-        self._C_tag_init: dict[int, np.ndarray] = {}  # a tag's covariance carried from where it was placed
-        self._gate_rejects: dict[int, list[tuple[int, np.ndarray]]] = {}  # tag -> (frame, implied T_world_tag)
-        self._rejected_obs: list[tuple[Observation, str]] = []  # observations of map tags rejected, and why
+        self._tag_cov: dict[
+            int, tuple[int, np.ndarray]
+        ] = {}  # tag -> (frames placed when computed, cov)
+        self._C_tag_init: dict[
+            int, np.ndarray
+        ] = {}  # a tag's covariance carried from where it was placed
+        self._gate_rejects: dict[
+            int, list[tuple[int, np.ndarray]]
+        ] = {}  # tag -> (frame, implied T_world_tag)
+        self._rejected_obs: list[
+            tuple[Observation, str]
+        ] = []  # observations of map tags rejected, and why
         self._accepted_frames: dict[int, list[int]] = {}
         self._recent_ids: list[set[int]] = []  # tag ids of the last frames before the anchor
         self._p_init: dict[int, np.ndarray] = {}  # where each tag of the map was first placed
-        self._p_init_arrays: tuple[list[int], np.ndarray, np.ndarray] | None = None  # its ids, positions, sizes
+        self._p_init_arrays: tuple[list[int], np.ndarray, np.ndarray] | None = (
+            None  # its ids, positions, sizes
+        )
         self.used_observations: list[Observation] = []  # as they entered the graph (flipped if so)
         b = cfg.backend
         self._gate_on = b.gate_chi2 > 0
@@ -267,7 +305,9 @@ class GraphBuilder:
 
     def _obs_noise(self, o: Observation) -> gtsam.noiseModel.Base:
         b = self.cfg.backend
-        return robust(noise_from_covariance(o.covariance), *building_kernel(b.robust_kernel, b.robust_param))
+        return robust(
+            noise_from_covariance(o.covariance), *building_kernel(b.robust_kernel, b.robust_param)
+        )
 
     def add_frame(self, inp: FrameInput, estimate: Callable[[int], np.ndarray]) -> FrameFactors:
         """Factors of a frame as it comes. A frame none of whose tags is in the map yet (and that
@@ -326,17 +366,32 @@ class GraphBuilder:
     def _tag_estimate(self, tag_id: int, estimate: Callable[[int], np.ndarray]) -> np.ndarray:
         return self._T_new[tag_id] if tag_id in self._T_new else estimate(L(tag_id))
 
-    def _robot_hypotheses(self, o: Observation, estimate: Callable[[int], np.ndarray], index: int, both: bool) -> list[Hypothesis]:
+    def _robot_hypotheses(
+        self, o: Observation, estimate: Callable[[int], np.ndarray], index: int, both: bool
+    ) -> list[Hypothesis]:
         """The robot pose ``o``'s measured solution implies (and with ``both`` its other one's)."""
         T_tag, C_tag = self._tag_estimate(o.tag_id, estimate), self._tag_covariance(o.tag_id)
-        out = [Hypothesis(*robot_from_tag(T_tag, C_tag, o.T_robot_tag, o.covariance), o.tag_id, index, 0)]
+        out = [
+            Hypothesis(
+                *robot_from_tag(T_tag, C_tag, o.T_robot_tag, o.covariance), o.tag_id, index, 0
+            )
+        ]
         if both:
-            out.append(Hypothesis(*robot_from_tag(T_tag, C_tag, o.T_robot_tag_alt, o.covariance_alt), o.tag_id, index, 1))  # type: ignore[arg-type]
+            out.append(
+                Hypothesis(
+                    *robot_from_tag(T_tag, C_tag, o.T_robot_tag_alt, o.covariance_alt),
+                    o.tag_id,
+                    index,
+                    1,
+                )
+            )  # type: ignore[arg-type]
         return out
 
     # --- one frame ------------------------------------------------------------------------------
 
-    def _frame_factors(self, inp: FrameInput, estimate: Callable[[int], np.ndarray], odometry: bool) -> FrameFactors:
+    def _frame_factors(
+        self, inp: FrameInput, estimate: Callable[[int], np.ndarray], odometry: bool
+    ) -> FrameFactors:
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         obs = inp.observations
@@ -351,7 +406,9 @@ class GraphBuilder:
         in_map = [o for o in obs if o.tag_id in self.tags_in_graph]
         hyps = []
         for i, o in enumerate(in_map):
-            hyps += self._robot_hypotheses(o, estimate, i, o.covariance_alt is not None and (o.ambiguous or self._gate_on))
+            hyps += self._robot_hypotheses(
+                o, estimate, i, o.covariance_alt is not None and (o.ambiguous or self._gate_on)
+            )
         odo_link, odo_noise = None, None
         if odometry and self._use_odometry(inp) and self._last_frame is not None:
             odo_link = inv_T(self._last_odom) @ inp.T_odom_robot  # type: ignore[operator]
@@ -359,9 +416,15 @@ class GraphBuilder:
             C_odo = covariance_of(odo_noise)
             C_last = self._C_last if self._C_last is not None else np.zeros((6, 6))
             Ad = adjoint(inv_T(odo_link))
-            hyps.append(Hypothesis(estimate(X(self._last_frame)) @ odo_link, Ad @ C_last @ Ad.T + C_odo, None))
+            hyps.append(
+                Hypothesis(
+                    estimate(X(self._last_frame)) @ odo_link, Ad @ C_last @ Ad.T + C_odo, None
+                )
+            )
 
-        T_init, C_init, agree, inconsistent = self._place_robot(hyps, in_map, inp, estimate, odometry)
+        T_init, C_init, agree, inconsistent = self._place_robot(
+            hyps, in_map, inp, estimate, odometry
+        )
         if T_init is None:
             # Nothing of this frame enters the graph: neither may the tags it would have added
             # (a known tag seen only ambiguously, say); they join with the first frame placed.
@@ -389,7 +452,9 @@ class GraphBuilder:
         if odo_link is not None:
             b = self.cfg.backend
             noise = robust(odo_noise, *building_kernel(b.odometry_kernel, b.odometry_kernel_param))
-            graph.add(gtsam.BetweenFactorPose3(X(self._last_frame), X(inp.frame), pose3(odo_link), noise))
+            graph.add(
+                gtsam.BetweenFactorPose3(X(self._last_frame), X(inp.frame), pose3(odo_link), noise)
+            )
         for o in kept:
             self._add_observation(graph, o)
         new = [o for o in obs if o.tag_id not in self.tags_in_graph]
@@ -405,7 +470,9 @@ class GraphBuilder:
         status = "ok" if obs else "odometry_only"
         return FrameFactors(graph, values, T_init, new_tags=new_tags, status=status)
 
-    def _place_priors(self, inp: FrameInput, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> list[int] | None:
+    def _place_priors(
+        self, inp: FrameInput, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values
+    ) -> list[int] | None:
         """The anchor (first frame with a clear tag) or known tags seen for the first time, with
         their priors; None while nothing fixes the map frame."""
         obs = inp.observations
@@ -416,22 +483,43 @@ class GraphBuilder:
             clear = [o for o in obs if not o.ambiguous]  # an ambiguous pose cannot fix the frame
             before = set().union(*self._recent_ids)
             confirmed = [o for o in clear if o.tag_id in before]
-            if self._gate_on and self.cfg.backend.new_tag_sightings > 1 and len(self._recent_ids) < ANCHOR_WINDOW:
+            if (
+                self._gate_on
+                and self.cfg.backend.new_tag_sightings > 1
+                and len(self._recent_ids) < ANCHOR_WINDOW
+            ):
                 clear = confirmed
             anchor = pick_anchor(tuple(clear), self.cfg.anchor.tag_id, best_constrained=True)
             if anchor is None:
                 if obs:
-                    self._recent_ids = (self._recent_ids + [{o.tag_id for o in obs}])[-ANCHOR_WINDOW:]
+                    self._recent_ids = ([*self._recent_ids, {o.tag_id for o in obs}])[
+                        -ANCHOR_WINDOW:
+                    ]
                 return None
             self.anchor_tag = anchor.tag_id
             a = self.cfg.anchor
-            self._add_tag_prior(graph, values, anchor.tag_id, anchor_pose(self.cfg, anchor.tag_id), a.sigma_rot, a.sigma_trans, "none")
+            self._add_tag_prior(
+                graph,
+                values,
+                anchor.tag_id,
+                anchor_pose(self.cfg, anchor.tag_id),
+                a.sigma_rot,
+                a.sigma_trans,
+                "none",
+            )
             new_tags.append(anchor.tag_id)
             log.info("map anchored at tag %d (frame %d)", anchor.tag_id, inp.frame)
         for o in obs:  # known tags seen for the first time: their prior places them
             if o.tag_id in self._known and o.tag_id not in self.tags_in_graph:
                 b = self.cfg.backend
-                self._add_tag_prior(graph, values, o.tag_id, self._known[o.tag_id], *self._known_sigmas[o.tag_id], b.prior_kernel)
+                self._add_tag_prior(
+                    graph,
+                    values,
+                    o.tag_id,
+                    self._known[o.tag_id],
+                    *self._known_sigmas[o.tag_id],
+                    b.prior_kernel,
+                )
                 new_tags.append(o.tag_id)
                 if self.anchor_tag is None:
                     self.anchor_tag = o.tag_id
@@ -454,21 +542,35 @@ class GraphBuilder:
         b = self.cfg.backend
         flagged = [o for o in in_map if o.ambiguous]
         if hyps:
-            c = consensus(hyps, self._chi2, b.gate_max_slip_m, b.gate_max_slip_deg, prefer_best=not flagged)
+            c = consensus(
+                hyps, self._chi2, b.gate_max_slip_m, b.gate_max_slip_deg, prefer_best=not flagged
+            )
             if c is not None:
                 return hyps[c.best].T_world_robot, hyps[c.best].covariance, c, False
             if not flagged:
                 return None, np.zeros((6, 6)), None, True
-        if flagged and odometry and len(flagged) == len(in_map):  # live frames only: a revisited one is not next to the last
+        if (
+            flagged and odometry and len(flagged) == len(in_map)
+        ):  # live frames only: a revisited one is not next to the last
             h = self._pose_by_continuity(flagged, inp.stamp, estimate)
             if h is not None:
-                return h.T_world_robot, h.covariance, Consensus(-1, {h.index: h.solution}, False, False), False
+                return (
+                    h.T_world_robot,
+                    h.covariance,
+                    Consensus(-1, {h.index: h.solution}, False, False),
+                    False,
+                )
         return None, np.zeros((6, 6)), None, False
 
-    def _pose_by_continuity(self, ambiguous: list[Observation], stamp: float, estimate: Callable[[int], np.ndarray]) -> Hypothesis | None:
+    def _pose_by_continuity(
+        self, ambiguous: list[Observation], stamp: float, estimate: Callable[[int], np.ndarray]
+    ) -> Hypothesis | None:
         """The robot pose one of the two solutions of an ambiguous known tag gives, whichever
         turns the robot less from the last placed frame (within ``ambiguity_continuity_s``)."""
-        if self._last_placed is None or not 0.0 <= stamp - self._last_placed[1] <= self.cfg.backend.ambiguity_continuity_s:
+        if (
+            self._last_placed is None
+            or not 0.0 <= stamp - self._last_placed[1] <= self.cfg.backend.ambiguity_continuity_s
+        ):
             return None
         o = min(ambiguous, key=lambda o: float(np.trace(o.covariance[3:, 3:])))
         i = ambiguous.index(o)
@@ -506,7 +608,9 @@ class GraphBuilder:
             self._count("gate_chi2")
             self._gate_rejects.setdefault(o.tag_id, []).append((frame, T_init @ o.T_robot_tag))
             self._rejected_obs.append((o, "gate_chi2"))
-            log.debug("frame %d, tag %d: observation rejected by the chi-square gate", frame, o.tag_id)
+            log.debug(
+                "frame %d, tag %d: observation rejected by the chi-square gate", frame, o.tag_id
+            )
         return kept
 
     def _drop_misread_ids(
@@ -527,8 +631,12 @@ class GraphBuilder:
         pose (re-placed if it came from one dropped)."""
         if agree is None or not kept or not self._gate_on:
             return [o for _, o in kept], T_init
-        members = [j for j, h in enumerate(hyps) if (h.tag_id is None and agree.odometry)
-                   or (h.tag_id is not None and agree.solutions.get(h.index) == h.solution)]
+        members = [
+            j
+            for j, h in enumerate(hyps)
+            if (h.tag_id is None and agree.odometry)
+            or (h.tag_id is not None and agree.solutions.get(h.index) == h.solution)
+        ]
 
         def best_of(js: list[int]) -> int:
             return min(js, key=lambda j: float(np.trace(hyps[j].covariance[3:, 3:])))
@@ -541,14 +649,28 @@ class GraphBuilder:
                 p = (T_world_robot @ o.T_robot_tag)[:3, 3]
                 other = self._tag_at(p, o.tag_size, estimate, _camera_in_world(T_world_robot, o))
                 own = float(np.linalg.norm(self._tag_estimate(o.tag_id, estimate)[:3, 3] - p))
-                if other is not None and other != o.tag_id and own > max(o.tag_size, self.tagspec.size_of(o.tag_id)):
+                if (
+                    other is not None
+                    and other != o.tag_id
+                    and own > max(o.tag_size, self.tagspec.size_of(o.tag_id))
+                ):
                     self._count("same_place_as_other_tag")
                     self.gate["rejected"] += 1
                     dropped.add(i)
-                    log.debug("frame %d: tag %d seen where tag %d is: a misread id, rejected", o.frame, o.tag_id, other)
+                    log.debug(
+                        "frame %d: tag %d seen where tag %d is: a misread id, rejected",
+                        o.frame,
+                        o.tag_id,
+                        other,
+                    )
                     continue
             out.append(o)
-        if dropped and 0 <= agree.best < len(hyps) and hyps[agree.best].tag_id is not None and hyps[agree.best].index in dropped:
+        if (
+            dropped
+            and 0 <= agree.best < len(hyps)
+            and hyps[agree.best].tag_id is not None
+            and hyps[agree.best].index in dropped
+        ):
             rest = [j for j in members if hyps[j].tag_id is None or hyps[j].index not in dropped]
             if rest:
                 T_init = hyps[best_of(rest)].T_world_robot
@@ -556,7 +678,11 @@ class GraphBuilder:
 
     def _add_observation(self, graph: gtsam.NonlinearFactorGraph, o: Observation) -> None:
         self.used_observations.append(o)
-        graph.add(gtsam.BetweenFactorPose3(X(o.frame), L(o.tag_id), pose3(o.T_robot_tag), self._obs_noise(o)))
+        graph.add(
+            gtsam.BetweenFactorPose3(
+                X(o.frame), L(o.tag_id), pose3(o.T_robot_tag), self._obs_noise(o)
+            )
+        )
         self.n_obs[o.tag_id] = self.n_obs.get(o.tag_id, 0) + 1
 
     # --- tags not in the map yet ----------------------------------------------------------------
@@ -581,8 +707,16 @@ class GraphBuilder:
             # both IPPE solutions, as the gate of map tags does: a far view's best one can be the
             # mirror (seen: a clean first sighting 97 degrees off, 0.70 px against 0.90)
             sighting = sighting_of(o, frame, T_init, C_init, both=o.ambiguous or self._gate_on)
-            other = (self._tag_at(sighting.candidates[0][0][:3, 3], o.tag_size, estimate, _camera_in_world(T_init, o))
-                     if self._gate_on else None)
+            other = (
+                self._tag_at(
+                    sighting.candidates[0][0][:3, 3],
+                    o.tag_size,
+                    estimate,
+                    _camera_in_world(T_init, o),
+                )
+                if self._gate_on
+                else None
+            )
             if other is not None:  # where a tag of the map is: a wrong id
                 self._count("same_place_as_other_tag")
                 self.gate["first_sightings_rejected"] += 1
@@ -604,7 +738,10 @@ class GraphBuilder:
                         del entries[: len(entries) - PROBATION_MAX]
                     continue
             # placed from a sighting by its best-fitting solution (or a flagged one): those decide
-            ref, sol = next(((k, b) for k, b in members if decides(sightings[k], b, self._misfit_tol)), members[0])
+            ref, sol = next(
+                ((k, b) for k, b in members if decides(sightings[k], b, self._misfit_tol)),
+                members[0],
+            )
             T_tag, C_tag = sightings[ref].candidates[sol]
             values.insert(L(tid), pose3(T_tag))
             self.tags_in_graph.add(tid)
@@ -614,7 +751,7 @@ class GraphBuilder:
             added.append(tid)
             if len(entries) > 1 or need > 1:
                 self.gate["new_tags_confirmed"] += 1
-            chosen = {k: s for k, s in members}
+            chosen = dict(members)
             for k, (o, s) in enumerate(entries):
                 if k not in chosen or not decides(s, chosen[k], self._misfit_tol):
                     # disagreeing, or agreeing only by the solution that fits its corners worse (a
@@ -643,7 +780,11 @@ class GraphBuilder:
         self._p_init_arrays = None
 
     def _tag_at(
-        self, p_world: np.ndarray, size: float, estimate: Callable[[int], np.ndarray], camera: np.ndarray | None = None
+        self,
+        p_world: np.ndarray,
+        size: float,
+        estimate: Callable[[int], np.ndarray],
+        camera: np.ndarray | None = None,
     ) -> int | None:
         """A tag of the map whose centre is within half a tag of ``p_world``, if any (the
         candidates are those first placed within a metre, then checked at their estimates).
@@ -656,8 +797,11 @@ class GraphBuilder:
             return None
         if self._p_init_arrays is None:  # rebuilt only when a tag is placed or taken back
             ids_ = list(self._p_init)
-            self._p_init_arrays = (ids_, np.array([self._p_init[t] for t in ids_]),
-                                   np.array([self.tagspec.size_of(t) for t in ids_]))
+            self._p_init_arrays = (
+                ids_,
+                np.array([self._p_init[t] for t in ids_]),
+                np.array([self.tagspec.size_of(t) for t in ids_]),
+            )
         ids, P, sizes = self._p_init_arrays
         if camera is None or not size > 0:
             Q = np.broadcast_to(p_world, P.shape)
@@ -665,7 +809,9 @@ class GraphBuilder:
             Q = camera + (p_world - camera) * (sizes / size)[:, None]
         for k in np.flatnonzero(np.linalg.norm(P - Q, axis=1) < NEAR_M):
             tid = ids[k]
-            if np.linalg.norm(self._tag_estimate(tid, estimate)[:3, 3] - Q[k]) < 0.5 * max(size, sizes[k]):
+            if np.linalg.norm(self._tag_estimate(tid, estimate)[:3, 3] - Q[k]) < 0.5 * max(
+                size, sizes[k]
+            ):
                 return tid
         return None
 
@@ -690,7 +836,11 @@ class GraphBuilder:
             T_tag, C_tag = s.candidates[0]
             T_world_robot = estimate(X(s.frame))  # the frame as it is now, as the map is
             p = (T_world_robot @ o.T_robot_tag)[:3, 3]
-            other = self._tag_at(p, o.tag_size, estimate, _camera_in_world(T_world_robot, o)) if self._gate_on else None
+            other = (
+                self._tag_at(p, o.tag_size, estimate, _camera_in_world(T_world_robot, o))
+                if self._gate_on
+                else None
+            )
             if other is not None:  # where a tag of the map is now: a wrong id
                 self._count("same_place_as_other_tag", len(entries))
                 self.gate["first_sightings_rejected"] += len(entries)
@@ -708,7 +858,10 @@ class GraphBuilder:
             added.append(tid)
         if not added:
             return None
-        log.info("tag(s) %s seen from one frame only: placed from it at the end", ", ".join(map(str, added)))
+        log.info(
+            "tag(s) %s seen from one frame only: placed from it at the end",
+            ", ".join(map(str, added)),
+        )
         return FrameFactors(graph, values, np.eye(4), new_tags=added, status="flushed")
 
     def _add_tag_prior(
@@ -721,7 +874,9 @@ class GraphBuilder:
         s_trans: float,
         kernel: str,
     ) -> None:
-        noise = robust(noise_from_sigmas(s_rot, s_trans), kernel, self.cfg.backend.prior_kernel_param)
+        noise = robust(
+            noise_from_sigmas(s_rot, s_trans), kernel, self.cfg.backend.prior_kernel_param
+        )
         graph.add(gtsam.PriorFactorPose3(L(tag_id), pose3(T), noise))
         values.insert(L(tag_id), pose3(T))
         self.tags_in_graph.add(tag_id)
@@ -730,9 +885,7 @@ class GraphBuilder:
 
     def _use_odometry(self, inp: FrameInput) -> bool:
         return (
-            self.cfg.odometry.use
-            and inp.T_odom_robot is not None
-            and self._last_odom is not None
+            self.cfg.odometry.use and inp.T_odom_robot is not None and self._last_odom is not None
         )
 
     # --- the end --------------------------------------------------------------------------------
@@ -746,8 +899,12 @@ class GraphBuilder:
         errors = [o.reprojection_error_px for o in self.used_observations]
         sigma = max(self.cfg.observation.pixel_sigma, float(np.median(errors)) if errors else 0.0)
         return [
-            o for o in self.used_observations
-            if not (o.reprojection_error_px > o.reprojection_error_alt_px and o.reprojection_error_px > 2.0 * sigma)
+            o
+            for o in self.used_observations
+            if not (
+                o.reprojection_error_px > o.reprojection_error_alt_px
+                and o.reprojection_error_px > 2.0 * sigma
+            )
         ]
 
     def turned_over(
@@ -765,8 +922,13 @@ class GraphBuilder:
         turn = []
         for tid, obs in sorted(by_tag.items()):
             switched = sum(1 for o in obs if o.reprojection_error_px > o.reprojection_error_alt_px)
-            if (len(obs) >= TURN_MIN_OBS and switched > 0.5 * len(obs) and tid != self.anchor_tag
-                    and tid not in self._known and all(o.T_cam_tag_alt is not None and o.covariance_alt is not None for o in obs)):
+            if (
+                len(obs) >= TURN_MIN_OBS
+                and switched > 0.5 * len(obs)
+                and tid != self.anchor_tag
+                and tid not in self._known
+                and all(o.T_cam_tag_alt is not None and o.covariance_alt is not None for o in obs)
+            ):
                 turn.append(tid)
         if not turn:
             return graph, values, []
@@ -782,14 +944,24 @@ class GraphBuilder:
             out.add(f)
         new_values = gtsam.Values(values)
         for tid in turn:
-            obs = [o.flipped() if o.reprojection_error_px > o.reprojection_error_alt_px else o for o in by_tag[tid]]
+            obs = [
+                o.flipped() if o.reprojection_error_px > o.reprojection_error_alt_px else o
+                for o in by_tag[tid]
+            ]
             for o in obs:
-                out.add(gtsam.BetweenFactorPose3(X(o.frame), L(tid), pose3(o.T_robot_tag), self._obs_noise(o)))
+                out.add(
+                    gtsam.BetweenFactorPose3(
+                        X(o.frame), L(tid), pose3(o.T_robot_tag), self._obs_noise(o)
+                    )
+                )
             best = min(obs, key=lambda o: float(np.trace(o.covariance[3:, 3:])))
             T = values.atPose3(X(best.frame)).matrix() @ best.T_robot_tag
             new_values.update(L(tid), pose3(T))
             self.ambiguity["tags_turned_over"] = self.ambiguity.get("tags_turned_over", 0) + 1
-        log.info("tag(s) %s turned over: most of their observations fit the other IPPE solution", ", ".join(map(str, turn)))
+        log.info(
+            "tag(s) %s turned over: most of their observations fit the other IPPE solution",
+            ", ".join(map(str, turn)),
+        )
         return out, new_values, turn
 
     def readmitted(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> int:
@@ -814,7 +986,9 @@ class GraphBuilder:
             if not (values.exists(X(o.frame)) and values.exists(L(o.tag_id))):
                 keep.append((o, reason))
                 continue
-            T_robot_tag = inv_T(values.atPose3(X(o.frame)).matrix()) @ values.atPose3(L(o.tag_id)).matrix()
+            T_robot_tag = (
+                inv_T(values.atPose3(X(o.frame)).matrix()) @ values.atPose3(L(o.tag_id)).matrix()
+            )
             sols = [(o, o.covariance)]
             if o.T_robot_tag_alt is not None and o.covariance_alt is not None:
                 sols.append((o.flipped(), o.covariance_alt))
@@ -831,7 +1005,9 @@ class GraphBuilder:
         self._rejected_obs = keep
         gone = {(o.frame, o.tag_id) for o, _ in back}
         for tid in {t for _, t in gone}:
-            self._gate_rejects[tid] = [(f, T) for f, T in self._gate_rejects.get(tid, []) if (f, tid) not in gone]
+            self._gate_rejects[tid] = [
+                (f, T) for f, T in self._gate_rejects.get(tid, []) if (f, tid) not in gone
+            ]
         for o, reason in back:
             self._count(reason, -1)
             if reason == "gate_chi2":
@@ -844,7 +1020,10 @@ class GraphBuilder:
             self._accepted_frames.setdefault(o.tag_id, []).append(o.frame)
         self.rejected = {k: v for k, v in self.rejected.items() if v}
         self.gate["readmitted"] = self.gate.get("readmitted", 0) + len(back)
-        log.info("%d observation(s) rejected as they came agree with the final estimate: taken back", len(back))
+        log.info(
+            "%d observation(s) rejected as they came agree with the final estimate: taken back",
+            len(back),
+        )
         return len(back)
 
     def suspects(self, values: gtsam.Values) -> list[Suspect]:
@@ -874,8 +1053,15 @@ class GraphBuilder:
             log.warning(
                 "tag %d: %d sightings from frame %d on place it at (%.2f, %.2f, %.2f), %.2f m from its "
                 "map place (%.2f, %.2f, %.2f): %s",
-                tid, len(members), first, *other, float(np.linalg.norm(other - here)), *here,
-                "one id on two tags, left out of the map" if kind == "duplicate_id" else "the tag moved; they were rejected",
+                tid,
+                len(members),
+                first,
+                *other,
+                float(np.linalg.norm(other - here)),
+                *here,
+                "one id on two tags, left out of the map"
+                if kind == "duplicate_id"
+                else "the tag moved; they were rejected",
             )
         return out
 
@@ -903,7 +1089,11 @@ class GraphBuilder:
                 observations=self.n_obs.get(tid, 0),
             )
         traj = {f: values.atPose3(X(f)).matrix() for f in self.frames_in_graph}
-        robot_cov = {f: c for f in sample_frames(traj) if (c := marginal(X(f), f"the robot at frame {f}")) is not None}
+        robot_cov = {
+            f: c
+            for f in sample_frames(traj)
+            if (c := marginal(X(f), f"the robot at frame {f}")) is not None
+        }
         left = sum(len(v) for v in self.probation.values())
         unconfirmed = sorted(self.probation)
         if left:
@@ -932,9 +1122,14 @@ class GraphBuilder:
             unconfirmed_tags=unconfirmed,
             robot_covariances=robot_cov,
             suspects=[
-                {"tag": s.tag_id, "kind": s.kind, "frame": s.frame, "sightings": s.sightings,
-                 "map_position": [round(float(x), 4) for x in s.map_position],
-                 "other_position": [round(float(x), 4) for x in s.other_position]}
+                {
+                    "tag": s.tag_id,
+                    "kind": s.kind,
+                    "frame": s.frame,
+                    "sightings": s.sightings,
+                    "map_position": [round(float(x), 4) for x in s.map_position],
+                    "other_position": [round(float(x), 4) for x in s.other_position],
+                }
                 for s in suspects
             ],
         )
@@ -980,7 +1175,9 @@ def frame_decisions(
         return (), tuple((o, ff.status) for o in inp.observations)
     used = tuple(o for o in builder.used_observations[n_used:] if o.frame == inp.frame)
     got = {(o.tag_id, o.camera) for o in used}
-    sighted = set(ff.new_tags) - {builder.anchor_tag} - set(builder._known)  # joined from sightings now
+    sighted = (
+        set(ff.new_tags) - {builder.anchor_tag} - set(builder._known)
+    )  # joined from sightings now
     rejected = []
     for o in inp.observations:
         if (o.tag_id, o.camera) in got:
@@ -997,7 +1194,9 @@ def frame_decisions(
     return used, tuple(rejected)
 
 
-def live_tags(builder: GraphBuilder, estimate: Callable[[int], np.ndarray], ids: Iterable[int] | None) -> dict[int, np.ndarray]:
+def live_tags(
+    builder: GraphBuilder, estimate: Callable[[int], np.ndarray], ids: Iterable[int] | None
+) -> dict[int, np.ndarray]:
     """``T_world_tag`` now of the tags of the map (or of those of ``ids`` in it)."""
     tags = builder.tags_in_graph if ids is None else [t for t in ids if t in builder.tags_in_graph]
     return {t: estimate(L(t)) for t in sorted(tags)}
@@ -1014,7 +1213,7 @@ def cached_tag_covariances(builder: GraphBuilder) -> dict[int, np.ndarray]:
     """The tags' covariances the gate already holds (marginals refreshed every
     ``backend.marginal_refresh_frames``, or carried from where a tag was placed), without the
     gate's floor; the anchor's is zero."""
-    out = {t: C for t, C in builder._C_tag_init.items()}
+    out = dict(builder._C_tag_init.items())
     out.update({t: C - builder._floor for t, (_, C) in builder._tag_cov.items()})
     if builder.anchor_tag is not None and builder.anchor_tag not in builder._known:
         out[builder.anchor_tag] = np.zeros((6, 6))

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
-from typing import Callable, Iterable
+from collections.abc import Callable, Iterable
 
 import gtsam
 import numpy as np
@@ -91,7 +91,9 @@ class ISAM2Backend:
         theta = self._isam.getLinearizationPoint()
         values = gtsam.Values()
         for key in self._all_initial.keys():
-            values.insert(key, theta.atPose3(key) if theta.exists(key) else self._all_initial.atPose3(key))
+            values.insert(
+                key, theta.atPose3(key) if theta.exists(key) else self._all_initial.atPose3(key)
+            )
         self._factorization = "qr"
         self._isam = self._make_isam("qr")
         self._isam.update(self._all_factors, values)
@@ -114,7 +116,9 @@ class ISAM2Backend:
         n_used = len(self._builder.used_observations)
         ff = self._builder.add_frame(inp, self._estimate)
         used, rejected = (), ()
-        if self.report_decisions:  # for a viewer; before revisit() changes them, not in the update's time
+        if (
+            self.report_decisions
+        ):  # for a viewer; before revisit() changes them, not in the update's time
             t_d = time.perf_counter()
             used, rejected = frame_decisions(self._builder, inp, ff, n_used)
             t0 += time.perf_counter() - t_d
@@ -133,10 +137,14 @@ class ISAM2Backend:
     # --- what a viewer may ask between frames (base.LiveEstimates); changes nothing ------------
 
     def current_tags(self, ids: Iterable[int] | None = None) -> dict[int, np.ndarray]:
-        return live_tags(self._builder, self._estimate if ids is not None else self._all_estimates(), ids)
+        return live_tags(
+            self._builder, self._estimate if ids is not None else self._all_estimates(), ids
+        )
 
     def current_robot_poses(self, frames: Iterable[int] | None = None) -> dict[int, np.ndarray]:
-        return live_robot_poses(self._builder, self._estimate if frames is not None else self._all_estimates(), frames)
+        return live_robot_poses(
+            self._builder, self._estimate if frames is not None else self._all_estimates(), frames
+        )
 
     def _all_estimates(self) -> Callable[[int], np.ndarray]:
         """One ``calculateEstimate`` for all (a key at a time costs ~20x more each)."""
@@ -185,10 +193,15 @@ class ISAM2Backend:
 
             def solve(start: gtsam.Values) -> tuple[gtsam.Values | None, float | None]:
                 try:
-                    out = gtsam.LevenbergMarquardtOptimizer(self._all_factors, start, params).optimize()
+                    out = gtsam.LevenbergMarquardtOptimizer(
+                        self._all_factors, start, params
+                    ).optimize()
                     return out, float(self._all_factors.error(out))
                 except RuntimeError as exc:
-                    log.warning("final polish failed (%s): keeping the iSAM2 estimate", explain_gtsam_error(exc))
+                    log.warning(
+                        "final polish failed (%s): keeping the iSAM2 estimate",
+                        explain_gtsam_error(exc),
+                    )
                     return None, None
 
             polished, after = solve(values)
@@ -199,12 +212,24 @@ class ISAM2Backend:
                 polished, after = solve(polished)
             if polished is not None and after < float(self._all_factors.error(values)):
                 shift = max(
-                    (float(np.linalg.norm(polished.atPose3(L(t)).translation() - values.atPose3(L(t)).translation()))
-                     for t in self._builder.tags_in_graph),
+                    (
+                        float(
+                            np.linalg.norm(
+                                polished.atPose3(L(t)).translation()
+                                - values.atPose3(L(t)).translation()
+                            )
+                        )
+                        for t in self._builder.tags_in_graph
+                    ),
                     default=0.0,
                 )
-                self.polish = {"ran": True, "error_before": error, "error_after": after, "max_tag_shift_m": shift,
-                               "tags_turned_over": turned}
+                self.polish = {
+                    "ran": True,
+                    "error_before": error,
+                    "error_after": after,
+                    "max_tag_shift_m": shift,
+                    "tags_turned_over": turned,
+                }
                 values, error = polished, after
                 if b.covariances:
                     try:
@@ -212,16 +237,27 @@ class ISAM2Backend:
                     except RuntimeError as exc:
                         log.warning("no marginals after the polish (%s)", explain_gtsam_error(exc))
             else:
-                self.polish = {"ran": True, "error_before": error, "error_after": error, "max_tag_shift_m": 0.0}
+                self.polish = {
+                    "ran": True,
+                    "error_before": error,
+                    "error_after": error,
+                    "max_tag_shift_m": 0.0,
+                }
         elif b.polish:
             self.polish = {"ran": False, "why": f"{n_factors} factors > backend.polish_max_factors"}
-        if not self.polish.get("ran") and (b.robust_kernel in REDESCENDING or b.odometry_kernel in REDESCENDING):
+        if not self.polish.get("ran") and (
+            b.robust_kernel in REDESCENDING or b.odometry_kernel in REDESCENDING
+        ):
             log.warning(
                 "backend.robust_kernel/odometry_kernel %s is applied in the final polish, which did not run "
-                "(backend.polish off or the graph too large): the estimate is Huber's", b.robust_kernel)
+                "(backend.polish off or the graph too large): the estimate is Huber's",
+                b.robust_kernel,
+            )
             self.polish["redescending_kernel_applied"] = False
 
-        refined = refine_if_corners(self._cfg, self._all_factors, values, self._builder.corner_observations(), self.cameras)
+        refined = refine_if_corners(
+            self._cfg, self._all_factors, values, self._builder.corner_observations(), self.cameras
+        )
         if refined is not None:
             values, error = refined.values, refined.error
             self.polish["corner_refinement"] = refined.info

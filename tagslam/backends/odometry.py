@@ -41,14 +41,18 @@ class OdometryBackend:
         t0 = time.perf_counter()
         self._frames += 1
         if inp.T_odom_robot is None:
-            self._rejected["no_odometry"] = self._rejected.get("no_odometry", 0) + len(inp.observations)
+            self._rejected["no_odometry"] = self._rejected.get("no_odometry", 0) + len(
+                inp.observations
+            )
             return FrameOutput(inp.frame, None, _ms(t0), status="no_odometry")
         self._frames_with_odometry += 1
         new_tags: list[int] = []
         if self._T_world_odom is None:
             anchor = pick_anchor(inp.observations, self._cfg.anchor.tag_id, self._known)
             if anchor is None:
-                self._rejected["before_anchor"] = self._rejected.get("before_anchor", 0) + len(inp.observations)
+                self._rejected["before_anchor"] = self._rejected.get("before_anchor", 0) + len(
+                    inp.observations
+                )
                 return FrameOutput(inp.frame, None, _ms(t0), status="before_anchor")
             T_world_anchor = anchor_pose(self._cfg, anchor.tag_id)
             self._T_world_odom = T_world_anchor @ inv_T(inp.T_odom_robot @ anchor.T_robot_tag)
@@ -57,7 +61,9 @@ class OdometryBackend:
         self._T_world_robot[inp.frame] = T_world_robot
         for o in inp.observations:
             if o.tag_id not in self._T_world_tag:
-                self._T_world_tag[o.tag_id] = self._known.get(o.tag_id, T_world_robot @ o.T_robot_tag)
+                self._T_world_tag[o.tag_id] = self._known.get(
+                    o.tag_id, T_world_robot @ o.T_robot_tag
+                )
                 new_tags.append(o.tag_id)
             self._n_obs[o.tag_id] = self._n_obs.get(o.tag_id, 0) + 1
         status = "odometry_only" if not inp.observations else "ok"
@@ -65,9 +71,18 @@ class OdometryBackend:
 
     def finish(self) -> Estimates:
         if self._frames and not self._frames_with_odometry:
-            raise ConfigError("backend 'odometry': the sequence has no odometry (odometry.csv), or odometry.use is false")
+            raise ConfigError(
+                "backend 'odometry': the sequence has no odometry (odometry.csv), or odometry.use is false"
+            )
         tags = {
-            tid: TagEstimate(tid, self._tagspec.family, self._tagspec.size_of(tid), T, None, self._n_obs.get(tid, 0))
+            tid: TagEstimate(
+                tid,
+                self._tagspec.family,
+                self._tagspec.size_of(tid),
+                T,
+                None,
+                self._n_obs.get(tid, 0),
+            )
             for tid, T in self._T_world_tag.items()
         }
         return Estimates(

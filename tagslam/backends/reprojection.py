@@ -41,9 +41,8 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import Callable
 
 import gtsam
 import numpy as np
@@ -279,8 +278,14 @@ def split_graph(
 def _subset(cs: CornerSet, keep: np.ndarray) -> CornerSet:
     obs = tuple(o for o, k in zip(cs.observations, keep) if k) if cs.observations else ()
     return CornerSet(
-        cs.x_keys[keep], cs.l_keys[keep], cs.camera_index[keep], cs.points_tag[keep], cs.corners_px[keep],
-        cs.cameras, cs.T_cam_robot, obs,
+        cs.x_keys[keep],
+        cs.l_keys[keep],
+        cs.camera_index[keep],
+        cs.points_tag[keep],
+        cs.corners_px[keep],
+        cs.cameras,
+        cs.T_cam_robot,
+        obs,
     )
 
 
@@ -288,7 +293,12 @@ class _Problem:
     """The kept nonlinear factors plus the corner residuals, at a linearisation point."""
 
     def __init__(
-        self, kept: gtsam.NonlinearFactorGraph, cs: CornerSet, pixel_sigma: float, kernel: str, k: float
+        self,
+        kept: gtsam.NonlinearFactorGraph,
+        cs: CornerSet,
+        pixel_sigma: float,
+        kernel: str,
+        k: float,
     ) -> None:
         self.kept, self.cs, self.sigma, self.kernel, self.k = kept, cs, pixel_sigma, kernel, k
         keys = np.unique(np.concatenate([cs.x_keys, cs.l_keys]))
@@ -306,7 +316,9 @@ class _Problem:
         if self._rows is None:
             all_keys = np.array(values.keys(), dtype=np.int64)
             ok = len(P) == len(all_keys) and bool(np.all(np.diff(all_keys) > 0))
-            self._rows = np.searchsorted(all_keys, self.keys) if ok else np.array([], dtype=np.int64)
+            self._rows = (
+                np.searchsorted(all_keys, self.keys) if ok else np.array([], dtype=np.int64)
+            )
         if len(self._rows) != len(self.keys):  # other value types present: one by one
             return np.array([values.atPose3(int(k)).matrix() for k in self.keys]).reshape(-1, 4, 4)
         P = P[self._rows]
@@ -366,7 +378,12 @@ def _rms(r: np.ndarray) -> float | None:
 
 
 def _levenberg_marquardt(
-    prob: "_Problem", values: gtsam.Values, cost: float, all_keys: list[int], b, info: dict  # noqa: ANN001
+    prob: _Problem,
+    values: gtsam.Values,
+    cost: float,
+    all_keys: list[int],
+    b,
+    info: dict,
 ) -> tuple[gtsam.Values, float, bool, float]:
     """Levenberg-Marquardt as GTSAM's (lambda I, from 1e-5, x10 per rejected step, /10 per
     accepted one). Some damping is needed even where Gauss-Newton would converge: undamped, the
@@ -397,7 +414,13 @@ def _levenberg_marquardt(
                 converged = True  # no step lowers the cost: at the minimum to machine precision
                 break
             rel = (cost - new_cost) / max(cost, 1e-300)
-            log.debug("corner refinement: iteration %d, cost %.6g -> %.6g, lambda %.3g", it + 1, cost, new_cost, lam)
+            log.debug(
+                "corner refinement: iteration %d, cost %.6g -> %.6g, lambda %.3g",
+                it + 1,
+                cost,
+                new_cost,
+                lam,
+            )
             values, cost = trial, new_cost
             lam = max(lam / 10.0, _LAMBDA_MIN)
             if rel < b.corners_relative_tolerance:
@@ -416,7 +439,9 @@ MIRROR_MIN_GAIN = 5.0
 _MIRROR_GN_STEPS = 5
 
 
-def _turn_mirrored_tags(prob: "_Problem", values: gtsam.Values) -> tuple[gtsam.Values, list[int]] | None:
+def _turn_mirrored_tags(
+    prob: _Problem, values: gtsam.Values
+) -> tuple[gtsam.Values, list[int]] | None:
     """Tags that fit their corners better turned over, with the values so changed (None: none).
 
     A small or frontal tag fits its corners about as well in both planar poses (the IPPE
@@ -466,21 +491,29 @@ def _turn_mirrored_tags(prob: "_Problem", values: gtsam.Values) -> tuple[gtsam.V
                 out = gtsam.Values(values)
             out.update(int(key), gtsam.Pose3(M))
             turned.append(int(gtsam.Symbol(int(key)).index()))
-            log.info("tag %d turned over: its corners fit the other planar pose better (cost %.1f -> %.1f)",
-                     turned[-1], here, there)
+            log.info(
+                "tag %d turned over: its corners fit the other planar pose better (cost %.1f -> %.1f)",
+                turned[-1],
+                here,
+                there,
+            )
     return (out, turned) if out is not None else None
 
 
-def _tag_cost(prob: "_Problem", sub: CornerSet, T_x: np.ndarray, T_tag: np.ndarray) -> float:
+def _tag_cost(prob: _Problem, sub: CornerSet, T_x: np.ndarray, T_tag: np.ndarray) -> float:
     r, valid, _, _ = corner_residuals(sub, T_x, np.broadcast_to(T_tag, T_x.shape), jacobians=False)
     if not valid.all():
         return float("inf")
     return float(robust_weights(r / prob.sigma, prob.kernel, prob.k)[1].sum())
 
 
-def _tag_step(prob: "_Problem", sub: CornerSet, T_x: np.ndarray, T_tag: np.ndarray, retract) -> np.ndarray:  # noqa: ANN001
+def _tag_step(
+    prob: _Problem, sub: CornerSet, T_x: np.ndarray, T_tag: np.ndarray, retract
+) -> np.ndarray:
     """One Gauss-Newton step of one tag's pose on its corners, the robot poses held."""
-    r, valid, _, A_l = corner_residuals(sub, T_x, np.broadcast_to(T_tag, T_x.shape).copy(), jacobians=True)
+    r, valid, _, A_l = corner_residuals(
+        sub, T_x, np.broadcast_to(T_tag, T_x.shape).copy(), jacobians=True
+    )
     if not valid.all():
         return T_tag
     w, _ = robust_weights(r / prob.sigma, prob.kernel, prob.k)
@@ -543,7 +576,9 @@ def refine_with_corners(
     values, cost, converged, lam = _levenberg_marquardt(prob, values, cost, all_keys, b, info)
     mirrored = _turn_mirrored_tags(prob, values)
     if mirrored:
-        values, cost, converged, lam = _levenberg_marquardt(prob, mirrored[0], prob.cost(mirrored[0]), all_keys, b, info)
+        values, cost, converged, lam = _levenberg_marquardt(
+            prob, mirrored[0], prob.cost(mirrored[0]), all_keys, b, info
+        )
         info["tags_mirrored"] = mirrored[1]
 
     c1, r1 = prob.corner_cost(values)
@@ -595,7 +630,9 @@ def refine_if_corners(
     """
     model = cfg.backend.factor_model
     if model not in FACTOR_MODELS:
-        raise ConfigError(f"backend.factor_model: '{model}' is not one of {', '.join(FACTOR_MODELS)}")
+        raise ConfigError(
+            f"backend.factor_model: '{model}' is not one of {', '.join(FACTOR_MODELS)}"
+        )
     if model != "corners" or values.size() == 0:
         return None
     if not cameras:

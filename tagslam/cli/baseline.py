@@ -32,7 +32,9 @@ def add_parser(command: Command) -> None:
     add_set(m, "override an MclConfig value (tagslam.localization.mcl)")
     m.add_argument("--no-progress", action="store_true")
     m.add_argument(
-        "--no-plots", action="store_true", help="with ground truth: write evaluation.json but no PNGs"
+        "--no-plots",
+        action="store_true",
+        help="with ground truth: write evaluation.json but no PNGs",
     )
     m.set_defaults(func=run_mcl)
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 from collections.abc import Callable
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:  # the CLI imports the library lazily so that `tagslam --help` answers at once
@@ -37,7 +37,7 @@ def show_progress(args: argparse.Namespace) -> bool:
     return not getattr(args, "no_progress", False) and sys.stderr.isatty()
 
 
-def add_set(p: argparse.ArgumentParser, help: str = OVERRIDE_HELP) -> None:  # noqa: A002
+def add_set(p: argparse.ArgumentParser, help: str = OVERRIDE_HELP) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=help)
 
 
@@ -61,7 +61,9 @@ def input_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overwrite", action="store_true", help="redo detection even if cached")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument(
-        "--no-plots", action="store_true", help="with ground truth: write evaluation.json but no PNGs"
+        "--no-plots",
+        action="store_true",
+        help="with ground truth: write evaluation.json but no PNGs",
     )
 
 

@@ -10,7 +10,9 @@ from tagslam.cli.common import Command
 
 def add_parser(command: Command) -> None:
     cc = command("convert-config", "write the tagslam config equivalent to a TagSLAM setup")
-    cc.add_argument("setup", help="TagSLAM setup folder (tagslam.yaml, cameras.yaml, camera_poses.yaml)")
+    cc.add_argument(
+        "setup", help="TagSLAM setup folder (tagslam.yaml, cameras.yaml, camera_poses.yaml)"
+    )
     cc.add_argument("--out", help="YAML file to write (default: print it)")
     cc.set_defaults(func=run)
 

@@ -33,7 +33,12 @@ def run(args: argparse.Namespace) -> int:
     out, progress = Path(args.out), show_progress(args)
     t0 = time.perf_counter()
     seq_dir = simulate(
-        args.scenario, out / args.scenario, seed=args.seed, frames=args.frames, overwrite=True, progress=progress
+        args.scenario,
+        out / args.scenario,
+        seed=args.seed,
+        frames=args.frames,
+        overwrite=True,
+        progress=progress,
     )
     print(f"simulated {seq_dir} in {time.perf_counter() - t0:.1f} s")
     seq = read_sequence(seq_dir)
@@ -52,7 +57,11 @@ def run(args: argparse.Namespace) -> int:
         "the factor graph:"
     )
     print(format_side_by_side(reports, list(BACKENDS)))
-    print("\n(the paper reports 20.3 cm/m for its chaining and 26.5 cm/m for AMCL on its real corridor)")
-    print(f"plots of all four: {cmp_dir}/ (the paper's Figures 7-9, map_topdown.png, error_vs_distance.png)")
+    print(
+        "\n(the paper reports 20.3 cm/m for its chaining and 26.5 cm/m for AMCL on its real corridor)"
+    )
+    print(
+        f"plots of all four: {cmp_dir}/ (the paper's Figures 7-9, map_topdown.png, error_vs_distance.png)"
+    )
     print(f"demo total {time.perf_counter() - t0:.1f} s")
     return 0

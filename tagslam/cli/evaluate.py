@@ -7,7 +7,9 @@ from pathlib import Path
 
 from tagslam.cli.common import Command
 
-GT_HELP = "sequence folder (or its groundtruth/) with the truth (default: the result's own sequence)"
+GT_HELP = (
+    "sequence folder (or its groundtruth/) with the truth (default: the result's own sequence)"
+)
 ALIGN_HELP = "auto: none when the map was anchored with a given pose, else se3 (default auto)"
 
 

@@ -15,7 +15,9 @@ def add_parser(command: Command) -> None:
         help="a bag, an .mcap, a ROS2 bag folder, a TagSLAM setup or a tagslam sequence folder",
     )
     i.add_argument("--camera", help="calibration file, as for optimize")
-    i.add_argument("--config", default="default", help="preset or YAML whose input: section chooses topics")
+    i.add_argument(
+        "--config", default="default", help="preset or YAML whose input: section chooses topics"
+    )
     add_set(i)
     i.set_defaults(func=run)
 

@@ -9,7 +9,9 @@ from tagslam.cli.common import Command, default_out, input_options, open_input, 
 
 
 def add_parser(command: Command) -> None:
-    lo = command("localize", "robot poses of a sequence against a saved tag map (fixed-lag smoother)")
+    lo = command(
+        "localize", "robot poses of a sequence against a saved tag map (fixed-lag smoother)"
+    )
     lo.add_argument("sequence", help="a sequence or recording, as for optimize")
     lo.add_argument(
         "--map",
@@ -45,5 +47,7 @@ def run(args: argparse.Namespace) -> int:
         plots=not args.no_plots,
     )
     print(format_localize_summary(result.report))
-    print(f"wrote {out}/ (trajectory.tum, trajectory_online.tum, latency.csv, tags.yaml, report.json)")
+    print(
+        f"wrote {out}/ (trajectory.tum, trajectory_online.tum, latency.csv, tags.yaml, report.json)"
+    )
     return 0

@@ -48,12 +48,14 @@ def build_parser() -> argparse.ArgumentParser:
         "iSAM2), with the paper's tag chaining for comparison.",
     )
     p.add_argument("--version", action=_Version)
-    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    p.add_argument(
+        "-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)"
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
     parents = [common.verbosity_options()]
     commands = p.add_subparsers(dest="command", required=True)
 
-    def command(name: str, help: str) -> argparse.ArgumentParser:  # noqa: A002 - argparse's word
+    def command(name: str, help: str) -> argparse.ArgumentParser:
         return commands.add_parser(name, help=help, parents=parents)
 
     for module in (simulate, baseline, optimize, localize, merge_maps, inspect, convert_config):
@@ -66,7 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    level = logging.WARNING if args.quiet else (logging.INFO if args.verbose == 0 else logging.DEBUG)
+    level = (
+        logging.WARNING if args.quiet else (logging.INFO if args.verbose == 0 else logging.DEBUG)
+    )
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     if args.verbose == 0:
         # The library's per-stage info is useful with -v; the default shows warnings and the summary.

@@ -34,7 +34,11 @@ def step_line(st: dict[str, Any]) -> str:
         f"{st['map']}: aligned on {len(st['shared_tags']) - len(conflicts)} shared tag(s)"
         + (f", corner RMS {100 * rms:.2f} cm" if rms is not None else "")
         + f"; {len(st['added_tags'])} tag(s) added"
-        + (f"; tag(s) {', '.join(map(str, conflicts))} disagree, first map's kept" if conflicts else "")
+        + (
+            f"; tag(s) {', '.join(map(str, conflicts))} disagree, first map's kept"
+            if conflicts
+            else ""
+        )
     )
 
 

@@ -64,7 +64,9 @@ def run(args: argparse.Namespace) -> int:
             overwrite_cache=args.overwrite,
             plots=not args.no_plots,
             rerun=rec,
-            rerun_into_result=target.into_result if target is not None and rec is not None else None,
+            rerun_into_result=target.into_result
+            if target is not None and rec is not None
+            else None,
         )
     finally:
         if rec is not None and target is not None and not target.into_result:
@@ -81,7 +83,9 @@ def run(args: argparse.Namespace) -> int:
     extra_files = ", evaluation.json and plots" if result.evaluation is not None else ""
     if target is not None and rec is not None and target.into_result:
         extra_files += f", {target.into_result}"
-    print(f"wrote {out}/ (tags.yaml, trajectory.tum, report.json, config.resolved.yaml{extra_files})")
+    print(
+        f"wrote {out}/ (tags.yaml, trajectory.tum, report.json, config.resolved.yaml{extra_files})"
+    )
     if saved and target is not None and not target.into_result:
         print(f"wrote {target.path} (tagslam view {target.path} opens it)")
     return 0

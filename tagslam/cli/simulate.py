@@ -16,7 +16,9 @@ FAULTS_HELP = (
 
 def add_parser(command: Command) -> None:
     s = command("simulate", "generate a seeded synthetic sequence with ground truth")
-    s.add_argument("scenario", help="scenario name (corridor, loop, room) or path to a scenario YAML")
+    s.add_argument(
+        "scenario", help="scenario name (corridor, loop, room) or path to a scenario YAML"
+    )
     s.add_argument("--out", required=True, help="sequence folder to write")
     s.add_argument("--seed", type=int, default=1)
     s.add_argument(

@@ -88,7 +88,9 @@ class CameraModel:
     def __post_init__(self) -> None:
         where = f"camera '{self.name}'"
         if self.width <= 0 or self.height <= 0:
-            raise CalibrationError(f"{where}: image size {self.width}x{self.height} must be positive")
+            raise CalibrationError(
+                f"{where}: image size {self.width}x{self.height} must be positive"
+            )
         for key in ("fx", "fy"):
             v = getattr(self, key)
             if not np.isfinite(v) or v <= 0:
@@ -107,7 +109,7 @@ class CameraModel:
                 f"{_COEFFICIENT_NAMES[model]}, got {list(d)}"
             )
         if model == RADTAN and len(d) == 4:
-            d = d + (0.0,)
+            d = (*d, 0.0)
         object.__setattr__(self, "distortion", d)
         T = np.asarray(self.T_robot_cam, dtype=np.float64)
         if not is_pose(T, tol=1e-5):

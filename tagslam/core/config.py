@@ -74,7 +74,9 @@ class DetectorConfig:
         """ConfigError unless these settings can be used (for ``family`` if given, else for
         ``self.family`` unless that is ``auto``)."""
         if self.engine not in DETECTOR_ENGINES:
-            raise ConfigError(f"detector.engine: '{self.engine}' is not one of {', '.join(DETECTOR_ENGINES)}")
+            raise ConfigError(
+                f"detector.engine: '{self.engine}' is not one of {', '.join(DETECTOR_ENGINES)}"
+            )
         if self.corner_refinement not in CORNER_REFINEMENTS:
             raise ConfigError(
                 f"detector.corner_refinement: '{self.corner_refinement}' is not one of {', '.join(CORNER_REFINEMENTS)}"
@@ -98,9 +100,13 @@ class DetectorConfig:
                 f"{self.marker_border_bits} (a Kalibr AprilGrid's 2-bit tags): set detector.engine: opencv"
             )
         if not self.quad_decimate >= 1.0:
-            raise ConfigError(f"detector.quad_decimate: must be at least 1, got {self.quad_decimate}")
+            raise ConfigError(
+                f"detector.quad_decimate: must be at least 1, got {self.quad_decimate}"
+            )
         if not self.decode_sharpening >= 0.0:
-            raise ConfigError(f"detector.decode_sharpening: must be 0 or more, got {self.decode_sharpening}")
+            raise ConfigError(
+                f"detector.decode_sharpening: must be 0 or more, got {self.decode_sharpening}"
+            )
 
 
 @dataclass
@@ -307,21 +313,34 @@ class Config:
             raise ConfigError(
                 f"backend.robust_kernel: '{b.robust_kernel}' is not one of {', '.join(ROBUST_KERNELS)}"
             )
-        for key, kernel in (("odometry_kernel", b.odometry_kernel), ("prior_kernel", b.prior_kernel)):
+        for key, kernel in (
+            ("odometry_kernel", b.odometry_kernel),
+            ("prior_kernel", b.prior_kernel),
+        ):
             if kernel not in ROBUST_KERNELS:
-                raise ConfigError(f"backend.{key}: '{kernel}' is not one of {', '.join(ROBUST_KERNELS)}")
+                raise ConfigError(
+                    f"backend.{key}: '{kernel}' is not one of {', '.join(ROBUST_KERNELS)}"
+                )
         if b.factor_model not in ("pose", "corners"):
-            raise ConfigError(f"backend.factor_model: '{b.factor_model}' is not one of pose, corners")
+            raise ConfigError(
+                f"backend.factor_model: '{b.factor_model}' is not one of pose, corners"
+            )
         if self.localize.map_uncertainty not in MAP_UNCERTAINTY:
-            raise ConfigError(f"localize.map_uncertainty: '{self.localize.map_uncertainty}' is not one of {', '.join(MAP_UNCERTAINTY)}")
+            raise ConfigError(
+                f"localize.map_uncertainty: '{self.localize.map_uncertainty}' is not one of {', '.join(MAP_UNCERTAINTY)}"
+            )
         if not self.localize.lag_s > 0:
             raise ConfigError(f"localize.lag_s: must be positive, got {self.localize.lag_s}")
         if not b.gate_chi2 >= 0:
             raise ConfigError(f"backend.gate_chi2: must be 0 (off) or more, got {b.gate_chi2}")
         if b.new_tag_sightings < 1:
-            raise ConfigError(f"backend.new_tag_sightings: must be at least 1, got {b.new_tag_sightings}")
+            raise ConfigError(
+                f"backend.new_tag_sightings: must be at least 1, got {b.new_tag_sightings}"
+            )
         if not 0 <= o.min_view_angle_deg < 90:
-            raise ConfigError(f"observation.min_view_angle_deg: must be in [0, 90), got {o.min_view_angle_deg}")
+            raise ConfigError(
+                f"observation.min_view_angle_deg: must be in [0, 90), got {o.min_view_angle_deg}"
+            )
         if b.factorization not in FACTORIZATIONS:
             raise ConfigError(
                 f"backend.factorization: '{b.factorization}' is not one of {', '.join(FACTORIZATIONS)}"
@@ -364,23 +383,33 @@ class Config:
                 raise ConfigError(f"{where}: tag {k.id} is known twice")
             seen.add(k.id)
             if len(k.position) != 3 or len(k.orientation) != 4:
-                raise ConfigError(f"{where} (tag {k.id}): position needs 3 numbers and orientation 4 (qx, qy, qz, qw)")
+                raise ConfigError(
+                    f"{where} (tag {k.id}): position needs 3 numbers and orientation 4 (qx, qy, qz, qw)"
+                )
             if abs(float(np.linalg.norm(k.orientation)) - 1.0) > 1e-3:
                 raise ConfigError(f"{where} (tag {k.id}): orientation is not a unit quaternion")
             if not (k.sigma_rot > 0 and k.sigma_trans > 0):
-                raise ConfigError(f"{where} (tag {k.id}): sigma_rot and sigma_trans must be positive")
+                raise ConfigError(
+                    f"{where} (tag {k.id}): sigma_rot and sigma_trans must be positive"
+                )
             if k.id in t.ignore:
                 raise ConfigError(f"{where}: tag {k.id} is both known and in tags.ignore")
         i = self.input
         if not i.sync_tolerance_s >= 0:
-            raise ConfigError(f"input.sync_tolerance_s: must be 0 or more, got {i.sync_tolerance_s}")
+            raise ConfigError(
+                f"input.sync_tolerance_s: must be 0 or more, got {i.sync_tolerance_s}"
+            )
         if i.frame_rate is not None and not i.frame_rate > 0:
             raise ConfigError(f"input.frame_rate: must be positive, got {i.frame_rate}")
 
         if i.corner_order not in CORNER_ORDERS:
-            raise ConfigError(f"input.corner_order: '{i.corner_order}' is not one of {', '.join(CORNER_ORDERS)}")
+            raise ConfigError(
+                f"input.corner_order: '{i.corner_order}' is not one of {', '.join(CORNER_ORDERS)}"
+            )
         if self.anchor.tag_id is not None and t.known:
-            raise ConfigError("anchor.tag_id and tags.known both fix the map frame: use one of them")
+            raise ConfigError(
+                "anchor.tag_id and tags.known both fix the map frame: use one of them"
+            )
 
     def known_tag_poses(self) -> dict[int, np.ndarray]:
         """``T_world_tag`` of every known tag, by id."""
@@ -505,7 +534,9 @@ def resolve_config_path(name_or_path: str | Path) -> Path:
 def parse_override(item: str) -> tuple[list[str], Any]:
     """``backend.robust_kernel=cauchy`` -> (['backend', 'robust_kernel'], 'cauchy'); value as YAML."""
     if "=" not in item:
-        raise ConfigError(f"--set {item}: expected key=value (for example backend.robust_kernel=cauchy)")
+        raise ConfigError(
+            f"--set {item}: expected key=value (for example backend.robust_kernel=cauchy)"
+        )
     key, raw = item.split("=", 1)
     key = key.strip()
     if not key:

@@ -35,7 +35,7 @@ def skew(v: np.ndarray) -> np.ndarray:
 def skew_batch(v: np.ndarray) -> np.ndarray:
     """:func:`skew` for ``v`` of shape (..., 3) -> (..., 3, 3)."""
     v = np.asarray(v, dtype=np.float64)
-    S = np.zeros(v.shape + (3,))
+    S = np.zeros((*v.shape, 3))
     S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
     S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
     S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
@@ -58,7 +58,9 @@ def se3_log_batch(T: np.ndarray) -> np.ndarray:
     R, t = T[:, :3, :3], T[:, :3, 3]
     cos = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
     theta = np.arccos(cos)
-    vee = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    vee = np.stack(
+        [R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1
+    )
     sin = np.sin(theta)
     small = theta < 1e-6
     omega = vee * np.where(small, 0.5, theta / (2.0 * np.where(sin > 1e-9, sin, 1e-9)))[:, None]
@@ -100,11 +102,7 @@ def so3_exp(omega: np.ndarray) -> np.ndarray:
     K = skew(omega)
     if theta < 1e-8:
         return np.eye(3) + K + 0.5 * K @ K
-    return (
-        np.eye(3)
-        + (np.sin(theta) / theta) * K
-        + ((1.0 - np.cos(theta)) / theta**2) * K @ K
-    )
+    return np.eye(3) + (np.sin(theta) / theta) * K + ((1.0 - np.cos(theta)) / theta**2) * K @ K
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:
@@ -350,7 +348,9 @@ def mean_pose(Ts: list[np.ndarray]) -> np.ndarray:
     return make_T(R, t)
 
 
-def sigmas_rot_trans(sigma_rot_rad: float | np.ndarray, sigma_trans_m: float | np.ndarray) -> np.ndarray:
+def sigmas_rot_trans(
+    sigma_rot_rad: float | np.ndarray, sigma_trans_m: float | np.ndarray
+) -> np.ndarray:
     """The 6 standard deviations in GTSAM's [rot; trans] order, from named parts."""
     r = np.broadcast_to(np.asarray(sigma_rot_rad, dtype=np.float64), (3,))
     t = np.broadcast_to(np.asarray(sigma_trans_m, dtype=np.float64), (3,))

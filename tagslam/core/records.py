@@ -7,9 +7,10 @@ Every pose is a 4x4 ``T_a_b`` (see :mod:`tagslam.core.geometry`); every covarian
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -109,9 +110,15 @@ class Observation:
             object.__setattr__(self, "corners_px", _frozen(self.corners_px))
         object.__setattr__(self, "covariance", check_covariance(self.covariance, where))
         if self.covariance_alt is not None:
-            object.__setattr__(self, "covariance_alt", check_covariance(self.covariance_alt, where + " (alternative)"))
+            object.__setattr__(
+                self,
+                "covariance_alt",
+                check_covariance(self.covariance_alt, where + " (alternative)"),
+            )
         if self.ambiguous and (self.T_cam_tag_alt is None or self.covariance_alt is None):
-            raise ObservationError(f"{where}: an ambiguous observation needs its alternative pose and covariance")
+            raise ObservationError(
+                f"{where}: an ambiguous observation needs its alternative pose and covariance"
+            )
 
     @property
     def T_robot_tag_alt(self) -> np.ndarray | None:
@@ -120,11 +127,13 @@ class Observation:
             return None
         return self.T_robot_tag @ np.linalg.inv(self.T_cam_tag) @ self.T_cam_tag_alt
 
-    def flipped(self) -> "Observation":
+    def flipped(self) -> Observation:
         """The same detection with the other IPPE solution taken as the measurement."""
 
         if self.T_cam_tag_alt is None or self.covariance_alt is None:
-            raise ObservationError(f"frame {self.frame}, tag {self.tag_id}: no alternative pose to flip to")
+            raise ObservationError(
+                f"frame {self.frame}, tag {self.tag_id}: no alternative pose to flip to"
+            )
         return dataclasses.replace(
             self,
             T_cam_tag=self.T_cam_tag_alt,
@@ -202,7 +211,9 @@ class Sequence:
     groundtruth_dir: Path | None = None
     cameras: tuple[CameraModel, ...] = ()
     detections: dict[int, list[Detection]] | None = field(default=None, compare=False, repr=False)
-    baselines: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, compare=False, repr=False)
+    baselines: dict[str, tuple[np.ndarray, np.ndarray]] = field(
+        default_factory=dict, compare=False, repr=False
+    )
     image_stream: Callable[[], Iterator[tuple[int, str, np.ndarray | None, str]]] | None = field(
         default=None, compare=False, repr=False
     )
@@ -213,7 +224,9 @@ class Sequence:
         if not self.cameras:
             object.__setattr__(self, "cameras", (self.camera,))
         elif self.cameras[0] is not self.camera:
-            raise SequenceError(f"{self.root}: cameras[0] must be the sequence's camera '{self.camera.name}'")
+            raise SequenceError(
+                f"{self.root}: cameras[0] must be the sequence's camera '{self.camera.name}'"
+            )
         names = [c.name for c in self.cameras]
         if len(set(names)) != len(names):
             raise SequenceError(f"{self.root}: camera names must be unique, got {names}")
@@ -256,11 +269,17 @@ class Estimates:
     rejected: dict[str, int] = field(default_factory=dict)
     left_out_tags: list[int] = field(default_factory=list)
     anchor_tag: int | None = None
-    ambiguity: dict[str, int] = field(default_factory=dict)  # what the backend did with ambiguous poses
+    ambiguity: dict[str, int] = field(
+        default_factory=dict
+    )  # what the backend did with ambiguous poses
     polish: dict[str, object] = field(default_factory=dict)  # isam2's final LM re-solve, if any
     gate: dict[str, int] = field(default_factory=dict)  # the chi-square gate's counts
-    suspects: list[dict[str, object]] = field(default_factory=list)  # tags that moved or share an id
-    unconfirmed_tags: list[int] = field(default_factory=list)  # left out: too few agreeing sightings
+    suspects: list[dict[str, object]] = field(
+        default_factory=list
+    )  # tags that moved or share an id
+    unconfirmed_tags: list[int] = field(
+        default_factory=list
+    )  # left out: too few agreeing sightings
     robot_covariances: dict[int, np.ndarray] = field(default_factory=dict)  # frame -> 6x6, a sample
 
 

@@ -40,8 +40,13 @@ def refine_corners_from_edges(
     window's centre, i.e. toward the starting corners; a second pass from the first pass's
     lines removes most of that pull (measured: inward bias 0.08 -> see tests).
     """
-    out, ok = refine_corners_batch(image_gray, np.asarray(corners_px, dtype=np.float64).reshape(1, 4, 2), cells,
-                                   max_half_width_px, iterations)
+    out, ok = refine_corners_batch(
+        image_gray,
+        np.asarray(corners_px, dtype=np.float64).reshape(1, 4, 2),
+        cells,
+        max_half_width_px,
+        iterations,
+    )
     return out[0] if ok[0] else None
 
 
@@ -62,7 +67,9 @@ def refine_corners_batch(
         c, ok_now = _refine_once(image, c, ok, cells, max_half_width_px)
         ok &= ok_now
         # the refinement wandered off: keep the detector's corners
-        ok &= ~(np.abs(np.nan_to_num(c, nan=np.inf) - start).max(axis=(1, 2)) > max(2.0, 0.5 * cells))
+        ok &= ~(
+            np.abs(np.nan_to_num(c, nan=np.inf) - start).max(axis=(1, 2)) > max(2.0, 0.5 * cells)
+        )
     c[~ok] = np.nan
     return c, ok
 
@@ -86,14 +93,18 @@ def _refine_once(
         w, h = width[idx], half[idx]
         j = np.arange(int(w.max()))[None, :]
         start, step = -h[:, None], (2 * h / (w - 1))[:, None]
-        offsets = np.where(j < w[:, None] - 1, j * step + start, h[:, None])  # np.linspace's arithmetic
+        offsets = np.where(
+            j < w[:, None] - 1, j * step + start, h[:, None]
+        )  # np.linspace's arithmetic
         res, good = _refine_group(image, c[idx], offsets)
         out[idx] = res
         ok[idx] &= good
     return out, ok
 
 
-def _refine_group(image: np.ndarray, c: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _refine_group(
+    image: np.ndarray, c: np.ndarray, offsets: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """The markers ``c`` (n,4,2) sampled at ``offsets`` (n,W) px across their edges."""
     n, w = len(c), offsets.shape[1]
     a, b = c, np.roll(c, -1, axis=1)
@@ -103,7 +114,9 @@ def _refine_group(image: np.ndarray, c: np.ndarray, offsets: np.ndarray) -> tupl
     # of each side's direction, i.e. (dy, -dx).
     nrm = np.stack([d[..., 1], -d[..., 0]], axis=-1)  # (n,4,2)
     base = a[:, :, None, :] + (b - a)[:, :, None, :] * _T[None, None, :, None]  # (n,4,S,2)
-    pts = base[:, :, :, None, :] + offsets[:, None, None, :, None] * nrm[:, :, None, None, :]  # (n,4,S,W,2)
+    pts = (
+        base[:, :, :, None, :] + offsets[:, None, None, :, None] * nrm[:, :, None, None, :]
+    )  # (n,4,S,W,2)
     map_xy = pts.reshape(-1, w, 2).astype(np.float32)
     prof = cv2.remap(
         image, map_xy[..., 0], map_xy[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
@@ -143,6 +156,9 @@ def _median_of_positive(x: np.ndarray) -> np.ndarray:
     v = np.sort(np.where(x > 0, x, np.inf), axis=1)
     k = (x > 0).sum(axis=1)
     rows = np.arange(len(x))
-    lo, hi = v[rows, np.maximum((k - 1) // 2, 0)], v[rows, np.maximum(k // 2, 0) if x.shape[1] else 0]
+    lo, hi = (
+        v[rows, np.maximum((k - 1) // 2, 0)],
+        v[rows, np.maximum(k // 2, 0) if x.shape[1] else 0],
+    )
     hi = np.where(k % 2 == 1, lo, hi)
     return np.where(k > 0, 0.5 * (lo + hi), np.inf)

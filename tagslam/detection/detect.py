@@ -24,9 +24,10 @@ import logging
 import os
 import threading
 import time
+from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any
 
 import cv2
 import numpy as np
@@ -103,7 +104,9 @@ def edge_cells(cfg: DetectorConfig, detector: Detector) -> int:
     return int(detector.getDictionary().markerSize) + 2 * int(cfg.marker_border_bits)
 
 
-def _raw_markers(detector: Detector, image: np.ndarray, offset: float) -> list[tuple[int, np.ndarray]]:
+def _raw_markers(
+    detector: Detector, image: np.ndarray, offset: float
+) -> list[tuple[int, np.ndarray]]:
     """(id, 4x2 corners) as the engine found them, in OpenCV's order on the pixel-centre grid."""
     if isinstance(detector, AprilTag3Detector):
         return detector.detect(image)
@@ -271,7 +274,13 @@ def _run_detection(
     fill the cores without spawning interpreters (which would re-import a caller's unguarded
     main script) or forking OpenCV's thread pool (which hangs).
     """
-    bar: dict[str, Any] = dict(total=total, desc="detect", unit="frame", disable=not progress, leave=False)
+    bar: dict[str, Any] = {
+        "total": total,
+        "desc": "detect",
+        "unit": "frame",
+        "disable": not progress,
+        "leave": False,
+    }
     workers = max(1, int(cfg.workers))
     first = make_detector(cfg, family)  # a configuration error is raised here, not in the threads
     offset, cells = corner_offset_px(first), edge_cells(cfg, first)
@@ -477,7 +486,9 @@ def detect_sequence(
     if seq.image_stream is not None:
         jobs, n_images = seq.image_stream(), seq.image_count
     else:
-        jobs = [(f.index, "", None if f.image is None else os.fspath(f.image), "") for f in seq.frames]
+        jobs = [
+            (f.index, "", None if f.image is None else os.fspath(f.image), "") for f in seq.frames
+        ]
         n_images = sum(1 for f in seq.frames if f.image is not None)
     by_frame = {f.index: f for f in seq.frames}
     t0 = time.perf_counter()
@@ -493,7 +504,9 @@ def detect_sequence(
             image = by_frame[frame].image if frame in by_frame else None
             if seq.image_stream is not None:
                 n_bad += 1
-                log.debug("frame %d, camera %s: image skipped (%s)", frame, camera or seq.camera.name, why)
+                log.debug(
+                    "frame %d, camera %s: image skipped (%s)", frame, camera or seq.camera.name, why
+                )
             elif image is None:
                 log.warning("frame %d has no image: no detections", frame)
             else:

@@ -197,7 +197,9 @@ class _Solved:
     error_px: np.ndarray  # (N,)
     error_alt_px: np.ndarray  # (N,), inf where there is no alternative
     covariance: np.ndarray  # (N,6,6)
-    covariance_alt: np.ndarray | None = None  # (N,6,6), NaN where the alternative is not a real pose
+    covariance_alt: np.ndarray | None = (
+        None  # (N,6,6), NaN where the alternative is not a real pose
+    )
 
 
 def _rms(uv: np.ndarray, corners: np.ndarray) -> np.ndarray:
@@ -212,7 +214,12 @@ def _shoelace_area(corners: np.ndarray) -> np.ndarray:
 
 
 def _gauss_newton(
-    camera: CameraModel, Rb: np.ndarray, tb: np.ndarray, err: np.ndarray, pts: np.ndarray, c: np.ndarray
+    camera: CameraModel,
+    Rb: np.ndarray,
+    tb: np.ndarray,
+    err: np.ndarray,
+    pts: np.ndarray,
+    c: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A few Gauss-Newton steps on the reprojection error of M poses (R (M,3,3), t (M,3), their
     RMS errors (M,), inf where unusable); a step is kept only where it lowers the error."""
@@ -306,8 +313,12 @@ def _solve_batch(
 
     # Both solutions are refined: the alternative is the measurement whenever a backend resolves
     # an ambiguity in its favour, so it must be the least-squares pose of its basin too.
-    Rb, tb, err[:, 0] = _gauss_newton(camera, R[:, 0].copy(), t[:, 0].copy(), err[:, 0].copy(), pts, c)
-    R_alt, t_alt, err[:, 1] = _gauss_newton(camera, R[:, 1].copy(), t[:, 1].copy(), err[:, 1].copy(), pts, c)
+    Rb, tb, err[:, 0] = _gauss_newton(
+        camera, R[:, 0].copy(), t[:, 0].copy(), err[:, 0].copy(), pts, c
+    )
+    R_alt, t_alt, err[:, 1] = _gauss_newton(
+        camera, R[:, 1].copy(), t[:, 1].copy(), err[:, 1].copy(), pts, c
+    )
     swap = err[:, 1] < err[:, 0]  # refined, the other one fits better: it is the best
     Rb[swap], R_alt[swap] = R_alt[swap].copy(), Rb[swap].copy()
     tb[swap], t_alt[swap] = t_alt[swap].copy(), tb[swap].copy()
@@ -324,7 +335,9 @@ def _solve_batch(
     why[(why == "") & facing_away] = REJECT_FACING_AWAY
     if cfg.min_view_angle_deg > 0:
         # angle between the line of sight (tag centre to camera) and the tag's plane
-        sin_view = -np.einsum("mi,mi->m", Rb[:, :, 2], tb) / np.maximum(np.linalg.norm(tb, axis=1), 1e-12)
+        sin_view = -np.einsum("mi,mi->m", Rb[:, :, 2], tb) / np.maximum(
+            np.linalg.norm(tb, axis=1), 1e-12
+        )
         steep = sin_view < np.sin(np.radians(cfg.min_view_angle_deg))
         why[(why == "") & steep] = REJECT_STEEP_VIEW
     why[(why == "") & ~(err[:, 0] <= cfg.max_reprojection_error_px)] = REJECT_REPROJECTION
@@ -401,7 +414,9 @@ def _build_observation(
         reprojection_error_alt_px=float(s.error_alt_px[i]) if has_alt else float("inf"),
         tag_size=float(tag_size),
         corners_px=det.corners_px,
-        covariance_alt=s.covariance_alt[i] if has_alt and s.covariance_alt is not None and np.isfinite(s.covariance_alt[i]).all() else None,
+        covariance_alt=s.covariance_alt[i]
+        if has_alt and s.covariance_alt is not None and np.isfinite(s.covariance_alt[i]).all()
+        else None,
     )
 
 

@@ -112,7 +112,13 @@ def load_result(path: Path) -> Estimate:
     path = Path(path)
     if path.is_file() and path.suffix == ".tum":  # a bare trajectory: a baseline (e.g. AMCL's)
         stamps, T = read_tum(path, error=ResultError)
-        return Estimate(method=path.stem.removeprefix("baseline_"), tags={}, stamps=stamps, T_world_robot=T, path=path)
+        return Estimate(
+            method=path.stem.removeprefix("baseline_"),
+            tags={},
+            stamps=stamps,
+            T_world_robot=T,
+            path=path,
+        )
     if not path.is_dir():
         raise ResultError(f"{path}: result folder not found")
     for name in RESULT_REQUIRED:
@@ -129,9 +135,16 @@ def load_result(path: Path) -> Estimate:
     cfg: dict[str, Any] = {}
     if (path / "config.resolved.yaml").is_file():
         cfg = read_yaml(path / "config.resolved.yaml", error=ResultError) or {}
-    method = str(report.get("method") or (cfg.get("backend") or {}).get("name") or report.get("backend") or path.name)
-    anchored = report.get("map_frame") in ANCHORED_MAP_FRAMES if "map_frame" in report else (
-        (cfg.get("anchor") or {}).get("tag_id") is not None
+    method = str(
+        report.get("method")
+        or (cfg.get("backend") or {}).get("name")
+        or report.get("backend")
+        or path.name
+    )
+    anchored = (
+        report.get("map_frame") in ANCHORED_MAP_FRAMES
+        if "map_frame" in report
+        else ((cfg.get("anchor") or {}).get("tag_id") is not None)
     )
     return Estimate(
         method=method,
@@ -150,7 +163,10 @@ def groundtruth_for(est: Estimate, groundtruth: Path | None) -> GroundTruth:
     """The ground truth given, or else that of the sequence the result was made from."""
     if groundtruth is not None:
         return load_groundtruth(groundtruth)
-    if est.sequence_path is None or not (est.sequence_path / "groundtruth" / "trajectory.tum").is_file():
+    if (
+        est.sequence_path is None
+        or not (est.sequence_path / "groundtruth" / "trajectory.tum").is_file()
+    ):
         raise ResultError(
             f"{est.path}: no --groundtruth given, and the result's sequence "
             f"({est.sequence_path or 'unknown'}) has no groundtruth/trajectory.tum"
@@ -188,13 +204,19 @@ def tag_nees(est: Estimate, gt: GroundTruth) -> dict[str, Any]:
     """NEES of the tag poses in the map's gauge (:func:`map_gauge`; the gauge tag left out)."""
     T_est_true, g = map_gauge(est, gt)
     tags = {t: e for t, e in est.tags.items() if t != g and e.covariance is not None}
-    out = nees({t: e.T_world_tag for t, e in tags.items()}, {t: e.covariance for t, e in tags.items()},  # type: ignore[misc]
-               gt.T_world_tag, T_est_true)
+    out = nees(
+        {t: e.T_world_tag for t, e in tags.items()},
+        {t: e.covariance for t, e in tags.items()},  # type: ignore[misc]
+        gt.T_world_tag,
+        T_est_true,
+    )
     out["gauge_tag"] = g
     return out
 
 
-def evaluate(est: Estimate, gt: GroundTruth, align: str = "auto", step_m: float = 1.0) -> Evaluation:
+def evaluate(
+    est: Estimate, gt: GroundTruth, align: str = "auto", step_m: float = 1.0
+) -> Evaluation:
     """All metrics of one estimate against the ground truth (README, "Metrics").
 
     A ground truth that shares no stamp with the estimate is an error: there is nothing to
@@ -223,7 +245,9 @@ def evaluate(est: Estimate, gt: GroundTruth, align: str = "auto", step_m: float 
         alignment = "se3_tag_corners"
         if T_align is None:
             if len(i_est) < 3:
-                raise ResultError(f"{where}: {len(i_est)} pose(s) shared with the truth, too few to align")
+                raise ResultError(
+                    f"{where}: {len(i_est)} pose(s) shared with the truth, too few to align"
+                )
             T_align, alignment = align_trajectories(Te, Tt), "se3_trajectory"
 
     metrics: dict[str, Any] = {"method": est.method, "alignment": alignment}
@@ -256,7 +280,9 @@ def evaluate(est: Estimate, gt: GroundTruth, align: str = "auto", step_m: float 
         checkpoint_stamps=np.asarray(series["stamps"], float),
         checkpoint_est=np.asarray(series["est"], float).reshape(-1, 3),
         checkpoint_true=np.asarray(series["true"], float).reshape(-1, 3),
-        checkpoint_distance_m=np.interp(series["stamps"], gt.stamps, d_true) if series["stamps"] else np.zeros(0),
+        checkpoint_distance_m=np.interp(series["stamps"], gt.stamps, d_true)
+        if series["stamps"]
+        else np.zeros(0),
         step_residual_m=np.asarray(drift.get("step_residual_m", []), float),
         cumulative_error_m=np.asarray(drift.get("cumulative_error_m", []), float),
         T_world_tag={t: T_align @ T for t, T in est_tags.items()},
@@ -267,7 +293,9 @@ def evaluate(est: Estimate, gt: GroundTruth, align: str = "auto", step_m: float 
     return Evaluation(est.method, metrics, track)
 
 
-def evaluate_result(result: Path, groundtruth: Path | None = None, align: str = "auto", plots: bool = True) -> Evaluation:
+def evaluate_result(
+    result: Path, groundtruth: Path | None = None, align: str = "auto", plots: bool = True
+) -> Evaluation:
     """``tagslam evaluate``: evaluate a result folder and write evaluation.json and the plots into it."""
     est = load_result(result)
     gt = groundtruth_for(est, groundtruth)
@@ -282,7 +310,10 @@ COMPARE_MARKER = "compare.json"
 
 
 def compare_results(
-    results: list[Path], groundtruth: Path | None = None, out: Path | None = None, align: str = "auto"
+    results: list[Path],
+    groundtruth: Path | None = None,
+    out: Path | None = None,
+    align: str = "auto",
 ) -> tuple[list[Evaluation], str, Path]:
     """``tagslam compare``: several results of one sequence in one table and one set of plots.
 
@@ -320,7 +351,9 @@ def compare_results(
     return evs, md, out
 
 
-def write_evaluation(out: Path, evaluation: Evaluation, gt: GroundTruth, plots: bool = True) -> list[Path]:
+def write_evaluation(
+    out: Path, evaluation: Evaluation, gt: GroundTruth, plots: bool = True
+) -> list[Path]:
     """``evaluation.json`` and (with ``plots``) the PNG plots, into the result folder ``out``."""
     out = Path(out)
     written = [out / EVALUATION_FILE]
@@ -339,7 +372,12 @@ def check_same_sequence(estimates: list[Estimate]) -> None:
             raise ResultError(
                 f"{e.path}: a result of another sequence ('{e.sequence}') than {ref.path} ('{ref.sequence}')"
             )
-        if (not ref.sequence_digest or not e.sequence_digest) and ref.sequence and e.sequence and ref.sequence != e.sequence:
+        if (
+            (not ref.sequence_digest or not e.sequence_digest)
+            and ref.sequence
+            and e.sequence
+            and ref.sequence != e.sequence
+        ):
             raise ResultError(
                 f"{e.path}: a result of sequence '{e.sequence}', {ref.path} is of '{ref.sequence}'"
             )

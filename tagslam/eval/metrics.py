@@ -55,7 +55,9 @@ def tag_corner_points(T_world_tag: np.ndarray, size: float) -> np.ndarray:
 
 
 def align_tag_maps(
-    T_world_tag_est: dict[int, np.ndarray], T_world_tag_true: dict[int, np.ndarray], size: float = 0.2
+    T_world_tag_est: dict[int, np.ndarray],
+    T_world_tag_true: dict[int, np.ndarray],
+    size: float = 0.2,
 ) -> np.ndarray | None:
     """``T_true_est`` fitting the corner points of the shared tags; None when none is shared.
 
@@ -71,16 +73,26 @@ def align_tag_maps(
 
 
 def tag_map_error(
-    T_world_tag_est: dict[int, np.ndarray], T_world_tag_true: dict[int, np.ndarray], T_true_est: np.ndarray
+    T_world_tag_est: dict[int, np.ndarray],
+    T_world_tag_true: dict[int, np.ndarray],
+    T_true_est: np.ndarray,
 ) -> dict[str, float | int | None]:
     """Tag position and rotation errors after the alignment ``T_true_est`` (module docstring)."""
     ids = sorted(set(T_world_tag_est) & set(T_world_tag_true))
     if not ids:
-        return {"tags": 0, "position_rmse_m": None, "position_max_m": None, "rotation_rmse_deg": None}
+        return {
+            "tags": 0,
+            "position_rmse_m": None,
+            "position_max_m": None,
+            "rotation_rmse_deg": None,
+        }
     aligned = {i: T_true_est @ T_world_tag_est[i] for i in ids}
     err = np.array([np.linalg.norm(aligned[i][:3, 3] - T_world_tag_true[i][:3, 3]) for i in ids])
     rot = np.array(
-        [np.degrees(rotation_angle(T_world_tag_true[i][:3, :3].T @ aligned[i][:3, :3])) for i in ids]
+        [
+            np.degrees(rotation_angle(T_world_tag_true[i][:3, :3].T @ aligned[i][:3, :3]))
+            for i in ids
+        ]
     )
     return {
         "tags": len(ids),
@@ -92,7 +104,10 @@ def tag_map_error(
 
 
 def nees(
-    T_est: dict[int, np.ndarray], cov_est: dict[int, np.ndarray], T_true: dict[int, np.ndarray], T_est_true: np.ndarray
+    T_est: dict[int, np.ndarray],
+    cov_est: dict[int, np.ndarray],
+    T_true: dict[int, np.ndarray],
+    T_est_true: np.ndarray,
 ) -> dict[str, float | int | None]:
     """Normalised estimation error squared of poses with a covariance (right tangent,
     [rot; trans]): ``e = Log(T_est^-1 T_est_true T_true)``, ``NEES = e^T C^-1 e``. Consistent
@@ -108,7 +123,14 @@ def nees(
         except np.linalg.LinAlgError:
             continue
     if not vals:
-        return {"poses": 0, "mean": None, "median": None, "p95": None, "expected": 6.0, "band_95": None}
+        return {
+            "poses": 0,
+            "mean": None,
+            "median": None,
+            "p95": None,
+            "expected": 6.0,
+            "band_95": None,
+        }
     v = np.array(vals)
     half = 2.0 * np.sqrt(12.0 / len(v))
     return {
@@ -121,10 +143,12 @@ def nees(
     }
 
 
-def _evo_traj(stamps: np.ndarray, poses: np.ndarray):  # noqa: ANN202 - evo type
+def _evo_traj(stamps: np.ndarray, poses: np.ndarray):
     from evo.core.trajectory import PoseTrajectory3D
 
-    return PoseTrajectory3D(poses_se3=[np.asarray(T) for T in poses], timestamps=np.asarray(stamps, float))
+    return PoseTrajectory3D(
+        poses_se3=[np.asarray(T) for T in poses], timestamps=np.asarray(stamps, float)
+    )
 
 
 def associate(
@@ -137,7 +161,11 @@ def associate(
         return np.zeros(0, int), np.zeros(0, int)
     order = np.argsort(stamps_true)
     st = stamps_true[order]
-    j = np.clip(np.searchsorted(st, stamps_est), 1, len(st) - 1) if len(st) > 1 else np.zeros(len(stamps_est), int)
+    j = (
+        np.clip(np.searchsorted(st, stamps_est), 1, len(st) - 1)
+        if len(st) > 1
+        else np.zeros(len(stamps_est), int)
+    )
     if len(st) > 1:
         j = np.where(np.abs(st[j - 1] - stamps_est) <= np.abs(st[j] - stamps_est), j - 1, j)
     ok = np.abs(st[j] - stamps_est) <= max_diff_s
@@ -156,7 +184,9 @@ def align_trajectories(T_est: np.ndarray, T_true: np.ndarray, axis_m: float = 1.
     return align_points(pe, pt)
 
 
-def ate_from_associated(stamps: np.ndarray, T_est_aligned: np.ndarray, T_true: np.ndarray) -> dict[str, object]:
+def ate_from_associated(
+    stamps: np.ndarray, T_est_aligned: np.ndarray, T_true: np.ndarray
+) -> dict[str, object]:
     """ATE of associated, already aligned positions (evo APE, translation part): RMSE, median, max."""
     from evo.core import metrics
 
@@ -168,7 +198,12 @@ def ate_from_associated(stamps: np.ndarray, T_est_aligned: np.ndarray, T_true: n
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((ref, est))
     s = ape.get_all_statistics()
-    return {"poses": int(n), "rmse_m": float(s["rmse"]), "median_m": float(s["median"]), "max_m": float(s["max"])}
+    return {
+        "poses": int(n),
+        "rmse_m": float(s["rmse"]),
+        "median_m": float(s["median"]),
+        "max_m": float(s["max"]),
+    }
 
 
 def ate(
@@ -185,7 +220,13 @@ def ate(
     i_est, i_true = associate(stamps_est, stamps_true)
     alignment = "se3_tag_corners" if T_true_est is not None else "se3_trajectory"
     if len(i_est) < 2 or (T_true_est is None and len(i_est) < 3):
-        stats = {"poses": int(len(i_est)), "rmse_m": None, "median_m": None, "max_m": None, "alignment": alignment}
+        stats = {
+            "poses": len(i_est),
+            "rmse_m": None,
+            "median_m": None,
+            "max_m": None,
+            "alignment": alignment,
+        }
         return stats, (np.eye(4) if T_true_est is None else T_true_est)
     Te, Tt = np.asarray(T_est)[i_est], np.asarray(T_true)[i_true]
     if T_true_est is None:
@@ -196,7 +237,11 @@ def ate(
 
 
 def rpe(
-    stamps: np.ndarray, T_est: np.ndarray, T_true: np.ndarray, delta_m: float = 1.0, delta_deg: float = 10.0
+    stamps: np.ndarray,
+    T_est: np.ndarray,
+    T_true: np.ndarray,
+    delta_m: float = 1.0,
+    delta_deg: float = 10.0,
 ) -> dict[str, dict[str, float | int | None]]:
     """Relative pose error (evo RPE) of associated poses; needs no alignment.
 
@@ -208,7 +253,7 @@ def rpe(
     from evo.core import metrics
     from evo.core.filters import FilterException
 
-    def run(relation, delta: float, unit) -> dict[str, float] | None:  # noqa: ANN001 - evo enums
+    def run(relation, delta: float, unit) -> dict[str, float] | None:
         if len(stamps) < 2:
             return None
         m = metrics.RPE(relation, delta=delta, delta_unit=unit, all_pairs=False)
@@ -219,7 +264,12 @@ def rpe(
         if len(m.error) == 0:
             return None
         s = m.get_all_statistics()
-        return {"pairs": int(len(m.error)), "rmse": float(s["rmse"]), "median": float(s["median"]), "max": float(s["max"])}
+        return {
+            "pairs": len(m.error),
+            "rmse": float(s["rmse"]),
+            "median": float(s["median"]),
+            "max": float(s["max"]),
+        }
 
     tr = run(metrics.PoseRelation.translation_part, delta_m, metrics.Unit.meters)
     rot = run(metrics.PoseRelation.rotation_angle_deg, delta_m, metrics.Unit.meters)
@@ -259,12 +309,20 @@ def final_position_error(T_est_aligned: np.ndarray, T_true: np.ndarray) -> dict[
     length over the associated poses."""
     if len(T_true) < 2:
         return {"error_m": None, "distance_m": None, "percent_of_distance": None}
-    err = float(np.linalg.norm(np.asarray(T_est_aligned)[-1, :3, 3] - np.asarray(T_true)[-1, :3, 3]))
+    err = float(
+        np.linalg.norm(np.asarray(T_est_aligned)[-1, :3, 3] - np.asarray(T_true)[-1, :3, 3])
+    )
     dist = float(distance_along(np.asarray(T_true)[:, :3, 3])[-1])
-    return {"error_m": err, "distance_m": dist, "percent_of_distance": 100.0 * err / dist if dist > 0 else None}
+    return {
+        "error_m": err,
+        "distance_m": dist,
+        "percent_of_distance": 100.0 * err / dist if dist > 0 else None,
+    }
 
 
-def checkpoints_every(stamps_true: np.ndarray, T_true: np.ndarray, step_m: float = 1.0) -> list[tuple[float, float]]:
+def checkpoints_every(
+    stamps_true: np.ndarray, T_true: np.ndarray, step_m: float = 1.0
+) -> list[tuple[float, float]]:
     """Stamps at which the true path has covered another ``step_m`` metres, as 0-length stops."""
     p = np.asarray(T_true)[:, :3, 3]
     d = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
@@ -277,7 +335,9 @@ def checkpoints_every(stamps_true: np.ndarray, T_true: np.ndarray, step_m: float
     return marks
 
 
-def _mean_position(stamps: np.ndarray, positions: np.ndarray, window: tuple[float, float], tol: float = 1e-3) -> np.ndarray | None:
+def _mean_position(
+    stamps: np.ndarray, positions: np.ndarray, window: tuple[float, float], tol: float = 1e-3
+) -> np.ndarray | None:
     m = (stamps >= window[0] - tol) & (stamps <= window[1] + tol)
     return positions[m].mean(axis=0) if m.any() else None
 
@@ -308,7 +368,11 @@ def paper_drift(
         est_pts.append(e)
         true_pts.append(g)
         used.append(0.5 * (w[0] + w[1]))
-    series = {"stamps": used, "est": [p.tolist() for p in est_pts], "true": [p.tolist() for p in true_pts]}
+    series = {
+        "stamps": used,
+        "est": [p.tolist() for p in est_pts],
+        "true": [p.tolist() for p in true_pts],
+    }
     if len(est_pts) < 2:
         return {"stops": len(est_pts), "stops_skipped": skipped, "cm_per_m": None, "series": series}
     E, G = np.array(est_pts), np.array(true_pts)

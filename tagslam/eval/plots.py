@@ -43,8 +43,13 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-PLOT_FILES = ("localization.png", "step_residual.png", "cumulative_error.png", "map_topdown.png",
-              "error_vs_distance.png")
+PLOT_FILES = (
+    "localization.png",
+    "step_residual.png",
+    "cumulative_error.png",
+    "map_topdown.png",
+    "error_vs_distance.png",
+)
 PALETTE = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf")
 DPI = 110
 LINE_LIKE = 0.2  # second singular value of the true checkpoints' xy below this share of the first
@@ -57,7 +62,9 @@ def colour(i: int) -> str:
     return PALETTE[i % len(PALETTE)]
 
 
-def write_plots(out: Path, gt: GroundTruth, evaluations: list[Evaluation], prefix: str = "") -> list[Path]:
+def write_plots(
+    out: Path, gt: GroundTruth, evaluations: list[Evaluation], prefix: str = ""
+) -> list[Path]:
     """Write the five PNGs into `out` (which exists) and return their paths."""
     import matplotlib.style
 
@@ -119,7 +126,9 @@ def _xyz(a: Any) -> np.ndarray:
 
 def _checkpoint_index(evaluations: list[Evaluation]) -> list[np.ndarray]:
     """Per method, the index k of each of its checkpoints in the union of all checkpoint stamps."""
-    stamps = [np.round(np.asarray(ev.track.checkpoint_stamps, float).ravel(), 6) for ev in evaluations]
+    stamps = [
+        np.round(np.asarray(ev.track.checkpoint_stamps, float).ravel(), 6) for ev in evaluations
+    ]
     union = np.unique(np.concatenate(stamps)) if stamps else np.zeros(0)
     return [np.searchsorted(union, s) for s in stamps]
 
@@ -154,7 +163,9 @@ def _localization(gt: GroundTruth, evaluations: list[Evaluation]) -> Figure:
         for i, ev in enumerate(evaluations):
             p = _xyz(ev.track.checkpoint_est)
             n = min(len(ks[i]), len(p))
-            ax.plot(ks[i][:n], (p[:n, :2] - origin) @ u, "-s", ms=3, color=colour(i), label=ev.method)
+            ax.plot(
+                ks[i][:n], (p[:n, :2] - origin) @ u, "-s", ms=3, color=colour(i), label=ev.method
+            )
         _finish(ax, "checkpoint k", f"position {name} (m)", ref is not None, legend=ax is panels[0])
     for ax in panels[:-1]:
         ax.set_xlabel("")
@@ -163,14 +174,18 @@ def _localization(gt: GroundTruth, evaluations: list[Evaluation]) -> Figure:
 
 
 def _step_series(
-    evaluations: list[Evaluation], attr: str, title: str, ylabel: str, legend: Callable[[Evaluation], str]
+    evaluations: list[Evaluation],
+    attr: str,
+    title: str,
+    ylabel: str,
+    legend: Callable[[Evaluation], str],
 ) -> Figure:
     fig = _figure()
     ax = fig.subplots()
     ks, has = _checkpoint_index(evaluations), False
     for i, ev in enumerate(evaluations):
         e = np.asarray(getattr(ev.track, attr), float).ravel()
-        k = ks[i][1:1 + len(e)] if len(ks[i]) > len(e) else np.arange(1, len(e) + 1)
+        k = ks[i][1 : 1 + len(e)] if len(ks[i]) > len(e) else np.arange(1, len(e) + 1)
         ax.plot(k, 100.0 * e, "-o", ms=4, color=colour(i), label=legend(ev))
         has |= len(e) > 0
     _finish(ax, "checkpoint k (end of step)", ylabel, has)
@@ -179,8 +194,13 @@ def _step_series(
 
 
 def _step_residual(gt: GroundTruth, evaluations: list[Evaluation]) -> Figure:
-    return _step_series(evaluations, "step_residual_m", "Individual residual error (paper Fig. 8)",
-                        "step residual e_k (cm)", lambda ev: ev.method)
+    return _step_series(
+        evaluations,
+        "step_residual_m",
+        "Individual residual error (paper Fig. 8)",
+        "step residual e_k (cm)",
+        lambda ev: ev.method,
+    )
 
 
 def _cumulative_error(gt: GroundTruth, evaluations: list[Evaluation]) -> Figure:
@@ -188,16 +208,24 @@ def _cumulative_error(gt: GroundTruth, evaluations: list[Evaluation]) -> Figure:
         v = (ev.metrics.get("drift") or {}).get("cm_per_m")
         return f"{ev.method} ({'-' if v is None else f'{v:.1f}'} cm/m)"
 
-    return _step_series(evaluations, "cumulative_error_m", "Cumulative error (paper Fig. 9)",
-                        "cumulative error sum e_k (cm)", label)
+    return _step_series(
+        evaluations,
+        "cumulative_error_m",
+        "Cumulative error (paper Fig. 9)",
+        "cumulative error sum e_k (cm)",
+        label,
+    )
 
 
 def _ellipse_axes(cov: np.ndarray) -> tuple[float, float, float]:
     """3-sigma semi-axes (m) and angle (deg) of the xy block of a 3x3 position covariance."""
     w, v = np.linalg.eigh(np.asarray(cov, float)[:2, :2])
     w = np.clip(w, 0.0, None)
-    return (ELLIPSE_SIGMA * math.sqrt(w[1]), ELLIPSE_SIGMA * math.sqrt(w[0]),
-            math.degrees(math.atan2(v[1, 1], v[0, 1])))
+    return (
+        ELLIPSE_SIGMA * math.sqrt(w[1]),
+        ELLIPSE_SIGMA * math.sqrt(w[0]),
+        math.degrees(math.atan2(v[1, 1], v[0, 1])),
+    )
 
 
 def _nice_factor(x: float) -> float:
@@ -216,7 +244,9 @@ def _map_topdown(gt: GroundTruth, evaluations: list[Evaluation]) -> Figure:
     traj = np.asarray(gt.T_world_robot, float).reshape(-1, 4, 4)[:, :3, 3]
     true_tags = np.array([np.asarray(T)[:3, 3] for T in gt.T_world_tag.values()]).reshape(-1, 3)
     pts = [traj, true_tags] + [_xyz(ev.track.p_est) for ev in evaluations]
-    pts += [_xyz([np.asarray(T)[:3, 3] for T in ev.track.T_world_tag.values()]) for ev in evaluations]
+    pts += [
+        _xyz([np.asarray(T)[:3, 3] for T in ev.track.T_world_tag.values()]) for ev in evaluations
+    ]
     allxy = np.concatenate(pts)[:, :2]
     extent = float(np.ptp(allxy, axis=0).max()) if len(allxy) else 0.0
     extent = max(extent, 1.0)
@@ -225,16 +255,29 @@ def _map_topdown(gt: GroundTruth, evaluations: list[Evaluation]) -> Figure:
     ax = fig.subplots()
     L = max(float(gt.tag_size), 0.02 * extent)  # drawn tag width: the true one, or visible
 
-    ell = [[(np.asarray(ev.track.T_world_tag[t])[:2, 3], _ellipse_axes(c))
+    ell = [
+        [
+            (np.asarray(ev.track.T_world_tag[t])[:2, 3], _ellipse_axes(c))
             for t, c in ev.track.tag_cov_xyz.items()
-            if t in ev.track.T_world_tag and np.all(np.isfinite(c))] for ev in evaluations]
+            if t in ev.track.T_world_tag and np.all(np.isfinite(c))
+        ]
+        for ev in evaluations
+    ]
     largest = max((a for e in ell for _, (a, _, _) in e), default=0.0)
     factor = _nice_factor(ELLIPSE_SHARE * extent / largest) if largest > 0 else 1.0
 
     ax.plot(traj[:, 0], traj[:, 1], "k-", lw=1.5, label="truth")
     if len(true_tags):
-        ax.scatter(true_tags[:, 0], true_tags[:, 1], s=40, marker="s", facecolors="none",
-                   edgecolors="k", linewidths=1.0, zorder=3)
+        ax.scatter(
+            true_tags[:, 0],
+            true_tags[:, 1],
+            s=40,
+            marker="s",
+            facecolors="none",
+            edgecolors="k",
+            linewidths=1.0,
+            zorder=3,
+        )
     titles = []
     for i, ev in enumerate(evaluations):
         c, p = colour(i), _xyz(ev.track.p_est)
@@ -244,16 +287,41 @@ def _map_topdown(gt: GroundTruth, evaluations: list[Evaluation]) -> Figure:
             ctr = np.array([T[:2, 3] for T in Ts])
             half = 0.5 * L * np.array([T[:2, 0] for T in Ts])  # in-plane x axis, projected
             normal = 0.6 * L * np.array([T[:2, 2] for T in Ts])  # tag z axis, projected
-            ax.add_collection(LineCollection(np.stack([ctr - half, ctr + half], axis=1), colors=c, lw=2.0, zorder=4))
-            ax.quiver(ctr[:, 0], ctr[:, 1], normal[:, 0], normal[:, 1], color=c, angles="xy",
-                      scale_units="xy", scale=1.0, width=0.003, headwidth=4, zorder=4)
+            ax.add_collection(
+                LineCollection(
+                    np.stack([ctr - half, ctr + half], axis=1), colors=c, lw=2.0, zorder=4
+                )
+            )
+            ax.quiver(
+                ctr[:, 0],
+                ctr[:, 1],
+                normal[:, 0],
+                normal[:, 1],
+                color=c,
+                angles="xy",
+                scale_units="xy",
+                scale=1.0,
+                width=0.003,
+                headwidth=4,
+                zorder=4,
+            )
         for xy, (a, b, ang) in ell[i]:
-            ax.add_patch(Ellipse(tuple(xy), 2 * a * factor, 2 * b * factor, angle=ang,
-                                 fill=False, edgecolor=c, lw=0.8, zorder=5))
+            ax.add_patch(
+                Ellipse(
+                    tuple(xy),
+                    2 * a * factor,
+                    2 * b * factor,
+                    angle=ang,
+                    fill=False,
+                    edgecolor=c,
+                    lw=0.8,
+                    zorder=5,
+                )
+            )
         rmse = (ev.metrics.get("tag_map") or {}).get("position_rmse_m")
         titles.append(f"{ev.method} {'-' if rmse is None else f'{100 * rmse:.1f} cm'}")
 
-    handles, labels = ax.get_legend_handles_labels()
+    handles, _labels = ax.get_legend_handles_labels()
     if len(true_tags):
         handles.append(Line2D([], [], ls="", marker="s", mfc="none", mec="k", label="true tag"))
     if any(ev.track.T_world_tag for ev in evaluations):
@@ -270,7 +338,9 @@ def _map_topdown(gt: GroundTruth, evaluations: list[Evaluation]) -> Figure:
     if handles:
         ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")
     head = "Top-down map" + (f" (ellipses 3σ ×{factor:g})" if largest > 0 else "")
-    ax.set_title(head + ("\ntag map RMSE: " + ", ".join(titles) if titles else ""), fontsize="medium")
+    ax.set_title(
+        head + ("\ntag map RMSE: " + ", ".join(titles) if titles else ""), fontsize="medium"
+    )
     return fig
 
 

@@ -76,7 +76,10 @@ def format_summary(report: dict[str, Any]) -> str:
     if weak:
         lines.append(
             "least constrained tags (largest position sigma): "
-            + ", ".join(f"{w['tag']} ({100 * w['sigma_position_m']:.1f} cm, {w['observations']} obs)" for w in weak[:3])
+            + ", ".join(
+                f"{w['tag']} ({100 * w['sigma_position_m']:.1f} cm, {w['observations']} obs)"
+                for w in weak[:3]
+            )
         )
     amb = report.get("ambiguity") or {}
     if amb.get("flagged") or amb.get("switched"):
@@ -85,24 +88,47 @@ def format_summary(report: dict[str, Any]) -> str:
             f"solution (the one the frame's other sources agree with), {amb.get('unresolved', 0)} left out"
         )
     gate = report.get("gate") or {}
-    if gate.get("rejected") or gate.get("odometry_rejected") or gate.get("first_sightings_rejected"):
+    if (
+        gate.get("rejected")
+        or gate.get("odometry_rejected")
+        or gate.get("first_sightings_rejected")
+    ):
         lines.append(
             f"chi-square gate: {gate.get('rejected', 0)} of {gate.get('checked', 0)} observations rejected, "
             f"{gate.get('odometry_rejected', 0)} odometry steps (slips), {gate.get('first_sightings_rejected', 0)} "
             f"sightings of new tags, {gate.get('frames_inconsistent', 0)} frames left out as inconsistent"
         )
     for t in report.get("suspect_tags") or []:
-        what = "one id on two physical tags" if t["kind"] == "duplicate_id" else f"moved at frame {t['frame']}"
-        here, there = (", ".join(f"{x:.2f}" for x in t[k]) for k in ("map_position", "other_position"))
-        place, fate = ("first place", "left out of the map") if t["kind"] == "duplicate_id" else ("map place", "rejected")
-        lines.append(f"tag {t['tag']}: {what}: {place} ({here}), {t['sightings']} sightings at ({there}), {fate}")
+        what = (
+            "one id on two physical tags"
+            if t["kind"] == "duplicate_id"
+            else f"moved at frame {t['frame']}"
+        )
+        here, there = (
+            ", ".join(f"{x:.2f}" for x in t[k]) for k in ("map_position", "other_position")
+        )
+        place, fate = (
+            ("first place", "left out of the map")
+            if t["kind"] == "duplicate_id"
+            else ("map place", "rejected")
+        )
+        lines.append(
+            f"tag {t['tag']}: {what}: {place} ({here}), {t['sightings']} sightings at ({there}), {fate}"
+        )
     duplicated = {t["tag"] for t in report.get("suspect_tags") or [] if t["kind"] == "duplicate_id"}
     unconfirmed = set(c.get("unconfirmed_tags") or [])
     if unconfirmed:
-        lines.append("left out (too few agreeing sightings): tags " + ", ".join(map(str, sorted(unconfirmed))))
-    disconnected = [t for t in c.get("left_out_tags") or [] if t not in unconfirmed and t not in duplicated]
+        lines.append(
+            "left out (too few agreeing sightings): tags "
+            + ", ".join(map(str, sorted(unconfirmed)))
+        )
+    disconnected = [
+        t for t in c.get("left_out_tags") or [] if t not in unconfirmed and t not in duplicated
+    ]
     if disconnected:
-        lines.append("left out (not connected to the map): tags " + ", ".join(map(str, disconnected)))
+        lines.append(
+            "left out (not connected to the map): tags " + ", ".join(map(str, disconnected))
+        )
     return "\n".join(lines)
 
 
@@ -130,9 +156,16 @@ def format_localize_summary(report: dict[str, Any]) -> str:
         v = _get(report, path)
         if v is not None or not path.startswith("groundtruth."):
             lines.append(f"  {label}: {_fmt(v, scale, digits)}")
-    lost = {k: c.get(f"frames_{k}") for k in ("inconsistent", "lost", "not_localized") if c.get(f"frames_{k}")}
+    lost = {
+        k: c.get(f"frames_{k}")
+        for k in ("inconsistent", "lost", "not_localized")
+        if c.get(f"frames_{k}")
+    }
     if lost:
-        lines.append("frames without map tags to use: " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in lost.items()))
+        lines.append(
+            "frames without map tags to use: "
+            + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in lost.items())
+        )
     rejected = c.get("rejected") or {}
     if rejected:
         lines.append("rejected: " + ", ".join(f"{k} {v}" for k, v in sorted(rejected.items())))
@@ -140,7 +173,8 @@ def format_localize_summary(report: dict[str, Any]) -> str:
     if new:
         added = [t["id"] for t in new if t.get("added")]
         lines.append(
-            "tags not in the map: " + ", ".join(f"{t['id']} ({t['sightings']} sightings)" for t in new[:10])
+            "tags not in the map: "
+            + ", ".join(f"{t['id']} ({t['sightings']} sightings)" for t in new[:10])
             + (f" ... ({len(new)} in all)" if len(new) > 10 else "")
             + (f"; added: {', '.join(map(str, added))}" if added else "")
         )
@@ -157,7 +191,11 @@ def format_mcl_summary(report: dict[str, Any]) -> str:
         f"updates, particles {p['min']}..{p['max']} (median {p['median']:.0f}), {c['resamples']} resamples",
         f"start: {'known (ground truth)' if start['known_start'] else 'given'} "
         f"({start['x']:.2f}, {start['y']:.2f}, {math.degrees(start['yaw']):.1f} deg); recoveries: {c['recoveries']}"
-        + (f" at frames {', '.join(str(r['frame']) for r in report['recoveries'][:10])}" if c["recoveries"] else "")
+        + (
+            f" at frames {', '.join(str(r['frame']) for r in report['recoveries'][:10])}"
+            if c["recoveries"]
+            else ""
+        )
         + (f"; NaN/inf ranges: {c['nan_ranges']}" if c["nan_ranges"] else ""),
         f"update: median {t['update_ms_median']:.2f} ms, p99 {t['update_ms_p99']:.2f} ms",
     ]

@@ -171,8 +171,9 @@ def is_bag(path: Path) -> bool:
 def _storage_of(path: Path) -> tuple[str, list[Path]]:
     """The storage name and the paths to hand to ``AnyReader``."""
     if not path.exists():
-        raise SequenceError(f"{path}: no such file or folder; expected a ROS1 bag, ROS2 bag "
-                            "folder or MCAP file")
+        raise SequenceError(
+            f"{path}: no such file or folder; expected a ROS1 bag, ROS2 bag folder or MCAP file"
+        )
     if not is_bag(path):
         raise SequenceError(f"{path}: {_NOT_A_BAG}")
     if path.is_file():
@@ -271,9 +272,7 @@ def _describe_topics(reader: AnyReader) -> str:
     return ", ".join(f"{name} ({info.msgtype})" for name, info in sorted(topics.items()))
 
 
-def _connections(
-    reader: AnyReader, path: Path, topic: str, accepted: tuple[str, ...]
-) -> list[Any]:
+def _connections(reader: AnyReader, path: Path, topic: str, accepted: tuple[str, ...]) -> list[Any]:
     conns = [c for c in reader.connections if c.topic == topic]
     if not conns:
         raise SequenceError(f"{path}: no topic '{topic}'; it has: {_describe_topics(reader)}")
@@ -290,9 +289,7 @@ def _connections(
     return conns
 
 
-def _messages(
-    reader: AnyReader, path: Path, conns: list[Any]
-) -> Iterator[tuple[Any, int, Any]]:
+def _messages(reader: AnyReader, path: Path, conns: list[Any]) -> Iterator[tuple[Any, int, Any]]:
     """``(connection, record time ns, message)`` in record-time order."""
     it = reader.messages(connections=conns)
     while True:
@@ -370,7 +367,11 @@ class _Skips:
         if self.count:
             log.warning(
                 "%s: topic '%s': skipped %d %s (first at stamp %.9f)",
-                self.path, self.topic, self.count, self.what, self.first,
+                self.path,
+                self.topic,
+                self.count,
+                self.what,
+                self.first,
             )
 
 
@@ -390,7 +391,10 @@ def _track(
         dup = int((~keep).sum())
         log.warning(
             "%s: topic '%s': dropped %d messages repeating a stamp (first at %.9f)",
-            path, topic, dup, float(t[1:][~keep[1:]][0]),
+            path,
+            topic,
+            dup,
+            float(t[1:][~keep[1:]][0]),
         )
         t, T = t[keep], T[keep]
     return t, T
@@ -540,15 +544,32 @@ def read_tag_detections(
 
 # encoding -> (channels, bytes per channel)
 _LAYOUTS: dict[str, tuple[int, int]] = {
-    "mono8": (1, 1), "8uc1": (1, 1),
-    "mono16": (1, 2), "16uc1": (1, 2),
-    "bgr8": (3, 1), "rgb8": (3, 1), "8uc3": (3, 1),
-    "bgra8": (4, 1), "rgba8": (4, 1), "8uc4": (4, 1),
-    "bgr16": (3, 2), "rgb16": (3, 2), "bgra16": (4, 2), "rgba16": (4, 2),
-    "bayer_rggb8": (1, 1), "bayer_bggr8": (1, 1), "bayer_gbrg8": (1, 1), "bayer_grbg8": (1, 1),
-    "bayer_rggb16": (1, 2), "bayer_bggr16": (1, 2), "bayer_gbrg16": (1, 2),
+    "mono8": (1, 1),
+    "8uc1": (1, 1),
+    "mono16": (1, 2),
+    "16uc1": (1, 2),
+    "bgr8": (3, 1),
+    "rgb8": (3, 1),
+    "8uc3": (3, 1),
+    "bgra8": (4, 1),
+    "rgba8": (4, 1),
+    "8uc4": (4, 1),
+    "bgr16": (3, 2),
+    "rgb16": (3, 2),
+    "bgra16": (4, 2),
+    "rgba16": (4, 2),
+    "bayer_rggb8": (1, 1),
+    "bayer_bggr8": (1, 1),
+    "bayer_gbrg8": (1, 1),
+    "bayer_grbg8": (1, 1),
+    "bayer_rggb16": (1, 2),
+    "bayer_bggr16": (1, 2),
+    "bayer_gbrg16": (1, 2),
     "bayer_grbg16": (1, 2),
-    "yuv422": (2, 1), "uyvy": (2, 1), "yuyv": (2, 1), "yuv422_yuy2": (2, 1),
+    "yuv422": (2, 1),
+    "uyvy": (2, 1),
+    "yuyv": (2, 1),
+    "yuv422_yuy2": (2, 1),
 }
 
 
@@ -576,8 +597,9 @@ def _grey_from_image(msg: Any) -> tuple[np.ndarray | None, str | None]:
     data = np.frombuffer(memoryview(msg.data), dtype=np.uint8)
     row = w * ch * nbytes
     if step < row or data.size < step * (h - 1) + row:
-        return None, (f"{data.size} bytes of data are too few for a {w}x{h} {enc} image "
-                      f"with step {step}")
+        return None, (
+            f"{data.size} bytes of data are too few for a {w}x{h} {enc} image with step {step}"
+        )
     if data.size < step * h:  # a last row without its padding
         data = np.concatenate([data, np.zeros(step * h - data.size, np.uint8)])
     rows = data[: step * h].reshape(h, step)[:, :row]
@@ -679,8 +701,15 @@ def read_camera_infos(path: Path, topic: str) -> list[dict]:
         K = np.asarray(_field(msg, "k", "K"), dtype=np.float64).reshape(3, 3)
         D = [float(x) for x in np.asarray(_field(msg, "d", "D"), dtype=np.float64).reshape(-1)]
         P = np.asarray(_field(msg, "p", "P"), dtype=np.float64).reshape(3, 4)
-        key = (int(msg.width), int(msg.height), tuple(K.flat), tuple(D),
-               str(msg.distortion_model), tuple(P.flat), frame_id)
+        key = (
+            int(msg.width),
+            int(msg.height),
+            tuple(K.flat),
+            tuple(D),
+            str(msg.distortion_model),
+            tuple(P.flat),
+            frame_id,
+        )
         if key in seen:
             seen[key]["count"] += 1
             continue
@@ -748,9 +777,7 @@ def read_pose_track(path: Path, topic: str) -> tuple[np.ndarray, np.ndarray, str
     return t, T, frame_id
 
 
-def read_transforms(
-    path: Path, topic: str = "/tf"
-) -> Iterator[tuple[float, str, str, np.ndarray]]:
+def read_transforms(path: Path, topic: str = "/tf") -> Iterator[tuple[float, str, str, np.ndarray]]:
     """``(stamp s, parent, child, T_parent_child)`` per transform, lazily.
 
     Types: tf2_msgs/msg/TFMessage, tf/msg/tfMessage (ROS1). The stamp is each transform's own

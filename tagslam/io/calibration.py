@@ -350,7 +350,9 @@ def _read_camchain(path: Path, data: dict) -> dict[str, CameraCalibration]:
                 no_extrinsics.append(name)
         T_robot_cam[:3, :3] = orthonormalize(T_robot_cam[:3, :3])
 
-        camera = make_camera(path, name, int(w), int(h), intrinsics, coeffs, dist_model, T_robot_cam)
+        camera = make_camera(
+            path, name, int(w), int(h), intrinsics, coeffs, dist_model, T_robot_cam
+        )
         extra = {k: v for k, v in d.items() if k not in _CAMCHAIN_USED}
         for k in extra:
             if k not in _CAMCHAIN_KNOWN_UNUSED:

@@ -27,9 +27,10 @@ import math
 import os
 import shutil
 import tempfile
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any
 
 import numpy as np
 import yaml
@@ -41,7 +42,9 @@ from tagslam.core.records import TagEstimate
 TAGS_FORMAT = "tagslam-tags/1"
 
 
-def check_output_dir(out: Path, marker: str = "report.json", what: str = "a tagslam result") -> None:
+def check_output_dir(
+    out: Path, marker: str = "report.json", what: str = "a tagslam result"
+) -> None:
     """Refuse a folder that holds something other than ``what`` (recognised by ``marker``), or
     that cannot be written; before any work, so that a bad ``--out`` costs nothing."""
     out = Path(out)
@@ -118,7 +121,9 @@ def read_yaml(path: Path, error: type[Exception] = SequenceError) -> Any:
         raise error(f"{path}:{where}: malformed YAML ({problem})") from None
 
 
-def read_format_yaml(path: Path, fmt: str, error: type[Exception] = SequenceError) -> dict[str, Any]:
+def read_format_yaml(
+    path: Path, fmt: str, error: type[Exception] = SequenceError
+) -> dict[str, Any]:
     """A YAML file that must be a mapping of format ``fmt`` (its ``format`` key, if it has one)."""
     data = read_yaml(path, error)
     if not isinstance(data, dict):
@@ -130,7 +135,9 @@ def read_format_yaml(path: Path, fmt: str, error: type[Exception] = SequenceErro
 
 
 def write_json(path: Path, data: Any) -> None:
-    atomic_write_text(path, json.dumps(data, indent=2, allow_nan=False, default=_json_default) + "\n")
+    atomic_write_text(
+        path, json.dumps(data, indent=2, allow_nan=False, default=_json_default) + "\n"
+    )
 
 
 def _json_default(o: Any) -> Any:
@@ -188,7 +195,9 @@ def read_tum(path: Path, error: type[Exception] = SequenceError) -> tuple[np.nda
             except ValueError:
                 raise error(f"{path}:{lineno}: not a number in TUM row '{s[:60]}'") from None
             if len(vals) != 8:
-                raise error(f"{path}:{lineno}: TUM row needs 8 values (t x y z qx qy qz qw), got {len(vals)}")
+                raise error(
+                    f"{path}:{lineno}: TUM row needs 8 values (t x y z qx qy qz qw), got {len(vals)}"
+                )
             if not all(math.isfinite(v) for v in vals):
                 raise error(f"{path}:{lineno}: TUM row has NaN or infinite values")
             try:
@@ -277,7 +286,9 @@ def write_csv(path: Path, header: list[str], rows: Iterable[Iterable[Any]]) -> N
     atomic_write_text(path, buf.getvalue())
 
 
-def read_csv(path: Path, required: list[str], error: type[Exception] = SequenceError) -> list[dict[str, str]]:
+def read_csv(
+    path: Path, required: list[str], error: type[Exception] = SequenceError
+) -> list[dict[str, str]]:
     """Rows of a CSV with a header; missing required columns are an error naming the file."""
     path = Path(path)
     if not path.is_file():
@@ -287,11 +298,15 @@ def read_csv(path: Path, required: list[str], error: type[Exception] = SequenceE
         header = reader.fieldnames or []
         missing = [c for c in required if c not in header]
         if missing:
-            raise error(f"{path}: missing column(s) {', '.join(missing)} (header is {','.join(header)})")
+            raise error(
+                f"{path}: missing column(s) {', '.join(missing)} (header is {','.join(header)})"
+            )
         return list(reader)
 
 
-def parse_float(value: str | None, path: Path, lineno: int, column: str, error: type[Exception] = SequenceError) -> float:
+def parse_float(
+    value: str | None, path: Path, lineno: int, column: str, error: type[Exception] = SequenceError
+) -> float:
     try:
         v = float(value)  # type: ignore[arg-type]
     except (TypeError, ValueError):

@@ -38,8 +38,9 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
@@ -66,7 +67,9 @@ def _get(d: Any, key: str, path: Path, ctx: str) -> Any:
 def _numbers(value: Any, n: int | tuple[int, ...], path: Path, key: str) -> list[float]:
     counts = (n,) if isinstance(n, int) else n
     if not isinstance(value, (list, tuple)) or len(value) not in counts:
-        raise SequenceError(f"{path}: '{key}' needs {' or '.join(map(str, counts))} numbers, got {value!r}")
+        raise SequenceError(
+            f"{path}: '{key}' needs {' or '.join(map(str, counts))} numbers, got {value!r}"
+        )
     try:
         out = [float(v) for v in value]
     except (TypeError, ValueError):
@@ -78,7 +81,10 @@ def _numbers(value: Any, n: int | tuple[int, ...], path: Path, key: str) -> list
 
 def pose_to_dict(T: np.ndarray) -> dict[str, list[float]]:
     p, q = T_to_pos_quat(T)
-    return {"position": [round(float(x), 12) for x in p], "orientation": [round(float(x), 12) for x in q]}
+    return {
+        "position": [round(float(x), 12) for x in p],
+        "orientation": [round(float(x), 12) for x in q],
+    }
 
 
 def pose_from_dict(d: Any, path: Path, key: str) -> np.ndarray:
@@ -112,14 +118,20 @@ def camera_from_dict(d: Any, path: Path) -> CameraModel:
     if model == "none":
         model = "radtan"
     dist = _numbers(d.get("distortion", []), (0, 4, 5), path, "camera.distortion")
-    T = pose_from_dict(d["T_robot_cam"], path, "camera.T_robot_cam") if "T_robot_cam" in d else np.eye(4)
+    T = (
+        pose_from_dict(d["T_robot_cam"], path, "camera.T_robot_cam")
+        if "T_robot_cam" in d
+        else np.eye(4)
+    )
     try:
         width = int(_get(d, "width", path, "camera."))
         height = int(_get(d, "height", path, "camera."))
     except (TypeError, ValueError):
         raise SequenceError(f"{path}: camera.width and camera.height must be integers") from None
 
-    return make_camera(path, str(d.get("name", "cam0")), width, height, (fx, fy, cx, cy), tuple(dist), model, T)
+    return make_camera(
+        path, str(d.get("name", "cam0")), width, height, (fx, fy, cx, cy), tuple(dist), model, T
+    )
 
 
 def tagspec_from_dict(d: Any, path: Path) -> TagSpec:
@@ -151,14 +163,18 @@ def read_sequence(root: Path) -> Sequence:
     """Read a sequence folder; every malformed part is a SequenceError naming the file."""
     root = Path(root)
     if not root.is_dir():
-        raise SequenceError(f"{root}: not a directory (expected a sequence folder with sequence.yaml)")
+        raise SequenceError(
+            f"{root}: not a directory (expected a sequence folder with sequence.yaml)"
+        )
     meta_path = root / "sequence.yaml"
     if not meta_path.is_file():
         raise SequenceError(f"{meta_path}: file not found (is {root} a tagslam sequence folder?)")
     meta = read_format_yaml(meta_path, SEQUENCE_FORMAT)
     if "cameras" in meta:
         if not isinstance(meta["cameras"], list) or not meta["cameras"]:
-            raise SequenceError(f"{meta_path}: 'cameras' must be a non-empty list of camera mappings")
+            raise SequenceError(
+                f"{meta_path}: 'cameras' must be a non-empty list of camera mappings"
+            )
         cameras = tuple(camera_from_dict(c, meta_path) for c in meta["cameras"])
     else:
         cameras = (camera_from_dict(_get(meta, "camera", meta_path, ""), meta_path),)
@@ -194,7 +210,9 @@ def read_frames_csv(path: Path, root: Path) -> list[FrameInfo]:
         try:
             index = int(row["frame"])
         except (TypeError, ValueError):
-            raise SequenceError(f"{path}:{lineno}: frame index {row['frame']!r} is not an integer") from None
+            raise SequenceError(
+                f"{path}:{lineno}: frame index {row['frame']!r} is not an integer"
+            ) from None
         stamp = parse_float(row["stamp"], path, lineno, "stamp")
         if stamp < last:
             raise SequenceError(f"{path}:{lineno}: stamps must not decrease ({stamp} after {last})")
@@ -214,7 +232,11 @@ def write_frames_csv(path: Path, frames: Iterable[FrameInfo], root: Path) -> Non
         path,
         ["frame", "stamp", "image"],
         (
-            [f.index, f"{f.stamp:.9f}", "" if f.image is None else Path(f.image).relative_to(root).as_posix()]
+            [
+                f.index,
+                f"{f.stamp:.9f}",
+                "" if f.image is None else Path(f.image).relative_to(root).as_posix(),
+            ]
             for f in frames
         ),
     )
@@ -237,7 +259,9 @@ def read_odometry_csv(path: Path) -> Odometry:
     return Odometry(stamps=np.array(stamps), T_odom_robot=np.array(poses))
 
 
-def write_odometry_csv(path: Path, stamps: Iterable[float], T_odom_robot: Iterable[np.ndarray]) -> None:
+def write_odometry_csv(
+    path: Path, stamps: Iterable[float], T_odom_robot: Iterable[np.ndarray]
+) -> None:
     rows = []
     for t, T in zip(stamps, T_odom_robot):
         p, q = T_to_pos_quat(T)
@@ -261,7 +285,9 @@ def odometry_at(odometry: Odometry, stamp: float, max_gap_s: float = 0.5) -> np.
     return interpolate_pose(odometry.T_odom_robot[i - 1], odometry.T_odom_robot[i], float(alpha))
 
 
-def read_detections_csv(path: Path, frame_indices: set[int] | None = None) -> dict[int, list[Detection]]:
+def read_detections_csv(
+    path: Path, frame_indices: set[int] | None = None
+) -> dict[int, list[Detection]]:
     """Detections per frame. A row with NaN corners or an unknown frame is skipped with a warning."""
     rows = read_csv(path, DETECTION_COLUMNS, error=DetectionError)
     out: dict[int, list[Detection]] = {}
@@ -273,10 +299,21 @@ def read_detections_csv(path: Path, frame_indices: set[int] | None = None) -> di
         except (TypeError, ValueError):
             raise DetectionError(f"{path}:{lineno}: malformed detection row") from None
         if frame_indices is not None and frame not in frame_indices:
-            log.warning("%s:%d: detection of tag %d in unknown frame %d, skipped", path, lineno, tag_id, frame)
+            log.warning(
+                "%s:%d: detection of tag %d in unknown frame %d, skipped",
+                path,
+                lineno,
+                tag_id,
+                frame,
+            )
             continue
         try:
-            det = Detection(frame=frame, tag_id=tag_id, corners_px=corners, camera=(row.get("camera") or "").strip())
+            det = Detection(
+                frame=frame,
+                tag_id=tag_id,
+                corners_px=corners,
+                camera=(row.get("camera") or "").strip(),
+            )
         except DetectionError as exc:
             log.warning("%s:%d: %s, skipped", path, lineno, exc)
             continue
@@ -292,7 +329,9 @@ def write_detections_csv(path: Path, detections: Iterable[Detection]) -> None:
         path,
         DETECTION_COLUMNS + (["camera"] if with_camera else []),
         (
-            [d.frame, d.tag_id] + [f"{v:.4f}" for v in d.corners_px.reshape(-1)] + ([d.camera] if with_camera else [])
+            [d.frame, d.tag_id]
+            + [f"{v:.4f}" for v in d.corners_px.reshape(-1)]
+            + ([d.camera] if with_camera else [])
             for d in dets
         ),
     )
@@ -312,7 +351,11 @@ def write_sequence_yaml(
         "format": SEQUENCE_FORMAT,
         "name": name,
         "frame_rate": float(frame_rate),
-        **({"camera": camera_to_dict(cams[0])} if len(cams) == 1 else {"cameras": [camera_to_dict(c) for c in cams]}),
+        **(
+            {"camera": camera_to_dict(cams[0])}
+            if len(cams) == 1
+            else {"cameras": [camera_to_dict(c) for c in cams]}
+        ),
         "tags": {"family": tags.family, "size": tags.default_size, "sizes": dict(tags.sizes)},
     }
     if extra:
@@ -324,10 +367,17 @@ def read_stops_csv(path: Path) -> list[tuple[float, float]]:
     """The marked stop positions: ``[(stamp_start, stamp_end), ...]`` in order."""
     rows = read_csv(path, ["stop", "stamp_start", "stamp_end"])
     return [
-        (parse_float(r["stamp_start"], path, i, "stamp_start"), parse_float(r["stamp_end"], path, i, "stamp_end"))
+        (
+            parse_float(r["stamp_start"], path, i, "stamp_start"),
+            parse_float(r["stamp_end"], path, i, "stamp_end"),
+        )
         for i, r in enumerate(rows, start=2)
     ]
 
 
 def write_stops_csv(path: Path, stops: Iterable[tuple[float, float]]) -> None:
-    write_csv(path, ["stop", "stamp_start", "stamp_end"], ([i, f"{a:.9f}", f"{b:.9f}"] for i, (a, b) in enumerate(stops)))
+    write_csv(
+        path,
+        ["stop", "stamp_start", "stamp_end"],
+        ([i, f"{a:.9f}", f"{b:.9f}"] for i, (a, b) in enumerate(stops)),
+    )

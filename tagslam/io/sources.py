@@ -83,7 +83,9 @@ class SourceOptions:
     tag_size: float | None = None
 
 
-def open_source(path: Path, cfg: Config, options: SourceOptions | None = None) -> tuple[Sequence, dict[str, Any]]:
+def open_source(
+    path: Path, cfg: Config, options: SourceOptions | None = None
+) -> tuple[Sequence, dict[str, Any]]:
     """The sequence at ``path`` (any kind above) and the config a TagSLAM setup brings
     (``{}`` for the others), to be merged under the user's own."""
 
@@ -139,7 +141,6 @@ def _cameras_for_topics(
         return {t: by_topic[t] for t in topics if t in by_topic}
     out: dict[str, CameraModel] = {}
     if options.camera is not None:
-
         calib = read_calibration_details(options.camera)
         for t in topics:
             match = [c for c in calib.values() if t in (c.tag_topic, c.image_topic)]
@@ -155,7 +156,9 @@ def _cameras_for_topics(
         infos = {ti.topic for ti in info.by_role("camera_info")}
         for t in topics:
             ns = _namespace(t)
-            candidates = [i for i in infos if _namespace(i) == ns] or ([next(iter(infos))] if len(infos) == 1 and len(topics) == 1 else [])
+            candidates = [i for i in infos if _namespace(i) == ns] or (
+                [next(iter(infos))] if len(infos) == 1 and len(topics) == 1 else []
+            )
             if not candidates:
                 raise CalibrationError(
                     f"{bag}: no calibration for topic {t}: give --camera FILE, or record its CameraInfo "
@@ -164,7 +167,11 @@ def _cameras_for_topics(
             ci = read_camera_infos(bag, candidates[0])
             if not ci:
                 raise CalibrationError(f"{bag}: topic {candidates[0]} has no CameraInfo message")
-            out[t] = camera_from_camera_info(ci[0], name=(ns.strip("/").replace("/", "_") or "cam0"), where=f"{bag} {candidates[0]}")
+            out[t] = camera_from_camera_info(
+                ci[0],
+                name=(ns.strip("/").replace("/", "_") or "cam0"),
+                where=f"{bag} {candidates[0]}",
+            )
     static = read_static_transforms(bag) if info.by_role("tf_static") else {}
     if static:
         for t, cam in list(out.items()):
@@ -173,10 +180,18 @@ def _cameras_for_topics(
             if key in static:
                 out[t] = dataclasses.replace(cam, T_robot_cam=static[key])
             elif frame:
-                log.warning("%s: no /tf_static %s -> %s for topic %s: using the calibration's T_robot_cam", bag, *key, t)
+                log.warning(
+                    "%s: no /tf_static %s -> %s for topic %s: using the calibration's T_robot_cam",
+                    bag,
+                    *key,
+                    t,
+                )
     names = [c.name for c in out.values()]
     if len(set(names)) != len(names):  # one calibration entry used for two topics: name by topic
-        out = {t: dataclasses.replace(c, name=(_namespace(t).strip("/").replace("/", "_") or c.name)) for t, c in out.items()}
+        out = {
+            t: dataclasses.replace(c, name=(_namespace(t).strip("/").replace("/", "_") or c.name))
+            for t, c in out.items()
+        }
     return out
 
 
@@ -196,12 +211,21 @@ def camera_from_camera_info(ci: dict[str, Any], name: str, where: str) -> Camera
     elif model in ("equidistant", "fisheye", "kannala_brandt"):
         model, d = "equidistant", list(ci["D"])[:4]
     else:
-        raise CalibrationError(f"{where}: CameraInfo distortion_model '{model}' is not supported (plumb_bob, equidistant)")
+        raise CalibrationError(
+            f"{where}: CameraInfo distortion_model '{model}' is not supported (plumb_bob, equidistant)"
+        )
     K = np.asarray(ci["K"], float).reshape(3, 3)
     try:
         return CameraModel(
-            name=name, width=int(ci["width"]), height=int(ci["height"]), fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2],
-            distortion=tuple(d), distortion_model=model,
+            name=name,
+            width=int(ci["width"]),
+            height=int(ci["height"]),
+            fx=K[0, 0],
+            fy=K[1, 1],
+            cx=K[0, 2],
+            cy=K[1, 2],
+            distortion=tuple(d),
+            distortion_model=model,
         )
     except CalibrationError as exc:
         raise CalibrationError(f"{where}: {exc}") from None
@@ -223,7 +247,9 @@ def group_stamps(stamps: list[float], tolerance_s: float) -> list[list[int]]:
     return groups
 
 
-def sequence_from_bag(bag: Path, cfg: Config, options: SourceOptions, setup: Any = None) -> Sequence:
+def sequence_from_bag(
+    bag: Path, cfg: Config, options: SourceOptions, setup: Any = None
+) -> Sequence:
     """A sequence from a bag: its tag detection topics (or its images), odometry, baselines."""
 
     info = inspect_bag(bag)
@@ -234,14 +260,18 @@ def sequence_from_bag(bag: Path, cfg: Config, options: SourceOptions, setup: Any
         listing = ", ".join(f"{t.topic} ({t.msgtype})" for t in info.topics) or "no topics"
         return SequenceError(f"{bag}: no {role} topic '{topic}'; it has: {listing}")
 
-    tag_topics = list(inp.tag_topics) or (list(setup.tag_topics.values()) if setup else []) or [
-        t.topic for t in info.by_role("tag_detections")
-    ]
+    tag_topics = (
+        list(inp.tag_topics)
+        or (list(setup.tag_topics.values()) if setup else [])
+        or [t.topic for t in info.by_role("tag_detections")]
+    )
     for t in tag_topics:
         if t not in have:
             raise missing(t, "tag detection")
     if not tag_topics:
-        image_topics = list(inp.image_topics) or [t.topic for t in info.by_role("image") + info.by_role("compressed_image")]
+        image_topics = list(inp.image_topics) or [
+            t.topic for t in info.by_role("image") + info.by_role("compressed_image")
+        ]
         if not image_topics:
             listing = ", ".join(f"{t.topic} ({t.msgtype})" for t in info.topics) or "no topics"
             raise SequenceError(f"{bag}: no tag detection or image topic to use; it has: {listing}")
@@ -258,7 +288,9 @@ def sequence_from_bag(bag: Path, cfg: Config, options: SourceOptions, setup: Any
         for stamp, _, dets in read_tag_detections(bag, t):
             msgs.append((stamp, t, [(i, to_opencv(c, order)) for i, c in dets]))
     if not msgs:
-        raise SequenceError(f"{bag}: the tag detection topics {', '.join(tag_topics)} have no messages")
+        raise SequenceError(
+            f"{bag}: the tag detection topics {', '.join(tag_topics)} have no messages"
+        )
     groups = group_stamps([m[0] for m in msgs], inp.sync_tolerance_s)
     frames: list[FrameInfo] = []
     detections: dict[int, list[Detection]] = {}
@@ -280,12 +312,17 @@ def sequence_from_bag(bag: Path, cfg: Config, options: SourceOptions, setup: Any
     if bad_ids:
         log.warning(
             "%s: detections of ids not in %s (%d ids) skipped: %s",
-            bag, spec.family, n_ids, ", ".join(f"{i} ({n}x)" for i, n in sorted(bad_ids.items())),
+            bag,
+            spec.family,
+            n_ids,
+            ", ".join(f"{i} ({n}x)" for i, n in sorted(bad_ids.items())),
         )
     cams = tuple({cameras[t].name: cameras[t] for t in tag_topics}.values())
     return Sequence(
         root=Path(bag),
-        name=setup.root.name if setup is not None else (Path(bag).stem if Path(bag).is_file() else Path(bag).name),
+        name=setup.root.name
+        if setup is not None
+        else (Path(bag).stem if Path(bag).is_file() else Path(bag).name),
         camera=cams[0],
         cameras=cams,
         tags=spec,
@@ -320,13 +357,23 @@ def _odometry(bag: Path, info: Any, cfg: Config, setup: Any) -> Odometry | None:
     if topic == "":
         return None
     if topic is None:
-        topic = setup.odometry_topic if setup is not None and setup.odometry_topic else (topics[0] if len(topics) == 1 else None)
+        topic = (
+            setup.odometry_topic
+            if setup is not None and setup.odometry_topic
+            else (topics[0] if len(topics) == 1 else None)
+        )
         if topic is None:
             if len(topics) > 1:
-                log.warning("%s: several odometry topics (%s): set input.odometry_topic to use one", bag, ", ".join(topics))
+                log.warning(
+                    "%s: several odometry topics (%s): set input.odometry_topic to use one",
+                    bag,
+                    ", ".join(topics),
+                )
             return None
     if topic not in topics:
-        raise SequenceError(f"{bag}: no odometry topic '{topic}'; odometry topics: {', '.join(topics) or 'none'}")
+        raise SequenceError(
+            f"{bag}: no odometry topic '{topic}'; odometry topics: {', '.join(topics) or 'none'}"
+        )
     stamps, T_odom_child, _, child = read_odometry(bag, topic)
     if setup is not None:
         T_robot_child = setup.T_robot_odombody
@@ -350,7 +397,9 @@ def _baselines(bag: Path, info: Any, cfg: Config) -> dict[str, tuple[np.ndarray,
     return out
 
 
-def _sequence_from_bag_images(bag: Path, info: Any, topics: list[str], cfg: Config, options: SourceOptions, setup: Any) -> Sequence:
+def _sequence_from_bag_images(
+    bag: Path, info: Any, topics: list[str], cfg: Config, options: SourceOptions, setup: Any
+) -> Sequence:
     """A bag's image topics, detected by tagslam (streamed: no image is written to disk)."""
 
     have = {t.topic for t in info.topics}
@@ -375,7 +424,7 @@ def _sequence_from_bag_images(bag: Path, info: Any, topics: list[str], cfg: Conf
         for i in g:
             frame_of[(stamps[i][1], index_on_topic[i])] = k
 
-    def stream():  # noqa: ANN202 - Iterator of image jobs
+    def stream():
         for t in topics:
             cam = cameras[t]
             for n, (_, _, img, why) in enumerate(iter_images(bag, t)):
@@ -413,24 +462,35 @@ def _natural_key(p: Path) -> list[Any]:
 
 def image_files(folder: Path) -> list[Path]:
     """The images of a folder (by suffix), in natural name order (img2 before img10)."""
-    return sorted((p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=_natural_key)
+    return sorted(
+        (p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=_natural_key
+    )
 
 
-def _camera_for_images(options: SourceOptions, where: Path, first_image: Path | None = None) -> CameraModel:
+def _camera_for_images(
+    options: SourceOptions, where: Path, first_image: Path | None = None
+) -> CameraModel:
     """The one camera of ``--camera``; a plain-text 3x3 K is accepted too, sized by the first image."""
     if options.camera is None:
         raise CalibrationError(f"{where}: images need a calibration: give --camera FILE")
 
     if first_image is not None and _is_matrix_txt(Path(options.camera)):
-
         img, why = read_gray(first_image)
         if img is None:
             raise SequenceError(f"{first_image}: cannot read it to size the camera ({why})")
-        log.info("%s: a bare K, no distortion; image size %dx%d from %s", options.camera, img.shape[1], img.shape[0], first_image.name)
+        log.info(
+            "%s: a bare K, no distortion; image size %dx%d from %s",
+            options.camera,
+            img.shape[1],
+            img.shape[0],
+            first_image.name,
+        )
         return camera_from_matrix_txt(Path(options.camera), img.shape[1], img.shape[0])
     cams = read_calibration(options.camera)
     if len(cams) != 1:
-        raise CalibrationError(f"{options.camera}: holds {len(cams)} cameras ({', '.join(cams)}); give a file with one")
+        raise CalibrationError(
+            f"{options.camera}: holds {len(cams)} cameras ({', '.join(cams)}); give a file with one"
+        )
     return next(iter(cams.values()))
 
 
@@ -465,10 +525,15 @@ def sequence_from_images(folder: Path, cfg: Config, options: SourceOptions) -> S
     stamps_csv = folder / "stamps.csv"
     if stamps_csv.is_file():
         rows = read_csv(stamps_csv, ["image", "stamp"])
-        by_name = {r["image"]: parse_float(r["stamp"], stamps_csv, i, "stamp") for i, r in enumerate(rows, start=2)}
+        by_name = {
+            r["image"]: parse_float(r["stamp"], stamps_csv, i, "stamp")
+            for i, r in enumerate(rows, start=2)
+        }
         missing = [f.name for f in files if f.name not in by_name]
         if missing:
-            raise SequenceError(f"{stamps_csv}: no stamp for {missing[0]} ({len(missing)} image(s) without one)")
+            raise SequenceError(
+                f"{stamps_csv}: no stamp for {missing[0]} ({len(missing)} image(s) without one)"
+            )
         pairs = sorted(((by_name[f.name], f) for f in files), key=lambda x: x[0])
         stamps, files = np.array([p[0] for p in pairs]), [p[1] for p in pairs]
         how = "stamps.csv"
@@ -493,7 +558,6 @@ def sequence_from_images(folder: Path, cfg: Config, options: SourceOptions) -> S
 def sequence_from_video(video: Path, cfg: Config, options: SourceOptions) -> Sequence:
     """A video file, decoded by OpenCV; frames that do not decode are skipped and counted."""
 
-
     camera = _camera_for_images(options, video)
     cap = cv2.VideoCapture(str(video))
     if not cap.isOpened():
@@ -507,7 +571,7 @@ def sequence_from_video(video: Path, cfg: Config, options: SourceOptions) -> Seq
         raise SequenceError(f"{video}: no frame could be read")
     frames = tuple(FrameInfo(i, i / fps) for i in range(n))
 
-    def stream():  # noqa: ANN202 - Iterator of image jobs
+    def stream():
         cap = cv2.VideoCapture(str(video))
         try:
             for i in range(n):
@@ -541,7 +605,9 @@ def sequence_from_video(video: Path, cfg: Config, options: SourceOptions) -> Seq
 # --- inspect ------------------------------------------------------------------------------------
 
 
-def inspect_source(path: Path, options: SourceOptions, config: str = "default", overrides: list[str] | None = None) -> str:
+def inspect_source(
+    path: Path, options: SourceOptions, config: str = "default", overrides: list[str] | None = None
+) -> str:
     """``tagslam inspect``: what the recording holds and what ``optimize`` would use of it."""
 
     path = Path(path)
@@ -563,9 +629,12 @@ def inspect_source(path: Path, options: SourceOptions, config: str = "default", 
     elif is_bag(path):
         setup, path_bag = None, path
     elif path.is_dir() and (path / "sequence.yaml").is_file():
-
         seq = read_sequence(path)
-        src = "images" if seq.has_images else ("detections.csv" if seq.detections_file else "nothing to detect")
+        src = (
+            "images"
+            if seq.has_images
+            else ("detections.csv" if seq.detections_file else "nothing to detect")
+        )
         return "\n".join(
             [
                 f"tagslam sequence {path}: '{seq.name}', {len(seq.frames)} frames at {seq.frame_rate:g} Hz, from {src}",

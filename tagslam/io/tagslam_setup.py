@@ -43,7 +43,17 @@ log = logging.getLogger(__name__)
 SETUP_FILES = ("tagslam.yaml", "cameras.yaml", "camera_poses.yaml")
 # tagslam_parameters keys and what becomes of them
 USED_PARAMETERS = {"pixel_noise", "use_approximate_sync"}
-BODY_KEYS = {"is_static", "type", "default_tag_size", "pose", "tags", "odom_topic", "odom_frame_id", "ignore_tags", "T_body_odom"}
+BODY_KEYS = {
+    "is_static",
+    "type",
+    "default_tag_size",
+    "pose",
+    "tags",
+    "odom_topic",
+    "odom_frame_id",
+    "ignore_tags",
+    "T_body_odom",
+}
 
 
 @dataclass(frozen=True)
@@ -91,8 +101,10 @@ def _bodies(doc: dict, path: Path) -> dict[str, dict]:
     out: dict[str, dict] = {}
     for entry in bodies:
         if not isinstance(entry, dict) or len(entry) != 1:
-            raise SequenceError(f"{path}: each entry of 'bodies' must be one 'name: {{...}}' mapping")
-        (name, body), = entry.items()
+            raise SequenceError(
+                f"{path}: each entry of 'bodies' must be one 'name: {{...}}' mapping"
+            )
+        ((name, body),) = entry.items()
         out[str(name)] = body or {}
     return out
 
@@ -107,7 +119,9 @@ def read_tagslam_setup(root: Path) -> TagslamSetup:
     bags = sorted(p for p in root.glob("*.bag") if p.name != "reference.bag")
     if len(bags) != 1:
         found = ", ".join(p.name for p in bags) or "none"
-        raise SequenceError(f"{root}: expected one detection bag (*.bag besides reference.bag), found {found}")
+        raise SequenceError(
+            f"{root}: expected one detection bag (*.bag besides reference.bag), found {found}"
+        )
     ts_path = root / "tagslam.yaml"
     doc = read_yaml(ts_path)
     if not isinstance(doc, dict):
@@ -115,7 +129,9 @@ def read_tagslam_setup(root: Path) -> TagslamSetup:
     unused: list[str] = []
     params = doc.get("tagslam_parameters") or {}
     unused += [f"tagslam_parameters.{k}" for k in params if k not in USED_PARAMETERS]
-    unused += [k for k in doc if k not in ("tagslam_parameters", "body_defaults", "default_body", "bodies")]
+    unused += [
+        k for k in doc if k not in ("tagslam_parameters", "body_defaults", "default_body", "bodies")
+    ]
     defaults = doc.get("body_defaults") or {}
 
     calib = read_calibration_details(root / "cameras.yaml")
@@ -123,7 +139,9 @@ def read_tagslam_setup(root: Path) -> TagslamSetup:
     bodies = _bodies(doc, ts_path)
     rig_names = {c.rig_body for c in calib.values() if c.rig_body}
     if len(rig_names) > 1:
-        raise SequenceError(f"{root / 'cameras.yaml'}: cameras on several bodies ({', '.join(sorted(rig_names))}); one rig is supported")
+        raise SequenceError(
+            f"{root / 'cameras.yaml'}: cameras on several bodies ({', '.join(sorted(rig_names))}); one rig is supported"
+        )
     rig = next(iter(rig_names), None)
 
     known: list[dict[str, Any]] = []
@@ -139,7 +157,9 @@ def read_tagslam_setup(root: Path) -> TagslamSetup:
             if bname == rig:
                 odometry_topic = body.get("odom_topic")
                 if "T_body_odom" in body:
-                    T_robot_odombody = _pose(body["T_body_odom"], f"bodies.{bname}.T_body_odom", ts_path)[0]
+                    T_robot_odombody = _pose(
+                        body["T_body_odom"], f"bodies.{bname}.T_body_odom", ts_path
+                    )[0]
             elif body.get("tags"):
                 unused.append(f"bodies.{bname} (a moving body with tags)")
             continue
@@ -149,7 +169,11 @@ def read_tagslam_setup(root: Path) -> TagslamSetup:
         if "pose" in body:
             T_world_body, bp, br = _pose(body["pose"], f"bodies.{bname}.pose", ts_path)
         else:
-            T_world_body, bp, br = np.eye(4), float(defaults.get("position_noise", 0.05)), float(defaults.get("rotation_noise", 0.01))
+            T_world_body, bp, br = (
+                np.eye(4),
+                float(defaults.get("position_noise", 0.05)),
+                float(defaults.get("rotation_noise", 0.01)),
+            )
         for tag in body.get("tags") or []:
             tid = int(tag["id"])
             if "size" in tag:
@@ -179,17 +203,20 @@ def read_tagslam_setup(root: Path) -> TagslamSetup:
             continue
         T_rig_cam, _ = poses[name]
         try:
-
             cameras.append(dataclasses.replace(c.camera, T_robot_cam=T_rig_cam))
         except CalibrationError as exc:
             raise SequenceError(f"{root / 'camera_poses.yaml'}: {exc}") from None
         topics[name] = c.tag_topic
     if not cameras:
-        raise SequenceError(f"{root}: no camera has both an extrinsic (camera_poses.yaml) and a tagtopic (cameras.yaml)")
+        raise SequenceError(
+            f"{root}: no camera has both an extrinsic (camera_poses.yaml) and a tagtopic (cameras.yaml)"
+        )
     if unused:
         log.warning("%s: TagSLAM settings tagslam does not use: %s", ts_path, ", ".join(unused))
 
-    config: dict[str, Any] = {"tags": {"known": known, "sizes": sizes, "ignore": sorted(set(ignore))}}
+    config: dict[str, Any] = {
+        "tags": {"known": known, "sizes": sizes, "ignore": sorted(set(ignore))}
+    }
     if default_size is not None:
         config["tags"]["size"] = default_size
     if "pixel_noise" in params:
@@ -221,9 +248,14 @@ def setup_config_yaml(setup: TagslamSetup) -> str:
         "# Use it with: tagslam optimize <bag> --config this.yaml --camera cameras.yaml",
     ]
     if setup.unused:
-        head.append("# TagSLAM settings with no tagslam equivalent (not converted): " + ", ".join(setup.unused))
+        head.append(
+            "# TagSLAM settings with no tagslam equivalent (not converted): "
+            + ", ".join(setup.unused)
+        )
     if any(not np.allclose(c.T_robot_cam, np.eye(4)) for c in setup.cameras):
-        head.append("# camera extrinsics (camera_poses.yaml) stay in the calibration: give it with --camera")
+        head.append(
+            "# camera extrinsics (camera_poses.yaml) stay in the calibration: give it with --camera"
+        )
     return "\n".join(head) + "\n" + yaml.safe_dump(cfg, sort_keys=False, default_flow_style=None)
 
 
@@ -257,7 +289,11 @@ def reference_tag_poses(bag: Path) -> dict[int, np.ndarray]:
 def reference_trajectory(bag: Path) -> tuple[np.ndarray, np.ndarray] | None:
     """``(stamps, T_map_rig)`` from a TagSLAM result bag's ``/tagslam/odom/body_*`` topic."""
 
-    topics = [t.topic for t in inspect_bag(bag).by_role("odometry") if t.topic.startswith("/tagslam/odom/body_")]
+    topics = [
+        t.topic
+        for t in inspect_bag(bag).by_role("odometry")
+        if t.topic.startswith("/tagslam/odom/body_")
+    ]
     if not topics:
         return None
     stamps, T, _, _ = read_odometry(bag, topics[0])

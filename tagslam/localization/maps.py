@@ -70,10 +70,14 @@ class Merge:
 
 
 def _corners(tags: dict[int, TagEstimate], ids: list[int]) -> np.ndarray:
-    return np.concatenate([tag_corner_points(tags[i].T_world_tag, tags[i].size or 0.2) for i in ids])
+    return np.concatenate(
+        [tag_corner_points(tags[i].T_world_tag, tags[i].size or 0.2) for i in ids]
+    )
 
 
-def _fit(first: dict[int, TagEstimate], second: dict[int, TagEstimate], ids: list[int]) -> tuple[np.ndarray, dict[int, float]]:
+def _fit(
+    first: dict[int, TagEstimate], second: dict[int, TagEstimate], ids: list[int]
+) -> tuple[np.ndarray, dict[int, float]]:
     T = align_points(_corners(second, ids), _corners(first, ids))
     res = {}
     for i in set(first) & set(second):
@@ -94,12 +98,28 @@ def _fuse(a: TagEstimate, b: TagEstimate) -> TagEstimate:
             K = None
         if K is not None:
             C = (np.eye(6) - K) @ a.covariance
-            return TagEstimate(a.tag_id, a.family or b.family, a.size or b.size, retract(a.T_world_tag, K @ xi), 0.5 * (C + C.T), obs)
-    return TagEstimate(a.tag_id, a.family or b.family, a.size or b.size, interpolate_pose(a.T_world_tag, b.T_world_tag, 0.5), None, obs)
+            return TagEstimate(
+                a.tag_id,
+                a.family or b.family,
+                a.size or b.size,
+                retract(a.T_world_tag, K @ xi),
+                0.5 * (C + C.T),
+                obs,
+            )
+    return TagEstimate(
+        a.tag_id,
+        a.family or b.family,
+        a.size or b.size,
+        interpolate_pose(a.T_world_tag, b.T_world_tag, 0.5),
+        None,
+        obs,
+    )
 
 
 def merge_maps(
-    first: dict[int, TagEstimate], second: dict[int, TagEstimate], max_residual_m: float = MAX_RESIDUAL_M,
+    first: dict[int, TagEstimate],
+    second: dict[int, TagEstimate],
+    max_residual_m: float = MAX_RESIDUAL_M,
     names: tuple[str, str] = ("first map", "second map"),
 ) -> Merge:
     """``second`` merged into ``first``'s frame (see the module notes)."""
@@ -123,12 +143,17 @@ def merge_maps(
         used.remove(worst)
         conflicting.append(worst)
         T, res = _fit(first, second, used)
-    if len(used) == 1 and res[used[0]] > max_residual_m:  # cannot happen with one tag: it fits exactly
+    if (
+        len(used) == 1 and res[used[0]] > max_residual_m
+    ):  # cannot happen with one tag: it fits exactly
         conflicting.append(used[0])
     for t in conflicting:
         log.warning(
             "tag %d: %.3f m apart in the two maps after aligning them on the other shared tags "
-            "(moved between the runs, or one id on two tags): %s's pose kept", t, res[t], names[0],
+            "(moved between the runs, or one id on two tags): %s's pose kept",
+            t,
+            res[t],
+            names[0],
         )
     if len(used) < 3:
         log.warning("the maps share %d tag(s) that agree: the alignment rests on so few", len(used))
@@ -160,7 +185,9 @@ def load_map(path: Path) -> dict[int, TagEstimate]:
     one); a malformed entry is an error naming the file and the tag."""
     path = _map_file(path)
     if not path.is_file():
-        raise ResultError(f"{path}: map file not found (give the tags.yaml that tagslam optimize wrote)")
+        raise ResultError(
+            f"{path}: map file not found (give the tags.yaml that tagslam optimize wrote)"
+        )
     tags = read_tags_yaml(path)
     if not tags:
         raise ResultError(f"{path}: the map has no tags")
@@ -177,13 +204,18 @@ def map_frame_of(path: Path) -> str:
     folder = path if path.is_dir() else path.parent
     for name in ("report.json", "merge.json"):
         try:
-            return str(json.loads((folder / name).read_text(encoding="utf-8")).get("map_frame") or "first_tag")
+            return str(
+                json.loads((folder / name).read_text(encoding="utf-8")).get("map_frame")
+                or "first_tag"
+            )
         except (OSError, ValueError):
             continue
     return "first_tag"
 
 
-def merge_map_files(paths: list[Path], out: Path, max_residual_m: float = MAX_RESIDUAL_M) -> tuple[dict[int, TagEstimate], list[dict[str, Any]]]:
+def merge_map_files(
+    paths: list[Path], out: Path, max_residual_m: float = MAX_RESIDUAL_M
+) -> tuple[dict[int, TagEstimate], list[dict[str, Any]]]:
     """Merge the maps at ``paths`` (``tags.yaml`` files or result folders) one after another into
     the first's frame, and write ``out/tags.yaml`` and ``out/merge.json``."""
     if len(paths) < 2:
@@ -194,10 +226,18 @@ def merge_map_files(paths: list[Path], out: Path, max_residual_m: float = MAX_RE
     tags = maps[0]
     steps = []
     for f, second in zip(files[1:], maps[1:]):
-        m = merge_maps(tags, second, max_residual_m, names=(str(files[0]) if not steps else "the merged map", str(f)))
+        m = merge_maps(
+            tags,
+            second,
+            max_residual_m,
+            names=(str(files[0]) if not steps else "the merged map", str(f)),
+        )
         tags = m.tags
         steps.append({"map": str(f), **m.report()})
     with staging_folder(out) as stage:
         write_tags_yaml(stage / "tags.yaml", tags.values())
-        write_json(stage / "merge.json", {"first": str(files[0]), "map_frame": map_frame_of(files[0]), "steps": steps})
+        write_json(
+            stage / "merge.json",
+            {"first": str(files[0]), "map_frame": map_frame_of(files[0]), "steps": steps},
+        )
     return tags, steps

@@ -139,7 +139,11 @@ class MclConfig:
                 raise ConfigError(f"mcl.{key}: {what}, got {getattr(self, key)!r}")
 
         need(self.min_particles >= 1, "min_particles", "must be at least 1")
-        need(self.max_particles >= self.min_particles, "max_particles", "must be at least min_particles")
+        need(
+            self.max_particles >= self.min_particles,
+            "max_particles",
+            "must be at least min_particles",
+        )
         need(self.kld_err > 0, "kld_err", "must be positive")
         need(self.kld_z > 0, "kld_z", "must be positive")
         need(self.update_min_d >= 0, "update_min_d", "must be non-negative (m)")
@@ -154,20 +158,34 @@ class MclConfig:
         need(self.odom_model_type == "diff", "odom_model_type", "only 'diff' is implemented")
         for k in ("odom_alpha1", "odom_alpha2", "odom_alpha3", "odom_alpha4"):
             need(getattr(self, k) >= 0, k, "must be non-negative")
-        need(self.laser_model_type == "likelihood_field", "laser_model_type", "only 'likelihood_field' is implemented")
+        need(
+            self.laser_model_type == "likelihood_field",
+            "laser_model_type",
+            "only 'likelihood_field' is implemented",
+        )
         need(self.laser_max_beams >= 2, "laser_max_beams", "must be at least 2")
         need(self.laser_z_hit >= 0, "laser_z_hit", "must be non-negative")
         need(self.laser_z_rand >= 0, "laser_z_rand", "must be non-negative")
-        need(self.laser_z_hit + self.laser_z_rand > 0, "laser_z_hit", "z_hit + z_rand must be positive")
+        need(
+            self.laser_z_hit + self.laser_z_rand > 0,
+            "laser_z_hit",
+            "z_hit + z_rand must be positive",
+        )
         need(self.laser_sigma_hit > 0, "laser_sigma_hit", "must be positive (m)")
-        need(self.laser_likelihood_max_dist > 0, "laser_likelihood_max_dist", "must be positive (m)")
+        need(
+            self.laser_likelihood_max_dist > 0, "laser_likelihood_max_dist", "must be positive (m)"
+        )
         need(self.bin_size_xy > 0, "bin_size_xy", "must be positive (m)")
         need(self.bin_size_deg > 0, "bin_size_deg", "must be positive (deg)")
         need(0 <= self.collapse_ess_fraction < 1, "collapse_ess_fraction", "must be in [0, 1)")
-        need(0 <= self.collapse_inject_fraction <= 1, "collapse_inject_fraction", "must be in [0, 1]")
+        need(
+            0 <= self.collapse_inject_fraction <= 1, "collapse_inject_fraction", "must be in [0, 1]"
+        )
 
 
-def mcl_config(overrides: dict[str, Any] | None = None, initial_pose: str | list[float] | None = None) -> MclConfig:
+def mcl_config(
+    overrides: dict[str, Any] | None = None, initial_pose: str | list[float] | None = None
+) -> MclConfig:
     """The defaults with ``overrides`` (``{key: value}``, as ``--set key=value`` gives; an
     ``mcl:`` level is accepted) and ``initial_pose`` (``"x,y,yaw"`` or a list); unknown keys
     and bad values are a ConfigError naming the key."""
@@ -176,7 +194,11 @@ def mcl_config(overrides: dict[str, Any] | None = None, initial_pose: str | list
     if set(data) == {"mcl"} and isinstance(data["mcl"], dict):
         data = dict(data["mcl"])
     if initial_pose is not None:
-        data["initial_pose"] = parse_initial_pose(initial_pose) if isinstance(initial_pose, str) else list(initial_pose)
+        data["initial_pose"] = (
+            parse_initial_pose(initial_pose)
+            if isinstance(initial_pose, str)
+            else list(initial_pose)
+        )
     cfg = dataclass_from_dict(MclConfig, data, path="mcl")
     cfg.check()
     return cfg
@@ -211,7 +233,10 @@ def likelihood_field(grid: OccupancyMap, cfg: MclConfig, range_max: float) -> Li
     """AMCL's ``map_update_cspace`` + the likelihood-field beam factor, computed once."""
 
     src = np.where(grid.occupied, 0, 255).astype(np.uint8)
-    dist = cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE).astype(np.float64) * grid.resolution
+    dist = (
+        cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE).astype(np.float64)
+        * grid.resolution
+    )
     dmax = cfg.laser_likelihood_max_dist
     dist = np.minimum(dist, dmax)
     if not grid.occupied.any():
@@ -313,7 +338,9 @@ class ParticleFilter:
     """AMCL's ``pf_t`` over (N, 3) poses [x, y, yaw] in the map frame (yaw not wrapped, as AMCL
     adds the motion's rotations to it) with normalised weights (N,)."""
 
-    def __init__(self, cfg: MclConfig, field: LikelihoodField, laser: LaserInfo, rng: np.random.Generator) -> None:
+    def __init__(
+        self, cfg: MclConfig, field: LikelihoodField, laser: LaserInfo, rng: np.random.Generator
+    ) -> None:
         self.cfg, self.field, self.laser, self.rng = cfg, field, laser, rng
         self.poses = np.zeros((0, 3))
         self.weights = np.zeros(0)
@@ -332,7 +359,10 @@ class ParticleFilter:
 
     def init_gaussian(self, mean: np.ndarray, cov_diag: np.ndarray) -> None:
         n = self.cfg.max_particles
-        self.poses = np.asarray(mean, float)[None] + self.rng.standard_normal((n, 3)) * np.sqrt(cov_diag)[None]
+        self.poses = (
+            np.asarray(mean, float)[None]
+            + self.rng.standard_normal((n, 3)) * np.sqrt(cov_diag)[None]
+        )
         self.weights = np.full(n, 1.0 / n)
         self.w_slow = self.w_fast = 0.0
 
@@ -356,7 +386,9 @@ class ParticleFilter:
         n = self.count
         e = self.rng.standard_normal((n, 3))
         rot1_hat = rot1 - e[:, 0] * math.sqrt(c.odom_alpha1 * r1n**2 + c.odom_alpha2 * trans**2)
-        trans_hat = trans - e[:, 1] * math.sqrt(c.odom_alpha3 * trans**2 + c.odom_alpha4 * (r1n**2 + r2n**2))
+        trans_hat = trans - e[:, 1] * math.sqrt(
+            c.odom_alpha3 * trans**2 + c.odom_alpha4 * (r1n**2 + r2n**2)
+        )
         rot2_hat = rot2 - e[:, 2] * math.sqrt(c.odom_alpha1 * r2n**2 + c.odom_alpha2 * trans**2)
         heading = self.poses[:, 2] + rot1_hat
         self.poses[:, 0] += trans_hat * np.cos(heading)
@@ -452,10 +484,8 @@ class ParticleFilter:
             weight=float(cw[best]),
             sigma_xy=np.sqrt(var_xy),
             sigma_yaw=sigma_yaw,
-            clusters=int(len(cw)),
+            clusters=len(cw),
         )
 
 
 # --- running it on a sequence -------------------------------------------------------------------
-
-

@@ -66,7 +66,13 @@ from tagslam.pipeline.optimize import (
 
 log = logging.getLogger(__name__)
 
-def check_shared_ids(obs: dict[int, list[Observation]], map_tags: dict[int, TagEstimate], seq: Sequence, map_path: Path) -> None:
+
+def check_shared_ids(
+    obs: dict[int, list[Observation]],
+    map_tags: dict[int, TagEstimate],
+    seq: Sequence,
+    map_path: Path,
+) -> None:
     """A sequence whose tags share no id with the map cannot be localized: say so and stop."""
     seen = {o.tag_id for v in obs.values() for o in v}
     if not seen:
@@ -88,7 +94,7 @@ def localize(
     cache_dir: Path | None = None,
     overwrite_cache: bool = False,
     plots: bool = True,
-):  # noqa: ANN201 - pipeline.Result, imported lazily
+):
     """Detect, observe and localize every frame of ``seq`` against the map at ``map_path``;
     with ``out``, write the result folder. Returns a :class:`tagslam.core.records.Result`."""
 
@@ -99,8 +105,12 @@ def localize(
     seq = apply_tags_config(seq, cfg)
     for tid, t in map_tags.items():  # the map knows its tags' sizes
         if t.size > 0 and tid not in seq.tags.sizes and abs(t.size - seq.tags.default_size) > 1e-12:
-            seq = dataclasses.replace(seq, tags=dataclasses.replace(seq.tags, sizes={**seq.tags.sizes, tid: t.size}))
-    det = detect_sequence(seq, cfg.detector, cache_dir=cache_dir, overwrite=overwrite_cache, progress=progress)
+            seq = dataclasses.replace(
+                seq, tags=dataclasses.replace(seq.tags, sizes={**seq.tags.sizes, tid: t.size})
+            )
+    det = detect_sequence(
+        seq, cfg.detector, cache_dir=cache_dir, overwrite=overwrite_cache, progress=progress
+    )
     detections, n_ignored = drop_ignored(det.detections, set(cfg.tags.ignore))
     obs = make_observations(detections, seq, cfg.observation)
     check_shared_ids(obs.observations, map_tags, seq, map_path)
@@ -118,15 +128,22 @@ def localize(
     for k, v in res.rejected.items():
         rejected[k] = rejected.get(k, 0) + v
     if det.duplicate_ids:
-        rejected["duplicate_id_in_frame"] = rejected.get("duplicate_id_in_frame", 0) + det.duplicate_ids
+        rejected["duplicate_id_in_frame"] = (
+            rejected.get("duplicate_id_in_frame", 0) + det.duplicate_ids
+        )
     if n_ignored:
         rejected["ignored_tag"] = n_ignored
     not_in_map = res.tags_not_in_map
     if not_in_map:
         log.info("tag(s) not in the map: %s", ", ".join(str(t["id"]) for t in not_in_map))
     tags = {**map_tags, **res.added_tags}
-    est = Estimates(tags=tags, T_world_robot=res.T_world_robot, rejected=res.rejected, gate=res.gate,
-                    robot_covariances=sample_frames(res.robot_covariances))
+    est = Estimates(
+        tags=tags,
+        T_world_robot=res.T_world_robot,
+        rejected=res.rejected,
+        gate=res.gate,
+        robot_covariances=sample_frames(res.robot_covariances),
+    )
     map_frame = map_frame_of(map_path)
     report: dict[str, Any] = {
         "tagslam_version": __version__,
@@ -157,19 +174,23 @@ def localize(
         },
         "settings": dataclasses.asdict(cfg.localize),
     }
-    result = Result(seq, cfg, est, res.T_world_robot_online, report, frame_status=res.status, method="localize")
+    result = Result(
+        seq, cfg, est, res.T_world_robot_online, report, frame_status=res.status, method="localize"
+    )
     result.tables["latency.csv"] = (
         ["frame", "stamp", "update_ms", "status"],
-        [[f.index, f"{f.stamp:.9f}", f"{res.update_ms[f.index]:.4f}", res.status[f.index]] for f in seq.frames],
+        [
+            [f.index, f"{f.stamp:.9f}", f"{res.update_ms[f.index]:.4f}", res.status[f.index]]
+            for f in seq.frames
+        ],
     )
     result.evaluation, result.groundtruth = evaluate_against_groundtruth(result)
     if result.evaluation is not None:
-        report["groundtruth"] = {k: v for k, v in result.evaluation.metrics.items() if k != "method"}
+        report["groundtruth"] = {
+            k: v for k, v in result.evaluation.metrics.items() if k != "method"
+        }
     report["timings"]["total_s"] = time.perf_counter() - t_start
     if out is not None:
         result.out = Path(out)
         write_result(result, Path(out), plots=plots)
     return result
-
-
-

@@ -87,7 +87,14 @@ def _hypothesis_cells(h: Hypothesis | None) -> list[str]:
         return [""] * 6
     x, y, yaw = h.pose
     sx, sy = h.sigma_xy
-    return [f"{x:.4f}", f"{y:.4f}", f"{yaw:.5f}", f"{sx:.4f}", f"{sy:.4f}", f"{math.degrees(h.sigma_yaw):.3f}"]
+    return [
+        f"{x:.4f}",
+        f"{y:.4f}",
+        f"{yaw:.5f}",
+        f"{sx:.4f}",
+        f"{sy:.4f}",
+        f"{math.degrees(h.sigma_yaw):.3f}",
+    ]
 
 
 def _planar(T: np.ndarray) -> np.ndarray:
@@ -123,7 +130,6 @@ def run_mcl(
     """Localize the sequence folder ``sequence`` with its laser, odometry and map (or
     ``map_yaml``); with ``out``, write the result folder (all at once)."""
 
-
     t_start = time.perf_counter()
     cfg = cfg or MclConfig()
     cfg.check()
@@ -135,11 +141,19 @@ def run_mcl(
     seq = read_sequence(root)
     laser = read_laser_spec(_require(root / LASER_DIR / LASER_FILE, "a laser (laser/laser.yaml)"))
     if abs(laser.T_robot_laser[2, 2] - 1.0) > 1e-6:
-        raise SequenceError(f"{root / LASER_DIR / LASER_FILE}: T_robot_laser is not level; a planar laser is needed")
-    scans = read_scans(_require(root / LASER_DIR / SCANS_FILE, "laser scans (laser/scans.csv)"), laser.range_max, laser.beams)
+        raise SequenceError(
+            f"{root / LASER_DIR / LASER_FILE}: T_robot_laser is not level; a planar laser is needed"
+        )
+    scans = read_scans(
+        _require(root / LASER_DIR / SCANS_FILE, "laser scans (laser/scans.csv)"),
+        laser.range_max,
+        laser.beams,
+    )
     map_path = Path(map_yaml) if map_yaml is not None else root / MAP_DIR / MAP_YAML
     if map_yaml is not None and not map_path.is_file():
-        raise SequenceError(f"{map_path}: map file not found (--map takes a ROS map_server map.yaml)")
+        raise SequenceError(
+            f"{map_path}: map file not found (--map takes a ROS map_server map.yaml)"
+        )
     grid = read_occupancy_map(_require(map_path, "an occupancy map (map/map.yaml)"))
     if not grid.free.any():
         raise SequenceError(f"{map_path}: the map has no free cell to localize in")
@@ -147,10 +161,16 @@ def run_mcl(
         raise SequenceError(f"{root / 'odometry.csv'}: not found; MCL needs wheel odometry")
     odo = read_odometry_csv(root / "odometry.csv")
     if scans.nonfinite:
-        log.warning("%s: %d NaN or infinite ranges read as range_max", root / LASER_DIR / SCANS_FILE, scans.nonfinite)
+        log.warning(
+            "%s: %d NaN or infinite ranges read as range_max",
+            root / LASER_DIR / SCANS_FILE,
+            scans.nonfinite,
+        )
 
     t0 = time.perf_counter()
-    lf = likelihood_field(grid, cfg, cfg.laser_max_range if cfg.laser_max_range > 0 else laser.range_max)
+    lf = likelihood_field(
+        grid, cfg, cfg.laser_max_range if cfg.laser_max_range > 0 else laser.range_max
+    )
     field_ms = (time.perf_counter() - t0) * 1e3
     rng = np.random.default_rng(np.random.SeedSequence(int(seed)))
     pf = ParticleFilter(cfg, lf, laser, rng)
@@ -159,11 +179,12 @@ def run_mcl(
     if cfg.initial_pose is not None:
         start, source = np.array(cfg.initial_pose, float), "given"
     elif gt_traj.is_file():
-
         gs, gT = read_tum(gt_traj)
         start, source = _planar(gT[int(np.argmin(np.abs(gs - scans.stamps[0])))]), "groundtruth"
     else:
-        raise ConfigError(f"{root}: no groundtruth/trajectory.tum for a known start; give --initial-pose x,y,yaw")
+        raise ConfigError(
+            f"{root}: no groundtruth/trajectory.tum for a known start; give --initial-pose x,y,yaw"
+        )
 
     frame_stamps = np.array([f.stamp for f in seq.frames])
     frame_ids = np.array([f.index for f in seq.frames])
@@ -183,7 +204,12 @@ def run_mcl(
     pf_odom: np.ndarray | None = None
     resample_count = 0
     for t, ranges in tqdm(
-        zip(scans.stamps, scans.ranges), total=len(scans.stamps), desc="mcl", unit="scan", disable=not progress, leave=False
+        zip(scans.stamps, scans.ranges),
+        total=len(scans.stamps),
+        desc="mcl",
+        unit="scan",
+        disable=not progress,
+        leave=False,
     ):
         T_odom = odometry_at(odo, float(t))
         if T_odom is None:
@@ -192,12 +218,18 @@ def run_mcl(
         pose = _planar(T_odom)
         tick = time.perf_counter()
         if pf_odom is None:
-            pf.init_gaussian(start, np.array([cfg.initial_cov_xx, cfg.initial_cov_yy, cfg.initial_cov_aa]))
+            pf.init_gaussian(
+                start, np.array([cfg.initial_cov_xx, cfg.initial_cov_yy, cfg.initial_cov_aa])
+            )
             publish = True
         else:
             d = pose - pf_odom
             d[2] = float(_wrap(d[2]))
-            if not (abs(d[0]) > cfg.update_min_d or abs(d[1]) > cfg.update_min_d or abs(d[2]) > cfg.update_min_a):
+            if not (
+                abs(d[0]) > cfg.update_min_d
+                or abs(d[1]) > cfg.update_min_d
+                or abs(d[2]) > cfg.update_min_a
+            ):
                 continue
             pf.motion(pf_odom, pose)
             publish = False
@@ -233,8 +265,17 @@ def run_mcl(
         ms = (time.perf_counter() - tick) * 1e3
         update_ms.append(ms)
         particles.append(n_used)
-        head = ["" if frame is None else frame, f"{t:.9f}", n_used, f"{ess:.2f}", f"{w_avg:.6g}", f"{w_slow:.6g}"]
-        updates.append([*head, f"{w_fast:.6g}", int(resampled), n_inj, *_hypothesis_cells(hyp), f"{ms:.3f}"])
+        head = [
+            "" if frame is None else frame,
+            f"{t:.9f}",
+            n_used,
+            f"{ess:.2f}",
+            f"{w_avg:.6g}",
+            f"{w_slow:.6g}",
+        ]
+        updates.append(
+            [*head, f"{w_fast:.6g}", int(resampled), n_inj, *_hypothesis_cells(hyp), f"{ms:.3f}"]
+        )
 
     if not published:
         raise SequenceError(f"{root}: no scan has odometry at its stamp; nothing to localize")
@@ -280,7 +321,7 @@ def run_mcl(
             "injected_particles": injected_total,
             "collapses": len(collapses),
             "nan_ranges": scans.nonfinite,
-            "beams_used": int(len(pf.beam_index)),
+            "beams_used": len(pf.beam_index),
             "particles": {
                 "min": min(particles) if particles else None,
                 "median": _percentile(particles, 50),
@@ -307,8 +348,11 @@ def run_mcl(
         "settings": dataclasses.asdict(cfg),
     }
     result = MclResult(stamps_arr, T_arr, report, updates)
-    if seq.groundtruth_dir is not None and (seq.groundtruth_dir / "trajectory.tum").is_file() and len(stamps_arr):
-
+    if (
+        seq.groundtruth_dir is not None
+        and (seq.groundtruth_dir / "trajectory.tum").is_file()
+        and len(stamps_arr)
+    ):
         gt = load_groundtruth(seq.groundtruth_dir)
         est = Estimate(
             method=METHOD,
@@ -322,7 +366,9 @@ def run_mcl(
             sequence_path=seq.root,
         )
         result.evaluation, result.groundtruth = evaluate(est, gt, "none"), gt
-        report["groundtruth"] = {k: v for k, v in result.evaluation.metrics.items() if k != "method"}
+        report["groundtruth"] = {
+            k: v for k, v in result.evaluation.metrics.items() if k != "method"
+        }
     report["timings"]["total_s"] = time.perf_counter() - t_start
     if out is not None:
         result.out = Path(out)
@@ -330,7 +376,9 @@ def run_mcl(
     return result
 
 
-def write_mcl_result(result: MclResult, out: Path, cfg: MclConfig, seed: int, map_path: Path, plots: bool = True) -> None:
+def write_mcl_result(
+    result: MclResult, out: Path, cfg: MclConfig, seed: int, map_path: Path, plots: bool = True
+) -> None:
     """The result folder, written into a staging folder and moved in at once; evaluation files
     of a previous result that this one does not have are removed."""
 
@@ -342,11 +390,19 @@ def write_mcl_result(result: MclResult, out: Path, cfg: MclConfig, seed: int, ma
         write_json(stage / "report.json", result.report)
         write_yaml(
             stage / "config.resolved.yaml",
-            {"backend": {"name": METHOD}, "mcl": dataclasses.asdict(cfg), "seed": int(seed), "map": str(map_path)},
+            {
+                "backend": {"name": METHOD},
+                "mcl": dataclasses.asdict(cfg),
+                "seed": int(seed),
+                "map": str(map_path),
+            },
         )
         write_csv(stage / UPDATES_FILE, UPDATE_COLUMNS, result.updates)
         if result.evaluation is not None and result.groundtruth is not None:
-            written |= {p.name for p in write_evaluation(stage, result.evaluation, result.groundtruth, plots=plots)}
+            written |= {
+                p.name
+                for p in write_evaluation(stage, result.evaluation, result.groundtruth, plots=plots)
+            }
     for name in (EVALUATION_FILE, *PLOT_FILES):
         if name not in written and (out / name).is_file():
             (out / name).unlink()

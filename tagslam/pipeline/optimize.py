@@ -54,7 +54,13 @@ from tagslam.io.sequence import odometry_at
 
 log = logging.getLogger(__name__)
 
-RESULT_FILES = ("tags.yaml", "trajectory.tum", "trajectory_online.tum", "report.json", "config.resolved.yaml")
+RESULT_FILES = (
+    "tags.yaml",
+    "trajectory.tum",
+    "trajectory_online.tum",
+    "report.json",
+    "config.resolved.yaml",
+)
 
 
 def _percentile(xs: list[float], q: float) -> float | None:
@@ -91,10 +97,14 @@ def optimize(
     if out is not None:
         check_output_dir(Path(out))
     if cfg.backend.name == "odometry" and (seq.odometry is None or not cfg.odometry.use):
-        why = "has no odometry.csv" if seq.odometry is None else "odometry, but odometry.use is false"
+        why = (
+            "has no odometry.csv" if seq.odometry is None else "odometry, but odometry.use is false"
+        )
         raise ConfigError(f"{seq.root}: backend 'odometry' needs odometry; the sequence {why}")
     seq = apply_tags_config(seq, cfg)
-    det = detect_sequence(seq, cfg.detector, cache_dir=cache_dir, overwrite=overwrite_cache, progress=progress)
+    det = detect_sequence(
+        seq, cfg.detector, cache_dir=cache_dir, overwrite=overwrite_cache, progress=progress
+    )
     detections, n_ignored = drop_ignored(det.detections, set(cfg.tags.ignore))
     t_obs = time.perf_counter()
     obs = make_observations(detections, seq, cfg.observation)
@@ -108,9 +118,13 @@ def optimize(
 
         if rerun_into_result is not None:
             if out is None:
-                raise ConfigError("a rerun recording saved into the result needs a result folder (out)")
+                raise ConfigError(
+                    "a rerun recording saved into the result needs a result folder (out)"
+                )
             rec_part = Path(out).parent / f".{Path(out).name}.{rerun_into_result}.part"
-            rec_part.parent.mkdir(parents=True, exist_ok=True)  # where the result's staging folder goes too
+            rec_part.parent.mkdir(
+                parents=True, exist_ok=True
+            )  # where the result's staging folder goes too
         sink = RerunSink(rerun, seq, root=rerun_root, options=rerun_options, save_to=rec_part)
         if hasattr(backend, "report_decisions"):
             backend.report_decisions = True  # the observations used and rejected, per frame
@@ -121,16 +135,24 @@ def optimize(
         status: dict[int, str] = {}
         update_ms: list[float] = []
         use_odo = cfg.odometry.use and seq.odometry is not None
-        for f in tqdm(seq.frames, desc=f"{cfg.backend.name}", unit="frame", disable=not progress, leave=False):
+        for f in tqdm(
+            seq.frames, desc=f"{cfg.backend.name}", unit="frame", disable=not progress, leave=False
+        ):
             T_odom = odometry_at(seq.odometry, f.stamp) if use_odo else None  # type: ignore[arg-type]
-            o = backend.add_frame(FrameInput(f.index, f.stamp, tuple(obs.observations.get(f.index, ())), T_odom))
+            o = backend.add_frame(
+                FrameInput(f.index, f.stamp, tuple(obs.observations.get(f.index, ())), T_odom)
+            )
             update_ms.append(o.update_ms)
             status[f.index] = o.status
             if o.T_world_robot is not None:
                 online[f.index] = o.T_world_robot
             if sink is not None:
                 dets = detections.get(f.index, [])
-                why = rejected_detections(dets, obs.observations.get(f.index, []), seq, cfg) if dets else None
+                why = (
+                    rejected_detections(dets, obs.observations.get(f.index, []), seq, cfg)
+                    if dets
+                    else None
+                )
                 sink.log_frame(f, o, dets, why, backend)
         t_finish = time.perf_counter()
         est = backend.finish()
@@ -158,7 +180,9 @@ def optimize(
             if v:  # a frame placed later (revisited) takes its count back
                 rejected[k] = rejected.get(k, 0) + v
         if det.duplicate_ids:
-            rejected["duplicate_id_in_frame"] = rejected.get("duplicate_id_in_frame", 0) + det.duplicate_ids
+            rejected["duplicate_id_in_frame"] = (
+                rejected.get("duplicate_id_in_frame", 0) + det.duplicate_ids
+            )
         if n_ignored:
             rejected["ignored_tag"] = n_ignored
         known = set(cfg.known_tag_poses())
@@ -181,7 +205,12 @@ def optimize(
             # is the first tag seen.
             "map_frame": cfg.map_frame,
             "covisibility_groups": [
-                {"tags": g, "known_tags": sorted(known & set(g)), "in_map": sorted(set(g) & set(est.tags))} for g in groups
+                {
+                    "tags": g,
+                    "known_tags": sorted(known & set(g)),
+                    "in_map": sorted(set(g) & set(est.tags)),
+                }
+                for g in groups
             ],
             "counts": {
                 "frames": len(seq.frames),
@@ -223,7 +252,10 @@ def optimize(
             },
             # how well the final map and trajectory explain the detected corners (px)
             "reprojection": map_reprojection_error(
-                detections, seq, est.T_world_robot, {t: (e.T_world_tag, e.size) for t, e in est.tags.items()}
+                detections,
+                seq,
+                est.T_world_robot,
+                {t: (e.T_world_tag, e.size) for t, e in est.tags.items()},
             ),
         }
         if sink is not None:
@@ -231,7 +263,9 @@ def optimize(
         result = Result(seq, cfg, est, online, report, frame_status=status)
         result.evaluation, result.groundtruth = evaluate_against_groundtruth(result)
         if result.evaluation is not None:
-            report["groundtruth"] = {k: v for k, v in result.evaluation.metrics.items() if k != "method"}
+            report["groundtruth"] = {
+                k: v for k, v in result.evaluation.metrics.items() if k != "method"
+            }
         report["timings"]["total_s"] = time.perf_counter() - t_start
         try:
             if rec_part is not None:
@@ -281,8 +315,19 @@ def least_constrained(est: Estimates, n: int) -> list[dict[str, Any]]:
         if e.covariance is None:
             continue
         sigma = float(np.sqrt(max(np.linalg.eigvalsh(np.asarray(e.covariance)[3:, 3:]).max(), 0.0)))
-        rot = float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(np.asarray(e.covariance)[:3, :3]).max(), 0.0))))
-        rows.append({"tag": t, "sigma_position_m": sigma, "sigma_rotation_deg": rot, "observations": e.observations})
+        rot = float(
+            np.degrees(
+                np.sqrt(max(np.linalg.eigvalsh(np.asarray(e.covariance)[:3, :3]).max(), 0.0))
+            )
+        )
+        rows.append(
+            {
+                "tag": t,
+                "sigma_position_m": sigma,
+                "sigma_rotation_deg": rot,
+                "observations": e.observations,
+            }
+        )
     return sorted(rows, key=lambda r: -r["sigma_position_m"])[:n]
 
 
@@ -291,11 +336,17 @@ def apply_tags_config(seq: Sequence, cfg: Config) -> Sequence:
     t = cfg.tags
     if t.size is None and not t.sizes:
         return seq
-    spec = TagSpec(seq.tags.family, t.size if t.size is not None else seq.tags.default_size, {**seq.tags.sizes, **t.sizes})
+    spec = TagSpec(
+        seq.tags.family,
+        t.size if t.size is not None else seq.tags.default_size,
+        {**seq.tags.sizes, **t.sizes},
+    )
     return dataclasses.replace(seq, tags=spec)
 
 
-def drop_ignored(detections: dict[int, list[Detection]], ignore: set[int]) -> tuple[dict[int, list[Detection]], int]:
+def drop_ignored(
+    detections: dict[int, list[Detection]], ignore: set[int]
+) -> tuple[dict[int, list[Detection]], int]:
     """Detections without the ids of ``tags.ignore``, and how many were dropped."""
     if not ignore:
         return detections, 0
@@ -305,7 +356,11 @@ def drop_ignored(detections: dict[int, list[Detection]], ignore: set[int]) -> tu
 
 def _group_text(group: list[int], known: set[int], in_map: dict[int, Any]) -> str:
     ids = ", ".join(map(str, group[:8])) + (", ..." if len(group) > 8 else "")
-    how = "known tags " + ", ".join(map(str, sorted(known & set(group)))) if known & set(group) else "no known tag"
+    how = (
+        "known tags " + ", ".join(map(str, sorted(known & set(group))))
+        if known & set(group)
+        else "no known tag"
+    )
     placed = "in the map" if set(group) & set(in_map) else "left out"
     return f"[{ids}] ({how}, {placed})"
 
@@ -390,7 +445,10 @@ def write_result(result: Result, out: Path, plots: bool = True) -> None:
             shutil.move(path, stage / name)
             written.add(name)
         if result.evaluation is not None and result.groundtruth is not None:
-            written |= {p.name for p in write_evaluation(stage, result.evaluation, result.groundtruth, plots=plots)}
+            written |= {
+                p.name
+                for p in write_evaluation(stage, result.evaluation, result.groundtruth, plots=plots)
+            }
     stale_recordings = [p.name for p in out.glob("*.rrd")]  # `tagslam view` would show them
     for name in (EVALUATION_FILE, *PLOT_FILES, *stale_recordings):
         if name not in written and (out / name).is_file():

@@ -127,7 +127,9 @@ class FaultSpec:
                 )
         for k in COUNT_FAULTS:
             if getattr(self, k) < 0:
-                raise ConfigError(f"faults.{k}: a count must be non-negative, got {getattr(self, k)}")
+                raise ConfigError(
+                    f"faults.{k}: a count must be non-negative, got {getattr(self, k)}"
+                )
         for k in ("flip_min_deg", "moved_rot_deg", "slip_m", "slip_deg"):
             if getattr(self, k) < 0:
                 raise ConfigError(f"faults.{k}: must be non-negative, got {getattr(self, k):g}")
@@ -146,7 +148,10 @@ class FaultSpec:
 
 
 def _field_types() -> dict[str, type]:
-    return {f.name: (int if f.default.__class__ is int else float) for f in dataclasses.fields(FaultSpec)}
+    return {
+        f.name: (int if f.default.__class__ is int else float)
+        for f in dataclasses.fields(FaultSpec)
+    }
 
 
 def _value(key: str, value: Any, kind: type) -> float | int:
@@ -194,7 +199,9 @@ def spec_text_to_dict(text: str | None) -> dict[str, str]:
         key, eq, value = item.partition("=")
         key, value = key.strip(), value.strip()
         if not eq or not key or not value:
-            raise ConfigError(f"--faults: '{item}' is not key=value (e.g. wrong_id=0.05,moved_tag=1)")
+            raise ConfigError(
+                f"--faults: '{item}' is not key=value (e.g. wrong_id=0.05,moved_tag=1)"
+            )
         if key in out:
             raise ConfigError(f"--faults: '{key}' given twice")
         out[key] = value
@@ -324,7 +331,9 @@ class FaultPlan:
     frame_faults: dict[int, str] = field(default_factory=dict)  # frame -> drop | dark | blur
     moved: list[PhysicalTag] = field(default_factory=list)
     duplicates: list[PhysicalTag] = field(default_factory=list)
-    slips: list[tuple[int, np.ndarray]] = field(default_factory=list)  # (step i, jump J) of i -> i+1
+    slips: list[tuple[int, np.ndarray]] = field(
+        default_factory=list
+    )  # (step i, jump J) of i -> i+1
     events: list[dict[str, Any]] = field(default_factory=list)  # what faults.json lists
 
     def rng(self, name: str, *more: int) -> np.random.Generator:
@@ -438,7 +447,7 @@ class FaultPlan:
         return T
 
     def to_json(self) -> dict[str, Any]:
-        counts = {k: 0 for k in FAULT_KINDS}
+        counts = dict.fromkeys(FAULT_KINDS, 0)
         for e in self.events:
             counts[e["kind"]] += 1
         return {
@@ -449,7 +458,9 @@ class FaultPlan:
             ),
             "spec": self.spec.to_dict(),
             "counts": counts,
-            "faults": sorted(self.events, key=lambda e: (e["frame"], e["kind"], e.get("tag_id", -1))),
+            "faults": sorted(
+                self.events, key=lambda e: (e["frame"], e["kind"], e.get("tag_id", -1))
+            ),
         }
 
     @functools.cached_property
@@ -473,10 +484,11 @@ def _project_one(
     T_world_tag: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(corners (F, 4, 2), visible (F,), unoccluded (F,)) of one physical tag, same occluders."""
-    
 
     T = np.asarray(T_world_tag, float)[None]
-    one = dataclasses.replace(world, tag_ids=np.array([tag_id]), sizes=np.array([size]), T_world_tag=T)
+    one = dataclasses.replace(
+        world, tag_ids=np.array([tag_id]), sizes=np.array([size]), T_world_tag=T
+    )
     uv, vis, unocc = project_tags(one, camera, T_world_cam, spec)
     return uv[:, 0], vis[:, 0], unocc[:, 0]
 
@@ -501,7 +513,9 @@ class _Context:
     extra_centres: list[np.ndarray] = field(default_factory=list)  # (3,) m, added physical tags
 
     def project(self, tag_id: int, size: float, T_world_tag: np.ndarray) -> tuple[np.ndarray, ...]:
-        return _project_one(self.world, self.camera, self.T_world_cam, self.detections, tag_id, size, T_world_tag)
+        return _project_one(
+            self.world, self.camera, self.T_world_cam, self.detections, tag_id, size, T_world_tag
+        )
 
     def all_centres(self, without: int | None = None) -> np.ndarray:
         c = self.world.T_world_tag[:, :3, 3]
@@ -578,13 +592,19 @@ def _place_moved(
         for dx, dy in ((sign, 0.0), (-sign, 0.0), (0.0, sign), (0.0, -sign)):
             shift = [dx * spec.moved_shift_m, dy * spec.moved_shift_m, 0.0]
             T_after = w.T_world_tag[j] @ make_T(rot, shift)
-            if T_after[2, 3] < 0.5 * size or _overlaps(T_after[:3, 3], ctx.all_centres(without=int(j)), size):
+            if T_after[2, 3] < 0.5 * size or _overlaps(
+                T_after[:3, 3], ctx.all_centres(without=int(j)), size
+            ):
                 continue
             uv, vis, unocc = ctx.project(tag_id, size, T_after)
             vis[:k] = False
             unocc = unocc.copy()
             unocc[:k] = False
-            kept = [s for s in sightings if not (s.tag_id == tag_id and s.source == "world" and s.frame >= k)]
+            kept = [
+                s
+                for s in sightings
+                if not (s.tag_id == tag_id and s.source == "world" and s.frame >= k)
+            ]
             kept += [
                 Sighting(int(f), tag_id, size, ctx.T_cam_world[f] @ T_after, uv[f], "moved")
                 for f in np.nonzero(vis)[0]
@@ -618,17 +638,26 @@ def _choose_frames(plan: FaultPlan, n_frames: int, sightings: list[Sighting]) ->
         if not rate:
             continue
         pool = free[free > 0] if kind == "drop" else free
-        n = min(int(round(rate * n_frames)), len(pool))
-        chosen = np.sort(plan.rng(kind).choice(pool, size=n, replace=False)) if n else np.zeros(0, int)
+        n = min(round(rate * n_frames), len(pool))
+        chosen = (
+            np.sort(plan.rng(kind).choice(pool, size=n, replace=False)) if n else np.zeros(0, int)
+        )
         for f in map(int, chosen):
             plan.frame_faults[f] = kind
             in_view = sorted({s.tag_id for s in sightings if s.frame == f})
-            plan.events.append({"kind": kind, "frame": f, "stamp": plan.stamp(f), "tags_in_view": in_view})
+            plan.events.append(
+                {"kind": kind, "frame": f, "stamp": plan.stamp(f), "tags_in_view": in_view}
+            )
         free = np.setdiff1d(free, chosen)
 
 
 def _detection_fault(
-    plan: FaultPlan, ctx: _Context, kind: str, s: Sighting, rng: np.random.Generator, ids_in_frame: set[int]
+    plan: FaultPlan,
+    ctx: _Context,
+    kind: str,
+    s: Sighting,
+    rng: np.random.Generator,
+    ids_in_frame: set[int],
 ) -> tuple[Any, dict[str, Any]] | None:
     """The payload and the record of one detection fault, or None if this sighting cannot take it."""
     spec, camera, border = plan.spec, ctx.camera, ctx.detections.border_px
@@ -658,7 +687,9 @@ def _detection_fault(
 def _choose_detections(plan: FaultPlan, ctx: _Context) -> None:
     """wrong_id, flip, dup_in_frame on disjoint sightings of frames neither dark nor dropped."""
     sightings = plan.sightings
-    live = [i for i, s in enumerate(sightings) if plan.frame_faults.get(s.frame) not in ("drop", "dark")]
+    live = [
+        i for i, s in enumerate(sightings) if plan.frame_faults.get(s.frame) not in ("drop", "dark")
+    ]
     ids_in_frame: dict[int, set[int]] = {}
     for s in sightings:
         ids_in_frame.setdefault(s.frame, set()).add(s.tag_id)
@@ -667,7 +698,7 @@ def _choose_detections(plan: FaultPlan, ctx: _Context) -> None:
         rate = getattr(plan.spec, kind)
         if not rate:
             continue
-        want = int(round(rate * len(live)))
+        want = round(rate * len(live))
         rng = plan.rng(kind)
         got = 0
         for i in (live[k] for k in rng.permutation(len(live))):
@@ -680,12 +711,19 @@ def _choose_detections(plan: FaultPlan, ctx: _Context) -> None:
             if made is None:
                 continue
             plan.detection_faults[i] = (kind, made[0])
-            event = {"kind": kind, "frame": s.frame, "stamp": plan.stamp(s.frame), "tag_id": s.tag_id}
+            event = {
+                "kind": kind,
+                "frame": s.frame,
+                "stamp": plan.stamp(s.frame),
+                "tag_id": s.tag_id,
+            }
             plan.events.append({**event, "source": s.source, **made[1]})
             free.discard(i)
             got += 1
         if got < want:
-            log.warning("faults.%s: only %d of %d detections could take this fault", kind, got, want)
+            log.warning(
+                "faults.%s: only %d of %d detections could take this fault", kind, got, want
+            )
 
 
 def _choose_slips(plan: FaultPlan, T_world_robot: np.ndarray) -> None:
@@ -706,7 +744,9 @@ def _choose_slips(plan: FaultPlan, T_world_robot: np.ndarray) -> None:
             J = make_T(rot_z(np.radians(yaw)), [0.0, 0.0, 0.0])
             jump = {"slip": "yaw", "yaw_deg": yaw}
         plan.slips.append((step, J))
-        plan.events.append({"kind": "odom_slip", "frame": step + 1, "stamp": plan.stamp(step + 1), **jump})
+        plan.events.append(
+            {"kind": "odom_slip", "frame": step + 1, "stamp": plan.stamp(step + 1), **jump}
+        )
 
 
 def plan_faults(
@@ -735,7 +775,9 @@ def plan_faults(
     for i, d in enumerate(clean_rows):
         j = index_of[d.tag_id]
         T = T_cam_world[d.frame] @ world.T_world_tag[j]
-        sightings.append(Sighting(d.frame, d.tag_id, float(world.sizes[j]), T, d.corners_px, "world", i))
+        sightings.append(
+            Sighting(d.frame, d.tag_id, float(world.sizes[j]), T, d.corners_px, "world", i)
+        )
         frames_of.setdefault(d.tag_id, []).append(d.frame)
     ctx = _Context(world, camera, T_world_cam, T_cam_world, detections_spec, frames_of)
 
@@ -749,7 +791,9 @@ def plan_faults(
     for _ in range(spec.moved_tag):
         moved = _place_moved(plan, ctx, rng, sightings)
         if moved is None:
-            log.warning("faults.moved_tag: no tag seen often enough to move; %d moved", len(plan.moved))
+            log.warning(
+                "faults.moved_tag: no tag seen often enough to move; %d moved", len(plan.moved)
+            )
             break
         sightings = moved
     rank = {"world": 0, "moved": 1, "duplicate": 2}

@@ -96,7 +96,9 @@ class LaserSpec:
         if not 0 < self.fov_deg <= 360:
             raise ConfigError(f"{key}.fov_deg: must be in (0, 360], got {self.fov_deg}")
         if not 0 <= self.range_min < self.range_max:
-            raise ConfigError(f"{key}: needs 0 <= range_min < range_max, got {self.range_min}, {self.range_max}")
+            raise ConfigError(
+                f"{key}: needs 0 <= range_min < range_max, got {self.range_min}, {self.range_max}"
+            )
         if self.noise_sigma < 0:
             raise ConfigError(f"{key}.noise_sigma: must be non-negative, got {self.noise_sigma}")
         if not 0 <= self.dropout <= 1:
@@ -112,7 +114,16 @@ class LaserSpec:
         fov = math.radians(self.fov_deg)
         inc = fov / (self.beams - 1)
         T = make_T(rot_z(math.radians(self.mount.yaw_deg)), self.mount.position)
-        return LaserInfo(self.beams, -0.5 * fov, inc, self.range_min, self.range_max, self.noise_sigma, self.dropout, T)
+        return LaserInfo(
+            self.beams,
+            -0.5 * fov,
+            inc,
+            self.range_min,
+            self.range_max,
+            self.noise_sigma,
+            self.dropout,
+            T,
+        )
 
 
 @dataclass(frozen=True)
@@ -156,7 +167,10 @@ def cast_rays(origins_xy: np.ndarray, angles: np.ndarray, segments: np.ndarray) 
     step = max(1, _RAY_CHUNK // max(B * len(seg), 1))
     for s in range(0, F, step):
         o = origins_xy[s : s + step]
-        dx, dy = np.cos(angles[s : s + step])[..., None], np.sin(angles[s : s + step])[..., None]  # (f, B, 1)
+        dx, dy = (
+            np.cos(angles[s : s + step])[..., None],
+            np.sin(angles[s : s + step])[..., None],
+        )  # (f, B, 1)
         ao = a[None] - o[:, None]  # (f, S, 2)
         aox, aoy = ao[:, None, :, 0], ao[:, None, :, 1]  # (f, 1, S)
         denom = dx * e[:, 1] - dy * e[:, 0]  # (f, B, S)
@@ -224,7 +238,10 @@ class OccupancyMap:
     def cell_centres(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
         """World xy (..., 2) of the centres of cells (i, j)."""
         return np.stack(
-            [self.origin_xy[0] + (np.asarray(i) + 0.5) * self.resolution, self.origin_xy[1] + (np.asarray(j) + 0.5) * self.resolution],
+            [
+                self.origin_xy[0] + (np.asarray(i) + 0.5) * self.resolution,
+                self.origin_xy[1] + (np.asarray(j) + 0.5) * self.resolution,
+            ],
             axis=-1,
         )
 
@@ -237,7 +254,11 @@ class OccupancyMap:
 
 
 def rasterize_walls(
-    segments: np.ndarray, resolution: float, start_xy: np.ndarray, margin: float = 0.5, where: str = "map"
+    segments: np.ndarray,
+    resolution: float,
+    start_xy: np.ndarray,
+    margin: float = 0.5,
+    where: str = "map",
 ) -> OccupancyMap:
     """The occupancy grid of wall ``segments`` (S, 2, 2): wall cells occupied, the cells reachable
     from ``start_xy`` free, the rest unknown. A SequenceError (naming ``where``) if the start is
@@ -257,19 +278,26 @@ def rasterize_walls(
     # 8-connected line that a 4-connected fill cannot cross.
     wall = np.zeros((H, W), bool)
     for a, b in seg:
-        n = max(2, int(math.ceil(np.linalg.norm(b - a) / (0.25 * resolution))) + 1)
+        n = max(2, math.ceil(np.linalg.norm(b - a) / (0.25 * resolution)) + 1)
         p = a[None] + np.linspace(0.0, 1.0, n)[:, None] * (b - a)[None]
         i, j = grid.cell_of(p)
         wall[j, i] = True
     si, sj = grid.cell_of(np.asarray(start_xy, float)[:2])
     if not (0 <= si < W and 0 <= sj < H) or wall[sj, si]:
-        raise SequenceError(f"{where}: the robot's start {tuple(np.round(start_xy[:2], 3))} is on a wall or off the map")
+        raise SequenceError(
+            f"{where}: the robot's start {tuple(np.round(start_xy[:2], 3))} is on a wall or off the map"
+        )
     img = np.where(wall, 255, 0).astype(np.uint8)
     mask = np.zeros((H + 2, W + 2), np.uint8)
-    cv2.floodFill(img, mask, (int(si), int(sj)), 128, 0, 0, 4 | (255 << 8) | cv2.FLOODFILL_MASK_ONLY)
+    cv2.floodFill(
+        img, mask, (int(si), int(sj)), 128, 0, 0, 4 | (255 << 8) | cv2.FLOODFILL_MASK_ONLY
+    )
     free = mask[1:-1, 1:-1] > 0
     if free[0].any() or free[-1].any() or free[:, 0].any() or free[:, -1].any():
-        log.warning("%s: the walls do not close the robot's start in; free space reaches the map's edge", where)
+        log.warning(
+            "%s: the walls do not close the robot's start in; free space reaches the map's edge",
+            where,
+        )
     cells = np.full((H, W), UNKNOWN, np.int8)
     cells[free] = FREE
     cells[wall] = OCCUPIED
@@ -285,7 +313,9 @@ def write_occupancy_map(folder: Path, grid: OccupancyMap) -> Path:
     img[grid.cells == OCCUPIED] = PIXEL_OCCUPIED
     img = np.ascontiguousarray(img[::-1])  # image row 0 is the map's top (largest y)
     H, W = img.shape
-    header = f"P5\n# CREATOR: tagslam.laser {grid.resolution:.3f} m/pix\n{W} {H}\n255\n".encode("ascii")
+    header = f"P5\n# CREATOR: tagslam.laser {grid.resolution:.3f} m/pix\n{W} {H}\n255\n".encode(
+        "ascii"
+    )
     tmp = folder / f".{MAP_IMAGE}.tmp"
     tmp.write_bytes(header + img.tobytes())
     tmp.replace(folder / MAP_IMAGE)
@@ -322,10 +352,14 @@ def read_occupancy_map(path: Path) -> OccupancyMap:
     path = Path(path)
     data = read_yaml(path)
     if not isinstance(data, dict):
-        raise SequenceError(f"{path}: expected a ROS map_server mapping (image, resolution, origin)")
+        raise SequenceError(
+            f"{path}: expected a ROS map_server mapping (image, resolution, origin)"
+        )
     for key in ("image", "resolution", "origin"):
         if key not in data:
-            raise SequenceError(f"{path}: missing key '{key}' (a map_server map.yaml needs image, resolution and origin)")
+            raise SequenceError(
+                f"{path}: missing key '{key}' (a map_server map.yaml needs image, resolution and origin)"
+            )
     res = _finite_number(data["resolution"], path, "resolution")
     if res <= 0:
         raise SequenceError(f"{path}: 'resolution' must be positive (m per cell), got {res}")
@@ -341,16 +375,22 @@ def read_occupancy_map(path: Path) -> OccupancyMap:
     occ_t = _finite_number(data.get("occupied_thresh", OCCUPIED_THRESH), path, "occupied_thresh")
     free_t = _finite_number(data.get("free_thresh", FREE_THRESH), path, "free_thresh")
     if not 0 <= free_t <= occ_t <= 1:
-        raise SequenceError(f"{path}: needs 0 <= free_thresh <= occupied_thresh <= 1, got {free_t}, {occ_t}")
+        raise SequenceError(
+            f"{path}: needs 0 <= free_thresh <= occupied_thresh <= 1, got {free_t}, {occ_t}"
+        )
     mode = str(data.get("mode", "trinary"))
     if mode != "trinary":
-        raise SequenceError(f"{path}: 'mode' {mode!r} is not supported (only trinary: occupied, free, unknown)")
+        raise SequenceError(
+            f"{path}: 'mode' {mode!r} is not supported (only trinary: occupied, free, unknown)"
+        )
     img_path = Path(str(data["image"]))
     if not img_path.is_absolute():
         img_path = path.parent / img_path
     img = cv2.imread(str(img_path), cv2.IMREAD_UNCHANGED) if img_path.is_file() else None
     if img is None or img.dtype != np.uint8 or img.size == 0:
-        raise SequenceError(f"{path}: 'image' {data['image']!r} cannot be read as an 8-bit image ({img_path})")
+        raise SequenceError(
+            f"{path}: 'image' {data['image']!r} cannot be read as an 8-bit image ({img_path})"
+        )
     if img.ndim == 3:  # map_server averages the colour channels (alpha ignored)
         img = img[..., :3].mean(axis=2)
     p = img.astype(np.float64) / 255.0
@@ -395,7 +435,9 @@ def read_scans(path: Path, range_max: float, beams: int | None = None) -> Scans:
         header = f.readline().strip().split(",")
         n = len(header) - 1
         if header[0] != "stamp" or n < 1 or header[1:] != [f"r{k}" for k in range(n)]:
-            raise SequenceError(f"{path}: header must be stamp,r0,...,r{{N-1}}, got {','.join(header[:4])}...")
+            raise SequenceError(
+                f"{path}: header must be stamp,r0,...,r{{N-1}}, got {','.join(header[:4])}..."
+            )
         if beams is not None and n != beams:
             raise SequenceError(f"{path}: {n} ranges per scan, but the laser has {beams} beams")
         rows: list[list[float]] = []
@@ -405,7 +447,9 @@ def read_scans(path: Path, range_max: float, beams: int | None = None) -> Scans:
                 continue
             parts = s.split(",")
             if len(parts) != n + 1:
-                raise SequenceError(f"{path}:{lineno}: needs {n + 1} values (stamp and {n} ranges), got {len(parts)}")
+                raise SequenceError(
+                    f"{path}:{lineno}: needs {n + 1} values (stamp and {n} ranges), got {len(parts)}"
+                )
             try:
                 rows.append([float(v) for v in parts])
             except ValueError:
@@ -467,10 +511,19 @@ def read_laser_spec(path: Path) -> LaserInfo:
         raise SequenceError(f"{path}: 'beams' must be an integer, got {data['beams']!r}") from None
     if beams < 1:
         raise SequenceError(f"{path}: 'beams' must be at least 1, got {beams}")
-    vals = {k: _finite_number(data[k], path, k) for k in ("angle_min", "angle_increment", "range_min", "range_max")}
+    vals = {
+        k: _finite_number(data[k], path, k)
+        for k in ("angle_min", "angle_increment", "range_min", "range_max")
+    }
     if not 0 <= vals["range_min"] < vals["range_max"]:
-        raise SequenceError(f"{path}: needs 0 <= range_min < range_max, got {vals['range_min']}, {vals['range_max']}")
-    T = pose_from_dict(data["T_robot_laser"], path, "T_robot_laser") if "T_robot_laser" in data else np.eye(4)
+        raise SequenceError(
+            f"{path}: needs 0 <= range_min < range_max, got {vals['range_min']}, {vals['range_max']}"
+        )
+    T = (
+        pose_from_dict(data["T_robot_laser"], path, "T_robot_laser")
+        if "T_robot_laser" in data
+        else np.eye(4)
+    )
     return LaserInfo(
         beams=beams,
         angle_min=vals["angle_min"],

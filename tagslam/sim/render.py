@@ -232,7 +232,11 @@ class MarkerRenderer:
         for tag_id, size, T in zip(*self._cull(tag_ids, sizes, T_cam_tag)):
             self._draw_tag(canvas, int(tag_id), float(size), T)
         return cv2.remap(
-            canvas, self._map_x, self._map_y, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+            canvas,
+            self._map_x,
+            self._map_y,
+            interpolation=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
         )
 
     def render(
@@ -263,7 +267,9 @@ class MarkerRenderer:
             noise = np.ascontiguousarray(self._noise_bank[dy : dy + h, dx : dx + w])
             if o.shot_noise > 0:
                 signal = cv2.max(img, 0.0)
-                sigma = cv2.sqrt(cv2.addWeighted(signal, o.shot_noise, signal, 0.0, o.noise_sigma**2))
+                sigma = cv2.sqrt(
+                    cv2.addWeighted(signal, o.shot_noise, signal, 0.0, o.noise_sigma**2)
+                )
                 img = cv2.add(img, cv2.multiply(noise, sigma))
             else:
                 img = cv2.scaleAdd(noise, o.noise_sigma, img)
@@ -276,8 +282,10 @@ class MarkerRenderer:
         if q is None:
             # Sensor noise defeats LZ77 matching: Huffman coding alone is smaller and 2x faster.
             params = [
-                cv2.IMWRITE_PNG_COMPRESSION, 1,
-                cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
+                cv2.IMWRITE_PNG_COMPRESSION,
+                1,
+                cv2.IMWRITE_PNG_STRATEGY,
+                cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
             ]
             ok, buf = cv2.imencode(".png", image, params)
             ext = ".png"
@@ -325,7 +333,9 @@ class MarkerRenderer:
         ok &= (v.max(axis=1) >= 0) & (v.min(axis=1) <= self._canvas_h - 1)
         return tag_ids[ok], sizes[ok], T[ok]
 
-    def _draw_tag(self, canvas: np.ndarray, tag_id: int, size: float, T_cam_tag: np.ndarray) -> None:
+    def _draw_tag(
+        self, canvas: np.ndarray, tag_id: int, size: float, T_cam_tag: np.ndarray
+    ) -> None:
         o = self.options
         q = o.quiet_zone_cells
         cell = size / self._cells
@@ -334,7 +344,9 @@ class MarkerRenderer:
         H_canvas_tag = self._K_canvas @ np.array([R[:, 0], R[:, 1], t]).T
         # Outline of the bitmap (quiet zone included) on the canvas.
         h = 0.5 * n_cells * cell
-        outline = np.array([[-h, h, 1.0], [h, h, 1.0], [h, -h, 1.0], [-h, -h, 1.0]]) @ H_canvas_tag.T
+        outline = (
+            np.array([[-h, h, 1.0], [h, h, 1.0], [h, -h, 1.0], [-h, -h, 1.0]]) @ H_canvas_tag.T
+        )
         xy = outline[:, :2] / outline[:, 2:3]
         x0 = max(int(np.floor(xy[:, 0].min())) - 1, 0)
         y0 = max(int(np.floor(xy[:, 1].min())) - 1, 0)
@@ -376,7 +388,12 @@ class MarkerRenderer:
         # value is premultiplied by coverage because the border is 0.
         value, alpha = (
             cv2.warpPerspective(
-                src, M, size_ss, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0
+                src,
+                M,
+                size_ss,
+                flags=cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=0.0,
             )
             for src in (bm, self._coverage(bm.shape[0]))
         )
@@ -386,4 +403,3 @@ class MarkerRenderer:
         roi = canvas[y0:y1, x0:x1]
         roi *= 1.0 - alpha
         roi += value
-

@@ -154,7 +154,9 @@ def _numbers(values: list[float], n: int, key: str) -> list[float]:
 
 def _positive(value: float, key: str, allow_zero: bool = False) -> None:
     if not (value >= 0 if allow_zero else value > 0):
-        raise ConfigError(f"{key}: must be {'non-negative' if allow_zero else 'positive'}, got {value}")
+        raise ConfigError(
+            f"{key}: must be {'non-negative' if allow_zero else 'positive'}, got {value}"
+        )
 
 
 def _check_segment(seg: WallSpec | SegmentSpec, key: str) -> None:
@@ -175,7 +177,9 @@ def _validate(s: Scenario) -> None:
     c = s.camera
     _numbers(c.intrinsics, 4, "camera.intrinsics")
     if len(c.distortion) not in (4, 5):
-        raise ConfigError(f"camera.distortion: needs 4 or 5 numbers (k1, k2, p1, p2, k3), got {c.distortion}")
+        raise ConfigError(
+            f"camera.distortion: needs 4 or 5 numbers (k1, k2, p1, p2, k3), got {c.distortion}"
+        )
     _numbers(c.mount.position, 3, "camera.mount.position")
     _numbers(c.mount.rpy_deg, 3, "camera.mount.rpy_deg")
     t = s.tags
@@ -243,7 +247,9 @@ def _validate(s: Scenario) -> None:
         _numbers(h.extent, 3, "trajectory.handheld.extent")
         lo, hi = _numbers(h.period_range_s, 2, "trajectory.handheld.period_range_s")
         if not 0 < lo <= hi:
-            raise ConfigError(f"trajectory.handheld.period_range_s: needs 0 < min <= max, got {[lo, hi]}")
+            raise ConfigError(
+                f"trajectory.handheld.period_range_s: needs 0 < min <= max, got {[lo, hi]}"
+            )
         if h.components < 1:
             raise ConfigError("trajectory.handheld.components: must be at least 1")
         if s.odometry.enabled:
@@ -261,7 +267,9 @@ def _validate(s: Scenario) -> None:
     _positive(d.border_px, "detections.border_px", allow_zero=True)
     _positive(d.min_depth_m, "detections.min_depth_m")
     if not 0 < d.max_view_angle_deg < 90:
-        raise ConfigError(f"detections.max_view_angle_deg: must be in (0, 90), got {d.max_view_angle_deg}")
+        raise ConfigError(
+            f"detections.max_view_angle_deg: must be in (0, 90), got {d.max_view_angle_deg}"
+        )
     try:
         s.render.check("render")
     except ValueError as exc:
@@ -271,7 +279,9 @@ def _validate(s: Scenario) -> None:
 def _resolve_spacing(spacing: float | str, spacings: dict[str, float], key: str) -> float:
     if isinstance(spacing, str):
         if spacing not in spacings:
-            raise ConfigError(f"{key}: '{spacing}' is not a number (m) nor one of {', '.join(spacings)}")
+            raise ConfigError(
+                f"{key}: '{spacing}' is not a number (m) nor one of {', '.join(spacings)}"
+            )
         return float(spacings[spacing])
     _positive(spacing, key)
     return float(spacing)

@@ -158,9 +158,9 @@ import math
 import os
 import shutil
 import uuid
+from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 from tqdm import tqdm
@@ -241,7 +241,9 @@ def _check_out(out: Path, overwrite: bool) -> None:
         if not out.is_dir():
             raise SequenceError(f"{out}: exists and is not a folder")
         if any(out.iterdir()) and not overwrite:
-            raise SequenceError(f"{out}: folder exists and is not empty (pass --overwrite to replace it)")
+            raise SequenceError(
+                f"{out}: folder exists and is not empty (pass --overwrite to replace it)"
+            )
 
 
 def simulate(
@@ -306,7 +308,7 @@ def simulate(
     else:
         traj, duration = handheld_trajectory(scn, _rng(seed, _RNG_TRAJECTORY))
     n = len(traj.stamps)
-    if int(math.floor(duration * scn.frame_rate + 1e-9)) + 1 > n:
+    if math.floor(duration * scn.frame_rate + 1e-9) + 1 > n:
         log.info("%s: trajectory of %.1f s cut at %d frames", scn.name, duration, n)
     T_world_cam = traj.T_world_robot @ camera.T_robot_cam
 
@@ -315,13 +317,29 @@ def simulate(
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp.mkdir()
     except OSError as exc:
-        raise SequenceError(f"{out}: cannot write the sequence here ({exc.strerror or exc})") from None
+        raise SequenceError(
+            f"{out}: cannot write the sequence here ({exc.strerror or exc})"
+        ) from None
     try:
         mode = "detections" if detections_only else "images"
         counts, plan = _write_observations(
             tmp, scn, world, camera, traj, T_world_cam, seed, detections_only, progress, fault_spec
         )
-        _write_common(tmp, scn, world, camera, traj, seed, counts, mode, src, frames, plan, with_laser, world_seed)
+        _write_common(
+            tmp,
+            scn,
+            world,
+            camera,
+            traj,
+            seed,
+            counts,
+            mode,
+            src,
+            frames,
+            plan,
+            with_laser,
+            world_seed,
+        )
         if with_laser:
             _write_laser(tmp, scn, world, traj, seed)
         if out.exists():
@@ -393,7 +411,9 @@ def _write_observations(
             exact_rows,
         )
     if detections_only:
-        write_detections_csv(root / "detections.csv", plan.detections(noisy_rows) if plan else noisy_rows)
+        write_detections_csv(
+            root / "detections.csv", plan.detections(noisy_rows) if plan else noisy_rows
+        )
         infos = [FrameInfo(index=i, stamp=float(t), image=None) for i, t in enumerate(traj.stamps)]
     else:
         infos = _render_images(root, scn, world, camera, traj, T_world_cam, seed, progress, plan)
@@ -413,7 +433,6 @@ def _render_images(
     plan: FaultPlan | None = None,
 ) -> list[FrameInfo]:
 
-
     setup = np.random.SeedSequence(seed, spawn_key=(_RNG_RENDER,))
     renderer = MarkerRenderer(camera, world.family, scn.render, seed=setup)
     images = root / "images"
@@ -430,7 +449,11 @@ def _render_images(
         for sl in _chunks(len(traj.stamps)):
             _, _, unoccluded = project_tags(world, camera, T_world_cam[sl], scn.detections)
             for f_local in tqdm(
-                range(sl.stop - sl.start), desc="render", unit="frame", disable=not progress, leave=False
+                range(sl.stop - sl.start),
+                desc="render",
+                unit="frame",
+                disable=not progress,
+                leave=False,
             ):
                 f = sl.start + f_local
                 if plan is not None and not plan.keeps_frame(f):
@@ -485,7 +508,9 @@ def _write_common(
         extra={"simulation": {"scenario": scn.name, "seed": seed, "mode": mode}},
     )
     if scn.odometry.enabled and traj.planar_xy_yaw is not None:
-        T_odom_robot = simulate_odometry(traj.planar_xy_yaw, scn.odometry, _rng(seed, _RNG_ODOMETRY))
+        T_odom_robot = simulate_odometry(
+            traj.planar_xy_yaw, scn.odometry, _rng(seed, _RNG_ODOMETRY)
+        )
         if plan is not None:
             T_odom_robot = plan.odometry(T_odom_robot)
         write_odometry_csv(root / "odometry.csv", traj.stamps, T_odom_robot)
@@ -553,5 +578,3 @@ def _write_laser(root: Path, scn: Scenario, world: World, traj: Trajectory, seed
         grid.cells.shape[0],
         grid.resolution,
     )
-
-

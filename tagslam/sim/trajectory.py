@@ -34,7 +34,7 @@ def _path_primitives(waypoints: np.ndarray, closed: bool, radius: float) -> list
     P = [np.asarray(p, float) for p in waypoints]
     if closed:
         mid = 0.5 * (P[0] + P[1])
-        seq = [mid] + P[1:] + [P[0], mid]
+        seq = [mid, *P[1:], P[0], mid]
     else:
         seq = P
     n = len(seq)
@@ -137,7 +137,7 @@ def path_trajectory(s: Scenario) -> tuple[Trajectory, float]:
     if p.stop_every is None:
         marks = [0.0, total]
     else:
-        m = int(math.floor(total / p.stop_every + 1e-9))
+        m = math.floor(total / p.stop_every + 1e-9)
         marks = [k * p.stop_every for k in range(m + 1)]
         if total - marks[-1] > 1e-6:
             marks.append(total)
@@ -147,7 +147,9 @@ def path_trajectory(s: Scenario) -> tuple[Trajectory, float]:
     t = 0.0
     stops: list[tuple[float, float]] = []
     for k, mark in enumerate(marks):
-        pause = p.start_pause if k == 0 else (p.end_pause if k == len(marks) - 1 else p.stop_duration)
+        pause = (
+            p.start_pause if k == 0 else (p.end_pause if k == len(marks) - 1 else p.stop_duration)
+        )
         if pause > 0:
             phases.append((t, t + pause, mark, mark))
             stops.append((t, t + pause))
@@ -157,7 +159,7 @@ def path_trajectory(s: Scenario) -> tuple[Trajectory, float]:
             phases.append((t, t + T, mark, marks[k + 1]))
             t += T
     duration = t
-    n = min(int(math.floor(duration * s.frame_rate + 1e-9)) + 1, s.max_frames)
+    n = min(math.floor(duration * s.frame_rate + 1e-9) + 1, s.max_frames)
     rel = np.arange(n) / s.frame_rate
     arc = np.full(n, total)
     for t0, t1, a, b in phases:
@@ -188,7 +190,7 @@ def handheld_trajectory(s: Scenario, rng: np.random.Generator) -> tuple[Trajecto
     phases = rng.uniform(0.0, 2.0 * np.pi, size=(6, k))
     weights = rng.uniform(0.5, 1.0, size=(6, k))
     weights /= weights.sum(axis=1, keepdims=True)
-    n = min(int(math.floor(h.duration * s.frame_rate + 1e-9)) + 1, s.max_frames)
+    n = min(math.floor(h.duration * s.frame_rate + 1e-9) + 1, s.max_frames)
     rel = np.arange(n) / s.frame_rate
     angle = 2 * np.pi * rel[None, None, :] / periods[..., None] + phases[..., None]
     waves = np.einsum("qk,qkf->qf", weights, np.sin(angle))  # (6, F), each in [-1, 1]
@@ -205,7 +207,9 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return np.arctan2(np.sin(a), np.cos(a))
 
 
-def simulate_odometry(xy_yaw: np.ndarray, spec: OdometrySpec, rng: np.random.Generator) -> np.ndarray:
+def simulate_odometry(
+    xy_yaw: np.ndarray, spec: OdometrySpec, rng: np.random.Generator
+) -> np.ndarray:
     """Wheel odometry ``T_odom_robot`` (F, 4, 4), identity at frame 0.
 
     Each ground-truth step is decomposed into (rot1, trans, rot2) and perturbed as

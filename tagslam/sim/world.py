@@ -56,13 +56,17 @@ def build_world(s: Scenario, rng: np.random.Generator) -> World:
         y_axis = np.array([0.0, 0.0, 1.0])
         R = np.column_stack([np.cross(y_axis, z_axis), y_axis, z_axis])
         spacing = _resolve_spacing(
-            w.spacing if w.spacing is not None else t.spacing, t.spacings, f"world.walls[{i}].spacing"
+            w.spacing if w.spacing is not None else t.spacing,
+            t.spacings,
+            f"world.walls[{i}].spacing",
         )
         margin = t.end_margin if w.end_margin is None else w.end_margin
         usable = length - 2.0 * margin
         if usable < 0:
-            raise ConfigError(f"world.walls[{i}]: {length:.2f} m is shorter than twice its end margin")
-        count = int(math.floor(usable / spacing + 1e-9)) + 1
+            raise ConfigError(
+                f"world.walls[{i}]: {length:.2f} m is shorter than twice its end margin"
+            )
+        count = math.floor(usable / spacing + 1e-9) + 1
         first = margin + 0.5 * (usable - (count - 1) * spacing)
         size = t.size if w.size is None else w.size
         for k in range(count):
@@ -81,7 +85,9 @@ def build_world(s: Scenario, rng: np.random.Generator) -> World:
     for tag_id, sz in t.sizes.items():
         hits = np.nonzero(ids == tag_id)[0]
         if hits.size == 0:
-            raise ConfigError(f"tags.sizes.{tag_id}: no such tag in this world (ids {ids[0]}..{ids[-1]})")
+            raise ConfigError(
+                f"tags.sizes.{tag_id}: no such tag in this world (ids {ids[0]}..{ids[-1]})"
+            )
         sizes[int(hits[0])] = sz
     # Hand placement: in-plane offset and in-plane rotation of each tag (drawn for every tag,
     # in id order, so the world does not depend on anything but the scenario and the seed).
@@ -176,7 +182,10 @@ def project_tags(
     if len(world.occluder_edges):
         e = world.occluder_edges
         hit = _segments_cross(
-            cam_pos[:, None, None, :2], centres[None, :, None, :2], e[None, None, :, 0], e[None, None, :, 1]
+            cam_pos[:, None, None, :2],
+            centres[None, :, None, :2],
+            e[None, None, :, 0],
+            e[None, None, :, 1],
         )
         unoccluded = ~hit.any(axis=2)
         visible &= unoccluded

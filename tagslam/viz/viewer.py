@@ -50,9 +50,10 @@ import sys
 import time
 import urllib.parse
 import uuid
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any
 
 import numpy as np
 import rerun as rr
@@ -124,7 +125,9 @@ class RerunTarget:
     into_result: str | None = None
 
 
-def parse_rerun_option(values: list[str], out: Path | None = None, strict: bool = False) -> RerunTarget:
+def parse_rerun_option(
+    values: list[str], out: Path | None = None, strict: bool = False
+) -> RerunTarget:
     """``--rerun MODE [TARGET]`` checked: ``spawn``; ``save [PATH]`` (default
     ``<out>/recording.rrd``; a folder gets ``recording.rrd`` in it); ``connect [URL]`` (default
     :data:`DEFAULT_URL`). A save path that cannot be written is a ResultError now, before any
@@ -159,7 +162,12 @@ def check_recording_path(path: Path) -> Path:
         path = path / RECORDING_FILE
     if path.suffix != ".rrd":
         raise ConfigError(f"{path}: a rerun recording is an .rrd file; name it <something>.rrd")
-    probe_writable(path, lambda why: ResultError(f"{path}: cannot write the rerun recording here ({why}); choose another --rerun save path"))
+    probe_writable(
+        path,
+        lambda why: ResultError(
+            f"{path}: cannot write the rerun recording here ({why}); choose another --rerun save path"
+        ),
+    )
     return path
 
 
@@ -206,11 +214,15 @@ def recording_from_script_args(
     except TagslamError:
         raise
     except (RuntimeError, ValueError, OSError) as exc:
-        raise ViewerError(f"rerun: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+        raise ViewerError(
+            f"rerun: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}"
+        ) from None
     return rec
 
 
-def open_recording(target: RerunTarget, recording_id: str | None = None) -> rr.RecordingStream | None:
+def open_recording(
+    target: RerunTarget, recording_id: str | None = None
+) -> rr.RecordingStream | None:
     """The stream ``--rerun`` asked for, or None (with one warning) when its viewer cannot be
     reached and ``target.strict`` is false; strict, that is a ViewerError. A save into the result
     folder (``target.into_result``) gets a stream with no sink yet: the pipeline attaches it."""
@@ -260,7 +272,9 @@ def check_reachable(url: str, timeout_s: float = 1.0) -> None:
     try:
         socket.create_connection((host, port), timeout=timeout_s).close()
     except OSError as exc:
-        raise ViewerError(f"cannot reach a rerun viewer at {url} ({exc.strerror or exc}); start one with `rerun`") from None
+        raise ViewerError(
+            f"cannot reach a rerun viewer at {url} ({exc.strerror or exc}); start one with `rerun`"
+        ) from None
 
 
 def viewer_executable() -> str:
@@ -271,15 +285,21 @@ def viewer_executable() -> str:
         return found
     import rerun_cli
 
-    bundled = Path(rerun_cli.__file__).parent / ("rerun.exe" if sys.platform == "win32" else "rerun")
+    bundled = Path(rerun_cli.__file__).parent / (
+        "rerun.exe" if sys.platform == "win32" else "rerun"
+    )
     if not bundled.is_file():
-        raise ViewerError("no rerun viewer executable (neither `rerun` on the PATH nor the SDK's rerun_cli)")
+        raise ViewerError(
+            "no rerun viewer executable (neither `rerun` on the PATH nor the SDK's rerun_cli)"
+        )
     return str(bundled)
 
 
 def check_display() -> None:
     """A ViewerError when the native viewer has no display to open on (Linux without X/Wayland)."""
-    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+    if sys.platform.startswith("linux") and not (
+        os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+    ):
         raise ViewerError(
             "no display to open the rerun viewer on ($DISPLAY is not set); use --rerun save PATH or --rerun connect URL"
         )
@@ -333,7 +353,11 @@ def uncertainty_colour(covariance: np.ndarray | None) -> tuple[int, int, int]:
         return NO_COVARIANCE
     C = np.asarray(covariance)[3:, 3:]  # [rot; trans]: the translation block
     sigma = float(np.sqrt(max(np.linalg.eigvalsh(0.5 * (C + C.T)).max(), 0.0)))
-    t = float(np.clip(np.log(max(sigma, 1e-12) / SIGMA_GOOD_M) / np.log(SIGMA_BAD_M / SIGMA_GOOD_M), 0.0, 1.0))
+    t = float(
+        np.clip(
+            np.log(max(sigma, 1e-12) / SIGMA_GOOD_M) / np.log(SIGMA_BAD_M / SIGMA_GOOD_M), 0.0, 1.0
+        )
+    )
     green, yellow, red = np.array([50, 200, 80]), np.array([240, 200, 40]), np.array([230, 50, 40])
     c = green + (yellow - green) * (2 * t) if t < 0.5 else yellow + (red - yellow) * (2 * t - 1)
     return (int(c[0]), int(c[1]), int(c[2]))
@@ -364,9 +388,17 @@ def log_static(rec: rr.RecordingStream, root: str, cameras: Iterable[Any]) -> No
     rec.log(_join(root, "world", "robot"), rr.TransformAxes3D(0.3), static=True)
     for c in cameras:
         pinhole = rr.Pinhole(
-            image_from_camera=c.K, resolution=[c.width, c.height], camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.25
+            image_from_camera=c.K,
+            resolution=[c.width, c.height],
+            camera_xyz=rr.ViewCoordinates.RDF,
+            image_plane_distance=0.25,
         )
-        rec.log(_join(root, "world", "robot", _camera_part(c.name)), transform(c.T_robot_cam), pinhole, static=True)
+        rec.log(
+            _join(root, "world", "robot", _camera_part(c.name)),
+            transform(c.T_robot_cam),
+            pinhole,
+            static=True,
+        )
 
 
 def _closed(quad: np.ndarray) -> np.ndarray:
@@ -440,7 +472,9 @@ class RerunSink:
         self._cams = {c.name: c for c in seq.cameras}
         self._tags: dict[int, _TagState] = {}
         self._colours: dict[int, tuple[int, int, int]] = {}  # by tag, from the covariances at hand
-        self._corners: tuple[list[int], np.ndarray] | None = None  # the map's corners (4n x 3), cached
+        self._corners: tuple[list[int], np.ndarray] | None = (
+            None  # the map's corners (4n x 3), cached
+        )
         self._online: list[np.ndarray] = []  # the current piece of the online track
         self._piece = 0
         self._since_refresh = 0
@@ -525,21 +559,31 @@ class RerunSink:
             self._piece += 1
 
     def _log_edges(self, out: FrameOutput, T: np.ndarray | None) -> None:
-        groups: dict[str, tuple[list[np.ndarray], list[str]]] = {"used": ([], []), "rejected": ([], []), "pending": ([], [])}
+        groups: dict[str, tuple[list[np.ndarray], list[str]]] = {
+            "used": ([], []),
+            "rejected": ([], []),
+            "pending": ([], []),
+        }
         if T is not None:
             items: list[tuple[Observation, str]] = [(o, "") for o in out.used] + list(out.rejected)
             for o, why in items:
                 cam = self._cams.get(o.camera, self.seq.camera)
                 start = (T @ cam.T_robot_cam)[:3, 3]
                 end = (T @ o.T_robot_tag)[:3, 3]
-                kind = "used" if not why else ("pending" if why == "new_tag_pending" else "rejected")
+                kind = (
+                    "used" if not why else ("pending" if why == "new_tag_pending" else "rejected")
+                )
                 groups[kind][0].append(np.array([start, end]))
-                groups[kind][1].append(str(o.tag_id) if kind != "rejected" else f"{o.tag_id}: {why}")
+                groups[kind][1].append(
+                    str(o.tag_id) if kind != "rejected" else f"{o.tag_id}: {why}"
+                )
         colours = {"used": USED, "rejected": REJECTED, "pending": PENDING}
         for kind, (strips, labels) in groups.items():
             self._log_or_clear(
                 self.path("world", "observations", kind),
-                lambda: rr.LineStrips3D(np.stack(strips), labels=labels, colors=[colours[kind]], radii=0.004),  # noqa: B023
+                lambda: rr.LineStrips3D(
+                    np.stack(strips), labels=labels, colors=[colours[kind]], radii=0.004
+                ),
                 bool(strips),
             )
 
@@ -588,24 +632,36 @@ class RerunSink:
                 why = why_of.get((d.tag_id, c.name), "not_used")
                 colour = USED if not why else (PENDING if why == "new_tag_pending" else REJECTED)
                 quads.append(_closed(d.corners_px))
-                labels.append(str(d.tag_id) if not why or why == "new_tag_pending" else f"{d.tag_id}: {why}")
+                labels.append(
+                    str(d.tag_id) if not why or why == "new_tag_pending" else f"{d.tag_id}: {why}"
+                )
                 colours.append(colour)
             self._log_or_clear(  # the quads and their corners: one entity, one log call
                 f"{base}/detections",
-                lambda: [  # noqa: B023 - called at once
+                lambda: [
                     rr.LineStrips2D(np.stack(quads), labels=labels, colors=colours, radii=1.0),
-                    rr.Points2D(np.vstack([d.corners_px for d in dets]), colors=np.repeat(colours, 4, axis=0), radii=2.5),
+                    rr.Points2D(
+                        np.vstack([d.corners_px for d in dets]),
+                        colors=np.repeat(colours, 4, axis=0),
+                        radii=2.5,
+                    ),
                 ],
                 bool(quads),
             )
-            strips, ids = self._reprojected(c, T) if self.opts.reprojection and T is not None else ([], [])
+            strips, ids = (
+                self._reprojected(c, T) if self.opts.reprojection and T is not None else ([], [])
+            )
             self._log_or_clear(
                 f"{base}/reprojected",
-                lambda: rr.LineStrips2D(np.stack(strips), labels=list(map(str, ids)), colors=[REPROJECTED], radii=1.0),  # noqa: B023
+                lambda: rr.LineStrips2D(
+                    np.stack(strips), labels=list(map(str, ids)), colors=[REPROJECTED], radii=1.0
+                ),
                 bool(strips),
             )
 
-    def _reprojected(self, cam: Any, T_world_robot: np.ndarray) -> tuple[list[np.ndarray], list[int]]:
+    def _reprojected(
+        self, cam: Any, T_world_robot: np.ndarray
+    ) -> tuple[list[np.ndarray], list[int]]:
         """The map's tags as the camera would see them from ``T_world_robot`` (distorted px)."""
         if not self._tags:
             return [], []
@@ -622,13 +678,21 @@ class RerunSink:
         uv, ok = cam.project(p_cam[keep])
         # far off the axis a polynomial distortion folds back into the image: judge by the pinhole
         uv_pin = cam.project_pinhole(p_cam[keep])
-        near = (np.abs(uv_pin - [0.5 * cam.width, 0.5 * cam.height]) <= [cam.width, cam.height]).all(axis=1)
-        inside = cam.in_image(uv).reshape(-1, 4).any(axis=1) & (np.asarray(ok) & near).reshape(-1, 4).all(axis=1)
+        near = (
+            np.abs(uv_pin - [0.5 * cam.width, 0.5 * cam.height]) <= [cam.width, cam.height]
+        ).all(axis=1)
+        inside = cam.in_image(uv).reshape(-1, 4).any(axis=1) & (np.asarray(ok) & near).reshape(
+            -1, 4
+        ).all(axis=1)
         kept_ids = [t for t, f in zip(ids, front) if f]
         quads = uv.reshape(-1, 4, 2)
-        return [_closed(q) for q, i in zip(quads, inside) if i], [t for t, i in zip(kept_ids, inside) if i]
+        return [_closed(q) for q, i in zip(quads, inside) if i], [
+            t for t, i in zip(kept_ids, inside) if i
+        ]
 
-    def _log_text(self, frame: FrameInfo, out: FrameOutput, det_rejected: dict[tuple[int, str], str]) -> None:
+    def _log_text(
+        self, frame: FrameInfo, out: FrameOutput, det_rejected: dict[tuple[int, str], str]
+    ) -> None:
         bad = [(o.tag_id, w) for o, w in out.rejected if w != "new_tag_pending"]
         bad += [(t, w) for (t, _), w in det_rejected.items()]
         if not bad and out.status in ("ok", "odometry_only"):
@@ -636,17 +700,26 @@ class RerunSink:
         text = f"frame {frame.index}: {out.status}"
         if bad:
             text += "; rejected " + ", ".join(f"tag {t} ({w})" for t, w in sorted(bad))
-        self.rec.log(self.path("log"), rr.TextLog(text, level="WARN" if out.T_world_robot is None else "INFO"))
+        self.rec.log(
+            self.path("log"),
+            rr.TextLog(text, level="WARN" if out.T_world_robot is None else "INFO"),
+        )
 
     # --- corrections of the past ---------------------------------------------------------------
 
     def _maybe_refresh(self, live: LiveEstimates) -> None:
         self._since_refresh += 1
         due = self._since_refresh >= self.opts.refresh_every or not self._smoothed
-        if (not due and self._probe_pos and self._since_refresh >= self.opts.min_refresh_gap
-                and self._since_refresh % self.opts.probe_every == 0):
+        if (
+            not due
+            and self._probe_pos
+            and self._since_refresh >= self.opts.min_refresh_gap
+            and self._since_refresh % self.opts.probe_every == 0
+        ):
             now = live.current_robot_poses(list(self._probe_pos))
-            moved = max(float(np.linalg.norm(now[f][:3, 3] - p)) for f, p in self._probe_pos.items())
+            moved = max(
+                float(np.linalg.norm(now[f][:3, 3] - p)) for f, p in self._probe_pos.items()
+            )
             if moved > self.opts.correction_m:
                 due = True
                 self.stats.corrections += 1
@@ -663,13 +736,23 @@ class RerunSink:
             return
         frames = sorted(traj)
         P = np.array([traj[f][:3, 3] for f in frames])
-        self.rec.log(self.path("world", "trajectory", "smoothed"), rr.LineStrips3D([P], colors=[SMOOTHED], radii=0.006))
+        self.rec.log(
+            self.path("world", "trajectory", "smoothed"),
+            rr.LineStrips3D([P], colors=[SMOOTHED], radii=0.006),
+        )
         common = [i for i, f in enumerate(frames) if f in self._smoothed]
         if common:
             moved = max(float(np.linalg.norm(P[i] - self._smoothed[frames[i]])) for i in common)
             self.rec.log(self.path("metrics", "correction_m"), rr.Scalars(moved))
         self._smoothed = dict(zip(frames, P))
-        pick = sorted(set(np.linspace(0, len(frames) - 1, min(self.opts.probes, len(frames))).round().astype(int).tolist()))
+        pick = sorted(
+            set(
+                np.linspace(0, len(frames) - 1, min(self.opts.probes, len(frames)))
+                .round()
+                .astype(int)
+                .tolist()
+            )
+        )
         self._probe_pos = {frames[i]: P[i] for i in pick}
         self._set_covariances(live.current_tag_covariances())
         self._log_tags(live.current_tags())
@@ -686,7 +769,9 @@ class RerunSink:
         """The final map and trajectory, at the time of the last frame logged: every tag with its
         final pose and covariance colour, ``world/trajectory/final``, the final graph error."""
         t0 = time.perf_counter()
-        self._set_covariances({t: e.covariance for t, e in est.tags.items() if e.covariance is not None})
+        self._set_covariances(
+            {t: e.covariance for t, e in est.tags.items() if e.covariance is not None}
+        )
         self._log_tags({t: e.T_world_tag for t, e in est.tags.items()}, force=True)
         for tid in sorted(set(self._tags) - set(est.tags)):  # placed live, left out at the end
             self.rec.log(self.path("world", "tags", str(tid)), _clear())
@@ -694,7 +779,10 @@ class RerunSink:
         frames = sorted(est.T_world_robot)
         if frames:
             P = np.array([est.T_world_robot[f][:3, 3] for f in frames])
-            self.rec.log(self.path("world", "trajectory", "final"), rr.LineStrips3D([P], colors=[FINAL], radii=0.006))
+            self.rec.log(
+                self.path("world", "trajectory", "final"),
+                rr.LineStrips3D([P], colors=[FINAL], radii=0.006),
+            )
         if self._smoothed:
             self.rec.log(self.path("world", "trajectory", "smoothed"), rr.LineStrips3D([]))
         if est.graph_error is not None:
@@ -738,7 +826,9 @@ def _from_dir(folder: Path) -> _Finished:
     tags = read_tags_yaml(folder / "tags.yaml")
     st, T = read_tum(folder / "trajectory.tum", ResultError)
     online = folder / "trajectory_online.tum"
-    st_o, T_o = read_tum(online, ResultError) if online.is_file() else (np.zeros(0), np.zeros((0, 4, 4)))
+    st_o, T_o = (
+        read_tum(online, ResultError) if online.is_file() else (np.zeros(0), np.zeros((0, 4, 4)))
+    )
     seq = _sequence_of(report)
     if seq is not None:
         frames = [f.index for f in seq.frames]
@@ -799,7 +889,9 @@ def read_result_report(folder: Path) -> dict[str, Any]:
         raise ResultError(f"{f}: unreadable ({exc})") from None
 
 
-def log_result(rec: rr.RecordingStream, result: Result | Path, root: str = "", send_blueprint: bool = True) -> None:
+def log_result(
+    rec: rr.RecordingStream, result: Result | Path, root: str = "", send_blueprint: bool = True
+) -> None:
     """Log a finished result (a :class:`~tagslam.core.records.Result` or a result folder) under
     ``root``: the tags (static, coloured by their covariance), ``world/robot`` at every frame of
     the final trajectory, ``world/trajectory/final`` and ``world/trajectory/online``."""
@@ -830,7 +922,11 @@ def log_result(rec: rr.RecordingStream, result: Result | Path, root: str = "", s
     online = [f for f in r.frames if f in r.T_world_robot_online]
     if online:
         P = np.array([r.T_world_robot_online[f][:3, 3] for f in online])
-        rec.log(_join(root, "world", "trajectory", "online"), rr.LineStrips3D([P], colors=[ONLINE]), static=True)
+        rec.log(
+            _join(root, "world", "trajectory", "online"),
+            rr.LineStrips3D([P], colors=[ONLINE]),
+            static=True,
+        )
 
 
 # --- tagslam view ----------------------------------------------------------------------------
@@ -889,14 +985,16 @@ def _chunks_under(rrd: Path, root: str) -> tuple[list[Any], list[str]]:
                     cameras.add(parts[2])
             chunks.append(c.with_entity_path(f"/{root}{p}") if root else c)
     except (OSError, ValueError, RuntimeError) as exc:
-        raise ResultError(f"{rrd}: not a readable rerun recording ({str(exc).splitlines()[0]})") from None
+        raise ResultError(
+            f"{rrd}: not a readable rerun recording ({str(exc).splitlines()[0]})"
+        ) from None
     return chunks, sorted(cameras)
 
 
 def spawn_viewer_on(rrd: Path) -> None:
     """Open ``rrd`` in the native viewer, detached."""
     check_display()
-    subprocess.Popen([viewer_executable(), str(rrd)], start_new_session=True)  # noqa: S603 - rerun's own binary
+    subprocess.Popen([viewer_executable(), str(rrd)], start_new_session=True)
 
 
 def view_results(
@@ -933,10 +1031,17 @@ def view_results(
         else:
             assert inp.folder is not None
             seq = _sequence_of(read_result_report(inp.folder))
-            parts.append((inp, root, None, [c.name for c in seq.cameras] if seq is not None else []))
+            parts.append(
+                (inp, root, None, [c.name for c in seq.cameras] if seq is not None else [])
+            )
     blueprint = default_blueprint({root: cams for _, root, _, cams in parts})
     args = argparse.Namespace(
-        headless=False, connect=connect is not None, serve=False, url=connect, save=None if save is None else str(save), stdout=False
+        headless=False,
+        connect=connect is not None,
+        serve=False,
+        url=connect,
+        save=None if save is None else str(save),
+        stdout=False,
     )
     rec = recording_from_script_args(args)
     rec.send_blueprint(blueprint)  # one blueprint, made active

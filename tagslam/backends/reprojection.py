@@ -601,7 +601,9 @@ def refine_with_corners(
             except RuntimeError:
                 # numerically indeterminate (a 1000-tag corridor): a whisper of damping, a prior of
                 # 1000 sigma on every variable, conditions it without moving the marginals
-                marginals = gtsam.Marginals(_damped(lin, [int(k) for k in values.keys()], 1e-6), values)
+                marginals = gtsam.Marginals(
+                    _damped(lin, [int(k) for k in values.keys()], 1e-6), values
+                )
             marginal = marginals.marginalCovariance
         except RuntimeError as exc:
             log.warning("corner refinement: no marginals (%s)", explain_gtsam_error(exc))

@@ -291,6 +291,11 @@ def rpy_to_R(roll: float, pitch: float, yaw: float) -> np.ndarray:
     return rot_z(yaw) @ rot_y(pitch) @ rot_x(roll)
 
 
+def wrap_angle(a: np.ndarray | float) -> np.ndarray:
+    """Angles (rad) wrapped into (-pi, pi]."""
+    return np.arctan2(np.sin(a), np.cos(a))
+
+
 def yaw_of(R: np.ndarray) -> float:
     """Yaw (rad) of a rotation in the ``Rz Ry Rx`` convention."""
     return float(np.arctan2(R[1, 0], R[0, 0]))

@@ -18,7 +18,6 @@ trajectory when no tag is shared (see :mod:`tagslam.eval.metrics`).
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -52,6 +51,7 @@ from tagslam.io.formats import (
     staging_folder,
     write_json,
 )
+from tagslam.io.results import read_report
 from tagslam.io.sequence import read_stops_csv
 
 log = logging.getLogger(__name__)
@@ -126,12 +126,7 @@ def load_result(path: Path) -> Estimate:
             raise ResultError(f"{path}: not a tagslam result, {name} is missing")
     tags = read_tags_yaml(path / "tags.yaml")
     stamps, T = read_tum(path / "trajectory.tum", error=ResultError)
-    report: dict[str, Any] = {}
-    if (path / "report.json").is_file():
-        try:
-            report = json.loads((path / "report.json").read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            raise ResultError(f"{path / 'report.json'}: unreadable ({exc})") from None
+    report = read_report(path, required=False)
     cfg: dict[str, Any] = {}
     if (path / "config.resolved.yaml").is_file():
         cfg = read_yaml(path / "config.resolved.yaml", error=ResultError) or {}

@@ -36,6 +36,11 @@ import numpy as np
 from tagslam.core.geometry import inv_T, rotation_angle, se3_log
 
 
+def percentile(xs: list[float], q: float) -> float | None:
+    """The ``q``-th percentile of ``xs``, or None for no values (a report's timing of no frames)."""
+    return float(np.percentile(xs, q)) if xs else None
+
+
 def align_points(est_xyz: np.ndarray, true_xyz: np.ndarray) -> np.ndarray:
     """``T_true_est`` (4x4) from Umeyama's least-squares fit of Nx3 point sets (N >= 3)."""
     from evo.core.geometry import umeyama_alignment

@@ -37,8 +37,11 @@ from tagslam.io.formats import (
     write_json,
     write_tags_yaml,
 )
+from tagslam.io.results import read_report
 
 log = logging.getLogger(__name__)
+
+MERGE_FILE = "merge.json"
 
 MAX_RESIDUAL_M = 0.05
 
@@ -202,15 +205,17 @@ def map_frame_of(path: Path) -> str:
     ``merge.json`` of a merged map: the first map's), else first_tag."""
     path = Path(path)
     folder = path if path.is_dir() else path.parent
-    for name in ("report.json", "merge.json"):
-        try:
-            return str(
-                json.loads((folder / name).read_text(encoding="utf-8")).get("map_frame")
-                or "first_tag"
-            )
-        except (OSError, ValueError):
-            continue
-    return "first_tag"
+    try:
+        report = read_report(folder, required=False)
+    except ResultError:
+        report = {}
+    if report:
+        return str(report.get("map_frame") or "first_tag")
+    try:
+        merge = json.loads((folder / MERGE_FILE).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return "first_tag"
+    return str(merge.get("map_frame") or "first_tag") if isinstance(merge, dict) else "first_tag"
 
 
 def merge_map_files(
@@ -222,7 +227,7 @@ def merge_map_files(
         raise ResultError("merge-maps needs at least two maps")
     files = [_map_file(p) for p in paths]
     maps = [load_map(f) for f in files]
-    check_output_dir(out, marker="merge.json", what="a merged map")
+    check_output_dir(out, marker=MERGE_FILE, what="a merged map")
     tags = maps[0]
     steps = []
     for f, second in zip(files[1:], maps[1:]):
@@ -237,7 +242,7 @@ def merge_map_files(
     with staging_folder(out) as stage:
         write_tags_yaml(stage / "tags.yaml", tags.values())
         write_json(
-            stage / "merge.json",
+            stage / MERGE_FILE,
             {"first": str(files[0]), "map_frame": map_frame_of(files[0]), "steps": steps},
         )
     return tags, steps

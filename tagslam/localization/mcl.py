@@ -75,7 +75,7 @@ import numpy as np
 
 from tagslam.core.config import dataclass_from_dict
 from tagslam.core.errors import ConfigError
-from tagslam.core.geometry import yaw_of
+from tagslam.core.geometry import wrap_angle, yaw_of
 from tagslam.sim.laser import (
     LaserInfo,
     OccupancyMap,
@@ -253,10 +253,6 @@ def likelihood_field(grid: OccupancyMap, cfg: MclConfig, range_max: float) -> Li
 # --- the particle filter ------------------------------------------------------------------------
 
 
-def _wrap(a: np.ndarray | float) -> np.ndarray:
-    return np.arctan2(np.sin(a), np.cos(a))
-
-
 def systematic_indices(weights: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     """``n`` indices drawn by low-variance (systematic) resampling (Probabilistic Robotics
     table 4.4): one uniform offset, ``n`` equally spaced pointers into the cumulative weights."""
@@ -378,11 +374,11 @@ class ParticleFilter:
         c = self.cfg
         dx, dy = new[0] - old[0], new[1] - old[1]
         trans = math.hypot(dx, dy)
-        rot1 = 0.0 if trans < 0.01 else float(_wrap(math.atan2(dy, dx) - old[2]))
-        rot2 = float(_wrap(_wrap(new[2] - old[2]) - rot1))
+        rot1 = 0.0 if trans < 0.01 else float(wrap_angle(math.atan2(dy, dx) - old[2]))
+        rot2 = float(wrap_angle(wrap_angle(new[2] - old[2]) - rot1))
         # A step backwards is a small rotation and a negative translation, not a half turn.
-        r1n = min(abs(rot1), abs(float(_wrap(rot1 - math.pi))))
-        r2n = min(abs(rot2), abs(float(_wrap(rot2 - math.pi))))
+        r1n = min(abs(rot1), abs(float(wrap_angle(rot1 - math.pi))))
+        r2n = min(abs(rot2), abs(float(wrap_angle(rot2 - math.pi))))
         n = self.count
         e = self.rng.standard_normal((n, 3))
         rot1_hat = rot1 - e[:, 0] * math.sqrt(c.odom_alpha1 * r1n**2 + c.odom_alpha2 * trans**2)

@@ -48,21 +48,20 @@ from tagslam.backends.fixed_lag import STATUSES, Localizer
 from tagslam.backends.graph import sample_frames
 from tagslam.core.config import Config
 from tagslam.core.errors import ResultError
-from tagslam.core.records import Estimates, Observation, Sequence, TagEstimate
+from tagslam.core.records import Estimates, Observation, Result, Sequence, TagEstimate
 from tagslam.detection.detect import detect_sequence
 from tagslam.detection.observe import make_observations
 from tagslam.eval.evaluate import sequence_digest
+from tagslam.eval.metrics import percentile
 from tagslam.io.formats import check_output_dir
 from tagslam.io.sequence import odometry_at
 from tagslam.localization.maps import format_ids, load_map, map_frame_of
 from tagslam.pipeline.optimize import (
-    Result,
-    _percentile,
     apply_tags_config,
     drop_ignored,
     evaluate_against_groundtruth,
-    write_result,
 )
+from tagslam.pipeline.results import write_result
 
 log = logging.getLogger(__name__)
 
@@ -167,8 +166,8 @@ def localize(
         "added_tags": sorted(res.added_tags),
         "timings": {
             "detection_source": det.source,
-            "update_ms_median": _percentile(ms, 50),
-            "update_ms_p99": _percentile(ms, 99),
+            "update_ms_median": percentile(ms, 50),
+            "update_ms_p99": percentile(ms, 99),
             "update_ms_max": max(ms) if ms else None,
             "total_s": 0.0,
         },

@@ -15,7 +15,7 @@ from tqdm import tqdm
 
 from tagslam import __version__
 from tagslam.core.errors import ConfigError, SequenceError
-from tagslam.core.geometry import make_T, rot_z, yaw_of
+from tagslam.core.geometry import make_T, rot_z, wrap_angle, yaw_of
 from tagslam.core.records import Evaluation, GroundTruth
 from tagslam.eval.evaluate import (
     EVALUATION_FILE,
@@ -25,6 +25,7 @@ from tagslam.eval.evaluate import (
     sequence_digest,
     write_evaluation,
 )
+from tagslam.eval.metrics import percentile
 from tagslam.eval.plots import PLOT_FILES
 from tagslam.io.formats import (
     check_output_dir,
@@ -45,7 +46,6 @@ from tagslam.localization.mcl import (
     Hypothesis,
     MclConfig,
     ParticleFilter,
-    _wrap,
     likelihood_field,
 )
 from tagslam.sim.laser import (
@@ -111,10 +111,6 @@ def _require(path: Path, what: str) -> Path:
     if not path.is_file():
         raise SequenceError(f"{path}: not found; MCL needs {what}: {_HOW_TO}")
     return path
-
-
-def _percentile(xs: list[float], q: float) -> float | None:
-    return float(np.percentile(xs, q)) if xs else None
 
 
 def run_mcl(
@@ -224,7 +220,7 @@ def run_mcl(
             publish = True
         else:
             d = pose - pf_odom
-            d[2] = float(_wrap(d[2]))
+            d[2] = float(wrap_angle(d[2]))
             if not (
                 abs(d[0]) > cfg.update_min_d
                 or abs(d[1]) > cfg.update_min_d
@@ -324,7 +320,7 @@ def run_mcl(
             "beams_used": len(pf.beam_index),
             "particles": {
                 "min": min(particles) if particles else None,
-                "median": _percentile(particles, 50),
+                "median": percentile(particles, 50),
                 "max": max(particles) if particles else None,
             },
         },
@@ -333,15 +329,15 @@ def run_mcl(
         # the heaviest cluster's spread after each resample (m): along a featureless corridor
         # sigma along it grows while sigma across stays small
         "spread": {
-            "sigma_x_m_median": _percentile([s[0] for s in spreads], 50),
-            "sigma_y_m_median": _percentile([s[1] for s in spreads], 50),
+            "sigma_x_m_median": percentile([s[0] for s in spreads], 50),
+            "sigma_y_m_median": percentile([s[1] for s in spreads], 50),
             "sigma_x_m_max": max((s[0] for s in spreads), default=None),
             "sigma_y_m_max": max((s[1] for s in spreads), default=None),
         },
         "timings": {
             "likelihood_field_ms": field_ms,
-            "update_ms_median": _percentile(update_ms, 50),
-            "update_ms_p99": _percentile(update_ms, 99),
+            "update_ms_median": percentile(update_ms, 50),
+            "update_ms_p99": percentile(update_ms, 99),
             "update_ms_max": max(update_ms) if update_ms else None,
             "total_s": 0.0,
         },

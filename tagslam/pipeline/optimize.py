@@ -4,14 +4,13 @@
              -> estimates -> report (+ evaluation and plots with ground truth) -> files
 
 Each stage is a plain function of its own module; :func:`optimize` calls them in order and
-:func:`write_result` writes a result folder all at once (a staging folder renamed into place).
+:func:`tagslam.pipeline.results.write_result` writes a result folder all at once (a staging folder renamed into place).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
-import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -28,7 +27,6 @@ from tagslam.core.records import Detection, Estimates, Result, Sequence, TagSpec
 from tagslam.detection.detect import detect_sequence
 from tagslam.detection.observe import make_observations, map_reprojection_error, observe_detection
 from tagslam.eval.evaluate import (
-    EVALUATION_FILE,
     Estimate,
     Evaluation,
     GroundTruth,
@@ -36,35 +34,16 @@ from tagslam.eval.evaluate import (
     load_groundtruth,
     map_gauge,
     sequence_digest,
-    write_evaluation,
 )
-from tagslam.eval.metrics import associate, nees
-from tagslam.eval.plots import PLOT_FILES
+from tagslam.eval.metrics import associate, nees, percentile
 from tagslam.io.formats import (
     check_output_dir,
     finite_or_none,
-    staging_folder,
-    write_csv,
-    write_json,
-    write_tags_yaml,
-    write_tum,
-    write_yaml,
 )
 from tagslam.io.sequence import odometry_at
+from tagslam.pipeline.results import trajectory_arrays, write_result
 
 log = logging.getLogger(__name__)
-
-RESULT_FILES = (
-    "tags.yaml",
-    "trajectory.tum",
-    "trajectory_online.tum",
-    "report.json",
-    "config.resolved.yaml",
-)
-
-
-def _percentile(xs: list[float], q: float) -> float | None:
-    return float(np.percentile(xs, q)) if xs else None
 
 
 def optimize(
@@ -235,8 +214,8 @@ def optimize(
                 "detection_source": det.source,
                 "detection_ms_per_frame": finite_or_none(det.ms_per_frame),
                 "observation_ms_per_frame": obs_ms / max(len(seq.frames), 1),
-                "update_ms_median": _percentile(update_ms, 50),
-                "update_ms_p99": _percentile(update_ms, 99),
+                "update_ms_median": percentile(update_ms, 50),
+                "update_ms_p99": percentile(update_ms, 99),
                 "update_ms_max": max(update_ms) if update_ms else None,
                 "finish_s": finish_s,
                 "total_s": time.perf_counter() - t_start,
@@ -365,13 +344,6 @@ def _group_text(group: list[int], known: set[int], in_map: dict[int, Any]) -> st
     return f"[{ids}] ({how}, {placed})"
 
 
-def trajectory_arrays(result: Result, online: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    traj = result.T_world_robot_online if online else result.estimates.T_world_robot
-    frames = sorted(traj)
-    poses = np.array([traj[f] for f in frames]).reshape(-1, 4, 4)
-    return result.stamps(frames), poses
-
-
 def as_estimate(result: Result) -> Estimate:
     """The result as :mod:`tagslam.eval.evaluate` takes it."""
     stamps, T = trajectory_arrays(result)
@@ -414,42 +386,3 @@ def robot_nees(result: Result, est: Estimate, gt: GroundTruth) -> dict[str, Any]
     pairs = {frames[i]: gt.T_world_robot[j] for i, j in zip(i_est, i_true)}
     T = {f: result.estimates.T_world_robot[f] for f in pairs}
     return nees(T, {f: result.estimates.robot_covariances[f] for f in pairs}, pairs, T_est_true)
-
-
-def write_result(result: Result, out: Path, plots: bool = True) -> None:
-    """Write tags.yaml, trajectory.tum, trajectory_online.tum, report.json, config.resolved.yaml,
-    with an evaluation, evaluation.json and the plots, and ``result.files`` (a recording).
-
-    All files are written into a staging folder next to ``out`` and moved in only when every
-    one of them was written, so an interrupted run leaves the previous result as it was; an
-    evaluation file or a recording (.rrd) of a previous result that this one does not have is
-    removed.
-    """
-    check_output_dir(out)
-    with staging_folder(out) as stage:
-        write_tags_yaml(stage / "tags.yaml", result.estimates.tags.values())
-        st, T = trajectory_arrays(result)
-        write_tum(stage / "trajectory.tum", st, T)
-        st, T = trajectory_arrays(result, online=True)
-        write_tum(stage / "trajectory_online.tum", st, T)
-        write_json(stage / "report.json", result.report)
-        write_yaml(stage / "config.resolved.yaml", result.config.to_dict())
-        written = set(RESULT_FILES)
-        for name, (header, rows) in result.tables.items():
-            write_csv(stage / name, header, rows)
-            written.add(name)
-        for name, (st, T) in result.sequence.baselines.items():  # e.g. /amcl_pose, for compare
-            write_tum(stage / f"baseline_{name}.tum", st, T)
-            written.add(f"baseline_{name}.tum")
-        for name, path in result.files.items():  # finished elsewhere (a rerun recording)
-            shutil.move(path, stage / name)
-            written.add(name)
-        if result.evaluation is not None and result.groundtruth is not None:
-            written |= {
-                p.name
-                for p in write_evaluation(stage, result.evaluation, result.groundtruth, plots=plots)
-            }
-    stale_recordings = [p.name for p in out.glob("*.rrd")]  # `tagslam view` would show them
-    for name in (EVALUATION_FILE, *PLOT_FILES, *stale_recordings):
-        if name not in written and (out / name).is_file():
-            (out / name).unlink()

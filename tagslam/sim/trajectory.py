@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tagslam.core.geometry import make_T, rot_z, rpy_to_R
+from tagslam.core.geometry import make_T, rot_z, rpy_to_R, wrap_angle
 from tagslam.sim.scenario import OdometrySpec, Scenario
 
 
@@ -203,10 +203,6 @@ def handheld_trajectory(s: Scenario, rng: np.random.Generator) -> tuple[Trajecto
     return Trajectory(stamps=s.start_stamp + rel, T_world_robot=T, stops=[]), h.duration
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return np.arctan2(np.sin(a), np.cos(a))
-
-
 def simulate_odometry(
     xy_yaw: np.ndarray, spec: OdometrySpec, rng: np.random.Generator
 ) -> np.ndarray:
@@ -228,11 +224,11 @@ def simulate_odometry(
     dx, dy = np.diff(x), np.diff(y)
     trans = np.hypot(dx, dy)
     moving = trans > 1e-9
-    rot1 = np.where(moving, _wrap(np.arctan2(dy, dx) - th[:-1]), 0.0)
-    rot2 = _wrap(np.diff(th) - rot1)
+    rot1 = np.where(moving, wrap_angle(np.arctan2(dy, dx) - th[:-1]), 0.0)
+    rot2 = wrap_angle(np.diff(th) - rot1)
     # AMCL: a step backwards is a small rotation plus a negative translation, not a half turn.
-    r1n = np.minimum(np.abs(rot1), np.abs(_wrap(rot1 - np.pi)))
-    r2n = np.minimum(np.abs(rot2), np.abs(_wrap(rot2 - np.pi)))
+    r1n = np.minimum(np.abs(rot1), np.abs(wrap_angle(rot1 - np.pi)))
+    r2n = np.minimum(np.abs(rot2), np.abs(wrap_angle(rot2 - np.pi)))
     e = rng.standard_normal((n - 1, 3))
     rot1_hat = rot1 + e[:, 0] * np.sqrt(a1 * r1n**2 + a2 * trans**2)
     trans_hat = trans + e[:, 1] * np.sqrt(a3 * trans**2 + a4 * (r1n**2 + r2n**2))

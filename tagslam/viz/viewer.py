@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import logging
 import os
 import shutil
@@ -72,6 +71,7 @@ from tagslam.core.records import (
     TagEstimate,
 )
 from tagslam.io.formats import probe_writable, read_tags_yaml, read_tum
+from tagslam.io.results import read_report
 from tagslam.io.sequence import read_sequence
 
 log = logging.getLogger(__name__)
@@ -822,7 +822,7 @@ def _from_result(result: Result) -> _Finished:
 
 def _from_dir(folder: Path) -> _Finished:
 
-    report = read_result_report(folder)
+    report = read_report(folder)
     tags = read_tags_yaml(folder / "tags.yaml")
     st, T = read_tum(folder / "trajectory.tum", ResultError)
     online = folder / "trajectory_online.tum"
@@ -870,23 +870,6 @@ def _sequence_of(report: dict[str, Any]) -> Sequence | None:
     except TagslamError as exc:
         log.info("%s: not using its sequence (%s)", p, exc)
         return None
-
-
-def read_result_report(folder: Path) -> dict[str, Any]:
-    """A result folder's report.json, or a ResultError that says the folder holds no result."""
-
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise ResultError(f"{folder}: no such result folder")
-    f = folder / "report.json"
-    if not f.is_file():
-        raise ResultError(
-            f"{folder}: no tagslam result here (no report.json); write one with tagslam optimize --out {folder}"
-        )
-    try:
-        return json.loads(f.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        raise ResultError(f"{f}: unreadable ({exc})") from None
 
 
 def log_result(
@@ -950,7 +933,7 @@ def _recording_in(folder: Path) -> Path | None:
 def _input(p: Path) -> _Input:
     if p.is_file() and p.suffix == ".rrd":
         return _Input(p, None, p, p.stem)
-    report = read_result_report(p)  # a ResultError for a folder with no result
+    report = read_report(p)  # a ResultError for a folder with no result
     return _Input(p, p, _recording_in(p), str(report.get("backend") or p.name))
 
 
@@ -1030,7 +1013,7 @@ def view_results(
             parts.append((inp, root, chunks, cams))
         else:
             assert inp.folder is not None
-            seq = _sequence_of(read_result_report(inp.folder))
+            seq = _sequence_of(read_report(inp.folder))
             parts.append(
                 (inp, root, None, [c.name for c in seq.cameras] if seq is not None else [])
             )

@@ -271,7 +271,7 @@ def test_dt_apriltags_frames_are_detected_and_each_pose_fits(tmp_path):
     from tagslam.detection.detect import detect_sequence
     from tagslam.detection.observe import make_observations
     from tagslam.io.sources import SourceOptions, open_source
-    from tagslam.pipeline.optimize import apply_tags_config
+    from tagslam.pipeline.front import apply_tags_config
 
     info = yaml.safe_load((src / "test_info.yaml").read_text())["multiple_tags_test"]
     cam = tmp_path / "cam.yaml"

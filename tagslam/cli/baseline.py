@@ -1,4 +1,5 @@
-"""``tagslam baseline mcl``: the AMCL-style laser particle filter, to compare tag localization with."""
+"""``tagslam baseline mcl``: the AMCL-style laser particle filter, to compare tag localization
+with."""
 
 from __future__ import annotations
 

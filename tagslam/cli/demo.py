@@ -58,10 +58,12 @@ def run(args: argparse.Namespace) -> int:
     )
     print(format_side_by_side(reports, list(BACKENDS)))
     print(
-        "\n(the paper reports 20.3 cm/m for its chaining and 26.5 cm/m for AMCL on its real corridor)"
+        "\n(the paper reports 20.3 cm/m for its chaining and 26.5 cm/m for AMCL on its real "
+        "corridor)"
     )
     print(
-        f"plots of all four: {cmp_dir}/ (the paper's Figures 7-9, map_topdown.png, error_vs_distance.png)"
+        f"plots of all four: {cmp_dir}/ (the paper's Figures 7-9, map_topdown.png, "
+        "error_vs_distance.png)"
     )
     print(f"demo total {time.perf_counter() - t0:.1f} s")
     return 0

@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     if args.verbose == 0:
-        # The library's per-stage info is useful with -v; the default shows warnings and the summary.
+        # The library's per-stage info is for -v; the default shows warnings and the summary.
         logging.getLogger("tagslam").setLevel(logging.WARNING)
     from tagslam.core.errors import TagslamError
 

@@ -1,4 +1,5 @@
-"""``tagslam view``: results in the rerun viewer (their recording, or re-logged from their files)."""
+"""``tagslam view``: results in the rerun viewer (their recording, or re-logged from their
+files)."""
 
 from __future__ import annotations
 

@@ -44,23 +44,18 @@ import numpy as np
 from tqdm import tqdm
 
 from tagslam import __version__
-from tagslam.backends.fixed_lag import STATUSES, Localizer
+from tagslam.backends.fixed_lag import STATUSES, Localized, Localizer
 from tagslam.backends.graph import sample_frames
 from tagslam.core.config import Config
 from tagslam.core.errors import ResultError
 from tagslam.core.records import Estimates, Observation, Result, Sequence, TagEstimate
-from tagslam.detection.detect import detect_sequence
-from tagslam.detection.observe import make_observations
 from tagslam.eval.evaluate import sequence_digest
 from tagslam.eval.metrics import percentile
 from tagslam.io.formats import check_output_dir
 from tagslam.io.sequence import odometry_at
 from tagslam.localization.maps import format_ids, load_map, map_frame_of
-from tagslam.pipeline.optimize import (
-    apply_tags_config,
-    drop_ignored,
-    evaluate_against_groundtruth,
-)
+from tagslam.pipeline.front import FrontEnd, apply_tags_config, run_front_end
+from tagslam.pipeline.groundtruth import attach_evaluation
 from tagslam.pipeline.results import write_result
 
 log = logging.getLogger(__name__)
@@ -78,8 +73,8 @@ def check_shared_ids(
         raise ResultError(f"{seq.root}: no tag observation to localize with")
     if not seen & set(map_tags):
         raise ResultError(
-            f"{seq.root}: its tags ({format_ids(seen)}) share no id with the map {map_path} ({format_ids(map_tags)}); "
-            "nothing to localize against"
+            f"{seq.root}: its tags ({format_ids(seen)}) share no id with the map {map_path} "
+            f"({format_ids(map_tags)}); nothing to localize against"
         )
 
 
@@ -93,86 +88,35 @@ def localize(
     cache_dir: Path | None = None,
     overwrite_cache: bool = False,
     plots: bool = True,
-):
+) -> Result:
     """Detect, observe and localize every frame of ``seq`` against the map at ``map_path``;
-    with ``out``, write the result folder. Returns a :class:`tagslam.core.records.Result`."""
-
+    with ``out``, write the result folder."""
     t_start = time.perf_counter()
     if out is not None:
         check_output_dir(Path(out))
     map_tags = load_map(map_path)
-    seq = apply_tags_config(seq, cfg)
-    for tid, t in map_tags.items():  # the map knows its tags' sizes
-        if t.size > 0 and tid not in seq.tags.sizes and abs(t.size - seq.tags.default_size) > 1e-12:
-            seq = dataclasses.replace(
-                seq, tags=dataclasses.replace(seq.tags, sizes={**seq.tags.sizes, tid: t.size})
-            )
-    det = detect_sequence(
-        seq, cfg.detector, cache_dir=cache_dir, overwrite=overwrite_cache, progress=progress
+    seq = with_map_sizes(apply_tags_config(seq, cfg), map_tags)
+    front = run_front_end(
+        seq, cfg, cache_dir=cache_dir, overwrite_cache=overwrite_cache, progress=progress
     )
-    detections, n_ignored = drop_ignored(det.detections, set(cfg.tags.ignore))
-    obs = make_observations(detections, seq, cfg.observation)
-    check_shared_ids(obs.observations, map_tags, seq, map_path)
+    check_shared_ids(front.obs.observations, map_tags, seq, map_path)
 
     loc = Localizer(cfg, map_tags)
     use_odo = cfg.odometry.use and seq.odometry is not None
     for f in tqdm(seq.frames, desc="localize", unit="frame", disable=not progress, leave=False):
         T_odom = odometry_at(seq.odometry, f.stamp) if use_odo else None  # type: ignore[arg-type]
-        loc.add_frame(f.index, f.stamp, list(obs.observations.get(f.index, ())), T_odom)
+        loc.add_frame(f.index, f.stamp, list(front.obs.observations.get(f.index, ())), T_odom)
     res = loc.finish(dict(seq.tags.sizes), seq.tags.family)
-
-    counts_by_status = {s: sum(1 for v in res.status.values() if v == s) for s in STATUSES}
-    ms = [res.update_ms[f.index] for f in seq.frames]
-    rejected = dict(obs.rejected)
-    for k, v in res.rejected.items():
-        rejected[k] = rejected.get(k, 0) + v
-    if det.duplicate_ids:
-        rejected["duplicate_id_in_frame"] = (
-            rejected.get("duplicate_id_in_frame", 0) + det.duplicate_ids
-        )
-    if n_ignored:
-        rejected["ignored_tag"] = n_ignored
-    not_in_map = res.tags_not_in_map
-    if not_in_map:
-        log.info("tag(s) not in the map: %s", ", ".join(str(t["id"]) for t in not_in_map))
-    tags = {**map_tags, **res.added_tags}
+    if res.tags_not_in_map:
+        log.info("tag(s) not in the map: %s", ", ".join(str(t["id"]) for t in res.tags_not_in_map))
     est = Estimates(
-        tags=tags,
+        tags={**map_tags, **res.added_tags},
         T_world_robot=res.T_world_robot,
         rejected=res.rejected,
         gate=res.gate,
         robot_covariances=sample_frames(res.robot_covariances),
     )
-    map_frame = map_frame_of(map_path)
-    report: dict[str, Any] = {
-        "tagslam_version": __version__,
-        "method": "localize",
-        "backend": "localize",
-        "sequence": seq.name,
-        "sequence_path": str(seq.root),
-        "sequence_digest": sequence_digest(np.array([f.stamp for f in seq.frames])),
-        "map": str(Path(map_path).resolve()),
-        "map_frame": map_frame,
-        "map_tags": len(map_tags),
-        "counts": {
-            "frames": len(seq.frames),
-            "frames_with_pose": len(res.T_world_robot),
-            **{f"frames_{s}": n for s, n in counts_by_status.items()},
-            "observations": sum(len(v) for v in obs.observations.values()),
-            "rejected": rejected,
-        },
-        "gate": res.gate,
-        "tags_not_in_map": not_in_map,
-        "added_tags": sorted(res.added_tags),
-        "timings": {
-            "detection_source": det.source,
-            "update_ms_median": percentile(ms, 50),
-            "update_ms_p99": percentile(ms, 99),
-            "update_ms_max": max(ms) if ms else None,
-            "total_s": 0.0,
-        },
-        "settings": dataclasses.asdict(cfg.localize),
-    }
+    report = localize_report(seq, cfg, front, res, map_path, len(map_tags))
     result = Result(
         seq, cfg, est, res.T_world_robot_online, report, frame_status=res.status, method="localize"
     )
@@ -183,13 +127,61 @@ def localize(
             for f in seq.frames
         ],
     )
-    result.evaluation, result.groundtruth = evaluate_against_groundtruth(result)
-    if result.evaluation is not None:
-        report["groundtruth"] = {
-            k: v for k, v in result.evaluation.metrics.items() if k != "method"
-        }
+    attach_evaluation(result)
     report["timings"]["total_s"] = time.perf_counter() - t_start
     if out is not None:
         result.out = Path(out)
         write_result(result, Path(out), plots=plots)
     return result
+
+
+def with_map_sizes(seq: Sequence, map_tags: dict[int, TagEstimate]) -> Sequence:
+    """The sequence with the sizes the map knows for its tags (where the sequence has none)."""
+    for tid, t in map_tags.items():
+        if t.size > 0 and tid not in seq.tags.sizes and abs(t.size - seq.tags.default_size) > 1e-12:
+            seq = dataclasses.replace(
+                seq, tags=dataclasses.replace(seq.tags, sizes={**seq.tags.sizes, tid: t.size})
+            )
+    return seq
+
+
+def localize_report(
+    seq: Sequence,
+    cfg: Config,
+    front: FrontEnd,
+    res: Localized,
+    map_path: Path,
+    n_map_tags: int,
+) -> dict[str, Any]:
+    """``report.json`` of a localize run."""
+    counts_by_status = {s: sum(1 for v in res.status.values() if v == s) for s in STATUSES}
+    ms = [res.update_ms[f.index] for f in seq.frames]
+    return {
+        "tagslam_version": __version__,
+        "method": "localize",
+        "backend": "localize",
+        "sequence": seq.name,
+        "sequence_path": str(seq.root),
+        "sequence_digest": sequence_digest(np.array([f.stamp for f in seq.frames])),
+        "map": str(Path(map_path).resolve()),
+        "map_frame": map_frame_of(map_path),
+        "map_tags": n_map_tags,
+        "counts": {
+            "frames": len(seq.frames),
+            "frames_with_pose": len(res.T_world_robot),
+            **{f"frames_{s}": n for s, n in counts_by_status.items()},
+            "observations": sum(len(v) for v in front.obs.observations.values()),
+            "rejected": front.rejected(res.rejected),
+        },
+        "gate": res.gate,
+        "tags_not_in_map": res.tags_not_in_map,
+        "added_tags": sorted(res.added_tags),
+        "timings": {
+            "detection_source": front.det.source,
+            "update_ms_median": percentile(ms, 50),
+            "update_ms_p99": percentile(ms, 99),
+            "update_ms_max": max(ms) if ms else None,
+            "total_s": 0.0,
+        },
+        "settings": dataclasses.asdict(cfg.localize),
+    }

@@ -1,4 +1,7 @@
-"""Scenario files: the schema of a scenario YAML (every key is described in :mod:`tagslam.sim.simulate`), checked when loaded."""
+"""Scenario files: the schema of a scenario YAML, checked when loaded.
+
+Every key is described in :mod:`tagslam.sim.simulate`.
+"""
 
 from __future__ import annotations
 
@@ -161,20 +164,37 @@ def _positive(value: float, key: str, allow_zero: bool = False) -> None:
 
 def _check_segment(seg: WallSpec | SegmentSpec, key: str) -> None:
     """A wall's ``start`` and ``end``: two [x, y] points, apart."""
+    ends = []
     for part in ("start", "end"):
-        if getattr(seg, part) is None:
+        point = getattr(seg, part)
+        if point is None:
             raise ConfigError(f"{key}.{part}: missing (m, world [x, y])")
-        _numbers(getattr(seg, part), 2, f"{key}.{part}")
-    if np.hypot(seg.end[0] - seg.start[0], seg.end[1] - seg.start[1]) < 1e-6:
+        ends.append(_numbers(point, 2, f"{key}.{part}"))
+    (x0, y0), (x1, y1) = ends
+    if np.hypot(x1 - x0, y1 - y0) < 1e-6:
         raise ConfigError(f"{key}: start and end are the same point")
 
 
 def _validate(s: Scenario) -> None:
-
+    """ConfigError naming the key path of the first setting of ``s`` that cannot be used
+    (sections in file order); fills in a missing ``trajectory.path`` or ``handheld``."""
     _positive(s.frame_rate, "frame_rate")
     if s.max_frames < 1:
         raise ConfigError(f"max_frames: must be at least 1, got {s.max_frames}")
-    c = s.camera
+    _check_camera(s.camera)
+    _check_tags(s.tags)
+    _check_world(s.world, s.tags.spacings)
+    s.laser.check("laser")
+    _check_trajectory(s.trajectory, s.odometry)
+    _check_odometry(s.odometry)
+    _check_detections(s.detections)
+    try:
+        s.render.check("render")
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def _check_camera(c: CameraSpec) -> None:
     _numbers(c.intrinsics, 4, "camera.intrinsics")
     if len(c.distortion) not in (4, 5):
         raise ConfigError(
@@ -182,7 +202,9 @@ def _validate(s: Scenario) -> None:
         )
     _numbers(c.mount.position, 3, "camera.mount.position")
     _numbers(c.mount.rpy_deg, 3, "camera.mount.rpy_deg")
-    t = s.tags
+
+
+def _check_tags(t: TagsSpec) -> None:
     try:
         check_family(t.family)
     except ConfigError as exc:
@@ -198,9 +220,13 @@ def _validate(s: Scenario) -> None:
     _positive(t.placement_sigma_m, "tags.placement_sigma_m", allow_zero=True)
     _positive(t.placement_sigma_deg, "tags.placement_sigma_deg", allow_zero=True)
     _resolve_spacing(t.spacing, t.spacings, "tags.spacing")
-    if not s.world.walls:
+
+
+def _check_world(world: WorldSpec, spacings: dict[str, float]) -> None:
+    """The walls (``spacings``: the tags' named spacings a wall may use), occluders, structure."""
+    if not world.walls:
         raise ConfigError("world.walls: a scenario needs at least one wall with tags")
-    for i, w in enumerate(s.world.walls):
+    for i, w in enumerate(world.walls):
         key = f"world.walls[{i}]"
         _check_segment(w, key)
         if w.facing not in ("left", "right"):
@@ -208,60 +234,74 @@ def _validate(s: Scenario) -> None:
         if not w.heights:
             raise ConfigError(f"{key}.heights: needs at least one height (m)")
         if w.spacing is not None:
-            _resolve_spacing(w.spacing, t.spacings, f"{key}.spacing")
+            _resolve_spacing(w.spacing, spacings, f"{key}.spacing")
         if w.size is not None:
             _positive(w.size, f"{key}.size")
         if w.end_margin is not None:
             _positive(w.end_margin, f"{key}.end_margin", allow_zero=True)
-    for i, poly in enumerate(s.world.occluders):
+    for i, poly in enumerate(world.occluders):
         if len(poly) < 3 or any(len(p) != 2 for p in poly):
             raise ConfigError(f"world.occluders[{i}]: needs a polygon of at least 3 [x, y] points")
-    for i, seg in enumerate(s.world.structure):
+    for i, seg in enumerate(world.structure):
         _check_segment(seg, f"world.structure[{i}]")
-    s.laser.check("laser")
-    tr = s.trajectory
+
+
+def _check_trajectory(tr: TrajectorySpec, odometry: OdometrySpec) -> None:
+    """The trajectory's type and its section (the defaults if missing, set on ``tr``)."""
     if tr.type not in ("path", "handheld"):
         raise ConfigError(f"trajectory.type: '{tr.type}' is not path or handheld")
     other = "handheld" if tr.type == "path" else "path"
     if getattr(tr, other) is not None:
         raise ConfigError(f"trajectory.{other}: given, but trajectory.type is {tr.type}")
     if tr.type == "path":
-        p = tr.path = tr.path or PathSpec()
-        if len(p.waypoints) < 2 or any(len(w) != 2 for w in p.waypoints):
-            raise ConfigError("trajectory.path.waypoints: needs at least 2 [x, y] points")
-        if p.closed and len(p.waypoints) < 3:
-            raise ConfigError("trajectory.path.waypoints: a closed path needs at least 3 points")
-        if p.laps < 1 or (p.laps > 1 and not p.closed):
-            raise ConfigError("trajectory.path.laps: must be 1, or more on a closed path")
-        _positive(p.speed, "trajectory.path.speed")
-        _positive(p.acceleration, "trajectory.path.acceleration")
-        _positive(p.corner_radius, "trajectory.path.corner_radius", allow_zero=True)
-        if p.stop_every is not None:
-            _positive(p.stop_every, "trajectory.path.stop_every")
-        for k in ("stop_duration", "start_pause", "end_pause"):
-            _positive(getattr(p, k), f"trajectory.path.{k}", allow_zero=True)
+        tr.path = tr.path or PathSpec()
+        _check_path(tr.path)
     else:
-        h = tr.handheld = tr.handheld or HandheldSpec()
-        _positive(h.duration, "trajectory.handheld.duration")
-        _numbers(h.center, 3, "trajectory.handheld.center")
-        _numbers(h.extent, 3, "trajectory.handheld.extent")
-        lo, hi = _numbers(h.period_range_s, 2, "trajectory.handheld.period_range_s")
-        if not 0 < lo <= hi:
-            raise ConfigError(
-                f"trajectory.handheld.period_range_s: needs 0 < min <= max, got {[lo, hi]}"
-            )
-        if h.components < 1:
-            raise ConfigError("trajectory.handheld.components: must be at least 1")
-        if s.odometry.enabled:
+        tr.handheld = tr.handheld or HandheldSpec()
+        _check_handheld(tr.handheld)
+        if odometry.enabled:
             raise ConfigError(
                 "odometry.enabled: wheel odometry needs a planar robot (trajectory.type: path); "
                 "set odometry.enabled: false"
             )
-    o = s.odometry
+
+
+def _check_path(p: PathSpec) -> None:
+    if len(p.waypoints) < 2 or any(len(w) != 2 for w in p.waypoints):
+        raise ConfigError("trajectory.path.waypoints: needs at least 2 [x, y] points")
+    if p.closed and len(p.waypoints) < 3:
+        raise ConfigError("trajectory.path.waypoints: a closed path needs at least 3 points")
+    if p.laps < 1 or (p.laps > 1 and not p.closed):
+        raise ConfigError("trajectory.path.laps: must be 1, or more on a closed path")
+    _positive(p.speed, "trajectory.path.speed")
+    _positive(p.acceleration, "trajectory.path.acceleration")
+    _positive(p.corner_radius, "trajectory.path.corner_radius", allow_zero=True)
+    if p.stop_every is not None:
+        _positive(p.stop_every, "trajectory.path.stop_every")
+    for k in ("stop_duration", "start_pause", "end_pause"):
+        _positive(getattr(p, k), f"trajectory.path.{k}", allow_zero=True)
+
+
+def _check_handheld(h: HandheldSpec) -> None:
+    _positive(h.duration, "trajectory.handheld.duration")
+    _numbers(h.center, 3, "trajectory.handheld.center")
+    _numbers(h.extent, 3, "trajectory.handheld.extent")
+    lo, hi = _numbers(h.period_range_s, 2, "trajectory.handheld.period_range_s")
+    if not 0 < lo <= hi:
+        raise ConfigError(
+            f"trajectory.handheld.period_range_s: needs 0 < min <= max, got {[lo, hi]}"
+        )
+    if h.components < 1:
+        raise ConfigError("trajectory.handheld.components: must be at least 1")
+
+
+def _check_odometry(o: OdometrySpec) -> None:
     if len(o.alphas) != 4 or any(a < 0 for a in o.alphas):
         raise ConfigError(f"odometry.alphas: needs 4 non-negative numbers, got {o.alphas}")
     _positive(o.trans_scale, "odometry.trans_scale")
-    d = s.detections
+
+
+def _check_detections(d: DetectionsSpec) -> None:
     _positive(d.pixel_sigma, "detections.pixel_sigma", allow_zero=True)
     _positive(d.min_side_px, "detections.min_side_px", allow_zero=True)
     _positive(d.border_px, "detections.border_px", allow_zero=True)
@@ -270,10 +310,6 @@ def _validate(s: Scenario) -> None:
         raise ConfigError(
             f"detections.max_view_angle_deg: must be in (0, 90), got {d.max_view_angle_deg}"
         )
-    try:
-        s.render.check("render")
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
 
 
 def _resolve_spacing(spacing: float | str, spacings: dict[str, float], key: str) -> float:

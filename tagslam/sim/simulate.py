@@ -26,9 +26,9 @@ Visible tags are what ``detections.csv`` holds and what ``observations`` counts.
 
 Randomness: ``numpy.random.default_rng`` on ``SeedSequence(seed, spawn_key=(purpose, ...))``,
 one stream per purpose (tag placement, trajectory, odometry, pixel noise, rendering set-up, and
-one per rendered frame, two for the laser). Per-frame draws are sequential within their stream, so truncating a
-run with ``frames`` leaves every earlier frame byte-identical; the same seed gives the same
-files.
+one per rendered frame, two for the laser). Per-frame draws are sequential within their stream,
+so truncating a run with ``frames`` leaves every earlier frame byte-identical; the same seed
+gives the same files.
 
 Scenario YAML schema (every key optional; defaults in brackets; unknown keys are a
 :class:`~tagslam.core.errors.ConfigError` naming the key's path, e.g. ``world.walls[0].facing``)::
@@ -209,21 +209,6 @@ _RNG_LASER = 7  # (7, 0) range noise, (7, 1) dropouts: the laser changes no othe
 _CHUNK_FRAMES = 1024
 
 
-# --- scenario schema ----------------------------------------------------------------------------
-
-
-# --- world ------------------------------------------------------------------------------------
-
-
-# --- trajectories -------------------------------------------------------------------------------
-
-
-# --- odometry -----------------------------------------------------------------------------------
-
-
-# --- visibility and projection ------------------------------------------------------------------
-
-
 def _chunks(n: int, size: int = _CHUNK_FRAMES) -> Iterator[slice]:
     for a in range(0, n, size):
         yield slice(a, min(a + size, n))
@@ -276,50 +261,17 @@ def simulate(
     every other file is byte-identical to the run without it.
     """
     out = Path(out)
-    if frames is not None and frames < 1:
-        raise ConfigError(f"frames: must be at least 1, got {frames}")
-    if not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ConfigError(f"seed: must be a non-negative integer, got {seed!r}")
-    seed = int(seed)
-    if world_seed is None:
-        world_seed = seed
-    if not isinstance(world_seed, (int, np.integer)) or world_seed < 0:
-        raise ConfigError(f"world_seed: must be a non-negative integer, got {world_seed!r}")
-    world_seed = int(world_seed)
+    seed, world_seed = _checked_seeds(frames, seed, world_seed)
     src = scenario_path(scenario)
-    scn = load_scenario(src, overrides)
-    fault_spec = resolve_fault_spec(scn.faults, faults)
-    if fault_spec.odom_slip and not (scn.odometry.enabled and scn.trajectory.type == "path"):
-        raise ConfigError(f"faults.odom_slip: scenario {scn.name} has no wheel odometry to slip")
-    scn.faults = fault_spec.to_dict() if fault_spec.active else None
-    if with_laser and scn.trajectory.type != "path":
-        raise ConfigError(
-            f"scenario {scn.name}: --with-laser needs a planar robot (trajectory.type: path), "
-            f"this one is {scn.trajectory.type}"
-        )
+    scn, fault_spec = _run_scenario(src, overrides, faults, frames, with_laser)
     _check_out(out, overwrite)
-    if frames is not None:
-        scn.max_frames = min(scn.max_frames, frames)
 
     camera = camera_model(scn)
     world = build_world(scn, _rng(world_seed, _RNG_WORLD))
-    if scn.trajectory.type == "path":
-        traj, duration = path_trajectory(scn)
-    else:
-        traj, duration = handheld_trajectory(scn, _rng(seed, _RNG_TRAJECTORY))
-    n = len(traj.stamps)
-    if math.floor(duration * scn.frame_rate + 1e-9) + 1 > n:
-        log.info("%s: trajectory of %.1f s cut at %d frames", scn.name, duration, n)
+    traj = _trajectory(scn, seed)
     T_world_cam = traj.T_world_robot @ camera.T_robot_cam
 
-    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp.mkdir()
-    except OSError as exc:
-        raise SequenceError(
-            f"{out}: cannot write the sequence here ({exc.strerror or exc})"
-        ) from None
+    tmp = _temp_folder_beside(out)
     try:
         mode = "detections" if detections_only else "images"
         counts, plan = _write_observations(
@@ -342,13 +294,7 @@ def simulate(
         )
         if with_laser:
             _write_laser(tmp, scn, world, traj, seed)
-        if out.exists():
-            trash = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
-            out.rename(trash)
-            tmp.rename(out)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            tmp.rename(out)
+        _move_into_place(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -357,11 +303,89 @@ def simulate(
         scn.name,
         mode,
         seed,
-        n,
+        len(traj.stamps),
         len(world.tag_ids),
         out,
     )
     return out
+
+
+def _checked_seeds(frames: int | None, seed: int, world_seed: int | None) -> tuple[int, int]:
+    """``seed`` and ``world_seed`` (default: ``seed``) as ints; a ConfigError unless they are
+    non-negative integers and ``frames`` (if given) is at least 1."""
+    if frames is not None and frames < 1:
+        raise ConfigError(f"frames: must be at least 1, got {frames}")
+    if not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ConfigError(f"seed: must be a non-negative integer, got {seed!r}")
+    seed = int(seed)
+    if world_seed is None:
+        world_seed = seed
+    if not isinstance(world_seed, (int, np.integer)) or world_seed < 0:
+        raise ConfigError(f"world_seed: must be a non-negative integer, got {world_seed!r}")
+    return seed, int(world_seed)
+
+
+def _run_scenario(
+    src: Path,
+    overrides: dict | None,
+    faults: str | dict | FaultSpec | None,
+    frames: int | None,
+    with_laser: bool,
+) -> tuple[Scenario, FaultSpec]:
+    """The scenario of this run: ``overrides`` merged in, ``faults`` resolved over its own
+    (recorded in ``scenario.faults`` when any is active), ``max_frames`` capped at ``frames``.
+    A ConfigError if the faults or the laser need what the scenario does not have."""
+    scn = load_scenario(src, overrides)
+    fault_spec = resolve_fault_spec(scn.faults, faults)
+    if fault_spec.odom_slip and not (scn.odometry.enabled and scn.trajectory.type == "path"):
+        raise ConfigError(f"faults.odom_slip: scenario {scn.name} has no wheel odometry to slip")
+    scn.faults = fault_spec.to_dict() if fault_spec.active else None
+    if with_laser and scn.trajectory.type != "path":
+        raise ConfigError(
+            f"scenario {scn.name}: --with-laser needs a planar robot (trajectory.type: path), "
+            f"this one is {scn.trajectory.type}"
+        )
+    if frames is not None:
+        scn.max_frames = min(scn.max_frames, frames)
+    return scn, fault_spec
+
+
+def _trajectory(scn: Scenario, seed: int) -> Trajectory:
+    """The robot's path (planar) or the hand-held camera's motion (random, from ``seed``),
+    at most ``scn.max_frames`` frames."""
+    if scn.trajectory.type == "path":
+        traj, duration = path_trajectory(scn)
+    else:
+        traj, duration = handheld_trajectory(scn, _rng(seed, _RNG_TRAJECTORY))
+    n = len(traj.stamps)
+    if math.floor(duration * scn.frame_rate + 1e-9) + 1 > n:
+        log.info("%s: trajectory of %.1f s cut at %d frames", scn.name, duration, n)
+    return traj
+
+
+def _temp_folder_beside(out: Path) -> Path:
+    """A new empty folder beside ``out`` to write the sequence into (a SequenceError if the
+    folder cannot be made)."""
+    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp.mkdir()
+    except OSError as exc:
+        raise SequenceError(
+            f"{out}: cannot write the sequence here ({exc.strerror or exc})"
+        ) from None
+    return tmp
+
+
+def _move_into_place(tmp: Path, out: Path) -> None:
+    """Rename the finished ``tmp`` to ``out``, replacing (then deleting) a previous ``out``."""
+    if out.exists():
+        trash = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
+        out.rename(trash)
+        tmp.rename(out)
+        shutil.rmtree(trash, ignore_errors=True)
+    else:
+        tmp.rename(out)
 
 
 def _write_observations(

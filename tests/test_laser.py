@@ -12,21 +12,19 @@ import yaml
 from tagslam.core.errors import ConfigError, SequenceError
 from tagslam.core.geometry import make_T, rot_z
 from tagslam.io.formats import read_tum
-from tagslam.sim import simulate as sim
-from tagslam.sim.laser import (
+from tagslam.io.laser import (
     FREE,
     OCCUPIED,
     UNKNOWN,
     LaserInfo,
-    cast_rays,
-    rasterize_walls,
     read_laser_spec,
     read_occupancy_map,
     read_scans,
-    simulate_scans,
     write_occupancy_map,
     write_scans,
 )
+from tagslam.sim import simulate as sim
+from tagslam.sim.laser import cast_rays, rasterize_walls, simulate_scans
 from tagslam.sim.scenario import load_scenario
 
 

@@ -76,10 +76,7 @@ import numpy as np
 from tagslam.core.config import dataclass_from_dict
 from tagslam.core.errors import ConfigError
 from tagslam.core.geometry import wrap_angle, yaw_of
-from tagslam.sim.laser import (
-    LaserInfo,
-    OccupancyMap,
-)
+from tagslam.io.laser import LaserInfo, OccupancyMap
 
 log = logging.getLogger(__name__)
 

@@ -37,6 +37,16 @@ from tagslam.io.formats import (
     write_tum,
     write_yaml,
 )
+from tagslam.io.laser import (
+    LASER_DIR,
+    LASER_FILE,
+    MAP_DIR,
+    MAP_YAML,
+    SCANS_FILE,
+    read_laser_spec,
+    read_occupancy_map,
+    read_scans,
+)
 from tagslam.io.sequence import odometry_at, read_odometry_csv, read_sequence
 from tagslam.localization.mcl import (
     _HOW_TO,
@@ -47,16 +57,6 @@ from tagslam.localization.mcl import (
     MclConfig,
     ParticleFilter,
     likelihood_field,
-)
-from tagslam.sim.laser import (
-    LASER_DIR,
-    LASER_FILE,
-    MAP_DIR,
-    MAP_YAML,
-    SCANS_FILE,
-    read_laser_spec,
-    read_occupancy_map,
-    read_scans,
 )
 
 log = logging.getLogger(__name__)

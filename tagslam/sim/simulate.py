@@ -14,7 +14,7 @@ truth beside it::
                                        groundtruth/ then still holds the true, unfaulted world
     laser/scans.csv, laser/laser.yaml  with ``with_laser``: a planar laser's ranges at every
     map/map.pgm, map/map.yaml          pose stamp and the occupancy map of the walls (ROS
-                                       map_server), see :mod:`tagslam.sim.laser`
+                                       map_server), see :mod:`tagslam.io.laser`
 
 Frames: world in metres, z up; robot REP-103 (x forward, y left, z up); camera OpenCV optical;
 tag frame at the centre of the black square, x right, y up, z out of the face (size = edge of
@@ -170,6 +170,15 @@ from tagslam.core.errors import ConfigError, SequenceError
 from tagslam.core.geometry import inv_T
 from tagslam.core.records import Detection, FrameInfo, TagEstimate, TagSpec
 from tagslam.io.formats import write_json, write_tags_yaml, write_tum, write_yaml
+from tagslam.io.laser import (
+    LASER_DIR,
+    LASER_FILE,
+    MAP_DIR,
+    SCANS_FILE,
+    write_laser_spec,
+    write_occupancy_map,
+    write_scans,
+)
 from tagslam.io.sequence import (
     write_detections_csv,
     write_frames_csv,
@@ -178,17 +187,7 @@ from tagslam.io.sequence import (
     write_stops_csv,
 )
 from tagslam.sim.faults import FAULTS_FILE, FaultPlan, FaultSpec, plan_faults, resolve_fault_spec
-from tagslam.sim.laser import (
-    LASER_DIR,
-    LASER_FILE,
-    MAP_DIR,
-    SCANS_FILE,
-    rasterize_walls,
-    simulate_scans,
-    write_laser_spec,
-    write_occupancy_map,
-    write_scans,
-)
+from tagslam.sim.laser import rasterize_walls, simulate_scans
 from tagslam.sim.render import MarkerRenderer
 from tagslam.sim.scenario import Scenario, load_scenario, scenario_path, scenario_to_dict
 from tagslam.sim.trajectory import (
@@ -575,7 +574,8 @@ def _write_common(
 
 
 def _write_laser(root: Path, scn: Scenario, world: World, traj: Trajectory, seed: int) -> None:
-    """laser/scans.csv, laser/laser.yaml, map/map.pgm, map/map.yaml (see :mod:`tagslam.sim.laser`)."""
+    """laser/scans.csv, laser/laser.yaml, map/map.pgm, map/map.yaml (:mod:`tagslam.io.laser`),
+    of the simulated laser and walls (:mod:`tagslam.sim.laser`)."""
 
     segments = laser_segments(scn, world)
     info = scn.laser.info()

@@ -10,12 +10,11 @@ import dataclasses
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Generic, Protocol, TypeVar
 
 import numpy as np
 
 from tagslam.core.camera import CameraModel
-from tagslam.core.config import Config
 from tagslam.core.errors import DetectionError, ObservationError, SequenceError
 from tagslam.core.geometry import is_pose
 
@@ -351,12 +350,26 @@ class Evaluation:
     track: Track
 
 
+class ResultConfig(Protocol):
+    """The settings a result was made with: what its ``config.resolved.yaml`` holds."""
+
+    def to_dict(self) -> dict[str, Any]: ...
+
+
+ConfigT = TypeVar("ConfigT", bound=ResultConfig)
+
+
 @dataclass
-class Result:
-    """What :func:`optimize` returns: estimates, the online trajectory, the report, the config."""
+class Result(Generic[ConfigT]):
+    """What :func:`optimize` returns: estimates, the online trajectory, the report, the config.
+
+    ``config`` is optimize's and localize's :class:`~tagslam.core.config.Config`, or the laser
+    baseline's settings; ``has_online`` False: no online trajectory (the laser baseline's
+    poses are the filter's as it ran), so no ``trajectory_online.tum``.
+    """
 
     sequence: Sequence
-    config: Config
+    config: ConfigT
     estimates: Estimates
     T_world_robot_online: dict[int, np.ndarray]
     report: dict[str, Any]
@@ -370,6 +383,7 @@ class Result:
     # finished files moved into the result folder under these names when it is written (the
     # rerun recording of --rerun save <out>/...)
     files: dict[str, Path] = field(default_factory=dict)
+    has_online: bool = True
 
     def stamps(self, frames: list[int]) -> np.ndarray:
         by_index = {f.index: f.stamp for f in self.sequence.frames}

@@ -1,8 +1,9 @@
 """The one writer of result folders, for optimize, localize and the laser baseline alike.
 
-A result folder holds ``tags.yaml``, ``trajectory.tum``, ``trajectory_online.tum``, ``report.json``
-(read back by :func:`tagslam.io.results.read_report`) and ``config.resolved.yaml``, with the
-evaluation and plots when the sequence has ground truth. It is written all at once.
+A result folder holds ``tags.yaml``, ``trajectory.tum``, ``trajectory_online.tum`` (not the
+laser baseline's), ``report.json`` (read back by :func:`tagslam.io.results.read_report`) and
+``config.resolved.yaml``, with the evaluation and plots when the sequence has ground truth.
+It is written all at once.
 """
 
 from __future__ import annotations
@@ -43,8 +44,9 @@ def trajectory_arrays(result: Result, online: bool = False) -> tuple[np.ndarray,
 
 
 def write_result(result: Result, out: Path, plots: bool = True) -> None:
-    """Write tags.yaml, trajectory.tum, trajectory_online.tum, report.json, config.resolved.yaml,
-    with an evaluation, evaluation.json and the plots, and ``result.files`` (a recording).
+    """Write tags.yaml, trajectory.tum, trajectory_online.tum (if ``result.has_online``),
+    report.json, config.resolved.yaml, the ``result.tables`` (CSV), with an evaluation,
+    evaluation.json and the plots, and ``result.files`` (a recording).
 
     All files are written into a staging folder next to ``out`` and moved in only when every
     one of them was written, so an interrupted run leaves the previous result as it was; an
@@ -56,8 +58,9 @@ def write_result(result: Result, out: Path, plots: bool = True) -> None:
         write_tags_yaml(stage / "tags.yaml", result.estimates.tags.values())
         st, T = trajectory_arrays(result)
         write_tum(stage / "trajectory.tum", st, T)
-        st, T = trajectory_arrays(result, online=True)
-        write_tum(stage / "trajectory_online.tum", st, T)
+        if result.has_online:
+            st, T = trajectory_arrays(result, online=True)
+            write_tum(stage / "trajectory_online.tum", st, T)
         write_json(stage / REPORT_FILE, result.report)
         write_yaml(stage / "config.resolved.yaml", result.config.to_dict())
         written = set(RESULT_FILES)

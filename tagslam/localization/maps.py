@@ -1,9 +1,10 @@
 """Tag maps as files: merging two maps of overlapping areas (``tagslam merge-maps``).
 
-A map is the ``tags.yaml`` that ``tagslam optimize`` writes (:func:`tagslam.io.formats.read_tags_yaml`);
-each map has its own frame (its first tag, or known tags). :func:`merge_maps` brings the second
-map into the first's frame by the rigid transform that best fits the corners of the tags both
-hold (Umeyama, no scale; one shared tag already fixes it), then:
+A map is the ``tags.yaml`` that ``tagslam optimize`` writes
+(:func:`tagslam.io.formats.read_tags_yaml`); each map has its own frame (its first tag, or
+known tags). :func:`merge_maps` brings the second map into the first's frame by the rigid
+transform that best fits the corners of the tags both hold (Umeyama, no scale; one shared tag
+already fixes it), then:
 
 * a shared tag whose corners still disagree by more than ``max_residual_m`` (RMS) after the fit
   was moved between the two mapping runs, or is one id on two tags: it is left out of the fit
@@ -229,7 +230,7 @@ def merge_map_files(
     maps = [load_map(f) for f in files]
     check_output_dir(out, marker=MERGE_FILE, what="a merged map")
     tags = maps[0]
-    steps = []
+    steps: list[dict[str, Any]] = []
     for f, second in zip(files[1:], maps[1:]):
         m = merge_maps(
             tags,

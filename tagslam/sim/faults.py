@@ -12,7 +12,7 @@ clean world; ``groundtruth/trajectory.tum`` has every frame, dropped ones includ
 
 SPEC is comma-separated ``key=value`` (spaces ignored; ``""`` or ``none``: no faults)::
 
-    --faults "wrong_id=0.05,flip=0.10,moved_tag=1,duplicate_id=1,blur=0.05,dark=0.02,drop=0.05,dup_in_frame=0.02,odom_slip=3"
+    --faults "wrong_id=0.05,flip=0.10,dup_in_frame=0.02,moved_tag=1,drop=0.05,odom_slip=3"
 
 Amounts: rates are fractions of the (faulted world's) detections or of the frames, rounded to
 the nearest count; the others are counts.
@@ -171,7 +171,8 @@ def _value(key: str, value: Any, kind: type) -> float | int:
 
 
 def fault_spec_from_dict(data: dict[str, Any] | None) -> FaultSpec:
-    """A checked :class:`FaultSpec` from ``{key: value}``; unknown keys or bad values: ConfigError."""
+    """A checked :class:`FaultSpec` from ``{key: value}``; unknown keys or bad values:
+    ConfigError."""
     if data is None:
         return FaultSpec()
     if not isinstance(data, dict):
@@ -180,7 +181,9 @@ def fault_spec_from_dict(data: dict[str, Any] | None) -> FaultSpec:
     for k in data:
         if k not in types:
             raise ConfigError(f"faults.{k}: unknown key (known: {', '.join(types)})")
-    return FaultSpec(**{k: _value(k, v, types[k]) for k, v in data.items()})
+    # each value has its field's type (int or float), which _value checked
+    values: dict[str, Any] = {k: _value(k, v, types[k]) for k, v in data.items()}
+    return FaultSpec(**values)
 
 
 def parse_fault_spec(text: str | None) -> FaultSpec:
@@ -247,6 +250,13 @@ def project_tag(
     uv, _ = camera.project(p)
     if not camera.in_image(uv, border_px).all():
         return None
+    return uv
+
+
+def _planned_corners(camera: CameraModel, T_cam_tag: np.ndarray, size: float) -> np.ndarray:
+    """:func:`project_tag` of a tag the plan placed: it checked then that the corners project."""
+    uv = project_tag(camera, T_cam_tag, size)
+    assert uv is not None, "a planned flip or copy projects into the image"
     return uv
 
 
@@ -375,12 +385,12 @@ class FaultPlan:
             if kind == "wrong_id":
                 tag_id = int(payload)
             elif kind == "flip":
-                corners = project_tag(self.camera, payload, s.size) + noise
+                corners = _planned_corners(self.camera, payload, s.size) + noise
             if frame_fault == "blur":
                 corners = corners + rng.standard_normal((4, 2)) * blur_px
             out.append(Detection(frame=s.frame, tag_id=tag_id, corners_px=corners))
             if kind == "dup_in_frame":
-                copy = project_tag(self.camera, payload, s.size)
+                copy = _planned_corners(self.camera, payload, s.size)
                 copy = copy + rng.standard_normal((4, 2)) * self.pixel_sigma
                 if frame_fault == "blur":
                     copy = copy + rng.standard_normal((4, 2)) * blur_px
@@ -541,7 +551,9 @@ def _place_duplicate(
             others = np.delete(centres, h, axis=0)
             gap = float(np.min(np.linalg.norm(others - centres[h], axis=1))) if len(others) else 1.0
             for sign in (1.0, -1.0):
-                T_copy = w.T_world_tag[h] @ make_T(np.eye(3), [sign * 0.5 * gap, 0.0, 0.0])
+                T_copy = w.T_world_tag[h] @ make_T(
+                    np.eye(3), np.array([sign * 0.5 * gap, 0.0, 0.0])
+                )
                 if _overlaps(T_copy[:3, 3], ctx.all_centres(), size):
                     continue
                 uv, vis, unocc = ctx.project(tag_id, size, T_copy)
@@ -590,7 +602,7 @@ def _place_moved(
         sign = 1.0 if rng.random() < 0.5 else -1.0
         # Along the wall (the tag's x) either way, else up or down (its y).
         for dx, dy in ((sign, 0.0), (-sign, 0.0), (0.0, sign), (0.0, -sign)):
-            shift = [dx * spec.moved_shift_m, dy * spec.moved_shift_m, 0.0]
+            shift = np.array([dx * spec.moved_shift_m, dy * spec.moved_shift_m, 0.0])
             T_after = w.T_world_tag[j] @ make_T(rot, shift)
             if T_after[2, 3] < 0.5 * size or _overlaps(
                 T_after[:3, 3], ctx.all_centres(without=int(j)), size
@@ -659,7 +671,8 @@ def _detection_fault(
     rng: np.random.Generator,
     ids_in_frame: set[int],
 ) -> tuple[Any, dict[str, Any]] | None:
-    """The payload and the record of one detection fault, or None if this sighting cannot take it."""
+    """The payload and the record of one detection fault, or None if this sighting cannot take
+    it."""
     spec, camera, border = plan.spec, ctx.camera, ctx.detections.border_px
     if kind == "wrong_id":
         pool = np.setdiff1d(np.sort(ctx.world.tag_ids), sorted(ids_in_frame))
@@ -678,7 +691,7 @@ def _detection_fault(
         record = {"tilt_deg": tilt, "T_cam_tag_true": _pose_dict(s.T_cam_tag)}
         return T_m, {**record, "T_cam_tag_flipped": _pose_dict(T_m)}
     for sign in (1.0, -1.0):  # dup_in_frame: a copy beside the tag, in its plane
-        T_c = s.T_cam_tag @ make_T(np.eye(3), [sign * spec.dup_shift * s.size, 0.0, 0.0])
+        T_c = s.T_cam_tag @ make_T(np.eye(3), np.array([sign * spec.dup_shift * s.size, 0.0, 0.0]))
         if project_tag(camera, T_c, s.size, border) is not None:
             return T_c, {"shift_m": sign * spec.dup_shift * s.size}
     return None
@@ -737,11 +750,11 @@ def _choose_slips(plan: FaultPlan, T_world_robot: np.ndarray) -> None:
         log.warning("faults.odom_slip: only %d moving steps for %d slips", n, spec.odom_slip)
     for step in map(int, np.sort(rng.choice(moving, size=n, replace=False)) if n else []):
         if rng.random() < 0.5:
-            J = make_T(np.eye(3), [spec.slip_m, 0.0, 0.0])
+            J = make_T(np.eye(3), np.array([spec.slip_m, 0.0, 0.0]))
             jump: dict[str, Any] = {"slip": "forward", "forward_m": spec.slip_m}
         else:
             yaw = spec.slip_deg * (1.0 if rng.random() < 0.5 else -1.0)
-            J = make_T(rot_z(np.radians(yaw)), [0.0, 0.0, 0.0])
+            J = make_T(rot_z(np.radians(yaw)), np.zeros(3))
             jump = {"slip": "yaw", "yaw_deg": yaw}
         plan.slips.append((step, J))
         plan.events.append(

@@ -308,7 +308,8 @@ class MarkerRenderer:
     def _cull(
         self, tag_ids: np.ndarray, sizes: np.ndarray, T_cam_tag: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Tags worth drawing: quiet zone fully in front, not grazing, bounding box on the canvas."""
+        """Tags worth drawing: quiet zone fully in front, not grazing, bounding box on the
+        canvas."""
         tag_ids = np.asarray(tag_ids).reshape(-1)
         sizes = np.asarray(sizes, dtype=np.float64).reshape(-1)
         T = np.asarray(T_cam_tag, dtype=np.float64).reshape(-1, 4, 4)

@@ -1,4 +1,5 @@
-"""Simulated motion: the robot's path (waypoints joined by arcs, a trapezoidal speed profile) or a hand-held wander, and its wheel odometry."""
+"""Simulated motion: the robot's path (waypoints joined by arcs, a trapezoidal speed profile)
+or a hand-held wander, and its wheel odometry."""
 
 from __future__ import annotations
 
@@ -48,7 +49,8 @@ def _path_primitives(waypoints: np.ndarray, closed: bool, radius: float) -> list
     avail = [seg_len[i] * (1.0 if (i == 0 or i == n - 2) else 0.5) for i in range(n - 1)]
     if n - 1 == 1:
         avail = seg_len[:]
-    corners = []  # (t_in, t_out, arc) per interior point
+    # (t_in, t_out, arc) per interior point; arc None: no turn
+    corners: list[tuple[np.ndarray, np.ndarray, tuple | None]] = []
     for i in range(1, n - 1):
         d_in, d_out = dirs[i - 1], dirs[i]
         turn = math.atan2(d_in[0] * d_out[1] - d_in[1] * d_out[0], float(d_in @ d_out))
@@ -70,8 +72,9 @@ def _path_primitives(waypoints: np.ndarray, closed: bool, radius: float) -> list
         if length > 1e-12:
             prims.append(("line", cursor, dirs[i], length))
         if i < n - 2:
-            if corners[i][2] is not None:
-                prims.append(corners[i][2])
+            corner_arc = corners[i][2]
+            if corner_arc is not None:
+                prims.append(corner_arc)
             cursor = corners[i][1]
     return prims
 
@@ -155,24 +158,24 @@ def path_trajectory(s: Scenario) -> tuple[Trajectory, float]:
             stops.append((t, t + pause))
             t += pause
         if k < len(marks) - 1:
-            T, _, _ = _trapezoid(marks[k + 1] - mark, p.speed, p.acceleration)
-            phases.append((t, t + T, mark, marks[k + 1]))
-            t += T
+            t_move, _, _ = _trapezoid(marks[k + 1] - mark, p.speed, p.acceleration)
+            phases.append((t, t + t_move, mark, marks[k + 1]))
+            t += t_move
     duration = t
     n = min(math.floor(duration * s.frame_rate + 1e-9) + 1, s.max_frames)
     rel = np.arange(n) / s.frame_rate
     arc = np.full(n, total)
     for t0, t1, a, b in phases:
-        m = (rel >= t0) & (rel < t1)
+        in_phase = (rel >= t0) & (rel < t1)
         if b == a:
-            arc[m] = a
+            arc[in_phase] = a
         else:
-            arc[m] = a + _trapezoid_s(rel[m] - t0, b - a, p.speed, p.acceleration)
+            arc[in_phase] = a + _trapezoid_s(rel[in_phase] - t0, b - a, p.speed, p.acceleration)
     # A closed path ends where it starts, so the arc length can wrap lap after lap.
     xyh = _eval_path(prims, arc if p.laps == 1 else np.mod(arc, lap))
-    T = np.array([make_T(rot_z(h), [x, y, 0.0]) for x, y, h in xyh]).reshape(-1, 4, 4)
+    T = np.array([make_T(rot_z(h), np.array([x, y, 0.0])) for x, y, h in xyh]).reshape(-1, 4, 4)
     stamps = s.start_stamp + rel
-    if not stops or s.trajectory.path.stop_every is None:
+    if not stops or p.stop_every is None:
         stops_out: list[tuple[float, float]] = []
     else:
         stops_out = [(s.start_stamp + a, s.start_stamp + b) for a, b in stops]

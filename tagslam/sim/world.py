@@ -1,4 +1,5 @@
-"""The simulated world: tags on walls and segments, the camera rig, and which tags each camera sees."""
+"""The simulated world: tags on walls and segments, the camera rig, and which tags each camera
+sees."""
 
 from __future__ import annotations
 
@@ -72,15 +73,16 @@ def build_world(s: Scenario, rng: np.random.Generator) -> World:
         for k in range(count):
             xy = a + d * (first + k * spacing)
             for h in w.heights:
-                poses.append(make_T(R, [xy[0], xy[1], h]))
+                poses.append(make_T(R, np.array([xy[0], xy[1], h])))
                 sizes.append(size)
     n_tags = len(poses)
     ids = np.arange(t.first_id, t.first_id + n_tags)
     available = family_size(t.family)
     if ids[-1] >= available:
         raise ConfigError(
-            f"tags: {n_tags} tags from id {t.first_id} need ids up to {ids[-1]}, but {t.family} has "
-            f"{available} (0..{available - 1}); use fewer walls, a larger spacing or a lower first_id"
+            f"tags: {n_tags} tags from id {t.first_id} need ids up to {ids[-1]}, "
+            f"but {t.family} has {available} (0..{available - 1}); "
+            "use fewer walls, a larger spacing or a lower first_id"
         )
     for tag_id, sz in t.sizes.items():
         hits = np.nonzero(ids == tag_id)[0]
@@ -95,9 +97,11 @@ def build_world(s: Scenario, rng: np.random.Generator) -> World:
     angs = rng.standard_normal(n_tags) * np.radians(t.placement_sigma_deg)
     T_world_tag = np.array(poses)
     for k in range(n_tags):
-        T_in_plane = make_T(so3_exp([0.0, 0.0, angs[k]]), [offs[k, 0], offs[k, 1], 0.0])
+        T_in_plane = make_T(
+            so3_exp(np.array([0.0, 0.0, angs[k]])), np.array([offs[k, 0], offs[k, 1], 0.0])
+        )
         T_world_tag[k] = T_world_tag[k] @ T_in_plane
-    edges = []
+    edges: list[np.ndarray] = []
     for poly in s.world.occluders:
         pts = np.array(poly, float)
         edges.extend(np.stack([pts, np.roll(pts, -1, axis=0)], axis=1))
@@ -105,7 +109,7 @@ def build_world(s: Scenario, rng: np.random.Generator) -> World:
         family=t.family,
         default_size=t.size,
         tag_ids=ids,
-        sizes=np.array(sizes, float),
+        sizes=np.array(sizes, dtype=np.float64),
         T_world_tag=T_world_tag,
         occluder_edges=np.array(edges, float).reshape(-1, 2, 2),
     )
@@ -132,14 +136,15 @@ def camera_model(s: Scenario) -> CameraModel:
             cx=cx,
             cy=cy,
             distortion=tuple(c.distortion),
-            T_robot_cam=make_T(R, c.mount.position),
+            T_robot_cam=make_T(R, np.asarray(c.mount.position, float)),
         )
     except CalibrationError as exc:
         raise ConfigError(f"camera: {exc}") from None
 
 
 def _segments_cross(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """Whether segments a-b and c-d properly intersect (broadcast over leading axes, last axis xy)."""
+    """Whether segments a-b and c-d properly intersect (broadcast over leading axes, last axis
+    xy)."""
 
     def orient(p, q, r):
         return (q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1]) - (q[..., 1] - p[..., 1]) * (
@@ -187,6 +192,6 @@ def project_tags(
             e[None, None, :, 0],
             e[None, None, :, 1],
         )
-        unoccluded = ~hit.any(axis=2)
+        unoccluded = np.logical_not(hit.any(axis=2))
         visible &= unoccluded
     return uv, visible, unoccluded

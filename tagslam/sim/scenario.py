@@ -176,8 +176,8 @@ def _check_segment(seg: WallSpec | SegmentSpec, key: str) -> None:
 
 
 def _validate(s: Scenario) -> None:
-    """ConfigError naming the key path of the first setting of ``s`` that cannot be used
-    (sections in file order); fills in a missing ``trajectory.path`` or ``handheld``."""
+    """ConfigError naming the key path of the first setting of ``s`` that cannot be used,
+    section by section; fills in a missing ``trajectory.path`` or ``handheld``."""
     _positive(s.frame_rate, "frame_rate")
     if s.max_frames < 1:
         raise ConfigError(f"max_frames: must be at least 1, got {s.max_frames}")

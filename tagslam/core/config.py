@@ -11,6 +11,7 @@ import dataclasses
 import math
 import types
 import typing
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,10 +43,10 @@ class DetectorConfig:
     1-bit border). See ``benchmarks/results/corners.md`` for their corner errors and speed.
 
     ``corner_refinement``: ``edges`` (default) refines the detector's corners by fitting a line
-    to each side of the square (:mod:`tagslam.detection.corners`; with opencv, on top of its sub-pixel
-    corners); ``subpix``, ``contour``, ``apriltag`` and ``none`` are OpenCV's own (``apriltag``
-    shifted onto the pixel-centre grid). With ``apriltag3`` only ``edges`` and ``none`` (its
-    own corners) apply. ``refinement_*`` are OpenCV's.
+    to each side of the square (:mod:`tagslam.detection.corners`; with opencv, on top of its
+    sub-pixel corners); ``subpix``, ``contour``, ``apriltag`` and ``none`` are OpenCV's own
+    (``apriltag`` shifted onto the pixel-centre grid). With ``apriltag3`` only ``edges`` and
+    ``none`` (its own corners) apply. ``refinement_*`` are OpenCV's.
 
     AprilTag 3's own settings (apriltag.h): ``quad_decimate`` finds quads on an image this many
     times smaller (faster; corners are then fitted on the full image if ``refine_edges``),
@@ -73,14 +74,8 @@ class DetectorConfig:
     def check(self, family: str | None = None) -> None:
         """ConfigError unless these settings can be used (for ``family`` if given, else for
         ``self.family`` unless that is ``auto``)."""
-        if self.engine not in DETECTOR_ENGINES:
-            raise ConfigError(
-                f"detector.engine: '{self.engine}' is not one of {', '.join(DETECTOR_ENGINES)}"
-            )
-        if self.corner_refinement not in CORNER_REFINEMENTS:
-            raise ConfigError(
-                f"detector.corner_refinement: '{self.corner_refinement}' is not one of {', '.join(CORNER_REFINEMENTS)}"
-            )
+        _check_choice("detector.engine", self.engine, DETECTOR_ENGINES)
+        _check_choice("detector.corner_refinement", self.corner_refinement, CORNER_REFINEMENTS)
         if self.engine != "apriltag3":
             return
         fam = family if family is not None else self.family
@@ -91,13 +86,15 @@ class DetectorConfig:
             )
         if self.corner_refinement not in APRILTAG3_REFINEMENTS:
             raise ConfigError(
-                f"detector.corner_refinement: '{self.corner_refinement}' is OpenCV's; with detector.engine "
-                f"apriltag3 use {' or '.join(APRILTAG3_REFINEMENTS)} (AprilTag 3's own is detector.refine_edges)"
+                f"detector.corner_refinement: '{self.corner_refinement}' is OpenCV's; with "
+                f"detector.engine apriltag3 use {' or '.join(APRILTAG3_REFINEMENTS)} (AprilTag 3's "
+                "own is detector.refine_edges)"
             )
         if self.marker_border_bits != 1:
             raise ConfigError(
                 f"detector.marker_border_bits: apriltag3 reads tags with a 1-bit border only, got "
-                f"{self.marker_border_bits} (a Kalibr AprilGrid's 2-bit tags): set detector.engine: opencv"
+                f"{self.marker_border_bits} (a Kalibr AprilGrid's 2-bit tags): set "
+                "detector.engine: opencv"
             )
         if not self.quad_decimate >= 1.0:
             raise ConfigError(
@@ -137,12 +134,13 @@ class OdometryConfig:
     """Odometry between-factors, noise as the odometry motion model (Probabilistic Robotics 5.4).
 
     Per step with rotation ``dr`` (rad) and translation ``dt`` (m), as AMCL parametrises it:
-    ``sigma_rot = sqrt(alpha1 dr^2 + alpha2 dt^2)``, ``sigma_trans = sqrt(alpha3 dt^2 + alpha4 dr^2)``,
-    each floored. A planar robot also gets tight sigmas on z, roll and pitch. The defaults are
-    4x the simulator's alphas (2x its random sigmas): wheel odometry also drifts systematically
-    (the simulator's 0.3 deg/m heading bias, real wheels' unequal diameters), which a factor
-    with only the random part's sigma would overweight (corridor seed 3: tag map 1.85 cm with
-    the simulator's alphas, 0.70 cm with these).
+    ``sigma_rot = sqrt(alpha1 dr^2 + alpha2 dt^2)``,
+    ``sigma_trans = sqrt(alpha3 dt^2 + alpha4 dr^2)``, each floored. A planar robot also gets
+    tight sigmas on z, roll and pitch. The defaults are 4x the simulator's alphas (2x its random
+    sigmas): wheel odometry also drifts systematically (the simulator's 0.3 deg/m heading bias,
+    real wheels' unequal diameters), which a factor with only the random part's sigma would
+    overweight (corridor seed 3: tag map 1.85 cm with the simulator's alphas, 0.70 cm with
+    these).
     """
 
     use: bool = True
@@ -273,6 +271,7 @@ class BackendConfig:
 
 
 MAP_UNCERTAINTY = ("prior", "fixed")
+FACTOR_MODELS = ("pose", "corners")
 
 
 @dataclass
@@ -306,31 +305,41 @@ class Config:
     localize: LocalizeConfig = field(default_factory=LocalizeConfig)
 
     def validate(self) -> None:
-        b, o, d = self.backend, self.observation, self.detector
-        if b.name not in BACKENDS:
-            raise ConfigError(f"backend.name: '{b.name}' is not one of {', '.join(BACKENDS)}")
-        if b.robust_kernel not in ROBUST_KERNELS:
+        """ConfigError naming the first key whose value cannot be used, section by section."""
+        self._check_backend_choices()
+        self._check_localize()
+        self._check_gate()
+        _check_choice("backend.factorization", self.backend.factorization, FACTORIZATIONS)
+        self.detector.check()
+        self._check_positive()
+        if len(self.anchor.position) != 3 or len(self.anchor.orientation) != 4:
+            raise ConfigError("anchor: position needs 3 numbers and orientation 4 (qx, qy, qz, qw)")
+        if self.detector.workers < 1:
+            raise ConfigError(f"detector.workers: must be at least 1, got {self.detector.workers}")
+        self._check_tags()
+        self._check_input()
+        if self.anchor.tag_id is not None and self.tags.known:
             raise ConfigError(
-                f"backend.robust_kernel: '{b.robust_kernel}' is not one of {', '.join(ROBUST_KERNELS)}"
+                "anchor.tag_id and tags.known both fix the map frame: use one of them"
             )
-        for key, kernel in (
-            ("odometry_kernel", b.odometry_kernel),
-            ("prior_kernel", b.prior_kernel),
-        ):
-            if kernel not in ROBUST_KERNELS:
-                raise ConfigError(
-                    f"backend.{key}: '{kernel}' is not one of {', '.join(ROBUST_KERNELS)}"
-                )
-        if b.factor_model not in ("pose", "corners"):
-            raise ConfigError(
-                f"backend.factor_model: '{b.factor_model}' is not one of pose, corners"
-            )
-        if self.localize.map_uncertainty not in MAP_UNCERTAINTY:
-            raise ConfigError(
-                f"localize.map_uncertainty: '{self.localize.map_uncertainty}' is not one of {', '.join(MAP_UNCERTAINTY)}"
-            )
-        if not self.localize.lag_s > 0:
-            raise ConfigError(f"localize.lag_s: must be positive, got {self.localize.lag_s}")
+
+    def _check_backend_choices(self) -> None:
+        b = self.backend
+        _check_choice("backend.name", b.name, BACKENDS)
+        _check_choice("backend.robust_kernel", b.robust_kernel, ROBUST_KERNELS)
+        _check_choice("backend.odometry_kernel", b.odometry_kernel, ROBUST_KERNELS)
+        _check_choice("backend.prior_kernel", b.prior_kernel, ROBUST_KERNELS)
+        _check_choice("backend.factor_model", b.factor_model, FACTOR_MODELS)
+
+    def _check_localize(self) -> None:
+        loc = self.localize
+        _check_choice("localize.map_uncertainty", loc.map_uncertainty, MAP_UNCERTAINTY)
+        if not loc.lag_s > 0:
+            raise ConfigError(f"localize.lag_s: must be positive, got {loc.lag_s}")
+
+    def _check_gate(self) -> None:
+        """What the graph admits: the chi-square gate, new tags' sightings, steep views."""
+        b, o = self.backend, self.observation
         if not b.gate_chi2 >= 0:
             raise ConfigError(f"backend.gate_chi2: must be 0 (off) or more, got {b.gate_chi2}")
         if b.new_tag_sightings < 1:
@@ -341,11 +350,10 @@ class Config:
             raise ConfigError(
                 f"observation.min_view_angle_deg: must be in [0, 90), got {o.min_view_angle_deg}"
             )
-        if b.factorization not in FACTORIZATIONS:
-            raise ConfigError(
-                f"backend.factorization: '{b.factorization}' is not one of {', '.join(FACTORIZATIONS)}"
-            )
-        d.check()
+
+    def _check_positive(self) -> None:
+        """Sigmas, kernel widths and refresh intervals: 0 or less would divide by zero."""
+        b, o = self.backend, self.observation
         positive = {
             "observation.pixel_sigma": o.pixel_sigma,
             "observation.min_sigma_rot": o.min_sigma_rot,
@@ -364,10 +372,8 @@ class Config:
         for key, v in positive.items():
             if not v > 0:
                 raise ConfigError(f"{key}: must be positive, got {v}")
-        if len(self.anchor.position) != 3 or len(self.anchor.orientation) != 4:
-            raise ConfigError("anchor: position needs 3 numbers and orientation 4 (qx, qy, qz, qw)")
-        if d.workers < 1:
-            raise ConfigError(f"detector.workers: must be at least 1, got {d.workers}")
+
+    def _check_tags(self) -> None:
         t = self.tags
         if t.size is not None and not t.size > 0:
             raise ConfigError(f"tags.size: must be positive, got {t.size}")
@@ -382,18 +388,11 @@ class Config:
             if k.id in seen:
                 raise ConfigError(f"{where}: tag {k.id} is known twice")
             seen.add(k.id)
-            if len(k.position) != 3 or len(k.orientation) != 4:
-                raise ConfigError(
-                    f"{where} (tag {k.id}): position needs 3 numbers and orientation 4 (qx, qy, qz, qw)"
-                )
-            if abs(float(np.linalg.norm(k.orientation)) - 1.0) > 1e-3:
-                raise ConfigError(f"{where} (tag {k.id}): orientation is not a unit quaternion")
-            if not (k.sigma_rot > 0 and k.sigma_trans > 0):
-                raise ConfigError(
-                    f"{where} (tag {k.id}): sigma_rot and sigma_trans must be positive"
-                )
+            _check_known_tag(k, f"{where} (tag {k.id})")
             if k.id in t.ignore:
                 raise ConfigError(f"{where}: tag {k.id} is both known and in tags.ignore")
+
+    def _check_input(self) -> None:
         i = self.input
         if not i.sync_tolerance_s >= 0:
             raise ConfigError(
@@ -401,23 +400,17 @@ class Config:
             )
         if i.frame_rate is not None and not i.frame_rate > 0:
             raise ConfigError(f"input.frame_rate: must be positive, got {i.frame_rate}")
-
-        if i.corner_order not in CORNER_ORDERS:
-            raise ConfigError(
-                f"input.corner_order: '{i.corner_order}' is not one of {', '.join(CORNER_ORDERS)}"
-            )
-        if self.anchor.tag_id is not None and t.known:
-            raise ConfigError(
-                "anchor.tag_id and tags.known both fix the map frame: use one of them"
-            )
+        _check_choice("input.corner_order", i.corner_order, CORNER_ORDERS)
 
     def known_tag_poses(self) -> dict[int, np.ndarray]:
         """``T_world_tag`` of every known tag, by id."""
 
-        return {
-            int(k.id): T_from_pos_quat(np.array(k.position), np.array(k.orientation))  # type: ignore[arg-type]
-            for k in self.tags.known
-        }
+        poses: dict[int, np.ndarray] = {}
+        for i, k in enumerate(self.tags.known):
+            if k.id is None or k.position is None:  # validate() refuses these
+                raise ConfigError(f"tags.known[{i}]: needs an 'id' and a 'position' [x, y, z]")
+            poses[int(k.id)] = T_from_pos_quat(np.array(k.position), np.array(k.orientation))
+        return poses
 
     @property
     def map_frame(self) -> str:
@@ -428,6 +421,22 @@ class Config:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+
+def _check_choice(key: str, value: str, choices: Collection[str]) -> None:
+    """ConfigError unless ``value`` is one of ``choices`` (the message lists them)."""
+    if value not in choices:
+        raise ConfigError(f"{key}: '{value}' is not one of {', '.join(choices)}")
+
+
+def _check_known_tag(k: KnownTag, where: str) -> None:
+    """The pose prior of one known tag: its shapes, a unit quaternion, positive sigmas."""
+    if k.position is None or len(k.position) != 3 or len(k.orientation) != 4:
+        raise ConfigError(f"{where}: position needs 3 numbers and orientation 4 (qx, qy, qz, qw)")
+    if abs(float(np.linalg.norm(k.orientation)) - 1.0) > 1e-3:
+        raise ConfigError(f"{where}: orientation is not a unit quaternion")
+    if not (k.sigma_rot > 0 and k.sigma_trans > 0):
+        raise ConfigError(f"{where}: sigma_rot and sigma_trans must be positive")
 
 
 def _coerce(value: Any, tp: Any, path: str) -> Any:
@@ -527,12 +536,16 @@ def resolve_config_path(name_or_path: str | Path) -> Path:
     if candidate.is_file():
         return candidate
     raise ConfigError(
-        f"config '{name_or_path}': neither a file nor a preset (presets: {', '.join(preset_names()) or 'none'})"
+        f"config '{name_or_path}': neither a file nor a preset "
+        f"(presets: {', '.join(preset_names()) or 'none'})"
     )
 
 
 def parse_override(item: str) -> tuple[list[str], Any]:
-    """``backend.robust_kernel=cauchy`` -> (['backend', 'robust_kernel'], 'cauchy'); value as YAML."""
+    """``backend.robust_kernel=cauchy`` -> (['backend', 'robust_kernel'], 'cauchy').
+
+    The value is read as YAML (a number stays a number); text that is not YAML stays text.
+    """
     if "=" not in item:
         raise ConfigError(
             f"--set {item}: expected key=value (for example backend.robust_kernel=cauchy)"
@@ -573,6 +586,8 @@ def load_config(
         path = resolve_config_path(name_or_path)
         try:
             loaded = yaml.safe_load(path.read_text(encoding="utf-8"))
+        except UnicodeDecodeError:
+            raise ConfigError(f"{path}: not UTF-8 text") from None
         except yaml.YAMLError as exc:
             raise ConfigError(f"{path}: malformed YAML ({str(exc).splitlines()[0]})") from None
         if loaded is not None and not isinstance(loaded, dict):

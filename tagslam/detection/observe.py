@@ -28,8 +28,9 @@ Per detection (vectorised over all detections of a sequence where it matters):
    measured pose ([rot; trans], in the tag's own frame), so this is directly the space the
    backend needs: a covariance computed with a left (camera-frame) perturbation
    ``Exp(xi_l) T_cam_tag`` would have to be carried over by the adjoint,
-   ``Sigma_r = Ad_{T^-1} Sigma_l Ad_{T^-1}^T`` (:func:`tagslam.core.geometry.covariance_left_to_right`),
-   which gives the same matrix (see :func:`pnp_covariance` and its test). A floor
+   ``Sigma_r = Ad_{T^-1} Sigma_l Ad_{T^-1}^T``
+   (:func:`tagslam.core.geometry.covariance_left_to_right`), which gives the same matrix (see
+   :func:`pnp_covariance` and its test). A floor
    ``diag(min_sigma_rot^2 I3, min_sigma_trans^2 I3)`` is added so that a very close tag cannot
    claim impossible precision. Far tags get a larger covariance from the Jacobian itself, steep
    ones a larger one along their foreshortened direction; a steep tag's *rotation* is better
@@ -197,9 +198,7 @@ class _Solved:
     error_px: np.ndarray  # (N,)
     error_alt_px: np.ndarray  # (N,), inf where there is no alternative
     covariance: np.ndarray  # (N,6,6)
-    covariance_alt: np.ndarray | None = (
-        None  # (N,6,6), NaN where the alternative is not a real pose
-    )
+    covariance_alt: np.ndarray  # (N,6,6), NaN where the alternative is not a real pose
 
 
 def _rms(uv: np.ndarray, corners: np.ndarray) -> np.ndarray:
@@ -255,6 +254,8 @@ def _gauss_newton(
 def _solve_batch(
     corners_px: np.ndarray, sizes: np.ndarray, camera: CameraModel, cfg: ObservationConfig
 ) -> _Solved:
+    """Steps 1-4 of the module notes for N detections: corners (N,4,2) distorted px, sizes (N,)
+    m. Rejected detections keep NaN poses and their reason; the rest have ``reason == ""``."""
     N = len(corners_px)
     corners_px = np.asarray(corners_px, dtype=np.float64).reshape(N, 4, 2)
     sizes = np.asarray(sizes, dtype=np.float64).reshape(N)
@@ -271,32 +272,64 @@ def _solve_batch(
     reason[_shoelace_area(corners_px) < cfg.min_tag_area_px] = REJECT_SMALL_AREA
 
     live = np.flatnonzero(reason == "")
-    undistorted = camera.undistort_pixels(corners_px[live].reshape(-1, 2)).reshape(-1, 4, 2)
+    rvecs, tvecs = _ippe_solutions(corners_px[live], sizes[live], camera)
+    solved = np.isfinite(rvecs[:, 0]).all(axis=1) & np.isfinite(tvecs[:, 0]).all(axis=1)
+    reason[live[~solved]] = REJECT_PNP_FAILED
+    live, rvecs, tvecs = live[solved], rvecs[solved], tvecs[solved]
+    if len(live) == 0:
+        return out
+    c = corners_px[live]
+    pts = _UNIT_CORNERS[None] * sizes[live, None, None]  # (M,4,3)
+
+    R, t, err, has_alt = _ranked_solutions(camera, rvecs, tvecs, pts, c)
+    Rb, tb = _refine_both(camera, R, t, err, pts, c)
+    why = _rejections(Rb, tb, err, pts, cfg)
+    cov, cov_alt = _covariances(camera, Rb, tb, R[:, 1], t[:, 1], err, has_alt, pts, why, cfg)
+    reason[live] = why
+
+    T = np.tile(np.eye(4), (len(live), 1, 1))
+    T[:, :3, :3], T[:, :3, 3] = Rb, tb
+    T_alt = np.tile(np.eye(4), (len(live), 1, 1))
+    T_alt[:, :3, :3], T_alt[:, :3, 3] = R[:, 1], t[:, 1]
+    T_alt[~has_alt] = np.nan
+    out.T_cam_tag[live], out.T_cam_tag_alt[live] = T, T_alt
+    out.error_px[live], out.error_alt_px[live] = err[:, 0], np.where(has_alt, err[:, 1], np.inf)
+    out.covariance[live] = cov
+    out.covariance_alt[live] = cov_alt
+    return out
+
+
+def _ippe_solutions(
+    corners_px: np.ndarray, sizes: np.ndarray, camera: CameraModel
+) -> tuple[np.ndarray, np.ndarray]:
+    """IPPE's solutions for L detections (corners (L,4,2) distorted px, sizes (L,) m): rvecs
+    and tvecs (L,2,3) of ``T_cam_tag``, NaN where OpenCV gave fewer than two (or failed)."""
+    undistorted = camera.undistort_pixels(corners_px.reshape(-1, 2)).reshape(-1, 4, 2)
     K = camera.K
-    rvecs = np.full((len(live), 2, 3), np.nan)
-    tvecs = np.full((len(live), 2, 3), np.nan)
-    for j, i in enumerate(live):
+    rvecs = np.full((len(corners_px), 2, 3), np.nan)
+    tvecs = np.full((len(corners_px), 2, 3), np.nan)
+    for j in range(len(corners_px)):
         try:
             n, rs, ts, _ = cv2.solvePnPGeneric(
-                _UNIT_CORNERS * sizes[i], undistorted[j], K, None, flags=cv2.SOLVEPNP_IPPE_SQUARE
+                _UNIT_CORNERS * sizes[j], undistorted[j], K, None, flags=cv2.SOLVEPNP_IPPE_SQUARE
             )
         except cv2.error:
             n = 0
         for k in range(min(n, 2)):
             rvecs[j, k] = np.asarray(rs[k]).reshape(3)
             tvecs[j, k] = np.asarray(ts[k]).reshape(3)
-    solved = np.isfinite(rvecs[:, 0]).all(axis=1) & np.isfinite(tvecs[:, 0]).all(axis=1)
-    reason[live[~solved]] = REJECT_PNP_FAILED
-    live, rvecs, tvecs = live[solved], rvecs[solved], tvecs[solved]
-    M = len(live)
-    if M == 0:
-        return out
-    c = corners_px[live]
-    pts = _UNIT_CORNERS[None] * sizes[live, None, None]  # (M,4,3)
+    return rvecs, tvecs
 
-    # Score both IPPE solutions in the detected (distorted) pixels; the better one comes first.
+
+def _ranked_solutions(
+    camera: CameraModel, rvecs: np.ndarray, tvecs: np.ndarray, pts: np.ndarray, c: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Both IPPE solutions of M detections scored in the detected (distorted) pixels ``c``
+    (M,4,2) and ordered better first: R (M,2,3,3), t (M,2,3), RMS errors (M,2) px (inf: behind
+    the camera or no alternative), and which detections have an alternative (M,)."""
     has_alt = np.isfinite(rvecs[:, 1]).all(axis=1) & np.isfinite(tvecs[:, 1]).all(axis=1)
     rvecs[~has_alt, 1], tvecs[~has_alt, 1] = rvecs[~has_alt, 0], tvecs[~has_alt, 0]
+    M = len(rvecs)
     R = _so3_exp_batch(rvecs)  # (M,2,3,3)
     t = tvecs
     with np.errstate(all="ignore"):  # a solution behind the camera projects to NaN: scored inf
@@ -309,22 +342,44 @@ def _solve_batch(
     swap = (err[:, 1] < err[:, 0]).astype(int)
     order = np.stack([swap, 1 - swap], axis=1)
     rows = np.arange(M)[:, None]
-    R, t, err = R[rows, order], t[rows, order], err[rows, order]
+    return R[rows, order], t[rows, order], err[rows, order], has_alt
 
-    # Both solutions are refined: the alternative is the measurement whenever a backend resolves
-    # an ambiguity in its favour, so it must be the least-squares pose of its basin too.
+
+def _refine_both(
+    camera: CameraModel,
+    R: np.ndarray,
+    t: np.ndarray,
+    err: np.ndarray,
+    pts: np.ndarray,
+    c: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Newton on both ranked solutions; the best's refined (R (M,3,3), t (M,3)) returned.
+
+    Both are refined: the alternative is the measurement whenever a backend resolves an
+    ambiguity in its favour, so it must be the least-squares pose of its basin too. Should the
+    refined alternative fit better, the two change places. ``err`` (M,2) and the alternative
+    ``R[:, 1]``, ``t[:, 1]`` are updated in place (``R[:, 0]`` keeps the unrefined best).
+    """
     Rb, tb, err[:, 0] = _gauss_newton(
         camera, R[:, 0].copy(), t[:, 0].copy(), err[:, 0].copy(), pts, c
     )
     R_alt, t_alt, err[:, 1] = _gauss_newton(
         camera, R[:, 1].copy(), t[:, 1].copy(), err[:, 1].copy(), pts, c
     )
-    swap = err[:, 1] < err[:, 0]  # refined, the other one fits better: it is the best
+    swap = err[:, 1] < err[:, 0]
     Rb[swap], R_alt[swap] = R_alt[swap].copy(), Rb[swap].copy()
     tb[swap], t_alt[swap] = t_alt[swap].copy(), tb[swap].copy()
     err[swap] = err[swap][:, ::-1]
     R[:, 1], t[:, 1] = R_alt, t_alt
+    return Rb, tb
 
+
+def _rejections(
+    Rb: np.ndarray, tb: np.ndarray, err: np.ndarray, pts: np.ndarray, cfg: ObservationConfig
+) -> np.ndarray:
+    """Why each of M best poses (``T_cam_tag`` as R (M,3,3), t (M,3)) is refused, "" if it is
+    not: a corner behind the camera, the tag facing away, too steep a view, too large an error."""
+    M = len(Rb)
     z = np.einsum("mj,mpj->mp", Rb[:, 2], pts) + tb[:, 2:3]
     why = np.full(M, "", dtype=object)
     why[~(z > 1e-9).all(axis=1)] = REJECT_BEHIND_CAMERA
@@ -341,40 +396,48 @@ def _solve_batch(
         steep = sin_view < np.sin(np.radians(cfg.min_view_angle_deg))
         why[(why == "") & steep] = REJECT_STEEP_VIEW
     why[(why == "") & ~(err[:, 0] <= cfg.max_reprojection_error_px)] = REJECT_REPROJECTION
+    return why
 
+
+def _covariances(
+    camera: CameraModel,
+    Rb: np.ndarray,
+    tb: np.ndarray,
+    R_alt: np.ndarray,
+    t_alt: np.ndarray,
+    err: np.ndarray,
+    has_alt: np.ndarray,
+    pts: np.ndarray,
+    why: np.ndarray,
+    cfg: ObservationConfig,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The right-tangent covariances (M,6,6) of the accepted best poses and of their
+    alternatives where those are real poses (NaN elsewhere); a degenerate best pose is marked
+    in ``why`` (in place)."""
+    M = len(Rb)
     ok = np.flatnonzero(why == "")
     cov = np.full((M, 6, 6), np.nan)
     cov_alt = np.full((M, 6, 6), np.nan)
-    if len(ok):
-        C, well = _pose_covariance(camera, Rb[ok], tb[ok], pts[ok], cfg)
-        cov[ok[well]] = C
-        why[ok[~well]] = REJECT_DEGENERATE
-        # The other solution's, where it is a real pose (in front, facing the camera, fitting
-        # within max_reprojection_error_px): a backend may take it instead (the gate).
-        z_alt = np.einsum("mj,mpj->mp", R[:, 1, 2], pts) + t[:, 1, 2:3]
-        real = (
-            has_alt
-            & (z_alt > 1e-9).all(axis=1)
-            & (np.einsum("mi,mi->m", R[:, 1, :, 2], t[:, 1]) < 0.0)
-            & (err[:, 1] <= cfg.max_reprojection_error_px)
-            & (why == "")
-        )
-        alt = np.flatnonzero(real)
-        if len(alt):
-            C, well = _pose_covariance(camera, R[alt, 1], t[alt, 1], pts[alt], cfg)
-            cov_alt[alt[well]] = C
-    reason[live] = why
-
-    T = np.tile(np.eye(4), (M, 1, 1))
-    T[:, :3, :3], T[:, :3, 3] = Rb, tb
-    T_alt = np.tile(np.eye(4), (M, 1, 1))
-    T_alt[:, :3, :3], T_alt[:, :3, 3] = R[:, 1], t[:, 1]
-    T_alt[~has_alt] = np.nan
-    out.T_cam_tag[live], out.T_cam_tag_alt[live] = T, T_alt
-    out.error_px[live], out.error_alt_px[live] = err[:, 0], np.where(has_alt, err[:, 1], np.inf)
-    out.covariance[live] = cov
-    out.covariance_alt[live] = cov_alt  # type: ignore[index]
-    return out
+    if not len(ok):
+        return cov, cov_alt
+    C, well = _pose_covariance(camera, Rb[ok], tb[ok], pts[ok], cfg)
+    cov[ok[well]] = C
+    why[ok[~well]] = REJECT_DEGENERATE
+    # The other solution's, where it is a real pose (in front, facing the camera, fitting
+    # within max_reprojection_error_px): a backend may take it instead (the gate).
+    z_alt = np.einsum("mj,mpj->mp", R_alt[:, 2], pts) + t_alt[:, 2:3]
+    real = (
+        has_alt
+        & (z_alt > 1e-9).all(axis=1)
+        & (np.einsum("mi,mi->m", R_alt[:, :, 2], t_alt) < 0.0)
+        & (err[:, 1] <= cfg.max_reprojection_error_px)
+        & (why == "")
+    )
+    alt = np.flatnonzero(real)
+    if len(alt):
+        C, well = _pose_covariance(camera, R_alt[alt], t_alt[alt], pts[alt], cfg)
+        cov_alt[alt[well]] = C
+    return cov, cov_alt
 
 
 def _pose_covariance(
@@ -415,7 +478,7 @@ def _build_observation(
         tag_size=float(tag_size),
         corners_px=det.corners_px,
         covariance_alt=s.covariance_alt[i]
-        if has_alt and s.covariance_alt is not None and np.isfinite(s.covariance_alt[i]).all()
+        if has_alt and np.isfinite(s.covariance_alt[i]).all()
         else None,
     )
 
@@ -433,8 +496,8 @@ def _check_size(tag_id: int, tag_size: float) -> float:
     s = float(tag_size)
     if not np.isfinite(s) or s <= 0:
         raise ObservationError(
-            f"tag {tag_id}: size is {s:g} m (zero or unknown); give it one: --tag-size, or tags.size "
-            f"or tags.sizes: {{{tag_id}: <edge in m>}} in the config or the sequence.yaml"
+            f"tag {tag_id}: size is {s:g} m (zero or unknown); give it one: --tag-size, or "
+            f"tags.size or tags.sizes: {{{tag_id}: <edge in m>}} in the config or the sequence.yaml"
         )
     return s
 
@@ -471,7 +534,8 @@ class ObservationResult:
 def make_observations(
     detections: dict[int, list[Detection]], seq: Sequence, cfg: ObservationConfig
 ) -> ObservationResult:
-    """Observe every detection with its camera (``Detection.camera``) and the tag sizes of ``seq.tags``.
+    """Observe every detection with its camera (``Detection.camera``) and the tag sizes of
+    ``seq.tags``.
 
     A tag whose size is zero or unknown is an :class:`ObservationError` naming it (raised before
     any work). Rejected detections are counted by reason in ``rejected``.

@@ -306,53 +306,14 @@ def _read_camchain(path: Path, data: dict) -> dict[str, CameraCalibration]:
             unknown.setdefault(str(k), []).append("top level")
 
     out: dict[str, CameraCalibration] = {}
-    T_robot_prev: np.ndarray | None = None
-    index_prev: int | None = None
-    imu_robot = False
-    no_extrinsics: list[str] = []
+    chain = _Chain(first=cams[0][0])
     for index, name in cams:
         d = data[name]
         if not isinstance(d, dict):
             raise CalibrationError(f"{path}: {name} must be a mapping of camera keys")
-        model = str(d.get("camera_model", "pinhole"))
-        if model != "pinhole":
-            raise CalibrationError(
-                f"{path}: {name}.camera_model '{model}' is not supported (pinhole only)"
-            )
-        intrinsics = _numbers(path, _require(path, d, "intrinsics", name), f"{name}.intrinsics", 4)
-        w, h = _numbers(path, _require(path, d, "resolution", name), f"{name}.resolution", 2)
-        dist_model = str(_require(path, d, "distortion_model", name))
-        coeffs = _numbers(path, d.get("distortion_coeffs", []), f"{name}.distortion_coeffs", None)
-        if dist_model.strip().lower() == "none":
-            if any(c != 0.0 for c in coeffs):
-                raise CalibrationError(
-                    f"{path}: {name}.distortion_model is 'none' but distortion_coeffs are {coeffs}"
-                )
-            dist_model, coeffs = RADTAN, []
-        elif "distortion_coeffs" not in d:
-            raise CalibrationError(f"{path}: {name}.distortion_coeffs is missing")
-
-        # Extrinsics (module notes).
-        if "T_cn_cnm1" in d and index > 0:
-            if T_robot_prev is None or index_prev != index - 1:
-                raise CalibrationError(
-                    f"{path}: {name}.T_cn_cnm1 chains from cam{index - 1}, "
-                    "which the file does not have"
-                )
-            T_cn_cnm1 = _transform(path, d["T_cn_cnm1"], f"{name}.T_cn_cnm1")
-            T_robot_cam = T_robot_prev @ inv_T(T_cn_cnm1)
-        elif "T_cam_imu" in d and (index == cams[0][0] or imu_robot):
-            T_robot_cam = inv_T(_transform(path, d["T_cam_imu"], f"{name}.T_cam_imu"))
-            imu_robot = imu_robot or index == cams[0][0]
-        else:
-            T_robot_cam = np.eye(4)
-            if index != cams[0][0]:
-                no_extrinsics.append(name)
-        T_robot_cam[:3, :3] = orthonormalize(T_robot_cam[:3, :3])
-
-        camera = make_camera(
-            path, name, int(w), int(h), intrinsics, coeffs, dist_model, T_robot_cam
-        )
+        intrinsics, w, h, dist_model, coeffs = _camchain_intrinsics(path, name, d)
+        T_robot_cam = chain.T_robot_cam(path, name, index, d)
+        camera = make_camera(path, name, w, h, intrinsics, coeffs, dist_model, T_robot_cam)
         extra = {k: v for k, v in d.items() if k not in _CAMCHAIN_USED}
         for k in extra:
             if k not in _CAMCHAIN_KNOWN_UNUSED:
@@ -364,24 +325,84 @@ def _read_camchain(path: Path, data: dict) -> dict[str, CameraCalibration]:
             rig_body=_optional_str(d.get("rig_body")),
             extra=extra,
         )
-        T_robot_prev, index_prev = T_robot_cam, index
 
-    if no_extrinsics:
+    if chain.no_extrinsics:
         if tagslam:
             log.info(
                 "%s: no extrinsics for %s in the file: T_robot_cam = identity "
                 "(TagSLAM keeps them in camera_poses.yaml)",
                 path,
-                ", ".join(no_extrinsics),
+                ", ".join(chain.no_extrinsics),
             )
         else:
             log.warning(
                 "%s: %s have no T_cn_cnm1 (nor T_cam_imu): T_robot_cam = identity",
                 path,
-                ", ".join(no_extrinsics),
+                ", ".join(chain.no_extrinsics),
             )
     _warn_unknown(path, "TagSLAM cameras.yaml" if tagslam else "Kalibr camchain", unknown)
     return out
+
+
+def _camchain_intrinsics(
+    path: Path, name: str, d: dict
+) -> tuple[list[float], int, int, str, list[float]]:
+    """One Kalibr camera's (intrinsics [fu, fv, pu, pv] px, width, height, distortion model,
+    coefficients); ``distortion_model: none`` is radtan without coefficients."""
+    model = str(d.get("camera_model", "pinhole"))
+    if model != "pinhole":
+        raise CalibrationError(
+            f"{path}: {name}.camera_model '{model}' is not supported (pinhole only)"
+        )
+    intrinsics = _numbers(path, _require(path, d, "intrinsics", name), f"{name}.intrinsics", 4)
+    w, h = _numbers(path, _require(path, d, "resolution", name), f"{name}.resolution", 2)
+    dist_model = str(_require(path, d, "distortion_model", name))
+    coeffs = _numbers(path, d.get("distortion_coeffs", []), f"{name}.distortion_coeffs", None)
+    if dist_model.strip().lower() == "none":
+        if any(c != 0.0 for c in coeffs):
+            raise CalibrationError(
+                f"{path}: {name}.distortion_model is 'none' but distortion_coeffs are {coeffs}"
+            )
+        dist_model, coeffs = RADTAN, []
+    elif "distortion_coeffs" not in d:
+        raise CalibrationError(f"{path}: {name}.distortion_coeffs is missing")
+    return intrinsics, int(w), int(h), dist_model, coeffs
+
+
+@dataclass
+class _Chain:
+    """A Kalibr file's extrinsics, camera by camera in index order (see the module notes).
+
+    ``first`` is the lowest camera index (the robot frame, or the IMU's when it has
+    ``T_cam_imu``); ``no_extrinsics`` collects the other cameras that had none.
+    """
+
+    first: int
+    T_robot_prev: np.ndarray | None = None
+    index_prev: int | None = None
+    imu_robot: bool = False
+    no_extrinsics: list[str] = field(default_factory=list)
+
+    def T_robot_cam(self, path: Path, name: str, index: int, d: dict) -> np.ndarray:
+        """``T_robot_cam`` (4x4, rotation orthonormalised) of camera ``index`` called ``name``."""
+        if "T_cn_cnm1" in d and index > 0:
+            if self.T_robot_prev is None or self.index_prev != index - 1:
+                raise CalibrationError(
+                    f"{path}: {name}.T_cn_cnm1 chains from cam{index - 1}, "
+                    "which the file does not have"
+                )
+            T_cn_cnm1 = _transform(path, d["T_cn_cnm1"], f"{name}.T_cn_cnm1")
+            T_robot_cam = self.T_robot_prev @ inv_T(T_cn_cnm1)
+        elif "T_cam_imu" in d and (index == self.first or self.imu_robot):
+            T_robot_cam = inv_T(_transform(path, d["T_cam_imu"], f"{name}.T_cam_imu"))
+            self.imu_robot = self.imu_robot or index == self.first
+        else:
+            T_robot_cam = np.eye(4)
+            if index != self.first:
+                self.no_extrinsics.append(name)
+        T_robot_cam[:3, :3] = orthonormalize(T_robot_cam[:3, :3])
+        self.T_robot_prev, self.index_prev = T_robot_cam, index
+        return T_robot_cam
 
 
 def _read_camera_info(path: Path, data: dict) -> dict[str, CameraCalibration]:
@@ -414,7 +435,6 @@ def _read_camera_info(path: Path, data: dict) -> dict[str, CameraCalibration]:
 
 
 def _read_opencv(path: Path) -> dict[str, CameraCalibration]:
-
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     except cv2.error as e:
@@ -423,68 +443,22 @@ def _read_opencv(path: Path) -> dict[str, CameraCalibration]:
     if not fs.isOpened():
         raise CalibrationError(f"{path}: OpenCV cannot open this FileStorage")
     try:
-        root = fs.root()
-        keys = list(root.keys())
-
-        def node(*names: str) -> tuple[str | None, Any]:
-            for n in names:
-                nd = fs.getNode(n)
-                if not nd.empty() and not nd.isNone():
-                    return n, nd
-            return None, None
-
-        k_name, k_node = node(*_OPENCV_K)
+        keys = list(fs.root().keys())
+        k_name, k_node = _fs_node(fs, *_OPENCV_K)
         if k_node is None:
             raise CalibrationError(f"{path}: camera_matrix (or K) is missing")
         K = _fs_matrix(path, k_node, k_name or "camera_matrix")
         if K.size != 9:
             raise CalibrationError(f"{path}: {k_name} must be 3x3, got {K.size} values")
         K = K.reshape(3, 3)
-        d_name, d_node = node(*_OPENCV_D)
+        d_name, d_node = _fs_node(fs, *_OPENCV_D)
         coeffs: list[float] = []
         if d_node is not None:
             coeffs = [float(c) for c in _fs_matrix(path, d_node, d_name or "D").ravel()]
-
-        _, iw = node("image_width")
-        _, ih = node("image_height")
-        _, isize = node("image_size")
-        if iw is not None and ih is not None:
-            w, h = iw.real(), ih.real()
-        elif isize is not None:
-            size = _fs_matrix(path, isize, "image_size").ravel()
-            if size.size != 2:
-                raise CalibrationError(
-                    f"{path}: image_size must be [width, height], got {size.tolist()}"
-                )
-            w, h = float(size[0]), float(size[1])
-        else:
-            raise CalibrationError(
-                f"{path}: the image size is missing (image_width and image_height, or image_size): "
-                "it is needed to check the calibration against the images"
-            )
-
-        _, m_node = node("distortion_model")
-        _, f_node = node("fisheye")
-        if m_node is not None:
-            model_name = m_node.string() if m_node.isString() else str(m_node.real())
-            if model_name.strip().lower() == "rational_polynomial":
-                raise CalibrationError(
-                    f"{path}: distortion_model 'rational_polynomial' is not supported "
-                    "(radtan or equidistant)"
-                )
-            model = canonical_distortion_model(model_name, str(path))
-        elif f_node is not None:
-            model = EQUIDISTANT if f_node.real() != 0 else RADTAN
-        else:
-            model = RADTAN
-            if len(coeffs) == 4:
-                log.warning(
-                    "%s: 4 distortion coefficients and no distortion_model: read as radtan "
-                    "[k1, k2, p1, p2]; add 'fisheye: 1' if they are cv2.fisheye's [k1, k2, k3, k4]",
-                    path,
-                )
+        w, h = _opencv_image_size(path, fs)
+        model = _opencv_distortion_model(path, fs, len(coeffs))
         coeffs = _trim_coefficients(path, coeffs, model, d_name or "distortion_coefficients")
-        _, n_node = node("camera_name")
+        _, n_node = _fs_node(fs, "camera_name")
         name = (n_node.string() if n_node is not None and n_node.isString() else "") or "cam0"
         intrinsics = _K_intrinsics(path, K, k_name or "K")
         camera = make_camera(path, name, int(w), int(h), intrinsics, coeffs, model, np.eye(4))
@@ -494,6 +468,59 @@ def _read_opencv(path: Path) -> dict[str, CameraCalibration]:
     unknown = {k: [name] for k in extra if k not in _OPENCV_KNOWN_UNUSED}
     _warn_unknown(path, "OpenCV FileStorage", unknown)
     return {name: CameraCalibration(camera=camera, extra=extra)}
+
+
+def _fs_node(fs: cv2.FileStorage, *names: str) -> tuple[str | None, Any]:
+    """The first of ``names`` that the FileStorage has with a value, and its node."""
+    for n in names:
+        nd = fs.getNode(n)
+        if not nd.empty() and not nd.isNone():
+            return n, nd
+    return None, None
+
+
+def _opencv_image_size(path: Path, fs: cv2.FileStorage) -> tuple[float, float]:
+    """(width, height) px from image_width and image_height, or image_size."""
+    _, iw = _fs_node(fs, "image_width")
+    _, ih = _fs_node(fs, "image_height")
+    _, isize = _fs_node(fs, "image_size")
+    if iw is not None and ih is not None:
+        return iw.real(), ih.real()
+    if isize is not None:
+        size = _fs_matrix(path, isize, "image_size").ravel()
+        if size.size != 2:
+            raise CalibrationError(
+                f"{path}: image_size must be [width, height], got {size.tolist()}"
+            )
+        return float(size[0]), float(size[1])
+    raise CalibrationError(
+        f"{path}: the image size is missing (image_width and image_height, or image_size): "
+        "it is needed to check the calibration against the images"
+    )
+
+
+def _opencv_distortion_model(path: Path, fs: cv2.FileStorage, n_coeffs: int) -> str:
+    """radtan or equidistant: ``distortion_model``, else ``fisheye`` (cv2.fisheye), else
+    radtan (with a warning when its 4 coefficients could be cv2.fisheye's)."""
+    _, m_node = _fs_node(fs, "distortion_model")
+    _, f_node = _fs_node(fs, "fisheye")
+    if m_node is not None:
+        model_name = m_node.string() if m_node.isString() else str(m_node.real())
+        if model_name.strip().lower() == "rational_polynomial":
+            raise CalibrationError(
+                f"{path}: distortion_model 'rational_polynomial' is not supported "
+                "(radtan or equidistant)"
+            )
+        return canonical_distortion_model(model_name, str(path))
+    if f_node is not None:
+        return EQUIDISTANT if f_node.real() != 0 else RADTAN
+    if n_coeffs == 4:
+        log.warning(
+            "%s: 4 distortion coefficients and no distortion_model: read as radtan "
+            "[k1, k2, p1, p2]; add 'fisheye: 1' if they are cv2.fisheye's [k1, k2, k3, k4]",
+            path,
+        )
+    return RADTAN
 
 
 # --- helpers ------------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""TagSLAM setups, read as they are: ``tagslam.yaml``, ``cameras.yaml``, ``camera_poses.yaml`` and a bag.
+"""TagSLAM setups as they are: ``tagslam.yaml``, ``cameras.yaml``, ``camera_poses.yaml``, a bag.
 
 A TagSLAM setup folder (Pfrommer's ROS TagSLAM) holds:
 
@@ -35,7 +35,11 @@ from tagslam.core.camera import CameraModel
 from tagslam.core.errors import CalibrationError, SequenceError
 from tagslam.core.geometry import T_to_pos_quat, make_T
 from tagslam.io.bags import inspect_bag, read_odometry, read_transforms
-from tagslam.io.calibration import read_calibration_details, read_camera_poses
+from tagslam.io.calibration import (
+    CameraCalibration,
+    read_calibration_details,
+    read_camera_poses,
+)
 from tagslam.io.formats import read_yaml
 
 log = logging.getLogger(__name__)
@@ -113,15 +117,7 @@ def read_tagslam_setup(root: Path) -> TagslamSetup:
     """Read a TagSLAM setup folder (see the module docstring); errors name the file."""
 
     root = Path(root)
-    for name in SETUP_FILES:
-        if not (root / name).is_file():
-            raise SequenceError(f"{root}: a TagSLAM setup needs {name}, which is missing")
-    bags = sorted(p for p in root.glob("*.bag") if p.name != "reference.bag")
-    if len(bags) != 1:
-        found = ", ".join(p.name for p in bags) or "none"
-        raise SequenceError(
-            f"{root}: expected one detection bag (*.bag besides reference.bag), found {found}"
-        )
+    bag = _detection_bag(root)
     ts_path = root / "tagslam.yaml"
     doc = read_yaml(ts_path)
     if not isinstance(doc, dict):
@@ -132,7 +128,6 @@ def read_tagslam_setup(root: Path) -> TagslamSetup:
     unused += [
         k for k in doc if k not in ("tagslam_parameters", "body_defaults", "default_body", "bodies")
     ]
-    defaults = doc.get("body_defaults") or {}
 
     calib = read_calibration_details(root / "cameras.yaml")
     poses = read_camera_poses(root / "camera_poses.yaml")
@@ -140,32 +135,83 @@ def read_tagslam_setup(root: Path) -> TagslamSetup:
     rig_names = {c.rig_body for c in calib.values() if c.rig_body}
     if len(rig_names) > 1:
         raise SequenceError(
-            f"{root / 'cameras.yaml'}: cameras on several bodies ({', '.join(sorted(rig_names))}); one rig is supported"
+            f"{root / 'cameras.yaml'}: cameras on several bodies "
+            f"({', '.join(sorted(rig_names))}); one rig is supported"
         )
-    rig = next(iter(rig_names), None)
+    found = _read_bodies(bodies, doc, ts_path, next(iter(rig_names), None))
+    unused += found.unused
+    cameras, topics = _setup_cameras(root, calib, poses)
+    if unused:
+        log.warning("%s: TagSLAM settings tagslam does not use: %s", ts_path, ", ".join(unused))
 
-    known: list[dict[str, Any]] = []
-    sizes: dict[int, float] = {}
-    ignore: list[int] = []
-    default_size: float | None = None
-    odometry_topic = None
-    T_robot_odombody = np.eye(4)
+    config: dict[str, Any] = {
+        "tags": {"known": found.known, "sizes": found.sizes, "ignore": sorted(set(found.ignore))}
+    }
+    if found.default_size is not None:
+        config["tags"]["size"] = found.default_size
+    if "pixel_noise" in params:
+        config["observation"] = {"pixel_sigma": float(params["pixel_noise"])}
+    return TagslamSetup(
+        root=root,
+        bag=bag,
+        cameras=tuple(cameras),
+        tag_topics=topics,
+        config=config,
+        odometry_topic=found.odometry_topic,
+        T_robot_odombody=found.T_robot_odombody,
+        approximate_sync=bool(params.get("use_approximate_sync", False)),
+        unused=unused,
+    )
+
+
+def _detection_bag(root: Path) -> Path:
+    """The setup's one bag of detections, once the setup files are known to be there."""
+    for name in SETUP_FILES:
+        if not (root / name).is_file():
+            raise SequenceError(f"{root}: a TagSLAM setup needs {name}, which is missing")
+    bags = sorted(p for p in root.glob("*.bag") if p.name != "reference.bag")
+    if len(bags) != 1:
+        found = ", ".join(p.name for p in bags) or "none"
+        raise SequenceError(
+            f"{root}: expected one detection bag (*.bag besides reference.bag), found {found}"
+        )
+    return bags[0]
+
+
+@dataclass
+class _Bodies:
+    """What tagslam takes from tagslam.yaml's bodies (see the module docstring)."""
+
+    known: list[dict[str, Any]] = field(default_factory=list)  # tags.known entries
+    sizes: dict[int, float] = field(default_factory=dict)  # m, per tag id
+    ignore: list[int] = field(default_factory=list)
+    default_size: float | None = None  # m
+    odometry_topic: str | None = None
+    T_robot_odombody: np.ndarray = field(default_factory=lambda: np.eye(4))
+    unused: list[str] = field(default_factory=list)  # keys tagslam does not use
+
+
+def _read_bodies(bodies: dict[str, dict], doc: dict, ts_path: Path, rig: str | None) -> _Bodies:
+    """Static bodies give tag sizes and known tags; the moving ``rig`` body gives odometry."""
+    out = _Bodies()
+    defaults = doc.get("body_defaults") or {}
     for bname, body in bodies.items():
-        unused += [f"bodies.{bname}.{k}" for k in body if k not in BODY_KEYS]
-        ignore += [int(t) for t in body.get("ignore_tags") or []]
+        out.unused += [f"bodies.{bname}.{k}" for k in body if k not in BODY_KEYS]
+        out.ignore += [int(t) for t in body.get("ignore_tags") or []]
         if not body.get("is_static", False):
             if bname == rig:
-                odometry_topic = body.get("odom_topic")
+                out.odometry_topic = body.get("odom_topic")
                 if "T_body_odom" in body:
-                    T_robot_odombody = _pose(
+                    out.T_robot_odombody = _pose(
                         body["T_body_odom"], f"bodies.{bname}.T_body_odom", ts_path
                     )[0]
             elif body.get("tags"):
-                unused.append(f"bodies.{bname} (a moving body with tags)")
+                out.unused.append(f"bodies.{bname} (a moving body with tags)")
             continue
-        if "default_tag_size" in body:
-            if default_size is None or bname == doc.get("default_body"):
-                default_size = float(body["default_tag_size"])
+        if "default_tag_size" in body and (
+            out.default_size is None or bname == doc.get("default_body")
+        ):
+            out.default_size = float(body["default_tag_size"])
         if "pose" in body:
             T_world_body, bp, br = _pose(body["pose"], f"bodies.{bname}.pose", ts_path)
         else:
@@ -177,12 +223,12 @@ def read_tagslam_setup(root: Path) -> TagslamSetup:
         for tag in body.get("tags") or []:
             tid = int(tag["id"])
             if "size" in tag:
-                sizes[tid] = float(tag["size"])
+                out.sizes[tid] = float(tag["size"])
             if "pose" not in tag:
                 continue
             T_body_tag, tp, tr = _pose(tag["pose"], f"bodies.{bname}.tags[id {tid}].pose", ts_path)
             p, q = T_to_pos_quat(T_world_body @ T_body_tag)
-            known.append(
+            out.known.append(
                 {
                     "id": tid,
                     "position": [float(x) for x in p],
@@ -191,7 +237,16 @@ def read_tagslam_setup(root: Path) -> TagslamSetup:
                     "sigma_trans": float(max(np.hypot(bp, tp), 1e-6)),
                 }
             )
+    return out
 
+
+def _setup_cameras(
+    root: Path,
+    calib: dict[str, CameraCalibration],
+    poses: dict[str, tuple[np.ndarray, np.ndarray | None]],
+) -> tuple[list[CameraModel], dict[str, str]]:
+    """The cameras with both an extrinsic and a tag topic (``T_robot_cam = T_rig_cam``), and
+    their tag topics by camera name; the others are left out with a warning."""
     cameras: list[CameraModel] = []
     topics: dict[str, str] = {}
     for name, c in calib.items():
@@ -209,29 +264,10 @@ def read_tagslam_setup(root: Path) -> TagslamSetup:
         topics[name] = c.tag_topic
     if not cameras:
         raise SequenceError(
-            f"{root}: no camera has both an extrinsic (camera_poses.yaml) and a tagtopic (cameras.yaml)"
+            f"{root}: no camera has both an extrinsic (camera_poses.yaml) and a tagtopic "
+            "(cameras.yaml)"
         )
-    if unused:
-        log.warning("%s: TagSLAM settings tagslam does not use: %s", ts_path, ", ".join(unused))
-
-    config: dict[str, Any] = {
-        "tags": {"known": known, "sizes": sizes, "ignore": sorted(set(ignore))}
-    }
-    if default_size is not None:
-        config["tags"]["size"] = default_size
-    if "pixel_noise" in params:
-        config["observation"] = {"pixel_sigma": float(params["pixel_noise"])}
-    return TagslamSetup(
-        root=root,
-        bag=bags[0],
-        cameras=tuple(cameras),
-        tag_topics=topics,
-        config=config,
-        odometry_topic=odometry_topic,
-        T_robot_odombody=T_robot_odombody,
-        approximate_sync=bool(params.get("use_approximate_sync", False)),
-        unused=unused,
-    )
+    return cameras, topics
 
 
 def setup_config_yaml(setup: TagslamSetup) -> str:
@@ -280,9 +316,9 @@ def reference_tag_poses(bag: Path) -> dict[int, np.ndarray]:
     out = {}
     for child in parent_of:
         if child.startswith("tag_") and child[4:].isdigit():
-            T = in_map(child)
-            if T is not None:
-                out[int(child[4:])] = T
+            T_map_tag = in_map(child)
+            if T_map_tag is not None:
+                out[int(child[4:])] = T_map_tag
     return out
 
 

@@ -1,4 +1,5 @@
-"""Input stage: any recording tagslam optimizes, opened as one :class:`~tagslam.core.records.Sequence`.
+"""Input stage: any recording tagslam optimizes, opened as one
+:class:`~tagslam.core.records.Sequence`.
 
     tagslam sequence folder (sequence.yaml)       -> tagslam.io.sequence.read_sequence
     TagSLAM setup folder (tagslam.yaml + a bag)   -> tagslam.tagslam_setup + the bag's detections
@@ -38,7 +39,7 @@ import cv2
 import numpy as np
 
 from tagslam.core.camera import CameraModel
-from tagslam.core.config import Config, load_config
+from tagslam.core.config import Config, InputConfig, load_config
 from tagslam.core.corner_orders import order_for, to_opencv
 from tagslam.core.errors import CalibrationError, DetectionError, SequenceError
 from tagslam.core.families import check_family, family_size
@@ -106,8 +107,8 @@ def open_source(
         return sequence_from_images(path, cfg, options), {}
     if path.is_dir():
         raise SequenceError(
-            f"{path}: no sequence.yaml, tagslam.yaml or bag here (expected a tagslam sequence folder, "
-            "a TagSLAM setup folder or a ROS2 bag folder)"
+            f"{path}: no sequence.yaml, tagslam.yaml or bag here (expected a tagslam sequence "
+            "folder, a TagSLAM setup folder or a ROS2 bag folder)"
         )
     raise SequenceError(
         f"{path}: not a sequence tagslam reads (a ROS1 .bag, an .mcap file, a video "
@@ -148,8 +149,8 @@ def _cameras_for_topics(
                 match = list(calib.values())
             if not match:
                 raise CalibrationError(
-                    f"{options.camera}: no camera for topic {t} (match one by 'rostopic' or 'tagtopic'; "
-                    f"cameras: {', '.join(calib)})"
+                    f"{options.camera}: no camera for topic {t} (match one by 'rostopic' or "
+                    f"'tagtopic'; cameras: {', '.join(calib)})"
                 )
             out[t] = match[0].camera
     else:
@@ -161,8 +162,8 @@ def _cameras_for_topics(
             )
             if not candidates:
                 raise CalibrationError(
-                    f"{bag}: no calibration for topic {t}: give --camera FILE, or record its CameraInfo "
-                    f"({ns or '/'}/camera_info)"
+                    f"{bag}: no calibration for topic {t}: give --camera FILE, or record its "
+                    f"CameraInfo ({ns or '/'}/camera_info)"
                 )
             ci = read_camera_infos(bag, candidates[0])
             if not ci:
@@ -212,7 +213,8 @@ def camera_from_camera_info(ci: dict[str, Any], name: str, where: str) -> Camera
         model, d = "equidistant", list(ci["D"])[:4]
     else:
         raise CalibrationError(
-            f"{where}: CameraInfo distortion_model '{model}' is not supported (plumb_bob, equidistant)"
+            f"{where}: CameraInfo distortion_model '{model}' is not supported "
+            "(plumb_bob, equidistant)"
         )
     K = np.asarray(ci["K"], float).reshape(3, 3)
     try:
@@ -253,51 +255,108 @@ def sequence_from_bag(
     """A sequence from a bag: its tag detection topics (or its images), odometry, baselines."""
 
     info = inspect_bag(bag)
-    inp = cfg.input
-    have = {t.topic: t for t in info.topics}
-
-    def missing(topic: str, role: str) -> SequenceError:
-        listing = ", ".join(f"{t.topic} ({t.msgtype})" for t in info.topics) or "no topics"
-        return SequenceError(f"{bag}: no {role} topic '{topic}'; it has: {listing}")
-
-    tag_topics = (
-        list(inp.tag_topics)
-        or (list(setup.tag_topics.values()) if setup else [])
-        or [t.topic for t in info.by_role("tag_detections")]
-    )
-    for t in tag_topics:
-        if t not in have:
-            raise missing(t, "tag detection")
+    tag_topics = _tag_topics(bag, info, cfg.input, setup)
     if not tag_topics:
-        image_topics = list(inp.image_topics) or [
-            t.topic for t in info.by_role("image") + info.by_role("compressed_image")
-        ]
-        if not image_topics:
-            listing = ", ".join(f"{t.topic} ({t.msgtype})" for t in info.topics) or "no topics"
-            raise SequenceError(f"{bag}: no tag detection or image topic to use; it has: {listing}")
+        image_topics = _image_topics(bag, info, cfg.input)
         return _sequence_from_bag_images(bag, info, image_topics, cfg, options, setup)
 
     cameras = _cameras_for_topics(bag, tag_topics, info, cfg, options, setup)
     tag_topics = [t for t in tag_topics if t in cameras]
     spec = _tagspec(options)
-    n_ids = family_size(spec.family)
+    msgs = _detection_messages(bag, info, tag_topics, cfg.input.corner_order)
+    frames, detections = _detection_frames(bag, msgs, cameras, spec, cfg.input.sync_tolerance_s)
+    cams = tuple({cameras[t].name: cameras[t] for t in tag_topics}.values())
+    return Sequence(
+        root=Path(bag),
+        name=setup.root.name
+        if setup is not None
+        else (Path(bag).stem if Path(bag).is_file() else Path(bag).name),
+        camera=cams[0],
+        cameras=cams,
+        tags=spec,
+        frames=tuple(frames),
+        frame_rate=_rate(frames),
+        odometry=_odometry(bag, info, cfg, setup),
+        detections=detections,
+        baselines=_baselines(bag, info, cfg),
+        source_id=_source_id(bag, tag_topics),
+    )
 
-    msgs: list[tuple[float, str, list[tuple[int, np.ndarray]]]] = []  # stamp, topic, detections
+
+def _topic_listing(info: Any) -> str:
+    return ", ".join(f"{t.topic} ({t.msgtype})" for t in info.topics) or "no topics"
+
+
+def _tag_topics(bag: Path, info: Any, inp: InputConfig, setup: Any) -> list[str]:
+    """The detection topics to read: ``input.tag_topics``, else the setup's, else every
+    tag-detection topic of the bag (maybe none); a named topic the bag lacks is an error."""
+    tag_topics = (
+        list(inp.tag_topics)
+        or (list(setup.tag_topics.values()) if setup else [])
+        or [t.topic for t in info.by_role("tag_detections")]
+    )
+    have = {t.topic for t in info.topics}
     for t in tag_topics:
-        order = order_for(inp.corner_order, have[t].msgtype)
-        for stamp, _, dets in read_tag_detections(bag, t):
-            msgs.append((stamp, t, [(i, to_opencv(c, order)) for i, c in dets]))
+        if t not in have:
+            raise SequenceError(
+                f"{bag}: no tag detection topic '{t}'; it has: {_topic_listing(info)}"
+            )
+    return tag_topics
+
+
+def _image_topics(bag: Path, info: Any, inp: InputConfig) -> list[str]:
+    """The image topics to detect in: ``input.image_topics``, else every image topic."""
+    image_topics = list(inp.image_topics) or [
+        t.topic for t in info.by_role("image") + info.by_role("compressed_image")
+    ]
+    if not image_topics:
+        raise SequenceError(
+            f"{bag}: no tag detection or image topic to use; it has: {_topic_listing(info)}"
+        )
+    return image_topics
+
+
+# One detection message: (stamp s, topic, [(tag id, 4x2 corners in OpenCV's order)]).
+_TagMessage = tuple[float, str, list[tuple[int, np.ndarray]]]
+
+
+def _detection_messages(
+    bag: Path, info: Any, tag_topics: list[str], corner_order: str
+) -> list[_TagMessage]:
+    """Every message of the detection topics, corners put in OpenCV's order, topic by topic."""
+    msgtype = {t.topic: t.msgtype for t in info.topics}
+    msgs: list[_TagMessage] = []
+    for t in tag_topics:
+        order = order_for(corner_order, msgtype[t])
+        for stamp, _, found in read_tag_detections(bag, t):
+            msgs.append((stamp, t, [(i, to_opencv(c, order)) for i, c in found]))
     if not msgs:
         raise SequenceError(
             f"{bag}: the tag detection topics {', '.join(tag_topics)} have no messages"
         )
-    groups = group_stamps([m[0] for m in msgs], inp.sync_tolerance_s)
+    return msgs
+
+
+def _detection_frames(
+    bag: Path,
+    msgs: list[_TagMessage],
+    cameras: dict[str, CameraModel],
+    spec: TagSpec,
+    sync_tolerance_s: float,
+) -> tuple[list[FrameInfo], dict[int, list[Detection]]]:
+    """Frames (messages whose stamps agree, see :func:`group_stamps`) and their detections.
+
+    Ids outside the family are skipped with one warning; a malformed detection is skipped with
+    a warning naming its topic.
+    """
+    n_ids = family_size(spec.family)
+    groups = group_stamps([m[0] for m in msgs], sync_tolerance_s)
     frames: list[FrameInfo] = []
     detections: dict[int, list[Detection]] = {}
     bad_ids: dict[int, int] = {}
     for k, g in enumerate(groups):
         frames.append(FrameInfo(k, msgs[g[0]][0]))
-        dets = []
+        dets: list[Detection] = []
         for i in g:
             _, topic, found = msgs[i]
             for tag_id, corners in found:
@@ -317,22 +376,7 @@ def sequence_from_bag(
             n_ids,
             ", ".join(f"{i} ({n}x)" for i, n in sorted(bad_ids.items())),
         )
-    cams = tuple({cameras[t].name: cameras[t] for t in tag_topics}.values())
-    return Sequence(
-        root=Path(bag),
-        name=setup.root.name
-        if setup is not None
-        else (Path(bag).stem if Path(bag).is_file() else Path(bag).name),
-        camera=cams[0],
-        cameras=cams,
-        tags=spec,
-        frames=tuple(frames),
-        frame_rate=_rate(frames),
-        odometry=_odometry(bag, info, cfg, setup),
-        detections=detections,
-        baselines=_baselines(bag, info, cfg),
-        source_id=_source_id(bag, tag_topics),
-    )
+    return frames, detections
 
 
 def _tagspec(options: SourceOptions) -> TagSpec:
@@ -415,7 +459,7 @@ def _sequence_from_bag_images(
     frame_of: dict[tuple[str, int], int] = {}  # (topic, message index on it) -> frame
     index_on_topic: list[int] = []
     counters: dict[str, int] = {}
-    for st, t in stamps:
+    for _, t in stamps:
         index_on_topic.append(counters.get(t, 0))
         counters[t] = counters.get(t, 0) + 1
     frames = []
@@ -430,8 +474,8 @@ def _sequence_from_bag_images(
             for n, (_, _, img, why) in enumerate(iter_images(bag, t)):
                 if img is not None and img.shape[:2] != (cam.height, cam.width):
                     raise CalibrationError(
-                        f"{bag} {t}: images are {img.shape[1]}x{img.shape[0]} but camera {cam.name} is calibrated "
-                        f"for {cam.width}x{cam.height}"
+                        f"{bag} {t}: images are {img.shape[1]}x{img.shape[0]} but camera "
+                        f"{cam.name} is calibrated for {cam.width}x{cam.height}"
                     )
                 yield frame_of[(t, n)], cam.name, img, why or ""
 
@@ -470,7 +514,8 @@ def image_files(folder: Path) -> list[Path]:
 def _camera_for_images(
     options: SourceOptions, where: Path, first_image: Path | None = None
 ) -> CameraModel:
-    """The one camera of ``--camera``; a plain-text 3x3 K is accepted too, sized by the first image."""
+    """The one camera of ``--camera``; a plain-text 3x3 K is accepted too, sized by the first
+    image."""
     if options.camera is None:
         raise CalibrationError(f"{where}: images need a calibration: give --camera FILE")
 
@@ -538,9 +583,10 @@ def sequence_from_images(folder: Path, cfg: Config, options: SourceOptions) -> S
         stamps, files = np.array([p[0] for p in pairs]), [p[1] for p in pairs]
         how = "stamps.csv"
     else:
-        stamps = _stamps_from_names(files)
-        how = "file names"
-        if stamps is None:
+        from_names = _stamps_from_names(files)
+        if from_names is not None:
+            stamps, how = from_names, "file names"
+        else:
             rate = cfg.input.frame_rate or DEFAULT_FRAME_RATE
             stamps, how = np.arange(len(files)) / rate, f"{rate:g} Hz"
     log.info("%s: %d images, stamps from %s", folder, len(files), how)
@@ -582,8 +628,8 @@ def sequence_from_video(video: Path, cfg: Config, options: SourceOptions) -> Seq
                 grey = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
                 if grey.shape[:2] != (camera.height, camera.width):
                     raise CalibrationError(
-                        f"{video}: frames are {grey.shape[1]}x{grey.shape[0]} but camera {camera.name} is "
-                        f"calibrated for {camera.width}x{camera.height}"
+                        f"{video}: frames are {grey.shape[1]}x{grey.shape[0]} but camera "
+                        f"{camera.name} is calibrated for {camera.width}x{camera.height}"
                     )
                 yield i, "", grey, ""
         finally:
@@ -616,11 +662,16 @@ def inspect_source(
     if is_tagslam_setup(path):
         setup = read_tagslam_setup(path)
         known = setup.config["tags"]["known"]
+        cams = ", ".join(
+            f"{c.name} ({c.width}x{c.height}, {c.distortion_model}) <- {setup.tag_topics[c.name]}"
+            for c in setup.cameras
+        )
         lines += [
             f"TagSLAM setup {path}: bag {setup.bag.name}",
-            f"  cameras: {', '.join(f'{c.name} ({c.width}x{c.height}, {c.distortion_model}) <- {setup.tag_topics[c.name]}' for c in setup.cameras)}",
+            f"  cameras: {cams}",
             f"  known tags: {', '.join(str(k['id']) for k in known) or 'none'}; default tag size "
-            f"{setup.config['tags'].get('size', '-')} m; odometry: {setup.odometry_topic or 'none'}",
+            f"{setup.config['tags'].get('size', '-')} m; "
+            f"odometry: {setup.odometry_topic or 'none'}",
         ]
         if setup.unused:
             lines.append(f"  TagSLAM settings not used: {', '.join(setup.unused)}")
@@ -635,11 +686,16 @@ def inspect_source(
             if seq.has_images
             else ("detections.csv" if seq.detections_file else "nothing to detect")
         )
+        cams = ", ".join(
+            f"{c.name} ({c.width}x{c.height}, {c.distortion_model})" for c in seq.cameras
+        )
         return "\n".join(
             [
-                f"tagslam sequence {path}: '{seq.name}', {len(seq.frames)} frames at {seq.frame_rate:g} Hz, from {src}",
-                f"  cameras: {', '.join(f'{c.name} ({c.width}x{c.height}, {c.distortion_model})' for c in seq.cameras)}",
-                f"  tags: {seq.tags.family}, {seq.tags.default_size} m; odometry: {'yes' if seq.odometry else 'no'}; "
+                f"tagslam sequence {path}: '{seq.name}', {len(seq.frames)} frames at "
+                f"{seq.frame_rate:g} Hz, from {src}",
+                f"  cameras: {cams}",
+                f"  tags: {seq.tags.family}, {seq.tags.default_size} m; odometry: "
+                f"{'yes' if seq.odometry else 'no'}; "
                 f"ground truth: {'yes' if seq.groundtruth_dir else 'no'}",
             ]
         )
@@ -655,8 +711,9 @@ def inspect_source(
     n_det = sum(len(v) for v in (seq.detections or {}).values())
     lines += [
         "",
-        f"tagslam would use: {len(seq.frames)} frames ({seq.frame_rate:.1f} Hz), {n_det} recorded detections, "
-        f"cameras {', '.join(c.name for c in seq.cameras)}; odometry {'yes' if seq.odometry else 'no'}; "
+        f"tagslam would use: {len(seq.frames)} frames ({seq.frame_rate:.1f} Hz), {n_det} "
+        f"recorded detections, cameras {', '.join(c.name for c in seq.cameras)}; "
+        f"odometry {'yes' if seq.odometry else 'no'}; "
         f"baselines {', '.join(seq.baselines) or 'none'}",
     ]
     return "\n".join(lines)

@@ -24,7 +24,7 @@ import logging
 import os
 import threading
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from tagslam.core.config import CORNER_REFINEMENTS, DetectorConfig
 from tagslam.core.corner_orders import CORNER_ORDERS
-from tagslam.core.errors import ConfigError, DetectionError
+from tagslam.core.errors import ConfigError, DetectionError, SequenceError
 from tagslam.core.families import check_family
 from tagslam.core.records import Detection, Sequence
 from tagslam.detection.apriltag3 import ORDER as APRILTAG3_ORDER
@@ -242,12 +242,13 @@ def _detect_job(detector: Detector, job: _Job, offset: float = 0.0, cells: int =
     frame, camera, source, why = job
     if source is None:
         return frame, camera, None, why or "no image"
+    image: np.ndarray | None
     if isinstance(source, np.ndarray):
         image = source
     else:
         image, why = read_gray(source)
-        if image is None:
-            return frame, camera, None, why
+    if image is None:
+        return frame, camera, None, why
     try:
         return frame, camera, _markers(detector, image, offset, cells), ""
     except cv2.error as exc:
@@ -443,21 +444,18 @@ def detect_sequence(
 ) -> DetectionResult:
     """Detections of every frame of ``seq``: from its images (cached), else its ``detections.csv``.
 
-    With images: each is read as greyscale and detected in ``cfg.workers`` processes; an
-    unreadable or missing image is a warning and its frame is listed in ``unreadable_frames``.
-    The cache lives in ``cache_dir`` (default :func:`default_cache_dir`); ``overwrite``
-    skips reading it and rewrites it; ``cfg.cache`` false neither reads nor writes it. A cache
-    directory that cannot be written is a warning. Ids seen twice in one frame are dropped, all
-    of them, whatever the source.
+    With images: each is read as greyscale and detected in ``cfg.workers`` threads; an
+    unreadable or missing image leaves its frame without detections, listed in
+    ``unreadable_frames`` and counted in one warning. A sequence none of whose images can be
+    read is a :class:`SequenceError`. The cache lives in ``cache_dir`` (default
+    :func:`default_cache_dir`); ``overwrite`` skips reading it and rewrites it; ``cfg.cache``
+    false neither reads nor writes it. A cache directory that cannot be written is a warning.
+    Ids seen twice in one frame are dropped, all of them, whatever the source.
     """
     frame_indices = [f.index for f in seq.frames]
     if seq.detections is not None:  # made before (a bag's detection topics)
-        detections = {}
-        dropped = 0
-        for i in frame_indices:
-            kept, n = drop_duplicate_ids(seq.detections.get(i, []))
-            detections[i] = sorted(kept, key=lambda d: (d.tag_id, d.camera))
-            dropped += n
+        found = ((i, seq.detections.get(i, [])) for i in frame_indices)
+        detections, dropped = _without_duplicates(found, _by_id_and_camera)
         return DetectionResult(detections, None, [], "recorded", dropped)
     if not seq.has_images:
         if seq.detections_file is None:
@@ -465,13 +463,9 @@ def detect_sequence(
                 f"{seq.root}: sequence '{seq.name}' has neither images (frames.csv 'image' column) "
                 "nor a detections.csv"
             )
-        found = read_detections_csv(seq.detections_file, set(frame_indices))
-        detections: dict[int, list[Detection]] = {}
-        dropped = 0
-        for i in frame_indices:
-            kept, n = drop_duplicate_ids(found.get(i, []))
-            detections[i] = sorted(kept, key=lambda d: d.tag_id)
-            dropped += n
+        in_file = read_detections_csv(seq.detections_file, set(frame_indices))
+        found = ((i, in_file.get(i, [])) for i in frame_indices)
+        detections, dropped = _without_duplicates(found, _by_id)
         return DetectionResult(detections, None, [], "detections.csv", dropped)
 
     cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir(seq)
@@ -479,55 +473,10 @@ def detect_sequence(
     csv_path, meta_path = cache_paths(cache_dir, key)
     if cfg.cache and not overwrite:
         cached = _read_cache(seq, csv_path, meta_path, key)
-        if cached is not None:
+        # A cache of a sequence with no readable image is not used: detecting again says why.
+        if cached is not None and not _nothing_read(cached, len(frame_indices)):
             return cached
-
-    jobs: Iterable[_Job]
-    if seq.image_stream is not None:
-        jobs, n_images = seq.image_stream(), seq.image_count
-    else:
-        jobs = [
-            (f.index, "", None if f.image is None else os.fspath(f.image), "") for f in seq.frames
-        ]
-        n_images = sum(1 for f in seq.frames if f.image is not None)
-    by_frame = {f.index: f for f in seq.frames}
-    t0 = time.perf_counter()
-    raw = _run_detection(jobs, n_images, cfg, seq.tags.family, progress)
-    elapsed = time.perf_counter() - t0
-
-    detections: dict[int, list[Detection]] = {i: [] for i in frame_indices}
-    found: dict[int, list[Detection]] = {}
-    unreadable: set[int] = set()
-    n_bad = 0
-    for frame, camera, found_raw, why in raw:
-        if found_raw is None:
-            image = by_frame[frame].image if frame in by_frame else None
-            if seq.image_stream is not None:
-                n_bad += 1
-                log.debug(
-                    "frame %d, camera %s: image skipped (%s)", frame, camera or seq.camera.name, why
-                )
-            elif image is None:
-                log.warning("frame %d has no image: no detections", frame)
-            else:
-                log.warning("frame %d: cannot read image %s (%s): skipped", frame, image, why)
-            unreadable.add(frame)
-            continue
-        found.setdefault(frame, []).extend(Detection(frame, i, c, camera) for i, c in found_raw)
-    if n_bad:
-        log.warning("%s: %d image(s) could not be decoded and were skipped", seq.root, n_bad)
-    dropped = 0
-    for frame, dets in found.items():
-        kept, n = drop_duplicate_ids(dets)
-        dropped += n
-        detections[frame] = sorted(kept, key=lambda d: (d.tag_id, d.camera))
-    result = DetectionResult(
-        detections=detections,
-        ms_per_frame=1e3 * elapsed / max(n_images, 1),
-        unreadable_frames=sorted(unreadable),
-        source="images",
-        duplicate_ids=dropped,
-    )
+    result = _detect_images(seq, cfg, progress)
     log.info(
         "%d detections in %d frames (%.2f ms/frame, %d worker(s))",
         result.count,
@@ -538,3 +487,104 @@ def detect_sequence(
     if cfg.cache or overwrite:
         _write_cache(csv_path, meta_path, key, result, seq)
     return result
+
+
+def _nothing_read(result: DetectionResult, n_frames: int) -> bool:
+    return result.count == 0 and len(result.unreadable_frames) == n_frames
+
+
+def _by_id(d: Detection) -> int:
+    return d.tag_id
+
+
+def _by_id_and_camera(d: Detection) -> tuple[int, str]:
+    return d.tag_id, d.camera
+
+
+def _without_duplicates(
+    found: Iterable[tuple[int, list[Detection]]], order: Callable[[Detection], Any]
+) -> tuple[dict[int, list[Detection]], int]:
+    """(frame, detections) pairs without the ids seen twice in a frame, each frame's detections
+    sorted by ``order``; and how many were dropped (see :func:`drop_duplicate_ids`)."""
+    detections: dict[int, list[Detection]] = {}
+    dropped = 0
+    for frame, dets in found:
+        kept, n = drop_duplicate_ids(dets)
+        detections[frame] = sorted(kept, key=order)
+        dropped += n
+    return detections, dropped
+
+
+def _detect_images(seq: Sequence, cfg: DetectorConfig, progress: bool) -> DetectionResult:
+    """Detect in every image of ``seq`` (files or its image stream), timed."""
+    jobs: Iterable[_Job]
+    if seq.image_stream is not None:
+        jobs, n_images = seq.image_stream(), seq.image_count
+    else:
+        jobs = [
+            (f.index, "", None if f.image is None else os.fspath(f.image), "") for f in seq.frames
+        ]
+        n_images = sum(1 for f in seq.frames if f.image is not None)
+    image_of = {f.index: f.image for f in seq.frames}
+    t0 = time.perf_counter()
+    raw = _run_detection(jobs, n_images, cfg, seq.tags.family, progress)
+    elapsed = time.perf_counter() - t0
+
+    found: dict[int, list[Detection]] = {}
+    failed: list[tuple[int, str]] = []  # (frame, what failed and why)
+    for frame, camera, markers, why in raw:
+        if markers is None:
+            failed.append((frame, _unreadable_image(seq, image_of.get(frame), frame, camera, why)))
+            continue
+        found.setdefault(frame, []).extend(Detection(frame, i, c, camera) for i, c in markers)
+    _report_unreadable(seq, failed, len(raw))
+    detections: dict[int, list[Detection]] = {i: [] for i in (f.index for f in seq.frames)}
+    kept, dropped = _without_duplicates(found.items(), _by_id_and_camera)
+    detections.update(kept)
+    return DetectionResult(
+        detections=detections,
+        ms_per_frame=1e3 * elapsed / max(n_images, 1),
+        unreadable_frames=sorted({frame for frame, _ in failed}),
+        source="images",
+        duplicate_ids=dropped,
+    )
+
+
+def _unreadable_image(seq: Sequence, image: Path | None, frame: int, camera: str, why: str) -> str:
+    """Which image of ``frame`` (its file ``image``, or ``camera``'s in an image stream) could
+    not be read, and why, for a log line or an error."""
+    if seq.image_stream is not None:
+        return f"frame {frame}, camera {camera or seq.camera.name}: {why}"
+    if image is None:
+        return f"frame {frame}: no image"
+    try:
+        name = Path(image).relative_to(seq.root).as_posix()
+    except ValueError:
+        name = os.fspath(image)
+    return f"frame {frame}: {name}: {why}"
+
+
+_FIRST_FEW = 3  # unreadable images named in the warning
+
+
+def _report_unreadable(seq: Sequence, failed: list[tuple[int, str]], n_images: int) -> None:
+    """One warning for the images that could not be read (their count and the first few); a
+    SequenceError when none of the ``n_images`` could be, since nothing would be mapped."""
+    for _, what in failed:
+        log.debug("image skipped: %s", what)
+    if not failed:
+        return
+    if len(failed) == n_images:
+        raise SequenceError(
+            f"{seq.root}: none of its {n_images} images could be read (first: {failed[0][1]})"
+        )
+    named = "; ".join(what for _, what in failed[:_FIRST_FEW])
+    more = f"; and {len(failed) - _FIRST_FEW} more" if len(failed) > _FIRST_FEW else ""
+    log.warning(
+        "%s: %d of %d images could not be read and were skipped (%s%s)",
+        seq.root,
+        len(failed),
+        n_images,
+        named,
+        more,
+    )

@@ -114,6 +114,8 @@ def read_yaml(path: Path, error: type[Exception] = SequenceError) -> Any:
     try:
         with open(path, encoding="utf-8") as f:
             return yaml.safe_load(f)
+    except UnicodeDecodeError:
+        raise error(f"{path}: not UTF-8 text") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" line {mark.line + 1}" if mark is not None else ""
@@ -184,29 +186,38 @@ def read_tum(path: Path, error: type[Exception] = SequenceError) -> tuple[np.nda
         raise error(f"{path}: file not found")
     stamps: list[float] = []
     poses: list[np.ndarray] = []
-    with open(path, encoding="utf-8") as f:
-        for lineno, line in enumerate(f, start=1):
-            s = line.strip()
-            if not s or s.startswith("#"):
-                continue
-            parts = s.replace(",", " ").split()
-            try:
-                vals = [float(x) for x in parts]
-            except ValueError:
-                raise error(f"{path}:{lineno}: not a number in TUM row '{s[:60]}'") from None
-            if len(vals) != 8:
-                raise error(
-                    f"{path}:{lineno}: TUM row needs 8 values (t x y z qx qy qz qw), got {len(vals)}"
-                )
-            if not all(math.isfinite(v) for v in vals):
-                raise error(f"{path}:{lineno}: TUM row has NaN or infinite values")
-            try:
-                T = T_from_pos_quat(np.array(vals[1:4]), np.array(vals[4:8]))
-            except ValueError as exc:
-                raise error(f"{path}:{lineno}: {exc}") from None
-            stamps.append(vals[0])
-            poses.append(T)
+    try:
+        with open(path, encoding="utf-8") as f:
+            for lineno, line in enumerate(f, start=1):
+                s = line.strip()
+                if not s or s.startswith("#"):
+                    continue
+                stamp, T = _tum_row(s, path, lineno, error)
+                stamps.append(stamp)
+                poses.append(T)
+    except UnicodeDecodeError:
+        raise error(f"{path}: not UTF-8 text") from None
     return np.array(stamps), np.array(poses).reshape(-1, 4, 4)
+
+
+def _tum_row(s: str, path: Path, lineno: int, error: type[Exception]) -> tuple[float, np.ndarray]:
+    """(stamp, T 4x4) of the TUM row ``s``, line ``lineno`` of ``path``."""
+    parts = s.replace(",", " ").split()
+    try:
+        vals = [float(x) for x in parts]
+    except ValueError:
+        raise error(f"{path}:{lineno}: not a number in TUM row '{s[:60]}'") from None
+    if len(vals) != 8:
+        raise error(
+            f"{path}:{lineno}: TUM row needs 8 values (t x y z qx qy qz qw), got {len(vals)}"
+        )
+    if not all(math.isfinite(v) for v in vals):
+        raise error(f"{path}:{lineno}: TUM row has NaN or infinite values")
+    try:
+        T = T_from_pos_quat(np.array(vals[1:4]), np.array(vals[4:8]))
+    except ValueError as exc:
+        raise error(f"{path}:{lineno}: {exc}") from None
+    return vals[0], T
 
 
 # --- tags.yaml ----------------------------------------------------------------------------------
@@ -293,15 +304,18 @@ def read_csv(
     path = Path(path)
     if not path.is_file():
         raise error(f"{path}: file not found")
-    with open(path, encoding="utf-8", newline="") as f:
-        reader = csv.DictReader(f)
-        header = reader.fieldnames or []
-        missing = [c for c in required if c not in header]
-        if missing:
-            raise error(
-                f"{path}: missing column(s) {', '.join(missing)} (header is {','.join(header)})"
-            )
-        return list(reader)
+    try:
+        with open(path, encoding="utf-8", newline="") as f:
+            reader = csv.DictReader(f)
+            header = reader.fieldnames or []
+            missing = [c for c in required if c not in header]
+            if missing:
+                raise error(
+                    f"{path}: missing column(s) {', '.join(missing)} (header is {','.join(header)})"
+                )
+            return list(reader)
+    except UnicodeDecodeError:
+        raise error(f"{path}: not UTF-8 text") from None
 
 
 def parse_float(

@@ -1,4 +1,5 @@
-"""Result folders as files: the one reader of ``report.json`` (evaluation, the viewer and maps use it).
+"""Result folders as files: the one reader of ``report.json`` (evaluation, the viewer and maps
+use it).
 
 The writer is :func:`tagslam.pipeline.results.write_result` (it needs the evaluation's files too).
 """
@@ -33,6 +34,8 @@ def read_report(folder: Path, *, required: bool = True) -> dict[str, Any]:
         )
     try:
         report = json.loads(f.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise ResultError(f"{f}: not UTF-8 text") from None
     except (OSError, ValueError) as exc:
         raise ResultError(f"{f}: unreadable ({exc})") from None
     if not isinstance(report, dict):

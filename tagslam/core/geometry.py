@@ -214,7 +214,7 @@ def quat_xyzw_to_R(quat_xyzw: np.ndarray) -> np.ndarray:
 
 
 def R_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
-    """Quaternion ``[qx, qy, qz, qw]`` of a rotation matrix, with ``qw >= 0`` (Shepperd's method)."""
+    """Quaternion ``[qx, qy, qz, qw]`` of a rotation matrix, ``qw >= 0`` (Shepperd's method)."""
     R = np.asarray(R, dtype=np.float64)
     tr = np.trace(R)
     if tr > 0:

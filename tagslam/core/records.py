@@ -130,14 +130,15 @@ class Observation:
     def flipped(self) -> Observation:
         """The same detection with the other IPPE solution taken as the measurement."""
 
-        if self.T_cam_tag_alt is None or self.covariance_alt is None:
+        T_robot_tag_alt = self.T_robot_tag_alt
+        if self.T_cam_tag_alt is None or self.covariance_alt is None or T_robot_tag_alt is None:
             raise ObservationError(
                 f"frame {self.frame}, tag {self.tag_id}: no alternative pose to flip to"
             )
         return dataclasses.replace(
             self,
             T_cam_tag=self.T_cam_tag_alt,
-            T_robot_tag=self.T_robot_tag_alt,
+            T_robot_tag=T_robot_tag_alt,
             covariance=self.covariance_alt,
             reprojection_error_px=self.reprojection_error_alt_px,
             T_cam_tag_alt=self.T_cam_tag,
@@ -243,7 +244,8 @@ class Sequence:
             if c.name == name:
                 return c
         raise SequenceError(
-            f"{self.root}: no camera '{name}' in the sequence (it has {', '.join(c.name for c in self.cameras)})"
+            f"{self.root}: no camera '{name}' in the sequence "
+            f"(it has {', '.join(c.name for c in self.cameras)})"
         )
 
 

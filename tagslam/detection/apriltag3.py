@@ -82,7 +82,7 @@ class AprilTag3Detector:
         lib = getattr(det, "libc", None)
         ptr = getattr(det, "tag_detector_ptr", None)
         families = getattr(det, "tag_families", None)
-        if lib is None or ptr is None or not isinstance(families, dict):
+        if det is None or lib is None or ptr is None or not isinstance(families, dict):
             return  # a binding without these internals destroys itself
         lib.apriltag_detector_destroy.restype = None
         lib.apriltag_detector_destroy(ptr)

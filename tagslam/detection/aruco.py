@@ -1,4 +1,4 @@
-"""OpenCV's predefined ArUco dictionaries, by tagslam's family names (:mod:`tagslam.core.families`)."""
+"""OpenCV's predefined ArUco dictionaries by tagslam's family names (see tagslam.core.families)."""
 
 from __future__ import annotations
 

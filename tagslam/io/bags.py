@@ -41,7 +41,7 @@ import re
 import sqlite3
 import struct
 from collections.abc import Iterable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -253,10 +253,9 @@ def _open(path: Path) -> Iterator[tuple[AnyReader, str]]:
     try:
         yield reader, storage
     finally:
-        try:
+        # Closing a half-read corrupt bag must not hide the real error.
+        with suppress(*_READ_ERRORS):
             reader.close()
-        except _READ_ERRORS:  # closing a half-read corrupt bag must not hide the real error
-            pass
 
 
 def _norm_type(msgtype: str) -> str:
@@ -320,10 +319,8 @@ def _read(path: Path, topic: str, accepted: tuple[str, ...]) -> Iterator[tuple[A
 
 
 def _time(stamp: Any) -> float:
-    nsec = getattr(stamp, "nanosec", None)
-    if nsec is None:
-        nsec = getattr(stamp, "nsec", 0)
-    return int(stamp.sec) + int(nsec) * 1e-9
+    nsec = getattr(stamp, "nanosec", None)  # ROS2's field; ROS1's is nsec
+    return int(stamp.sec) + int(nsec if nsec is not None else getattr(stamp, "nsec", 0)) * 1e-9
 
 
 def _stamp_frame(msg: Any, t_ns: int) -> tuple[float, str]:

@@ -99,6 +99,7 @@ from __future__ import annotations
 
 import logging
 import re
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -620,11 +621,12 @@ def make_camera(
     width: int,
     height: int,
     intrinsics: tuple[float, float, float, float] | list[float],
-    coeffs: list[float] | tuple[()],
+    coeffs: Iterable[float],
     model: str,
     T_robot_cam: np.ndarray,
 ) -> CameraModel:
-    """A CameraModel, or a one-line CalibrationError that names ``path``."""
+    """A CameraModel (``coeffs`` in OpenCV's order), or a one-line CalibrationError that names
+    ``path``."""
     fx, fy, cx, cy = intrinsics
     try:
         return CameraModel(

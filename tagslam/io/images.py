@@ -1,4 +1,4 @@
-"""Images from files: decoded to greyscale with OpenCV, quietly (a bad file is a reason, not a crash)."""
+"""Images from files, decoded to greyscale by OpenCV quietly (a bad file is a reason, no crash)."""
 
 from __future__ import annotations
 

@@ -244,7 +244,8 @@ def write_frames_csv(path: Path, frames: Iterable[FrameInfo], root: Path) -> Non
 
 def read_odometry_csv(path: Path) -> Odometry:
     rows = read_csv(path, ODOMETRY_COLUMNS)
-    stamps, poses = [], []
+    stamps: list[float] = []
+    poses: list[np.ndarray] = []
     for lineno, row in enumerate(rows, start=2):
         v = [parse_float(row[c], path, lineno, c) for c in ODOMETRY_COLUMNS]
         if stamps and v[0] <= stamps[-1]:
@@ -288,7 +289,7 @@ def odometry_at(odometry: Odometry, stamp: float, max_gap_s: float = 0.5) -> np.
 def read_detections_csv(
     path: Path, frame_indices: set[int] | None = None
 ) -> dict[int, list[Detection]]:
-    """Detections per frame. A row with NaN corners or an unknown frame is skipped with a warning."""
+    """Detections per frame; a row with NaN corners or an unknown frame is skipped, warned of."""
     rows = read_csv(path, DETECTION_COLUMNS, error=DetectionError)
     out: dict[int, list[Detection]] = {}
     for lineno, row in enumerate(rows, start=2):

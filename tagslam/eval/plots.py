@@ -1,7 +1,8 @@
 """The PNG plots of an evaluation: one or several methods against one ground truth.
 
 Three follow the paper's figures (Goo et al., "Visual Localization through Fiduciary Markers
-and Particle Filter Drift Calculation"), on the checkpoints of :func:`tagslam.eval.metrics.paper_drift`:
+and Particle Filter Drift Calculation"), on the checkpoints of
+:func:`tagslam.eval.metrics.paper_drift`:
 
 * ``localization.png`` (Figure 7, "Overall localization values"): the robot position at each
   checkpoint k along the travelled axis (the principal axis of the true checkpoints), truth and
@@ -236,26 +237,28 @@ def _nice_factor(x: float) -> float:
     return max(m * e for m in (1.0, 2.0, 5.0) if m * e <= x)
 
 
-def _map_topdown(gt: GroundTruth, evaluations: list[Evaluation]) -> Figure:
-    from matplotlib.collections import LineCollection
-    from matplotlib.lines import Line2D
-    from matplotlib.patches import Ellipse, Patch
-
+def _map_points(gt: GroundTruth) -> tuple[np.ndarray, np.ndarray]:
+    """The true robot positions (n x 3, world, m) and the true tag positions (m x 3)."""
     traj = np.asarray(gt.T_world_robot, float).reshape(-1, 4, 4)[:, :3, 3]
     true_tags = np.array([np.asarray(T)[:3, 3] for T in gt.T_world_tag.values()]).reshape(-1, 3)
+    return traj, true_tags
+
+
+def _all_xy(traj: np.ndarray, true_tags: np.ndarray, evaluations: list[Evaluation]) -> np.ndarray:
+    """Every xy (world, m) the map shows: truth, the methods' trajectories and tags; k x 2."""
     pts = [traj, true_tags] + [_xyz(ev.track.p_est) for ev in evaluations]
     pts += [
         _xyz([np.asarray(T)[:3, 3] for T in ev.track.T_world_tag.values()]) for ev in evaluations
     ]
-    allxy = np.concatenate(pts)[:, :2]
-    extent = float(np.ptp(allxy, axis=0).max()) if len(allxy) else 0.0
-    extent = max(extent, 1.0)
-    aspect = float(np.ptp(allxy[:, 1]) / extent) if len(allxy) else 1.0
-    fig = _figure((8.0, float(np.clip(1.5 + 5.5 * aspect, 4.0, 7.0))))  # a corridor is wide and low
-    ax = fig.subplots()
-    L = max(float(gt.tag_size), 0.02 * extent)  # drawn tag width: the true one, or visible
+    return np.concatenate(pts)[:, :2]
 
-    ell = [
+
+Ellipses = list[tuple[np.ndarray, tuple[float, float, float]]]  # (tag xy, (a, b, angle deg))
+
+
+def _tag_ellipses(evaluations: list[Evaluation]) -> list[Ellipses]:
+    """Per method, the 3-sigma xy ellipse of every mapped tag with a finite covariance."""
+    return [
         [
             (np.asarray(ev.track.T_world_tag[t])[:2, 3], _ellipse_axes(c))
             for t, c in ev.track.tag_cov_xyz.items()
@@ -263,9 +266,9 @@ def _map_topdown(gt: GroundTruth, evaluations: list[Evaluation]) -> Figure:
         ]
         for ev in evaluations
     ]
-    largest = max((a for e in ell for _, (a, _, _) in e), default=0.0)
-    factor = _nice_factor(ELLIPSE_SHARE * extent / largest) if largest > 0 else 1.0
 
+
+def _draw_truth(ax: Axes, traj: np.ndarray, true_tags: np.ndarray) -> None:
     ax.plot(traj[:, 0], traj[:, 1], "k-", lw=1.5, label="truth")
     if len(true_tags):
         ax.scatter(
@@ -278,56 +281,99 @@ def _map_topdown(gt: GroundTruth, evaluations: list[Evaluation]) -> Figure:
             linewidths=1.0,
             zorder=3,
         )
-    titles = []
-    for i, ev in enumerate(evaluations):
-        c, p = colour(i), _xyz(ev.track.p_est)
-        ax.plot(p[:, 0], p[:, 1], "-", lw=1.0, color=c, alpha=0.9, label=ev.method)
-        Ts = [np.asarray(T, float) for T in ev.track.T_world_tag.values()]
-        if Ts:
-            ctr = np.array([T[:2, 3] for T in Ts])
-            half = 0.5 * L * np.array([T[:2, 0] for T in Ts])  # in-plane x axis, projected
-            normal = 0.6 * L * np.array([T[:2, 2] for T in Ts])  # tag z axis, projected
-            ax.add_collection(
-                LineCollection(
-                    np.stack([ctr - half, ctr + half], axis=1), colors=c, lw=2.0, zorder=4
-                )
+
+
+def _draw_tags(ax: Axes, T_world_tags: list[np.ndarray], c: str, L: float) -> None:
+    """Each tag as a segment of width ``L`` (m) along its plane and an arrow along its normal,
+    both projected onto the xy plane of the world."""
+    from matplotlib.collections import LineCollection
+
+    ctr = np.array([T[:2, 3] for T in T_world_tags])
+    half = 0.5 * L * np.array([T[:2, 0] for T in T_world_tags])  # in-plane x axis, projected
+    normal = 0.6 * L * np.array([T[:2, 2] for T in T_world_tags])  # tag z axis, projected
+    segments = list(np.stack([ctr - half, ctr + half], axis=1))
+    ax.add_collection(LineCollection(segments, colors=c, lw=2.0, zorder=4))
+    ax.quiver(
+        ctr[:, 0],
+        ctr[:, 1],
+        normal[:, 0],
+        normal[:, 1],
+        color=c,
+        angles="xy",
+        scale_units="xy",
+        scale=1.0,
+        width=0.003,
+        headwidth=4,
+        zorder=4,
+    )
+
+
+def _draw_ellipses(ax: Axes, ellipses: Ellipses, c: str, factor: float) -> None:
+    from matplotlib.patches import Ellipse
+
+    for xy, (a, b, ang) in ellipses:
+        ax.add_patch(
+            Ellipse(
+                tuple(xy),
+                2 * a * factor,
+                2 * b * factor,
+                angle=ang,
+                fill=False,
+                edgecolor=c,
+                lw=0.8,
+                zorder=5,
             )
-            ax.quiver(
-                ctr[:, 0],
-                ctr[:, 1],
-                normal[:, 0],
-                normal[:, 1],
-                color=c,
-                angles="xy",
-                scale_units="xy",
-                scale=1.0,
-                width=0.003,
-                headwidth=4,
-                zorder=4,
-            )
-        for xy, (a, b, ang) in ell[i]:
-            ax.add_patch(
-                Ellipse(
-                    tuple(xy),
-                    2 * a * factor,
-                    2 * b * factor,
-                    angle=ang,
-                    fill=False,
-                    edgecolor=c,
-                    lw=0.8,
-                    zorder=5,
-                )
-            )
-        rmse = (ev.metrics.get("tag_map") or {}).get("position_rmse_m")
-        titles.append(f"{ev.method} {'-' if rmse is None else f'{100 * rmse:.1f} cm'}")
+        )
+
+
+def _draw_method(
+    ax: Axes, i: int, ev: Evaluation, L: float, ellipses: Ellipses, factor: float
+) -> str:
+    """Method ``i``'s trajectory, tags and ellipses; returns its title part (tag map RMSE)."""
+    c, p = colour(i), _xyz(ev.track.p_est)
+    ax.plot(p[:, 0], p[:, 1], "-", lw=1.0, color=c, alpha=0.9, label=ev.method)
+    Ts = [np.asarray(T, float) for T in ev.track.T_world_tag.values()]
+    if Ts:
+        _draw_tags(ax, Ts, c, L)
+    _draw_ellipses(ax, ellipses, c, factor)
+    rmse = (ev.metrics.get("tag_map") or {}).get("position_rmse_m")
+    return f"{ev.method} {'-' if rmse is None else f'{100 * rmse:.1f} cm'}"
+
+
+def _map_legend(ax: Axes, has_true_tags: bool, has_tags: bool, factor: float | None) -> list[Any]:
+    """The plotted lines' handles, then proxies for the true tags, the tags' glyphs and the
+    ellipses (``factor``: their exaggeration, None when there are none) when they are drawn."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
 
     handles, _labels = ax.get_legend_handles_labels()
-    if len(true_tags):
+    if has_true_tags:
         handles.append(Line2D([], [], ls="", marker="s", mfc="none", mec="k", label="true tag"))
-    if any(ev.track.T_world_tag for ev in evaluations):
+    if has_tags:
         handles.append(Line2D([], [], color="0.3", lw=2.0, label="tag: plane + normal"))
-    if largest > 0:
+    if factor is not None:
         handles.append(Patch(fill=False, edgecolor="0.3", label=f"ellipses 3σ ×{factor:g}"))
+    return handles
+
+
+def _map_topdown(gt: GroundTruth, evaluations: list[Evaluation]) -> Figure:
+    traj, true_tags = _map_points(gt)
+    allxy = _all_xy(traj, true_tags, evaluations)
+    extent = float(np.ptp(allxy, axis=0).max()) if len(allxy) else 0.0
+    extent = max(extent, 1.0)
+    aspect = float(np.ptp(allxy[:, 1]) / extent) if len(allxy) else 1.0
+    fig = _figure((8.0, float(np.clip(1.5 + 5.5 * aspect, 4.0, 7.0))))  # a corridor is wide and low
+    ax = fig.subplots()
+    L = max(float(gt.tag_size), 0.02 * extent)  # drawn tag width: the true one, or visible
+
+    ell = _tag_ellipses(evaluations)
+    largest = max((a for e in ell for _, (a, _, _) in e), default=0.0)
+    factor = _nice_factor(ELLIPSE_SHARE * extent / largest) if largest > 0 else 1.0
+
+    _draw_truth(ax, traj, true_tags)
+    titles = [_draw_method(ax, i, ev, L, ell[i], factor) for i, ev in enumerate(evaluations)]
+    has_tags = any(ev.track.T_world_tag for ev in evaluations)
+    handles = _map_legend(ax, bool(len(true_tags)), has_tags, factor if largest > 0 else None)
     ax.set_aspect("equal", adjustable="datalim")
     ax.autoscale_view()
     ax.set_xlabel("x (m)")

@@ -9,9 +9,9 @@ the series the plots draw (:mod:`tagslam.eval.plots`).
 and ``tagslam compare`` for several results of one sequence; all three use the same code.
 
 Alignment: ``auto`` is ``none`` when the result's map frame was fixed by the user (an anchor
-tag with a given pose, known tags, or a given occupancy map (:mod:`tagslam.localization.mcl`): the estimate is
-then already in the world frame) and ``se3`` otherwise
-(the map frame is the first tag seen). ``se3`` fits the shared tags' corners, or the
+tag with a given pose, known tags, or a given occupancy map (:mod:`tagslam.localization.mcl`):
+the estimate is then already in the world frame) and ``se3`` otherwise (the map frame is the
+first tag seen). ``se3`` fits the shared tags' corners, or the
 trajectory when no tag is shared (see :mod:`tagslam.eval.metrics`).
 """
 
@@ -233,6 +233,7 @@ def evaluate(
     est_tags = {t: e.T_world_tag for t, e in est.tags.items()}
 
     mode = ("none" if est.anchored else "se3") if align == "auto" else align
+    T_align: np.ndarray | None
     if mode == "none":
         T_align, alignment = np.eye(4), "none"
     else:
@@ -260,6 +261,7 @@ def evaluate(
     drift = paper_drift(stamps, Te_al, gt.stamps, gt.T_world_robot, stops)
     drift["checkpoints"] = "stops" if gt.stops else f"every {step_m:g} m"
     series = drift.pop("series")
+    assert isinstance(series, dict)  # paper_drift's checkpoints: stamps, est and true positions
     metrics["drift"] = drift
 
     d_true = distance_along(gt.T_world_robot[:, :3, 3])
@@ -291,7 +293,8 @@ def evaluate(
 def evaluate_result(
     result: Path, groundtruth: Path | None = None, align: str = "auto", plots: bool = True
 ) -> Evaluation:
-    """``tagslam evaluate``: evaluate a result folder and write evaluation.json and the plots into it."""
+    """``tagslam evaluate``: evaluate a result folder and write evaluation.json and the plots
+    into it."""
     est = load_result(result)
     gt = groundtruth_for(est, groundtruth)
     ev = evaluate(est, gt, align)
@@ -365,7 +368,8 @@ def check_same_sequence(estimates: list[Estimate]) -> None:
     for e in estimates[1:]:
         if ref.sequence_digest and e.sequence_digest and ref.sequence_digest != e.sequence_digest:
             raise ResultError(
-                f"{e.path}: a result of another sequence ('{e.sequence}') than {ref.path} ('{ref.sequence}')"
+                f"{e.path}: a result of another sequence ('{e.sequence}') "
+                f"than {ref.path} ('{ref.sequence}')"
             )
         if (
             (not ref.sequence_digest or not e.sequence_digest)
@@ -395,17 +399,21 @@ def format_markdown(evaluations: list[Evaluation], title: str = "") -> str:
 
     lines = [f"## {title}", ""] if title else []
     lines += [
-        "| method | tag map RMSE (cm) | tag rot RMSE (deg) | ATE RMSE (cm) | ATE median (cm) | ATE max (cm) "
-        "| RPE 1 m (cm) | RPE 1 m (deg) | drift (cm/m) | final error (% of distance) | poses | alignment |",
+        "| method | tag map RMSE (cm) | tag rot RMSE (deg) "
+        "| ATE RMSE (cm) | ATE median (cm) | ATE max (cm) "
+        "| RPE 1 m (cm) | RPE 1 m (deg) | drift (cm/m) "
+        "| final error (% of distance) | poses | alignment |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for ev in evaluations:
         m = ev.metrics
         tm, a, r, d, fp = m.get("tag_map", {}), m["ate"], m["rpe"], m["drift"], m["final_position"]
         lines.append(
-            f"| {ev.method} | {f(tm.get('position_rmse_m'), 100)} | {f(tm.get('rotation_rmse_deg'))} "
+            f"| {ev.method} | {f(tm.get('position_rmse_m'), 100)} "
+            f"| {f(tm.get('rotation_rmse_deg'))} "
             f"| {f(a['rmse_m'], 100)} | {f(a['median_m'], 100)} | {f(a['max_m'], 100)} "
-            f"| {f(r['per_m']['trans_rmse_m'], 100)} | {f(r['per_m']['rot_rmse_deg'])} | {f(d['cm_per_m'])} "
+            f"| {f(r['per_m']['trans_rmse_m'], 100)} | {f(r['per_m']['rot_rmse_deg'])} "
+            f"| {f(d['cm_per_m'])} "
             f"| {f(fp['percent_of_distance'])} | {a['poses']} | {m['alignment']} |"
         )
     return "\n".join(lines) + "\n"

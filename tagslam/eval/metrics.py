@@ -113,7 +113,7 @@ def nees(
     cov_est: dict[int, np.ndarray],
     T_true: dict[int, np.ndarray],
     T_est_true: np.ndarray,
-) -> dict[str, float | int | None]:
+) -> dict[str, float | int | list[float] | None]:
     """Normalised estimation error squared of poses with a covariance (right tangent,
     [rot; trans]): ``e = Log(T_est^-1 T_est_true T_true)``, ``NEES = e^T C^-1 e``. Consistent
     covariances give a mean of 6 (the dof); ``band_95`` is the mean's 95 % band for that many
@@ -192,7 +192,8 @@ def align_trajectories(T_est: np.ndarray, T_true: np.ndarray, axis_m: float = 1.
 def ate_from_associated(
     stamps: np.ndarray, T_est_aligned: np.ndarray, T_true: np.ndarray
 ) -> dict[str, object]:
-    """ATE of associated, already aligned positions (evo APE, translation part): RMSE, median, max."""
+    """ATE of associated, already aligned positions (evo APE, translation part): RMSE, median
+    and max."""
     from evo.core import metrics
 
     n = len(stamps)
@@ -225,7 +226,7 @@ def ate(
     i_est, i_true = associate(stamps_est, stamps_true)
     alignment = "se3_tag_corners" if T_true_est is not None else "se3_trajectory"
     if len(i_est) < 2 or (T_true_est is None and len(i_est) < 3):
-        stats = {
+        stats: dict[str, object] = {
             "poses": len(i_est),
             "rmse_m": None,
             "median_m": None,

@@ -84,8 +84,10 @@ def format_summary(report: dict[str, Any]) -> str:
     amb = report.get("ambiguity") or {}
     if amb.get("flagged") or amb.get("switched"):
         lines.append(
-            f"planar ambiguity: {amb.get('flagged', 0)} flagged; {amb.get('switched', 0)} took the other IPPE "
-            f"solution (the one the frame's other sources agree with), {amb.get('unresolved', 0)} left out"
+            f"planar ambiguity: {amb.get('flagged', 0)} flagged; "
+            f"{amb.get('switched', 0)} took the other IPPE "
+            f"solution (the one the frame's other sources agree with), "
+            f"{amb.get('unresolved', 0)} left out"
         )
     gate = report.get("gate") or {}
     if (
@@ -94,9 +96,10 @@ def format_summary(report: dict[str, Any]) -> str:
         or gate.get("first_sightings_rejected")
     ):
         lines.append(
-            f"chi-square gate: {gate.get('rejected', 0)} of {gate.get('checked', 0)} observations rejected, "
-            f"{gate.get('odometry_rejected', 0)} odometry steps (slips), {gate.get('first_sightings_rejected', 0)} "
-            f"sightings of new tags, {gate.get('frames_inconsistent', 0)} frames left out as inconsistent"
+            f"chi-square gate: {gate.get('rejected', 0)} of {gate.get('checked', 0)} "
+            f"observations rejected, {gate.get('odometry_rejected', 0)} odometry steps (slips), "
+            f"{gate.get('first_sightings_rejected', 0)} sightings of new tags, "
+            f"{gate.get('frames_inconsistent', 0)} frames left out as inconsistent"
         )
     for t in report.get("suspect_tags") or []:
         what = (
@@ -113,7 +116,8 @@ def format_summary(report: dict[str, Any]) -> str:
             else ("map place", "rejected")
         )
         lines.append(
-            f"tag {t['tag']}: {what}: {place} ({here}), {t['sightings']} sightings at ({there}), {fate}"
+            f"tag {t['tag']}: {what}: {place} ({here}), "
+            f"{t['sightings']} sightings at ({there}), {fate}"
         )
     duplicated = {t["tag"] for t in report.get("suspect_tags") or [] if t["kind"] == "duplicate_id"}
     unconfirmed = set(c.get("unconfirmed_tags") or [])
@@ -149,7 +153,8 @@ def format_localize_summary(report: dict[str, Any]) -> str:
     """One screen about one localization result."""
     c = report.get("counts", {})
     lines = [
-        f"tagslam localize on '{report.get('sequence')}' against {report.get('map_tags')} map tags: "
+        f"tagslam localize on '{report.get('sequence')}' "
+        f"against {report.get('map_tags')} map tags: "
         f"{c.get('frames_with_pose')}/{c.get('frames')} frames with a pose"
     ]
     for label, path, scale, digits in LOCALIZE_ROWS:
@@ -187,10 +192,13 @@ def format_mcl_summary(report: dict[str, Any]) -> str:
     p = c["particles"]
     start = report["initial_pose"]
     lines = [
-        f"mcl on {report['sequence']}: {c['frames_with_pose']}/{c['frames']} frames, {c['filter_updates']} filter "
-        f"updates, particles {p['min']}..{p['max']} (median {p['median']:.0f}), {c['resamples']} resamples",
+        f"mcl on {report['sequence']}: {c['frames_with_pose']}/{c['frames']} frames, "
+        f"{c['filter_updates']} filter updates, "
+        f"particles {p['min']}..{p['max']} (median {p['median']:.0f}), "
+        f"{c['resamples']} resamples",
         f"start: {'known (ground truth)' if start['known_start'] else 'given'} "
-        f"({start['x']:.2f}, {start['y']:.2f}, {math.degrees(start['yaw']):.1f} deg); recoveries: {c['recoveries']}"
+        f"({start['x']:.2f}, {start['y']:.2f}, {math.degrees(start['yaw']):.1f} deg); "
+        f"recoveries: {c['recoveries']}"
         + (
             f" at frames {', '.join(str(r['frame']) for r in report['recoveries'][:10])}"
             if c["recoveries"]
@@ -202,7 +210,8 @@ def format_mcl_summary(report: dict[str, Any]) -> str:
     g = report.get("groundtruth")
     if g:
         lines.append(
-            f"vs ground truth: ATE RMSE {g['ate']['rmse_m'] * 100:.1f} cm, max {g['ate']['max_m'] * 100:.1f} cm, "
+            f"vs ground truth: ATE RMSE {g['ate']['rmse_m'] * 100:.1f} cm, "
+            f"max {g['ate']['max_m'] * 100:.1f} cm, "
             f"final error {g['final_position']['error_m'] * 100:.1f} cm"
         )
     return "\n".join(lines)

@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else default_out(args.sequence, cfg.backend.name)
     target, rec, final = None, None, None
     if args.rerun:  # checked before any work: a bad save path or a strict unreachable viewer stops
-        from tagslam.viz.viewer import open_recording, parse_rerun_option
+        from tagslam.viz.recording import open_recording, parse_rerun_option
 
         logging.getLogger("numexpr").setLevel(logging.WARNING)  # rerun's pandas, at INFO
         target = parse_rerun_option(args.rerun, out=out, strict=args.rerun_strict)
@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
         )
     finally:
         if rec is not None and target is not None and not target.into_result:
-            from tagslam.viz.viewer import close_recording
+            from tagslam.viz.recording import close_recording
 
             close_recording(rec)
             if final is not None and sys.exc_info()[0] is not None:  # failed: no partial file

@@ -38,7 +38,7 @@ def add_parser(command: Command) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tagslam.viz.viewer import view_results
+    from tagslam.viz.view import view_results
 
     logging.getLogger("numexpr").setLevel(logging.WARNING)  # rerun's pandas, at INFO
     saved = view_results(

@@ -93,7 +93,7 @@ def optimize(
     backend = make_backend(cfg, seq.tags)
     sink, rec_part = None, None
     if rerun is not None:
-        from tagslam.viz.viewer import RerunSink
+        from tagslam.viz.sink import RerunSink
 
         if rerun_into_result is not None:
             if out is None:
@@ -248,7 +248,7 @@ def optimize(
         report["timings"]["total_s"] = time.perf_counter() - t_start
         try:
             if rec_part is not None:
-                from tagslam.viz.viewer import close_recording
+                from tagslam.viz.recording import close_recording
 
                 close_recording(rerun)  # the file is complete only now
                 result.files[rerun_into_result] = rec_part  # type: ignore[index]
@@ -261,7 +261,7 @@ def optimize(
         return result
     except BaseException:
         if rec_part is not None:  # a failed run leaves no half-written recording behind
-            from tagslam.viz.viewer import close_recording
+            from tagslam.viz.recording import close_recording
 
             try:
                 close_recording(rerun)

@@ -1,9 +1,9 @@
 """The live rerun sink: a run logged frame by frame as the backend builds it.
 
-What goes where is in :mod:`tagslam.viz.draw`. Live, the backend's whole estimate (the smoothed
-trajectory, every tag, the graph error) is asked for only on a refresh: every
-``refresh_every`` frames, or sooner when a probed past pose moved by more than
-``correction_m`` (a loop closure); in between a frame logs O(1).
+What goes where is in :mod:`tagslam.viz.draw`. The backend's whole estimate (the smoothed
+trajectory, every tag, the graph error) is asked for only on a refresh: every ``refresh_every``
+frames, or sooner when a probed past pose moved by more than ``correction_m`` (a loop closure);
+in between, a frame logs its own pose, edges and detections and the tags it moved.
 """
 
 from __future__ import annotations
@@ -120,9 +120,7 @@ class RerunSink:
         self._cams = {c.name: c for c in seq.cameras}
         self._tags: dict[int, _TagState] = {}
         self._colours: dict[int, tuple[int, int, int]] = {}  # by tag, from the covariances at hand
-        self._corners: tuple[list[int], np.ndarray] | None = (
-            None  # the map's corners (4n x 3), cached
-        )
+        self._corners: tuple[list[int], np.ndarray] | None = None  # map ids, corners (4n x 3)
         self._online: list[np.ndarray] = []  # the current piece of the online track
         self._piece = 0
         self._since_refresh = 0

@@ -73,8 +73,8 @@ def optimize(
     PNGs of :mod:`tagslam.eval.plots`) is written into the result folder too.
 
     With ``rerun`` (a ``rerun.RecordingStream``), the run is streamed to it as it is built
-    (:class:`tagslam.viz.viewer.RerunSink`, entity paths under ``rerun_root``, ``rerun_options`` a
-    :class:`tagslam.viz.viewer.StreamOptions`); without, nothing of the viewer is imported. With
+    (:class:`tagslam.viz.sink.RerunSink`, entity paths under ``rerun_root``, ``rerun_options`` a
+    :class:`tagslam.viz.sink.StreamOptions`); without, nothing of the viewer is imported. With
     ``rerun_into_result`` (a file name), the stream is saved into the result folder under that
     name with the other files, and closed when the run ends.
     """
@@ -126,7 +126,7 @@ class _Stream:
     """The rerun sink of a run, and the recording file it is saved to inside the result."""
 
     rerun: Any = None  # rerun.RecordingStream, imported only when streaming
-    sink: Any = None  # tagslam.viz.viewer.RerunSink
+    sink: Any = None  # tagslam.viz.sink.RerunSink
     part: Path | None = None  # the recording being written, moved into the result at the end
     name: str | None = None  # its file name in the result
 
@@ -143,7 +143,7 @@ class _Stream:
     ) -> _Stream:
         if rerun is None:
             return cls()
-        from tagslam.viz.viewer import RerunSink
+        from tagslam.viz.sink import RerunSink
 
         part = None
         if into_result is not None:
@@ -161,7 +161,7 @@ class _Stream:
     def finish(self, result: Result) -> None:
         """Close the recording saved into the result (the file is complete only then)."""
         if self.part is not None and self.name is not None:
-            from tagslam.viz.viewer import close_recording
+            from tagslam.viz.recording import close_recording
 
             close_recording(self.rerun)
             result.files[self.name] = self.part
@@ -173,7 +173,7 @@ class _Stream:
     def abort(self) -> None:
         """A failed run leaves no half-written recording behind."""
         if self.part is not None:
-            from tagslam.viz.viewer import close_recording
+            from tagslam.viz.recording import close_recording
 
             try:
                 close_recording(self.rerun)

@@ -11,6 +11,7 @@ import json
 import shutil
 import socket
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -448,7 +449,7 @@ def test_spawn_without_a_display_warns_or_stops_when_strict(
 ):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    monkeypatch.setattr(viewer.sys, "platform", "linux")
+    monkeypatch.setattr(sys, "platform", "linux")
     out = tmp_path / "res"
     assert (
         run_cli(

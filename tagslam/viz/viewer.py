@@ -12,9 +12,6 @@ rerun). They live in:
 
 from __future__ import annotations
 
-# the tests patch viewer.sys.platform: the one sys module, which recording.check_display reads
-import sys  # noqa: F401
-
 from tagslam.viz.draw import default_blueprint
 from tagslam.viz.recording import (
     APPLICATION_ID,

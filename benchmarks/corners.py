@@ -505,43 +505,49 @@ def markdown(report: dict[str, Any]) -> str:
         f"`python benchmarks/corners.py` ({report['machine']}; OpenCV {report['opencv']}, "
         f"pupil-apriltags {report['pupil_apriltags']}). Per corner: Euclidean error (px) to the "
         f"simulator's exact corner; gross: corners more than {GROSS_PX:g} px off; rate: share of "
-        "the simulator's visible tags found; outside truth: tags found that the simulator does not count as "
-        "visible (all of them, on inspection, real tags cut by the image border, inside its 2 px margin), "
-        "left out of the errors; ms: one thread, per decoded image, refinement included, the fastest of "
+        "the simulator's visible tags found; outside truth: tags found that the simulator does not "
+        "count as visible (all of them, on inspection, real tags cut by the image border, inside "
+        "its 2 px margin), left out of the errors; ms: one thread, per decoded image, refinement "
+        "included, the fastest of "
         f"{report['repeats']} passes.",
         "",
     ]
     for block in report["rendered"]:
         out += [
-            f"## Rendered: {block['name']} ({block['images']} frames 640x480, {block['tags_true']} tag sightings)",
+            f"## Rendered: {block['name']} ({block['images']} frames 640x480, "
+            f"{block['tags_true']} tag sightings)",
             "",
-            "| engine / refinement | corner RMSE px | median | p95 | max | gross | ms/image | detection rate | outside truth |",
+            "| engine / refinement | corner RMSE px | median | p95 | max | gross | ms/image "
+            "| detection rate | outside truth |",
             "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
         ]
         for r in block["rows"]:
             out.append(
-                f"| {r['config']} | {_f(r['rmse_px'])} | {_f(r['median_px'])} | {_f(r['p95_px'])} | "
-                f"{_f(r['max_px'], 2)} | {r['gross']} | {_f(r['ms_per_image'], 1)} | {_f(r['detection_rate'])} | {r['outside_truth']} |"
+                f"| {r['config']} | {_f(r['rmse_px'])} | {_f(r['median_px'])} "
+                f"| {_f(r['p95_px'])} | {_f(r['max_px'], 2)} | {r['gross']} "
+                f"| {_f(r['ms_per_image'], 1)} | {_f(r['detection_rate'])} | {r['outside_truth']} |"
             )
         out.append("")
     g = report["aprilgrid"]
     out += [
         f"## Synthetic Kalibr AprilGrid ({g['images']} views 960x720, 36 tags each, 2-bit borders)",
         "",
-        "No real AprilGrid photos are at hand; this grid is drawn as Kalibr draws it, with a small black "
-        "square touching each tag corner. There OpenCV's quad corners (none, subpix) are cut about 3 px "
-        "into the tag; the preset's edge fit (sides sampled away from the corners) puts them back. "
-        "Loosening polygonalApproxAccuracyRate (not a tagslam setting) lets a quad's corner jump onto a "
-        "neighbouring square (max ~30 px). Tags missed: views under strong perspective, where the "
-        "squares merge the tags' contours.",
+        "No real AprilGrid photos are at hand; this grid is drawn as Kalibr draws it, with a small "
+        "black square touching each tag corner. There OpenCV's quad corners (none, subpix) are cut "
+        "about 3 px into the tag; the preset's edge fit (sides sampled away from the corners) puts "
+        "them back. Loosening polygonalApproxAccuracyRate (not a tagslam setting) lets a quad's "
+        "corner jump onto a neighbouring square (max ~30 px). Tags missed: views under strong "
+        "perspective, where the squares merge the tags' contours.",
         "",
-        "| configuration | corner RMSE px | median | p95 | max | gross | ms/image | detection rate |",
+        "| configuration | corner RMSE px | median | p95 | max | gross | ms/image "
+        "| detection rate |",
         "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in g["rows"]:
         out.append(
             f"| {r['config']} | {_f(r['rmse_px'])} | {_f(r['median_px'])} | {_f(r['p95_px'])} | "
-            f"{_f(r['max_px'], 2)} | {r['gross']} | {_f(r['ms_per_image'], 1)} | {_f(r['detection_rate'])} |"
+            f"{_f(r['max_px'], 2)} | {r['gross']} | {_f(r['ms_per_image'], 1)} "
+            f"| {_f(r['detection_rate'])} |"
         )
     out.append("")
     p = report["pytagmapper"]
@@ -550,17 +556,19 @@ def markdown(report: dict[str, Any]) -> str:
         out += [f"Skipped: {p['skipped']}.", ""]
     else:
         out += [
-            f"One rigid map of the 11 markers and a pose per photo fitted to the {p['common_observations']} "
-            "tag sightings every configuration found; residual per corner (px). camera_matrix.txt has no "
-            "distortion model: most of the 1.3-1.6 px is the unmodelled lens, which hides differences "
-            "between refinements below a few tenths of a pixel.",
+            "One rigid map of the 11 markers and a pose per photo fitted to the "
+            f"{p['common_observations']} tag sightings every configuration found; residual per "
+            "corner (px). camera_matrix.txt has no distortion model: most of the 1.3-1.6 px is the "
+            "unmodelled lens, which hides differences between refinements below a few tenths of a "
+            "pixel.",
             "",
             "| refinement | BA RMS px | median | p95 | tags found | ms/image |",
             "|---|---:|---:|---:|---:|---:|",
         ]
         for r in p["rows"]:
             out.append(
-                f"| {r['config']} | {_f(r['ba_rms_px'])} | {_f(r['ba_median_px'])} | {_f(r['ba_p95_px'])} | "
+                f"| {r['config']} | {_f(r['ba_rms_px'])} | {_f(r['ba_median_px'])} "
+                f"| {_f(r['ba_p95_px'])} | "
                 f"{r['tags_found']} | {_f(r['ms_per_image'], 1)} |"
             )
         out.append("")
@@ -570,9 +578,10 @@ def markdown(report: dict[str, Any]) -> str:
         out += [f"Skipped: {d['skipped']}.", ""]
     else:
         out += [
-            f"The signs move between photos, so there is no rigid map: the residual of each tag's own "
-            f"square pose (IPPE) over the {d['common_observations']} sightings every configuration found "
-            "(blind to errors a square pose absorbs, such as a uniform inward bias), and how many tags each found.",
+            f"The signs move between photos, so there is no rigid map: the residual of each tag's "
+            f"own square pose (IPPE) over the {d['common_observations']} sightings every "
+            "configuration found (blind to errors a square pose absorbs, such as a uniform inward "
+            "bias), and how many tags each found.",
             "",
             "| engine / refinement | square-fit RMS px | median | tags found | ms/image |",
             "|---|---:|---:|---:|---:|",
@@ -610,7 +619,8 @@ def main() -> int:
         log.warning("pupil-apriltags is not installed: the apriltag3 rows are left out")
     cfgs = [(label, dataclasses.replace(DetectorConfig(), **over)) for label, over in configs]
     report: dict[str, Any] = {
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"Python {platform.python_version()}",
         "opencv": cv2.__version__,
         "pupil_apriltags": pupil,
         "frames": args.frames,

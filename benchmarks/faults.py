@@ -163,7 +163,8 @@ def format_markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
     lines = [
         "# Fault injection: tag map error and drift per fault kind and backend",
         "",
-        f"Seeds {', '.join(map(str, meta['seeds']))}; detections only, {PIXEL_SIGMA} px corner noise, "
+        f"Seeds {', '.join(map(str, meta['seeds']))}; detections only, {PIXEL_SIGMA} px corner "
+        "noise, "
         "each scenario's config preset. Medians over the seeds: tag map position RMSE in cm "
         "(worst seed in brackets), drift in cm/m (the paper's measure). Errors are against the "
         "*unfaulted* ground truth: a moved tag counts at its pose before the move, a duplicated "

@@ -65,12 +65,13 @@ def table(data: dict[str, Any]) -> str:
     lines = [
         "# NEES over seeds (`benchmarks/nees.py`)",
         "",
-        f"isam2, default config{' + ' + ', '.join(data['sets']) if data['sets'] else ''}; clean detections-only "
-        f"sequences, 0.5 px; seeds {data['seeds'][0]}-{data['seeds'][-1]}; {data['elapsed_s'] / 60:.1f} min. "
-        "Expected 6. Mean over seeds +- its standard error; the per-seed values show how far one run's mean "
-        "strays (its tags share their errors).",
+        f"isam2, default config{' + ' + ', '.join(data['sets']) if data['sets'] else ''}; "
+        f"clean detections-only sequences, 0.5 px; seeds {data['seeds'][0]}-{data['seeds'][-1]}; "
+        f"{data['elapsed_s'] / 60:.1f} min. Expected 6. Mean over seeds +- its standard error; the "
+        "per-seed values show how far one run's mean strays (its tags share their errors).",
         "",
-        "| scenario | tags: mean over seeds | robot: mean over seeds | tags, per seed | robot, per seed |",
+        "| scenario | tags: mean over seeds | robot: mean over seeds | tags, per seed "
+        "| robot, per seed |",
         "|---|---|---|---|---|",
     ]
     for sc in data["scenarios"]:

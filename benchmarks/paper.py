@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""The paper's comparison, rerun: error per metre travelled of odometry, MCL, chain, isam2, localize.
+"""The paper's comparison rerun: error per metre travelled of odometry, MCL, chain, isam2, localize.
 
     python benchmarks/paper.py                               # corridor + loop, seeds 1 2 3
     python benchmarks/paper.py --scenarios corridor --seeds 1
@@ -211,9 +211,10 @@ def tables(data: dict[str, Any]) -> str:
     lines = [
         "# The paper's comparison, rerun (`benchmarks/paper.py`)",
         "",
-        f"{data['machine']}; {data['elapsed_s'] / 60:.1f} min. Evaluation runs: the mapping run's building driven "
-        "again with other noise (seed + 100), detections only, with the simulated laser. Error per metre "
-        "travelled (the paper's measure, cm/m; median over seeds, per seed in brackets) and ATE RMSE (cm).",
+        f"{data['machine']}; {data['elapsed_s'] / 60:.1f} min. Evaluation runs: the mapping run's "
+        "building driven again with other noise (seed + 100), detections only, with the simulated "
+        "laser. Error per metre travelled (the paper's measure, cm/m; median over seeds, per seed "
+        "in brackets) and ATE RMSE (cm).",
         "",
     ]
     for scenario in sorted({r["scenario"] for r in rows}):
@@ -248,7 +249,8 @@ def tables(data: dict[str, Any]) -> str:
         lines += [
             "## localize: per-frame latency on a long run",
             "",
-            f"The loop driven lap after lap, {lat['frames']} frames, against the map of one lap; one job, nothing else running.",
+            f"The loop driven lap after lap, {lat['frames']} frames, against the map of one lap; "
+            "one job, nothing else running.",
             "",
             "| | first third | second third | last third | whole run |",
             "|---|---|---|---|---|",
@@ -259,7 +261,8 @@ def tables(data: dict[str, Any]) -> str:
             + " | ".join(f"{x:.3f}" for x in lat["thirds_p99_ms"])
             + f" | {lat['p99_ms']:.3f} |",
             "",
-            f"Slope of a line fitted to the per-frame latency: {lat['slope_ms_per_1000_frames']:+.4f} ms per 1000 frames; "
+            "Slope of a line fitted to the per-frame latency: "
+            f"{lat['slope_ms_per_1000_frames']:+.4f} ms per 1000 frames; "
             f"smoother window at most {lat['window_max']} poses; max {lat['max_ms']:.2f} ms. "
             f"Target p99 < {LOCALIZE_P99_MAX_MS:g} ms: **{'met' if ok else 'missed'}**.",
             "",
@@ -313,7 +316,8 @@ def main(argv: list[str] | None = None) -> int:
                 latency = pool.submit(latency_job, args.long_frames).result()
             log.info("localize latency: %s", latency)
         data = {
-            "machine": f"{platform.machine()}, {platform.python_version()}, {__import__('os').cpu_count()} cores",
+            "machine": f"{platform.machine()}, {platform.python_version()}, "
+            f"{__import__('os').cpu_count()} cores",
             "elapsed_s": time.perf_counter() - t0,
             "rows": rows,
             "latency": latency,

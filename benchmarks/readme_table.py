@@ -14,7 +14,10 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-BEGIN = "<!-- BENCHMARK TABLE: from benchmarks/results/standard.md and real.md (benchmarks/readme_table.py) -->"
+BEGIN = (
+    "<!-- BENCHMARK TABLE: from benchmarks/results/standard.md and real.md"
+    " (benchmarks/readme_table.py) -->"
+)
 END = "<!-- /BENCHMARK TABLE -->"
 
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Real recordings: wall time per case and the throughput of reading bags, a script, not a test.
 
-    python benchmarks/real.py            # every case found under ../shared/data, plus a bag of images
+    python benchmarks/real.py    # every case found under ../shared/data, plus a bag of images
 
 Cases (each skipped, with the reason, when its data is absent):
 
@@ -163,8 +163,10 @@ def image_bag_case(work: Path) -> dict:
     cam_file = work / "camera.yaml"
     cam_file.write_text(
         f"image_width: {cam.width}\nimage_height: {cam.height}\ncamera_name: cam0\n"
-        f"camera_matrix: {{rows: 3, cols: 3, data: {[cam.fx, 0, cam.cx, 0, cam.fy, cam.cy, 0, 0, 1]}}}\n"
-        f"distortion_model: plumb_bob\ndistortion_coefficients: {{rows: 1, cols: 5, data: {list(cam.distortion)}}}\n"
+        "camera_matrix: {rows: 3, cols: 3, "
+        f"data: {[cam.fx, 0, cam.cx, 0, cam.fy, cam.cy, 0, 0, 1]}}}\n"
+        "distortion_model: plumb_bob\n"
+        f"distortion_coefficients: {{rows: 1, cols: 5, data: {list(cam.distortion)}}}\n"
     )
     out = work / "corridor_images-isam2"
     wall, rc, err = run(
@@ -228,16 +230,21 @@ def main() -> int:
     rows.append(image_bag_case(work))
     print(json.dumps(rows[-1]), flush=True)
 
-    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+    machine = (
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"Python {platform.python_version()}"
+    )
     lines = [
         "# Real recordings",
         "",
-        f"{machine}. Each case is one `tagslam optimize` process (isam2, default config), wall time "
-        "including start-up. TagSLAM cases: tag positions against TagSLAM's own `reference.bag` "
-        "(its result, not ground truth); decode = reading the detection bag with rosbags.",
+        f"{machine}. Each case is one `tagslam optimize` process (isam2, default config), wall "
+        "time including start-up. TagSLAM cases: tag positions against TagSLAM's own "
+        "`reference.bag` (its result, not ground truth); decode = reading the detection bag with "
+        "rosbags.",
         "",
-        "| case | frames (with pose) | tags | vs TagSLAM median / max (cm) | reprojection RMS (px) | rejected "
-        "| other IPPE solution taken | decode (msgs/s) | detection (ms/frame) | wall (s) | frames/s |",
+        "| case | frames (with pose) | tags | vs TagSLAM median / max (cm) "
+        "| reprojection RMS (px) | rejected | other IPPE solution taken | decode (msgs/s) "
+        "| detection (ms/frame) | wall (s) | frames/s |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
@@ -249,12 +256,17 @@ def main() -> int:
             if "frames_with_pose" in r
             else fmt(r.get("frames"))
         )
+        rejected = (
+            ", ".join(f"{k} {v}" for k, v in sorted((r.get("rejected") or {}).items())) or "-"
+        )
         lines.append(
-            f"| {r['case']} | {fw} | {fmt(r.get('tags'))} | {fmt(r.get('tag_vs_reference_median_cm'))} / "
+            f"| {r['case']} | {fw} | {fmt(r.get('tags'))} "
+            f"| {fmt(r.get('tag_vs_reference_median_cm'))} / "
             f"{fmt(r.get('tag_vs_reference_max_cm'))} | {fmt(r.get('reprojection_rms_px'), 3)} "
-            f"| {', '.join(f'{k} {v}' for k, v in sorted((r.get('rejected') or {}).items())) or '-'} "
+            f"| {rejected} "
             f"| {fmt(r.get('switched'))} | {fmt(r.get('decode_msgs_per_s'), 0)} "
-            f"| {fmt(r.get('detection_ms_per_frame'))} | {fmt(r['wall_s'])} | {fmt(r.get('frames_per_s'), 1)} |"
+            f"| {fmt(r.get('detection_ms_per_frame'))} | {fmt(r['wall_s'])} "
+            f"| {fmt(r.get('frames_per_s'), 1)} |"
         )
     if skipped:
         lines += ["", "Skipped: " + "; ".join(skipped)]

@@ -68,7 +68,7 @@ def optimize_with_cameras(seq: Any, cfg: Any) -> Any:
     try:
         return pipeline.optimize(seq, cfg, plots=False)
     finally:
-        pipeline.make_backend = original  # type: ignore[assignment]
+        pipeline.make_backend = original
 
 
 def run_one(
@@ -122,7 +122,10 @@ def _clean(row: dict) -> dict:
 def sequences(
     kind: str, noise: list[float], seeds: list[int], data_dir: Path
 ) -> list[tuple[dict, Any]]:
-    """(labels, SeqSpec) of the standard suite's sequences this block needs, simulated if missing."""
+    """(labels, SeqSpec) of the standard suite's sequences this block needs.
+
+    Sequences not yet on disk are simulated.
+    """
     import run as suite_run
 
     suite = suite_run.load_suite("standard")
@@ -246,8 +249,8 @@ def fmt(v: float | None, scale: float = 1.0, digits: int = 2) -> str:
 
 
 def _mean(xs: list[float | None]) -> float | None:
-    xs = [x for x in xs if x is not None and np.isfinite(x)]
-    return float(np.mean(xs)) if xs else None
+    vals = [x for x in xs if x is not None and np.isfinite(x)]
+    return float(np.mean(vals)) if vals else None
 
 
 def markdown(result: dict) -> str:
@@ -256,9 +259,9 @@ def markdown(result: dict) -> str:
         "",
         f"{result['machine']}; `{result['command']}`, {result['wall_min']:.1f} min, "
         f"`tagslam/backends/graph.py` sha1 {result['graph_py_sha1']}. `pose`: one "
-        "`BetweenFactorPose3` per detection with the Jacobian covariance (the default); `corners`: the "
-        "same backend, then re-solved with the 4 corner residuals of every detection "
-        "(`backend.factor_model: corners`, `tagslam/backends/reprojection.py`).",
+        "`BetweenFactorPose3` per detection with the Jacobian covariance (the default); "
+        "`corners`: the same backend, then re-solved with the 4 corner residuals of every "
+        "detection (`backend.factor_model: corners`, `tagslam/backends/reprojection.py`).",
         "",
     ]
     speed = result.get("speed") or []
@@ -266,11 +269,12 @@ def markdown(result: dict) -> str:
         lines += [
             "## Speed (isam2, medium noise 0.3 px)",
             "",
-            "Refinement = the corner re-solve alone (matching, LM iterations, final marginals); finish = "
-            "the backend's whole `finish()` (isam2's estimate, its LM polish, then the refinement).",
+            "Refinement = the corner re-solve alone (matching, LM iterations, final marginals); "
+            "finish = the backend's whole `finish()` (isam2's estimate, its LM polish, then the "
+            "refinement).",
             "",
-            "| sequence | frames | tags | detections | iterations | refinement (s) | ms/iteration | "
-            "finish pose (s) | finish corners (s) |",
+            "| sequence | frames | tags | detections | iterations | refinement (s) "
+            "| ms/iteration | finish pose (s) | finish corners (s) |",
             "|---|---|---|---|---|---|---|---|---|",
         ]
         by_seq: dict[str, dict[str, dict]] = {}
@@ -284,22 +288,24 @@ def markdown(result: dict) -> str:
                 1e3 * ref["seconds"] / (it + 1) if ref.get("seconds") and it else None
             )  # +1: marginals
             lines.append(
-                f"| {name.rsplit('-', 1)[0]} | {c.get('frames', '-')} | {c.get('tags', '-')} | {ref.get('detections', '-')} "
-                f"| {it} | {fmt(ref.get('seconds'))} | {fmt(per_it, digits=0)} | {fmt(p.get('finish_s'))} "
-                f"| {fmt(c.get('finish_s'))} |"
+                f"| {name.rsplit('-', 1)[0]} | {c.get('frames', '-')} | {c.get('tags', '-')} "
+                f"| {ref.get('detections', '-')} | {it} | {fmt(ref.get('seconds'))} "
+                f"| {fmt(per_it, digits=0)} | {fmt(p.get('finish_s'))} | {fmt(c.get('finish_s'))} |"
             )
         lines.append("")
     acc = result.get("accuracy") or []
     if acc:
         seeds = sorted({r["seed"] for r in acc})
         lines += [
-            f"## Accuracy on simulated sequences (dense tags, seeds {', '.join(map(str, seeds))}; means)",
+            "## Accuracy on simulated sequences (dense tags, "
+            f"seeds {', '.join(map(str, seeds))}; means)",
             "",
-            "Tag map RMSE and max (mm), tag rotation RMSE (deg), drift (cm/m), ATE (mm); `wins` = seeds on which "
-            "corners has the lower tag map RMSE.",
+            "Tag map RMSE and max (mm), tag rotation RMSE (deg), drift (cm/m), ATE (mm); `wins` = "
+            "seeds on which corners has the lower tag map RMSE.",
             "",
-            "| scenario | noise (px) | method | map RMSE pose | map RMSE corners | map max pose | map max corners "
-            "| rot pose | rot corners | drift pose | drift corners | ATE pose | ATE corners | wins | refinement (s) |",
+            "| scenario | noise (px) | method | map RMSE pose | map RMSE corners | map max pose "
+            "| map max corners | rot pose | rot corners | drift pose | drift corners | ATE pose "
+            "| ATE corners | wins | refinement (s) |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         keys = sorted(
@@ -316,28 +322,33 @@ def markdown(result: dict) -> str:
             rs = [
                 r for r in acc if (r["scenario"], r["pixel_sigma"], r["method"]) == (sc, sig, meth)
             ]
-            p = [r for r in rs if r["model"] == "pose"]
-            c = [r for r in rs if r["model"] == "corners"]
+            pose_rs = [r for r in rs if r["model"] == "pose"]
+            corner_rs = [r for r in rs if r["model"] == "corners"]
 
-            def m(rows: list[dict], key: str) -> float | None:
+            def mean_of(rows: list[dict], key: str) -> float | None:
                 return _mean([r.get(key) for r in rows])
 
-            pairs = {(r["seed"]): r for r in p}
+            pairs = {(r["seed"]): r for r in pose_rs}
             wins = sum(
                 1
-                for r in c
+                for r in corner_rs
                 if r["seed"] in pairs
                 and r["tag_map_rmse_m"] is not None
                 and pairs[r["seed"]]["tag_map_rmse_m"] is not None
                 and r["tag_map_rmse_m"] < pairs[r["seed"]]["tag_map_rmse_m"]
             )
             lines.append(
-                f"| {sc} | {sig:g} | {meth} | {fmt(m(p, 'tag_map_rmse_m'), 1e3)} | {fmt(m(c, 'tag_map_rmse_m'), 1e3)} "
-                f"| {fmt(m(p, 'tag_map_max_m'), 1e3)} | {fmt(m(c, 'tag_map_max_m'), 1e3)} "
-                f"| {fmt(m(p, 'tag_rot_rmse_deg'), digits=3)} | {fmt(m(c, 'tag_rot_rmse_deg'), digits=3)} "
-                f"| {fmt(m(p, 'drift_cm_per_m'), digits=3)} | {fmt(m(c, 'drift_cm_per_m'), digits=3)} "
-                f"| {fmt(m(p, 'ate_rmse_m'), 1e3)} | {fmt(m(c, 'ate_rmse_m'), 1e3)} | {wins}/{len(c)} "
-                f"| {fmt(_mean([(r['refine'] or {}).get('seconds') for r in c]))} |"
+                f"| {sc} | {sig:g} | {meth} | {fmt(mean_of(pose_rs, 'tag_map_rmse_m'), 1e3)} "
+                f"| {fmt(mean_of(corner_rs, 'tag_map_rmse_m'), 1e3)} "
+                f"| {fmt(mean_of(pose_rs, 'tag_map_max_m'), 1e3)} "
+                f"| {fmt(mean_of(corner_rs, 'tag_map_max_m'), 1e3)} "
+                f"| {fmt(mean_of(pose_rs, 'tag_rot_rmse_deg'), digits=3)} "
+                f"| {fmt(mean_of(corner_rs, 'tag_rot_rmse_deg'), digits=3)} "
+                f"| {fmt(mean_of(pose_rs, 'drift_cm_per_m'), digits=3)} "
+                f"| {fmt(mean_of(corner_rs, 'drift_cm_per_m'), digits=3)} "
+                f"| {fmt(mean_of(pose_rs, 'ate_rmse_m'), 1e3)} "
+                f"| {fmt(mean_of(corner_rs, 'ate_rmse_m'), 1e3)} | {wins}/{len(corner_rs)} "
+                f"| {fmt(_mean([(r['refine'] or {}).get('seconds') for r in corner_rs]))} |"
             )
         lines.append("")
     real = result.get("real") or []
@@ -345,12 +356,13 @@ def markdown(result: dict) -> str:
         lines += [
             "## TagSLAM's regression cases",
             "",
-            "Per-tag position difference to TagSLAM's `reference.bag` (cm; TagSLAM's own result, which "
-            "uses corner factors, not ground truth) and the report's corner reprojection error (px, all "
-            "detections of estimated frames and tags).",
+            "Per-tag position difference to TagSLAM's `reference.bag` (cm; TagSLAM's own result, "
+            "which uses corner factors, not ground truth) and the report's corner reprojection "
+            "error (px, all detections of estimated frames and tags).",
             "",
-            "| case | method | tags (vs ref) | median pose | median corners | max pose | max corners "
-            "| reproj. RMS pose | reproj. RMS corners | reproj. median pose | reproj. median corners | refinement (s) |",
+            "| case | method | tags (vs ref) | median pose | median corners | max pose "
+            "| max corners | reproj. RMS pose | reproj. RMS corners | reproj. median pose "
+            "| reproj. median corners | refinement (s) |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for case in sorted({r["case"] for r in real}, key=lambda c: int(c.split("_")[1])):
@@ -364,10 +376,13 @@ def markdown(result: dict) -> str:
                     )
                     continue
                 lines.append(
-                    f"| {case} | {meth} | {c.get('tags')} ({c.get('compared_tags')}/{c.get('reference_tags')}) "
-                    f"| {fmt(p.get('vs_reference_median_cm'))} | {fmt(c.get('vs_reference_median_cm'))} "
+                    f"| {case} | {meth} | {c.get('tags')} "
+                    f"({c.get('compared_tags')}/{c.get('reference_tags')}) "
+                    f"| {fmt(p.get('vs_reference_median_cm'))} "
+                    f"| {fmt(c.get('vs_reference_median_cm'))} "
                     f"| {fmt(p.get('vs_reference_max_cm'))} | {fmt(c.get('vs_reference_max_cm'))} "
-                    f"| {fmt(p.get('reprojection_rms_px'), digits=3)} | {fmt(c.get('reprojection_rms_px'), digits=3)} "
+                    f"| {fmt(p.get('reprojection_rms_px'), digits=3)} "
+                    f"| {fmt(c.get('reprojection_rms_px'), digits=3)} "
                     f"| {fmt(p.get('reprojection_median_px'), digits=3)} "
                     f"| {fmt(c.get('reprojection_median_px'), digits=3)} "
                     f"| {fmt((c.get('refine') or {}).get('seconds'))} |"

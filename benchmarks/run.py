@@ -329,7 +329,7 @@ def child_main(payload: dict[str, Any]) -> dict[str, Any]:
                 eval_s.append(time.perf_counter() - t)
                 eval_cpu.append(time.process_time() - c)
 
-        pipeline.evaluate_against_groundtruth = timed  # type: ignore[assignment]
+        pipeline.evaluate_against_groundtruth = timed
 
     seq = read_sequence(Path(payload["seq"]))
     cfg = load_config(
@@ -667,7 +667,7 @@ def mean(xs: list[float]) -> float | None:
     return sum(xs) / len(xs) if xs else None
 
 
-def fit_exponent(xs: list[float], ys: list[float]) -> float | None:
+def fit_exponent(xs: list[float], ys: list[float | None]) -> float | None:
     """Slope of log y against log x (np.polyfit); None with fewer than two usable points."""
     import numpy as np
 
@@ -717,12 +717,16 @@ def extrapolations(fits: list[dict[str, Any]], suite: Suite) -> list[str]:
         if last < top and e.get("last_total_s"):
             k, t = e["exponent_total_s"], e["last_total_s"]
             text = (
-                f"{e['sweep']} sweep: `{e['method']}` measured up to n = {last}; extrapolated to n = {top}, its "
+                f"{e['sweep']} sweep: `{e['method']}` measured up to n = {last}; "
+                f"extrapolated to n = {top}, its "
                 f"total would be about {t * (top / last) ** k:.0f} s with the fitted k = {k:.2f}"
             )
             k2 = e.get("local_exponent_total_s")
             if k2 is not None and k2 > k:
-                text += f", {t * (top / last) ** k2:.0f} s with the slope of its last two points (k = {k2:.2f})"
+                text += (
+                    f", {t * (top / last) ** k2:.0f} s with the slope of its last two points "
+                    f"(k = {k2:.2f})"
+                )
             notes.append(text + " — an extrapolation, not a measurement.")
     return notes
 
@@ -760,7 +764,8 @@ def evaluate_targets(
         targets.append(
             _target(
                 name,
-                f"< {DRIFT_MAX_CM_PER_M:g} every seed and mean (paper's chain: {PAPER_CHAIN_DRIFT_CM_PER_M} cm/m)",
+                f"< {DRIFT_MAX_CM_PER_M:g} every seed and mean "
+                f"(paper's chain: {PAPER_CHAIN_DRIFT_CM_PER_M} cm/m)",
                 f"mean {fmt(m)}; per seed "
                 + ", ".join(f"s{s}: {fmt(v)}" for s, v in sorted(d.items())),
                 met,
@@ -775,8 +780,13 @@ def evaluate_targets(
             for r in acc
             if r["scenario"] == "loop" and r["noise"] == "medium" and r["spacing"] == spacing
         ]
-        iv = {r["seed"]: r.get("tag_map_rmse_m") for r in ok(sel) if r["method"] == "isam2"}
-        cv = {r["seed"]: r.get("tag_map_rmse_m") for r in ok(sel) if r["method"] == "chain"}
+        # RMSE per seed, None where a run has none; `seeds` keeps the seeds where both are known
+        iv: dict[int, Any] = {
+            r["seed"]: r.get("tag_map_rmse_m") for r in ok(sel) if r["method"] == "isam2"
+        }
+        cv: dict[int, Any] = {
+            r["seed"]: r.get("tag_map_rmse_m") for r in ok(sel) if r["method"] == "chain"
+        }
         seeds = sorted(s for s in iv if s in cv and iv[s] is not None and cv[s])
         if not sel:
             continue
@@ -793,7 +803,8 @@ def evaluate_targets(
             _target(
                 f"loop, medium noise ({medium:g} px), {spacing} tags: isam2 / chain tag map RMSE",
                 "<= 1/5 = 0.2 (ratio of the means and every seed)",
-                f"ratio of means {fmt(ratio, 1, 3)} (isam2 {fmt(mean([iv[s] for s in seeds]), 100)} cm, chain "
+                f"ratio of means {fmt(ratio, 1, 3)} "
+                f"(isam2 {fmt(mean([iv[s] for s in seeds]), 100)} cm, chain "
                 f"{fmt(mean([cv[s] for s in seeds]), 100)} cm); per seed "
                 + ", ".join(f"s{s}: {per_seed[s]:.3f}" for s in seeds),
                 met,
@@ -829,7 +840,8 @@ def evaluate_targets(
         v = p200[0].get("update_ms_p99")
         targets.append(
             _target(
-                f"isam2 update p99 with 200 tags (ms; detections-only corridor, {p200[0].get('frames')} frames)",
+                "isam2 update p99 with 200 tags "
+                f"(ms; detections-only corridor, {p200[0].get('frames')} frames)",
                 f"< {P99_200_TAGS_MAX_MS:g}",
                 fmt(v, 1, 2),
                 v is not None and v < P99_200_TAGS_MAX_MS,
@@ -862,7 +874,10 @@ def agg(rows: list[dict[str, Any]], key: str, scale: float = 1.0, digits: int = 
         return "-"
     if len(xs) == 1:
         return fmt(xs[0], scale, digits)
-    return f"{fmt(mean(xs), scale, digits)} ({fmt(min(xs), scale, digits)}–{fmt(max(xs), scale, digits)})"
+    return (
+        f"{fmt(mean(xs), scale, digits)} "
+        f"({fmt(min(xs), scale, digits)}–{fmt(max(xs), scale, digits)})"
+    )
 
 
 def seeds_cell(rows: list[dict[str, Any]]) -> str:
@@ -877,23 +892,26 @@ def markdown(result: dict[str, Any]) -> str:
         f"# Benchmark suite `{meta['suite']}`",
         "",
         f"{meta['machine']}; git {meta['git_commit']}; seeds {meta['seeds']}; suite wall time "
-        f"{meta['wall_s'] / 60:.1f} min ({meta['wall_s']:.0f} s; simulation {meta['data_s']:.0f} s of it, "
-        f"{meta['simulated']} sequences simulated, {meta['cached']} cached). Command: `{meta['command']}`.",
+        f"{meta['wall_s'] / 60:.1f} min ({meta['wall_s']:.0f} s; "
+        f"simulation {meta['data_s']:.0f} s of it, {meta['simulated']} sequences simulated, "
+        f"{meta['cached']} cached). Command: `{meta['command']}`.",
         "",
         "How it is run: every job is its own Python process (peak RSS is that job's). "
-        "Config preset: the one named after the scenario (`configs/corridor.yaml`, `loop.yaml`, `room.yaml`); "
-        "the method is `backend.name`. Noise levels (detections-only runs): "
+        "Config preset: the one named after the scenario (`configs/corridor.yaml`, `loop.yaml`, "
+        "`room.yaml`); the method is `backend.name`. Noise levels (detections-only runs): "
         + ", ".join(f"{k} = {v:g} px" for k, v in suite_levels.items())
         + " of Gaussian corner noise, and `observation.pixel_sigma` set to the same value. "
-        f"The accuracy block runs {meta['jobs']} jobs at a time, so its timings are not quoted; the rendered "
-        "block (speed) runs one job at a time with nothing else of the suite running, and so does the scaling "
+        f"The accuracy block runs {meta['jobs']} jobs at a time, so its timings are not quoted; "
+        "the rendered block (speed) runs one job at a time with nothing else of the suite running, "
+        "and so does the scaling "
         f"block{' (here in parallel: see the note)' if meta.get('scaling_parallel') else ''}. "
         "Times exclude the evaluation against ground truth (a real run has none); the rendered "
-        "frames/s include detection. CPU/wall: the job's CPU time (all threads) over its wall time; the "
-        "backends use one thread, so well under 1 means the job waited for a core (other work on the "
-        f"machine; 1-min load average {meta['load_average_before'][0]:.1f} at the start, "
-        f"{meta['load_average_after'][0]:.1f} at the end). Tag map error after SE(3) alignment; drift is "
-        "the paper's metric (cm per metre between stops; every 1 m where there are none); RPE over 1 m of path.",
+        "frames/s include detection. CPU/wall: the job's CPU time (all threads) over its wall "
+        "time; the backends use one thread, so well under 1 means the job waited for a core "
+        f"(other work on the machine; 1-min load average {meta['load_average_before'][0]:.1f} "
+        f"at the start, {meta['load_average_after'][0]:.1f} at the end). Tag map error after "
+        "SE(3) alignment; drift is the paper's metric (cm per metre between stops; every 1 m "
+        "where there are none); RPE over 1 m of path.",
         "",
     ]
     if meta.get("notes"):
@@ -912,17 +930,21 @@ def markdown(result: dict[str, Any]) -> str:
             "",
             "Mean (min–max) over the seeds. `seeds` is how many succeeded.",
             "",
-            "| scenario | noise (px) | spacing | method | frames | tags | tag map RMSE (cm) | ATE RMSE (cm) | drift (cm/m) | RPE 1 m (cm) | seeds |",
+            "| scenario | noise (px) | spacing | method | frames | tags | tag map RMSE (cm) "
+            "| ATE RMSE (cm) | drift (cm/m) | RPE 1 m (cm) | seeds |",
             "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for key in _unique((r["scenario"], r["noise"], r["spacing"], r["method"]) for r in acc):
             rs = [r for r in acc if (r["scenario"], r["noise"], r["spacing"], r["method"]) == key]
             sc, noise, spacing, method = key
-            fr, tg = values(rs, "frames"), values(rs, "tags")
+            fr, tg = mean(values(rs, "frames")), mean(values(rs, "tags"))
             L.append(
-                f"| {sc} | {noise} {suite_levels.get(noise, 0):g} | {spacing} | {method} | {int(mean(fr)) if fr else '-'} "
-                f"| {round(mean(tg)) if tg else '-'} | {agg(rs, 'tag_map_rmse_m', 100)} | {agg(rs, 'ate_rmse_m', 100)} "
-                f"| {agg(rs, 'drift_cm_per_m')} | {agg(rs, 'rpe_1m_trans_rmse_m', 100)} | {seeds_cell(rs)} |"
+                f"| {sc} | {noise} {suite_levels.get(noise, 0):g} | {spacing} | {method} "
+                f"| {int(fr) if fr is not None else '-'} "
+                f"| {round(tg) if tg is not None else '-'} | {agg(rs, 'tag_map_rmse_m', 100)} "
+                f"| {agg(rs, 'ate_rmse_m', 100)} "
+                f"| {agg(rs, 'drift_cm_per_m')} | {agg(rs, 'rpe_1m_trans_rmse_m', 100)} "
+                f"| {seeds_cell(rs)} |"
             )
         L.append("")
 
@@ -931,12 +953,14 @@ def markdown(result: dict[str, Any]) -> str:
         L += [
             "## Speed: the rendered pipeline end to end",
             "",
-            "Rendered 640x480 images, default tag spacing, the scenario's preset with the default detector "
-            "(edge refinement, 2 detection threads), a fresh detection for every method, one job at a time. "
+            "Rendered 640x480 images, default tag spacing, the scenario's preset with the default "
+            "detector (edge refinement, 2 detection threads), a fresh detection for every method, "
+            "one job at a time. "
             "frames/s = frames / (detection + observations + updates + final solve).",
             "",
-            "| scenario | seed | method | frames | tags | detection (ms/frame) | update median (ms) | update p99 (ms) "
-            "| finish (s) | total (s) | frames/s | CPU/wall | peak RSS (MB) | tag map RMSE (cm) | drift (cm/m) |",
+            "| scenario | seed | method | frames | tags | detection (ms/frame) "
+            "| update median (ms) | update p99 (ms) | finish (s) | total (s) | frames/s | CPU/wall "
+            "| peak RSS (MB) | tag map RMSE (cm) | drift (cm/m) |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for r in ren:
@@ -947,10 +971,14 @@ def markdown(result: dict[str, Any]) -> str:
                 )
                 continue
             L.append(
-                f"| {r['scenario']} | {r['seed']} | {r['method']} | {r.get('frames')} | {r.get('tags')} "
-                f"| {fmt(r.get('detection_ms_per_frame'))} | {fmt(r.get('update_ms_median'), 1, 3)} "
-                f"| {fmt(r.get('update_ms_p99'), 1, 3)} | {fmt(r.get('finish_s'), 1, 2)} | {fmt(r.get('total_s'), 1, 2)} "
-                f"| {fmt(r.get('frames_per_s'), 1, 1)} | {fmt(r.get('cpu_per_wall'))} | {fmt(r.get('peak_rss_mb'), 1, 0)} "
+                f"| {r['scenario']} | {r['seed']} | {r['method']} | {r.get('frames')} "
+                f"| {r.get('tags')} "
+                f"| {fmt(r.get('detection_ms_per_frame'))} "
+                f"| {fmt(r.get('update_ms_median'), 1, 3)} "
+                f"| {fmt(r.get('update_ms_p99'), 1, 3)} | {fmt(r.get('finish_s'), 1, 2)} "
+                f"| {fmt(r.get('total_s'), 1, 2)} "
+                f"| {fmt(r.get('frames_per_s'), 1, 1)} | {fmt(r.get('cpu_per_wall'))} "
+                f"| {fmt(r.get('peak_rss_mb'), 1, 0)} "
                 f"| {fmt(r.get('tag_map_rmse_m'), 100)} | {fmt(r.get('drift_cm_per_m'))} |"
             )
         L.append("")
@@ -960,15 +988,17 @@ def markdown(result: dict[str, Any]) -> str:
         L += [
             "## Scaling (detections-only)",
             "",
-            "Tags: a straight corridor holding n tags (`long_corridor_overrides`; the corridor, and so the "
-            "number of frames, grows with n), tag family `"
+            "Tags: a straight corridor holding n tags (`long_corridor_overrides`; the corridor, "
+            "and so the number of frames, grows with n), tag family `"
             + str(meta.get("scaling_family") or "scenario's")
             + "` for enough ids. Frames: the loop (72 tags) "
-            "driven as many laps as needed and cut at n frames. Exponent k: slope of the log-log fit "
-            "(`np.polyfit`), time ∝ n^k. Total = detections read + observations + every update + final "
-            "solve with marginals (`backend.covariances` true: the final solve is a small part, see finish).",
+            "driven as many laps as needed and cut at n frames. Exponent k: slope of the log-log "
+            "fit (`np.polyfit`), time ∝ n^k. Total = detections read + observations + every update "
+            "+ final solve with marginals (`backend.covariances` true: the final solve is a small "
+            "part, see finish).",
             "",
-            "| sweep | n | method | frames | tags | total (s) | update median (ms) | update p99 (ms) | finish (s) | CPU/wall | peak RSS (MB) | tag map RMSE (cm) |",
+            "| sweep | n | method | frames | tags | total (s) | update median (ms) "
+            "| update p99 (ms) | finish (s) | CPU/wall | peak RSS (MB) | tag map RMSE (cm) |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for r in sorted(sca, key=lambda r: (r["sweep"] != "tags", r["method"], r["size"])):
@@ -979,18 +1009,23 @@ def markdown(result: dict[str, Any]) -> str:
                 )
                 continue
             L.append(
-                f"| {r['sweep']} | {r['size']} | {r['method']} | {r.get('frames')} | {r.get('tags')} | {fmt(r.get('total_s'), 1, 2)} "
-                f"| {fmt(r.get('update_ms_median'), 1, 3)} | {fmt(r.get('update_ms_p99'), 1, 3)} | {fmt(r.get('finish_s'), 1, 2)} "
-                f"| {fmt(r.get('cpu_per_wall'))} | {fmt(r.get('peak_rss_mb'), 1, 0)} | {fmt(r.get('tag_map_rmse_m'), 100)} |"
+                f"| {r['sweep']} | {r['size']} | {r['method']} | {r.get('frames')} "
+                f"| {r.get('tags')} | {fmt(r.get('total_s'), 1, 2)} "
+                f"| {fmt(r.get('update_ms_median'), 1, 3)} | {fmt(r.get('update_ms_p99'), 1, 3)} "
+                f"| {fmt(r.get('finish_s'), 1, 2)} "
+                f"| {fmt(r.get('cpu_per_wall'))} | {fmt(r.get('peak_rss_mb'), 1, 0)} "
+                f"| {fmt(r.get('tag_map_rmse_m'), 100)} |"
             )
         L += [
             "",
-            "| sweep | method | n | exponent: total time | exponent: update p99 | exponent: update median |",
+            "| sweep | method | n | exponent: total time | exponent: update p99 "
+            "| exponent: update median |",
             "|---|---|---|---|---|---|",
         ]
         for e in result["scaling_fit"]:
             L.append(
-                f"| {e['sweep']} | {e['method']} | {e['sizes'][0]}–{e['sizes'][-1]} | {fmt(e['exponent_total_s'])} "
+                f"| {e['sweep']} | {e['method']} | {e['sizes'][0]}–{e['sizes'][-1]} "
+                f"| {fmt(e['exponent_total_s'])} "
                 f"| {fmt(e['exponent_update_p99'])} | {fmt(e['exponent_update_median'])} |"
             )
         L.append("")
@@ -1290,7 +1325,8 @@ def main(argv: list[str] | None = None) -> int:
             for m, cap in sw.max_size.items():
                 if any(s > cap for s in sw.sizes):
                     scaling_notes.append(
-                        f"{name} sweep: `{m}` stops at n = {cap} (larger n would not fit the suite's time budget); "
+                        f"{name} sweep: `{m}` stops at n = {cap} "
+                        "(larger n would not fit the suite's time budget); "
                         f"the other methods go to n = {sw.sizes[-1]}."
                     )
         for r in rows:

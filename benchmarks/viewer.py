@@ -154,7 +154,8 @@ def main() -> int:
                 "slowdown": m_off["fps"] / m_on["fps"],
             }
             print(
-                f"{b}: {m_off['fps']:.0f} frames/s without, {m_on['fps']:.0f} with (x{m_off['fps'] / m_on['fps']:.2f})",
+                f"{b}: {m_off['fps']:.0f} frames/s without, {m_on['fps']:.0f} with "
+                f"(x{m_off['fps'] / m_on['fps']:.2f})",
                 flush=True,
             )
 
@@ -171,16 +172,20 @@ def table(r: dict[str, Any]) -> str:
     frames = next(iter(r["backends"].values()))["without"]["frames"] if r["backends"] else 0
     lines = [
         f"Streaming cost: {r['scenario']} (seed {r['seed']}, {int(frames)} frames, "
-        f"{'rendered' if r['rendered'] else 'detections only'}), medians of {r['repeats']} runs, rerun-sdk {r['rerun_sdk']}",
+        f"{'rendered' if r['rendered'] else 'detections only'}), medians of {r['repeats']} runs, "
+        f"rerun-sdk {r['rerun_sdk']}",
         "",
-        "| backend | frames/s without | frames/s with `--rerun save` | slowdown | sink ms/frame | update ms median | refreshes (corrections) | refresh ms total | .rrd MB |",
+        "| backend | frames/s without | frames/s with `--rerun save` | slowdown | sink ms/frame "
+        "| update ms median | refreshes (corrections) | refresh ms total | .rrd MB |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for b, d in r["backends"].items():
         w, o = d["with"], d["without"]
         lines.append(
-            f"| {b} | {o['fps']:.0f} | {w['fps']:.0f} | x{d['slowdown']:.2f} | {w.get('viewer_ms_per_frame', float('nan')):.2f} | "
-            f"{o['update_ms_median']:.2f} | {w.get('refreshes', 0):.0f} ({w.get('corrections', 0):.0f}) | "
+            f"| {b} | {o['fps']:.0f} | {w['fps']:.0f} | x{d['slowdown']:.2f} "
+            f"| {w.get('viewer_ms_per_frame', float('nan')):.2f} | "
+            f"{o['update_ms_median']:.2f} | {w.get('refreshes', 0):.0f} "
+            f"({w.get('corrections', 0):.0f}) | "
             f"{w.get('refresh_ms_total', float('nan')):.0f} | {w.get('rrd_mb', float('nan')):.1f} |"
         )
     return "\n".join(lines) + "\n"

@@ -72,7 +72,10 @@ def test_noise_free_recovers_truth(name):
 
 
 def test_chain_is_the_papers_formula():
-    """T_n = T_{n-1} M_{n-1}^-1 M_n with the first sighting, never revised; robot off the last known tag."""
+    """T_n = T_{n-1} M_{n-1}^-1 M_n with the first sighting, never revised.
+
+    The robot is placed off the last known tag.
+    """
     rng = np.random.default_rng(3)
     tags, traj = wall_world()
     frames = observe_world(tags, traj, rng, sigma=0.01)
@@ -195,7 +198,10 @@ def test_configured_anchor_tag_fixes_the_map_frame():
 
 
 def test_indeterminant_error_names_the_tag():
-    msg = "Indeterminant linear system detected while working near variable 7782220156096217095 (Symbol: l7)."
+    msg = (
+        "Indeterminant linear system detected while working near variable"
+        " 7782220156096217095 (Symbol: l7)."
+    )
     e = explain_gtsam_error(RuntimeError(msg))
     assert isinstance(e, GraphError) and "tag 7" in str(e) and "Symbol" not in str(e)
     e = explain_gtsam_error(RuntimeError("Indeterminant linear system ... (Symbol: x12)."))

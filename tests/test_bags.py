@@ -842,7 +842,7 @@ def test_missing_topic_and_wrong_type(bags: dict, kind: str) -> None:
             call()
         assert_one_line(exc.value, path, "/imu")
         assert "topic '/imu' is sensor_msgs/msg/Imu, expected one of " in str(exc.value)
-    with pytest.raises(SequenceError, match="expected one of nav_msgs/msg/Odometry$"):
+    with pytest.raises(SequenceError, match=r"expected one of nav_msgs/msg/Odometry$"):
         read_odometry(path, "/tf")
 
 

@@ -1,4 +1,4 @@
-"""The command line: help is instant, every preset runs, every bad input gets the project's error."""
+"""The command line: help is instant, every preset runs, each bad input gets the project's error."""
 
 from __future__ import annotations
 
@@ -49,7 +49,8 @@ def test_help_is_instant_and_imports_nothing_heavy():
     assert r.returncode == 0 and "optimize" in r.stdout and "simulate" in r.stdout
 
 
-# aprilgrid is for Kalibr's 2-bit-border targets (tests/test_detect.py); the corridor has 1-bit tags.
+# aprilgrid is for Kalibr's 2-bit-border targets (tests/test_detect.py); the corridor has
+# 1-bit tags.
 @pytest.mark.parametrize("preset", [p for p in preset_names() if p != "aprilgrid"])
 def test_every_preset_runs(preset, short_seq, tmp_path, capsys):
     for backend in ("isam2", "chain"):
@@ -180,7 +181,8 @@ def test_nan_corners_and_single_sighting_and_disconnected_tags(short_det_seq, tm
     last = frames[-1]
     extra = [
         f"{frames[3]},42,nan,100,150,100,150,150,100,150",  # NaN corners
-        f"{frames[4]},43,300,200,362,196,362,264,300,260",  # seen in one frame only, with known tags
+        # seen in one frame only, with known tags
+        f"{frames[4]},43,300,200,362,196,362,264,300,260",
         f"{frames[5]},44,420,200,480,200,480,260,420,260",  # frontal square: ambiguous, once, new
     ]
     # A frame that sees two tags no other frame sees: a disconnected component.
@@ -280,10 +282,12 @@ def test_the_package_functions_stay_functions_after_their_modules_load():
     code = (
         "import tagslam\n"
         "import tagslam.sim.simulate as sim\n"
-        "assert callable(sim.simulate) and hasattr(sim, 'load_scenario')  # the module stays a module\n"
+        "assert callable(sim.simulate) and hasattr(sim, 'load_scenario')"
+        "  # the module stays a module\n"
         "for name in ('simulate', 'localize', 'optimize', 'merge_maps', 'run_mcl'):\n"
         "    a = getattr(tagslam, name); b = getattr(tagslam, name)\n"
         "    assert callable(a) and callable(b), name\n"
-        "tagslam.simulate('corridor', __import__('pathlib').Path(__import__('tempfile').mkdtemp()) / 's', frames=2, detections_only=True)\n"
+        "tagslam.simulate('corridor', __import__('pathlib').Path(__import__('tempfile').mkdtemp())"
+        " / 's', frames=2, detections_only=True)\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)

@@ -39,7 +39,7 @@ def test_set_overrides_and_validation():
     )
     assert cfg.backend.robust_kernel == "cauchy"
     assert cfg.observation.pixel_sigma == 0.5
-    with pytest.raises(ConfigError, match="backend.robust_kernel"):
+    with pytest.raises(ConfigError, match=r"backend.robust_kernel"):
         load_config("default", overrides=["backend.robust_kernel=l2"])
     with pytest.raises(ConfigError, match="key=value"):
         load_config("default", overrides=["backend.name"])
@@ -55,7 +55,7 @@ def test_anchor_tag_id_accepts_null_and_int():
 
 
 def test_unknown_preset_lists_presets():
-    with pytest.raises(ConfigError, match="presets: .*default"):
+    with pytest.raises(ConfigError, match=r"presets: .*default"):
         load_config("no-such-preset")
 
 

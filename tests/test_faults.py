@@ -26,7 +26,10 @@ from tagslam.io.sequence import (
 from tagslam.sim import simulate as sim
 from tagslam.sim.faults import FaultSpec, parse_fault_spec, project_tag
 
-ALL = "wrong_id=0.05,flip=0.10,moved_tag=1,duplicate_id=1,blur=0.05,dark=0.02,drop=0.05,dup_in_frame=0.02,odom_slip=3"
+ALL = (
+    "wrong_id=0.05,flip=0.10,moved_tag=1,duplicate_id=1,blur=0.05,dark=0.02,drop=0.05,"
+    "dup_in_frame=0.02,odom_slip=3"
+)
 
 
 def files_of(root: Path) -> dict[str, bytes]:
@@ -364,7 +367,10 @@ def test_scenario_yaml_faults_and_cli(tmp_path):
 
 
 def test_rendered_sequence_with_faults(tmp_path):
-    spec = "drop=0.1,dark=0.1,blur=0.1,wrong_id=0.1,flip=0.1,dup_in_frame=0.1,moved_tag=1,duplicate_id=1"
+    spec = (
+        "drop=0.1,dark=0.1,blur=0.1,wrong_id=0.1,flip=0.1,dup_in_frame=0.1,"
+        "moved_tag=1,duplicate_id=1"
+    )
     out = sim.simulate("corridor", tmp_path / "img", frames=30, faults=spec)
     clean = sim.simulate("corridor", tmp_path / "clean", frames=30)
     seq = read_sequence(out)

@@ -100,15 +100,15 @@ def test_sequence_roundtrip(tmp_path):
 
 
 def test_missing_and_malformed_sequence_yaml(tmp_path):
-    with pytest.raises(SequenceError, match="sequence.yaml: file not found"):
+    with pytest.raises(SequenceError, match=r"sequence.yaml: file not found"):
         read_sequence(tmp_path)
     (tmp_path / "sequence.yaml").write_text("camera: [\n")
-    with pytest.raises(SequenceError, match="sequence.yaml: line .*malformed YAML"):
+    with pytest.raises(SequenceError, match=r"sequence.yaml: line .*malformed YAML"):
         read_sequence(tmp_path)
     root = make_sequence(tmp_path / "s")
     text = (root / "sequence.yaml").read_text()
     (root / "sequence.yaml").write_text(text.replace("size: 0.16", "size: 0.0"))
-    with pytest.raises(SequenceError, match="tags.size must be positive"):
+    with pytest.raises(SequenceError, match=r"tags.size must be positive"):
         read_sequence(root)
     (root / "sequence.yaml").write_text(text.replace("7: 0.2", "7: 0"))
     with pytest.raises(SequenceError, match="tag 7: size must be positive"):

@@ -178,7 +178,7 @@ def test_bad_maps_and_sequences_get_one_line_errors(runs, tmp_path, capsys):
     )
     assert "share no id with the map" in one_line_error(capsys)
     assert not (tmp_path / "x").exists()
-    with pytest.raises(ConfigError, match="localize.map_uncertainty"):
+    with pytest.raises(ConfigError, match=r"localize.map_uncertainty"):
         load_config("corridor", ["localize.map_uncertainty=loose"])
 
 

@@ -164,7 +164,10 @@ def test_odometry_drifts_but_not_wildly(corridor):
 
 
 def test_motion_model_noise_matches_its_alphas():
-    """One straight step per draw: translation noise sd = sqrt(a3) * trans, rotation sqrt(a2) * trans."""
+    """One straight step per draw.
+
+    Translation noise sd = sqrt(a3) * trans, rotation noise sd = sqrt(a2) * trans.
+    """
     spec = OdometrySpec(alphas=[0.0, 0.004, 0.01, 0.0])
     n = 4000
     xy_yaw = np.zeros((n, 3))

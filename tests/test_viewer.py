@@ -504,10 +504,12 @@ def test_screenshot_of_the_web_viewer_is_not_blank():
     )
     if chromium is None:
         pytest.skip(
-            "no Chromium installed and nothing may be downloaded: the web-viewer screenshot is not checked"
+            "no Chromium installed and nothing may be downloaded:"
+            " the web-viewer screenshot is not checked"
         )
     pytest.skip(
-        f"{chromium} found, but the web-viewer screenshot check is not written yet (it was made where no Chromium was)"
+        f"{chromium} found, but the web-viewer screenshot check is not written yet"
+        " (it was made where no Chromium was)"
     )
 
 

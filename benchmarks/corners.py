@@ -153,6 +153,7 @@ def run_config(
     tagslam setting: the AprilGrid block shows what loosening it does)."""
     detector = make_detector(cfg, family)
     if polygon_rate is not None:
+        assert isinstance(detector, cv2.aruco.ArucoDetector)  # an OpenCV-only parameter
         params = detector.getDetectorParameters()
         params.polygonalApproxAccuracyRate = polygon_rate
         detector.setDetectorParameters(params)
@@ -196,6 +197,13 @@ def compare(
 # --- rendered sequences ---------------------------------------------------------------------
 
 
+def _read_gray(path: Path) -> np.ndarray:
+    """The greyscale image (HxW uint8) at ``path``; every input of this benchmark must read."""
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    assert img is not None, path
+    return img
+
+
 def rendered_sets(
     frames: int, work: Path
 ) -> list[tuple[str, str, list[np.ndarray], list[dict[int, np.ndarray]]]]:
@@ -213,12 +221,13 @@ def rendered_sets(
             overwrite=True,
         )
         seq = read_sequence(path)
+        assert seq.groundtruth_dir is not None  # simulated: ground truth is always written
         truth_rows = read_detections_csv(seq.groundtruth_dir / "corners.csv")
         images, truth = [], []
         for f in seq.frames:
             if f.image is None:
                 continue
-            images.append(cv2.imread(str(f.image), cv2.IMREAD_GRAYSCALE))
+            images.append(_read_gray(f.image))
             truth.append({d.tag_id: d.corners_px for d in truth_rows.get(f.index, [])})
         out.append((name, seq.tags.family, images, truth))
     return out
@@ -308,7 +317,8 @@ def _ippe(
 
 def _ippe_both(corners_px: np.ndarray, size: float, K: np.ndarray) -> list[np.ndarray]:
     """Both IPPE_SQUARE camera-from-tag poses (4x4) of one square (the planar ambiguity)."""
-    from scipy.spatial.transform import Rotation
+    # scipy ships no type information and scipy-stubs is not a dependency
+    from scipy.spatial.transform import Rotation  # type: ignore[import-untyped]
 
     s = size / 2
     obj = np.array([[-s, s, 0], [s, s, 0], [s, -s, 0], [-s, -s, 0]], np.float64)
@@ -332,7 +342,8 @@ def bundle_adjust(obs: dict[tuple[int, int], np.ndarray], size: float, K: np.nda
     The start is spread from the first tag; each square's two IPPE poses are told apart by
     taking, per image, the one that puts the image's tags closest to facing the first tag's way
     (the markers lie on one table): only the start assumes that, not the fit."""
-    from scipy.optimize import least_squares
+    # scipy ships no type information and scipy-stubs is not a dependency
+    from scipy.optimize import least_squares  # type: ignore[import-untyped]
     from scipy.spatial.transform import Rotation
 
     def T(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
@@ -433,7 +444,7 @@ def pytagmapper(configs: list[tuple[str, DetectorConfig]], repeats: int) -> dict
     K = np.loadtxt(root / "camera_matrix.txt").reshape(3, 3)
     size = float((root / "tag_side_length.txt").read_text().split()[0])
     names = sorted(root.glob("image_*.png"), key=lambda p: int(p.stem.split("_")[1]))
-    images = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in names]
+    images = [_read_gray(p) for p in names]
     found = {}
     rows = []
     for label, cfg in configs:
@@ -470,7 +481,7 @@ def dt_apriltags(configs: list[tuple[str, DetectorConfig]], repeats: int) -> dic
     info = yaml.safe_load((root / "test_info.yaml").read_text())["multiple_tags_test"]
     K = np.array(info["K"], np.float64).reshape(3, 3)
     size = float(info["tag_size"])
-    images = [cv2.imread(str(root / name), cv2.IMREAD_GRAYSCALE) for name in info["files"]]
+    images = [_read_gray(root / name) for name in info["files"]]
     found = {label: run_config(cfg, "tag36h11", images, repeats) for label, cfg in configs}
     common = set.intersection(
         *({(k, i) for k, d in enumerate(f) for i in d} for f, _ in found.values())
@@ -657,7 +668,8 @@ def main() -> int:
     images, truth = aprilgrid_images()
     preset = load_config("aprilgrid").detector
     grid_rows = []
-    for label, over, rate in (
+    # (label, detector settings over the preset, polygonalApproxAccuracyRate or None)
+    grid_variants: list[tuple[str, dict[str, Any], float | None]] = [
         ("aprilgrid preset (opencv / edges)", {}, None),
         ("aprilgrid preset, subpix", {"corner_refinement": "subpix"}, None),
         ("aprilgrid preset, none", {"corner_refinement": "none"}, None),
@@ -667,7 +679,8 @@ def main() -> int:
             0.1,
         ),
         ("aprilgrid preset, edges, polygonalApproxAccuracyRate 0.1", {}, 0.1),
-    ):
+    ]
+    for label, over, rate in grid_variants:
         cfg = dataclasses.replace(preset, **over)
         found, ms = run_config(cfg, "tag36h11", images, args.repeats, rate)
         grid_rows.append({"config": label, **compare(found, truth), "ms_per_image": ms})

@@ -149,6 +149,7 @@ def image_bag_case(work: Path) -> dict:
             "/cam0/image_raw/compressed", "sensor_msgs/msg/CompressedImage", typestore=ts
         )
         for f in seq.frames:
+            assert f.image is not None  # a rendered sequence: every frame has its image
             ns = round((1_700_000_000 + f.stamp) * 1e9)
             hdr = ts.types["std_msgs/msg/Header"](
                 seq=f.index,

@@ -69,6 +69,7 @@ def write_sequence_bag(
         )
 
     msgs: list[tuple[str, str, int, Any]] = []
+    assert seq.detections_file is not None
     dets = read_detections_csv(seq.detections_file)
     for f in seq.frames:
         ns = _ns(f.stamp)
@@ -241,10 +242,10 @@ def write_sequence_bag(
                 w.write(conns[topic], ns, ts.serialize_ros1(msg, msgtype))
     else:
         plugin = StoragePlugin.SQLITE3 if kind == "ros2-sqlite3" else StoragePlugin.MCAP
-        with Writer2(out, version=9, storage_plugin=plugin) as w:
+        with Writer2(out, version=9, storage_plugin=plugin) as w2:
             conns = {}
             for topic, msgtype, ns, msg in msgs:
                 if topic not in conns:
-                    conns[topic] = w.add_connection(topic, msgtype, typestore=ts)
-                w.write(conns[topic], ns, ts.serialize_cdr(msg, msgtype))
+                    conns[topic] = w2.add_connection(topic, msgtype, typestore=ts)
+                w2.write(conns[topic], ns, ts.serialize_cdr(msg, msgtype))
     return out

@@ -13,6 +13,7 @@ import logging
 import shutil
 import sqlite3
 from collections import Counter
+from collections.abc import Generator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -508,19 +509,23 @@ def test_images(bags: dict, kind: str) -> None:
     assert [g[0] for g in got] == [t[0] for t in truth.images]
     assert all(g[1] == "cam0_optical" for g in got)
     for (_, _, img, reason), (_, _, want) in zip(got[:3], truth.images[:3]):
+        assert img is not None
         assert reason is None and img.dtype == np.uint8
         np.testing.assert_array_equal(img, want)
     _, _, bayer, reason = got[3]
+    assert bayer is not None
     assert reason is None and bayer.shape == (8, 8)
     # Luma of (200, 100, 50) is 124.2; the R/B-swapped pattern would give 96.5.
     assert np.all(np.abs(bayer[2:6, 2:6].astype(float) - 124.2) <= 2)
     _, _, img, reason = got[4]
+    assert reason is not None
     assert img is None and "32FC1" in reason
 
     comp = list(iter_images(path, "/cam/image_raw/compressed"))
     assert [c[0] for c in comp] == [t[0] for t in truth.compressed]
     np.testing.assert_array_equal(comp[0][2], truth.compressed[0][1])
     assert comp[0][3] is None
+    assert comp[1][3] is not None
     assert comp[1][2] is None and "jpeg" in comp[1][3] and "decode" in comp[1][3]
 
 
@@ -579,6 +584,7 @@ def test_reading_is_lazy(bags: dict) -> None:
     path, truth = bags["ros1"]
     it = read_tag_detections(path, "/tags")
     assert next(it)[0] == truth.tags[0][0]
+    assert isinstance(it, Generator)
     it.close()  # closes the bag without reading on
 
 
@@ -649,6 +655,7 @@ def test_image_encodings() -> None:
     img, _ = _grey_from_image(msg("mono16", v, 2 * w, big=1))
     np.testing.assert_array_equal(img, (v.astype(np.uint16) >> 8).astype(np.uint8))
     img, reason = _grey_from_image(msg("mono8", np.zeros(5, np.uint8), w))
+    assert reason is not None
     assert img is None and "too few" in reason
 
 

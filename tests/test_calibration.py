@@ -250,6 +250,7 @@ def test_camera_poses_sqrt_information_round_trip(tmp_path: Path) -> None:
     }
     poses = read_camera_poses(write_yaml(tmp_path / "camera_poses.yaml", text))
     T1, cov1 = poses["cam1"]
+    assert cov1 is not None and poses["cam2"][1] is not None
     np.testing.assert_allclose(T1, g.make_T(g.so3_exp(rvec), [1.0, -2.0, 0.5]), atol=1e-15)
     np.testing.assert_allclose(cov1, cov, rtol=1e-9, atol=1e-15)
     np.testing.assert_allclose(poses["cam2"][1], np.diag(sig**2), rtol=1e-12)

@@ -35,6 +35,7 @@ def rendered(tmp_path_factory):
     seq = read_sequence(
         simulate("corridor", tmp_path_factory.mktemp("co") / "c", seed=2, frames=40)
     )
+    assert seq.groundtruth_dir is not None
     return seq, read_detections_csv(seq.groundtruth_dir / "corners.csv")
 
 
@@ -46,6 +47,7 @@ def test_apriltag3_order_against_the_simulators_true_corners(rendered):
     )
     seq, truth = rendered
     det = pupil.Detector(families="tag36h11")
+    assert CORNER_ORDERS["apriltag3"] is not None
     perm, offset = CORNER_ORDERS["apriltag3"]
     n, errs = 0, []
     for f in seq.frames[::4]:
@@ -56,7 +58,7 @@ def test_apriltag3_order_against_the_simulators_true_corners(rendered):
                 continue
             c = np.asarray(d.corners, float) + offset
             fits = {p: np.abs(c[list(p)] - true[d.tag_id]).max() for p in SQUARE_ORDERS}
-            assert min(fits, key=fits.get) == perm, (f.index, d.tag_id, fits)
+            assert min(fits, key=fits.__getitem__) == perm, (f.index, d.tag_id, fits)
             errs.append(fits[perm])
             n += 1
     assert n >= 20
@@ -73,6 +75,7 @@ def test_opencv_order_against_the_simulators_true_corners(rendered):
     n = 0
     for f in seq.frames[::4]:
         img = cv2.imread(str(f.image), cv2.IMREAD_GRAYSCALE)
+        assert img is not None
         true = {d.tag_id: d.corners_px for d in truth.get(f.index, [])}
         for d in detect_image(detector, img, f.index, edge_cells(cfg, detector)):
             if d.tag_id in true:

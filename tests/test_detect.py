@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+from collections.abc import Iterable
 from pathlib import Path
 
 import cv2
@@ -32,7 +33,7 @@ from tagslam.detection.detect import (
 
 
 def render(
-    markers: list[tuple[int, tuple[float, float], float]],
+    markers: Iterable[tuple[int, tuple[float, float], float]],
     seed: int = 0,
     family: str = "tag36h11",
     warp_px: float = 12.0,
@@ -80,7 +81,9 @@ def test_make_detector_follows_the_config():
         refinement_max_iterations=12,
         refinement_min_accuracy=0.05,
     )
-    p = make_detector(cfg, "tag36h11").getDetectorParameters()
+    detector = make_detector(cfg, "tag36h11")
+    assert isinstance(detector, cv2.aruco.ArucoDetector)
+    p = detector.getDetectorParameters()
     assert p.cornerRefinementMethod == cv2.aruco.CORNER_REFINE_CONTOUR
     assert (p.cornerRefinementWinSize, p.cornerRefinementMaxIterations) == (7, 12)
     assert p.cornerRefinementMinAccuracy == pytest.approx(0.05)
@@ -88,8 +91,11 @@ def test_make_detector_follows_the_config():
     for name, value in detect_mod.TUNED_PARAMETERS.items():
         assert getattr(p, name) == value
     # family "auto" takes the sequence's; an explicit one wins.
-    assert make_detector(DetectorConfig(), "tag36h11").getDictionary().markerSize == 6
+    auto = make_detector(DetectorConfig(), "tag36h11")
+    assert isinstance(auto, cv2.aruco.ArucoDetector)
+    assert auto.getDictionary().markerSize == 6
     explicit = make_detector(DetectorConfig(family="4x4_50"), "tag36h11")
+    assert isinstance(explicit, cv2.aruco.ArucoDetector)
     assert explicit.getDictionary().markerSize == 4
     with pytest.raises(ConfigError, match="tag99"):
         make_detector(DetectorConfig(), "tag99")
@@ -125,7 +131,7 @@ def test_corner_order_is_tl_tr_br_bl():
 
 
 def make_image_seq(
-    root: Path, images: list[np.ndarray | bytes | None], family: str = "tag36h11"
+    root: Path, images: Iterable[np.ndarray | bytes | None], family: str = "tag36h11"
 ) -> Sequence:
     """A sequence in ``root`` whose frame i has image i (an array is written as PNG, bytes as
     they are, None: a path that does not exist)."""
@@ -164,6 +170,7 @@ def test_detect_sequence_cache_and_unreadable_images(tmp_path, caplog):
     cfg = DetectorConfig(workers=1)
     with caplog.at_level(logging.WARNING, logger="tagslam.detection.detect"):
         first = detect_sequence(seq, cfg)
+    assert first.ms_per_frame is not None
     assert first.source == "images" and first.ms_per_frame > 0
     assert first.unreadable_frames == [1, 2]
     assert set(first.detections) == {0, 1, 2, 3}
@@ -191,6 +198,7 @@ def test_detect_sequence_cache_and_unreadable_images(tmp_path, caplog):
     # A changed detector setting or a touched image is another key.
     other = DetectorConfig(workers=1, corner_refinement="none")
     assert detect_sequence(seq, other).source == "images"
+    assert seq.frames[0].image is not None
     st = os.stat(seq.frames[0].image)
     os.utime(seq.frames[0].image, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))
     assert cache_key(seq, cfg) != key
@@ -281,6 +289,7 @@ def test_real_dt_apriltags_photos():
     )
     for name, expected in cases:
         image = cv2.imread(str(root / name), cv2.IMREAD_GRAYSCALE)
+        assert image is not None
         assert image.shape == (480, 640)
         found = {d.tag_id for d in detect_image(detector, image, 0)}
         assert expected <= found <= present, f"{name}: found {sorted(found)}"
@@ -301,9 +310,12 @@ def test_real_pytagmapper_photos_agree_with_the_authors_detections():
     root = shared_data("pytagmapper_table")
     plain = make_detector(DetectorConfig(corner_refinement="none"), "aruco_original")
     refined = make_detector(DetectorConfig(), "aruco_original")
+    errors_plain: list[float] | np.ndarray
+    errors_refined: list[float] | np.ndarray
     errors_plain, errors_refined = [], []
     for n in (0, 5, 13, 14):
         image = cv2.imread(str(root / f"image_{n}.png"), cv2.IMREAD_GRAYSCALE)
+        assert image is not None
         assert image.shape == (1080, 1920)
         theirs = _read_pytagmapper_tags(root / f"tags_{n}.txt")
         for detector, errors in ((plain, errors_plain), (refined, errors_refined)):
@@ -332,7 +344,7 @@ def test_aprilgrid_preset_detects_two_bit_border_tags():
     d = aruco_dictionary("tag36h11")
     cell = 20
     tag = cv2.aruco.generateImageMarker(d, 7, (6 + 4) * cell, borderBits=2)  # 6x6 bits + 2+2 border
-    img = np.full((480, 640), 255, np.uint8)
+    img: np.ndarray = np.full((480, 640), 255, np.uint8)
     x0, y0 = 200, 120
     img[y0 : y0 + tag.shape[0], x0 : x0 + tag.shape[1]] = tag
     img = cv2.GaussianBlur(img, (0, 0), 0.8)

@@ -248,9 +248,10 @@ def test_real_dt_apriltags_photos_both_engines_agree():
     )
     cfg = DetectorConfig()
     ocv = make_detector(cfg, "tag36h11")
-    diffs = []
+    diffs: list[float] = []
     for name in ("test_image_multiple_01.png", "test_image_multiple_03.png"):
         image = cv2.imread(str(root / name), cv2.IMREAD_GRAYSCALE)
+        assert image is not None
         a = {d.tag_id: d.corners_px for d in detect_image(at3, image, 0)}
         b = {d.tag_id: d.corners_px for d in detect_image(ocv, image, 0, edge_cells(cfg, ocv))}
         common = set(a) & set(b)

@@ -216,6 +216,7 @@ def test_flipped_detections_observe_a_tilted_pose(faulted):
     sub = {f: [d for d in det[f] if (f, d.tag_id) in flipped] for f in {e["frame"] for e in events}}
     res = make_observations(sub, seq, load_config("corridor").observation)
     obs = {(o.frame, o.tag_id): o for v in res.observations.values() for o in v}
+    tilts: list[float] | np.ndarray
     tilts = []
     for e in events:
         assert e["tilt_deg"] >= 5.0
@@ -382,6 +383,7 @@ def test_rendered_sequence_with_faults(tmp_path):
     for e in faults_of(out, "dark"):
         img = cv2.imread(str(out / "images" / f"{e['frame']:06d}.png"), cv2.IMREAD_GRAYSCALE)
         ref = cv2.imread(str(clean / "images" / f"{e['frame']:06d}.png"), cv2.IMREAD_GRAYSCALE)
+        assert img is not None and ref is not None
         assert img.mean() < 0.1 * ref.mean()
     events = json.loads((out / "faults.json").read_text())["faults"]
     physical = [e["frame"] for e in events if e["kind"] in ("moved_tag", "duplicate_id")]

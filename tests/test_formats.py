@@ -61,6 +61,7 @@ def test_tags_yaml_roundtrip_and_bad_entry(tmp_path, rng):
     for t in tags:
         b = back[t.tag_id]
         assert np.allclose(b.T_world_tag, t.T_world_tag, atol=1e-8)
+        assert b.covariance is not None and t.covariance is not None
         assert np.allclose(b.covariance, t.covariance)
         assert (b.size, b.family, b.observations) == (t.size, t.family, t.observations)
     (tmp_path / "bad.yaml").write_text(
@@ -94,7 +95,9 @@ def test_sequence_roundtrip(tmp_path):
         np.allclose(seq.camera.T_robot_cam, CAM.T_robot_cam)
         and seq.camera.distortion == CAM.distortion
     )
+    assert seq.odometry is not None
     T = odometry_at(seq.odometry, 0.1)
+    assert T is not None
     assert np.allclose(T[:3, 3], [0.5, 0, 0])
     assert odometry_at(seq.odometry, 9.0) is None
 

@@ -59,7 +59,9 @@ def test_quaternion_roundtrip_sign_and_order(rng):
         assert np.allclose(g.quat_wxyz_to_xyzw(wxyz), q)
         # gtsam's Quaternion is (w, x, y, z)
         gq = gtsam.Rot3(T[:3, :3]).toQuaternion()
-        assert np.allclose(g.canonical_quat_xyzw([gq.x(), gq.y(), gq.z(), gq.w()]), q, atol=1e-9)
+        # gtsam's stubs name the result Quaternion, which inside Rot3 is its static method
+        xyzw = [gq.x(), gq.y(), gq.z(), gq.w()]  # type: ignore[attr-defined]
+        assert np.allclose(g.canonical_quat_xyzw(xyzw), q, atol=1e-9)
     # a rotation of 90 degrees about z
     q = g.R_to_quat_xyzw(g.rot_z(np.pi / 2))
     assert np.allclose(q, [0, 0, np.sqrt(0.5), np.sqrt(0.5)])

@@ -113,7 +113,9 @@ def test_image_folder_stamps_from_names_and_rate(rendered, tmp_path):
         np.diff([f.stamp for f in s.frames]), np.diff([f.stamp for f in seq.frames[:5]]), atol=1e-6
     )
     s, _ = open_source(by_rate, load_config("default", overrides=["input.frame_rate=4"]), opts)
-    assert [f.image.name for f in s.frames] == [f"img{i}.png" for i in range(5)]
+    assert [f.image.name if f.image else None for f in s.frames] == [
+        f"img{i}.png" for i in range(5)
+    ]
     assert np.allclose([f.stamp for f in s.frames], np.arange(5) / 4.0)
 
 
@@ -122,14 +124,16 @@ def test_lossless_video_gives_the_same_map(rendered, tmp_path):
     video = tmp_path / "walk.avi"
     w = cv2.VideoWriter(
         str(video),
-        cv2.VideoWriter_fourcc(*"FFV1"),
+        cv2.VideoWriter.fourcc(*"FFV1"),
         seq.frame_rate,
         (seq.camera.width, seq.camera.height),
         False,
     )
     assert w.isOpened()
     for f in seq.frames:
-        w.write(cv2.imread(str(f.image), cv2.IMREAD_GRAYSCALE))
+        img = cv2.imread(str(f.image), cv2.IMREAD_GRAYSCALE)
+        assert img is not None
+        w.write(img)
     w.release()
     out = tmp_path / "out"
     assert (
@@ -164,7 +168,7 @@ def test_images_need_a_camera_and_the_right_size(rendered, tmp_path, capsys):
     assert run_cli("optimize", folder, "--out", tmp_path / "o") == 2
     assert "give --camera FILE" in one_line_error(capsys)
     video = tmp_path / "small.avi"
-    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"FFV1"), 10, (320, 240), False)
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter.fourcc(*"FFV1"), 10, (320, 240), False)
     for _ in range(3):
         w.write(np.zeros((240, 320), np.uint8))
     w.release()

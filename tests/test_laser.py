@@ -86,6 +86,7 @@ def test_occupancy_map_round_trips_in_map_server_format(tmp_path):
     assert back.value_at(np.array([50.0, 50.0])) == UNKNOWN  # off the map
     # The image's first row is the map's top: the stub hangs from the top.
     img = cv2.imread(str(tmp_path / "map" / "map.pgm"), cv2.IMREAD_UNCHANGED)
+    assert img is not None
     H = img.shape[0]
     i, j = grid.cell_of(np.array([2.0, 1.75]))
     assert img[H - 1 - j, i] == 0 and img[j, i] == 254

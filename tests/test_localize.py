@@ -88,8 +88,10 @@ def test_the_map_file_round_trips(runs):
     est = runs["map_result"].estimates.tags
     assert set(tags) == set(est)
     for t in tags:
+        C_map, C_est = tags[t].covariance, est[t].covariance
+        assert C_map is not None and C_est is not None
         assert np.allclose(tags[t].T_world_tag, est[t].T_world_tag, atol=1e-8)
-        assert np.allclose(tags[t].covariance, est[t].covariance, rtol=1e-5)
+        assert np.allclose(C_map, C_est, rtol=1e-5)
     assert load_map(runs["map"].parent).keys() == tags.keys()  # a result folder works too
 
 
@@ -207,6 +209,7 @@ def test_merge_maps_aligns_on_shared_tags_and_fuses_them():
     for i in range(8):
         assert np.allclose(m.tags[i].T_world_tag, truth[i].T_world_tag, atol=1e-9), i
     # two equal covariances fuse to half of one
+    assert m.tags[3].covariance is not None and truth[3].covariance is not None
     assert np.allclose(m.tags[3].covariance, 0.5 * truth[3].covariance)
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from tagslam.core.geometry import make_T, rot_z, se3_exp
@@ -19,7 +21,8 @@ def test_rigidly_moved_map_has_zero_error(rng):
     G = se3_exp(rng.normal(size=6))
     est = {i: G @ T for i, T in true.items()}
     A = align_tag_maps(est, true)
-    e = tag_map_error(est, true, A)
+    assert A is not None
+    e: dict[str, Any] = tag_map_error(est, true, A)
     assert e["position_rmse_m"] < 1e-9 and e["rotation_rmse_deg"] < 1e-6
 
 
@@ -29,6 +32,7 @@ def test_straight_line_trajectory_aligns(rng):
     T_true = np.array([make_T(np.eye(3), [0.1 * k, 0, 0]) for k in range(50)])
     G = se3_exp(rng.normal(size=6))
     T_est = np.einsum("ij,njk->nik", G, T_true)
+    stats: Any  # ate's stats hold floats, None and the alignment's name
     stats, _A = ate(stamps, T_est, stamps, T_true)
     assert stats["rmse_m"] < 1e-9 and stats["alignment"] == "se3_trajectory"
     stats, _ = ate(stamps, T_est, stamps, T_true, np.linalg.inv(G))
@@ -39,7 +43,9 @@ def test_tag_error_is_measured_after_alignment(rng):
     true = corridor_tags()
     est = dict(true)
     est[4] = make_T(R_WALL, [0.6 * 4 + 0.05, 1.5, 0.4])
-    e = tag_map_error(est, true, align_tag_maps(est, true))
+    A = align_tag_maps(est, true)
+    assert A is not None
+    e: dict[str, Any] = tag_map_error(est, true, A)
     assert 0.01 < e["position_max_m"] < 0.06
 
 
@@ -49,7 +55,7 @@ def test_paper_drift_worked_example():
     T_true = np.array([make_T(np.eye(3), [x, 0, 0]) for x in (0, 1, 2, 3)])
     T_est = np.array([make_T(np.eye(3), [x, 0, 0]) for x in (0, 1.1, 2.2, 3.3)])
     stops = [(t, t) for t in stamps]
-    d = paper_drift(stamps, T_est, stamps, T_true, stops)
+    d: dict[str, Any] = paper_drift(stamps, T_est, stamps, T_true, stops)
     assert np.allclose(d["step_residual_m"], [0.1, 0.1, 0.1])
     assert np.allclose(d["cumulative_error_m"], [0.1, 0.2, 0.3])
     assert abs(d["cm_per_m"] - 10.0) < 1e-9  # 30 cm over 3 m
@@ -89,9 +95,10 @@ def test_rigidly_transformed_trajectory_has_zero_ate_after_se3_and_not_without(r
     )
     G = se3_exp(np.array([0.1, -0.2, 0.3, 1.0, 2.0, -0.5]))
     T_est = np.einsum("ij,njk->nik", G, T_true)
+    aligned: Any  # ate's stats hold floats, None and the alignment's name
     aligned, _ = ate(stamps, T_est, stamps, T_true)
     assert aligned["rmse_m"] < 1e-9
-    unaligned = ate_from_associated(stamps, T_est, T_true)
+    unaligned: dict[str, Any] = ate_from_associated(stamps, T_est, T_true)
     assert unaligned["rmse_m"] > 0.5
 
 
@@ -99,7 +106,7 @@ def test_ate_statistics_by_hand():
     stamps, T_true = straight(5)
     offsets = [0.0, 0.1, 0.0, 0.3, 0.0]  # y offsets, m
     T_est = np.array([make_T(np.eye(3), T[:3, 3] + [0, d, 0]) for T, d in zip(T_true, offsets)])
-    s = ate_from_associated(stamps, T_est, T_true)
+    s: dict[str, Any] = ate_from_associated(stamps, T_est, T_true)
     assert abs(s["rmse_m"] - np.sqrt((0.01 + 0.09) / 5)) < 1e-12
     assert abs(s["max_m"] - 0.3) < 1e-12 and s["median_m"] == 0.0
 
@@ -109,14 +116,14 @@ def test_known_scale_drift_gives_known_rpe_and_cm_per_m():
     stamps, T_true = straight()
     T_est = T_true.copy()
     T_est[:, 0, 3] *= 1.02
-    r = rpe(stamps, T_est, T_true)
+    r: dict[str, dict[str, Any]] = rpe(stamps, T_est, T_true)
     assert r["per_m"]["pairs"] >= 9
     assert abs(r["per_m"]["trans_rmse_m"] - 0.02) < 1e-9 and r["per_m"]["rot_rmse_deg"] < 1e-9
     assert r["per_deg"]["pairs"] == 0 and r["per_deg"]["rot_rmse_deg"] is None  # never turns
     stops = [(t, t) for t in stamps[::4]]  # every metre
-    d = paper_drift(stamps, T_est, stamps, T_true, stops)
+    d: dict[str, Any] = paper_drift(stamps, T_est, stamps, T_true, stops)
     assert abs(d["cm_per_m"] - 2.0) < 1e-9 and d["travelled_m"] == 10.0
-    f = final_position_error(T_est, T_true)
+    f: dict[str, Any] = final_position_error(T_est, T_true)
     assert abs(f["error_m"] - 0.2) < 1e-9 and abs(f["percent_of_distance"] - 2.0) < 1e-9
 
 
@@ -125,7 +132,7 @@ def test_known_heading_drift_gives_known_rpe_per_degree():
     stamps = np.arange(61) * 1.0
     T_true = np.array([make_T(rot_z(np.radians(k)), [0, 0, 0]) for k in range(61)])
     T_est = np.array([make_T(rot_z(np.radians(1.1 * k)), [0, 0, 0]) for k in range(61)])
-    r = rpe(stamps, T_est, T_true, delta_deg=10.0)["per_deg"]
+    r: dict[str, Any] = rpe(stamps, T_est, T_true, delta_deg=10.0)["per_deg"]
     assert r["pairs"] >= 5
     assert abs(r["rot_rmse_deg"] - 1.0) < 1e-6 and abs(r["rot_rmse_deg_per_deg"] - 0.1) < 1e-7
 

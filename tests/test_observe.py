@@ -305,6 +305,7 @@ def test_real_dt_apriltags_poses_are_plausible():
     n = 0
     for name in info["files"][:3]:
         image = cv2.imread(str(root / name), cv2.IMREAD_GRAYSCALE)
+        assert image is not None
         for d in detect_image(detector, image, 0):
             o = observe_detection(d, cam, info["tag_size"], ObservationConfig())
             assert isinstance(o, Observation), f"{name} tag {d.tag_id}: {o}"

@@ -73,6 +73,7 @@ def scenario_frames(name: str, frames: list[int], seed: int = 1):
 def test_detected_corners_match_the_projection_in_opencv_order(name, frames):
     det = detector()
     _, _, rendered = scenario_frames(name, frames)
+    errors: list[float] | np.ndarray
     errors = []
     for img, exact in rendered:
         assert img.dtype == np.uint8 and img.shape == (480, 640)
@@ -173,13 +174,14 @@ def test_jpeg_and_png_encoding():
         np.array([1]), np.array([0.16]), T[None]
     )
     png, ext = MarkerRenderer(PINHOLE, "tag36h11", RenderOptions(), seed=0).encode(img)
-    assert ext == ".png" and np.array_equal(
-        cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE), img
-    )
+    decoded = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE)
+    assert decoded is not None
+    assert ext == ".png" and np.array_equal(decoded, img)
     jr = MarkerRenderer(PINHOLE, "tag36h11", RenderOptions(jpeg_quality=90), seed=0)
     jpg, ext = jr.encode(img)
     assert ext == ".jpg" == jr.extension
     back = cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_GRAYSCALE)
+    assert back is not None
     assert np.abs(back.astype(int) - img.astype(int)).mean() < 4
 
 

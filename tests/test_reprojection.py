@@ -14,6 +14,8 @@ import numpy as np
 import pytest
 
 from tagslam.backends import FrameInput, make_backend
+from tagslam.backends.batch import BatchBackend
+from tagslam.backends.isam2 import ISAM2Backend
 from tagslam.backends.reprojection import (
     CornerSet,
     corner_residuals,
@@ -88,6 +90,7 @@ def run(name: str, frames: list[FrameInput], cam: CameraModel | None, *sets: str
     cfg = load_config("default", overrides=[f"backend.name={name}", *sets])
     b = make_backend(cfg, SPEC)
     if cam is not None:
+        assert isinstance(b, (BatchBackend, ISAM2Backend))  # the backends that reproject
         b.cameras = {cam.name: cam}
     for fi in frames:
         b.add_frame(fi)
@@ -176,6 +179,7 @@ def test_noise_free_corners_converge_to_the_truth_from_a_perturbed_start(model):
     frames = observe(tags, traj, cam, sigma_px=0.0)
     cfg = load_config("default", overrides=["backend.name=batch"])
     b = make_backend(cfg, SPEC)
+    assert isinstance(b, BatchBackend)
     for fi in frames:
         b.add_frame(fi)
     b.finish()
@@ -183,6 +187,7 @@ def test_noise_free_corners_converge_to_the_truth_from_a_perturbed_start(model):
     start = gtsam.Values()
     truth = {}
     anchor = b._builder.anchor_tag
+    assert anchor is not None
     T0 = inv_T(tags[anchor])
     for key in b._initial.keys():
         sym = gtsam.Symbol(key)
@@ -222,6 +227,7 @@ def test_observations_without_corners_keep_their_pose_factor():
     frames = observe(tags, traj, cam, sigma_px=0.5)
     cfg = load_config("default", overrides=["backend.name=batch"])
     b = make_backend(cfg, SPEC)
+    assert isinstance(b, BatchBackend)
     for fi in frames:
         b.add_frame(fi)
     b.finish()
@@ -279,6 +285,7 @@ def test_a_tag_settled_in_its_mirror_pose_is_turned_over():
     frames = observe(tags, traj, cam, sigma_px=0.05)
     cfg = load_config("default", overrides=["backend.name=batch", "backend.factor_model=pose"])
     b = make_backend(cfg, SPEC)
+    assert isinstance(b, BatchBackend)
     for fi in frames:
         b.add_frame(fi)
     b.finish()
@@ -286,6 +293,7 @@ def test_a_tag_settled_in_its_mirror_pose_is_turned_over():
     far = [o for o in obs if o.tag_id == 4 and o.T_robot_tag_alt is not None]
     assert len(far) >= 6
     values = gtsam.Values(b._initial)
+    assert b._builder.anchor_tag is not None
     T_anchor = inv_T(tags[b._builder.anchor_tag])
     for f, T in traj.items():
         values.update(gtsam.symbol("x", f), gtsam.Pose3(T_anchor @ T))

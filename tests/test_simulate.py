@@ -148,6 +148,7 @@ def test_room_is_handheld_without_odometry(tmp_path):
 
 def test_odometry_drifts_but_not_wildly(corridor):
     seq = read_sequence(corridor)
+    assert seq.odometry is not None
     _, T_gt = read_tum(corridor / "groundtruth" / "trajectory.tum")
     T_world_odom = T_gt[0]  # odometry starts at identity at the first pose
     est = np.array([T_world_odom @ T for T in seq.odometry.T_odom_robot])
@@ -199,6 +200,7 @@ def test_detections_are_the_projection_of_the_ground_truth(tmp_path):
     assert (exact / "detections.csv").read_bytes() == (
         exact / "groundtruth" / "corners.csv"
     ).read_bytes()
+    residuals: list[np.ndarray] | np.ndarray
     residuals = []
     for f, dets in det_exact.items():
         T_cam_world = inv_T(T_world_robot[f] @ cam.T_robot_cam)
@@ -270,8 +272,8 @@ def test_images_mode_writes_images_that_match_frames_csv(tmp_path):
     out = sim.simulate("room", tmp_path / "room", frames=2)  # room saves JPEG
     seq = read_sequence(out)
     assert seq.has_images and seq.detections_file is None
-    assert [f.image.name for f in seq.frames] == ["000000.jpg", "000001.jpg"]
-    assert all(f.image.is_file() for f in seq.frames)
+    assert [f.image.name if f.image else None for f in seq.frames] == ["000000.jpg", "000001.jpg"]
+    assert all(f.image is not None and f.image.is_file() for f in seq.frames)
     png = sim.simulate(
         "room", tmp_path / "png", frames=1, overrides={"render": {"jpeg_quality": None}}
     )

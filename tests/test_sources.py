@@ -201,6 +201,7 @@ def test_ids_outside_the_family_are_skipped_with_a_warning(folder_run, tmp_path,
     bag = write_sequence_bag(copy, tmp_path / "run.bag", "ros1")
     with caplog.at_level(logging.WARNING):
         s, _ = open_source(bag, load_config("default"), SourceOptions(tag_size=0.16))
+    assert s.detections is not None
     assert all(d.tag_id != 9999 for ds in s.detections.values() for d in ds)
     assert any(
         "not in tag36h11" in r.getMessage() and "9999 (1x)" in r.getMessage()

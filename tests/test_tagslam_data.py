@@ -63,6 +63,7 @@ def test_tag_poses_agree_with_tagslam(results, case):
     est = read_tags_yaml(dst / "tags.yaml")
     for tid, T_ref in ref.items():
         t = est[tid]
+        assert t.covariance is not None
         sigma = float(np.sqrt(np.linalg.eigvalsh(t.covariance[3:, 3:]).max()))
         d = float(np.linalg.norm(t.T_world_tag[:3, 3] - T_ref[:3, 3]))
         assert d <= 3 * sigma + 1e-3, (case, tid, d, sigma)
@@ -71,7 +72,9 @@ def test_tag_poses_agree_with_tagslam(results, case):
             tid,
         )
     stamps, T = read_tum(dst / "trajectory.tum")
-    rs, RT = reference_trajectory(src / "reference.bag")
+    reference = reference_trajectory(src / "reference.bag")
+    assert reference is not None
+    rs, RT = reference
     i, j = associate(stamps, rs)
     assert len(i) >= 0.95 * len(rs)
     rmse = float(np.sqrt(np.mean(np.sum((T[i, :3, 3] - RT[j, :3, 3]) ** 2, axis=1))))

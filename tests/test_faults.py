@@ -26,7 +26,10 @@ from tagslam.io.sequence import (
 from tagslam.sim import simulate as sim
 from tagslam.sim.faults import FaultSpec, parse_fault_spec, project_tag
 
-ALL = "wrong_id=0.05,flip=0.10,moved_tag=1,duplicate_id=1,blur=0.05,dark=0.02,drop=0.05,dup_in_frame=0.02,odom_slip=3"
+ALL = (
+    "wrong_id=0.05,flip=0.10,moved_tag=1,duplicate_id=1,blur=0.05,dark=0.02,drop=0.05,"
+    "dup_in_frame=0.02,odom_slip=3"
+)
 
 
 def files_of(root: Path) -> dict[str, bytes]:
@@ -213,6 +216,7 @@ def test_flipped_detections_observe_a_tilted_pose(faulted):
     sub = {f: [d for d in det[f] if (f, d.tag_id) in flipped] for f in {e["frame"] for e in events}}
     res = make_observations(sub, seq, load_config("corridor").observation)
     obs = {(o.frame, o.tag_id): o for v in res.observations.values() for o in v}
+    tilts: list[float] | np.ndarray
     tilts = []
     for e in events:
         assert e["tilt_deg"] >= 5.0
@@ -364,7 +368,10 @@ def test_scenario_yaml_faults_and_cli(tmp_path):
 
 
 def test_rendered_sequence_with_faults(tmp_path):
-    spec = "drop=0.1,dark=0.1,blur=0.1,wrong_id=0.1,flip=0.1,dup_in_frame=0.1,moved_tag=1,duplicate_id=1"
+    spec = (
+        "drop=0.1,dark=0.1,blur=0.1,wrong_id=0.1,flip=0.1,dup_in_frame=0.1,"
+        "moved_tag=1,duplicate_id=1"
+    )
     out = sim.simulate("corridor", tmp_path / "img", frames=30, faults=spec)
     clean = sim.simulate("corridor", tmp_path / "clean", frames=30)
     seq = read_sequence(out)
@@ -376,6 +383,7 @@ def test_rendered_sequence_with_faults(tmp_path):
     for e in faults_of(out, "dark"):
         img = cv2.imread(str(out / "images" / f"{e['frame']:06d}.png"), cv2.IMREAD_GRAYSCALE)
         ref = cv2.imread(str(clean / "images" / f"{e['frame']:06d}.png"), cv2.IMREAD_GRAYSCALE)
+        assert img is not None and ref is not None
         assert img.mean() < 0.1 * ref.mean()
     events = json.loads((out / "faults.json").read_text())["faults"]
     physical = [e["frame"] for e in events if e["kind"] in ("moved_tag", "duplicate_id")]

@@ -29,7 +29,7 @@ CAM = CameraModel(
     319.5,
     239.5,
     (0.05, -0.1, 0.001, -0.001, 0.0),
-    make_T(rot_z(0.3), [0.1, 0, 0.4]),
+    make_T(rot_z(0.3), np.array([0.1, 0, 0.4])),
 )
 
 
@@ -61,6 +61,7 @@ def test_tags_yaml_roundtrip_and_bad_entry(tmp_path, rng):
     for t in tags:
         b = back[t.tag_id]
         assert np.allclose(b.T_world_tag, t.T_world_tag, atol=1e-8)
+        assert b.covariance is not None and t.covariance is not None
         assert np.allclose(b.covariance, t.covariance)
         assert (b.size, b.family, b.observations) == (t.size, t.family, t.observations)
     (tmp_path / "bad.yaml").write_text(
@@ -81,7 +82,7 @@ def make_sequence(root, with_odometry=True):
         write_odometry_csv(
             root / "odometry.csv",
             [0.0, 0.2, 0.4],
-            [make_T(np.eye(3), [x, 0, 0]) for x in (0, 1, 2)],
+            [make_T(np.eye(3), np.array([x, 0, 0])) for x in (0, 1, 2)],
         )
     return root
 
@@ -94,21 +95,23 @@ def test_sequence_roundtrip(tmp_path):
         np.allclose(seq.camera.T_robot_cam, CAM.T_robot_cam)
         and seq.camera.distortion == CAM.distortion
     )
+    assert seq.odometry is not None
     T = odometry_at(seq.odometry, 0.1)
+    assert T is not None
     assert np.allclose(T[:3, 3], [0.5, 0, 0])
     assert odometry_at(seq.odometry, 9.0) is None
 
 
 def test_missing_and_malformed_sequence_yaml(tmp_path):
-    with pytest.raises(SequenceError, match="sequence.yaml: file not found"):
+    with pytest.raises(SequenceError, match=r"sequence.yaml: file not found"):
         read_sequence(tmp_path)
     (tmp_path / "sequence.yaml").write_text("camera: [\n")
-    with pytest.raises(SequenceError, match="sequence.yaml: line .*malformed YAML"):
+    with pytest.raises(SequenceError, match=r"sequence.yaml: line .*malformed YAML"):
         read_sequence(tmp_path)
     root = make_sequence(tmp_path / "s")
     text = (root / "sequence.yaml").read_text()
     (root / "sequence.yaml").write_text(text.replace("size: 0.16", "size: 0.0"))
-    with pytest.raises(SequenceError, match="tags.size must be positive"):
+    with pytest.raises(SequenceError, match=r"tags.size must be positive"):
         read_sequence(root)
     (root / "sequence.yaml").write_text(text.replace("7: 0.2", "7: 0"))
     with pytest.raises(SequenceError, match="tag 7: size must be positive"):

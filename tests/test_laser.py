@@ -38,9 +38,9 @@ def test_a_beam_at_a_known_wall_reads_its_distance():
     assert np.isinf(r[0, 2]) and np.isinf(r[0, 3])  # parallel to the wall; away from it
     # Through the laser's mount (0.2 m ahead of the robot, turned 90 deg left), noise-free.
     laser = LaserInfo(
-        3, -0.5, 0.5, 0.05, 8.0, 0.0, 0.0, make_T(rot_z(math.pi / 2), [0.2, 0.0, 0.3])
+        3, -0.5, 0.5, 0.05, 8.0, 0.0, 0.0, make_T(rot_z(math.pi / 2), np.array([0.2, 0.0, 0.3]))
     )
-    T_world_robot = make_T(rot_z(-math.pi / 2), [1.0, 0.0, 0.0])[
+    T_world_robot = make_T(rot_z(-math.pi / 2), np.array([1.0, 0.0, 0.0]))[
         None
     ]  # facing -y: the laser faces +x
     rng = np.random.default_rng(0)
@@ -84,6 +84,7 @@ def test_occupancy_map_round_trips_in_map_server_format(tmp_path):
     assert back.value_at(np.array([50.0, 50.0])) == UNKNOWN  # off the map
     # The image's first row is the map's top: the stub hangs from the top.
     img = cv2.imread(str(tmp_path / "map" / "map.pgm"), cv2.IMREAD_UNCHANGED)
+    assert img is not None
     H = img.shape[0]
     i, j = grid.cell_of(np.array([2.0, 1.75]))
     assert img[H - 1 - j, i] == 0 and img[j, i] == 254

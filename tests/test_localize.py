@@ -88,8 +88,10 @@ def test_the_map_file_round_trips(runs):
     est = runs["map_result"].estimates.tags
     assert set(tags) == set(est)
     for t in tags:
+        C_map, C_est = tags[t].covariance, est[t].covariance
+        assert C_map is not None and C_est is not None
         assert np.allclose(tags[t].T_world_tag, est[t].T_world_tag, atol=1e-8)
-        assert np.allclose(tags[t].covariance, est[t].covariance, rtol=1e-5)
+        assert np.allclose(C_map, C_est, rtol=1e-5)
     assert load_map(runs["map"].parent).keys() == tags.keys()  # a result folder works too
 
 
@@ -178,7 +180,7 @@ def test_bad_maps_and_sequences_get_one_line_errors(runs, tmp_path, capsys):
     )
     assert "share no id with the map" in one_line_error(capsys)
     assert not (tmp_path / "x").exists()
-    with pytest.raises(ConfigError, match="localize.map_uncertainty"):
+    with pytest.raises(ConfigError, match=r"localize.map_uncertainty"):
         load_config("corridor", ["localize.map_uncertainty=loose"])
 
 
@@ -188,14 +190,18 @@ def test_bad_maps_and_sequences_get_one_line_errors(runs, tmp_path, capsys):
 def _map(n: int = 8) -> dict[int, TagEstimate]:
     C = np.diag([1e-6] * 3 + [1e-5] * 3)
     return {
-        i: TagEstimate(i, "tag36h11", 0.16, make_T(rot_z(0.1 * i), [0.6 * i, 1.5, 0.4]), C, 10)
+        i: TagEstimate(
+            i, "tag36h11", 0.16, make_T(rot_z(0.1 * i), np.array([0.6 * i, 1.5, 0.4])), C, 10
+        )
         for i in range(n)
     }
 
 
 def test_merge_maps_aligns_on_shared_tags_and_fuses_them():
     truth = _map()
-    T_second_first = make_T(rot_z(0.7), [3.0, -2.0, 0.1])  # the second map has its own frame
+    T_second_first = make_T(
+        rot_z(0.7), np.array([3.0, -2.0, 0.1])
+    )  # the second map has its own frame
     first = {i: truth[i] for i in range(5)}
     second = {
         i: dataclasses.replace(truth[i], T_world_tag=T_second_first @ truth[i].T_world_tag)
@@ -207,6 +213,7 @@ def test_merge_maps_aligns_on_shared_tags_and_fuses_them():
     for i in range(8):
         assert np.allclose(m.tags[i].T_world_tag, truth[i].T_world_tag, atol=1e-9), i
     # two equal covariances fuse to half of one
+    assert m.tags[3].covariance is not None and truth[3].covariance is not None
     assert np.allclose(m.tags[3].covariance, 0.5 * truth[3].covariance)
 
 
@@ -215,7 +222,7 @@ def test_a_shared_tag_that_moved_between_runs_is_reported_and_left_out_of_the_fi
     first = {i: truth[i] for i in range(6)}
     second = {i: truth[i] for i in range(2, 8)}
     second[4] = dataclasses.replace(
-        second[4], T_world_tag=make_T(np.eye(3), [0.3, 0, 0]) @ second[4].T_world_tag
+        second[4], T_world_tag=make_T(np.eye(3), np.array([0.3, 0, 0])) @ second[4].T_world_tag
     )
     m = merge_maps(first, second)
     assert m.conflicting == [4] and m.residual_m[4] > 0.25

@@ -73,6 +73,7 @@ def scenario_frames(name: str, frames: list[int], seed: int = 1):
 def test_detected_corners_match_the_projection_in_opencv_order(name, frames):
     det = detector()
     _, _, rendered = scenario_frames(name, frames)
+    errors: list[float] | np.ndarray
     errors = []
     for img, exact in rendered:
         assert img.dtype == np.uint8 and img.shape == (480, 640)
@@ -107,7 +108,7 @@ def test_edges_land_at_subpixel_positions():
     r = MarkerRenderer(PINHOLE, "tag36h11", CLEAN, seed=0)
     z, size = 1.0, 0.16
     for dx in np.linspace(0.0, 0.004, 9):  # 0 .. 2.1 px in steps of 0.26 px
-        T = make_T(FACING, [dx, 0.0, z])
+        T = make_T(FACING, np.array([dx, 0.0, z]))
         refl = r.render_reflectance(np.array([0]), np.array([size]), T[None])
         row = refl[236:243].mean(axis=0)
         u_edge = PINHOLE.fx * (dx - size / 2) / z + PINHOLE.cx  # left edge of the black square
@@ -120,7 +121,7 @@ def test_edges_land_at_subpixel_positions():
 
 
 def test_same_generator_same_image_and_noise_statistics():
-    T = make_T(rot_y(0.3) @ FACING, [0.05, 0.02, 1.2])
+    T = make_T(rot_y(0.3) @ FACING, np.array([0.05, 0.02, 1.2]))
     opts = RenderOptions()
     r = MarkerRenderer(PINHOLE, "tag36h11", opts, seed=4)
     args = (np.array([7]), np.array([0.16]), T[None], 3.0)
@@ -141,14 +142,16 @@ def test_same_generator_same_image_and_noise_statistics():
 def test_tags_behind_grazing_or_partly_outside():
     r = MarkerRenderer(PINHOLE, "tag36h11", CLEAN, seed=0)
     empty = r.render(np.array([], int), np.array([]), np.zeros((0, 4, 4)))
-    behind = make_T(FACING, [0.0, 0.0, -1.0])
-    grazing = make_T(rot_y(np.radians(85.0)) @ FACING, [0.0, 0.0, 1.0])
-    straddling = make_T(FACING, [0.0, 0.0, 0.01])  # quiet-zone corners behind the near plane
+    behind = make_T(FACING, np.array([0.0, 0.0, -1.0]))
+    grazing = make_T(rot_y(np.radians(85.0)) @ FACING, np.array([0.0, 0.0, 1.0]))
+    straddling = make_T(
+        FACING, np.array([0.0, 0.0, 0.01])
+    )  # quiet-zone corners behind the near plane
     for T in (behind, grazing, straddling):
         img = r.render(np.array([3]), np.array([0.16]), T[None])
         assert np.array_equal(img, empty)
     # Half out of the image: drawn, clipped, no error.
-    half = make_T(FACING, [0.62, 0.0, 1.0])  # centre at u ~ 645 px
+    half = make_T(FACING, np.array([0.62, 0.0, 1.0]))  # centre at u ~ 645 px
     img = r.render(np.array([3]), np.array([0.16]), half[None])
     changed = np.nonzero(np.abs(img.astype(int) - empty.astype(int)).max(axis=0) > 10)[0]
     assert changed.size and changed.min() > 560 and changed.max() == 639
@@ -168,18 +171,19 @@ def test_quiet_zone_and_marker_bitmap():
 
 
 def test_jpeg_and_png_encoding():
-    T = make_T(FACING, [0.0, 0.0, 1.0])
+    T = make_T(FACING, np.array([0.0, 0.0, 1.0]))
     img = MarkerRenderer(PINHOLE, "tag36h11", RenderOptions(), seed=0).render(
         np.array([1]), np.array([0.16]), T[None]
     )
     png, ext = MarkerRenderer(PINHOLE, "tag36h11", RenderOptions(), seed=0).encode(img)
-    assert ext == ".png" and np.array_equal(
-        cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE), img
-    )
+    decoded = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE)
+    assert decoded is not None
+    assert ext == ".png" and np.array_equal(decoded, img)
     jr = MarkerRenderer(PINHOLE, "tag36h11", RenderOptions(jpeg_quality=90), seed=0)
     jpg, ext = jr.encode(img)
     assert ext == ".jpg" == jr.extension
     back = cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_GRAYSCALE)
+    assert back is not None
     assert np.abs(back.astype(int) - img.astype(int)).mean() < 4
 
 

@@ -14,6 +14,8 @@ import numpy as np
 import pytest
 
 from tagslam.backends import FrameInput, make_backend
+from tagslam.backends.batch import BatchBackend
+from tagslam.backends.isam2 import ISAM2Backend
 from tagslam.backends.reprojection import (
     CornerSet,
     corner_residuals,
@@ -46,15 +48,17 @@ def camera(model: str = "radtan") -> CameraModel:
         321.0,
         238.0,
         dist,
-        make_T(R_ROBOT_CAM, [0.05, 0.1, 0.4]),
+        make_T(R_ROBOT_CAM, np.array([0.05, 0.1, 0.4])),
         model,
     )
 
 
 def wall_world(n_tags: int = 6, n_frames: int = 30):
-    tags = {i + 3: make_T(R_WALL, [0.5 * i, 1.5, 0.4 + 0.1 * (i % 2)]) for i in range(n_tags)}
+    tags = {
+        i + 3: make_T(R_WALL, np.array([0.5 * i, 1.5, 0.4 + 0.1 * (i % 2)])) for i in range(n_tags)
+    }
     traj = {
-        f: make_T(rot_z(0.05 * np.sin(f)), [0.1 * f, 0.02 * np.cos(f), 0.0])
+        f: make_T(rot_z(0.05 * np.sin(f)), np.array([0.1 * f, 0.02 * np.cos(f), 0.0]))
         for f in range(n_frames)
     }
     return tags, traj
@@ -88,6 +92,7 @@ def run(name: str, frames: list[FrameInput], cam: CameraModel | None, *sets: str
     cfg = load_config("default", overrides=[f"backend.name={name}", *sets])
     b = make_backend(cfg, SPEC)
     if cam is not None:
+        assert isinstance(b, (BatchBackend, ISAM2Backend))  # the backends that reproject
         b.cameras = {cam.name: cam}
     for fi in frames:
         b.add_frame(fi)
@@ -176,6 +181,7 @@ def test_noise_free_corners_converge_to_the_truth_from_a_perturbed_start(model):
     frames = observe(tags, traj, cam, sigma_px=0.0)
     cfg = load_config("default", overrides=["backend.name=batch"])
     b = make_backend(cfg, SPEC)
+    assert isinstance(b, BatchBackend)
     for fi in frames:
         b.add_frame(fi)
     b.finish()
@@ -183,6 +189,7 @@ def test_noise_free_corners_converge_to_the_truth_from_a_perturbed_start(model):
     start = gtsam.Values()
     truth = {}
     anchor = b._builder.anchor_tag
+    assert anchor is not None
     T0 = inv_T(tags[anchor])
     for key in b._initial.keys():
         sym = gtsam.Symbol(key)
@@ -222,6 +229,7 @@ def test_observations_without_corners_keep_their_pose_factor():
     frames = observe(tags, traj, cam, sigma_px=0.5)
     cfg = load_config("default", overrides=["backend.name=batch"])
     b = make_backend(cfg, SPEC)
+    assert isinstance(b, BatchBackend)
     for fi in frames:
         b.add_frame(fi)
     b.finish()
@@ -274,11 +282,15 @@ def test_a_tag_settled_in_its_mirror_pose_is_turned_over():
     from tagslam.backends.reprojection import _Problem, _turn_mirrored_tags
 
     cam = camera()
-    tags = {3: make_T(R_WALL, [0.0, 1.5, 0.4]), 4: make_T(R_WALL, [0.6, 2.5, 0.45])}  # 4: farther
-    traj = {f: make_T(rot_z(0.02 * np.sin(f)), [0.05 * f, 0.0, 0.0]) for f in range(12)}
+    tags = {
+        3: make_T(R_WALL, np.array([0.0, 1.5, 0.4])),
+        4: make_T(R_WALL, np.array([0.6, 2.5, 0.45])),
+    }  # 4: farther
+    traj = {f: make_T(rot_z(0.02 * np.sin(f)), np.array([0.05 * f, 0.0, 0.0])) for f in range(12)}
     frames = observe(tags, traj, cam, sigma_px=0.05)
     cfg = load_config("default", overrides=["backend.name=batch", "backend.factor_model=pose"])
     b = make_backend(cfg, SPEC)
+    assert isinstance(b, BatchBackend)
     for fi in frames:
         b.add_frame(fi)
     b.finish()
@@ -286,6 +298,7 @@ def test_a_tag_settled_in_its_mirror_pose_is_turned_over():
     far = [o for o in obs if o.tag_id == 4 and o.T_robot_tag_alt is not None]
     assert len(far) >= 6
     values = gtsam.Values(b._initial)
+    assert b._builder.anchor_tag is not None
     T_anchor = inv_T(tags[b._builder.anchor_tag])
     for f, T in traj.items():
         values.update(gtsam.symbol("x", f), gtsam.Pose3(T_anchor @ T))

@@ -26,11 +26,8 @@ R_WALL = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])
 
 
 def wall_world(n_tags: int = 10, n_frames: int = 40, wobble: float = 0.05):
-    tags = {i + 3: make_T(R_WALL, np.array([0.6 * i, 1.5, 0.4])) for i in range(n_tags)}
-    traj = {
-        f: make_T(rot_z(wobble * np.sin(f)), np.array([0.12 * f, 0.0, 0.0]))
-        for f in range(n_frames)
-    }
+    tags = {i + 3: make_T(R_WALL, [0.6 * i, 1.5, 0.4]) for i in range(n_tags)}
+    traj = {f: make_T(rot_z(wobble * np.sin(f)), [0.12 * f, 0.0, 0.0]) for f in range(n_frames)}
     return tags, traj
 
 
@@ -138,11 +135,8 @@ def test_disconnected_tags_are_left_out_by_name(name):
     tags, traj = wall_world()
     frames = list(observe_world(tags, traj))
     # a far group of tags seen only in two extra frames that see none of the map's tags
-    far = {
-        100: make_T(R_WALL, np.array([50, 1.5, 0.4])),
-        101: make_T(R_WALL, np.array([50.5, 1.5, 0.4])),
-    }
-    T_far = make_T(np.eye(3), np.array([50.2, 0, 0]))
+    far = {100: make_T(R_WALL, [50, 1.5, 0.4]), 101: make_T(R_WALL, [50.5, 1.5, 0.4])}
+    T_far = make_T(np.eye(3), [50.2, 0, 0])
     for k in range(2):
         obs = tuple(
             Observation(100 + k, t, "c", inv_T(T_far) @ T, inv_T(T_far) @ T, COV, 0.1)
@@ -259,7 +253,7 @@ def run_extra(name, frames, extra):
 def test_known_tags_put_the_map_in_their_frame(name):
     """With a known tag the estimate is in the world frame itself: no alignment, no origin tag."""
     tags, traj = wall_world()
-    G = make_T(rot_z(0.7), np.array([5.0, -2.0, 0.0]))  # the building frame: not the first tag's
+    G = make_T(rot_z(0.7), [5.0, -2.0, 0.0])  # the building frame: not the first tag's
     tags = {i: G @ T for i, T in tags.items()}
     traj = {f: G @ T for f, T in traj.items()}
     est, _ = run_extra(name, observe_world(tags, traj), known_cfg_extra(tags, [5]))
@@ -272,12 +266,12 @@ def test_known_tags_put_the_map_in_their_frame(name):
 def test_groups_never_seen_together_are_each_placed_by_their_known_tag():
     """Two walls 20 m apart, never in one frame, no odometry: each is placed by its own known
     tag, and a third group without one is left out rather than linked by invention."""
-    tags = {i: make_T(R_WALL, np.array([0.6 * i, 1.5, 0.4])) for i in range(5)}
-    tags |= {10 + i: make_T(R_WALL, np.array([20 + 0.6 * i, 1.5, 0.4])) for i in range(5)}
-    tags |= {30 + i: make_T(R_WALL, np.array([40 + 0.6 * i, 1.5, 0.4])) for i in range(5)}
-    traj = {f: make_T(np.eye(3), np.array([0.1 * f, 0.0, 0.0])) for f in range(30)}
-    traj |= {100 + f: make_T(np.eye(3), np.array([20 + 0.1 * f, 0.0, 0.0])) for f in range(30)}
-    traj |= {200 + f: make_T(np.eye(3), np.array([40 + 0.1 * f, 0.0, 0.0])) for f in range(30)}
+    tags = {i: make_T(R_WALL, [0.6 * i, 1.5, 0.4]) for i in range(5)}
+    tags |= {10 + i: make_T(R_WALL, [20 + 0.6 * i, 1.5, 0.4]) for i in range(5)}
+    tags |= {30 + i: make_T(R_WALL, [40 + 0.6 * i, 1.5, 0.4]) for i in range(5)}
+    traj = {f: make_T(np.eye(3), [0.1 * f, 0.0, 0.0]) for f in range(30)}
+    traj |= {100 + f: make_T(np.eye(3), [20 + 0.1 * f, 0.0, 0.0]) for f in range(30)}
+    traj |= {200 + f: make_T(np.eye(3), [40 + 0.1 * f, 0.0, 0.0]) for f in range(30)}
     frames = observe_world(tags, traj)
     from tagslam.backends.base import covisibility_groups
 
@@ -311,7 +305,7 @@ def ambiguous(o: Observation, wrong_first: bool, axis_angle: tuple[str, float]) 
     its own x or y axis, as the planar ambiguity does), the wrong one first if asked."""
     axis, deg = axis_angle
     R = rot_x(np.radians(deg)) if axis == "x" else rot_y(np.radians(deg))
-    wrong = o.T_robot_tag @ make_T(R, np.array([0, 0, 0]))
+    wrong = o.T_robot_tag @ make_T(R, [0, 0, 0])
     best, alt = (wrong, o.T_robot_tag) if wrong_first else (o.T_robot_tag, wrong)
     return Observation(
         o.frame,

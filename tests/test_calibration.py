@@ -44,9 +44,9 @@ def one_line_error(fn, *args, match: str) -> CalibrationError:
 
 
 # Kalibr-style extrinsics: points of camera n-1 into camera n, and of the IMU into cam0.
-T_C1_C0 = g.make_T(g.rpy_to_R(0.01, -0.02, 0.03), np.array([-0.12, 0.001, 0.002]))
-T_C2_C1 = g.make_T(g.rpy_to_R(-0.2, 0.1, 1.2), np.array([0.05, -0.3, 0.01]))
-T_CAM_IMU = g.make_T(g.rpy_to_R(-np.pi / 2, 0.0, -np.pi / 2), np.array([0.01, 0.02, -0.03]))
+T_C1_C0 = g.make_T(g.rpy_to_R(0.01, -0.02, 0.03), [-0.12, 0.001, 0.002])
+T_C2_C1 = g.make_T(g.rpy_to_R(-0.2, 0.1, 1.2), [0.05, -0.3, 0.01])
+T_CAM_IMU = g.make_T(g.rpy_to_R(-np.pi / 2, 0.0, -np.pi / 2), [0.01, 0.02, -0.03])
 
 
 def kalibr_cam(index: int, model: str = "radtan") -> dict:
@@ -215,7 +215,7 @@ def test_real_camera_poses_test_2() -> None:
 
 def test_real_camera_poses_test_16_is_rotated_and_offset() -> None:
     T, _ = read_camera_poses(shared_data("tagslam_test", "test_16", "camera_poses.yaml"))["cam0"]
-    np.testing.assert_allclose(T, g.make_T(g.rot_x(-1.571), np.array([0.10, 0.0, 0.0])), atol=1e-15)
+    np.testing.assert_allclose(T, g.make_T(g.rot_x(-1.571), [0.10, 0.0, 0.0]), atol=1e-15)
     # The camera looks along the body's +y, its image "down" is the body's -z.
     np.testing.assert_allclose(T[:3, 2], [0.0, 1.0, 0.0], atol=1e-3)
     np.testing.assert_allclose(T[:3, 1], [0.0, 0.0, -1.0], atol=1e-3)
@@ -251,9 +251,7 @@ def test_camera_poses_sqrt_information_round_trip(tmp_path: Path) -> None:
     poses = read_camera_poses(write_yaml(tmp_path / "camera_poses.yaml", text))
     T1, cov1 = poses["cam1"]
     assert cov1 is not None and poses["cam2"][1] is not None
-    np.testing.assert_allclose(
-        T1, g.make_T(g.so3_exp(np.array(rvec)), np.array([1.0, -2.0, 0.5])), atol=1e-15
-    )
+    np.testing.assert_allclose(T1, g.make_T(g.so3_exp(rvec), [1.0, -2.0, 0.5]), atol=1e-15)
     np.testing.assert_allclose(cov1, cov, rtol=1e-9, atol=1e-15)
     np.testing.assert_allclose(poses["cam2"][1], np.diag(sig**2), rtol=1e-12)
     assert poses["cam3"][1] is None

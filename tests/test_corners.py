@@ -19,7 +19,7 @@ def scenes(rng, n=40):
         z = rng.uniform(0.6, 2.2)
         T = make_T(
             rot_x(np.pi) @ rot_y(rng.uniform(-0.8, 0.8)) @ rot_x(rng.uniform(-0.5, 0.5)),
-            np.array([rng.uniform(-0.15, 0.15) * z, rng.uniform(-0.1, 0.1) * z, z]),
+            [rng.uniform(-0.15, 0.15) * z, rng.uniform(-0.1, 0.1) * z, z],
         )
         yield T
 
@@ -68,7 +68,7 @@ def test_one_image_s_markers_are_refined_at_once_as_each_alone():
     rng = np.random.default_rng(7)
     renderer = MarkerRenderer(CAM, "tag36h11", RenderOptions(blur_sigma=0.7), seed=1)
     poses = [
-        make_T(rot_x(np.pi) @ rot_y(0.3 * k - 0.3), np.array([0.35 * k - 0.35, 0.0, 1.0 + 0.3 * k]))
+        make_T(rot_x(np.pi) @ rot_y(0.3 * k - 0.3), [0.35 * k - 0.35, 0.0, 1.0 + 0.3 * k])
         for k in range(3)
     ]
     img = renderer.render(np.array([1, 2, 3]), np.full(3, 0.16), np.array(poses), rng=rng)

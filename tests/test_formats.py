@@ -29,7 +29,7 @@ CAM = CameraModel(
     319.5,
     239.5,
     (0.05, -0.1, 0.001, -0.001, 0.0),
-    make_T(rot_z(0.3), np.array([0.1, 0, 0.4])),
+    make_T(rot_z(0.3), [0.1, 0, 0.4]),
 )
 
 
@@ -82,7 +82,7 @@ def make_sequence(root, with_odometry=True):
         write_odometry_csv(
             root / "odometry.csv",
             [0.0, 0.2, 0.4],
-            [make_T(np.eye(3), np.array([x, 0, 0])) for x in (0, 1, 2)],
+            [make_T(np.eye(3), [x, 0, 0]) for x in (0, 1, 2)],
         )
     return root
 

@@ -29,7 +29,7 @@ C = np.diag([1e-4] * 3 + [1e-4] * 3)  # 1 cm, 0.6 deg
 
 
 def hyp(x: float, tag: int | None, index: int, solution: int = 0, yaw: float = 0.0) -> Hypothesis:
-    return Hypothesis(make_T(rot_z(yaw), np.array([x, 0.0, 0.0])), C, tag, index, solution)
+    return Hypothesis(make_T(rot_z(yaw), [x, 0.0, 0.0]), C, tag, index, solution)
 
 
 def test_the_largest_agreeing_set_places_the_frame_and_the_others_are_left_out():
@@ -71,10 +71,7 @@ def test_two_tags_that_disagree_alone_cannot_be_told_apart():
 
 def test_covariances_carried_between_robot_and_tag_are_first_order_right():
     rng = np.random.default_rng(0)
-    T_world_tag, M = (
-        make_T(rot_z(0.3), np.array([2.0, 1.0, 0.5])),
-        make_T(rot_z(-0.2), np.array([1.0, 0.2, 0.1])),
-    )
+    T_world_tag, M = make_T(rot_z(0.3), [2.0, 1.0, 0.5]), make_T(rot_z(-0.2), [1.0, 0.2, 0.1])
     C_obs = np.diag([1e-4, 2e-4, 3e-4, 1e-4, 4e-4, 2e-4])
     T_wr, C_wr = robot_from_tag(T_world_tag, np.zeros((6, 6)), M, C_obs)
     from tagslam.core.geometry import inv_T, se3_log
@@ -95,8 +92,8 @@ def test_covariances_carried_between_robot_and_tag_are_first_order_right():
 
 
 def test_a_new_tag_joins_only_where_two_sightings_agree():
-    T = make_T(np.eye(3), np.array([1.0, 0.0, 0.0]))
-    bad = make_T(np.eye(3), np.array([1.5, 0.0, 0.0]))
+    T = make_T(np.eye(3), [1.0, 0.0, 0.0])
+    bad = make_T(np.eye(3), [1.5, 0.0, 0.0])
     s = [
         Sighting(1, ((bad, C),), False),
         Sighting(2, ((T, C),), False),
@@ -111,8 +108,8 @@ def test_a_new_tag_joins_only_where_two_sightings_agree():
 
 
 def test_both_solutions_of_first_sightings_vote_and_only_best_fitting_ones_place_the_tag():
-    truth = make_T(np.eye(3), np.array([1.0, 0.0, 0.0]))
-    mirror = make_T(rot_z(0.8), np.array([1.0, 0.0, 0.0]))
+    truth = make_T(np.eye(3), [1.0, 0.0, 0.0])
+    mirror = make_T(rot_z(0.8), [1.0, 0.0, 0.0])
     s = [
         Sighting(1, ((truth, C), (mirror, C)), False, (0.0, 6.6)),  # a near view: clear
         Sighting(

@@ -60,7 +60,7 @@ def test_quaternion_roundtrip_sign_and_order(rng):
         # gtsam's Quaternion is (w, x, y, z)
         gq = gtsam.Rot3(T[:3, :3]).toQuaternion()
         # gtsam's stubs name the result Quaternion, which inside Rot3 is its static method
-        xyzw = np.array([gq.x(), gq.y(), gq.z(), gq.w()])  # type: ignore[attr-defined]
+        xyzw = [gq.x(), gq.y(), gq.z(), gq.w()]  # type: ignore[attr-defined]
         assert np.allclose(g.canonical_quat_xyzw(xyzw), q, atol=1e-9)
     # a rotation of 90 degrees about z
     q = g.R_to_quat_xyzw(g.rot_z(np.pi / 2))
@@ -69,7 +69,7 @@ def test_quaternion_roundtrip_sign_and_order(rng):
 
 def test_zero_quaternion_is_refused():
     with pytest.raises(ValueError):
-        g.quat_xyzw_to_R(np.array([0, 0, 0, 0]))
+        g.quat_xyzw_to_R([0, 0, 0, 0])
 
 
 def test_covariance_left_right_adjoint(rng):

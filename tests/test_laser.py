@@ -38,9 +38,9 @@ def test_a_beam_at_a_known_wall_reads_its_distance():
     assert np.isinf(r[0, 2]) and np.isinf(r[0, 3])  # parallel to the wall; away from it
     # Through the laser's mount (0.2 m ahead of the robot, turned 90 deg left), noise-free.
     laser = LaserInfo(
-        3, -0.5, 0.5, 0.05, 8.0, 0.0, 0.0, make_T(rot_z(math.pi / 2), np.array([0.2, 0.0, 0.3]))
+        3, -0.5, 0.5, 0.05, 8.0, 0.0, 0.0, make_T(rot_z(math.pi / 2), [0.2, 0.0, 0.3])
     )
-    T_world_robot = make_T(rot_z(-math.pi / 2), np.array([1.0, 0.0, 0.0]))[
+    T_world_robot = make_T(rot_z(-math.pi / 2), [1.0, 0.0, 0.0])[
         None
     ]  # facing -y: the laser faces +x
     rng = np.random.default_rng(0)

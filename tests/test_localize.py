@@ -190,18 +190,14 @@ def test_bad_maps_and_sequences_get_one_line_errors(runs, tmp_path, capsys):
 def _map(n: int = 8) -> dict[int, TagEstimate]:
     C = np.diag([1e-6] * 3 + [1e-5] * 3)
     return {
-        i: TagEstimate(
-            i, "tag36h11", 0.16, make_T(rot_z(0.1 * i), np.array([0.6 * i, 1.5, 0.4])), C, 10
-        )
+        i: TagEstimate(i, "tag36h11", 0.16, make_T(rot_z(0.1 * i), [0.6 * i, 1.5, 0.4]), C, 10)
         for i in range(n)
     }
 
 
 def test_merge_maps_aligns_on_shared_tags_and_fuses_them():
     truth = _map()
-    T_second_first = make_T(
-        rot_z(0.7), np.array([3.0, -2.0, 0.1])
-    )  # the second map has its own frame
+    T_second_first = make_T(rot_z(0.7), [3.0, -2.0, 0.1])  # the second map has its own frame
     first = {i: truth[i] for i in range(5)}
     second = {
         i: dataclasses.replace(truth[i], T_world_tag=T_second_first @ truth[i].T_world_tag)
@@ -222,7 +218,7 @@ def test_a_shared_tag_that_moved_between_runs_is_reported_and_left_out_of_the_fi
     first = {i: truth[i] for i in range(6)}
     second = {i: truth[i] for i in range(2, 8)}
     second[4] = dataclasses.replace(
-        second[4], T_world_tag=make_T(np.eye(3), np.array([0.3, 0, 0])) @ second[4].T_world_tag
+        second[4], T_world_tag=make_T(np.eye(3), [0.3, 0, 0]) @ second[4].T_world_tag
     )
     m = merge_maps(first, second)
     assert m.conflicting == [4] and m.residual_m[4] > 0.25

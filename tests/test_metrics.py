@@ -13,7 +13,7 @@ R_WALL = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])
 
 
 def corridor_tags(n=10):
-    return {i: make_T(R_WALL, np.array([0.6 * i, 1.5, 0.4])) for i in range(n)}  # collinear centres
+    return {i: make_T(R_WALL, [0.6 * i, 1.5, 0.4]) for i in range(n)}  # collinear centres
 
 
 def test_rigidly_moved_map_has_zero_error(rng):
@@ -29,7 +29,7 @@ def test_rigidly_moved_map_has_zero_error(rng):
 def test_straight_line_trajectory_aligns(rng):
     """A corridor's trajectory is a line: evo's position-only Umeyama is degenerate on it."""
     stamps = np.arange(50) * 0.1
-    T_true = np.array([make_T(np.eye(3), np.array([0.1 * k, 0, 0])) for k in range(50)])
+    T_true = np.array([make_T(np.eye(3), [0.1 * k, 0, 0]) for k in range(50)])
     G = se3_exp(rng.normal(size=6))
     T_est = np.einsum("ij,njk->nik", G, T_true)
     stats: Any  # ate's stats hold floats, None and the alignment's name
@@ -42,7 +42,7 @@ def test_straight_line_trajectory_aligns(rng):
 def test_tag_error_is_measured_after_alignment(rng):
     true = corridor_tags()
     est = dict(true)
-    est[4] = make_T(R_WALL, np.array([0.6 * 4 + 0.05, 1.5, 0.4]))
+    est[4] = make_T(R_WALL, [0.6 * 4 + 0.05, 1.5, 0.4])
     A = align_tag_maps(est, true)
     assert A is not None
     e: dict[str, Any] = tag_map_error(est, true, A)
@@ -52,8 +52,8 @@ def test_tag_error_is_measured_after_alignment(rng):
 def test_paper_drift_worked_example():
     # truth: stops at x = 0, 1, 2, 3; estimate: each step 1.1 m long -> residual 0.1 m per step
     stamps = np.arange(4.0)
-    T_true = np.array([make_T(np.eye(3), np.array([x, 0, 0])) for x in (0, 1, 2, 3)])
-    T_est = np.array([make_T(np.eye(3), np.array([x, 0, 0])) for x in (0, 1.1, 2.2, 3.3)])
+    T_true = np.array([make_T(np.eye(3), [x, 0, 0]) for x in (0, 1, 2, 3)])
+    T_est = np.array([make_T(np.eye(3), [x, 0, 0]) for x in (0, 1.1, 2.2, 3.3)])
     stops = [(t, t) for t in stamps]
     d: dict[str, Any] = paper_drift(stamps, T_est, stamps, T_true, stops)
     assert np.allclose(d["step_residual_m"], [0.1, 0.1, 0.1])
@@ -63,7 +63,7 @@ def test_paper_drift_worked_example():
 
 def test_checkpoints_every_metre():
     stamps = np.arange(31) * 0.1
-    T = np.array([make_T(rot_z(0), np.array([0.1 * k, 0, 0])) for k in range(31)])
+    T = np.array([make_T(rot_z(0), [0.1 * k, 0, 0]) for k in range(31)])
     marks = checkpoints_every(stamps, T, 1.0)
     assert [round(a, 6) for a, _ in marks] == [0.0, 1.0, 2.0, 3.0]
 
@@ -85,18 +85,13 @@ from tagslam.eval.metrics import ate_from_associated, distance_along, final_posi
 
 def straight(n=41, step=0.25):
     """A 10 m straight path along x, one pose per 0.25 m, one stamp per pose."""
-    return np.arange(n) * 1.0, np.array(
-        [make_T(np.eye(3), np.array([step * k, 0, 0])) for k in range(n)]
-    )
+    return np.arange(n) * 1.0, np.array([make_T(np.eye(3), [step * k, 0, 0]) for k in range(n)])
 
 
 def test_rigidly_transformed_trajectory_has_zero_ate_after_se3_and_not_without(rng):
     stamps = np.arange(60) * 0.1
     T_true = np.array(
-        [
-            make_T(rot_z(0.05 * k), np.array([np.cos(0.1 * k), np.sin(0.1 * k), 0]))
-            for k in range(60)
-        ]
+        [make_T(rot_z(0.05 * k), [np.cos(0.1 * k), np.sin(0.1 * k), 0]) for k in range(60)]
     )
     G = se3_exp(np.array([0.1, -0.2, 0.3, 1.0, 2.0, -0.5]))
     T_est = np.einsum("ij,njk->nik", G, T_true)
@@ -135,8 +130,8 @@ def test_known_scale_drift_gives_known_rpe_and_cm_per_m():
 def test_known_heading_drift_gives_known_rpe_per_degree():
     # Turning on the spot, 1 deg per pose; the estimate turns 1.1 deg: 10% rotation error.
     stamps = np.arange(61) * 1.0
-    T_true = np.array([make_T(rot_z(np.radians(k)), np.array([0, 0, 0])) for k in range(61)])
-    T_est = np.array([make_T(rot_z(np.radians(1.1 * k)), np.array([0, 0, 0])) for k in range(61)])
+    T_true = np.array([make_T(rot_z(np.radians(k)), [0, 0, 0]) for k in range(61)])
+    T_est = np.array([make_T(rot_z(np.radians(1.1 * k)), [0, 0, 0]) for k in range(61)])
     r: dict[str, Any] = rpe(stamps, T_est, T_true, delta_deg=10.0)["per_deg"]
     assert r["pairs"] >= 5
     assert abs(r["rot_rmse_deg"] - 1.0) < 1e-6 and abs(r["rot_rmse_deg_per_deg"] - 0.1) < 1e-7

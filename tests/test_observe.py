@@ -32,7 +32,7 @@ CFG_NO_FLOOR = ObservationConfig(min_sigma_rot=1e-8, min_sigma_trans=1e-8)
 @pytest.fixture
 def camera() -> CameraModel:
     """640x480, noticeable barrel distortion, mounted off-centre and rotated on the robot."""
-    T_robot_cam = g.make_T(g.rpy_to_R(-np.pi / 2, 0.0, -np.pi / 2), np.array([0.2, -0.05, 0.4]))
+    T_robot_cam = g.make_T(g.rpy_to_R(-np.pi / 2, 0.0, -np.pi / 2), [0.2, -0.05, 0.4])
     return CameraModel(
         name="cam0",
         width=640,
@@ -51,7 +51,7 @@ def T_view(
 ) -> np.ndarray:
     """T_cam_tag of a tag facing the camera (tag z towards it), tilted about its own y axis."""
     R = g.rot_x(np.pi) @ g.rot_y(np.radians(tilt_deg)) @ g.rot_z(np.radians(yaw_deg))
-    return g.make_T(R, np.array([offset[0], offset[1], distance]))
+    return g.make_T(R, [offset[0], offset[1], distance])
 
 
 def corners_of(camera: CameraModel, T_cam_tag: np.ndarray, size: float = TAG_SIZE) -> np.ndarray:
@@ -333,15 +333,13 @@ def test_rig_each_detection_is_observed_with_its_own_camera(camera):
         distortion=(0.01, -0.005, 0.001, 0.0),
         distortion_model="equidistant",
         T_robot_cam=g.make_T(
-            g.rpy_to_R(-np.pi / 2, 0.0, np.pi / 2), np.array([-0.2, 0.05, 0.4])
+            g.rpy_to_R(-np.pi / 2, 0.0, np.pi / 2), [-0.2, 0.05, 0.4]
         ),  # looking back
     )
     T_robot_tag = g.make_T(
-        g.rpy_to_R(np.pi / 2, 0.0, -np.pi / 2), np.array([1.5, 0.1, 0.5])
+        g.rpy_to_R(np.pi / 2, 0.0, -np.pi / 2), [1.5, 0.1, 0.5]
     )  # ahead, facing back
-    T_robot_tag_b = g.make_T(
-        g.rpy_to_R(np.pi / 2, 0.0, np.pi / 2), np.array([-1.5, -0.1, 0.5])
-    )  # behind
+    T_robot_tag_b = g.make_T(g.rpy_to_R(np.pi / 2, 0.0, np.pi / 2), [-1.5, -0.1, 0.5])  # behind
     dets = []
     for cam, T_rt in ((camera, T_robot_tag), (fisheye, T_robot_tag_b)):
         T_ct = np.linalg.inv(cam.T_robot_cam) @ T_rt

@@ -15,7 +15,7 @@ R_FACING_MINUS_Y = np.array([[-1.0, 0, 0], [0, 0, -1], [0, -1, 0]])  # columns: 
 
 
 def poses(xy: np.ndarray) -> np.ndarray:
-    return np.array([make_T(np.eye(3), np.array([x, y, 0.0])) for x, y in xy])
+    return np.array([make_T(np.eye(3), [x, y, 0.0]) for x, y in xy])
 
 
 def make_evaluation(
@@ -60,7 +60,7 @@ def make_evaluation(
 def corridor(rng) -> tuple[GroundTruth, list[Evaluation]]:
     """A straight 10 m path along x (checkpoints every metre) beside 5 tags on the wall y = 1.5."""
     xy = np.stack([np.linspace(0, 10, 101), np.zeros(101)], axis=1)
-    tags = {i: make_T(R_FACING_MINUS_Y, np.array([2.0 * i + 1, 1.5, 0.4])) for i in range(5)}
+    tags = {i: make_T(R_FACING_MINUS_Y, [2.0 * i + 1, 1.5, 0.4]) for i in range(5)}
     gt = GroundTruth(Path("."), np.arange(101) * 0.1, poses(xy), tags)
     return gt, [
         make_evaluation("gtsam", gt, rng, 0.01, True, 10),
@@ -94,7 +94,7 @@ def test_loop_gets_two_panels_and_writes(tmp_path, rng):
         ]
     )
     gt = GroundTruth(
-        Path("."), np.arange(len(xy)) * 0.1, poses(xy), {0: make_T(np.eye(3), np.array([2, 2, 1]))}
+        Path("."), np.arange(len(xy)) * 0.1, poses(xy), {0: make_T(np.eye(3), [2, 2, 1])}
     )
     assert len(_travel_axes(xy[::10])) == 2 and len(_travel_axes(xy[:40])) == 1
     evs = [make_evaluation(m, gt, rng, 0.02, m == "gtsam", 10) for m in ("gtsam", "chain", "amcl")]

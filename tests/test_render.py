@@ -108,7 +108,7 @@ def test_edges_land_at_subpixel_positions():
     r = MarkerRenderer(PINHOLE, "tag36h11", CLEAN, seed=0)
     z, size = 1.0, 0.16
     for dx in np.linspace(0.0, 0.004, 9):  # 0 .. 2.1 px in steps of 0.26 px
-        T = make_T(FACING, np.array([dx, 0.0, z]))
+        T = make_T(FACING, [dx, 0.0, z])
         refl = r.render_reflectance(np.array([0]), np.array([size]), T[None])
         row = refl[236:243].mean(axis=0)
         u_edge = PINHOLE.fx * (dx - size / 2) / z + PINHOLE.cx  # left edge of the black square
@@ -121,7 +121,7 @@ def test_edges_land_at_subpixel_positions():
 
 
 def test_same_generator_same_image_and_noise_statistics():
-    T = make_T(rot_y(0.3) @ FACING, np.array([0.05, 0.02, 1.2]))
+    T = make_T(rot_y(0.3) @ FACING, [0.05, 0.02, 1.2])
     opts = RenderOptions()
     r = MarkerRenderer(PINHOLE, "tag36h11", opts, seed=4)
     args = (np.array([7]), np.array([0.16]), T[None], 3.0)
@@ -142,16 +142,14 @@ def test_same_generator_same_image_and_noise_statistics():
 def test_tags_behind_grazing_or_partly_outside():
     r = MarkerRenderer(PINHOLE, "tag36h11", CLEAN, seed=0)
     empty = r.render(np.array([], int), np.array([]), np.zeros((0, 4, 4)))
-    behind = make_T(FACING, np.array([0.0, 0.0, -1.0]))
-    grazing = make_T(rot_y(np.radians(85.0)) @ FACING, np.array([0.0, 0.0, 1.0]))
-    straddling = make_T(
-        FACING, np.array([0.0, 0.0, 0.01])
-    )  # quiet-zone corners behind the near plane
+    behind = make_T(FACING, [0.0, 0.0, -1.0])
+    grazing = make_T(rot_y(np.radians(85.0)) @ FACING, [0.0, 0.0, 1.0])
+    straddling = make_T(FACING, [0.0, 0.0, 0.01])  # quiet-zone corners behind the near plane
     for T in (behind, grazing, straddling):
         img = r.render(np.array([3]), np.array([0.16]), T[None])
         assert np.array_equal(img, empty)
     # Half out of the image: drawn, clipped, no error.
-    half = make_T(FACING, np.array([0.62, 0.0, 1.0]))  # centre at u ~ 645 px
+    half = make_T(FACING, [0.62, 0.0, 1.0])  # centre at u ~ 645 px
     img = r.render(np.array([3]), np.array([0.16]), half[None])
     changed = np.nonzero(np.abs(img.astype(int) - empty.astype(int)).max(axis=0) > 10)[0]
     assert changed.size and changed.min() > 560 and changed.max() == 639
@@ -171,7 +169,7 @@ def test_quiet_zone_and_marker_bitmap():
 
 
 def test_jpeg_and_png_encoding():
-    T = make_T(FACING, np.array([0.0, 0.0, 1.0]))
+    T = make_T(FACING, [0.0, 0.0, 1.0])
     img = MarkerRenderer(PINHOLE, "tag36h11", RenderOptions(), seed=0).render(
         np.array([1]), np.array([0.16]), T[None]
     )

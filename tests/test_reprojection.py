@@ -48,17 +48,15 @@ def camera(model: str = "radtan") -> CameraModel:
         321.0,
         238.0,
         dist,
-        make_T(R_ROBOT_CAM, np.array([0.05, 0.1, 0.4])),
+        make_T(R_ROBOT_CAM, [0.05, 0.1, 0.4]),
         model,
     )
 
 
 def wall_world(n_tags: int = 6, n_frames: int = 30):
-    tags = {
-        i + 3: make_T(R_WALL, np.array([0.5 * i, 1.5, 0.4 + 0.1 * (i % 2)])) for i in range(n_tags)
-    }
+    tags = {i + 3: make_T(R_WALL, [0.5 * i, 1.5, 0.4 + 0.1 * (i % 2)]) for i in range(n_tags)}
     traj = {
-        f: make_T(rot_z(0.05 * np.sin(f)), np.array([0.1 * f, 0.02 * np.cos(f), 0.0]))
+        f: make_T(rot_z(0.05 * np.sin(f)), [0.1 * f, 0.02 * np.cos(f), 0.0])
         for f in range(n_frames)
     }
     return tags, traj
@@ -282,11 +280,8 @@ def test_a_tag_settled_in_its_mirror_pose_is_turned_over():
     from tagslam.backends.reprojection import _Problem, _turn_mirrored_tags
 
     cam = camera()
-    tags = {
-        3: make_T(R_WALL, np.array([0.0, 1.5, 0.4])),
-        4: make_T(R_WALL, np.array([0.6, 2.5, 0.45])),
-    }  # 4: farther
-    traj = {f: make_T(rot_z(0.02 * np.sin(f)), np.array([0.05 * f, 0.0, 0.0])) for f in range(12)}
+    tags = {3: make_T(R_WALL, [0.0, 1.5, 0.4]), 4: make_T(R_WALL, [0.6, 2.5, 0.45])}  # 4: farther
+    traj = {f: make_T(rot_z(0.02 * np.sin(f)), [0.05 * f, 0.0, 0.0]) for f in range(12)}
     frames = observe(tags, traj, cam, sigma_px=0.05)
     cfg = load_config("default", overrides=["backend.name=batch", "backend.factor_model=pose"])
     b = make_backend(cfg, SPEC)

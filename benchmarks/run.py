@@ -314,23 +314,6 @@ def child_main(payload: dict[str, Any]) -> dict[str, Any]:
     from tagslam.core.config import load_config
     from tagslam.io.sequence import read_sequence
 
-    # Time the evaluation against ground truth apart: a real run has none, so it is not part of
-    # the pipeline's time.
-    eval_s: list[float] = []
-    eval_cpu: list[float] = []
-    evaluate = getattr(pipeline, "evaluate_against_groundtruth", None)
-    if evaluate is not None:
-
-        def timed(*a: Any, **k: Any) -> Any:
-            t, c = time.perf_counter(), time.process_time()
-            try:
-                return evaluate(*a, **k)
-            finally:
-                eval_s.append(time.perf_counter() - t)
-                eval_cpu.append(time.process_time() - c)
-
-        pipeline.evaluate_against_groundtruth = timed
-
     seq = read_sequence(Path(payload["seq"]))
     cfg = load_config(
         payload["preset"], overrides=payload["set"], extra={"backend": {"name": payload["method"]}}
@@ -338,10 +321,12 @@ def child_main(payload: dict[str, Any]) -> dict[str, Any]:
     t0, c0 = time.perf_counter(), time.process_time()
     res = pipeline.optimize(seq, cfg, overwrite_cache=payload["fresh_detection"])
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    ev = sum(eval_s) if evaluate is not None else None
-    run_s = wall - (ev or 0.0)
-    cpu_s = cpu - sum(eval_cpu)
     rep = res.report
+    # The evaluation against ground truth is timed apart (timings.evaluation_s): a real run has
+    # none, so it is not part of the pipeline's time.
+    ev = rep.get("timings", {}).get("evaluation_s")
+    run_s = wall - (ev or 0.0)
+    cpu_s = cpu - (rep.get("timings", {}).get("evaluation_cpu_s") or 0.0)
     counts, tim, gt = rep.get("counts", {}), rep.get("timings", {}), rep.get("groundtruth") or {}
     tm, ate = gt.get("tag_map") or {}, gt.get("ate") or {}
     rpe_m = (gt.get("rpe") or {}).get("per_m") or {}

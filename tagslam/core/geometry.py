@@ -22,6 +22,7 @@ This module imports only numpy.
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 
 _EPS = 1e-12
 
@@ -71,7 +72,7 @@ def se3_log_batch(T: np.ndarray) -> np.ndarray:
     return np.concatenate([omega, np.einsum("mij,mj->mi", V_inv, t)], axis=1)
 
 
-def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+def make_T(R: npt.ArrayLike, t: npt.ArrayLike) -> np.ndarray:
     """A 4x4 pose from a 3x3 rotation and a translation (m)."""
     T = np.eye(4)
     T[:3, :3] = R
@@ -95,7 +96,7 @@ def transform_points(T_a_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
     return pts @ T_a_b[:3, :3].T + T_a_b[:3, 3]
 
 
-def so3_exp(omega: np.ndarray) -> np.ndarray:
+def so3_exp(omega: npt.ArrayLike) -> np.ndarray:
     """Rodrigues' formula: rotation matrix of the rotation vector ``omega`` (rad)."""
     omega = np.asarray(omega, dtype=np.float64).reshape(3)
     theta = float(np.linalg.norm(omega))
@@ -197,7 +198,7 @@ def covariance_right_to_left(T: np.ndarray, cov_right: np.ndarray) -> np.ndarray
     return Ad @ cov_right @ Ad.T
 
 
-def quat_xyzw_to_R(quat_xyzw: np.ndarray) -> np.ndarray:
+def quat_xyzw_to_R(quat_xyzw: npt.ArrayLike) -> np.ndarray:
     """Rotation matrix of a quaternion ``[qx, qy, qz, qw]`` (normalised first)."""
     q = np.asarray(quat_xyzw, dtype=np.float64).reshape(4)
     n = float(np.linalg.norm(q))
@@ -246,7 +247,7 @@ def R_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
     return canonical_quat_xyzw(q)
 
 
-def canonical_quat_xyzw(quat_xyzw: np.ndarray) -> np.ndarray:
+def canonical_quat_xyzw(quat_xyzw: npt.ArrayLike) -> np.ndarray:
     """The same rotation with ``qw >= 0`` (q and -q are the same rotation)."""
     q = np.asarray(quat_xyzw, dtype=np.float64).reshape(4)
     return -q if q[3] < 0 else q

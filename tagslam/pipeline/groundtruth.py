@@ -64,9 +64,11 @@ def attach_evaluation(result: Result) -> None:
     """Evaluate ``result`` (when there is ground truth), put its metrics in the report and the
     time it took in ``timings.evaluation_s`` (a real run has no ground truth: benchmarks leave
     this time out of the pipeline's)."""
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     result.evaluation, result.groundtruth = evaluate_against_groundtruth(result)
-    result.report.setdefault("timings", {})["evaluation_s"] = time.perf_counter() - t0
+    timings = result.report.setdefault("timings", {})
+    timings["evaluation_s"] = time.perf_counter() - t0
+    timings["evaluation_cpu_s"] = time.process_time() - c0
     if result.evaluation is not None:
         result.report["groundtruth"] = {
             k: v for k, v in result.evaluation.metrics.items() if k != "method"

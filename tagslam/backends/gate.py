@@ -140,101 +140,18 @@ def consensus(
         np.array([h.T_world_robot for h in hyps]), np.array([h.covariance for h in hyps])
     )
     trace = np.array([float(np.trace(h.covariance[3:, 3:])) for h in hyps])
-    first = np.array([h.solution == 0 for h in hyps])
-    if D[np.ix_(first, first)].max(initial=0.0) < chi2:
-        # the common frame: every best-fitting solution and odometry agree (the other solutions
-        # could only tie with them, and best-fitting ones win ties)
-        tags = [j for j in range(n) if first[j] and hyps[j].tag_id is not None]
-        odo = any(h.tag_id is None for h in hyps)
-        if tags and (
-            prefer_best or not any(D[j, k] < chi2 for j in tags for k in range(n) if not first[k])
-        ):
-            best = min(tags, key=lambda j: trace[j])
-            return Consensus(
-                best=best, solutions={hyps[j].index: 0 for j in tags}, odometry=odo, conflict=False
-            )
-
-    def support(i: int) -> tuple[dict[int, int], bool]:
-        """Per source, the hypothesis of it that agrees best with ``i`` (its own for ``i``)."""
-        sol: dict[int, tuple[float, int]] = {}
-        odo = hyps[i].tag_id is None
-        for j in range(n):
-            h = hyps[j]
-            if j != i and D[i, j] >= chi2:
-                continue
-            if h.tag_id is None:
-                odo = True
-            elif h.index == hyps[i].index and hyps[i].tag_id is not None:
-                sol[h.index] = (-1.0, hyps[i].solution)
-            elif h.index not in sol or D[i, j] < sol[h.index][0]:
-                sol[h.index] = (D[i, j], h.solution)
-        return {k: v[1] for k, v in sol.items()}, odo
-
-    sup = [support(i) for i in range(n)]
+    common = _common_frame(hyps, D, trace, chi2, prefer_best)
+    if common is not None:
+        return common
+    sup = [_support(hyps, D, chi2, i) for i in range(n)]
     size = np.array([len(s) + int(o) for s, o in sup])
-    top = [i for i in range(n) if size[i] == size.max()]
-    groups: dict[
-        tuple, int
-    ] = {}  # distinct agreeing sets among the largest, with their best member
-    for i in top:
-        key = (tuple(sorted(sup[i][0].items())), sup[i][1])
-        if key not in groups or (len(sup[i][0]), -trace[i]) > (
-            len(sup[groups[key]][0]),
-            -trace[groups[key]],
-        ):
-            groups[key] = i
-    reps = list(groups.values())
+    reps = _largest_sets(sup, size, trace)
     if len(reps) > 1:
-        odo_sets = [i for i in reps if sup[i][1]]
-        tag_sets = [i for i in reps if not sup[i][1]]
-        observed = {frozenset(sup[i][0]) for i in tag_sets}
-        if (
-            len(odo_sets) == 1
-            and len(observed) == 1
-            and not next(iter(observed)) & set(sup[odo_sets[0]][0])
-        ):
-            # the same tags (one set, or its observations solved two ways) against odometry
-            o = odo_sets[0]
-            near = [
-                t
-                for t in tag_sets
-                if within_slip(
-                    hyps[t].T_world_robot, hyps[o].T_world_robot, max_slip_m, max_slip_deg
-                )
-            ]
-            if near:  # more best-fitting solutions (if prefer_best), then the nearer
-
-                def rank(t: int) -> tuple[int, float]:
-                    zeros = sum(1 for v in sup[t][0].values() if v == 0) if prefer_best else 0
-                    return -zeros, float(D[t, o])
-
-                reps = [min(near, key=rank)]
-            else:
-                reps = [o]
-        else:
-            # as many sources one way as another (often the same tags, solved two ways): the
-            # set with more best-fitting solutions (if ``prefer_best``), then the more coherent
-            def spread(i: int) -> float:
-                members = [
-                    j
-                    for j in range(n)
-                    if (hyps[j].tag_id is None and sup[i][1])
-                    or (
-                        hyps[j].tag_id is not None
-                        and sup[i][0].get(hyps[j].index) == hyps[j].solution
-                    )
-                ]
-                return float(sum(D[a, b] for a in members for b in members if a < b))
-
-            def zeros(i: int) -> int:
-                return sum(1 for v in sup[i][0].values() if v == 0) if prefer_best else 0
-
-            ranked = sorted(reps, key=lambda i: (-zeros(i), spread(i)))
-            a, b = ranked[0], ranked[1]
-            if zeros(a) == zeros(b) and spread(b) - spread(a) < 1e-9:
-                return None  # one tag against another, or an ambiguous tag alone: cannot tell
-            reps = [a]
-    w = reps[0]
+        w = _break_tie(hyps, D, sup, reps, max_slip_m, max_slip_deg, prefer_best)
+        if w is None:
+            return None
+    else:
+        w = reps[0]
     members = [
         j
         for j in range(n)
@@ -245,6 +162,128 @@ def consensus(
         any(h.tag_id is None for h in hyps)
     )
     return Consensus(best=best, solutions=sup[w][0], odometry=sup[w][1], conflict=size[w] < sources)
+
+
+# What agrees with one hypothesis: observation index -> the solution of it that agrees, and
+# whether odometry does.
+Support = tuple[dict[int, int], bool]
+
+
+def _common_frame(
+    hyps: list[Hypothesis], D: np.ndarray, trace: np.ndarray, chi2: float, prefer_best: bool
+) -> Consensus | None:
+    """The consensus when every best-fitting solution and odometry agree (the other solutions
+    could only tie with them, and best-fitting ones win ties), else None. Without
+    ``prefer_best``, an other solution agreeing too makes it a tie: None."""
+    n = len(hyps)
+    first = np.array([h.solution == 0 for h in hyps])
+    if not D[np.ix_(first, first)].max(initial=0.0) < chi2:
+        return None
+    tags = [j for j in range(n) if first[j] and hyps[j].tag_id is not None]
+    odo = any(h.tag_id is None for h in hyps)
+    if not tags or not (
+        prefer_best or not any(D[j, k] < chi2 for j in tags for k in range(n) if not first[k])
+    ):
+        return None
+    best = min(tags, key=lambda j: trace[j])
+    return Consensus(
+        best=best, solutions={hyps[j].index: 0 for j in tags}, odometry=odo, conflict=False
+    )
+
+
+def _support(hyps: list[Hypothesis], D: np.ndarray, chi2: float, i: int) -> Support:
+    """Per source, the hypothesis of it that agrees best with ``i`` (its own for ``i``)."""
+    sol: dict[int, tuple[float, int]] = {}
+    odo = hyps[i].tag_id is None
+    for j, h in enumerate(hyps):
+        if j != i and D[i, j] >= chi2:
+            continue
+        if h.tag_id is None:
+            odo = True
+        elif h.index == hyps[i].index and hyps[i].tag_id is not None:
+            sol[h.index] = (-1.0, hyps[i].solution)
+        elif h.index not in sol or D[i, j] < sol[h.index][0]:
+            sol[h.index] = (D[i, j], h.solution)
+    return {k: v[1] for k, v in sol.items()}, odo
+
+
+def _largest_sets(sup: list[Support], size: np.ndarray, trace: np.ndarray) -> list[int]:
+    """The distinct agreeing sets among the largest, each by its best member (more tags, then
+    the tighter hypothesis)."""
+    groups: dict[tuple[tuple[tuple[int, int], ...], bool], int] = {}
+    for i in (i for i in range(len(sup)) if size[i] == size.max()):
+        key = (tuple(sorted(sup[i][0].items())), sup[i][1])
+        if key not in groups or (len(sup[i][0]), -trace[i]) > (
+            len(sup[groups[key]][0]),
+            -trace[groups[key]],
+        ):
+            groups[key] = i
+    return list(groups.values())
+
+
+def _break_tie(
+    hyps: list[Hypothesis],
+    D: np.ndarray,
+    sup: list[Support],
+    reps: list[int],
+    max_slip_m: float,
+    max_slip_deg: float,
+    prefer_best: bool,
+) -> int | None:
+    """The winner of equally large agreeing sets ``reps``, or None when nothing tells."""
+    odo_sets = [i for i in reps if sup[i][1]]
+    tag_sets = [i for i in reps if not sup[i][1]]
+    observed = {frozenset(sup[i][0]) for i in tag_sets}
+    if (
+        len(odo_sets) == 1
+        and len(observed) == 1
+        and not next(iter(observed)) & set(sup[odo_sets[0]][0])
+    ):
+        # the same tags (one set, or its observations solved two ways) against odometry
+        o = odo_sets[0]
+        near = [
+            t
+            for t in tag_sets
+            if within_slip(hyps[t].T_world_robot, hyps[o].T_world_robot, max_slip_m, max_slip_deg)
+        ]
+        if not near:
+            return o
+        # more best-fitting solutions (if prefer_best), then the nearer
+        return min(near, key=lambda t: (-_best_fitting(sup[t], prefer_best), float(D[t, o])))
+    return _better_fitting_set(hyps, D, sup, reps, prefer_best)
+
+
+def _best_fitting(s: Support, prefer_best: bool) -> int:
+    """How many of a set's observations agree by their best-fitting solution (0 without
+    ``prefer_best``: then it does not rank sets)."""
+    return sum(1 for v in s[0].values() if v == 0) if prefer_best else 0
+
+
+def _better_fitting_set(
+    hyps: list[Hypothesis], D: np.ndarray, sup: list[Support], reps: list[int], prefer_best: bool
+) -> int | None:
+    """Of as many sources one way as another (often the same tags, solved two ways): the set
+    with more best-fitting solutions (if ``prefer_best``), then the more coherent (least summed
+    distance between its members); None when the first two tie on both (one tag against
+    another, or an ambiguous tag alone: nothing tells)."""
+
+    def spread(i: int) -> float:
+        members = [
+            j
+            for j, h in enumerate(hyps)
+            if (h.tag_id is None and sup[i][1])
+            or (h.tag_id is not None and sup[i][0].get(h.index) == h.solution)
+        ]
+        return float(sum(D[a, b] for a in members for b in members if a < b))
+
+    ranked = sorted(reps, key=lambda i: (-_best_fitting(sup[i], prefer_best), spread(i)))
+    a, b = ranked[0], ranked[1]
+    if (
+        _best_fitting(sup[a], prefer_best) == _best_fitting(sup[b], prefer_best)
+        and spread(b) - spread(a) < 1e-9
+    ):
+        return None
+    return a
 
 
 @dataclass(frozen=True)

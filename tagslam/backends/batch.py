@@ -18,15 +18,13 @@ import gtsam
 import numpy as np
 
 from tagslam.backends.base import FrameInput, FrameOutput
-from tagslam.backends.graph import (
-    GraphBuilder,
+from tagslam.backends.factors import explain_gtsam_error, safe_marginal, with_final_kernels
+from tagslam.backends.graph import GraphBuilder
+from tagslam.backends.graph_views import (
     cached_tag_covariances,
-    explain_gtsam_error,
     frame_decisions,
     live_robot_poses,
     live_tags,
-    safe_marginal,
-    with_final_kernels,
 )
 from tagslam.backends.reprojection import refine_if_corners
 from tagslam.core.config import Config

@@ -13,15 +13,7 @@ from typing import Any
 import gtsam
 import numpy as np
 
-from tagslam.backends.gate import (
-    Hypothesis,
-    Sighting,
-    agreeing_sightings,
-    consensus,
-    robot_from_tag,
-    sighting_of,
-)
-from tagslam.backends.graph import (
+from tagslam.backends.factors import (
     REDESCENDING,
     X,
     building_kernel,
@@ -31,6 +23,14 @@ from tagslam.backends.graph import (
     odometry_noise,
     pose3,
     robust,
+)
+from tagslam.backends.gate import (
+    Hypothesis,
+    Sighting,
+    agreeing_sightings,
+    consensus,
+    robot_from_tag,
+    sighting_of,
 )
 from tagslam.core.config import Config
 from tagslam.core.geometry import adjoint, inv_T, mean_pose, sigmas_rot_trans

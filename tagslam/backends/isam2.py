@@ -16,20 +16,22 @@ import gtsam
 import numpy as np
 
 from tagslam.backends.base import FrameInput, FrameOutput
-from tagslam.backends.graph import (
+from tagslam.backends.factors import (
     REDESCENDING,
     SYMBOL_RE,
     FrameFactors,
-    GraphBuilder,
     L,
     X,
-    cached_tag_covariances,
     explain_gtsam_error,
+    safe_marginal,
+    with_final_kernels,
+)
+from tagslam.backends.graph import GraphBuilder
+from tagslam.backends.graph_views import (
+    cached_tag_covariances,
     frame_decisions,
     live_robot_poses,
     live_tags,
-    safe_marginal,
-    with_final_kernels,
 )
 from tagslam.backends.reprojection import refine_if_corners
 from tagslam.core.config import Config

@@ -47,7 +47,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from tagslam.backends.graph import explain_gtsam_error, observation_factor_keys
+from tagslam.backends.factors import explain_gtsam_error, observation_factor_keys
 from tagslam.core.camera import CameraModel
 from tagslam.core.config import Config
 from tagslam.core.errors import ConfigError, GraphError

@@ -1,0 +1,316 @@
+"""The end of a run: what the builder decides once the whole run is known, and the result.
+
+Tags whose observations mostly fit their other IPPE solution are turned over; observations the
+live gate rejected that agree with the final estimate are taken back; tags whose rejected
+sightings agree on another place are reported as moved or as one id on two tags; then the
+estimates, with their covariances and the counts of the report.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import gtsam
+import numpy as np
+
+from tagslam.backends.factors import L, X, observation_factor_keys, pose3
+from tagslam.backends.graph_state import BuilderState
+from tagslam.core.geometry import inv_T, se3_log
+from tagslam.core.records import Estimates, Observation, TagEstimate
+
+log = logging.getLogger(__name__)
+
+TURN_MIN_OBS = 6  # observations a tag needs before its orientation is reconsidered at the end
+ROBOT_COVARIANCES = 100  # frames whose robot-pose marginal the result carries
+SUSPECT_MIN = 3  # gate-rejected sightings that must agree to call a tag moved or duplicated
+SUSPECT_RADIUS_M = 0.1
+SUSPECT_DUPLICATE_M = 2.0  # a tag this far from its map place is another tag with the same id
+
+
+def sample_frames(by_frame: dict[int, Any] | list[int], n: int = ROBOT_COVARIANCES) -> Any:
+    """At most ``n`` of the frames, spread evenly over the run (a dict stays a dict)."""
+    frames = sorted(by_frame)
+    keep = frames[:: max(1, -(-len(frames) // n))]
+    return {f: by_frame[f] for f in keep} if isinstance(by_frame, dict) else keep
+
+
+@dataclass
+class Suspect:
+    """A tag of the map whose rejected sightings agree on another place: moved, or one id on two
+    physical tags (``kind``), with both places and the frame the other place was first seen."""
+
+    tag_id: int
+    kind: str  # moved | duplicate_id
+    frame: int
+    map_position: np.ndarray
+    other_position: np.ndarray
+    sightings: int
+
+    def record(self) -> dict[str, Any]:
+        """As the report lists it (positions in m, world, to 0.1 mm)."""
+        return {
+            "tag": self.tag_id,
+            "kind": self.kind,
+            "frame": self.frame,
+            "sightings": self.sightings,
+            "map_position": [round(float(x), 4) for x in self.map_position],
+            "other_position": [round(float(x), 4) for x in self.other_position],
+        }
+
+
+class EndOfRun(BuilderState):
+    """The decisions at the end of a run and the result (a mixin of
+    :class:`~tagslam.backends.graph.GraphBuilder`)."""
+
+    def corner_observations(self) -> list[Observation]:
+        """The observations in the graph whose corners the corner refinement may use: all but
+        those that took their other IPPE solution and fit it worse than 2 ``pixel_sigma`` RMS (or
+        twice the median fit, if that is larger)
+        (corners that fit a pose the frame disagreed with better than the one it agreed with: a
+        flipped or misread quad); their pose factor stays."""
+        errors = [o.reprojection_error_px for o in self.used_observations]
+        sigma = max(self.cfg.observation.pixel_sigma, float(np.median(errors)) if errors else 0.0)
+        return [
+            o
+            for o in self.used_observations
+            if not (
+                o.reprojection_error_px > o.reprojection_error_alt_px
+                and o.reprojection_error_px > 2.0 * sigma
+            )
+        ]
+
+    def turned_over(
+        self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values
+    ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, list[int]]:
+        """``graph`` with the tags whose observations mostly took their *other* IPPE solution
+        turned over: their observation factors rebuilt from the best-fitting solutions and their
+        poses re-initialised from them. Such a tag entered the map from sightings that were all
+        flipped the same way (nearby views flip alike), and the gate then kept choosing the
+        solutions that agree with it (seen: a room tag 47 degrees off, 42 observations). Returns
+        the new graph and values and the tags turned over (none: ``graph`` and ``values``)."""
+        by_tag: dict[int, list[Observation]] = {}
+        for o in self.used_observations:
+            by_tag.setdefault(o.tag_id, []).append(o)
+        turn = []
+        for tid, obs in sorted(by_tag.items()):
+            switched = sum(1 for o in obs if o.reprojection_error_px > o.reprojection_error_alt_px)
+            if (
+                len(obs) >= TURN_MIN_OBS
+                and switched > 0.5 * len(obs)
+                and tid != self.anchor_tag
+                and tid not in self._known
+                and all(o.T_cam_tag_alt is not None and o.covariance_alt is not None for o in obs)
+            ):
+                turn.append(tid)
+        if not turn:
+            return graph, values, []
+        keys = {L(t) for t in turn}
+        out = gtsam.NonlinearFactorGraph()
+        for i in range(graph.size()):
+            f = graph.at(i)
+            if f is None:
+                continue
+            xl = observation_factor_keys(f)
+            if xl is not None and xl[1] in keys:
+                continue
+            out.add(f)
+        new_values = gtsam.Values(values)
+        for tid in turn:
+            obs = [
+                o.flipped() if o.reprojection_error_px > o.reprojection_error_alt_px else o
+                for o in by_tag[tid]
+            ]
+            for o in obs:
+                out.add(
+                    gtsam.BetweenFactorPose3(
+                        X(o.frame), L(tid), pose3(o.T_robot_tag), self._obs_noise(o)
+                    )
+                )
+            best = min(obs, key=lambda o: float(np.trace(o.covariance[3:, 3:])))
+            T = values.atPose3(X(best.frame)).matrix() @ best.T_robot_tag
+            new_values.update(L(tid), pose3(T))
+            self.ambiguity["tags_turned_over"] = self.ambiguity.get("tags_turned_over", 0) + 1
+        log.info(
+            "tag(s) %s turned over: most of their observations fit the other IPPE solution",
+            ", ".join(map(str, turn)),
+        )
+        return out, new_values, turn
+
+    def readmitted(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> int:
+        """Observations rejected as they came (``gate_chi2``, ``ambiguous_unresolved``,
+        ``first_sighting_rejected``) that agree with the estimate ``values`` of the whole run,
+        added to ``graph``; returns how many.
+
+        The gate judges each observation against the map of that moment. A tag that entered the
+        map wrong (its first views flipped alike) and was corrected later (:meth:`turned_over`,
+        the sightings that followed) had its good observations rejected meanwhile: seen, 40 of a
+        corridor tag's 65, weakening the chain of tags there. Each is taken back, as the solution
+        that agrees, when its factor's squared Mahalanobis residual at ``values`` is below the
+        gate's threshold under the observation's covariance alone (the estimate's own
+        uncertainty left out: stricter than the live gate). A moved tag's or a second tag's
+        sightings disagree with the map place and stay out.
+        """
+        if not self._gate_on or not self._rejected_obs:
+            return 0
+        keep: list[tuple[Observation, str]] = []
+        back: list[tuple[Observation, str]] = []
+        for o, reason in self._rejected_obs:
+            if not (values.exists(X(o.frame)) and values.exists(L(o.tag_id))):
+                keep.append((o, reason))
+                continue
+            T_robot_tag = (
+                inv_T(values.atPose3(X(o.frame)).matrix()) @ values.atPose3(L(o.tag_id)).matrix()
+            )
+            sols = [(o, o.covariance)]
+            if o.T_robot_tag_alt is not None and o.covariance_alt is not None:
+                sols.append((o.flipped(), o.covariance_alt))
+            d2 = [_residual2(T_robot_tag, s.T_robot_tag, C + self._floor) for s, C in sols]
+            k = int(np.argmin(d2))
+            if d2[k] < self._chi2:
+                back.append((sols[k][0], reason))
+                if k == 1:
+                    self.ambiguity["switched"] += 1
+            else:
+                keep.append((o, reason))
+        if not back:
+            return 0
+        self._rejected_obs = keep
+        gone = {(o.frame, o.tag_id) for o, _ in back}
+        for tid in {t for _, t in gone}:
+            self._gate_rejects[tid] = [
+                (f, T) for f, T in self._gate_rejects.get(tid, []) if (f, tid) not in gone
+            ]
+        for o, reason in back:
+            self._count(reason, -1)
+            if reason == "gate_chi2":
+                self.gate["rejected"] -= 1
+            elif reason == "first_sighting_rejected":
+                self.gate["first_sightings_rejected"] -= 1
+            else:
+                self.ambiguity["unresolved"] -= 1
+            self._add_observation(graph, o)
+            self._accepted_frames.setdefault(o.tag_id, []).append(o.frame)
+        self.rejected = {k: v for k, v in self.rejected.items() if v}
+        self.gate["readmitted"] = self.gate.get("readmitted", 0) + len(back)
+        log.info(
+            "%d observation(s) rejected as they came agree with the final estimate: taken back",
+            len(back),
+        )
+        return len(back)
+
+    def suspects(self, values: gtsam.Values) -> list[Suspect]:
+        """Tags whose gate-rejected sightings agree with each other on a place away from the
+        map's: ``moved`` when the map place is not seen again after it, else ``duplicate_id``."""
+        out = []
+        for tid, rej in sorted(self._gate_rejects.items()):
+            if len(rej) < SUSPECT_MIN or not values.exists(L(tid)):
+                continue
+            p = np.array([T[:3, 3] for _, T in rej])
+            near = np.linalg.norm(p[:, None] - p[None], axis=2) < SUSPECT_RADIUS_M
+            k = int(np.argmax(near.sum(axis=1)))
+            members = np.flatnonzero(near[k])
+            if len(members) < SUSPECT_MIN:
+                continue
+            other = np.median(p[members], axis=0)
+            here = values.atPose3(L(tid)).translation()
+            if np.linalg.norm(other - here) < SUSPECT_RADIUS_M:
+                continue
+            first = min(rej[m][0] for m in members)
+            later = sum(1 for f in self._accepted_frames.get(tid, []) if f > first)
+            # seen again at its map place after: two tags; metres away: nobody carries a tag that
+            # far (a one-way pass never comes back to tell)
+            far = float(np.linalg.norm(other - here)) > SUSPECT_DUPLICATE_M
+            kind = "duplicate_id" if later > 0.2 * len(members) or far else "moved"
+            out.append(Suspect(tid, kind, first, np.asarray(here), other, len(members)))
+            log.warning(
+                "tag %d: %d sightings from frame %d on place it at (%.2f, %.2f, %.2f), "
+                "%.2f m from its map place (%.2f, %.2f, %.2f): %s",
+                tid,
+                len(members),
+                first,
+                *other,
+                float(np.linalg.norm(other - here)),
+                *here,
+                "one id on two tags, left out of the map"
+                if kind == "duplicate_id"
+                else "the tag moved; they were rejected",
+            )
+        return out
+
+    def estimates(
+        self,
+        values: gtsam.Values,
+        graph_error: float | None,
+        marginal: Callable[[int, str], np.ndarray | None],
+    ) -> Estimates:
+        """The result; ``marginal(key, what)`` gives a variable's marginal covariance (None if
+        there is none): every tag's, and the robot's at up to ``ROBOT_COVARIANCES`` frames spread
+        over the run (for the robot-pose NEES; all of them would cost a marginal per frame)."""
+        suspects = self.suspects(values)
+        # one id on two physical tags: which is "the" tag nobody can tell, and a robot seeing the
+        # id later cannot know which it sees; the id stays out of the map (both places reported)
+        duplicated = {s.tag_id for s in suspects if s.kind == "duplicate_id"}
+        tags = {
+            tid: TagEstimate(
+                tag_id=tid,
+                family=self.tagspec.family,
+                size=self.tagspec.size_of(tid),
+                T_world_tag=values.atPose3(L(tid)).matrix(),
+                covariance=marginal(L(tid), f"tag {tid}"),
+                observations=self.n_obs.get(tid, 0),
+            )
+            for tid in sorted(self.tags_in_graph - duplicated)
+        }
+        traj = {f: values.atPose3(X(f)).matrix() for f in self.frames_in_graph}
+        robot_cov = {
+            f: c
+            for f in sample_frames(traj)
+            if (c := marginal(X(f), f"the robot at frame {f}")) is not None
+        }
+        unconfirmed = self._close_probation()
+        single = sorted(t for t, n in self.n_obs.items() if n == 1)
+        if single:
+            log.warning(
+                "tag(s) %s seen in one frame only: their poses rest on a single observation",
+                ", ".join(map(str, single)),
+            )
+        return Estimates(
+            tags=tags,
+            T_world_robot=traj,
+            graph_error=graph_error,
+            rejected=dict(self.rejected),
+            left_out_tags=sorted((self.seen - self.tags_in_graph) | duplicated),
+            anchor_tag=self.anchor_tag,
+            ambiguity=dict(self.ambiguity),
+            gate=dict(self.gate),
+            unconfirmed_tags=unconfirmed,
+            robot_covariances=robot_cov,
+            suspects=[s.record() for s in suspects],
+        )
+
+    def _close_probation(self) -> list[int]:
+        """The tags still on probation at the end (unconfirmed), their sightings counted as
+        rejected (``ambiguous_unresolved`` or ``new_tag_unconfirmed``); probation is emptied."""
+        left = sum(len(v) for v in self.probation.values())
+        unconfirmed = sorted(self.probation)
+        if left:
+            amb = sum(1 for v in self.probation.values() for _, s in v if s.ambiguous)
+            self.ambiguity["unresolved"] += amb
+            if amb:
+                self._count("ambiguous_unresolved", amb)
+            if left - amb:
+                self._count("new_tag_unconfirmed", left - amb)
+            self.probation.clear()
+        return unconfirmed
+
+
+def _residual2(T_robot_tag_est: np.ndarray, T_robot_tag_meas: np.ndarray, C: np.ndarray) -> float:
+    """Squared Mahalanobis norm of a between factor's residual ``Log(M^-1 T_est)`` under ``C``."""
+    e = se3_log(inv_T(T_robot_tag_meas) @ T_robot_tag_est)
+    try:
+        return float(e @ np.linalg.solve(C, e))
+    except np.linalg.LinAlgError:
+        return float("inf")

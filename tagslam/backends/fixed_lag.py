@@ -1,6 +1,7 @@
 """The localization backend: robot poses against fixed map tags in GTSAM's fixed-lag smoother.
 
-See :mod:`tagslam.pipeline.localize` for what it does with each frame; this module holds the graph part.
+See :mod:`tagslam.pipeline.localize` for what it does with each frame; this module holds the
+graph part.
 """
 
 from __future__ import annotations
@@ -8,7 +9,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import gtsam
 import numpy as np
@@ -63,7 +64,8 @@ class Localizer:
         lc = cfg.localize  # checked by Config.validate
         if cfg.backend.robust_kernel in REDESCENDING:
             log.warning(
-                "backend.robust_kernel %s: localize has no final solve to apply it in; it uses Huber",
+                "backend.robust_kernel %s: localize has no final solve to apply it in; "
+                "it uses Huber",
                 cfg.backend.robust_kernel,
             )
         self.cfg = cfg
@@ -116,11 +118,31 @@ class Localizer:
     def _add(
         self, frame: int, stamp: float, obs: list[Observation], T_odom: np.ndarray | None
     ) -> str:
-        b = self.cfg.backend
         known = [o for o in obs if o.tag_id in self.map]
         for o in obs:
             if o.tag_id not in self.map:
                 self._first_frame.setdefault(o.tag_id, frame)
+        hyps = self._map_hypotheses(known)
+        step = self._odometry_step(T_odom)
+        if step is not None:
+            hyps.append(step.hypothesis)
+        kept, odometry_agrees = self._gate(known, hyps, step is not None)
+        if not odometry_agrees:
+            step = None
+        if not kept and step is None:
+            self._last = None  # lost: the next map tag starts again
+            return "lost" if self._localized_once else "not_localized"
+        T_now = self._smooth(frame, stamp, kept, step)
+        self._last = (frame, T_odom)
+        self._localized_once = True
+        for o in obs:
+            if o.tag_id not in self.map:
+                self._sight(o, frame, T_now)
+        return "ok" if kept else ("inconsistent" if known else "odometry_only")
+
+    def _map_hypotheses(self, known: list[Observation]) -> list[Hypothesis]:
+        """The robot poses the observations of map tags imply (both IPPE solutions where the
+        gate is on), with the map's uncertainty (``localize.map_uncertainty``) and the floor."""
         hyps: list[Hypothesis] = []
         for i, o in enumerate(known):
             T_tag, C_tag = self.map[o.tag_id].T_world_tag, self._C_tag[o.tag_id] + self._floor
@@ -129,66 +151,75 @@ class Localizer:
                     *robot_from_tag(T_tag, C_tag, o.T_robot_tag, o.covariance), o.tag_id, i, 0
                 )
             )
-            if o.T_cam_tag_alt is not None and o.covariance_alt is not None and b.gate_chi2 > 0:
+            T_alt = o.T_robot_tag_alt if self.cfg.backend.gate_chi2 > 0 else None
+            if T_alt is not None and o.covariance_alt is not None:
                 hyps.append(
                     Hypothesis(
-                        *robot_from_tag(T_tag, C_tag, o.T_robot_tag_alt, o.covariance_alt),
-                        o.tag_id,
-                        i,
-                        1,
+                        *robot_from_tag(T_tag, C_tag, T_alt, o.covariance_alt), o.tag_id, i, 1
                     )
-                )  # type: ignore[arg-type]
-        odo_link = None
-        if self._last is not None and T_odom is not None and self._last[1] is not None:
-            odo_link = inv_T(self._last[1]) @ T_odom
-            odo_noise = odometry_noise(odo_link, self.cfg.odometry)
-            Ad = adjoint(inv_T(odo_link))
-            T_pred = self._T_current() @ odo_link
-            hyps.append(
-                Hypothesis(T_pred, Ad @ self._C_last @ Ad.T + covariance_of(odo_noise), None)
-            )
+                )
+        return hyps
 
-        if known:
-            self.out.gate["checked"] += len(known)
-        # the gate off (gate_chi2 0): every observation's best solution, and odometry
+    def _odometry_step(self, T_odom: np.ndarray | None) -> _OdometryStep | None:
+        """The odometry step from the last pose localized, where both frames have odometry."""
+        if self._last is None or T_odom is None or self._last[1] is None:
+            return None
+        T_prev_cur = inv_T(self._last[1]) @ T_odom
+        noise = odometry_noise(T_prev_cur, self.cfg.odometry)
+        Ad = adjoint(inv_T(T_prev_cur))
+        T_pred = self._T_current() @ T_prev_cur
+        hyp = Hypothesis(T_pred, Ad @ self._C_last @ Ad.T + covariance_of(noise), None)
+        return _OdometryStep(self._last[0], T_prev_cur, noise, hyp)
+
+    def _gate(
+        self, known: list[Observation], hyps: list[Hypothesis], odometry: bool
+    ) -> tuple[list[tuple[Observation, int]], bool]:
+        """The observations of map tags that agree with the frame's consensus, each with the
+        solution that agrees (all by their best-fitting one with the gate off), and whether the
+        odometry step (if any) stays: it goes when it disagrees with the tags kept."""
+        b = self.cfg.backend
+        if not known:
+            return [], True
+        self.out.gate["checked"] += len(known)
+        kept: list[tuple[Observation, int]] = []
+        odometry_agrees = True
         agree = (
             consensus(hyps, b.gate_chi2, b.gate_max_slip_m, b.gate_max_slip_deg)
-            if (hyps and b.gate_chi2 > 0)
+            if b.gate_chi2 > 0
             else None
         )
-        kept: list[tuple[Observation, int]] = []
-        if known:
-            if b.gate_chi2 <= 0:
-                kept = [(o, 0) for o in known]
-            elif agree is not None:
-                kept = [
-                    (o, agree.solutions[i]) for i, o in enumerate(known) if i in agree.solutions
-                ]
-                if odo_link is not None and not agree.odometry and kept:
-                    odo_link = None
-                    self.out.gate["odometry_rejected"] += 1
-                    self._count("odometry_step_rejected")
-            else:
-                self.out.gate["frames_inconsistent"] += 1
-            n_rej = len(known) - len(kept)
-            self.out.gate["rejected"] += n_rej
-            self._count("inconsistent" if agree is None and b.gate_chi2 > 0 else "gate_chi2", n_rej)
+        if b.gate_chi2 <= 0:
+            kept = [(o, 0) for o in known]
+        elif agree is not None:
+            kept = [(o, agree.solutions[i]) for i, o in enumerate(known) if i in agree.solutions]
+            if odometry and not agree.odometry and kept:
+                odometry_agrees = False
+                self.out.gate["odometry_rejected"] += 1
+                self._count("odometry_step_rejected")
+        else:
+            self.out.gate["frames_inconsistent"] += 1
+        n_rej = len(known) - len(kept)
+        self.out.gate["rejected"] += n_rej
+        self._count("inconsistent" if agree is None and b.gate_chi2 > 0 else "gate_chi2", n_rej)
+        return kept, odometry_agrees
 
-        if not kept and odo_link is None:
-            self._last = None  # lost: the next map tag starts again
-            return "lost" if self._localized_once else "not_localized"
-
+    def _smooth(
+        self,
+        frame: int,
+        stamp: float,
+        kept: list[tuple[Observation, int]],
+        step: _OdometryStep | None,
+    ) -> np.ndarray:
+        """The frame's robot pose enters the smoother: a prior per kept observation (the robot
+        pose it implies, with the map tag's uncertainty) and the odometry step. Returns the
+        frame's ``T_world_robot`` after the update; the smoothed poses of the window are kept."""
+        b = self.cfg.backend
         graph = gtsam.NonlinearFactorGraph()
-        values = gtsam.Values()
-        stamps = gtsam.FixedLagSmootherKeyTimestampMap()
-        C_best = None
-        T_init = None
+        C_best: np.ndarray | None = None
+        T_init: np.ndarray | None = None
         for o, sol in kept:
             T_tag, C_tag = self.map[o.tag_id].T_world_tag, self._C_tag[o.tag_id]
-            M, C_obs = (
-                (o.T_robot_tag, o.covariance) if sol == 0 else (o.T_robot_tag_alt, o.covariance_alt)
-            )
-            T_hyp, C_hyp = robot_from_tag(T_tag, C_tag, M, C_obs)  # type: ignore[arg-type]
+            T_hyp, C_hyp = robot_from_tag(T_tag, C_tag, *_solution(o, sol))
             noise = robust(
                 noise_from_covariance(C_hyp), *building_kernel(b.robust_kernel, b.robust_param)
             )
@@ -197,28 +228,17 @@ class Localizer:
                 self.out.gate["switched"] = self.out.gate.get("switched", 0) + 1
             if C_best is None or np.trace(C_hyp[3:, 3:]) < np.trace(C_best[3:, 3:]):
                 C_best, T_init = C_hyp, T_hyp
-        if odo_link is not None:
+        if step is not None:
             graph.add(
-                gtsam.BetweenFactorPose3(X(self._last[0]), X(frame), pose3(odo_link), odo_noise)
-            )  # type: ignore[index]
+                gtsam.BetweenFactorPose3(
+                    X(step.prev_frame), X(frame), pose3(step.T_prev_cur), step.noise
+                )
+            )
             if T_init is None:
-                T_init = self._T_current() @ odo_link
-        values.insert(X(frame), pose3(T_init))
-        stamps.insert((X(frame), float(stamp)))
-        try:
-            self._smoother.update(graph, values, stamps)
-            est = self._smoother.calculateEstimate()
-        except RuntimeError as exc:
-            raise explain_gtsam_error(exc) from None
-        # the window after this update: keep each pose's latest (smoothed) value
-        self._window.append(frame)
-        self._stamp[frame] = stamp
-        horizon = stamp - self.cfg.localize.lag_s
-        for f in self._window:
-            if est.exists(X(f)):
-                self.out.T_world_robot[f] = est.atPose3(X(f)).matrix()
-        self._window = [f for f in self._window if self._stamp[f] >= horizon and est.exists(X(f))]
-        self.out.gate["window_max"] = max(self.out.gate.get("window_max", 0), int(est.size()))
+                T_init = self._T_current() @ step.T_prev_cur
+        if T_init is None:
+            raise ValueError(f"frame {frame}: neither a tag of the map nor odometry places it")
+        self._update_smoother(frame, stamp, graph, T_init)
         T_now = self.out.T_world_robot[frame]
         self.out.T_world_robot_online[frame] = T_now
         try:
@@ -227,15 +247,36 @@ class Localizer:
             self._C_last = C_best if C_best is not None else self._C_last
         if self.cfg.localize.covariances:
             self.out.robot_covariances[frame] = self._C_last
-        self._last = (frame, T_odom)
-        self._localized_once = True
-        for o in obs:
-            if o.tag_id not in self.map:
-                self._sight(o, frame, T_now)
-        return "ok" if kept else ("inconsistent" if known else "odometry_only")
+        return T_now
+
+    def _update_smoother(
+        self, frame: int, stamp: float, graph: gtsam.NonlinearFactorGraph, T_init: np.ndarray
+    ) -> None:
+        """One smoother update with the frame's factors; then each pose of the window keeps its
+        latest (smoothed) value, and the window drops the poses past the lag."""
+        values = gtsam.Values()
+        stamps = gtsam.FixedLagSmootherKeyTimestampMap()
+        values.insert(X(frame), pose3(T_init))
+        stamps.insert((X(frame), float(stamp)))
+        try:
+            self._smoother.update(graph, values, stamps)
+            est = self._smoother.calculateEstimate()
+        except RuntimeError as exc:
+            raise explain_gtsam_error(exc) from None
+        self._window.append(frame)
+        self._stamp[frame] = stamp
+        horizon = stamp - self.cfg.localize.lag_s
+        for f in self._window:
+            if est.exists(X(f)):
+                self.out.T_world_robot[f] = est.atPose3(X(f)).matrix()
+        self._window = [f for f in self._window if self._stamp[f] >= horizon and est.exists(X(f))]
+        self.out.gate["window_max"] = max(self.out.gate.get("window_max", 0), int(est.size()))
 
     def _T_current(self) -> np.ndarray:
-        return self.out.T_world_robot[self._last[0]]  # type: ignore[index]
+        """``T_world_robot`` of the last pose localized (there must be one)."""
+        if self._last is None:
+            raise ValueError("no pose localized yet")
+        return self.out.T_world_robot[self._last[0]]
 
     def _sight(self, o: Observation, frame: int, T_world_robot: np.ndarray) -> None:
         self._sightings.setdefault(o.tag_id, []).append(
@@ -271,3 +312,22 @@ class Localizer:
                 entry["added"] = False
             self.out.tags_not_in_map.append(entry)
         return self.out
+
+
+class _OdometryStep(NamedTuple):
+    """The step from the last pose localized (``prev_frame``): ``T_prev_cur`` (``T_odom_prev^-1
+    T_odom_cur``), its noise, and the robot pose it predicts."""
+
+    prev_frame: int
+    T_prev_cur: np.ndarray
+    noise: gtsam.noiseModel.Diagonal
+    hypothesis: Hypothesis
+
+
+def _solution(o: Observation, solution: int) -> tuple[np.ndarray, np.ndarray]:
+    """``T_robot_tag`` and covariance of one IPPE solution of ``o`` (0: measured, 1: the other)."""
+    if solution == 0:
+        return o.T_robot_tag, o.covariance
+    if o.T_robot_tag_alt is None or o.covariance_alt is None:
+        raise ValueError(f"frame {o.frame}, tag {o.tag_id}: no other IPPE solution")
+    return o.T_robot_tag_alt, o.covariance_alt

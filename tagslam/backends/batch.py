@@ -28,7 +28,7 @@ from tagslam.backends.graph_views import (
 )
 from tagslam.backends.reprojection import refine_if_corners
 from tagslam.core.config import Config
-from tagslam.core.records import Estimates, TagSpec
+from tagslam.core.records import Estimates, Observation, TagSpec
 
 RESOLVE_MIN_FRAMES = 20
 RESOLVE_GROWTH = 1.25
@@ -58,10 +58,10 @@ class BatchBackend:
         t0 = time.perf_counter()
         n_used = len(self._builder.used_observations)
         ff = self._builder.add_frame(inp, self._estimate)
-        used, rejected = (), ()
-        if (
-            self.report_decisions
-        ):  # for a viewer; before revisit() changes them, not in the update's time
+        used: tuple[Observation, ...] = ()
+        rejected: tuple[tuple[Observation, str], ...] = ()
+        # for a viewer: read before revisit() changes them, and left out of the update's time
+        if self.report_decisions:
             t_d = time.perf_counter()
             used, rejected = frame_decisions(self._builder, inp, ff, n_used)
             t0 += time.perf_counter() - t_d

@@ -35,7 +35,7 @@ from tagslam.backends.graph_views import (
 )
 from tagslam.backends.reprojection import refine_if_corners
 from tagslam.core.config import Config
-from tagslam.core.records import Estimates, TagSpec
+from tagslam.core.records import Estimates, Observation, TagSpec
 
 log = logging.getLogger(__name__)
 
@@ -117,10 +117,10 @@ class ISAM2Backend:
         t0 = time.perf_counter()
         n_used = len(self._builder.used_observations)
         ff = self._builder.add_frame(inp, self._estimate)
-        used, rejected = (), ()
-        if (
-            self.report_decisions
-        ):  # for a viewer; before revisit() changes them, not in the update's time
+        used: tuple[Observation, ...] = ()
+        rejected: tuple[tuple[Observation, str], ...] = ()
+        # for a viewer: read before revisit() changes them, and left out of the update's time
+        if self.report_decisions:
             t_d = time.perf_counter()
             used, rejected = frame_decisions(self._builder, inp, ff, n_used)
             t0 += time.perf_counter() - t_d
@@ -183,76 +183,16 @@ class ISAM2Backend:
         marginals = None
         b = self._cfg.backend
         n_factors = int(self._all_factors.size())
-        turned: list[int] = []
         if b.polish and values.size() and n_factors <= b.polish_max_factors:
-            self._all_factors, values, turned = self._builder.turned_over(self._all_factors, values)
-            final = with_final_kernels(self._all_factors, b)
-            if turned or final is not self._all_factors:
-                self._all_factors = final
-                error = float(self._all_factors.error(values))
-            params = gtsam.LevenbergMarquardtParams()
-            params.setMaxIterations(b.batch_max_iterations)
-
-            def solve(start: gtsam.Values) -> tuple[gtsam.Values | None, float | None]:
-                try:
-                    out = gtsam.LevenbergMarquardtOptimizer(
-                        self._all_factors, start, params
-                    ).optimize()
-                    return out, float(self._all_factors.error(out))
-                except RuntimeError as exc:
-                    log.warning(
-                        "final polish failed (%s): keeping the iSAM2 estimate",
-                        explain_gtsam_error(exc),
-                    )
-                    return None, None
-
-            polished, after = solve(values)
-            if polished is not None and self._builder.readmitted(self._all_factors, polished):
-                # observations the live gate rejected, taken back: solved once more with them
-                self._all_factors = with_final_kernels(self._all_factors, b)
-                error = float(self._all_factors.error(values))
-                polished, after = solve(polished)
-            if polished is not None and after < float(self._all_factors.error(values)):
-                shift = max(
-                    (
-                        float(
-                            np.linalg.norm(
-                                polished.atPose3(L(t)).translation()
-                                - values.atPose3(L(t)).translation()
-                            )
-                        )
-                        for t in self._builder.tags_in_graph
-                    ),
-                    default=0.0,
-                )
-                self.polish = {
-                    "ran": True,
-                    "error_before": error,
-                    "error_after": after,
-                    "max_tag_shift_m": shift,
-                    "tags_turned_over": turned,
-                }
-                values, error = polished, after
-                if b.covariances:
-                    try:
-                        marginals = gtsam.Marginals(self._all_factors, values)
-                    except RuntimeError as exc:
-                        log.warning("no marginals after the polish (%s)", explain_gtsam_error(exc))
-            else:
-                self.polish = {
-                    "ran": True,
-                    "error_before": error,
-                    "error_after": error,
-                    "max_tag_shift_m": 0.0,
-                }
+            values, error, marginals = self._polish(values, error)
         elif b.polish:
             self.polish = {"ran": False, "why": f"{n_factors} factors > backend.polish_max_factors"}
         if not self.polish.get("ran") and (
             b.robust_kernel in REDESCENDING or b.odometry_kernel in REDESCENDING
         ):
             log.warning(
-                "backend.robust_kernel/odometry_kernel %s is applied in the final polish, which did not run "
-                "(backend.polish off or the graph too large): the estimate is Huber's",
+                "backend.robust_kernel/odometry_kernel %s is applied in the final polish, which "
+                "did not run (backend.polish off or the graph too large): the estimate is Huber's",
                 b.robust_kernel,
             )
             self.polish["redescending_kernel_applied"] = False
@@ -277,6 +217,77 @@ class ISAM2Backend:
         est = self._builder.estimates(values, error, cov)
         est.polish = dict(self.polish)
         return est
+
+    def _polish(
+        self, values: gtsam.Values, error: float | None
+    ) -> tuple[gtsam.Values, float | None, gtsam.Marginals | None]:
+        """The whole graph re-solved by Levenberg-Marquardt from iSAM2's estimate ``values``
+        (graph error ``error``): first with the tags mostly seen by their other IPPE solution
+        turned over and the final kernels, again with the observations the live gate rejected
+        that agree with the result. Returns the estimate kept, its error, and its marginals
+        (when the polish improved the error and ``backend.covariances``); sets ``self.polish``."""
+        b = self._cfg.backend
+        self._all_factors, values, turned = self._builder.turned_over(self._all_factors, values)
+        final = with_final_kernels(self._all_factors, b)
+        if turned or final is not self._all_factors:
+            self._all_factors = final
+            error = float(self._all_factors.error(values))
+        polished, after = self._solve_whole_graph(values)
+        if polished is not None and self._builder.readmitted(self._all_factors, polished):
+            # observations the live gate rejected, taken back: solved once more with them
+            self._all_factors = with_final_kernels(self._all_factors, b)
+            error = float(self._all_factors.error(values))
+            polished, after = self._solve_whole_graph(polished)
+        if polished is None or after is None or not after < float(self._all_factors.error(values)):
+            self.polish = {
+                "ran": True,
+                "error_before": error,
+                "error_after": error,
+                "max_tag_shift_m": 0.0,
+            }
+            return values, error, None
+        self.polish = {
+            "ran": True,
+            "error_before": error,
+            "error_after": after,
+            "max_tag_shift_m": self._max_tag_shift(values, polished),
+            "tags_turned_over": turned,
+        }
+        marginals = None
+        if b.covariances:
+            try:
+                marginals = gtsam.Marginals(self._all_factors, polished)
+            except RuntimeError as exc:
+                log.warning("no marginals after the polish (%s)", explain_gtsam_error(exc))
+        return polished, after, marginals
+
+    def _solve_whole_graph(self, start: gtsam.Values) -> tuple[gtsam.Values | None, float | None]:
+        """Levenberg-Marquardt over all factors from ``start``: the result and its graph error,
+        or (None, None) with a warning when GTSAM fails."""
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(self._cfg.backend.batch_max_iterations)
+        try:
+            out = gtsam.LevenbergMarquardtOptimizer(self._all_factors, start, params).optimize()
+            return out, float(self._all_factors.error(out))
+        except RuntimeError as exc:
+            log.warning(
+                "final polish failed (%s): keeping the iSAM2 estimate", explain_gtsam_error(exc)
+            )
+            return None, None
+
+    def _max_tag_shift(self, before: gtsam.Values, after: gtsam.Values) -> float:
+        """The largest distance (m) a tag of the map moved from ``before`` to ``after``."""
+        return max(
+            (
+                float(
+                    np.linalg.norm(
+                        after.atPose3(L(t)).translation() - before.atPose3(L(t)).translation()
+                    )
+                )
+                for t in self._builder.tags_in_graph
+            ),
+            default=0.0,
+        )
 
 
 def _ms(t0: float) -> float:

@@ -1,7 +1,8 @@
 """Backends behind one interface (:class:`~tagslam.backends.base.Backend`).
 
 ``chain`` is the paper's tag chaining (numpy only); ``isam2`` and ``batch`` solve the factor
-graph with GTSAM; ``odometry`` is the dead-reckoning baseline. gtsam is imported only when a graph backend is made.
+graph with GTSAM; ``odometry`` is the dead-reckoning baseline. gtsam is imported only when a
+graph backend is made.
 """
 
 from __future__ import annotations

@@ -1,7 +1,8 @@
 """Odometry only: the dead-reckoning baseline, for sequences that have wheel odometry.
 
 The map frame is fixed like the other backends' (the anchor tag, the first known tag, or the
-first tag seen, gets its pose): at that frame ``T_world_odom = T_world_anchor (T_odom_robot T_robot_anchor)^-1``.
+first tag seen, gets its pose): at that frame
+``T_world_odom = T_world_anchor (T_odom_robot T_robot_anchor)^-1``.
 From then on the robot pose is the odometry, ``T_world_robot = T_world_odom T_odom_robot``, and
 each tag is placed once from its first sighting, ``T_world_tag = T_world_robot T_robot_tag``.
 Nothing is ever corrected: this is what the wheels alone would have given the paper's robot
@@ -72,7 +73,8 @@ class OdometryBackend:
     def finish(self) -> Estimates:
         if self._frames and not self._frames_with_odometry:
             raise ConfigError(
-                "backend 'odometry': the sequence has no odometry (odometry.csv), or odometry.use is false"
+                "backend 'odometry': the sequence has no odometry (odometry.csv), "
+                "or odometry.use is false"
             )
         tags = {
             tid: TagEstimate(

@@ -49,7 +49,7 @@ import numpy as np
 
 from tagslam.backends.factors import explain_gtsam_error, observation_factor_keys
 from tagslam.core.camera import CameraModel
-from tagslam.core.config import Config
+from tagslam.core.config import BackendConfig, Config
 from tagslam.core.errors import ConfigError, GraphError
 from tagslam.core.geometry import inv_T_batch, mean_pose, retract, rotation_angle, skew_batch
 from tagslam.core.records import Observation
@@ -144,7 +144,7 @@ def corner_residuals(
                 -1, 4, 2, 2
             )
     r = (uv - cs.corners_px).reshape(N, 8)
-    if not jacobians:
+    if not jacobians or Jd is None:
         return r, valid, None, None
     # d(normalised)/d(p_c), the pinhole: [[1/z, 0, -x/z], [0, 1/z, -y/z]]
     dn_dp = np.zeros((N, 4, 2, 3))
@@ -208,6 +208,16 @@ def _same(T: np.ndarray | None, measured: np.ndarray) -> bool:
     return T is not None and float(np.abs(T - measured).max()) < 1e-6
 
 
+def _take_match(candidates: list[Observation], measured: np.ndarray) -> Observation | None:
+    """The first of ``candidates`` whose ``T_robot_tag`` (or its other IPPE solution) is the
+    factor's ``measured``, taken out of the list; None if none is."""
+    for j, o in enumerate(candidates):
+        flipped = o.T_cam_tag_alt is not None and _same(o.T_robot_tag_alt, measured)
+        if _same(o.T_robot_tag, measured) or flipped:
+            return candidates.pop(j)
+    return None
+
+
 def split_graph(
     graph: gtsam.NonlinearFactorGraph,
     observations: Iterable[Observation],
@@ -234,21 +244,14 @@ def split_graph(
         if f is None:
             continue
         xl = observation_factor_keys(f)
-        if xl is None:
+        if xl is None or not isinstance(f, gtsam.BetweenFactorPose3):
             kept.add(f)
             continue
         x_key, l_key = xl
         pair = (int(gtsam.Symbol(x_key).index()), int(gtsam.Symbol(l_key).index()))
-        measured = f.measured().matrix()
-        match = None
-        for j, o in enumerate(by_pair.get(pair, ())):
-            flipped = o.T_cam_tag_alt is not None and _same(o.T_robot_tag_alt, measured)
-            if _same(o.T_robot_tag, measured) or flipped:
-                match = j
-                break
-        o = by_pair[pair].pop(match) if match is not None else None
-        cam = _camera_for(cameras, o.camera) if o is not None else None
-        if o is None or o.corners_px is None or cam is None or not o.tag_size > 0:
+        m = _take_match(by_pair.get(pair, []), f.measured().matrix())
+        cam = _camera_for(cameras, m.camera) if m is not None else None
+        if m is None or m.corners_px is None or cam is None or not m.tag_size > 0:
             kept.add(f)
             n_pose_kept += 1
             continue
@@ -258,9 +261,9 @@ def split_graph(
         x_keys.append(x_key)
         l_keys.append(l_key)
         cams.append(cam_index[cam.name])
-        pts.append(_UNIT_CORNERS * o.tag_size)
-        corners.append(np.asarray(o.corners_px, dtype=np.float64).reshape(4, 2))
-        matched.append(o)
+        pts.append(_UNIT_CORNERS * m.tag_size)
+        corners.append(np.asarray(m.corners_px, dtype=np.float64).reshape(4, 2))
+        matched.append(m)
     T_cam_robot = np.array([np.linalg.inv(c.T_robot_cam) for c in cam_list]).reshape(-1, 4, 4)
     cs = CornerSet(
         x_keys=np.array(x_keys, dtype=np.int64),
@@ -348,8 +351,8 @@ class _Problem:
         e = r / self.sigma
         w, _ = robust_weights(e, self.kernel, self.k)
         s = np.sqrt(w) / self.sigma  # (N,8): whitening and IRLS weight of each row
-        A_x = A_x * s[..., None]  # type: ignore[index]
-        A_l = A_l * s[..., None]  # type: ignore[index]
+        A_x = A_x * s[..., None]
+        A_l = A_l * s[..., None]
         b = -r * s  # JacobianFactor error is A dx - b, and the residual is r + A dx
         unit, xk, lk = self.unit8, self.cs.x_keys.tolist(), self.cs.l_keys.tolist()
         for n in range(len(self.cs)):  # constructing the factors; the maths above is vectorised
@@ -382,7 +385,7 @@ def _levenberg_marquardt(
     values: gtsam.Values,
     cost: float,
     all_keys: list[int],
-    b,
+    b: BackendConfig,
     info: dict,
 ) -> tuple[gtsam.Values, float, bool, float]:
     """Levenberg-Marquardt as GTSAM's (lambda I, from 1e-5, x10 per rejected step, /10 per
@@ -472,7 +475,7 @@ def _turn_mirrored_tags(
             o = cs.observations[i]
             if o.T_cam_tag_alt is None:
                 continue
-            a, b = T_x[i] @ o.T_robot_tag, T_x[i] @ o.T_robot_tag_alt  # type: ignore[operator]
+            a, b = T_x[i] @ o.T_robot_tag, T_x[i] @ o.T_robot_tag_alt
             da = rotation_angle(a[:3, :3].T @ T_tag[:3, :3])
             db = rotation_angle(b[:3, :3].T @ T_tag[:3, :3])
             others.append(b if db > da else a)
@@ -492,7 +495,8 @@ def _turn_mirrored_tags(
             out.update(int(key), gtsam.Pose3(M))
             turned.append(int(gtsam.Symbol(int(key)).index()))
             log.info(
-                "tag %d turned over: its corners fit the other planar pose better (cost %.1f -> %.1f)",
+                "tag %d turned over: its corners fit the other planar pose better "
+                "(cost %.1f -> %.1f)",
                 turned[-1],
                 here,
                 there,
@@ -508,7 +512,11 @@ def _tag_cost(prob: _Problem, sub: CornerSet, T_x: np.ndarray, T_tag: np.ndarray
 
 
 def _tag_step(
-    prob: _Problem, sub: CornerSet, T_x: np.ndarray, T_tag: np.ndarray, retract
+    prob: _Problem,
+    sub: CornerSet,
+    T_x: np.ndarray,
+    T_tag: np.ndarray,
+    retract: Callable[[np.ndarray, np.ndarray], np.ndarray],
 ) -> np.ndarray:
     """One Gauss-Newton step of one tag's pose on its corners, the robot poses held."""
     r, valid, _, A_l = corner_residuals(
@@ -550,25 +558,53 @@ def refine_with_corners(
     kept, cs, n_pose_kept = split_graph(graph, observations, cameras)
     if n_pose_kept:
         log.warning(
-            "corner refinement: %d observation factor(s) without corners, camera model or trusted corners; "
-            "they stay pose factors",
+            "corner refinement: %d observation factor(s) without corners, camera model or "
+            "trusted corners; they stay pose factors",
             n_pose_kept,
         )
-    keys0 = np.concatenate([cs.x_keys, cs.l_keys])
-    T0 = np.array([values.atPose3(int(k)).matrix() for k in keys0]).reshape(-1, 4, 4)
-    _, valid0, _, _ = corner_residuals(cs, T0[: len(cs)], T0[len(cs) :], jacobians=False)
-    if not valid0.all():  # behind the camera at the start: cannot be linearised there
-        log.warning(
-            "corner refinement: %d detection(s) behind the camera at the start are left out",
-            int((~valid0).sum()),
-        )
-        cs = _subset(cs, valid0)
+    cs = _in_front_at_start(cs, values)
     info: dict = {"detections": len(cs), "pose_factors_kept": n_pose_kept, "iterations": 0}
     if len(cs) == 0:
         info.update(ran=False, why="no observation with corners and a camera model")
         return CornerRefinement(values, float(graph.error(values)), info, None)
 
     prob = _Problem(kept, cs, cfg.observation.pixel_sigma, b.robust_kernel, b.robust_param)
+    values, cost = _solve(prob, values, b, info)
+    info["solve_s"] = time.perf_counter() - t0
+    marginal = _final_marginals(prob, values) if covariances else None
+    info["seconds"] = time.perf_counter() - t0
+    log.info(
+        "corner refinement: %d detections, %d iterations, corner RMS %.3f -> %.3f px, %.2f s",
+        len(cs),
+        info["iterations"],
+        info["corner_rms_px_before"] or float("nan"),
+        info["corner_rms_px_after"] or float("nan"),
+        info["seconds"],
+    )
+    return CornerRefinement(values, cost, info, marginal)
+
+
+def _in_front_at_start(cs: CornerSet, values: gtsam.Values) -> CornerSet:
+    """The detections whose four corners are in front of the camera at ``values`` (the others
+    cannot be linearised there: left out, with a warning)."""
+    keys0 = np.concatenate([cs.x_keys, cs.l_keys])
+    T0 = np.array([values.atPose3(int(k)).matrix() for k in keys0]).reshape(-1, 4, 4)
+    _, valid0, _, _ = corner_residuals(cs, T0[: len(cs)], T0[len(cs) :], jacobians=False)
+    if valid0.all():
+        return cs
+    log.warning(
+        "corner refinement: %d detection(s) behind the camera at the start are left out",
+        int((~valid0).sum()),
+    )
+    return _subset(cs, valid0)
+
+
+def _solve(
+    prob: _Problem, values: gtsam.Values, b: BackendConfig, info: dict
+) -> tuple[gtsam.Values, float]:
+    """Levenberg-Marquardt from ``values``; again from the mirror of the tags that fit it
+    better (:func:`_turn_mirrored_tags`). Returns the result and its total cost; ``info`` gets
+    the costs and corner RMS before and after, and how it converged."""
     all_keys = [int(k) for k in values.keys()]
     cost = prob.cost(values)
     c0, r0 = prob.corner_cost(values)
@@ -580,7 +616,6 @@ def refine_with_corners(
             prob, mirrored[0], prob.cost(mirrored[0]), all_keys, b, info
         )
         info["tags_mirrored"] = mirrored[1]
-
     c1, r1 = prob.corner_cost(values)
     info.update(
         cost_after=cost,
@@ -590,33 +625,25 @@ def refine_with_corners(
         converged=converged,
         final_lambda=lam,
     )
-    info["solve_s"] = time.perf_counter() - t0
-    marginal = None
-    if covariances:
+    return values, cost
+
+
+def _final_marginals(prob: _Problem, values: gtsam.Values) -> Callable[[int], np.ndarray] | None:
+    """The marginal covariance of each variable of the final linear system at ``values`` (the
+    Bayes tree factored once; ``marginalCovariance`` reads it per key), or None with a warning
+    when GTSAM cannot factor it."""
+    try:
+        lin = prob.linearize(values)
         try:
-            # the Bayes tree of the final system, factored once; marginalCovariance reads it per tag
-            lin = prob.linearize(values)
-            try:
-                marginals = gtsam.Marginals(lin, values)
-            except RuntimeError:
-                # numerically indeterminate (a 1000-tag corridor): a whisper of damping, a prior of
-                # 1000 sigma on every variable, conditions it without moving the marginals
-                marginals = gtsam.Marginals(
-                    _damped(lin, [int(k) for k in values.keys()], 1e-6), values
-                )
-            marginal = marginals.marginalCovariance
-        except RuntimeError as exc:
-            log.warning("corner refinement: no marginals (%s)", explain_gtsam_error(exc))
-    info["seconds"] = time.perf_counter() - t0
-    log.info(
-        "corner refinement: %d detections, %d iterations, corner RMS %.3f -> %.3f px, %.2f s",
-        len(cs),
-        info["iterations"],
-        info["corner_rms_px_before"] or float("nan"),
-        info["corner_rms_px_after"] or float("nan"),
-        info["seconds"],
-    )
-    return CornerRefinement(values, cost, info, marginal)
+            marginals = gtsam.Marginals(lin, values)
+        except RuntimeError:
+            # numerically indeterminate (a 1000-tag corridor): a whisper of damping, a prior of
+            # 1000 sigma on every variable, conditions it without moving the marginals
+            marginals = gtsam.Marginals(_damped(lin, [int(k) for k in values.keys()], 1e-6), values)
+        return marginals.marginalCovariance
+    except RuntimeError as exc:
+        log.warning("corner refinement: no marginals (%s)", explain_gtsam_error(exc))
+        return None
 
 
 def refine_if_corners(

@@ -29,6 +29,14 @@ def shared_data(*parts: str) -> Path:
     return p
 
 
+@pytest.fixture(scope="session")
+def rendered_corridor(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The corridor, seed 1, its first 160 frames rendered to images (the detector runs)."""
+    from tagslam.sim.simulate import simulate
+
+    return simulate("corridor", tmp_path_factory.mktemp("rc") / "corridor", seed=1, frames=160)
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)

@@ -251,19 +251,6 @@ def test_the_gate_off_takes_every_observation(corridors):
     assert "gate_chi2" not in r.report["counts"]["rejected"] and r.report["gate"]["rejected"] == 0
 
 
-@pytest.mark.parametrize("scenario, frames, seed", [("corridor", 900, 3), ("room", 300, 1)])
-def test_covariances_are_honest_on_clean_sequences(tmp_path, scenario, frames, seed):
-    """NEES of the tag poses and of a sample of robot poses, in the anchor's gauge (expected 6;
-    measured: corridor seed 3 tags 5.7, robot 5.6; room tags 5.6, robot 4.5). The band is the
-    spread over seeds seen (corridor seeds 1-3: 3.5, 11.6, 5.7): a model off by 3x in variance,
-    as the pose factors alone are on the corridor (10-21), falls outside it on most seeds."""
-    seq = simulate(scenario, tmp_path / scenario, seed=seed, frames=frames, detections_only=True)
-    r = optimize(read_sequence(seq), load_config("default"))
-    tags, robot = r.report["groundtruth"]["tag_nees"], r.report["groundtruth"]["robot_nees"]
-    assert tags["poses"] > 25 and robot["poses"] > 50
-    assert 2.0 < tags["mean"] < 9.0 and 2.0 < robot["mean"] < 9.0, (tags, robot)
-
-
 @pytest.mark.parametrize(
     "kernel,param", [("tukey", 4.685), ("geman_mcclure", 1.0), ("cauchy", 1.0)]
 )

@@ -12,12 +12,8 @@ from tagslam.pipeline.optimize import optimize
 
 
 @pytest.fixture(scope="module")
-def corridor(tmp_path_factory):
-    from tagslam.sim.simulate import simulate
-
-    return read_sequence(
-        simulate("corridor", tmp_path_factory.mktemp("c") / "corridor", seed=1, frames=160)
-    )
+def corridor(rendered_corridor):
+    return read_sequence(rendered_corridor)
 
 
 @pytest.fixture(scope="module")

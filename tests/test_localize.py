@@ -14,7 +14,7 @@ from tagslam.core.errors import ConfigError, ResultError
 from tagslam.core.geometry import make_T, rot_z
 from tagslam.core.records import TagEstimate
 from tagslam.io.formats import read_tags_yaml, write_tags_yaml
-from tagslam.io.sequence import read_sequence
+from tagslam.io.sequence import read_detections_csv, read_sequence
 from tagslam.localization.maps import load_map, merge_maps
 from tagslam.pipeline.localize import localize
 from tagslam.pipeline.optimize import optimize
@@ -118,7 +118,15 @@ def test_frames_without_map_tags_coast_on_odometry_and_new_tags_are_listed_and_p
     odo = [f for f, s in r.frame_status.items() if s == "odometry_only"]
     assert min(odo) > 50  # the far end of the corridor, past the map
     new = r.report["tags_not_in_map"]
-    assert {t["id"] for t in new} == set(read_tags_yaml(runs["map"])) - set(half) or new
+    detected = {
+        d.tag_id
+        for ds in read_detections_csv(runs["second"] / "detections.csv").values()
+        for d in ds
+    }
+    listed = {t["id"] for t in new}
+    assert listed and listed <= detected - set(half), (listed, detected - set(half))
+    # every tag of the first map past the half that the second run saw is listed
+    assert (set(read_tags_yaml(runs["map"])) - set(half)) & detected <= listed
     added = r.report["added_tags"]
     assert added and set(added) <= {t["id"] for t in new}
     out_tags = read_tags_yaml(tmp_path / "loc" / "tags.yaml")

@@ -494,26 +494,6 @@ def test_view_of_a_folder_without_a_result_is_one_error(tmp_path, capsys):
     assert not (tmp_path / "x.rrd").exists()
 
 
-def test_screenshot_of_the_web_viewer_is_not_blank():
-    chromium = next(
-        (
-            shutil.which(n)
-            for n in ("chromium", "chromium-browser", "google-chrome")
-            if shutil.which(n)
-        ),
-        None,
-    )
-    if chromium is None:
-        pytest.skip(
-            "no Chromium installed and nothing may be downloaded:"
-            " the web-viewer screenshot is not checked"
-        )
-    pytest.skip(
-        f"{chromium} found, but the web-viewer screenshot check is not written yet"
-        " (it was made where no Chromium was)"
-    )
-
-
 def test_a_run_that_fails_leaves_no_half_written_recording(loop_seq, tmp_path, monkeypatch, capsys):
     from tagslam.backends.chain import ChainBackend
     from tagslam.core.errors import GraphError

@@ -396,3 +396,25 @@ def test_the_chain_ignores_the_alternative_as_the_paper_does():
     ]
     est, _ = run("chain", out)  # the paper's chain ignores the alternative
     assert np.abs(local(inv_T(tags[3]) @ tags[6], est.tags[6].T_world_tag)).max() < 1e-6
+
+
+def test_the_anchor_is_the_configured_tag_else_a_known_one_else_the_first_seen():
+    from tagslam.backends.base import pick_anchor
+
+    T = make_T(np.eye(3), [0.0, 0.0, 2.0])
+    tight, loose = COV * 0.25, COV * 4.0
+    obs = (
+        Observation(0, 9, "cam0", T, T, loose, 0.1),
+        Observation(0, 4, "cam0", T, T, loose, 0.1),
+        Observation(0, 7, "cam0", T, T, tight, 0.1),
+    )
+    assert pick_anchor((), None) is None
+    assert pick_anchor(obs, 9).tag_id == 9  # the configured tag
+    assert pick_anchor(obs, 5) is None  # configured but not in view: not this frame
+    assert pick_anchor(obs, None, known={7: T, 9: T}).tag_id == 7  # the first known, by id
+    assert pick_anchor(obs, None, known={11: T}) is None
+    assert pick_anchor(obs, None).tag_id == 4  # the paper's: the lowest id in the frame
+    # the graph's: the best-measured rotation (every later pose descends from this sighting)
+    assert pick_anchor(obs, None, best_constrained=True).tag_id == 7
+    same = tuple(Observation(0, t, "cam0", T, T, COV, 0.1) for t in (8, 6))
+    assert pick_anchor(same, None, best_constrained=True).tag_id == 6  # ties: the lowest id

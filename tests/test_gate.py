@@ -266,3 +266,15 @@ def test_every_robust_kernel_solves_the_clean_corridor(corridors, kernel, param)
     _, huber = run(corridors["clean"], "isam2", "backend.factor_model=pose")
     _, err = run(corridors["clean"], "isam2", *sets)
     assert err < 1.5 * huber, (err, huber)  # measured: tukey 1.60 cm against huber 2.09 (seed 1)
+
+
+def test_a_suspect_is_a_duplicate_when_seen_again_at_its_place_or_metres_away():
+    from tagslam.backends.graph_end import SUSPECT_DUPLICATE_M, suspect_kind
+
+    assert suspect_kind(seen_after=0, sightings=10, distance_m=0.5) == "moved"
+    assert suspect_kind(seen_after=2, sightings=10, distance_m=0.5) == "moved"  # a fifth: noise
+    assert suspect_kind(seen_after=3, sightings=10, distance_m=0.5) == "duplicate_id"
+    # a tag found metres from its map place and never back is taken for a second tag, and left
+    # out of the map: nobody carries a tag that far (the duplicate_id report names both places)
+    assert suspect_kind(0, 10, SUSPECT_DUPLICATE_M + 0.01) == "duplicate_id"
+    assert suspect_kind(0, 10, SUSPECT_DUPLICATE_M - 0.01) == "moved"

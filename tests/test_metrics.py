@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -140,3 +141,46 @@ def test_known_heading_drift_gives_known_rpe_per_degree():
 def test_distance_along():
     p = np.array([[0, 0, 0], [3, 4, 0], [3, 4, 1.0]])
     assert np.allclose(distance_along(p), [0, 5, 6])
+
+
+def test_nees_of_poses_drawn_from_their_covariance_is_six_in_any_gauge():
+    """Errors drawn from the covariance in the right tangent ([rot; trans]) give a NEES of 6 on
+    average, whatever gauge ``T_est_true`` carries the truth into; errors twice as large, 24."""
+    from tagslam.eval.metrics import nees
+
+    rng = np.random.default_rng(7)
+    n = 2000
+    C = np.diag([1e-4, 4e-4, 9e-5, 1e-6, 4e-6, 2.5e-5])
+    L_chol = np.linalg.cholesky(C)
+    T_true = {k: make_T(rot_z(0.01 * k), [0.1 * k, 0.0, 1.0]) for k in range(n)}
+    T_gauge = make_T(rot_z(0.4), [2.0, -1.0, 0.3])
+    for scale, expected in ((1.0, 6.0), (2.0, 24.0)):
+        T_est = {
+            k: T_gauge @ T @ se3_exp(scale * L_chol @ rng.normal(size=6)) for k, T in T_true.items()
+        }
+        r = nees(T_est, dict.fromkeys(T_true, C), T_true, T_gauge)
+        assert r["poses"] == n
+        assert abs(r["mean"] - expected) < 0.06 * expected, (scale, r["mean"])
+    assert nees({}, {}, {}, np.eye(4))["mean"] is None
+
+
+def test_map_gauge_is_the_best_measured_tag_unless_the_map_frame_was_given():
+    from tagslam.core.records import Estimate, GroundTruth, TagEstimate
+    from tagslam.eval.evaluate import map_gauge
+
+    T_true = {1: make_T(np.eye(3), [0.0, 0.0, 0.0]), 2: make_T(rot_z(0.3), [1.0, 0.0, 0.0])}
+    T_map = make_T(rot_z(1.0), [5.0, 2.0, 0.0])  # where the estimate's frame is in the truth's
+    tight, loose = np.eye(6) * 1e-8, np.eye(6) * 1e-4
+    tags = {
+        t: TagEstimate(t, "tag36h11", 0.2, np.linalg.inv(T_map) @ T, c, 10)
+        for (t, T), c in zip(T_true.items(), (loose, tight))
+    }
+    gt = GroundTruth(Path("gt"), np.zeros(1), np.eye(4)[None], T_true)
+    est = Estimate("isam2", tags, np.zeros(1), np.eye(4)[None])
+    T_est_true, tag = map_gauge(est, gt)
+    assert tag == 2  # the smallest covariance: the anchor the others are relative to
+    assert np.allclose(T_est_true @ T_true[2], tags[2].T_world_tag)
+    assert np.allclose(T_est_true, np.linalg.inv(T_map))
+    anchored = Estimate("isam2", tags, np.zeros(1), np.eye(4)[None], anchored=True)
+    T_given, tag = map_gauge(anchored, gt)
+    assert tag is None and np.allclose(T_given, np.eye(4))

@@ -386,3 +386,18 @@ def test_rig_sequence_folder_round_trip(tmp_path, camera):
     assert [c.name for c in seq.cameras] == ["cam0", "cam1"]
     assert seq.camera_for("cam1").distortion_model == "equidistant"
     assert np.allclose(seq.camera_for("cam0").T_robot_cam, camera.T_robot_cam)
+
+
+def test_min_view_angle_rejects_lines_of_sight_close_to_the_tags_plane(camera):
+    """The angle is between the line of sight (tag centre to camera) and the tag's plane: 90
+    degrees face-on. A tag turned 65 degrees about its y axis, seen straight on, is seen at 25."""
+    from tagslam.detection.observe import REJECT_STEEP_VIEW
+
+    cfg = ObservationConfig(min_view_angle_deg=30.0)
+    on_axis = {"yaw_deg": 0.0, "offset": (0.0, 0.0)}
+    at_25 = corners_of(camera, T_view(1.0, 65.0, **on_axis))
+    at_35 = corners_of(camera, T_view(1.0, 55.0, **on_axis))
+    assert observe_detection(Detection(0, 3, at_25), camera, TAG_SIZE, cfg) == REJECT_STEEP_VIEW
+    assert isinstance(observe_detection(Detection(0, 3, at_35), camera, TAG_SIZE, cfg), Observation)
+    off = ObservationConfig(min_view_angle_deg=0.0)
+    assert isinstance(observe_detection(Detection(0, 3, at_25), camera, TAG_SIZE, off), Observation)

@@ -37,6 +37,17 @@ def sample_frames(by_frame: dict[int, Any] | list[int], n: int = ROBOT_COVARIANC
     return {f: by_frame[f] for f in keep} if isinstance(by_frame, dict) else keep
 
 
+def suspect_kind(seen_after: int, sightings: int, distance_m: float) -> str:
+    """``duplicate_id`` or ``moved``, for a tag whose ``sightings`` gate-rejected sightings agree
+    on a place ``distance_m`` from its map place, and which was seen ``seen_after`` times at its
+    map place after the first of them: seen again there (more than a fifth as often), it is two
+    tags; metres away (``SUSPECT_DUPLICATE_M``) nobody carries a tag that far, and a one-way pass
+    never comes back to tell (``tests/test_gate.py``)."""
+    if seen_after > 0.2 * sightings or distance_m > SUSPECT_DUPLICATE_M:
+        return "duplicate_id"
+    return "moved"
+
+
 @dataclass
 class Suspect:
     """A tag of the map whose rejected sightings agree on another place: moved, or one id on two
@@ -220,10 +231,7 @@ class EndOfRun(BuilderState):
                 continue
             first = min(rej[m][0] for m in members)
             later = sum(1 for f in self._accepted_frames.get(tid, []) if f > first)
-            # seen again at its map place after: two tags; metres away: nobody carries a tag that
-            # far (a one-way pass never comes back to tell)
-            far = float(np.linalg.norm(other - here)) > SUSPECT_DUPLICATE_M
-            kind = "duplicate_id" if later > 0.2 * len(members) or far else "moved"
+            kind = suspect_kind(later, len(members), float(np.linalg.norm(other - here)))
             out.append(Suspect(tid, kind, first, np.asarray(here), other, len(members)))
             log.warning(
                 "tag %d: %d sightings from frame %d on place it at (%.2f, %.2f, %.2f), "

@@ -408,13 +408,23 @@ def test_the_anchor_is_the_configured_tag_else_a_known_one_else_the_first_seen()
         Observation(0, 4, "cam0", T, T, loose, 0.1),
         Observation(0, 7, "cam0", T, T, tight, 0.1),
     )
+
+    def anchor_id(
+        observations: tuple[Observation, ...],
+        anchor_tag: int | None,
+        known: dict[int, np.ndarray] | None = None,
+        best_constrained: bool = False,
+    ) -> int | None:
+        o = pick_anchor(observations, anchor_tag, known, best_constrained)
+        return None if o is None else o.tag_id
+
     assert pick_anchor((), None) is None
-    assert pick_anchor(obs, 9).tag_id == 9  # the configured tag
-    assert pick_anchor(obs, 5) is None  # configured but not in view: not this frame
-    assert pick_anchor(obs, None, known={7: T, 9: T}).tag_id == 7  # the first known, by id
-    assert pick_anchor(obs, None, known={11: T}) is None
-    assert pick_anchor(obs, None).tag_id == 4  # the paper's: the lowest id in the frame
+    assert anchor_id(obs, 9) == 9  # the configured tag
+    assert anchor_id(obs, 5) is None  # configured but not in view: not this frame
+    assert anchor_id(obs, None, known={7: T, 9: T}) == 7  # the first known, by id
+    assert anchor_id(obs, None, known={11: T}) is None
+    assert anchor_id(obs, None) == 4  # the paper's: the lowest id in the frame
     # the graph's: the best-measured rotation (every later pose descends from this sighting)
-    assert pick_anchor(obs, None, best_constrained=True).tag_id == 7
+    assert anchor_id(obs, None, best_constrained=True) == 7
     same = tuple(Observation(0, t, "cam0", T, T, COV, 0.1) for t in (8, 6))
-    assert pick_anchor(same, None, best_constrained=True).tag_id == 6  # ties: the lowest id
+    assert anchor_id(same, None, best_constrained=True) == 6  # ties: the lowest id

@@ -160,7 +160,8 @@ def test_nees_of_poses_drawn_from_their_covariance_is_six_in_any_gauge():
         }
         r = nees(T_est, dict.fromkeys(T_true, C), T_true, T_gauge)
         assert r["poses"] == n
-        assert abs(r["mean"] - expected) < 0.06 * expected, (scale, r["mean"])
+        mean = r["mean"]
+        assert isinstance(mean, float) and abs(mean - expected) < 0.06 * expected, (scale, mean)
     assert nees({}, {}, {}, np.eye(4))["mean"] is None
 
 

@@ -394,9 +394,8 @@ def test_min_view_angle_rejects_lines_of_sight_close_to_the_tags_plane(camera):
     from tagslam.detection.observe import REJECT_STEEP_VIEW
 
     cfg = ObservationConfig(min_view_angle_deg=30.0)
-    on_axis = {"yaw_deg": 0.0, "offset": (0.0, 0.0)}
-    at_25 = corners_of(camera, T_view(1.0, 65.0, **on_axis))
-    at_35 = corners_of(camera, T_view(1.0, 55.0, **on_axis))
+    at_25 = corners_of(camera, T_view(1.0, 65.0, yaw_deg=0.0, offset=(0.0, 0.0)))
+    at_35 = corners_of(camera, T_view(1.0, 55.0, yaw_deg=0.0, offset=(0.0, 0.0)))
     assert observe_detection(Detection(0, 3, at_25), camera, TAG_SIZE, cfg) == REJECT_STEEP_VIEW
     assert isinstance(observe_detection(Detection(0, 3, at_35), camera, TAG_SIZE, cfg), Observation)
     off = ObservationConfig(min_view_angle_deg=0.0)

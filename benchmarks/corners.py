@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Corner accuracy and speed of the detection engines and corner refinements, a script, not a test.
 
-    python benchmarks/corners.py              # ~3 min on 2 cores
+    python benchmarks/corners.py
     python benchmarks/corners.py --frames 40  # quicker
 
 Every configuration (engine x refinement, and AprilTag 3's own settings) runs on the same images:
@@ -29,7 +29,8 @@ Times are per image in one thread (``cv2.setNumThreads(1)``, AprilTag 3 ``nthrea
 image already decoded, edge refinement included: the fastest of ``--repeats`` passes of the
 mean over images, after one warm-up image (the fastest, not the median: the 2 cores are shared
 with other work, which only ever adds time). Writes ``benchmarks/results/corners.json`` and
-``corners.md``.
+``corners.md`` through ``provenance`` (only from a clean tree, unless ``--scratch DIR`` sends
+them to DIR).
 """
 
 from __future__ import annotations
@@ -38,8 +39,6 @@ import argparse
 import dataclasses
 import json
 import logging
-import os
-import platform
 import sys
 import tempfile
 import time
@@ -49,10 +48,11 @@ from typing import Any
 import cv2
 import numpy as np
 
+import provenance
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 DATA = ROOT.parent / "shared" / "data"
-RESULTS = ROOT / "benchmarks" / "results"
 
 from tagslam.core.config import DetectorConfig, load_config  # noqa: E402
 from tagslam.detection.detect import detect_image, edge_cells, make_detector  # noqa: E402
@@ -510,12 +510,17 @@ def _f(v: Any, digits: int = 3) -> str:
 
 
 def markdown(report: dict[str, Any]) -> str:
+    """corners.md from corners.json."""
+    m = (report.get("provenance") or {}).get("machine") or {}
+    machine = provenance.machine_line(report, report.get("machine"))
     out = [
         "# Corner accuracy and speed of the detection engines",
         "",
-        f"`python benchmarks/corners.py` ({report['machine']}; OpenCV {report['opencv']}, "
+        f"`python benchmarks/corners.py` ({machine}; "
+        f"OpenCV {m.get('opencv', report.get('opencv'))}, "
         f"pupil-apriltags {report['pupil_apriltags']}). Per corner: Euclidean error (px) to the "
-        f"simulator's exact corner; gross: corners more than {GROSS_PX:g} px off; rate: share of "
+        f"simulator's exact corner; gross: corners more than {report.get('gross_px', GROSS_PX):g} "
+        "px off; rate: share of "
         "the simulator's visible tags found; outside truth: tags found that the simulator does not "
         "count as visible (all of them, on inspection, real tags cut by the image border, inside "
         "its 2 px margin), left out of the errors; ms: one thread, per decoded image, refinement "
@@ -603,17 +608,20 @@ def markdown(report: dict[str, Any]) -> str:
                 f"{r['tags_found']} | {_f(r['ms_per_image'], 1)} |"
             )
         out.append("")
-    return "\n".join(out) + "\n"
+    return "\n".join(out) + "\n" + provenance.markdown_footer(report)
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--frames", type=int, default=100, help="frames per rendered sequence")
     p.add_argument("--repeats", type=int, default=3, help="timing passes (the fastest is reported)")
-    p.add_argument("--out", type=Path, default=RESULTS)
-    args = p.parse_args()
+    provenance.add_arguments(p)
+    args = p.parse_args(argv)
+    if args.tables_only:
+        return provenance.tables_only(args.scratch, "corners", markdown)
+    run = provenance.start(__file__, argv, args.scratch)
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     logging.getLogger("tagslam").setLevel(logging.WARNING)
     cv2.setNumThreads(1)
@@ -630,10 +638,8 @@ def main() -> int:
         log.warning("pupil-apriltags is not installed: the apriltag3 rows are left out")
     cfgs = [(label, dataclasses.replace(DetectorConfig(), **over)) for label, over in configs]
     report: dict[str, Any] = {
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-        f"Python {platform.python_version()}",
-        "opencv": cv2.__version__,
         "pupil_apriltags": pupil,
+        "gross_px": GROSS_PX,
         "frames": args.frames,
         "repeats": args.repeats,
         "rendered": [],
@@ -690,10 +696,8 @@ def main() -> int:
     report["dt_apriltags"] = dt_apriltags(cfgs, args.repeats)
     report["wall_s"] = time.perf_counter() - t_start
 
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "corners.json").write_text(json.dumps(report, indent=2) + "\n")
-    (args.out / "corners.md").write_text(markdown(report))
-    log.info("wrote %s and corners.md (%.0f s)", args.out / "corners.json", report["wall_s"])
+    json_path, _ = provenance.write(run, "corners", report, markdown)
+    log.info("wrote %s and corners.md (%.0f s)", json_path, report["wall_s"])
     return 0
 
 

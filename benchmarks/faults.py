@@ -8,7 +8,8 @@
 
 For each scenario x fault case x seed a detections-only sequence is simulated with
 ``tagslam.sim.simulate.simulate(..., faults=SPEC)`` (cached in ``benchmarks/data/faults/`` under a
-name that hashes the scenario file, the spec, the seed and the simulator's source), then
+name that hashes the scenario file, the spec, the seed and the simulator's source:
+``provenance.cache_key``), then
 ``tagslam.pipeline.optimize`` runs each backend on it with the scenario's config preset and
 ``observation.pixel_sigma`` equal to the simulated corner noise. Jobs run ``--jobs`` at a time,
 each in a worker process.
@@ -17,17 +18,16 @@ The error is measured against ``groundtruth/``, i.e. the true *unfaulted* world:
 pose before the move, a duplicated id's original tag (see :mod:`tagslam.sim.faults`). Writes
 ``benchmarks/results/faults.json`` (every run, with ``report["counts"]["rejected"]``) and
 ``faults.md``: tag map position RMSE (cm) and drift (cm/m, the paper's measure) per fault case
-x backend, medians over the seeds, and the rejection counts.
+x backend, medians over the seeds, and the rejection counts. Both are written through
+``provenance`` (only from a clean tree, unless ``--scratch DIR`` sends them to DIR).
 """
 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import logging
 import multiprocessing
-import platform
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -36,13 +36,14 @@ from typing import Any
 
 import numpy as np
 
+import provenance
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 log = logging.getLogger("benchmarks.faults")
 
 DATA_DIR = ROOT / "benchmarks" / "data" / "faults"
-RESULTS_DIR = ROOT / "benchmarks" / "results"
 PIXEL_SIGMA = 0.5  # px, the scenarios' detections.pixel_sigma
 
 # Each fault alone at the level of tagslam.sim.faults' example, then all together.
@@ -67,14 +68,7 @@ def preset_for(scenario: str) -> str:
 
 def sequence_path(scenario: str, case: str, seed: int) -> Path:
     """Cache folder of one simulated sequence; the name changes with what made it."""
-    parts = [
-        (ROOT / "datasets" / f"{scenario}.yaml").read_text(encoding="utf-8"),
-        (ROOT / "tagslam" / "faults.py").read_text(encoding="utf-8"),
-        (ROOT / "tagslam" / "simulate.py").read_text(encoding="utf-8"),
-        CASES[case],
-        str(seed),
-    ]
-    key = hashlib.sha1("\0".join(parts).encode()).hexdigest()[:8]
+    key = provenance.cache_key(provenance.scenario_text(scenario), CASES[case], seed)
     return DATA_DIR / f"{scenario}-{case}-s{seed}-{key}"
 
 
@@ -156,14 +150,18 @@ def _fmt(x: float | None, scale: float = 1.0, digits: int = 1) -> str:
     return "-" if x is None else f"{x * scale:.{digits}f}"
 
 
-def format_markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
+def markdown(data: dict[str, Any]) -> str:
+    """faults.md from faults.json."""
+    rows, meta = data["rows"], data["meta"]
+    specs: dict[str, str] = meta["cases"]
     scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
     backends = list(dict.fromkeys(r["backend"] for r in rows))
-    cases = [c for c in CASES if any(r["case"] == c for r in rows)]
+    cases = [c for c in specs if any(r["case"] == c for r in rows)]
     lines = [
         "# Fault injection: tag map error and drift per fault kind and backend",
         "",
-        f"Seeds {', '.join(map(str, meta['seeds']))}; detections only, {PIXEL_SIGMA} px corner "
+        f"Seeds {', '.join(map(str, meta['seeds']))}; detections only, {meta['pixel_sigma']} px "
+        "corner "
         "noise, "
         "each scenario's config preset. Medians over the seeds: tag map position RMSE in cm "
         "(worst seed in brackets), drift in cm/m (the paper's measure). Errors are against the "
@@ -171,7 +169,7 @@ def format_markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
         "id at its original tag. `FAIL n` = n seeds failed.",
         "",
         "Fault cases (tagslam.faults SPEC): "
-        + "; ".join(f"`{c}`: `{CASES[c] or '-'}`" for c in cases if c != "all")
+        + "; ".join(f"`{c}`: `{specs[c] or '-'}`" for c in cases if c != "all")
         + "; `all`: all of them.",
         "",
     ]
@@ -226,11 +224,13 @@ def format_markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
             for r in errors
         ]
         lines.append("")
+    machine: dict[str, Any] = (data.get("provenance") or {}).get("machine") or {}
+    cpus, python = machine.get("cores", meta.get("cpus")), machine.get("python", meta.get("python"))
     lines.append(
-        f"Wall time {meta['wall_s'] / 60:.1f} min on {meta['cpus']} CPUs ({meta['jobs']} jobs); "
-        f"python {meta['python']}."
+        f"Wall time {meta['wall_s'] / 60:.1f} min on {cpus} CPUs ({meta['jobs']} jobs); "
+        f"python {python}."
     )
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines) + "\n" + provenance.markdown_footer(data)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -241,18 +241,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--backends", nargs="+", default=["chain", "isam2", "batch"])
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--resimulate", action="store_true", help="rewrite the cached sequences")
-    p.add_argument(
-        "--out", default=str(RESULTS_DIR / "faults"), help="results path without extension"
-    )
-    p.add_argument(
-        "--tables-only", action="store_true", help="rewrite the .md from the .json, run nothing"
-    )
+    provenance.add_arguments(p)
     args = p.parse_args(argv)
-    out = Path(args.out)
     if args.tables_only:
-        data = json.loads(out.with_suffix(".json").read_text())
-        out.with_suffix(".md").write_text(format_markdown(data["rows"], data["meta"]))
-        return 0
+        return provenance.tables_only(args.scratch, "faults", markdown)
+    run = provenance.start(__file__, argv, args.scratch)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("tagslam").setLevel(logging.ERROR)
 
@@ -303,20 +296,16 @@ def main(argv: list[str] | None = None) -> int:
                 )
     meta = {
         "scenarios": args.scenarios,
-        "cases": {c: CASES[c] for c in args.cases},
+        "cases": {c: spec for c, spec in CASES.items() if c in args.cases},
         "seeds": args.seeds,
         "backends": args.backends,
         "pixel_sigma": PIXEL_SIGMA,
         "jobs": args.jobs,
-        "cpus": multiprocessing.cpu_count(),
-        "python": platform.python_version(),
         "wall_s": time.perf_counter() - t0,
         "injected": injected,
     }
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
-    out.with_suffix(".md").write_text(format_markdown(rows, meta))
-    log.info("wrote %s.json and %s.md in %.1f min", out, out, meta["wall_s"] / 60)
+    json_path, _ = provenance.write(run, "faults", {"meta": meta, "rows": rows}, markdown)
+    log.info("wrote %s and its .md in %.1f min", json_path, meta["wall_s"] / 60)
     return 1 if any("error" in r for r in rows) else 0
 
 

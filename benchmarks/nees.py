@@ -14,13 +14,15 @@ its errors (a chain of tags bends as one), so within a run their NEES are strong
 and the band a run would have if they were independent says little. The check is the mean over
 seeds, with its standard error from the seed-to-seed spread.
 
-Writes ``benchmarks/results/nees.json`` and ``nees.md``.
+Sequences are cached in ``benchmarks/data/nees/`` under names that hash what made them
+(``provenance.cache_key``: the scenario file, seed, frames and the simulator's source). Writes
+``benchmarks/results/nees.json`` and ``nees.md`` through ``provenance`` (only from a clean tree,
+unless ``--scratch DIR`` sends them to DIR).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import statistics
 import sys
@@ -29,11 +31,12 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
+import provenance
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 DATA_DIR = ROOT / "benchmarks" / "data" / "nees"
-RESULTS_DIR = ROOT / "benchmarks" / "results"
 FRAMES = {"corridor": 900, "room": 600, "loop": 800}
 
 
@@ -45,7 +48,8 @@ def job(scenario: str, seed: int, frames: int, sets: list[str]) -> dict[str, Any
     from tagslam.pipeline.optimize import optimize
     from tagslam.sim.simulate import simulate
 
-    out = DATA_DIR / f"{scenario}-s{seed}-f{frames}"
+    key = provenance.cache_key(provenance.scenario_text(scenario), seed, frames)
+    out = DATA_DIR / f"{scenario}-s{seed}-f{frames}-{key}"
     if not (out / "sequence.yaml").is_file():
         simulate(scenario, out, seed=seed, frames=frames, detections_only=True, overwrite=True)
     r = optimize(read_sequence(out), load_config("default", sets))
@@ -60,7 +64,8 @@ def job(scenario: str, seed: int, frames: int, sets: list[str]) -> dict[str, Any
     }
 
 
-def table(data: dict[str, Any]) -> str:
+def markdown(data: dict[str, Any]) -> str:
+    """nees.md from nees.json."""
     rows = data["rows"]
     lines = [
         "# NEES over seeds (`benchmarks/nees.py`)",
@@ -86,7 +91,7 @@ def table(data: dict[str, Any]) -> str:
             for k in ("tag_nees", "robot_nees")
         ]
         lines.append(f"| {sc} | {cells[0]} | {cells[1]} | {per[0]} | {per[1]} |")
-    return "\n".join(lines)
+    return "\n".join(lines) + "\n" + provenance.markdown_footer(data)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -97,7 +102,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", nargs="+", type=int, default=list(range(1, 11)))
     ap.add_argument("--sets", nargs="*", default=[], metavar="KEY=VALUE")
     ap.add_argument("--jobs", type=int, default=2)
+    provenance.add_arguments(ap)
     args = ap.parse_args(argv)
+    if args.tables_only:
+        return provenance.tables_only(args.scratch, "nees", markdown)
+    run = provenance.start(__file__, argv, args.scratch)
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         futs = [
@@ -113,11 +122,8 @@ def main(argv: list[str] | None = None) -> int:
         "rows": rows,
         "elapsed_s": time.perf_counter() - t0,
     }
-    RESULTS_DIR.mkdir(parents=True, exist_ok=True)
-    (RESULTS_DIR / "nees.json").write_text(json.dumps(data, indent=1))
-    md = table(data)
-    (RESULTS_DIR / "nees.md").write_text(md + "\n")
-    print(md)
+    _, md = provenance.write(run, "nees", data, markdown)
+    print(md, end="")
     return 0
 
 

@@ -27,15 +27,17 @@ MCL, which works in the occupancy map's frame = the world's; odometry by its tra
 driven lap after lap, detections only) with nothing else running: median and p99 per third of
 the run, to show it flat in sequence length (target: p99 under 5 ms).
 
-Writes ``benchmarks/results/paper.json`` and ``paper.md``.
+The simulated sequences are cached in ``benchmarks/data/paper/`` under names that hash what made
+them (``provenance.cache_key``: the scenario file, the seeds and the simulator's source).
+
+Writes ``benchmarks/results/paper.json`` and ``paper.md`` through ``provenance`` (only from a
+clean tree, unless ``--scratch DIR`` sends them to DIR).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
-import platform
 import statistics
 import subprocess
 import sys
@@ -46,15 +48,17 @@ from typing import Any
 
 import numpy as np
 
+import provenance
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 log = logging.getLogger("benchmarks.paper")
 
 DATA_DIR = ROOT / "benchmarks" / "data" / "paper"
-RESULTS_DIR = ROOT / "benchmarks" / "results"
 METHODS = ("odometry", "mcl", "chain", "isam2", "localize")
 PAPER = {"chain": 20.3, "mcl": 26.5}  # cm/m, the paper's visual chain and AMCL
+PAPER_LABELS = {"chain": "tag chain", "mcl": "AMCL"}
 EVAL_SEED_OFFSET = 100
 LOCALIZE_P99_MAX_MS = 5.0
 
@@ -81,6 +85,12 @@ def _metrics(result: Path, gt: Path) -> dict[str, Any]:
     }
 
 
+def case_dir(scenario: str, seed: int) -> Path:
+    """The cache folder of one scenario and seed; its name changes with what made its runs."""
+    key = provenance.cache_key(provenance.scenario_text(scenario), seed, EVAL_SEED_OFFSET)
+    return DATA_DIR / f"{scenario}-s{seed}-{key}"
+
+
 def case_job(scenario: str, seed: int, resimulate: bool) -> list[dict[str, Any]]:
     """Both runs of one scenario and seed, every method on the evaluation run."""
     _quiet()
@@ -90,7 +100,7 @@ def case_job(scenario: str, seed: int, resimulate: bool) -> list[dict[str, Any]]
     from tagslam.pipeline.optimize import optimize
     from tagslam.sim.simulate import simulate
 
-    root = DATA_DIR / f"{scenario}-s{seed}"
+    root = case_dir(scenario, seed)
     mapping, evaluation = root / "mapping", root / "evaluation"
     if resimulate or not (mapping / "sequence.yaml").is_file():
         simulate(scenario, mapping, seed=seed, detections_only=True, overwrite=True)
@@ -165,7 +175,8 @@ def latency_job(frames: int) -> dict[str, Any]:
     from tagslam.pipeline.optimize import optimize
     from tagslam.sim.simulate import simulate
 
-    root = DATA_DIR / f"long-loop-{frames}"
+    key = provenance.cache_key(provenance.scenario_text("loop"), frames)
+    root = DATA_DIR / f"long-loop-{frames}-{key}"
     mapping, long = root / "mapping", root / "long"
     if not (mapping / "sequence.yaml").is_file():
         simulate("loop", mapping, seed=1, detections_only=True, overwrite=True)
@@ -206,12 +217,17 @@ def _fmt(v: Any, scale: float = 1.0, digits: int = 2) -> str:
     return "-" if v is None else f"{v * scale:.{digits}f}"
 
 
-def tables(data: dict[str, Any]) -> str:
+def markdown(data: dict[str, Any]) -> str:
+    """paper.md from paper.json."""
     rows = data["rows"]
+    methods = data.get("methods", METHODS)
+    paper = data.get("paper_cm_per_m", PAPER)
+    p99_max_ms = data.get("localize_p99_max_ms", LOCALIZE_P99_MAX_MS)
     lines = [
         "# The paper's comparison, rerun (`benchmarks/paper.py`)",
         "",
-        f"{data['machine']}; {data['elapsed_s'] / 60:.1f} min. Evaluation runs: the mapping run's "
+        f"{provenance.machine_line(data, data.get('machine'))}; {data['elapsed_s'] / 60:.1f} min. "
+        "Evaluation runs: the mapping run's "
         "building driven again with other noise (seed + 100), detections only, with the simulated "
         "laser. Error per metre travelled (the paper's measure, cm/m; median over seeds, per seed "
         "in brackets) and ATE RMSE (cm).",
@@ -225,7 +241,7 @@ def tables(data: dict[str, Any]) -> str:
             "| method | error per metre (cm/m) | ATE RMSE (cm) | the paper's (cm/m) |",
             "|---|---|---|---|",
         ]
-        for method in METHODS:
+        for method in methods:
             rs = [r for r in rows if r["scenario"] == scenario and r["method"] == method]
             errs = [r for r in rs if "error" in r]
             d = [r["drift_cm_per_m"] for r in rs if r.get("drift_cm_per_m") is not None]
@@ -240,12 +256,14 @@ def tables(data: dict[str, Any]) -> str:
             )
             if errs:
                 dcell += f" — {len(errs)} failed: {errs[0]['error']}"
-            paper = {"chain": "20.3 (tag chain)", "mcl": "26.5 (AMCL)"}.get(method, "")
-            lines.append(f"| {method} | {dcell} | {acell} | {paper} |")
+            cited = (
+                f"{paper[method]} ({PAPER_LABELS.get(method, method)})" if method in paper else ""
+            )
+            lines.append(f"| {method} | {dcell} | {acell} | {cited} |")
         lines.append("")
     lat = data.get("latency")
     if lat:
-        ok = lat["p99_ms"] < LOCALIZE_P99_MAX_MS
+        ok = lat["p99_ms"] < p99_max_ms
         lines += [
             "## localize: per-frame latency on a long run",
             "",
@@ -264,10 +282,10 @@ def tables(data: dict[str, Any]) -> str:
             "Slope of a line fitted to the per-frame latency: "
             f"{lat['slope_ms_per_1000_frames']:+.4f} ms per 1000 frames; "
             f"smoother window at most {lat['window_max']} poses; max {lat['max_ms']:.2f} ms. "
-            f"Target p99 < {LOCALIZE_P99_MAX_MS:g} ms: **{'met' if ok else 'missed'}**.",
+            f"Target p99 < {p99_max_ms:g} ms: **{'met' if ok else 'missed'}**.",
             "",
         ]
-    return "\n".join(lines)
+    return "\n".join(lines) + "\n" + provenance.markdown_footer(data)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -281,52 +299,49 @@ def main(argv: list[str] | None = None) -> int:
         "--long-frames", type=int, default=6000, help="frames of the latency run (0: skip it)"
     )
     ap.add_argument("--resimulate", action="store_true")
-    ap.add_argument("--tables-only", action="store_true")
+    provenance.add_arguments(ap)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    RESULTS_DIR.mkdir(parents=True, exist_ok=True)
-    out_json = RESULTS_DIR / "paper.json"
     if args.tables_only:
-        data = json.loads(out_json.read_text())
-    else:
-        t0 = time.perf_counter()
-        rows: list[dict[str, Any]] = []
-        with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-            futs = [
-                pool.submit(case_job, s, seed, args.resimulate)
-                for s in args.scenarios
-                for seed in args.seeds
-            ]
-            for f in futs:
-                got = f.result()
-                rows += got
-                for r in got:
-                    log.info(
-                        "%s s%d %-8s %s cm/m  ATE %s cm%s",
-                        r["scenario"],
-                        r["seed"],
-                        r["method"],
-                        _fmt(r.get("drift_cm_per_m")),
-                        _fmt(r.get("ate_rmse_m"), 100),
-                        f"  ({r['error']})" if "error" in r else "",
-                    )
-        latency = None
-        if args.long_frames:
-            with ProcessPoolExecutor(max_workers=1) as pool:  # alone, for its timings
-                latency = pool.submit(latency_job, args.long_frames).result()
-            log.info("localize latency: %s", latency)
-        data = {
-            "machine": f"{platform.machine()}, {platform.python_version()}, "
-            f"{__import__('os').cpu_count()} cores",
-            "elapsed_s": time.perf_counter() - t0,
-            "rows": rows,
-            "latency": latency,
-        }
-        out_json.write_text(json.dumps(data, indent=1))
-    md = tables(data)
-    (RESULTS_DIR / "paper.md").write_text(md + "\n")
-    print(md)
-    return int(any("error" in r for r in data["rows"]))
+        return provenance.tables_only(args.scratch, "paper", markdown)
+    run = provenance.start(__file__, argv, args.scratch)
+    t0 = time.perf_counter()
+    rows: list[dict[str, Any]] = []
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        futs = [
+            pool.submit(case_job, s, seed, args.resimulate)
+            for s in args.scenarios
+            for seed in args.seeds
+        ]
+        for f in futs:
+            got = f.result()
+            rows += got
+            for r in got:
+                log.info(
+                    "%s s%d %-8s %s cm/m  ATE %s cm%s",
+                    r["scenario"],
+                    r["seed"],
+                    r["method"],
+                    _fmt(r.get("drift_cm_per_m")),
+                    _fmt(r.get("ate_rmse_m"), 100),
+                    f"  ({r['error']})" if "error" in r else "",
+                )
+    latency = None
+    if args.long_frames:
+        with ProcessPoolExecutor(max_workers=1) as pool:  # alone, for its timings
+            latency = pool.submit(latency_job, args.long_frames).result()
+        log.info("localize latency: %s", latency)
+    data: dict[str, Any] = {
+        "elapsed_s": time.perf_counter() - t0,
+        "methods": list(METHODS),
+        "paper_cm_per_m": PAPER,
+        "localize_p99_max_ms": LOCALIZE_P99_MAX_MS,
+        "rows": rows,
+        "latency": latency,
+    }
+    _, md = provenance.write(run, "paper", data, markdown)
+    print(md, end="")
+    return int(any("error" in r for r in rows))
 
 
 if __name__ == "__main__":

@@ -12,19 +12,21 @@ Cases (each skipped, with the reason, when its data is absent):
   ROS1 bag, optimised from the bag: frames/s of decoding plus detection plus isam2.
 
 Each case runs in its own process (``tagslam`` CLI), one at a time. Writes
-``benchmarks/results/real.json`` and ``real.md``.
+``benchmarks/results/real.json`` and ``real.md`` through ``provenance`` (only from a clean tree,
+unless ``--scratch DIR`` sends them to DIR).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
+
+import provenance
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -136,7 +138,8 @@ def image_bag_case(work: Path) -> dict:
     from tagslam.io.sequence import read_sequence
     from tagslam.sim.simulate import simulate
 
-    seq_dir = work / "corridor"
+    # the rendered corridor, cached under a name that hashes what made it
+    seq_dir = work / f"corridor-{provenance.cache_key(provenance.scenario_text('corridor'), 1)}"
     if not (seq_dir / "sequence.yaml").is_file():
         simulate("corridor", seq_dir, seed=1, overwrite=True)
     seq = read_sequence(seq_dir)
@@ -203,52 +206,22 @@ def fmt(v: object, digits: int = 2) -> str:
     return "-" if v is None else (f"{v:.{digits}f}" if isinstance(v, float) else str(v))
 
 
-def main() -> int:
-    p = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
-    p.add_argument("--work", default=str(ROOT / "benchmarks" / "data" / "real"))
-    p.add_argument(
-        "--set", action="append", default=[], help="a config override for every tagslam case"
-    )
-    args = p.parse_args()
-    SETS.extend(x for kv in args.set for x in ("--set", kv))
-    work = Path(args.work)
-    work.mkdir(parents=True, exist_ok=True)
-    rows, skipped = [], []
-    cases = sorted((DATA / "tagslam_test").glob("test_*"), key=lambda c: int(c.name.split("_")[1]))
-    if not cases:
-        skipped.append(f"tagslam_test: {DATA / 'tagslam_test'} is absent")
-    for case in cases:
-        rows.append(tagslam_case(case, work / case.name))
-        print(json.dumps(rows[-1]), flush=True)
-    if (DATA / "pytagmapper_table").is_dir():
-        rows.append(photos_case(DATA / "pytagmapper_table", work / "pytagmapper_table"))
-        print(json.dumps(rows[-1]), flush=True)
-    else:
-        skipped.append(f"pytagmapper_table: {DATA / 'pytagmapper_table'} is absent")
-    rows.append(image_bag_case(work))
-    print(json.dumps(rows[-1]), flush=True)
-
-    machine = (
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-        f"Python {platform.python_version()}"
-    )
+def markdown(data: dict[str, Any]) -> str:
+    """real.md from real.json."""
     lines = [
         "# Real recordings",
         "",
-        f"{machine}. Each case is one `tagslam optimize` process (isam2, default config), wall "
-        "time including start-up. TagSLAM cases: tag positions against TagSLAM's own "
-        "`reference.bag` (its result, not ground truth); decode = reading the detection bag with "
-        "rosbags.",
+        f"{provenance.machine_line(data, data.get('machine'))}. Each case is one "
+        "`tagslam optimize` process (isam2, default config), wall time including start-up. "
+        "TagSLAM cases: tag positions against TagSLAM's own `reference.bag` (its result, not "
+        "ground truth); decode = reading the detection bag with rosbags.",
         "",
         "| case | frames (with pose) | tags | vs TagSLAM median / max (cm) "
         "| reprojection RMS (px) | rejected | other IPPE solution taken | decode (msgs/s) "
         "| detection (ms/frame) | wall (s) | frames/s |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for r in rows:
+    for r in data["rows"]:
         if "error" in r:
             lines.append(f"| {r['case']} | failed: {r['error']} |  |  |  |  |  |  |  |  |  |")
             continue
@@ -269,15 +242,43 @@ def main() -> int:
             f"| {fmt(r.get('detection_ms_per_frame'))} | {fmt(r['wall_s'])} "
             f"| {fmt(r.get('frames_per_s'), 1)} |"
         )
-    if skipped:
-        lines += ["", "Skipped: " + "; ".join(skipped)]
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "real.json").write_text(
-        json.dumps({"machine": machine, "rows": rows, "skipped": skipped}, indent=2) + "\n"
+    if data["skipped"]:
+        lines += ["", "Skipped: " + "; ".join(data["skipped"])]
+    return "\n".join(lines) + "\n" + provenance.markdown_footer(data)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    (out / "real.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    p.add_argument("--work", default=str(ROOT / "benchmarks" / "data" / "real"))
+    p.add_argument(
+        "--set", action="append", default=[], help="a config override for every tagslam case"
+    )
+    provenance.add_arguments(p)
+    args = p.parse_args(argv)
+    if args.tables_only:
+        return provenance.tables_only(args.scratch, "real", markdown)
+    bench_run = provenance.start(__file__, argv, args.scratch)
+    SETS.extend(x for kv in args.set for x in ("--set", kv))
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    rows, skipped = [], []
+    cases = sorted((DATA / "tagslam_test").glob("test_*"), key=lambda c: int(c.name.split("_")[1]))
+    if not cases:
+        skipped.append(f"tagslam_test: {DATA / 'tagslam_test'} is absent")
+    for case in cases:
+        rows.append(tagslam_case(case, work / case.name))
+        print(json.dumps(rows[-1]), flush=True)
+    if (DATA / "pytagmapper_table").is_dir():
+        rows.append(photos_case(DATA / "pytagmapper_table", work / "pytagmapper_table"))
+        print(json.dumps(rows[-1]), flush=True)
+    else:
+        skipped.append(f"pytagmapper_table: {DATA / 'pytagmapper_table'} is absent")
+    rows.append(image_bag_case(work))
+    print(json.dumps(rows[-1]), flush=True)
+    _, md = provenance.write(bench_run, "real", {"rows": rows, "skipped": skipped}, markdown)
+    print(md, end="")
     return 1 if any("error" in r for r in rows) else 0
 
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """The corner-reprojection refinement against the pose-factor model: speed and accuracy.
 
-    python benchmarks/reprojection.py                  # everything, about 10 minutes on 2 cores
+    python benchmarks/reprojection.py                  # everything
     python benchmarks/reprojection.py --blocks speed   # one block: speed | accuracy | real
     python benchmarks/reprojection.py --seeds 1 --noise 0.3
 
@@ -23,23 +23,23 @@ Sequences come from ``benchmarks/data`` (simulated there first when missing, as 
 would). The backends need the camera models for the corner factors: the runs here hand them
 over (``backend.cameras``) by wrapping ``pipeline.make_backend``.
 
-Writes ``benchmarks/results/reprojection.json`` and ``reprojection.md``.
+Writes ``benchmarks/results/reprojection.json`` and ``reprojection.md`` through ``provenance``
+(only from a clean tree, unless ``--scratch DIR`` sends them to DIR).
 """
 
 from __future__ import annotations
 
 import argparse
 import hashlib
-import json
 import logging
-import os
-import platform
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+import provenance
 
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "benchmarks"
@@ -254,10 +254,13 @@ def _mean(xs: list[float | None]) -> float | None:
 
 
 def markdown(result: dict) -> str:
+    """reprojection.md from reprojection.json."""
+    prov = result.get("provenance") or {}
     lines = [
         "# Corner reprojection factors vs pose factors",
         "",
-        f"{result['machine']}; `{result['command']}`, {result['wall_min']:.1f} min, "
+        f"{provenance.machine_line(result, result.get('machine'))}; "
+        f"`{prov.get('command', result.get('command'))}`, {result['wall_min']:.1f} min, "
         f"`tagslam/backends/graph.py` sha1 {result['graph_py_sha1']}. `pose`: one "
         "`BetweenFactorPose3` per detection with the Jacobian covariance (the default); "
         "`corners`: the same backend, then re-solved with the 4 corner residuals of every "
@@ -390,7 +393,7 @@ def markdown(result: dict) -> str:
         lines.append("")
     if result.get("skipped"):
         lines += ["Skipped: " + "; ".join(result["skipped"]), ""]
-    return "\n".join(lines)
+    return "\n".join(lines) + "\n" + provenance.markdown_footer(result)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -413,18 +416,17 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--methods", nargs="+", default=["isam2", "batch"])
     p.add_argument("--data", default=str(BENCH / "data"))
-    p.add_argument("--out", default=str(BENCH / "results"))
+    provenance.add_arguments(p)
     args = p.parse_args(argv)
+    if args.tables_only:
+        return provenance.tables_only(args.scratch, "reprojection", markdown)
+    run = provenance.start(__file__, argv, args.scratch)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     for name in ("tagslam",):
         logging.getLogger(name).setLevel(logging.ERROR)
     t0 = time.perf_counter()
     data_dir = Path(args.data)
     result: dict[str, Any] = {
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-        f"Python {platform.python_version()}",
-        "command": "python benchmarks/reprojection.py "
-        + " ".join(argv if argv is not None else sys.argv[1:]),
         "skipped": [],
         # graph.py builds the pose graph both models start from; it changes often, so say which
         "graph_py_sha1": hashlib.sha1(
@@ -439,12 +441,8 @@ def main(argv: list[str] | None = None) -> int:
         result["real"], skipped = real_block(args.methods)
         result["skipped"] += skipped
     result["wall_min"] = (time.perf_counter() - t0) / 60.0
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "reprojection.json").write_text(json.dumps(result, indent=2, default=float) + "\n")
-    md = markdown(result)
-    (out / "reprojection.md").write_text(md + "\n")
-    print(md)
+    _, md = provenance.write(run, "reprojection", result, markdown)
+    print(md, end="")
     return 0
 
 

@@ -1,8 +1,8 @@
 #!/usr/bin/env python
 """The benchmark suite: scenarios x noise x tag spacing x methods x seeds, speed, and scaling.
 
-    python benchmarks/run.py --suite standard          # the full suite (< 15 min on 2 cores)
-    python benchmarks/run.py --suite quick             # a smoke run, about a minute
+    python benchmarks/run.py --suite standard          # the full suite (target < 15 min, 2 cores)
+    python benchmarks/run.py --suite quick --scratch /tmp/quick   # a smoke run, any tree
     python benchmarks/run.py --suite standard --seeds 1 2 3 4 5 --jobs 2
     python benchmarks/run.py --suite standard --blocks accuracy     # one block only
     python benchmarks/run.py --suite path/to/my_suite.yaml
@@ -25,23 +25,24 @@ suite lists ``rendered.seeds``; the scaling block uses ``scaling.seed``.
 
 Every job runs in a fresh interpreter (``--job``), so its peak RSS is its own. Simulated
 sequences are cached in ``benchmarks/data/`` under a name that hashes the scenario file, the
-overrides, the seed and the frame cap; ``--resimulate`` rewrites them. A job that fails is
-recorded with its error and marked in the tables; the exit status is then 1.
+overrides, the seed, the frame cap and the simulator's source (``provenance.cache_key``);
+``--resimulate`` rewrites them. A job that fails is recorded with its error and marked in the
+tables; the exit status is then 1.
 
 Writes ``benchmarks/results/<suite>.json``, ``<suite>.md``, ``<suite>-accuracy.png`` and
-``<suite>-scaling.png`` (for ``standard``: ``accuracy.png`` and ``scaling.png``).
+``<suite>-scaling.png`` (for ``standard``: ``accuracy.png`` and ``scaling.png``) through
+``provenance``: only from a clean tree, unless ``--scratch DIR`` sends them to DIR;
+``--tables-only`` rewrites ``<suite>.md`` from ``<suite>.json``.
 """
 
 from __future__ import annotations
 
 import argparse
 import functools
-import hashlib
 import json
 import logging
 import math
 import os
-import platform
 import subprocess
 import sys
 import threading
@@ -54,12 +55,12 @@ from typing import Any
 
 import yaml
 
+import provenance
 from tagslam.sim.scenario import long_corridor_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "benchmarks"
 SUITES_DIR = BENCH / "suites"
-DATASETS_DIR = ROOT / "datasets"
 CONFIGS_DIR = ROOT / "configs"
 sys.path.insert(0, str(ROOT))
 
@@ -224,14 +225,15 @@ class SeqSpec:
         return json.loads(self.overrides_json)
 
     def key(self) -> str:
-        scenario_file = DATASETS_DIR / f"{self.scenario}.yaml"
-        text = (
-            scenario_file.read_text(encoding="utf-8") if scenario_file.is_file() else self.scenario
+        """What made the sequence: the scenario file, seed, frames, overrides and the
+        simulator's source (:data:`provenance.SIMULATOR_SOURCES`)."""
+        return provenance.cache_key(
+            provenance.scenario_text(self.scenario),
+            self.seed,
+            self.detections_only,
+            self.frames,
+            self.overrides,
         )
-        blob = json.dumps(
-            [text, self.seed, self.detections_only, self.frames, self.overrides], sort_keys=True
-        )
-        return hashlib.sha1(blob.encode()).hexdigest()[:8]
 
     def path(self, data_dir: Path) -> Path:
         return data_dir / f"{self.scenario}-{self.label}-s{self.seed}-{self.key()}"
@@ -876,7 +878,9 @@ def markdown(result: dict[str, Any]) -> str:
     L: list[str] = [
         f"# Benchmark suite `{meta['suite']}`",
         "",
-        f"{meta['machine']}; git {meta['git_commit']}; seeds {meta['seeds']}; suite wall time "
+        f"{provenance.machine_line(result, meta.get('machine'))}; "
+        f"git {provenance.commit_line(result, meta.get('git_commit'))}; "
+        f"seeds {meta['seeds']}; suite wall time "
         f"{meta['wall_s'] / 60:.1f} min ({meta['wall_s']:.0f} s; "
         f"simulation {meta['data_s']:.0f} s of it, {meta['simulated']} sequences simulated, "
         f"{meta['cached']} cached). Command: `{meta['command']}`.",
@@ -1040,7 +1044,7 @@ def markdown(result: dict[str, Any]) -> str:
         L.append("")
     if meta.get("figures"):
         L += ["Figures: " + ", ".join(f"`{f}`" for f in meta["figures"]), ""]
-    return "\n".join(L)
+    return "\n".join(L) + provenance.markdown_footer(result)
 
 
 def _unique(items: Iterable[tuple]) -> list[tuple]:
@@ -1068,7 +1072,8 @@ def _figure(
                 if axis.get_scale() == "log":
                     axis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
                     axis.set_minor_formatter(NullFormatter())
-        canvas.print_png(str(path))
+        with provenance.atomic_path(path) as tmp:
+            canvas.print_png(str(tmp))
 
     return fig, axes, save
 
@@ -1148,39 +1153,6 @@ def plot_scaling(rows: list[dict[str, Any]], fits: list[dict[str, Any]], path: P
     return True
 
 
-def git_commit() -> str:
-    try:
-        head = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout.strip()
-        return head + (" (with uncommitted changes)" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, {platform.system()}, Python {platform.python_version()}"
-
-
 # --- main -------------------------------------------------------------------------------------
 
 
@@ -1198,10 +1170,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--blocks", nargs="+", choices=BLOCKS, default=list(BLOCKS), help="run only these blocks"
     )
-    p.add_argument("--out", default=str(BENCH / "results"), help="results folder")
     p.add_argument("--data", default=str(BENCH / "data"), help="cache of simulated sequences")
     p.add_argument("--resimulate", action="store_true", help="simulate again even when cached")
     p.add_argument("--job", help=argparse.SUPPRESS)
+    provenance.add_arguments(p)
     args = p.parse_args(argv)
 
     if args.job:  # a child: one job, its JSON row on stdout
@@ -1217,11 +1189,14 @@ def main(argv: list[str] | None = None) -> int:
             return 1
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
-    t_start = time.perf_counter()
     suite = load_suite(args.suite)
+    if args.tables_only:
+        return provenance.tables_only(args.scratch, suite.name, markdown)
+    run = provenance.start(__file__, argv, args.scratch)
+    t_start = time.perf_counter()
     seeds = args.seeds or suite.seeds
     workers = args.jobs or suite.jobs
-    data_dir, out_dir = Path(args.data), Path(args.out)
+    data_dir, out_dir = Path(args.data), run.results_dir
     blocks = [b for b in args.blocks if getattr(suite, b) is not None]
     notes: list[str] = []
     load_before = os.getloadavg()
@@ -1339,12 +1314,9 @@ def main(argv: list[str] | None = None) -> int:
             "suite_file": str(suite.path.relative_to(ROOT))
             if suite.path.is_relative_to(ROOT)
             else str(suite.path),
-            "command": "python benchmarks/run.py "
-            + " ".join(argv if argv is not None else sys.argv[1:]),
-            "machine": machine(),
+            "command": run.command,
             "load_average_before": load_before,
             "load_average_after": os.getloadavg(),
-            "git_commit": git_commit(),
             "seeds": seeds,
             "jobs": workers,
             "blocks": blocks,
@@ -1368,25 +1340,23 @@ def main(argv: list[str] | None = None) -> int:
     }
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = suite.name
-    figs = []
+    figs: list[Path] = []
     try:
         acc_png = out_dir / ("accuracy.png" if stem == "standard" else f"{stem}-accuracy.png")
         sca_png = out_dir / ("scaling.png" if stem == "standard" else f"{stem}-scaling.png")
         if plot_accuracy(rows, suite.noise_levels, acc_png):
-            figs.append(acc_png.name)
+            figs.append(acc_png)
         if plot_scaling(rows, result["scaling_fit"], sca_png):
-            figs.append(sca_png.name)
+            figs.append(sca_png)
     except ImportError as exc:
         log.warning("no plots: %s", exc)
-    result["meta"]["figures"] = figs
-    (out_dir / f"{stem}.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
-    md = markdown(result)
-    (out_dir / f"{stem}.md").write_text(md)
+    result["meta"]["figures"] = [f.name for f in figs]
+    json_path, md = provenance.write(run, stem, result, markdown, artifacts=figs)
     log.info(
         "wrote %s and %s (%s) in %.1f min",
-        out_dir / f"{stem}.json",
-        out_dir / f"{stem}.md",
-        ", ".join(figs),
+        json_path,
+        json_path.with_suffix(".md"),
+        ", ".join(f.name for f in figs),
         wall_s / 60,
     )
     print(md)

@@ -6,7 +6,9 @@
     python benchmarks/viewer.py --connect                # stream to a running viewer instead
     python benchmarks/viewer.py --rendered --frames 200  # with images (rendered 640x480)
 
-The sequence is simulated once (seeded) into ``benchmarks/data/``. Each backend runs once
+The sequence is simulated once (seeded) into ``benchmarks/data/``, under a name that hashes what
+made it (``provenance.cache_key``: the scenario file, seed, frames and the simulator's source).
+Each backend runs once
 without and once with streaming as a warm-up, then ``--repeats`` times each, alternating; the
 medians are reported. "With" saves to a temporary .rrd (what ``tagslam optimize --rerun save``
 does), unless rerun's standard script arguments (``--connect``, ``--save``, ``--serve``...) say
@@ -15,15 +17,14 @@ otherwise. frames/s is the sequence's frames over the wall time of ``pipeline.op
 The sink's own share (ms/frame) and its full refreshes (the smoothed trajectory, every tag, the
 graph error: O(frames)) are reported from ``report['timings']['viewer']``.
 
-Writes ``benchmarks/results/viewer.json`` and ``viewer.md``.
+Writes ``benchmarks/results/viewer.json`` and ``viewer.md`` through ``provenance`` (only from a
+clean tree, unless ``--scratch DIR`` sends them to DIR).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
-import platform
 import statistics
 import sys
 import tempfile
@@ -36,6 +37,7 @@ sys.path.insert(0, str(ROOT))
 
 import rerun as rr  # noqa: E402 - a script: the path first
 
+import provenance  # noqa: E402
 from tagslam.core.config import load_config  # noqa: E402
 from tagslam.io.sequence import read_sequence  # noqa: E402
 from tagslam.pipeline.optimize import optimize  # noqa: E402
@@ -44,11 +46,11 @@ from tagslam.viz.viewer import close_recording, recording_from_script_args  # no
 
 log = logging.getLogger("benchmarks.viewer")
 DATA = ROOT / "benchmarks" / "data"
-RESULTS = ROOT / "benchmarks" / "results"
 
 
 def sequence(scenario: str, seed: int, frames: int | None, rendered: bool) -> Path:
-    name = f"viewer-{scenario}-s{seed}-f{frames or 'all'}{'-rendered' if rendered else ''}"
+    key = provenance.cache_key(provenance.scenario_text(scenario), seed, frames, rendered)
+    name = f"viewer-{scenario}-s{seed}-f{frames or 'all'}{'-rendered' if rendered else ''}-{key}"
     path = DATA / name
     if not (path / "sequence.yaml").is_file():
         simulate(
@@ -104,7 +106,7 @@ def median_of(rows: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scenario", default="loop")
     p.add_argument("--seed", type=int, default=1)
@@ -116,9 +118,12 @@ def main() -> int:
     )
     p.add_argument("--backends", nargs="+", default=["isam2", "chain"])
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--out", default=str(RESULTS / "viewer"), help="results path without extension")
+    provenance.add_arguments(p)
     rr.script_add_args(p)  # where "with streaming" sends: default a temporary .rrd
-    args = p.parse_args()
+    args = p.parse_args(argv)
+    if args.tables_only:
+        return provenance.tables_only(args.scratch, "viewer", markdown)
+    run = provenance.start(__file__, argv, args.scratch)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
 
     seq_dir = sequence(args.scenario, args.seed, args.frames, args.rendered)
@@ -131,9 +136,7 @@ def main() -> int:
         "frames_cap": args.frames,
         "rendered": args.rendered,
         "repeats": args.repeats,
-        "python": platform.python_version(),
         "rerun_sdk": rr.__version__,
-        "machine": platform.machine(),
         "backends": {},
     }
     with tempfile.TemporaryDirectory(prefix="tagslam-viewer-bench-") as tmp_s:
@@ -159,16 +162,14 @@ def main() -> int:
                 flush=True,
             )
 
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(results, indent=2) + "\n")
-    out.with_suffix(".md").write_text(table(results))
-    print(table(results), end="")
-    print(f"wrote {out.with_suffix('.json')} and {out.with_suffix('.md')}")
+    json_path, md = provenance.write(run, "viewer", results, markdown)
+    print(md, end="")
+    print(f"wrote {json_path} and {json_path.with_suffix('.md')}")
     return 0
 
 
-def table(r: dict[str, Any]) -> str:
+def markdown(r: dict[str, Any]) -> str:
+    """viewer.md from viewer.json."""
     frames = next(iter(r["backends"].values()))["without"]["frames"] if r["backends"] else 0
     lines = [
         f"Streaming cost: {r['scenario']} (seed {r['seed']}, {int(frames)} frames, "
@@ -188,7 +189,7 @@ def table(r: dict[str, Any]) -> str:
             f"({w.get('corrections', 0):.0f}) | "
             f"{w.get('refresh_ms_total', float('nan')):.0f} | {w.get('rrd_mb', float('nan')):.1f} |"
         )
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines) + "\n" + provenance.markdown_footer(r)
 
 
 if __name__ == "__main__":

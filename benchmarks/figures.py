@@ -1,0 +1,345 @@
+#!/usr/bin/env python
+"""Every measured figure of the README and docs/, generated from ``benchmarks/results/*.json``.
+
+    python benchmarks/figures.py           # rewrite every generated block
+    python benchmarks/figures.py --check   # exit 1 naming each block that differs
+
+A generated block is the text between ``<!-- generated:NAME -->`` and ``<!-- /generated:NAME -->``
+(each marker on a line of its own) in ``README.md`` or ``docs/*.md``; NAME is a key of
+:data:`GENERATORS`, whose function makes the block's text from the results. Everything outside the
+blocks is left as it is. ``tests/test_results.py`` runs the check: a figure edited by hand, or
+results changed without the text, fail it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import re
+import statistics
+import sys
+import textwrap
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import provenance
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCH = ROOT / "benchmarks"
+RESULTS_DIR = provenance.RESULTS_DIR
+
+# The script that wrote a results file without provenance (which names it), by the file's stem.
+LEGACY_SCRIPTS = {
+    "standard": "benchmarks/run.py",
+    "paper": "benchmarks/paper.py",
+    "nees": "benchmarks/nees.py",
+    "real": "benchmarks/real.py",
+    "faults": "benchmarks/faults.py",
+    "corners": "benchmarks/corners.py",
+    "reprojection": "benchmarks/reprojection.py",
+    "viewer": "benchmarks/viewer.py",
+}
+
+BLOCK_RE = re.compile(
+    r"^<!-- generated:(?P<name>[\w.-]+) -->\n(?P<body>.*?)^<!-- /generated:(?P=name) -->$",
+    re.MULTILINE | re.DOTALL,
+)
+BEGIN_RE = re.compile(r"^<!-- generated:([\w.-]+) -->$", re.MULTILINE)
+
+
+# --- the results and the scripts that wrote them -------------------------------------------------
+
+
+def load_script(script: str) -> ModuleType:
+    """The benchmark script at ``script`` (relative to the repository root) as a module, loaded
+    once by path (its ``markdown`` and table helpers; its ``main`` does not run)."""
+    name = "benchmarks_" + Path(script).stem
+    if name in sys.modules:
+        return sys.modules[name]
+    if str(BENCH) not in sys.path:  # the scripts import their siblings (provenance, run)
+        sys.path.insert(0, str(BENCH))
+    spec = importlib.util.spec_from_file_location(name, ROOT / script)
+    if spec is None or spec.loader is None:
+        raise FileNotFoundError(ROOT / script)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses look their module up while it loads
+    spec.loader.exec_module(module)
+    return module
+
+
+def script_for(stem: str, data: dict[str, Any]) -> str:
+    """The script that wrote results ``stem``: its provenance's, else :data:`LEGACY_SCRIPTS`'."""
+    prov = data.get("provenance")
+    if prov:
+        return str(prov["script"])
+    if stem not in LEGACY_SCRIPTS:
+        raise KeyError(f"{stem}.json has no provenance and no known script")
+    return LEGACY_SCRIPTS[stem]
+
+
+@dataclass
+class Results:
+    """The results files of one folder, each read once."""
+
+    folder: Path = RESULTS_DIR
+    _cache: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def __getitem__(self, stem: str) -> dict[str, Any]:
+        if stem not in self._cache:
+            path = self.folder / f"{stem}.json"
+            self._cache[stem] = json.loads(path.read_text(encoding="utf-8"))
+        return self._cache[stem]
+
+    def script(self, stem: str) -> ModuleType:
+        return load_script(script_for(stem, self[stem]))
+
+
+# --- the generators ------------------------------------------------------------------------------
+
+
+def _seeds_text(seeds: list[int]) -> str:
+    """``1-3`` for consecutive seeds, else ``1, 4, 7``."""
+    s = sorted(seeds)
+    if len(s) > 2 and s == list(range(s[0], s[-1] + 1)):
+        return f"{s[0]}-{s[-1]}"
+    return ", ".join(map(str, s))
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    def line(cells: list[str]) -> str:
+        return ("| " + " | ".join(cells)).rstrip() + " |"
+
+    return [line(header), "|" + "---|" * len(header), *(line(r) for r in rows)]
+
+
+def _paragraph(text: str) -> list[str]:
+    """``text`` wrapped at 100 columns, as the documents are."""
+    return textwrap.wrap(text, 100, break_long_words=False, break_on_hyphens=False)
+
+
+def _source(stem: str, data: dict[str, Any]) -> list[str]:
+    """The provenance line under a table."""
+    return _paragraph(f"*From `benchmarks/results/{stem}.json`: {provenance.note(data)}.*")
+
+
+def key_results_accuracy(results: Results) -> str:
+    """isam2 and chain at medium noise, dense tags: tag map RMSE and drift, mean over seeds."""
+    data, run = results["standard"], results.script("standard")
+    meta = data["meta"]
+    sigma = meta["noise_levels"]["medium"]
+    acc = [
+        r
+        for r in data["rows"]
+        if r["block"] == "accuracy" and r["noise"] == "medium" and r["spacing"] == "dense"
+    ]
+    rows = []
+    for (scenario,) in run._unique((r["scenario"],) for r in acc):
+
+        def cell(method: str, key: str, scale: float, sc: str = scenario) -> str:
+            rs = [r for r in acc if r["scenario"] == sc and r["method"] == method]
+            return str(run.fmt(run.mean(run.values(rs, key)), scale))
+
+        rows.append(
+            [
+                scenario,
+                cell("isam2", "tag_map_rmse_m", 100),
+                cell("chain", "tag_map_rmse_m", 100),
+                cell("isam2", "drift_cm_per_m", 1),
+                cell("chain", "drift_cm_per_m", 1),
+            ]
+        )
+    header = [
+        "scenario",
+        "isam2 tag map RMSE (cm)",
+        "chain tag map RMSE (cm)",
+        "isam2 drift (cm/m)",
+        "chain drift (cm/m)",
+    ]
+    lines = [
+        *_paragraph(
+            f"Accuracy on detections-only sequences, {sigma:g} px corner noise, dense tags, mean "
+            f"over seeds {_seeds_text(meta['seeds'])}:"
+        ),
+        "",
+        *_table(header, rows),
+        "",
+        *_source("standard", data),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+PAPER_METHOD_LABELS = {
+    "mcl": "mcl (AMCL-style, laser)",
+    "chain": "chain (the paper's method)",
+    "localize": "localize (against the map)",
+}
+
+
+def key_results_paper(results: Results) -> str:
+    """The paper's comparison: error per metre of every method, median over seeds."""
+    data, paper = results["paper"], results.script("paper")
+    rows_in = data["rows"]
+    scenarios = sorted({r["scenario"] for r in rows_in})
+    seeds = sorted({r["seed"] for r in rows_in})
+    cited = data.get("paper_cm_per_m", paper.PAPER)
+    rows = []
+    for method in data.get("methods", paper.METHODS):
+        cells = [PAPER_METHOD_LABELS.get(method, method)]
+        for scenario in scenarios:
+            rs = [r for r in rows_in if r["scenario"] == scenario and r["method"] == method]
+            d = [r["drift_cm_per_m"] for r in rs if r.get("drift_cm_per_m") is not None]
+            failed = sum(1 for r in rs if "error" in r)
+            cell = f"{statistics.median(d):.2f}" if d else "-"
+            cells.append(cell + (f" ({failed} of {len(rs)} failed)" if failed else ""))
+        label = paper.PAPER_LABELS.get(method, method)
+        cells.append(f"{cited[method]} ({label})" if method in cited else "")
+        rows.append(cells)
+    lines = [
+        *_paragraph(
+            "The paper's comparison rerun: error per metre travelled (cm/m, the paper's measure), "
+            f"median over seeds {_seeds_text(seeds)}, on a second drive through the mapped "
+            "building:"
+        ),
+        "",
+        *_table(["method", *scenarios, "the paper's"], rows),
+        "",
+        *_source("paper", data),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def key_results_real(results: Results) -> str:
+    """TagSLAM's regression cases: tags, and the tags' distance to TagSLAM's result."""
+    data, real = results["real"], results.script("real")
+    cases = [r for r in data["rows"] if str(r["case"]).startswith("test_")]
+    tags, vs = ["tags"], ["vs TagSLAM, median / max (cm)"]
+    for r in cases:
+        if "error" in r:
+            tags.append("failed")
+            vs.append("failed")
+            continue
+        tags.append(real.fmt(r.get("tags")))
+        vs.append(
+            f"{real.fmt(r.get('tag_vs_reference_median_cm'))} / "
+            f"{real.fmt(r.get('tag_vs_reference_max_cm'))}"
+        )
+    lines = [
+        *_table(["case", *(str(r["case"]) for r in cases)], [tags, vs]),
+        "",
+        *_source("real", data),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+# The results files of the repository, in the order docs/benchmarks.md lists them.
+RESULTS_STEMS = ("standard", "paper", "real", "faults", "nees", "reprojection", "corners", "viewer")
+
+
+def benchmark_runs(results: Results) -> str:
+    """Every results file: the commit, date, machine and wall time that made it."""
+    rows = []
+    for stem in RESULTS_STEMS:
+        data = results[stem]
+        prov = data.get("provenance")
+        link = f"[{stem}.md](../benchmarks/results/{stem}.md)"
+        if not prov:
+            rows.append([link, f"`{script_for(stem, data)}`", "predates provenance", "-", "-", "-"])
+            continue
+        rows.append(
+            [
+                link,
+                f"`{prov['script']}`",
+                f"`{str(prov['commit'])[:10]}`",
+                prov["finished"][:10],
+                provenance.machine_text(prov["machine"]),
+                f"{prov['wall_s'] / 60:.1f} min",
+            ]
+        )
+    header = ["results", "script", "commit", "date", "machine", "wall time"]
+    return "\n".join(_table(header, rows)) + "\n"
+
+
+GENERATORS: dict[str, Callable[[Results], str]] = {
+    "key-results-accuracy": key_results_accuracy,
+    "key-results-paper": key_results_paper,
+    "key-results-real": key_results_real,
+    "benchmark-runs": benchmark_runs,
+}
+
+
+# --- the documents -------------------------------------------------------------------------------
+
+
+def documents(root: Path = ROOT) -> list[Path]:
+    """The files whose blocks are generated: README.md and docs/*.md."""
+    return [root / "README.md", *sorted((root / "docs").glob("*.md"))]
+
+
+class BlockError(ValueError):
+    """A malformed block: an unknown NAME or a begin marker without its end."""
+
+
+def render(text: str, results: Results, where: str = "") -> tuple[str, list[str]]:
+    """``text`` with every generated block made anew, and the names of the blocks that changed."""
+    closed = {m.start() for m in BLOCK_RE.finditer(text)}
+    for m in BEGIN_RE.finditer(text):
+        if m.start() not in closed:
+            raise BlockError(f"{where}: <!-- generated:{m.group(1)} --> has no end marker")
+    changed: list[str] = []
+
+    def one(m: re.Match[str]) -> str:
+        name = m.group("name")
+        if name not in GENERATORS:
+            raise BlockError(f"{where}: unknown block {name!r} (known: {', '.join(GENERATORS)})")
+        body = GENERATORS[name](results)
+        if body != m.group("body"):
+            changed.append(name)
+        return f"<!-- generated:{name} -->\n{body}<!-- /generated:{name} -->"
+
+    return BLOCK_RE.sub(one, text), changed
+
+
+def check(paths: list[Path] | None = None, results: Results | None = None) -> list[str]:
+    """``FILE: generated:NAME`` for every block that differs from what the results give."""
+    results = results or Results()
+    out = []
+    for path in paths if paths is not None else documents():
+        _, changed = render(path.read_text(encoding="utf-8"), results, str(path))
+        rel = path.relative_to(ROOT) if path.is_relative_to(ROOT) else path
+        out += [f"{rel}: generated:{name}" for name in changed]
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--check", action="store_true", help="change nothing; exit 1 naming each block that differs"
+    )
+    args = p.parse_args(argv)
+    results = Results()
+    try:
+        if args.check:
+            stale = check(results=results)
+            for s in stale:
+                print(f"{s} differs from benchmarks/results (python benchmarks/figures.py)")
+            return 1 if stale else 0
+        for path in documents():
+            text = path.read_text(encoding="utf-8")
+            new, changed = render(text, results, str(path))
+            if changed:
+                provenance.atomic_write_text(path, new)
+                print(f"{path.relative_to(ROOT)}: {', '.join(changed)}")
+    except BlockError as exc:
+        print(f"figures: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

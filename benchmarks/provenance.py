@@ -315,6 +315,7 @@ def write(
 
     A run that started clean but whose tree changed since is written to :data:`REJECTED_DIR`
     and refused (exit status 2)."""
+    artifacts = list(artifacts)
     changes, commit_at_end = _state_at_end(run)
     stamped = stamp(run, data, changes, commit_at_end, artifacts)
     clean = stamped["provenance"]["clean"]
@@ -325,9 +326,12 @@ def write(
     atomic_write_text(out_dir / f"{stem}.md", md)
     atomic_write_text(json_path, json.dumps(stamped, indent=2) + "\n")
     if out_dir == REJECTED_DIR:
+        for a in artifacts:  # the figures go with their results
+            os.replace(a, REJECTED_DIR / a.name)
         refuse(
             f"the tree changed during the run (a commit or an edit): the results are not "
             f"{str(run.commit)[:10]}'s and were written to {json_path} instead"
+            + (" (git checkout benchmarks/results restores the figures)" if artifacts else "")
         )
     return json_path, md
 

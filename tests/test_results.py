@@ -232,3 +232,21 @@ def test_a_cache_key_changes_with_the_source(tmp_path: Path) -> None:
     assert key != provenance.cache_key("corridor", 1, sources=[src])
     sources = {p.relative_to(REPO).as_posix() for p in provenance.SIMULATOR_SOURCES}
     assert {"tagslam/sim/simulate.py", "tagslam/io/sequence.py", "tagslam/io/laser.py"} <= sources
+
+
+def test_results_of_a_tree_changed_during_the_run_are_kept_apart(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    monkeypatch.setattr(provenance, "RESULTS_DIR", tmp_path / "results")
+    monkeypatch.setattr(provenance, "REJECTED_DIR", tmp_path / "rejected")
+    monkeypatch.setattr(provenance, "head_commit", lambda: "d" * 40)
+    monkeypatch.setattr(provenance, "tree_changes", lambda: [])
+    run = provenance.start(BENCH / "nees.py", [], None)
+    monkeypatch.setattr(provenance, "tree_changes", lambda: ["tagslam/sim/world.py"])
+    with pytest.raises(SystemExit) as exc:
+        provenance.write(run, "nees", {"rows": []}, lambda d: "# x\n")
+    assert exc.value.code == 2
+    assert not (tmp_path / "results").exists()
+    data = _load(tmp_path / "rejected" / "nees.json")
+    assert data["provenance"]["clean"] is False
+    assert data["provenance"]["changes"] == ["tagslam/sim/world.py"]

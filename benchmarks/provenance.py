@@ -52,11 +52,24 @@ REJECTED_DIR = ROOT / "benchmarks" / "data" / "rejected-results"
 IGNORED_CHANGES = ("benchmarks/results/",)
 
 # What writes a simulated sequence: the simulator and the io modules that write its files.
+# what a simulated sequence's bytes depend on: the simulator, what it imports to build and render
+# the world, and the writers of the sequence folder
 SIMULATOR_SOURCES: tuple[Path, ...] = (
     *sorted((ROOT / "tagslam" / "sim").glob("*.py")),
-    ROOT / "tagslam" / "io" / "sequence.py",
-    ROOT / "tagslam" / "io" / "laser.py",
-    ROOT / "tagslam" / "io" / "formats.py",
+    *(
+        ROOT / "tagslam" / m
+        for m in (
+            "core/camera.py",
+            "core/geometry.py",
+            "core/records.py",
+            "core/families.py",
+            "core/resources.py",
+            "detection/aruco.py",
+            "io/sequence.py",
+            "io/laser.py",
+            "io/formats.py",
+        )
+    ),
 )
 
 COMMIT_RE = re.compile(r"^[0-9a-f]{40}$")

@@ -152,3 +152,28 @@ def test_camera_undistort_inverts_distort(rng):
     back = CAM.distort_normalized(xy)
     assert np.allclose(back[:, 0] * CAM.fx + CAM.cx, uv[:, 0], atol=1e-6)
     assert np.allclose(back[:, 1] * CAM.fy + CAM.cy, uv[:, 1], atol=1e-6)
+
+
+def test_a_bz2_recording_is_read_through_one_cached_copy(tmp_path, monkeypatch):
+    import bz2
+
+    from tagslam.core.errors import SequenceError
+    from tagslam.io.compressed import decompressed
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    src = tmp_path / "rec" / "data.bag.bz2"
+    src.parent.mkdir()
+    src.write_bytes(bz2.compress(b"x" * 5000))
+    out = decompressed(src)
+    assert out.name == "data.bag" and out.read_bytes() == b"x" * 5000
+    assert out.is_relative_to(tmp_path / "cache") and sorted(
+        p.name for p in src.parent.iterdir()
+    ) == ["data.bag.bz2"]
+    assert decompressed(src) == out  # made once
+    plain = tmp_path / "rec" / "plain.bag"
+    assert decompressed(plain) == plain
+    bad = tmp_path / "rec" / "bad.bag.bz2"
+    bad.write_bytes(b"not bz2")
+    with pytest.raises(SequenceError, match="bad.bag.bz2: not a readable bz2 file"):
+        decompressed(bad)
+    assert not list((tmp_path / "cache").rglob("*.part"))  # nothing half-written left

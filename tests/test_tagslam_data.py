@@ -4,17 +4,18 @@ Each case is a TagSLAM setup folder: tagslam.yaml, cameras.yaml, camera_poses.ya
 real AprilTag detections; ``reference.bag`` holds TagSLAM's result (its /tf tag poses and rig
 track), a regression baseline rather than ground truth.
 
-Tolerance: both tools estimate the same maximum-likelihood problem from the same corners with the
-same 1 px corner noise, but with different noise models (TagSLAM's corner factors; tagslam's
-pose factors from the corner Jacobian) and kernels. Their answers should then differ by a fraction
-of the estimate's own uncertainty: we require every tag within 3 of tagslam's marginal standard
-deviations (largest axis) plus 1 mm of rounding, and within 1 degree. Measured (2026-12): test_1
-0.53 cm (1.1 sigma), test_16 0.03 cm (0.1 sigma).
+Both tools estimate the same maximum-likelihood problem from the same corners, so their maps
+agree to millimetres where the problem is well posed. The bounds in AGREEMENT are fixed, in
+centimetres, at about 2-3x the agreement measured (its comment), with a floor of 1 mm for the
+cases that agree to rounding. Tags with a prior in the setup are held by it in both tools: they
+are reported apart (``prior``) and never counted as agreement.
 """
 
 from __future__ import annotations
 
 import json
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -54,31 +55,95 @@ def test_every_case_runs_and_maps_every_reference_tag(results, case):
     assert c["frames_with_pose"] >= 0.95 * (c["frames"] - c["frames_without_tags"]), c
 
 
-@pytest.mark.parametrize("case", ["test_1", "test_16"])
-def test_tag_poses_agree_with_tagslam(results, case):
-    from tagslam.io.tagslam_setup import reference_tag_poses, reference_trajectory
+# case -> bounds on the tags without a prior: median and max position difference (m), max rotation
+# (deg); the rig trajectory's RMS position difference (m) over the frames both have, and at least
+# this share of TagSLAM's frames with a pose (coverage; measured test_2 0.74, test_7 0.39,
+# the others over 0.95)
+AGREEMENT: dict[str, dict[str, float]] = {
+    # measured: 0.00 / 0.01 cm, 0.03 deg; trajectory 0.02 cm
+    "test_1": {
+        "median": 0.001,
+        "max": 0.001,
+        "rot_deg": 0.2,
+        "trajectory": 0.005,
+        "coverage": 0.95,
+    },
+    # measured: 0.77 / 1.48 cm, 0.81 deg; trajectory 2.1 cm
+    "test_2": {"median": 0.015, "max": 0.03, "rot_deg": 2.0, "trajectory": 0.05, "coverage": 0.7},
+    # measured: 0.10 / 0.42 cm, 0.32 deg; trajectory 0.71 cm
+    "test_7": {"median": 0.003, "max": 0.01, "rot_deg": 1.0, "trajectory": 0.02, "coverage": 0.35},
+    # measured: 0.00 / 0.00 cm, 0.00 deg; trajectory 0.00 cm
+    "test_16": {
+        "median": 0.001,
+        "max": 0.001,
+        "rot_deg": 0.2,
+        "trajectory": 0.005,
+        "coverage": 0.95,
+    },
+    # measured: 0.29 cm (one free tag), 0.08 deg; trajectory 22.8 cm: far from the tags tagslam's
+    # rig climbs 30 cm where TagSLAM's stays level (odometry weighting, not yet TagSLAM's)
+    "test_22": {
+        "median": 0.0075,
+        "max": 0.0075,
+        "rot_deg": 0.5,
+        "trajectory": 0.30,
+        "coverage": 0.9,
+    },
+}
 
-    src, dst = results[case]
-    ref = reference_tag_poses(src / "reference.bag")
+
+def agreement(src: Path, dst: Path) -> dict[str, Any]:
+    """Differences between tagslam's result in ``dst`` and TagSLAM's for the setup ``src``."""
+    from tagslam.core.config import load_config
+    from tagslam.io.sources import SourceOptions, open_source
+    from tagslam.io.tagslam_setup import reference_bag, reference_tag_poses, reference_trajectory
+
+    ref_bag = reference_bag(src)
+    assert ref_bag is not None
+    ref = reference_tag_poses(ref_bag)
     est = read_tags_yaml(dst / "tags.yaml")
-    for tid, T_ref in ref.items():
-        t = est[tid]
-        assert t.covariance is not None
-        sigma = float(np.sqrt(np.linalg.eigvalsh(t.covariance[3:, 3:]).max()))
-        d = float(np.linalg.norm(t.T_world_tag[:3, 3] - T_ref[:3, 3]))
-        assert d <= 3 * sigma + 1e-3, (case, tid, d, sigma)
-        assert np.degrees(rotation_angle(T_ref[:3, :3].T @ t.T_world_tag[:3, :3])) < 1.0, (
-            case,
-            tid,
+    _, setup_cfg = open_source(src, load_config("default"), SourceOptions())
+    prior = {k.id for k in load_config("default", extra=setup_cfg).tags.known}
+    d = {
+        t: float(np.linalg.norm(est[t].T_world_tag[:3, 3] - T[:3, 3]))
+        for t, T in ref.items()
+        if t in est
+    }
+    rot = {
+        t: float(np.degrees(rotation_angle(T[:3, :3].T @ est[t].T_world_tag[:3, :3])))
+        for t, T in ref.items()
+        if t in est
+    }
+    free = [t for t in d if t not in prior]
+    out: dict[str, Any] = {
+        "missing": sorted(set(ref) - set(est)),
+        "free": len(free),
+        "median": float(np.median([d[t] for t in free])) if free else 0.0,
+        "max": max((d[t] for t in free), default=0.0),
+        "rot_deg": max((rot[t] for t in free), default=0.0),
+        "prior_max": max((d[t] for t in d if t in prior), default=0.0),
+    }
+    traj = reference_trajectory(ref_bag)
+    if traj is not None:
+        stamps, T = read_tum(dst / "trajectory.tum")
+        i, j = associate(stamps, traj[0])
+        out["coverage"] = len(i) / len(traj[0])
+        out["trajectory"] = float(
+            np.sqrt(np.mean(np.sum((T[i, :3, 3] - traj[1][j, :3, 3]) ** 2, axis=1)))
         )
-    stamps, T = read_tum(dst / "trajectory.tum")
-    reference = reference_trajectory(src / "reference.bag")
-    assert reference is not None
-    rs, RT = reference
-    i, j = associate(stamps, rs)
-    assert len(i) >= 0.95 * len(rs)
-    rmse = float(np.sqrt(np.mean(np.sum((T[i, :3, 3] - RT[j, :3, 3]) ** 2, axis=1))))
-    assert rmse < 0.03, (case, rmse)  # measured 1.7 cm (test_1), 0.4 cm (test_16)
+    return out
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_the_map_and_trajectory_agree_with_tagslam(results, case):
+    got = agreement(*results[case])
+    assert got["missing"] == [] and got["free"] >= 1, got
+    bounds = AGREEMENT[case]
+    worse = {k: (got[k], b) for k, b in bounds.items() if k != "coverage" and got[k] > b}
+    assert not worse, f"{case}: measured (bound) {worse}; all: {got}"
+    # the frames of TagSLAM's track that tagslam has a pose for: all but those only cameras
+    # without an extrinsic saw (test_2, test_7: calibrating them is not yet done)
+    assert got["coverage"] >= bounds["coverage"], got
 
 
 def test_rig_without_extrinsic_is_named_and_left_out(results, caplog):

@@ -40,6 +40,7 @@ from tagslam.io.calibration import (
     read_calibration_details,
     read_camera_poses,
 )
+from tagslam.io.compressed import decompressed
 from tagslam.io.formats import read_yaml
 
 log = logging.getLogger(__name__)
@@ -169,13 +170,18 @@ def _detection_bag(root: Path) -> Path:
     for name in SETUP_FILES:
         if not (root / name).is_file():
             raise SequenceError(f"{root}: a TagSLAM setup needs {name}, which is missing")
-    bags = sorted(p for p in root.glob("*.bag") if p.name != "reference.bag")
+    bags = sorted(
+        p
+        for p in [*root.glob("*.bag"), *root.glob("*.bag.bz2")]
+        if not p.name.startswith("reference.bag")
+    )
     if len(bags) != 1:
         found = ", ".join(p.name for p in bags) or "none"
         raise SequenceError(
-            f"{root}: expected one detection bag (*.bag besides reference.bag), found {found}"
+            f"{root}: expected one detection bag (*.bag or *.bag.bz2 besides reference.bag), "
+            f"found {found}"
         )
-    return bags[0]
+    return decompressed(bags[0])
 
 
 @dataclass
@@ -295,12 +301,20 @@ def setup_config_yaml(setup: TagslamSetup) -> str:
     return "\n".join(head) + "\n" + yaml.safe_dump(cfg, sort_keys=False, default_flow_style=None)
 
 
+def reference_bag(root: Path) -> Path | None:
+    """TagSLAM's result beside a setup (``reference.bag``, or compressed ``reference.bag.bz2``)."""
+    for name in ("reference.bag", "reference.bag.bz2"):
+        if (Path(root) / name).is_file():
+            return Path(root) / name
+    return None
+
+
 def reference_tag_poses(bag: Path) -> dict[int, np.ndarray]:
     """``T_map_tag`` of every ``tag_N`` frame in a TagSLAM result bag's /tf (the last value of
     each transform; tags hang off their body, ``map -> body -> tag_N``)."""
 
     last: dict[tuple[str, str], np.ndarray] = {}
-    for _, parent, child, T in read_transforms(bag):
+    for _, parent, child, T in read_transforms(decompressed(bag)):
         last[(parent, child)] = T
     parent_of = {c: (p, T) for (p, c), T in last.items()}
 
@@ -324,7 +338,7 @@ def reference_tag_poses(bag: Path) -> dict[int, np.ndarray]:
 
 def reference_trajectory(bag: Path) -> tuple[np.ndarray, np.ndarray] | None:
     """``(stamps, T_map_rig)`` from a TagSLAM result bag's ``/tagslam/odom/body_*`` topic."""
-
+    bag = decompressed(bag)
     topics = [
         t.topic
         for t in inspect_bag(bag).by_role("odometry")

@@ -174,6 +174,6 @@ def test_a_bz2_recording_is_read_through_one_cached_copy(tmp_path, monkeypatch):
     assert decompressed(plain) == plain
     bad = tmp_path / "rec" / "bad.bag.bz2"
     bad.write_bytes(b"not bz2")
-    with pytest.raises(SequenceError, match="bad.bag.bz2: not a readable bz2 file"):
+    with pytest.raises(SequenceError, match=r"bad\.bag\.bz2: not a readable bz2 file"):
         decompressed(bad)
     assert not list((tmp_path / "cache").rglob("*.part"))  # nothing half-written left

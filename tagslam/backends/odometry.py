@@ -6,7 +6,7 @@ first tag seen, gets its pose): at that frame
 From then on the robot pose is the odometry, ``T_world_robot = T_world_odom T_odom_robot``, and
 each tag is placed once from its first sighting, ``T_world_tag = T_world_robot T_robot_tag``.
 Nothing is ever corrected: this is what the wheels alone would have given the paper's robot
-(its particle filter without a laser, see issue 6 for the AMCL baseline).
+(its particle filter without a laser; the AMCL-style baseline is ``tagslam baseline mcl``).
 """
 
 from __future__ import annotations

@@ -52,7 +52,7 @@ input:                      # recordings: bags, TagSLAM setups, image folders, v
   baseline_topics: null     # pose tracks to evaluate beside tagslam (e.g. [/amcl_pose]); null = all
   robot_frame: base_link    # frame of /tf_static camera extrinsics and of the odometry's robot
   sync_tolerance_s: 0.0     # cameras' messages this close are one frame; 0 = exact stamps
-  corner_order: auto        # of recorded detections: auto (by message type) | opencv | apriltag
+  corner_order: auto        # of recorded detections: auto (by message type) | opencv | apriltag | apriltag3
   frame_rate: null          # Hz, image folders and videos without stamps
 backend:
   name: isam2               # isam2 | chain | batch | odometry

@@ -264,7 +264,7 @@ class BackendConfig:
     # reprojection residuals instead of its pose factor, as TagSLAM; backends/reprojection.py) or
     # "pose" (the pose factors only: one per detection, covariance from the reprojection
     # Jacobian). Corners by default: tag map 2-4x smaller on the corridor and tag NEES near 6
-    # where the pose factors' is 10-21 (README, "Outliers, ambiguity and uncertainty").
+    # where the pose factors' is 10-21 (docs/design.md, "Corner refinement").
     factor_model: str = "corners"
     corners_max_iterations: int = 50
     corners_relative_tolerance: float = 1e-5
@@ -276,7 +276,7 @@ FACTOR_MODELS = ("pose", "corners")
 
 @dataclass
 class LocalizeConfig:
-    """``tagslam localize``: robot poses against a saved map (``tagslam/localize.py``).
+    """``tagslam localize``: robot poses against a saved map (:mod:`tagslam.pipeline.localize`).
 
     ``lag_s``: the fixed-lag smoother's window (s); older poses are marginalised, so the cost
     of a frame is bounded. ``map_uncertainty``: ``prior`` adds each map tag's stored marginal

@@ -3,7 +3,7 @@
 Both are plain YAML folders of the ``tagslam`` package (``tagslam/configs/``,
 ``tagslam/datasets/``; the repository's top-level ``configs/`` and ``datasets/`` link there), found
 with :mod:`importlib.resources` so that an installed wheel has them as a checkout does
-(``tests/test_packaging.py`` checks the wheel).
+(``.ci/wheel-check`` installs the wheel and uses it from outside the checkout).
 """
 
 from __future__ import annotations

@@ -212,7 +212,7 @@ def tag_nees(est: Estimate, gt: GroundTruth) -> dict[str, Any]:
 def evaluate(
     est: Estimate, gt: GroundTruth, align: str = "auto", step_m: float = 1.0
 ) -> Evaluation:
-    """All metrics of one estimate against the ground truth (README, "Metrics").
+    """All metrics of one estimate against the ground truth (docs/design.md, "Evaluation").
 
     A ground truth that shares no stamp with the estimate is an error: there is nothing to
     compare and an empty table would hide it.

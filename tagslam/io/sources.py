@@ -2,7 +2,7 @@
 :class:`~tagslam.core.records.Sequence`.
 
     tagslam sequence folder (sequence.yaml)       -> tagslam.io.sequence.read_sequence
-    TagSLAM setup folder (tagslam.yaml + a bag)   -> tagslam.tagslam_setup + the bag's detections
+    TagSLAM setup folder (tagslam.yaml + a bag)   -> tagslam.io.tagslam_setup + the bag's detections
     ROS1 .bag, ROS2 bag folder, .mcap             -> tag detection topics, else image topics
     folder of images                              -> images (stamps: stamps.csv, names, frame rate)
     video file                                    -> its frames, decoded by OpenCV

@@ -51,7 +51,7 @@ Scenario YAML schema (every key optional; defaults in brackets; unknown keys are
                                        # yaw 90 looks left; the optical frame is then
                                        # z = viewing direction, x right, y down
     tags:
-      family: tag36h11                 # a tagslam.families name
+      family: tag36h11                 # a tagslam.core.families name
       size: 0.16                       # m, default edge of the black square
       first_id: 0                      # ids are first_id, first_id + 1, ... along the walls
       spacing: default                 # m between tag centres, or a name from spacings
@@ -144,7 +144,7 @@ Scenario YAML schema (every key optional; defaults in brackets; unknown keys are
       map_margin: 0.5                  # m of unknown cells around the walls
     simulation: {}                     # informational (seed, mode, ...): written in
                                        # scenario.resolved.yaml, ignored when read
-    faults: null                       # {key: value} of tagslam.faults (wrong_id: 0.05, ...);
+    faults: null                       # {key: value} of tagslam.sim.faults (wrong_id: 0.05, ...);
                                        # the ``faults`` argument / --faults overrides it per key
 
 ``overrides`` (a nested dict) are merged into the scenario before it is checked; lists are

@@ -14,6 +14,7 @@ are reported apart (``prior``) and never counted as agreement.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -26,29 +27,44 @@ from tagslam.core.geometry import rotation_angle
 from tagslam.eval.metrics import associate
 from tagslam.io.formats import read_tags_yaml, read_tum
 
-CASES = ["test_1", "test_2", "test_7", "test_16", "test_22"]
+# case -> the shared set it is in (tagslam_more's bags are bz2: read through the user's cache);
+# of tagslam_more only the setups that run in seconds and need no bodies or calibration
+CASES = {
+    "test_1": "tagslam_test",
+    "test_2": "tagslam_test",
+    "test_7": "tagslam_test",
+    "test_16": "tagslam_test",
+    "test_22": "tagslam_test",
+    "test_21": "tagslam_more",
+}
 
 
 @pytest.fixture(scope="module")
-def results(tmp_path_factory):
-    out = {}
+def results(tmp_path_factory: pytest.TempPathFactory) -> Callable[[str], tuple[Path, Path]]:
+    """``results(case)``: the setup folder and tagslam's result folder (run once per case)."""
     root = tmp_path_factory.mktemp("tagslam_test")
-    for case in CASES:
-        src = shared_data("tagslam_test", case)
-        dst = root / case
-        assert main(["-q", "optimize", str(src), "--out", str(dst), "--no-progress"]) == 0, case
-        out[case] = (src, dst)
-    return out
+    done: dict[str, tuple[Path, Path]] = {}
+
+    def get(case: str) -> tuple[Path, Path]:
+        if case not in done:
+            src, dst = shared_data(CASES[case], case), root / case
+            assert main(["-q", "optimize", str(src), "--out", str(dst), "--no-progress"]) == 0
+            done[case] = (src, dst)
+        return done[case]
+
+    return get
 
 
-@pytest.mark.parametrize("case", CASES)
+@pytest.mark.parametrize("case", list(CASES))
 def test_every_case_runs_and_maps_every_reference_tag(results, case):
-    from tagslam.io.tagslam_setup import reference_tag_poses
+    from tagslam.io.tagslam_setup import reference_bag, reference_tag_poses
 
-    src, dst = results[case]
+    src, dst = results(case)
     report = json.loads((dst / "report.json").read_text())
     assert report["map_frame"] == "known_tags"
-    ref = reference_tag_poses(src / "reference.bag")
+    ref_bag = reference_bag(src)
+    assert ref_bag is not None
+    ref = reference_tag_poses(ref_bag)
     est = read_tags_yaml(dst / "tags.yaml")
     assert set(ref) <= set(est), sorted(set(ref) - set(est))
     c = report["counts"]  # every frame in which a camera with an extrinsic saw a tag has a pose
@@ -80,6 +96,8 @@ AGREEMENT: dict[str, dict[str, float]] = {
         "trajectory": 0.005,
         "coverage": 0.95,
     },
+    # measured: 0.21 / 2.10 cm, 0.68 deg; trajectory 0.94 cm
+    "test_21": {"median": 0.005, "max": 0.05, "rot_deg": 1.5, "trajectory": 0.025, "coverage": 0.5},
     # measured: 0.29 cm (one free tag), 0.08 deg; trajectory 22.8 cm: far from the tags tagslam's
     # rig climbs 30 cm where TagSLAM's stays level (odometry weighting, not yet TagSLAM's)
     "test_22": {
@@ -134,9 +152,9 @@ def agreement(src: Path, dst: Path) -> dict[str, Any]:
     return out
 
 
-@pytest.mark.parametrize("case", CASES)
+@pytest.mark.parametrize("case", list(CASES))
 def test_the_map_and_trajectory_agree_with_tagslam(results, case):
-    got = agreement(*results[case])
+    got = agreement(*results(case))
     assert got["missing"] == [] and got["free"] >= 1, got
     bounds = AGREEMENT[case]
     worse = {k: (got[k], b) for k, b in bounds.items() if k != "coverage" and got[k] > b}

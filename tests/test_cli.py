@@ -291,3 +291,15 @@ def test_the_package_functions_stay_functions_after_their_modules_load():
         " / 's', frames=2, detections_only=True)\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_version_is_the_installed_distributions(capsys):
+    from importlib.metadata import version
+
+    import tagslam
+
+    with pytest.raises(SystemExit) as exc:
+        run_cli("--version")
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.strip() == f"tagslam {version('tagslam')}"
+    assert tagslam.__version__ == version("tagslam")

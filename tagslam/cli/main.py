@@ -38,7 +38,8 @@ class _Version(argparse.Action):
         super().__init__(option_strings, dest, nargs=0, help="show the version and exit")
 
     def __call__(self, parser: argparse.ArgumentParser, *_: object) -> None:
-        parser.exit(message=f"tagslam {package_version()}\n")
+        print(f"tagslam {package_version()}")
+        parser.exit()
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -3,7 +3,8 @@
 name: standard
 seeds: [1, 2, 3]            # --seeds overrides
 jobs: 2                     # accuracy-block workers; --jobs overrides
-job_timeout_s: 1200         # a job that takes longer is recorded as failed
+job_timeout_s: 3000         # a job that takes longer is recorded as failed (the 1000-tag corridor
+                            # took 276 s alone on a fast machine, over 1200 s with other work)
 
 # Corner noise of the detections-only runs (px); observation.pixel_sigma is set to the same
 # value. For scale: the default detector on the rendered images gives ~0.08 px corner RMS

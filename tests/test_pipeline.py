@@ -54,12 +54,16 @@ def test_written_files_read_back(results):
     assert len(st) == r.report["counts"]["frames_with_pose"]
 
 
-def test_detections_are_cached(corridor, tmp_path):
+def test_detections_are_cached_and_a_cached_run_repeats_the_detecting_run(corridor, tmp_path):
     cfg = load_config("default")
-    first = optimize(corridor, cfg)
-    again = optimize(corridor, cfg)
+    cache = tmp_path / "cache"
+    first = optimize(corridor, cfg, cache_dir=cache, out=tmp_path / "a", plots=False)
+    again = optimize(corridor, cfg, cache_dir=cache, out=tmp_path / "b", plots=False)
+    assert first.report["timings"]["detection_source"] == "images"
     assert again.report["timings"]["detection_source"] == "cache"
     assert again.report["counts"]["detections"] == first.report["counts"]["detections"]
+    for name in ("tags.yaml", "trajectory.tum", "trajectory_online.tum"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
 
 
 def test_same_input_same_result(corridor):

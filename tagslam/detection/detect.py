@@ -49,7 +49,8 @@ from tagslam.io.sequence import read_detections_csv, write_detections_csv
 
 log = logging.getLogger(__name__)
 
-CACHE_FORMAT = "tagslam-detections-cache/1"
+# /2: corners stored exactly (repr), so a run from the cache repeats the detecting run bit for bit
+CACHE_FORMAT = "tagslam-detections-cache/2"
 
 _REFINEMENT = {
     "none": cv2.aruco.CORNER_REFINE_NONE,
@@ -413,7 +414,7 @@ def _write_cache(
 ) -> None:
     try:
         rows = [d for f in sorted(result.detections) for d in result.detections[f]]
-        write_detections_csv(csv_path, rows)
+        write_detections_csv(csv_path, rows, exact=True)
         # The sidecar is written last: a cache without it is incomplete and not read.
         meta = {
             "format": CACHE_FORMAT,

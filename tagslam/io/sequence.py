@@ -322,16 +322,23 @@ def read_detections_csv(
     return out
 
 
-def write_detections_csv(path: Path, detections: Iterable[Detection]) -> None:
-    """Detections as CSV; the ``camera`` column is written only when some detection names one."""
+def write_detections_csv(
+    path: Path, detections: Iterable[Detection], *, exact: bool = False
+) -> None:
+    """Detections as CSV; the ``camera`` column is written only when some detection names one.
+
+    Corners are written to 1e-4 px, or with ``exact`` as the shortest text that reads back as
+    the same float64 (the detection cache: a run from it gives the same bytes as the run that
+    detected, ``tests/test_pipeline.py``)."""
     dets = list(detections)
+    corner = repr if exact else "{:.4f}".format
     with_camera = any(d.camera for d in dets)
     write_csv(
         path,
         DETECTION_COLUMNS + (["camera"] if with_camera else []),
         (
             [d.frame, d.tag_id]
-            + [f"{v:.4f}" for v in d.corners_px.reshape(-1)]
+            + [corner(float(v)) for v in d.corners_px.reshape(-1)]
             + ([d.camera] if with_camera else [])
             for d in dets
         ),

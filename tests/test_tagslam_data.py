@@ -37,6 +37,9 @@ CASES = {
     "test_22": "tagslam_test",
     "test_21": "tagslam_more",
 }
+# the cases whose setups use settings tagslam does not implement (cameras it would calibrate,
+# wiggle, adaptive odometry noise): they run with --allow-unsupported
+UNSUPPORTED = {"test_2", "test_7", "test_21"}
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +51,10 @@ def results(tmp_path_factory: pytest.TempPathFactory) -> Callable[[str], tuple[P
     def get(case: str) -> tuple[Path, Path]:
         if case not in done:
             src, dst = shared_data(CASES[case], case), root / case
-            assert main(["-q", "optimize", str(src), "--out", str(dst), "--no-progress"]) == 0
+            allow = ["--allow-unsupported"] if case in UNSUPPORTED else []
+            assert (
+                main(["-q", "optimize", str(src), "--out", str(dst), "--no-progress", *allow]) == 0
+            )
             done[case] = (src, dst)
         return done[case]
 
@@ -120,7 +126,8 @@ def agreement(src: Path, dst: Path) -> dict[str, Any]:
     assert ref_bag is not None
     ref = reference_tag_poses(ref_bag)
     est = read_tags_yaml(dst / "tags.yaml")
-    _, setup_cfg = open_source(src, load_config("default"), SourceOptions())
+    allow = load_config("default", overrides=["input.allow_unsupported=true"])
+    _, setup_cfg = open_source(src, allow, SourceOptions())
     prior = {k.id for k in load_config("default", extra=setup_cfg).tags.known}
     d = {
         t: float(np.linalg.norm(est[t].T_world_tag[:3, 3] - T[:3, 3]))
@@ -170,7 +177,7 @@ def test_rig_without_extrinsic_is_named_and_left_out(results, caplog):
     from tagslam.io.tagslam_setup import read_tagslam_setup
 
     with caplog.at_level(logging.WARNING):
-        setup = read_tagslam_setup(shared_data("tagslam_test", "test_2"))
+        setup = read_tagslam_setup(shared_data("tagslam_test", "test_2"), allow_unsupported=True)
     assert [c.name for c in setup.cameras] == ["cam0"]
     assert any("camera cam1 has no extrinsic" in r.getMessage() for r in caplog.records)
 

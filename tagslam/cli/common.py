@@ -41,6 +41,16 @@ def add_set(p: argparse.ArgumentParser, help: str = OVERRIDE_HELP) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=help)
 
 
+def allow_unsupported_option(p: argparse.ArgumentParser) -> None:
+    """``--allow-unsupported``: sets ``input.allow_unsupported``."""
+    p.add_argument(
+        "--allow-unsupported",
+        action="store_true",
+        help="a TagSLAM setup using settings tagslam does not implement: run without them, after "
+        "one warning naming them (default: stop with an error naming them)",
+    )
+
+
 def input_options(p: argparse.ArgumentParser) -> None:
     """The options of the commands that read a sequence or recording (optimize, localize)."""
     p.add_argument("--config", default="default", help="preset name in configs/ or a YAML file")
@@ -59,6 +69,7 @@ def input_options(p: argparse.ArgumentParser) -> None:
         "sequence, else ~/.cache/tagslam)",
     )
     p.add_argument("--overwrite", action="store_true", help="redo detection even if cached")
+    allow_unsupported_option(p)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument(
         "--no-plots",
@@ -87,6 +98,8 @@ def open_input(args: argparse.Namespace) -> tuple[Sequence, Config]:
         extra["backend"] = {"name": args.backend}
     if getattr(args, "tag_size", None):
         extra["tags"] = {"size": args.tag_size}
+    if getattr(args, "allow_unsupported", False):
+        extra["input"] = {"allow_unsupported": True}
     cfg = load_config(args.config, overrides=args.set, extra=extra or None)
     seq, setup_cfg = open_source(Path(args.sequence), cfg, source_options(args))
     if setup_cfg:

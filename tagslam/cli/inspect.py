@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from tagslam.cli.common import Command, add_set, source_options
+from tagslam.cli.common import Command, add_set, allow_unsupported_option, source_options
 
 
 def add_parser(command: Command) -> None:
@@ -19,11 +19,13 @@ def add_parser(command: Command) -> None:
         "--config", default="default", help="preset or YAML whose input: section chooses topics"
     )
     add_set(i)
+    allow_unsupported_option(i)
     i.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from tagslam.io.sources import inspect_source
 
-    print(inspect_source(Path(args.path), source_options(args), args.config, args.set))
+    overrides = [*args.set, *(["input.allow_unsupported=true"] if args.allow_unsupported else [])]
+    print(inspect_source(Path(args.path), source_options(args), args.config, overrides))
     return 0

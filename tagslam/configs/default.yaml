@@ -54,6 +54,7 @@ input:                      # recordings: bags, TagSLAM setups, image folders, v
   sync_tolerance_s: 0.0     # cameras' messages this close are one frame; 0 = exact stamps
   corner_order: auto        # of recorded detections: auto (by message type) | opencv | apriltag | apriltag3
   frame_rate: null          # Hz, image folders and videos without stamps
+  allow_unsupported: false  # TagSLAM setups: run without the settings tagslam does not implement (false: stop, naming them)
 backend:
   name: isam2               # isam2 | chain | batch | odometry
   robust_kernel: huber      # none | huber | cauchy | tukey | geman_mcclure

@@ -183,7 +183,9 @@ class InputConfig:
     camera extrinsics and odometry are expressed in; ``sync_tolerance_s``: messages of several
     cameras this close in stamp are one frame (0: exact stamps); ``corner_order``: the corner
     order of recorded detections (see ``tagslam.core.corner_orders``); ``frame_rate``: Hz for image
-    folders and videos without stamps.
+    folders and videos without stamps; ``allow_unsupported``: run a TagSLAM setup that uses
+    settings tagslam does not implement without them, after one warning naming them (false:
+    stop with an error naming them; see ``tagslam.io.tagslam_settings``).
     """
 
     tag_topics: list[str] = field(default_factory=list)
@@ -194,6 +196,7 @@ class InputConfig:
     sync_tolerance_s: float = 0.0
     corner_order: str = "auto"
     frame_rate: float | None = None
+    allow_unsupported: bool = False
 
 
 @dataclass

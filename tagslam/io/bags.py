@@ -516,6 +516,16 @@ def read_tag_detections(
     with other than 4 corners is skipped; one warning per topic gives the count and first
     stamp. The stamp is the header's (the record time for a type without header).
     """
+    for stamp, frame_id, found in read_tag_detections_hamming(path, topic):
+        yield stamp, frame_id, [(tag_id, corners) for tag_id, corners, _ in found]
+
+
+def read_tag_detections_hamming(
+    path: Path, topic: str
+) -> Iterator[tuple[float, str, list[tuple[int, np.ndarray, int]]]]:
+    """:func:`read_tag_detections` with each detection's hamming distance (the bits its
+    detector corrected: ``apriltag_msgs`` ``hamming``; 0 for a type without one):
+    ``(stamp s, frame_id, [(tag_id, corners_px 4x2, hamming)])`` per message, lazily."""
     path = Path(path)
     skips = _Skips(path, topic, "detections with other than 4 corners")
     try:
@@ -524,13 +534,13 @@ def read_tag_detections(
             tags = getattr(msg, "apriltags", None)
             if tags is None:
                 tags = msg.detections
-            out: list[tuple[int, np.ndarray]] = []
+            out: list[tuple[int, np.ndarray, int]] = []
             for tag in tags:
                 corners = _corners_px(tag.corners)
                 if corners is None:
                     skips.add(stamp)
                     continue
-                out.append((int(tag.id), corners))
+                out.append((int(tag.id), corners, int(getattr(tag, "hamming", 0) or 0)))
             yield stamp, frame_id, out
     finally:
         skips.report()
@@ -823,5 +833,6 @@ __all__: list[str] = [
     "read_pose_track",
     "read_static_transforms",
     "read_tag_detections",
+    "read_tag_detections_hamming",
     "read_transforms",
 ]

@@ -56,6 +56,7 @@ from tagslam.io.bags import (
     read_pose_track,
     read_static_transforms,
     read_tag_detections,
+    read_tag_detections_hamming,
 )
 from tagslam.io.calibration import (
     camera_from_matrix_txt,
@@ -65,7 +66,13 @@ from tagslam.io.calibration import (
 from tagslam.io.formats import parse_float, read_csv
 from tagslam.io.images import read_gray
 from tagslam.io.sequence import read_sequence
-from tagslam.io.tagslam_setup import is_tagslam_setup, read_tagslam_setup
+from tagslam.io.tagslam_settings import describe, format_findings
+from tagslam.io.tagslam_setup import (
+    TagslamSetup,
+    is_tagslam_setup,
+    read_tagslam_setup,
+    select_detections,
+)
 
 log = logging.getLogger(__name__)
 
@@ -97,7 +104,7 @@ def open_source(
     if path.is_dir() and (path / "sequence.yaml").is_file():
         return read_sequence(path), {}
     if is_tagslam_setup(path):
-        setup = read_tagslam_setup(path)
+        setup = read_tagslam_setup(path, allow_unsupported=cfg.input.allow_unsupported)
         return sequence_from_bag(setup.bag, cfg, options, setup=setup), setup.config
     if is_bag(path):
         return sequence_from_bag(path, cfg, options), {}
@@ -263,8 +270,12 @@ def sequence_from_bag(
     cameras = _cameras_for_topics(bag, tag_topics, info, cfg, options, setup)
     tag_topics = [t for t in tag_topics if t in cameras]
     spec = _tagspec(options)
-    msgs = _detection_messages(bag, info, tag_topics, cfg.input.corner_order)
-    frames, detections = _detection_frames(bag, msgs, cameras, spec, cfg.input.sync_tolerance_s)
+    if setup is not None:
+        msgs = _setup_detection_messages(bag, info, tag_topics, cfg.input.corner_order, setup)
+    else:
+        msgs = _detection_messages(bag, info, tag_topics, cfg.input.corner_order)
+    tolerance = cfg.input.sync_tolerance_s or (setup.sync_tolerance_s if setup else 0.0)
+    frames, detections = _detection_frames(bag, msgs, cameras, spec, tolerance)
     cams = tuple({cameras[t].name: cameras[t] for t in tag_topics}.values())
     return Sequence(
         root=Path(bag),
@@ -337,6 +348,40 @@ def _detection_messages(
     return msgs
 
 
+def _setup_detection_messages(
+    bag: Path, info: Any, tag_topics: list[str], corner_order: str, setup: TagslamSetup
+) -> list[_TagMessage]:
+    """:func:`_detection_messages` of a TagSLAM setup, each message through
+    :func:`~tagslam.io.tagslam_setup.select_detections` at its own stamp (the hamming filter,
+    the id remaps, without a default_body the ids no body lists dropped), counted in one info
+    line."""
+    msgtype = {t.topic: t.msgtype for t in info.topics}
+    camera_of = {t: n for n, t in setup.tag_topics.items()}
+    counts: dict[str, int] = {}
+    msgs: list[_TagMessage] = []
+    for t in tag_topics:
+        order = order_for(corner_order, msgtype[t])
+        for stamp, _, found in read_tag_detections_hamming(bag, t):
+            kept = select_detections(setup, camera_of.get(t, ""), stamp, found, counts)
+            msgs.append((stamp, t, [(i, to_opencv(c, order)) for i, c in kept]))
+    if not msgs:
+        raise SequenceError(
+            f"{bag}: the tag detection topics {', '.join(tag_topics)} have no messages"
+        )
+    if counts:
+        what = {
+            "hamming": f"above max_hamming_distance {setup.max_hamming} dropped",
+            "remapped": "remapped (tag_id_remap)",
+            "unlisted": "of ids no body lists dropped (no default_body)",
+        }
+        log.info(
+            "%s: detections %s",
+            setup.root,
+            ", ".join(f"{what[k]}: {n}" for k, n in sorted(counts.items())),
+        )
+    return msgs
+
+
 def _detection_frames(
     bag: Path,
     msgs: list[_TagMessage],
@@ -400,12 +445,12 @@ def _odometry(bag: Path, info: Any, cfg: Config, setup: Any) -> Odometry | None:
     topic = inp.odometry_topic
     if topic == "":
         return None
+    if topic is None and setup is not None:  # a TagSLAM setup: its rig's odom_topic or none
+        if not setup.odometry_topic:
+            return None
+        topic = setup.odometry_topic
     if topic is None:
-        topic = (
-            setup.odometry_topic
-            if setup is not None and setup.odometry_topic
-            else (topics[0] if len(topics) == 1 else None)
-        )
+        topic = topics[0] if len(topics) == 1 else None
         if topic is None:
             if len(topics) > 1:
                 log.warning(
@@ -651,6 +696,35 @@ def sequence_from_video(video: Path, cfg: Config, options: SourceOptions) -> Seq
 # --- inspect ------------------------------------------------------------------------------------
 
 
+def _setup_lines(setup: TagslamSetup, allow_unsupported: bool) -> list[str]:
+    """``inspect`` of a TagSLAM setup: what tagslam takes, every setting present with its
+    status, and what is not implemented."""
+    known = setup.config["tags"]["known"]
+    cams = ", ".join(
+        f"{c.name} ({c.width}x{c.height}, {c.distortion_model}) <- {setup.tag_topics[c.name]}"
+        for c in setup.cameras
+    )
+    lines = [
+        f"TagSLAM setup {setup.root}: bag {setup.bag.name}",
+        f"  cameras: {cams}",
+        f"  known tags: {', '.join(str(k['id']) for k in known) or 'none'}; default tag size "
+        f"{setup.config['tags'].get('size', '-')} m; "
+        f"odometry: {setup.odometry_topic or 'none'}",
+        "  settings (key = value  [status] what tagslam does with it):",
+        *describe(setup.docs, setup.assessment),
+    ]
+    if setup.findings:
+        found = format_findings(setup.root, list(setup.findings))
+        lines.append(f"  not implemented: {found}")
+        lines.append(
+            "  with --allow-unsupported tagslam runs without them"
+            if allow_unsupported
+            else "  optimize and localize stop here; rerun with --allow-unsupported to run "
+            "without them (what follows is what tagslam would then use)"
+        )
+    return [*lines, ""]
+
+
 def inspect_source(
     path: Path, options: SourceOptions, config: str = "default", overrides: list[str] | None = None
 ) -> str:
@@ -661,21 +735,7 @@ def inspect_source(
     lines: list[str] = []
     if is_tagslam_setup(path):
         setup = read_tagslam_setup(path)
-        known = setup.config["tags"]["known"]
-        cams = ", ".join(
-            f"{c.name} ({c.width}x{c.height}, {c.distortion_model}) <- {setup.tag_topics[c.name]}"
-            for c in setup.cameras
-        )
-        lines += [
-            f"TagSLAM setup {path}: bag {setup.bag.name}",
-            f"  cameras: {cams}",
-            f"  known tags: {', '.join(str(k['id']) for k in known) or 'none'}; default tag size "
-            f"{setup.config['tags'].get('size', '-')} m; "
-            f"odometry: {setup.odometry_topic or 'none'}",
-        ]
-        if setup.unused:
-            lines.append(f"  TagSLAM settings not used: {', '.join(setup.unused)}")
-        lines.append("")
+        lines += _setup_lines(setup, cfg.input.allow_unsupported)
         path_bag = setup.bag
     elif is_bag(path):
         setup, path_bag = None, path

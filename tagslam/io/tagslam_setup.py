@@ -2,38 +2,47 @@
 
 A TagSLAM setup folder (Pfrommer's ROS TagSLAM) holds:
 
-* ``tagslam.yaml``: ``tagslam_parameters`` (``pixel_noise`` is used as
-  ``observation.pixel_sigma``), ``body_defaults`` and ``bodies``. A static body (``is_static:
-  true``) with a ``pose`` prior carries tags; its tags with a ``pose`` are known tags here, at
-  ``T_world_tag = T_world_body T_body_tag`` with sigmas combining both noises (the largest axis
-  of each); tags without a pose only give their ``size``. The one non-static body that the
-  cameras are mounted on (``rig_body``) is the robot; its ``odom_topic`` gives odometry, of the
-  body ``T_body_odom`` away from it (``T_odom_robot = T_odom_child T_body_odom^-1``).
-* ``cameras.yaml``: Kalibr-style cameras with ``tagtopic`` (:mod:`tagslam.io.calibration`).
-* ``camera_poses.yaml``: ``T_rig_cam`` per camera. A camera without one is left out, with a
-  warning naming it (TagSLAM can calibrate it; tagslam does not estimate extrinsics).
-* a bag of detections (``*.bag`` other than ``reference.bag``), read with :mod:`tagslam.io.bags`.
+* ``tagslam.yaml``: ``tagslam_parameters``, ``body_defaults``, ``default_body``, ``bodies`` and
+  the top-level filters and measurements;
+* ``cameras.yaml``: Kalibr-style cameras with ``tagtopic`` and ``rig_body``
+  (:mod:`tagslam.io.calibration`);
+* ``camera_poses.yaml``: ``T_rig_cam`` per camera;
+* a bag of detections (``*.bag`` or ``*.bag.bz2`` other than ``reference.bag``), read with
+  :mod:`tagslam.io.bags`.
 
-TagSLAM writes a pose's ``rotation: {x, y, z}`` as an angle-axis vector (rad). Keys tagslam does
-not use are named in one warning, never dropped silently. :func:`setup_config` is what
-``tagslam convert-config`` writes: the equivalent tagslam configuration to keep.
+What becomes of every key is the table of :mod:`tagslam.io.tagslam_settings`. In short: a static
+body with a ``pose`` (``T_map_body``) carries known tags, ``T_map_tag = T_map_body T_body_tag``
+with isotropic sigmas combining both priors (the largest axis of each): its posed ``tags`` and,
+for a ``board`` or ``staggered_board``, the tags its layout generates (:func:`board_layout`).
+Other tags are estimated, of their listed size or their body's ``default_tag_size``. The one
+moving body the cameras are on (``rig_body``) is the robot; its ``odom_topic`` gives odometry of
+the frame ``T_body_odom`` away from it (``T_odom_robot = T_odom_child T_body_odom^-1``).
+``max_hamming_distance``, ``tag_id_remap`` and, without ``default_body``, the dropping of ids no
+body lists act on the detections as they are read (:func:`select_detections`).
+
+What would change the result and is not implemented stops :func:`read_tagslam_setup` with one
+:class:`~tagslam.core.errors.SequenceError` naming the keys, unless ``allow_unsupported``, which
+runs without them after one warning. TagSLAM writes a pose's ``rotation: {x, y, z}`` as an
+angle-axis vector (rad). :func:`setup_config_yaml` is what ``tagslam convert-config`` writes:
+the equivalent tagslam configuration to keep.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import yaml
 
 from tagslam.core.camera import CameraModel
 from tagslam.core.errors import CalibrationError, SequenceError
-from tagslam.core.geometry import T_to_pos_quat, make_T
+from tagslam.core.geometry import T_to_pos_quat, inv_T, make_T, so3_exp
 from tagslam.io.bags import inspect_bag, read_odometry, read_transforms
 from tagslam.io.calibration import (
     CameraCalibration,
@@ -42,23 +51,41 @@ from tagslam.io.calibration import (
 )
 from tagslam.io.compressed import decompressed
 from tagslam.io.formats import read_yaml
+from tagslam.io.tagslam_settings import (
+    BOARD_TYPES,
+    BODY_TYPES,
+    CAMERA_POSES_YAML,
+    CAMERAS_YAML,
+    NO_EFFECT,
+    TAGSLAM_YAML,
+    UNKNOWN,
+    Assessment,
+    Finding,
+    assess,
+    entries,
+    format_findings,
+    sigmas_of_prior,
+)
 
 log = logging.getLogger(__name__)
 
-SETUP_FILES = ("tagslam.yaml", "cameras.yaml", "camera_poses.yaml")
-# tagslam_parameters keys and what becomes of them
-USED_PARAMETERS = {"pixel_noise", "use_approximate_sync"}
-BODY_KEYS = {
-    "is_static",
-    "type",
-    "default_tag_size",
-    "pose",
-    "tags",
-    "odom_topic",
-    "odom_frame_id",
-    "ignore_tags",
-    "T_body_odom",
-}
+SETUP_FILES = (TAGSLAM_YAML, CAMERAS_YAML, CAMERA_POSES_YAML)
+# TagSLAM's defaults of the parameters tagslam honours (graph_updater.cpp)
+DEFAULT_PIXEL_NOISE = 1.0  # px
+DEFAULT_MINIMUM_VIEWING_ANGLE = 20.0  # deg
+APPROXIMATE_SYNC_TOLERANCE_S = 0.02
+
+
+@dataclass(frozen=True)
+class Remap:
+    """One ``tag_id_remap`` entry: ``id`` -> ``remap_id`` for stamps in ``[start, end]`` (s,
+    inclusive), for one camera's detections or (``camera`` None) every camera's."""
+
+    id: int
+    remap_id: int
+    start: float
+    end: float
+    camera: str | None = None
 
 
 @dataclass(frozen=True)
@@ -69,33 +96,39 @@ class TagslamSetup:
     bag: Path
     cameras: tuple[CameraModel, ...]
     tag_topics: dict[str, str]  # camera name -> detection topic
-    config: dict[str, Any]  # tagslam config (tags.known, tags.size, tags.sizes, observation, ...)
+    config: dict[str, Any]  # tagslam config (tags, observation, odometry)
     odometry_topic: str | None = None
     T_robot_odombody: np.ndarray = field(default_factory=lambda: np.eye(4))  # TagSLAM's T_body_odom
     approximate_sync: bool = False
-    unused: list[str] = field(default_factory=list)
+    sync_tolerance_s: float = 0.0  # s, input.sync_tolerance_s for its cameras
+    max_hamming: int | None = None  # detections with a larger hamming distance are dropped
+    remaps: tuple[Remap, ...] = ()
+    listed_ids: frozenset[int] | None = None  # without a default_body, only these ids are kept
+    findings: tuple[Finding, ...] = ()  # what tagslam does not implement
+    assessment: Assessment = field(default_factory=lambda: Assessment([], {}))
+    docs: dict[str, Any] = field(default_factory=dict)  # the three files' documents, by name
 
 
 def is_tagslam_setup(path: Path) -> bool:
-    return Path(path).is_dir() and (Path(path) / "tagslam.yaml").is_file()
+    return Path(path).is_dir() and (Path(path) / TAGSLAM_YAML).is_file()
+
+
+def _xyz(d: Any, key: str, where: str, path: Path) -> np.ndarray:
+    v = d.get(key) or {}
+    try:
+        return np.array([float(v.get(a, 0.0)) for a in ("x", "y", "z")])
+    except (TypeError, ValueError, AttributeError):
+        raise SequenceError(f"{path}: {where}.{key}: expected numbers x, y, z") from None
 
 
 def _pose(d: Any, where: str, path: Path) -> tuple[np.ndarray, float, float]:
-    """``T`` and the largest position / rotation noise of a TagSLAM pose mapping."""
+    """``T`` and the largest position (m) / rotation (rad) sigma of a TagSLAM pose mapping (0
+    for a pose without a prior)."""
     if not isinstance(d, dict) or "position" not in d or "rotation" not in d:
         raise SequenceError(f"{path}: {where}: a pose needs 'position' and 'rotation' (x, y, z)")
-
-    def xyz(key: str) -> np.ndarray:
-        v = d.get(key) or {}
-        try:
-            return np.array([float(v.get(a, 0.0)) for a in ("x", "y", "z")])
-        except (TypeError, ValueError, AttributeError):
-            raise SequenceError(f"{path}: {where}.{key}: expected numbers x, y, z") from None
-
-    R, _ = cv2.Rodrigues(xyz("rotation"))
-    T = make_T(R, xyz("position"))
-    s_pos = float(xyz("position_noise").max()) if "position_noise" in d else 0.0
-    s_rot = float(xyz("rotation_noise").max()) if "rotation_noise" in d else 0.0
+    T = make_T(so3_exp(_xyz(d, "rotation", where, path)), _xyz(d, "position", where, path))
+    sig = sigmas_of_prior(d)
+    s_rot, s_pos = sig if sig is not None else (0.0, 0.0)
     return T, s_pos, s_rot
 
 
@@ -110,59 +143,229 @@ def _bodies(doc: dict, path: Path) -> dict[str, dict]:
                 f"{path}: each entry of 'bodies' must be one 'name: {{...}}' mapping"
             )
         ((name, body),) = entry.items()
-        out[str(name)] = body or {}
+        body = body or {}
+        kind = body.get("type", "simple")
+        if kind not in BODY_TYPES:
+            raise SequenceError(
+                f"{path}: bodies.{name}.type: '{kind}' is not a TagSLAM body type "
+                f"({', '.join(BODY_TYPES)})"
+            )
+        out[str(name)] = body
+    default = doc.get("default_body")
+    if default and default not in out:
+        raise SequenceError(f"{path}: default_body: no body '{default}' in bodies")
     return out
 
 
-def read_tagslam_setup(root: Path) -> TagslamSetup:
-    """Read a TagSLAM setup folder (see the module docstring); errors name the file."""
+def read_tagslam_setup(root: Path, allow_unsupported: bool | None = None) -> TagslamSetup:
+    """Read a TagSLAM setup folder (see the module docstring); errors name the file.
 
+    ``allow_unsupported``: False stops with one SequenceError naming what the setup uses that
+    tagslam does not implement; True runs without it after one warning; None neither (the
+    setup's ``findings`` say what; ``inspect`` and ``convert-config`` report them).
+    """
     root = Path(root)
     bag = _detection_bag(root)
-    ts_path = root / "tagslam.yaml"
+    ts_path = root / TAGSLAM_YAML
     doc = read_yaml(ts_path)
     if not isinstance(doc, dict):
         raise SequenceError(f"{ts_path}: expected a mapping")
-    unused: list[str] = []
-    params = doc.get("tagslam_parameters") or {}
-    unused += [f"tagslam_parameters.{k}" for k in params if k not in USED_PARAMETERS]
-    unused += [
-        k for k in doc if k not in ("tagslam_parameters", "body_defaults", "default_body", "bodies")
-    ]
-
-    calib = read_calibration_details(root / "cameras.yaml")
-    poses = read_camera_poses(root / "camera_poses.yaml")
+    docs = {
+        TAGSLAM_YAML: doc,
+        CAMERAS_YAML: read_yaml(root / CAMERAS_YAML),
+        CAMERA_POSES_YAML: read_yaml(root / CAMERA_POSES_YAML),
+    }
+    with _calibration_keys_accounted():
+        calib = read_calibration_details(root / CAMERAS_YAML)
+    poses = read_camera_poses(root / CAMERA_POSES_YAML)
     bodies = _bodies(doc, ts_path)
     rig_names = {c.rig_body for c in calib.values() if c.rig_body}
     if len(rig_names) > 1:
         raise SequenceError(
-            f"{root / 'cameras.yaml'}: cameras on several bodies "
+            f"{root / CAMERAS_YAML}: cameras on several bodies "
             f"({', '.join(sorted(rig_names))}); one rig is supported"
         )
-    found = _read_bodies(bodies, doc, ts_path, next(iter(rig_names), None))
-    unused += found.unused
+    rig = next(iter(rig_names), None)
+    assessment = assess(doc, _mapping(docs[CAMERAS_YAML]), _mapping(docs[CAMERA_POSES_YAML]), rig)
+    _log_settings(root, docs, assessment)
+    found = _read_bodies(bodies, doc, ts_path, rig)
     cameras, topics = _setup_cameras(root, calib, poses)
-    if unused:
-        log.warning("%s: TagSLAM settings tagslam does not use: %s", ts_path, ", ".join(unused))
-
-    config: dict[str, Any] = {
-        "tags": {"known": found.known, "sizes": found.sizes, "ignore": sorted(set(found.ignore))}
-    }
-    if found.default_size is not None:
-        config["tags"]["size"] = found.default_size
-    if "pixel_noise" in params:
-        config["observation"] = {"pixel_sigma": float(params["pixel_noise"])}
-    return TagslamSetup(
+    setup = TagslamSetup(
         root=root,
         bag=bag,
         cameras=tuple(cameras),
         tag_topics=topics,
-        config=config,
+        config=_setup_config(doc, found),
         odometry_topic=found.odometry_topic,
         T_robot_odombody=found.T_robot_odombody,
-        approximate_sync=bool(params.get("use_approximate_sync", False)),
-        unused=unused,
+        approximate_sync=bool(_parameters(doc).get("use_approximate_sync", False)),
+        sync_tolerance_s=_sync_tolerance(doc, len(cameras)),
+        max_hamming=_max_hamming(doc, ts_path),
+        remaps=tuple(_remaps(doc, ts_path)),
+        listed_ids=found.listed_ids,
+        findings=tuple(assessment.findings),
+        assessment=assessment,
+        docs=docs,
     )
+    if allow_unsupported is not None:
+        require_supported(setup, allow_unsupported)
+    return setup
+
+
+class _DropUnusedKeys(logging.Filter):
+    """Drops :mod:`tagslam.io.calibration`'s warning of keys it does not use."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "keys tagslam does not use" not in str(record.msg)
+
+
+@contextmanager
+def _calibration_keys_accounted() -> Iterator[None]:
+    """While a setup's cameras.yaml is read: the settings table accounts for every camera key
+    (:func:`_log_settings` names those it does not know), so the calibration reader's own
+    warning of keys it does not use would only repeat it."""
+    logger, drop = logging.getLogger("tagslam.io.calibration"), _DropUnusedKeys()
+    logger.addFilter(drop)
+    try:
+        yield
+    finally:
+        logger.removeFilter(drop)
+
+
+def _mapping(doc: Any) -> dict:
+    return doc if isinstance(doc, dict) else {}
+
+
+def _parameters(doc: dict) -> dict:
+    return _mapping(doc.get("tagslam_parameters"))
+
+
+def require_supported(setup: TagslamSetup, allow_unsupported: bool) -> None:
+    """One SequenceError naming what ``setup`` uses that tagslam does not implement, or with
+    ``allow_unsupported`` one warning naming it (nothing when it uses nothing of the kind)."""
+    if not setup.findings:
+        return
+    text = format_findings(setup.root, list(setup.findings))
+    if not allow_unsupported:
+        verb = "is" if len(setup.findings) == 1 else "are"
+        raise SequenceError(
+            f"{text} {verb} not implemented; rerun with --allow-unsupported to run without them"
+        )
+    log.warning("running without what tagslam does not implement: %s", text)
+
+
+def _log_settings(root: Path, docs: dict[str, Any], assessment: Assessment) -> None:
+    """Keys that are no TagSLAM settings: one warning; keys without effect: one debug line."""
+    unknown, idle = [], []
+    for file, doc in docs.items():
+        for e in entries(file, doc):
+            status = assessment.status(e)[0]
+            if status == UNKNOWN:
+                unknown.append(f"{file}: {e.key}")
+            elif status == NO_EFFECT:
+                idle.append(f"{file}: {e.key}")
+    if unknown:
+        log.warning(
+            "%s: not TagSLAM settings (TagSLAM ignores them, so does tagslam): %s",
+            root,
+            ", ".join(unknown),
+        )
+    if idle:
+        log.debug("%s: TagSLAM settings that cannot change the result: %s", root, ", ".join(idle))
+
+
+def _setup_config(doc: dict, found: _Bodies) -> dict[str, Any]:
+    """The tagslam config the setup amounts to: tags, observation, odometry."""
+    params = _parameters(doc)
+    config: dict[str, Any] = {
+        "tags": {"known": found.known, "sizes": found.sizes, "ignore": sorted(set(found.ignore))},
+        "observation": {
+            "pixel_sigma": float(params.get("pixel_noise", DEFAULT_PIXEL_NOISE)),
+            "min_view_angle_deg": float(
+                params.get("minimum_viewing_angle", DEFAULT_MINIMUM_VIEWING_ANGLE)
+            ),
+        },
+    }
+    if "minimum_tag_area" in params:
+        config["observation"]["min_tag_area_px"] = float(params["minimum_tag_area"])
+    if found.default_size is not None:
+        config["tags"]["size"] = found.default_size
+    if found.odometry_topic:
+        config["odometry"] = found.odometry
+    return config
+
+
+def _sync_tolerance(doc: dict, n_cameras: int) -> float:
+    """``use_approximate_sync`` with several cameras: their messages this close are one frame."""
+    approximate = bool(_parameters(doc).get("use_approximate_sync", False))
+    return APPROXIMATE_SYNC_TOLERANCE_S if approximate and n_cameras > 1 else 0.0
+
+
+def _max_hamming(doc: dict, path: Path) -> int | None:
+    if "max_hamming_distance" not in doc:
+        return None
+    try:
+        return int(doc["max_hamming_distance"])
+    except (TypeError, ValueError):
+        raise SequenceError(f"{path}: max_hamming_distance: expected an integer") from None
+
+
+def _stamp(value: Any, where: str, path: Path) -> float:
+    """A remap time (s): a number, or TagSLAM ROS2's ``"SEC.NSEC"`` string."""
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise SequenceError(f"{path}: {where}: expected a time in s, got {value!r}") from None
+
+
+def _remaps(doc: dict, path: Path) -> Iterable[Remap]:
+    """``tag_id_remap``, in list order (a later match wins)."""
+    for i, entry in enumerate(doc.get("tag_id_remap") or []):
+        where = f"tag_id_remap[{i}]"
+        if not isinstance(entry, dict) or "id" not in entry:
+            raise SequenceError(f"{path}: {where}: expected {{id: N, remaps: [...]}}")
+        for j, r in enumerate(entry.get("remaps") or []):
+            at = f"{where}.remaps[{j}]"
+            missing = [k for k in ("remap_id", "start_time", "end_time") if k not in (r or {})]
+            if missing:
+                raise SequenceError(f"{path}: {at}: needs {', '.join(missing)}")
+            yield Remap(
+                id=int(entry["id"]),
+                remap_id=int(r["remap_id"]),
+                start=_stamp(r["start_time"], f"{at}.start_time", path),
+                end=_stamp(r["end_time"], f"{at}.end_time", path),
+                camera=str(r["camera"]) if r.get("camera") else None,
+            )
+
+
+def select_detections(
+    setup: TagslamSetup,
+    camera: str,
+    stamp: float,
+    found: list[tuple[int, np.ndarray, int]],
+    counts: dict[str, int],
+) -> list[tuple[int, np.ndarray]]:
+    """The detections ``(id, corners, hamming)`` of one message of ``camera`` at ``stamp`` (s)
+    that TagSLAM keeps, in TagSLAM's order: drop those above ``max_hamming_distance``, remap
+    the ids (``tag_id_remap``), then, without a ``default_body``, drop ids no body lists.
+    ``counts`` adds up what was dropped or remapped (``hamming``, ``remapped``, ``unlisted``).
+    """
+    out: list[tuple[int, np.ndarray]] = []
+    for tag_id, corners, hamming in found:
+        if setup.max_hamming is not None and hamming > setup.max_hamming:
+            counts["hamming"] = counts.get("hamming", 0) + 1
+            continue
+        new_id = tag_id
+        for r in setup.remaps:
+            if r.id == tag_id and r.start <= stamp <= r.end and r.camera in (None, camera):
+                new_id = r.remap_id
+        if new_id != tag_id:
+            counts["remapped"] = counts.get("remapped", 0) + 1
+        if setup.listed_ids is not None and new_id not in setup.listed_ids:
+            counts["unlisted"] = counts.get("unlisted", 0) + 1
+            continue
+        out.append((new_id, corners))
+    return out
 
 
 def _detection_bag(root: Path) -> Path:
@@ -194,56 +397,152 @@ class _Bodies:
     default_size: float | None = None  # m
     odometry_topic: str | None = None
     T_robot_odombody: np.ndarray = field(default_factory=lambda: np.eye(4))
-    unused: list[str] = field(default_factory=list)  # keys tagslam does not use
+    odometry: dict[str, Any] = field(default_factory=dict)  # the odometry config section
+    listed: set[int] = field(default_factory=set)  # every id a body lists or generates
+    listed_ids: frozenset[int] | None = None
 
 
 def _read_bodies(bodies: dict[str, dict], doc: dict, ts_path: Path, rig: str | None) -> _Bodies:
-    """Static bodies give tag sizes and known tags; the moving ``rig`` body gives odometry."""
+    """Static bodies give tag sizes and known tags; the moving ``rig`` body gives odometry;
+    the tags of other moving bodies are ignored (tagslam's tags do not move)."""
     out = _Bodies()
-    defaults = doc.get("body_defaults") or {}
+    default = doc.get("default_body") or None
     for bname, body in bodies.items():
-        out.unused += [f"bodies.{bname}.{k}" for k in body if k not in BODY_KEYS]
         out.ignore += [int(t) for t in body.get("ignore_tags") or []]
+        tags = _body_tags(bname, body, ts_path)
+        out.listed |= {tid for tid, _, _ in tags}
         if not body.get("is_static", False):
             if bname == rig:
-                out.odometry_topic = body.get("odom_topic")
-                if "T_body_odom" in body:
-                    out.T_robot_odombody = _pose(
-                        body["T_body_odom"], f"bodies.{bname}.T_body_odom", ts_path
-                    )[0]
-            elif body.get("tags"):
-                out.unused.append(f"bodies.{bname} (a moving body with tags)")
+                _read_odometry(out, bname, body, ts_path)
+            out.ignore += [tid for tid, _, _ in tags]
             continue
-        if "default_tag_size" in body and (
-            out.default_size is None or bname == doc.get("default_body")
-        ):
+        if "default_tag_size" in body and (out.default_size is None or bname == default):
             out.default_size = float(body["default_tag_size"])
-        if "pose" in body:
-            T_world_body, bp, br = _pose(body["pose"], f"bodies.{bname}.pose", ts_path)
-        else:
-            T_world_body, bp, br = (
-                np.eye(4),
-                float(defaults.get("position_noise", 0.05)),
-                float(defaults.get("rotation_noise", 0.01)),
-            )
-        for tag in body.get("tags") or []:
-            tid = int(tag["id"])
-            if "size" in tag:
-                out.sizes[tid] = float(tag["size"])
-            if "pose" not in tag:
-                continue
-            T_body_tag, tp, tr = _pose(tag["pose"], f"bodies.{bname}.tags[id {tid}].pose", ts_path)
-            p, q = T_to_pos_quat(T_world_body @ T_body_tag)
-            out.known.append(
-                {
-                    "id": tid,
-                    "position": [float(x) for x in p],
-                    "orientation": [float(x) for x in q],
-                    "sigma_rot": float(max(np.hypot(br, tr), 1e-6)),
-                    "sigma_trans": float(max(np.hypot(bp, tp), 1e-6)),
-                }
-            )
+        _static_tags(out, bname, body, tags, ts_path)
+    moving_default = default is not None and not bodies[default].get("is_static", False)
+    out.listed_ids = frozenset(out.listed) if default is None or moving_default else None
     return out
+
+
+def _body_tags(
+    bname: str, body: dict, path: Path
+) -> list[tuple[int, float | None, tuple[np.ndarray, float, float] | None]]:
+    """``(id, size m or None, (T_body_tag, sigma_pos, sigma_rot) or None)`` of every tag a body
+    lists (``tags``) or generates (a board's layout, with the board's tag noises)."""
+    kind = body.get("type", "simple")
+    if kind in BOARD_TYPES:
+        spec = body.get(kind)
+        if not isinstance(spec, dict):
+            raise SequenceError(f"{path}: bodies.{bname}: type {kind} needs a '{kind}:' mapping")
+        where = f"bodies.{bname}.{kind}"
+        T_board_body = _pose(spec["pose"], f"{where}.pose", path)[0] if "pose" in spec else None
+        T_body_board = np.eye(4) if T_board_body is None else inv_T(T_board_body)
+        s_pos = float(spec.get("tag_position_noise", 0.0))
+        s_rot = float(spec.get("tag_rotation_noise", 0.0))
+        size = float(_required(spec, "tag_size", where, path))
+        return [
+            (tid, size, (T_body_board @ T_board_tag, s_pos, s_rot))
+            for tid, T_board_tag in board_layout(kind, spec, where, path)
+        ]
+    default_size = body.get("default_tag_size")
+    out: list[tuple[int, float | None, tuple[np.ndarray, float, float] | None]] = []
+    for tag in body.get("tags") or []:
+        if not isinstance(tag, dict) or "id" not in tag:
+            raise SequenceError(f"{path}: bodies.{bname}.tags: every tag needs an 'id'")
+        tid = int(tag["id"])
+        tag_size = tag.get("size", default_size)
+        where = f"bodies.{bname}.tags[id {tid}].pose"
+        pose = _pose(tag["pose"], where, path) if "pose" in tag else None
+        out.append((tid, None if tag_size is None else float(tag_size), pose))
+    return out
+
+
+def _required(spec: dict, key: str, where: str, path: Path) -> Any:
+    if key not in spec:
+        raise SequenceError(f"{path}: {where}: needs {key}")
+    return spec[key]
+
+
+def board_layout(kind: str, spec: dict, where: str, path: Path) -> list[tuple[int, np.ndarray]]:
+    """``(id, T_board_tag)`` of the tags a ``board`` or ``staggered_board`` generates, in id
+    order (TagSLAM's board.cpp, staggered_board.cpp).
+
+    Every tag has the board frame's orientation; the board origin is the centre of tag
+    ``tag_start_id``; the pitch is ``tag_size (1 + tag_spacing)``. ``board``: row r, column c
+    at ``(c p, r p, 0)``, ids row by row (a Kalibr AprilGrid: columns along +x, rows along +y).
+    ``staggered_board``: row r holds the columns ``r mod 2, r mod 2 + 2, ...`` at
+    ``(c p, -r p, 0)`` (rows along -y), ids in that order.
+    """
+    try:
+        start = int(_required(spec, "tag_start_id", where, path))
+        size = float(_required(spec, "tag_size", where, path))
+        pitch = size * (1.0 + float(_required(spec, "tag_spacing", where, path)))
+        rows = int(_required(spec, "tag_rows", where, path))
+        cols = int(_required(spec, "tag_columns", where, path))
+    except (TypeError, ValueError):
+        raise SequenceError(f"{path}: {where}: expected numbers in the layout") from None
+    out: list[tuple[int, np.ndarray]] = []
+    for r in range(rows):
+        if kind == "board":
+            cells = [(c, r * pitch) for c in range(cols)]
+        else:
+            cells = [(c, -r * pitch) for c in range(r % 2, cols, 2)]
+        for c, y in cells:
+            out.append((start + len(out), make_T(np.eye(3), [c * pitch, y, 0.0])))
+    return out
+
+
+def _static_tags(
+    out: _Bodies,
+    bname: str,
+    body: dict,
+    tags: list[tuple[int, float | None, tuple[np.ndarray, float, float] | None]],
+    ts_path: Path,
+) -> None:
+    """A static body's tags: sizes, and known tags when the body has a pose (TagSLAM's
+    ``override_tag_*`` noises, both > 0, replace the tags' own)."""
+    pose = _pose(body["pose"], f"bodies.{bname}.pose", ts_path) if "pose" in body else None
+    o_pos = float(body.get("override_tag_position_noise", -1.0))
+    o_rot = float(body.get("override_tag_rotation_noise", -1.0))
+    for tid, size, tag_pose in tags:
+        if size is not None:
+            out.sizes[tid] = size
+        if tag_pose is None or pose is None:
+            continue
+        T_world_body, bp, br = pose
+        T_body_tag, tp, tr = tag_pose
+        if o_pos > 0 and o_rot > 0:
+            tp, tr = o_pos, o_rot
+        p, q = T_to_pos_quat(T_world_body @ T_body_tag)
+        out.known.append(
+            {
+                "id": tid,
+                "position": [float(x) for x in p],
+                "orientation": [float(x) for x in q],
+                "sigma_rot": float(max(np.hypot(br, tr), 1e-6)),
+                "sigma_trans": float(max(np.hypot(bp, tp), 1e-6)),
+            }
+        )
+
+
+def _read_odometry(out: _Bodies, bname: str, body: dict, ts_path: Path) -> None:
+    """The rig's odometry: topic, ``T_body_odom``, and its noise as tagslam's odometry config
+    (6-DoF; TagSLAM's fixed per-step sigmas when both are > 0, else tagslam's own model)."""
+    out.odometry_topic = body.get("odom_topic") or None
+    if "T_body_odom" in body:
+        out.T_robot_odombody = _pose(body["T_body_odom"], f"bodies.{bname}.T_body_odom", ts_path)[0]
+    out.odometry = {"planar": False}
+    s_trans = float(body.get("odom_translation_noise", -1.0))
+    s_rot = float(body.get("odom_rotation_noise", -1.0))
+    if s_trans > 0 and s_rot > 0:
+        out.odometry.update(
+            alpha1=0.0,
+            alpha2=0.0,
+            alpha3=0.0,
+            alpha4=0.0,
+            min_sigma_rot=s_rot,
+            min_sigma_trans=s_trans,
+        )
 
 
 def _setup_cameras(
@@ -252,12 +551,12 @@ def _setup_cameras(
     poses: dict[str, tuple[np.ndarray, np.ndarray | None]],
 ) -> tuple[list[CameraModel], dict[str, str]]:
     """The cameras with both an extrinsic and a tag topic (``T_robot_cam = T_rig_cam``), and
-    their tag topics by camera name; the others are left out with a warning."""
+    their tag topics by camera name; one without an extrinsic is left out (a finding), one
+    without a tag topic with a warning."""
     cameras: list[CameraModel] = []
     topics: dict[str, str] = {}
     for name, c in calib.items():
         if name not in poses:
-            log.warning("%s: camera %s has no extrinsic in camera_poses.yaml: left out", root, name)
             continue
         if not c.tag_topic:
             log.warning("%s: camera %s has no 'tagtopic' in cameras.yaml: left out", root, name)
@@ -266,7 +565,7 @@ def _setup_cameras(
         try:
             cameras.append(dataclasses.replace(c.camera, T_robot_cam=T_rig_cam))
         except CalibrationError as exc:
-            raise SequenceError(f"{root / 'camera_poses.yaml'}: {exc}") from None
+            raise SequenceError(f"{root / CAMERA_POSES_YAML}: {exc}") from None
         topics[name] = c.tag_topic
     if not cameras:
         raise SequenceError(
@@ -280,20 +579,32 @@ def setup_config_yaml(setup: TagslamSetup) -> str:
     """``tagslam convert-config``: the tagslam config a setup amounts to, as commented YAML."""
 
     cfg = dict(setup.config)
-    cfg["input"] = {"tag_topics": [setup.tag_topics[c.name] for c in setup.cameras]}
-    if setup.odometry_topic:
-        cfg["input"]["odometry_topic"] = setup.odometry_topic
-    if setup.approximate_sync:
-        cfg["input"]["sync_tolerance_s"] = 0.02
+    cfg["input"] = {
+        "tag_topics": [setup.tag_topics[c.name] for c in setup.cameras],
+        "odometry_topic": setup.odometry_topic or "",
+    }
+    if setup.sync_tolerance_s:
+        cfg["input"]["sync_tolerance_s"] = setup.sync_tolerance_s
     head = [
         f"# tagslam config converted from the TagSLAM setup {setup.root}",
         "# Use it with: tagslam optimize <bag> --config this.yaml --camera cameras.yaml",
     ]
-    if setup.unused:
+    if setup.findings:
         head.append(
-            "# TagSLAM settings with no tagslam equivalent (not converted): "
-            + ", ".join(setup.unused)
+            "# not implemented by tagslam (not converted): "
+            + format_findings(setup.root, list(setup.findings))
         )
+    filters = [
+        name
+        for name, used in (
+            ("max_hamming_distance", setup.max_hamming is not None),
+            ("tag_id_remap", bool(setup.remaps)),
+            ("no default_body (ids no body lists are dropped)", setup.listed_ids is not None),
+        )
+        if used
+    ]
+    if filters:
+        head.append("# applied only when the setup itself is read: " + ", ".join(filters))
     if any(not np.allclose(c.T_robot_cam, np.eye(4)) for c in setup.cameras):
         head.append(
             "# camera extrinsics (camera_poses.yaml) stay in the calibration: give it with --camera"

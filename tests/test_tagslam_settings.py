@@ -1,0 +1,345 @@
+"""The TagSLAM settings table (tagslam/io/tagslam_settings.py) and what tagslam does with each
+setting: every key of every shared setup is in the table; what is not implemented stops the run
+with one line naming it (--allow-unsupported runs without it); what is honoured changes the
+sequence or the config as TagSLAM would (hamming filter, id remaps, boards, noise overrides,
+odometry noise); inspect lists every setting with its status."""
+
+from __future__ import annotations
+
+import logging
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+
+from conftest import SHARED_DATA, one_line_error, shared_data
+from tagslam.cli.main import main
+from tagslam.core.config import load_config
+from tagslam.core.errors import SequenceError
+from tagslam.io.bags import read_transforms
+from tagslam.io.compressed import decompressed
+from tagslam.io.sources import SourceOptions, open_source
+from tagslam.io.tagslam_settings import (
+    CAMERA_POSES_YAML,
+    CAMERAS_YAML,
+    HONOURED,
+    MEASUREMENTS,
+    NO_EFFECT,
+    NOT_IMPLEMENTED,
+    SETTINGS,
+    TAGSLAM_YAML,
+    find_setting,
+    status_counts,
+)
+from tagslam.io.tagslam_setup import (
+    Remap,
+    TagslamSetup,
+    board_layout,
+    read_tagslam_setup,
+    select_detections,
+)
+
+SHARED_SETUPS = sorted(
+    p for s in ("tagslam_test", "tagslam_more") for p in (SHARED_DATA / s).glob("test_*")
+)
+
+
+def _leaf_keys(file: str, doc: Any) -> set[str]:
+    """Every leaf key of a setup file, generic: body, camera and measurement names replaced by
+    <b>, <cam>, <m>, items of lists of mappings by []."""
+    out: set[str] = set()
+
+    def walk(x: Any, key: str) -> None:
+        if isinstance(x, dict):
+            for k, v in x.items():
+                walk(v, f"{key}.{k}" if key else str(k))
+        elif isinstance(x, list) and x and all(isinstance(i, dict) for i in x):
+            for item in x:
+                if key == "bodies" or key in MEASUREMENTS:
+                    ((_, v),) = item.items()
+                    walk(v, f"{key}.<b>" if key == "bodies" else f"{key}[].<m>")
+                else:
+                    walk(item, f"{key}[]")
+        elif x is not None:
+            out.add(key)
+
+    if file == TAGSLAM_YAML:
+        walk(doc, "")
+    else:
+        for v in (doc or {}).values():
+            walk(v, "<cam>")
+    return out
+
+
+def test_every_key_of_every_shared_setup_is_in_the_table():
+    if not SHARED_SETUPS:
+        pytest.skip(f"real data not available: no TagSLAM setups under {SHARED_DATA}")
+    missing = []
+    for root in SHARED_SETUPS:
+        for file in (TAGSLAM_YAML, CAMERAS_YAML, CAMERA_POSES_YAML):
+            doc = yaml.safe_load((root / file).read_text())
+            missing += [
+                f"{root.name}/{file}: {k}"
+                for k in sorted(_leaf_keys(file, doc))
+                if find_setting(file, k) is None
+            ]
+    assert not missing, missing
+
+
+def test_the_table_has_one_status_and_one_line_per_key():
+    keys = [(s.file, s.key) for s in SETTINGS]
+    assert len(keys) == len(set(keys))
+    for s in SETTINGS:
+        assert s.status in (HONOURED, NO_EFFECT, NOT_IMPLEMENTED), s
+        assert s.what and "\n" not in s.what, s
+    counts = status_counts()
+    assert sum(counts.values()) == len(SETTINGS) and min(counts.values()) > 0
+    # generic names are recognised: list items, bodies, cameras, the x/y/z of a pose
+    assert find_setting(TAGSLAM_YAML, "bodies.<b>.tags[].pose.position.x") is not None
+    assert find_setting(TAGSLAM_YAML, "bodies.<b>.tags[].pose.positon.x") is None
+    assert find_setting(CAMERA_POSES_YAML, "<cam>.pose.R") is not None
+
+
+@pytest.mark.parametrize(
+    "case, named",
+    [
+        ("tagslam_test/test_2", ["camera cam1 has no extrinsic", "cam0, cam1 (wiggle above"]),
+        ("tagslam_test/test_7", ["camera cam3 has no extrinsic", "wiggle above 1e-05"]),
+        ("tagslam_more/test_21", ["bodies.rig (adaptive odometry noise: odom_acceleration"]),
+    ],
+)
+def test_unsupported_settings_stop_with_one_line_naming_them(case, named, capsys, tmp_path):
+    src = shared_data(*case.split("/"))
+    assert main(["optimize", str(src), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
+    line = one_line_error(capsys)
+    for text in named:
+        assert text in line, line
+    assert f"{src}/cameras.yaml:" in line
+    assert line.endswith("not implemented; rerun with --allow-unsupported to run without them")
+    assert not (tmp_path / "out").exists()
+
+
+def test_allow_unsupported_runs_without_them_after_one_warning(caplog):
+    src = shared_data("tagslam_test", "test_2")
+    cfg = load_config("default", overrides=["input.allow_unsupported=true"])
+    with caplog.at_level(logging.WARNING):
+        seq, setup_cfg = open_source(src, cfg, SourceOptions())
+    warnings = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+    assert len(warnings) == 1 and "camera cam1 has no extrinsic" in warnings[0], warnings
+    assert "TagSLAM settings tagslam does not use" not in warnings[0]
+    assert [c.name for c in seq.cameras] == ["cam0"]
+    assert setup_cfg["observation"] == {"pixel_sigma": 1.0, "min_view_angle_deg": 12.0}
+
+
+def test_supported_setups_read_without_a_warning(caplog):
+    for case in ("test_1", "test_16", "test_22"):
+        with caplog.at_level(logging.WARNING):
+            setup = read_tagslam_setup(shared_data("tagslam_test", case), allow_unsupported=False)
+        assert setup.findings == ()
+    assert [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING] == []
+
+
+def test_fixed_odometry_noise_is_the_step_sigma():
+    # test_22: odom_translation_noise 0.02 m and odom_rotation_noise 0.02 rad per step
+    setup = read_tagslam_setup(shared_data("tagslam_test", "test_22"), allow_unsupported=False)
+    odo = setup.config["odometry"]
+    assert odo["min_sigma_trans"] == 0.02 and odo["min_sigma_rot"] == 0.02
+    assert [odo[f"alpha{i}"] for i in range(1, 5)] == [0.0] * 4 and odo["planar"] is False
+    cfg = load_config("default", extra=setup.config)
+    assert cfg.odometry.min_sigma_trans == 0.02 and not cfg.odometry.planar
+    # a setup without odom_topic uses no odometry, whatever its bag holds
+    assert "odometry" not in read_tagslam_setup(shared_data("tagslam_test", "test_1")).config
+
+
+# --- synthetic setups: test_1 with other settings ------------------------------------------------
+
+
+def _setup_like_test_1(tmp_path: Path, edit: Any) -> Path:
+    """test_1's setup in ``tmp_path`` (its bag linked), ``edit(tagslam.yaml doc)`` applied."""
+    src = shared_data("tagslam_test", "test_1")
+    dst = tmp_path / "setup"
+    dst.mkdir(parents=True)
+    for f in (CAMERAS_YAML, CAMERA_POSES_YAML):
+        shutil.copy(src / f, dst / f)
+    (dst / "tag_detections.bag").symlink_to(src / "tag_detections.bag")
+    doc = yaml.safe_load((src / TAGSLAM_YAML).read_text())
+    edit(doc)
+    (dst / TAGSLAM_YAML).write_text(yaml.safe_dump(doc, sort_keys=False))
+    return dst
+
+
+def _ids(path: Path, allow: bool = False) -> list[int]:
+    cfg = load_config("default", overrides=[f"input.allow_unsupported={str(allow).lower()}"])
+    seq, _ = open_source(path, cfg, SourceOptions())
+    return [d.tag_id for dets in (seq.detections or {}).values() for d in dets]
+
+
+def _body(doc: dict, name: str) -> dict:
+    return next(e[name] for e in doc["bodies"] if name in e)
+
+
+def test_max_hamming_distance_drops_detections_as_read(tmp_path):
+    base = _ids(_setup_like_test_1(tmp_path / "a", lambda d: None))
+    strict = _ids(_setup_like_test_1(tmp_path / "b", lambda d: d.update(max_hamming_distance=0)))
+    assert len(base) == 772 and len(strict) == 662  # test_1: 52 with hamming 2, 58 with 1
+
+
+def test_tag_id_remap_and_no_default_body(tmp_path):
+    def edit(doc: dict) -> None:
+        doc["tag_id_remap"] = [
+            {
+                "id": 1,
+                "remaps": [
+                    {"remap_id": 501, "start_time": 0.0, "end_time": 2e9},
+                    {"remap_id": 502, "camera": "cam0", "start_time": 0.0, "end_time": 2e9},
+                    {"remap_id": 503, "camera": "cam9", "start_time": 0.0, "end_time": 2e9},
+                ],
+            },
+            {"id": 2, "remaps": [{"remap_id": 7, "start_time": 0.0, "end_time": 1.0}]},
+        ]
+
+    base = _ids(_setup_like_test_1(tmp_path / "a", lambda d: None))
+    ids = _ids(_setup_like_test_1(tmp_path / "b", edit))
+    # later entries win; another camera's entry does not apply; a window that misses keeps the id
+    assert 1 not in ids and ids.count(502) == base.count(1) and 501 not in ids and 503 not in ids
+    assert ids.count(2) == base.count(2) and 7 not in ids
+
+    def no_default(doc: dict) -> None:
+        del doc["default_body"]
+
+    assert set(_ids(_setup_like_test_1(tmp_path / "c", no_default))) == {0}  # the one listed tag
+
+
+def test_select_detections_in_tagslams_order():
+    setup = TagslamSetup(
+        root=Path("x"),
+        bag=Path("x.bag"),
+        cameras=(),
+        tag_topics={},
+        config={},
+        max_hamming=1,
+        remaps=(Remap(5, 6, 10.0, 20.0), Remap(6, 8, 0.0, 100.0), Remap(5, 9, 20.0, 30.0, "cam1")),
+        listed_ids=frozenset({6, 8, 9}),
+    )
+    c = np.zeros((4, 2))
+    found = [(5, c, 0), (5, c, 2), (6, c, 1), (7, c, 0)]
+    counts: dict[str, int] = {}
+
+    def ids(camera: str, stamp: float) -> list[int]:
+        return [i for i, _ in select_detections(setup, camera, stamp, found, counts)]
+
+    # no chaining (5 -> 6 is not then 6 -> 8); inclusive windows; a later match wins
+    assert ids("cam0", 10.0) == [6, 8]
+    assert ids("cam1", 20.0) == [9, 8]
+    assert ids("cam0", 25.0) == [8]  # 5 is not listed: dropped
+    assert counts["hamming"] == 3 and counts["unlisted"] == 4
+
+
+def test_override_noise_and_known_board(tmp_path):
+    def edit(doc: dict) -> None:
+        perch = _body(doc, "perch")
+        perch["override_tag_position_noise"] = 0.003
+        perch["override_tag_rotation_noise"] = 0.004
+        doc["bodies"].append(
+            {
+                "wall": {
+                    "type": "board",
+                    "is_static": True,
+                    "pose": {
+                        "position": {"x": 1.0, "y": 0.0, "z": 0.0},
+                        "rotation": {"x": 0.0, "y": 0.0, "z": 0.0},
+                        "position_noise": {"x": 0.002, "y": 0.002, "z": 0.002},
+                        "rotation_noise": {"x": 0.001, "y": 0.001, "z": 0.001},
+                    },
+                    "board": {
+                        "tag_start_id": 100,
+                        "tag_size": 0.1,
+                        "tag_spacing": 0.5,
+                        "tag_rows": 2,
+                        "tag_columns": 3,
+                        "tag_rotation_noise": 0.01,
+                        "tag_position_noise": 0.02,
+                        "pose": {
+                            "position": {"x": 0.15, "y": 0.0, "z": 0.0},
+                            "rotation": {"x": 0.0, "y": 0.0, "z": 0.0},
+                        },
+                    },
+                }
+            }
+        )
+
+    setup = read_tagslam_setup(_setup_like_test_1(tmp_path, edit), allow_unsupported=False)
+    known = {k["id"]: k for k in setup.config["tags"]["known"]}
+    assert known[0]["sigma_trans"] == pytest.approx(np.hypot(1e-4, 0.003))
+    assert known[0]["sigma_rot"] == pytest.approx(np.hypot(1e-5, 0.004))
+    assert sorted(known) == [0, 100, 101, 102, 103, 104, 105]
+    # pitch 0.15; the body origin is at board (0.15, 0): tag 100 at body x -0.15, world 0.85
+    assert known[100]["position"] == pytest.approx([0.85, 0.0, 0.0])
+    assert known[105]["position"] == pytest.approx([1.15, 0.15, 0.0])
+    assert known[104]["sigma_trans"] == pytest.approx(np.hypot(0.002, 0.02))
+    assert setup.config["tags"]["sizes"][103] == 0.1
+
+
+def test_board_layouts_are_tagslams():
+    spec = {"tag_start_id": 0, "tag_size": 0.05, "tag_spacing": 1.0, "tag_rows": 7}
+    stag = board_layout("staggered_board", {**spec, "tag_columns": 5}, "b", Path("x"))
+    assert len(stag) == 18 and [i for i, _ in stag] == list(range(18))
+    centres = {i: T[:3, 3] for i, T in stag}
+    assert centres[3] == pytest.approx([0.1, -0.1, 0.0]) and centres[4][0] == pytest.approx(0.3)
+    # TagSLAM's test_24 distance measurement: tag 0 corner 0 to tag 17 corner 0 is 0.72111 m
+    assert np.linalg.norm(centres[17] - centres[0]) == pytest.approx(0.72111, abs=1e-5)
+    grid = board_layout("board", {**spec, "tag_rows": 2, "tag_columns": 3}, "b", Path("x"))
+    assert [tuple(T[:2, 3].round(3)) for _, T in grid] == [
+        (0.0, 0.0),
+        (0.1, 0.0),
+        (0.2, 0.0),
+        (0.0, 0.1),
+        (0.1, 0.1),
+        (0.2, 0.1),
+    ]
+
+
+def test_board_pose_direction_matches_tagslams_result():
+    # test_23: board.pose (0.0735, 0.0735, 0) is T_board_body, so tag 0 is at body (-p, -p)
+    src = shared_data("tagslam_more", "test_23")
+    doc = yaml.safe_load((src / TAGSLAM_YAML).read_text())
+    spec = _body(doc, "tag_board")["board"]
+    layout = dict(board_layout("board", spec, "b", Path("x")))
+    last = {}
+    for _, parent, child, T in read_transforms(decompressed(src / "reference.bag.bz2")):
+        if parent == "tag_board":
+            last[int(child[4:])] = T
+    T_board_body = np.eye(4)
+    T_board_body[:3, 3] = [spec["pose"]["position"][a] for a in "xyz"]
+    for tid, T_board_tag in layout.items():
+        expected = np.linalg.inv(T_board_body) @ T_board_tag
+        assert np.linalg.norm(last[tid][:3, 3] - expected[:3, 3]) < 2e-3, tid
+
+
+def test_moving_body_with_tags_stops_and_is_ignored_when_allowed(tmp_path):
+    def edit(doc: dict) -> None:
+        _body(doc, "rig")["tags"] = [{"id": 3, "size": 0.1}]
+
+    path = _setup_like_test_1(tmp_path, edit)
+    with pytest.raises(SequenceError, match=r"bodies\.rig \(a moving body with tags\)") as e:
+        read_tagslam_setup(path, allow_unsupported=False)
+    assert "\n" not in str(e.value) and str(e.value).startswith(f"{path}/tagslam.yaml: ")
+    setup = read_tagslam_setup(path, allow_unsupported=True)
+    assert 3 in setup.config["tags"]["ignore"]
+
+
+def test_inspect_lists_every_setting_with_its_status(capsys):
+    src = shared_data("tagslam_test", "test_2")
+    assert main(["inspect", str(src)]) == 0
+    out = capsys.readouterr().out
+    assert "  tagslam.yaml:" in out and "  cameras.yaml:" in out and "  camera_poses.yaml:" in out
+    assert "tagslam_parameters.pixel_noise = 1.0  [honoured] observation.pixel_sigma" in out
+    assert "tagslam_parameters.optimizer_mode = fast  [no_effect]" in out
+    assert "cam1.wiggle_rotation = 0.01  [not_implemented]" in out
+    assert "cam1.intrinsics = " in out and "bodies.perch.tags[0].pose.position = {x: 0" in out
+    assert "rerun with --allow-unsupported" in out and "tagslam would use" in out
+    assert main(["inspect", str(src), "--allow-unsupported"]) == 0
+    assert "with --allow-unsupported tagslam runs without them" in capsys.readouterr().out

@@ -102,15 +102,15 @@ AGREEMENT: dict[str, dict[str, float]] = {
         "trajectory": 0.005,
         "coverage": 0.95,
     },
-    # measured: 0.21 / 2.10 cm, 0.68 deg; trajectory 0.94 cm
+    # measured: 0.19 / 2.04 cm, 0.71 deg; trajectory 0.90 cm
     "test_21": {"median": 0.005, "max": 0.05, "rot_deg": 1.5, "trajectory": 0.025, "coverage": 0.5},
-    # measured: 0.29 cm (one free tag), 0.08 deg; trajectory 22.8 cm: far from the tags tagslam's
-    # rig climbs 30 cm where TagSLAM's stays level (odometry weighting, not yet TagSLAM's)
+    # measured: 0.06 cm (one free tag), 0.07 deg; trajectory 7.4 cm, with the setup's odometry
+    # noise (0.02 m / 0.02 rad per step, 6-DoF) where tagslam's planar model gave 22.8 cm
     "test_22": {
-        "median": 0.0075,
-        "max": 0.0075,
-        "rot_deg": 0.5,
-        "trajectory": 0.30,
+        "median": 0.002,
+        "max": 0.002,
+        "rot_deg": 0.2,
+        "trajectory": 0.15,
         "coverage": 0.9,
     },
 }

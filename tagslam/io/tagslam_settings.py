@@ -376,22 +376,25 @@ def _body_rows() -> list[Setting]:
 
 def _odometry_rows() -> list[Setting]:
     t, b = TAGSLAM_YAML, "bodies.<b>"
-    fake = "TagSLAM's zero-motion factor between a moving body's consecutive poses"
+    fake = (
+        "with the other > 0 too, TagSLAM's zero-motion factor between the rig's consecutive "
+        "poses, of this sigma"
+    )
     adaptive = (
         "TagSLAM's adaptive odometry noise (deviation from constant velocity, clamped); unused "
         "when odom_translation_noise and odom_rotation_noise are both > 0"
     )
     used = "used (odom_topic without both fixed noises)"
     return [
-        Setting(t, f"{b}.fake_odom_translation_noise", NOT_IMPLEMENTED, f"m: {fake}; static: none"),
-        Setting(t, f"{b}.fake_odom_rotation_noise", NOT_IMPLEMENTED, f"rad: {fake}; static: none"),
+        Setting(t, f"{b}.fake_odom_translation_noise", NOT_IMPLEMENTED, f"m: {fake}"),
+        Setting(t, f"{b}.fake_odom_rotation_noise", NOT_IMPLEMENTED, f"rad: {fake}"),
         Setting(
             t,
             f"{b}.odom_topic",
             HONOURED,
             "the rig's odometry (nav_msgs/Odometry): a 6-DoF step between consecutive frames "
             "(odometry.planar false); a setup without it uses no odometry",
-            unless="on a moving body that is not the rig",
+            unless="without both fixed odom noises (TagSLAM's adaptive noise at its defaults)",
         ),
         Setting(
             t,
@@ -703,10 +706,12 @@ def _assess_body(a: Assessment, name: str, body: dict, is_rig: bool) -> None:
         a.add(t, f"{b}.{'tags' if kind == 'simple' else kind}", "a moving body with tags", b)
     if "pose" in body:
         a.add(t, f"{b}.pose", "a pose on a moving body, which TagSLAM refuses", b)
-    fake = [k for k in FAKE_ODOMETRY_KEYS if _as_float(body.get(k)) > 0]
-    if fake:
-        a.add(t, [f"{b}.{k}" for k in fake], "TagSLAM's fake odometry", b)
     if is_rig:
+        if all(_as_float(body.get(k)) > 0 for k in FAKE_ODOMETRY_KEYS):
+            a.add(t, [f"{b}.{k}" for k in FAKE_ODOMETRY_KEYS], "TagSLAM's fake odometry", b)
+        for k in FAKE_ODOMETRY_KEYS:
+            if k in body and (t, f"{b}.{k}") not in a.overrides:
+                a.no_effect(t, f"{b}.{k}", "both must be > 0: TagSLAM's fake odometry is off")
         _assess_odometry(a, b, body)
     elif not body.get("tags") and kind == "simple":
         a.no_effect(t, b, "a moving body without tags or cameras")

@@ -703,7 +703,8 @@ def _assess_body(a: Assessment, name: str, body: dict, is_rig: bool) -> None:
         _assess_static_body(a, name, body)
         return
     if body.get("tags") or kind in BOARD_TYPES:
-        a.add(t, f"{b}.{'tags' if kind == 'simple' else kind}", "a moving body with tags", b)
+        keys = [f"{b}.{'tags' if kind == 'simple' else kind}", f"{b}.is_static"]
+        a.add(t, keys, "a moving body with tags", b)
     if "pose" in body:
         a.add(t, f"{b}.pose", "a pose on a moving body, which TagSLAM refuses", b)
     if is_rig:
@@ -721,7 +722,8 @@ def _assess_static_body(a: Assessment, name: str, body: dict) -> None:
     t, b = TAGSLAM_YAML, f"bodies.{name}"
     kind = body.get("type", "simple")
     if kind in BOARD_TYPES and "pose" not in body:
-        a.add(t, f"{b}.{kind}", "a board without a known pose: TagSLAM estimates it", b)
+        why = "a board without a known pose: TagSLAM estimates it"
+        a.add(t, [f"{b}.{kind}", f"{b}.type"], why, b)
     posed = any("pose" in tag for tag in body.get("tags") or [] if isinstance(tag, dict))
     if posed and "pose" not in body:
         a.add(t, f"{b}.tags", "posed tags on a static body without a pose: TagSLAM estimates it", b)

@@ -62,7 +62,18 @@ def tagslam_case(case: Path, out: Path) -> dict:
         n += sum(1 for _ in read_tag_detections(bag, t.topic))
     decode_s = time.perf_counter() - t0
     wall, rc, err = run(
-        ["optimize", str(case), "--out", str(out), "--no-progress", "--no-plots", *SETS]
+        # --allow-unsupported: cameras without an extrinsic (test_2, test_7) are left out, as
+        # before tagslam named them; benchmarks/tagslam_suite.py records what each setup needs
+        [
+            "optimize",
+            str(case),
+            "--out",
+            str(out),
+            "--no-progress",
+            "--no-plots",
+            "--allow-unsupported",
+            *SETS,
+        ]
     )
     row = {
         "case": case.name,

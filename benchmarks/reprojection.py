@@ -204,7 +204,9 @@ def real_block(methods: list[str]) -> tuple[list[dict], list[str]]:
         return [], [f"tagslam_test: {DATA / 'tagslam_test'} is absent"]
     rows = []
     for case in cases:
-        seq, setup_cfg = open_source(case, load_config("default"), SourceOptions())
+        # cameras without an extrinsic (test_2, test_7) are left out: --allow-unsupported
+        allow = load_config("default", overrides=["input.allow_unsupported=true"])
+        seq, setup_cfg = open_source(case, allow, SourceOptions())
         ref = reference_tag_poses(case / "reference.bag")
         for method in methods:
             for model in MODELS:

@@ -27,6 +27,7 @@ from tagslam.backends.graph_views import (
     live_tags,
 )
 from tagslam.backends.reprojection import refine_if_corners
+from tagslam.backends.singular import check_map_frame
 from tagslam.core.config import Config
 from tagslam.core.records import Estimates, Observation, TagSpec
 
@@ -38,6 +39,7 @@ class BatchBackend:
     name = "batch"
 
     def __init__(self, cfg: Config, tags: TagSpec) -> None:
+        check_map_frame(cfg)
         self._cfg = cfg
         self._builder = GraphBuilder(cfg, tags)
         self._graph = gtsam.NonlinearFactorGraph()

@@ -2,7 +2,8 @@
 
 Tags whose observations mostly fit their other IPPE solution are turned over; observations the
 live gate rejected that agree with the final estimate are taken back; tags whose rejected
-sightings agree on another place are reported as moved or as one id on two tags; then the
+sightings agree on another place, incompatible with the map's and a tag edge or more from it,
+are reported as moved or as one id on two tags (a tag with a prior stays in the map); then the
 estimates, with their covariances and the counts of the report.
 """
 
@@ -26,8 +27,11 @@ log = logging.getLogger(__name__)
 TURN_MIN_OBS = 6  # observations a tag needs before its orientation is reconsidered at the end
 ROBOT_COVARIANCES = 100  # frames whose robot-pose marginal the result carries
 SUSPECT_MIN = 3  # gate-rejected sightings that must agree to call a tag moved or duplicated
-SUSPECT_RADIUS_M = 0.1
+SUSPECT_RADIUS_M = 0.1  # rejected sightings this close to one another agree on a place
 SUSPECT_DUPLICATE_M = 2.0  # a tag this far from its map place is another tag with the same id
+# Squared Mahalanobis distance (3 dof) past which the other place is incompatible with the map's:
+# the chi-square tail of 1e-4, the gate's (its 27.86 is that of 6 dof).
+SUSPECT_CHI2 = 21.11
 
 
 def sample_frames(by_frame: dict[int, Any] | list[int], n: int = ROBOT_COVARIANCES) -> Any:
@@ -51,7 +55,11 @@ def suspect_kind(seen_after: int, sightings: int, distance_m: float) -> str:
 @dataclass
 class Suspect:
     """A tag of the map whose rejected sightings agree on another place: moved, or one id on two
-    physical tags (``kind``), with both places and the frame the other place was first seen."""
+    physical tags (``kind``), with both places (world, m), the frame the other place was first
+    seen, and the evidence: how far apart the places are (``distance_m``), their Mahalanobis
+    distance under the tag's marginal plus the spread of the sightings (``mahalanobis``), and
+    the floor the distance had to pass (``floor_m``: a tag edge, at least ``SUSPECT_RADIUS_M``).
+    A tag with a prior (``has_prior``: tags.known or the anchor) is never left out."""
 
     tag_id: int
     kind: str  # moved | duplicate_id
@@ -59,9 +67,18 @@ class Suspect:
     map_position: np.ndarray
     other_position: np.ndarray
     sightings: int
+    distance_m: float
+    mahalanobis: float
+    floor_m: float
+    has_prior: bool
+
+    @property
+    def left_out(self) -> bool:
+        """One id on two tags, neither fixed by a prior: the id stays out of the map."""
+        return self.kind == "duplicate_id" and not self.has_prior
 
     def record(self) -> dict[str, Any]:
-        """As the report lists it (positions in m, world, to 0.1 mm)."""
+        """As the report lists it (positions and distances in m, world, to 0.1 mm)."""
         return {
             "tag": self.tag_id,
             "kind": self.kind,
@@ -69,7 +86,59 @@ class Suspect:
             "sightings": self.sightings,
             "map_position": [round(float(x), 4) for x in self.map_position],
             "other_position": [round(float(x), 4) for x in self.other_position],
+            "distance_m": round(self.distance_m, 4),
+            "mahalanobis": round(self.mahalanobis, 2),
+            "floor_m": round(self.floor_m, 4),
+            "has_prior": self.has_prior,
+            "left_out": self.left_out,
         }
+
+    def log(self) -> None:
+        log.warning(
+            "tag %d: %d sightings from frame %d on place it at (%.2f, %.2f, %.2f), %.2f m from "
+            "its map place (%.2f, %.2f, %.2f; Mahalanobis %.1f, floor %.2f m): %s",
+            self.tag_id,
+            self.sightings,
+            self.frame,
+            *self.other_position,
+            self.distance_m,
+            *self.map_position,
+            self.mahalanobis,
+            self.floor_m,
+            "the tag moved; they were rejected"
+            if self.kind == "moved"
+            else "one id on two tags, left out of the map"
+            if self.left_out
+            else "one id on two tags; kept in the map at its prior's place",
+        )
+
+
+def agreeing_sightings(p_world: np.ndarray) -> np.ndarray:
+    """Indices of the largest group of sighted positions ``p_world`` (N,3; world, m) within
+    ``SUSPECT_RADIUS_M`` of one of them (that one's neighbours)."""
+    near = np.linalg.norm(p_world[:, None] - p_world[None], axis=2) < SUSPECT_RADIUS_M
+    return np.flatnonzero(near[int(np.argmax(near.sum(axis=1)))])
+
+
+def place_mahalanobis(
+    T_world_tag: np.ndarray,
+    cov_rot_trans: np.ndarray | None,
+    p_sightings: np.ndarray,
+    floor_sigma_m: float,
+) -> float:
+    """Mahalanobis distance between a tag's map place and the median of ``p_sightings`` (N,3;
+    world, m): under the tag's marginal position covariance (the translation block of the 6x6
+    ``cov_rot_trans``, tag frame, turned into the world's; None: none) plus the spread of the
+    sightings, each direction at least ``floor_sigma_m``."""
+    R = T_world_tag[:3, :3]
+    C = np.eye(3) * floor_sigma_m**2 + np.cov(p_sightings.T, bias=True)
+    if cov_rot_trans is not None:
+        C = C + R @ np.asarray(cov_rot_trans)[3:, 3:] @ R.T
+    d = np.median(p_sightings, axis=0) - T_world_tag[:3, 3]
+    try:
+        return float(np.sqrt(max(float(d @ np.linalg.solve(C, d)), 0.0)))
+    except np.linalg.LinAlgError:
+        return float("inf")
 
 
 class EndOfRun(BuilderState):
@@ -212,41 +281,60 @@ class EndOfRun(BuilderState):
         )
         return len(back)
 
-    def suspects(self, values: gtsam.Values) -> list[Suspect]:
+    def suspects(
+        self, values: gtsam.Values, covariance: Callable[[int], np.ndarray | None]
+    ) -> list[Suspect]:
         """Tags whose gate-rejected sightings agree with each other on a place away from the
-        map's: ``moved`` when the map place is not seen again after it, else ``duplicate_id``."""
+        map's (``moved`` when the map place is not seen again after it, else ``duplicate_id``):
+        farther than a tag edge (at least ``SUSPECT_RADIUS_M``) and incompatible with it under
+        ``covariance(tag_id)`` (its 6x6 marginal, or None) plus the sightings' spread."""
         out = []
         for tid, rej in sorted(self._gate_rejects.items()):
             if len(rej) < SUSPECT_MIN or not values.exists(L(tid)):
                 continue
-            p = np.array([T[:3, 3] for _, T in rej])
-            near = np.linalg.norm(p[:, None] - p[None], axis=2) < SUSPECT_RADIUS_M
-            k = int(np.argmax(near.sum(axis=1)))
-            members = np.flatnonzero(near[k])
-            if len(members) < SUSPECT_MIN:
-                continue
-            other = np.median(p[members], axis=0)
-            here = values.atPose3(L(tid)).translation()
-            if np.linalg.norm(other - here) < SUSPECT_RADIUS_M:
-                continue
-            first = min(rej[m][0] for m in members)
-            later = sum(1 for f in self._accepted_frames.get(tid, []) if f > first)
-            kind = suspect_kind(later, len(members), float(np.linalg.norm(other - here)))
-            out.append(Suspect(tid, kind, first, np.asarray(here), other, len(members)))
-            log.warning(
-                "tag %d: %d sightings from frame %d on place it at (%.2f, %.2f, %.2f), "
-                "%.2f m from its map place (%.2f, %.2f, %.2f): %s",
-                tid,
-                len(members),
-                first,
-                *other,
-                float(np.linalg.norm(other - here)),
-                *here,
-                "one id on two tags, left out of the map"
-                if kind == "duplicate_id"
-                else "the tag moved; they were rejected",
-            )
+            s = self._suspect(tid, rej, values.atPose3(L(tid)).matrix(), covariance)
+            if s is not None:
+                s.log()
+                out.append(s)
         return out
+
+    def _suspect(
+        self,
+        tid: int,
+        rejected: list[tuple[int, np.ndarray]],
+        T_world_tag: np.ndarray,
+        covariance: Callable[[int], np.ndarray | None],
+    ) -> Suspect | None:
+        """The suspect tag ``tid`` is, from its gate-rejected sightings ``(frame,
+        T_world_tag)`` and its map pose ``T_world_tag``; None if they do not make one."""
+        p = np.array([T[:3, 3] for _, T in rejected])
+        members = agreeing_sightings(p)
+        if len(members) < SUSPECT_MIN:
+            return None
+        other, here = np.median(p[members], axis=0), T_world_tag[:3, 3]
+        distance = float(np.linalg.norm(other - here))
+        floor = max(self.tagspec.size_of(tid), SUSPECT_RADIUS_M)
+        if distance <= floor:
+            return None
+        m = place_mahalanobis(
+            T_world_tag, covariance(tid), p[members], self.cfg.backend.gate_min_sigma_trans
+        )
+        if not m**2 > SUSPECT_CHI2:
+            return None
+        first = min(rejected[k][0] for k in members)
+        later = sum(1 for f in self._accepted_frames.get(tid, []) if f > first)
+        return Suspect(
+            tag_id=tid,
+            kind=suspect_kind(later, len(members), distance),
+            frame=first,
+            map_position=np.array(here),
+            other_position=other,
+            sightings=len(members),
+            distance_m=distance,
+            mahalanobis=m,
+            floor_m=floor,
+            has_prior=tid in self._known or tid == self.anchor_tag,
+        )
 
     def estimates(
         self,
@@ -257,17 +345,19 @@ class EndOfRun(BuilderState):
         """The result; ``marginal(key, what)`` gives a variable's marginal covariance (None if
         there is none): every tag's, and the robot's at up to ``ROBOT_COVARIANCES`` frames spread
         over the run (for the robot-pose NEES; all of them would cost a marginal per frame)."""
-        suspects = self.suspects(values)
+        covariances = {tid: marginal(L(tid), f"tag {tid}") for tid in sorted(self.tags_in_graph)}
+        suspects = self.suspects(values, covariances.__getitem__)
         # one id on two physical tags: which is "the" tag nobody can tell, and a robot seeing the
-        # id later cannot know which it sees; the id stays out of the map (both places reported)
-        duplicated = {s.tag_id for s in suspects if s.kind == "duplicate_id"}
+        # id later cannot know which it sees; the id stays out of the map (both places reported),
+        # unless a prior says where the tag is
+        duplicated = {s.tag_id for s in suspects if s.left_out}
         tags = {
             tid: TagEstimate(
                 tag_id=tid,
                 family=self.tagspec.family,
                 size=self.tagspec.size_of(tid),
                 T_world_tag=values.atPose3(L(tid)).matrix(),
-                covariance=marginal(L(tid), f"tag {tid}"),
+                covariance=covariances[tid],
                 observations=self.n_obs.get(tid, 0),
             )
             for tid in sorted(self.tags_in_graph - duplicated)

@@ -9,6 +9,7 @@ smoothed estimate of the whole run.
 from __future__ import annotations
 
 import logging
+import re
 import time
 from collections.abc import Callable, Iterable
 
@@ -34,7 +35,16 @@ from tagslam.backends.graph_views import (
     live_tags,
 )
 from tagslam.backends.reprojection import refine_if_corners
+from tagslam.backends.singular import (
+    check_map_frame,
+    evidence,
+    map_frame_text,
+    singular_error,
+    tag_keys,
+    undetermined,
+)
 from tagslam.core.config import Config
+from tagslam.core.errors import GraphError
 from tagslam.core.records import Estimates, Observation, TagSpec
 
 log = logging.getLogger(__name__)
@@ -47,13 +57,17 @@ class ISAM2Backend:
     "indeterminate" (seen on a 200-tag, 4,100-frame corridor). QR does not, but costs up to
     15x more per update on densely connected graphs (a room: p99 6 -> 94 ms). So the default
     is Cholesky, and on such a failure the whole graph so far is handed to a fresh QR iSAM2
-    from the last linearisation point, once, with a warning; a system QR cannot solve either
-    is a :class:`~tagslam.core.errors.GraphError` naming the variable.
+    from the last linearisation point, once, with a warning. If QR's marginals then show
+    variables the graph does not determine (:mod:`~tagslam.backends.singular`: a map frame
+    fixed only by a loose prior, a tag without enough observations), the run ends there with a
+    :class:`~tagslam.core.errors.GraphError` naming them and what holds them, rather than
+    solving an arbitrary map slowly; so does a system QR cannot solve either.
     """
 
     name = "isam2"
 
     def __init__(self, cfg: Config, tags: TagSpec) -> None:
+        check_map_frame(cfg)
         self._cfg = cfg
         self._builder = GraphBuilder(cfg, tags, marginal=self._marginal)
         self._factorization = cfg.backend.factorization
@@ -81,7 +95,10 @@ class ISAM2Backend:
     def _marginal(self, key: int) -> np.ndarray:
         return np.asarray(self._isam.marginalCovariance(key))
 
-    def _refactorize_with_qr(self, frame: int, exc: RuntimeError) -> None:
+    def _refactorize_with_qr(self, frame: int, exc: RuntimeError, new_keys: list[int]) -> None:
+        """The graph so far re-solved by a QR iSAM2 that replaces the Cholesky one, which failed
+        with ``exc`` adding ``frame`` (-1: the end of the run) and the variables ``new_keys``.
+        Raises GraphError when QR's marginals show variables the graph does not determine."""
         m = SYMBOL_RE.search(str(exc))
         near = f" near {m.group(1)}{m.group(2)}" if m else ""
         log.warning(
@@ -99,6 +116,18 @@ class ISAM2Backend:
         self._factorization = "qr"
         self._isam = self._make_isam("qr")
         self._isam.update(self._all_factors, values)
+        frames = [k for k in new_keys if chr(gtsam.Symbol(k).chr()) == "x"]
+        keys = [*tag_keys(self._builder), *frames]
+        found = undetermined(self._isam.marginalCovariance, keys)
+        if found and len(found) < len(keys):
+            raise singular_error(self._builder, self._all_factors, found, frame)
+        if found:  # all of them: the known tags seen so far do not fix the map frame yet
+            log.warning(
+                "frame %d: the map's rotation is not fixed yet (it rests on %s); the known "
+                "tags not seen yet fix it",
+                frame,
+                map_frame_text(self._builder),
+            )
 
     def _update(self, frame: int, ff: FrameFactors) -> None:
         self._all_factors.push_back(ff.graph)
@@ -109,9 +138,17 @@ class ISAM2Backend:
             except RuntimeError as exc:
                 if self._factorization == "qr":
                     raise
-                self._refactorize_with_qr(frame, exc)
+                self._refactorize_with_qr(frame, exc, list(ff.values.keys()))
         except RuntimeError as exc:
-            raise explain_gtsam_error(exc) from None
+            raise self._graph_error(exc) from None
+
+    def _graph_error(self, exc: RuntimeError) -> GraphError:
+        """GTSAM's failure as a sentence, with what constrains the variable it names."""
+        err = explain_gtsam_error(exc)
+        m = SYMBOL_RE.search(str(exc))
+        if m is None:
+            return err
+        return GraphError(f"{err}; it has {evidence(self._builder, self._all_factors, _key(m))}")
 
     def add_frame(self, inp: FrameInput) -> FrameOutput:
         t0 = time.perf_counter()
@@ -288,6 +325,11 @@ class ISAM2Backend:
             ),
             default=0.0,
         )
+
+
+def _key(m: re.Match[str]) -> int:
+    """The gtsam key of a ``Symbol: l7`` match."""
+    return int(gtsam.symbol(m.group(1), int(m.group(2))))
 
 
 def _ms(t0: float) -> float:

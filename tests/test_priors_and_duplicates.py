@@ -209,3 +209,17 @@ def test_a_graph_error_names_the_variable_and_what_holds_it():
     assert f"{why}, no prior)" in text
     seen = sum(1 for o in b._builder.used_observations if o.frame == 12)
     assert f"frame 12 (no marginal even by QR; {seen} tag observations, 0 odometry steps)" in text
+
+
+def test_a_map_frame_fixed_only_by_known_tags_seen_later_is_not_an_error(caplog):
+    # three known tags, not on one line, with loose rotations: until the second is seen the map
+    # turns freely (Cholesky fails on it); that is said, and QR carries on until they fix it
+    tags, traj = wall(n_tags=20, n_frames=100)
+    tags[8] = make_T(R_WALL, [3.0, 1.5, 1.0])
+    tags[16] = make_T(R_WALL, [7.8, 1.5, 1.2])
+    frames = observe(tags, traj, rng=np.random.default_rng(0), sigma=0.003)
+    est, b = solve(frames, known(tags, [3, 8, 16], sigma_trans=1e-3, sigma_rot=10.0))
+    assert set(est.tags) == set(tags) and b._factorization == "qr"
+    assert "map's rotation is not fixed yet (it rests on tag 3: prior sigma_rot 10" in caplog.text
+    for tid, t in est.tags.items():
+        assert np.linalg.norm(t.T_world_tag[:3, 3] - tags[tid][:3, 3]) < 0.02, tid

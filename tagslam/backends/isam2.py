@@ -58,10 +58,12 @@ class ISAM2Backend:
     15x more per update on densely connected graphs (a room: p99 6 -> 94 ms). So the default
     is Cholesky, and on such a failure the whole graph so far is handed to a fresh QR iSAM2
     from the last linearisation point, once, with a warning. If QR's marginals then show
-    variables the graph does not determine (:mod:`~tagslam.backends.singular`: a map frame
-    fixed only by a loose prior, a tag without enough observations), the run ends there with a
-    :class:`~tagslam.core.errors.GraphError` naming them and what holds them, rather than
-    solving an arbitrary map slowly; so does a system QR cannot solve either.
+    variables the graph holds no information on (:mod:`~tagslam.backends.singular`), the run
+    ends there with a :class:`~tagslam.core.errors.GraphError` naming them and what constrains
+    them, rather than solving an arbitrary map slowly; so does a system QR cannot solve either.
+    All of them at once is the map frame, turning while the known tags that fix it are unseen:
+    said, and QR goes on. Priors that can never fix the map frame are refused before any frame
+    (:func:`~tagslam.backends.singular.check_map_frame`).
     """
 
     name = "isam2"

@@ -191,7 +191,9 @@ def test_undetermined_variables_are_found_from_their_marginals():
 
     found = undetermined(marginal, [L(3), L(7), X(4), X(9)])
     assert [u.key for u in found] == [L(7), X(4), X(9)]
-    assert found[0] == Undetermined(L(7), pytest.approx(5.0), pytest.approx(1e-3))
+    assert found[0].key == L(7)
+    assert found[0].sigma_rot_rad == pytest.approx(5.0)
+    assert found[0].sigma_trans_m == pytest.approx(1e-3)
     assert found[2].sigma_rot_rad is None
 
 

@@ -78,3 +78,9 @@ def test_demo_runs_every_backend_and_compares_them(tmp_path, capsys):
         assert f"{backend}: " in out
     assert (tmp_path / "corridor-compare" / "compare.md").is_file()
     assert "the paper's chaining vs the factor graph" in out
+
+
+def test_a_duplicate_kept_by_its_prior_is_said_to_be_kept():
+    kept = {**REPORT["suspect_tags"][0], "left_out": False, "has_prior": True}
+    text = format_summary({**REPORT, "suspect_tags": [kept]})
+    assert "kept in the map by its prior" in text and "left out of the map" not in text

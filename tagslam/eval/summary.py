@@ -110,16 +110,21 @@ def format_summary(report: dict[str, Any]) -> str:
         here, there = (
             ", ".join(f"{x:.2f}" for x in t[k]) for k in ("map_position", "other_position")
         )
-        place, fate = (
-            ("first place", "left out of the map")
-            if t["kind"] == "duplicate_id"
-            else ("map place", "rejected")
-        )
+        if t["kind"] != "duplicate_id":
+            place, fate = "map place", "rejected"
+        elif t.get("left_out", True):
+            place, fate = "first place", "left out of the map"
+        else:  # a tag with a prior is never left out
+            place, fate = "first place", "kept in the map by its prior"
         lines.append(
             f"tag {t['tag']}: {what}: {place} ({here}), "
             f"{t['sightings']} sightings at ({there}), {fate}"
         )
-    duplicated = {t["tag"] for t in report.get("suspect_tags") or [] if t["kind"] == "duplicate_id"}
+    duplicated = {
+        t["tag"]
+        for t in report.get("suspect_tags") or []
+        if t["kind"] == "duplicate_id" and t.get("left_out", True)
+    }
     unconfirmed = set(c.get("unconfirmed_tags") or [])
     if unconfirmed:
         lines.append(

@@ -83,10 +83,10 @@ def optimize(
         check_output_dir(Path(out))
     _check_odometry_backend(seq, cfg)
     seq = apply_tags_config(seq, cfg)
+    backend = make_backend(cfg, seq.tags)  # first: a map frame the priors cannot fix stops here
     front = run_front_end(
         seq, cfg, cache_dir=cache_dir, overwrite_cache=overwrite_cache, progress=progress
     )
-    backend = make_backend(cfg, seq.tags)
     stream = _Stream.open(rerun, seq, backend, out, rerun_root, rerun_into_result, rerun_options)
     try:
         if hasattr(backend, "cameras"):  # backend.factor_model 'corners' reprojects through them

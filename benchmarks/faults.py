@@ -168,7 +168,7 @@ def markdown(data: dict[str, Any]) -> str:
         "*unfaulted* ground truth: a moved tag counts at its pose before the move, a duplicated "
         "id at its original tag. `FAIL n` = n seeds failed.",
         "",
-        "Fault cases (tagslam.faults SPEC): "
+        "Fault cases (tagslam.sim.faults SPEC): "
         + "; ".join(f"`{c}`: `{specs[c] or '-'}`" for c in cases if c != "all")
         + "; `all`: all of them.",
         "",

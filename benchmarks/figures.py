@@ -97,6 +97,10 @@ class Results:
     def script(self, stem: str) -> ModuleType:
         return load_script(script_for(stem, self[stem]))
 
+    def has(self, stem: str) -> bool:
+        """Whether ``<stem>.json`` is there (results of :data:`PENDING_STEMS` may not be yet)."""
+        return stem in self._cache or (self.folder / f"{stem}.json").is_file()
+
 
 # --- the generators ------------------------------------------------------------------------------
 
@@ -235,14 +239,70 @@ def key_results_real(results: Results) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _suite_status(runs: list[dict[str, Any]], suite: ModuleType) -> str:
+    """A setup's status as is, and with --allow-unsupported where it was run so."""
+    text = suite.status_text(runs[0])
+    return text + "".join(f"; with --allow-unsupported: {suite.status_text(r)}" for r in runs[1:])
+
+
+def tagslam_suite(results: Results) -> str:
+    """The TagSLAM regression suite: per setup its status, the static tags against TagSLAM's,
+    the reprojection of both over the same corners, the wall time (a line saying it is not
+    measured yet while ``tagslam_suite.json`` is absent)."""
+    script = "benchmarks/tagslam_suite.py"
+    if not results.has("tagslam_suite"):
+        return (
+            "\n".join(
+                _paragraph(
+                    f"The TagSLAM regression suite is not yet measured at a clean commit: `python "
+                    f"{script}` writes `benchmarks/results/tagslam_suite.json`."
+                )
+            )
+            + "\n"
+        )
+    data, suite = results["tagslam_suite"], load_script(script)
+    rows = []
+    for row in data["rows"]:
+        last = suite.summary(row["runs"][-1])
+        cells = [last[k] for k in ("median_max", "missing", "reproj", "wall")]
+        rows.append([row["setup"], _suite_status(row["runs"], suite), *cells])
+    header = [
+        "setup",
+        "status",
+        "tags vs TagSLAM, median / max (cm)",
+        "missing",
+        "reprojection RMS tagslam / TagSLAM (px)",
+        "wall (s)",
+    ]
+    lines = [
+        *_paragraph(
+            "Every shared TagSLAM setup run as it is (isam2, default config); a setup that needs "
+            "a setting tagslam does not implement stops, and its figures are those of the run "
+            "with `--allow-unsupported`. Static tags without a prior against TagSLAM's "
+            "`reference.bag`; reprojection of both results over the same corners:"
+        ),
+        "",
+        *_table(header, rows),
+        "",
+        *_source("tagslam_suite", data),
+    ]
+    return "\n".join(lines) + "\n"
+
+
 # The results files of the repository, in the order docs/benchmarks.md lists them.
 RESULTS_STEMS = ("standard", "paper", "real", "faults", "nees", "reprojection", "corners", "viewer")
+# Results whose script exists but which are still to be made at a clean commit: their blocks and
+# rows say so until then (move a stem into RESULTS_STEMS once its results are committed).
+PENDING_STEMS = ("tagslam_suite",)
 
 
 def benchmark_runs(results: Results) -> str:
     """Every results file: the commit, date, machine and wall time that made it."""
     rows = []
-    for stem in RESULTS_STEMS:
+    for stem in (*RESULTS_STEMS, *PENDING_STEMS):
+        if stem in PENDING_STEMS and not results.has(stem):
+            rows.append([f"{stem}.md", f"`benchmarks/{stem}.py`", "not yet run", "-", "-", "-"])
+            continue
         data = results[stem]
         prov = data.get("provenance")
         link = f"[{stem}.md](../benchmarks/results/{stem}.md)"
@@ -267,6 +327,7 @@ GENERATORS: dict[str, Callable[[Results], str]] = {
     "key-results-accuracy": key_results_accuracy,
     "key-results-paper": key_results_paper,
     "key-results-real": key_results_real,
+    "tagslam_suite": tagslam_suite,
     "benchmark-runs": benchmark_runs,
 }
 

@@ -53,7 +53,7 @@ def tagslam_case(case: Path, out: Path) -> dict:
 
     from tagslam.io.bags import inspect_bag, read_tag_detections
     from tagslam.io.formats import read_tags_yaml
-    from tagslam.io.tagslam_setup import reference_tag_poses
+    from tagslam.io.tagslam_reference import reference_tag_poses
 
     bag = case / "tag_detections.bag"
     t0 = time.perf_counter()

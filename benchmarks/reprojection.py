@@ -197,7 +197,7 @@ def accuracy_block(
 def real_block(methods: list[str]) -> tuple[list[dict], list[str]]:
     from tagslam.core.config import load_config
     from tagslam.io.sources import SourceOptions, open_source
-    from tagslam.io.tagslam_setup import reference_tag_poses
+    from tagslam.io.tagslam_reference import reference_tag_poses
 
     cases = sorted((DATA / "tagslam_test").glob("test_*"), key=lambda c: int(c.name.split("_")[1]))
     if not cases:

@@ -18,13 +18,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
 
 from conftest import shared_data
 from tagslam.cli.main import main
-from tagslam.core.geometry import rotation_angle
-from tagslam.eval.metrics import associate
 from tagslam.io.formats import read_tags_yaml, read_tum
 
 # case -> the shared set it is in (tagslam_more's bags are bz2: read through the user's cache);
@@ -63,7 +60,7 @@ def results(tmp_path_factory: pytest.TempPathFactory) -> Callable[[str], tuple[P
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_every_case_runs_and_maps_every_reference_tag(results, case):
-    from tagslam.io.tagslam_setup import reference_bag, reference_tag_poses
+    from tagslam.io.tagslam_reference import reference_bag, reference_tag_poses
 
     src, dst = results(case)
     report = json.loads((dst / "report.json").read_text())
@@ -116,46 +113,34 @@ AGREEMENT: dict[str, dict[str, float]] = {
 }
 
 
+# AGREEMENT's names -> tagslam.eval.agreement's
+KEYS = {"median": "median_m", "max": "max_m", "rot_deg": "rot_max_deg", "trajectory": "trajectory"}
+
+
 def agreement(src: Path, dst: Path) -> dict[str, Any]:
-    """Differences between tagslam's result in ``dst`` and TagSLAM's for the setup ``src``."""
-    from tagslam.core.config import load_config
-    from tagslam.io.sources import SourceOptions, open_source
-    from tagslam.io.tagslam_setup import reference_bag, reference_tag_poses, reference_trajectory
+    """Differences between tagslam's result in ``dst`` and TagSLAM's for the setup ``src``
+    (:mod:`tagslam.eval.agreement`; lengths in m): the tags', and the rig track's."""
+    from tagslam.eval.agreement import tag_agreement, track_agreement
+    from tagslam.io.tagslam_reference import (
+        reference_bag,
+        reference_tag_poses,
+        reference_trajectory,
+    )
+    from tagslam.io.tagslam_setup import read_tagslam_setup
 
     ref_bag = reference_bag(src)
     assert ref_bag is not None
-    ref = reference_tag_poses(ref_bag)
+    setup = read_tagslam_setup(src)
     est = read_tags_yaml(dst / "tags.yaml")
-    allow = load_config("default", overrides=["input.allow_unsupported=true"])
-    _, setup_cfg = open_source(src, allow, SourceOptions())
-    prior = {k.id for k in load_config("default", extra=setup_cfg).tags.known}
-    d = {
-        t: float(np.linalg.norm(est[t].T_world_tag[:3, 3] - T[:3, 3]))
-        for t, T in ref.items()
-        if t in est
-    }
-    rot = {
-        t: float(np.degrees(rotation_angle(T[:3, :3].T @ est[t].T_world_tag[:3, :3])))
-        for t, T in ref.items()
-        if t in est
-    }
-    free = [t for t in d if t not in prior]
-    out: dict[str, Any] = {
-        "missing": sorted(set(ref) - set(est)),
-        "free": len(free),
-        "median": float(np.median([d[t] for t in free])) if free else 0.0,
-        "max": max((d[t] for t in free), default=0.0),
-        "rot_deg": max((rot[t] for t in free), default=0.0),
-        "prior_max": max((d[t] for t in d if t in prior), default=0.0),
-    }
-    traj = reference_trajectory(ref_bag)
+    out = tag_agreement(
+        {t: e.T_world_tag for t, e in est.items()},
+        reference_tag_poses(ref_bag),
+        {k["id"] for k in setup.config["tags"]["known"]},
+    )
+    traj = reference_trajectory(ref_bag, setup.rig_body)
     if traj is not None:
-        stamps, T = read_tum(dst / "trajectory.tum")
-        i, j = associate(stamps, traj[0])
-        out["coverage"] = len(i) / len(traj[0])
-        out["trajectory"] = float(
-            np.sqrt(np.mean(np.sum((T[i, :3, 3] - traj[1][j, :3, 3]) ** 2, axis=1)))
-        )
+        track = track_agreement(*read_tum(dst / "trajectory.tum"), *traj)
+        out.update(coverage=track["coverage"], trajectory=track["rms_m"])
     return out
 
 
@@ -164,7 +149,9 @@ def test_the_map_and_trajectory_agree_with_tagslam(results, case):
     got = agreement(*results(case))
     assert got["missing"] == [] and got["free"] >= 1, got
     bounds = AGREEMENT[case]
-    worse = {k: (got[k], b) for k, b in bounds.items() if k != "coverage" and got[k] > b}
+    worse = {
+        k: (got[KEYS[k]], b) for k, b in bounds.items() if k != "coverage" and got[KEYS[k]] > b
+    }
     assert not worse, f"{case}: measured (bound) {worse}; all: {got}"
     # the frames of TagSLAM's track that tagslam has a pose for: all but those only cameras
     # without an extrinsic saw (test_2, test_7: calibrating them is not yet done)

@@ -43,7 +43,6 @@ import yaml
 from tagslam.core.camera import CameraModel
 from tagslam.core.errors import CalibrationError, SequenceError
 from tagslam.core.geometry import T_to_pos_quat, inv_T, make_T, so3_exp
-from tagslam.io.bags import inspect_bag, read_odometry, read_transforms
 from tagslam.io.calibration import (
     CameraCalibration,
     read_calibration_details,
@@ -104,6 +103,8 @@ class TagslamSetup:
     max_hamming: int | None = None  # detections with a larger hamming distance are dropped
     remaps: tuple[Remap, ...] = ()
     listed_ids: frozenset[int] | None = None  # without a default_body, only these ids are kept
+    rig_body: str | None = None  # the body the cameras are on (cameras.yaml rig_body)
+    static_bodies: frozenset[str] = frozenset()  # the bodies with is_static
     findings: tuple[Finding, ...] = ()  # what tagslam does not implement
     assessment: Assessment = field(default_factory=lambda: Assessment([], {}))
     docs: dict[str, Any] = field(default_factory=dict)  # the three files' documents, by name
@@ -203,6 +204,8 @@ def read_tagslam_setup(root: Path, allow_unsupported: bool | None = None) -> Tag
         max_hamming=_max_hamming(doc, ts_path),
         remaps=tuple(_remaps(doc, ts_path)),
         listed_ids=found.listed_ids,
+        rig_body=rig,
+        static_bodies=frozenset(b for b, body in bodies.items() if body.get("is_static", False)),
         findings=tuple(assessment.findings),
         assessment=assessment,
         docs=docs,
@@ -610,52 +613,3 @@ def setup_config_yaml(setup: TagslamSetup) -> str:
             "# camera extrinsics (camera_poses.yaml) stay in the calibration: give it with --camera"
         )
     return "\n".join(head) + "\n" + yaml.safe_dump(cfg, sort_keys=False, default_flow_style=None)
-
-
-def reference_bag(root: Path) -> Path | None:
-    """TagSLAM's result beside a setup (``reference.bag``, or compressed ``reference.bag.bz2``)."""
-    for name in ("reference.bag", "reference.bag.bz2"):
-        if (Path(root) / name).is_file():
-            return Path(root) / name
-    return None
-
-
-def reference_tag_poses(bag: Path) -> dict[int, np.ndarray]:
-    """``T_map_tag`` of every ``tag_N`` frame in a TagSLAM result bag's /tf (the last value of
-    each transform; tags hang off their body, ``map -> body -> tag_N``)."""
-
-    last: dict[tuple[str, str], np.ndarray] = {}
-    for _, parent, child, T in read_transforms(decompressed(bag)):
-        last[(parent, child)] = T
-    parent_of = {c: (p, T) for (p, c), T in last.items()}
-
-    def in_map(frame: str, depth: int = 0) -> np.ndarray | None:
-        if frame == "map":
-            return np.eye(4)
-        if frame not in parent_of or depth > 10:
-            return None
-        p, T = parent_of[frame]
-        up = in_map(p, depth + 1)
-        return None if up is None else up @ T
-
-    out = {}
-    for child in parent_of:
-        if child.startswith("tag_") and child[4:].isdigit():
-            T_map_tag = in_map(child)
-            if T_map_tag is not None:
-                out[int(child[4:])] = T_map_tag
-    return out
-
-
-def reference_trajectory(bag: Path) -> tuple[np.ndarray, np.ndarray] | None:
-    """``(stamps, T_map_rig)`` from a TagSLAM result bag's ``/tagslam/odom/body_*`` topic."""
-    bag = decompressed(bag)
-    topics = [
-        t.topic
-        for t in inspect_bag(bag).by_role("odometry")
-        if t.topic.startswith("/tagslam/odom/body_")
-    ]
-    if not topics:
-        return None
-    stamps, T, _, _ = read_odometry(bag, topics[0])
-    return stamps, T

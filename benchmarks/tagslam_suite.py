@@ -1,0 +1,409 @@
+#!/usr/bin/env python
+"""The TagSLAM regression suite: every shared TagSLAM setup, run as it is, against TagSLAM's result.
+
+    python benchmarks/tagslam_suite.py                        # all 16 setups
+    python benchmarks/tagslam_suite.py --setups test_1 test_21 --timeout 120
+    python benchmarks/tagslam_suite.py --tables-only
+
+Each setup of ``../shared/data/tagslam_test/`` and ``../shared/data/tagslam_more/`` (their bags
+bz2-compressed: tagslam reads them through a decompressed copy in the user's cache) is one
+``tagslam optimize SETUP`` process (isam2, the default config), at most ``--timeout`` seconds
+(default 300, the limit of issue 16; a run that takes longer is killed and recorded as a
+failure). A setup that uses a setting tagslam does not implement stops with a one-line error:
+that status and message are recorded, and the setup is run again with ``--allow-unsupported``,
+recorded apart (``allow_unsupported``).
+
+Each run that ends with a result is compared with the setup's ``reference.bag`` (TagSLAM's own
+result, not ground truth; :mod:`tagslam.io.tagslam_reference`, :mod:`tagslam.eval.agreement`):
+
+- static tags, ``T_map_tag`` composed through their bodies' ``/tf``: median and max position
+  difference over the tags without a prior, max rotation difference, the tags tagslam lacks;
+  tags with a prior apart (both tools hold them to it);
+- cameras: ``T_body_cam`` from ``/tf`` against the extrinsics tagslam used;
+- moving bodies (``/tagslam/odom/body_<name>``): the rig's track against tagslam's trajectory
+  (coverage, RMS and max); other moving bodies are named, tagslam estimates none yet;
+- frames with a pose in each; corners tagslam used (4 per observation used);
+- the reprojection RMS of tagslam's result and of TagSLAM's (its tags, camera extrinsics and rig
+  poses from ``reference.bag``) over the same corners: every recorded detection (after the
+  setup's filters) of a frame both placed, of a tag both mapped, seen by a camera both have;
+- wall time of the process.
+
+Writes ``benchmarks/results/tagslam_suite.json`` and ``.md`` through ``provenance`` (only from a
+clean tree, unless ``--scratch DIR`` sends them to DIR).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import provenance
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+DATA = ROOT.parent / "shared" / "data"
+SETS = ("tagslam_test", "tagslam_more")
+DEFAULT_TIMEOUT_S = 300.0
+# the end of the one-line error of a setup that needs what tagslam does not implement
+# (tagslam.io.tagslam_setup.require_supported)
+UNSUPPORTED_MARK = "rerun with --allow-unsupported"
+OK, UNSUPPORTED, FAILED, TIMEOUT = "ok", "unsupported", "failed", "timeout"
+
+log = logging.getLogger("benchmarks.tagslam_suite")
+
+
+def setups(data: Path = DATA, names: list[str] | None = None) -> list[tuple[str, Path]]:
+    """``(set, setup folder)`` of every shared setup, in test-number order."""
+    found = [
+        (s, p)
+        for s in SETS
+        for p in sorted((data / s).glob("test_*"))
+        if (p / "tagslam.yaml").is_file()
+    ]
+    found.sort(key=lambda sp: int(sp[1].name.split("_")[1]))
+    return [sp for sp in found if names is None or sp[1].name in names]
+
+
+# --- one run -------------------------------------------------------------------------------------
+
+
+def status_of(returncode: int, message: str, allow_unsupported: bool) -> str:
+    """A finished process's status: ``ok``, ``unsupported`` (the setup needs a setting tagslam
+    does not implement) or ``failed``."""
+    if returncode == 0:
+        return OK
+    return UNSUPPORTED if UNSUPPORTED_MARK in message and not allow_unsupported else FAILED
+
+
+def run_tagslam(src: Path, out: Path, allow_unsupported: bool, timeout_s: float) -> dict[str, Any]:
+    """One ``tagslam optimize`` process: status, its error's last line, wall time."""
+    if out.exists():
+        shutil.rmtree(out)
+    cmd = [sys.executable, "-m", "tagslam", "-q", "optimize", str(src), "--out", str(out)]
+    cmd += ["--no-progress", "--no-plots", *(["--allow-unsupported"] if allow_unsupported else [])]
+    t0 = time.perf_counter()
+    try:
+        p = subprocess.run(cmd, capture_output=True, text=True, check=False, timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        wall = time.perf_counter() - t0
+        return {"status": TIMEOUT, "message": f"killed after {timeout_s:g} s", "wall_s": wall}
+    wall = time.perf_counter() - t0
+    lines = p.stderr.strip().splitlines()
+    # the setup's own path would only repeat the row's name
+    message = lines[-1].replace(str(src.parent) + "/", "") if p.returncode and lines else ""
+    return {
+        "status": status_of(p.returncode, message, allow_unsupported),
+        "message": message,
+        "wall_s": wall,
+    }
+
+
+# --- the comparison ------------------------------------------------------------------------------
+
+
+def frame_poses(
+    frame_stamps: np.ndarray, stamps: np.ndarray, T: np.ndarray
+) -> dict[int, np.ndarray]:
+    """``frame index -> T`` for the poses whose stamp is a frame's (within 1 ms)."""
+    from tagslam.eval.metrics import associate
+
+    i, j = associate(stamps, frame_stamps)
+    return {int(f): T[k] for k, f in zip(i, j, strict=True)}
+
+
+def reference_rig_poses(
+    ref: Any, rig: str | None, frame_stamps: np.ndarray
+) -> dict[int, np.ndarray]:
+    """TagSLAM's ``T_map_rig`` per frame: the rig's track, or a static rig's one pose for all."""
+    from tagslam.io.tagslam_reference import frame_in_map
+
+    if rig is None:
+        return {}
+    if rig in ref.tracks:
+        return frame_poses(frame_stamps, *ref.tracks[rig])
+    T = frame_in_map(ref, rig)
+    return {} if T is None else dict.fromkeys(range(len(frame_stamps)), T)
+
+
+def camera_names(cameras_yaml: Any) -> list[str]:
+    """The cameras a setup's ``cameras.yaml`` lists (with an extrinsic or not)."""
+    if not isinstance(cameras_yaml, dict):
+        return []
+    return sorted(str(k) for k, v in cameras_yaml.items() if isinstance(v, dict))
+
+
+def compare(src: Path, out: Path) -> dict[str, Any]:
+    """tagslam's result in ``out`` against TagSLAM's ``reference.bag`` beside the setup."""
+    from tagslam.core.config import load_config
+    from tagslam.eval.agreement import (
+        Solution,
+        camera_agreement,
+        shared_reprojection,
+        tag_agreement,
+        track_agreement,
+    )
+    from tagslam.io.formats import read_tags_yaml, read_tum
+    from tagslam.io.sources import SourceOptions, open_source
+    from tagslam.io.tagslam_reference import (
+        read_reference,
+        reference_bag,
+        reference_cameras,
+        reference_tags,
+    )
+    from tagslam.io.tagslam_settings import CAMERAS_YAML
+    from tagslam.io.tagslam_setup import read_tagslam_setup
+
+    bag = reference_bag(src)
+    if bag is None:
+        return {"error": "no reference.bag"}
+    ref = read_reference(bag)
+    setup = read_tagslam_setup(src)
+    cfg = load_config("default", overrides=["input.allow_unsupported=true"])
+    seq, _ = open_source(src, cfg, SourceOptions())
+    report = json.loads((out / "report.json").read_text())
+    est = read_tags_yaml(out / "tags.yaml")
+    stamps, T_est = read_tum(out / "trajectory.tum")
+    frame_stamps = np.array([f.stamp for f in seq.frames])
+
+    by_body = reference_tags(ref)
+    static = {t: T for t, (b, T) in by_body.items() if b == "map" or b in setup.static_bodies}
+    prior = {k["id"] for k in setup.config["tags"]["known"]}
+    tags = tag_agreement({t: e.T_world_tag for t, e in est.items()}, static, prior)
+    tags["moving"] = len(by_body) - len(static)
+
+    ours_cams = {c.name: c for c in seq.cameras}
+    ref_cams = reference_cameras(ref, camera_names(setup.docs[CAMERAS_YAML]))
+    cameras = (
+        camera_agreement(
+            {n: c.T_robot_cam for n, c in ours_cams.items()},
+            {n: T for n, (_, T) in ref_cams.items()},
+        )
+        if ref_cams
+        else None
+    )
+
+    bodies: dict[str, Any] = {}
+    for name, (t_ref, T_ref) in ref.tracks.items():
+        if name == setup.rig_body:
+            bodies[name] = {"estimated": True, **track_agreement(stamps, T_est, t_ref, T_ref)}
+        else:
+            bodies[name] = {"estimated": False, "reference_poses": len(t_ref)}
+
+    ours = Solution(
+        frame_poses(frame_stamps, stamps, T_est),
+        {t: (e.T_world_tag, e.size) for t, e in est.items()},
+        {**ours_cams, "": seq.camera},
+    )
+    theirs_cams = {
+        n: dataclasses.replace(c, T_robot_cam=ref_cams[n][1])
+        for n, c in ours_cams.items()
+        if n in ref_cams
+    }
+    if seq.camera.name in theirs_cams:
+        theirs_cams[""] = theirs_cams[seq.camera.name]
+    theirs = Solution(
+        reference_rig_poses(ref, setup.rig_body, frame_stamps),
+        {t: (T, est[t].size) for t, T in static.items() if t in est},
+        theirs_cams,
+    )
+    dets = [d for f in sorted(seq.detections or {}) for d in (seq.detections or {})[f]]
+    c = report["counts"]
+    return {
+        "tags": tags,
+        "cameras": cameras,
+        "bodies": bodies,
+        "frames": {
+            "frames": c["frames"],
+            "tagslam": c["frames_with_pose"],
+            "reference": len(theirs.T_world_robot),
+        },
+        "corners_used": 4 * c["observations_used"],
+        "reprojection": shared_reprojection(dets, {"tagslam": ours, "reference": theirs}),
+        "report_reprojection_rms_px": report["reprojection"]["rms_px"],
+    }
+
+
+def run_setup(name: str, src: Path, work: Path, timeout_s: float) -> list[dict[str, Any]]:
+    """The runs of one setup: as it is, and when that stops for a setting tagslam does not
+    implement, again with ``--allow-unsupported``; each compared with TagSLAM's where it ended
+    with a result."""
+    runs = []
+    for allow in (False, True):
+        out = work / (name + ("-allow-unsupported" if allow else ""))
+        r: dict[str, Any] = {"mode": "allow_unsupported" if allow else "default"}
+        r.update(run_tagslam(src, out, allow, timeout_s))
+        if r["status"] == OK:
+            try:
+                r["comparison"] = compare(src, out)
+            except Exception as exc:  # a comparison that fails is a row, not the end of the suite
+                log.exception("%s: comparison failed", name)
+                r["comparison"] = {"error": f"{type(exc).__name__}: {exc}"}
+        runs.append(r)
+        log.info("%s %s: %s %.1f s %s", name, r["mode"], r["status"], r["wall_s"], r["message"])
+        if r["status"] != UNSUPPORTED:
+            break
+    return runs
+
+
+# --- the report ----------------------------------------------------------------------------------
+
+
+def fmt(v: Any, scale: float = 1.0, digits: int = 2) -> str:
+    """A number for a table ("-" for none)."""
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return "-"
+    if isinstance(v, bool) or not isinstance(v, float | int):
+        return str(v)
+    return str(v) if isinstance(v, int) and scale == 1.0 else f"{v * scale:.{digits}f}"
+
+
+def _missing(tags: dict[str, Any]) -> str:
+    miss = tags.get("missing") or []
+    if not miss:
+        return "0"
+    shown = ", ".join(map(str, miss[:6])) + (", ..." if len(miss) > 6 else "")
+    return f"{len(miss)} ({shown})"
+
+
+def _track(bodies: dict[str, Any]) -> str:
+    cells = []
+    for name, b in sorted(bodies.items(), key=lambda nb: (not nb[1].get("estimated"), nb[0])):
+        if not b.get("estimated"):
+            cells.append(f"{name}: not estimated")
+        else:
+            cells.append(
+                f"{name}: {fmt(b.get('rms_m'), 100)} / {fmt(b.get('max_m'), 100)} "
+                f"({fmt(b.get('coverage'), 100, 0)}%)"
+            )
+    return "; ".join(cells) or "-"
+
+
+def summary(run: dict[str, Any]) -> dict[str, str]:
+    """The cells of one run's row (``-`` where the run made no result to compare)."""
+    cmp = run.get("comparison") or {}
+    tags, rep = cmp.get("tags") or {}, cmp.get("reprojection") or {}
+    cams, frames = cmp.get("cameras") or {}, cmp.get("frames") or {}
+    ok = bool(tags)
+    return {
+        "tags": f"{tags.get('free', 0)} + {tags.get('prior', 0)} prior / {tags.get('reference')}"
+        if ok
+        else "-",
+        "median_max": f"{fmt(tags.get('median_m'), 100)} / {fmt(tags.get('max_m'), 100)}"
+        if ok
+        else "-",
+        "rot": fmt(tags.get("rot_max_deg")) if ok else "-",
+        "missing": _missing(tags) if ok else "-",
+        "prior": fmt(tags.get("prior_max_m"), 100) if ok else "-",
+        "cameras": (
+            f"{fmt(cams.get('max_m'), 100)} / {fmt(cams.get('max_deg'))}"
+            + (f", {len(cams['missing'])} missing" if cams.get("missing") else "")
+            if cams
+            else "-"
+        ),
+        "track": _track(cmp.get("bodies") or {}) if ok else "-",
+        "frames": f"{frames.get('tagslam')} / {frames.get('reference')} of {frames.get('frames')}"
+        if frames
+        else "-",
+        "corners": f"{fmt(cmp.get('corners_used'))} / {fmt(rep.get('corners'))}" if ok else "-",
+        "reproj": (
+            f"{fmt((rep.get('tagslam') or {}).get('rms_px'), digits=3)} / "
+            f"{fmt((rep.get('reference') or {}).get('rms_px'), digits=3)}"
+            if ok
+            else "-"
+        ),
+        "wall": fmt(run.get("wall_s"), digits=1),
+    }
+
+
+def status_text(run: dict[str, Any]) -> str:
+    s = run["status"]
+    if s == OK and "error" in (run.get("comparison") or {}):
+        return "ok (comparison failed)"
+    return s
+
+
+def markdown(data: dict[str, Any]) -> str:
+    """tagslam_suite.md from tagslam_suite.json."""
+    lines = [
+        "# TagSLAM regression suite",
+        "",
+        f"{provenance.machine_line(data)}. Every shared TagSLAM setup, one `tagslam optimize "
+        f"SETUP` process each (isam2, default config, at most {data['timeout_s']:g} s), against "
+        "TagSLAM's own result (`reference.bag`, not ground truth). A setup that needs a setting "
+        "tagslam does not implement stops (`unsupported`) and is run again with "
+        "`--allow-unsupported` (rows marked so).",
+        "",
+        "Tags: static tags compared (without prior + with prior / TagSLAM's static tags); "
+        "median / max position difference (cm) and max rotation (deg) over the tags without a "
+        "prior; the largest difference of a tag with a prior (cm); TagSLAM's static tags "
+        "tagslam lacks. Cameras: largest `T_body_cam` difference (cm / deg). Tracks: each "
+        "moving body's RMS / max position difference (cm) and coverage. Frames with a pose: "
+        "tagslam / TagSLAM of all. Corners: used by tagslam / compared. Reprojection RMS (px) "
+        "of tagslam / of TagSLAM over the same compared corners.",
+        "",
+        "| setup | run | status | tags | median / max (cm) | rot (deg) | missing | prior max (cm) "
+        "| cameras (cm / deg) | tracks RMS / max (cm) | frames with a pose | corners "
+        "| reproj. RMS tagslam / TagSLAM (px) | wall (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    messages = []
+    for row in data["rows"]:
+        for run in row["runs"]:
+            c = summary(run)
+            mode = "--allow-unsupported" if run["mode"] == "allow_unsupported" else "as is"
+            lines.append(
+                f"| {row['setup']} | {mode} | {status_text(run)} | {c['tags']} "
+                f"| {c['median_max']} | {c['rot']} | {c['missing']} | {c['prior']} "
+                f"| {c['cameras']} | {c['track']} | {c['frames']} | {c['corners']} "
+                f"| {c['reproj']} | {c['wall']} |"
+            )
+            err = (run.get("comparison") or {}).get("error")
+            if run.get("message") or err:
+                messages.append(f"- {row['setup']} ({mode}): {run.get('message') or err}")
+    if messages:
+        lines += ["", "Messages of the runs that stopped:", "", *messages]
+    if data.get("skipped"):
+        lines += ["", "Skipped: " + "; ".join(data["skipped"])]
+    return "\n".join(lines) + "\n" + provenance.markdown_footer(data)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--setups", nargs="+", help="only these setups (e.g. test_1 test_21)")
+    p.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S, help="s per run")
+    p.add_argument("--work", default=str(ROOT / "benchmarks" / "data" / "tagslam_suite"))
+    provenance.add_arguments(p)
+    args = p.parse_args(argv)
+    if args.tables_only:
+        return provenance.tables_only(args.scratch, "tagslam_suite", markdown)
+    bench_run = provenance.start(__file__, argv, args.scratch)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("tagslam").setLevel(logging.ERROR)
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    found = setups(DATA, args.setups)
+    skipped = [f"{s}: {DATA / s} is absent" for s in SETS if not (DATA / s).is_dir()]
+    rows = [
+        {"setup": src.name, "set": s, "runs": run_setup(src.name, src, work, args.timeout)}
+        for s, src in found
+    ]
+    data = {"timeout_s": args.timeout, "rows": rows, "skipped": skipped}
+    _, md = provenance.write(bench_run, "tagslam_suite", data, markdown)
+    print(md, end="")
+    return 0 if rows else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -321,6 +321,12 @@ def summary(run: dict[str, Any]) -> dict[str, str]:
             if ok
             else "-"
         ),
+        "reproj_median": (
+            f"{fmt((rep.get('tagslam') or {}).get('median_px'), digits=3)} / "
+            f"{fmt((rep.get('reference') or {}).get('median_px'), digits=3)}"
+            if ok
+            else "-"
+        ),
         "wall": fmt(run.get("wall_s"), digits=1),
     }
 
@@ -349,12 +355,14 @@ def markdown(data: dict[str, Any]) -> str:
         "tagslam lacks. Cameras: largest `T_body_cam` difference (cm / deg). Tracks: each "
         "moving body's RMS / max position difference (cm) and coverage. Frames with a pose: "
         "tagslam / TagSLAM of all. Corners: used by tagslam / compared. Reprojection RMS (px) "
-        "of tagslam / of TagSLAM over the same compared corners.",
+        "and median of tagslam / of TagSLAM over the same compared corners (TagSLAM's rig poses "
+        "are its `/tagslam/odom` track as recorded).",
         "",
         "| setup | run | status | tags | median / max (cm) | rot (deg) | missing | prior max (cm) "
         "| cameras (cm / deg) | tracks RMS / max (cm) | frames with a pose | corners "
-        "| reproj. RMS tagslam / TagSLAM (px) | wall (s) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| reproj. RMS tagslam / TagSLAM (px) | reproj. median tagslam / TagSLAM (px) "
+        "| wall (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     messages = []
     for row in data["rows"]:
@@ -365,7 +373,7 @@ def markdown(data: dict[str, Any]) -> str:
                 f"| {row['setup']} | {mode} | {status_text(run)} | {c['tags']} "
                 f"| {c['median_max']} | {c['rot']} | {c['missing']} | {c['prior']} "
                 f"| {c['cameras']} | {c['track']} | {c['frames']} | {c['corners']} "
-                f"| {c['reproj']} | {c['wall']} |"
+                f"| {c['reproj']} | {c['reproj_median']} | {c['wall']} |"
             )
             err = (run.get("comparison") or {}).get("error")
             if run.get("message") or err:

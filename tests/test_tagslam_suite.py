@@ -244,8 +244,8 @@ def _comparison(median_m: float) -> dict[str, Any]:
         "reprojection": {
             "detections": 150,
             "corners": 600,
-            "tagslam": {"rms_px": 0.41},
-            "reference": {"rms_px": 0.39},
+            "tagslam": {"rms_px": 0.41, "median_px": 0.3},
+            "reference": {"rms_px": 0.39, "median_px": 0.31},
         },
     }
 
@@ -308,7 +308,7 @@ def test_markdown_has_a_row_per_run_with_the_stopped_runs_messages():
     assert len(rows) == 4
     assert "| 3 + 1 prior / 5 | 0.42 / 3.10 | 0.40 | 1 (9) |" in rows[0]
     assert "rig: 1.20 / 5.00 (90%); cube: not estimated" in rows[0]
-    assert "| 90 / 95 of 100 | 800 / 600 | 0.410 / 0.390 | 1.7 |" in rows[0]
+    assert "| 90 / 95 of 100 | 800 / 600 | 0.410 / 0.390 | 0.300 / 0.310 | 1.7 |" in rows[0]
     assert "| test_4 | as is | unsupported |" in rows[1]
     assert "| test_4 | --allow-unsupported | ok (comparison failed) |" in rows[2]
     assert "| test_20 | as is | timeout |" in rows[3]

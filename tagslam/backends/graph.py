@@ -213,6 +213,7 @@ class GraphBuilder(RobotPlacement, NewTags, EndOfRun):
             self._T_new.pop(t, None)
         if self.anchor_tag in new_tags:
             self.anchor_tag = None
+        self._unplace_boards()
         status = "inconsistent" if inconsistent else "not_connected"
         if inconsistent:
             self.gate["frames_inconsistent"] += 1

@@ -59,7 +59,8 @@ class Suspect:
     seen, and the evidence: how far apart the places are (``distance_m``), their Mahalanobis
     distance under the tag's marginal plus the spread of the sightings (``mahalanobis``), and
     the floor the distance had to pass (``floor_m``: a tag edge, at least ``SUSPECT_RADIUS_M``).
-    A tag with a prior (``has_prior``: tags.known or the anchor) is never left out."""
+    A tag with a prior (``has_prior``: tags.known, the anchor or a board's layout) is never
+    left out."""
 
     tag_id: int
     kind: str  # moved | duplicate_id
@@ -182,6 +183,7 @@ class EndOfRun(BuilderState):
                 and switched > 0.5 * len(obs)
                 and tid != self.anchor_tag
                 and tid not in self._known
+                and tid not in self._boards.board_of  # its board's layout holds it
                 and all(o.T_cam_tag_alt is not None and o.covariance_alt is not None for o in obs)
             ):
                 turn.append(tid)
@@ -333,7 +335,9 @@ class EndOfRun(BuilderState):
             distance_m=distance,
             mahalanobis=m,
             floor_m=floor,
-            has_prior=tid in self._known or tid == self.anchor_tag,
+            has_prior=(
+                tid in self._known or tid == self.anchor_tag or tid in self._boards.board_of
+            ),
         )
 
     def estimates(

@@ -15,6 +15,7 @@ import gtsam
 import numpy as np
 
 from tagslam.backends.base import FrameInput
+from tagslam.backends.boards import BoardLayouts
 from tagslam.backends.factors import L, X, building_kernel, noise_from_covariance, pose3, robust
 from tagslam.backends.gate import Sighting
 from tagslam.core.config import Config
@@ -130,6 +131,7 @@ class BuilderState:
             int(k.id): (k.sigma_rot, k.sigma_trans)  # type: ignore[arg-type]
             for k in cfg.tags.known
         }
+        self._boards = BoardLayouts(cfg)  # tags.boards (backends/graph_boards.py)
         self._recent_ids: list[set[int]] = []  # tag ids of the last frames before the anchor
         # the tags of the map: initial poses of those added in this frame, where each was first
         # placed, and the covariances the gate uses

@@ -18,7 +18,8 @@ import numpy as np
 from tagslam.backends.base import FrameInput, anchor_pose, pick_anchor
 from tagslam.backends.factors import FrameFactors, L, X, noise_from_sigmas, pose3, robust
 from tagslam.backends.gate import decides, placing_sightings, sighting_of
-from tagslam.backends.graph_state import BuilderState, camera_in_world
+from tagslam.backends.graph_boards import BoardTags
+from tagslam.backends.graph_state import camera_in_world
 from tagslam.core.records import Observation
 
 log = logging.getLogger(__name__)
@@ -27,7 +28,7 @@ PROBATION_MAX = 20  # sightings of a tag not in the map kept while they disagree
 ANCHOR_WINDOW = 5  # frames with tags an anchor waits for a tag seen twice
 
 
-class NewTags(BuilderState):
+class NewTags(BoardTags):
     """Tags joining the map (a mixin of :class:`~tagslam.backends.graph.GraphBuilder`)."""
 
     def _place_priors(
@@ -67,7 +68,7 @@ class NewTags(BuilderState):
                 a.sigma_trans,
                 "none",
             )
-            new_tags.append(anchor.tag_id)
+            new_tags += [anchor.tag_id, *self._join_board(anchor.tag_id, graph, values)]
             log.info("map anchored at tag %d (frame %d)", anchor.tag_id, inp.frame)
         for o in obs:  # known tags seen for the first time: their prior places them
             if o.tag_id in self._known and o.tag_id not in self.tags_in_graph:
@@ -125,10 +126,12 @@ class NewTags(BuilderState):
             self._put_on_probation(o, frame, T_init, C_init, estimate)
         added = []
         for tid in sorted({o.tag_id for o in new} & set(self.probation)):
+            if tid not in self.probation:  # joined with its board meanwhile
+                continue
             members = self._placing_members(tid)
             if members is not None:
                 self._place_from_sightings(tid, members, graph, values)
-                added.append(tid)
+                added += [tid, *self._join_board(tid, graph, values)]
         return added
 
     def _put_on_probation(
@@ -238,6 +241,8 @@ class NewTags(BuilderState):
         self._T_new = {}
         added = []
         for tid in sorted(self.probation):
+            if tid not in self.probation:  # joined with its board meanwhile
+                continue
             entries = self.probation[tid]
             if any(s.ambiguous for _, s in entries) or len({s.frame for _, s in entries}) > 1:
                 continue
@@ -260,7 +265,7 @@ class NewTags(BuilderState):
                 self._add_observation(graph, o)
                 self._accepted_frames.setdefault(tid, []).append(s.frame)
             del self.probation[tid]
-            added.append(tid)
+            added += [tid, *self._join_board(tid, graph, values)]
         if not added:
             return None
         log.info(

@@ -215,18 +215,34 @@ class KnownTag:
 
 
 @dataclass
+class BoardConfig:
+    """Tags on one rigid board whose pose is not known (:mod:`tagslam.core.boards`).
+
+    Each of ``tags`` is a :class:`KnownTag` whose pose is ``T_board_tag`` and whose sigmas (rad,
+    m) say how well the layout holds it. The isam2 and batch backends give the board a pose of
+    its own, placed from the first of its tags to join the map, and tie every tag of it to that
+    pose by its layout; the chain backend maps its tags as independent tags.
+    """
+
+    name: str = ""
+    tags: list[KnownTag] = field(default_factory=list)
+
+
+@dataclass
 class TagsConfig:
     """What the configuration says about the tags, over what the sequence says.
 
     ``size`` replaces the sequence's default tag size, ``sizes`` sets it per id (m, edge of the
     black square); detections of ids in ``ignore`` are dropped (counted as ``ignored_tag``);
-    ``known`` tags get pose priors (see :class:`KnownTag`).
+    ``known`` tags get pose priors (see :class:`KnownTag`); ``boards`` are rigid boards of tags
+    (see :class:`BoardConfig`).
     """
 
     size: float | None = None
     sizes: dict[int, float] = field(default_factory=dict)
     ignore: list[int] = field(default_factory=list)
     known: list[KnownTag] = field(default_factory=list)
+    boards: list[BoardConfig] = field(default_factory=list)
 
 
 @dataclass
@@ -394,6 +410,23 @@ class Config:
             _check_known_tag(k, f"{where} (tag {k.id})")
             if k.id in t.ignore:
                 raise ConfigError(f"{where}: tag {k.id} is both known and in tags.ignore")
+        self._check_boards(seen)
+
+    def _check_boards(self, known: set[int]) -> None:
+        """Each board tag once, on one board, neither known nor ignored; its layout valid."""
+        on_board: set[int] = set()
+        for i, b in enumerate(self.tags.boards):
+            for j, k in enumerate(b.tags):
+                where = f"tags.boards[{i}].tags[{j}]"
+                if k.id is None or k.position is None:
+                    raise ConfigError(f"{where}: needs an 'id' and a 'position' [x, y, z]")
+                _check_known_tag(k, f"{where} (tag {k.id})")
+                if k.id in on_board:
+                    raise ConfigError(f"{where}: tag {k.id} is on a board twice")
+                if k.id in known or k.id in self.tags.ignore:
+                    what = "known" if k.id in known else "in tags.ignore"
+                    raise ConfigError(f"{where}: tag {k.id} is on a board and {what}")
+                on_board.add(k.id)
 
     def _check_input(self) -> None:
         i = self.input

@@ -103,8 +103,9 @@ def _board_rows(kind: str, layout: str) -> list[Setting]:
             t,
             f"{k}.tag_rotation_noise",
             HONOURED,
-            "rad, isotropic prior sigma of each generated tag on the board (combined with the "
-            "body pose's)",
+            "rad, isotropic sigma of each generated tag on the board: of its prior combined with "
+            "the body pose's (a posed body), or of its layout factor (tags.boards; floored at "
+            "1e-6, TagSLAM's default being 0)",
         ),
         Setting(t, f"{k}.tag_position_noise", HONOURED, "m, likewise"),
         Setting(
@@ -206,8 +207,9 @@ def _parameter_rows() -> list[Setting]:
             t,
             f"{p}.minimum_tag_area",
             HONOURED,
-            "observation.min_tag_area_px (px^2); absent, tagslam keeps its 100 px^2 where "
-            "TagSLAM has 0",
+            "observation.min_tag_area_px = half of it (px^2): TagSLAM's shoelace sum is not "
+            "halved, so its 'area' is twice the quad's; absent, tagslam keeps its 100 px^2 "
+            "where TagSLAM has 0",
         ),
         Setting(t, f"{p}.amnesia", NO_EFFECT, "TagSLAM reads amnesia at the top level only"),
         Setting(t, f"{p}.warn_unknown_tags", NO_EFFECT, "never read by TagSLAM (logging)"),
@@ -302,9 +304,11 @@ def _body_rows() -> list[Setting]:
             t,
             f"{b}.type",
             HONOURED,
-            "simple; board or staggered_board with a known static pose: its tags are generated "
-            "from the layout as known tags",
-            unless="a board without a known static pose (TagSLAM estimates the board's pose)",
+            "simple; board or staggered_board: its tags are generated from the layout; on a "
+            "static body with a pose they are known tags, on one without a pose tags.boards (isam2 "
+            "and batch estimate the board's pose, each tag tied to it by its layout; chain maps "
+            "them as independent tags)",
+            unless="a board on a moving body",
         ),
         Setting(
             t,
@@ -335,8 +339,9 @@ def _body_rows() -> list[Setting]:
             t,
             f"{b}.tags[].pose",
             "T_body_tag of a known tag (tags.known: T_map_body T_body_tag, sigmas combined with "
-            "the body's)",
-            unless="the body has no pose (TagSLAM estimates it)",
+            "the body's); on a static body without a pose, its layout on the body (tags.boards: "
+            "the body's pose is estimated, as a board's)",
+            unless="on a moving body",
         ),
         Setting(
             t,
@@ -720,13 +725,6 @@ def _assess_body(a: Assessment, name: str, body: dict, is_rig: bool) -> None:
 
 def _assess_static_body(a: Assessment, name: str, body: dict) -> None:
     t, b = TAGSLAM_YAML, f"bodies.{name}"
-    kind = body.get("type", "simple")
-    if kind in BOARD_TYPES and "pose" not in body:
-        why = "a board without a known pose: TagSLAM estimates it"
-        a.add(t, [f"{b}.{kind}", f"{b}.type"], why, b)
-    posed = any("pose" in tag for tag in body.get("tags") or [] if isinstance(tag, dict))
-    if posed and "pose" not in body:
-        a.add(t, f"{b}.tags", "posed tags on a static body without a pose: TagSLAM estimates it", b)
     for k in body:
         if str(k).startswith(("odom_", "T_body_odom", "fake_odom_")):
             a.no_effect(t, f"{b}.{k}", "TagSLAM reads it for moving bodies only")

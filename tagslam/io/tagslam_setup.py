@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from tagslam.core.boards import grid_layout
 from tagslam.core.camera import CameraModel
 from tagslam.core.errors import CalibrationError, SequenceError
 from tagslam.core.geometry import T_to_pos_quat, inv_T, make_T, so3_exp
@@ -287,9 +288,12 @@ def _setup_config(doc: dict, found: _Bodies) -> dict[str, Any]:
         },
     }
     if "minimum_tag_area" in params:
-        config["observation"]["min_tag_area_px"] = float(params["minimum_tag_area"])
+        # TagSLAM's tag "area" is the shoelace sum without its 1/2 (tagslam.cpp find_size_of_tag)
+        config["observation"]["min_tag_area_px"] = 0.5 * float(params["minimum_tag_area"])
     if found.default_size is not None:
         config["tags"]["size"] = found.default_size
+    if found.boards:
+        config["tags"]["boards"] = found.boards
     if found.odometry_topic:
         config["odometry"] = found.odometry
     return config
@@ -392,6 +396,7 @@ class _Bodies:
     """What tagslam takes from tagslam.yaml's bodies (see the module docstring)."""
 
     known: list[dict[str, Any]] = field(default_factory=list)  # tags.known entries
+    boards: list[dict[str, Any]] = field(default_factory=list)  # tags.boards entries
     sizes: dict[int, float] = field(default_factory=dict)  # m, per tag id
     ignore: list[int] = field(default_factory=list)
     default_size: float | None = None  # m
@@ -419,6 +424,10 @@ def _read_bodies(bodies: dict[str, dict], doc: dict, ts_path: Path, rig: str | N
         if "default_tag_size" in body and (out.default_size is None or bname == default):
             out.default_size = float(body["default_tag_size"])
         _static_tags(out, bname, body, tags, ts_path)
+    ignored = set(out.ignore)  # an ignored tag is on no board: its detections are dropped
+    for board in out.boards:
+        board["tags"] = [t for t in board["tags"] if t["id"] not in ignored]
+    out.boards = [b for b in out.boards if b["tags"]]
     moving_default = default is not None and not bodies[default].get("is_static", False)
     out.listed_ids = frozenset(out.listed) if default is None or moving_default else None
     return out
@@ -465,31 +474,17 @@ def _required(spec: dict, key: str, where: str, path: Path) -> Any:
 
 def board_layout(kind: str, spec: dict, where: str, path: Path) -> list[tuple[int, np.ndarray]]:
     """``(id, T_board_tag)`` of the tags a ``board`` or ``staggered_board`` generates, in id
-    order (TagSLAM's board.cpp, staggered_board.cpp).
-
-    Every tag has the board frame's orientation; the board origin is the centre of tag
-    ``tag_start_id``; the pitch is ``tag_size (1 + tag_spacing)``. ``board``: row r, column c
-    at ``(c p, r p, 0)``, ids row by row (a Kalibr AprilGrid: columns along +x, rows along +y).
-    ``staggered_board``: row r holds the columns ``r mod 2, r mod 2 + 2, ...`` at
-    ``(c p, -r p, 0)`` (rows along -y), ids in that order.
-    """
+    order (TagSLAM's board.cpp, staggered_board.cpp): :func:`tagslam.core.boards.grid_layout`
+    of its ``tag_start_id``, ``tag_rows``, ``tag_columns``, ``tag_size`` and ``tag_spacing``."""
     try:
         start = int(_required(spec, "tag_start_id", where, path))
         size = float(_required(spec, "tag_size", where, path))
-        pitch = size * (1.0 + float(_required(spec, "tag_spacing", where, path)))
+        spacing = float(_required(spec, "tag_spacing", where, path))
         rows = int(_required(spec, "tag_rows", where, path))
         cols = int(_required(spec, "tag_columns", where, path))
     except (TypeError, ValueError):
         raise SequenceError(f"{path}: {where}: expected numbers in the layout") from None
-    out: list[tuple[int, np.ndarray]] = []
-    for r in range(rows):
-        if kind == "board":
-            cells = [(c, r * pitch) for c in range(cols)]
-        else:
-            cells = [(c, -r * pitch) for c in range(r % 2, cols, 2)]
-        for c, y in cells:
-            out.append((start + len(out), make_T(np.eye(3), [c * pitch, y, 0.0])))
-    return out
+    return grid_layout(start, rows, cols, size, spacing, staggered=kind == "staggered_board")
 
 
 def _static_tags(
@@ -499,20 +494,27 @@ def _static_tags(
     tags: list[tuple[int, float | None, tuple[np.ndarray, float, float] | None]],
     ts_path: Path,
 ) -> None:
-    """A static body's tags: sizes, and known tags when the body has a pose (TagSLAM's
-    ``override_tag_*`` noises, both > 0, replace the tags' own)."""
+    """A static body's tags: sizes, and its posed tags (TagSLAM's ``override_tag_*`` noises,
+    both > 0, replace the tags' own): known tags when the body has a pose, else one board of
+    them (:func:`_board_entry`; its pose is estimated)."""
     pose = _pose(body["pose"], f"bodies.{bname}.pose", ts_path) if "pose" in body else None
     o_pos = float(body.get("override_tag_position_noise", -1.0))
     o_rot = float(body.get("override_tag_rotation_noise", -1.0))
-    for tid, size, tag_pose in tags:
+    if o_pos > 0 and o_rot > 0:
+        tags = [(t, sz, None if tp is None else (tp[0], o_pos, o_rot)) for t, sz, tp in tags]
+    for tid, size, _ in tags:
         if size is not None:
             out.sizes[tid] = size
-        if tag_pose is None or pose is None:
+    if pose is None:
+        board = _board_entry(bname, tags)
+        if board is not None:
+            out.boards.append(board)
+        return
+    for tid, _, tag_pose in tags:
+        if tag_pose is None:
             continue
         T_world_body, bp, br = pose
         T_body_tag, tp, tr = tag_pose
-        if o_pos > 0 and o_rot > 0:
-            tp, tr = o_pos, o_rot
         p, q = T_to_pos_quat(T_world_body @ T_body_tag)
         out.known.append(
             {
@@ -523,6 +525,31 @@ def _static_tags(
                 "sigma_trans": float(max(np.hypot(bp, tp), 1e-6)),
             }
         )
+
+
+def _board_entry(
+    bname: str,
+    tags: list[tuple[int, float | None, tuple[np.ndarray, float, float] | None]],
+) -> dict[str, Any] | None:
+    """The ``tags.boards`` entry of a static body without a pose: its posed tags (a board's
+    layout, or a simple body's posed ``tags``) at ``T_body_tag``, the layout sigmas floored at
+    1e-6 (TagSLAM's board noise defaults to 0); None if it has none."""
+    entries = []
+    for tid, _, tag_pose in tags:
+        if tag_pose is None:
+            continue
+        T_body_tag, s_pos, s_rot = tag_pose
+        p, q = T_to_pos_quat(T_body_tag)
+        entries.append(
+            {
+                "id": tid,
+                "position": [float(x) for x in p],
+                "orientation": [float(x) for x in q],
+                "sigma_rot": float(max(s_rot, 1e-6)),
+                "sigma_trans": float(max(s_pos, 1e-6)),
+            }
+        )
+    return {"name": bname, "tags": entries} if entries else None
 
 
 def _read_odometry(out: _Bodies, bname: str, body: dict, ts_path: Path) -> None:

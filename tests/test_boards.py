@@ -40,16 +40,15 @@ def _pose_entry(tid: int, T: np.ndarray, sigma: float) -> dict:
     }
 
 
-def _world() -> tuple[dict[int, np.ndarray], dict]:
+def _world(layout_sigma: float = 1e-5) -> tuple[dict[int, np.ndarray], dict]:
     """A known tag (1) on the wall, a board beside it, and the config that says so."""
     tags = {1: make_T(R_WALL, [0.4, 1.5, 0.3])}
     tags |= {tid: T_WORLD_BOARD @ T for tid, T in LAYOUT.items()}
+    board = [_pose_entry(t, T, layout_sigma) for t, T in LAYOUT.items()]
     extra = {
         "tags": {
             "known": [_pose_entry(1, tags[1], 1e-4)],
-            "boards": [
-                {"name": "wall", "tags": [_pose_entry(t, T, 1e-5) for t, T in LAYOUT.items()]}
-            ],
+            "boards": [{"name": "wall", "tags": board}],
         }
     }
     return tags, extra
@@ -71,9 +70,9 @@ def _frames(tags: dict[int, np.ndarray], n: int = 12, sigma: float = 0.002) -> l
     return out
 
 
-@pytest.mark.parametrize("backend", ["isam2", "batch"])
-def test_a_few_views_of_a_few_board_tags_place_every_tag_of_it(backend):
-    tags, extra = _world()
+@pytest.mark.parametrize("backend,sigma", [("isam2", 1e-5), ("isam2", 1e-6), ("batch", 1e-5)])
+def test_a_few_views_of_a_few_board_tags_place_every_tag_of_it(backend, sigma):
+    tags, extra = _world(sigma)
     cfg = load_config("default", extra={"backend": {"name": backend}} | extra)
     b = make_backend(cfg, SPEC)
     for fi in _frames(tags):
@@ -86,7 +85,16 @@ def test_a_few_views_of_a_few_board_tags_place_every_tag_of_it(backend):
     assert max(err.values()) < 0.005, err  # measured 0.96 mm, both backends
     if backend == "isam2":
         assert isinstance(b, ISAM2Backend)
-        assert b._factorization == "cholesky"  # layout sigmas of 1e-5 solve without QR
+        # layout sigmas of 1e-6 are held at MIN_LAYOUT_SIGMA (1e-5): no fallback to QR
+        assert b._factorization == "cholesky"
+
+
+def test_the_chain_backend_maps_board_tags_as_independent_tags():
+    tags, extra = _world()
+    b = make_backend(load_config("default", extra={"backend": {"name": "chain"}} | extra), SPEC)
+    for fi in _frames(tags):
+        b.add_frame(fi)
+    assert set(b.finish().tags) == {1} | SEEN
 
 
 def test_board_tags_without_a_board_are_not_placed():

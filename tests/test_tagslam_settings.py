@@ -343,3 +343,35 @@ def test_inspect_lists_every_setting_with_its_status(capsys):
     assert "rerun with --allow-unsupported" in out and "tagslam would use" in out
     assert main(["inspect", str(src), "--allow-unsupported"]) == 0
     assert "with --allow-unsupported tagslam runs without them" in capsys.readouterr().out
+
+
+def test_static_bodies_without_a_pose_become_boards(tmp_path, capsys):
+    # a staggered board and a simple body with posed tags, neither with a pose: tags.boards
+    # (backends/graph_boards.py estimates their poses), not a finding
+    def edit(doc: dict) -> None:
+        spec = {"tag_start_id": 200, "tag_size": 0.05, "tag_spacing": 1.0, "tag_rows": 3}
+        spec |= {"tag_columns": 3, "tag_rotation_noise": 0.002, "tag_position_noise": 0.003}
+        pose = {"position": {"x": 0.5, "y": 0, "z": 0}, "rotation": {"x": 0, "y": 0, "z": 0}}
+        pose |= {"position_noise": {"x": 1e-3, "y": 1e-3, "z": 1e-3}}
+        pose |= {"rotation_noise": {"x": 2e-3, "y": 2e-3, "z": 2e-3}}
+        doc["bodies"] += [
+            {"stag": {"is_static": True, "type": "staggered_board", "staggered_board": spec}},
+            {"box": {"is_static": True, "tags": [{"id": 300, "size": 0.1, "pose": pose}]}},
+        ]
+        doc["bodies"][0]["perch"]["ignore_tags"] = [202]
+        doc["tagslam_parameters"]["minimum_tag_area"] = 2000
+
+    path = _setup_like_test_1(tmp_path, edit)
+    setup = read_tagslam_setup(path, allow_unsupported=False)
+    assert setup.findings == ()
+    stag, box = setup.config["tags"]["boards"]
+    assert stag["name"] == "stag" and [t["id"] for t in stag["tags"]] == [200, 201, 203, 204]
+    assert stag["tags"][2]["position"] == pytest.approx([0.0, -0.2, 0.0])  # row 2, column 0
+    assert stag["tags"][0]["sigma_rot"] == 0.002 and stag["tags"][0]["sigma_trans"] == 0.003
+    assert box["tags"][0]["position"] == pytest.approx([0.5, 0.0, 0.0])
+    assert box["tags"][0]["sigma_trans"] == 1e-3 and box["tags"][0]["sigma_rot"] == 2e-3
+    # TagSLAM's tag "area" is the shoelace sum without its 1/2 (tagslam.cpp find_size_of_tag)
+    assert setup.config["observation"]["min_tag_area_px"] == 1000.0
+    load_config("default", extra=setup.config)  # a valid tagslam config
+    assert main(["inspect", str(path)]) == 0
+    assert "boards, pose estimated: stag (4 tags), box (1 tag)" in capsys.readouterr().out

@@ -696,6 +696,20 @@ def sequence_from_video(video: Path, cfg: Config, options: SourceOptions) -> Seq
 # --- inspect ------------------------------------------------------------------------------------
 
 
+def _board_lines(setup: TagslamSetup) -> list[str]:
+    """``inspect``: the boards whose pose tagslam estimates (tags.boards), one line."""
+    boards = setup.config["tags"].get("boards") or []
+    if not boards:
+        return []
+    parts = []
+    for b in boards:
+        ids = [int(t["id"]) for t in b["tags"]]
+        contiguous = len(ids) > 1 and ids == list(range(ids[0], ids[-1] + 1))
+        span = f", {ids[0]}-{ids[-1]}" if contiguous else ""
+        parts.append(f"{b['name']} ({len(ids)} tag{'s' if len(ids) > 1 else ''}{span})")
+    return [f"  boards, pose estimated: {', '.join(parts)}"]
+
+
 def _setup_lines(setup: TagslamSetup, allow_unsupported: bool) -> list[str]:
     """``inspect`` of a TagSLAM setup: what tagslam takes, every setting present with its
     status, and what is not implemented."""
@@ -710,6 +724,7 @@ def _setup_lines(setup: TagslamSetup, allow_unsupported: bool) -> list[str]:
         f"  known tags: {', '.join(str(k['id']) for k in known) or 'none'}; default tag size "
         f"{setup.config['tags'].get('size', '-')} m; "
         f"odometry: {setup.odometry_topic or 'none'}",
+        *_board_lines(setup),
         "  settings (key = value  [status] what tagslam does with it):",
         *describe(setup.docs, setup.assessment),
     ]

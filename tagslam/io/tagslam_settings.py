@@ -104,8 +104,8 @@ def _board_rows(kind: str, layout: str) -> list[Setting]:
             f"{k}.tag_rotation_noise",
             HONOURED,
             "rad, isotropic sigma of each generated tag on the board: of its prior combined with "
-            "the body pose's (a posed body), or of its layout factor (tags.boards; floored at "
-            "1e-6, TagSLAM's default being 0)",
+            "the body pose's (a posed body), or of its layout factor (tags.boards; at least "
+            "1e-5 in the graph, TagSLAM's default being 0)",
         ),
         Setting(t, f"{k}.tag_position_noise", HONOURED, "m, likewise"),
         Setting(

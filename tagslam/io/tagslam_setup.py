@@ -14,9 +14,12 @@ What becomes of every key is the table of :mod:`tagslam.io.tagslam_settings`. In
 body with a ``pose`` (``T_map_body``) carries known tags, ``T_map_tag = T_map_body T_body_tag``
 with isotropic sigmas combining both priors (the largest axis of each): its posed ``tags`` and,
 for a ``board`` or ``staggered_board``, the tags its layout generates (:func:`board_layout`).
-Other tags are estimated, of their listed size or their body's ``default_tag_size``. The one
-moving body the cameras are on (``rig_body``) is the robot; its ``odom_topic`` gives odometry of
-the frame ``T_body_odom`` away from it (``T_odom_robot = T_odom_child T_body_odom^-1``).
+A static body without a pose whose tags have poses (a board's, or a simple body's posed tags)
+is one of ``tags.boards``: its pose is estimated, its tags tied to it by their layout
+(:mod:`tagslam.backends.graph_boards`). Other tags are estimated, of their listed size or their
+body's ``default_tag_size``. The one moving body the cameras are on (``rig_body``) is the robot;
+its ``odom_topic`` gives odometry of the frame ``T_body_odom`` away from it
+(``T_odom_robot = T_odom_child T_body_odom^-1``).
 ``max_hamming_distance``, ``tag_id_remap`` and, without ``default_body``, the dropping of ids no
 body lists act on the detections as they are read (:func:`select_detections`).
 

@@ -20,6 +20,7 @@ from tagslam.cli import (
     convert_config,
     demo,
     evaluate,
+    export,
     inspect,
     localize,
     merge_maps,
@@ -59,7 +60,16 @@ def build_parser() -> argparse.ArgumentParser:
     def command(name: str, help: str) -> argparse.ArgumentParser:
         return commands.add_parser(name, help=help, parents=parents)
 
-    for module in (simulate, baseline, optimize, localize, merge_maps, inspect, convert_config):
+    for module in (
+        simulate,
+        baseline,
+        optimize,
+        localize,
+        merge_maps,
+        export,
+        inspect,
+        convert_config,
+    ):
         module.add_parser(command)
     evaluate.add_parsers(command)
     view.add_parser(command)

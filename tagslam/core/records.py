@@ -219,6 +219,7 @@ class Sequence:
     )
     image_count: int = 0
     source_id: str = ""
+    setup_root: Path | None = None  # the TagSLAM setup folder it was read from (its bodies' names)
 
     def __post_init__(self) -> None:
         if not self.cameras:
@@ -262,7 +263,11 @@ class TagEstimate:
 
 @dataclass
 class Estimates:
-    """What a backend returns: the tag map and the robot trajectory, in the map ('world') frame."""
+    """What a backend returns: the tag map and the robot trajectory, in the map ('world') frame.
+
+    ``T_robot_cam`` / ``camera_covariances``: the extrinsics a backend estimated (calibrated
+    cameras) and their marginals, by camera name; a camera not in them kept the sequence's.
+    """
 
     tags: dict[int, TagEstimate]
     T_world_robot: dict[int, np.ndarray]
@@ -282,6 +287,22 @@ class Estimates:
         default_factory=list
     )  # left out: too few agreeing sightings
     robot_covariances: dict[int, np.ndarray] = field(default_factory=dict)  # frame -> 6x6, a sample
+    T_robot_cam: dict[str, np.ndarray] = field(default_factory=dict)
+    camera_covariances: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class FactorError:
+    """One factor of the final graph and its error ``0.5 r^T Sigma^-1 r`` (GTSAM's)."""
+
+    error: float
+    stamp: float  # s; 0 for a factor of no time (a prior)
+    label: str  # TagSLAM's name of the factor: proj:cam0-tag:3, prior:tag:3
+    kind: str  # projection | prior
+    frame: int | None = None
+    camera: str = ""
+    tag_id: int | None = None
+    rms_px: float | None = None  # a projection factor's corner RMS (px)
 
 
 # --- evaluation and results ----------------------------------------------------------------------
@@ -386,6 +407,8 @@ class Result(Generic[ConfigT]):
     # rerun recording of --rerun save <out>/...)
     files: dict[str, Path] = field(default_factory=dict)
     has_online: bool = True
+    # the final graph's factors and their errors (error_map.txt, factor_errors.csv); optimize's
+    factor_errors: list[FactorError] = field(default_factory=list)
 
     def stamps(self, frames: list[int]) -> np.ndarray:
         by_index = {f.index: f.stamp for f in self.sequence.frames}

@@ -76,7 +76,8 @@ def probe_writable(path: Path, error: Callable[[str], Exception]) -> None:
 @contextmanager
 def staging_folder(out: Path) -> Iterator[Path]:
     """A fresh folder next to ``out`` to write into; its files are moved into ``out`` only when
-    the block finishes without an error, so an interrupted write leaves ``out`` as it was."""
+    the block finishes without an error, so an interrupted write leaves ``out`` as it was. A
+    folder written into the stage replaces the one of that name in ``out`` as a whole."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
@@ -84,7 +85,13 @@ def staging_folder(out: Path) -> Iterator[Path]:
         yield stage
         out.mkdir(parents=True, exist_ok=True)
         for p in sorted(stage.iterdir()):
-            os.replace(p, out / p.name)
+            old = out / p.name
+            if p.is_dir() and old.is_dir():  # os.replace cannot replace a folder with files
+                old = old.rename(stage / f".old.{p.name}")
+                os.replace(p, out / p.name)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.replace(p, out / p.name)
     finally:
         shutil.rmtree(stage, ignore_errors=True)
 

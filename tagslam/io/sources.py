@@ -291,6 +291,7 @@ def sequence_from_bag(
         detections=detections,
         baselines=_baselines(bag, info, cfg),
         source_id=_source_id(bag, tag_topics),
+        setup_root=setup.root if setup is not None else None,
     )
 
 
@@ -538,6 +539,7 @@ def _sequence_from_bag_images(
         image_stream=stream,
         image_count=len(stamps),
         source_id=_source_id(bag, topics),
+        setup_root=setup.root if setup is not None else None,
     )
 
 

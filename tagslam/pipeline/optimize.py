@@ -35,6 +35,7 @@ from tagslam.io.formats import (
     finite_or_none,
 )
 from tagslam.io.sequence import odometry_at
+from tagslam.pipeline.bodies import factor_errors
 from tagslam.pipeline.front import FrontEnd, apply_tags_config, run_front_end
 from tagslam.pipeline.groundtruth import attach_evaluation
 from tagslam.pipeline.results import write_result
@@ -98,6 +99,9 @@ def optimize(
         if stream.sink is not None:
             report["timings"]["viewer"] = stream.sink.stats.as_dict()
         result = Result(seq, cfg, run.est, run.online, report, frame_status=run.status)
+        result.factor_errors = factor_errors(
+            seq, run.est, front.detections, cfg.observation.pixel_sigma, _priors(cfg)
+        )
         attach_evaluation(result)
         report["timings"]["total_s"] = time.perf_counter() - t_start
         stream.finish(result)
@@ -111,6 +115,12 @@ def optimize(
     except BaseException:
         stream.abort()
         raise
+
+
+def _priors(cfg: Config) -> list[tuple[int, np.ndarray, float, float]]:
+    """``(id, T_world_tag, sigma_rot, sigma_trans)`` of every known tag's prior."""
+    poses = cfg.known_tag_poses()
+    return [(int(k.id), poses[int(k.id)], k.sigma_rot, k.sigma_trans) for k in cfg.tags.known]  # type: ignore[arg-type]
 
 
 def _check_odometry_backend(seq: Sequence, cfg: Config) -> None:

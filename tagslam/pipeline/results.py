@@ -2,7 +2,9 @@
 
 A result folder holds ``tags.yaml``, ``trajectory.tum``, ``trajectory_online.tum`` (not the
 laser baseline's), ``report.json`` (read back by :func:`tagslam.io.results.read_report`) and
-``config.resolved.yaml``, with the evaluation and plots when the sequence has ground truth.
+``config.resolved.yaml``, with the evaluation and plots when the sequence has ground truth;
+and TagSLAM's files (:mod:`tagslam.io.bodies`): ``camera_poses.yaml``, ``poses.yaml``,
+``bodies/<name>.tum`` and, for optimize, ``error_map.txt`` and ``factor_errors.csv``.
 It is written all at once.
 """
 
@@ -16,7 +18,21 @@ import numpy as np
 from tagslam.core.records import Result
 from tagslam.eval.evaluate import EVALUATION_FILE, write_evaluation
 from tagslam.eval.plots import PLOT_FILES
+from tagslam.io.bodies import (
+    CAMERA_POSES_FILE,
+    ERROR_MAP_FILE,
+    FACTOR_ERROR_HEADER,
+    FACTOR_ERRORS_FILE,
+    POSES_FILE,
+    body_file,
+    factor_error_rows,
+    format_camera_poses,
+    format_error_map,
+    format_poses_yaml,
+    layout_index,
+)
 from tagslam.io.formats import (
+    atomic_write_text,
     check_output_dir,
     staging_folder,
     write_csv,
@@ -26,6 +42,7 @@ from tagslam.io.formats import (
     write_yaml,
 )
 from tagslam.io.results import REPORT_FILE
+from tagslam.pipeline.bodies import body_layout
 
 RESULT_FILES = (
     "tags.yaml",
@@ -33,6 +50,9 @@ RESULT_FILES = (
     "trajectory_online.tum",
     REPORT_FILE,
     "config.resolved.yaml",
+    CAMERA_POSES_FILE,
+    POSES_FILE,
+    "bodies",
 )
 
 
@@ -61,9 +81,10 @@ def write_result(result: Result, out: Path, plots: bool = True) -> None:
         if result.has_online:
             st, T = trajectory_arrays(result, online=True)
             write_tum(stage / "trajectory_online.tum", st, T)
+        written = _write_bodies(result, stage)
         write_json(stage / REPORT_FILE, result.report)
         write_yaml(stage / "config.resolved.yaml", result.config.to_dict())
-        written = set(RESULT_FILES)
+        written |= set(RESULT_FILES)
         for name, (header, rows) in result.tables.items():
             write_csv(stage / name, header, rows)
             written.add(name)
@@ -79,6 +100,31 @@ def write_result(result: Result, out: Path, plots: bool = True) -> None:
                 for p in write_evaluation(stage, result.evaluation, result.groundtruth, plots=plots)
             }
     stale_recordings = [p.name for p in out.glob("*.rrd")]  # `tagslam view` would show them
-    for name in (EVALUATION_FILE, *PLOT_FILES, *stale_recordings):
+    for name in (
+        EVALUATION_FILE,
+        *PLOT_FILES,
+        ERROR_MAP_FILE,
+        FACTOR_ERRORS_FILE,
+        *stale_recordings,
+    ):
         if name not in written and (out / name).is_file():
             (out / name).unlink()
+
+
+def _write_bodies(result: Result, stage: Path) -> set[str]:
+    """TagSLAM's files of ``result`` into ``stage``, the report's ``bodies`` entry; the names of
+    the optional files written."""
+    st, T = trajectory_arrays(result)
+    layout = body_layout(result, st, T)
+    result.report["bodies"] = layout_index(layout)
+    atomic_write_text(stage / CAMERA_POSES_FILE, format_camera_poses(layout.cameras))
+    atomic_write_text(stage / POSES_FILE, format_poses_yaml(layout))
+    for body in layout.dynamic:
+        write_tum(stage / body_file(body.name), body.stamps, body.T_world_body)
+    if not result.factor_errors:
+        return set()
+    atomic_write_text(stage / ERROR_MAP_FILE, format_error_map(result.factor_errors))
+    write_csv(
+        stage / FACTOR_ERRORS_FILE, FACTOR_ERROR_HEADER, factor_error_rows(result.factor_errors)
+    )
+    return {ERROR_MAP_FILE, FACTOR_ERRORS_FILE}

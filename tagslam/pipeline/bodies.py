@@ -1,0 +1,144 @@
+"""A result as TagSLAM's bodies (:mod:`tagslam.io.bodies`), and the errors of its factors.
+
+tagslam's graph has one moving body, the rig the cameras are on, and the tags of the map, fixed
+in the world. :func:`body_layout` names them as the TagSLAM setup the sequence came from does
+(its ``bodies``, ``default_body`` and cameras' ``rig_body``), or ``rig`` and ``world`` for any
+other sequence. A map tag belongs to the static body that lists it (or its board generates),
+else to ``default_body`` if that is static, else to the first static body. A static body with a
+pose prior keeps that pose (``T_body_tag = T_world_body^-1 T_world_tag``); one without is the
+map frame itself. tests/test_export.py reads every file back.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable
+from typing import Any
+
+import numpy as np
+
+from tagslam.core.errors import SequenceError
+from tagslam.core.geometry import inv_T, local
+from tagslam.core.records import Detection, Estimates, FactorError, Result, Sequence
+from tagslam.detection.observe import tag_corners
+from tagslam.io.bodies import (
+    FIXED_SIGMA,
+    BodyLayout,
+    BodyTag,
+    CameraPose,
+    DynamicBody,
+    StaticBody,
+)
+from tagslam.io.tagslam_setup import SetupBody, body_names
+
+log = logging.getLogger(__name__)
+
+RIG = "rig"
+WORLD = "world"
+
+
+def body_layout(result: Result[Any], stamps: np.ndarray, T_world_rig: np.ndarray) -> BodyLayout:
+    """The bodies of ``result``: the rig's trajectory ``(stamps, T_world_rig)``, its cameras,
+    the static bodies with the map's tags."""
+    seq, est = result.sequence, result.estimates
+    bodies, default, rig = _setup_bodies(seq)
+    rig = rig or RIG
+    layout = BodyLayout(rig=rig)
+    layout.dynamic.append(DynamicBody(rig, np.asarray(stamps), np.asarray(T_world_rig)))
+    for c in seq.cameras:
+        T = est.T_robot_cam.get(c.name, c.T_robot_cam)
+        layout.cameras.append(CameraPose(c.name, rig, T, est.camera_covariances.get(c.name)))
+    static = [b for b in bodies.values() if b.is_static] or [
+        SetupBody(WORLD, True, "simple", seq.tags.default_size, None, ())
+    ]
+    owner = _tag_owners(static, default, est)
+    for b in static:
+        T_wb, s_pos, s_rot = b.pose if b.pose is not None else (np.eye(4), 0.0, 0.0)
+        T_bw = inv_T(T_wb)
+        tags = tuple(
+            BodyTag(t, e.size, T_bw @ e.T_world_tag, e.covariance)
+            for t, e in sorted(est.tags.items())
+            if owner[t] == b.name
+        )
+        layout.static.append(
+            StaticBody(
+                b.name,
+                T_wb,
+                tags,
+                default_tag_size=float(b.default_tag_size or seq.tags.default_size),
+                sigmas=(s_pos or FIXED_SIGMA, s_rot or FIXED_SIGMA),
+                kind=b.kind,
+            )
+        )
+    return layout
+
+
+def _setup_bodies(seq: Sequence) -> tuple[dict[str, SetupBody], str | None, str | None]:
+    if seq.setup_root is None:
+        return {}, None, None
+    try:
+        return body_names(seq.setup_root)
+    except SequenceError as exc:  # the setup was read when the run began: changed since
+        log.warning("%s: bodies not read again (%s); writing them as rig and world", seq, exc)
+        return {}, None, None
+
+
+def _tag_owners(static: list[SetupBody], default: str | None, est: Estimates) -> dict[int, str]:
+    listed: dict[int, str] = {}
+    for b in static:
+        for tid, _, _ in b.tags:
+            listed.setdefault(tid, b.name)
+    names = [b.name for b in static]
+    fallback = default if default in names else names[0]
+    return {t: listed.get(t, fallback) for t in est.tags}
+
+
+def factor_errors(
+    seq: Sequence,
+    est: Estimates,
+    detections: dict[int, list[Detection]],
+    pixel_sigma: float,
+    priors: Iterable[tuple[int, np.ndarray, float, float]] = (),
+) -> list[FactorError]:
+    """The error of every factor TagSLAM's graph would hold for this result: a corner
+    projection per detection whose frame and tag were estimated (``0.5 sum |r|^2 / sigma^2``
+    over its 8 pixel coordinates, ``pixel_sigma`` px) and a prior per known tag
+    ``(id, T_world_tag, sigma_rot rad, sigma_trans m)``."""
+    by_index = {f.index: f.stamp for f in seq.frames}
+    rows: list[FactorError] = []
+    for frame, dets in sorted(detections.items()):
+        T_wr = est.T_world_robot.get(frame)
+        if T_wr is None:
+            continue
+        T_rw = inv_T(T_wr)
+        for d in dets:
+            tag = est.tags.get(d.tag_id)
+            if tag is None:
+                continue
+            cam = seq.camera_for(d.camera)
+            T_rc = est.T_robot_cam.get(cam.name, cam.T_robot_cam)
+            T_ct = inv_T(T_rc) @ T_rw @ tag.T_world_tag
+            p = tag_corners(tag.size) @ T_ct[:3, :3].T + T_ct[:3, 3]
+            uv, in_front = cam.project(p)
+            if not in_front.all():
+                continue
+            r2 = np.sum((uv - d.corners_px) ** 2, axis=1)
+            rows.append(
+                FactorError(
+                    error=float(0.5 * r2.sum() / pixel_sigma**2),
+                    stamp=by_index[frame],
+                    label=f"proj:{cam.name}-tag:{d.tag_id}",
+                    kind="projection",
+                    frame=frame,
+                    camera=cam.name,
+                    tag_id=d.tag_id,
+                    rms_px=float(np.sqrt(r2.mean())),
+                )
+            )
+    for tid, T_prior, s_rot, s_trans in priors:
+        if tid not in est.tags:
+            continue
+        xi = local(T_prior, est.tags[tid].T_world_tag)
+        err = 0.5 * (np.sum(xi[:3] ** 2) / s_rot**2 + np.sum(xi[3:] ** 2) / s_trans**2)
+        rows.append(FactorError(float(err), 0.0, f"prior:tag:{tid}", "prior", tag_id=tid))
+    return rows

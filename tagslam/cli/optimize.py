@@ -84,7 +84,8 @@ def run(args: argparse.Namespace) -> int:
     if target is not None and rec is not None and target.into_result:
         extra_files += f", {target.into_result}"
     print(
-        f"wrote {out}/ (tags.yaml, trajectory.tum, report.json, config.resolved.yaml{extra_files})"
+        f"wrote {out}/ (tags.yaml, trajectory.tum, report.json, config.resolved.yaml{extra_files}; "
+        "TagSLAM's camera_poses.yaml, poses.yaml, bodies/, error_map.txt)"
     )
     if saved and target is not None and not target.into_result:
         print(f"wrote {target.path} (tagslam view {target.path} opens it)")

@@ -258,3 +258,22 @@ def test_export_of_a_result_without_bodies_says_to_run_optimize_again(result, tm
     assert "no bodies" in one_line_error(capsys) and not (old / "tagslam_ros2").exists()
     layout = read_result_layout(result.out)
     assert [b.name for b in layout.static] == ["world"] and layout.rig == "rig"
+
+
+def test_a_calibrated_camera_is_written_with_its_estimate_and_marginal(result, tmp_path):
+    import dataclasses
+
+    from tagslam.pipeline.results import trajectory_arrays, write_result
+
+    T = make_T(so3_exp([0.0, 0.1, 0.0]), [0.2, 0.0, 0.0])
+    cov = np.diag([1e-4, 2e-4, 3e-4, 1e-6, 2e-6, 3e-6])
+    est = dataclasses.replace(
+        result.estimates, T_robot_cam={"cam1": T}, camera_covariances={"cam1": cov}
+    )
+    write_result(dataclasses.replace(result, estimates=est), tmp_path / "r", plots=False)
+    poses = read_camera_poses(tmp_path / "r" / "camera_poses.yaml")
+    assert set(poses) == {result.sequence.camera.name, "cam1"}
+    assert np.allclose(poses["cam1"][0], T, atol=1e-8)
+    got = poses["cam1"][1]
+    assert got is not None and np.allclose(got, cov, rtol=1e-6)
+    assert trajectory_arrays(result)[1].shape[0] == len(result.estimates.T_world_robot)

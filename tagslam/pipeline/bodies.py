@@ -45,9 +45,9 @@ def body_layout(result: Result[Any], stamps: np.ndarray, T_world_rig: np.ndarray
     rig = rig or RIG
     layout = BodyLayout(rig=rig)
     layout.dynamic.append(DynamicBody(rig, np.asarray(stamps), np.asarray(T_world_rig)))
-    for c in seq.cameras:
-        T = est.T_robot_cam.get(c.name, c.T_robot_cam)
-        layout.cameras.append(CameraPose(c.name, rig, T, est.camera_covariances.get(c.name)))
+    fixed = {c.name: c.T_robot_cam for c in seq.cameras}
+    for name, T in {**fixed, **est.T_robot_cam}.items():  # a calibrated camera: its estimate
+        layout.cameras.append(CameraPose(name, rig, T, est.camera_covariances.get(name)))
     static = [b for b in bodies.values() if b.is_static] or [
         SetupBody(WORLD, True, "simple", seq.tags.default_size, None, ())
     ]

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tagslam.io.bags import inspect_bag, read_odometry, read_transforms
+from tagslam.io.bags import inspect_bag, read_odometry, read_static_transforms, read_transforms
 from tagslam.io.compressed import decompressed
 
 MAP_FRAME = "map"
@@ -41,11 +41,14 @@ def reference_bag(root: Path) -> Path | None:
 
 
 def read_reference(bag: Path) -> Reference:
-    """The ``/tf`` tree (last values) and ``/tagslam/odom/body_*`` tracks of a result bag (a
+    """The ``/tf_static`` and ``/tf`` tree (last values) and ``/tagslam/odom/body_*`` tracks of a result bag (a
     bag without ``/tf``, as test_20's, gives an empty tree)."""
     bag = decompressed(bag)
     topics = {t.topic for t in inspect_bag(bag).topics}
     transforms: dict[str, tuple[str, np.ndarray]] = {}
+    if "/tf_static" in topics:  # tagslam export writes the static parts there; TagSLAM does not
+        for (parent, child), T in read_static_transforms(bag).items():
+            transforms[child] = (parent, T)
     if "/tf" in topics:
         for _, parent, child, T in read_transforms(bag):
             transforms[child] = (parent, T)

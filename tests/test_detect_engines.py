@@ -258,3 +258,106 @@ def test_real_dt_apriltags_photos_both_engines_agree():
         assert len(common) >= 4, (name, sorted(a), sorted(b))
         diffs.extend(np.linalg.norm(a[i] - b[i], axis=1).max() for i in common)
     assert np.median(diffs) < 0.5 and max(diffs) < 1.5, np.round(diffs, 2)
+
+
+# --- the ETH engine (Kalibr's AprilGrid detector) and engine: auto ---------------------------
+
+HAVE_ETH = importlib.util.find_spec("apriltags_eth") is not None
+needs_eth = pytest.mark.skipif(not HAVE_ETH, reason="apriltags2-ethz (the eth engine) is absent")
+
+
+def aprilgrid_view(width: int = 640, height: int = 480, seed: int = 3):
+    """A rendered Kalibr AprilGrid, turned and tilted, and its exact corners."""
+    from tagslam.sim.grid import AprilGrid, T_cam_board_view, render_aprilgrid
+
+    f = 500.0 * width / 640
+    cam = CameraModel("c", width, height, f, f, (width - 1) / 2, (height - 1) / 2)
+    grid = AprilGrid()
+    return render_aprilgrid(cam, grid, T_cam_board_view(grid, 1.0, 40.0, 10.0, 15.0), seed=seed)
+
+
+def test_auto_picks_eth_for_kalibr_tags_and_opencv_for_the_rest(monkeypatch, caplog):
+    from tagslam.detection import detect
+
+    grid = load_config("aprilgrid").detector
+    assert grid.engine == "auto"
+    assert detect.resolve_engine(DetectorConfig(), "tag36h11") == "opencv"  # 1-bit AprilTags
+    assert detect.resolve_engine(DetectorConfig(), "4x4_50") == "opencv"
+    assert detect.resolve_engine(dataclasses.replace(grid, engine="opencv"), "x") == "opencv"
+    subpix = dataclasses.replace(grid, corner_refinement="subpix")  # OpenCV's refinement asked
+    assert detect.resolve_engine(subpix, "tag36h11") == "opencv"
+    if HAVE_ETH:
+        assert detect.resolve_engine(grid, "tag36h11") == "eth"
+    monkeypatch.setattr(detect, "eth_available", lambda: False)
+    monkeypatch.setattr(detect, "_warned_no_eth", False)
+    assert detect.resolve_engine(grid, "tag36h11") == "opencv"
+    assert "apriltags2-ethz is not installed" in caplog.text
+
+
+@pytest.mark.parametrize(
+    ("settings", "words"),
+    [
+        ({"marker_border_bits": 1}, ("2-bit border", "got family 'tag36h11'")),
+        ({"family": "tag25h9"}, ("tag25h9",)),
+        ({"corner_refinement": "subpix"}, ("subpix", "edges or none")),
+        ({"corner_refinement": "none", "quad_decimate": 2.0}, ("quad_decimate", "edges")),
+        ({"quad_decimate": 0.5}, ("quad_decimate", "at least 1")),
+    ],
+)
+def test_bad_eth_settings_are_one_line_errors(settings, words):
+    base = {"engine": "eth", "family": "tag36h11", "marker_border_bits": 2}
+    with pytest.raises(ConfigError) as e:
+        make_detector(DetectorConfig(**{**base, **settings}), "tag36h11")
+    msg = str(e.value)
+    assert "\n" not in msg and all(w in msg for w in words), msg
+
+
+@needs_eth
+@pytest.mark.parametrize(
+    ("refinement", "decimate"), [("none", 1.0), ("edges", 1.0), ("edges", 2.0)]
+)
+def test_eth_corners_come_in_tagslams_order_and_pixels(refinement, decimate):
+    """On a rendered AprilGrid every ETH detection is a grid tag with its exact corners, in
+    tagslam's order (measured median 0.06 px; decimated by 2 on a 960x720 view)."""
+    image, truth = aprilgrid_view(*((960, 720) if decimate > 1 else (640, 480)))
+    cfg = DetectorConfig(
+        engine="eth", marker_border_bits=2, corner_refinement=refinement, quad_decimate=decimate
+    )
+    det = make_detector(cfg, "tag36h11")
+    found = detect_image(det, image, 0, edge_cells(cfg, det))
+    assert {d.tag_id for d in found} <= set(range(36))
+    errs = [np.abs(d.corners_px - truth[d.tag_id]).max() for d in found if d.tag_id in truth]
+    assert len(errs) >= 0.9 * len(truth)
+    assert np.median(errs) < 0.2 and max(errs) < 1.0, np.round(errs, 2)
+
+
+@needs_eth
+def test_detect_sequence_records_the_engine_and_keys_the_cache_by_it(tmp_path):
+    image = aprilgrid_view()[0]
+    seq = image_sequence(tmp_path / "s", [image])
+    grid = load_config("aprilgrid").detector
+    opencv = dataclasses.replace(grid, engine="opencv")
+    assert cache_key(seq, grid) != cache_key(seq, opencv)
+    assert cache_key(seq, grid) == cache_key(seq, dataclasses.replace(grid, engine="eth"))
+    assert detection_settings(grid, "tag36h11")["engine"] == "eth"
+    first = detect_sequence(seq, grid, cache_dir=tmp_path / "cache")
+    assert (first.source, first.engine) == ("images", "eth")
+    again = detect_sequence(seq, grid, cache_dir=tmp_path / "cache")
+    assert (again.source, again.engine) == ("cache", "eth")
+    other = detect_sequence(seq, opencv, cache_dir=tmp_path / "cache")
+    assert (other.source, other.engine) == ("images", "opencv")
+    assert first.count > other.count  # measured: 34 vs 27 of the 36 in view
+
+
+@needs_eth
+def test_real_aprilgrid_photos_oblique_views_are_found_whole():
+    """The oblique Kalibr-grid photos where OpenCV finds 19, 17 and 14 of the 36 tags: the
+    aprilgrid preset (engine auto: eth) finds all 36, and no id off the grid."""
+    root = shared_data("aprilgrid_photos")
+    cfg = load_config("aprilgrid").detector
+    det = make_detector(cfg, "tag36h11")
+    for name in ("right.png", "top.png", "top_right.png"):
+        image = cv2.imread(str(root / name), cv2.IMREAD_GRAYSCALE)
+        assert image is not None
+        ids = [d.tag_id for d in detect_image(det, image, 0, edge_cells(cfg, det))]
+        assert sorted(ids) == list(range(36)), (name, ids)

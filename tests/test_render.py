@@ -195,3 +195,15 @@ def test_lighting_drifts_smoothly():
 def test_bad_options_are_rejected():
     with pytest.raises(ValueError, match=r"render\.supersample"):
         MarkerRenderer(PINHOLE, "tag36h11", RenderOptions(supersample=0))
+
+
+def test_a_two_bit_border_keeps_the_black_square_and_shrinks_the_bits():
+    """border_bits=2 (a Kalibr AprilGrid's tags): the bitmap's black border is two cells wide,
+    the square as large as with one (OpenCV reads it back with markerBorderBits 2)."""
+    r1 = MarkerRenderer(PINHOLE, "tag36h11", CLEAN, seed=0)
+    r2 = MarkerRenderer(PINHOLE, "tag36h11", CLEAN, seed=0, border_bits=2)
+    b1, b2 = r1.bitmap(5), r2.bitmap(5)
+    assert b1.shape == (10, 10) and b2.shape == (12, 12)  # 1 quiet-zone cell either side
+    assert (b2[1:3, 1:11] < 0.5).all() and (b2[1:11, 1:3] < 0.5).all()
+    with pytest.raises(ValueError, match="border_bits"):
+        MarkerRenderer(PINHOLE, "tag36h11", CLEAN, border_bits=0)

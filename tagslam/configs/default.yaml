@@ -2,13 +2,13 @@
 # Units: m, rad, px. Pose covariances and sigmas in GTSAM's [rot; trans] order.
 detector:
   family: auto              # auto = the sequence's tag family
-  engine: opencv            # opencv | apriltag3 (pip install 'tagslam[apriltag3]'; tag36h11, tag25h9, tag16h5)
+  engine: auto              # auto | opencv | apriltag3 | eth (auto: eth for 2-bit tag36h11, a Kalibr AprilGrid; else opencv)
   marker_border_bits: 1
   corner_refinement: edges  # edges | subpix | apriltag | contour | none (edges: line fit on each side; apriltag3: edges | none)
   refinement_window: 5      # refinement_*: OpenCV's subpix / contour / apriltag
   refinement_max_iterations: 30
   refinement_min_accuracy: 0.01
-  quad_decimate: 1.0        # apriltag3: quads searched on an image this many times smaller (2: ~3x faster, misses small tags)
+  quad_decimate: 1.0        # apriltag3, eth: tags searched on an image this many times smaller (2: ~3-5x faster, misses small tags)
   quad_sigma: 0.0           # apriltag3: blur (px) before the quad search; negative sharpens
   refine_edges: true        # apriltag3: its own edge refinement of the quads
   decode_sharpening: 0.25   # apriltag3

@@ -27,10 +27,11 @@ from tagslam.core.resources import CONFIG_DIR, names_in
 ROBUST_KERNELS = ("none", "huber", "cauchy", "tukey", "geman_mcclure")
 BACKENDS = ("isam2", "chain", "batch", "odometry")
 CORNER_REFINEMENTS = ("none", "subpix", "contour", "apriltag", "edges")
-DETECTOR_ENGINES = ("opencv", "apriltag3")
+DETECTOR_ENGINES = ("auto", "opencv", "apriltag3", "eth")
 # The AprilTag families both AprilTag 3 and OpenCV know (OpenCV draws and names them elsewhere).
 APRILTAG3_FAMILIES = ("tag36h11", "tag25h9", "tag16h5")
 APRILTAG3_REFINEMENTS = ("edges", "none")  # tagslam's line fit on top of AprilTag 3's, or not
+ETH_REFINEMENTS = APRILTAG3_REFINEMENTS  # the same for the ETH detector's corners
 FACTORIZATIONS = ("qr", "cholesky")
 
 
@@ -38,9 +39,13 @@ FACTORIZATIONS = ("qr", "cholesky")
 class DetectorConfig:
     """Tag detector settings. ``family: auto`` takes the sequence's tag family.
 
-    ``engine``: ``opencv`` (OpenCV's ArucoDetector, every family) or ``apriltag3`` (the AprilTag 3
+    ``engine``: ``opencv`` (OpenCV's ArucoDetector, every family), ``apriltag3`` (the AprilTag 3
     library from the optional ``pupil-apriltags`` package; tag36h11, tag25h9, tag16h5 with a
-    1-bit border). See ``benchmarks/results/corners.md`` for their corner errors and speed.
+    1-bit border), ``eth`` (Kalibr's ETH AprilTags detector, package ``apriltags2-ethz``:
+    tag36h11 with a 2-bit border, a Kalibr AprilGrid's tags) or ``auto`` (default): ``eth`` for
+    tag36h11 with a 2-bit border (``tagslam.detection.detect.resolve_engine``), else ``opencv``.
+    See ``benchmarks/results/corners.md`` and ``docs/configuration.md`` for their corner errors
+    and speed.
 
     ``corner_refinement``: ``edges`` (default) refines the detector's corners by fitting a line
     to each side of the square (:mod:`tagslam.detection.corners`; with opencv, on top of its
@@ -55,7 +60,7 @@ class DetectorConfig:
     """
 
     family: str = "auto"
-    engine: str = "opencv"
+    engine: str = "auto"
     marker_border_bits: int = 1
     corner_refinement: str = "edges"
     refinement_window: int = 5
@@ -71,14 +76,18 @@ class DetectorConfig:
     workers: int = 2
     cache: bool = True
 
-    def check(self, family: str | None = None) -> None:
+    def check(self, family: str | None = None, engine: str | None = None) -> None:
         """ConfigError unless these settings can be used (for ``family`` if given, else for
-        ``self.family`` unless that is ``auto``)."""
+        ``self.family`` unless that is ``auto``; by ``engine`` if given, else ``self.engine``:
+        ``auto`` is checked as ``opencv``, the engine it falls back to)."""
         _check_choice("detector.engine", self.engine, DETECTOR_ENGINES)
         _check_choice("detector.corner_refinement", self.corner_refinement, CORNER_REFINEMENTS)
-        if self.engine != "apriltag3":
-            return
+        engine = engine or self.engine
         fam = family if family is not None else self.family
+        if engine == "eth":
+            self._check_eth(fam)
+        if engine != "apriltag3":
+            return
         if fam != "auto" and fam not in APRILTAG3_FAMILIES:
             raise ConfigError(
                 f"detector.engine: apriltag3 does not detect tag family '{fam}' (it detects "
@@ -103,6 +112,29 @@ class DetectorConfig:
         if not self.decode_sharpening >= 0.0:
             raise ConfigError(
                 f"detector.decode_sharpening: must be 0 or more, got {self.decode_sharpening}"
+            )
+
+    def _check_eth(self, fam: str) -> None:
+        """The ETH detector reads Kalibr's tags only: tag36h11, 2-bit border."""
+        if fam not in ("auto", "tag36h11") or self.marker_border_bits != 2:
+            raise ConfigError(
+                f"detector.engine: eth detects tag36h11 with a 2-bit border only (a Kalibr "
+                f"AprilGrid's), got family '{fam}' with detector.marker_border_bits "
+                f"{self.marker_border_bits}: set detector.engine: opencv or auto"
+            )
+        if self.corner_refinement not in ETH_REFINEMENTS:
+            raise ConfigError(
+                f"detector.corner_refinement: '{self.corner_refinement}' is OpenCV's; with "
+                f"detector.engine eth use {' or '.join(ETH_REFINEMENTS)}"
+            )
+        if not self.quad_decimate >= 1.0:
+            raise ConfigError(
+                f"detector.quad_decimate: must be at least 1, got {self.quad_decimate}"
+            )
+        if self.quad_decimate > 1.0 and self.corner_refinement != "edges":
+            raise ConfigError(
+                "detector.quad_decimate: with engine eth a decimated image's corners need "
+                "detector.corner_refinement: edges (to be fitted on the full image)"
             )
 
 

@@ -25,6 +25,15 @@ it). Each order here was established against an independent pose:
   matches the true corners with this order and offset, to 0.17 px median
   (``tests/test_corner_orders.py``).
 
+* ``eth``: the ETH AprilTags detector of Kalibr (package ``apriltags2-ethz``,
+  ``TagDetection.p``): AprilTag 3's order, counter-clockwise in the image from the top-right,
+  but on the pixel-centre grid. Checked on a rendered Kalibr AprilGrid (2-bit borders): every
+  detection matches the exact corners with this order, to 0.06 px median
+  (``tests/test_corner_orders.py``).
+* ``aprilgrid``: the ``aprilgrid`` package (a pure-Python Kalibr-style detector, measured for
+  ``tagslam detect`` but not an engine: it found fewer tags and less exact corners than
+  ``eth``): the same order and grid as ``eth``; checked the same way.
+
 ``auto`` picks by message type (:data:`BY_MESSAGE_TYPE`); a type whose detector has not been
 checked (Isaac ROS's) falls back to ``opencv`` with a warning. TagSLAM's UMich detector writes
 the same message type as its MIT one; no UMich recording was at hand to check whether its order
@@ -45,6 +54,8 @@ CORNER_ORDERS: dict[str, tuple[tuple[int, int, int, int], float] | None] = {
     "opencv": ((0, 1, 2, 3), 0.0),
     "apriltag": ((3, 2, 1, 0), 0.0),
     "apriltag3": ((1, 0, 3, 2), -0.5),
+    "eth": ((1, 0, 3, 2), 0.0),
+    "aprilgrid": ((1, 0, 3, 2), 0.0),
 }
 
 BY_MESSAGE_TYPE = {

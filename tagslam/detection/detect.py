@@ -1,10 +1,12 @@
 """Tag detection over a sequence's images, cached per settings.
 
-Two engines (``detector.engine``): OpenCV's ArUco detector (every family), and the AprilTag 3
-library (:mod:`tagslam.detection.apriltag3`, optional, AprilTag families only). Whichever found
-them, corners are returned in OpenCV's order: top-left, top-right, bottom-right, bottom-left of
-the upright marker, in *distorted* pixels (origin at the centre of the top-left pixel), which is
-the order :mod:`tagslam.detection.observe` hands to ``SOLVEPNP_IPPE_SQUARE``.
+Three engines (``detector.engine``): OpenCV's ArUco detector (every family), the AprilTag 3
+library (:mod:`tagslam.detection.apriltag3`, optional, AprilTag families only) and Kalibr's ETH
+AprilTags detector (:mod:`tagslam.detection.eth`, tag36h11 with a 2-bit border: AprilGrids);
+``auto`` picks one (:func:`resolve_engine`). Whichever found them, corners are returned in
+OpenCV's order: top-left, top-right, bottom-right, bottom-left of the upright marker, in
+*distorted* pixels (origin at the centre of the top-left pixel), which is the order
+:mod:`tagslam.detection.observe` hands to ``SOLVEPNP_IPPE_SQUARE``.
 
 Detections are cached per sequence and detector settings (hloc's "skip what exists"):
 ``<cache_dir>/detections-<key>.csv`` in the ``detections.csv`` format plus a JSON sidecar
@@ -43,6 +45,10 @@ from tagslam.detection.apriltag3 import AprilTag3Detector
 from tagslam.detection.apriltag3 import library_version as apriltag3_version
 from tagslam.detection.aruco import aruco_dictionary
 from tagslam.detection.corners import refine_corners_batch
+from tagslam.detection.eth import ORDER as ETH_ORDER
+from tagslam.detection.eth import EthDetector
+from tagslam.detection.eth import available as eth_available
+from tagslam.detection.eth import library_version as eth_version
 from tagslam.io.formats import atomic_write_text
 from tagslam.io.images import read_gray
 from tagslam.io.sequence import read_detections_csv, write_detections_csv
@@ -83,14 +89,44 @@ TUNED_PARAMETERS: dict[str, Any] = {
 APRILTAG_REFINEMENT_OFFSET_PX = 0.5
 
 
-# What make_detector returns: one per worker thread, neither is thread-safe.
-Detector = cv2.aruco.ArucoDetector | AprilTag3Detector
+# What make_detector returns: one per worker thread, none is thread-safe.
+Detector = cv2.aruco.ArucoDetector | AprilTag3Detector | EthDetector
+
+_warned_no_eth = False
+
+
+def resolve_engine(cfg: DetectorConfig, family: str) -> str:
+    """The engine that runs: ``cfg.engine``, or for ``auto`` by family and border width.
+
+    ``auto``: ``eth`` for tag36h11 with a 2-bit border (Kalibr's AprilGrids) when the corner
+    refinement is one it takes (edges, none) and apriltags2-ethz is installed; else ``opencv``.
+    Measured on the 14 shared AprilGrid photos (docs/configuration.md): OpenCV found 13-19 of 36
+    tags on the oblique views where ETH found all, and on a rendered grid ETH's corners were
+    0.06 px from the truth (median) against OpenCV's 0.3 px. 1-bit AprilTags and ArUco families
+    stay with OpenCV (the engine the benchmarks were measured with).
+    """
+    global _warned_no_eth
+    if cfg.engine != "auto":
+        return cfg.engine
+    fam = _resolve_family(cfg, family)
+    kalibr = fam == "tag36h11" and int(cfg.marker_border_bits) == 2
+    if not kalibr or cfg.corner_refinement not in ("edges", "none"):
+        return "opencv"
+    if not eth_available():
+        if not _warned_no_eth:
+            log.warning(
+                "detector.engine auto: apriltags2-ethz is not installed, detecting the 2-bit "
+                "tag36h11 tags with OpenCV (which misses many on oblique views)"
+            )
+            _warned_no_eth = True
+        return "opencv"
+    return "eth"
 
 
 def corner_offset_px(detector: Detector) -> float:
     """What to subtract from this detector's corners to put them on the pixel-centre grid
     (AprilTag 3's are converted by :mod:`tagslam.detection.apriltag3` already)."""
-    if isinstance(detector, AprilTag3Detector):
+    if isinstance(detector, AprilTag3Detector | EthDetector):
         return 0.0
     method = detector.getDetectorParameters().cornerRefinementMethod
     return APRILTAG_REFINEMENT_OFFSET_PX if method == cv2.aruco.CORNER_REFINE_APRILTAG else 0.0
@@ -102,6 +138,8 @@ def edge_cells(cfg: DetectorConfig, detector: Detector) -> int:
         return 0
     if isinstance(detector, AprilTag3Detector):  # AprilTag 3 reads 1-bit borders only
         return int(aruco_dictionary(detector.family).markerSize) + 2
+    if isinstance(detector, EthDetector):  # tag36h11, 2-bit border
+        return int(aruco_dictionary(detector.family).markerSize) + 4
     return int(detector.getDictionary().markerSize) + 2 * int(cfg.marker_border_bits)
 
 
@@ -109,7 +147,7 @@ def _raw_markers(
     detector: Detector, image: np.ndarray, offset: float
 ) -> list[tuple[int, np.ndarray]]:
     """(id, 4x2 corners) as the engine found them, in OpenCV's order on the pixel-centre grid."""
-    if isinstance(detector, AprilTag3Detector):
+    if isinstance(detector, AprilTag3Detector | EthDetector):
         return detector.detect(image)
     corners, ids, _ = detector.detectMarkers(image)
     if ids is None:
@@ -137,7 +175,8 @@ def _resolve_family(cfg: DetectorConfig, family: str) -> str:
 
 def make_detector(cfg: DetectorConfig, family: str) -> Detector:
     """A detector for ``family`` (the sequence's; ``cfg.family`` wins unless "auto"): an
-    ``ArucoDetector``, or for ``engine: apriltag3`` an :class:`AprilTag3Detector`.
+    ``ArucoDetector``, for ``engine: apriltag3`` an :class:`AprilTag3Detector`, for ``eth`` an
+    :class:`EthDetector` (``auto``: see :func:`resolve_engine`).
 
     A setting the engine cannot take (a non-AprilTag family for apriltag3, the package not
     installed) is a one-line :class:`ConfigError`.
@@ -148,10 +187,14 @@ def make_detector(cfg: DetectorConfig, family: str) -> Detector:
             f"detector.corner_refinement: '{cfg.corner_refinement}' is not one of "
             f"{', '.join(CORNER_REFINEMENTS)}"
         )
-    if cfg.engine == "apriltag3":
+    engine = resolve_engine(cfg, fam)
+    if engine == "apriltag3":
         check_family(fam)
         return AprilTag3Detector(cfg, fam)
-    cfg.check(fam)
+    if engine == "eth":
+        check_family(fam)
+        return EthDetector(cfg, fam)
+    cfg.check(fam, engine)
     params = cv2.aruco.DetectorParameters()
     for name, value in TUNED_PARAMETERS.items():
         setattr(params, name, value)
@@ -190,6 +233,7 @@ class DetectionResult:
     when the cache was written; None for detections made elsewhere. ``source`` is "images",
     "detections.csv", "cache" or "recorded" (``Sequence.detections``, e.g. a bag's tag topics).
     ``duplicate_ids`` counts detections dropped because their id appeared twice in a frame.
+    ``engine`` is :func:`resolve_engine`'s (``opencv``, ``apriltag3``, ``eth``).
     """
 
     detections: dict[int, list[Detection]]
@@ -197,6 +241,7 @@ class DetectionResult:
     unreadable_frames: list[int] = field(default_factory=list)
     source: str = "images"
     duplicate_ids: int = 0
+    engine: str | None = None  # the engine that ran (images, cache); None for detections read
 
     @property
     def count(self) -> int:
@@ -285,6 +330,8 @@ def _run_detection(
     }
     workers = max(1, int(cfg.workers))
     first = make_detector(cfg, family)  # a configuration error is raised here, not in the threads
+    if isinstance(first, EthDetector):
+        workers = 1  # its binding holds the GIL: a second thread only contends (measured: 1.5x)
     offset, cells = corner_offset_px(first), edge_cells(cfg, first)
     if workers == 1:
         return [_detect_job(first, j, offset, cells) for j in tqdm(jobs, **bar)]
@@ -325,10 +372,19 @@ def detection_settings(cfg: DetectorConfig, family: str) -> dict[str, Any]:
         d.pop(name, None)
     d["family"] = _resolve_family(cfg, family)
     d["opencv"] = cv2.__version__  # edge refinement samples the image with cv2.remap
-    if cfg.engine == "apriltag3":
+    engine = resolve_engine(cfg, family)
+    if engine == "eth":
         for name in _OPENCV_FIELDS:
             d.pop(name, None)
-        d["engine"] = cfg.engine
+        d["engine"] = engine
+        d["quad_decimate"] = cfg.quad_decimate
+        d["eth_version"] = eth_version()
+        d["eth_order"] = list(CORNER_ORDERS[ETH_ORDER] or ())
+        return d
+    if engine == "apriltag3":
+        for name in _OPENCV_FIELDS:
+            d.pop(name, None)
+        d["engine"] = engine
         d.update({name: getattr(cfg, name) for name in _APRILTAG3_FIELDS})
         d["apriltag3_version"] = apriltag3_version()
         d["apriltag3_order"] = list(CORNER_ORDERS[APRILTAG3_ORDER] or ())
@@ -476,12 +532,15 @@ def detect_sequence(
         cached = _read_cache(seq, csv_path, meta_path, key)
         # A cache of a sequence with no readable image is not used: detecting again says why.
         if cached is not None and not _nothing_read(cached, len(frame_indices)):
+            cached.engine = resolve_engine(cfg, seq.tags.family)
             return cached
     result = _detect_images(seq, cfg, progress)
+    result.engine = resolve_engine(cfg, seq.tags.family)
     log.info(
-        "%d detections in %d frames (%.2f ms/frame, %d worker(s))",
+        "%d detections in %d frames (%s, %.2f ms/frame, %d worker(s))",
         result.count,
         len(frame_indices),
+        result.engine,
         result.ms_per_frame,
         cfg.workers,
     )

@@ -178,6 +178,7 @@ def localize_report(
         "added_tags": sorted(res.added_tags),
         "timings": {
             "detection_source": front.det.source,
+            "detection_engine": front.det.engine,
             "update_ms_median": percentile(ms, 50),
             "update_ms_p99": percentile(ms, 99),
             "update_ms_max": max(ms) if ms else None,

@@ -313,6 +313,7 @@ def _counts(seq: Sequence, front: FrontEnd, run: _Run) -> dict[str, Any]:
 def _timings(seq: Sequence, front: FrontEnd, run: _Run, t_start: float) -> dict[str, Any]:
     return {
         "detection_source": front.det.source,
+        "detection_engine": front.det.engine,
         "detection_ms_per_frame": finite_or_none(front.det.ms_per_frame),
         "observation_ms_per_frame": front.obs_ms / max(len(seq.frames), 1),
         "update_ms_median": percentile(run.update_ms, 50),

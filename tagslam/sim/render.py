@@ -100,7 +100,9 @@ class MarkerRenderer:
     """Renders 8-bit images of tags for one camera and one tag family.
 
     ``seed`` fixes the wall texture, the noise bank and the lighting drift; per-frame sensor
-    noise comes from the generator passed to :meth:`render`.
+    noise comes from the generator passed to :meth:`render`. ``border_bits`` is the black
+    border's width in cells (2 for a Kalibr AprilGrid's tags); ``size`` stays the black square's
+    edge, so a wider border leaves smaller bits.
     """
 
     def __init__(
@@ -109,13 +111,17 @@ class MarkerRenderer:
         family: str,
         options: RenderOptions | None = None,
         seed: int | np.random.SeedSequence = 0,
+        border_bits: int = 1,
     ) -> None:
+        if border_bits not in (1, 2, 3):
+            raise ValueError(f"render: border_bits must be 1, 2 or 3, got {border_bits!r}")
         self.camera = camera
         self.family = family
         self.options = options or RenderOptions()
         self.options.check()
         self._dictionary = aruco_dictionary(family)
-        self._cells = int(self._dictionary.markerSize) + 2  # bits + a one-cell black border
+        self.border_bits = int(border_bits)
+        self._cells = int(self._dictionary.markerSize) + 2 * self.border_bits  # bits + border
         self._bitmaps: dict[tuple[int, int], np.ndarray] = {}
         self._ones: dict[int, np.ndarray] = {}
         ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
@@ -190,7 +196,7 @@ class MarkerRenderer:
             if px_per_cell == 1:
                 o = self.options
                 marker = cv2.aruco.generateImageMarker(
-                    self._dictionary, int(tag_id), self._cells, borderBits=1
+                    self._dictionary, int(tag_id), self._cells, borderBits=self.border_bits
                 )
                 q = o.quiet_zone_cells
                 marker = cv2.copyMakeBorder(marker, q, q, q, q, cv2.BORDER_CONSTANT, value=255)

@@ -12,7 +12,8 @@ def add_parser(command: Command) -> None:
     i = command("inspect", "what a recording holds, and what tagslam would use of it")
     i.add_argument(
         "path",
-        help="a bag, an .mcap, a ROS2 bag folder, a TagSLAM setup or a tagslam sequence folder",
+        help="a bag, an .mcap, a ROS2 bag folder, a TagSLAM setup, a tagslam sequence folder, an "
+        "image folder, an image or a video",
     )
     i.add_argument("--camera", help="calibration file, as for optimize")
     i.add_argument(

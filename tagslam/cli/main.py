@@ -19,6 +19,7 @@ from tagslam.cli import (
     common,
     convert_config,
     demo,
+    detect,
     evaluate,
     inspect,
     localize,
@@ -59,7 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     def command(name: str, help: str) -> argparse.ArgumentParser:
         return commands.add_parser(name, help=help, parents=parents)
 
-    for module in (simulate, baseline, optimize, localize, merge_maps, inspect, convert_config):
+    commands_in_order = (simulate, baseline, optimize, localize, merge_maps, detect, inspect)
+    for module in (*commands_in_order, convert_config):
         module.add_parser(command)
     evaluate.add_parsers(command)
     view.add_parser(command)

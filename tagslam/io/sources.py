@@ -89,6 +89,7 @@ class SourceOptions:
     camera: Path | None = None  # a calibration file
     family: str | None = None
     tag_size: float | None = None
+    uncalibrated: bool = False  # images and videos without --camera: a stand-in (detection only)
 
 
 def open_source(
@@ -111,6 +112,8 @@ def open_source(
     if path.is_file() and path.suffix.lower() in VIDEO_SUFFIXES:
         return sequence_from_video(path, cfg, options), {}
     if path.is_dir() and image_files(path):
+        return sequence_from_images(path, cfg, options), {}
+    if path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES:
         return sequence_from_images(path, cfg, options), {}
     if path.is_dir():
         raise SequenceError(
@@ -556,12 +559,37 @@ def image_files(folder: Path) -> list[Path]:
     )
 
 
+def _image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of an image file or of a video's frames."""
+    if path.suffix.lower() in VIDEO_SUFFIXES:
+        cap = cv2.VideoCapture(str(path))
+        w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        cap.release()
+        if w <= 0 or h <= 0:
+            raise SequenceError(f"{path}: OpenCV cannot open this video")
+        return w, h
+    img, why = read_gray(path)
+    if img is None:
+        raise SequenceError(f"{path}: cannot read it ({why})")
+    return img.shape[1], img.shape[0]
+
+
+def uncalibrated_camera(path: Path) -> CameraModel:
+    """A stand-in camera for detection alone (``tagslam detect``): the image size of ``path``
+    (an image or a video), a focal length of the width, no distortion. Poses need a real one."""
+    w, h = _image_size(path)
+    return CameraModel("uncalibrated", w, h, float(w), float(w), (w - 1) / 2, (h - 1) / 2)
+
+
 def _camera_for_images(
     options: SourceOptions, where: Path, first_image: Path | None = None
 ) -> CameraModel:
     """The one camera of ``--camera``; a plain-text 3x3 K is accepted too, sized by the first
-    image."""
+    image. Without ``--camera``, with ``options.uncalibrated``, a stand-in
+    (:func:`uncalibrated_camera`)."""
     if options.camera is None:
+        if options.uncalibrated:
+            return uncalibrated_camera(first_image or where)
         raise CalibrationError(f"{where}: images need a calibration: give --camera FILE")
 
     if first_image is not None and _is_matrix_txt(Path(options.camera)):
@@ -608,12 +636,14 @@ def _stamps_from_names(files: list[Path]) -> np.ndarray | None:
 
 
 def sequence_from_images(folder: Path, cfg: Config, options: SourceOptions) -> Sequence:
-    """An image folder (see the module docstring for its stamps)."""
+    """An image folder (see the module docstring for its stamps), or one image file."""
 
-    files = image_files(folder)
+    files = [folder] if Path(folder).is_file() else image_files(folder)
     camera = _camera_for_images(options, folder, files[0])
     stamps_csv = folder / "stamps.csv"
-    if stamps_csv.is_file():
+    if len(files) == 1:
+        stamps, how = np.zeros(1), "one image"
+    elif stamps_csv.is_file():
         rows = read_csv(stamps_csv, ["image", "stamp"])
         by_name = {
             r["image"]: parse_float(r["stamp"], stamps_csv, i, "stamp")
@@ -638,7 +668,7 @@ def sequence_from_images(folder: Path, cfg: Config, options: SourceOptions) -> S
     frames = tuple(FrameInfo(i, float(t), f) for i, (t, f) in enumerate(zip(stamps, files)))
     return Sequence(
         root=Path(folder),
-        name=Path(folder).name,
+        name=Path(folder).stem if Path(folder).is_file() else Path(folder).name,
         camera=camera,
         tags=_tagspec(options),
         frames=frames,
@@ -725,6 +755,36 @@ def _setup_lines(setup: TagslamSetup, allow_unsupported: bool) -> list[str]:
     return [*lines, ""]
 
 
+def _is_images_or_video(path: Path) -> bool:
+    suffix = path.suffix.lower()
+    if path.is_file():
+        return suffix in IMAGE_SUFFIXES or suffix in VIDEO_SUFFIXES
+    return path.is_dir() and bool(image_files(path))
+
+
+def _images_lines(path: Path, cfg: Config) -> str:
+    """``inspect`` of an image folder, an image or a video: what it holds, what it needs."""
+    if path.is_file() and path.suffix.lower() in VIDEO_SUFFIXES:
+        seq = sequence_from_video(path, cfg, SourceOptions(uncalibrated=True))
+        head = f"video {path}: {len(seq.frames)} frames at {seq.frame_rate:g} Hz"
+    else:
+        seq = sequence_from_images(path, cfg, SourceOptions(uncalibrated=True))
+        files = [f.image for f in seq.frames if f.image is not None]
+        kinds = ", ".join(sorted({f.suffix.lower() for f in files}))
+        what = f"image {path}" if path.is_file() else f"image folder {path}: {len(files)} images"
+        head = f"{what} ({kinds})"
+        if len(files) > 1:
+            head += f", {seq.frame_rate:.3g} Hz"
+    return "\n".join(
+        [
+            f"{head}; the first is {seq.camera.width}x{seq.camera.height}",
+            "  no calibration, tag family or size in it: optimize and localize need --camera FILE "
+            "(and --family, --tag-size unless tag36h11 and tags.size);",
+            "  tagslam detect finds its tags without them",
+        ]
+    )
+
+
 def inspect_source(
     path: Path, options: SourceOptions, config: str = "default", overrides: list[str] | None = None
 ) -> str:
@@ -759,8 +819,13 @@ def inspect_source(
                 f"ground truth: {'yes' if seq.groundtruth_dir else 'no'}",
             ]
         )
+    elif _is_images_or_video(path):
+        return _images_lines(path, cfg)
     else:
-        raise SequenceError(f"{path}: not a bag, a TagSLAM setup or a tagslam sequence folder")
+        raise SequenceError(
+            f"{path}: not a bag, a TagSLAM setup, a tagslam sequence folder, an image folder, an "
+            "image or a video"
+        )
     info = inspect_bag(path_bag)
     lines.append(format_bag_info(info))
     try:

@@ -55,7 +55,12 @@ sys.path.insert(0, str(ROOT))
 DATA = ROOT.parent / "shared" / "data"
 
 from tagslam.core.config import DetectorConfig, load_config  # noqa: E402
-from tagslam.detection.detect import detect_image, edge_cells, make_detector  # noqa: E402
+from tagslam.detection.detect import (  # noqa: E402
+    detect_image,
+    edge_cells,
+    make_detector,
+    resolve_engine,
+)
 
 log = logging.getLogger("corners")
 
@@ -675,21 +680,28 @@ def main(argv: list[str] | None = None) -> int:
     preset = load_config("aprilgrid").detector
     grid_rows = []
     # (label, detector settings over the preset, polygonalApproxAccuracyRate or None)
+    # the preset's engine is auto (eth when apriltags2-ethz is installed); OpenCV's rows pin it
+    ocv: dict[str, Any] = {"engine": "opencv"}
     grid_variants: list[tuple[str, dict[str, Any], float | None]] = [
-        ("aprilgrid preset (opencv / edges)", {}, None),
-        ("aprilgrid preset, subpix", {"corner_refinement": "subpix"}, None),
-        ("aprilgrid preset, none", {"corner_refinement": "none"}, None),
+        ("aprilgrid preset (auto / edges)", {}, None),
+        ("aprilgrid preset, auto / none", {"corner_refinement": "none"}, None),
+        ("aprilgrid preset, opencv / edges", ocv, None),
+        ("aprilgrid preset, opencv / subpix", {**ocv, "corner_refinement": "subpix"}, None),
+        ("aprilgrid preset, opencv / none", {**ocv, "corner_refinement": "none"}, None),
         (
-            "aprilgrid preset, subpix, polygonalApproxAccuracyRate 0.1",
-            {"corner_refinement": "subpix"},
+            "aprilgrid preset, opencv / subpix, polygonalApproxAccuracyRate 0.1",
+            {**ocv, "corner_refinement": "subpix"},
             0.1,
         ),
-        ("aprilgrid preset, edges, polygonalApproxAccuracyRate 0.1", {}, 0.1),
+        ("aprilgrid preset, opencv / edges, polygonalApproxAccuracyRate 0.1", ocv, 0.1),
     ]
     for label, over, rate in grid_variants:
         cfg = dataclasses.replace(preset, **over)
         found, ms = run_config(cfg, "tag36h11", images, args.repeats, rate)
-        grid_rows.append({"config": label, **compare(found, truth), "ms_per_image": ms})
+        engine = resolve_engine(cfg, "tag36h11")
+        grid_rows.append(
+            {"config": label, "engine": engine, **compare(found, truth), "ms_per_image": ms}
+        )
         log.info("aprilgrid %s: %s", label, grid_rows[-1])
     report["aprilgrid"] = {"images": len(images), "rows": grid_rows}
     report["pytagmapper"] = pytagmapper(cfgs, args.repeats)

@@ -19,6 +19,7 @@ from tagslam.cli import (
     common,
     convert_config,
     demo,
+    detect,
     evaluate,
     export,
     inspect,
@@ -60,16 +61,17 @@ def build_parser() -> argparse.ArgumentParser:
     def command(name: str, help: str) -> argparse.ArgumentParser:
         return commands.add_parser(name, help=help, parents=parents)
 
-    for module in (
+    commands_in_order = (
         simulate,
         baseline,
         optimize,
         localize,
         merge_maps,
         export,
+        detect,
         inspect,
-        convert_config,
-    ):
+    )
+    for module in (*commands_in_order, convert_config):
         module.add_parser(command)
     evaluate.add_parsers(command)
     view.add_parser(command)

@@ -41,8 +41,8 @@ def reference_bag(root: Path) -> Path | None:
 
 
 def read_reference(bag: Path) -> Reference:
-    """The ``/tf_static`` and ``/tf`` tree (last values) and ``/tagslam/odom/body_*`` tracks of a result bag (a
-    bag without ``/tf``, as test_20's, gives an empty tree)."""
+    """The ``/tf_static`` and ``/tf`` tree (last values) and ``/tagslam/odom/body_*`` tracks of
+    a result bag (a bag without ``/tf``, as test_20's, gives an empty tree)."""
     bag = decompressed(bag)
     topics = {t.topic for t in inspect_bag(bag).topics}
     transforms: dict[str, tuple[str, np.ndarray]] = {}

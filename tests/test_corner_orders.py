@@ -127,6 +127,8 @@ def test_eth_order_against_a_rendered_aprilgrids_true_corners(rendered_grid):
 def test_aprilgrid_packages_order_against_a_rendered_aprilgrids_true_corners(rendered_grid):
     """The aprilgrid package (measured against the engines, not one itself): its order too."""
     aprilgrid = pytest.importorskip("aprilgrid", reason="the aprilgrid package is not installed")
+    if not hasattr(aprilgrid, "Detector"):  # apriltags2-ethz ships a module of that name too
+        pytest.skip("the aprilgrid package is not installed (apriltags2-ethz's module is)")
     image, truth = rendered_grid
     found = [(d.tag_id, d.corners) for d in aprilgrid.Detector("t36h11").detect(image)]
     errs = _fit_orders(found, truth, "aprilgrid")

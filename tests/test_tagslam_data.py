@@ -37,8 +37,8 @@ CASES = {
     "test_22": "tagslam_test",
     "test_21": "tagslam_more",
 }
-# the cases whose setups use settings tagslam does not implement (cameras it would calibrate,
-# wiggle, adaptive odometry noise): they run with --allow-unsupported
+# the cases whose setups use settings tagslam does not implement (wiggle, adaptive odometry
+# noise): they run with --allow-unsupported
 UNSUPPORTED = {"test_2", "test_7", "test_21"}
 
 
@@ -79,7 +79,8 @@ def test_every_case_runs_and_maps_every_reference_tag(results, case):
 
 # case -> bounds on the tags without a prior: median and max position difference (m), max rotation
 # (deg); the rig trajectory's RMS position difference (m) over the frames both have, and at least
-# this share of TagSLAM's frames with a pose (coverage; measured test_2 0.74, test_7 0.39,
+# this share of TagSLAM's frames with a pose (coverage; measured test_2 and test_7 1.0 with their
+# cameras missing from camera_poses.yaml calibrated, 0.74 and 0.39 when they were left out;
 # the others over 0.95)
 AGREEMENT: dict[str, dict[str, float]] = {
     # measured: 0.00 / 0.01 cm, 0.03 deg; trajectory 0.02 cm
@@ -90,10 +91,18 @@ AGREEMENT: dict[str, dict[str, float]] = {
         "trajectory": 0.005,
         "coverage": 0.95,
     },
-    # measured: 0.77 / 1.48 cm, 0.81 deg; trajectory 2.1 cm
-    "test_2": {"median": 0.015, "max": 0.03, "rot_deg": 2.0, "trajectory": 0.05, "coverage": 0.7},
-    # measured: 0.10 / 0.42 cm, 0.32 deg; trajectory 0.71 cm
-    "test_7": {"median": 0.003, "max": 0.01, "rot_deg": 1.0, "trajectory": 0.02, "coverage": 0.35},
+    # measured: 0.15 / 0.23 cm, 0.20 deg; trajectory 0.20 cm (cam1 calibrated; without it
+    # 0.77 / 1.48 cm, 0.81 deg, 2.1 cm)
+    "test_2": {
+        "median": 0.004,
+        "max": 0.006,
+        "rot_deg": 0.5,
+        "trajectory": 0.006,
+        "coverage": 0.95,
+    },
+    # measured: 0.03 / 0.34 cm, 0.23 deg; trajectory 0.84 cm (cam1-3 calibrated; without them
+    # 0.10 / 0.42 cm, 0.32 deg, 0.71 cm)
+    "test_7": {"median": 0.001, "max": 0.008, "rot_deg": 0.6, "trajectory": 0.02, "coverage": 0.95},
     # measured: 0.00 / 0.00 cm, 0.00 deg; trajectory 0.00 cm
     "test_16": {
         "median": 0.001,
@@ -166,20 +175,29 @@ def test_the_map_and_trajectory_agree_with_tagslam(results, case):
     bounds = AGREEMENT[case]
     worse = {k: (got[k], b) for k, b in bounds.items() if k != "coverage" and got[k] > b}
     assert not worse, f"{case}: measured (bound) {worse}; all: {got}"
-    # the frames of TagSLAM's track that tagslam has a pose for: all but those only cameras
-    # without an extrinsic saw (test_2, test_7: calibrating them is not yet done)
+    # the frames of TagSLAM's track that tagslam has a pose for (test_2, test_7: with the frames
+    # only the cameras it calibrates saw)
     assert got["coverage"] >= bounds["coverage"], got
 
 
-def test_rig_without_extrinsic_is_named_and_left_out(results, caplog):
-    import logging
+def test_rig_camera_without_extrinsic_is_calibrated(results):
+    """test_2's cam1 is missing from camera_poses.yaml: TagSLAM calibrates it, so does tagslam,
+    to its T_rig_cam in reference.bag (measured 0.17 cm, 0.04 deg)."""
+    from tagslam.core.geometry import T_from_pos_quat
+    from tagslam.io.tagslam_setup import reference_bag, reference_camera_poses
 
-    from tagslam.io.tagslam_setup import read_tagslam_setup
-
-    with caplog.at_level(logging.WARNING):
-        setup = read_tagslam_setup(shared_data("tagslam_test", "test_2"), allow_unsupported=True)
-    assert [c.name for c in setup.cameras] == ["cam0"]
-    assert any("camera cam1 has no extrinsic" in r.getMessage() for r in caplog.records)
+    src, dst = results("test_2")
+    cam = json.loads((dst / "report.json").read_text())["cameras"]["cam1"]
+    assert cam["calibrated"] and cam["observations"] > 1000, cam
+    T = T_from_pos_quat(
+        np.array(cam["T_robot_cam"]["position"]), np.array(cam["T_robot_cam"]["orientation"])
+    )
+    ref_bag = reference_bag(src)
+    assert ref_bag is not None
+    R = reference_camera_poses(ref_bag, ["cam1"])["cam1"]
+    assert np.linalg.norm(T[:3, 3] - R[:3, 3]) < 0.01
+    assert np.degrees(rotation_angle(R[:3, :3].T @ T[:3, :3])) < 0.5
+    assert max(cam["sigma_trans_m"]) < 0.005
 
 
 def test_convert_config_and_inspect(capsys, tmp_path):

@@ -106,8 +106,8 @@ def test_the_table_has_one_status_and_one_line_per_key():
 @pytest.mark.parametrize(
     "case, named",
     [
-        ("tagslam_test/test_2", ["camera cam1 has no extrinsic", "cam0, cam1 (wiggle above"]),
-        ("tagslam_test/test_7", ["camera cam3 has no extrinsic", "wiggle above 1e-05"]),
+        ("tagslam_test/test_2", ["cam0, cam1 (wiggle above"]),
+        ("tagslam_test/test_7", ["wiggle above 1e-05"]),
         ("tagslam_more/test_21", ["bodies.rig (adaptive odometry noise: odom_acceleration"]),
     ],
 )
@@ -117,7 +117,7 @@ def test_unsupported_settings_stop_with_one_line_naming_them(case, named, capsys
     line = one_line_error(capsys)
     for text in named:
         assert text in line, line
-    assert f"{src}/cameras.yaml:" in line
+    assert f"{src}/cameras.yaml:" in line or f"{src}/tagslam.yaml:" in line
     assert line.endswith("not implemented; rerun with --allow-unsupported to run without them")
     assert not (tmp_path / "out").exists()
 
@@ -128,9 +128,11 @@ def test_allow_unsupported_runs_without_them_after_one_warning(caplog):
     with caplog.at_level(logging.WARNING):
         seq, setup_cfg = open_source(src, cfg, SourceOptions())
     warnings = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
-    assert len(warnings) == 1 and "camera cam1 has no extrinsic" in warnings[0], warnings
+    assert len(warnings) == 1 and "cam0, cam1 (wiggle above" in warnings[0], warnings
+    assert "has no extrinsic" not in warnings[0]  # a camera TagSLAM calibrates is calibrated
     assert "TagSLAM settings tagslam does not use" not in warnings[0]
-    assert [c.name for c in seq.cameras] == ["cam0"]
+    assert [c.name for c in seq.cameras] == ["cam0", "cam1"]
+    assert setup_cfg["calibration"] == {"cameras": [{"name": "cam1"}]}
     assert setup_cfg["observation"] == {"pixel_sigma": 1.0, "min_view_angle_deg": 12.0}
 
 

@@ -69,7 +69,7 @@ class BatchBackend:
             t0 += time.perf_counter() - t_d
         self._graph.push_back(ff.graph)
         self._initial.insert(ff.values)
-        if ff.new_tags:  # frames kept for later that these tags now place
+        if ff.new_tags or self._builder.extrinsics.take_revisit():  # frames these now place
             for _, old in self._builder.revisit(self._estimate):
                 self._graph.push_back(old.graph)
                 self._initial.insert(old.values)
@@ -116,6 +116,7 @@ class BatchBackend:
 
     def finish(self) -> Estimates:
         self._flush()
+        self._builder.uncalibrated_at_end()
         if self._initial.size() == 0:
             return self._builder.estimates(self._initial, None, lambda key, what: None)
         try:
@@ -147,7 +148,12 @@ class BatchBackend:
             return safe_marginal(marginals.marginalCovariance, key, what)
 
         refined = refine_if_corners(
-            self._cfg, self._graph, result, self._builder.corner_observations(), self.cameras
+            self._cfg,
+            self._graph,
+            result,
+            self._builder.corner_observations(),
+            self.cameras,
+            self._builder.extrinsics.keys(),
         )
         if refined is None:
             return self._builder.estimates(result, float(self._graph.error(result)), cov)

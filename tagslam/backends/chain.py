@@ -15,6 +15,7 @@ them seen is the origin's replacement: the chain then runs in the known tags' fr
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Iterable
@@ -53,6 +54,13 @@ class ChainBackend:
     def add_frame(self, inp: FrameInput) -> FrameOutput:
         t0 = time.perf_counter()
         obs = inp.observations
+        # the paper's method has no camera variables: a camera to calibrate is left out
+        uncalibrated = {c.name for c in self._cfg.calibration.cameras}
+        if uncalibrated and any(o.camera in uncalibrated for o in obs):
+            n = len(obs)
+            obs = tuple(o for o in obs if o.camera not in uncalibrated)
+            self._count("camera_not_calibrated", n - len(obs))
+            inp = dataclasses.replace(inp, observations=obs)
         for o in obs:
             self._seen.add(o.tag_id)
         new_tags: list[int] = []

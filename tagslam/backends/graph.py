@@ -45,6 +45,7 @@ from tagslam.backends.factors import (
     with_final_kernels,
 )
 from tagslam.backends.gate import Hypothesis
+from tagslam.backends.graph_cameras import CameraVariables
 from tagslam.backends.graph_end import EndOfRun, Suspect, sample_frames
 from tagslam.backends.graph_robot import RobotPlacement
 from tagslam.backends.graph_tags import NewTags
@@ -84,16 +85,20 @@ class OdometryStep(NamedTuple):
     hypothesis: Hypothesis
 
 
-class GraphBuilder(RobotPlacement, NewTags, EndOfRun):
+class GraphBuilder(RobotPlacement, CameraVariables, NewTags, EndOfRun):
     """Turns frames into factors. ``estimate(key)`` gives the current estimate of a variable;
     ``marginal(key)``, if given, its marginal covariance (the gate's map uncertainty)."""
 
     def add_frame(self, inp: FrameInput, estimate: Callable[[int], np.ndarray]) -> FrameFactors:
         """Factors of a frame as it comes. A frame none of whose tags is in the map yet (and that
-        odometry does not place) is kept, to be placed by :meth:`revisit` once one of them is."""
+        odometry does not place) is kept, to be placed by :meth:`revisit` once one of them is.
+        Observations of cameras not calibrated yet are held
+        (:mod:`~tagslam.backends.graph_cameras`)."""
+        inp, held = self._hold_uncalibrated(inp, estimate)
         ff = self._frame_factors(inp, estimate, odometry=True)
         if ff.T_world_robot_init is None and inp.observations and self.cfg.backend.revisit_unplaced:
             self.pending[inp.frame] = (dataclasses.replace(inp, T_odom_robot=None), ff.status)
+        self._calibrate_cameras(inp, held, ff, estimate)
         return ff
 
     def revisit(self, estimate: Callable[[int], np.ndarray]) -> Iterator[tuple[int, FrameFactors]]:

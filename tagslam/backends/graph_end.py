@@ -17,7 +17,8 @@ from typing import Any
 import gtsam
 import numpy as np
 
-from tagslam.backends.factors import L, X, observation_factor_keys, pose3
+from tagslam.backends.camera_factors import observation_keys
+from tagslam.backends.factors import L, X, pose3
 from tagslam.backends.graph_state import BuilderState
 from tagslam.core.geometry import inv_T, se3_log
 from tagslam.core.records import Estimates, Observation, TagEstimate
@@ -193,7 +194,7 @@ class EndOfRun(BuilderState):
             f = graph.at(i)
             if f is None:
                 continue
-            xl = observation_factor_keys(f)
+            xl = observation_keys(f)  # a calibrated camera's too
             if xl is not None and xl[1] in keys:
                 continue
             out.add(f)
@@ -204,11 +205,7 @@ class EndOfRun(BuilderState):
                 for o in by_tag[tid]
             ]
             for o in obs:
-                out.add(
-                    gtsam.BetweenFactorPose3(
-                        X(o.frame), L(tid), pose3(o.T_robot_tag), self._obs_noise(o)
-                    )
-                )
+                out.add(self._observation_factor(o))
             best = min(obs, key=lambda o: float(np.trace(o.covariance[3:, 3:])))
             T = values.atPose3(X(best.frame)).matrix() @ best.T_robot_tag
             new_values.update(L(tid), pose3(T))
@@ -241,6 +238,9 @@ class EndOfRun(BuilderState):
             if not (values.exists(X(o.frame)) and values.exists(L(o.tag_id))):
                 keep.append((o, reason))
                 continue
+            cam = self.extrinsics.variable(o.camera)
+            if cam is not None and values.exists(cam.key):  # through the extrinsic found
+                o = self.extrinsics.in_robot(o, cam, values.atPose3(cam.key).matrix())
             T_robot_tag = (
                 inv_T(values.atPose3(X(o.frame)).matrix()) @ values.atPose3(L(o.tag_id)).matrix()
             )
@@ -387,6 +387,7 @@ class EndOfRun(BuilderState):
             unconfirmed_tags=unconfirmed,
             robot_covariances=robot_cov,
             suspects=[s.record() for s in suspects],
+            extrinsics=self.extrinsics.results(values, marginal, self.used_observations),
         )
 
     def _close_probation(self) -> list[int]:

@@ -15,6 +15,7 @@ import gtsam
 import numpy as np
 
 from tagslam.backends.base import FrameInput
+from tagslam.backends.camera_factors import Extrinsics, camera_factor
 from tagslam.backends.factors import L, X, building_kernel, noise_from_covariance, pose3, robust
 from tagslam.backends.gate import Sighting
 from tagslam.core.config import Config
@@ -143,6 +144,8 @@ class BuilderState:
         self._gate_rejects: dict[int, list[tuple[int, np.ndarray]]] = {}  # (frame, T_world_tag)
         self._rejected_obs: list[tuple[Observation, str]] = []  # of map tags, and why
         self._accepted_frames: dict[int, list[int]] = {}
+        # the cameras whose extrinsic is a variable (calibration.cameras; graph_cameras.py)
+        self.extrinsics = Extrinsics(cfg)
         # the gate's settings
         b = cfg.backend
         self._gate_on = b.gate_chi2 > 0
@@ -158,16 +161,23 @@ class BuilderState:
     def _obs_noise(self, o: Observation) -> gtsam.noiseModel.Base:
         b = self.cfg.backend
         return robust(
-            noise_from_covariance(o.covariance), *building_kernel(b.robust_kernel, b.robust_param)
+            noise_from_covariance(self.extrinsics.measurement_covariance(o)),
+            *building_kernel(b.robust_kernel, b.robust_param),
+        )
+
+    def _observation_factor(self, o: Observation) -> gtsam.NonlinearFactor:
+        """``BetweenFactorPose3(x, l, T_robot_tag)``, or for a camera being calibrated the
+        factor on its variable too (:func:`~tagslam.backends.camera_factors.camera_factor`)."""
+        cam = self.extrinsics.variable(o.camera)
+        if cam is not None:
+            return camera_factor(X(o.frame), cam.key, L(o.tag_id), o.T_cam_tag, self._obs_noise(o))
+        return gtsam.BetweenFactorPose3(
+            X(o.frame), L(o.tag_id), pose3(o.T_robot_tag), self._obs_noise(o)
         )
 
     def _add_observation(self, graph: gtsam.NonlinearFactorGraph, o: Observation) -> None:
         self.used_observations.append(o)
-        graph.add(
-            gtsam.BetweenFactorPose3(
-                X(o.frame), L(o.tag_id), pose3(o.T_robot_tag), self._obs_noise(o)
-            )
-        )
+        graph.add(self._observation_factor(o))
         self.n_obs[o.tag_id] = self.n_obs.get(o.tag_id, 0) + 1
 
     def _tag_estimate(self, tag_id: int, estimate: Callable[[int], np.ndarray]) -> np.ndarray:

@@ -166,7 +166,7 @@ class ISAM2Backend:
         if ff.T_world_robot_init is None:  # nothing was added to the graph
             return FrameOutput(inp.frame, None, _ms(t0), ff.new_tags, ff.status, used, rejected)
         self._update(inp.frame, ff)
-        if ff.new_tags:  # frames kept for later that these tags now place
+        if ff.new_tags or self._builder.extrinsics.take_revisit():  # frames these now place
             for frame, old in self._builder.revisit(self._estimate):
                 self._update(frame, old)
         try:
@@ -213,6 +213,7 @@ class ISAM2Backend:
         update and relinearises only past its threshold, so late or tiny tags may not settle).
         ``self.polish`` says what that changed."""
         self._flush()
+        self._builder.uncalibrated_at_end()
         try:
             values = self._isam.calculateEstimate()
         except RuntimeError as exc:
@@ -237,7 +238,12 @@ class ISAM2Backend:
             self.polish["redescending_kernel_applied"] = False
 
         refined = refine_if_corners(
-            self._cfg, self._all_factors, values, self._builder.corner_observations(), self.cameras
+            self._cfg,
+            self._all_factors,
+            values,
+            self._builder.corner_observations(),
+            self.cameras,
+            self._builder.extrinsics.keys(),
         )
         if refined is not None:
             values, error = refined.values, refined.error

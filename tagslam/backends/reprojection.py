@@ -47,11 +47,19 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
+from tagslam.backends.camera_factors import camera_factor_keys
 from tagslam.backends.factors import explain_gtsam_error, observation_factor_keys
 from tagslam.core.camera import CameraModel
 from tagslam.core.config import BackendConfig, Config
 from tagslam.core.errors import ConfigError, GraphError
-from tagslam.core.geometry import inv_T_batch, mean_pose, retract, rotation_angle, skew_batch
+from tagslam.core.geometry import (
+    adjoint,
+    inv_T_batch,
+    mean_pose,
+    retract,
+    rotation_angle,
+    skew_batch,
+)
 from tagslam.core.records import Observation
 
 log = logging.getLogger(__name__)
@@ -72,7 +80,9 @@ class CornerSet:
 
     ``x_keys``/``l_keys`` (N,) are the gtsam keys of each detection's robot pose and tag;
     ``camera_index`` (N,) indexes ``cameras`` and ``T_cam_robot`` (C,4,4); ``points_tag``
-    (N,4,3) the tag-frame corners (m); ``corners_px`` (N,4,2) the detected distorted pixels.
+    (N,4,3) the tag-frame corners (m); ``corners_px`` (N,4,2) the detected distorted pixels;
+    ``c_keys`` (N,) the key of the detection's camera where its extrinsic is a variable (a
+    camera being calibrated, :mod:`~tagslam.backends.camera_factors`), else -1.
     """
 
     x_keys: np.ndarray
@@ -83,6 +93,7 @@ class CornerSet:
     cameras: list[CameraModel]
     T_cam_robot: np.ndarray
     observations: tuple[Observation, ...] = ()  # each detection's, when known (the mirror check)
+    c_keys: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.x_keys)
@@ -109,7 +120,11 @@ class CornerRefinement:
 
 
 def corner_residuals(
-    cs: CornerSet, T_world_robot: np.ndarray, T_world_tag: np.ndarray, jacobians: bool = True
+    cs: CornerSet,
+    T_world_robot: np.ndarray,
+    T_world_tag: np.ndarray,
+    jacobians: bool = True,
+    T_cam_robot: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Corner residuals of every detection and their Jacobians (see the module notes).
 
@@ -117,11 +132,14 @@ def corner_residuals(
     Returns ``r`` (N,8) = predicted - detected pixels (u0, v0, ..., u3, v3), ``valid`` (N,) (all
     four corners in front of the camera; ``r`` is NaN elsewhere) and, with ``jacobians``,
     ``A_x``, ``A_l`` (N,8,6): dr/dxi for ``T_world_robot Exp(xi)`` and ``T_world_tag Exp(xi)``,
-    xi = [rot; trans].
+    xi = [rot; trans]. ``T_cam_robot`` (N,4,4), if given, is each detection's camera extrinsic
+    (a calibrated camera's current estimate), else its camera's fixed one. For a right
+    perturbation of ``T_robot_cam`` the Jacobian is ``A_x Ad(T_robot_cam)`` (``X Exp(xi) C =
+    X C Exp(Ad(C^-1) xi)``), which :class:`_Problem` forms.
     """
     N = len(cs)
     T_robot_tag = inv_T_batch(T_world_robot) @ T_world_tag
-    T_cr = cs.T_cam_robot[cs.camera_index]  # (N,4,4)
+    T_cr = cs.T_cam_robot[cs.camera_index] if T_cam_robot is None else T_cam_robot  # (N,4,4)
     p = cs.points_tag
     p_r = p @ np.swapaxes(T_robot_tag[:, :3, :3], 1, 2) + T_robot_tag[:, None, :3, 3]  # (N,4,3)
     p_c = p_r @ np.swapaxes(T_cr[:, :3, :3], 1, 2) + T_cr[:, None, :3, 3]
@@ -222,13 +240,16 @@ def split_graph(
     graph: gtsam.NonlinearFactorGraph,
     observations: Iterable[Observation],
     cameras: Mapping[str, CameraModel],
+    camera_keys: Mapping[int, str] | None = None,
 ) -> tuple[gtsam.NonlinearFactorGraph, CornerSet, int]:
     """The graph without the observation factors that corners replace, and those corners.
 
     Each ``BetweenFactorPose3(x_f, l_t)`` is matched to the observation of frame f and tag t
     whose ``T_robot_tag`` (or its other IPPE solution: the backend may have flipped it) is the
     factor's measurement; a factor with no such observation, no corners or no camera model
-    stays as it is. Returns (kept graph, corners, number of pose factors kept).
+    stays as it is. A calibrated camera's factor ``(x_f, c_k, l_t)`` is matched to the
+    observation of frame f and tag t by that camera (``camera_keys``: c key -> camera name).
+    Returns (kept graph, corners, number of pose factors kept).
     """
     by_pair: dict[tuple[int, int], list[Observation]] = {}
     for o in observations:
@@ -236,7 +257,7 @@ def split_graph(
     cam_list: list[CameraModel] = []
     cam_index: dict[str, int] = {}
     kept = gtsam.NonlinearFactorGraph()
-    x_keys, l_keys, cams, pts, corners = [], [], [], [], []
+    x_keys, l_keys, c_keys, cams, pts, corners = [], [], [], [], [], []
     matched: list[Observation] = []
     n_pose_kept = 0
     for i in range(graph.size()):
@@ -244,12 +265,19 @@ def split_graph(
         if f is None:
             continue
         xl = observation_factor_keys(f)
-        if xl is None or not isinstance(f, gtsam.BetweenFactorPose3):
+        xcl = camera_factor_keys(f) if xl is None and camera_keys else None
+        if xcl is not None and camera_keys is not None and xcl[1] in camera_keys:
+            x_key, c_key, l_key = xcl
+            pair = (int(gtsam.Symbol(x_key).index()), int(gtsam.Symbol(l_key).index()))
+            m = _take_camera(by_pair.get(pair, []), camera_keys[c_key])
+        elif xl is None or not isinstance(f, gtsam.BetweenFactorPose3):
             kept.add(f)
             continue
-        x_key, l_key = xl
-        pair = (int(gtsam.Symbol(x_key).index()), int(gtsam.Symbol(l_key).index()))
-        m = _take_match(by_pair.get(pair, []), f.measured().matrix())
+        else:
+            x_key, l_key = xl
+            c_key = -1
+            pair = (int(gtsam.Symbol(x_key).index()), int(gtsam.Symbol(l_key).index()))
+            m = _take_match(by_pair.get(pair, []), f.measured().matrix())
         cam = _camera_for(cameras, m.camera) if m is not None else None
         if m is None or m.corners_px is None or cam is None or not m.tag_size > 0:
             kept.add(f)
@@ -260,6 +288,7 @@ def split_graph(
             cam_list.append(cam)
         x_keys.append(x_key)
         l_keys.append(l_key)
+        c_keys.append(c_key)
         cams.append(cam_index[cam.name])
         pts.append(_UNIT_CORNERS * m.tag_size)
         corners.append(np.asarray(m.corners_px, dtype=np.float64).reshape(4, 2))
@@ -274,8 +303,17 @@ def split_graph(
         cameras=cam_list,
         T_cam_robot=T_cam_robot,
         observations=tuple(matched),
+        c_keys=np.array(c_keys, dtype=np.int64),
     )
     return kept, cs, n_pose_kept
+
+
+def _take_camera(candidates: list[Observation], camera: str) -> Observation | None:
+    """The first of ``candidates`` made by ``camera``, taken out of the list."""
+    for j, o in enumerate(candidates):
+        if o.camera == camera:
+            return candidates.pop(j)
+    return None
 
 
 def _subset(cs: CornerSet, keep: np.ndarray) -> CornerSet:
@@ -289,6 +327,7 @@ def _subset(cs: CornerSet, keep: np.ndarray) -> CornerSet:
         cs.cameras,
         cs.T_cam_robot,
         obs,
+        cs.c_keys[keep] if cs.c_keys is not None else None,
     )
 
 
@@ -304,11 +343,15 @@ class _Problem:
         k: float,
     ) -> None:
         self.kept, self.cs, self.sigma, self.kernel, self.k = kept, cs, pixel_sigma, kernel, k
-        keys = np.unique(np.concatenate([cs.x_keys, cs.l_keys]))
+        c_keys = cs.c_keys if cs.c_keys is not None else np.full(len(cs), -1, dtype=np.int64)
+        self.c_keys = c_keys
+        self.has_c = c_keys >= 0  # (N,) detections of a calibrated camera
+        keys = np.unique(np.concatenate([cs.x_keys, cs.l_keys, c_keys[self.has_c]]))
         self.keys = keys
         pos = {int(key): i for i, key in enumerate(keys)}
         self.xi = np.array([pos[int(k_)] for k_ in cs.x_keys], dtype=np.int64)
         self.li = np.array([pos[int(k_)] for k_ in cs.l_keys], dtype=np.int64)
+        self.ci = np.array([pos.get(int(k_), -1) for k_ in c_keys], dtype=np.int64)
         self.unit8 = gtsam.noiseModel.Unit.Create(8)
         self._rows: np.ndarray | None = None
 
@@ -331,10 +374,21 @@ class _Problem:
         T[:, 3, 3] = 1.0
         return T
 
+    def cam_robot(self, T: np.ndarray) -> np.ndarray | None:
+        """(N,4,4) ``T_cam_robot`` of every detection at the poses ``T`` of ``self.keys`` (None:
+        no calibrated camera, each camera's fixed one)."""
+        if not self.has_c.any():
+            return None
+        out = self.cs.T_cam_robot[self.cs.camera_index].copy()
+        out[self.has_c] = inv_T_batch(T[self.ci[self.has_c]])
+        return out
+
     def corner_cost(self, values: gtsam.Values) -> tuple[float, np.ndarray]:
         """The corners' robust cost and the raw residuals (N,8) px; inf if one goes behind."""
         T = self.poses(values)
-        r, valid, _, _ = corner_residuals(self.cs, T[self.xi], T[self.li], jacobians=False)
+        r, valid, _, _ = corner_residuals(
+            self.cs, T[self.xi], T[self.li], jacobians=False, T_cam_robot=self.cam_robot(T)
+        )
         if not valid.all():
             return float("inf"), r
         _, rho = robust_weights(r / self.sigma, self.kernel, self.k)
@@ -347,7 +401,10 @@ class _Problem:
         """``kept.linearize(values)`` plus one whitened, reweighted JacobianFactor per detection."""
         lin = self.kept.linearize(values)
         T = self.poses(values)
-        r, _, A_x, A_l = corner_residuals(self.cs, T[self.xi], T[self.li], jacobians=True)
+        r, _, A_x, A_l = corner_residuals(
+            self.cs, T[self.xi], T[self.li], jacobians=True, T_cam_robot=self.cam_robot(T)
+        )
+        assert A_x is not None and A_l is not None
         e = r / self.sigma
         w, _ = robust_weights(e, self.kernel, self.k)
         s = np.sqrt(w) / self.sigma  # (N,8): whitening and IRLS weight of each row
@@ -355,7 +412,14 @@ class _Problem:
         A_l = A_l * s[..., None]
         b = -r * s  # JacobianFactor error is A dx - b, and the residual is r + A dx
         unit, xk, lk = self.unit8, self.cs.x_keys.tolist(), self.cs.l_keys.tolist()
+        ck = self.c_keys.tolist()
         for n in range(len(self.cs)):  # constructing the factors; the maths above is vectorised
+            if ck[n] >= 0:  # a calibrated camera: its extrinsic's Jacobian is A_x Ad(T_robot_cam)
+                A_c = A_x[n] @ adjoint(T[self.ci[n]])
+                lin.push_back(
+                    gtsam.JacobianFactor(xk[n], A_x[n], ck[n], A_c, lk[n], A_l[n], b[n], unit)
+                )
+                continue
             lin.push_back(gtsam.JacobianFactor(xk[n], A_x[n], lk[n], A_l[n], b[n], unit))
         return lin
 
@@ -463,6 +527,7 @@ def _turn_mirrored_tags(
         return None
     T = prob.poses(values)
     T_x, T_l = T[prob.xi], T[prob.li]
+    T_cr = prob.cam_robot(T)
     out = None
     turned = []
     for key in np.unique(cs.l_keys):
@@ -485,10 +550,11 @@ def _turn_mirrored_tags(
         if np.degrees(rotation_angle(M[:3, :3].T @ T_tag[:3, :3])) < MIRROR_MIN_DEG:
             continue
         sub = _subset(cs, cs.l_keys == key)
-        here = _tag_cost(prob, sub, T_x[idx], T_tag)
+        cr = T_cr[idx] if T_cr is not None else None
+        here = _tag_cost(prob, sub, T_x[idx], T_tag, cr)
         for _ in range(_MIRROR_GN_STEPS):
-            M = _tag_step(prob, sub, T_x[idx], M, retract)
-        there = _tag_cost(prob, sub, T_x[idx], M)
+            M = _tag_step(prob, sub, T_x[idx], M, retract, cr)
+        there = _tag_cost(prob, sub, T_x[idx], M, cr)
         if there < here - MIRROR_MIN_GAIN:
             if out is None:
                 out = gtsam.Values(values)
@@ -504,8 +570,16 @@ def _turn_mirrored_tags(
     return (out, turned) if out is not None else None
 
 
-def _tag_cost(prob: _Problem, sub: CornerSet, T_x: np.ndarray, T_tag: np.ndarray) -> float:
-    r, valid, _, _ = corner_residuals(sub, T_x, np.broadcast_to(T_tag, T_x.shape), jacobians=False)
+def _tag_cost(
+    prob: _Problem,
+    sub: CornerSet,
+    T_x: np.ndarray,
+    T_tag: np.ndarray,
+    T_cr: np.ndarray | None = None,
+) -> float:
+    r, valid, _, _ = corner_residuals(
+        sub, T_x, np.broadcast_to(T_tag, T_x.shape), jacobians=False, T_cam_robot=T_cr
+    )
     if not valid.all():
         return float("inf")
     return float(robust_weights(r / prob.sigma, prob.kernel, prob.k)[1].sum())
@@ -517,10 +591,11 @@ def _tag_step(
     T_x: np.ndarray,
     T_tag: np.ndarray,
     retract: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    T_cr: np.ndarray | None = None,
 ) -> np.ndarray:
     """One Gauss-Newton step of one tag's pose on its corners, the robot poses held."""
     r, valid, _, A_l = corner_residuals(
-        sub, T_x, np.broadcast_to(T_tag, T_x.shape).copy(), jacobians=True
+        sub, T_x, np.broadcast_to(T_tag, T_x.shape).copy(), jacobians=True, T_cam_robot=T_cr
     )
     if not valid.all():
         return T_tag
@@ -543,6 +618,7 @@ def refine_with_corners(
     cameras: Mapping[str, CameraModel],
     cfg: Config,
     covariances: bool = True,
+    camera_keys: Mapping[int, str] | None = None,
 ) -> CornerRefinement:
     """Re-solve ``graph`` from ``values`` with corner residuals instead of the observation factors.
 
@@ -555,14 +631,14 @@ def refine_with_corners(
     """
     t0 = time.perf_counter()
     b = cfg.backend
-    kept, cs, n_pose_kept = split_graph(graph, observations, cameras)
+    kept, cs, n_pose_kept = split_graph(graph, observations, cameras, camera_keys)
     if n_pose_kept:
         log.warning(
             "corner refinement: %d observation factor(s) without corners, camera model or "
             "trusted corners; they stay pose factors",
             n_pose_kept,
         )
-    cs = _in_front_at_start(cs, values)
+    cs = _in_front_at_start(cs, values, kept)
     info: dict = {"detections": len(cs), "pose_factors_kept": n_pose_kept, "iterations": 0}
     if len(cs) == 0:
         info.update(ran=False, why="no observation with corners and a camera model")
@@ -584,12 +660,16 @@ def refine_with_corners(
     return CornerRefinement(values, cost, info, marginal)
 
 
-def _in_front_at_start(cs: CornerSet, values: gtsam.Values) -> CornerSet:
+def _in_front_at_start(
+    cs: CornerSet, values: gtsam.Values, kept: gtsam.NonlinearFactorGraph
+) -> CornerSet:
     """The detections whose four corners are in front of the camera at ``values`` (the others
     cannot be linearised there: left out, with a warning)."""
-    keys0 = np.concatenate([cs.x_keys, cs.l_keys])
-    T0 = np.array([values.atPose3(int(k)).matrix() for k in keys0]).reshape(-1, 4, 4)
-    _, valid0, _, _ = corner_residuals(cs, T0[: len(cs)], T0[len(cs) :], jacobians=False)
+    prob = _Problem(kept, cs, 1.0, "none", 1.0)
+    T0 = np.array([values.atPose3(int(k)).matrix() for k in prob.keys]).reshape(-1, 4, 4)
+    _, valid0, _, _ = corner_residuals(
+        cs, T0[prob.xi], T0[prob.li], jacobians=False, T_cam_robot=prob.cam_robot(T0)
+    )
     if valid0.all():
         return cs
     log.warning(
@@ -652,6 +732,7 @@ def refine_if_corners(
     values: gtsam.Values,
     observations: Iterable[Observation],
     cameras: Mapping[str, CameraModel],
+    camera_keys: Mapping[int, str] | None = None,
 ) -> CornerRefinement | None:
     """The isam2/batch hook: :func:`refine_with_corners` when ``backend.factor_model`` is
     ``corners``, else None. The backend must have been given the camera models (its
@@ -671,5 +752,11 @@ def refine_if_corners(
         )
         return None
     return refine_with_corners(
-        graph, values, observations, cameras, cfg, covariances=cfg.backend.covariances
+        graph,
+        values,
+        observations,
+        cameras,
+        cfg,
+        covariances=cfg.backend.covariances,
+        camera_keys=camera_keys,
     )

@@ -230,6 +230,33 @@ class TagsConfig:
 
 
 @dataclass
+class CameraToCalibrate:
+    """A camera whose ``T_robot_cam`` the isam2 and batch backends estimate (a variable of the
+    graph, ``backends/graph_cameras.py``) instead of taking the calibration's as fixed.
+
+    Without a ``position`` nothing is known of it: it is initialised from the frames in which
+    the camera sees tags of the map. With one, ``position`` (m) and ``orientation`` (qx, qy,
+    qz, qw) are a prior on ``T_robot_cam`` with ``covariance`` (36 numbers, 6x6 row by row,
+    [rot; trans], right tangent), else ``sigma_rot`` (rad) / ``sigma_trans`` (m).
+    """
+
+    name: str = ""
+    position: list[float] | None = None
+    orientation: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 1.0])
+    sigma_rot: float = 0.1
+    sigma_trans: float = 0.1
+    covariance: list[float] | None = None
+
+
+@dataclass
+class CalibrationConfig:
+    """``calibration.cameras``: the cameras whose extrinsics are estimated (see
+    :class:`CameraToCalibrate`); the chain and odometry backends leave their observations out."""
+
+    cameras: list[CameraToCalibrate] = field(default_factory=list)
+
+
+@dataclass
 class BackendConfig:
     """Which backend, and the factor-graph settings shared by isam2 and batch.
 
@@ -306,6 +333,7 @@ class Config:
     input: InputConfig = field(default_factory=InputConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)
     localize: LocalizeConfig = field(default_factory=LocalizeConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
 
     def validate(self) -> None:
         """ConfigError naming the first key whose value cannot be used, section by section."""
@@ -321,6 +349,7 @@ class Config:
             raise ConfigError(f"detector.workers: must be at least 1, got {self.detector.workers}")
         self._check_tags()
         self._check_input()
+        self._check_calibration()
         if self.anchor.tag_id is not None and self.tags.known:
             raise ConfigError(
                 "anchor.tag_id and tags.known both fix the map frame: use one of them"
@@ -404,6 +433,20 @@ class Config:
         if i.frame_rate is not None and not i.frame_rate > 0:
             raise ConfigError(f"input.frame_rate: must be positive, got {i.frame_rate}")
         _check_choice("input.corner_order", i.corner_order, CORNER_ORDERS)
+
+    def _check_calibration(self) -> None:
+        seen: set[str] = set()
+        for i, c in enumerate(self.calibration.cameras):
+            where = f"calibration.cameras[{i}]"
+            if not c.name or c.name in seen:
+                raise ConfigError(f"{where}: needs a camera 'name', once per camera")
+            seen.add(c.name)
+            if c.position is not None and (len(c.position) != 3 or len(c.orientation) != 4):
+                raise ConfigError(f"{where}: position needs 3 numbers and orientation 4")
+            if c.covariance is not None and len(c.covariance) != 36:
+                raise ConfigError(f"{where}: covariance needs 36 numbers (6x6, [rot; trans])")
+            if not (c.sigma_rot > 0 and c.sigma_trans > 0):
+                raise ConfigError(f"{where}: sigma_rot and sigma_trans must be positive")
 
     def known_tag_poses(self) -> dict[int, np.ndarray]:
         """``T_world_tag`` of every known tag, by id."""

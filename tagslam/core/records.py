@@ -282,6 +282,9 @@ class Estimates:
         default_factory=list
     )  # left out: too few agreeing sightings
     robot_covariances: dict[int, np.ndarray] = field(default_factory=dict)  # frame -> 6x6, a sample
+    # cameras of calibration.cameras: name -> T_robot_cam (None: not calibrated), its 6x6
+    # marginal covariance [rot; trans], observations (backends/camera_factors.py)
+    extrinsics: dict[str, dict[str, object]] = field(default_factory=dict)
 
 
 # --- evaluation and results ----------------------------------------------------------------------

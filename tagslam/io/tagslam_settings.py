@@ -468,8 +468,10 @@ def _camera_rows() -> list[Setting]:
 
 def _camera_pose_rows() -> list[Setting]:
     p = CAMERA_POSES_YAML
-    fixed = f"sigmas up to {RIGID_SIGMA:g}: the extrinsic is held fixed, as this prior does"
-    tight = f"a sigma above {RIGID_SIGMA:g} (TagSLAM refines the extrinsic)"
+    fixed = (
+        f"sigmas up to {RIGID_SIGMA:g}: the extrinsic is held fixed, as this prior does; looser: "
+        "a prior on the extrinsic, estimated with the map (calibration.cameras; isam2, batch)"
+    )
     return [
         Setting(
             p,
@@ -484,10 +486,9 @@ def _camera_pose_rows() -> list[Setting]:
             "<cam>.pose.R",
             HONOURED,
             f"square-root information of the extrinsic's prior; {fixed}",
-            unless=tight,
         ),
-        Setting(p, "<cam>.pose.position_noise", HONOURED, f"m; {fixed}", True, tight),
-        Setting(p, "<cam>.pose.rotation_noise", HONOURED, f"rad; {fixed}", True, tight),
+        Setting(p, "<cam>.pose.position_noise", HONOURED, f"m; {fixed}", True),
+        Setting(p, "<cam>.pose.rotation_noise", HONOURED, f"rad; {fixed}", True),
     ]
 
 
@@ -751,7 +752,7 @@ def _assess_odometry(a: Assessment, b: str, body: dict) -> None:
 
 
 def _assess_cameras(a: Assessment, cameras: dict, poses: dict, bodies: dict[str, Any]) -> None:
-    c, p = CAMERAS_YAML, CAMERA_POSES_YAML
+    c = CAMERAS_YAML
     for name, cam in cameras.items():
         if not isinstance(cam, dict):
             continue
@@ -764,19 +765,8 @@ def _assess_cameras(a: Assessment, cameras: dict, poses: dict, bodies: dict[str,
         if wiggle:
             why = f"wiggle above {RIGID_SIGMA:g}: TagSLAM lets the camera flex on its rig"
             a.add(c, [f"{name}.{k}" for k in wiggle], why, name)
-        entry = poses.get(name)
-        pose = entry.get("pose", entry) if isinstance(entry, dict) else None
-        if pose is None:
-            why = "in camera_poses.yaml: TagSLAM calibrates them, tagslam leaves them out"
-            a.add(c, name, why, f"camera {name} has no extrinsic")
-            continue
-        sig = sigmas_of_prior(pose)
-        if sig is not None and max(sig) > RIGID_SIGMA:
-            keys = [
-                f"{name}.pose.{k}" for k in ("R", "rotation_noise", "position_noise") if k in pose
-            ]
-            why = f"an extrinsic prior looser than {RIGID_SIGMA:g}: TagSLAM refines the extrinsic"
-            a.add(p, keys, why, name)
+        # a camera missing from camera_poses.yaml, or with a prior looser than rigid, is
+        # calibrated (calibration.cameras, backends/graph_cameras.py): nothing to report
 
 
 def format_findings(root: Any, findings: list[Finding]) -> str:

@@ -57,6 +57,7 @@ from tagslam.io.tagslam_settings import (
     CAMERA_POSES_YAML,
     CAMERAS_YAML,
     NO_EFFECT,
+    RIGID_SIGMA,
     TAGSLAM_YAML,
     UNKNOWN,
     Assessment,
@@ -189,13 +190,16 @@ def read_tagslam_setup(root: Path, allow_unsupported: bool | None = None) -> Tag
     assessment = assess(doc, _mapping(docs[CAMERAS_YAML]), _mapping(docs[CAMERA_POSES_YAML]), rig)
     _log_settings(root, docs, assessment)
     found = _read_bodies(bodies, doc, ts_path, rig)
-    cameras, topics = _setup_cameras(root, calib, poses)
+    cameras, topics, to_calibrate = _setup_cameras(root, calib, poses)
+    config = _setup_config(doc, found)
+    if to_calibrate:
+        config["calibration"] = {"cameras": to_calibrate}
     setup = TagslamSetup(
         root=root,
         bag=bag,
         cameras=tuple(cameras),
         tag_topics=topics,
-        config=_setup_config(doc, found),
+        config=config,
         odometry_topic=found.odometry_topic,
         T_robot_odombody=found.T_robot_odombody,
         approximate_sync=bool(_parameters(doc).get("use_approximate_sync", False)),
@@ -549,30 +553,52 @@ def _setup_cameras(
     root: Path,
     calib: dict[str, CameraCalibration],
     poses: dict[str, tuple[np.ndarray, np.ndarray | None]],
-) -> tuple[list[CameraModel], dict[str, str]]:
-    """The cameras with both an extrinsic and a tag topic (``T_robot_cam = T_rig_cam``), and
-    their tag topics by camera name; one without an extrinsic is left out (a finding), one
-    without a tag topic with a warning."""
+) -> tuple[list[CameraModel], dict[str, str], list[dict[str, Any]]]:
+    """The cameras with a tag topic (``T_robot_cam = T_rig_cam``), their tag topics by camera
+    name, and the ``calibration.cameras`` entries of those TagSLAM calibrates: one missing from
+    camera_poses.yaml (no prior: ``T_robot_cam`` identity until the graph's estimate), one whose
+    prior is looser than rigid (its pose and covariance a prior). One without a tag topic is
+    left out with a warning."""
     cameras: list[CameraModel] = []
     topics: dict[str, str] = {}
+    to_calibrate: list[dict[str, Any]] = []
     for name, c in calib.items():
-        if name not in poses:
-            continue
         if not c.tag_topic:
             log.warning("%s: camera %s has no 'tagtopic' in cameras.yaml: left out", root, name)
             continue
-        T_rig_cam, _ = poses[name]
+        T_rig_cam, cov = poses.get(name, (np.eye(4), None))
+        entry = _calibration_entry(name, T_rig_cam, cov, name in poses)
+        if entry is not None:
+            to_calibrate.append(entry)
         try:
             cameras.append(dataclasses.replace(c.camera, T_robot_cam=T_rig_cam))
         except CalibrationError as exc:
             raise SequenceError(f"{root / CAMERA_POSES_YAML}: {exc}") from None
         topics[name] = c.tag_topic
-    if not cameras:
+    if len(to_calibrate) == len(cameras):
         raise SequenceError(
-            f"{root}: no camera has both an extrinsic (camera_poses.yaml) and a tagtopic "
-            "(cameras.yaml)"
+            f"{root}: no camera has a fixed extrinsic (camera_poses.yaml, a tight prior) and a "
+            "tagtopic (cameras.yaml): nothing fixes the rig frame"
         )
-    return cameras, topics
+    return cameras, topics, to_calibrate
+
+
+def _calibration_entry(
+    name: str, T_rig_cam: np.ndarray, cov: np.ndarray | None, listed: bool
+) -> dict[str, Any] | None:
+    """The ``calibration.cameras`` entry of a camera TagSLAM calibrates (None: its extrinsic is
+    held fixed, a prior up to ``RIGID_SIGMA``)."""
+    if not listed:
+        return {"name": name}
+    if cov is None or float(np.sqrt(np.max(np.diag(cov)))) <= RIGID_SIGMA:
+        return None
+    p, q = T_to_pos_quat(T_rig_cam)
+    return {
+        "name": name,
+        "position": [float(x) for x in p],
+        "orientation": [float(x) for x in q],
+        "covariance": [float(x) for x in np.asarray(cov).reshape(-1)],
+    }
 
 
 def setup_config_yaml(setup: TagslamSetup) -> str:
@@ -659,3 +685,14 @@ def reference_trajectory(bag: Path) -> tuple[np.ndarray, np.ndarray] | None:
         return None
     stamps, T, _, _ = read_odometry(bag, topics[0])
     return stamps, T
+
+
+def reference_camera_poses(bag: Path, names: Iterable[str]) -> dict[str, np.ndarray]:
+    """TagSLAM's ``T_rig_cam`` of the cameras ``names`` in a result bag's /tf (the last value
+    of each ``<rig> -> <camera>`` transform; the rig is the camera's parent frame)."""
+    wanted = set(names)
+    out: dict[str, np.ndarray] = {}
+    for _, _parent, child, T in read_transforms(decompressed(bag)):
+        if child in wanted:
+            out[child] = T
+    return out

@@ -35,6 +35,7 @@ from tagslam.io.formats import (
     finite_or_none,
 )
 from tagslam.io.sequence import odometry_at
+from tagslam.pipeline.extrinsics import calibrated_sequence, extrinsics_report
 from tagslam.pipeline.front import FrontEnd, apply_tags_config, run_front_end
 from tagslam.pipeline.groundtruth import attach_evaluation
 from tagslam.pipeline.results import write_result
@@ -94,6 +95,7 @@ def optimize(
         run = _run_backend(backend, seq, cfg, front, stream, progress)
         assert run.est is not None
         _warn_left_out(run.est, cfg)
+        seq = calibrated_sequence(seq, run.est)  # cameras the run calibrated, where it put them
         report = build_report(seq, cfg, front, run, t_start)
         if stream.sink is not None:
             report["timings"]["viewer"] = stream.sink.stats.as_dict()
@@ -270,6 +272,8 @@ def build_report(
         "gate": est.gate or None,
         # tags whose rejected sightings agree on another place: moved, or one id on two tags
         "suspect_tags": est.suspects,
+        # cameras of calibration.cameras: T_robot_cam estimated, with its marginal covariance
+        "cameras": extrinsics_report(est),
         "timings": _timings(seq, front, run, t_start),
         "graph_error": finite_or_none(est.graph_error),
         "least_constrained_tags": least_constrained(est, 5),

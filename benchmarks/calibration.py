@@ -6,6 +6,10 @@ For each setup with cameras TagSLAM calibrates (missing from ``camera_poses.yaml
 against TagSLAM's (median / max cm, the tags without a prior); frames with a pose; wall time.
 
     PYTHONPATH=. python benchmarks/calibration.py [--backend isam2] [--out DIR] [CASE ...]
+    PYTHONPATH=. python benchmarks/calibration.py --sim SEEDS [--backend isam2]
+
+``--sim``: the simulated two-camera rig (tagslam/sim/rig.py, 120 frames, 0.5 px corner noise),
+cam1's extrinsic unknown, over SEEDS seeds: its errors (mm, deg) and NEES (mean 6 if consistent).
 """
 
 from __future__ import annotations
@@ -95,12 +99,48 @@ def measure(src: Path, out: Path, backend: str) -> dict:
     }
 
 
+def simulated(seeds: int, backend: str) -> dict:
+    from tagslam.backends import make_backend
+    from tagslam.core.config import load_config
+    from tagslam.sim.rig import extrinsic_error, rig_world
+
+    cfg = load_config(
+        "default",
+        overrides=[f"backend.name={backend}"],
+        extra={"calibration": {"cameras": [{"name": "cam1"}]}},
+    )
+    rows = []
+    for seed in range(seeds):
+        w = rig_world(cfg, n_frames=120, pixel_sigma=0.5, seed=seed)
+        t0 = time.perf_counter()
+        b = make_backend(cfg, w.tags)
+        b.cameras = w.given_cameras()  # type: ignore[attr-defined]
+        for f in w.frames:
+            b.add_frame(f)
+        r = b.finish().extrinsics["cam1"]
+        err = extrinsic_error(w.cameras[1].T_robot_cam, r["T_robot_cam"], r["covariance"])
+        rows.append({**err, "seconds": time.perf_counter() - t0})
+    return {
+        "simulated_seeds": seeds,
+        "backend": backend,
+        "trans_mm_max": max(r["trans_mm"] for r in rows),
+        "trans_mm_median": float(np.median([r["trans_mm"] for r in rows])),
+        "rot_deg_max": max(r["rot_deg"] for r in rows),
+        "nees_mean": float(np.mean([r["nees"] for r in rows])),
+        "seconds_median": float(np.median([r["seconds"] for r in rows])),
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("cases", nargs="*", default=list(CASES))
     ap.add_argument("--backend", default="isam2")
     ap.add_argument("--out", type=Path, default=Path("/tmp/tagslam_calibration"))
+    ap.add_argument("--sim", type=int, default=0, metavar="SEEDS")
     args = ap.parse_args(argv)
+    if args.sim:
+        print(json.dumps(simulated(args.sim, args.backend)))
+        return 0
     for case in args.cases:
         src = SHARED / CASES[case] / case
         if not src.is_dir():

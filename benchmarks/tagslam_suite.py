@@ -193,9 +193,10 @@ def compare(src: Path, out: Path) -> dict[str, Any]:
     )
 
     bodies: dict[str, Any] = {}
+    sync = max(setup.sync_tolerance_s, 1e-3)  # s: stamps this close are one frame
     for name, (t_ref, T_ref) in ref.tracks.items():
         if name == setup.rig_body:
-            bodies[name] = {"estimated": True, **track_agreement(stamps, T_est, t_ref, T_ref)}
+            bodies[name] = {"estimated": True, **track_agreement(stamps, T_est, t_ref, T_ref, sync)}
         else:
             bodies[name] = {"estimated": False, "reference_poses": len(t_ref)}
 

@@ -134,6 +134,6 @@ def test_tagslam_test_24_staggered_boards_agree_with_tagslam(tmp_path):
     est = read_tags_yaml(out / "tags.yaml")
     assert {153, 156, 161} <= set(est)  # never detected: placed by their board's layout
     # measured 2.41 / 5.41 cm, 2.3 deg (before boards: 9.1 / 28.7 cm, 64 tags missing)
-    assert got["median"] < 0.04 and got["max"] < 0.1 and got["rot_deg"] < 5.0, got
+    assert got["median_m"] < 0.04 and got["max_m"] < 0.1 and got["rot_max_deg"] < 5.0, got
     report = json.loads((out / "report.json").read_text())
     assert report["counts"]["frames_with_pose"] == report["counts"]["frames"]

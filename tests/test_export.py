@@ -264,7 +264,7 @@ def test_a_calibrated_camera_is_written_with_its_estimate_and_marginal(result, t
     T = make_T(so3_exp([0.0, 0.1, 0.0]), [0.2, 0.0, 0.0])
     cov = np.diag([1e-4, 2e-4, 3e-4, 1e-6, 2e-6, 3e-6])
     est = dataclasses.replace(
-        result.estimates, T_robot_cam={"cam1": T}, camera_covariances={"cam1": cov}
+        result.estimates, extrinsics={"cam1": {"T_robot_cam": T, "covariance": cov}}
     )
     write_result(dataclasses.replace(result, estimates=est), tmp_path / "r", plots=False)
     poses = read_camera_poses(tmp_path / "r" / "camera_poses.yaml")

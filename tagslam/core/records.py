@@ -287,8 +287,29 @@ class Estimates:
         default_factory=list
     )  # left out: too few agreeing sightings
     robot_covariances: dict[int, np.ndarray] = field(default_factory=dict)  # frame -> 6x6, a sample
-    T_robot_cam: dict[str, np.ndarray] = field(default_factory=dict)
-    camera_covariances: dict[str, np.ndarray] = field(default_factory=dict)
+    # cameras of calibration.cameras: name -> T_robot_cam (None: not calibrated), its 6x6
+    # marginal covariance [rot; trans], observations (backends/camera_factors.py)
+    extrinsics: dict[str, dict[str, object]] = field(default_factory=dict)
+
+    @property
+    def T_robot_cam(self) -> dict[str, np.ndarray]:
+        """name -> the estimated ``T_robot_cam`` of every camera the run calibrated."""
+        return _arrays(self.extrinsics, "T_robot_cam")
+
+    @property
+    def camera_covariances(self) -> dict[str, np.ndarray]:
+        """name -> the 6x6 marginal covariance [rot; trans] of a calibrated camera."""
+        return _arrays(self.extrinsics, "covariance")
+
+
+def _arrays(by_name: dict[str, dict[str, object]], key: str) -> dict[str, np.ndarray]:
+    """name -> ``entry[key]`` of the entries where it is an array."""
+    out: dict[str, np.ndarray] = {}
+    for name, entry in by_name.items():
+        value = entry.get(key)
+        if isinstance(value, np.ndarray):
+            out[name] = value
+    return out
 
 
 @dataclass(frozen=True)

@@ -81,7 +81,9 @@ def track_agreement(
     T_ref: np.ndarray,
     max_diff_s: float = 1e-3,
 ) -> dict[str, Any]:
-    """A track (stamps, Nx4x4) against the reference's, associated by stamp."""
+    """A track (stamps, Nx4x4) against the reference's, associated by stamp within
+    ``max_diff_s`` (with approximate sync, a setup's sync tolerance: a frame of several cameras
+    takes the first message's stamp, TagSLAM's may take another camera's)."""
     i, j = associate(stamps_est, stamps_ref, max_diff_s)
     d = [pose_difference(T_est[a], T_ref[b]) for a, b in zip(i, j, strict=True)]
     pos = np.array([x[0] for x in d])

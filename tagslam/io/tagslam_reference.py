@@ -95,6 +95,12 @@ def reference_cameras(ref: Reference, names: list[str]) -> dict[str, tuple[str, 
     return {n: ref.transforms[n] for n in names if n in ref.transforms}
 
 
+def reference_camera_poses(bag: Path, names: list[str]) -> dict[str, np.ndarray]:
+    """TagSLAM's ``T_body_cam`` of the cameras ``names`` in a result bag (its calibration of
+    the cameras it estimated)."""
+    return {n: T for n, (_, T) in reference_cameras(read_reference(bag), names).items()}
+
+
 def reference_trajectory(
     bag: Path, body: str | None = None
 ) -> tuple[np.ndarray, np.ndarray] | None:

@@ -84,3 +84,31 @@ def test_a_duplicate_kept_by_its_prior_is_said_to_be_kept():
     kept = {**REPORT["suspect_tags"][0], "left_out": False, "has_prior": True}
     text = format_summary({**REPORT, "suspect_tags": [kept]})
     assert "kept in the map by its prior" in text and "left out of the map" not in text
+
+
+def test_the_measurement_table_is_tagslams_diagnostics():
+    rows = [
+        {
+            "name": "d01",
+            "kind": "distance",
+            "measured": 6.017,
+            "optimised": 6.016,
+            "diff": -0.001,
+            "error": 1.25,
+            "sigma": 0.0002,
+        },
+        {
+            "name": "c9",
+            "kind": "coordinate",
+            "measured": 0.7,
+            "optimised": None,
+            "diff": None,
+            "error": None,
+            "sigma": 0.01,
+        },
+    ]
+    text = format_summary({**REPORT, "measurements": rows})
+    assert "measurements: 2 (1 with their tags in the map)" in text
+    assert "| d01 | distance | 6.0170 | 6.0160 | -0.0010 | 1.250 | 0.0002 |" in text
+    assert "| c9 | coordinate | 0.7000 | - | - | - | 0.0100 |" in text
+    assert "measurements" not in format_summary(REPORT)

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Iterator
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import gtsam
 import numpy as np
@@ -48,7 +48,10 @@ from tagslam.backends.gate import Hypothesis
 from tagslam.backends.graph_end import EndOfRun, Suspect, sample_frames
 from tagslam.backends.graph_robot import RobotPlacement
 from tagslam.backends.graph_tags import NewTags
+from tagslam.backends.measurements import PendingMeasurements
+from tagslam.core.config import Config
 from tagslam.core.geometry import adjoint, inv_T
+from tagslam.core.records import Estimates, TagSpec
 
 # the names other modules import from here (the builder and the graph's vocabulary)
 __all__ = [
@@ -86,7 +89,25 @@ class OdometryStep(NamedTuple):
 
 class GraphBuilder(RobotPlacement, NewTags, EndOfRun):
     """Turns frames into factors. ``estimate(key)`` gives the current estimate of a variable;
-    ``marginal(key)``, if given, its marginal covariance (the gate's map uncertainty)."""
+    ``marginal(key)``, if given, its marginal covariance (the gate's map uncertainty).
+    Measurements (``cfg.measurements``) join the factors of the frame, or of the flush, in which
+    their last tag joins the map (:mod:`~tagslam.backends.measurements`)."""
+
+    def __init__(
+        self, cfg: Config, tags: TagSpec, marginal: Callable[[int], np.ndarray] | None = None
+    ) -> None:
+        super().__init__(cfg, tags, marginal)
+        self.measurements = PendingMeasurements(cfg.measurements, tags.size_of)
+
+    def flush(self, estimate: Callable[[int], np.ndarray]) -> FrameFactors | None:
+        ff = super().flush(estimate)
+        if ff is not None:
+            self.measurements.add_ready(ff.graph, self.tags_in_graph)
+        return ff
+
+    def estimates(self, *args: Any, **kwargs: Any) -> Estimates:
+        self.measurements.log_unused()
+        return super().estimates(*args, **kwargs)
 
     def add_frame(self, inp: FrameInput, estimate: Callable[[int], np.ndarray]) -> FrameFactors:
         """Factors of a frame as it comes. A frame none of whose tags is in the map yet (and that
@@ -178,6 +199,7 @@ class GraphBuilder(RobotPlacement, NewTags, EndOfRun):
             self._last_frame = inp.frame
             self._last_odom = inp.T_odom_robot
         status = "ok" if obs else "odometry_only"
+        self.measurements.add_ready(graph, self.tags_in_graph)
         return FrameFactors(graph, values, T_init, new_tags=new_tags, status=status)
 
     def _odometry_step(

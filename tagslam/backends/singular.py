@@ -26,7 +26,7 @@ from tagslam.backends.factors import L, observation_factor_keys
 from tagslam.backends.graph_state import BuilderState
 from tagslam.core.config import Config
 from tagslam.core.errors import GraphError
-from tagslam.core.geometry import adjoint, inv_T
+from tagslam.core.geometry import adjoint, inv_T, skew
 
 # The map frame's rotation left this uncertain by the priors (rad, 1 sigma; about 29 degrees) is
 # not determined: the map may be turned by tens of degrees (TagSLAM's test_20 has 1 rad, which
@@ -71,7 +71,8 @@ def undetermined(
 def map_frame_sigma_rot(cfg: Config) -> float:
     """The largest rotation sigma (rad) of the map frame that all the priors together leave: the
     inverse of the information the known tags' priors (or the anchor's) give on a rigid motion
-    of the whole map (each prior's ``Ad(T_world_tag^-1)^T Sigma^-1 Ad(T_world_tag^-1)``)."""
+    of the whole map (each prior's ``Ad(T_world_tag^-1)^T Sigma^-1 Ad(T_world_tag^-1)``), over
+    the motions the coordinate measurements leave free (:func:`unmeasured_motions`)."""
     if not cfg.tags.known:
         return float(cfg.anchor.sigma_rot)
     J = np.zeros((6, 6))
@@ -80,11 +81,40 @@ def map_frame_sigma_rot(cfg: Config) -> float:
         info = np.diag([k.sigma_rot**-2] * 3 + [k.sigma_trans**-2] * 3)
         Ad = adjoint(inv_T(T_world_tag))
         J += Ad.T @ info @ Ad
+    N = unmeasured_motions(cfg)
+    if N.shape[1] == 0 or not np.any(N[:3]):
+        return 0.0  # the coordinate measurements alone fix the map's rotation
     try:
-        C = np.linalg.inv(J)
+        C = N @ np.linalg.inv(N.T @ J @ N) @ N.T
     except np.linalg.LinAlgError:
         return float("inf")
     return float(np.sqrt(max(float(np.linalg.eigvalsh(C[:3, :3]).max()), 0.0)))
+
+
+def unmeasured_motions(cfg: Config) -> np.ndarray:
+    """A basis (6 x k) of the rigid motions of the whole map, ``[omega; v]`` in the world, that
+    no placement of the measured corners lets the coordinate measurements see (the identity
+    without them). A measurement ``d . X = length`` changes by ``d . (omega x X + v)``, which is
+    0 wherever ``X`` is only for turns about axes parallel to ``d`` and moves perpendicular to
+    it: with every ``d`` vertical (TagSLAM's planes), the turn about the vertical and the
+    horizontal moves are left to the priors. The rest is fixed at best (a few measurements may
+    fix less; the solve then says so). Distances fix no motion of the map."""
+    dirs = np.array([c.direction for c in cfg.measurements.coordinates], dtype=float)
+    if dirs.size == 0:
+        return np.eye(6)
+    # omega parallel to every d: the null space of [d]x stacked; v perpendicular to every d
+    rot = _null_space(np.vstack([skew(d) for d in dirs]))
+    trans = _null_space(dirs)
+    N = np.zeros((6, rot.shape[1] + trans.shape[1]))
+    N[:3, : rot.shape[1]] = rot
+    N[3:, rot.shape[1] :] = trans
+    return N
+
+
+def _null_space(A: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+    _, s, Vt = np.linalg.svd(A)
+    rank = int(np.sum(s > tol))
+    return Vt[rank:].T
 
 
 def check_map_frame(cfg: Config) -> None:
@@ -103,6 +133,11 @@ def check_map_frame(cfg: Config) -> None:
             "tighten their sigma_rot (TagSLAM's rotation_noise) or give more known tags, not "
             "all on one line"
         )
+        if cfg.measurements.coordinates:
+            held += (
+                f" and {len(cfg.measurements.coordinates)} coordinate measurement(s) (blind to "
+                "turns about their directions)"
+            )
     else:
         held = f"the anchor (anchor.sigma_rot {cfg.anchor.sigma_rot:.3g} rad)"
         fix = "tighten anchor.sigma_rot"

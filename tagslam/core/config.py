@@ -22,6 +22,7 @@ import yaml
 from tagslam.core.corner_orders import CORNER_ORDERS
 from tagslam.core.errors import ConfigError
 from tagslam.core.geometry import T_from_pos_quat
+from tagslam.core.measurements import MeasurementsConfig, check_measurements
 from tagslam.core.resources import CONFIG_DIR, names_in
 
 ROBUST_KERNELS = ("none", "huber", "cauchy", "tukey", "geman_mcclure")
@@ -306,6 +307,8 @@ class Config:
     input: InputConfig = field(default_factory=InputConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)
     localize: LocalizeConfig = field(default_factory=LocalizeConfig)
+    # distances between tag corners and coordinates of corners (core/measurements.py)
+    measurements: MeasurementsConfig = field(default_factory=MeasurementsConfig)
 
     def validate(self) -> None:
         """ConfigError naming the first key whose value cannot be used, section by section."""
@@ -320,6 +323,7 @@ class Config:
         if self.detector.workers < 1:
             raise ConfigError(f"detector.workers: must be at least 1, got {self.detector.workers}")
         self._check_tags()
+        check_measurements(self.measurements, self.tags.ignore)
         self._check_input()
         if self.anchor.tag_id is not None and self.tags.known:
             raise ConfigError(

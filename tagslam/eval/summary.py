@@ -120,6 +120,7 @@ def format_summary(report: dict[str, Any]) -> str:
             f"tag {t['tag']}: {what}: {place} ({here}), "
             f"{t['sightings']} sightings at ({there}), {fate}"
         )
+    lines += measurement_lines(report.get("measurements") or [])
     duplicated = {
         t["tag"]
         for t in report.get("suspect_tags") or []
@@ -139,6 +140,38 @@ def format_summary(report: dict[str, Any]) -> str:
             "left out (not connected to the map): tags " + ", ".join(map(str, disconnected))
         )
     return "\n".join(lines)
+
+
+MEASUREMENT_ROWS_SHOWN = 20  # rows of the measurement table printed; report.json has them all
+
+
+def measurement_lines(rows: list[dict[str, Any]]) -> list[str]:
+    """TagSLAM's measurement diagnostics (``report.json`` ``measurements``) as a Markdown table:
+    per measurement its name, the measured and optimised value, their difference (optimised -
+    measured) and the factor's error (``0.5 (diff/sigma)^2``, TagSLAM's first column), in m."""
+    if not rows:
+        return []
+    diffs = [abs(r["diff"]) for r in rows if r.get("diff") is not None]
+    head = f"measurements: {len(rows)} ({len(diffs)} with their tags in the map)"
+    if diffs:
+        head += (
+            f", |optimised - measured| median {100 * sorted(diffs)[len(diffs) // 2]:.2f} cm, "
+            f"max {100 * max(diffs):.2f} cm"
+        )
+    out = [
+        head,
+        "| measurement | kind | measured (m) | optimised (m) | diff (m) | error | sigma (m) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows[:MEASUREMENT_ROWS_SHOWN]:
+        out.append(
+            f"| {r['name']} | {r['kind']} | {_fmt(r['measured'], digits=4)} | "
+            f"{_fmt(r['optimised'], digits=4)} | {_fmt(r['diff'], digits=4)} | "
+            f"{_fmt(r['error'], digits=3)} | {_fmt(r['sigma'], digits=4)} |"
+        )
+    if len(rows) > MEASUREMENT_ROWS_SHOWN:
+        out.append(f"... and {len(rows) - MEASUREMENT_ROWS_SHOWN} more in report.json")
+    return out
 
 
 LOCALIZE_ROWS: list[tuple[str, str, float, int]] = [

@@ -273,25 +273,35 @@ def _top_rows() -> list[Setting]:
 
 
 def _measurement_rows() -> list[Setting]:
-    t, n = TAGSLAM_YAML, NOT_IMPLEMENTED
+    t, h = TAGSLAM_YAML, HONOURED
     d, c, p = (f"{m}[].<m>" for m in MEASUREMENTS)
-    corner = "corner index 0..3 of the tag (-1: its centre)"
+    corner = "TagSLAM's corner 0..3 of the tag (0 bottom left, counter-clockwise)"
     return [
-        Setting(t, f"{d}.tag1", n, "a distance measurement's first tag (on a static body)"),
-        Setting(t, f"{d}.tag2", n, "its second tag (on a static body)"),
-        Setting(t, f"{d}.corner1", n, f"the first tag's {corner}"),
-        Setting(t, f"{d}.corner2", n, f"the second tag's {corner}"),
-        Setting(t, f"{d}.distance", n, "m, between the two corners in the world"),
-        Setting(t, f"{d}.noise", n, "m, sigma of the distance"),
-        Setting(t, f"{c}.tag", n, "a coordinate measurement's tag (on a static body)"),
-        Setting(t, f"{c}.corner", n, corner),
-        Setting(t, f"{c}.length", n, "m: direction . corner (world) = length"),
-        Setting(t, f"{c}.noise", n, "m, sigma of the length"),
-        Setting(t, f"{c}.direction", n, "unit 3-vector in the world frame"),
-        Setting(t, f"{p}.tags", n, "a plane measurement's tags (their centres lie on the plane)"),
-        Setting(t, f"{p}.distance", n, "m: direction . centre (world) = distance"),
-        Setting(t, f"{p}.noise", n, "m, sigma per tag; TagSLAM uses the last plane listed only"),
-        Setting(t, f"{p}.direction", n, "unit 3-vector in the world frame"),
+        Setting(t, f"{d}.tag1", h, "measurements.distances: the first tag (on a static body)"),
+        Setting(t, f"{d}.tag2", h, "the second tag (on a static body)"),
+        Setting(t, f"{d}.corner1", h, f"the first tag's {corner}"),
+        Setting(t, f"{d}.corner2", h, f"the second tag's {corner}"),
+        Setting(t, f"{d}.distance", h, "m, between the two corners in the world"),
+        Setting(t, f"{d}.noise", h, "m, sigma of the distance"),
+        Setting(t, f"{c}.tag", h, "measurements.coordinates: the tag (on a static body)"),
+        Setting(t, f"{c}.corner", h, corner),
+        Setting(t, f"{c}.length", h, "m: direction . corner (world) = length"),
+        Setting(t, f"{c}.noise", h, "m, sigma of the length"),
+        Setting(t, f"{c}.direction", h, "unit 3-vector in the world frame"),
+        Setting(
+            t,
+            f"{p}.tags",
+            h,
+            "measurements.coordinates of each tag's centre (corner -1), named <m>_tag_<id>",
+        ),
+        Setting(t, f"{p}.distance", h, "m: direction . centre (world) = distance"),
+        Setting(
+            t,
+            f"{p}.noise",
+            h,
+            "m, sigma per tag; every plane is used, where TagSLAM keeps the last one listed only",
+        ),
+        Setting(t, f"{p}.direction", h, "unit 3-vector in the world frame"),
     ]
 
 
@@ -689,10 +699,9 @@ def _assess_top(a: Assessment, ts: dict, bodies: dict[str, Any]) -> None:
     if isinstance(body, dict) and not body.get("is_static", False):
         a.add(t, "default_body", f"{default} moves: TagSLAM tracks unlisted tags on it")
     for key in ("squash", *MEASUREMENTS):
-        if ts.get(key):
-            why = "TagSLAM drops these detections" if key == "squash" else "constraints on the map"
-            a.add(t, key, why)
-        elif key in ts:
+        if key == "squash" and ts.get(key):
+            a.add(t, key, "TagSLAM drops these detections")
+        elif key in ts and not ts.get(key):
             a.no_effect(t, key, "empty")
 
 

@@ -51,6 +51,7 @@ from tagslam.io.calibration import (
 )
 from tagslam.io.compressed import decompressed
 from tagslam.io.formats import read_yaml
+from tagslam.io.tagslam_measurements import read_measurements
 from tagslam.io.tagslam_settings import (
     BOARD_TYPES,
     BODY_TYPES,
@@ -195,7 +196,7 @@ def read_tagslam_setup(root: Path, allow_unsupported: bool | None = None) -> Tag
         bag=bag,
         cameras=tuple(cameras),
         tag_topics=topics,
-        config=_setup_config(doc, found),
+        config=_setup_config(doc, found, _measurements(doc, bodies, ts_path)),
         odometry_topic=found.odometry_topic,
         T_robot_odombody=found.T_robot_odombody,
         approximate_sync=bool(_parameters(doc).get("use_approximate_sync", False)),
@@ -274,8 +275,20 @@ def _log_settings(root: Path, docs: dict[str, Any], assessment: Assessment) -> N
         log.debug("%s: TagSLAM settings that cannot change the result: %s", root, ", ".join(idle))
 
 
-def _setup_config(doc: dict, found: _Bodies) -> dict[str, Any]:
-    """The tagslam config the setup amounts to: tags, observation, odometry."""
+def _measurements(doc: dict, bodies: dict[str, dict], ts_path: Path) -> dict[str, Any]:
+    """The setup's distance, coordinate and plane measurements (:mod:`.tagslam_measurements`)."""
+    static: set[int] = set()
+    moving: set[int] = set()
+    for bname, body in bodies.items():
+        ids = {tid for tid, _, _ in _body_tags(bname, body, ts_path)}
+        (static if body.get("is_static", False) else moving).update(ids)
+    default = bodies.get(str(doc.get("default_body")))
+    has_default = default is not None and bool(default.get("is_static", False))
+    return read_measurements(doc, ts_path, static, moving, has_default)
+
+
+def _setup_config(doc: dict, found: _Bodies, measurements: dict[str, Any]) -> dict[str, Any]:
+    """The tagslam config the setup amounts to: tags, observation, odometry, measurements."""
     params = _parameters(doc)
     config: dict[str, Any] = {
         "tags": {"known": found.known, "sizes": found.sizes, "ignore": sorted(set(found.ignore))},
@@ -292,6 +305,8 @@ def _setup_config(doc: dict, found: _Bodies) -> dict[str, Any]:
         config["tags"]["size"] = found.default_size
     if found.odometry_topic:
         config["odometry"] = found.odometry
+    if any(measurements.values()):
+        config["measurements"] = measurements
     return config
 
 

@@ -24,6 +24,7 @@ from tagslam.backends import FrameInput, make_backend
 from tagslam.backends.base import covisibility_groups
 from tagslam.core.config import Config
 from tagslam.core.errors import ConfigError
+from tagslam.core.measurements import diagnostics
 from tagslam.core.records import Detection, Estimates, Result, Sequence
 from tagslam.detection.observe import map_reprojection_error, observe_detection
 from tagslam.eval.evaluate import (
@@ -280,6 +281,8 @@ def build_report(
             "flagged": sum(o.ambiguous for v in front.obs.observations.values() for o in v),
             **est.ambiguity,
         },
+        # TagSLAM's measurement diagnostics: per distance/coordinate, measured vs optimised (m)
+        "measurements": _measurement_table(cfg, est),
         # how well the final map and trajectory explain the detected corners (px)
         "reprojection": map_reprojection_error(
             front.detections,
@@ -288,6 +291,16 @@ def build_report(
             {t: (e.T_world_tag, e.size) for t, e in est.tags.items()},
         ),
     }
+
+
+def _measurement_table(cfg: Config, est: Estimates) -> list[dict[str, Any]] | None:
+    """TagSLAM's diagnostics of ``cfg.measurements`` at the final map (None: none); the chain
+    and odometry backends do not use them, their table says how far their map is from them."""
+    m = cfg.measurements
+    if not (m.distances or m.coordinates):
+        return None
+    poses = {t: e.T_world_tag for t, e in est.tags.items()}
+    return diagnostics(m, poses, lambda t: est.tags[t].size)
 
 
 def _counts(seq: Sequence, front: FrontEnd, run: _Run) -> dict[str, Any]:

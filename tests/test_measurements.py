@@ -131,7 +131,8 @@ def test_a_coordinate_measurement_pins_a_corner(name):
     est, truth, cfg = _coordinate_run(name, measured=True)
     y0 = corner_in_world(est0.tags[9].T_world_tag, 2, 0.16)[1]
     y = corner_in_world(est.tags[9].T_world_tag, 2, 0.16)[1]
-    assert abs(y - truth[1]) < 5e-4 < abs(y0 - truth[1])  # measured: 0.1 mm against 8 mm
+    # measured: 0.06 um from the truth with the measurement (sigma 0.1 mm), 1.4 mm without
+    assert abs(y - truth[1]) < 1e-5 and abs(y0 - truth[1]) > 1e-3
     (row,) = diagnostics(
         cfg.measurements, {t: e.T_world_tag for t, e in est.tags.items()}, lambda t: 0.16
     )

@@ -10,7 +10,9 @@ Factors:
   (``tags.known``: their poses fix the map frame, and each group of tags seen together that
   holds a known tag is placed by it);
 * one ``BetweenFactorPose3(x_prev, x_f, T_odom_prev^-1 T_odom_f)`` per odometry step, with the
-  odometry motion model's sigmas.
+  odometry motion model's sigmas;
+* one ``CustomFactor`` per distance or coordinate measurement of tag corners
+  (:mod:`tagslam.backends.measurements`).
 
 Here: the keys, the noise models and robust kernels, the odometry motion model, the frame's
 new factors (:class:`FrameFactors`) and GTSAM's errors turned into sentences.

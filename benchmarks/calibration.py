@@ -36,6 +36,7 @@ def measure(src: Path, out: Path, backend: str) -> dict:
     from tagslam.core.config import load_config
     from tagslam.core.geometry import rotation_angle
     from tagslam.io.formats import read_tags_yaml
+    from tagslam.io.results import calibrated_extrinsics
     from tagslam.io.sources import SourceOptions, open_source
     from tagslam.io.tagslam_reference import (
         reference_bag,
@@ -63,15 +64,12 @@ def measure(src: Path, out: Path, backend: str) -> dict:
     cams = rep.get("cameras") or {}
     ref_cams = reference_camera_poses(ref_bag, list(cams))
     rows = {}
+    extrinsics = calibrated_extrinsics(rep)
     for name, c in cams.items():
-        if not c["calibrated"] or name not in ref_cams:
+        if name not in extrinsics or name not in ref_cams:
             rows[name] = {"calibrated": c["calibrated"]}
             continue
-        from tagslam.core.geometry import T_from_pos_quat
-
-        T = T_from_pos_quat(
-            np.array(c["T_robot_cam"]["position"]), np.array(c["T_robot_cam"]["orientation"])
-        )
+        T = extrinsics[name]
         R = ref_cams[name]
         rows[name] = {
             "trans_cm": 100 * float(np.linalg.norm(T[:3, 3] - R[:3, 3])),

@@ -153,6 +153,7 @@ def compare(src: Path, out: Path) -> dict[str, Any]:
         track_agreement,
     )
     from tagslam.io.formats import read_tags_yaml, read_tum
+    from tagslam.io.results import calibrated_extrinsics
     from tagslam.io.sources import SourceOptions, open_source
     from tagslam.io.tagslam_reference import (
         read_reference,
@@ -182,6 +183,10 @@ def compare(src: Path, out: Path) -> dict[str, Any]:
     tags["moving"] = len(by_body) - len(static)
 
     ours_cams = {c.name: c for c in seq.cameras}
+    for name, T in calibrated_extrinsics(report).items():  # the run's estimate, not the input's
+        if name in ours_cams:
+            ours_cams[name] = dataclasses.replace(ours_cams[name], T_robot_cam=T)
+    seq_camera = ours_cams.get(seq.camera.name, seq.camera)
     ref_cams = reference_cameras(ref, camera_names(setup.docs[CAMERAS_YAML]))
     cameras = (
         camera_agreement(
@@ -203,7 +208,7 @@ def compare(src: Path, out: Path) -> dict[str, Any]:
     ours = Solution(
         frame_poses(frame_stamps, stamps, T_est),
         {t: (e.T_world_tag, e.size) for t, e in est.items()},
-        {**ours_cams, "": seq.camera},
+        {**ours_cams, "": seq_camera},
     )
     theirs_cams = {
         n: dataclasses.replace(c, T_robot_cam=ref_cams[n][1])

@@ -174,15 +174,14 @@ def test_the_map_and_trajectory_agree_with_tagslam(results, case):
 def test_rig_camera_without_extrinsic_is_calibrated(results):
     """test_2's cam1 is missing from camera_poses.yaml: TagSLAM calibrates it, so does tagslam,
     to its T_rig_cam in reference.bag (measured 0.17 cm, 0.04 deg)."""
-    from tagslam.core.geometry import T_from_pos_quat
+    from tagslam.io.results import calibrated_extrinsics
     from tagslam.io.tagslam_reference import reference_bag, reference_camera_poses
 
     src, dst = results("test_2")
-    cam = json.loads((dst / "report.json").read_text())["cameras"]["cam1"]
+    report = json.loads((dst / "report.json").read_text())
+    cam = report["cameras"]["cam1"]
     assert cam["calibrated"] and cam["observations"] > 1000, cam
-    T = T_from_pos_quat(
-        np.array(cam["T_robot_cam"]["position"]), np.array(cam["T_robot_cam"]["orientation"])
-    )
+    T = calibrated_extrinsics(report)["cam1"]
     ref_bag = reference_bag(src)
     assert ref_bag is not None
     R = reference_camera_poses(ref_bag, ["cam1"])["cam1"]

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from tagslam.core.camera import CameraModel
-from tagslam.core.geometry import make_T, so3_exp
+from tagslam.core.geometry import T_to_pos_quat, make_T, so3_exp
 from tagslam.core.records import Detection
 from tagslam.eval.agreement import (
     Solution,
@@ -28,6 +28,7 @@ from tagslam.eval.agreement import (
     track_agreement,
 )
 from tagslam.eval.metrics import tag_corner_points
+from tagslam.io.results import calibrated_extrinsics
 from tagslam.io.tagslam_reference import (
     Reference,
     frame_in_map,
@@ -166,6 +167,24 @@ def test_cameras_and_tracks_agree_per_camera_and_per_stamp():
     assert got["poses"] == 3 and got["coverage"] == pytest.approx(0.75)
     assert got["rms_m"] == pytest.approx(np.sqrt((0.03**2 + 0.04**2) / 3))
     assert got["max_m"] == pytest.approx(0.04)
+
+
+def test_a_calibrated_camera_is_compared_at_the_runs_estimate_not_the_inputs():
+    """The suite scores a camera the run calibrated at report.json's T_robot_cam (the input's
+    extrinsic of such a camera is only where it started)."""
+    T = T_at(0.25, yaw_deg=30.0)
+    position, quat_xyzw = T_to_pos_quat(T)
+    pose = {"position": list(position), "orientation": list(quat_xyzw)}
+    report = {
+        "cameras": {
+            "cam0": {"calibrated": False},
+            "cam1": {"calibrated": True, "T_robot_cam": pose},
+        }
+    }
+    got = calibrated_extrinsics(report)
+    assert list(got) == ["cam1"]
+    np.testing.assert_allclose(got["cam1"], T, atol=1e-12)
+    assert calibrated_extrinsics({}) == {}
 
 
 def _camera() -> CameraModel:

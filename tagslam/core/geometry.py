@@ -131,8 +131,11 @@ def so3_log(R: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle(R: np.ndarray) -> float:
-    """Angle (rad, in [0, pi]) of a rotation matrix."""
-    return float(np.arccos(np.clip((np.trace(R) - 1.0) * 0.5, -1.0, 1.0)))
+    """Angle (rad, in [0, pi]) of a rotation matrix, from the sine and the cosine (arccos of the
+    trace alone is off by ~1e-8 rad near 0: ``tests/test_metrics.py``)."""
+    R = np.asarray(R, dtype=np.float64)
+    s = 0.5 * np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    return float(np.arctan2(s, 0.5 * (np.trace(R) - 1.0)))
 
 
 def _so3_left_jacobian(omega: np.ndarray) -> np.ndarray:

@@ -10,7 +10,10 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from tagslam.core.errors import ResultError
+from tagslam.core.geometry import T_from_pos_quat
 
 REPORT_FILE = "report.json"
 
@@ -41,3 +44,16 @@ def read_report(folder: Path, *, required: bool = True) -> dict[str, Any]:
     if not isinstance(report, dict):
         raise ResultError(f"{f}: expected a JSON object")
     return report
+
+
+def calibrated_extrinsics(report: dict[str, Any]) -> dict[str, np.ndarray]:
+    """``T_robot_cam`` of each camera the run calibrated (``report.json`` ``cameras``), by name.
+
+    The input's extrinsic of such a camera is only its starting point (or none): a comparison of
+    a result takes these instead (``tests/test_tagslam_suite.py``)."""
+    out = {}
+    for name, c in (report.get("cameras") or {}).items():
+        if c.get("calibrated"):
+            pose = c["T_robot_cam"]
+            out[name] = T_from_pos_quat(np.array(pose["position"]), np.array(pose["orientation"]))
+    return out

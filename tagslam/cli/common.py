@@ -51,6 +51,25 @@ def allow_unsupported_option(p: argparse.ArgumentParser) -> None:
     )
 
 
+def target_option(p: argparse.ArgumentParser) -> None:
+    """``--target FILE``: a Kalibr AprilGrid target file (:mod:`tagslam.io.kalibr_target`)."""
+    p.add_argument(
+        "--target",
+        metavar="FILE",
+        help="Kalibr target YAML (target_type: aprilgrid): its grid is one rigid board of known "
+        "layout (tags.boards), its tags tag36h11 of tagSize with a 2-bit border",
+    )
+
+
+def target_extra(args: argparse.Namespace) -> dict[str, Any]:
+    """The config fragment of ``--target`` ({} without one)."""
+    if not getattr(args, "target", None):
+        return {}
+    from tagslam.io.kalibr_target import read_kalibr_target, target_config
+
+    return target_config(read_kalibr_target(Path(args.target)))
+
+
 def input_options(p: argparse.ArgumentParser) -> None:
     """The options of the commands that read a sequence or recording (optimize, localize)."""
     p.add_argument("--config", default="default", help="preset name in configs/ or a YAML file")
@@ -63,6 +82,7 @@ def input_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--tag-size", type=float, help="tag size in m (edge of the black square); sets tags.size"
     )
+    target_option(p)
     p.add_argument(
         "--cache-dir",
         help="where detections are cached (default <sequence>/.tagslam_cache for a tagslam "
@@ -100,10 +120,15 @@ def open_input(args: argparse.Namespace) -> tuple[Sequence, Config]:
         extra["tags"] = {"size": args.tag_size}
     if getattr(args, "allow_unsupported", False):
         extra["input"] = {"allow_unsupported": True}
+    extra = merge_dicts(extra, target_extra(args))
     cfg = load_config(args.config, overrides=args.set, extra=extra or None)
     seq, setup_cfg = open_source(Path(args.sequence), cfg, source_options(args))
     if setup_cfg:
-        cfg = load_config(args.config, overrides=args.set, extra=merge_dicts(setup_cfg, extra))
+        merged = merge_dicts(setup_cfg, extra)
+        if "boards" in extra.get("tags", {}):  # the target's board beside the setup's boards
+            theirs = setup_cfg.get("tags", {}).get("boards", [])
+            merged["tags"]["boards"] = [*theirs, *extra["tags"]["boards"]]
+        cfg = load_config(args.config, overrides=args.set, extra=merged)
     return seq, cfg
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from tagslam.cli.common import Command, add_set
+from tagslam.cli.common import Command, add_set, target_option
 
 
 def add_parser(command: Command) -> None:
@@ -15,6 +15,7 @@ def add_parser(command: Command) -> None:
     add_set(d)
     d.add_argument("--family", help="tag family (default: the config's, else tag36h11)")
     d.add_argument("--camera", help="calibration file (not needed to detect; a bag has its own)")
+    target_option(d)
     d.add_argument(
         "--out", help="write the detections here, in the sequence folder's detections.csv format"
     )
@@ -26,14 +27,15 @@ def add_parser(command: Command) -> None:
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from tagslam.cli.common import show_progress
+    from tagslam.cli.common import show_progress, target_extra
     from tagslam.core.config import load_config
     from tagslam.detection.detect import detect_sequence, resolve_engine
-    from tagslam.detection.report import detection_table, draw_all
+    from tagslam.detection.report import detection_table, draw_all, off_target_dropped
     from tagslam.io.sequence import write_detections_csv
     from tagslam.io.sources import SourceOptions, open_source
 
-    cfg = load_config(args.config, overrides=args.set)
+    target = target_extra(args)
+    cfg = load_config(args.config, overrides=args.set, extra=target or None)
     family = args.family or (cfg.detector.family if cfg.detector.family != "auto" else None)
     options = SourceOptions(
         camera=Path(args.camera) if args.camera else None, family=family, uncalibrated=True
@@ -42,6 +44,8 @@ def run(args: argparse.Namespace) -> int:
     det_cfg = dataclasses.replace(cfg.detector, family=family or cfg.detector.family, cache=False)
     result = detect_sequence(seq, det_cfg, progress=show_progress(args))
     engine = resolve_engine(det_cfg, seq.tags.family) if result.engine is None else result.engine
+    if target:
+        result = off_target_dropped(result, set(cfg.tags.sizes), args.target)
     print(detection_table(seq, result, engine))
     if args.out:
         rows = [d for f in sorted(result.detections) for d in result.detections[f]]

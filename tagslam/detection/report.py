@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from pathlib import Path
 
@@ -49,6 +50,24 @@ def detection_table(seq: Sequence, result: DetectionResult, engine: str) -> str:
         f"{engine}{timing}{source})"
     )
     return "\n".join(lines)
+
+
+def off_target_dropped(
+    result: DetectionResult, on_target: set[int], target: str
+) -> DetectionResult:
+    """``result`` without the detections of ids not on the target (``--target``), with one
+    warning that counts them and names their ids."""
+    off = [d.tag_id for ds in result.detections.values() for d in ds if d.tag_id not in on_target]
+    if not off:
+        return result
+    log.warning(
+        "%s: %d detection(s) of ids not on the target dropped (ids %s)",
+        target,
+        len(off),
+        id_ranges(off),
+    )
+    kept = {f: [d for d in ds if d.tag_id in on_target] for f, ds in result.detections.items()}
+    return dataclasses.replace(result, detections=kept)
 
 
 def draw_all(seq: Sequence, result: DetectionResult, out_dir: Path) -> int:

@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from tagslam.core.boards import grid_layout
+from tagslam.core.boards import board_entry, grid_layout
 from tagslam.core.camera import CameraModel
 from tagslam.core.errors import CalibrationError, SequenceError
 from tagslam.core.geometry import T_to_pos_quat, inv_T, make_T, so3_exp
@@ -609,22 +609,8 @@ def _board_entry(
     """The ``tags.boards`` entry of a static body without a pose: its posed tags (a board's
     layout, or a simple body's posed ``tags``) at ``T_body_tag``, the layout sigmas floored at
     1e-6 (TagSLAM's board noise defaults to 0); None if it has none."""
-    entries = []
-    for tid, _, tag_pose in tags:
-        if tag_pose is None:
-            continue
-        T_body_tag, s_pos, s_rot = tag_pose
-        p, q = T_to_pos_quat(T_body_tag)
-        entries.append(
-            {
-                "id": tid,
-                "position": [float(x) for x in p],
-                "orientation": [float(x) for x in q],
-                "sigma_rot": float(max(s_rot, 1e-6)),
-                "sigma_trans": float(max(s_pos, 1e-6)),
-            }
-        )
-    return {"name": bname, "tags": entries} if entries else None
+    posed = [(tid, tp[0], tp[1], tp[2]) for tid, _, tp in tags if tp is not None]
+    return board_entry(bname, posed)
 
 
 def _read_odometry(out: _Bodies, bname: str, body: dict, ts_path: Path) -> None:

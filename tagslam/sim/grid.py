@@ -2,8 +2,8 @@
 
 A Kalibr AprilGrid (``target_type: aprilgrid``) is ``rows`` x ``cols`` tag36h11 tags with a
 2-bit black border, ``size`` the black square's edge (Kalibr's ``tagSize``), a gap of
-``spacing * size`` between neighbours (``tagSpacing``), ids row by row from 0 with columns along
-the board's +x and rows along +y (:func:`tagslam.io.tagslam_setup.board_layout`'s ``board``).
+``spacing * size`` between neighbours (``tagSpacing``), ids row by row from 0, laid out as a real
+grid is (:func:`tagslam.core.boards.aprilgrid_layout`).
 The renderer is :class:`tagslam.sim.render.MarkerRenderer` with ``border_bits=2``; Kalibr's
 small black squares between the tags are not drawn.
 """
@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tagslam.core.boards import aprilgrid_layout
 from tagslam.core.camera import CameraModel
 from tagslam.core.geometry import make_T, rot_x, rot_y, rot_z
 from tagslam.sim.render import MarkerRenderer, RenderOptions
@@ -36,17 +37,14 @@ class AprilGrid:
         return np.arange(self.rows * self.cols)
 
     def T_board_tags(self) -> np.ndarray:
-        """(N,4,4) tag poses in the board frame (origin at tag 0's centre), in id order."""
-        pitch = self.size * (1.0 + self.spacing)
-        out = np.tile(np.eye(4), (self.rows * self.cols, 1, 1))
-        r, c = np.divmod(self.ids, self.cols)
-        out[:, 0, 3], out[:, 1, 3] = c * pitch, r * pitch
-        return out
+        """(N,4,4) tag poses in the board frame (origin at tag 0's centre), in id order: a real
+        grid's layout (:func:`tagslam.core.boards.aprilgrid_layout`)."""
+        layout = aprilgrid_layout(0, self.rows, self.cols, self.size, self.spacing)
+        return np.stack([T for _, T in layout])
 
     @property
     def centre(self) -> np.ndarray:
-        pitch = self.size * (1.0 + self.spacing)
-        return np.array([(self.cols - 1) * pitch / 2, (self.rows - 1) * pitch / 2, 0.0])
+        return self.T_board_tags()[:, :3, 3].mean(axis=0)
 
 
 def T_cam_board_view(

@@ -264,13 +264,14 @@ def tagslam_suite(results: Results) -> str:
     rows = []
     for row in data["rows"]:
         last = suite.summary(row["runs"][-1])
-        cells = [last[k] for k in ("median_max", "missing", "reproj", "wall")]
+        cells = [last[k] for k in ("median_max", "missing", "cameras", "reproj", "wall")]
         rows.append([row["setup"], _suite_status(row["runs"], suite), *cells])
     header = [
         "setup",
         "status",
         "tags vs TagSLAM, median / max (cm)",
         "missing",
+        "cameras vs TagSLAM (cm / deg)",
         "reprojection RMS tagslam / TagSLAM (px)",
         "wall (s)",
     ]
@@ -279,7 +280,8 @@ def tagslam_suite(results: Results) -> str:
             "Every shared TagSLAM setup run as it is (isam2, default config); a setup that needs "
             "a setting tagslam does not implement stops, and its figures are those of the run "
             "with `--allow-unsupported`. Static tags without a prior against TagSLAM's "
-            "`reference.bag`; reprojection of both results over the same corners:"
+            "`reference.bag`; the largest camera extrinsic difference (cameras TagSLAM calibrates "
+            "are calibrated by tagslam too); reprojection of both results over the same corners:"
         ),
         "",
         *_table(header, rows),
@@ -290,10 +292,20 @@ def tagslam_suite(results: Results) -> str:
 
 
 # The results files of the repository, in the order docs/benchmarks.md lists them.
-RESULTS_STEMS = ("standard", "paper", "real", "faults", "nees", "reprojection", "corners", "viewer")
+RESULTS_STEMS = (
+    "standard",
+    "paper",
+    "real",
+    "faults",
+    "nees",
+    "reprojection",
+    "corners",
+    "viewer",
+    "tagslam_suite",
+)
 # Results whose script exists but which are still to be made at a clean commit: their blocks and
 # rows say so until then (move a stem into RESULTS_STEMS once its results are committed).
-PENDING_STEMS = ("tagslam_suite",)
+PENDING_STEMS: tuple[str, ...] = ()
 
 
 def benchmark_runs(results: Results) -> str:

@@ -553,13 +553,14 @@ def markdown(report: dict[str, Any]) -> str:
     out += [
         f"## Synthetic Kalibr AprilGrid ({g['images']} views 960x720, 36 tags each, 2-bit borders)",
         "",
-        "A rendered grid, for its exact corners (the shared real AprilGrid photos have no truth: "
-        "tests/test_detect_engines.py and tests/test_kalibr_target.py use them), drawn as Kalibr "
-        "draws it, with a small black square touching each tag corner. There OpenCV's quad corners (none, subpix) are cut "
-        "about 3 px into the tag; the preset's edge fit (sides sampled away from the corners) puts "
-        "them back. Loosening polygonalApproxAccuracyRate (not a tagslam setting) lets a quad's "
-        "corner jump onto a neighbouring square (max ~30 px). Tags missed: views under strong "
-        "perspective, where the squares merge the tags' contours.",
+        "A rendered grid, for its exact corners (the shared real AprilGrid photos have no "
+        "truth: tests/test_detect_engines.py and tests/test_kalibr_target.py use them), drawn "
+        "as Kalibr draws it, with a small black square touching each tag corner. There OpenCV's"
+        " quad corners (none, subpix) are cut about 3 px into the tag; the preset's edge fit "
+        "(sides sampled away from the corners) puts them back. Loosening "
+        "polygonalApproxAccuracyRate (not a tagslam setting) lets a quad's corner jump onto a "
+        "neighbouring square (max ~30 px). Tags missed: views under strong perspective, where "
+        "the squares merge the tags' contours.",
         "",
         "| configuration | corner RMSE px | median | p95 | max | gross | ms/image "
         "| detection rate |",

@@ -428,3 +428,16 @@ def test_the_anchor_is_the_configured_tag_else_a_known_one_else_the_first_seen()
     assert anchor_id(obs, None, best_constrained=True) == 7
     same = tuple(Observation(0, t, "cam0", T, T, COV, 0.1) for t in (8, 6))
     assert anchor_id(same, None, best_constrained=True) == 6  # ties: the lowest id
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+def test_a_single_photo_is_anchored_at_the_end(name):
+    """One frame, no tag seen twice: the graphs' anchor waits for a repeat (a misread id is one
+    frame's), and at the end of the run anchors at the first kept frame; every tag is mapped
+    relative to the anchor as seen."""
+    tags, traj = wall_world(n_tags=4, n_frames=1)
+    est, _ = run(name, observe_world(tags, traj, reach=10.0))
+    assert set(est.tags) == set(tags) and 0 in est.T_world_robot
+    T_a = inv_T(est.tags[3].T_world_tag)
+    for tid, t in est.tags.items():
+        assert np.abs(T_a @ t.T_world_tag - inv_T(tags[3]) @ tags[tid]).max() < 1e-6

@@ -166,16 +166,14 @@ EUROC_CAMERA = (
 @needs_eth
 @pytest.mark.skipif(not EUROC.is_file(), reason=f"{EUROC} (shared AprilGrid photos) is absent")
 def test_a_real_grid_fits_the_target_layout(tmp_path):
-    """EuRoC's 6x6 grid (tagSize 0.088, tagSpacing 0.3) through --target: all 36 tags held to
-    the printed layout, reprojected within 0.6 px RMS (measured 0.40 px; 0.066 px with 36 free
-    tags, which absorb the calibration's error too); a layout running the wrong way (+x, +y)
-    leaves every tag out, the second view's observations all inconsistent with it."""
+    """EuRoC's 6x6 grid (tagSize 0.088, tagSpacing 0.3) through --target, from one photo: all
+    36 tags held to the printed layout, reprojected within 0.6 px RMS (measured 0.40 px; 0.066 px
+    with 36 free tags, which absorb the calibration's error too)."""
     import shutil
 
     folder = tmp_path / "euroc"
     folder.mkdir()
-    for name in ("a.png", "b.png"):  # the map is anchored on a tag seen in two frames
-        shutil.copy(EUROC, folder / name)
+    shutil.copy(EUROC, folder / "a.png")  # one photo: anchored at the end of the run
     calib = write(tmp_path / "cam0.yaml", EUROC_CAMERA)
     target = write(tmp_path / "april_6x6.yaml", APRIL_6X6)
     args = ["--camera", calib, "--config", "aprilgrid", "--no-progress", "--no-plots"]

@@ -227,12 +227,40 @@ class NewTags(BoardTags):
         self._T_new[tag_id] = T_world_tag
         self._C_tag_init[tag_id] = C_tag
 
+    def _anchor_at_end(self) -> FrameFactors | None:
+        """The anchor, by the rule of :meth:`_place_priors`, from the first kept frame with a
+        clear observation of it; None when there is none."""
+        for frame in sorted(self.pending):
+            obs = tuple(o for o in self.pending[frame][0].observations if not o.ambiguous)
+            anchor = pick_anchor(obs, self.cfg.anchor.tag_id, best_constrained=True)
+            if anchor is None:
+                continue
+            graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+            self._T_new = {}
+            self.anchor_tag = anchor.tag_id
+            a = self.cfg.anchor
+            pose = anchor_pose(self.cfg, anchor.tag_id)
+            self._add_tag_prior(
+                graph, values, anchor.tag_id, pose, a.sigma_rot, a.sigma_trans, "none"
+            )
+            added = [anchor.tag_id, *self._join_board(anchor.tag_id, graph, values)]
+            log.info(
+                "map anchored at tag %d (frame %d) at the end of the run", anchor.tag_id, frame
+            )
+            return FrameFactors(graph, values, np.eye(4), new_tags=added, status="flushed")
+        return None
+
     def flush(self, estimate: Callable[[int], np.ndarray]) -> FrameFactors | None:
         """At the end of the run: the tags still on probation whose sightings never disagreed
         (seen from one placed frame only: photos of a table, say) join the map from their
         best-constrained sighting, unless a tag of the map is where it puts them; ambiguous or
         disagreeing ones stay out, and so does every one of a run with odometry. The caller then
-        revisits the kept frames they place, and flushes again."""
+        revisits the kept frames they place, and flushes again. A run that ended before any
+        anchor (fewer than ANCHOR_WINDOW frames with tags, none repeated: one photo of a board)
+        is anchored first, at its first kept frame
+        (tests/test_backends.py::test_a_single_photo_is_anchored_at_the_end)."""
+        if self.anchor_tag is None and not self._known and self.pending:
+            return self._anchor_at_end()
         if self._last_odom is not None:
             # a robot with odometry films each tag from many frames: one seen from a single frame
             # is far likelier a misread id than a tag (measured: the simulator's wrong ids)

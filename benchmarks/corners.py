@@ -36,7 +36,9 @@ them to DIR).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import io
 import json
 import logging
 import sys
@@ -122,6 +124,9 @@ RENDERED: list[tuple[str, str, int, dict[str, Any]]] = [
 ]
 
 GROSS_PX = 2.0  # a corner this far from the truth is a wrong corner, not a noisy one
+# The label of the default's row in each block (benchmarks/figures.py quotes it against the best).
+DEFAULT_RENDERED = "opencv / edges"  # engine auto on 1-bit tag36h11
+DEFAULT_GRID = "aprilgrid preset (auto / edges)"  # engine auto on 2-bit tag36h11: eth
 
 
 def corner_stats(errors: list[float] | np.ndarray) -> dict[str, Any]:
@@ -242,13 +247,16 @@ def rendered_sets(
 
 
 def aprilgrid_images(
-    n_views: int = 8, seed: int = 0, squares: bool = True
+    n_views: int = 8, seed: int = 0, squares: bool = True, size: tuple[int, int] = (960, 720)
 ) -> tuple[list[np.ndarray], list[dict[int, np.ndarray]]]:
     """A 6x6 tag36h11 AprilGrid as Kalibr draws it (2-bit borders, tagSpacing 0.3, a black square
     of the spacing's size at every crossing of the gaps, touching the tags' corners), seen through
-    ``n_views`` random homographies into 960x720 images: 4x supersampled, area-averaged, blurred
-    (sigma 0.7-1.2 px) and noisy (sigma 2). Returns the images and the exact corners (TL, TR, BR,
-    BL of each tag's black square, pixel-centre coordinates)."""
+    ``n_views`` random homographies into ``size`` (960x720) images: 4x supersampled,
+    area-averaged, blurred (sigma 0.7-1.2 px) and noisy (sigma 2). Returns the images and the
+    exact corners (TL, TR, BR, BL of each tag's black square, pixel-centre coordinates). The ids
+    run row by row along the image's +x, where a printed Kalibr grid runs them along the tags'
+    -x (:func:`tagslam.core.boards.aprilgrid_layout`): the corner errors do not see it, each tag
+    is decoded on its own and compared with its own corners."""
     from tagslam.detection.aruco import aruco_dictionary
 
     rng = np.random.default_rng(seed)
@@ -275,7 +283,7 @@ def aprilgrid_images(
         for c in range(cols + 1):
             x0, y0 = margin - gap + c * (tag_px + gap), margin - gap + r * (tag_px + gap)
             flat[y0 : y0 + gap, x0 : x0 + gap] = 0
-    w, h, ss = 960, 720, 4
+    (w, h), ss = size, 4
     images, truth = [], []
     src = np.array([[0, 0], [W, 0], [W, H], [0, H]], np.float64) - 0.5  # the grid's outer edges
     for _ in range(n_views):
@@ -302,6 +310,28 @@ def aprilgrid_images(
         images.append(img)
         truth.append({i: cv2.perspectiveTransform(c[None], Hm)[0] for i, c in corners_flat.items()})
     return images, truth
+
+
+def aprilgrid_640(preset: DetectorConfig, repeats: int) -> dict[str, Any]:
+    """The same grid at 640x480: the time the preset's engine takes against OpenCV's, and what
+    it gains."""
+    images, truth = aprilgrid_images(size=(640, 480))
+    rows = []
+    variants: list[tuple[str, dict[str, Any]]] = [
+        (DEFAULT_GRID, {}),
+        ("aprilgrid preset, auto / none", {"corner_refinement": "none"}),
+        ("aprilgrid preset, opencv / edges", {"engine": "opencv"}),
+        ("aprilgrid preset, opencv / none", {"engine": "opencv", "corner_refinement": "none"}),
+    ]
+    for label, over in variants:
+        cfg = dataclasses.replace(preset, **over)
+        found, ms = run_config(cfg, "tag36h11", images, repeats)
+        engine = resolve_engine(cfg, "tag36h11")
+        rows.append(
+            {"config": label, "engine": engine, **compare(found, truth), "ms_per_image": ms}
+        )
+        log.info("aprilgrid 640x480 %s: %s", label, rows[-1])
+    return {"images": len(images), "rows": rows}
 
 
 # --- real photos ----------------------------------------------------------------------------
@@ -507,6 +537,133 @@ def dt_apriltags(configs: list[tuple[str, DetectorConfig]], repeats: int) -> dic
     return {"images": len(images), "common_observations": len(common), "rows": rows}
 
 
+# --- one real grid seen five times: the phone photos -----------------------------------------
+
+PHONE_NAMES = [f"phone_00{i}.jpg" for i in range(5)]
+# (label, detector settings over the aprilgrid preset): ETH's corners with and without tagslam's
+# edge fit, OpenCV's refinements, AprilTag 3 (which reads 1-bit borders only: on these 2-bit
+# tags it finds none, shown so).
+PHONE_VARIANTS: list[tuple[str, dict[str, Any]]] = [
+    (DEFAULT_GRID, {}),
+    ("aprilgrid preset, auto / none (ETH's own corners)", {"corner_refinement": "none"}),
+    ("aprilgrid preset, auto / edges, quad_decimate 2", {"quad_decimate": 2.0}),
+    ("aprilgrid preset, opencv / edges", {"engine": "opencv"}),
+    ("aprilgrid preset, opencv / subpix", {"engine": "opencv", "corner_refinement": "subpix"}),
+    ("aprilgrid preset, opencv / none", {"engine": "opencv", "corner_refinement": "none"}),
+    (
+        "apriltag3 / edges (1-bit border)",
+        {"engine": "apriltag3", "marker_border_bits": 1, "quad_decimate": 1.0},
+    ),
+]
+PHONE_TAG_EDGE_M = 0.088  # assumed for the map's mm (the grid's printed size is not given)
+
+
+def _lens14_rms(views: list[dict[int, np.ndarray]], spacing: float, size: tuple[int, int]) -> float:
+    """calibrateCamera's RMS (px) over ``views`` at the fitted spacing with OpenCV's richest lens
+    (k1-k6, p1, p2, thin prism): how much of the residual a lens model beyond k1, k2 takes."""
+    from tagslam.detection.grid_fit import board_points
+
+    pts, _ = board_points(6, 6, spacing)
+    obj = [np.concatenate([pts[t] for t in sorted(v)]).astype(np.float32) for v in views]
+    img = [np.concatenate([v[t] for t in sorted(v)]).astype(np.float32) for v in views]
+    flags = cv2.CALIB_RATIONAL_MODEL | cv2.CALIB_THIN_PRISM_MODEL
+    rms, *_ = cv2.calibrateCamera(obj, img, size, np.eye(3), None, flags=flags)
+    return float(rms)
+
+
+def _phone_map(views: list[dict[int, np.ndarray]], fit: Any, work: Path) -> dict[str, Any]:
+    """tagslam optimize (free tags, aprilgrid preset) on ``views`` as a detections-only sequence
+    with the fitted camera: the map against the printed layout at the fitted spacing."""
+    from tagslam.cli.main import main as tagslam_main
+    from tagslam.core.boards import aprilgrid_layout
+    from tagslam.core.camera import CameraModel
+    from tagslam.core.records import Detection, FrameInfo, TagSpec
+    from tagslam.eval.metrics import align_tag_maps, tag_map_error
+    from tagslam.io.formats import read_tags_yaml
+    from tagslam.io.sequence import write_detections_csv, write_frames_csv, write_sequence_yaml
+
+    f, cx, cy = (float(fit.K[i, j]) for i, j in ((0, 0), (0, 2), (1, 2)))
+    h, w = 4080, 3072
+    cam = CameraModel("cam0", w, h, f, f, cx, cy, tuple(float(x) for x in fit.dist))
+    seq = work / "phones"
+    seq.mkdir()
+    write_sequence_yaml(
+        seq / "sequence.yaml", "phones", cam, TagSpec("tag36h11", PHONE_TAG_EDGE_M), 1.0
+    )
+    write_frames_csv(seq / "frames.csv", [FrameInfo(k, float(k)) for k in range(len(views))], seq)
+    dets = [
+        Detection(frame=k, tag_id=t, corners_px=c)
+        for k, v in enumerate(views)
+        for t, c in v.items()
+    ]
+    write_detections_csv(seq / "detections.csv", dets, exact=True)
+    out = work / "phones-map"
+    args = ["optimize", str(seq), "--out", str(out), "--config", "aprilgrid", "--no-progress"]
+    with contextlib.redirect_stdout(io.StringIO()):  # its summary table: not this script's output
+        assert tagslam_main([*args, "--no-plots", "--quiet"]) == 0
+    est = {t: e.T_world_tag for t, e in read_tags_yaml(out / "tags.yaml").items()}
+    printed = dict(aprilgrid_layout(0, 6, 6, PHONE_TAG_EDGE_M, fit.spacing))
+    A = align_tag_maps(est, printed)
+    assert A is not None
+    err = tag_map_error(est, printed, A)
+    report = json.loads((out / "report.json").read_text())
+    return {
+        "tags": err["tags"],
+        "position_rmse_m": err["position_rmse_m"],
+        "position_max_m": err["position_max_m"],
+        "reprojection_rms_px": report["reprojection"]["rms_px"],
+        "tag_edge_m": PHONE_TAG_EDGE_M,
+    }
+
+
+def phone_grid(repeats: int, work: Path) -> dict[str, Any]:
+    """The five phone photos of one 6x6 grid: one board fitted to each configuration's corners
+    over the sightings every configuration that finds tags found (tagslam.detection.grid_fit),
+    and tagslam's map from the default's corners."""
+    from tagslam.detection.grid_fit import fit_grid
+
+    root = DATA / "aprilgrid_photos"
+    if not all((root / n).is_file() for n in PHONE_NAMES):
+        return {"skipped": f"{root}/phone_00[0-4].jpg are absent"}
+    images = [_read_gray(root / n) for n in PHONE_NAMES]
+    size = (images[0].shape[1], images[0].shape[0])
+    preset = load_config("aprilgrid").detector
+    found = {}
+    for label, over in PHONE_VARIANTS:
+        cfg = dataclasses.replace(preset, **over)
+        f, ms = run_config(cfg, "tag36h11", images, repeats)
+        found[label] = (f, ms, resolve_engine(cfg, "tag36h11"))
+        log.info("phone %s: %s tags, %.0f ms/image", label, [len(d) for d in f], ms)
+    finding = [f for f, _, _ in found.values() if sum(len(d) for d in f)]
+    common = set.intersection(*({(k, i) for k, d in enumerate(f) for i in d} for f in finding))
+    rows = []
+    for label, (f, ms, engine) in found.items():
+        row: dict[str, Any] = {"config": label, "engine": engine, "ms_per_image": ms}
+        row["tags_found"] = [len(d) for d in f]
+        if sum(row["tags_found"]):
+            views = [{t: c for t, c in d.items() if (k, t) in common} for k, d in enumerate(f)]
+            fit = fit_grid(views, 6, 6, size)
+            own = fit_grid(f, 6, 6, size)
+            row.update(corner_stats(fit.residuals_px))
+            row.update(
+                spacing=fit.spacing,
+                focal_px=float(fit.K[0, 0]),
+                lens14_rms_px=_lens14_rms(views, fit.spacing, size),
+                own_rms_px=own.rms_px,
+                own_corners=int(own.residuals_px.size),
+            )
+            if label == DEFAULT_GRID:
+                row["map"] = _phone_map(f, own, work)
+        rows.append(row)
+        log.info("phone %s: %s", label, {k: v for k, v in row.items() if k != "config"})
+    return {
+        "images": len(images),
+        "size": list(size),
+        "common_observations": len(common),
+        "rows": rows,
+    }
+
+
 # --- report ---------------------------------------------------------------------------------
 
 
@@ -573,6 +730,7 @@ def markdown(report: dict[str, Any]) -> str:
             f"| {_f(r['detection_rate'])} |"
         )
     out.append("")
+    out += _markdown_640(report.get("aprilgrid_640"))
     p = report["pytagmapper"]
     out += ["## Real: pytagmapper's table photos (1920x1080, ArUco original, OpenCV only)", ""]
     if "skipped" in p:
@@ -615,7 +773,76 @@ def markdown(report: dict[str, Any]) -> str:
                 f"{r['tags_found']} | {_f(r['ms_per_image'], 1)} |"
             )
         out.append("")
+    out += _markdown_phone(report.get("phone"))
     return "\n".join(out) + "\n" + provenance.markdown_footer(report)
+
+
+def _markdown_640(g: dict[str, Any] | None) -> list[str]:
+    if g is None:
+        return []  # results written before this block existed
+    out = [
+        f"## Synthetic Kalibr AprilGrid at 640x480 ({g['images']} views)",
+        "",
+        "The same grid, smaller: what the preset's engine costs against OpenCV's, and gains.",
+        "",
+        "| configuration | engine | corner RMSE px | median | gross | ms/image | detection rate |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in g["rows"]:
+        out.append(
+            f"| {r['config']} | {r['engine']} | {_f(r['rmse_px'])} | {_f(r['median_px'])} "
+            f"| {r['gross']} | {_f(r['ms_per_image'], 1)} | {_f(r['detection_rate'])} |"
+        )
+    return [*out, ""]
+
+
+def _markdown_phone(p: dict[str, Any] | None) -> list[str]:
+    if p is None:
+        return []  # results written before this block existed
+    out = ["## Real: one AprilGrid in five phone photos (3072x4080, 6x6 tag36h11, 2-bit)", ""]
+    if "skipped" in p:
+        return [*out, f"Skipped: {p['skipped']}.", ""]
+    out += [
+        "No truth: one rigid board (the printed layout up to scale and tagSpacing, one focal "
+        "length, principal point, k1, k2, a pose per photo; tagslam.detection.grid_fit) fitted "
+        f"to each configuration's corners of the {p['common_observations']} sightings every "
+        "configuration that finds tags found; residual per corner (px). 14-coef lens: the "
+        "residual with OpenCV's richest lens model at that spacing, how much of it the lens "
+        "beyond k1, k2 is (what remains: corner error and the sheet's flatness). The fitted "
+        "tagSpacing rises as corners move into the tags. Own: the fit over all the "
+        "configuration's own sightings.",
+        "",
+        "| configuration | engine | fit RMS px | median | p95 | max | 14-coef lens RMS "
+        "| tagSpacing | focal px | own RMS (corners) | tags found | ms/image |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in p["rows"]:
+        found = ", ".join(map(str, r["tags_found"]))
+        if r.get("rmse_px") is None:
+            out.append(
+                f"| {r['config']} | {r['engine']} | - | - | - | - | - | - | - | - | {found} "
+                f"| {_f(r['ms_per_image'], 0)} |"
+            )
+            continue
+        out.append(
+            f"| {r['config']} | {r['engine']} | {_f(r['rmse_px'])} | {_f(r['median_px'])} "
+            f"| {_f(r['p95_px'])} | {_f(r['max_px'], 2)} | {_f(r['lens14_rms_px'])} "
+            f"| {_f(r['spacing'], 4)} | {_f(r['focal_px'], 0)} "
+            f"| {_f(r['own_rms_px'])} ({r['own_corners']}) | {found} | {_f(r['ms_per_image'], 0)} |"
+        )
+    m = next((r["map"] for r in p["rows"] if "map" in r), None)
+    if m is not None:
+        edge = m["tag_edge_m"]
+        out += [
+            "",
+            f"tagslam's map from the default's corners (`tagslam optimize`, free tags, the "
+            f"camera fitted to them): {m['tags']} tags, {1e3 * m['position_rmse_m']:.2f} mm RMS "
+            f"({1e3 * m['position_max_m']:.2f} mm max) from the printed layout at the fitted "
+            f"spacing, for an assumed tag edge of {1e3 * edge:g} mm (the grid's printed size is "
+            f"not given: {100 * m['position_rmse_m'] / edge:.2f} % of the edge); reprojection "
+            f"{m['reprojection_rms_px']:.3f} px RMS.",
+        ]
+    return [*out, ""]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -685,7 +912,7 @@ def main(argv: list[str] | None = None) -> int:
     # the preset's engine is auto (eth when apriltags2-ethz is installed); OpenCV's rows pin it
     ocv: dict[str, Any] = {"engine": "opencv"}
     grid_variants: list[tuple[str, dict[str, Any], float | None]] = [
-        ("aprilgrid preset (auto / edges)", {}, None),
+        (DEFAULT_GRID, {}, None),
         ("aprilgrid preset, auto / none", {"corner_refinement": "none"}, None),
         ("aprilgrid preset, opencv / edges", ocv, None),
         ("aprilgrid preset, opencv / subpix", {**ocv, "corner_refinement": "subpix"}, None),
@@ -706,8 +933,11 @@ def main(argv: list[str] | None = None) -> int:
         )
         log.info("aprilgrid %s: %s", label, grid_rows[-1])
     report["aprilgrid"] = {"images": len(images), "rows": grid_rows}
+    report["aprilgrid_640"] = aprilgrid_640(preset, args.repeats)
     report["pytagmapper"] = pytagmapper(cfgs, args.repeats)
     report["dt_apriltags"] = dt_apriltags(cfgs, args.repeats)
+    with tempfile.TemporaryDirectory(prefix="tagslam-corners-") as tmp:
+        report["phone"] = phone_grid(args.repeats, Path(tmp))
     report["wall_s"] = time.perf_counter() - t_start
 
     json_path, _ = provenance.write(run, "corners", report, markdown)

@@ -291,6 +291,100 @@ def tagslam_suite(results: Results) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _default_vs_best(rows: list[dict[str, Any]], key: str, default: str) -> list[str] | None:
+    """``[default's value, best config, best's value, default - best]`` over ``rows`` by ``key``
+    (lower is better; rows without it are left out); None when the default's row is absent."""
+    scored = [r for r in rows if r.get(key) is not None]
+    mine = next((r for r in scored if r["config"] == default), None)
+    if mine is None or not scored:
+        return None
+    best = min(scored, key=lambda r: r[key])
+    same = best["config"] == default or best[key] == mine[key]
+    name = "the default" if same else str(best["config"])
+    return [f"{mine[key]:.3f}", name, f"{best[key]:.3f}", f"+{mine[key] - best[key]:.3f}"]
+
+
+def corners(results: Results) -> str:
+    """The default detector's corner error against the best configuration measured, per image
+    set of ``corners.json`` (a line saying the phone photos are not measured yet while its
+    results predate that block)."""
+    data, script = results["corners"], results.script("corners")
+    sets: list[tuple[str, str, list[dict[str, Any]], str, str]] = [
+        (f"rendered: {b['name']}", "RMSE to truth", b["rows"], "rmse_px", script.DEFAULT_RENDERED)
+        for b in data["rendered"]
+    ]
+    sets.append(
+        (
+            "rendered AprilGrid 960x720",
+            "RMSE to truth",
+            data["aprilgrid"]["rows"],
+            "rmse_px",
+            script.DEFAULT_GRID,
+        )
+    )
+    if "aprilgrid_640" in data:
+        sets.append(
+            (
+                "rendered AprilGrid 640x480",
+                "RMSE to truth",
+                data["aprilgrid_640"]["rows"],
+                "rmse_px",
+                script.DEFAULT_GRID,
+            )
+        )
+    phone = data.get("phone") or {}
+    if "rows" in phone:
+        sets.append(
+            (
+                "real: 5 phone photos of one AprilGrid",
+                "board-fit RMS",
+                phone["rows"],
+                "rmse_px",
+                script.DEFAULT_GRID,
+            )
+        )
+    for stem, key, measure, label in (
+        ("dt_apriltags", "square_rms_px", "square-fit RMS", "real: dt_apriltags' photos"),
+        ("pytagmapper", "ba_rms_px", "map-fit RMS", "real: pytagmapper's table photos"),
+    ):
+        if "rows" in data[stem]:
+            sets.append((label, measure, data[stem]["rows"], key, script.DEFAULT_RENDERED))
+    rows = []
+    for name, measure, block, key, default in sets:
+        cells = _default_vs_best(block, key, default)
+        if cells is not None:
+            rows.append([name, f"{measure} (px)", default, *cells])
+    header = [
+        "images",
+        "measure",
+        "default",
+        "its value",
+        "best measured",
+        "its value",
+        "default - best",
+    ]
+    lines = [
+        *_paragraph(
+            "Corner error of the default detector (`detector.engine: auto`, `corner_refinement: "
+            "edges`) against the best engine or refinement measured on the same images "
+            "([corners.md](benchmarks/results/corners.md)); lower is better:"
+        ),
+        "",
+        *_table(header, rows),
+        "",
+    ]
+    if "rows" not in phone:
+        lines += [
+            *_paragraph(
+                "The phone photos' board fit (one AprilGrid seen five times, no truth needed) "
+                "is not yet in these results: `python benchmarks/corners.py` adds it."
+            ),
+            "",
+        ]
+    lines += _source("corners", data)
+    return "\n".join(lines) + "\n"
+
+
 # The results files of the repository, in the order docs/benchmarks.md lists them.
 RESULTS_STEMS = (
     "standard",
@@ -340,6 +434,7 @@ GENERATORS: dict[str, Callable[[Results], str]] = {
     "key-results-paper": key_results_paper,
     "key-results-real": key_results_real,
     "tagslam_suite": tagslam_suite,
+    "corners": corners,
     "benchmark-runs": benchmark_runs,
 }
 

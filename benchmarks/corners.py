@@ -124,6 +124,7 @@ RENDERED: list[tuple[str, str, int, dict[str, Any]]] = [
 ]
 
 GROSS_PX = 2.0  # a corner this far from the truth is a wrong corner, not a noisy one
+GRID_MARGIN_PX = 2.0  # the synthetic grid's tags in view: corners this far inside the image
 # The label of the default's row in each block (benchmarks/figures.py quotes it against the best).
 DEFAULT_RENDERED = "opencv / edges"  # engine auto on 1-bit tag36h11
 DEFAULT_GRID = "aprilgrid preset (auto / edges)"  # engine auto on 2-bit tag36h11: eth
@@ -253,7 +254,8 @@ def aprilgrid_images(
     of the spacing's size at every crossing of the gaps, touching the tags' corners), seen through
     ``n_views`` random homographies into ``size`` (960x720) images: 4x supersampled,
     area-averaged, blurred (sigma 0.7-1.2 px) and noisy (sigma 2). Returns the images and the
-    exact corners (TL, TR, BR, BL of each tag's black square, pixel-centre coordinates). The ids
+    exact corners (TL, TR, BR, BL of each tag's black square, pixel-centre coordinates) of the
+    tags 2 px inside the image. The ids
     run row by row along the image's +x, where a printed Kalibr grid runs them along the tags'
     -x (:func:`tagslam.core.boards.aprilgrid_layout`): the corner errors do not see it, each tag
     is decoded on its own and compared with its own corners."""
@@ -308,7 +310,11 @@ def aprilgrid_images(
         img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.7, 1.2))
         img = np.clip(img + rng.normal(0.0, 2.0, img.shape), 0, 255).astype(np.uint8)
         images.append(img)
-        truth.append({i: cv2.perspectiveTransform(c[None], Hm)[0] for i, c in corners_flat.items()})
+        uv = {i: cv2.perspectiveTransform(c[None], Hm)[0] for i, c in corners_flat.items()}
+        # the simulator's rule: a tag counts if its corners are 2 px inside the image (a tag cut
+        # by the border that is found anyway is "outside truth", out of the errors)
+        far = np.array([w, h]) - 1 - GRID_MARGIN_PX
+        truth.append({i: c for i, c in uv.items() if ((c >= GRID_MARGIN_PX) & (c <= far)).all()})
     return images, truth
 
 
@@ -783,15 +789,18 @@ def _markdown_640(g: dict[str, Any] | None) -> list[str]:
     out = [
         f"## Synthetic Kalibr AprilGrid at 640x480 ({g['images']} views)",
         "",
-        "The same grid, smaller: what the preset's engine costs against OpenCV's, and gains.",
+        "The same grid, smaller: what the preset's engine costs against OpenCV's, and gains. "
+        "Outside truth: tags found though cut by the image border (left out of the errors).",
         "",
-        "| configuration | engine | corner RMSE px | median | gross | ms/image | detection rate |",
-        "|---|---|---:|---:|---:|---:|---:|",
+        "| configuration | engine | corner RMSE px | median | max | gross | ms/image "
+        "| detection rate | outside truth |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in g["rows"]:
         out.append(
             f"| {r['config']} | {r['engine']} | {_f(r['rmse_px'])} | {_f(r['median_px'])} "
-            f"| {r['gross']} | {_f(r['ms_per_image'], 1)} | {_f(r['detection_rate'])} |"
+            f"| {_f(r['max_px'], 2)} | {r['gross']} | {_f(r['ms_per_image'], 1)} "
+            f"| {_f(r['detection_rate'])} | {r['outside_truth']} |"
         )
     return [*out, ""]
 

@@ -36,6 +36,7 @@ from tagslam.io.tagslam_settings import (
 )
 from tagslam.io.tagslam_setup import (
     Remap,
+    Squash,
     TagslamSetup,
     board_layout,
     read_tagslam_setup,
@@ -96,44 +97,90 @@ def test_the_table_has_one_status_and_one_line_per_key():
         assert s.status in (HONOURED, NO_EFFECT, NOT_IMPLEMENTED), s
         assert s.what and "\n" not in s.what, s
     counts = status_counts()
-    assert sum(counts.values()) == len(SETTINGS) and min(counts.values()) > 0
+    assert sum(counts.values()) == len(SETTINGS) and counts[HONOURED] and counts[NO_EFFECT]
+    # what is not implemented is a case of an honoured key (its ``unless``), none a key itself
+    assert counts[NOT_IMPLEMENTED] == 0 and any(s.unless for s in SETTINGS)
     # generic names are recognised: list items, bodies, cameras, the x/y/z of a pose
     assert find_setting(TAGSLAM_YAML, "bodies.<b>.tags[].pose.position.x") is not None
     assert find_setting(TAGSLAM_YAML, "bodies.<b>.tags[].pose.positon.x") is None
     assert find_setting(CAMERA_POSES_YAML, "<cam>.pose.R") is not None
 
 
-@pytest.mark.parametrize(
-    "case, named",
-    [
-        ("tagslam_test/test_2", ["cam0, cam1 (wiggle above"]),
-        ("tagslam_test/test_7", ["wiggle above 1e-05"]),
-        ("tagslam_more/test_21", ["bodies.rig (adaptive odometry noise: odom_acceleration"]),
-    ],
-)
-def test_unsupported_settings_stop_with_one_line_naming_them(case, named, capsys, tmp_path):
-    src = shared_data(*case.split("/"))
+def _amnesia(doc: dict) -> None:
+    doc["amnesia"] = True  # TagSLAM solves each frame alone: not implemented
+
+
+def test_unsupported_settings_stop_with_one_line_naming_them(capsys, tmp_path):
+    src = _setup_like_test_1(tmp_path, _amnesia)
     assert main(["optimize", str(src), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
     line = one_line_error(capsys)
-    for text in named:
-        assert text in line, line
-    assert f"{src}/cameras.yaml:" in line or f"{src}/tagslam.yaml:" in line
+    assert line.startswith(f"tagslam: error: {src}/tagslam.yaml: amnesia (true: TagSLAM"), line
     assert line.endswith("not implemented; rerun with --allow-unsupported to run without them")
     assert not (tmp_path / "out").exists()
 
 
-def test_allow_unsupported_runs_without_them_after_one_warning(caplog):
-    src = shared_data("tagslam_test", "test_2")
+def test_allow_unsupported_runs_without_them_after_one_warning(caplog, tmp_path):
+    src = _setup_like_test_1(tmp_path, _amnesia)
     cfg = load_config("default", overrides=["input.allow_unsupported=true"])
     with caplog.at_level(logging.WARNING):
-        seq, setup_cfg = open_source(src, cfg, SourceOptions())
+        seq, _ = open_source(src, cfg, SourceOptions())
     warnings = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
-    assert len(warnings) == 1 and "cam0, cam1 (wiggle above" in warnings[0], warnings
-    assert "has no extrinsic" not in warnings[0]  # a camera TagSLAM calibrates is calibrated
+    assert len(warnings) == 1 and "amnesia (true: TagSLAM" in warnings[0], warnings
     assert "TagSLAM settings tagslam does not use" not in warnings[0]
-    assert [c.name for c in seq.cameras] == ["cam0", "cam1"]
-    assert setup_cfg["calibration"] == {"cameras": [{"name": "cam1"}]}
-    assert setup_cfg["observation"] == {"pixel_sigma": 1.0, "min_view_angle_deg": 12.0}
+    assert seq.frames
+
+
+def test_setups_that_flex_squash_and_fake_odometry_read_as_they_are(caplog):
+    # test_2, test_7, test_14, test_20, test_21: the wiggle, the fake and the adaptive odometry
+    # and squash are honoured, so they read without a finding and without a warning
+    for case in ("tagslam_test/test_2", "tagslam_test/test_7", "tagslam_more/test_21"):
+        with caplog.at_level(logging.WARNING):
+            setup = read_tagslam_setup(shared_data(*case.split("/")), allow_unsupported=False)
+        assert setup.findings == (), case
+    assert [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING] == []
+    # test_2: cam1 is calibrated (not in camera_poses.yaml), both cameras flex 0.01 rad / 0.01 m
+    cfg = read_tagslam_setup(shared_data("tagslam_test", "test_2")).config
+    flex = [{"name": n, "sigma_rot": 0.01, "sigma_trans": 0.01} for n in ("cam0", "cam1")]
+    assert cfg["calibration"] == {"cameras": [{"name": "cam1"}], "wiggle": flex}
+    assert cfg["observation"] == {"pixel_sigma": 1.0, "min_view_angle_deg": 12.0}
+    assert load_config("default", extra=cfg).calibration.wiggle[1].sigma_trans == 0.01
+    # test_21: odom_acceleration 1, odom_angular_acceleration 1 (max 10 x min, TagSLAM's)
+    odo = read_tagslam_setup(shared_data("tagslam_more", "test_21")).config["odometry"]
+    assert odo["adaptive"] is True and odo["planar"] is False
+    assert (odo["acceleration_min"], odo["acceleration_max"]) == (1.0, 10.0)
+    assert (odo["angular_acceleration_min"], odo["angular_acceleration_max"]) == (1.0, 10.0)
+    # test_14: fake odometry of 1 m / 1 rad, no odom_topic
+    setup = read_tagslam_setup(shared_data("tagslam_more", "test_14"), allow_unsupported=False)
+    odo = setup.config["odometry"]
+    assert setup.fake_odometry and setup.odometry_topic is None
+    assert (odo["min_sigma_trans"], odo["min_sigma_rot"]) == (1.0, 1.0)
+    assert [odo[f"alpha{i}"] for i in range(1, 5)] == [0.0] * 4 and odo["planar"] is False
+    # test_20: its two squash times
+    setup = read_tagslam_setup(shared_data("tagslam_more", "test_20"), allow_unsupported=False)
+    assert sorted((sorted(sq.tags), sq.camera) for sq in setup.squash) == [
+        ([11], None),
+        ([26], None),
+    ]
+    t26 = next(sq.time for sq in setup.squash if 26 in sq.tags)
+    assert t26 is not None and abs(t26 - 1533224423.510462496) < 1e-6
+
+
+def test_fake_odometry_is_a_stream_at_rest_through_every_frame(tmp_path):
+    def edit(doc: dict) -> None:
+        _body(doc, "rig").update(fake_odom_translation_noise=0.5, fake_odom_rotation_noise=0.2)
+
+    src = _setup_like_test_1(tmp_path, edit)
+    seq, cfg = open_source(src, load_config("default"), SourceOptions())
+    assert seq.odometry is not None and len(seq.odometry.stamps) == len(seq.frames)
+    assert np.allclose(seq.odometry.stamps, [f.stamp for f in seq.frames])
+    assert np.allclose(seq.odometry.T_odom_robot, np.eye(4))
+    odo = load_config("default", extra=cfg).odometry
+    assert (odo.min_sigma_trans, odo.min_sigma_rot, odo.alpha3) == (0.5, 0.2, 0.0)
+    # one of the two at 0 or below: TagSLAM's fake odometry is off
+    src = _setup_like_test_1(
+        tmp_path / "off", lambda d: _body(d, "rig").update(fake_odom_translation_noise=0.5)
+    )
+    assert open_source(src, load_config("default"), SourceOptions())[0].odometry is None
 
 
 def test_supported_setups_read_without_a_warning(caplog):
@@ -240,6 +287,62 @@ def test_select_detections_in_tagslams_order():
     assert counts["hamming"] == 3 and counts["unlisted"] == 4
 
 
+def test_squash_drops_ids_by_stamp_and_camera_before_the_remaps():
+    setup = TagslamSetup(
+        root=Path("x"),
+        bag=Path("x.bag"),
+        cameras=(),
+        tag_topics={},
+        config={},
+        remaps=(Remap(5, 6, 0.0, 100.0),),
+        squash=(
+            Squash(frozenset({5}), None, 10.0),  # at 10 s, from every camera
+            Squash(frozenset({7}), "cam1", 20.0),  # at 20 s, from cam1
+            Squash(frozenset({8}), "cam0"),  # always, from cam0
+        ),
+    )
+    c = np.zeros((4, 2))
+    found = [(5, c, 0), (7, c, 0), (8, c, 0)]
+    counts: dict[str, int] = {}
+
+    def ids(camera: str, stamp: float) -> list[int]:
+        return [i for i, _ in select_detections(setup, camera, stamp, found, counts)]
+
+    # the original id is squashed (5, not its remap 6); a stamp matches within 1e-6 s
+    assert ids("cam0", 10.0 + 4e-7) == [7]
+    assert ids("cam1", 10.0) == [7, 8]
+    assert ids("cam1", 20.0) == [6, 8] and ids("cam0", 20.0) == [6, 7]
+    assert ids("cam1", 10.00001) == [6, 7, 8]
+    assert counts["squashed"] == 5 and counts["remapped"] == 3
+
+
+def test_squash_of_a_setup_is_read_as_tagslam_reads_it(tmp_path):
+    seq, _ = open_source(shared_data("tagslam_test", "test_1"), load_config("default"))
+    dets = seq.detections or {}
+    frame = next(f for f in seq.frames if len(dets[f.index]) >= 2)
+    sec, frac = f"{frame.stamp:.9f}".split(".")
+    gone = dets[frame.index][0].tag_id
+
+    def edit(doc: dict) -> None:
+        doc["squash"] = [
+            {"time": f"{sec}.{frac}", "tags": [gone]},
+            {"camera": "cam0", "tags": [99]},
+        ]
+
+    src = _setup_like_test_1(tmp_path, edit)
+    setup = read_tagslam_setup(src, allow_unsupported=False)
+    assert setup.findings == () and len(setup.squash) == 2
+    seq2, _ = open_source(src, load_config("default"), SourceOptions())
+    dets2 = seq2.detections or {}
+    before = [d.tag_id for d in dets[frame.index]]
+    after = [d.tag_id for d in dets2[frame.index]]
+    assert after == [t for t in before if t != gone]
+    assert sum(len(v) for v in dets.values()) - sum(len(v) for v in dets2.values()) == 1
+    bad = _setup_like_test_1(tmp_path / "bad", lambda d: d.update(squash=[{"tags": [1]}]))
+    with pytest.raises(SequenceError, match=r"squash\[0\]: needs a time or a camera"):
+        read_tagslam_setup(bad)
+
+
 def test_override_noise_and_known_board(tmp_path):
     def edit(doc: dict) -> None:
         perch = _body(doc, "perch")
@@ -340,9 +443,16 @@ def test_inspect_lists_every_setting_with_its_status(capsys):
     assert "  tagslam.yaml:" in out and "  cameras.yaml:" in out and "  camera_poses.yaml:" in out
     assert "tagslam_parameters.pixel_noise = 1.0  [honoured] observation.pixel_sigma" in out
     assert "tagslam_parameters.optimizer_mode = fast  [no_effect]" in out
-    assert "cam1.wiggle_rotation = 0.01  [not_implemented]" in out
+    assert "cam1.wiggle_rotation = 0.01  [honoured] rad (default 1e-5)" in out
     assert "cam1.intrinsics = " in out and "bodies.perch.tags[0].pose.position = {x: 0" in out
-    assert "rerun with --allow-unsupported" in out and "tagslam would use" in out
+    assert "tagslam would use" in out and "rerun with --allow-unsupported" not in out
+
+
+def test_inspect_names_what_is_not_implemented(capsys, tmp_path):
+    src = _setup_like_test_1(tmp_path, _amnesia)
+    assert main(["inspect", str(src)]) == 0
+    out = capsys.readouterr().out
+    assert "amnesia = True  [not_implemented]" in out and "rerun with --allow-unsupported" in out
     assert main(["inspect", str(src), "--allow-unsupported"]) == 0
     assert "with --allow-unsupported tagslam runs without them" in capsys.readouterr().out
 

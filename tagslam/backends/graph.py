@@ -50,6 +50,7 @@ from tagslam.backends.graph_end import EndOfRun, Suspect, sample_frames
 from tagslam.backends.graph_robot import RobotPlacement
 from tagslam.backends.graph_tags import NewTags
 from tagslam.backends.measurements import PendingMeasurements
+from tagslam.backends.odometry_noise import OdometryNoise
 from tagslam.core.config import Config
 from tagslam.core.geometry import adjoint, inv_T
 from tagslam.core.records import Estimates, TagSpec
@@ -99,6 +100,8 @@ class GraphBuilder(RobotPlacement, CameraVariables, NewTags, EndOfRun):
     ) -> None:
         super().__init__(cfg, tags, marginal)
         self.measurements = PendingMeasurements(cfg.measurements, tags.size_of)
+        self._odometry_noise = OdometryNoise(cfg.odometry)
+        self._last_odom_stamp: float | None = None  # s, the stamp of the last odometry frame
 
     def flush(self, estimate: Callable[[int], np.ndarray]) -> FrameFactors | None:
         ff = super().flush(estimate)
@@ -203,6 +206,7 @@ class GraphBuilder(RobotPlacement, CameraVariables, NewTags, EndOfRun):
         if odometry and inp.T_odom_robot is not None:  # the last frame odometry can link to
             self._last_frame = inp.frame
             self._last_odom = inp.T_odom_robot
+            self._last_odom_stamp = inp.stamp
         status = "ok" if obs else "odometry_only"
         self.measurements.add_ready(graph, self.tags_in_graph)
         return FrameFactors(graph, values, T_init, new_tags=new_tags, status=status)
@@ -216,7 +220,7 @@ class GraphBuilder(RobotPlacement, CameraVariables, NewTags, EndOfRun):
         if not self.cfg.odometry.use or T_odom_cur is None or T_odom_prev is None or prev is None:
             return None
         T_prev_cur = inv_T(T_odom_prev) @ T_odom_cur
-        noise = odometry_noise(T_prev_cur, self.cfg.odometry)
+        noise = self._odometry_noise(T_prev_cur, self._last_odom_stamp, inp.stamp)
         C_last = self._C_last if self._C_last is not None else np.zeros((6, 6))
         Ad = adjoint(inv_T(T_prev_cur))
         hyp = Hypothesis(

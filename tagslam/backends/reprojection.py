@@ -49,6 +49,7 @@ import numpy as np
 
 from tagslam.backends.camera_factors import camera_factor_keys
 from tagslam.backends.factors import explain_gtsam_error, observation_factor_keys
+from tagslam.backends.wiggle import add_wiggle, without
 from tagslam.core.camera import CameraModel
 from tagslam.core.config import BackendConfig, Config
 from tagslam.core.errors import ConfigError, GraphError
@@ -643,11 +644,15 @@ def refine_with_corners(
     if len(cs) == 0:
         info.update(ran=False, why="no observation with corners and a camera model")
         return CornerRefinement(values, float(graph.error(values)), info, None)
+    values, e_keys = _with_wiggle(cfg, kept, values, cs)
+    if e_keys:
+        info["wiggle_variables"] = len(e_keys)
 
     prob = _Problem(kept, cs, cfg.observation.pixel_sigma, b.robust_kernel, b.robust_param)
     values, cost = _solve(prob, values, b, info)
     info["solve_s"] = time.perf_counter() - t0
     marginal = _final_marginals(prob, values) if covariances else None
+    values = without(values, e_keys)
     info["seconds"] = time.perf_counter() - t0
     log.info(
         "corner refinement: %d detections, %d iterations, corner RMS %.3f -> %.3f px, %.2f s",
@@ -658,6 +663,25 @@ def refine_with_corners(
         info["seconds"],
     )
     return CornerRefinement(values, cost, info, marginal)
+
+
+def _with_wiggle(
+    cfg: Config, kept: gtsam.NonlinearFactorGraph, values: gtsam.Values, cs: CornerSet
+) -> tuple[gtsam.Values, list[int]]:
+    """The per-frame extrinsics of the cameras that flex (:mod:`~tagslam.backends.wiggle`): the
+    values with them, ``cs.c_keys`` pointed at them, their ties in ``kept``; and their keys."""
+    c_keys = cs.c_keys if cs.c_keys is not None else np.full(len(cs), -1, dtype=np.int64)
+    values, cs.c_keys, e_keys = add_wiggle(
+        cfg,
+        kept,
+        values,
+        cs.x_keys,
+        cs.camera_index,
+        [c.name for c in cs.cameras],
+        [c.T_robot_cam for c in cs.cameras],
+        c_keys,
+    )
+    return values, e_keys
 
 
 def _in_front_at_start(

@@ -24,6 +24,11 @@ observation:
   ambiguity_ratio: 1.0      # best/other IPPE reprojection error at or above this: flagged ambiguous, never places a frame alone (1: none)
 odometry:
   use: true
+  adaptive: false           # true: TagSLAM's adaptive noise (deviation from constant velocity), clamped below
+  acceleration_min: 5.0     # m/s^2: the adaptive translation sigma is at least this x dt^2
+  acceleration_max: 50.0    # m/s^2: and at most this x dt^2
+  angular_acceleration_min: 5.0   # rad/s^2, likewise for the rotation sigma
+  angular_acceleration_max: 50.0
   alpha1: 0.008             # rot from rot   (AMCL odom_alpha1, as variances per rad^2 / m^2)
   alpha2: 0.012             # rot from trans
   alpha3: 0.012             # trans from trans

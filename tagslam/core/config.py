@@ -174,9 +174,20 @@ class OdometryConfig:
     real wheels' unequal diameters), which a factor with only the random part's sigma would
     overweight (corridor seed 3: tag map 1.85 cm with the simulator's alphas, 0.70 cm with
     these).
+
+    ``adaptive`` is TagSLAM's odometry noise instead (odometry_processor.cpp): a step of
+    ``dt`` s gets isotropic sigmas of its deviation from constant velocity (the last step's),
+    ``|dx - v_last dt|`` m and ``|da - w_last dt|`` rad, clamped to
+    ``[acceleration_min, acceleration_max] dt^2`` and ``[angular_acceleration_min,
+    angular_acceleration_max] dt^2`` (m/s^2, rad/s^2); the alphas and floors are then unused.
     """
 
     use: bool = True
+    adaptive: bool = False
+    acceleration_min: float = 5.0
+    acceleration_max: float = 50.0
+    angular_acceleration_min: float = 5.0
+    angular_acceleration_max: float = 50.0
     alpha1: float = 0.008
     alpha2: float = 0.012
     alpha3: float = 0.012
@@ -298,11 +309,24 @@ class CameraToCalibrate:
 
 
 @dataclass
+class CameraWiggle:
+    """A camera that flexes on its rig (TagSLAM's ``wiggle_rotation``/``wiggle_translation``):
+    in the corner refinement each frame's ``T_robot_cam`` is a variable of its own, tied to the
+    camera's extrinsic by these sigmas (rad, m) in the camera frame."""
+
+    name: str = ""
+    sigma_rot: float = 0.01
+    sigma_trans: float = 0.01
+
+
+@dataclass
 class CalibrationConfig:
     """``calibration.cameras``: the cameras whose extrinsics are estimated (see
-    :class:`CameraToCalibrate`); the chain and odometry backends leave their observations out."""
+    :class:`CameraToCalibrate`); the chain and odometry backends leave their observations out.
+    ``calibration.wiggle``: the cameras that flex per frame (see :class:`CameraWiggle`)."""
 
     cameras: list[CameraToCalibrate] = field(default_factory=list)
+    wiggle: list[CameraWiggle] = field(default_factory=list)
 
 
 @dataclass
@@ -516,6 +540,12 @@ class Config:
                 raise ConfigError(f"{where}: covariance needs 36 numbers (6x6, [rot; trans])")
             if not (c.sigma_rot > 0 and c.sigma_trans > 0):
                 raise ConfigError(f"{where}: sigma_rot and sigma_trans must be positive")
+        for i, w in enumerate(self.calibration.wiggle):
+            if not w.name or not (w.sigma_rot > 0 and w.sigma_trans > 0):
+                raise ConfigError(
+                    f"calibration.wiggle[{i}]: needs a camera 'name' and positive sigma_rot and "
+                    "sigma_trans"
+                )
 
     def known_tag_poses(self) -> dict[int, np.ndarray]:
         """``T_world_tag`` of every known tag, by id."""

@@ -280,6 +280,12 @@ def sequence_from_bag(
     tolerance = cfg.input.sync_tolerance_s or (setup.sync_tolerance_s if setup else 0.0)
     frames, detections = _detection_frames(bag, msgs, cameras, spec, tolerance)
     cams = tuple({cameras[t].name: cameras[t] for t in tag_topics}.values())
+    odometry = _odometry(bag, info, cfg, setup)
+    if odometry is None and setup is not None and setup.fake_odometry and len(frames) > 1:
+        # TagSLAM's fake odometry: the rig at rest between every two frames (its sigmas are
+        # the setup's odometry config)
+        stamps = np.array([f.stamp for f in frames])
+        odometry = Odometry(stamps, np.tile(np.eye(4), (len(frames), 1, 1)))
     return Sequence(
         root=Path(bag),
         name=setup.root.name
@@ -290,7 +296,7 @@ def sequence_from_bag(
         tags=spec,
         frames=tuple(frames),
         frame_rate=_rate(frames),
-        odometry=_odometry(bag, info, cfg, setup),
+        odometry=odometry,
         detections=detections,
         baselines=_baselines(bag, info, cfg),
         source_id=_source_id(bag, tag_topics),
@@ -357,8 +363,8 @@ def _setup_detection_messages(
 ) -> list[_TagMessage]:
     """:func:`_detection_messages` of a TagSLAM setup, each message through
     :func:`~tagslam.io.tagslam_setup.select_detections` at its own stamp (the hamming filter,
-    the id remaps, without a default_body the ids no body lists dropped), counted in one info
-    line."""
+    squash, the id remaps, without a default_body the ids no body lists dropped), counted in one
+    info line."""
     msgtype = {t.topic: t.msgtype for t in info.topics}
     camera_of = {t: n for n, t in setup.tag_topics.items()}
     counts: dict[str, int] = {}
@@ -376,6 +382,7 @@ def _setup_detection_messages(
         what = {
             "hamming": f"above max_hamming_distance {setup.max_hamming} dropped",
             "remapped": "remapped (tag_id_remap)",
+            "squashed": "dropped by squash",
             "unlisted": "of ids no body lists dropped (no default_body)",
         }
         log.info(

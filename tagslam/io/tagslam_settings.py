@@ -245,9 +245,22 @@ def _top_rows() -> list[Setting]:
             "detections whose hamming (the bag's apriltag_msgs) exceeds it are dropped at read "
             "time, before tag_id_remap; TagSLAM's default 100 keeps all",
         ),
-        Setting(t, "squash[].time", NOT_IMPLEMENTED, "drops the ids from detections of this stamp"),
-        Setting(t, "squash[].camera", NOT_IMPLEMENTED, "drops the ids from this camera's"),
-        Setting(t, "squash[].tags", NOT_IMPLEMENTED, "the ids squash drops"),
+        Setting(
+            t,
+            "squash[].time",
+            HONOURED,
+            "s (a number or 'SEC.NSEC'): the ids are dropped from the detections of this stamp "
+            "(within 1e-6 s of each message's own), after the hamming filter and before "
+            "tag_id_remap; absent or 0: from every message of its camera",
+        ),
+        Setting(
+            t,
+            "squash[].camera",
+            HONOURED,
+            "only this camera's detections (absent, with a time: every camera's); an entry "
+            "without a time replaces an earlier one of its camera, as TagSLAM's map does",
+        ),
+        Setting(t, "squash[].tags", HONOURED, "the ids squash drops (as detected, before remaps)"),
         Setting(
             t,
             "tag_id_remap[].id",
@@ -392,24 +405,25 @@ def _body_rows() -> list[Setting]:
 def _odometry_rows() -> list[Setting]:
     t, b = TAGSLAM_YAML, "bodies.<b>"
     fake = (
-        "with the other > 0 too, TagSLAM's zero-motion factor between the rig's consecutive "
-        "poses, of this sigma"
+        "with the other > 0 too and no odom_topic, TagSLAM's fake odometry: the rig gets a pose "
+        "every frame, tied to the previous frame's by an identity step of this sigma (an "
+        "odometry stream at rest, odometry.min_sigma_*, alphas 0)"
     )
     adaptive = (
-        "TagSLAM's adaptive odometry noise (deviation from constant velocity, clamped); unused "
-        "when odom_translation_noise and odom_rotation_noise are both > 0"
+        "odometry.adaptive (TagSLAM's noise: the step's deviation from constant velocity, "
+        "clamped to [min, max] dt^2); unused when odom_translation_noise and "
+        "odom_rotation_noise are both > 0"
     )
-    used = "used (odom_topic without both fixed noises)"
     return [
-        Setting(t, f"{b}.fake_odom_translation_noise", NOT_IMPLEMENTED, f"m: {fake}"),
-        Setting(t, f"{b}.fake_odom_rotation_noise", NOT_IMPLEMENTED, f"rad: {fake}"),
+        Setting(t, f"{b}.fake_odom_translation_noise", HONOURED, f"m: {fake}"),
+        Setting(t, f"{b}.fake_odom_rotation_noise", HONOURED, f"rad: {fake}"),
         Setting(
             t,
             f"{b}.odom_topic",
             HONOURED,
             "the rig's odometry (nav_msgs/Odometry): a 6-DoF step between consecutive frames "
-            "(odometry.planar false); a setup without it uses no odometry",
-            unless="without both fixed odom noises (TagSLAM's adaptive noise at its defaults)",
+            "(odometry.planar false), of the fixed noises or else TagSLAM's adaptive one "
+            "(odometry.adaptive); a setup without it uses no odometry",
         ),
         Setting(
             t,
@@ -435,8 +449,19 @@ def _odometry_rows() -> list[Setting]:
         ),
         Setting(t, f"{b}.odom_rotation_noise", HONOURED, "rad per step: odometry.min_sigma_rot"),
         *(
-            Setting(t, f"{b}.{k}", NO_EFFECT, f"{unit}: {adaptive}", unless=used)
-            for k, unit in zip(ADAPTIVE_ODOMETRY_KEYS, ("m/s^2",) * 3 + ("rad/s^2",) * 3)
+            Setting(t, f"{b}.{k}", HONOURED, f"{unit} -> {name}: {adaptive}")
+            for k, unit, name in zip(
+                ADAPTIVE_ODOMETRY_KEYS,
+                ("m/s^2",) * 3 + ("rad/s^2",) * 3,
+                (
+                    "acceleration_min (default 5)",
+                    "acceleration_min",
+                    "acceleration_max (default 10 x min)",
+                    "angular_acceleration_min (default 5)",
+                    "angular_acceleration_min",
+                    "angular_acceleration_max (default 10 x min)",
+                ),
+            )
         ),
     ]
 
@@ -467,11 +492,13 @@ def _camera_rows() -> list[Setting]:
             c,
             "<cam>.wiggle_rotation",
             HONOURED,
-            "rad, sigma of the camera's flex on its rig per frame; up to TagSLAM's default 1e-5 "
-            "the rig is rigid, as tagslam's",
-            unless="above 1e-5",
+            "rad (default 1e-5), sigma of the camera's flex on its rig: with either wiggle above "
+            "1e-5, calibration.wiggle, each frame's T_rig_cam a variable of the corner refinement "
+            "tied to the extrinsic by these sigmas, as TagSLAM's per-frame camera pose (the "
+            "pose-factor stages before it, and backend.factor_model pose, keep the rig rigid); "
+            "up to 1e-5 the rig is rigid",
         ),
-        Setting(c, "<cam>.wiggle_translation", HONOURED, "m, likewise", unless="above 1e-5"),
+        Setting(c, "<cam>.wiggle_translation", HONOURED, "m (default 1e-5), likewise"),
         Setting(c, "<cam>.frameId", NO_EFFECT, "the camera's tf frame in TagSLAM's output"),
         Setting(c, "<cam>.frame_id", NO_EFFECT, "not read by ROS1 TagSLAM (its key is frameId)"),
         Setting(c, "<cam>.is_static", NO_EFFECT, "not a TagSLAM camera key"),
@@ -705,9 +732,7 @@ def _assess_top(a: Assessment, ts: dict, bodies: dict[str, Any]) -> None:
     if isinstance(body, dict) and not body.get("is_static", False):
         a.add(t, "default_body", f"{default} moves: TagSLAM tracks unlisted tags on it")
     for key in ("squash", *MEASUREMENTS):
-        if key == "squash" and ts.get(key):
-            a.add(t, key, "TagSLAM drops these detections")
-        elif key in ts and not ts.get(key):
+        if key in ts and not ts.get(key):
             a.no_effect(t, key, "empty")
 
 
@@ -723,11 +748,12 @@ def _assess_body(a: Assessment, name: str, body: dict, is_rig: bool) -> None:
     if "pose" in body:
         a.add(t, f"{b}.pose", "a pose on a moving body, which TagSLAM refuses", b)
     if is_rig:
-        if all(_as_float(body.get(k)) > 0 for k in FAKE_ODOMETRY_KEYS):
-            a.add(t, [f"{b}.{k}" for k in FAKE_ODOMETRY_KEYS], "TagSLAM's fake odometry", b)
+        fake = all(_as_float(body.get(k)) > 0 for k in FAKE_ODOMETRY_KEYS)
         for k in FAKE_ODOMETRY_KEYS:
-            if k in body and (t, f"{b}.{k}") not in a.overrides:
+            if k in body and not fake:
                 a.no_effect(t, f"{b}.{k}", "both must be > 0: TagSLAM's fake odometry is off")
+            elif k in body and body.get("odom_topic"):
+                a.no_effect(t, f"{b}.{k}", "the odom_topic's steps take the fake ones' place")
         _assess_odometry(a, b, body)
     elif not body.get("tags") and kind == "simple":
         a.no_effect(t, b, "a moving body without tags or cameras")
@@ -748,14 +774,10 @@ def _assess_odometry(a: Assessment, b: str, body: dict) -> None:
     fixed = all(
         _as_float(body.get(k)) > 0 for k in ("odom_translation_noise", "odom_rotation_noise")
     )
-    present = [k for k in ADAPTIVE_ODOMETRY_KEYS if k in body]
     if fixed:
-        for k in present:
-            a.no_effect(t, f"{b}.{k}", "the fixed odometry noises win")
-    elif present:
-        a.add(t, [f"{b}.{k}" for k in present], f"adaptive odometry noise: {', '.join(present)}", b)
-    else:
-        a.add(t, f"{b}.odom_topic", "adaptive odometry noise at TagSLAM's defaults", b)
+        for k in ADAPTIVE_ODOMETRY_KEYS:
+            if k in body:
+                a.no_effect(t, f"{b}.{k}", "the fixed odometry noises win")
 
 
 def _assess_cameras(a: Assessment, cameras: dict, poses: dict, bodies: dict[str, Any]) -> None:
@@ -768,10 +790,6 @@ def _assess_cameras(a: Assessment, cameras: dict, poses: dict, bodies: dict[str,
             a.add(
                 c, f"{name}.rig_body", "on a static body: TagSLAM holds the rig at one pose", name
             )
-        wiggle = [k for k in WIGGLE_KEYS if _as_float(cam.get(k), 0.0) > RIGID_SIGMA]
-        if wiggle:
-            why = f"wiggle above {RIGID_SIGMA:g}: TagSLAM lets the camera flex on its rig"
-            a.add(c, [f"{name}.{k}" for k in wiggle], why, name)
         # a camera missing from camera_poses.yaml, or with a prior looser than rigid, is
         # calibrated (calibration.cameras, backends/graph_cameras.py): nothing to report
 

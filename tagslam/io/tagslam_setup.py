@@ -20,8 +20,8 @@ is one of ``tags.boards``: its pose is estimated, its tags tied to it by their l
 body's ``default_tag_size``. The one moving body the cameras are on (``rig_body``) is the robot;
 its ``odom_topic`` gives odometry of the frame ``T_body_odom`` away from it
 (``T_odom_robot = T_odom_child T_body_odom^-1``).
-``max_hamming_distance``, ``tag_id_remap`` and, without ``default_body``, the dropping of ids no
-body lists act on the detections as they are read (:func:`select_detections`).
+``max_hamming_distance``, ``squash``, ``tag_id_remap`` and, without ``default_body``, the dropping
+of ids no body lists act on the detections as they are read (:func:`select_detections`).
 
 What would change the result and is not implemented stops :func:`read_tagslam_setup` with one
 :class:`~tagslam.core.errors.SequenceError` naming the keys, unless ``allow_unsupported``, which
@@ -94,6 +94,20 @@ class Remap:
 
 
 @dataclass(frozen=True)
+class Squash:
+    """One ``squash`` entry: the ids ``tags`` dropped from one camera's detections (``camera``;
+    None: every camera's) at the frame of stamp ``time`` (s), or, without a time, always."""
+
+    tags: frozenset[int]
+    camera: str | None = None
+    time: float | None = None
+
+
+# s: a squash time matches a message within this (a float64 stamp resolves 2.4e-7 s in 2018)
+SQUASH_TIME_TOLERANCE_S = 1e-6
+
+
+@dataclass(frozen=True)
 class TagslamSetup:
     """A TagSLAM setup, in tagslam's terms."""
 
@@ -103,11 +117,13 @@ class TagslamSetup:
     tag_topics: dict[str, str]  # camera name -> detection topic
     config: dict[str, Any]  # tagslam config (tags, observation, odometry)
     odometry_topic: str | None = None
+    fake_odometry: bool = False  # TagSLAM's fake odometry: an identity step between all frames
     T_robot_odombody: np.ndarray = field(default_factory=lambda: np.eye(4))  # TagSLAM's T_body_odom
     approximate_sync: bool = False
     sync_tolerance_s: float = 0.0  # s, input.sync_tolerance_s for its cameras
     max_hamming: int | None = None  # detections with a larger hamming distance are dropped
     remaps: tuple[Remap, ...] = ()
+    squash: tuple[Squash, ...] = ()
     listed_ids: frozenset[int] | None = None  # without a default_body, only these ids are kept
     rig_body: str | None = None  # the body the cameras are on (cameras.yaml rig_body)
     static_bodies: frozenset[str] = frozenset()  # the bodies with is_static
@@ -250,6 +266,9 @@ def read_tagslam_setup(root: Path, allow_unsupported: bool | None = None) -> Tag
     config = _setup_config(doc, found, _measurements(doc, bodies, ts_path))
     if to_calibrate:
         config["calibration"] = {"cameras": to_calibrate}
+    wiggle = _wiggle(_mapping(docs[CAMERAS_YAML]), [c.name for c in cameras], root / CAMERAS_YAML)
+    if wiggle:
+        config.setdefault("calibration", {})["wiggle"] = wiggle
     setup = TagslamSetup(
         root=root,
         bag=bag,
@@ -257,11 +276,13 @@ def read_tagslam_setup(root: Path, allow_unsupported: bool | None = None) -> Tag
         tag_topics=topics,
         config=config,
         odometry_topic=found.odometry_topic,
+        fake_odometry=found.fake_odometry,
         T_robot_odombody=found.T_robot_odombody,
         approximate_sync=bool(_parameters(doc).get("use_approximate_sync", False)),
         sync_tolerance_s=_sync_tolerance(doc, len(cameras)),
         max_hamming=_max_hamming(doc, ts_path),
         remaps=tuple(_remaps(doc, ts_path)),
+        squash=tuple(_squash(doc, ts_path, set(calib))),
         listed_ids=found.listed_ids,
         rig_body=rig,
         static_bodies=frozenset(b for b, body in bodies.items() if body.get("is_static", False)),
@@ -367,7 +388,7 @@ def _setup_config(doc: dict, found: _Bodies, measurements: dict[str, Any]) -> di
         config["tags"]["size"] = found.default_size
     if found.boards:
         config["tags"]["boards"] = found.boards
-    if found.odometry_topic:
+    if found.odometry_topic or found.fake_odometry:
         config["odometry"] = found.odometry
     if any(measurements.values()):
         config["measurements"] = measurements
@@ -390,7 +411,7 @@ def _max_hamming(doc: dict, path: Path) -> int | None:
 
 
 def _stamp(value: Any, where: str, path: Path) -> float:
-    """A remap time (s): a number, or TagSLAM ROS2's ``"SEC.NSEC"`` string."""
+    """A remap or squash time (s): a number, or TagSLAM ROS2's ``"SEC.NSEC"`` string."""
     try:
         return float(value)
     except (TypeError, ValueError):
@@ -417,6 +438,44 @@ def _remaps(doc: dict, path: Path) -> Iterable[Remap]:
             )
 
 
+def _squash(doc: dict, path: Path, cameras: set[str]) -> Iterable[Squash]:
+    """``squash`` as TagSLAM reads it (tagslam.cpp readSquash): an entry with a nonzero ``time``
+    drops its ``tags`` at that frame (from its ``camera``'s detections, else every camera's);
+    one without drops them from its ``camera``'s always, a later such entry of the same camera
+    replacing an earlier one."""
+    by_camera: dict[str, Squash] = {}
+    for i, entry in enumerate(doc.get("squash") or []):
+        where = f"squash[{i}]"
+        if not isinstance(entry, dict):
+            raise SequenceError(f"{path}: {where}: expected {{time, camera, tags}}")
+        try:
+            tags = frozenset(int(t) for t in entry.get("tags") or [])
+        except (TypeError, ValueError):
+            raise SequenceError(f"{path}: {where}.tags: expected a list of tag ids") from None
+        camera = str(entry["camera"]) if entry.get("camera") else None
+        if camera is not None and camera not in cameras:
+            raise SequenceError(f"{path}: {where}.camera: no camera '{camera}' in cameras.yaml")
+        t = _stamp(entry.get("time", 0), f"{where}.time", path)
+        if t != 0:
+            yield Squash(tags, camera, t)
+        elif camera is None:
+            raise SequenceError(f"{path}: {where}: needs a time or a camera")
+        else:
+            by_camera[camera] = Squash(tags, camera)
+    yield from by_camera.values()
+
+
+def _squashed(setup: TagslamSetup, camera: str, stamp: float) -> set[int]:
+    """The ids ``squash`` drops from ``camera``'s message at ``stamp`` (s)."""
+    out: set[int] = set()
+    for sq in setup.squash:
+        if sq.camera not in (None, camera):
+            continue
+        if sq.time is None or abs(stamp - sq.time) <= SQUASH_TIME_TOLERANCE_S:
+            out |= sq.tags
+    return out
+
+
 def select_detections(
     setup: TagslamSetup,
     camera: str,
@@ -425,14 +484,19 @@ def select_detections(
     counts: dict[str, int],
 ) -> list[tuple[int, np.ndarray]]:
     """The detections ``(id, corners, hamming)`` of one message of ``camera`` at ``stamp`` (s)
-    that TagSLAM keeps, in TagSLAM's order: drop those above ``max_hamming_distance``, remap
-    the ids (``tag_id_remap``), then, without a ``default_body``, drop ids no body lists.
-    ``counts`` adds up what was dropped or remapped (``hamming``, ``remapped``, ``unlisted``).
+    that TagSLAM keeps, in TagSLAM's order: drop those above ``max_hamming_distance``, drop
+    the ids ``squash`` names (of their original id), remap the ids (``tag_id_remap``), then,
+    without a ``default_body``, drop ids no body lists. ``counts`` adds up what was dropped or
+    remapped (``hamming``, ``squashed``, ``remapped``, ``unlisted``).
     """
     out: list[tuple[int, np.ndarray]] = []
+    squashed = _squashed(setup, camera, stamp) if setup.squash else set()
     for tag_id, corners, hamming in found:
         if setup.max_hamming is not None and hamming > setup.max_hamming:
             counts["hamming"] = counts.get("hamming", 0) + 1
+            continue
+        if tag_id in squashed:
+            counts["squashed"] = counts.get("squashed", 0) + 1
             continue
         new_id = tag_id
         for r in setup.remaps:
@@ -476,6 +540,7 @@ class _Bodies:
     ignore: list[int] = field(default_factory=list)
     default_size: float | None = None  # m
     odometry_topic: str | None = None
+    fake_odometry: bool = False  # TagSLAM's fake odometry: an identity step between all frames
     T_robot_odombody: np.ndarray = field(default_factory=lambda: np.eye(4))
     odometry: dict[str, Any] = field(default_factory=dict)  # the odometry config section
     listed: set[int] = field(default_factory=set)  # every id a body lists or generates
@@ -615,7 +680,8 @@ def _board_entry(
 
 def _read_odometry(out: _Bodies, bname: str, body: dict, ts_path: Path) -> None:
     """The rig's odometry: topic, ``T_body_odom``, and its noise as tagslam's odometry config
-    (6-DoF; TagSLAM's fixed per-step sigmas when both are > 0, else tagslam's own model)."""
+    (6-DoF; TagSLAM's fixed per-step sigmas when both are > 0, else TagSLAM's adaptive noise,
+    :func:`adaptive_odometry`)."""
     out.odometry_topic = body.get("odom_topic") or None
     if "T_body_odom" in body:
         out.T_robot_odombody = _pose(body["T_body_odom"], f"bodies.{bname}.T_body_odom", ts_path)[0]
@@ -631,6 +697,43 @@ def _read_odometry(out: _Bodies, bname: str, body: dict, ts_path: Path) -> None:
             min_sigma_rot=s_rot,
             min_sigma_trans=s_trans,
         )
+    elif out.odometry_topic:
+        out.odometry.update(adaptive_odometry(body, f"bodies.{bname}", ts_path))
+    f_trans = float(body.get("fake_odom_translation_noise", -1.0))
+    f_rot = float(body.get("fake_odom_rotation_noise", -1.0))
+    if not out.odometry_topic and f_trans > 0 and f_rot > 0:
+        # TagSLAM's fake odometry (tagslam.cpp fakeOdom): every frame a rig pose, tied to the
+        # previous frame's by an identity step of these sigmas (sources.py makes the stream)
+        out.fake_odometry = True
+        out.odometry.update(
+            alpha1=0.0,
+            alpha2=0.0,
+            alpha3=0.0,
+            alpha4=0.0,
+            min_sigma_rot=f_rot,
+            min_sigma_trans=f_trans,
+        )
+
+
+def adaptive_odometry(body: dict, where: str, path: Path) -> dict[str, Any]:
+    """The ``odometry`` keys of TagSLAM's adaptive noise (body.cpp): ``odom_acceleration`` (m/s^2,
+    default 5), overridden by ``odom_acceleration_noise_min``, ``odom_acceleration_noise_max``
+    (default 10 x the min); the angular ones (rad/s^2) likewise."""
+    out: dict[str, Any] = {"adaptive": True}
+    for kind, key in (("", "acceleration"), ("angular_", "angular_acceleration")):
+        try:
+            low = float(body.get(f"odom_{key}", 5.0))
+            low = float(body.get(f"odom_{key}_noise_min", low))
+            high = float(body.get(f"odom_{key}_noise_max", 10.0 * low))
+        except (TypeError, ValueError):
+            raise SequenceError(f"{path}: {where}.odom_{key}*: expected numbers") from None
+        if not 0 < low <= high:
+            raise SequenceError(
+                f"{path}: {where}: odom_{key} noise min {low:g} and max {high:g} must be "
+                "0 < min <= max"
+            )
+        out[f"{kind}acceleration_min"], out[f"{kind}acceleration_max"] = low, high
+    return out
 
 
 def _setup_cameras(
@@ -665,6 +768,26 @@ def _setup_cameras(
             "tagtopic (cameras.yaml): nothing fixes the rig frame"
         )
     return cameras, topics, to_calibrate
+
+
+def _wiggle(doc: dict, names: list[str], path: Path) -> list[dict[str, Any]]:
+    """``calibration.wiggle`` of the cameras whose ``wiggle_rotation`` or ``wiggle_translation``
+    (TagSLAM's default 1e-5 each) is above ``RIGID_SIGMA``: the others are rigid on the rig."""
+    out = []
+    for name in names:
+        cam = _mapping(doc.get(name))
+        try:
+            s_rot = float(cam.get("wiggle_rotation", RIGID_SIGMA))
+            s_trans = float(cam.get("wiggle_translation", RIGID_SIGMA))
+        except (TypeError, ValueError):
+            raise SequenceError(f"{path}: {name}.wiggle_*: expected numbers") from None
+        if not (s_rot > 0 and s_trans > 0):
+            raise SequenceError(
+                f"{path}: {name}: wiggle_rotation and wiggle_translation must be > 0"
+            )
+        if max(s_rot, s_trans) > RIGID_SIGMA:
+            out.append({"name": name, "sigma_rot": s_rot, "sigma_trans": s_trans})
+    return out
 
 
 def _calibration_entry(
@@ -709,6 +832,7 @@ def setup_config_yaml(setup: TagslamSetup) -> str:
         for name, used in (
             ("max_hamming_distance", setup.max_hamming is not None),
             ("tag_id_remap", bool(setup.remaps)),
+            ("squash", bool(setup.squash)),
             ("no default_body (ids no body lists are dropped)", setup.listed_ids is not None),
         )
         if used

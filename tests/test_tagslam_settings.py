@@ -152,7 +152,7 @@ def test_setups_that_flex_squash_and_fake_odometry_read_as_they_are(caplog):
     # test_14: fake odometry of 1 m / 1 rad, no odom_topic
     setup = read_tagslam_setup(shared_data("tagslam_more", "test_14"), allow_unsupported=False)
     odo = setup.config["odometry"]
-    assert setup.fake_odometry and setup.odometry_topic is None
+    assert setup.fake_odometry and setup.odometry_topic is None and odo["at_rest"] is True
     assert (odo["min_sigma_trans"], odo["min_sigma_rot"]) == (1.0, 1.0)
     assert [odo[f"alpha{i}"] for i in range(1, 5)] == [0.0] * 4 and odo["planar"] is False
     # test_20: its two squash times

@@ -233,9 +233,10 @@ class NewTags(BoardTags):
         best-constrained sighting, unless a tag of the map is where it puts them; ambiguous or
         disagreeing ones stay out, and so does every one of a run with odometry. The caller then
         revisits the kept frames they place, and flushes again."""
-        if self._last_odom is not None:
+        if self._last_odom is not None and not self.cfg.odometry.at_rest:
             # a robot with odometry films each tag from many frames: one seen from a single frame
-            # is far likelier a misread id than a tag (measured: the simulator's wrong ids)
+            # is far likelier a misread id than a tag (measured: the simulator's wrong ids);
+            # TagSLAM's fake odometry (at_rest) is no such robot
             return None
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         self._T_new = {}

@@ -24,6 +24,7 @@ observation:
   ambiguity_ratio: 1.0      # best/other IPPE reprojection error at or above this: flagged ambiguous, never places a frame alone (1: none)
 odometry:
   use: true
+  at_rest: false            # true: TagSLAM's fake odometry (zero steps), no robot: single-frame tags join at the end
   adaptive: false           # true: TagSLAM's adaptive noise (deviation from constant velocity), clamped below
   acceleration_min: 5.0     # m/s^2: the adaptive translation sigma is at least this x dt^2
   acceleration_max: 50.0    # m/s^2: and at most this x dt^2

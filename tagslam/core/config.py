@@ -180,9 +180,14 @@ class OdometryConfig:
     ``|dx - v_last dt|`` m and ``|da - w_last dt|`` rad, clamped to
     ``[acceleration_min, acceleration_max] dt^2`` and ``[angular_acceleration_min,
     angular_acceleration_max] dt^2`` (m/s^2, rad/s^2); the alphas and floors are then unused.
+
+    ``at_rest``: the odometry is TagSLAM's fake one, zero steps between all frames (a TagSLAM
+    setup's ``fake_odom_*``); it says nothing of how a robot moves, so a tag seen from one frame
+    only joins the map at the end, as in a run without odometry.
     """
 
     use: bool = True
+    at_rest: bool = False
     adaptive: bool = False
     acceleration_min: float = 5.0
     acceleration_max: float = 50.0

@@ -706,6 +706,7 @@ def _read_odometry(out: _Bodies, bname: str, body: dict, ts_path: Path) -> None:
         # previous frame's by an identity step of these sigmas (sources.py makes the stream)
         out.fake_odometry = True
         out.odometry.update(
+            at_rest=True,
             alpha1=0.0,
             alpha2=0.0,
             alpha3=0.0,

@@ -36,9 +36,6 @@ CASES = {
     "test_22": "tagslam_test",
     "test_21": "tagslam_more",
 }
-# the cases whose setups use settings tagslam does not implement (wiggle, adaptive odometry
-# noise): they run with --allow-unsupported
-UNSUPPORTED = {"test_2", "test_7", "test_21"}
 
 
 @pytest.fixture(scope="module")
@@ -50,10 +47,7 @@ def results(tmp_path_factory: pytest.TempPathFactory) -> Callable[[str], tuple[P
     def get(case: str) -> tuple[Path, Path]:
         if case not in done:
             src, dst = shared_data(CASES[case], case), root / case
-            allow = ["--allow-unsupported"] if case in UNSUPPORTED else []
-            assert (
-                main(["-q", "optimize", str(src), "--out", str(dst), "--no-progress", *allow]) == 0
-            )
+            assert main(["-q", "optimize", str(src), "--out", str(dst), "--no-progress"]) == 0
             done[case] = (src, dst)
         return done[case]
 
@@ -82,7 +76,8 @@ def test_every_case_runs_and_maps_every_reference_tag(results, case):
 # cameras missing from camera_poses.yaml calibrated, 0.74 and 0.39 when they were left out;
 # the others over 0.95)
 AGREEMENT: dict[str, dict[str, float]] = {
-    # measured: 0.00 / 0.01 cm, 0.03 deg; trajectory 0.02 cm
+    # measured: 0.00 / 0.00 cm, 0.00 deg; trajectory 0.00 cm (0.00 / 0.01 cm, 0.02 cm with the
+    # huber kernel TagSLAM does not have)
     "test_1": {
         "median": 0.001,
         "max": 0.001,
@@ -90,18 +85,24 @@ AGREEMENT: dict[str, dict[str, float]] = {
         "trajectory": 0.005,
         "coverage": 0.95,
     },
-    # measured: 0.15 / 0.23 cm, 0.20 deg; trajectory 0.20 cm (cam1 calibrated; without it
-    # 0.77 / 1.48 cm, 0.81 deg, 2.1 cm)
+    # measured: 0.08 / 0.16 cm, 0.17 deg; trajectory 0.09 cm (cam1 calibrated, both cameras
+    # flexing by the setup's wiggle; rigid: 0.15 / 0.23 cm, 0.20 deg, 0.20 cm)
     "test_2": {
-        "median": 0.004,
-        "max": 0.006,
+        "median": 0.002,
+        "max": 0.004,
         "rot_deg": 0.5,
+        "trajectory": 0.003,
+        "coverage": 0.95,
+    },
+    # measured: 0.00 / 0.00 cm, 0.01 deg; trajectory 0.22 cm (cam1-3 calibrated, flexing by the
+    # setup's wiggle; rigid and with huber: 0.03 / 0.34 cm, 0.23 deg, 0.84 cm)
+    "test_7": {
+        "median": 0.001,
+        "max": 0.001,
+        "rot_deg": 0.2,
         "trajectory": 0.006,
         "coverage": 0.95,
     },
-    # measured: 0.03 / 0.34 cm, 0.23 deg; trajectory 0.84 cm (cam1-3 calibrated; without them
-    # 0.10 / 0.42 cm, 0.32 deg, 0.71 cm)
-    "test_7": {"median": 0.001, "max": 0.008, "rot_deg": 0.6, "trajectory": 0.02, "coverage": 0.95},
     # measured: 0.00 / 0.00 cm, 0.00 deg; trajectory 0.00 cm
     "test_16": {
         "median": 0.001,
@@ -110,9 +111,17 @@ AGREEMENT: dict[str, dict[str, float]] = {
         "trajectory": 0.005,
         "coverage": 0.95,
     },
-    # measured with its three cameras calibrated: 0.13 / 1.98 cm, 0.70 deg; trajectory 0.81 cm,
-    # every frame of TagSLAM's track (associated within the setup's sync tolerance)
-    "test_21": {"median": 0.004, "max": 0.05, "rot_deg": 1.5, "trajectory": 0.02, "coverage": 0.95},
+    # measured with its three cameras calibrated and TagSLAM's adaptive odometry noise: 0.02 /
+    # 0.15 cm, 0.11 deg; trajectory 0.17 cm, every frame of TagSLAM's track (associated within
+    # the setup's sync tolerance); with tagslam's own odometry model and huber 0.13 / 1.98 cm,
+    # 0.70 deg, 0.81 cm
+    "test_21": {
+        "median": 0.001,
+        "max": 0.004,
+        "rot_deg": 0.3,
+        "trajectory": 0.005,
+        "coverage": 0.95,
+    },
     # measured: 0.06 cm (one free tag), 0.07 deg; trajectory 7.4 cm, with the setup's odometry
     # noise (0.02 m / 0.02 rad per step, 6-DoF) where tagslam's planar model gave 22.8 cm
     "test_22": {

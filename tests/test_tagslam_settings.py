@@ -144,6 +144,8 @@ def test_setups_that_flex_squash_and_fake_odometry_read_as_they_are(caplog):
     assert cfg["calibration"] == {"cameras": [{"name": "cam1"}], "wiggle": flex}
     assert cfg["observation"] == {"pixel_sigma": 1.0, "min_view_angle_deg": 12.0}
     assert load_config("default", extra=cfg).calibration.wiggle[1].sigma_trans == 0.01
+    # TagSLAM's corner factors are plain Gaussian: no robust kernel
+    assert cfg["backend"] == {"robust_kernel": "none"}
     # test_21: odom_acceleration 1, odom_angular_acceleration 1 (max 10 x min, TagSLAM's)
     odo = read_tagslam_setup(shared_data("tagslam_more", "test_21")).config["odometry"]
     assert odo["adaptive"] is True and odo["planar"] is False
@@ -163,6 +165,17 @@ def test_setups_that_flex_squash_and_fake_odometry_read_as_they_are(caplog):
     ]
     t26 = next(sq.time for sq in setup.squash if 26 in sq.tags)
     assert t26 is not None and abs(t26 - 1533224423.510462496) < 1e-6
+
+
+def test_ids_of_a_setup_are_not_checked_against_a_family(caplog):
+    # test_24: tag36h11 boards and two circle boards of ids 2080-2113 (TagSLAM's ids are plain
+    # integers); tag36h11 has 587 ids, and those detections were once dropped
+    src = shared_data("tagslam_more", "test_24")
+    with caplog.at_level(logging.WARNING):
+        seq, _ = open_source(src, load_config("default"), SourceOptions())
+    ids = {d.tag_id for dets in (seq.detections or {}).values() for d in dets}
+    assert {2080, 2105} <= ids and max(ids) < 2114
+    assert not [r for r in caplog.records if "ids not in" in r.getMessage()]
 
 
 def test_fake_odometry_is_a_stream_at_rest_through_every_frame(tmp_path):

@@ -278,7 +278,9 @@ def sequence_from_bag(
     else:
         msgs = _detection_messages(bag, info, tag_topics, cfg.input.corner_order)
     tolerance = cfg.input.sync_tolerance_s or (setup.sync_tolerance_s if setup else 0.0)
-    frames, detections = _detection_frames(bag, msgs, cameras, spec, tolerance)
+    # a TagSLAM setup's ids are TagSLAM's (any family, even several: test_24's circle boards
+    # are ids 2080-2113), so they are not checked against the family
+    frames, detections = _detection_frames(bag, msgs, cameras, spec, tolerance, setup is None)
     cams = tuple({cameras[t].name: cameras[t] for t in tag_topics}.values())
     odometry = _odometry(bag, info, cfg, setup)
     if odometry is None and setup is not None and setup.fake_odometry and len(frames) > 1:
@@ -399,13 +401,14 @@ def _detection_frames(
     cameras: dict[str, CameraModel],
     spec: TagSpec,
     sync_tolerance_s: float,
+    check_ids: bool = True,
 ) -> tuple[list[FrameInfo], dict[int, list[Detection]]]:
     """Frames (messages whose stamps agree, see :func:`group_stamps`) and their detections.
 
-    Ids outside the family are skipped with one warning; a malformed detection is skipped with
-    a warning naming its topic.
+    Ids outside the family are skipped with one warning (with ``check_ids``; without, only
+    negative ids); a malformed detection is skipped with a warning naming its topic.
     """
-    n_ids = family_size(spec.family)
+    n_ids = family_size(spec.family) if check_ids else 2**31
     groups = group_stamps([m[0] for m in msgs], sync_tolerance_s)
     frames: list[FrameInfo] = []
     detections: dict[int, list[Detection]] = {}

@@ -179,7 +179,9 @@ def _parameter_rows() -> list[Setting]:
             t,
             f"{p}.pixel_noise",
             HONOURED,
-            "observation.pixel_sigma: corner sigma (px) per image coordinate; absent: TagSLAM's 1",
+            "observation.pixel_sigma: corner sigma (px) per image coordinate; absent: TagSLAM's "
+            "1; TagSLAM's corner factors have no robust kernel, so a setup runs with "
+            "backend.robust_kernel none",
         ),
         Setting(
             t,

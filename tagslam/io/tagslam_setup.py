@@ -374,6 +374,11 @@ def _setup_config(doc: dict, found: _Bodies, measurements: dict[str, Any]) -> di
     params = _parameters(doc)
     config: dict[str, Any] = {
         "tags": {"known": found.known, "sizes": found.sizes, "ignore": sorted(set(found.ignore))},
+        # TagSLAM's corner factors are plain Gaussian, no robust kernel (gtsam_optimizer.cpp
+        # addTagProjectionFactor: Isotropic::Sigma(2, pixel_noise)): its objective is tagslam's
+        # with robust_kernel none (test_14: tags 4.68 / 6.09 cm from TagSLAM's with huber,
+        # 0.03 / 0.06 without)
+        "backend": {"robust_kernel": "none"},
         "observation": {
             "pixel_sigma": float(params.get("pixel_noise", DEFAULT_PIXEL_NOISE)),
             "min_view_angle_deg": float(

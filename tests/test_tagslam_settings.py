@@ -172,10 +172,14 @@ def test_ids_of_a_setup_are_not_checked_against_a_family(caplog):
     # integers); tag36h11 has 587 ids, and those detections were once dropped
     src = shared_data("tagslam_more", "test_24")
     with caplog.at_level(logging.WARNING):
-        seq, _ = open_source(src, load_config("default"), SourceOptions())
+        seq, cfg = open_source(src, load_config("default"), SourceOptions())
     ids = {d.tag_id for dets in (seq.detections or {}).values() for d in dets}
     assert {2080, 2105} <= ids and max(ids) < 2114
     assert not [r for r in caplog.records if "ids not in" in r.getMessage()]
+    # minimum_tag_area 2000 (TagSLAM's doubled area): 1000 px^2, the smaller ones kept for the
+    # corner refinement (tests/test_tagslam_data.py runs it against TagSLAM's result)
+    assert cfg["observation"]["min_tag_area_px"] == 1000.0
+    assert cfg["backend"] == {"robust_kernel": "none", "corners_small_tags": True}
 
 
 def test_fake_odometry_is_a_stream_at_rest_through_every_frame(tmp_path):

@@ -49,6 +49,7 @@ class BatchBackend:
         # backend.factor_model 'corners': the camera models by name (the caller sets them), for
         # the corner refinement at the end (backends/reprojection.py)
         self.cameras: dict = {}
+        self.small_tags: list = []  # (Detection, size m): backend.corners_small_tags
         # FrameOutput.used/rejected filled in (the pipeline sets it when a viewer streams)
         self.report_decisions = False
         self.corner_refinement: dict = {}
@@ -154,6 +155,7 @@ class BatchBackend:
             self._builder.corner_observations(),
             self.cameras,
             self._builder.extrinsics.keys(),
+            self.small_tags,
         )
         if refined is None:
             return self._builder.estimates(result, float(self._graph.error(result)), cov)

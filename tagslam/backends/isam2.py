@@ -81,6 +81,7 @@ class ISAM2Backend:
         # backend.factor_model 'corners': the camera models by name (the caller sets them), for
         # the corner refinement at the end (backends/reprojection.py)
         self.cameras: dict = {}
+        self.small_tags: list = []  # (Detection, size m): backend.corners_small_tags
         # FrameOutput.used/rejected filled in (the pipeline sets it when a viewer streams)
         self.report_decisions = False
 
@@ -244,6 +245,7 @@ class ISAM2Backend:
             self._builder.corner_observations(),
             self.cameras,
             self._builder.extrinsics.keys(),
+            self.small_tags,
         )
         if refined is not None:
             values, error = refined.values, refined.error

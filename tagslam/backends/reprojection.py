@@ -41,14 +41,14 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
 
 from tagslam.backends.camera_factors import camera_factor_keys
-from tagslam.backends.factors import explain_gtsam_error, observation_factor_keys
+from tagslam.backends.factors import L, X, explain_gtsam_error, observation_factor_keys
 from tagslam.backends.wiggle import add_wiggle, without
 from tagslam.core.camera import CameraModel
 from tagslam.core.config import BackendConfig, Config
@@ -61,7 +61,7 @@ from tagslam.core.geometry import (
     rotation_angle,
     skew_batch,
 )
-from tagslam.core.records import Observation
+from tagslam.core.records import Detection, Observation
 
 log = logging.getLogger(__name__)
 
@@ -538,6 +538,8 @@ def _turn_mirrored_tags(
         T_tag = T_l[idx[0]]
         others = []
         for i in idx:
+            if i >= len(cs.observations):  # a small tag's corners (no observation of it)
+                continue
             o = cs.observations[i]
             if o.T_cam_tag_alt is None:
                 continue
@@ -620,6 +622,7 @@ def refine_with_corners(
     cfg: Config,
     covariances: bool = True,
     camera_keys: Mapping[int, str] | None = None,
+    small_tags: Sequence[tuple[Detection, float]] = (),
 ) -> CornerRefinement:
     """Re-solve ``graph`` from ``values`` with corner residuals instead of the observation factors.
 
@@ -629,10 +632,14 @@ def refine_with_corners(
     camera models by name. Settings: ``observation.pixel_sigma`` (px), ``backend.robust_kernel``
     and ``robust_param`` (per whitened pixel coordinate), ``backend.corners_max_iterations`` and
     ``corners_relative_tolerance``. A :class:`GraphError` if GTSAM cannot solve a step.
+    ``small_tags``: detections (with their tag size, m) kept out of the graph for their small
+    area that join the refinement where their frame and tag are estimated
+    (``backend.corners_small_tags``, :func:`_with_small_tags`).
     """
     t0 = time.perf_counter()
     b = cfg.backend
     kept, cs, n_pose_kept = split_graph(graph, observations, cameras, camera_keys)
+    cs = _with_small_tags(cs, small_tags, values, cameras, camera_keys)
     if n_pose_kept:
         log.warning(
             "corner refinement: %d observation factor(s) without corners, camera model or "
@@ -663,6 +670,53 @@ def refine_with_corners(
         info["seconds"],
     )
     return CornerRefinement(values, cost, info, marginal)
+
+
+def _with_small_tags(
+    cs: CornerSet,
+    small_tags: Sequence[tuple[Detection, float]],
+    values: gtsam.Values,
+    cameras: Mapping[str, CameraModel],
+    camera_keys: Mapping[int, str] | None,
+) -> CornerSet:
+    """``cs`` with the corners of ``small_tags`` appended (after the matched detections, so
+    ``cs.observations`` stays aligned with the first ones): those whose frame and tag are in
+    ``values`` and whose camera has a model. TagSLAM's ``minimum_tag_area`` keeps a detection
+    from placing a pose, and its factor joins the graph once the poses are placed
+    (tagslam.cpp processTags adds it before the area check; graph_updater.cpp activates it)."""
+    key_of = {name: key for key, name in (camera_keys or {}).items()}
+    rows = []
+    for d, size in small_tags:
+        x_key, l_key = X(d.frame), L(d.tag_id)
+        cam = _camera_for(cameras, d.camera)
+        if cam is None or not size > 0 or not (values.exists(x_key) and values.exists(l_key)):
+            continue
+        c_key = key_of.get(cam.name, -1)
+        if c_key >= 0 and not values.exists(c_key):
+            continue
+        rows.append((x_key, l_key, c_key, cam, size, d.corners_px))
+    if not rows:
+        return cs
+    cams = list(cs.cameras)
+    index = {c.name: i for i, c in enumerate(cams)}
+    for row in rows:
+        if row[3].name not in index:
+            index[row[3].name] = len(cams)
+            cams.append(row[3])
+    c_keys = cs.c_keys if cs.c_keys is not None else np.full(len(cs), -1, dtype=np.int64)
+    return CornerSet(
+        x_keys=np.r_[cs.x_keys, [r[0] for r in rows]].astype(np.int64),
+        l_keys=np.r_[cs.l_keys, [r[1] for r in rows]].astype(np.int64),
+        camera_index=np.r_[cs.camera_index, [index[r[3].name] for r in rows]].astype(np.int64),
+        points_tag=np.concatenate([cs.points_tag, [_UNIT_CORNERS * r[4] for r in rows]]),
+        corners_px=np.concatenate(
+            [cs.corners_px, [np.asarray(r[5], dtype=np.float64).reshape(4, 2) for r in rows]]
+        ),
+        cameras=cams,
+        T_cam_robot=np.array([np.linalg.inv(c.T_robot_cam) for c in cams]).reshape(-1, 4, 4),
+        observations=cs.observations,
+        c_keys=np.r_[c_keys, [r[2] for r in rows]].astype(np.int64),
+    )
 
 
 def _with_wiggle(
@@ -757,6 +811,7 @@ def refine_if_corners(
     observations: Iterable[Observation],
     cameras: Mapping[str, CameraModel],
     camera_keys: Mapping[int, str] | None = None,
+    small_tags: Sequence[tuple[Detection, float]] = (),
 ) -> CornerRefinement | None:
     """The isam2/batch hook: :func:`refine_with_corners` when ``backend.factor_model`` is
     ``corners``, else None. The backend must have been given the camera models (its
@@ -783,4 +838,5 @@ def refine_if_corners(
         cfg,
         covariances=cfg.backend.covariances,
         camera_keys=camera_keys,
+        small_tags=small_tags,
     )

@@ -88,6 +88,7 @@ backend:
   factor_model: corners     # corners | pose (corners: isam2/batch re-solve at the end with each detection's 4 corner residuals, as TagSLAM)
   corners_max_iterations: 50        # corners: Levenberg-Marquardt iterations at most
   corners_relative_tolerance: 1.0e-5  # corners: stop when the cost falls by less than this fraction (GTSAM's LM default)
+  corners_small_tags: false  # corners: detections below observation.min_tag_area_px join the refinement (TagSLAM's minimum_tag_area)
 localize:                   # tagslam localize: robot poses against a saved map
   lag_s: 2.0                # fixed-lag smoother window (s); older poses are marginalised
   map_uncertainty: prior    # prior: map tags' stored covariances count | fixed: tags exact

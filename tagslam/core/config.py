@@ -376,6 +376,10 @@ class BackendConfig:
     factor_model: str = "corners"
     corners_max_iterations: int = 50
     corners_relative_tolerance: float = 1e-5
+    # corners_small_tags: detections below observation.min_tag_area_px, kept out of the graph
+    # (they place nothing), still join the corner refinement where their frame and tag are
+    # estimated, as TagSLAM's minimum_tag_area does (a TagSLAM setup with one turns it on)
+    corners_small_tags: bool = False
 
 
 MAP_UNCERTAINTY = ("prior", "fixed")

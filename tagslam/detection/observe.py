@@ -59,7 +59,7 @@ from tagslam.core.camera import CameraModel
 from tagslam.core.config import ObservationConfig
 from tagslam.core.errors import ObservationError
 from tagslam.core.geometry import skew_batch
-from tagslam.core.records import Detection, Observation, Sequence
+from tagslam.core.records import Detection, Observation, Sequence, TagSpec
 
 log = logging.getLogger(__name__)
 
@@ -210,6 +210,19 @@ def _shoelace_area(corners: np.ndarray) -> np.ndarray:
     return 0.5 * np.abs(
         np.sum(x * np.roll(y, -1, axis=-1), axis=-1) - np.sum(y * np.roll(x, -1, axis=-1), axis=-1)
     )
+
+
+def small_tag_detections(
+    detections: dict[int, list[Detection]], tags: TagSpec, cfg: ObservationConfig
+) -> list[tuple[Detection, float]]:
+    """The detections the observation stage rejects as ``small_area`` (below
+    ``cfg.min_tag_area_px``), each with its tag's size (m), for ``backend.corners_small_tags``."""
+    out = []
+    for frame in sorted(detections):
+        for d in detections[frame]:
+            if float(_shoelace_area(np.asarray(d.corners_px))) < cfg.min_tag_area_px:
+                out.append((d, tags.size_of(d.tag_id)))
+    return out
 
 
 def _gauss_newton(

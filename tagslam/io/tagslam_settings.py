@@ -211,7 +211,9 @@ def _parameter_rows() -> list[Setting]:
             HONOURED,
             "observation.min_tag_area_px = half of it (px^2): TagSLAM's shoelace sum is not "
             "halved, so its 'area' is twice the quad's; absent, tagslam keeps its 100 px^2 "
-            "where TagSLAM has 0",
+            "where TagSLAM has 0. Such a detection places nothing, and joins the corner "
+            "refinement where its frame and tag are estimated (backend.corners_small_tags), as "
+            "TagSLAM adds its factor before the area check and uses it once the poses are placed",
         ),
         Setting(t, f"{p}.amnesia", NO_EFFECT, "TagSLAM reads amnesia at the top level only"),
         Setting(t, f"{p}.warn_unknown_tags", NO_EFFECT, "never read by TagSLAM (logging)"),

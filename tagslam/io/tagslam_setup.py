@@ -387,8 +387,10 @@ def _setup_config(doc: dict, found: _Bodies, measurements: dict[str, Any]) -> di
         },
     }
     if "minimum_tag_area" in params:
-        # TagSLAM's tag "area" is the shoelace sum without its 1/2 (tagslam.cpp find_size_of_tag)
+        # TagSLAM's tag "area" is the shoelace sum without its 1/2 (tagslam.cpp find_size_of_tag);
+        # the small detections still join its graph once their poses are placed
         config["observation"]["min_tag_area_px"] = 0.5 * float(params["minimum_tag_area"])
+        config["backend"]["corners_small_tags"] = True
     if found.default_size is not None:
         config["tags"]["size"] = found.default_size
     if found.boards:

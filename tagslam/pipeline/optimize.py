@@ -26,7 +26,11 @@ from tagslam.core.config import Config
 from tagslam.core.errors import ConfigError
 from tagslam.core.measurements import diagnostics
 from tagslam.core.records import Detection, Estimates, Result, Sequence
-from tagslam.detection.observe import map_reprojection_error, observe_detection
+from tagslam.detection.observe import (
+    map_reprojection_error,
+    observe_detection,
+    small_tag_detections,
+)
 from tagslam.eval.evaluate import (
     sequence_digest,
 )
@@ -94,6 +98,8 @@ def optimize(
     try:
         if hasattr(backend, "cameras"):  # backend.factor_model 'corners' reprojects through them
             backend.cameras = {c.name: c for c in seq.cameras}
+        if cfg.backend.corners_small_tags and hasattr(backend, "small_tags"):
+            backend.small_tags = small_tag_detections(front.detections, seq.tags, cfg.observation)
         run = _run_backend(backend, seq, cfg, front, stream, progress)
         assert run.est is not None
         _warn_left_out(run.est, cfg)

@@ -118,10 +118,18 @@ def test_a_board_tag_may_be_neither_known_nor_on_two_boards():
         load_config("default", extra=extra)
 
 
+def report_refined_small_tags(out) -> bool:
+    """The corner refinement took more detections than the observations used: the small ones."""
+    report = json.loads((out / "report.json").read_text())
+    refined = report["polish"]["corner_refinement"]["detections"]
+    return refined > report["counts"]["observations_used"]
+
+
 def test_tagslam_test_24_staggered_boards_agree_with_tagslam(tmp_path):
     """Nine staggered boards of tag36h11 (one posed, eight estimated) and two of another family
-    (ids past tag36h11's, skipped as read), run without the setup's plane and distance
-    measurements (not implemented yet)."""
+    (ids 2080-2113, past tag36h11's: a setup's ids are TagSLAM's, not checked against a
+    family), with the setup's plane and distance measurements, and its detections below
+    minimum_tag_area in the corner refinement as TagSLAM keeps them."""
     from tagslam.cli.main import main
     from test_tagslam_data import agreement
 
@@ -130,10 +138,12 @@ def test_tagslam_test_24_staggered_boards_agree_with_tagslam(tmp_path):
     args = ["-q", "optimize", str(src), "--out", str(out), "--no-progress", "--allow-unsupported"]
     assert main(args) == 0
     got = agreement(src, out)
-    assert got["missing"] == [2080, 2081, 2082, 2083, 2084, 2105, 2106, 2107, 2108, 2109]
+    assert got["missing"] == []
     est = read_tags_yaml(out / "tags.yaml")
     assert {153, 156, 161} <= set(est)  # never detected: placed by their board's layout
-    # measured 2.41 / 5.41 cm, 2.3 deg (before boards: 9.1 / 28.7 cm, 64 tags missing)
-    assert got["median_m"] < 0.04 and got["max_m"] < 0.1 and got["rot_max_deg"] < 5.0, got
+    # measured 0.83 / 1.24 cm, 1.27 deg (the small detections left out of the refinement:
+    # 2.13 / 5.16 cm; before boards: 9.1 / 28.7 cm, 64 tags missing)
+    assert got["median_m"] < 0.02 and got["max_m"] < 0.03 and got["rot_max_deg"] < 2.5, got
+    assert report_refined_small_tags(out)
     report = json.loads((out / "report.json").read_text())
     assert report["counts"]["frames_with_pose"] == report["counts"]["frames"]

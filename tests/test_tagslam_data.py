@@ -27,7 +27,8 @@ from tagslam.core.geometry import rotation_angle
 from tagslam.io.formats import read_tags_yaml, read_tum
 
 # case -> the shared set it is in (tagslam_more's bags are bz2: read through the user's cache);
-# of tagslam_more only the setups that run in seconds and need no moving bodies
+# of tagslam_more only the setups that run in seconds and need no moving bodies (test_24, with
+# its boards: tests/test_boards.py)
 CASES = {
     "test_1": "tagslam_test",
     "test_2": "tagslam_test",
@@ -35,7 +36,6 @@ CASES = {
     "test_16": "tagslam_test",
     "test_22": "tagslam_test",
     "test_21": "tagslam_more",
-    "test_24": "tagslam_more",
 }
 
 
@@ -123,10 +123,6 @@ AGREEMENT: dict[str, dict[str, float]] = {
         "trajectory": 0.005,
         "coverage": 0.95,
     },
-    # measured: 0.83 / 1.24 cm, 1.27 deg; trajectory 0.83 cm (190 tags of 11 staggered boards,
-    # the UMich detector's small steep tags; with the 438 detections below minimum_tag_area
-    # left out of the corner refinement, where TagSLAM keeps them: 2.13 / 5.16 cm, 2.48 cm)
-    "test_24": {"median": 0.02, "max": 0.03, "rot_deg": 2.5, "trajectory": 0.02, "coverage": 0.95},
     # measured: 0.06 cm (one free tag), 0.07 deg; trajectory 7.4 cm, with the setup's odometry
     # noise (0.02 m / 0.02 rad per step, 6-DoF) where tagslam's planar model gave 22.8 cm
     "test_22": {

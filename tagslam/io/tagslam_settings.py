@@ -14,7 +14,7 @@ mapping ``{x, y, z}`` (its three components are the row's). Its status:
 * ``not_implemented``: it would change the result and tagslam cannot do it.
 
 ``unless`` names the case in which an honoured or no-effect key is not implemented after all
-(a moving body with tags, a wiggle above TagSLAM's rigid default, ...); :func:`assess` checks
+(a moving body with tags, a static rig, ...); :func:`assess` checks
 those cases and every not-implemented key present. The facts about TagSLAM are from its
 source (``berndpfrommer/tagslam``: ``tagslam.cpp``, ``body.cpp``, ``board.cpp``,
 ``graph_updater.cpp``, ``odometry_processor.cpp``, ``measurements/*.cpp``).

@@ -841,6 +841,7 @@ def setup_config_yaml(setup: TagslamSetup) -> str:
             ("max_hamming_distance", setup.max_hamming is not None),
             ("tag_id_remap", bool(setup.remaps)),
             ("squash", bool(setup.squash)),
+            ("fake odometry (an odometry stream at rest through every frame)", setup.fake_odometry),
             ("no default_body (ids no body lists are dropped)", setup.listed_ids is not None),
         )
         if used

@@ -261,9 +261,10 @@ class NewTags(BoardTags):
         (tests/test_backends.py::test_a_single_photo_is_anchored_at_the_end)."""
         if self.anchor_tag is None and not self._known and self.pending:
             return self._anchor_at_end()
-        if self._last_odom is not None:
+        if self._last_odom is not None and not self.cfg.odometry.at_rest:
             # a robot with odometry films each tag from many frames: one seen from a single frame
-            # is far likelier a misread id than a tag (measured: the simulator's wrong ids)
+            # is far likelier a misread id than a tag (measured: the simulator's wrong ids);
+            # TagSLAM's fake odometry (at_rest) is no such robot
             return None
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         self._T_new = {}

@@ -24,6 +24,12 @@ observation:
   ambiguity_ratio: 1.0      # best/other IPPE reprojection error at or above this: flagged ambiguous, never places a frame alone (1: none)
 odometry:
   use: true
+  at_rest: false            # true: TagSLAM's fake odometry (zero steps), no robot: single-frame tags join at the end
+  adaptive: false           # true: TagSLAM's adaptive noise (deviation from constant velocity), clamped below
+  acceleration_min: 5.0     # m/s^2: the adaptive translation sigma is at least this x dt^2
+  acceleration_max: 50.0    # m/s^2: and at most this x dt^2
+  angular_acceleration_min: 5.0   # rad/s^2, likewise for the rotation sigma
+  angular_acceleration_max: 50.0
   alpha1: 0.008             # rot from rot   (AMCL odom_alpha1, as variances per rad^2 / m^2)
   alpha2: 0.012             # rot from trans
   alpha3: 0.012             # trans from trans
@@ -82,6 +88,7 @@ backend:
   factor_model: corners     # corners | pose (corners: isam2/batch re-solve at the end with each detection's 4 corner residuals, as TagSLAM)
   corners_max_iterations: 50        # corners: Levenberg-Marquardt iterations at most
   corners_relative_tolerance: 1.0e-5  # corners: stop when the cost falls by less than this fraction (GTSAM's LM default)
+  corners_small_tags: false  # corners: detections below observation.min_tag_area_px join the refinement (TagSLAM's minimum_tag_area)
 localize:                   # tagslam localize: robot poses against a saved map
   lag_s: 2.0                # fixed-lag smoother window (s); older poses are marginalised
   map_uncertainty: prior    # prior: map tags' stored covariances count | fixed: tags exact

@@ -200,8 +200,15 @@ def compare(src: Path, out: Path) -> dict[str, Any]:
     bodies: dict[str, Any] = {}
     sync = max(setup.sync_tolerance_s, 1e-3)  # s: stamps this close are one frame
     for name, (t_ref, T_ref) in ref.tracks.items():
+        body_tum = out / "bodies" / f"{name}.tum"
         if name == setup.rig_body:
             bodies[name] = {"estimated": True, **track_agreement(stamps, T_est, t_ref, T_ref, sync)}
+        elif body_tum.is_file():  # a moving body of the body graph (backends/graph_bodies.py)
+            b_stamps, b_T = read_tum(body_tum)
+            bodies[name] = {
+                "estimated": True,
+                **track_agreement(b_stamps, b_T, t_ref, T_ref, sync),
+            }
         else:
             bodies[name] = {"estimated": False, "reference_poses": len(t_ref)}
 

@@ -321,12 +321,12 @@ def test_board_pose_direction_matches_tagslams_result():
         assert np.linalg.norm(last[tid][:3, 3] - expected[:3, 3]) < 2e-3, tid
 
 
-def test_moving_body_with_tags_stops_and_is_ignored_when_allowed(tmp_path):
+def test_moving_rig_with_tags_stops_and_is_ignored_when_allowed(tmp_path):
     def edit(doc: dict) -> None:
         _body(doc, "rig")["tags"] = [{"id": 3, "size": 0.1}]
 
     path = _setup_like_test_1(tmp_path, edit)
-    with pytest.raises(SequenceError, match=r"bodies\.rig \(a moving body with tags\)") as e:
+    with pytest.raises(SequenceError, match=r"bodies\.rig \(a moving rig with tags\)") as e:
         read_tagslam_setup(path, allow_unsupported=False)
     assert "\n" not in str(e.value) and str(e.value).startswith(f"{path}/tagslam.yaml: ")
     setup = read_tagslam_setup(path, allow_unsupported=True)

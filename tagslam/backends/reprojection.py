@@ -498,6 +498,9 @@ def _levenberg_marquardt(
     return values, cost, converged, lam
 
 
+# the same iteration for another problem with cost() and linearize() (backends/graph_bodies.py)
+levenberg_marquardt = _levenberg_marquardt
+
 MIRROR_MIN_DETECTIONS = 6
 MIRROR_MIN_DEG = 5.0
 # how much better (whitened cost, a log-likelihood ratio) the mirror must fit to turn a tag: a

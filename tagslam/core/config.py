@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from tagslam.core.bodies import BodiesConfig, check_bodies
 from tagslam.core.corner_orders import CORNER_ORDERS
 from tagslam.core.errors import ConfigError
 from tagslam.core.geometry import T_from_pos_quat
@@ -385,6 +386,8 @@ class Config:
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     # distances between tag corners and coordinates of corners (core/measurements.py)
     measurements: MeasurementsConfig = field(default_factory=MeasurementsConfig)
+    # moving bodies with tags and a static rig (core/bodies.py, backends/graph_bodies.py)
+    bodies: BodiesConfig = field(default_factory=BodiesConfig)
 
     def validate(self) -> None:
         """ConfigError naming the first key whose value cannot be used, section by section."""
@@ -402,6 +405,10 @@ class Config:
         check_measurements(self.measurements, self.tags.ignore)
         self._check_input()
         self._check_calibration()
+        map_tags = {k.id for k in self.tags.known} | {
+            k.id for b in self.tags.boards for k in b.tags
+        }
+        check_bodies(self.bodies, self.tags.ignore, {int(t) for t in map_tags if t is not None})
         if self.anchor.tag_id is not None and self.tags.known:
             raise ConfigError(
                 "anchor.tag_id and tags.known both fix the map frame: use one of them"

@@ -290,6 +290,10 @@ class Estimates:
     # cameras of calibration.cameras: name -> T_robot_cam (None: not calibrated), its 6x6
     # marginal covariance [rot; trans], observations (backends/camera_factors.py)
     extrinsics: dict[str, dict[str, object]] = field(default_factory=dict)
+    # moving bodies other than the rig (core/bodies.py): name -> frame -> T_world_body, and
+    # name -> tag id -> T_body_tag (backends/graph_bodies.py)
+    body_poses: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)
+    body_tags: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)
 
     @property
     def T_robot_cam(self) -> dict[str, np.ndarray]:

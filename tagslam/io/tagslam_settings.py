@@ -227,16 +227,18 @@ def _top_rows() -> list[Setting]:
             "default_body",
             HONOURED,
             "tags of ids no body lists are this body's: estimated, of its default_tag_size "
-            "(tags.size); without default_body they are dropped at read time, as TagSLAM does",
-            unless="a moving body",
+            "(tags.size); without default_body they are dropped at read time, as TagSLAM does; "
+            "a moving default_body carries them (bodies.default: their pose on it estimated)",
         ),
         Setting(t, "warn_ignore_tags", NO_EFFECT, "logging only"),
         Setting(
             t,
             "amnesia",
-            NO_EFFECT,
+            HONOURED,
+            "true (bodies.amnesia): a moving body's pose of a frame is solved from that frame's "
+            "observations alone (no motion model between its frames), its tags' poses on it over "
+            "the run; the map stays one graph over the run (TagSLAM's when the map is given); "
             "false, TagSLAM's default: one graph over the whole run, as tagslam's",
-            unless="true (TagSLAM solves each frame alone from the configured map)",
         ),
         Setting(
             t,
@@ -317,16 +319,17 @@ def _body_rows() -> list[Setting]:
             "simple; board or staggered_board: its tags are generated from the layout; on a "
             "static body with a pose they are known tags, on one without a pose tags.boards (isam2 "
             "and batch estimate the board's pose, each tag tied to it by its layout; chain maps "
-            "them as independent tags)",
-            unless="a board on a moving body",
+            "them as independent tags); on a moving body its tags' layout on the body",
         ),
         Setting(
             t,
             f"{b}.is_static",
             HONOURED,
             "static bodies hold the map's tags; the moving body the cameras are on is the rig "
-            "(a pose per frame); a moving body without tags or cameras changes nothing",
-            unless="a moving body that carries tags",
+            "(a pose per frame); another moving body with tags is one of bodies.moving (a pose per "
+            "frame it is seen in, its tags' poses on it: backends/graph_bodies.py); a moving body "
+            "without tags or cameras changes nothing",
+            unless="a moving rig that carries tags",
         ),
         *_pose_rows(t, f"{b}.pose", "a static body's T_map_body", unless="on a moving body"),
         Setting(
@@ -336,13 +339,7 @@ def _body_rows() -> list[Setting]:
             "m: size of its tags listed without one, and of unlisted tags if it is the "
             "default_body (tags.size)",
         ),
-        Setting(
-            t,
-            f"{b}.tags[].id",
-            HONOURED,
-            "a tag of the body (ids are global)",
-            unless="on a moving body",
-        ),
+        Setting(t, f"{b}.tags[].id", HONOURED, "a tag of the body (ids are global)"),
         Setting(t, f"{b}.tags[].size", HONOURED, "m (tags.sizes); absent: its default_tag_size"),
         Setting(t, f"{b}.tags[].bits", NO_EFFECT, "stored by TagSLAM and never used"),
         *_pose_rows(
@@ -350,8 +347,9 @@ def _body_rows() -> list[Setting]:
             f"{b}.tags[].pose",
             "T_body_tag of a known tag (tags.known: T_map_body T_body_tag, sigmas combined with "
             "the body's); on a static body without a pose, its layout on the body (tags.boards: "
-            "the body's pose is estimated, as a board's)",
-            unless="on a moving body",
+            "the body's pose is estimated, as a board's); on a moving body, the prior on the "
+            "tag's pose on the body (bodies.moving[].tags)",
+            unless="on the moving rig",
         ),
         Setting(
             t,
@@ -392,8 +390,9 @@ def _body_rows() -> list[Setting]:
 def _odometry_rows() -> list[Setting]:
     t, b = TAGSLAM_YAML, "bodies.<b>"
     fake = (
-        "with the other > 0 too, TagSLAM's zero-motion factor between the rig's consecutive "
-        "poses, of this sigma"
+        "with the other > 0 too, TagSLAM's zero-motion factor between the body's consecutive "
+        "poses, of this sigma: on a moving body with tags bodies.moving[].motion_sigma_*, unused "
+        "with amnesia"
     )
     adaptive = (
         "TagSLAM's adaptive odometry noise (deviation from constant velocity, clamped); unused "
@@ -401,8 +400,8 @@ def _odometry_rows() -> list[Setting]:
     )
     used = "used (odom_topic without both fixed noises)"
     return [
-        Setting(t, f"{b}.fake_odom_translation_noise", NOT_IMPLEMENTED, f"m: {fake}"),
-        Setting(t, f"{b}.fake_odom_rotation_noise", NOT_IMPLEMENTED, f"rad: {fake}"),
+        Setting(t, f"{b}.fake_odom_translation_noise", HONOURED, f"m: {fake}", unless="on the rig"),
+        Setting(t, f"{b}.fake_odom_rotation_noise", HONOURED, f"rad: {fake}", unless="on the rig"),
         Setting(
             t,
             f"{b}.odom_topic",
@@ -460,8 +459,9 @@ def _camera_rows() -> list[Setting]:
             c,
             "<cam>.rig_body",
             HONOURED,
-            "the moving body the cameras are on: the rig, a pose per frame",
-            unless="a static body (TagSLAM holds the rig at one pose)",
+            "the body the cameras are on: a moving one is the rig, a pose per frame; a static "
+            "one holds them at one pose (bodies.static_rig: its pose prior, the cameras' priors "
+            "of camera_poses.yaml, in the body graph)",
         ),
         Setting(
             c,
@@ -698,12 +698,6 @@ def assess(ts: dict, cameras: dict, poses: dict, rig: str | None) -> Assessment:
 
 def _assess_top(a: Assessment, ts: dict, bodies: dict[str, Any]) -> None:
     t = TAGSLAM_YAML
-    if ts.get("amnesia") is True:
-        a.add(t, "amnesia", "true: TagSLAM solves each frame alone from the configured map")
-    default = ts.get("default_body")
-    body = bodies.get(default) if default else None
-    if isinstance(body, dict) and not body.get("is_static", False):
-        a.add(t, "default_body", f"{default} moves: TagSLAM tracks unlisted tags on it")
     for key in ("squash", *MEASUREMENTS):
         if key == "squash" and ts.get(key):
             a.add(t, key, "TagSLAM drops these detections")
@@ -717,9 +711,9 @@ def _assess_body(a: Assessment, name: str, body: dict, is_rig: bool) -> None:
     if body.get("is_static", False):
         _assess_static_body(a, name, body)
         return
-    if body.get("tags") or kind in BOARD_TYPES:
+    if is_rig and (body.get("tags") or kind in BOARD_TYPES):
         keys = [f"{b}.{'tags' if kind == 'simple' else kind}", f"{b}.is_static"]
-        a.add(t, keys, "a moving body with tags", b)
+        a.add(t, keys, "a moving rig with tags", b)
     if "pose" in body:
         a.add(t, f"{b}.pose", "a pose on a moving body, which TagSLAM refuses", b)
     if is_rig:
@@ -731,6 +725,20 @@ def _assess_body(a: Assessment, name: str, body: dict, is_rig: bool) -> None:
         _assess_odometry(a, b, body)
     elif not body.get("tags") and kind == "simple":
         a.no_effect(t, b, "a moving body without tags or cameras")
+    else:
+        _assess_moving_body(a, b, body)
+
+
+def _assess_moving_body(a: Assessment, b: str, body: dict) -> None:
+    """A moving body with tags (bodies.moving): its fake odometry is its motion model, its
+    own odometry is not implemented."""
+    t = TAGSLAM_YAML
+    if not all(_as_float(body.get(k)) > 0 for k in FAKE_ODOMETRY_KEYS):
+        for k in FAKE_ODOMETRY_KEYS:
+            if k in body:
+                a.no_effect(t, f"{b}.{k}", "both must be > 0: TagSLAM's fake odometry is off")
+    if body.get("odom_topic"):
+        a.add(t, f"{b}.odom_topic", "odometry of a moving body other than the rig", b)
 
 
 def _assess_static_body(a: Assessment, name: str, body: dict) -> None:
@@ -763,11 +771,6 @@ def _assess_cameras(a: Assessment, cameras: dict, poses: dict, bodies: dict[str,
     for name, cam in cameras.items():
         if not isinstance(cam, dict):
             continue
-        rig = bodies.get(str(cam.get("rig_body")))
-        if isinstance(rig, dict) and rig.get("is_static", False):
-            a.add(
-                c, f"{name}.rig_body", "on a static body: TagSLAM holds the rig at one pose", name
-            )
         wiggle = [k for k in WIGGLE_KEYS if _as_float(cam.get(k), 0.0) > RIGID_SIGMA]
         if wiggle:
             why = f"wiggle above {RIGID_SIGMA:g}: TagSLAM lets the camera flex on its rig"

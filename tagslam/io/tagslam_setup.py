@@ -246,7 +246,8 @@ def read_tagslam_setup(root: Path, allow_unsupported: bool | None = None) -> Tag
     assessment = assess(doc, _mapping(docs[CAMERAS_YAML]), _mapping(docs[CAMERA_POSES_YAML]), rig)
     _log_settings(root, docs, assessment)
     found = _read_bodies(bodies, doc, ts_path, rig)
-    cameras, topics, to_calibrate = _setup_cameras(root, calib, poses)
+    static_rig = rig is not None and bool(bodies.get(rig, {}).get("is_static", False))
+    cameras, topics, to_calibrate = _setup_cameras(root, calib, poses, static_rig)
     config = _setup_config(doc, found, _measurements(doc, bodies, ts_path))
     if to_calibrate:
         config["calibration"] = {"cameras": to_calibrate}
@@ -369,6 +370,8 @@ def _setup_config(doc: dict, found: _Bodies, measurements: dict[str, Any]) -> di
         config["tags"]["boards"] = found.boards
     if found.odometry_topic:
         config["odometry"] = found.odometry
+    if found.bodies:
+        config["bodies"] = {**found.bodies, "amnesia": doc.get("amnesia") is True}
     if any(measurements.values()):
         config["measurements"] = measurements
     return config
@@ -480,6 +483,7 @@ class _Bodies:
     odometry: dict[str, Any] = field(default_factory=dict)  # the odometry config section
     listed: set[int] = field(default_factory=set)  # every id a body lists or generates
     listed_ids: frozenset[int] | None = None
+    bodies: dict[str, Any] = field(default_factory=dict)  # the bodies section (core/bodies.py)
 
 
 def _read_bodies(bodies: dict[str, dict], doc: dict, ts_path: Path, rig: str | None) -> _Bodies:
@@ -491,10 +495,14 @@ def _read_bodies(bodies: dict[str, dict], doc: dict, ts_path: Path, rig: str | N
         out.ignore += [int(t) for t in body.get("ignore_tags") or []]
         tags = _body_tags(bname, body, ts_path)
         out.listed |= {tid for tid, _, _ in tags}
+        if bname == rig and body.get("is_static", False):
+            out.bodies.update(_static_rig(bname, body, ts_path))
         if not body.get("is_static", False):
             if bname == rig:
                 _read_odometry(out, bname, body, ts_path)
-            out.ignore += [tid for tid, _, _ in tags]
+                out.ignore += [tid for tid, _, _ in tags]
+            elif tags or bname == default:
+                _moving_body(out, bname, body, tags, bname == default)
             continue
         if "default_tag_size" in body and (out.default_size is None or bname == default):
             out.default_size = float(body["default_tag_size"])
@@ -503,9 +511,60 @@ def _read_bodies(bodies: dict[str, dict], doc: dict, ts_path: Path, rig: str | N
     for board in out.boards:
         board["tags"] = [t for t in board["tags"] if t["id"] not in ignored]
     out.boards = [b for b in out.boards if b["tags"]]
-    moving_default = default is not None and not bodies[default].get("is_static", False)
-    out.listed_ids = frozenset(out.listed) if default is None or moving_default else None
+    out.listed_ids = frozenset(out.listed) if default is None else None
     return out
+
+
+def _moving_body(
+    out: _Bodies,
+    bname: str,
+    body: dict,
+    tags: list[tuple[int, float | None, tuple[np.ndarray, float, float] | None]],
+    is_default: bool,
+) -> None:
+    """A moving body with tags: a ``bodies.moving`` entry (:mod:`tagslam.core.bodies`), its tag
+    sizes, and as TagSLAM's default_body the tags no body lists (of its default_tag_size)."""
+    entry: dict[str, Any] = {"name": bname, "tags": []}
+    for tid, size, pose in tags:
+        if size is not None:
+            out.sizes[tid] = size
+        tag: dict[str, Any] = {"id": tid}
+        if pose is not None:
+            p, q = T_to_pos_quat(pose[0])
+            tag.update(
+                position=[float(x) for x in p],
+                orientation=[float(x) for x in q],
+                sigma_trans=float(max(pose[1], 1e-6)),
+                sigma_rot=float(max(pose[2], 1e-6)),
+            )
+        entry["tags"].append(tag)
+    s_trans = float(body.get("fake_odom_translation_noise", -1.0))
+    s_rot = float(body.get("fake_odom_rotation_noise", -1.0))
+    if s_trans > 0 and s_rot > 0:
+        entry.update(motion_sigma_trans=s_trans, motion_sigma_rot=s_rot)
+    out.bodies.setdefault("moving", []).append(entry)
+    if is_default:
+        out.bodies["default"] = bname
+        if "default_tag_size" in body:
+            out.default_size = float(body["default_tag_size"])
+
+
+def _static_rig(bname: str, body: dict, ts_path: Path) -> dict[str, Any]:
+    """The cameras' body is static: ``bodies.static_rig`` with its pose prior (none: the map
+    frame, held)."""
+    T, s_pos, s_rot = (
+        _pose(body["pose"], f"bodies.{bname}.pose", ts_path)
+        if "pose" in body
+        else (np.eye(4), 0.0, 0.0)
+    )
+    p, q = T_to_pos_quat(T)
+    return {
+        "static_rig": True,
+        "rig_position": [float(x) for x in p],
+        "rig_orientation": [float(x) for x in q],
+        "rig_sigma_trans": float(max(s_pos, 1e-6)),
+        "rig_sigma_rot": float(max(s_rot, 1e-6)),
+    }
 
 
 def _body_tags(
@@ -637,6 +696,7 @@ def _setup_cameras(
     root: Path,
     calib: dict[str, CameraCalibration],
     poses: dict[str, tuple[np.ndarray, np.ndarray | None]],
+    static_rig: bool = False,
 ) -> tuple[list[CameraModel], dict[str, str], list[dict[str, Any]]]:
     """The cameras with a tag topic (``T_robot_cam = T_rig_cam``), their tag topics by camera
     name, and the ``calibration.cameras`` entries of those TagSLAM calibrates: one missing from
@@ -659,7 +719,7 @@ def _setup_cameras(
         except CalibrationError as exc:
             raise SequenceError(f"{root / CAMERA_POSES_YAML}: {exc}") from None
         topics[name] = c.tag_topic
-    if len(to_calibrate) == len(cameras):
+    if len(to_calibrate) == len(cameras) and not static_rig:  # a static rig's prior fixes it
         raise SequenceError(
             f"{root}: no camera has a fixed extrinsic (camera_poses.yaml, a tight prior) and a "
             "tagtopic (cameras.yaml): nothing fixes the rig frame"

@@ -45,6 +45,7 @@ def body_layout(result: Result[Any], stamps: np.ndarray, T_world_rig: np.ndarray
     rig = rig or RIG
     layout = BodyLayout(rig=rig)
     layout.dynamic.append(DynamicBody(rig, np.asarray(stamps), np.asarray(T_world_rig)))
+    layout.dynamic += moving_bodies(seq, est)
     fixed = {c.name: c.T_robot_cam for c in seq.cameras}
     for name, T in {**fixed, **est.T_robot_cam}.items():  # a calibrated camera: its estimate
         layout.cameras.append(CameraPose(name, rig, T, est.camera_covariances.get(name)))
@@ -71,6 +72,17 @@ def body_layout(result: Result[Any], stamps: np.ndarray, T_world_rig: np.ndarray
             )
         )
     return layout
+
+
+def moving_bodies(seq: Sequence, est: Estimates) -> list[DynamicBody]:
+    """The moving bodies of the body graph (``Estimates.body_poses``) at their frames' stamps."""
+    stamp = {f.index: f.stamp for f in seq.frames}
+    out = []
+    for name, poses in est.body_poses.items():
+        frames = sorted(poses)
+        T = np.array([poses[f] for f in frames]).reshape(-1, 4, 4)
+        out.append(DynamicBody(name, np.array([stamp[f] for f in frames]), T))
+    return out
 
 
 def _setup_bodies(seq: Sequence) -> tuple[dict[str, SetupBody], str | None, str | None]:

@@ -10,6 +10,7 @@ folder renamed into place).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -40,6 +41,7 @@ from tagslam.pipeline.bodies import factor_errors
 from tagslam.pipeline.extrinsics import calibrated_sequence, extrinsics_report
 from tagslam.pipeline.front import FrontEnd, apply_tags_config, run_front_end
 from tagslam.pipeline.groundtruth import attach_evaluation
+from tagslam.pipeline.moving import add_bodies, backend_config, has_bodies, split_observations
 from tagslam.pipeline.results import write_result
 
 log = logging.getLogger(__name__)
@@ -86,16 +88,22 @@ def optimize(
         check_output_dir(Path(out))
     _check_odometry_backend(seq, cfg)
     seq = apply_tags_config(seq, cfg)
-    backend = make_backend(cfg, seq.tags)  # first: a map frame the priors cannot fix stops here
+    # first: a map frame the priors cannot fix stops here
+    backend = make_backend(backend_config(cfg), seq.tags)
     front = run_front_end(
         seq, cfg, cache_dir=cache_dir, overwrite_cache=overwrite_cache, progress=progress
     )
+    moving: dict[int, list[Any]] = {}
+    if has_bodies(cfg):  # moving bodies' tags are not the map's (pipeline/moving.py)
+        main, moving = split_observations(cfg, front.obs.observations)
+        front = dataclasses.replace(front, obs=dataclasses.replace(front.obs, observations=main))
     stream = _Stream.open(rerun, seq, backend, out, rerun_root, rerun_into_result, rerun_options)
     try:
         if hasattr(backend, "cameras"):  # backend.factor_model 'corners' reprojects through them
             backend.cameras = {c.name: c for c in seq.cameras}
         run = _run_backend(backend, seq, cfg, front, stream, progress)
         assert run.est is not None
+        add_bodies(cfg, seq, run.est, moving)
         _warn_left_out(run.est, cfg)
         seq = calibrated_sequence(seq, run.est)  # cameras the run calibrated, where it put them
         report = build_report(seq, cfg, front, run, t_start)

@@ -1,0 +1,462 @@
+"""Moving bodies with tags, and a static rig: the body graph (``bodies`` of the config).
+
+TagSLAM's model (:mod:`tagslam.core.bodies`): a dynamic body has a pose ``T_world_body`` per
+frame it is seen in, each of its tags one ``T_body_tag``, and an observation ties the camera's
+body, the camera, the tag's body and the tag (:mod:`~.body_factors`). The isam2 and batch
+backends solve the map and the rig (:mod:`tagslam.backends.graph`); the observations of moving
+bodies' tags never enter that graph (a tag moving with its body is no moved map tag and no second
+tag of its id). They are solved here, after it, with the rig's poses and the cameras' extrinsics
+as the backend left them: a body without a motion model has a free pose per frame, so its
+observations tell the rig's pose of that frame nothing beyond what the body's shared tag poses
+carry over from other frames. A static rig (cameras on a static body) has one pose with its
+prior; its cameras are constants, or (``calibration.cameras`` with a prior) variables.
+
+Variables: ``r`` the static rig, ``c`` a calibrated camera's ``T_world_cam`` (its prior on
+``T_rig_cam`` a between factor from ``r``, so no observation ties more than three variables),
+``b`` a body's pose of a frame (index ``body * BODY_STRIDE + frame``), ``t`` a tag on its body.
+With TagSLAM's ``amnesia`` (its ``copyPosesAndReset``: every frame starts again from the initial
+graph, the priors) the static ones are copies per frame, each with its prior: every frame is
+solved alone, as TagSLAM does, in one solve, but for the fake odometry between a body's
+consecutive poses (:meth:`BodyGraph.motion_factors`). Initialised as TagSLAM does (priors first,
+then a frame's best observation of a tag already placed); solved by Levenberg-Marquardt
+(:func:`tagslam.backends.reprojection.levenberg_marquardt`) over the priors and every
+observation's residual, vectorised: its corners (``backend.factor_model: corners``, TagSLAM's
+factor) or its pose. tests/test_graph_bodies.py.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, cast
+
+import gtsam
+import numpy as np
+
+from tagslam.backends.body_factors import chain_batch, corner_residuals, pose_residuals
+from tagslam.backends.factors import noise_from_covariance, noise_from_sigmas, pose3
+from tagslam.backends.reprojection import levenberg_marquardt, robust_weights
+from tagslam.core.camera import CameraModel
+from tagslam.core.config import Config
+from tagslam.core.errors import ConfigError
+from tagslam.core.geometry import T_from_pos_quat, inv_T
+from tagslam.core.records import Observation
+
+log = logging.getLogger(__name__)
+
+BODY_STRIDE = 10_000_000  # frames per body in the b keys
+_TAG_STRIDE = 1 << 20  # tag ids per copy in the t keys
+_CAM_STRIDE = 1 << 8  # cameras per copy in the c keys
+TIGHT_TAG_PRIOR = 0.01  # m and rad: a tag prior up to this is the tag's initial pose on its body
+
+
+def B(body: int, frame: int) -> int:
+    return int(gtsam.symbol("b", body * BODY_STRIDE + frame))
+
+
+@dataclass
+class BodyTrack:
+    """A moving body's estimate: ``T_world_body`` per frame, ``T_body_tag`` per tag (with
+    amnesia, each tag's pose of the last frame it was seen in), observations solved."""
+
+    name: str
+    T_world_body: dict[int, np.ndarray] = field(default_factory=dict)
+    T_body_tag: dict[int, np.ndarray] = field(default_factory=dict)
+    observations: int = 0
+
+
+@dataclass
+class BodiesSolution:
+    """What the body graph made: the moving bodies, the static rig's pose (None: the rig moves)
+    and the extrinsics it estimated; ``info`` for the report."""
+
+    bodies: dict[str, BodyTrack]
+    T_world_rig: np.ndarray | None = None
+    T_rig_cam: dict[str, np.ndarray] = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class Chain:
+    """An observation's chain: per link (rig, camera, body, tag) its key or -1 and, for a
+    constant, its pose."""
+
+    o: Observation
+    keys: tuple[int, int, int, int]
+    const: tuple[np.ndarray | None, np.ndarray | None]
+
+
+class BodyGraph:
+    """The body graph of one run (see the module docstring). ``T_rig_cam``: every camera's
+    extrinsic as the run holds it; ``T_world_rig``: the moving rig's pose per frame (ignored
+    with ``bodies.static_rig``)."""
+
+    def __init__(
+        self,
+        cfg: Config,
+        T_rig_cam: dict[str, np.ndarray],
+        T_world_rig: dict[int, np.ndarray],
+    ) -> None:
+        self.cfg, self.T_rig_cam, self.T_world_rig = cfg, dict(T_rig_cam), T_world_rig
+        b = cfg.bodies
+        self.static, self.amnesia = b.static_rig, b.amnesia
+        self.body_index = {m.name: i for i, m in enumerate(b.moving)}
+        self.map_tags: set[int] = set()
+        self.values = gtsam.Values()
+        self.priors = gtsam.NonlinearFactorGraph()  # and zero-motion factors
+        self.prior_keys: set[int] = set()
+        self.tag_priors = {
+            int(t.id): (
+                T_from_pos_quat(np.array(t.position), np.array(t.orientation)),
+                noise_from_sigmas(t.sigma_rot, t.sigma_trans),
+                max(t.sigma_rot, t.sigma_trans) <= TIGHT_TAG_PRIOR,
+            )
+            for m in b.moving
+            for t in m.tags
+            if t.position is not None and t.id is not None
+        }
+        self.calibrated = self._camera_priors()
+        self.T_world_rig_prior = T_from_pos_quat(
+            np.array(b.rig_position), np.array(b.rig_orientation)
+        )
+
+    def _camera_priors(self) -> dict[str, tuple[int, np.ndarray, gtsam.noiseModel.Base]]:
+        """A static rig's cameras of ``calibration.cameras``: index, prior ``T_rig_cam`` and its
+        noise; one without a prior is not implemented (nothing would initialise it)."""
+        out: dict[str, tuple[int, np.ndarray, gtsam.noiseModel.Base]] = {}
+        if not self.static:
+            return out
+        for i, c in enumerate(self.cfg.calibration.cameras):
+            if c.position is None:
+                raise ConfigError(
+                    f"calibration.cameras[{i}] ({c.name}): a camera on a static rig without a "
+                    "prior on its pose is not implemented"
+                )
+            T_rc = T_from_pos_quat(np.array(c.position), np.array(c.orientation))
+            noise = (
+                noise_from_covariance(np.asarray(c.covariance, dtype=np.float64).reshape(6, 6))
+                if c.covariance is not None
+                else noise_from_sigmas(c.sigma_rot, c.sigma_trans)
+            )
+            out[c.name] = (i, T_rc, noise)
+        return out
+
+    # --- keys, created with their priors on first use -----------------------------------------
+
+    def _copy(self, frame: int) -> int:
+        return frame + 1 if self.amnesia else 0
+
+    def rig_key(self, frame: int) -> int:
+        key = int(gtsam.symbol("r", self._copy(frame)))
+        if not self.values.exists(key):
+            b = self.cfg.bodies
+            T = self.T_world_rig_prior
+            self.values.insert(key, pose3(T))
+            noise = noise_from_sigmas(b.rig_sigma_rot, b.rig_sigma_trans)
+            self.priors.add(gtsam.PriorFactorPose3(key, pose3(T), noise))
+        return key
+
+    def camera_key(self, name: str, frame: int) -> int:
+        i, T_rc, noise = self.calibrated[name]
+        key = int(gtsam.symbol("c", self._copy(frame) * _CAM_STRIDE + i))
+        if not self.values.exists(key):
+            r = self.rig_key(frame)
+            self.values.insert(key, pose3(self.values.atPose3(r).matrix() @ T_rc))
+            self.priors.add(gtsam.BetweenFactorPose3(r, key, pose3(T_rc), noise))
+        return key
+
+    def tag_key(self, tag: int, frame: int) -> int:
+        """A tag's key; a prior on it the first time. A tight prior (sigmas up to
+        :data:`TIGHT_TAG_PRIOR`) is its initial value too; a loose one (TagSLAM's setups write
+        1 m and 1 rad for a rough guess) leaves it to the first frame placed that sees it."""
+        key = int(gtsam.symbol("t", self._copy(frame) * _TAG_STRIDE + tag))
+        if key not in self.prior_keys and tag in self.tag_priors:
+            T, noise, tight = self.tag_priors[tag]
+            self.prior_keys.add(key)
+            if tight:
+                self.values.insert(key, pose3(T))
+            self.priors.add(gtsam.PriorFactorPose3(key, pose3(T), noise))
+        return key
+
+    def chain(self, o: Observation, body: str) -> Chain | None:
+        """The chain of an observation; None when its frame has no rig pose, its camera no
+        extrinsic, or (with amnesia) its tag no prior on its body."""
+        f = o.frame
+        if self.amnesia and o.tag_id not in self.tag_priors:
+            return None  # its pose of this frame alone would only absorb its own observation
+        if o.camera in self.calibrated:
+            rig, cam = self.camera_key(o.camera, f), -1
+            const: tuple[np.ndarray | None, np.ndarray | None] = (None, np.eye(4))
+        elif o.camera not in self.T_rig_cam:
+            return None
+        elif self.static:
+            rig, cam, const = self.rig_key(f), -1, (None, self.T_rig_cam[o.camera])
+        elif f in self.T_world_rig:
+            rig, cam, const = -1, -1, (self.T_world_rig[f], self.T_rig_cam[o.camera])
+        else:
+            return None
+        keys = (rig, cam, B(self.body_index[body], f), self.tag_key(o.tag_id, f))
+        return Chain(o, keys, const)
+
+    def T_world_cam(self, c: Chain) -> np.ndarray:
+        P1 = self.values.atPose3(c.keys[0]).matrix() if c.keys[0] >= 0 else c.const[0]
+        assert P1 is not None and c.const[1] is not None
+        return P1 @ c.const[1]
+
+    # --- initial values -------------------------------------------------------------------------
+
+    def initialise(self, by_frame: dict[int, list[Chain]]) -> None:
+        """Each frame's body poses from its best observation of a tag placed on its body, and
+        each tag's pose on its body from the first placed frame that sees it best, in frame
+        order, until a pass places nothing more; only then may a tag's loose prior place a
+        body (TagSLAM initialises from priors first), and so on until nothing is placed."""
+        loose = False
+        while True:
+            changed = False
+            for frame in sorted(by_frame):
+                changed |= self._initialise_frame(by_frame[frame], loose)
+            if not changed and loose:
+                return
+            loose = not changed
+
+    def _initialise_frame(self, chains: list[Chain], loose: bool) -> bool:
+        changed = False
+        v = self.values
+        order = sorted(
+            chains,
+            key=lambda c: (not v.exists(c.keys[3]), bool(c.o.ambiguous), c.o.reprojection_error_px),
+        )
+        for c in order:  # body poses from placed tags (or a loose prior)
+            kb, kt = c.keys[2], c.keys[3]
+            if v.exists(kb):
+                continue
+            if v.exists(kt):
+                T_bt = v.atPose3(kt).matrix()
+            elif loose and c.o.tag_id in self.tag_priors:
+                T_bt = self.tag_priors[c.o.tag_id][0]
+                v.insert(kt, pose3(T_bt))
+            else:
+                continue
+            v.insert(kb, pose3(self.T_world_cam(c) @ c.o.T_cam_tag @ inv_T(T_bt)))
+            changed = True
+        for c in order:  # tags from placed body poses
+            kb, kt = c.keys[2], c.keys[3]
+            if v.exists(kb) and not v.exists(kt):
+                T_wb = v.atPose3(kb).matrix()
+                v.insert(kt, pose3(inv_T(T_wb) @ self.T_world_cam(c) @ c.o.T_cam_tag))
+                changed = True
+        return changed
+
+    def kept(self) -> gtsam.NonlinearFactorGraph:
+        """The priors (and motion factors) on placed variables only."""
+        g = gtsam.NonlinearFactorGraph()
+        for i in range(self.priors.size()):
+            f = self.priors.at(i)
+            if all(self.values.exists(k) for k in f.keys()):
+                g.add(f)
+        return g
+
+    def motion_factors(self, frames: dict[int, list[int]]) -> None:
+        """TagSLAM's fake odometry: a zero-motion factor between a body's consecutive placed
+        poses (``frames``: body index -> its frames), where both its sigmas are > 0. With
+        amnesia TagSLAM pins the last frame's pose (1 mm, 1 mrad) and links the new one to it
+        so; here both are solved together (the link pulls both ways)."""
+        for i, m in enumerate(self.cfg.bodies.moving):
+            if not (m.motion_sigma_rot > 0 and m.motion_sigma_trans > 0):
+                continue
+            noise = noise_from_sigmas(m.motion_sigma_rot, m.motion_sigma_trans)
+            fs = sorted(frames.get(i, []))
+            for a, b in itertools.pairwise(fs):
+                self.priors.add(gtsam.BetweenFactorPose3(B(i, a), B(i, b), gtsam.Pose3(), noise))
+
+
+class BodyProblem:
+    """The priors plus every observation's residual (corners or pose), for
+    :func:`~tagslam.backends.reprojection.levenberg_marquardt` (``cost``, ``linearize``)."""
+
+    def __init__(
+        self,
+        kept: gtsam.NonlinearFactorGraph,
+        chains: list[Chain],
+        cameras: dict[str, CameraModel],
+        cfg: Config,
+    ) -> None:
+        self.kept, self.chains = kept, chains
+        self.sigma = cfg.observation.pixel_sigma
+        self.kernel, self.k = cfg.backend.robust_kernel, cfg.backend.robust_param
+        use = cfg.backend.factor_model == "corners"
+        self.names = sorted(cameras)
+        self.cameras = [cameras[n] for n in self.names]
+        self.is_corner = np.array(
+            [use and c.o.corners_px is not None and c.o.camera in cameras for c in chains], bool
+        )
+        self.keys = np.array([c.keys for c in chains], dtype=np.int64).reshape(-1, 4)
+        self.const = np.tile(np.eye(4), (len(chains), 4, 1, 1))
+        for n, c in enumerate(chains):
+            for i in (0, 1):
+                T = c.const[i]
+                if T is not None:
+                    self.const[n, i] = T
+        corner = [c for c, k in zip(chains, self.is_corner, strict=True) if k]
+        self.cam_index = np.array([self.names.index(c.o.camera) for c in corner], dtype=np.int64)
+        self.sizes = np.array([c.o.tag_size for c in corner])
+        self.corners = np.array([c.o.corners_px for c in corner]).reshape(-1, 4, 2)
+        pose = [c for c, k in zip(chains, self.is_corner, strict=True) if not k]
+        self.M = np.array([c.o.T_cam_tag for c in pose]).reshape(-1, 4, 4)
+        # whitening W with W^T W = covariance^-1 (W = L^-1, covariance = L L^T)
+        self.W = np.array([np.linalg.inv(np.linalg.cholesky(c.o.covariance)) for c in pose])
+        self.W = self.W.reshape(-1, 6, 6)
+        self.unit: dict[int, gtsam.noiseModel.Diagonal] = {
+            n: gtsam.noiseModel.Unit.Create(n) for n in (6, 8)
+        }
+
+    def _residuals(
+        self, values: gtsam.Values
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+        """Whitened residuals and their Jacobians (per link), corners then poses, and whether
+        every corner is in front of its camera."""
+        P = self.const.copy()
+        var = self.keys >= 0
+        for n, i in zip(*np.nonzero(var), strict=True):
+            P[n, i] = values.atPose3(int(self.keys[n, i])).matrix()
+        Z, J = chain_batch(P)
+        c = self.is_corner
+        r_c, A_c, valid = corner_residuals(
+            Z[c], self.cameras, self.cam_index, self.sizes, self.corners
+        )
+        e_c = r_c / self.sigma
+        H_c = (A_c / self.sigma)[:, None] @ J[c]  # (Nc,4,8,6)
+        e_p = (self.W @ pose_residuals(Z[~c], self.M)[..., None])[..., 0]
+        H_p = self.W[:, None] @ J[~c]  # (Np,4,6,6)
+        return e_c, H_c, e_p, H_p, bool(valid.all())
+
+    def cost(self, values: gtsam.Values) -> float:
+        e_c, _, e_p, _, ok = self._residuals(values)
+        if not ok:
+            return float("inf")
+        _, rho_c = robust_weights(e_c, self.kernel, self.k)
+        _, rho_p = robust_weights(e_p, self.kernel, self.k)
+        return float(self.kept.error(values)) + float(rho_c.sum() + rho_p.sum())
+
+    def linearize(self, values: gtsam.Values) -> gtsam.GaussianFactorGraph:
+        """The priors linearised plus one reweighted JacobianFactor per observation."""
+        lin = self.kept.linearize(values)
+        e_c, H_c, e_p, H_p, _ = self._residuals(values)
+        keys = np.concatenate([self.keys[self.is_corner], self.keys[~self.is_corner]])
+        start = len(e_c)
+        for e, H, offset in ((e_c, H_c, 0), (e_p, H_p, start)):
+            w, _ = robust_weights(e, self.kernel, self.k)
+            s = np.sqrt(w)
+            A = H * s[:, None, :, None]
+            b = -e * s
+            for n in range(len(e)):
+                ks = keys[offset + n]
+                terms = [(int(ks[i]), A[n, i]) for i in range(4) if ks[i] >= 0]
+                lin.push_back(_jacobian_factor(terms, b[n], self.unit[len(b[n])]))
+        return lin
+
+
+def _jacobian_factor(
+    terms: list[tuple[int, np.ndarray]], b: np.ndarray, unit: gtsam.noiseModel.Diagonal
+) -> gtsam.JacobianFactor:
+    """A JacobianFactor of one to three (key, A) terms (a chain has at most three variables)."""
+    if len(terms) == 1:
+        return gtsam.JacobianFactor(terms[0][0], terms[0][1], b, unit)
+    if len(terms) == 2:
+        return gtsam.JacobianFactor(terms[0][0], terms[0][1], terms[1][0], terms[1][1], b, unit)
+    (k1, A1), (k2, A2), (k3, A3) = terms
+    return gtsam.JacobianFactor(k1, A1, k2, A2, k3, A3, b, unit)
+
+
+def solve_bodies(
+    cfg: Config,
+    observations: dict[int, list[Observation]],
+    cameras: dict[str, CameraModel],
+    T_rig_cam: dict[str, np.ndarray],
+    T_world_rig: dict[int, np.ndarray],
+    body_of: Callable[[int], str | None] | None = None,
+) -> BodiesSolution:
+    """The body graph of a run: ``observations`` (frame -> those of moving bodies' tags), the
+    cameras, their extrinsics and the moving rig's poses as the backend left them;
+    ``body_of``: the moving body of a tag id (default: ``cfg.bodies.body_of`` of no map tag)."""
+    t0 = time.perf_counter()
+    bg = BodyGraph(cfg, T_rig_cam, T_world_rig)
+    owner = body_of or (lambda t: cfg.bodies.body_of(t, set()))
+    by_frame: dict[int, list[Chain]] = {}
+    skipped = 0
+    for frame, obs in observations.items():
+        for o in obs:
+            body = owner(o.tag_id)
+            c = bg.chain(o, body) if body is not None else None
+            if c is None:
+                skipped += 1
+                continue
+            by_frame.setdefault(frame, []).append(c)
+    bg.initialise(by_frame)
+    placed = [
+        c
+        for cs in by_frame.values()
+        for c in cs
+        if all(k < 0 or bg.values.exists(k) for k in c.keys)
+    ]
+    frames: dict[int, list[int]] = {}
+    for c in placed:
+        i = bg.body_index[owner(c.o.tag_id) or ""]
+        if c.o.frame not in frames.setdefault(i, []):
+            frames[i].append(c.o.frame)
+    bg.motion_factors(frames)
+    info: dict[str, Any] = {"observations": len(placed), "left_out": skipped}
+    info["not_placed"] = sum(len(v) for v in by_frame.values()) - len(placed)
+    if placed:
+        prob = BodyProblem(bg.kept(), placed, cameras, cfg)
+        keys = [int(k) for k in bg.values.keys()]
+        cost = prob.cost(bg.values)
+        info["cost_before"] = cost
+        lm = cast(Any, levenberg_marquardt)  # it needs only cost() and linearize()
+        bg.values, cost, _, _ = lm(prob, bg.values, cost, keys, cfg.backend, info)
+        info["cost_after"] = cost
+    info["seconds"] = time.perf_counter() - t0
+    return _solution(bg, placed, frames, owner, info)
+
+
+def _solution(
+    bg: BodyGraph,
+    placed: list[Chain],
+    frames: dict[int, list[int]],
+    owner: Callable[[int], str | None],
+    info: dict[str, Any],
+) -> BodiesSolution:
+    v = bg.values
+    bodies = {m.name: BodyTrack(m.name) for m in bg.cfg.bodies.moving}
+    for c in sorted(placed, key=lambda c: c.o.frame):
+        track = bodies[owner(c.o.tag_id) or ""]
+        track.observations += 1
+        track.T_body_tag[c.o.tag_id] = v.atPose3(c.keys[3]).matrix()
+    for m in bg.cfg.bodies.moving:
+        i = bg.body_index[m.name]
+        bodies[m.name].T_world_body = {
+            f: v.atPose3(B(i, f)).matrix() for f in sorted(frames.get(i, []))
+        }
+    sol = BodiesSolution(bodies, info=info)
+    if bg.static:
+        last = max((c.o.frame for c in placed), default=0)
+        r = int(gtsam.symbol("r", bg._copy(last)))
+        sol.T_world_rig = v.atPose3(r).matrix() if v.exists(r) else bg.T_world_rig_prior
+        for name, (i, T_rc, _) in bg.calibrated.items():
+            k = int(gtsam.symbol("c", bg._copy(last) * _CAM_STRIDE + i))
+            sol.T_rig_cam[name] = (
+                inv_T(sol.T_world_rig) @ v.atPose3(k).matrix() if v.exists(k) else T_rc
+            )
+    for name, t in bodies.items():
+        log.info(
+            "body %s: %d frames, %d tags, %d observations (%.1f s)",
+            name,
+            len(t.T_world_body),
+            len(t.T_body_tag),
+            t.observations,
+            info["seconds"],
+        )
+    return sol

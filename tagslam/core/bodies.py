@@ -1,0 +1,117 @@
+"""Bodies other than the map and the rig: moving bodies carrying tags, and a static rig.
+
+TagSLAM's world is made of bodies (Pfrommer & Daniilidis 2019, tagslam_web "input files"): a
+body is static (one pose) or dynamic (a pose per frame in which it is seen); tags sit on a body
+at ``T_body_tag``, known (a prior) or estimated. tagslam's main graph
+(:mod:`tagslam.backends.graph`) holds the map (the static tags) and the rig the cameras are on;
+this section adds the others:
+
+* ``bodies.moving``: a dynamic body with tags (a wand, a tumbling block, a board moved about).
+  Its tags are not map tags: their observations go to :mod:`tagslam.backends.graph_bodies`,
+  which gives the body a pose ``T_world_body`` per frame it is seen in and each of its tags one
+  ``T_body_tag`` shared by all frames (a prior where the tag has a ``position``). Between frames
+  the body has no motion model unless ``motion_sigma_rot``/``motion_sigma_trans`` are both > 0
+  (TagSLAM's ``fake_odom_*_noise``: a zero-motion factor between its consecutive poses).
+* ``bodies.amnesia`` (TagSLAM's ``amnesia``): every frame starts again from the priors, as
+  TagSLAM's ``copyPosesAndReset`` does; the static poses of the body graph (the tags on their
+  bodies, a static rig and its cameras) are copies per frame, each with its prior, so that a
+  frame's body poses rest on that frame's observations alone (and the fake odometry).
+* ``bodies.static_rig``: the cameras are on a static body (TagSLAM's ``rig_body`` with
+  ``is_static``): the rig has one pose ``T_world_rig`` (``rig_position``, ``rig_orientation``,
+  a prior of ``rig_sigma_rot``/``rig_sigma_trans``), every frame's; the cameras of
+  ``calibration.cameras`` with a prior are variables of the body graph, tied to it.
+
+Checked by :func:`check_bodies`; tests/test_graph_bodies.py.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from tagslam.core.errors import ConfigError
+
+
+@dataclass
+class BodyTagConfig:
+    """A tag on a moving body: ``position`` (m) and ``orientation`` (qx, qy, qz, qw) of
+    ``T_body_tag`` with a prior of ``sigma_rot`` (rad) / ``sigma_trans`` (m); without a
+    ``position`` its pose on the body is estimated (the body needs one tag with a pose)."""
+
+    id: int | None = None
+    position: list[float] | None = None
+    orientation: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 1.0])
+    sigma_rot: float = 1e-3
+    sigma_trans: float = 1e-3
+
+
+@dataclass
+class MovingBodyConfig:
+    """A dynamic body: its name, its tags, and its motion model between frames (off unless
+    both sigmas are > 0: a zero-motion factor of these sigmas, rad and m)."""
+
+    name: str = ""
+    tags: list[BodyTagConfig] = field(default_factory=list)
+    motion_sigma_rot: float = 0.0
+    motion_sigma_trans: float = 0.0
+
+
+@dataclass
+class BodiesConfig:
+    """``bodies``: see the module docstring."""
+
+    moving: list[MovingBodyConfig] = field(default_factory=list)
+    default: str = ""  # a moving body that the tags of no body and no map entry are on
+    amnesia: bool = False
+    static_rig: bool = False
+    rig_position: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    rig_orientation: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 1.0])
+    rig_sigma_rot: float = 1e-6
+    rig_sigma_trans: float = 1e-6
+
+    def tag_owner(self) -> dict[int, str]:
+        """Tag id -> the moving body that lists it."""
+        return {int(t.id): b.name for b in self.moving for t in b.tags if t.id is not None}
+
+    def body_of(self, tag_id: int, map_tags: set[int]) -> str | None:
+        """The moving body tag ``tag_id`` is on (``default`` for a tag that neither a body nor
+        ``map_tags``, the known and board tags, list), None for a map tag."""
+        owner = self.tag_owner().get(tag_id)
+        if owner is not None:
+            return owner
+        return self.default or None if tag_id not in map_tags else None
+
+
+def check_bodies(b: BodiesConfig, ignore: list[int], map_tags: set[int]) -> None:
+    """ConfigError naming the first entry of ``bodies`` that cannot be used: a body without a
+    name or without a posed tag, a tag on two bodies, in ``tags.ignore`` or a map tag
+    (``map_tags``: known or on a board)."""
+    seen: dict[int, str] = {}
+    names: set[str] = set()
+    for i, body in enumerate(b.moving):
+        where = f"bodies.moving[{i}]"
+        if not body.name or body.name in names:
+            raise ConfigError(f"{where}: needs a 'name', once per body")
+        names.add(body.name)
+        if not any(t.position is not None for t in body.tags):
+            raise ConfigError(
+                f"{where} ({body.name}): needs a tag with a pose on the body, or nothing fixes "
+                "the body frame"
+            )
+        for j, t in enumerate(body.tags):
+            tw = f"{where}.tags[{j}]"
+            if t.id is None:
+                raise ConfigError(f"{tw}: needs an 'id'")
+            if t.id in seen or t.id in ignore or t.id in map_tags:
+                what = f"also on {seen[t.id]}" if t.id in seen else "a map tag or ignored"
+                raise ConfigError(f"{tw}: tag {t.id} is {what}")
+            seen[t.id] = body.name
+            if t.position is not None and (len(t.position) != 3 or len(t.orientation) != 4):
+                raise ConfigError(f"{tw}: position needs 3 numbers and orientation 4")
+            if not (t.sigma_rot > 0 and t.sigma_trans > 0):
+                raise ConfigError(f"{tw}: sigma_rot and sigma_trans must be positive")
+    if b.default and b.default not in names:
+        raise ConfigError(f"bodies.default: {b.default} is not one of bodies.moving")
+    if len(b.rig_position) != 3 or len(b.rig_orientation) != 4:
+        raise ConfigError("bodies.rig_position needs 3 numbers and rig_orientation 4")
+    if not (b.rig_sigma_rot > 0 and b.rig_sigma_trans > 0):
+        raise ConfigError("bodies.rig_sigma_rot and rig_sigma_trans must be positive")

@@ -1,0 +1,95 @@
+"""Moving bodies and a static rig in a run (``bodies`` of the config, :mod:`tagslam.core.bodies`).
+
+Before the backend, the observations of moving bodies' tags are taken out of what it sees
+(:func:`split_observations`): the map graph holds the static tags and the rig only, so a tag
+moving with its body is never gated as a moved tag or a second tag of its id. After it, they
+are solved in the body graph (:func:`tagslam.backends.graph_bodies.solve_bodies`) with the rig's
+poses and the extrinsics as the backend left them (:func:`add_bodies`). With a static rig the
+backend sees no observation at all (a static camera seeing a map tag would only calibrate the
+camera, which the body graph does not do: those are left out with one warning) and every frame
+has the rig's one pose.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+from tagslam.backends.graph_bodies import solve_bodies
+from tagslam.core.config import CalibrationConfig, Config
+from tagslam.core.records import Estimates, Observation, Sequence
+
+log = logging.getLogger(__name__)
+
+
+def has_bodies(cfg: Config) -> bool:
+    return bool(cfg.bodies.moving) or cfg.bodies.static_rig
+
+
+def map_tag_ids(cfg: Config) -> set[int]:
+    """The tags that are the map's for certain: known and board tags."""
+    ids = {k.id for k in cfg.tags.known} | {k.id for b in cfg.tags.boards for k in b.tags}
+    return {int(t) for t in ids if t is not None}
+
+
+def split_observations(
+    cfg: Config, observations: dict[int, list[Observation]]
+) -> tuple[dict[int, list[Observation]], dict[int, list[Observation]]]:
+    """``(map, moving)``: per frame, the observations the backend gets and those of moving
+    bodies' tags; with a static rig the backend gets none (see the module docstring)."""
+    map_tags = map_tag_ids(cfg)
+    main: dict[int, list[Observation]] = {}
+    moving: dict[int, list[Observation]] = {}
+    left_out: set[int] = set()
+    for frame, obs in observations.items():
+        main[frame] = []
+        for o in obs:
+            if cfg.bodies.body_of(o.tag_id, map_tags) is not None:
+                moving.setdefault(frame, []).append(o)
+            elif cfg.bodies.static_rig:
+                left_out.add(o.tag_id)
+            else:
+                main[frame].append(o)
+    if left_out:
+        log.warning(
+            "tag(s) %s of the map seen by cameras on a static rig: left out (a static camera's "
+            "view of a static tag only calibrates the camera, which tagslam does not do yet)",
+            ", ".join(map(str, sorted(left_out))),
+        )
+    return main, moving
+
+
+def backend_config(cfg: Config) -> Config:
+    """The map backend's config: with a static rig, its cameras are the body graph's."""
+    if cfg.bodies.static_rig:
+        return dataclasses.replace(cfg, calibration=CalibrationConfig())
+    return cfg
+
+
+def add_bodies(
+    cfg: Config, seq: Sequence, est: Estimates, moving: dict[int, list[Observation]]
+) -> None:
+    """Solve the body graph after the backend and put it into ``est``: the bodies' poses and
+    tags, and with a static rig its pose at every frame and the cameras it calibrated."""
+    if not has_bodies(cfg):
+        return
+    cameras = {c.name: c for c in seq.cameras}
+    T_rig_cam = {c.name: c.T_robot_cam for c in seq.cameras}
+    T_rig_cam.update(est.T_robot_cam)  # the extrinsics the backend calibrated
+    map_tags = map_tag_ids(cfg)
+    sol = solve_bodies(
+        cfg,
+        moving,
+        cameras,
+        T_rig_cam,
+        est.T_world_robot,
+        lambda t: cfg.bodies.body_of(t, map_tags),
+    )
+    est.body_poses = {n: t.T_world_body for n, t in sol.bodies.items()}
+    est.body_tags = {n: t.T_body_tag for n, t in sol.bodies.items()}
+    if sol.T_world_rig is not None:
+        est.T_world_robot = {f.index: sol.T_world_rig for f in seq.frames}
+        for name, T in sol.T_rig_cam.items():
+            n = sum(1 for v in moving.values() for o in v if o.camera == name)
+            est.extrinsics[name] = {"T_robot_cam": T, "prior": True, "observations": n}
+    est.polish = {**est.polish, "bodies": sol.info}

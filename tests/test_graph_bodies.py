@@ -1,0 +1,239 @@
+"""Moving bodies with tags and a static rig (core/bodies.py, backends/graph_bodies.py).
+
+The chain's and the corners' Jacobians against finite differences; a simulated tagged object
+moving in front of two static cameras (one calibrated from a prior) against its ground truth;
+TagSLAM's shared setups with moving bodies against TagSLAM's /tagslam/odom/body_<name>.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import shared_data
+from tagslam.backends.body_factors import chain_batch, corner_residuals
+from tagslam.backends.graph_bodies import solve_bodies
+from tagslam.cli.main import main
+from tagslam.core.camera import CameraModel
+from tagslam.core.config import load_config
+from tagslam.core.errors import ConfigError
+from tagslam.core.geometry import T_to_pos_quat, inv_T, make_T, se3_exp, se3_log
+from tagslam.core.records import Detection, Observation
+from tagslam.detection.observe import observe_detection, tag_corners
+from tagslam.eval.agreement import track_agreement
+from tagslam.io.formats import read_tum
+
+
+def _random_pose(rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:
+    return se3_exp(rng.normal(size=6) * np.array([1, 1, 1, scale, scale, scale]))
+
+
+def test_chain_jacobians_match_finite_differences() -> None:
+    rng = np.random.default_rng(3)
+    P = np.array([[_random_pose(rng) for _ in range(4)] for _ in range(3)])
+    Z, J = chain_batch(P)
+    eps = 1e-6
+    for i in range(4):
+        for j in range(6):
+            Pd = P.copy()
+            xi = np.zeros(6)
+            xi[j] = eps
+            Pd[:, i] = P[:, i] @ se3_exp(xi)
+            Zd, _ = chain_batch(Pd)
+            for n in range(3):
+                num = se3_log(inv_T(Z[n]) @ Zd[n]) / eps
+                assert np.allclose(num, J[n, i][:, j], atol=1e-5)
+
+
+def _camera(name: str = "cam0", T_robot_cam: np.ndarray | None = None) -> CameraModel:
+    return CameraModel(
+        name,
+        1280,
+        1024,
+        900.0,
+        905.0,
+        640.0,
+        512.0,
+        (-0.2, 0.1, 1e-3, -5e-4, 0.01),
+        np.eye(4) if T_robot_cam is None else T_robot_cam,
+    )
+
+
+def test_corner_jacobian_matches_finite_differences() -> None:
+    rng = np.random.default_rng(4)
+    Z = np.array([make_T(se3_exp(rng.normal(size=6) * 0.2)[:3, :3], [0.1, -0.05, 1.5])])
+    cams, idx, size = [_camera()], np.array([0]), np.array([0.16])
+    r, A, valid = corner_residuals(Z, cams, idx, size, np.zeros((1, 4, 2)))
+    assert valid.all()
+    eps = 1e-7
+    for j in range(6):
+        xi = np.zeros(6)
+        xi[j] = eps
+        rd, _, _ = corner_residuals(Z @ se3_exp(xi)[None], cams, idx, size, np.zeros((1, 4, 2)))
+        assert np.allclose((rd - r)[0] / eps, A[0][:, j], atol=1e-3 * (1 + np.abs(A[0][:, j])))
+
+
+# --- a tagged object in front of two static cameras ----------------------------------------
+
+
+def _rot(omega: list[float]) -> np.ndarray:
+    return se3_exp(np.array([*omega, 0.0, 0.0, 0.0]))[:3, :3]
+
+
+# a block's three faces towards the cameras (-z, +x, -y), each tag's z its face's outward normal
+T_BODY_TAG = {
+    0: make_T(_rot([np.pi, 0, 0]), [0.0, 0.0, -0.05]),
+    1: make_T(_rot([0, np.pi / 2, 0]), [0.05, 0.0, 0.0]),
+    2: make_T(_rot([np.pi / 2, 0, 0]), [0.0, -0.05, 0.0]),
+}
+SIZE = 0.08
+
+
+def _static_scene(n_frames: int, pixel_noise: float, seed: int = 0):
+    """Two cameras 1.5 m from a block turning in front of them (cam1 0.4 m to the side, turned
+    towards it), its observations with ``pixel_noise`` px on the corners, the true poses."""
+    rng = np.random.default_rng(seed)
+    T_rig_cam1 = make_T(se3_exp(np.array([0, -0.25, 0, 0, 0, 0]))[:3, :3], [0.4, 0.0, 0.0])
+    cams = {"cam0": _camera("cam0"), "cam1": _camera("cam1", T_rig_cam1)}
+    cfg_obs = load_config("default").observation
+    truth: dict[int, np.ndarray] = {}
+    observations: dict[int, list[Observation]] = {}
+    for f in range(n_frames):
+        a = 2 * np.pi * f / n_frames
+        rot = _rot([0.5 + 0.3 * np.cos(a), 0.5 + 0.4 * np.sin(a), 0.2 * np.sin(2 * a)])
+        T_wb = make_T(rot, [0.15 * np.cos(a), 0.1 * np.sin(a), 1.5])
+        truth[f] = T_wb
+        for cam in cams.values():
+            for t, T_bt in T_BODY_TAG.items():
+                T_ct = inv_T(cam.T_robot_cam) @ T_wb @ T_bt
+                p = tag_corners(SIZE) @ T_ct[:3, :3].T + T_ct[:3, 3]
+                if T_ct[2, 2] > -0.2:  # facing away or grazing: not seen
+                    continue
+                uv, front = cam.project(p)
+                if not front.all():
+                    continue
+                det = Detection(f, t, uv + rng.normal(scale=pixel_noise, size=(4, 2)), cam.name)
+                o = observe_detection(det, cam, SIZE, cfg_obs)
+                if isinstance(o, Observation):
+                    observations.setdefault(f, []).append(o)
+    return cams, observations, truth
+
+
+def _bodies_config(amnesia: bool, cam1_prior: np.ndarray):
+    p, q = T_to_pos_quat(cam1_prior)
+    p0, q0 = T_to_pos_quat(T_BODY_TAG[0])
+    extra = {
+        "bodies": {
+            "static_rig": True,
+            "amnesia": amnesia,
+            "moving": [
+                {
+                    "name": "block",
+                    "tags": [
+                        {
+                            "id": 0,
+                            "position": p0.tolist(),
+                            "orientation": q0.tolist(),
+                            "sigma_rot": 1e-5,
+                            "sigma_trans": 1e-5,
+                        },
+                        {"id": 1},
+                        {"id": 2},
+                    ],
+                }
+            ],
+        },
+        "calibration": {
+            "cameras": [
+                {
+                    "name": "cam1",
+                    "position": p.tolist(),
+                    "orientation": q.tolist(),
+                    "sigma_rot": 0.01,
+                    "sigma_trans": 0.01,
+                }
+            ]
+        },
+    }
+    return load_config("default", extra=extra)
+
+
+def test_tracked_object_seen_by_static_cameras_recovers_truth() -> None:
+    """The block's pose per frame and its two unknown tags on it, with cam1's extrinsic from a
+    prior 1.2 cm / 0.7 deg off, at 0.3 px corner noise: measured 0.91 mm RMS (2.2 mm max) for the
+    block, 0.17 mm for its tags, cam1 1.8 mm / 0.06 deg; bounds about 2x."""
+    cams, observations, truth = _static_scene(40, 0.3)
+    off = cams["cam1"].T_robot_cam @ se3_exp(np.array([0.01, -0.01, 0.01, 0.01, -0.01, 0.01]) * 0.7)
+    cfg = _bodies_config(False, off)
+    sol = solve_bodies(
+        cfg, observations, cams, {"cam0": np.eye(4), "cam1": off}, {}, lambda t: "block"
+    )
+    track = sol.bodies["block"]
+    assert set(track.T_world_body) == set(observations)
+    err = [np.linalg.norm(track.T_world_body[f][:3, 3] - truth[f][:3, 3]) for f in truth]
+    assert np.sqrt(np.mean(np.square(err))) < 2e-3 and max(err) < 5e-3
+    for t in (1, 2):
+        assert np.linalg.norm(track.T_body_tag[t][:3, 3] - T_BODY_TAG[t][:3, 3]) < 5e-4
+    d = se3_log(inv_T(cams["cam1"].T_robot_cam) @ sol.T_rig_cam["cam1"])
+    assert np.linalg.norm(d[3:]) < 4e-3 and np.degrees(np.linalg.norm(d[:3])) < 0.15
+
+
+def test_amnesia_solves_each_frame_from_the_priors_alone() -> None:
+    """With amnesia every frame starts from the priors (TagSLAM's copyPosesAndReset): a tag
+    without a prior tells a frame nothing, so the block rests on tag 0 alone, in the frames that
+    see it."""
+    cams, observations, truth = _static_scene(12, 0.3)
+    off = cams["cam1"].T_robot_cam @ se3_exp(np.array([0.0, 0.0, 0.0, 0.003, 0.0, 0.0]))
+    cfg = _bodies_config(True, off)
+    sol = solve_bodies(
+        cfg, observations, cams, {"cam0": np.eye(4), "cam1": off}, {}, lambda t: "block"
+    )
+    track = sol.bodies["block"]
+    seen0 = {o.frame for v in observations.values() for o in v if o.tag_id == 0}
+    assert set(track.T_world_body) == seen0 and set(track.T_body_tag) == {0}
+    err = [np.linalg.norm(track.T_world_body[f][:3, 3] - truth[f][:3, 3]) for f in seen0]
+    assert max(err) < 0.06  # measured 3.8 cm: one 8 cm tag at 1.5 m, its depth
+
+
+def test_bodies_config_errors_name_the_entry() -> None:
+    with pytest.raises(ConfigError, match=r"bodies.moving\[0\] \(b\): needs a tag with a pose"):
+        load_config("default", extra={"bodies": {"moving": [{"name": "b", "tags": [{"id": 1}]}]}})
+    known = {"tags": {"known": [{"id": 1, "position": [0, 0, 0]}]}}
+    body = {"moving": [{"name": "b", "tags": [{"id": 1, "position": [0, 0, 0]}]}]}
+    with pytest.raises(ConfigError, match="tag 1 is a map tag or ignored"):
+        load_config("default", extra={**known, "bodies": body})
+
+
+# --- TagSLAM's setups with moving bodies ------------------------------------------------------
+
+# setup -> (body, RMS bound cm, max bound cm): about 2-3x the agreement measured with TagSLAM's
+# /tagslam/odom/body_<name> (in the comment), and within issue 17's 2 cm everywhere
+BODY_CASES = {
+    "test_23": ("tag_board", 0.1, 0.2),  # 0.019 / 0.049 cm over 372 poses
+    "test_4": ("wand", 0.15, 0.4),  # 0.049 / 0.16 cm over 101 poses
+}
+
+
+@pytest.mark.parametrize("case", list(BODY_CASES))
+def test_moving_body_track_agrees_with_tagslam(tmp_path: Path, case: str) -> None:
+    from tagslam.io.tagslam_reference import read_reference, reference_bag
+
+    src = shared_data("tagslam_more", case)
+    body, rms_cm, max_cm = BODY_CASES[case]
+    out = tmp_path / case
+    assert main(["-q", "optimize", str(src), "--out", str(out), "--no-progress", "--no-plots"]) == 0
+    bag = reference_bag(src)
+    assert bag is not None
+    t_ref, T_ref = read_reference(bag).tracks[body]
+    st, T = read_tum(out / "bodies" / f"{body}.tum")
+    a = track_agreement(st, T, t_ref, T_ref)
+    assert a["coverage"] == 1.0
+    assert a["rms_m"] * 100 < rms_cm and a["max_m"] * 100 < max_cm
+
+
+def test_frozen_config_field_is_a_dataclass() -> None:
+    cfg = load_config("default")
+    assert dataclasses.is_dataclass(cfg.bodies) and not cfg.bodies.moving

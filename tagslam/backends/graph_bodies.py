@@ -16,8 +16,8 @@ Variables: ``r`` the static rig, ``c`` a calibrated camera's ``T_world_cam`` (it
 ``b`` a body's pose of a frame (index ``body * BODY_STRIDE + frame``), ``t`` a tag on its body.
 With TagSLAM's ``amnesia`` (its ``copyPosesAndReset``: every frame starts again from the initial
 graph, the priors) the static ones are copies per frame, each with its prior: every frame is
-solved alone, as TagSLAM does, in one solve, but for the fake odometry between a body's
-consecutive poses (:meth:`BodyGraph.motion_factors`). Initialised as TagSLAM does (priors first,
+solved alone, as TagSLAM does, in one solve; with fake odometry too, frame after frame, each
+body's pose tied to its last one's solution. Initialised as TagSLAM does (priors first,
 then a frame's best observation of a tag already placed); solved by Levenberg-Marquardt
 (:func:`tagslam.backends.reprojection.levenberg_marquardt`) over the priors and every
 observation's residual, vectorised: its corners (``backend.factor_model: corners``, TagSLAM's
@@ -50,6 +50,7 @@ log = logging.getLogger(__name__)
 BODY_STRIDE = 10_000_000  # frames per body in the b keys
 _TAG_STRIDE = 1 << 20  # tag ids per copy in the t keys
 _CAM_STRIDE = 1 << 8  # cameras per copy in the c keys
+PINNED = 1e-3  # m and rad: TagSLAM's prior on a body's last pose under amnesia
 TIGHT_TAG_PRIOR = 0.01  # m and rad: a tag prior up to this is the tag's initial pose on its body
 
 
@@ -107,6 +108,7 @@ class BodyGraph:
         self.map_tags: set[int] = set()
         self.values = gtsam.Values()
         self.priors = gtsam.NonlinearFactorGraph()  # and zero-motion factors
+        self.prior_of: dict[int, list[gtsam.NonlinearFactor]] = {}  # by the key they are for
         self.prior_keys: set[int] = set()
         self.tag_priors = {
             int(t.id): (
@@ -146,6 +148,19 @@ class BodyGraph:
 
     # --- keys, created with their priors on first use -----------------------------------------
 
+    def _prior(self, key: int, f: gtsam.NonlinearFactor) -> None:
+        self.priors.add(f)
+        self.prior_of.setdefault(key, []).append(f)
+
+    def priors_within(self, keys: set[int]) -> gtsam.NonlinearFactorGraph:
+        """The priors on ``keys`` whose variables are all among them."""
+        g = gtsam.NonlinearFactorGraph()
+        for k in keys:
+            for f in self.prior_of.get(k, []):
+                if set(f.keys()) <= keys:
+                    g.add(f)
+        return g
+
     def _copy(self, frame: int) -> int:
         return frame + 1 if self.amnesia else 0
 
@@ -156,7 +171,7 @@ class BodyGraph:
             T = self.T_world_rig_prior
             self.values.insert(key, pose3(T))
             noise = noise_from_sigmas(b.rig_sigma_rot, b.rig_sigma_trans)
-            self.priors.add(gtsam.PriorFactorPose3(key, pose3(T), noise))
+            self._prior(key, gtsam.PriorFactorPose3(key, pose3(T), noise))
         return key
 
     def camera_key(self, name: str, frame: int) -> int:
@@ -165,7 +180,7 @@ class BodyGraph:
         if not self.values.exists(key):
             r = self.rig_key(frame)
             self.values.insert(key, pose3(self.values.atPose3(r).matrix() @ T_rc))
-            self.priors.add(gtsam.BetweenFactorPose3(r, key, pose3(T_rc), noise))
+            self._prior(key, gtsam.BetweenFactorPose3(r, key, pose3(T_rc), noise))
         return key
 
     def tag_key(self, tag: int, frame: int) -> int:
@@ -178,7 +193,7 @@ class BodyGraph:
             self.prior_keys.add(key)
             if tight:
                 self.values.insert(key, pose3(T))
-            self.priors.add(gtsam.PriorFactorPose3(key, pose3(T), noise))
+            self._prior(key, gtsam.PriorFactorPose3(key, pose3(T), noise))
         return key
 
     def chain(self, o: Observation, body: str) -> Chain | None:
@@ -259,11 +274,15 @@ class BodyGraph:
                 g.add(f)
         return g
 
+    def has_motion(self) -> bool:
+        return any(
+            m.motion_sigma_rot > 0 and m.motion_sigma_trans > 0 for m in self.cfg.bodies.moving
+        )
+
     def motion_factors(self, frames: dict[int, list[int]]) -> None:
         """TagSLAM's fake odometry: a zero-motion factor between a body's consecutive placed
-        poses (``frames``: body index -> its frames), where both its sigmas are > 0. With
-        amnesia TagSLAM pins the last frame's pose (1 mm, 1 mrad) and links the new one to it
-        so; here both are solved together (the link pulls both ways)."""
+        poses (``frames``: body index -> its frames), where both its sigmas are > 0 (with
+        amnesia, :func:`_solve_frame_by_frame`)."""
         for i, m in enumerate(self.cfg.bodies.moving):
             if not (m.motion_sigma_rot > 0 and m.motion_sigma_trans > 0):
                 continue
@@ -323,14 +342,18 @@ class BodyProblem:
         for n, i in zip(*np.nonzero(var), strict=True):
             P[n, i] = values.atPose3(int(self.keys[n, i])).matrix()
         Z, J = chain_batch(P)
-        c = self.is_corner
-        r_c, A_c, valid = corner_residuals(
-            Z[c], self.cameras, self.cam_index, self.sizes, self.corners
-        )
-        e_c = r_c / self.sigma
-        H_c = (A_c / self.sigma)[:, None] @ J[c]  # (Nc,4,8,6)
-        e_p = (self.W @ pose_residuals(Z[~c], self.M)[..., None])[..., 0]
-        H_p = self.W[:, None] @ J[~c]  # (Np,4,6,6)
+        c, p = self.is_corner, ~self.is_corner
+        e_c, H_c, e_p, H_p = np.zeros((0, 8)), np.zeros((0, 4, 8, 6)), np.zeros((0, 6)), None
+        valid = np.ones(0, bool)
+        if c.any():
+            r_c, A_c, valid = corner_residuals(
+                Z[c], self.cameras, self.cam_index, self.sizes, self.corners
+            )
+            e_c = r_c / self.sigma
+            H_c = (A_c / self.sigma)[:, None] @ J[c]  # (Nc,4,8,6)
+        if p.any():
+            e_p = (self.W @ pose_residuals(Z[p], self.M)[..., None])[..., 0]
+        H_p = self.W[:, None] @ J[p]  # (Np,4,6,6)
         return e_c, H_c, e_p, H_p, bool(valid.all())
 
     def cost(self, values: gtsam.Values) -> float:
@@ -407,19 +430,74 @@ def solve_bodies(
         i = bg.body_index[owner(c.o.tag_id) or ""]
         if c.o.frame not in frames.setdefault(i, []):
             frames[i].append(c.o.frame)
-    bg.motion_factors(frames)
     info: dict[str, Any] = {"observations": len(placed), "left_out": skipped}
     info["not_placed"] = sum(len(v) for v in by_frame.values()) - len(placed)
-    if placed:
-        prob = BodyProblem(bg.kept(), placed, cameras, cfg)
-        keys = [int(k) for k in bg.values.keys()]
-        cost = prob.cost(bg.values)
-        info["cost_before"] = cost
-        lm = cast(Any, levenberg_marquardt)  # it needs only cost() and linearize()
-        bg.values, cost, _, _ = lm(prob, bg.values, cost, keys, cfg.backend, info)
-        info["cost_after"] = cost
+    if placed and bg.amnesia:  # frames apart: one damping per frame, not one for the run
+        info["cost_after"] = _solve_frame_by_frame(bg, placed, cameras, owner, info)
+    elif placed:
+        bg.motion_factors(frames)
+        info["cost_after"] = _solve_together(bg, bg.kept(), placed, cameras, info)
     info["seconds"] = time.perf_counter() - t0
     return _solution(bg, placed, frames, owner, info)
+
+
+def _solve_together(
+    bg: BodyGraph,
+    kept: gtsam.NonlinearFactorGraph,
+    chains: list[Chain],
+    cameras: dict[str, CameraModel],
+    info: dict[str, Any],
+) -> float:
+    """Levenberg-Marquardt over ``kept`` and ``chains`` from ``bg.values``, whose variables
+    of these factors it updates; the final cost."""
+    used = {int(k) for c in chains for k in c.keys if k >= 0}
+    keys = sorted(used.union(*(kept.at(i).keys() for i in range(kept.size()))))
+    values = gtsam.Values()
+    for k in keys:
+        values.insert(k, bg.values.atPose3(k))
+    prob = BodyProblem(kept, chains, cameras, bg.cfg)
+    cost = prob.cost(values)
+    info["cost_before"] = info.get("cost_before", 0.0) + cost
+    lm = cast(Any, levenberg_marquardt)  # it needs only cost() and linearize()
+    values, cost, _, _ = lm(prob, values, cost, keys, bg.cfg.backend, info)
+    for k in keys:
+        bg.values.update(k, values.atPose3(k))
+    return float(cost)
+
+
+def _solve_frame_by_frame(
+    bg: BodyGraph,
+    chains: list[Chain],
+    cameras: dict[str, CameraModel],
+    owner: Callable[[int], str | None],
+    info: dict[str, Any],
+) -> float:
+    """Amnesia with fake odometry, as TagSLAM runs it: frame after frame, each alone from its
+    priors, a body's pose tied to its last frame's solution, pinned (1 mm, 1 mrad), by the
+    fake odometry (sigmas added in quadrature)."""
+    by_frame: dict[int, list[Chain]] = {}
+    for c in chains:
+        by_frame.setdefault(c.o.frame, []).append(c)
+    last: dict[int, np.ndarray] = {}
+    total = 0.0
+    for frame in sorted(by_frame):
+        cs = by_frame[frame]
+        keys = {int(k) for c in cs for k in c.keys if k >= 0}
+        keys |= {bg.rig_key(frame)} if bg.static else set()  # a calibrated camera's prior
+        kept = bg.priors_within(keys)
+        bodies = {bg.body_index[owner(c.o.tag_id) or ""] for c in cs}
+        for i in bodies & set(last):
+            m = bg.cfg.bodies.moving[i]
+            if m.motion_sigma_rot > 0 and m.motion_sigma_trans > 0:
+                noise = noise_from_sigmas(
+                    float(np.hypot(m.motion_sigma_rot, PINNED)),
+                    float(np.hypot(m.motion_sigma_trans, PINNED)),
+                )
+                kept.add(gtsam.PriorFactorPose3(B(i, frame), pose3(last[i]), noise))
+        total += _solve_together(bg, kept, cs, cameras, info)
+        for i in bodies:
+            last[i] = bg.values.atPose3(B(i, frame)).matrix()
+    return total
 
 
 def _solution(

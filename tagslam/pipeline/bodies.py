@@ -1,12 +1,13 @@
 """A result as TagSLAM's bodies (:mod:`tagslam.io.bodies`), and the errors of its factors.
 
-tagslam's graph has one moving body, the rig the cameras are on, and the tags of the map, fixed
-in the world. :func:`body_layout` names them as the TagSLAM setup the sequence came from does
-(its ``bodies``, ``default_body`` and cameras' ``rig_body``), or ``rig`` and ``world`` for any
-other sequence. A map tag belongs to the static body that lists it (or its board generates),
-else to ``default_body`` if that is static, else to the first static body. A static body with a
-pose prior keeps that pose (``T_body_tag = T_world_body^-1 T_world_tag``); one without is the
-map frame itself. tests/test_export.py reads every file back.
+tagslam's map graph has one moving body, the rig the cameras are on (or a static rig), and the
+tags of the map, fixed in the world; the body graph adds moving bodies with tags
+(``Estimates.body_poses``, :func:`moving_bodies`). :func:`body_layout` names them as the TagSLAM
+setup the sequence came from does (its ``bodies``, ``default_body`` and cameras' ``rig_body``),
+or ``rig`` and ``world`` for any other sequence. A map tag belongs to the static body that lists
+it (or its board generates), else to ``default_body`` if that is static, else to the first
+static body. A static body with a pose prior keeps that pose (``T_body_tag = T_world_body^-1
+T_world_tag``); one without is the map frame itself. tests/test_export.py reads every file back.
 """
 
 from __future__ import annotations
@@ -44,7 +45,9 @@ def body_layout(result: Result[Any], stamps: np.ndarray, T_world_rig: np.ndarray
     bodies, default, rig = _setup_bodies(seq)
     rig = rig or RIG
     layout = BodyLayout(rig=rig)
-    layout.dynamic.append(DynamicBody(rig, np.asarray(stamps), np.asarray(T_world_rig)))
+    bodies_cfg = getattr(result.config, "bodies", None)
+    if not (bodies_cfg is not None and bodies_cfg.static_rig):  # a static rig is a static body
+        layout.dynamic.append(DynamicBody(rig, np.asarray(stamps), np.asarray(T_world_rig)))
     layout.dynamic += moving_bodies(seq, est)
     fixed = {c.name: c.T_robot_cam for c in seq.cameras}
     for name, T in {**fixed, **est.T_robot_cam}.items():  # a calibrated camera: its estimate

@@ -20,8 +20,8 @@ result, not ground truth; :mod:`tagslam.io.tagslam_reference`, :mod:`tagslam.eva
   difference over the tags without a prior, max rotation difference, the tags tagslam lacks;
   tags with a prior apart (both tools hold them to it);
 - cameras: ``T_body_cam`` from ``/tf`` against the extrinsics tagslam used;
-- moving bodies (``/tagslam/odom/body_<name>``): the rig's track against tagslam's trajectory
-  (coverage, RMS and max); other moving bodies are named, tagslam estimates none yet;
+- moving bodies (``/tagslam/odom/body_<name>``): the rig's track against tagslam's trajectory,
+  every other moving body's against tagslam's ``bodies/<name>.tum`` (coverage, RMS and max);
 - frames with a pose in each; corners tagslam used (4 per observation used);
 - the reprojection RMS of tagslam's result and of TagSLAM's (its tags, camera extrinsics and rig
   poses from ``reference.bag``) over the same corners: every recorded detection (after the
@@ -229,8 +229,10 @@ def compare(src: Path, out: Path) -> dict[str, Any]:
         {t: (T, est[t].size) for t, T in static.items() if t in est},
         theirs_cams,
     )
+    ours, theirs = _with_body_tags(ours, theirs, out, ref, setup, frame_stamps, report)
     dets = [d for f in sorted(seq.detections or {}) for d in (seq.detections or {})[f]]
     c = report["counts"]
+    moving = (report.get("polish") or {}).get("bodies") or {}
     return {
         "tags": tags,
         "cameras": cameras,
@@ -240,10 +242,50 @@ def compare(src: Path, out: Path) -> dict[str, Any]:
             "tagslam": c["frames_with_pose"],
             "reference": len(theirs.T_world_robot),
         },
-        "corners_used": 4 * c["observations_used"],
+        # the map graph's observations and the body graph's (moving bodies' tags)
+        "corners_used": 4 * (c["observations_used"] + int(moving.get("observations", 0))),
         "reprojection": shared_reprojection(dets, {"tagslam": ours, "reference": theirs}),
         "report_reprojection_rms_px": report["reprojection"]["rms_px"],
     }
+
+
+def _with_body_tags(
+    ours: Any, theirs: Any, out: Path, ref: Any, setup: Any, frame_stamps: np.ndarray, report: dict
+) -> tuple[Any, Any]:
+    """Both solutions with the tags of moving bodies per frame: tagslam's from
+    ``bodies/<name>.tum`` and report.json's ``moving_bodies``, TagSLAM's from its body track and
+    its ``/tf`` of each tag on the body."""
+    from tagslam.core.geometry import T_from_pos_quat
+    from tagslam.io.formats import read_tum
+
+    tags_cfg = setup.config["tags"]
+    sizes, default = tags_cfg.get("sizes", {}), tags_cfg.get("size")
+    mine: dict[tuple[int, int], tuple[np.ndarray, float]] = {}
+    their: dict[tuple[int, int], tuple[np.ndarray, float]] = {}
+    for name, entry in (report.get("moving_bodies") or {}).items():
+        tum = out / "bodies" / f"{name}.tum"
+        if not tum.is_file():
+            continue
+        poses = frame_poses(frame_stamps, *read_tum(tum))
+        ref_poses = frame_poses(frame_stamps, *ref.tracks[name]) if name in ref.tracks else {}
+        on_body = {
+            int(child[4:]): T
+            for child, (parent, T) in ref.transforms.items()
+            if parent == name and child.startswith("tag_") and child[4:].isdigit()
+        }
+        for tid_s, t in entry["tags"].items():
+            tid = int(tid_s)
+            size = float(sizes.get(tid, default or 0.0))
+            T_bt = T_from_pos_quat(np.array(t["position"]), np.array(t["orientation"]))
+            for f, T_wb in poses.items():
+                mine[(f, tid)] = (T_wb @ T_bt, size)
+            if tid in on_body:
+                for f, T_wb in ref_poses.items():
+                    their[(f, tid)] = (T_wb @ on_body[tid], size)
+    return (
+        dataclasses.replace(ours, frame_tags=mine),
+        dataclasses.replace(theirs, frame_tags=their),
+    )
 
 
 def run_setup(name: str, src: Path, work: Path, timeout_s: float) -> list[dict[str, Any]]:

@@ -9,6 +9,7 @@ README block of ``benchmarks/figures.py``. The real runs are the benchmark's;
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 from typing import Any
@@ -219,6 +220,16 @@ def test_both_solutions_are_scored_on_the_same_corners_only():
     assert got["reference"]["rms_px"] == pytest.approx(5.0, rel=1e-6)
     empty = shared_reprojection([], {"tagslam": ours})
     assert empty["corners"] == 0 and empty["tagslam"]["rms_px"] is None
+
+
+def test_a_moving_bodys_tags_are_projected_at_their_frames_pose():
+    """``frame_tags`` (a moving body's tag per frame) win over the static ``tags``."""
+    cam = _camera()
+    static = Solution({0: np.eye(4), 1: np.eye(4)}, {5: (T_at(0.0, 0.0, 2.0), 0.2)}, {"cam0": cam})
+    dets = [_seen(static, 0, 5), _seen(static, 1, 5)]
+    moved = dataclasses.replace(static, frame_tags={(1, 5): (T_at(0.02, 0.0, 2.0), 0.2)})
+    e = corner_errors(dets, moved)
+    assert np.allclose(e[0], 0.0) and np.allclose(e[1], 5.0)
 
 
 # --- the runs and their table ------------------------------------------------------------------

@@ -20,7 +20,7 @@ both are in the same map frame (the setup's posed tags fix it), so nothing is al
 from __future__ import annotations
 
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -100,11 +100,14 @@ def track_agreement(
 @dataclass(frozen=True)
 class Solution:
     """One result to project: ``T_world_robot`` per frame index, ``tags`` id -> (T_world_tag,
-    size m), ``cameras`` by name (intrinsics and ``T_robot_cam``)."""
+    size m), ``cameras`` by name (intrinsics and ``T_robot_cam``), ``frame_tags`` the tags of
+    moving bodies per frame."""
 
     T_world_robot: dict[int, np.ndarray]
     tags: dict[int, tuple[np.ndarray, float]]
     cameras: dict[str, CameraModel]
+    # tags on moving bodies: (frame, id) -> (T_world_body T_body_tag, size m), over ``tags``
+    frame_tags: dict[tuple[int, int], tuple[np.ndarray, float]] = field(default_factory=dict)
 
 
 def corner_errors(detections: list[Detection], sol: Solution) -> np.ndarray:
@@ -112,7 +115,8 @@ def corner_errors(detections: list[Detection], sol: Solution) -> np.ndarray:
     a NaN row where ``sol`` lacks the frame, the tag or the camera, or a corner is behind it."""
     out = np.full((len(detections), 4), np.nan)
     for k, d in enumerate(detections):
-        T_wr, tag = sol.T_world_robot.get(d.frame), sol.tags.get(d.tag_id)
+        T_wr = sol.T_world_robot.get(d.frame)
+        tag = sol.frame_tags.get((d.frame, d.tag_id)) or sol.tags.get(d.tag_id)
         cam = sol.cameras.get(d.camera)
         if T_wr is None or tag is None or cam is None:
             continue

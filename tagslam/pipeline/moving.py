@@ -14,9 +14,11 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from typing import Any
 
 from tagslam.backends.graph_bodies import solve_bodies
 from tagslam.core.config import CalibrationConfig, Config
+from tagslam.core.geometry import T_to_pos_quat
 from tagslam.core.records import Estimates, Observation, Sequence
 
 log = logging.getLogger(__name__)
@@ -93,3 +95,22 @@ def add_bodies(
             n = sum(1 for v in moving.values() for o in v if o.camera == name)
             est.extrinsics[name] = {"T_robot_cam": T, "prior": True, "observations": n}
     est.polish = {**est.polish, "bodies": sol.info}
+
+
+def moving_report(est: Estimates) -> dict[str, Any] | None:
+    """``report.json``'s ``moving_bodies``: per body its frames with a pose and each tag's
+    ``T_body_tag`` (position m, orientation qx qy qz qw; with amnesia, of the last frame that
+    saw it). None without moving bodies."""
+    if not est.body_poses:
+        return None
+    out: dict[str, Any] = {}
+    for name, poses in est.body_poses.items():
+        tags = {}
+        for tid, T in sorted(est.body_tags.get(name, {}).items()):
+            p, q = T_to_pos_quat(T)
+            tags[str(tid)] = {
+                "position": [float(x) for x in p],
+                "orientation": [float(x) for x in q],
+            }
+        out[name] = {"frames": len(poses), "tags": tags}
+    return out

@@ -41,7 +41,13 @@ from tagslam.pipeline.bodies import factor_errors
 from tagslam.pipeline.extrinsics import calibrated_sequence, extrinsics_report
 from tagslam.pipeline.front import FrontEnd, apply_tags_config, run_front_end
 from tagslam.pipeline.groundtruth import attach_evaluation
-from tagslam.pipeline.moving import add_bodies, backend_config, has_bodies, split_observations
+from tagslam.pipeline.moving import (
+    add_bodies,
+    backend_config,
+    has_bodies,
+    moving_report,
+    split_observations,
+)
 from tagslam.pipeline.results import write_result
 
 log = logging.getLogger(__name__)
@@ -293,6 +299,8 @@ def build_report(
         "suspect_tags": est.suspects,
         # cameras of calibration.cameras: T_robot_cam estimated, with its marginal covariance
         "cameras": extrinsics_report(est),
+        # moving bodies of the body graph: frames with a pose, their tags' T_body_tag
+        "moving_bodies": moving_report(est),
         "timings": _timings(seq, front, run, t_start),
         "graph_error": finite_or_none(est.graph_error),
         "least_constrained_tags": least_constrained(est, 5),

@@ -235,10 +235,11 @@ def _top_rows() -> list[Setting]:
             t,
             "amnesia",
             HONOURED,
-            "true (bodies.amnesia): a moving body's pose of a frame is solved from that frame's "
-            "observations alone (no motion model between its frames), its tags' poses on it over "
-            "the run; the map stays one graph over the run (TagSLAM's when the map is given); "
-            "false, TagSLAM's default: one graph over the whole run, as tagslam's",
+            "true (bodies.amnesia): as TagSLAM's reset to the priors every frame, the body "
+            "graph solves each frame from its observations and the priors (tags on moving bodies, "
+            "a static rig and its cameras), and the fake odometry from the body's last pose; the "
+            "map stays one graph over the run (TagSLAM's when the map is given); false, TagSLAM's "
+            "default: one graph over the whole run",
         ),
         Setting(
             t,
@@ -391,8 +392,7 @@ def _odometry_rows() -> list[Setting]:
     t, b = TAGSLAM_YAML, "bodies.<b>"
     fake = (
         "with the other > 0 too, TagSLAM's zero-motion factor between the body's consecutive "
-        "poses, of this sigma: on a moving body with tags bodies.moving[].motion_sigma_*, unused "
-        "with amnesia"
+        "poses, of this sigma: on a moving body with tags bodies.moving[].motion_sigma_*"
     )
     adaptive = (
         "TagSLAM's adaptive odometry noise (deviation from constant velocity, clamped); unused "

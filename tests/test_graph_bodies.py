@@ -8,6 +8,7 @@ TagSLAM's shared setups with moving bodies against TagSLAM's /tagslam/odom/body_
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,7 @@ from tagslam.core.records import Detection, Observation
 from tagslam.detection.observe import observe_detection, tag_corners
 from tagslam.eval.agreement import track_agreement
 from tagslam.io.formats import read_tum
+from tagslam.io.tagslam_setup import read_bodies_yaml
 
 
 def _random_pose(rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:
@@ -237,6 +239,13 @@ def test_moving_body_track_agrees_with_tagslam(tmp_path: Path, case: str) -> Non
     a = track_agreement(st, T, t_ref, T_ref)
     assert a["coverage"] == 1.0
     assert a["rms_m"] * 100 < rms_cm and a["max_m"] * 100 < max_cm
+    # poses.yaml lists the body with its tags, read back as TagSLAM's bodies are
+    report = json.loads((out / "report.json").read_text())
+    written = read_bodies_yaml(out / "poses.yaml")[body]
+    assert not written.is_static
+    assert {t for t, _, _ in written.tags} == {
+        int(t) for t in report["moving_bodies"][body]["tags"]
+    }
 
 
 def test_frozen_config_field_is_a_dataclass() -> None:

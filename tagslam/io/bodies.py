@@ -89,12 +89,13 @@ class StaticBody:
 
 @dataclass(frozen=True)
 class DynamicBody:
-    """A moving body: ``T_world_body`` (N, 4, 4) at ``stamps`` (N, s)."""
+    """A moving body: ``T_world_body`` (N, 4, 4) at ``stamps`` (N, s), and its tags."""
 
     name: str
     stamps: np.ndarray
     T_world_body: np.ndarray
     kind: str = "simple"
+    tags: tuple[BodyTag, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -209,6 +210,11 @@ def format_poses_yaml(layout: BodyLayout) -> str:
             ]
     for d in layout.dynamic:
         lines += [f" - {d.name}:", f"     type: {d.kind}", "     is_static: false"]
+        if d.tags:  # a moving body's tags on it (the body graph's), as TagSLAM writes them
+            lines.append("     tags:")
+        for t in sorted(d.tags, key=lambda t: t.tag_id):
+            lines += [f"       - id: {t.tag_id}", f"         size: {_num(t.size, '.6g')}"]
+            lines += ["         pose:", *_pose_with_noise("           ", t.T_body_tag, None)]
     return "\n".join(lines) + "\n"
 
 

@@ -84,7 +84,11 @@ def moving_bodies(seq: Sequence, est: Estimates) -> list[DynamicBody]:
     for name, poses in est.body_poses.items():
         frames = sorted(poses)
         T = np.array([poses[f] for f in frames]).reshape(-1, 4, 4)
-        out.append(DynamicBody(name, np.array([stamp[f] for f in frames]), T))
+        tags = tuple(
+            BodyTag(t, seq.tags.size_of(t), T_bt)
+            for t, T_bt in sorted(est.body_tags.get(name, {}).items())
+        )
+        out.append(DynamicBody(name, np.array([stamp[f] for f in frames]), T, tags=tags))
     return out
 
 

@@ -86,6 +86,15 @@ def test_a_duplicate_kept_by_its_prior_is_said_to_be_kept():
     assert "kept in the map by its prior" in text and "left out of the map" not in text
 
 
+def test_moving_bodies_are_named_with_their_frames_and_tags():
+    bodies = {"wand": {"frames": 101, "tags": {"0": {}, "1": {}}}}
+    text = format_summary(
+        {**REPORT, "moving_bodies": bodies, "polish": {"bodies": {"observations": 612}}}
+    )
+    assert "moving bodies: wand 101 frames with a pose, 2 tags on it (612 observations" in text
+    assert "moving bodies" not in format_summary(REPORT)
+
+
 def test_the_measurement_table_is_tagslams_diagnostics():
     rows = [
         {

@@ -121,6 +121,7 @@ def format_summary(report: dict[str, Any]) -> str:
             f"{t['sightings']} sightings at ({there}), {fate}"
         )
     lines += measurement_lines(report.get("measurements") or [])
+    lines += moving_body_lines(report)
     duplicated = {
         t["tag"]
         for t in report.get("suspect_tags") or []
@@ -140,6 +141,19 @@ def format_summary(report: dict[str, Any]) -> str:
             "left out (not connected to the map): tags " + ", ".join(map(str, disconnected))
         )
     return "\n".join(lines)
+
+
+def moving_body_lines(report: dict[str, Any]) -> list[str]:
+    """One line per moving body of the body graph (``report.json`` ``moving_bodies``)."""
+    bodies = report.get("moving_bodies") or {}
+    n_obs = ((report.get("polish") or {}).get("bodies") or {}).get("observations")
+    if not bodies:
+        return []
+    text = "; ".join(
+        f"{name} {b['frames']} frames with a pose, {len(b['tags'])} tags on it"
+        for name, b in sorted(bodies.items())
+    )
+    return [f"moving bodies: {text} ({n_obs} observations, bodies/<name>.tum)"]
 
 
 MEASUREMENT_ROWS_SHOWN = 20  # rows of the measurement table printed; report.json has them all

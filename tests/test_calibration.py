@@ -221,6 +221,9 @@ def test_real_camera_poses_test_16_is_rotated_and_offset() -> None:
     np.testing.assert_allclose(T[:3, 1], [0.0, 0.0, -1.0], atol=1e-3)
 
 
+ZERO_POSE = {"position": {"x": 0, "y": 0, "z": 0}, "rotation": {"x": 0, "y": 0, "z": 0}}
+
+
 def test_camera_poses_sqrt_information_round_trip(tmp_path: Path) -> None:
     # A full covariance in [rot; trans]: TagSLAM writes R = upper Cholesky factor of its inverse.
     A = np.random.default_rng(3).normal(size=(6, 6))
@@ -235,7 +238,8 @@ def test_camera_poses_sqrt_information_round_trip(tmp_path: Path) -> None:
             "pose": {
                 "position": {"x": 1.0, "y": -2.0, "z": 0.5},
                 "rotation": dict(zip("xyz", rvec, strict=True)),
-                "R": [float(v) for v in U.ravel()],
+                # column by column, as TagSLAM reads it back
+                "R": [float(v) for v in U.ravel(order="F")],
             }
         },
         "cam2": {
@@ -254,6 +258,11 @@ def test_camera_poses_sqrt_information_round_trip(tmp_path: Path) -> None:
     np.testing.assert_allclose(T1, g.make_T(g.so3_exp(rvec), [1.0, -2.0, 0.5]), atol=1e-15)
     np.testing.assert_allclose(cov1, cov, rtol=1e-9, atol=1e-15)
     np.testing.assert_allclose(poses["cam2"][1], np.diag(sig**2), rtol=1e-12)
+    # TagSLAM's own file (U row by row) reads as TagSLAM reads it: (U U^T)^-1
+    row_major = {"cam1": {"pose": {**ZERO_POSE, "R": [float(v) for v in U.ravel()]}}}
+    again = read_camera_poses(write_yaml(tmp_path / "row_major.yaml", row_major))["cam1"][1]
+    assert again is not None
+    assert np.allclose(again, np.linalg.inv(U @ U.T), rtol=1e-9, atol=1e-15)
     assert poses["cam3"][1] is None
 
 

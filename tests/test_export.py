@@ -69,8 +69,9 @@ def test_a_marginal_goes_into_R_and_comes_back(tmp_path):
     T_back, cov_back = read_camera_poses(path)["cam1"]
     assert np.allclose(T_back, T, atol=1e-8)
     assert cov_back is not None and np.allclose(cov_back, cov, rtol=1e-6, atol=1e-12)
-    R = np.array(yaml.safe_load(path.read_text())["cam1"]["pose"]["R"]).reshape(6, 6)
-    assert np.allclose(np.tril(R, -1), 0.0)  # TagSLAM's R: upper triangular
+    # TagSLAM's R: upper triangular, written column by column as TagSLAM reads it back
+    R = np.array(yaml.safe_load(path.read_text())["cam1"]["pose"]["R"]).reshape(6, 6, order="F")
+    assert np.allclose(np.tril(R, -1), 0.0)
 
 
 def test_poses_yaml_read_back_by_the_tagslam_reader(result):

@@ -215,7 +215,7 @@ def test_bodies_config_errors_name_the_entry() -> None:
 # /tagslam/odom/body_<name> (in the comment), and within issue 17's 2 cm everywhere
 BODY_CASES = {
     "test_23": ("tag_board", 0.1, 0.2),  # 0.019 / 0.049 cm over 372 poses
-    "test_4": ("wand", 0.15, 0.4),  # 0.049 / 0.16 cm over 101 poses
+    "test_4": ("wand", 0.15, 0.5),  # 0.042 / 0.20 cm over 101 poses
     # amnesia: TagSLAM's bag holds the last 2 frames' poses only; these see only tags with
     # 1 m / 1 rad priors through two 3300 px lenses, so the cube's rotation is weakly held there
     # (both tools reproject their corners at 0.35-0.5 px, 14 deg apart)

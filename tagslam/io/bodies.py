@@ -13,11 +13,12 @@ wand: a pose per frame); tags sit on a body (``T_body_tag``), cameras on a body
         pose:
           position: {x: .., y: .., z: ..}     # T_body_cam translation, m
           rotation: {x: .., y: .., z: ..}     # T_body_cam angle-axis, rad
-          R: [36 numbers, row by row]         # square-root information, [rot; trans]
+          R: [36 numbers, column by column]   # square-root information, [rot; trans]
 
   ``R`` is TagSLAM's: the upper Cholesky factor of the *inverse* covariance (``R^T R =
-  Sigma^-1``, GTSAM's right tangent, rotation first), so that
-  :func:`tagslam.io.calibration.read_camera_poses` returns ``Sigma``. A camera whose extrinsic
+  Sigma^-1``, GTSAM's right tangent, rotation first), written column by column, as TagSLAM
+  reads it back (its Eigen map is column-major), so that TagSLAM and
+  :func:`tagslam.io.calibration.read_camera_poses` both get ``Sigma``. A camera whose extrinsic
   was not estimated (tagslam holds it fixed) gets ``R = 1e6 I`` (sigma 1e-6), what TagSLAM's own
   setups write for a known camera.
 * ``poses.yaml`` (TagSLAM's ``writePoses``): ``bodies:``, a list of ``- name: {...}`` with
@@ -160,7 +161,7 @@ def format_camera_poses(cameras: list[CameraPose]) -> str:
     lines: list[str] = []
     for c in cameras:
         R = sqrt_information(c.covariance)
-        rows = [", ".join(_num(v, ".10g") for v in row) for row in R]
+        rows = [", ".join(_num(v, ".10g") for v in col) for col in R.T]  # column-major
         lines += [f"{c.name}:", "  pose:", *_pose_lines("    ", c.T_body_cam), "    R:"]
         lines += [
             f"      [ {rows[0]},",

@@ -85,8 +85,12 @@ A plain-text 3x3 ``K`` is not a calibration file (it has no size and no distorti
 
   ``R`` is *not* a covariance: TagSLAM (``pose_noise.cpp``, ``makeFromR`` / ``convertToR``)
   writes the upper-triangular square-root information matrix of GTSAM's Gaussian noise model,
-  ``information = R^T R``, in GTSAM's Pose3 tangent order [rot; trans]; so
-  ``covariance = (R^T R)^-1`` and the usual ``R = 1e6 I`` means sigmas of 1e-6 rad and 1e-6 m
+  ``information = R^T R``, in GTSAM's Pose3 tangent order [rot; trans], row by row, and reads
+  the 36 numbers back column by column (an Eigen map): tagslam reads them as TagSLAM does, so
+  ``covariance = (R^T R)^-1`` with ``R`` the numbers taken column-major (for TagSLAM's own
+  upper-triangular ``U`` written row by row that is ``(U U^T)^-1``: TagSLAM's solutions of
+  test_4 and test_15 sit within that prior of their cameras, 0.5-35 in whitened cost, 13-633
+  in ``(U^T U)^-1``'s). The usual ``R = 1e6 I`` means sigmas of 1e-6 rad and 1e-6 m
   (the camera is held fixed on its body). ``position_noise`` / ``rotation_noise`` (sigmas,
   m / rad) may stand instead of ``R``.
 
@@ -249,10 +253,9 @@ def read_camera_poses(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray | No
     (Rodrigues) vector (rad; ``rotvec`` accepted too). The covariance is in GTSAM's right
     tangent of ``T_body_cam``, order [rot; trans] as TagSLAM builds it (its default noise puts
     1/sigma_rot in the first three diagonal entries). From ``R``, TagSLAM's square-root
-    information matrix (36 numbers, row by row as TagSLAM writes them), it is ``(R^T R)^-1``;
-    from ``rotation_noise`` / ``position_noise`` sigmas, ``diag(rot^2, pos^2)``; None when the
-    pose has neither. (TagSLAM reads ``R`` back with a column-major map, i.e. transposed; that
-    makes no difference for the diagonal ``R`` it writes by default.)
+    information matrix (36 numbers, read column by column as TagSLAM reads them, see the module
+    notes), it is ``(R^T R)^-1``; from ``rotation_noise`` / ``position_noise`` sigmas,
+    ``diag(rot^2, pos^2)``; None when the pose has neither.
     """
     path = Path(path)
     text = _read_text(path)
@@ -701,7 +704,8 @@ def _xyz(path: Path, pose: dict, key: str, where: str) -> np.ndarray:
 
 def _pose_covariance(path: Path, pose: dict, where: str) -> np.ndarray | None:
     if "R" in pose:
-        R = np.array(_numbers(path, pose["R"], f"{where}.R", 36)).reshape(6, 6)
+        # column-major, as TagSLAM's Eigen map reads it (tests/test_calibration.py)
+        R = np.array(_numbers(path, pose["R"], f"{where}.R", 36)).reshape(6, 6, order="F")
         info = R.T @ R
         if np.linalg.cond(info) > 1e30 or not np.isfinite(info).all():
             raise CalibrationError(

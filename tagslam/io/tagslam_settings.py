@@ -663,7 +663,8 @@ def _as_float(v: Any, default: float = -1.0) -> float:
 def sigmas_of_prior(pose: Any) -> tuple[float, float] | None:
     """The largest rotation (rad) and position (m) sigma of a TagSLAM pose prior: its
     ``rotation_noise``/``position_noise``, else its ``R`` (36 numbers, read column-major as
-    TagSLAM reads them: covariance ``(R^T R)^-1``); None when it has neither (or they do not
+    TagSLAM reads them, as :func:`tagslam.io.calibration.read_camera_poses`: covariance
+    ``(R^T R)^-1``); None when it has neither (or they do not
     parse)."""
     if not isinstance(pose, dict):
         return None

@@ -217,9 +217,9 @@ BODY_CASES = {
     "test_23": ("tag_board", 0.1, 0.2),  # 0.019 / 0.049 cm over 372 poses
     "test_4": ("wand", 0.15, 0.5),  # 0.042 / 0.20 cm over 101 poses
     # amnesia: TagSLAM's bag holds the last 2 frames' poses only; these see only tags with
-    # 1 m / 1 rad priors through two 3300 px lenses, so the cube's rotation is weakly held there
-    # (both tools reproject their corners at 0.35-0.5 px, 14 deg apart)
-    "test_15": ("cube", 2.0, 2.0),  # 1.41 / 1.43 cm
+    # 1 m / 1 rad priors through two 3300 px lenses, whose mirrored IPPE pose fits as well: a
+    # tag started mirrored turned the cube 14 deg (1.41 cm) until its prior chose the solution
+    "test_15": ("cube", 0.4, 0.4),  # 0.14 / 0.15 cm
     # (test_18's block, 0.044 / 0.045 cm, takes 23 s here: the suite measures it)
 }
 

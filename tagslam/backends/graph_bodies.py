@@ -42,7 +42,7 @@ from tagslam.backends.reprojection import levenberg_marquardt, robust_weights
 from tagslam.core.camera import CameraModel
 from tagslam.core.config import Config
 from tagslam.core.errors import ConfigError
-from tagslam.core.geometry import T_from_pos_quat, inv_T
+from tagslam.core.geometry import T_from_pos_quat, inv_T, rotation_angle
 from tagslam.core.records import Observation
 
 log = logging.getLogger(__name__)
@@ -260,10 +260,22 @@ class BodyGraph:
         for c in order:  # tags from placed body poses
             kb, kt = c.keys[2], c.keys[3]
             if v.exists(kb) and not v.exists(kt):
-                T_wb = v.atPose3(kb).matrix()
-                v.insert(kt, pose3(inv_T(T_wb) @ self.T_world_cam(c) @ c.o.T_cam_tag))
+                v.insert(kt, pose3(self._tag_on_body(c, v.atPose3(kb).matrix())))
                 changed = True
         return changed
+
+    def _tag_on_body(self, c: Chain, T_world_body: np.ndarray) -> np.ndarray:
+        """A tag's ``T_body_tag`` from its observation in a placed frame: of the two IPPE
+        solutions, the one nearer its (loose) prior where it has one (a small tag through a
+        long lens fits both alike, and a mirrored tag would turn its body with it)."""
+        T_bw_c = inv_T(T_world_body) @ self.T_world_cam(c)
+        T = T_bw_c @ c.o.T_cam_tag
+        prior = self.tag_priors.get(c.o.tag_id)
+        if prior is None or c.o.T_cam_tag_alt is None:
+            return T
+        alt = T_bw_c @ c.o.T_cam_tag_alt
+        P = prior[0][:3, :3].T
+        return alt if rotation_angle(P @ alt[:3, :3]) < rotation_angle(P @ T[:3, :3]) else T
 
     def kept(self) -> gtsam.NonlinearFactorGraph:
         """The priors (and motion factors) on placed variables only."""

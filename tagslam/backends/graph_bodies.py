@@ -16,9 +16,10 @@ Variables: ``r`` the static rig, ``c`` a calibrated camera's ``T_world_cam`` (it
 ``b`` a body's pose of a frame (index ``body * BODY_STRIDE + frame``), ``t`` a tag on its body.
 With TagSLAM's ``amnesia`` (its ``copyPosesAndReset``: every frame starts again from the initial
 graph, the priors) the static ones are copies per frame, each with its prior: every frame is
-solved alone, as TagSLAM does, in one solve; with fake odometry too, frame after frame, each
-body's pose tied to its last one's solution. Initialised as TagSLAM does (priors first,
-then a frame's best observation of a tag already placed); solved by Levenberg-Marquardt
+solved alone, frame after frame as TagSLAM does, each body's pose tied to its last one's
+solution by the fake odometry where it has one. Initialised as TagSLAM does (priors first,
+then a frame's best observation of a tag already placed; a tag with a prior from the IPPE
+solution nearer it); solved by Levenberg-Marquardt
 (:func:`tagslam.backends.reprojection.levenberg_marquardt`) over the priors and every
 observation's residual, vectorised: its corners (``backend.factor_model: corners``, TagSLAM's
 factor) or its pose. tests/test_graph_bodies.py.

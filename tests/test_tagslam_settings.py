@@ -106,26 +106,27 @@ def test_the_table_has_one_status_and_one_line_per_key():
     assert find_setting(CAMERA_POSES_YAML, "<cam>.pose.R") is not None
 
 
-def _amnesia(doc: dict) -> None:
-    doc["amnesia"] = True  # TagSLAM solves each frame alone: not implemented
+def _rig_with_tags(doc: dict) -> None:
+    # a moving rig that carries tags: not implemented
+    _body(doc, "rig")["tags"] = [{"id": 99, "size": 0.1}]
 
 
 def test_unsupported_settings_stop_with_one_line_naming_them(capsys, tmp_path):
-    src = _setup_like_test_1(tmp_path, _amnesia)
+    src = _setup_like_test_1(tmp_path, _rig_with_tags)
     assert main(["optimize", str(src), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
     line = one_line_error(capsys)
-    assert line.startswith(f"tagslam: error: {src}/tagslam.yaml: amnesia (true: TagSLAM"), line
+    assert line.startswith(f"tagslam: error: {src}/tagslam.yaml: bodies.rig (a moving rig"), line
     assert line.endswith("not implemented; rerun with --allow-unsupported to run without them")
     assert not (tmp_path / "out").exists()
 
 
 def test_allow_unsupported_runs_without_them_after_one_warning(caplog, tmp_path):
-    src = _setup_like_test_1(tmp_path, _amnesia)
+    src = _setup_like_test_1(tmp_path, _rig_with_tags)
     cfg = load_config("default", overrides=["input.allow_unsupported=true"])
     with caplog.at_level(logging.WARNING):
         seq, _ = open_source(src, cfg, SourceOptions())
     warnings = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
-    assert len(warnings) == 1 and "amnesia (true: TagSLAM" in warnings[0], warnings
+    assert len(warnings) == 1 and "(a moving rig with tags)" in warnings[0], warnings
     assert "TagSLAM settings tagslam does not use" not in warnings[0]
     assert seq.frames
 
@@ -441,12 +442,12 @@ def test_board_pose_direction_matches_tagslams_result():
         assert np.linalg.norm(last[tid][:3, 3] - expected[:3, 3]) < 2e-3, tid
 
 
-def test_moving_body_with_tags_stops_and_is_ignored_when_allowed(tmp_path):
+def test_moving_rig_with_tags_stops_and_is_ignored_when_allowed(tmp_path):
     def edit(doc: dict) -> None:
         _body(doc, "rig")["tags"] = [{"id": 3, "size": 0.1}]
 
     path = _setup_like_test_1(tmp_path, edit)
-    with pytest.raises(SequenceError, match=r"bodies\.rig \(a moving body with tags\)") as e:
+    with pytest.raises(SequenceError, match=r"bodies\.rig \(a moving rig with tags\)") as e:
         read_tagslam_setup(path, allow_unsupported=False)
     assert "\n" not in str(e.value) and str(e.value).startswith(f"{path}/tagslam.yaml: ")
     setup = read_tagslam_setup(path, allow_unsupported=True)
@@ -466,10 +467,11 @@ def test_inspect_lists_every_setting_with_its_status(capsys):
 
 
 def test_inspect_names_what_is_not_implemented(capsys, tmp_path):
-    src = _setup_like_test_1(tmp_path, _amnesia)
+    src = _setup_like_test_1(tmp_path, _rig_with_tags)
     assert main(["inspect", str(src)]) == 0
     out = capsys.readouterr().out
-    assert "amnesia = True  [not_implemented]" in out and "rerun with --allow-unsupported" in out
+    assert "bodies.rig.tags[0].id = 99  [not_implemented]" in out
+    assert "rerun with --allow-unsupported" in out
     assert main(["inspect", str(src), "--allow-unsupported"]) == 0
     assert "with --allow-unsupported tagslam runs without them" in capsys.readouterr().out
 

@@ -177,6 +177,10 @@ class BuilderState:
             X(o.frame), L(o.tag_id), pose3(o.T_robot_tag), self._obs_noise(o)
         )
 
+    def add_observation(self, graph: gtsam.NonlinearFactorGraph, o: Observation) -> None:
+        """``o``'s factor into ``graph``, counted as used (keyframes.py adds skipped frames')."""
+        self._add_observation(graph, o)
+
     def _add_observation(self, graph: gtsam.NonlinearFactorGraph, o: Observation) -> None:
         self.used_observations.append(o)
         graph.add(self._observation_factor(o))

@@ -34,6 +34,7 @@ from tagslam.backends.graph_views import (
     live_robot_poses,
     live_tags,
 )
+from tagslam.backends.keyframes import Keyframes
 from tagslam.backends.reprojection import refine_if_corners
 from tagslam.backends.singular import (
     check_map_frame,
@@ -72,6 +73,7 @@ class ISAM2Backend:
         check_map_frame(cfg)
         self._cfg = cfg
         self._builder = GraphBuilder(cfg, tags, marginal=self._marginal)
+        self._keyframes = Keyframes(cfg)  # which frames join the graph (backends/keyframes.py)
         self._factorization = cfg.backend.factorization
         self._isam = self._make_isam(self._factorization)
         # Everything added so far, to re-seed a QR iSAM2 if Cholesky fails.
@@ -132,6 +134,7 @@ class ISAM2Backend:
             )
 
     def _update(self, frame: int, ff: FrameFactors) -> None:
+        self._keyframes.graph_changed()
         self._all_factors.push_back(ff.graph)
         self._all_initial.insert(ff.values)
         try:
@@ -154,6 +157,11 @@ class ISAM2Backend:
 
     def add_frame(self, inp: FrameInput) -> FrameOutput:
         t0 = time.perf_counter()
+        T_skip = self._keyframes.skip(inp, self._builder, self._estimate)
+        if T_skip is not None:  # not a keyframe: placed against the map, outside the graph
+            status = "ok" if inp.observations else "odometry_only"
+            seen = inp.observations if self.report_decisions else ()
+            return FrameOutput(inp.frame, T_skip, _ms(t0), [], status, seen)
         n_used = len(self._builder.used_observations)
         ff = self._builder.add_frame(inp, self._estimate)
         used: tuple[Observation, ...] = ()
@@ -173,6 +181,7 @@ class ISAM2Backend:
             T = self._estimate(X(inp.frame))
         except RuntimeError as exc:
             raise explain_gtsam_error(exc) from None
+        self._keyframes.joined(inp, T)
         return FrameOutput(inp.frame, T, _ms(t0), ff.new_tags, ff.status, used, rejected)
 
     # --- what a viewer may ask between frames (base.LiveEstimates); changes nothing ------------
@@ -214,10 +223,15 @@ class ISAM2Backend:
         ``self.polish`` says what that changed."""
         self._flush()
         self._builder.uncalibrated_at_end()
+        extra = self._keyframes.join_at_end(self._builder, self._estimate, self._all_factors)
         try:
             values = self._isam.calculateEstimate()
         except RuntimeError as exc:
             raise explain_gtsam_error(exc) from None
+        if extra is not None:  # the frames that were not keyframes, for the final solve
+            self._all_factors = extra[0]
+            self._all_initial.insert(extra[1])
+            values.insert(extra[1])
         graph = self._isam.getFactorsUnsafe()
         error = float(graph.error(values)) if values.size() else None
         marginals = None
@@ -257,10 +271,14 @@ class ISAM2Backend:
                 return safe_marginal(fn, key, what) if fn is not None else None
             if marginals is not None:
                 return safe_marginal(marginals.marginalCovariance, key, what)
+            if not self._isam.valueExists(key):  # a frame that joined the final solve only
+                return None
             return safe_marginal(self._isam.marginalCovariance, key, what)
 
         est = self._builder.estimates(values, error, cov)
         est.polish = dict(self.polish)
+        self._keyframes.complete(est)
+        est.polish["keyframes"] = self._keyframes.summary()
         return est
 
     def _polish(

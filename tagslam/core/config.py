@@ -347,6 +347,13 @@ class BackendConfig:
     factor_model: str = "corners"
     corners_max_iterations: int = 50
     corners_relative_tolerance: float = 1e-5
+    # isam2: a frame joins the graph only when it brings something new (backends/keyframes.py)
+    keyframes: bool = True
+    keyframe_distance_m: float = 0.3
+    keyframe_angle_deg: float = 15.0
+    keyframe_interval_s: float = 3.0
+    keyframe_tag_observations: int = 5
+    keyframe_polish_max_factors: int = 60000  # the final solve with skipped frames, at most
 
 
 MAP_UNCERTAINTY = ("prior", "fixed")
@@ -448,6 +455,9 @@ class Config:
             "backend.gate_min_sigma_rot": b.gate_min_sigma_rot,
             "backend.gate_min_sigma_trans": b.gate_min_sigma_trans,
             "backend.marginal_refresh_frames": b.marginal_refresh_frames,
+            "backend.keyframe_distance_m": b.keyframe_distance_m,
+            "backend.keyframe_angle_deg": b.keyframe_angle_deg,
+            "backend.keyframe_interval_s": b.keyframe_interval_s,
             "anchor.sigma_rot": self.anchor.sigma_rot,
             "anchor.sigma_trans": self.anchor.sigma_trans,
             "odometry.min_sigma_rot": self.odometry.min_sigma_rot,

@@ -97,6 +97,7 @@ def place(
     cannot be used (its tag or camera not known; else it is left out)."""
     used: list[Observation] = []
     hyps: list[tuple[np.ndarray, np.ndarray]] = []
+    T_rts: list[np.ndarray] = []
     for o in obs:
         T_tag, T_rt = T_world_tag(o.tag_id), T_robot_tag(o)
         if T_tag is None or T_rt is None:
@@ -105,27 +106,43 @@ def place(
             continue
         if not o.ambiguous:
             used.append(o)
+            T_rts.append(T_rt)
             hyps.append(_robot_pose(T_tag, T_rt, o.covariance, tag_cov(o.tag_id)))
     if not hyps:
         return None
     T_all, C_all = np.array([h[0] for h in hyps]), np.array([h[1] for h in hyps])
     T, C, d2 = fuse_poses(T_all, C_all, iterations)
-    flips = 0
-    for i in np.flatnonzero(d2 > 1.0):  # beyond a sigma: would the other solution fit better?
-        o = used[i]
-        if o.T_cam_tag_alt is None or o.covariance_alt is None:
-            continue
-        alt = o.flipped()
-        T_tag, T_rt = T_world_tag(o.tag_id), T_robot_tag(alt)
-        assert T_tag is not None and T_rt is not None
-        T_a, C_a = _robot_pose(T_tag, T_rt, alt.covariance, tag_cov(o.tag_id))
-        xi = local(T, T_a)
-        if float(xi @ np.linalg.solve(C_a, xi)) < d2[i]:
-            used[i], T_all[i], C_all[i] = alt, T_a, C_a
-            flips += 1
+    # beyond the mean of a chi-square of 6: would the other solution fit better?
+    far = [
+        i
+        for i in np.flatnonzero(d2 > 6.0)
+        if used[i].T_cam_tag_alt is not None and used[i].covariance_alt is not None
+    ]
+    if not far:
+        return T, used, d2, C
+    alt = [_robot_pose_alt(used[i], T_all[i] @ T_rts[i], T_rts[i], tag_cov) for i in far]
+    T_alt, C_alt = np.array([a[0] for a in alt]), np.array([a[1] for a in alt])
+    xi = se3_log_batch(inv_T(T)[None] @ T_alt)
+    d2_alt = np.einsum("ni,nij,nj->n", xi, np.linalg.inv(C_alt), xi)
+    flips = [(k, i) for k, i in enumerate(far) if d2_alt[k] < d2[i]]
+    for k, i in flips:
+        used[i], T_all[i], C_all[i] = used[i].flipped(), T_alt[k], C_alt[k]
     if flips:
         T, C, d2 = fuse_poses(T_all, C_all, iterations)
     return T, used, d2, C
+
+
+def _robot_pose_alt(
+    o: Observation,
+    T_world_tag: np.ndarray,
+    T_robot_tag: np.ndarray,
+    tag_cov: Callable[[int], np.ndarray],
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_robot_pose` of ``o``'s other IPPE solution (``T_robot_tag``: its measured one in
+    the robot, through the extrinsic used), without making the flipped observation."""
+    assert o.T_cam_tag_alt is not None and o.covariance_alt is not None
+    T_rt_alt = T_robot_tag @ inv_T(o.T_cam_tag) @ o.T_cam_tag_alt
+    return _robot_pose(T_world_tag, T_rt_alt, o.covariance_alt, tag_cov(o.tag_id))
 
 
 class Keyframes:

@@ -1,23 +1,25 @@
-"""Keyframes: which frames join the iSAM2 graph, and the poses of the others.
+"""Keyframes: which frames join the iSAM2 graph as they come, and what becomes of the others.
 
-A frame joins the graph (is a keyframe) unless all of these hold:
+A frame joins the graph (is a keyframe) unless all of these hold (:meth:`Keyframes.skip`):
 
 * a keyframe came before it, less than ``backend.keyframe_interval_s`` ago;
 * every tag it sees is in the map, with at least ``backend.keyframe_tag_observations``
   observations in the graph, and no camera of it is one being calibrated that is not in the
   graph yet;
-* it is placed by its observations of map tags (their unambiguous ones; odometry from the last
-  keyframe when it sees none), and every one of them agrees with that pose within the gate's
-  chi-square (``backend.gate_chi2``, the observation's covariance and the gate's floor);
+* its unambiguous observations of map tags place it (:func:`place`: each within the gate's
+  chi-square, ``backend.gate_chi2``, of their weighted mean, under the observation's covariance
+  plus the tag's as the gate last read it; odometry from the last keyframe when it sees none),
+  and odometry, where the run has it, agrees within the gate's slip;
 * the pose is within ``backend.keyframe_distance_m`` and ``backend.keyframe_angle_deg`` of a
   keyframe of the run (any, not only the last: driving a place again adds no keyframes there).
 
-So the graph grows with what the robot has not seen yet (new tags, new viewpoints, anything
-the cheap pose cannot settle, which the graph's gate then decides), and with time at most one
-keyframe per ``keyframe_interval_s``, not with frames. A skipped frame's online pose is that
-cheap pose, from the map as it is then (no look-ahead); at the end it is placed again against
-the final map the same way, or, when its observations do not place it, carried from its last
-keyframe as it was online (``tests/test_keyframes.py``).
+So the graph grows with what the robot has not seen yet (new tags, new viewpoints, anything the
+cheap pose cannot settle, which the graph's gate then decides) and with time at most one keyframe
+per ``keyframe_interval_s``, not with frames. A skipped frame's online pose is that cheap pose,
+from the map as it is then (no look-ahead). At the end the skipped frames join the final solve
+(:meth:`Keyframes.join_at_end`), so the final graph is the one of every frame; beyond
+``backend.keyframe_polish_max_factors`` only an even sample of them does, and the others are
+placed against the final map (:meth:`Keyframes.complete`). ``tests/test_keyframes.py``.
 """
 
 from __future__ import annotations
@@ -449,9 +451,11 @@ class Keyframes:
         return odometry
 
     def summary(self) -> dict[str, object]:
-        """What the report says of the keyframes: how many frames joined the graph live, how
-        many did not, of those how many joined the final solve, and how many were placed at the
-        end against the final map (the others: from their keyframe)."""
+        """What the report says of the keyframes: how many frames joined the graph live; the
+        frames handed to the graph after the first keyframe, by why (the graph may not have
+        placed them all); how many were skipped, of those how many joined the final solve, and
+        how many were placed at the end against the final map (the others: from odometry or
+        their keyframe)."""
         return {
             "on": self.on,
             "keyframes": len(self._keyframe_odom),

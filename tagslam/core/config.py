@@ -353,7 +353,7 @@ class BackendConfig:
     keyframe_angle_deg: float = 15.0
     keyframe_interval_s: float = 3.0
     keyframe_tag_observations: int = 5
-    keyframe_polish_max_factors: int = 60000  # the final solve with skipped frames, at most
+    keyframe_polish_max_factors: int = 300000  # the final solve with skipped frames, at most
 
 
 MAP_UNCERTAINTY = ("prior", "fixed")

@@ -115,3 +115,23 @@ def test_keyframes_keep_the_maps_accuracy_on_noisy_observations():
         err[on] = (float(np.sqrt(np.mean(np.square(d)))), float(np.sqrt(np.mean(np.square(ate)))))
     assert err["true"][0] <= 1.1 * err["false"][0], err
     assert err["true"][1] <= 1.1 * err["false"][1], err
+
+
+def test_with_odometry_the_final_solve_is_the_graph_of_every_frame():
+    # the skipped frames' odometry steps replace the keyframes' composed one: no step counts
+    # twice, and the result is the every-frame graph's within a third of one observation's noise
+    # (3 mm; the two gates differ on a few observations)
+    rng = np.random.default_rng(3)
+    tags, traj = wall(), there_and_back(laps=2)
+    frames = [
+        FrameInput(f.frame, f.stamp, f.observations, traj[f.frame])
+        for f in frames_of(tags, traj, rng, sigma=0.003)
+    ]
+    on, _ = run(frames)
+    off, _ = run(frames, keyframes="false")
+    assert on.polish["keyframes"]["joined_final_solve"] > 100
+    assert sorted(on.T_world_robot) == sorted(off.T_world_robot)
+    for f, T in off.T_world_robot.items():
+        assert np.abs(local(T, on.T_world_robot[f])).max() < 1e-3
+    for t, e in off.tags.items():
+        assert np.abs(local(e.T_world_tag, on.tags[t].T_world_tag)).max() < 1e-3

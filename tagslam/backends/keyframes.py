@@ -48,12 +48,14 @@ from tagslam.core.records import Estimates, Observation
 
 @dataclass(frozen=True)
 class Skipped:
-    """A frame that did not join the graph: its input, the last keyframe before it, and its pose
-    relative to that keyframe as the run knew them then."""
+    """A frame that did not join the graph: its input, the last keyframe before it, its pose
+    relative to that keyframe as the run knew them then, and the observations that placed it (as
+    taken: the other IPPE solution where that one agreed)."""
 
     inp: FrameInput
     keyframe: int
     T_keyframe_robot: np.ndarray
+    used: tuple[Observation, ...] = ()
 
 
 def fuse_poses(
@@ -190,16 +192,17 @@ class Keyframes:
         if not self.on or self._last is None:
             return None
         read = self._cached(estimate)
-        T: np.ndarray | str = "interval"
+        got: tuple[np.ndarray, tuple[Observation, ...]] | str = "interval"
         if inp.stamp - self._last[1] < self._b.keyframe_interval_s:
-            T = self._cheap_pose(inp, builder, read)
-        if not isinstance(T, str) and not self._near_keyframe(T):
-            T = "new_viewpoint"
-        if isinstance(T, str):  # why it is a keyframe
-            self.why[T] = self.why.get(T, 0) + 1
+            got = self._cheap_pose(inp, builder, read)
+        if not isinstance(got, str) and not self._near_keyframe(got[0]):
+            got = "new_viewpoint"
+        if isinstance(got, str):  # why it is a keyframe
+            self.why[got] = self.why.get(got, 0) + 1
             return None
+        T, used = got
         kf = self._last[0]
-        self.skipped[inp.frame] = Skipped(inp, kf, inv_T(read(X(kf))) @ T)
+        self.skipped[inp.frame] = Skipped(inp, kf, inv_T(read(X(kf))) @ T, used)
         return T
 
     def joined(self, inp: FrameInput, T_world_robot: np.ndarray) -> None:
@@ -214,9 +217,9 @@ class Keyframes:
 
     def _cheap_pose(
         self, inp: FrameInput, builder: GraphBuilder, estimate: Callable[[int], np.ndarray]
-    ) -> np.ndarray | str:
-        """The frame's pose from the map now, if all its tags are in the map, well observed,
-        and agree; else why the graph has to decide it."""
+    ) -> tuple[np.ndarray, tuple[Observation, ...]] | str:
+        """The frame's pose from the map now and the observations that give it, if all its tags
+        are in the map, well observed, and agree; else why the graph has to decide it."""
         obs = inp.observations
         if any(o.tag_id not in builder.tags_in_graph for o in obs):
             return "new_tag"
@@ -225,18 +228,18 @@ class Keyframes:
             return "tag_little_seen"
         if not obs:
             T_odo = self._by_odometry(inp, estimate)
-            return "not_placed" if T_odo is None else T_odo
+            return "not_placed" if T_odo is None else (T_odo, ())
         placed = place(obs, *_live_views(builder, estimate), self._map_covariance(builder))
         if placed is None:  # only ambiguous views, or a camera not calibrated yet
             return "not_placed"
-        T, _, d2, _ = placed
+        T, used, d2, _ = placed
         if not bool(np.all(d2 <= self._chi2)):
             return "tags_disagree"
         T_odo = self._by_odometry(inp, estimate)  # a misread tag alone in view disagrees with it
         b = self._b
         if T_odo is not None and not within_slip(T, T_odo, b.gate_max_slip_m, b.gate_max_slip_deg):
             return "odometry_disagrees"
-        return T
+        return T, tuple(used)
 
     def _map_covariance(self, builder: GraphBuilder) -> Callable[[int], np.ndarray]:
         """A map tag's covariance as the graph's gate last read it (its marginal, floored at the
@@ -274,9 +277,10 @@ class Keyframes:
     ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values] | None:
         """The skipped frames for the final solve (``backend.keyframe_polish_max_factors``: so
         many factors in all at most, taking skipped frames evenly spread over the run when not
-        all fit), placed against the map at the end: as factors (their observations that agree
-        with that pose, an ambiguous one by the IPPE solution that does; odometry, see
-        :meth:`_odometry_chain`) and initial values. They are then no longer skipped. Returns the
+        all fit), as factors (the observations that placed them online, and the ambiguous ones
+        that agree with their pose, by the IPPE solution that does; odometry, see
+        :meth:`_odometry_chain`) and initial values (their pose relative to their keyframe as
+        online, from the keyframe's estimate now). They are then no longer skipped. Returns the
         final graph (``all_factors``, the graph so far, with them) and their initial values;
         None: nothing to add. The final solve has, with all of them, every observation of the run
         a graph of every frame would have (``tests/test_keyframes.py``)."""
@@ -291,8 +295,7 @@ class Keyframes:
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         joined: dict[int, np.ndarray] = {}
         for frame in frames:
-            obs = self.skipped[frame].inp.observations
-            kept = self._placed_at_end(obs, builder, read)
+            kept = self._placed_at_end(self.skipped[frame], builder, read)
             if kept is None:
                 continue
             joined[frame] = kept[0]
@@ -314,24 +317,17 @@ class Keyframes:
         return out, values
 
     def _placed_at_end(
-        self,
-        obs: tuple[Observation, ...],
-        builder: GraphBuilder,
-        estimate: Callable[[int], np.ndarray],
+        self, sk: Skipped, builder: GraphBuilder, estimate: Callable[[int], np.ndarray]
     ) -> tuple[np.ndarray, list[Observation]] | None:
-        """A skipped frame's pose against the map now and the observations that agree with it
-        (None: its unambiguous observations do not place it)."""
+        """A skipped frame's pose now (carried from its keyframe as it was online) and its
+        observations for the final solve: those that placed it online, and the ambiguous ones
+        that agree with it (None: no observation placed it)."""
+        if not sk.used:
+            return None
+        T = estimate(X(sk.keyframe)) @ sk.T_keyframe_robot
+        flagged = tuple(o for o in sk.inp.observations if o.ambiguous)
         views = _live_views(builder, estimate)
-        placed = place(obs, *views, self._map_covariance(builder), strict=False, iterations=2)
-        if placed is None:
-            return None
-        T, used, d2, _ = placed
-        kept = [o for o, d in zip(used, d2) if d <= self._chi2]
-        if not kept:
-            return None
-        flagged = tuple(o for o in obs if o.ambiguous)
-        kept += _agreeing(flagged, T, *views, self._floor, self._chi2)
-        return T, kept
+        return T, [*sk.used, *_agreeing(flagged, T, *views, self._floor, self._chi2)]
 
     def _odometry_chain(
         self,

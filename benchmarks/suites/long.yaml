@@ -2,7 +2,7 @@
 # chain, and batch to 10,000. Hours on 2 cores, not part of the standard suite's 15 minutes:
 #   python benchmarks/run.py --suite long --blocks scaling
 # Measured (isam2 with keyframes, 2 shared cores, the 10,000-frame loop of issue 19): CPU 283 ->
-# 66 s, tag map 0.484 -> 0.483 cm; see docs/design.md, "Keyframes".
+# 52 s, tag map 0.484 -> 0.483 cm; see docs/design.md, "Keyframes".
 name: long
 seeds: [1]
 jobs: 1

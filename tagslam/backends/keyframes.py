@@ -157,6 +157,12 @@ class Keyframes:
         b = cfg.backend
         self.on = b.keyframes
         self._b, self._odometry = b, cfg.odometry
+        # odometry sigmas per step, not growing with the motion (TagSLAM's setups: alphas 0):
+        # the keyframes' odometry factor, one step's sigmas over the steps of the frames skipped
+        # between them, would be too sure; such frames all join (tests/test_tagslam_data.py,
+        # test_22: its free tag 0.06 -> 0.28 cm from TagSLAM's with them skipped)
+        o = cfg.odometry
+        self._per_step_odometry = o.use and not any((o.alpha1, o.alpha2, o.alpha3, o.alpha4))
         self._cos_max = float(np.cos(np.radians(b.keyframe_angle_deg)))
         self._chi2 = b.gate_chi2 if b.gate_chi2 > 0 else float("inf")
         self._floor = np.diag([b.gate_min_sigma_rot**2] * 3 + [b.gate_min_sigma_trans**2] * 3)
@@ -190,6 +196,9 @@ class Keyframes:
     ) -> np.ndarray | None:
         """The frame's online pose when it need not join the graph, else None."""
         if not self.on or self._last is None:
+            return None
+        if self._per_step_odometry and inp.T_odom_robot is not None:
+            self.why["odometry_per_step"] = self.why.get("odometry_per_step", 0) + 1
             return None
         read = self._cached(estimate)
         got: tuple[np.ndarray, tuple[Observation, ...]] | str = "interval"

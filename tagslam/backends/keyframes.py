@@ -39,7 +39,7 @@ from tagslam.backends.factors import (
     pose3,
     robust,
 )
-from tagslam.backends.gate import within_slip
+from tagslam.backends.gate import robot_from_tag, within_slip
 from tagslam.backends.graph import GraphBuilder
 from tagslam.core.config import Config
 from tagslam.core.geometry import adjoint, inv_T, local, se3_exp, se3_log_batch
@@ -78,13 +78,6 @@ def fuse_poses(
     return T_mean, C_mean, np.einsum("ni,nij,nj->n", r, W, r)
 
 
-def _robot_pose(
-    T_world_tag: np.ndarray, T_robot_tag: np.ndarray, C_obs: np.ndarray, C_tag: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    Ad = adjoint(T_robot_tag)
-    return T_world_tag @ inv_T(T_robot_tag), Ad @ (C_obs + C_tag) @ Ad.T
-
-
 def place(
     obs: tuple[Observation, ...],
     T_world_tag: Callable[[int], np.ndarray | None],
@@ -111,7 +104,7 @@ def place(
         if not o.ambiguous:
             used.append(o)
             T_rts.append(T_rt)
-            hyps.append(_robot_pose(T_tag, T_rt, o.covariance, tag_cov(o.tag_id)))
+            hyps.append(robot_from_tag(T_tag, tag_cov(o.tag_id), T_rt, o.covariance))
     if not hyps:
         return None
     T_all, C_all = np.array([h[0] for h in hyps]), np.array([h[1] for h in hyps])
@@ -142,11 +135,12 @@ def _robot_pose_alt(
     T_robot_tag: np.ndarray,
     tag_cov: Callable[[int], np.ndarray],
 ) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_robot_pose` of ``o``'s other IPPE solution (``T_robot_tag``: its measured one in
-    the robot, through the extrinsic used), without making the flipped observation."""
+    """:func:`~tagslam.backends.gate.robot_from_tag` of ``o``'s other IPPE solution
+    (``T_robot_tag``: its measured one in the robot, through the extrinsic used), without making
+    the flipped observation."""
     assert o.T_cam_tag_alt is not None and o.covariance_alt is not None
     T_rt_alt = T_robot_tag @ inv_T(o.T_cam_tag) @ o.T_cam_tag_alt
-    return _robot_pose(T_world_tag, T_rt_alt, o.covariance_alt, tag_cov(o.tag_id))
+    return robot_from_tag(T_world_tag, tag_cov(o.tag_id), T_rt_alt, o.covariance_alt)
 
 
 class Keyframes:

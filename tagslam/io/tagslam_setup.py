@@ -755,14 +755,7 @@ def _read_odometry(out: _Bodies, bname: str, body: dict, ts_path: Path) -> None:
     s_trans = float(body.get("odom_translation_noise", -1.0))
     s_rot = float(body.get("odom_rotation_noise", -1.0))
     if s_trans > 0 and s_rot > 0:
-        out.odometry.update(
-            alpha1=0.0,
-            alpha2=0.0,
-            alpha3=0.0,
-            alpha4=0.0,
-            min_sigma_rot=s_rot,
-            min_sigma_trans=s_trans,
-        )
+        out.odometry.update(_fixed_odometry_noise(s_rot, s_trans))
     elif out.odometry_topic:
         out.odometry.update(adaptive_odometry(body, f"bodies.{bname}", ts_path))
     f_trans = float(body.get("fake_odom_translation_noise", -1.0))
@@ -771,15 +764,14 @@ def _read_odometry(out: _Bodies, bname: str, body: dict, ts_path: Path) -> None:
         # TagSLAM's fake odometry (tagslam.cpp fakeOdom): every frame a rig pose, tied to the
         # previous frame's by an identity step of these sigmas (sources.py makes the stream)
         out.fake_odometry = True
-        out.odometry.update(
-            at_rest=True,
-            alpha1=0.0,
-            alpha2=0.0,
-            alpha3=0.0,
-            alpha4=0.0,
-            min_sigma_rot=f_rot,
-            min_sigma_trans=f_trans,
-        )
+        out.odometry.update(at_rest=True, **_fixed_odometry_noise(f_rot, f_trans))
+
+
+def _fixed_odometry_noise(sigma_rot: float, sigma_trans: float) -> dict[str, Any]:
+    """TagSLAM's odometry noise fixed per step (rad, m): tagslam's motion model with its
+    motion-proportional alphas 0 and these sigmas as the floor."""
+    alphas = {f"alpha{i}": 0.0 for i in range(1, 5)}
+    return {**alphas, "min_sigma_rot": sigma_rot, "min_sigma_trans": sigma_trans}
 
 
 def adaptive_odometry(body: dict, where: str, path: Path) -> dict[str, Any]:

@@ -154,9 +154,12 @@ class Keyframes:
         # odometry sigmas per step, not growing with the motion (TagSLAM's setups: alphas 0):
         # the keyframes' odometry factor, one step's sigmas over the steps of the frames skipped
         # between them, would be too sure; such frames all join (tests/test_tagslam_data.py,
-        # test_22: its free tag 0.06 -> 0.28 cm from TagSLAM's with them skipped)
+        # test_22: its free tag 0.06 -> 0.28 cm from TagSLAM's with them skipped); so do those of
+        # TagSLAM's adaptive noise (odometry.adaptive), each step's own from its acceleration
+        # (test_21: 0.02 / 0.15 cm median / max from TagSLAM's every frame, 0.11 / 2.0 skipped)
         o = cfg.odometry
-        self._per_step_odometry = o.use and not any((o.alpha1, o.alpha2, o.alpha3, o.alpha4))
+        fixed = not any((o.alpha1, o.alpha2, o.alpha3, o.alpha4))
+        self._per_step_odometry = o.use and (fixed or o.adaptive)
         self._cos_max = float(np.cos(np.radians(b.keyframe_angle_deg)))
         self._chi2 = b.gate_chi2 if b.gate_chi2 > 0 else float("inf")
         self._floor = np.diag([b.gate_min_sigma_rot**2] * 3 + [b.gate_min_sigma_trans**2] * 3)

@@ -264,7 +264,7 @@ def tagslam_suite(results: Results) -> str:
     rows = []
     for row in data["rows"]:
         last = suite.summary(row["runs"][-1])
-        cells = [last[k] for k in ("median_max", "missing", "cameras", "reproj", "wall")]
+        cells = [last[k] for k in ("median_max", "missing", "cameras", "track", "reproj", "wall")]
         rows.append([row["setup"], _suite_status(row["runs"], suite), *cells])
     header = [
         "setup",
@@ -272,6 +272,7 @@ def tagslam_suite(results: Results) -> str:
         "tags vs TagSLAM, median / max (cm)",
         "missing",
         "cameras vs TagSLAM (cm / deg)",
+        "moving bodies vs TagSLAM, RMS / max (cm, coverage)",
         "reprojection RMS tagslam / TagSLAM (px)",
         "wall (s)",
     ]
@@ -281,7 +282,8 @@ def tagslam_suite(results: Results) -> str:
             "a setting tagslam does not implement stops, and its figures are those of the run "
             "with `--allow-unsupported`. Static tags without a prior against TagSLAM's "
             "`reference.bag`; the largest camera extrinsic difference (cameras TagSLAM calibrates "
-            "are calibrated by tagslam too); reprojection of both results over the same corners:"
+            "are calibrated by tagslam too); each moving body's track against TagSLAM's "
+            "`/tagslam/odom/body_<name>`; reprojection of both results over the same corners:"
         ),
         "",
         *_table(header, rows),

@@ -278,3 +278,40 @@ def test_a_suspect_is_a_duplicate_when_seen_again_at_its_place_or_metres_away():
     # out of the map: nobody carries a tag that far (the duplicate_id report names both places)
     assert suspect_kind(0, 10, SUSPECT_DUPLICATE_M + 0.01) == "duplicate_id"
     assert suspect_kind(0, 10, SUSPECT_DUPLICATE_M - 0.01) == "moved"
+
+
+def test_rejected_sightings_are_placed_at_the_final_estimate_through_the_extrinsic_found():
+    # a calibrated camera's sighting rejected while its extrinsic was a first guess 2 m off:
+    # placed at the end through the extrinsic found, it is at the tag's map place, not 2 m off
+    from types import SimpleNamespace
+
+    import gtsam
+
+    from tagslam.backends.camera_factors import C as C_key
+    from tagslam.backends.factors import X
+    from tagslam.backends.graph_end import EndOfRun
+    from tagslam.core.records import Observation
+
+    T_world_robot, T_robot_cam = make_T(rot_z(0.3), [1.0, 0.0, 0.0]), make_T(rot_z(0.5), [0, 1, 0])
+    T_cam_tag = make_T(np.eye(3), [0.0, 0.0, 2.0])
+    T_guess = make_T(np.eye(3), [2.0, 0.0, 0.0])  # the extrinsic when the sighting was rejected
+    o = Observation(3, 7, "cam1", T_cam_tag, T_guess @ T_cam_tag, C, 0.5)
+    cam_key = C_key(1)
+    values = gtsam.Values()
+    values.insert(X(3), gtsam.Pose3(T_world_robot))
+    values.insert(cam_key, gtsam.Pose3(T_robot_cam))
+    b = SimpleNamespace(
+        _gate_rejects={7: [(3, T_world_robot @ o.T_robot_tag), (4, np.eye(4))]},
+        _rejected_obs=[
+            (o, "gate_chi2"),
+            (Observation(4, 7, "cam0", np.eye(4), np.eye(4), C, 0.5), "gate_chi2"),
+        ],
+        extrinsics=SimpleNamespace(
+            variable=lambda n: SimpleNamespace(key=cam_key) if n == "cam1" else None
+        ),
+    )
+    places = EndOfRun._rejected_places(b, values)  # type: ignore[arg-type]
+    (f3, T3), (f4, T4) = places[7]
+    assert (f3, f4) == (3, 4)
+    assert np.allclose(T3, T_world_robot @ T_robot_cam @ T_cam_tag)
+    assert np.allclose(T4, np.eye(4))  # a frame not in the estimate keeps its rejected place

@@ -291,13 +291,38 @@ class EndOfRun(BuilderState):
         farther than a tag edge (at least ``SUSPECT_RADIUS_M``) and incompatible with it under
         ``covariance(tag_id)`` (its 6x6 marginal, or None) plus the sightings' spread."""
         out = []
-        for tid, rej in sorted(self._gate_rejects.items()):
+        for tid, rej in sorted(self._rejected_places(values).items()):
             if len(rej) < SUSPECT_MIN or not values.exists(L(tid)):
                 continue
             s = self._suspect(tid, rej, values.atPose3(L(tid)).matrix(), covariance)
             if s is not None:
                 s.log()
                 out.append(s)
+        return out
+
+    def _rejected_places(self, values: gtsam.Values) -> dict[int, list[tuple[int, np.ndarray]]]:
+        """The gate-rejected sightings ``(frame, T_world_tag)`` of each tag, placed at the
+        estimate ``values``: the frame's pose and the extrinsic found for a calibrated camera.
+        Placed as they were rejected, a camera's sightings before its extrinsic settled put the
+        tag wherever that first guess did, all alike: a false second place, metres off (test_5,
+        5 of its 17 tags; ``tests/test_gate.py``). A frame not in ``values`` keeps the place
+        of its rejection."""
+        stored: dict[tuple[int, int], list[np.ndarray]] = {}
+        for tid, rej in self._gate_rejects.items():
+            for f, T in rej:
+                stored.setdefault((f, tid), []).append(T)
+        out: dict[int, list[tuple[int, np.ndarray]]] = {}
+        for o, reason in self._rejected_obs:
+            if reason != "gate_chi2" or not stored.get((o.frame, o.tag_id)):
+                continue
+            T_world_tag = stored[(o.frame, o.tag_id)].pop(0)
+            if values.exists(X(o.frame)):
+                T_robot_tag = o.T_robot_tag
+                cam = self.extrinsics.variable(o.camera)
+                if cam is not None and values.exists(cam.key):
+                    T_robot_tag = values.atPose3(cam.key).matrix() @ o.T_cam_tag
+                T_world_tag = values.atPose3(X(o.frame)).matrix() @ T_robot_tag
+            out.setdefault(o.tag_id, []).append((o.frame, T_world_tag))
         return out
 
     def _suspect(

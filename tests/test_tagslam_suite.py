@@ -354,5 +354,7 @@ def test_the_readme_block_quotes_the_table_or_says_it_is_not_measured(tmp_path):
     assert "not yet" in absent and "|" not in absent
     (tmp_path / "tagslam_suite.json").write_text(json.dumps(made_up_results()))
     block = figures.tagslam_suite(figures.Results(tmp_path))
-    assert "| test_1 | ok | 0.42 / 3.10 | 1 (9) | 0.00 / 0.00 | 0.410 / 0.390 | 1.7 |" in block
+    tracks = "rig: 1.20 / 5.00 (90%); cube: not estimated"
+    row = f"| test_1 | ok | 0.42 / 3.10 | 1 (9) | 0.00 / 0.00 | {tracks} | 0.410 / 0.390 | 1.7 |"
+    assert row in block
     assert "| test_4 | unsupported; with --allow-unsupported: ok (comparison failed) |" in block

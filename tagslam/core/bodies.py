@@ -32,10 +32,13 @@ from tagslam.core.errors import ConfigError
 
 
 @dataclass
-class BodyTagConfig:
-    """A tag on a moving body: ``position`` (m) and ``orientation`` (qx, qy, qz, qw) of
-    ``T_body_tag`` with a prior of ``sigma_rot`` (rad) / ``sigma_trans`` (m); without a
-    ``position`` its pose on the body is estimated (the body needs one tag with a pose)."""
+class KnownTag:
+    """A tag's pose in a frame, with a prior of ``sigma_rot`` (rad) / ``sigma_trans`` (m):
+    ``T_world_tag`` of ``tags.known`` (surveyed, or a TagSLAM pose prior: a
+    ``PriorFactorPose3``; known tags fix the map frame, so no tag is made the origin),
+    ``T_board_tag`` of a board's tags, ``T_body_tag`` of a moving body's tags (without a
+    ``position`` its pose on the body is estimated; the body needs one tag with a pose).
+    ``orientation`` is (qx, qy, qz, qw)."""
 
     id: int | None = None
     position: list[float] | None = None
@@ -50,7 +53,7 @@ class MovingBodyConfig:
     both sigmas are > 0: a zero-motion factor of these sigmas, rad and m)."""
 
     name: str = ""
-    tags: list[BodyTagConfig] = field(default_factory=list)
+    tags: list[KnownTag] = field(default_factory=list)
     motion_sigma_rot: float = 0.0
     motion_sigma_trans: float = 0.0
 

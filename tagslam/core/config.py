@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from tagslam.core.bodies import BodiesConfig, check_bodies
+from tagslam.core.bodies import BodiesConfig, KnownTag, check_bodies
 from tagslam.core.corner_orders import CORNER_ORDERS
 from tagslam.core.errors import ConfigError
 from tagslam.core.geometry import T_from_pos_quat
@@ -247,21 +247,6 @@ class InputConfig:
     corner_order: str = "auto"
     frame_rate: float | None = None
     allow_unsupported: bool = False
-
-
-@dataclass
-class KnownTag:
-    """A tag whose pose in the world is known (surveyed, or a TagSLAM pose prior).
-
-    It enters the graph as a ``PriorFactorPose3`` with these sigmas (rad, m); known tags fix the
-    map frame, so no tag is made the origin. ``orientation`` is (qx, qy, qz, qw).
-    """
-
-    id: int | None = None
-    position: list[float] | None = None
-    orientation: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 1.0])
-    sigma_rot: float = 1e-3
-    sigma_trans: float = 1e-3
 
 
 @dataclass

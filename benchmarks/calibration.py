@@ -9,7 +9,8 @@ against TagSLAM's (median / max cm, the tags without a prior); frames with a pos
     PYTHONPATH=. python benchmarks/calibration.py --sim SEEDS [--backend isam2]
 
 ``--sim``: the simulated two-camera rig (tagslam/sim/rig.py, 120 frames, 0.5 px corner noise),
-cam1's extrinsic unknown, over SEEDS seeds: its errors (mm, deg) and NEES (mean 6 if consistent).
+cam1's extrinsic unknown, over SEEDS seeds: its errors (mm, deg) and NEES (mean 6 if consistent);
+benchmarks/bodies.py measures it per seed with the other simulated bodies and calibration runs.
 """
 
 from __future__ import annotations
@@ -102,26 +103,9 @@ def measure(src: Path, out: Path, backend: str) -> dict:
 
 
 def simulated(seeds: int, backend: str) -> dict:
-    from tagslam.backends import make_backend
-    from tagslam.core.config import load_config
-    from tagslam.sim.rig import extrinsic_error, rig_world
+    from tagslam.sim.rig import run_rig
 
-    cfg = load_config(
-        "default",
-        overrides=[f"backend.name={backend}"],
-        extra={"calibration": {"cameras": [{"name": "cam1"}]}},
-    )
-    rows = []
-    for seed in range(seeds):
-        w = rig_world(cfg, n_frames=120, pixel_sigma=0.5, seed=seed)
-        t0 = time.perf_counter()
-        b = make_backend(cfg, w.tags)
-        b.cameras = w.given_cameras()  # type: ignore[attr-defined]
-        for f in w.frames:
-            b.add_frame(f)
-        r = b.finish().extrinsics["cam1"]
-        err = extrinsic_error(w.cameras[1].T_robot_cam, r["T_robot_cam"], r["covariance"])
-        rows.append({**err, "seconds": time.perf_counter() - t0})
+    rows = [run_rig(seed, backend) for seed in range(seeds)]
     return {
         "simulated_seeds": seeds,
         "backend": backend,

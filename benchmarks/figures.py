@@ -401,7 +401,7 @@ RESULTS_STEMS = (
 )
 # Results whose script exists but which are still to be made at a clean commit: their blocks and
 # rows say so until then (move a stem into RESULTS_STEMS once its results are committed).
-PENDING_STEMS: tuple[str, ...] = ()
+PENDING_STEMS: tuple[str, ...] = ("bodies",)
 
 
 def benchmark_runs(results: Results) -> str:

@@ -18,15 +18,13 @@ from conftest import shared_data
 from tagslam.backends.body_factors import chain_batch, corner_residuals
 from tagslam.backends.graph_bodies import solve_bodies
 from tagslam.cli.main import main
-from tagslam.core.camera import CameraModel
 from tagslam.core.config import load_config
 from tagslam.core.errors import ConfigError
-from tagslam.core.geometry import T_to_pos_quat, inv_T, make_T, se3_exp, se3_log
-from tagslam.core.records import Detection, Observation
-from tagslam.detection.observe import observe_detection, tag_corners
+from tagslam.core.geometry import inv_T, make_T, se3_exp, se3_log
 from tagslam.eval.agreement import track_agreement
 from tagslam.io.formats import read_tum
 from tagslam.io.tagslam_setup import read_bodies_yaml
+from tagslam.sim.bodies import T_BODY_TAG, object_camera, object_config, object_scene
 
 
 def _random_pose(rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:
@@ -50,24 +48,10 @@ def test_chain_jacobians_match_finite_differences() -> None:
                 assert np.allclose(num, J[n, i][:, j], atol=1e-5)
 
 
-def _camera(name: str = "cam0", T_robot_cam: np.ndarray | None = None) -> CameraModel:
-    return CameraModel(
-        name,
-        1280,
-        1024,
-        900.0,
-        905.0,
-        640.0,
-        512.0,
-        (-0.2, 0.1, 1e-3, -5e-4, 0.01),
-        np.eye(4) if T_robot_cam is None else T_robot_cam,
-    )
-
-
 def test_corner_jacobian_matches_finite_differences() -> None:
     rng = np.random.default_rng(4)
     Z = np.array([make_T(se3_exp(rng.normal(size=6) * 0.2)[:3, :3], [0.1, -0.05, 1.5])])
-    cams, idx, size = [_camera()], np.array([0]), np.array([0.16])
+    cams, idx, size = [object_camera()], np.array([0]), np.array([0.16])
     r, A, valid = corner_residuals(Z, cams, idx, size, np.zeros((1, 4, 2)))
     assert valid.all()
     eps = 1e-7
@@ -81,93 +65,20 @@ def test_corner_jacobian_matches_finite_differences() -> None:
 # --- a tagged object in front of two static cameras ----------------------------------------
 
 
-def _rot(omega: list[float]) -> np.ndarray:
-    return se3_exp(np.array([*omega, 0.0, 0.0, 0.0]))[:3, :3]
-
-
-# a block's three faces towards the cameras (-z, +x, -y), each tag's z its face's outward normal
-T_BODY_TAG = {
-    0: make_T(_rot([np.pi, 0, 0]), [0.0, 0.0, -0.05]),
-    1: make_T(_rot([0, np.pi / 2, 0]), [0.05, 0.0, 0.0]),
-    2: make_T(_rot([np.pi / 2, 0, 0]), [0.0, -0.05, 0.0]),
-}
-SIZE = 0.08
-
-
-def _static_scene(n_frames: int, pixel_noise: float, seed: int = 0):
-    """Two cameras 1.5 m from a block turning in front of them (cam1 0.4 m to the side, turned
-    towards it), its observations with ``pixel_noise`` px on the corners, the true poses."""
-    rng = np.random.default_rng(seed)
-    T_rig_cam1 = make_T(se3_exp(np.array([0, -0.25, 0, 0, 0, 0]))[:3, :3], [0.4, 0.0, 0.0])
-    cams = {"cam0": _camera("cam0"), "cam1": _camera("cam1", T_rig_cam1)}
-    cfg_obs = load_config("default").observation
-    truth: dict[int, np.ndarray] = {}
-    observations: dict[int, list[Observation]] = {}
-    for f in range(n_frames):
-        a = 2 * np.pi * f / n_frames
-        rot = _rot([0.5 + 0.3 * np.cos(a), 0.5 + 0.4 * np.sin(a), 0.2 * np.sin(2 * a)])
-        T_wb = make_T(rot, [0.15 * np.cos(a), 0.1 * np.sin(a), 1.5])
-        truth[f] = T_wb
-        for cam in cams.values():
-            for t, T_bt in T_BODY_TAG.items():
-                T_ct = inv_T(cam.T_robot_cam) @ T_wb @ T_bt
-                p = tag_corners(SIZE) @ T_ct[:3, :3].T + T_ct[:3, 3]
-                if T_ct[2, 2] > -0.2:  # facing away or grazing: not seen
-                    continue
-                uv, front = cam.project(p)
-                if not front.all():
-                    continue
-                det = Detection(f, t, uv + rng.normal(scale=pixel_noise, size=(4, 2)), cam.name)
-                o = observe_detection(det, cam, SIZE, cfg_obs)
-                if isinstance(o, Observation):
-                    observations.setdefault(f, []).append(o)
-    return cams, observations, truth
+def _scene(n_frames: int, pixel_noise: float):
+    s = object_scene(n_frames, pixel_noise)
+    return s.cameras, s.observations, s.T_world_body
 
 
 def _bodies_config(amnesia: bool, cam1_prior: np.ndarray):
-    p, q = T_to_pos_quat(cam1_prior)
-    p0, q0 = T_to_pos_quat(T_BODY_TAG[0])
-    extra = {
-        "bodies": {
-            "static_rig": True,
-            "amnesia": amnesia,
-            "moving": [
-                {
-                    "name": "block",
-                    "tags": [
-                        {
-                            "id": 0,
-                            "position": p0.tolist(),
-                            "orientation": q0.tolist(),
-                            "sigma_rot": 1e-5,
-                            "sigma_trans": 1e-5,
-                        },
-                        {"id": 1},
-                        {"id": 2},
-                    ],
-                }
-            ],
-        },
-        "calibration": {
-            "cameras": [
-                {
-                    "name": "cam1",
-                    "position": p.tolist(),
-                    "orientation": q.tolist(),
-                    "sigma_rot": 0.01,
-                    "sigma_trans": 0.01,
-                }
-            ]
-        },
-    }
-    return load_config("default", extra=extra)
+    return object_config(amnesia, {"cam1": (cam1_prior, 0.01, 0.01)})
 
 
 def test_tracked_object_seen_by_static_cameras_recovers_truth() -> None:
     """The block's pose per frame and its two unknown tags on it, with cam1's extrinsic from a
     prior 1.2 cm / 0.7 deg off, at 0.3 px corner noise: measured 0.91 mm RMS (2.2 mm max) for the
     block, 0.17 mm for its tags, cam1 1.8 mm / 0.06 deg; bounds about 2x."""
-    cams, observations, truth = _static_scene(40, 0.3)
+    cams, observations, truth = _scene(40, 0.3)
     off = cams["cam1"].T_robot_cam @ se3_exp(np.array([0.01, -0.01, 0.01, 0.01, -0.01, 0.01]) * 0.7)
     cfg = _bodies_config(False, off)
     sol = solve_bodies(
@@ -187,7 +98,7 @@ def test_amnesia_solves_each_frame_from_the_priors_alone() -> None:
     """With amnesia every frame starts from the priors (TagSLAM's copyPosesAndReset): a tag
     without a prior tells a frame nothing, so the block rests on tag 0 alone, in the frames that
     see it."""
-    cams, observations, truth = _static_scene(12, 0.3)
+    cams, observations, truth = _scene(12, 0.3)
     off = cams["cam1"].T_robot_cam @ se3_exp(np.array([0.0, 0.0, 0.0, 0.003, 0.0, 0.0]))
     cfg = _bodies_config(True, off)
     sol = solve_bodies(

@@ -68,17 +68,22 @@ class BodyTrack:
     T_world_body: dict[int, np.ndarray] = field(default_factory=dict)
     T_body_tag: dict[int, np.ndarray] = field(default_factory=dict)
     observations: int = 0
+    covariance: dict[int, np.ndarray] = field(default_factory=dict)  # frame -> 6x6, see below
 
 
 @dataclass
 class BodiesSolution:
     """What the body graph made: the moving bodies, the static rig's pose (None: the rig moves)
-    and the extrinsics it estimated; ``info`` for the report."""
+    and the extrinsics it estimated; ``info`` for the report. With ``solve_bodies(...,
+    marginals=True)`` (no amnesia) the marginal covariances at the solution, GTSAM's right
+    tangent [omega; v]: ``BodyTrack.covariance`` of each ``T_world_body``, ``T_rig_cam_covariance``
+    of each calibrated extrinsic (tests/test_bodies_sim.py checks their NEES)."""
 
     bodies: dict[str, BodyTrack]
     T_world_rig: np.ndarray | None = None
     T_rig_cam: dict[str, np.ndarray] = field(default_factory=dict)
     info: dict[str, Any] = field(default_factory=dict)
+    T_rig_cam_covariance: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass
@@ -414,10 +419,12 @@ def solve_bodies(
     T_rig_cam: dict[str, np.ndarray],
     T_world_rig: dict[int, np.ndarray],
     body_of: Callable[[int], str | None] | None = None,
+    marginals: bool = False,
 ) -> BodiesSolution:
     """The body graph of a run: ``observations`` (frame -> those of moving bodies' tags), the
     cameras, their extrinsics and the moving rig's poses as the backend left them;
-    ``body_of``: the moving body of a tag id (default: ``cfg.bodies.body_of`` of no map tag)."""
+    ``body_of``: the moving body of a tag id (default: ``cfg.bodies.body_of`` of no map tag);
+    ``marginals``: the covariances too (:class:`BodiesSolution`; none with amnesia)."""
     t0 = time.perf_counter()
     bg = BodyGraph(cfg, T_rig_cam, T_world_rig)
     owner = body_of or (lambda t: cfg.bodies.body_of(t, set()))
@@ -451,7 +458,38 @@ def solve_bodies(
         bg.motion_factors(frames)
         info["cost_after"] = _solve_together(bg, bg.kept(), placed, cameras, info)
     info["seconds"] = time.perf_counter() - t0
-    return _solution(bg, placed, frames, owner, info)
+    sol = _solution(bg, placed, frames, owner, info)
+    if marginals and placed and not bg.amnesia:
+        _add_marginals(sol, bg, placed, cameras)
+    return sol
+
+
+def _add_marginals(
+    sol: BodiesSolution, bg: BodyGraph, chains: list[Chain], cameras: dict[str, CameraModel]
+) -> None:
+    """The marginals of the problem linearised at the solution (robust weights there): each
+    body pose's, and each calibrated ``T_rig_cam``'s from the joint of the rig ``r`` and the
+    camera ``c`` = ``T_world_cam``: ``T_rig_cam Exp(d) = Exp(-a) T_rig_cam Exp(b)`` gives
+    ``d = b - Ad(T_rig_cam^-1) a``."""
+    kept = bg.kept()
+    prob = BodyProblem(kept, chains, cameras, bg.cfg)
+    used = {int(k) for c in chains for k in c.keys if k >= 0}
+    values = gtsam.Values()
+    for k in sorted(used.union(*(kept.at(i).keys() for i in range(kept.size())))):
+        values.insert(k, bg.values.atPose3(k))
+    m = gtsam.Marginals(prob.linearize(values), values)
+    for name, track in sol.bodies.items():
+        i = bg.body_index[name]
+        track.covariance = {f: m.marginalCovariance(B(i, f)) for f in track.T_world_body}
+    r = int(gtsam.symbol("r", 0))
+    for name, (i, _, _) in bg.calibrated.items():
+        c = int(gtsam.symbol("c", i))
+        if not (values.exists(c) and values.exists(r)):
+            continue
+        joint = m.jointMarginalCovariance(gtsam.KeyVector([r, c]))
+        J = np.hstack([-pose3(inv_T(sol.T_rig_cam[name])).AdjointMap(), np.eye(6)])
+        C = np.block([[joint.at(r, r), joint.at(r, c)], [joint.at(c, r), joint.at(c, c)]])
+        sol.T_rig_cam_covariance[name] = J @ C @ J.T
 
 
 def _solve_together(

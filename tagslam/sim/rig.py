@@ -15,15 +15,17 @@ measures the result against the truth, with the NEES under the estimate's covari
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from tagslam.backends import make_backend
 from tagslam.backends.base import FrameInput
 from tagslam.core.camera import CameraModel
-from tagslam.core.config import Config
+from tagslam.core.config import Config, load_config
 from tagslam.core.geometry import inv_T, make_T, rot_x, rot_y, rot_z, rotation_angle, se3_log
 from tagslam.core.records import Detection, FrameInfo, Sequence, TagSpec
 from tagslam.detection.observe import make_observations, tag_corners
@@ -51,7 +53,8 @@ class RigWorld:
         }
 
 
-def _camera(name: str, T_robot_cam: np.ndarray) -> CameraModel:
+def rig_camera(name: str, T_robot_cam: np.ndarray) -> CameraModel:
+    """A 752x480 pinhole camera (f 450 px) with extrinsic ``T_robot_cam``."""
     return CameraModel(name, 752, 480, 450.0, 450.0, 376.0, 240.0, (), T_robot_cam)
 
 
@@ -80,7 +83,7 @@ def rig_world(
         rot_z(np.radians(cam1_yaw_deg)) @ rot_x(0.03) @ R_FORWARD,
         [0.03, cam1_offset_m, 0.02],
     )
-    cameras = (_camera("cam0", make_T(R_FORWARD, [0.0, 0.0, 0.0])), _camera("cam1", T_cam1))
+    cameras = (rig_camera("cam0", make_T(R_FORWARD, [0.0, 0.0, 0.0])), rig_camera("cam1", T_cam1))
     traj = {}
     for f in range(n_frames):
         a = 2 * np.pi * f / n_frames * 1.5
@@ -88,32 +91,50 @@ def rig_world(
         R = rot_z(a + np.pi / 2 + 0.3 * np.sin(2 * a)) @ rot_y(0.1 * np.sin(5 * a))
         traj[f] = make_T(R, p)
     spec = TagSpec("tag36h11", TAG_SIZE)
+    given = tuple(_given(c) for c in cameras)
+    frames = corner_frames(cfg, cameras, given, tags, traj, spec, pixel_sigma, rng)
+    return RigWorld(cameras, tags, traj, frames, spec)
+
+
+def corner_frames(
+    cfg: Config,
+    cameras: tuple[CameraModel, ...],
+    given: tuple[CameraModel, ...],
+    T_world_tag: dict[int, np.ndarray],
+    T_world_robot: dict[int, np.ndarray],
+    spec: TagSpec,
+    pixel_sigma: float,
+    rng: np.random.Generator,
+    size_scale: float = 1.0,
+) -> list[FrameInput]:
+    """Every frame's observations (10 Hz): each tag facing a camera (``cameras``, the truth),
+    in front and inside its image with a 5 px margin, its corners with ``pixel_sigma`` px of
+    noise, observed through ``given`` (the cameras as the run knows them); the tags are
+    ``size_scale`` times the size ``spec`` declares (a printer's scaling)."""
     detections: dict[int, list[Detection]] = {}
-    for f, T_wr in traj.items():
+    for f, T_wr in T_world_robot.items():
         for cam in cameras:
-            for tid, T_wt in tags.items():
+            for tid, T_wt in T_world_tag.items():
                 T_ct = inv_T(cam.T_robot_cam) @ inv_T(T_wr) @ T_wt
                 if T_ct[2, 2] > -0.2:  # seen edge-on or from behind
                     continue
-                pc = tag_corners(TAG_SIZE) @ T_ct[:3, :3].T + T_ct[:3, 3]
+                pc = tag_corners(spec.size_of(tid) * size_scale) @ T_ct[:3, :3].T + T_ct[:3, 3]
                 uv, front = cam.project(pc)
                 if not front.all() or not cam.in_image(uv, 5.0).all():
                     continue
                 noisy = uv + rng.normal(size=uv.shape) * pixel_sigma
                 detections.setdefault(f, []).append(Detection(f, tid, noisy, cam.name))
-    given = tuple(_given(c) for c in cameras)
     seq = Sequence(
-        root=Path("rig"),
-        name="rig",
+        root=Path("sim"),
+        name="sim",
         camera=given[0],
         tags=spec,
-        frames=tuple(FrameInfo(f, 0.1 * f) for f in traj),
+        frames=tuple(FrameInfo(f, 0.1 * f) for f in T_world_robot),
         frame_rate=10.0,
         cameras=given,
     )
     obs = make_observations(detections, seq, cfg.observation).observations
-    frames = [FrameInput(f, 0.1 * f, tuple(obs.get(f, ())), None) for f in traj]
-    return RigWorld(cameras, tags, traj, frames, spec)
+    return [FrameInput(f, 0.1 * f, tuple(obs.get(f, ())), None) for f in T_world_robot]
 
 
 def _given(cam: CameraModel) -> CameraModel:
@@ -138,3 +159,37 @@ def extrinsic_error(T_true: np.ndarray, T_est: Any, covariance: Any) -> dict[str
         "rot_deg": float(np.degrees(rotation_angle(T_true[:3, :3].T @ T_est[:3, :3]))),
         "nees": nees,
     }
+
+
+def marginal_sigmas(covariance: Any) -> dict[str, float]:
+    """The largest marginal sigma of a 6x6 pose covariance ([omega; v]): mm and deg (NaN
+    without one)."""
+    if not isinstance(covariance, np.ndarray):
+        return {"sigma_trans_mm": float("nan"), "sigma_rot_deg": float("nan")}
+    s = np.sqrt(np.diag(covariance))
+    return {
+        "sigma_trans_mm": 1000 * float(s[3:].max()),
+        "sigma_rot_deg": float(np.degrees(s[:3].max())),
+    }
+
+
+def run_rig(
+    seed: int, backend: str = "isam2", n_frames: int = 120, pixel_sigma: float = 0.5
+) -> dict[str, float]:
+    """A run of :func:`rig_world` with cam1's extrinsic unknown (``calibration.cameras:
+    [{name: cam1}]``, given as identity): its :func:`extrinsic_error`, marginal sigmas and the
+    backend's seconds. benchmarks/bodies.py, tests/test_bodies_sim.py."""
+    cfg = load_config(
+        "default",
+        overrides=[f"backend.name={backend}"],
+        extra={"calibration": {"cameras": [{"name": "cam1"}]}},
+    )
+    w = rig_world(cfg, n_frames=n_frames, pixel_sigma=pixel_sigma, seed=seed)
+    t0 = time.perf_counter()
+    b = make_backend(cfg, w.tags)
+    b.cameras = w.given_cameras()  # type: ignore[attr-defined]
+    for f in w.frames:
+        b.add_frame(f)
+    r = b.finish().extrinsics["cam1"]
+    err = extrinsic_error(w.cameras[1].T_robot_cam, r["T_robot_cam"], r["covariance"])
+    return {**err, **marginal_sigmas(r["covariance"]), "seconds": time.perf_counter() - t0}

@@ -1,0 +1,156 @@
+#!/usr/bin/env python
+"""Bodies and calibration against simulated truth: an unknown extrinsic, a tracked object, a
+wall with taped distances.
+
+    python benchmarks/bodies.py --scratch DIR                  # seeds 0-4, every scenario
+    python benchmarks/bodies.py --scenarios object --seeds 0 1 --scratch DIR
+
+Per seed (every generator seeded):
+
+* ``rig``: the two-camera rig of tagslam/sim/rig.py (120 frames, 0.5 px corner noise), cam1's
+  extrinsic unknown (given as identity), isam2: cam1's error (mm, deg), its largest marginal
+  sigmas and its NEES (6 if consistent). Target: within 2 mm and 0.1 deg.
+* ``object``: the tagged block of tagslam/sim/bodies.py turning in front of two static cameras
+  (120 frames, 0.5 px), solved by the body graph twice: every extrinsic known, then cam1's
+  calibrated from a rough guess (2 deg / 3 cm per axis off, prior 1 rad / 1 m). The block's ATE
+  (RMS position error, no alignment: the world is the static rig's) of each, their ratio
+  (target at most 1.5), cam1's error, marginal and NEES, the block's mean pose NEES.
+* ``wall``: 16 tags on a 7.5 m wall (tagslam/sim/wall.py, 150 frames, 0.5 px) walked along
+  by one camera, isam2, without measurements, with four taped corner distances (TagSLAM's
+  ``distance_measurements``, 2 mm) and with the tapes plus TagSLAM's ``plane_measurements`` of
+  the wall (1 mm): the tag corners' RMS / max error after a rigid fit and the wall's length
+  error (mm), with the tags printed at their declared size and 1 % small.
+
+Writes ``bodies.json`` and ``bodies.md`` through ``provenance`` (``benchmarks/results/`` only
+from a clean tree; ``--scratch DIR`` for a scratch run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import provenance
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from tagslam.sim.bodies import run_object  # noqa: E402
+from tagslam.sim.rig import run_rig  # noqa: E402
+from tagslam.sim.wall import run_wall  # noqa: E402
+
+SCENARIOS = ("rig", "object", "wall")
+SIZE_SCALES = (1.0, 0.99)
+
+
+def job(scenario: str, seed: int) -> list[dict[str, Any]]:
+    """One seed of one scenario: its rows."""
+    if scenario == "rig":
+        return [{"scenario": "rig", "seed": seed, **run_rig(seed)}]
+    if scenario == "object":
+        return [{"scenario": "object", "seed": seed, **run_object(seed)}]
+    return [
+        {"scenario": "wall", "seed": seed, "size_scale": s, **run_wall(seed, size_scale=s)}
+        for s in SIZE_SCALES
+    ]
+
+
+def _mean(rows: list[dict[str, Any]], key: str, fmt: str = ".2f") -> str:
+    """``mean (v0 / v1 / ...)`` of ``key`` (a dotted path into nested dicts)."""
+
+    def get(r: dict[str, Any]) -> float:
+        for k in key.split("."):
+            r = r[k]
+        return float(r)  # type: ignore[arg-type]
+
+    v = [get(r) for r in rows]
+    per = " / ".join(f"{x:{fmt}}" for x in v)
+    return f"{statistics.mean(v):{fmt}} ({per})" if v else "-"
+
+
+def markdown(data: dict[str, Any]) -> str:
+    """bodies.md from bodies.json: per quantity the mean over seeds, then each seed's."""
+    rows = data["rows"]
+    lines = [
+        "# Bodies and calibration against simulated truth (`benchmarks/bodies.py`)",
+        "",
+        f"Seeds {', '.join(map(str, data['seeds']))}; 0.5 px corner noise; "
+        f"{data['elapsed_s'] / 60:.1f} min. Each cell: the mean over seeds (each seed's). "
+        "NEES: 6 if the marginals are honest.",
+    ]
+    rig = [r for r in rows if r["scenario"] == "rig"]
+    if rig:
+        lines += ["", "## An unknown extrinsic (rig, cam1 given as identity, isam2)", ""]
+        lines += ["| quantity | value |", "|---|---|"]
+        for label, key, fmt in (
+            ("error, mm (target < 2)", "trans_mm", ".2f"),
+            ("error, deg (target < 0.1)", "rot_deg", ".3f"),
+            ("marginal sigma, mm (largest axis)", "sigma_trans_mm", ".2f"),
+            ("marginal sigma, deg (largest axis)", "sigma_rot_deg", ".3f"),
+            ("NEES", "nees", ".1f"),
+            ("backend, s", "seconds", ".1f"),
+        ):
+            lines.append(f"| {label} | {_mean(rig, key, fmt)} |")
+    obj = [r for r in rows if r["scenario"] == "object"]
+    if obj:
+        lines += ["", "## A tracked object, static cameras (body graph)", ""]
+        lines += ["| quantity | value |", "|---|---|"]
+        for label, key, fmt in (
+            ("ATE, every extrinsic known, mm", "known_ate_mm", ".2f"),
+            ("ATE, cam1 calibrated, mm", "calibrated_ate_mm", ".2f"),
+            ("ATE ratio (target <= 1.5)", "ate_ratio", ".2f"),
+            ("block pose NEES, known", "known_pose_nees", ".1f"),
+            ("block pose NEES, cam1 calibrated", "calibrated_pose_nees", ".1f"),
+            ("cam1 error, mm", "cam1_trans_mm", ".2f"),
+            ("cam1 error, deg", "cam1_rot_deg", ".3f"),
+            ("cam1 marginal sigma, mm", "cam1_sigma_trans_mm", ".2f"),
+            ("cam1 marginal sigma, deg", "cam1_sigma_rot_deg", ".3f"),
+            ("cam1 NEES", "cam1_nees", ".1f"),
+            ("body graph, calibrated, s", "calibrated_seconds", ".1f"),
+        ):
+            lines.append(f"| {label} | {_mean(obj, key, fmt)} |")
+    wall = [r for r in rows if r["scenario"] == "wall"]
+    if wall:
+        lines += ["", "## A wall with taped distances (isam2; map error after a rigid fit)", ""]
+        lines += ["| tags printed | measurements | RMS, mm | max, mm | length, mm |"]
+        lines += ["|---|---|---|---|---|"]
+        for s in sorted({r["size_scale"] for r in wall}, reverse=True):
+            rs = [r for r in wall if r["size_scale"] == s]
+            for m, label in (("none", "none"), ("tapes", "4 tapes"), ("tapes_plane", "+ plane")):
+                cells = [_mean(rs, f"{m}.{k}", ".1f") for k in ("rms_mm", "max_mm", "length_mm")]
+                lines.append(f"| {s:.2f} x | {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n\n" + provenance.markdown_footer(data)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), choices=SCENARIOS)
+    ap.add_argument("--seeds", nargs="+", type=int, default=list(range(5)))
+    provenance.add_arguments(ap)
+    args = ap.parse_args(argv)
+    if args.tables_only:
+        return provenance.tables_only(args.scratch, "bodies", markdown)
+    logging.basicConfig(level=logging.WARNING)
+    run = provenance.start(__file__, argv, args.scratch)
+    t0 = time.perf_counter()
+    rows = [r for sc in args.scenarios for s in args.seeds for r in job(sc, s)]
+    data = {
+        "scenarios": args.scenarios,
+        "seeds": args.seeds,
+        "rows": rows,
+        "elapsed_s": time.perf_counter() - t0,
+    }
+    _, md = provenance.write(run, "bodies", data, markdown)
+    print(md, end="")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,205 @@
+"""A tagged object moving in front of static cameras: TagSLAM's moving body and static rig.
+
+A block (three 8 cm tags on three faces, 5 cm from its centre, each tag's z its face's outward
+normal) turns and sways 1.5 m in front of two cameras on a static rig: ``cam0`` at the rig's
+origin looking along its z, ``cam1`` 0.4 m to its side turned 14 deg towards the block. Every
+tag facing a camera becomes a corner detection with Gaussian pixel noise and then an
+observation as the detection stage makes it (:func:`~tagslam.detection.observe.make_observations`).
+:func:`object_config` writes the ``bodies``/``calibration`` config of a run: tag 0 known on the
+block (its prior pins the block's frame), tags 1 and 2 to be found, and the cameras whose
+extrinsics are to be calibrated, each from a prior. tests/test_graph_bodies.py and
+benchmarks/bodies.py run it through the body graph (:mod:`tagslam.backends.graph_bodies`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from tagslam.backends.graph_bodies import BodiesSolution, solve_bodies
+from tagslam.core.camera import CameraModel
+from tagslam.core.config import Config, load_config
+from tagslam.core.geometry import T_to_pos_quat, inv_T, make_T, se3_exp, se3_log
+from tagslam.core.records import Detection, FrameInfo, Observation, Sequence, TagSpec
+from tagslam.detection.observe import make_observations, tag_corners
+from tagslam.sim.rig import extrinsic_error, marginal_sigmas
+
+OBJECT_TAG_SIZE = 0.08
+
+
+def _rot(omega: list[float]) -> np.ndarray:
+    return se3_exp(np.array([*omega, 0.0, 0.0, 0.0]))[:3, :3]
+
+
+# the block's three faces towards the cameras (-z, +x, -y), each tag's z its face's normal
+T_BODY_TAG = {
+    0: make_T(_rot([np.pi, 0, 0]), [0.0, 0.0, -0.05]),
+    1: make_T(_rot([0, np.pi / 2, 0]), [0.05, 0.0, 0.0]),
+    2: make_T(_rot([np.pi / 2, 0, 0]), [0.0, -0.05, 0.0]),
+}
+
+
+def object_camera(name: str = "cam0", T_robot_cam: np.ndarray | None = None) -> CameraModel:
+    """A 1280x1024 camera with radial-tangential distortion."""
+    return CameraModel(
+        name,
+        1280,
+        1024,
+        900.0,
+        905.0,
+        640.0,
+        512.0,
+        (-0.2, 0.1, 1e-3, -5e-4, 0.01),
+        np.eye(4) if T_robot_cam is None else T_robot_cam,
+    )
+
+
+@dataclass(frozen=True)
+class ObjectScene:
+    """The truth of a simulated object run and its observations (frame -> observations)."""
+
+    cameras: dict[str, CameraModel]  # the true extrinsics T_rig_cam
+    observations: dict[int, list[Observation]]
+    T_world_body: dict[int, np.ndarray]  # the rig frame is the world's
+
+
+def object_scene(n_frames: int, pixel_noise: float, seed: int = 0) -> ObjectScene:
+    """The block's run of ``n_frames`` (one turn of its sway), ``pixel_noise`` px on corners."""
+    rng = np.random.default_rng(seed)
+    T_rig_cam1 = make_T(_rot([0, -0.25, 0]), [0.4, 0.0, 0.0])
+    cams = {"cam0": object_camera("cam0"), "cam1": object_camera("cam1", T_rig_cam1)}
+    truth: dict[int, np.ndarray] = {}
+    detections: dict[int, list[Detection]] = {}
+    for f in range(n_frames):
+        a = 2 * np.pi * f / n_frames
+        rot = _rot([0.5 + 0.3 * np.cos(a), 0.5 + 0.4 * np.sin(a), 0.2 * np.sin(2 * a)])
+        T_wb = make_T(rot, [0.15 * np.cos(a), 0.1 * np.sin(a), 1.5])
+        truth[f] = T_wb
+        for cam in cams.values():
+            for t, T_bt in T_BODY_TAG.items():
+                T_ct = inv_T(cam.T_robot_cam) @ T_wb @ T_bt
+                if T_ct[2, 2] > -0.2:  # facing away or grazing: not seen
+                    continue
+                p = tag_corners(OBJECT_TAG_SIZE) @ T_ct[:3, :3].T + T_ct[:3, 3]
+                uv, front = cam.project(p)
+                if not front.all():
+                    continue
+                noisy = uv + rng.normal(scale=pixel_noise, size=(4, 2))
+                detections.setdefault(f, []).append(Detection(f, t, noisy, cam.name))
+    seq = Sequence(
+        root=Path("object"),
+        name="object",
+        camera=cams["cam0"],
+        tags=TagSpec("tag36h11", OBJECT_TAG_SIZE),
+        frames=tuple(FrameInfo(f, 0.1 * f) for f in truth),
+        frame_rate=10.0,
+        cameras=tuple(cams.values()),
+    )
+    obs = make_observations(detections, seq, load_config("default").observation).observations
+    observations = {f: v for f, v in obs.items() if v}
+    return ObjectScene(cams, observations, truth)
+
+
+def object_config(
+    amnesia: bool = False,
+    calibrated: dict[str, tuple[np.ndarray, float, float]] | None = None,
+    overrides: list[str] | None = None,
+) -> Config:
+    """The run's config: the block (tag 0 known to 10 um / 10 urad), a static rig, and
+    ``calibrated``: camera -> (prior ``T_rig_cam``, sigma_rot rad, sigma_trans m)."""
+    p0, q0 = T_to_pos_quat(T_BODY_TAG[0])
+    tag0 = {"id": 0, "position": p0.tolist(), "orientation": q0.tolist()}
+    tag0 |= {"sigma_rot": 1e-5, "sigma_trans": 1e-5}
+    cams = []
+    for name, (T_prior, sigma_rot, sigma_trans) in (calibrated or {}).items():
+        p, q = T_to_pos_quat(T_prior)
+        cams.append(
+            {
+                "name": name,
+                "position": p.tolist(),
+                "orientation": q.tolist(),
+                "sigma_rot": sigma_rot,
+                "sigma_trans": sigma_trans,
+            }
+        )
+    extra = {
+        "bodies": {
+            "static_rig": True,
+            "amnesia": amnesia,
+            "moving": [
+                {
+                    "name": "block",
+                    "tags": [
+                        {**tag0, "sigma_rot": 1e-5, "sigma_trans": 1e-5},
+                        {"id": 1},
+                        {"id": 2},
+                    ],
+                }
+            ],
+        },
+        "calibration": {"cameras": cams},
+    }
+    return load_config("default", overrides=overrides or [], extra=extra)
+
+
+def track_error(sol: BodiesSolution, scene: ObjectScene) -> dict[str, float]:
+    """The block's track against the truth: ATE (RMS of the position errors, mm; no alignment:
+    the world is the static rig's, which its prior holds), the frames placed, and the mean
+    NEES of its poses under their marginals (6 if consistent; NaN without marginals)."""
+    track = sol.bodies["block"]
+    e = [
+        np.linalg.norm(track.T_world_body[f][:3, 3] - scene.T_world_body[f][:3, 3])
+        for f in track.T_world_body
+    ]
+    nees = [
+        float(d @ np.linalg.solve(track.covariance[f], d))
+        for f in track.covariance
+        for d in [se3_log(inv_T(scene.T_world_body[f]) @ track.T_world_body[f])]
+    ]
+    return {
+        "ate_mm": 1000 * float(np.sqrt(np.mean(np.square(e)))),
+        "frames": len(e),
+        "pose_nees": float(np.mean(nees)) if nees else float("nan"),
+    }
+
+
+def run_object(
+    seed: int,
+    n_frames: int = 120,
+    pixel_noise: float = 0.5,
+    guess_rot_deg: float = 2.0,
+    guess_trans_m: float = 0.03,
+) -> dict[str, float]:
+    """The block's run (:func:`object_scene`) through the body graph twice: every extrinsic
+    known, then cam1's calibrated from a rough guess (the truth perturbed by Gaussian
+    ``guess_rot_deg`` / ``guess_trans_m`` per axis, its prior 1 rad / 1 m: unknown but for the
+    start). Both runs' :func:`track_error`, their ATE ratio, and cam1's error, marginal and
+    NEES. benchmarks/bodies.py, tests/test_bodies_sim.py."""
+    scene = object_scene(n_frames, pixel_noise, seed)
+    T_true = scene.cameras["cam1"].T_robot_cam
+    rng = np.random.default_rng(100 + seed)
+    xi = np.r_[rng.normal(size=3) * np.radians(guess_rot_deg), rng.normal(size=3) * guess_trans_m]
+    T_guess = T_true @ se3_exp(xi)
+    out: dict[str, float] = {}
+    for mode, T_cam1 in (("known", T_true), ("calibrated", T_guess)):
+        cal = {"cam1": (T_guess, 1.0, 1.0)} if mode == "calibrated" else None
+        t0 = time.perf_counter()
+        sol = solve_bodies(
+            object_config(False, cal),
+            scene.observations,
+            scene.cameras,
+            {"cam0": np.eye(4), "cam1": T_cam1},
+            {},
+            lambda t: "block",
+            marginals=True,
+        )
+        out[f"{mode}_seconds"] = time.perf_counter() - t0
+        out |= {f"{mode}_{k}": v for k, v in track_error(sol, scene).items()}
+    cov = sol.T_rig_cam_covariance.get("cam1")
+    err = extrinsic_error(T_true, sol.T_rig_cam["cam1"], cov)
+    out |= {f"cam1_{k}": v for k, v in {**err, **marginal_sigmas(cov)}.items()}
+    out["ate_ratio"] = out["calibrated_ate_mm"] / out["known_ate_mm"]
+    return out

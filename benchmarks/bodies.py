@@ -19,7 +19,8 @@ Per seed (every generator seeded):
   by one camera, isam2, without measurements, with four taped corner distances (TagSLAM's
   ``distance_measurements``, 2 mm) and with the tapes plus TagSLAM's ``plane_measurements`` of
   the wall (1 mm): the tag corners' RMS / max error after a rigid fit and the wall's length
-  error (mm), with the tags printed at their declared size and 1 % small.
+  error (mm), the tags' mean NEES in the map's gauge (the anchor tag's frame), with the tags
+  printed at their declared size and 1 % small.
 
 Writes ``bodies.json`` and ``bodies.md`` through ``provenance`` (``benchmarks/results/`` only
 from a clean tree; ``--scratch DIR`` for a scratch run).
@@ -117,12 +118,13 @@ def markdown(data: dict[str, Any]) -> str:
     wall = [r for r in rows if r["scenario"] == "wall"]
     if wall:
         lines += ["", "## A wall with taped distances (isam2; map error after a rigid fit)", ""]
-        lines += ["| tags printed | measurements | RMS, mm | max, mm | length, mm |"]
-        lines += ["|---|---|---|---|---|"]
+        lines += ["| tags printed | measurements | RMS, mm | max, mm | length, mm | tag NEES |"]
+        lines += ["|---|---|---|---|---|---|"]
         for s in sorted({r["size_scale"] for r in wall}, reverse=True):
             rs = [r for r in wall if r["size_scale"] == s]
             for m, label in (("none", "none"), ("tapes", "4 tapes"), ("tapes_plane", "+ plane")):
-                cells = [_mean(rs, f"{m}.{k}", ".1f") for k in ("rms_mm", "max_mm", "length_mm")]
+                keys = ("rms_mm", "max_mm", "length_mm", "tag_nees")
+                cells = [_mean(rs, f"{m}.{k}", ".1f") for k in keys]
                 lines.append(f"| {s:.2f} x | {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n\n" + provenance.markdown_footer(data)
 

@@ -21,9 +21,9 @@ import numpy as np
 from tagslam.backends import make_backend
 from tagslam.backends.base import FrameInput
 from tagslam.core.config import Config, load_config
-from tagslam.core.geometry import make_T, rot_x, rot_z
+from tagslam.core.geometry import inv_T, make_T, rot_x, rot_z, se3_log
 from tagslam.core.measurements import corner_in_world
-from tagslam.core.records import TagSpec
+from tagslam.core.records import Estimates, TagSpec
 from tagslam.eval.metrics import align_points
 from tagslam.io.tagslam_measurements import read_measurements
 from tagslam.sim.rig import R_FORWARD, corner_frames, rig_camera
@@ -125,6 +125,20 @@ def map_error(T_world_tag: dict[int, np.ndarray], w: WallWorld) -> dict[str, flo
     }
 
 
+def tag_nees(est: Estimates, w: WallWorld) -> float:
+    """The mean NEES of the map's tags but its anchor under their marginals, against the truth
+    in the anchor's frame (the map's gauge); 6 if consistent, NaN without marginals."""
+    a = est.anchor_tag if est.anchor_tag is not None else min(w.T_world_tag)
+    T_anchor_world = inv_T(w.T_world_tag[a])
+    nees = [
+        float(d @ np.linalg.solve(e.covariance, d))
+        for t, e in est.tags.items()
+        if e.covariance is not None and t != a and t in w.T_world_tag
+        for d in [se3_log(inv_T(T_anchor_world @ w.T_world_tag[t]) @ e.T_world_tag)]
+    ]
+    return float(np.mean(nees)) if nees else float("nan")
+
+
 def apply_points(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     return p @ T[:3, :3].T + T[:3, 3]
 
@@ -132,7 +146,8 @@ def apply_points(T: np.ndarray, p: np.ndarray) -> np.ndarray:
 def run_wall(seed: int, size_scale: float = 1.0, n_frames: int = 150) -> dict[str, Any]:
     """The wall's run (:func:`wall_world`, tags printed ``size_scale`` times their declared
     size) by the isam2 backend three times: without measurements, with the tapes, with the
-    tapes and the wall's plane; each one's :func:`map_error`. benchmarks/bodies.py,
+    tapes and the wall's plane; each one's :func:`map_error` and :func:`tag_nees`.
+    benchmarks/bodies.py,
     tests/test_bodies_sim.py."""
     w = wall_world(load_config("default"), n_frames=n_frames, seed=seed, size_scale=size_scale)
     out: dict[str, Any] = {}
@@ -146,4 +161,5 @@ def run_wall(seed: int, size_scale: float = 1.0, n_frames: int = 150) -> dict[st
             b.add_frame(f)
         est = b.finish()
         out[name] = map_error({t: e.T_world_tag for t, e in est.tags.items()}, w)
+        out[name]["tag_nees"] = tag_nees(est, w)
     return out

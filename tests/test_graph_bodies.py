@@ -22,6 +22,7 @@ from tagslam.core.config import load_config
 from tagslam.core.errors import ConfigError
 from tagslam.core.geometry import inv_T, make_T, se3_exp, se3_log
 from tagslam.eval.agreement import track_agreement
+from tagslam.io.calibration import read_camera_poses
 from tagslam.io.formats import read_tum
 from tagslam.io.tagslam_setup import read_bodies_yaml
 from tagslam.sim.bodies import T_BODY_TAG, object_camera, object_config, object_scene
@@ -157,6 +158,13 @@ def test_moving_body_track_agrees_with_tagslam(tmp_path: Path, case: str) -> Non
     assert {t for t, _, _ in written.tags} == {
         int(t) for t in report["moving_bodies"][body]["tags"]
     }
+    # the static cameras test_4 calibrates carry their marginal (R) in camera_poses.yaml
+    if case == "test_4":
+        poses = read_camera_poses(out / "camera_poses.yaml")
+        covs = [c for _, c in poses.values() if c is not None]
+        assert poses and len(covs) == len(poses)
+        sigma_mm = [1e3 * float(np.sqrt(c[3:, 3:].diagonal().max())) for c in covs]
+        assert min(sigma_mm) > 0.05 and max(sigma_mm) < 5  # 0.37-0.60 mm; 1e-3 before
 
 
 def test_frozen_config_field_is_a_dataclass() -> None:

@@ -86,6 +86,7 @@ def add_bodies(
         T_rig_cam,
         est.T_world_robot,
         lambda t: cfg.bodies.body_of(t, map_tags),
+        marginals=cfg.bodies.static_rig,  # camera_poses.yaml's R of the cameras it calibrates
     )
     est.body_poses = {n: t.T_world_body for n, t in sol.bodies.items()}
     est.body_tags = {n: t.T_body_tag for n, t in sol.bodies.items()}
@@ -93,7 +94,12 @@ def add_bodies(
         est.T_world_robot = {f.index: sol.T_world_rig for f in seq.frames}
         for name, T in sol.T_rig_cam.items():
             n = sum(1 for v in moving.values() for o in v if o.camera == name)
-            est.extrinsics[name] = {"T_robot_cam": T, "prior": True, "observations": n}
+            est.extrinsics[name] = {
+                "T_robot_cam": T,
+                "prior": True,
+                "observations": n,
+                "covariance": sol.T_rig_cam_covariance.get(name),
+            }
     est.polish = {**est.polish, "bodies": sol.info}
 
 

@@ -387,6 +387,34 @@ def corners(results: Results) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _mean_of(rows: list[dict[str, Any]], key: str) -> float:
+    """The mean of ``key`` over ``rows``."""
+    return statistics.mean(float(r[key]) for r in rows)
+
+
+def bodies(results: Results) -> str:
+    """Bodies and calibration against simulated truth: the unknown extrinsic and the tracked
+    object calibrated against known, means over seeds, with the worst seed."""
+    data = results["bodies"]
+    rig = [r for r in data["rows"] if r["scenario"] == "rig"]
+    obj = [r for r in data["rows"] if r["scenario"] == "object"]
+    seeds = _seeds_text([int(s) for s in data["seeds"]])
+    ratio = [float(r["ate_ratio"]) for r in obj]
+    text = (
+        f"Against simulated truth (0.5 px corner noise, seeds {seeds}): a rig camera's unknown "
+        f"extrinsic is recovered within {_mean_of(rig, 'trans_mm'):.2f} mm and "
+        f"{_mean_of(rig, 'rot_deg'):.3f} deg on average (worst seed "
+        f"{max(float(r['trans_mm']) for r in rig):.2f} mm, "
+        f"{max(float(r['rot_deg']) for r in rig):.3f} deg; NEES {_mean_of(rig, 'nees'):.1f}, "
+        "6 if honest); a tagged object tracked by two static cameras, one of them calibrated "
+        f"in the same solve, has {statistics.mean(ratio):.2f}x (worst {max(ratio):.2f}x) the "
+        f"ATE of the run with both extrinsics known ({_mean_of(obj, 'calibrated_ate_mm'):.2f} / "
+        f"{_mean_of(obj, 'known_ate_mm'):.2f} mm; the calibrated camera's NEES "
+        f"{_mean_of(obj, 'cam1_nees'):.1f})."
+    )
+    return "\n".join([*_paragraph(text), "", *_source("bodies", data)]) + "\n"
+
+
 # The results files of the repository, in the order docs/benchmarks.md lists them.
 RESULTS_STEMS = (
     "standard",
@@ -398,10 +426,11 @@ RESULTS_STEMS = (
     "corners",
     "viewer",
     "tagslam_suite",
+    "bodies",
 )
 # Results whose script exists but which are still to be made at a clean commit: their blocks and
 # rows say so until then (move a stem into RESULTS_STEMS once its results are committed).
-PENDING_STEMS: tuple[str, ...] = ("bodies",)
+PENDING_STEMS: tuple[str, ...] = ()
 
 
 def benchmark_runs(results: Results) -> str:
@@ -437,6 +466,7 @@ GENERATORS: dict[str, Callable[[Results], str]] = {
     "key-results-real": key_results_real,
     "tagslam_suite": tagslam_suite,
     "corners": corners,
+    "bodies": bodies,
     "benchmark-runs": benchmark_runs,
 }
 

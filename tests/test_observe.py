@@ -21,6 +21,7 @@ from tagslam.detection.observe import (
     make_observations,
     observe_detection,
     pnp_covariance,
+    steep_view_observations,
     tag_corners,
 )
 
@@ -400,3 +401,19 @@ def test_min_view_angle_rejects_lines_of_sight_close_to_the_tags_plane(camera):
     assert isinstance(observe_detection(Detection(0, 3, at_35), camera, TAG_SIZE, cfg), Observation)
     off = ObservationConfig(min_view_angle_deg=0.0)
     assert isinstance(observe_detection(Detection(0, 3, at_25), camera, TAG_SIZE, off), Observation)
+
+
+def test_steep_views_are_kept_apart_for_the_final_solve(camera):
+    # backend.corners_steep_views: what min_view_angle_deg rejects, observed without that check
+    seq = make_seq(camera, 1)
+    dets = {
+        0: [
+            Detection(0, 1, corners_of(camera, T_view(1.0, 20.0))),
+            Detection(0, 2, corners_of(camera, T_view(1.0, 80.0))),
+        ]
+    }
+    cfg = ObservationConfig(min_view_angle_deg=15.0)
+    assert [o.tag_id for o in make_observations(dets, seq, cfg).observations[0]] == [1]
+    steep = steep_view_observations(dets, seq, cfg)
+    assert [o.tag_id for o in steep[0]] == [2]
+    assert steep_view_observations(dets, seq, ObservationConfig(min_view_angle_deg=0.0)) == {}

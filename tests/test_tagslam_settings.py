@@ -145,8 +145,9 @@ def test_setups_that_flex_squash_and_fake_odometry_read_as_they_are(caplog):
     assert cfg["calibration"] == {"cameras": [{"name": "cam1"}], "wiggle": flex}
     assert cfg["observation"] == {"pixel_sigma": 1.0, "min_view_angle_deg": 12.0}
     assert load_config("default", extra=cfg).calibration.wiggle[1].sigma_trans == 0.01
-    # TagSLAM's corner factors are plain Gaussian: no robust kernel
-    assert cfg["backend"] == {"robust_kernel": "none"}
+    # TagSLAM's corner factors are plain Gaussian: no robust kernel; its steep views join the
+    # graph once their poses are placed
+    assert cfg["backend"] == {"robust_kernel": "none", "corners_steep_views": True}
     # test_21: odom_acceleration 1, odom_angular_acceleration 1 (max 10 x min, TagSLAM's)
     odo = read_tagslam_setup(shared_data("tagslam_more", "test_21")).config["odometry"]
     assert odo["adaptive"] is True and odo["planar"] is False
@@ -180,7 +181,11 @@ def test_ids_of_a_setup_are_not_checked_against_a_family(caplog):
     # minimum_tag_area 2000 (TagSLAM's doubled area): 1000 px^2, the smaller ones kept for the
     # corner refinement (tests/test_tagslam_data.py runs it against TagSLAM's result)
     assert cfg["observation"]["min_tag_area_px"] == 1000.0
-    assert cfg["backend"] == {"robust_kernel": "none", "corners_small_tags": True}
+    assert cfg["backend"] == {
+        "robust_kernel": "none",
+        "corners_steep_views": True,
+        "corners_small_tags": True,
+    }
 
 
 def test_fake_odometry_is_a_stream_at_rest_through_every_frame(tmp_path):

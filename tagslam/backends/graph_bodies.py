@@ -414,10 +414,13 @@ def solve_bodies(
     T_rig_cam: dict[str, np.ndarray],
     T_world_rig: dict[int, np.ndarray],
     body_of: Callable[[int], str | None] | None = None,
+    late: dict[int, list[Observation]] | None = None,
 ) -> BodiesSolution:
     """The body graph of a run: ``observations`` (frame -> those of moving bodies' tags), the
     cameras, their extrinsics and the moving rig's poses as the backend left them;
-    ``body_of``: the moving body of a tag id (default: ``cfg.bodies.body_of`` of no map tag)."""
+    ``body_of``: the moving body of a tag id (default: ``cfg.bodies.body_of`` of no map tag);
+    ``late``: observations that place nothing (``backend.corners_steep_views``) and join the
+    solve where their frame has other chains and their body and tag are placed."""
     t0 = time.perf_counter()
     bg = BodyGraph(cfg, T_rig_cam, T_world_rig)
     owner = body_of or (lambda t: cfg.bodies.body_of(t, set()))
@@ -432,10 +435,15 @@ def solve_bodies(
                 continue
             by_frame.setdefault(frame, []).append(c)
     bg.initialise(by_frame)
+    late_chains = [
+        c
+        for frame, obs in (late or {}).items()
+        for o in (obs if frame in by_frame else ())
+        if (body := owner(o.tag_id)) is not None and (c := bg.chain(o, body)) is not None
+    ]
     placed = [
         c
-        for cs in by_frame.values()
-        for c in cs
+        for c in [*(c for cs in by_frame.values() for c in cs), *late_chains]
         if all(k < 0 or bg.values.exists(k) for k in c.keys)
     ]
     frames: dict[int, list[int]] = {}
@@ -444,7 +452,7 @@ def solve_bodies(
         if c.o.frame not in frames.setdefault(i, []):
             frames[i].append(c.o.frame)
     info: dict[str, Any] = {"observations": len(placed), "left_out": skipped}
-    info["not_placed"] = sum(len(v) for v in by_frame.values()) - len(placed)
+    info["not_placed"] = sum(len(v) for v in by_frame.values()) + len(late_chains) - len(placed)
     if placed and bg.amnesia:  # frames apart: one damping per frame, not one for the run
         info["cost_after"] = _solve_frame_by_frame(bg, placed, cameras, owner, info)
     elif placed:

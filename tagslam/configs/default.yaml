@@ -89,6 +89,7 @@ backend:
   corners_max_iterations: 50        # corners: Levenberg-Marquardt iterations at most
   corners_relative_tolerance: 1.0e-5  # corners: stop when the cost falls by less than this fraction (GTSAM's LM default)
   corners_small_tags: false  # corners: detections below observation.min_tag_area_px join the refinement (TagSLAM's minimum_tag_area)
+  corners_steep_views: false # corners: detections below observation.min_view_angle_deg join the final solve (TagSLAM's minimum_viewing_angle)
 localize:                   # tagslam localize: robot poses against a saved map
   lag_s: 2.0                # fixed-lag smoother window (s); older poses are marginalised
   map_uncertainty: prior    # prior: map tags' stored covariances count | fixed: tags exact

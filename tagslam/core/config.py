@@ -366,6 +366,11 @@ class BackendConfig:
     # (they place nothing), still join the corner refinement where their frame and tag are
     # estimated, as TagSLAM's minimum_tag_area does (a TagSLAM setup with one turns it on)
     corners_small_tags: bool = False
+    # corners_steep_views: detections below observation.min_view_angle_deg, which place nothing,
+    # still join the final corner solve (refinement, body graph) where their frame and tag are
+    # estimated, as TagSLAM's minimum_viewing_angle does (graph_updater.cpp init_from_proj_factor
+    # refuses the view to initialise a pose only); a TagSLAM setup turns it on
+    corners_steep_views: bool = False
     # isam2: a frame joins the graph only when it brings something new (backends/keyframes.py)
     keyframes: bool = True
     keyframe_distance_m: float = 0.3

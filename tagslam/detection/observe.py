@@ -225,6 +225,29 @@ def small_tag_detections(
     return out
 
 
+def steep_view_observations(
+    detections: dict[int, list[Detection]], seq: Sequence, cfg: ObservationConfig
+) -> dict[int, list[Observation]]:
+    """The detections the observation stage rejects as ``steep_view`` (a line of sight closer
+    than ``cfg.min_view_angle_deg`` to the tag's plane), observed without that check, by frame:
+    for ``backend.corners_steep_views``. Empty where the check is off."""
+    if cfg.min_view_angle_deg <= 0:
+        return {}
+    everything = make_observations(
+        detections, seq, dataclasses.replace(cfg, min_view_angle_deg=0.0)
+    )
+    sin_min = np.sin(np.radians(cfg.min_view_angle_deg))
+    out: dict[int, list[Observation]] = {}
+    for frame, obs in everything.observations.items():
+        for o in obs:
+            t = o.T_cam_tag[:3, 3]
+            # the angle _rejections measures: line of sight against the tag's plane
+            sin_view = -float(o.T_cam_tag[:3, 2] @ t) / max(float(np.linalg.norm(t)), 1e-12)
+            if sin_view < sin_min:
+                out.setdefault(frame, []).append(o)
+    return out
+
+
 def _gauss_newton(
     camera: CameraModel,
     Rb: np.ndarray,

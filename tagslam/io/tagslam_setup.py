@@ -379,7 +379,9 @@ def _setup_config(doc: dict, found: _Bodies, measurements: dict[str, Any]) -> di
         # addTagProjectionFactor: Isotropic::Sigma(2, pixel_noise)): its objective is tagslam's
         # with robust_kernel none (test_14: tags 4.68 / 6.09 cm from TagSLAM's with huber,
         # 0.03 / 0.06 without)
-        "backend": {"robust_kernel": "none"},
+        # TagSLAM refuses a steep view to initialise a pose, not as a factor of poses placed
+        # (graph_updater.cpp init_from_proj_factor): backend.corners_steep_views
+        "backend": {"robust_kernel": "none", "corners_steep_views": True},
         "observation": {
             "pixel_sigma": float(params.get("pixel_noise", DEFAULT_PIXEL_NOISE)),
             "min_view_angle_deg": float(

@@ -69,10 +69,15 @@ def backend_config(cfg: Config) -> Config:
 
 
 def add_bodies(
-    cfg: Config, seq: Sequence, est: Estimates, moving: dict[int, list[Observation]]
+    cfg: Config,
+    seq: Sequence,
+    est: Estimates,
+    moving: dict[int, list[Observation]],
+    late: dict[int, list[Observation]] | None = None,
 ) -> None:
     """Solve the body graph after the backend and put it into ``est``: the bodies' poses and
-    tags, and with a static rig its pose at every frame and the cameras it calibrated."""
+    tags, and with a static rig its pose at every frame and the cameras it calibrated;
+    ``late``: moving bodies' observations that place nothing (``backend.corners_steep_views``)."""
     if not has_bodies(cfg):
         return
     cameras = {c.name: c for c in seq.cameras}
@@ -86,6 +91,7 @@ def add_bodies(
         T_rig_cam,
         est.T_world_robot,
         lambda t: cfg.bodies.body_of(t, map_tags),
+        late,
     )
     est.body_poses = {n: t.T_world_body for n, t in sol.bodies.items()}
     est.body_tags = {n: t.T_body_tag for n, t in sol.bodies.items()}

@@ -31,6 +31,7 @@ from tagslam.detection.observe import (
     map_reprojection_error,
     observe_detection,
     small_tag_detections,
+    steep_view_observations,
 )
 from tagslam.eval.evaluate import (
     sequence_digest,
@@ -113,9 +114,10 @@ def optimize(
             backend.cameras = {c.name: c for c in seq.cameras}
         if cfg.backend.corners_small_tags and hasattr(backend, "small_tags"):
             backend.small_tags = small_tag_detections(front.detections, seq.tags, cfg.observation)
+        steep_moving = _steep_views(backend, seq, cfg, front)
         run = _run_backend(backend, seq, cfg, front, stream, progress)
         assert run.est is not None
-        add_bodies(cfg, seq, run.est, moving)
+        add_bodies(cfg, seq, run.est, moving, steep_moving)
         _warn_left_out(run.est, cfg)
         seq = calibrated_sequence(seq, run.est)  # cameras the run calibrated, where it put them
         report = build_report(seq, cfg, front, run, t_start)
@@ -138,6 +140,24 @@ def optimize(
     except BaseException:
         stream.abort()
         raise
+
+
+def _steep_views(backend: Any, seq: Sequence, cfg: Config, front: FrontEnd) -> dict[int, list[Any]]:
+    """``backend.corners_steep_views``: the steep views of map tags join the backend's corner
+    refinement (with the small tags, placing nothing); those of moving bodies' tags are
+    returned, for the body graph."""
+    if not cfg.backend.corners_steep_views:
+        return {}
+    steep = steep_view_observations(front.detections, seq, cfg.observation)
+    main, moving = split_observations(cfg, steep) if has_bodies(cfg) else (steep, {})
+    if hasattr(backend, "small_tags"):
+        by_key = {(d.frame, d.camera, d.tag_id): d for v in front.detections.values() for d in v}
+        keys = [(o.frame, o.camera, o.tag_id) for v in main.values() for o in v]
+        sizes = [o.tag_size for v in main.values() for o in v]
+        backend.small_tags = list(backend.small_tags) + [
+            (by_key[k], size) for k, size in zip(keys, sizes, strict=True) if k in by_key
+        ]
+    return moving
 
 
 def _priors(cfg: Config) -> list[tuple[int, np.ndarray, float, float]]:

@@ -251,3 +251,25 @@ def test_moving_body_track_agrees_with_tagslam(tmp_path: Path, case: str) -> Non
 def test_frozen_config_field_is_a_dataclass() -> None:
     cfg = load_config("default")
     assert dataclasses.is_dataclass(cfg.bodies) and not cfg.bodies.moving
+
+
+def test_late_observations_join_the_solve_but_place_nothing() -> None:
+    """``late`` (backend.corners_steep_views): they add their corners where their frame has other
+    chains and their body and tag are placed; a tag seen only by them stays out."""
+    cams, observations, _ = _static_scene(12, 0.3)
+    regular: dict[int, list[Observation]] = {}
+    late: dict[int, list[Observation]] = {}
+    for f, obs in observations.items():
+        for o in obs:
+            is_late = o.tag_id == 2 or (o.tag_id == 1 and f % 2 == 0)
+            (late if is_late else regular).setdefault(f, []).append(o)
+    late[99] = [dataclasses.replace(late[0][0], frame=99)]  # a frame with no other chain
+    cfg = _bodies_config(False, cams["cam1"].T_robot_cam)
+    T_rig_cam = {"cam0": np.eye(4), "cam1": cams["cam1"].T_robot_cam}
+    sol = solve_bodies(cfg, regular, cams, T_rig_cam, {}, lambda t: "block", late)
+    n_regular = sum(len(v) for v in regular.values())
+    n_late_1 = sum(1 for v in late.values() for o in v if o.tag_id == 1 and o.frame != 99)
+    assert sol.info["observations"] == n_regular + n_late_1
+    assert (
+        set(sol.bodies["block"].T_body_tag) == {0, 1} and 99 not in sol.bodies["block"].T_world_body
+    )

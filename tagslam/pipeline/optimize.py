@@ -148,7 +148,12 @@ def _steep_views(backend: Any, seq: Sequence, cfg: Config, front: FrontEnd) -> d
     returned, for the body graph."""
     if not cfg.backend.corners_steep_views:
         return {}
-    steep = steep_view_observations(front.detections, seq, cfg.observation)
+    observed = {(o.frame, o.camera, o.tag_id) for v in front.obs.observations.values() for o in v}
+    rejected = {  # only these can be steep views: the others are not observed again
+        f: [d for d in v if (d.frame, d.camera, d.tag_id) not in observed]
+        for f, v in front.detections.items()
+    }
+    steep = steep_view_observations(rejected, seq, cfg.observation)
     main, moving = split_observations(cfg, steep) if has_bodies(cfg) else (steep, {})
     if hasattr(backend, "small_tags"):
         by_key = {(d.frame, d.camera, d.tag_id): d for v in front.detections.values() for d in v}

@@ -264,7 +264,8 @@ def tagslam_suite(results: Results) -> str:
     rows = []
     for row in data["rows"]:
         last = suite.summary(row["runs"][-1])
-        cells = [last[k] for k in ("median_max", "missing", "cameras", "track", "reproj", "wall")]
+        keys = ("median_max", "missing", "cameras", "track", "reproj", "reproj_kept", "wall")
+        cells = [last[k] for k in keys]
         rows.append([row["setup"], _suite_status(row["runs"], suite), *cells])
     header = [
         "setup",
@@ -274,6 +275,7 @@ def tagslam_suite(results: Results) -> str:
         "cameras vs TagSLAM (cm / deg)",
         "moving bodies vs TagSLAM, RMS / max (cm, coverage)",
         "reprojection RMS tagslam / TagSLAM (px)",
+        "the same over the corners tagslam kept (px)",
         "wall (s)",
     ]
     lines = [
@@ -283,7 +285,9 @@ def tagslam_suite(results: Results) -> str:
             "with `--allow-unsupported`. Static tags without a prior against TagSLAM's "
             "`reference.bag`; the largest camera extrinsic difference (cameras TagSLAM calibrates "
             "are calibrated by tagslam too); each moving body's track against TagSLAM's "
-            "`/tagslam/odom/body_<name>`; reprojection of both results over the same corners:"
+            "`/tagslam/odom/body_<name>`; reprojection of both results over the same corners, "
+            "and over those of them tagslam's final solves used (its gate's rejections out; "
+            "`-` until measured):"
         ),
         "",
         *_table(header, rows),

@@ -35,6 +35,7 @@ clean tree, unless ``--scratch DIR`` sends them to DIR).
 from __future__ import annotations
 
 import argparse
+import csv
 import dataclasses
 import json
 import logging
@@ -245,8 +246,27 @@ def compare(src: Path, out: Path) -> dict[str, Any]:
         # the map graph's observations and the body graph's (moving bodies' tags)
         "corners_used": 4 * (c["observations_used"] + int(moving.get("observations", 0))),
         "reprojection": shared_reprojection(dets, {"tagslam": ours, "reference": theirs}),
+        # the same over the corners tagslam's final solves used (its gate's rejections out)
+        "reprojection_kept": shared_reprojection(
+            kept_detections(dets, out), {"tagslam": ours, "reference": theirs}
+        ),
         "report_reprojection_rms_px": report["reprojection"]["rms_px"],
     }
+
+
+def kept_detections(dets: list[Any], out: Path) -> list[Any]:
+    """The detections of ``dets`` whose corners tagslam's final solves used: ``used`` 1 in the
+    result's ``factor_errors.csv`` (frame, camera, tag); none where the file says nothing."""
+    path = out / "factor_errors.csv"
+    if not path.is_file():
+        return []
+    with path.open(newline="") as fh:
+        used = {
+            (int(r["frame"]), r["camera"], int(r["tag"]))
+            for r in csv.DictReader(fh)
+            if r.get("used") == "1"
+        }
+    return [d for d in dets if (d.frame, d.camera, d.tag_id) in used]
 
 
 def _with_body_tags(
@@ -376,6 +396,7 @@ def summary(run: dict[str, Any]) -> dict[str, str]:
             if ok
             else "-"
         ),
+        "reproj_kept": _rms_pair(cmp.get("reprojection_kept")) if ok else "-",
         "reproj_median": (
             f"{fmt((rep.get('tagslam') or {}).get('median_px'), digits=3)} / "
             f"{fmt((rep.get('reference') or {}).get('median_px'), digits=3)}"
@@ -384,6 +405,16 @@ def summary(run: dict[str, Any]) -> dict[str, str]:
         ),
         "wall": fmt(run.get("wall_s"), digits=1),
     }
+
+
+def _rms_pair(rep: dict[str, Any] | None) -> str:
+    """``tagslam / TagSLAM`` RMS (px) of a shared reprojection, ``-`` where there is none."""
+    if not rep or not rep.get("corners"):
+        return "-"
+    return (
+        f"{fmt((rep.get('tagslam') or {}).get('rms_px'), digits=3)} / "
+        f"{fmt((rep.get('reference') or {}).get('rms_px'), digits=3)}"
+    )
 
 
 def status_text(run: dict[str, Any]) -> str:
@@ -411,13 +442,15 @@ def markdown(data: dict[str, Any]) -> str:
         "moving body's RMS / max position difference (cm) and coverage. Frames with a pose: "
         "tagslam / TagSLAM of all. Corners: used by tagslam / compared. Reprojection RMS (px) "
         "and median of tagslam / of TagSLAM over the same compared corners (TagSLAM's rig poses "
-        "are its `/tagslam/odom` track as recorded).",
+        "are its `/tagslam/odom` track as recorded); the RMS again over the compared corners "
+        "tagslam's final solves used (`factor_errors.csv` `used`: what its gate rejected left "
+        "out of both).",
         "",
         "| setup | run | status | tags | median / max (cm) | rot (deg) | missing | prior max (cm) "
         "| cameras (cm / deg) | tracks RMS / max (cm) | frames with a pose | corners "
-        "| reproj. RMS tagslam / TagSLAM (px) | reproj. median tagslam / TagSLAM (px) "
-        "| wall (s) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| reproj. RMS tagslam / TagSLAM (px) | over tagslam's kept corners (px) "
+        "| reproj. median tagslam / TagSLAM (px) | wall (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     messages = []
     for row in data["rows"]:
@@ -428,7 +461,7 @@ def markdown(data: dict[str, Any]) -> str:
                 f"| {row['setup']} | {mode} | {status_text(run)} | {c['tags']} "
                 f"| {c['median_max']} | {c['rot']} | {c['missing']} | {c['prior']} "
                 f"| {c['cameras']} | {c['track']} | {c['frames']} | {c['corners']} "
-                f"| {c['reproj']} | {c['reproj_median']} | {c['wall']} |"
+                f"| {c['reproj']} | {c['reproj_kept']} | {c['reproj_median']} | {c['wall']} |"
             )
             err = (run.get("comparison") or {}).get("error")
             if run.get("message") or err:

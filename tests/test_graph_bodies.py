@@ -7,6 +7,7 @@ TagSLAM's shared setups with moving bodies against TagSLAM's /tagslam/odom/body_
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
 from pathlib import Path
@@ -166,6 +167,12 @@ def test_moving_body_track_agrees_with_tagslam(tmp_path: Path, case: str) -> Non
         assert poses and len(covs) == len(poses)
         sigma_mm = [1e3 * float(np.sqrt(c[3:, 3:].diagonal().max())) for c in covs]
         assert min(sigma_mm) > 0.05 and max(sigma_mm) < 5  # 0.37-0.60 mm; 1e-3 before
+        # factor_errors.csv has the wand's corner projections, marked used (1) exactly where
+        # the body graph solved them (benchmarks/tagslam_suite.py's kept-corners RMS reads it)
+        with (out / "factor_errors.csv").open(newline="") as fh:
+            rows = [r for r in csv.DictReader(fh) if r["kind"] == "projection"]
+        assert {r["used"] for r in rows} <= {"0", "1"}
+        assert sum(r["used"] == "1" for r in rows) == report["polish"]["bodies"]["observations"]
 
 
 def test_frozen_config_field_is_a_dataclass() -> None:

@@ -277,6 +277,12 @@ def _comparison(median_m: float) -> dict[str, Any]:
             "tagslam": {"rms_px": 0.41, "median_px": 0.3},
             "reference": {"rms_px": 0.39, "median_px": 0.31},
         },
+        "reprojection_kept": {
+            "detections": 140,
+            "corners": 560,
+            "tagslam": {"rms_px": 0.35, "median_px": 0.3},
+            "reference": {"rms_px": 0.37, "median_px": 0.31},
+        },
     }
 
 
@@ -338,7 +344,10 @@ def test_markdown_has_a_row_per_run_with_the_stopped_runs_messages():
     assert len(rows) == 4
     assert "| 3 + 1 prior / 5 | 0.42 / 3.10 | 0.40 | 1 (9) |" in rows[0]
     assert "rig: 1.20 / 5.00 (90%); cube: not estimated" in rows[0]
-    assert "| 90 / 95 of 100 | 800 / 600 | 0.410 / 0.390 | 0.300 / 0.310 | 1.7 |" in rows[0]
+    assert (
+        "| 90 / 95 of 100 | 800 / 600 | 0.410 / 0.390 | 0.350 / 0.370 | 0.300 / 0.310 | 1.7 |"
+        in rows[0]
+    )
     assert "| test_4 | as is | unsupported |" in rows[1]
     assert "| test_4 | --allow-unsupported | ok (comparison failed) |" in rows[2]
     assert "| test_20 | as is | timeout |" in rows[3]
@@ -355,6 +364,7 @@ def test_the_readme_block_quotes_the_table_or_says_it_is_not_measured(tmp_path):
     (tmp_path / "tagslam_suite.json").write_text(json.dumps(made_up_results()))
     block = figures.tagslam_suite(figures.Results(tmp_path))
     tracks = "rig: 1.20 / 5.00 (90%); cube: not estimated"
-    row = f"| test_1 | ok | 0.42 / 3.10 | 1 (9) | 0.00 / 0.00 | {tracks} | 0.410 / 0.390 | 1.7 |"
+    reproj = "0.410 / 0.390 | 0.350 / 0.370"
+    row = f"| test_1 | ok | 0.42 / 3.10 | 1 (9) | 0.00 / 0.00 | {tracks} | {reproj} | 1.7 |"
     assert row in block
     assert "| test_4 | unsupported; with --allow-unsupported: ok (comparison failed) |" in block

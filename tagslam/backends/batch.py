@@ -171,6 +171,7 @@ class BatchBackend:
 
         est = self._builder.estimates(refined.values, refined.error, corner_cov)
         est.polish = {"corner_refinement": refined.info}
+        est.corners_used = set(refined.used)
         return est
 
 

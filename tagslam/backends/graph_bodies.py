@@ -84,6 +84,7 @@ class BodiesSolution:
     T_rig_cam: dict[str, np.ndarray] = field(default_factory=dict)
     info: dict[str, Any] = field(default_factory=dict)
     T_rig_cam_covariance: dict[str, np.ndarray] = field(default_factory=dict)
+    used: set[tuple[int, str, int]] = field(default_factory=set)  # (frame, camera, tag) solved
 
 
 @dataclass
@@ -467,6 +468,7 @@ def solve_bodies(
         info["cost_after"] = _solve_together(bg, bg.kept(), placed, cameras, info)
     info["seconds"] = time.perf_counter() - t0
     sol = _solution(bg, placed, frames, owner, info)
+    sol.used = {(c.o.frame, c.o.camera, c.o.tag_id) for c in placed}
     if marginals and placed and not bg.amnesia:
         _add_marginals(sol, bg, placed, cameras)
     return sol

@@ -279,6 +279,7 @@ class ISAM2Backend:
 
         est = self._builder.estimates(values, error, cov)
         est.polish = dict(self.polish)
+        est.corners_used = set(refined.used) if refined is not None else None
         self._keyframes.complete(est)
         est.polish["keyframes"] = self._keyframes.summary()
         return est

@@ -115,6 +115,19 @@ class CornerRefinement:
     error: float
     info: dict = field(default_factory=dict)
     marginal_covariance: Callable[[int], np.ndarray] | None = None
+    used: frozenset[tuple[int, str, int]] = frozenset()  # (frame, camera, tag) of cs solved
+
+
+def detections_of(cs: CornerSet) -> frozenset[tuple[int, str, int]]:
+    """(frame, camera name, tag id) of each detection of ``cs`` (``x_f``, ``l_t`` keys)."""
+    return frozenset(
+        (
+            int(gtsam.Symbol(int(x)).index()),
+            cs.cameras[int(c)].name,
+            int(gtsam.Symbol(int(t)).index()),
+        )
+        for x, t, c in zip(cs.x_keys, cs.l_keys, cs.camera_index, strict=True)
+    )
 
 
 # --- geometry, vectorised over detections ----------------------------------------------------
@@ -672,7 +685,7 @@ def refine_with_corners(
         info["corner_rms_px_after"] or float("nan"),
         info["seconds"],
     )
-    return CornerRefinement(values, cost, info, marginal)
+    return CornerRefinement(values, cost, info, marginal, detections_of(cs))
 
 
 def _with_small_tags(

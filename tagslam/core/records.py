@@ -294,6 +294,9 @@ class Estimates:
     # name -> tag id -> T_body_tag (backends/graph_bodies.py)
     body_poses: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)
     body_tags: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)
+    # (frame, camera, tag id) of every detection whose corners the final solves used (the
+    # corner refinement's and the body graph's); None where no corner solve ran
+    corners_used: set[tuple[int, str, int]] | None = None
 
     @property
     def T_robot_cam(self) -> dict[str, np.ndarray]:
@@ -328,6 +331,7 @@ class FactorError:
     camera: str = ""
     tag_id: int | None = None
     rms_px: float | None = None  # a projection factor's corner RMS (px)
+    used: bool | None = None  # in the final corner solve (None: not known, no corner solve ran)
 
 
 # --- evaluation and results ----------------------------------------------------------------------

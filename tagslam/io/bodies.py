@@ -232,7 +232,9 @@ def format_error_map(rows: list[FactorError]) -> str:
     )
 
 
-FACTOR_ERROR_HEADER = ["error", "stamp", "kind", "factor", "frame", "camera", "tag", "rms_px"]
+FACTOR_ERROR_HEADER = [
+    *("error", "stamp", "kind", "factor", "frame", "camera", "tag", "rms_px", "used")
+]
 
 
 def factor_error_rows(rows: list[FactorError]) -> list[list[Any]]:
@@ -247,6 +249,7 @@ def factor_error_rows(rows: list[FactorError]) -> list[list[Any]]:
             r.camera,
             "" if r.tag_id is None else r.tag_id,
             "" if r.rms_px is None or not math.isfinite(r.rms_px) else f"{r.rms_px:.4f}",
+            "" if r.used is None else int(r.used),
         ]
         for r in sorted(rows, key=lambda r: -r.error)
     ]

@@ -112,6 +112,27 @@ def _tag_owners(static: list[SetupBody], default: str | None, est: Estimates) ->
     return {t: listed.get(t, fallback) for t in est.tags}
 
 
+def _tag_in_world(
+    seq: Sequence,
+    est: Estimates,
+    frame: int,
+    tag_id: int,
+    on_body: dict[int, tuple[str, np.ndarray]],
+) -> tuple[np.ndarray, float] | None:
+    """``(T_world_tag, size)`` of a map tag, or of a moving body's tag at ``frame`` (its body's
+    pose then, ``T_body_tag``); None where the result does not place it."""
+    tag = est.tags.get(tag_id)
+    if tag is not None:
+        return tag.T_world_tag, tag.size
+    if tag_id not in on_body:
+        return None
+    body, T_body_tag = on_body[tag_id]
+    T_world_body = est.body_poses.get(body, {}).get(frame)
+    if T_world_body is None:
+        return None
+    return T_world_body @ T_body_tag, seq.tags.size_of(tag_id)
+
+
 def factor_errors(
     seq: Sequence,
     est: Estimates,
@@ -120,10 +141,13 @@ def factor_errors(
     priors: Iterable[tuple[int, np.ndarray, float, float]] = (),
 ) -> list[FactorError]:
     """The error of every factor TagSLAM's graph would hold for this result: a corner
-    projection per detection whose frame and tag were estimated (``0.5 sum |r|^2 / sigma^2``
+    projection per detection whose frame and tag (a map tag, or a moving body's tag in that
+    frame) were estimated (``0.5 sum |r|^2 / sigma^2``
     over its 8 pixel coordinates, ``pixel_sigma`` px) and a prior per known tag
     ``(id, T_world_tag, sigma_rot rad, sigma_trans m)``."""
     by_index = {f.index: f.stamp for f in seq.frames}
+    used = est.corners_used
+    on_body = {t: (b, T) for b, tags in est.body_tags.items() for t, T in tags.items()}
     rows: list[FactorError] = []
     for frame, dets in sorted(detections.items()):
         T_wr = est.T_world_robot.get(frame)
@@ -131,13 +155,14 @@ def factor_errors(
             continue
         T_rw = inv_T(T_wr)
         for d in dets:
-            tag = est.tags.get(d.tag_id)
-            if tag is None:
+            placed = _tag_in_world(seq, est, frame, d.tag_id, on_body)
+            if placed is None:
                 continue
+            T_world_tag, size = placed
             cam = seq.camera_for(d.camera)
             T_rc = est.T_robot_cam.get(cam.name, cam.T_robot_cam)
-            T_ct = inv_T(T_rc) @ T_rw @ tag.T_world_tag
-            p = tag_corners(tag.size) @ T_ct[:3, :3].T + T_ct[:3, 3]
+            T_ct = inv_T(T_rc) @ T_rw @ T_world_tag
+            p = tag_corners(size) @ T_ct[:3, :3].T + T_ct[:3, 3]
             uv, in_front = cam.project(p)
             if not in_front.all():
                 continue
@@ -152,6 +177,7 @@ def factor_errors(
                     camera=cam.name,
                     tag_id=d.tag_id,
                     rms_px=float(np.sqrt(r2.mean())),
+                    used=None if used is None else (frame, cam.name, d.tag_id) in used,
                 )
             )
     for tid, T_prior, s_rot, s_trans in priors:

@@ -197,7 +197,8 @@ class Sequence:
     the images. ``baselines`` are other estimates of the robot's track recorded with the data
     (e.g. ``/amcl_pose``), by name: (stamps, T_world_robot). ``image_stream`` yields the
     decoded images of a bag or video in frame order, ``(frame, camera, grey or None, why)``,
-    ``image_count`` of them; ``source_id`` names that source for the detection cache.
+    ``image_count`` of them (``image_stream_in_order``: in frame order); ``source_id`` names
+    that source for the detection cache.
     """
 
     root: Path
@@ -218,6 +219,9 @@ class Sequence:
         default=None, compare=False, repr=False
     )
     image_count: int = 0
+    # the stream yields its images in frame order (one camera): detections can be used frame by
+    # frame while later images are detected (tagslam.detection.detect.DetectionStream)
+    image_stream_in_order: bool = False
     source_id: str = ""
     setup_root: Path | None = None  # the TagSLAM setup folder it was read from (its bodies' names)
 

@@ -66,12 +66,17 @@ def refine_corners_batch(
     for _ in range(iterations):
         c, ok_now = _refine_once(image, c, ok, cells, max_half_width_px)
         ok &= ok_now
-        # the refinement wandered off: keep the detector's corners
-        ok &= ~(
-            np.abs(np.nan_to_num(c, nan=np.inf) - start).max(axis=(1, 2)) > max(2.0, 0.5 * cells)
-        )
+        # the refinement wandered off (or failed: NaN): keep the detector's corners
+        ok &= np.abs(c - start).max(axis=(1, 2)) <= max(2.0, 0.5 * cells)
     c[~ok] = np.nan
     return c, ok
+
+
+# Each corner's neighbours: corner k's side runs to corner k+1; corner k joins sides k-1 and k.
+# Indexing instead of np.roll: the same numbers, a fraction of the calls' overhead (this runs
+# once per image in the detection threads, where numpy's per-call cost holds the GIL).
+_NEXT = np.array([1, 2, 3, 0])
+_PREV = np.array([3, 0, 1, 2])
 
 
 def _refine_once(
@@ -80,17 +85,17 @@ def _refine_once(
     """One pass over the markers still ``ok``: (new corners (N,4,2), ok (N,))."""
     out = np.full_like(c, np.nan)
     ok = ok.copy()
-    with np.errstate(invalid="ignore"):
-        side = np.linalg.norm(np.roll(c, -1, axis=1) - c, axis=2)  # (N,4), side k: corner k -> k+1
-        ok &= side.min(axis=1) >= 8.0
-    half = np.minimum(max_half_width_px, 0.35 * np.nan_to_num(side.min(axis=1)) / cells)
+    v = c[:, _NEXT] - c
+    side = np.sqrt((v * v).sum(axis=2)).min(axis=1)  # (N,): the shortest side, NaN if failed
+    ok &= side >= 8.0
+    half = np.minimum(max_half_width_px, 0.35 * np.where(np.isnan(side), 0.0, side) / cells)
     ok &= half >= 0.75
-    # the samples across the edge, every 0.25 px; a marker with fewer than the most repeats its
-    # last one, which adds a zero gradient: the same result as sampling it alone
-    width = np.where(ok, np.ceil(2 * half / 0.25).astype(int) + 1, 0)
     idx = np.flatnonzero(ok)
     if len(idx):
-        w, h = width[idx], half[idx]
+        # the samples across the edge, every 0.25 px; a marker with fewer than the most repeats
+        # its last one, which adds a zero gradient: the same result as sampling it alone
+        h = half[idx]
+        w = np.ceil(2 * h / 0.25).astype(int) + 1
         j = np.arange(int(w.max()))[None, :]
         start, step = -h[:, None], (2 * h / (w - 1))[:, None]
         offsets = np.where(
@@ -107,21 +112,23 @@ def _refine_group(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The markers ``c`` (n,4,2) sampled at ``offsets`` (n,W) px across their edges."""
     n, w = len(c), offsets.shape[1]
-    a, b = c, np.roll(c, -1, axis=1)
-    side = np.linalg.norm(b - a, axis=2)
-    d = (b - a) / side[..., None]
+    a = c
+    ab = c[:, _NEXT] - a
+    side = np.sqrt((ab * ab).sum(axis=2))
+    d = ab / side[..., None]
     # Outward normal: corners run clockwise on screen (y down), so the outside is to the left
     # of each side's direction, i.e. (dy, -dx).
-    nrm = np.stack([d[..., 1], -d[..., 0]], axis=-1)  # (n,4,2)
-    base = a[:, :, None, :] + (b - a)[:, :, None, :] * _T[None, None, :, None]  # (n,4,S,2)
+    nrm = np.empty_like(d)
+    nrm[..., 0], nrm[..., 1] = d[..., 1], -d[..., 0]
+    base = a[:, :, None, :] + ab[:, :, None, :] * _T[None, None, :, None]  # (n,4,S,2)
     pts = (
         base[:, :, :, None, :] + offsets[:, None, None, :, None] * nrm[:, :, None, None, :]
     )  # (n,4,S,W,2)
     map_xy = pts.reshape(-1, w, 2).astype(np.float32)
-    prof = cv2.remap(
-        image, map_xy[..., 0], map_xy[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
-    ).reshape(n, 4, len(_T), w)
-    grad = np.clip(np.diff(prof, axis=3), 0.0, None)  # dark inside -> bright outside: positive
+    prof = cv2.remap(image, map_xy, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    prof = prof.reshape(n, 4, len(_T), w)
+    grad = prof[..., 1:] - prof[..., :-1]
+    np.maximum(grad, 0.0, out=grad)  # dark inside -> bright outside: positive
     mass = grad.sum(axis=3)  # (n,4,S)
     med = _median_of_positive(mass.reshape(n, -1))
     strong = mass > 0.25 * med[:, None, None]
@@ -134,21 +141,28 @@ def _refine_group(
     # a total-least-squares line through each side's edge points: the principal axis
     wgt = use[..., None].astype(np.float64)
     cnt = np.maximum(wgt.sum(axis=2), 1.0)
-    centre = np.nan_to_num(edge * wgt).sum(axis=2) / cnt  # (n,4,2)
-    dev = np.nan_to_num((edge - centre[:, :, None, :]) * wgt)
+    centre = _zero_nan(edge * wgt).sum(axis=2) / cnt  # (n,4,2)
+    dev = _zero_nan((edge - centre[:, :, None, :]) * wgt)
     scatter = np.einsum("nksi,nksj->nkij", dev, dev)
     direction = np.linalg.eigh(scatter)[1][..., :, -1]  # (n,4,2), the largest eigenvalue's
     # corner k joins side k-1 and side k
-    p1, d1 = np.roll(centre, 1, axis=1), np.roll(direction, 1, axis=1)
+    p1, d1 = centre[:, _PREV], direction[:, _PREV]
     p2, d2 = centre, direction
-    A = np.stack([d1, -d2], axis=-1)  # (n,4,2,2), columns d1 and -d2
-    det = np.linalg.det(A)
+    A = np.empty((n, 4, 2, 2))  # columns d1 and -d2
+    A[..., 0], A[..., 1] = d1, -d2
+    det = A[..., 0, 0] * A[..., 1, 1] - A[..., 0, 1] * A[..., 1, 0]
     good &= (np.abs(det) >= 1e-6).all(axis=1)
-    A = np.where(good[:, None, None, None], A, np.eye(2))
+    A[~good] = np.eye(2)
     t = np.linalg.solve(A, (p2 - p1)[..., None])[..., 0]
     out = p1 + t[..., :1] * d1
     out[~good] = np.nan
     return out, good
+
+
+def _zero_nan(x: np.ndarray) -> np.ndarray:
+    """``x`` with its NaNs set to 0, in place (np.nan_to_num without its per-call overhead)."""
+    x[np.isnan(x)] = 0.0
+    return x
 
 
 def _median_of_positive(x: np.ndarray) -> np.ndarray:

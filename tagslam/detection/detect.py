@@ -24,9 +24,11 @@ import hashlib
 import json
 import logging
 import os
+import queue
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Generator, Iterable, Iterator
+from contextlib import closing, suppress
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -315,11 +317,21 @@ def _chunks(jobs: Iterable[_Job], n: int) -> Iterator[list[_Job]]:
 def _run_detection(
     jobs: Iterable[_Job], total: int, cfg: DetectorConfig, family: str, progress: bool
 ) -> list[_Raw]:
-    """Detect in ``cfg.workers`` threads, one detector each, a chunk of images at a time.
+    """Every job's result, in job order (see :func:`_iter_detection`)."""
+    return list(_iter_detection(jobs, total, cfg, family, progress))
+
+
+def _iter_detection(
+    jobs: Iterable[_Job], total: int, cfg: DetectorConfig, family: str, progress: bool
+) -> Iterator[_Raw]:
+    """Detect in ``cfg.workers`` threads, one detector each; results yielded in job order.
 
     Threads, not processes: OpenCV releases the GIL in imdecode and detectMarkers, so threads
     fill the cores without spawning interpreters (which would re-import a caller's unguarded
-    main script) or forking OpenCV's thread pool (which hangs).
+    main script) or forking OpenCV's thread pool (which hangs). With more than one worker a
+    feeder thread draws the jobs (a bag's reading and decoding) and keeps ``_CHUNK`` of them in
+    flight, so reading, decoding, detecting and the caller's use of each result overlap; the
+    order is the jobs' whatever the threads' timing (tests/test_front_stream.py).
     """
     bar: dict[str, Any] = {
         "total": total,
@@ -334,7 +346,8 @@ def _run_detection(
         workers = 1  # its binding holds the GIL: a second thread only contends (measured: 1.5x)
     offset, cells = corner_offset_px(first), edge_cells(cfg, first)
     if workers == 1:
-        return [_detect_job(first, j, offset, cells) for j in tqdm(jobs, **bar)]
+        yield from (_detect_job(first, j, offset, cells) for j in tqdm(jobs, **bar))
+        return
     local = threading.local()
 
     def work(job: _Job) -> _Raw:
@@ -346,15 +359,58 @@ def _run_detection(
     # nested inside them only adds contention (measured: 2 workers, 5.3 -> 2.7 ms/frame).
     previous = cv2.getNumThreads()
     cv2.setNumThreads(1)
-    out: list[_Raw] = []
     try:
-        with cf.ThreadPoolExecutor(max_workers=workers) as pool, tqdm(**bar) as pbar:
-            for chunk in _chunks(jobs, _CHUNK):
-                out.extend(pool.map(work, chunk))
-                pbar.update(len(chunk))
+        with (
+            cf.ThreadPoolExecutor(max_workers=workers) as pool,
+            tqdm(**bar) as pbar,
+            closing(_in_order(pool, work, jobs)) as raws,
+        ):
+            for raw in raws:
+                pbar.update(1)
+                yield raw
     finally:
         cv2.setNumThreads(previous)
-    return out
+
+
+_END = object()  # the feeder's last item
+
+
+def _in_order(
+    pool: cf.ThreadPoolExecutor, work: Callable[[_Job], _Raw], jobs: Iterable[_Job]
+) -> Generator[_Raw, None, None]:
+    """``work(job)`` of every job in ``pool``, yielded in job order; a feeder thread submits the
+    jobs, at most ``_CHUNK`` ahead of the consumer. An error drawing the jobs is raised here,
+    after the results before it; a consumer that stops early stops the feeder."""
+    window: queue.Queue[Any] = queue.Queue(maxsize=_CHUNK)
+    stop = threading.Event()
+
+    def feed() -> None:
+        try:
+            for job in jobs:
+                if stop.is_set():
+                    return
+                window.put(pool.submit(work, job))
+        except BaseException as exc:  # handed to the consumer, raised there
+            window.put(exc)
+            return
+        window.put(_END)
+
+    feeder = threading.Thread(target=feed, name="tagslam-detect-feeder", daemon=True)
+    feeder.start()
+    try:
+        while True:
+            item = window.get()
+            if item is _END:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item.result()
+    finally:
+        stop.set()
+        while feeder.is_alive():  # unblock a feeder waiting for room, then let it end
+            with suppress(queue.Empty):
+                window.get(timeout=0.05)
+        feeder.join()
 
 
 # --- cache ----------------------------------------------------------------------------------
@@ -507,46 +563,111 @@ def detect_sequence(
     read is a :class:`SequenceError`. The cache lives in ``cache_dir`` (default
     :func:`default_cache_dir`); ``overwrite`` skips reading it and rewrites it; ``cfg.cache``
     false neither reads nor writes it. A cache directory that cannot be written is a warning.
-    Ids seen twice in one frame are dropped, all of them, whatever the source.
+    Ids seen twice in one frame are dropped, all of them, whatever the source. The same as
+    :class:`DetectionStream`'s, all at once.
     """
+    stream = DetectionStream(seq, cfg, cache_dir=cache_dir, overwrite=overwrite, progress=progress)
+    for _ in stream:
+        pass
+    assert stream.result is not None
+    return stream.result
+
+
+class DetectionStream:
+    """:func:`detect_sequence` frame by frame: iterating yields ``(frame, detections)`` in
+    ``seq.frames`` order, and once it is exhausted ``result`` is the :class:`DetectionResult`
+    (the cache written, the unreadable images reported).
+
+    With image files, or an image stream in frame order (``Sequence.image_stream_in_order``),
+    a frame is yielded as soon as its image is detected, while the threads go on with the next
+    (``streamed``); otherwise (detections read, the cache, several cameras' streams) all are
+    made first. ``ms_per_frame`` of a detection counts the time spent here, not the caller's
+    between two frames.
+    """
+
+    def __init__(
+        self,
+        seq: Sequence,
+        cfg: DetectorConfig,
+        *,
+        cache_dir: Path | None = None,
+        overwrite: bool = False,
+        progress: bool = False,
+    ) -> None:
+        self.seq, self.cfg, self.progress = seq, cfg, progress
+        self.result: DetectionResult | None = None
+        self._ready = _made_before(seq, cfg)
+        self._cache: tuple[Path, Path, str] | None = None
+        if self._ready is None:
+            cache = Path(cache_dir) if cache_dir is not None else default_cache_dir(seq)
+            key = cache_key(seq, cfg)
+            csv_path, meta_path = cache_paths(cache, key)
+            self._cache = csv_path, meta_path, key
+            if cfg.cache and not overwrite:
+                cached = _read_cache(seq, csv_path, meta_path, key)
+                # A cache of a sequence with no readable image is not used: detecting again says
+                # why.
+                if cached is not None and not _nothing_read(cached, len(seq.frames)):
+                    cached.engine = resolve_engine(cfg, seq.tags.family)
+                    self._ready = cached
+        self.streamed = self._ready is None and (
+            seq.image_stream is None or seq.image_stream_in_order
+        )
+
+    def __iter__(self) -> Iterator[tuple[int, list[Detection]]]:
+        if self._ready is not None:
+            self.result = self._ready
+            for f in self.seq.frames:
+                yield f.index, self._ready.detections.get(f.index, [])
+            return
+        made = _Made(self.seq)
+        yield from _detect_images(self.seq, self.cfg, self.progress, self.streamed, made)
+        self.result = self._finish(made)
+
+    def _finish(self, made: _Made) -> DetectionResult:
+        seq, cfg = self.seq, self.cfg
+        _report_unreadable(seq, made.failed, made.n_raw)
+        result = DetectionResult(
+            detections=made.detections,
+            ms_per_frame=1e3 * made.seconds / max(made.n_images, 1),
+            unreadable_frames=sorted({frame for frame, _ in made.failed}),
+            source="images",
+            duplicate_ids=made.dropped,
+            engine=resolve_engine(cfg, seq.tags.family),
+        )
+        log.info(
+            "%d detections in %d frames (%s, %.2f ms/frame, %d worker(s))",
+            result.count,
+            len(seq.frames),
+            result.engine,
+            result.ms_per_frame,
+            cfg.workers,
+        )
+        assert self._cache is not None
+        if cfg.cache:
+            _write_cache(*self._cache, result, seq)
+        return result
+
+
+def _made_before(seq: Sequence, cfg: DetectorConfig) -> DetectionResult | None:
+    """The detections a sequence comes with (a bag's detection topics, its detections.csv), or
+    None when it has images to detect in; a DetectionError when it has neither."""
     frame_indices = [f.index for f in seq.frames]
     if seq.detections is not None:  # made before (a bag's detection topics)
         found = ((i, seq.detections.get(i, [])) for i in frame_indices)
         detections, dropped = _without_duplicates(found, _by_id_and_camera)
         return DetectionResult(detections, None, [], "recorded", dropped)
-    if not seq.has_images:
-        if seq.detections_file is None:
-            raise DetectionError(
-                f"{seq.root}: sequence '{seq.name}' has neither images (frames.csv 'image' column) "
-                "nor a detections.csv"
-            )
-        in_file = read_detections_csv(seq.detections_file, set(frame_indices))
-        found = ((i, in_file.get(i, [])) for i in frame_indices)
-        detections, dropped = _without_duplicates(found, _by_id)
-        return DetectionResult(detections, None, [], "detections.csv", dropped)
-
-    cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir(seq)
-    key = cache_key(seq, cfg)
-    csv_path, meta_path = cache_paths(cache_dir, key)
-    if cfg.cache and not overwrite:
-        cached = _read_cache(seq, csv_path, meta_path, key)
-        # A cache of a sequence with no readable image is not used: detecting again says why.
-        if cached is not None and not _nothing_read(cached, len(frame_indices)):
-            cached.engine = resolve_engine(cfg, seq.tags.family)
-            return cached
-    result = _detect_images(seq, cfg, progress)
-    result.engine = resolve_engine(cfg, seq.tags.family)
-    log.info(
-        "%d detections in %d frames (%s, %.2f ms/frame, %d worker(s))",
-        result.count,
-        len(frame_indices),
-        result.engine,
-        result.ms_per_frame,
-        cfg.workers,
-    )
-    if cfg.cache or overwrite:
-        _write_cache(csv_path, meta_path, key, result, seq)
-    return result
+    if seq.has_images:
+        return None
+    if seq.detections_file is None:
+        raise DetectionError(
+            f"{seq.root}: sequence '{seq.name}' has neither images (frames.csv 'image' column) "
+            "nor a detections.csv"
+        )
+    in_file = read_detections_csv(seq.detections_file, set(frame_indices))
+    found = ((i, in_file.get(i, [])) for i in frame_indices)
+    detections, dropped = _without_duplicates(found, _by_id)
+    return DetectionResult(detections, None, [], "detections.csv", dropped)
 
 
 def _nothing_read(result: DetectionResult, n_frames: int) -> bool:
@@ -575,39 +696,69 @@ def _without_duplicates(
     return detections, dropped
 
 
-def _detect_images(seq: Sequence, cfg: DetectorConfig, progress: bool) -> DetectionResult:
-    """Detect in every image of ``seq`` (files or its image stream), timed."""
+@dataclass
+class _Made:
+    """What :func:`_detect_images` made so far: every frame's detections, the failed images."""
+
+    seq: Sequence
+    detections: dict[int, list[Detection]] = field(default_factory=dict)
+    failed: list[tuple[int, str]] = field(default_factory=list)  # (frame, what failed and why)
+    n_raw: int = 0  # images (jobs) done
+    n_images: int = 0
+    dropped: int = 0  # duplicate ids
+    seconds: float = 0.0  # spent detecting (not the caller's time between frames)
+
+
+def _detect_images(
+    seq: Sequence, cfg: DetectorConfig, progress: bool, streamed: bool, made: _Made
+) -> Iterator[tuple[int, list[Detection]]]:
+    """Detect in every image of ``seq`` (files or its image stream), frame by frame in
+    ``seq.frames`` order: as each frame's image is done when ``streamed`` (its jobs come in
+    frame order), else once all are. Fills ``made``."""
     jobs: Iterable[_Job]
     if seq.image_stream is not None:
-        jobs, n_images = seq.image_stream(), seq.image_count
+        jobs, made.n_images = seq.image_stream(), seq.image_count
     else:
         jobs = [
             (f.index, "", None if f.image is None else os.fspath(f.image), "") for f in seq.frames
         ]
-        n_images = sum(1 for f in seq.frames if f.image is not None)
+        made.n_images = sum(1 for f in seq.frames if f.image is not None)
     image_of = {f.index: f.image for f in seq.frames}
+    position = {f.index: k for k, f in enumerate(seq.frames)}
+    found: dict[int, list[Detection]] = {}  # frames not yet yielded
+    done = 0  # frames yielded: seq.frames[:done]
     t0 = time.perf_counter()
-    raw = _run_detection(jobs, n_images, cfg, seq.tags.family, progress)
-    elapsed = time.perf_counter() - t0
-
-    found: dict[int, list[Detection]] = {}
-    failed: list[tuple[int, str]] = []  # (frame, what failed and why)
-    for frame, camera, markers, why in raw:
+    for frame, camera, markers, why in _iter_detection(
+        jobs, made.n_images, cfg, seq.tags.family, progress
+    ):
+        made.n_raw += 1
+        if streamed and position[frame] < done:
+            raise DetectionError(f"{seq.root}: frame {frame}'s image came after a later frame's")
+        while streamed and done < position[frame]:  # the frames before this one are complete
+            made.seconds += time.perf_counter() - t0
+            yield _complete(seq.frames[done].index, found, made)
+            t0 = time.perf_counter()
+            done += 1
         if markers is None:
-            failed.append((frame, _unreadable_image(seq, image_of.get(frame), frame, camera, why)))
+            made.failed.append(
+                (frame, _unreadable_image(seq, image_of.get(frame), frame, camera, why))
+            )
             continue
         found.setdefault(frame, []).extend(Detection(frame, i, c, camera) for i, c in markers)
-    _report_unreadable(seq, failed, len(raw))
-    detections: dict[int, list[Detection]] = {i: [] for i in (f.index for f in seq.frames)}
-    kept, dropped = _without_duplicates(found.items(), _by_id_and_camera)
-    detections.update(kept)
-    return DetectionResult(
-        detections=detections,
-        ms_per_frame=1e3 * elapsed / max(n_images, 1),
-        unreadable_frames=sorted({frame for frame, _ in failed}),
-        source="images",
-        duplicate_ids=dropped,
-    )
+    made.seconds += time.perf_counter() - t0
+    for f in seq.frames[done:]:
+        yield _complete(f.index, found, made)
+
+
+def _complete(
+    frame: int, found: dict[int, list[Detection]], made: _Made
+) -> tuple[int, list[Detection]]:
+    """A frame whose images are all detected: its detections without the ids seen twice, sorted
+    by (id, camera), recorded in ``made``."""
+    kept, n = drop_duplicate_ids(found.pop(frame, []))
+    made.dropped += n
+    made.detections[frame] = sorted(kept, key=_by_id_and_camera)
+    return frame, made.detections[frame]
 
 
 def _unreadable_image(seq: Sequence, image: Path | None, frame: int, camera: str, why: str) -> str:

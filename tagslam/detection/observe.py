@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 import cv2
@@ -553,14 +554,29 @@ def make_observations(
     A tag whose size is zero or unknown is an :class:`ObservationError` naming it (raised before
     any work). Rejected detections are counted by reason in ``rejected``.
     """
+    res = observe_frames(detections, seq, cfg)
+    observations: dict[int, list[Observation]] = {f.index: [] for f in seq.frames}
+    observations.update(res.observations)
+    log_rejections(res, sum(len(v) for v in detections.values()))
+    return ObservationResult(observations=observations, rejected=res.rejected)
+
+
+def observe_frames(
+    detections: dict[int, list[Detection]], seq: Sequence, cfg: ObservationConfig
+) -> ObservationResult:
+    """:func:`make_observations` of the frames of ``detections`` only (each a key), unlogged.
+
+    The detections of one camera are solved in one batch; each detection's numbers do not
+    depend on the batch it is in (tests/test_front_stream.py checks frame by frame against all
+    at once), so a sequence observed in pieces, as the streamed front end does, gives the same
+    observations bit for bit.
+    """
     flat = [d for frame in sorted(detections) for d in detections[frame]]
     sizes_by_id: dict[int, float] = {}
     for tag_id in sorted({d.tag_id for d in flat}):
         sizes_by_id[tag_id] = _check_size(tag_id, seq.tags.size_of(tag_id))
 
-    observations: dict[int, list[Observation]] = {f.index: [] for f in seq.frames}
-    for frame in detections:
-        observations.setdefault(frame, [])
+    observations: dict[int, list[Observation]] = {frame: [] for frame in detections}
     rejected: dict[str, int] = {}
     by_camera: dict[str, list[Detection]] = {}
     for d in flat:
@@ -581,15 +597,65 @@ def make_observations(
             observations[det.frame].append(_with_ambiguity(o, camera, cfg))
     for obs in observations.values():
         obs.sort(key=lambda o: (o.tag_id, o.camera))
-    n_obs = sum(len(v) for v in observations.values())
-    if rejected:
+    return ObservationResult(observations=observations, rejected=rejected)
+
+
+def log_rejections(res: ObservationResult, n_detections: int) -> None:
+    """One info line: how many of ``n_detections`` were rejected, by reason."""
+    if res.rejected:
         log.info(
             "%d of %d detections rejected: %s",
-            len(flat) - n_obs,
-            len(flat),
-            ", ".join(f"{k} {v}" for k, v in sorted(rejected.items())),
+            n_detections - res.count,
+            n_detections,
+            ", ".join(f"{k} {v}" for k, v in sorted(res.rejected.items())),
         )
-    return ObservationResult(observations=observations, rejected=rejected)
+
+
+def corner_residuals(
+    detections: Iterable[tuple[int, list[Detection]]],
+    seq: Sequence,
+    T_world_robot: dict[int, np.ndarray],
+    tags: dict[int, tuple[np.ndarray, float]],
+    T_robot_cam: dict[str, np.ndarray] | None = None,
+    inverse: Callable[[np.ndarray], np.ndarray] = np.linalg.inv,
+) -> list[tuple[Detection, np.ndarray]]:
+    """``(detection, detected - projected corners (4,2) px)`` of every detection whose frame and
+    tag were estimated and whose four corners are in front of the camera, in the order of
+    ``detections`` (frame, detections) pairs. Projected through
+    ``T_cam_tag = inverse(T_robot_cam) inverse(T_world_robot) T_world_tag`` (``T_robot_cam``:
+    the run's estimate by camera name, else the camera's own); ``tags``: id -> (T_world_tag,
+    size). All the detections of a camera are projected at once; the numbers are those of one
+    detection at a time (the same products and inverses, tests/test_front_stream.py)."""
+    chosen: list[tuple[Detection, np.ndarray]] = []  # with their frame's inverse(T_world_robot)
+    inverses: dict[int, np.ndarray] = {}
+    for frame, dets in detections:
+        T_wr = T_world_robot.get(frame)
+        if T_wr is None:
+            continue
+        for d in dets:
+            if d.tag_id in tags:
+                if frame not in inverses:
+                    inverses[frame] = inverse(T_wr)
+                chosen.append((d, inverses[frame]))
+    by_camera: dict[str, list[int]] = {}
+    for k, (d, _) in enumerate(chosen):
+        by_camera.setdefault(d.camera, []).append(k)
+    residual = np.full((len(chosen), 4, 2), np.nan)
+    in_front = np.zeros(len(chosen), dtype=bool)
+    for name, ks in by_camera.items():
+        cam = seq.camera_for(name)
+        T_rc = (T_robot_cam or {}).get(cam.name, cam.T_robot_cam)
+        T_rw = np.stack([chosen[k][1] for k in ks])
+        T_wt = np.stack([tags[chosen[k][0].tag_id][0] for k in ks])
+        sizes = np.array([float(tags[chosen[k][0].tag_id][1]) for k in ks])
+        T_ct = inverse(T_rc) @ T_rw @ T_wt
+        corners = _UNIT_CORNERS[None] * sizes[:, None, None]
+        p = corners @ np.swapaxes(T_ct[:, :3, :3], 1, 2) + T_ct[:, None, :3, 3]
+        uv, front = cam.project(p.reshape(-1, 3))
+        detected = np.stack([chosen[k][0].corners_px for k in ks])
+        residual[ks] = uv.reshape(-1, 4, 2) - detected
+        in_front[ks] = front.reshape(-1, 4).all(axis=1)
+    return [(chosen[k][0], residual[k]) for k in np.flatnonzero(in_front)]
 
 
 def map_reprojection_error(
@@ -602,25 +668,10 @@ def map_reprojection_error(
     detection whose frame and tag were estimated, projected through
     ``T_cam_tag = T_robot_cam^-1 T_world_robot^-1 T_world_tag``; the pixel distance's RMS,
     median, 95th percentile and max. ``tags``: id -> (T_world_tag, size)."""
-    errs: list[np.ndarray] = []
-    for frame, dets in detections.items():
-        T_wr = T_world_robot.get(frame)
-        if T_wr is None:
-            continue
-        T_rw = np.linalg.inv(T_wr)
-        for d in dets:
-            if d.tag_id not in tags:
-                continue
-            cam = seq.camera_for(d.camera)
-            T_wt, size = tags[d.tag_id]
-            T_ct = np.linalg.inv(cam.T_robot_cam) @ T_rw @ T_wt
-            p = tag_corners(size) @ T_ct[:3, :3].T + T_ct[:3, 3]
-            uv, in_front = cam.project(p)
-            if in_front.all():
-                errs.append(np.linalg.norm(uv - d.corners_px, axis=1))
-    if not errs:
+    found = corner_residuals(detections.items(), seq, T_world_robot, tags)
+    if not found:
         return {"corners": 0, "rms_px": None, "median_px": None, "p95_px": None, "max_px": None}
-    e = np.concatenate(errs)
+    e = np.linalg.norm(np.concatenate([r for _, r in found]), axis=1)
     return {
         "corners": int(e.size),
         "rms_px": float(np.sqrt(np.mean(e**2))),

@@ -539,6 +539,7 @@ def _sequence_from_bag_images(
                 yield frame_of[(t, n)], cam.name, img, why or ""
 
     cams = tuple({cameras[t].name: cameras[t] for t in topics}.values())
+    yielded = [frame_of[(t, n)] for t in topics for n in range(counters.get(t, 0))]
     return Sequence(
         root=Path(bag),
         name=Path(bag).stem if Path(bag).is_file() else Path(bag).name,
@@ -551,6 +552,7 @@ def _sequence_from_bag_images(
         baselines=_baselines(bag, info, cfg),
         image_stream=stream,
         image_count=len(stamps),
+        image_stream_in_order=yielded == sorted(yielded),
         source_id=_source_id(bag, topics),
         setup_root=setup.root if setup is not None else None,
     )

@@ -21,7 +21,7 @@ import numpy as np
 from tagslam.core.errors import SequenceError
 from tagslam.core.geometry import inv_T, local
 from tagslam.core.records import Detection, Estimates, FactorError, Result, Sequence
-from tagslam.detection.observe import tag_corners
+from tagslam.detection.observe import corner_residuals
 from tagslam.io.bodies import (
     FIXED_SIGMA,
     BodyLayout,
@@ -125,35 +125,25 @@ def factor_errors(
     ``(id, T_world_tag, sigma_rot rad, sigma_trans m)``."""
     by_index = {f.index: f.stamp for f in seq.frames}
     rows: list[FactorError] = []
-    for frame, dets in sorted(detections.items()):
-        T_wr = est.T_world_robot.get(frame)
-        if T_wr is None:
-            continue
-        T_rw = inv_T(T_wr)
-        for d in dets:
-            tag = est.tags.get(d.tag_id)
-            if tag is None:
-                continue
-            cam = seq.camera_for(d.camera)
-            T_rc = est.T_robot_cam.get(cam.name, cam.T_robot_cam)
-            T_ct = inv_T(T_rc) @ T_rw @ tag.T_world_tag
-            p = tag_corners(tag.size) @ T_ct[:3, :3].T + T_ct[:3, 3]
-            uv, in_front = cam.project(p)
-            if not in_front.all():
-                continue
-            r2 = np.sum((uv - d.corners_px) ** 2, axis=1)
-            rows.append(
-                FactorError(
-                    error=float(0.5 * r2.sum() / pixel_sigma**2),
-                    stamp=by_index[frame],
-                    label=f"proj:{cam.name}-tag:{d.tag_id}",
-                    kind="projection",
-                    frame=frame,
-                    camera=cam.name,
-                    tag_id=d.tag_id,
-                    rms_px=float(np.sqrt(r2.mean())),
-                )
+    tags = {t: (e.T_world_tag, e.size) for t, e in est.tags.items()}
+    found = corner_residuals(
+        sorted(detections.items()), seq, est.T_world_robot, tags, est.T_robot_cam, inv_T
+    )
+    for d, res in found:
+        cam = seq.camera_for(d.camera)
+        r2 = np.sum(res**2, axis=1)
+        rows.append(
+            FactorError(
+                error=float(0.5 * r2.sum() / pixel_sigma**2),
+                stamp=by_index[d.frame],
+                label=f"proj:{cam.name}-tag:{d.tag_id}",
+                kind="projection",
+                frame=d.frame,
+                camera=cam.name,
+                tag_id=d.tag_id,
+                rms_px=float(np.sqrt(r2.mean())),
             )
+        )
     for tid, T_prior, s_rot, s_trans in priors:
         if tid not in est.tags:
             continue

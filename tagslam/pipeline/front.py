@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Generator
 from dataclasses import dataclass
 from pathlib import Path
 
 from tagslam.core.config import Config
-from tagslam.core.records import Detection, Sequence, TagSpec
-from tagslam.detection.detect import DetectionResult, detect_sequence
-from tagslam.detection.observe import ObservationResult, make_observations
+from tagslam.core.records import Detection, Observation, Sequence, TagSpec
+from tagslam.detection.detect import DetectionResult, DetectionStream
+from tagslam.detection.observe import ObservationResult, log_rejections, observe_frames
 
 
 @dataclass
@@ -48,14 +49,92 @@ def run_front_end(
     overwrite_cache: bool = False,
     progress: bool = False,
 ) -> FrontEnd:
-    """Detect (or read the cached detections), drop ``tags.ignore``, observe."""
-    det = detect_sequence(
-        seq, cfg.detector, cache_dir=cache_dir, overwrite=overwrite_cache, progress=progress
-    )
-    detections, n_ignored = drop_ignored(det.detections, set(cfg.tags.ignore))
-    t_obs = time.perf_counter()
-    obs = make_observations(detections, seq, cfg.observation)
-    return FrontEnd(det, detections, n_ignored, obs, (time.perf_counter() - t_obs) * 1e3)
+    """Detect (or read the cached detections), drop ``tags.ignore``, observe: all at once."""
+    return FrontStream(
+        seq, cfg, cache_dir=cache_dir, overwrite_cache=overwrite_cache, progress=progress
+    ).complete()
+
+
+# Frames observed in one batch as they come from detection: the observation stage's cost per
+# call is mostly numpy's per-call overhead, which a batch shares (measured on the rendered
+# corridor: frame by frame 3.6 s, all at once 0.55 s); the backend follows this far behind.
+OBSERVE_BATCH = 16
+
+
+class FrontStream:
+    """:func:`run_front_end` frame by frame: :meth:`frames` yields ``(frame, detections,
+    observations)`` in ``seq.frames`` order while later images are still being detected (see
+    :class:`tagslam.detection.detect.DetectionStream`); once it is exhausted, ``front`` is the
+    :class:`FrontEnd`, the same whether the frames were taken one by one or all at once.
+
+    Frames are observed ``OBSERVE_BATCH`` at a time, in the same batches whatever the detection
+    threads' timing: the numbers do not depend on it (tests/test_front_stream.py).
+    """
+
+    def __init__(
+        self,
+        seq: Sequence,
+        cfg: Config,
+        *,
+        cache_dir: Path | None = None,
+        overwrite_cache: bool = False,
+        progress: bool = False,
+    ) -> None:
+        self.seq, self.cfg = seq, cfg
+        self.detections = DetectionStream(
+            seq, cfg.detector, cache_dir=cache_dir, overwrite=overwrite_cache, progress=progress
+        )
+        self.front: FrontEnd | None = None
+
+    def complete(self) -> FrontEnd:
+        """Every frame at once: the :class:`FrontEnd`."""
+        for _ in self.frames():
+            pass
+        assert self.front is not None
+        return self.front
+
+    def frames(self) -> Generator[tuple[int, list[Detection], list[Observation]], None, None]:
+        seq, cfg = self.seq, self.cfg
+        ignore = set(cfg.tags.ignore)
+        kept: dict[int, list[Detection]] = {}
+        observations: dict[int, list[Observation]] = {f.index: [] for f in seq.frames}
+        rejected: dict[str, int] = {}
+        n_ignored, obs_s = 0, 0.0
+        batch: dict[int, list[Detection]] = {}
+        for frame, dets in self.detections:
+            ok = [d for d in dets if d.tag_id not in ignore] if ignore else dets
+            n_ignored += len(dets) - len(ok)
+            kept[frame] = batch[frame] = ok
+            if len(batch) < OBSERVE_BATCH:
+                continue
+            obs_s += _observe(batch, seq, cfg, observations, rejected)
+            yield from ((f, kept[f], observations[f]) for f in batch)
+            batch = {}
+        obs_s += _observe(batch, seq, cfg, observations, rejected)
+        yield from ((f, kept[f], observations[f]) for f in batch)
+        det = self.detections.result
+        assert det is not None
+        obs = ObservationResult(observations, rejected)
+        log_rejections(obs, sum(len(v) for v in kept.values()))
+        self.front = FrontEnd(det, kept, n_ignored, obs, obs_s * 1e3)
+
+
+def _observe(
+    batch: dict[int, list[Detection]],
+    seq: Sequence,
+    cfg: Config,
+    observations: dict[int, list[Observation]],
+    rejected: dict[str, int],
+) -> float:
+    """Observe ``batch`` into ``observations`` and ``rejected``; the seconds it took."""
+    if not batch:
+        return 0.0
+    t0 = time.perf_counter()
+    res = observe_frames(batch, seq, cfg.observation)
+    observations.update(res.observations)
+    for k, v in res.rejected.items():
+        rejected[k] = rejected.get(k, 0) + v
+    return time.perf_counter() - t0
 
 
 def apply_tags_config(seq: Sequence, cfg: Config) -> Sequence:

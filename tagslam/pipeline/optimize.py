@@ -13,6 +13,8 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from collections.abc import Generator
+from contextlib import closing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,7 +28,7 @@ from tagslam.backends.base import covisibility_groups
 from tagslam.core.config import Config
 from tagslam.core.errors import ConfigError
 from tagslam.core.measurements import diagnostics
-from tagslam.core.records import Detection, Estimates, Result, Sequence
+from tagslam.core.records import Detection, Estimates, Observation, Result, Sequence
 from tagslam.detection.observe import (
     map_reprojection_error,
     observe_detection,
@@ -43,7 +45,7 @@ from tagslam.io.formats import (
 from tagslam.io.sequence import odometry_at
 from tagslam.pipeline.bodies import factor_errors
 from tagslam.pipeline.extrinsics import calibrated_sequence, extrinsics_report
-from tagslam.pipeline.front import FrontEnd, apply_tags_config, run_front_end
+from tagslam.pipeline.front import FrontEnd, FrontStream, apply_tags_config
 from tagslam.pipeline.groundtruth import attach_evaluation
 from tagslam.pipeline.moving import (
     add_bodies,
@@ -100,20 +102,18 @@ def optimize(
     seq = apply_tags_config(seq, cfg)
     # first: a map frame the priors cannot fix stops here
     backend = make_backend(backend_config(cfg), seq.tags)
-    front = run_front_end(
-        seq, cfg, cache_dir=cache_dir, overwrite_cache=overwrite_cache, progress=progress
-    )
-    moving: dict[int, list[Any]] = {}
-    if has_bodies(cfg):  # moving bodies' tags are not the map's (pipeline/moving.py)
-        main, moving = split_observations(cfg, front.obs.observations)
-        front = dataclasses.replace(front, obs=dataclasses.replace(front.obs, observations=main))
+    small_tags = cfg.backend.corners_small_tags and hasattr(backend, "small_tags")
+    fs, front, moving = _front_end(seq, cfg, small_tags, cache_dir, overwrite_cache, progress)
     stream = _Stream.open(rerun, seq, backend, out, rerun_root, rerun_into_result, rerun_options)
     try:
         if hasattr(backend, "cameras"):  # backend.factor_model 'corners' reprojects through them
             backend.cameras = {c.name: c for c in seq.cameras}
-        if cfg.backend.corners_small_tags and hasattr(backend, "small_tags"):
+        if front is not None and small_tags and hasattr(backend, "small_tags"):
             backend.small_tags = small_tag_detections(front.detections, seq.tags, cfg.observation)
-        run = _run_backend(backend, seq, cfg, front, stream, progress)
+        frames = fs.frames() if front is None else _frames_of(front, seq)
+        run = _run_backend(backend, seq, cfg, frames, stream, progress)
+        front = front if front is not None else fs.front
+        assert front is not None
         assert run.est is not None
         add_bodies(cfg, seq, run.est, moving)
         _warn_left_out(run.est, cfg)
@@ -138,6 +138,35 @@ def optimize(
     except BaseException:
         stream.abort()
         raise
+
+
+def _front_end(
+    seq: Sequence,
+    cfg: Config,
+    small_tags: bool,
+    cache_dir: Path | None,
+    overwrite_cache: bool,
+    progress: bool,
+) -> tuple[FrontStream, FrontEnd | None, dict[int, list[Any]]]:
+    """The front end, and with moving bodies or the small tags' corner factors (which need
+    every detection first) the :class:`FrontEnd` made already and the bodies' observations;
+    otherwise (None, {}): the backend takes each frame while later images are being detected."""
+    all_first = has_bodies(cfg) or small_tags
+    fs = FrontStream(
+        seq,
+        cfg,
+        cache_dir=cache_dir,
+        overwrite_cache=overwrite_cache,
+        progress=progress and all_first,
+    )
+    moving: dict[int, list[Any]] = {}
+    if not all_first:
+        return fs, None, moving
+    front = fs.complete()
+    if has_bodies(cfg):  # moving bodies' tags are not the map's (pipeline/moving.py)
+        main, moving = split_observations(cfg, front.obs.observations)
+        front = dataclasses.replace(front, obs=dataclasses.replace(front.obs, observations=main))
+    return fs, front, moving
 
 
 def _priors(cfg: Config) -> list[tuple[int, np.ndarray, float, float]]:
@@ -214,30 +243,42 @@ class _Stream:
                 self.part.unlink(missing_ok=True)
 
 
+_Frames = Generator[tuple[int, list[Detection], list[Observation]], None, None]
+
+
+def _frames_of(front: FrontEnd, seq: Sequence) -> _Frames:
+    """The front end's frames, as :meth:`FrontStream.frames` yields them."""
+    for f in seq.frames:
+        yield f.index, front.detections.get(f.index, []), front.obs.observations.get(f.index, [])
+
+
 def _run_backend(
-    backend: Any, seq: Sequence, cfg: Config, front: FrontEnd, stream: _Stream, progress: bool
+    backend: Any, seq: Sequence, cfg: Config, frames: _Frames, stream: _Stream, progress: bool
 ) -> _Run:
     """Every frame through the backend in order (online), then its final solve."""
     run = _Run()
     use_odo = cfg.odometry.use and seq.odometry is not None
-    observations = front.obs.observations
-    for f in tqdm(
-        seq.frames, desc=f"{cfg.backend.name}", unit="frame", disable=not progress, leave=False
-    ):
-        T_odom = odometry_at(seq.odometry, f.stamp) if use_odo else None  # type: ignore[arg-type]
-        o = backend.add_frame(
-            FrameInput(f.index, f.stamp, tuple(observations.get(f.index, ())), T_odom)
-        )
-        run.update_ms.append(o.update_ms)
-        run.status[f.index] = o.status
-        if o.T_world_robot is not None:
-            run.online[f.index] = o.T_world_robot
-        if stream.sink is not None:
-            dets = front.detections.get(f.index, [])
-            why = (
-                rejected_detections(dets, observations.get(f.index, []), seq, cfg) if dets else None
-            )
-            stream.sink.log_frame(f, o, dets, why, backend)
+    info = {f.index: f for f in seq.frames}
+    bar = tqdm(
+        total=len(seq.frames),
+        desc=f"{cfg.backend.name}",
+        unit="frame",
+        disable=not progress,
+        leave=False,
+    )
+    with closing(frames), bar:
+        for index, dets, observations in frames:
+            f = info[index]
+            T_odom = odometry_at(seq.odometry, f.stamp) if use_odo else None  # type: ignore[arg-type]
+            o = backend.add_frame(FrameInput(f.index, f.stamp, tuple(observations), T_odom))
+            run.update_ms.append(o.update_ms)
+            run.status[f.index] = o.status
+            if o.T_world_robot is not None:
+                run.online[f.index] = o.T_world_robot
+            if stream.sink is not None:
+                why = rejected_detections(dets, observations, seq, cfg) if dets else None
+                stream.sink.log_frame(f, o, dets, why, backend)
+            bar.update(1)
     t_finish = time.perf_counter()
     run.est = backend.finish()
     run.finish_s = time.perf_counter() - t_finish

@@ -240,7 +240,15 @@ def _spread(values: list[float]) -> dict[str, float]:
 
 
 def summarise(reps: list[dict]) -> dict[str, Any]:
-    out: dict[str, Any] = {"ratio": _spread([r["ratio"] for r in reps])}
+    out: dict[str, Any] = {
+        "ratio": _spread([r["ratio"] for r in reps]),
+        # CPU time (all threads) per frame, optimize's over bare's: what the ratio tends to when
+        # the machine is saturated (other jobs take the cores the threads would use)
+        "cpu_ratio": _spread([r["optimize"]["cpu_s"] / r["bare"]["cpu_s"] for r in reps]),
+        # the fastest optimize over the fastest bare: the least disturbed of each
+        "ratio_of_fastest": min(r["optimize"]["wall_s"] for r in reps)
+        / min(r["bare"]["wall_s"] for r in reps),
+    }
     for what in ("bare", "optimize", "optimize_write"):
         if what not in reps[0]:
             continue
@@ -269,17 +277,17 @@ def markdown(results: list[dict], meta: dict[str, Any]) -> str:
         "optimize: `optimize()` with the preset's detector (sub-pixel and edge refinement, 2 "
         "threads), observations, isam2, final solve, report; no evaluation, no result files.",
         "",
-        "| input | frames | bare frames/s | optimize frames/s | ratio | bare CPU ms/frame "
-        "| optimize CPU ms/frame |",
-        "|---|---|---|---|---|---|---|",
+        "| input | frames | bare frames/s | optimize frames/s | ratio | ratio of the fastest "
+        "| bare CPU ms/frame | optimize CPU ms/frame | CPU ratio |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         s = r["summary"]
         lines.append(
             f"| {r['case']} | {s['bare']['frames']} | {_fmt(s['bare']['frames_per_s'])} "
             f"| {_fmt(s['optimize']['frames_per_s'])} | {_fmt(s['ratio'], 2)} "
-            f"| {_fmt(s['bare']['cpu_per_frame_ms'], 2)} "
-            f"| {_fmt(s['optimize']['cpu_per_frame_ms'], 2)} |"
+            f"| {s['ratio_of_fastest']:.2f} | {_fmt(s['bare']['cpu_per_frame_ms'], 2)} "
+            f"| {_fmt(s['optimize']['cpu_per_frame_ms'], 2)} | {_fmt(s['cpu_ratio'], 2)} |"
         )
     if any("optimize_write" in r["summary"] for r in results):
         lines += ["", "With the result folder written (plots included): frames/s", ""]
@@ -299,7 +307,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cases", default=",".join(CASES), help=f"of {', '.join(CASES)}")
     ap.add_argument("--frames", type=int, help="render only this many frames (a quick check)")
     ap.add_argument("--write", action="store_true", help="also time a run writing its result")
+    ap.add_argument("--from-json", type=Path, help="only rewrite the tables of an earlier run")
     args = ap.parse_args(argv)
+    if args.from_json:
+        done = json.loads(args.from_json.read_text())
+        for r in done["results"]:
+            r["summary"] = summarise(r["repeats"])
+        print(markdown(done["results"], done["meta"]))
+        return 0
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     for name in ("tagslam",):
         logging.getLogger(name).setLevel(logging.WARNING)

@@ -147,7 +147,7 @@ def test_corner_residuals_all_at_once_are_those_one_at_a_time(rendered):
     seq = read_sequence(rendered)
     cfg = load_config("corridor")
     front = FrontStream(seq, cfg).complete()
-    tags = {}
+    tags: dict[int, tuple[np.ndarray, float]] = {}
     for obs in front.obs.observations.values():
         for o in obs:
             tags.setdefault(o.tag_id, (o.T_robot_tag, o.tag_size))

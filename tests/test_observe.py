@@ -400,3 +400,54 @@ def test_min_view_angle_rejects_lines_of_sight_close_to_the_tags_plane(camera):
     assert isinstance(observe_detection(Detection(0, 3, at_35), camera, TAG_SIZE, cfg), Observation)
     off = ObservationConfig(min_view_angle_deg=0.0)
     assert isinstance(observe_detection(Detection(0, 3, at_25), camera, TAG_SIZE, off), Observation)
+
+
+def _observation_row(k: int) -> dict:
+    rng = np.random.default_rng(k)
+    T = g.make_T(g.so3_exp(rng.normal(size=3)), rng.normal(size=3) + np.array([0, 0, 3]))
+    A = rng.normal(size=(6, 6))
+    cov = A @ A.T + 0.1 * np.eye(6)
+    return {
+        "frame": k,
+        "tag_id": 3 + k,
+        "camera": "cam0",
+        "T_cam_tag": T,
+        "T_robot_tag": T,
+        "covariance": 0.5 * (cov + cov.T),
+        "reprojection_error_px": 0.1 * k,
+        "T_cam_tag_alt": T if k % 2 else None,
+        "reprojection_error_alt_px": 0.2 if k % 2 else float("inf"),
+        "tag_size": 0.1,
+        "corners_px": rng.normal(size=(4, 2)),
+        "covariance_alt": cov if k % 2 else None,
+        "ambiguous": k % 4 == 1,
+    }
+
+
+def test_observations_made_in_a_batch_are_made_one_by_one():
+    """Observation.many: the fields, bytes and errors of Observation(...) one at a time."""
+    rows = [_observation_row(k) for k in range(7)]
+    for a, b in zip(Observation.many(rows), [Observation(**r) for r in rows], strict=True):
+        for f in ("frame", "tag_id", "camera", "reprojection_error_px", "ambiguous", "tag_size"):
+            assert getattr(a, f) == getattr(b, f)
+        for f in ("T_cam_tag", "T_robot_tag", "covariance", "T_cam_tag_alt", "covariance_alt"):
+            u, v = getattr(a, f), getattr(b, f)
+            assert (u is None) == (v is None)
+            assert u is None or (u.tobytes() == v.tobytes() and not u.flags.writeable)
+    assert Observation.many([]) == []
+    bad_T = dict(rows[2], T_robot_tag=rows[2]["T_robot_tag"] * 1.01)
+    asym = rows[3]["covariance"].copy()
+    asym[0, 1] += 1.0
+    not_pd = -np.eye(6)
+    for bad in (
+        bad_T,
+        dict(rows[3], covariance=asym),
+        dict(rows[4], covariance=not_pd),
+        dict(rows[5], covariance_alt=not_pd),
+        dict(rows[0], ambiguous=True),
+    ):
+        with pytest.raises(ObservationError) as one:
+            Observation(**bad)
+        with pytest.raises(ObservationError) as many:
+            Observation.many([rows[1], bad, rows[6]])
+        assert str(many.value) == str(one.value)

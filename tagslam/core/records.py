@@ -41,6 +41,41 @@ def check_covariance(cov: np.ndarray, where: str) -> np.ndarray:
     return _frozen(sym)
 
 
+def _checked_covariances(cov: np.ndarray, where: list[str]) -> np.ndarray:
+    """:func:`check_covariance` of (N,6,6) matrices at once: the same checks, errors and
+    numbers (the symmetrised matrices, read-only)."""
+    finite = np.isfinite(cov).all(axis=(1, 2))
+    scale = np.abs(cov).max(axis=(1, 2), initial=0.0)
+    cov_t = np.swapaxes(cov, 1, 2)
+    with np.errstate(invalid="ignore"):
+        symmetric = np.abs(cov - cov_t).max(axis=(1, 2), initial=0.0) <= 1e-6 * scale + 1e-15
+    for k in np.flatnonzero(~(finite & symmetric))[:1]:
+        check_covariance(cov[k], where[k])  # raises, with the one-at-a-time message
+    sym = 0.5 * (cov + cov_t)
+    try:
+        np.linalg.cholesky(sym)
+    except np.linalg.LinAlgError:
+        for k in range(len(sym)):
+            check_covariance(sym[k], where[k])
+    sym.setflags(write=False)
+    return sym
+
+
+def _are_poses(T: np.ndarray, tol: float) -> np.ndarray:
+    """:func:`tagslam.core.geometry.is_pose` of (N,4,4) poses at once."""
+    R = T[:, :3, :3]
+    finite = np.isfinite(T).all(axis=(1, 2))
+    with np.errstate(invalid="ignore"):
+        ortho = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2)) <= tol
+        det = (
+            R[:, 0, 0] * (R[:, 1, 1] * R[:, 2, 2] - R[:, 1, 2] * R[:, 2, 1])
+            - R[:, 0, 1] * (R[:, 1, 0] * R[:, 2, 2] - R[:, 1, 2] * R[:, 2, 0])
+            + R[:, 0, 2] * (R[:, 1, 0] * R[:, 2, 1] - R[:, 1, 1] * R[:, 2, 0])
+        )
+        last = np.abs(T[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1) <= 1e-12
+    return finite & ortho & (np.abs(det - 1.0) < tol) & last
+
+
 @dataclass(frozen=True)
 class Detection:
     """One tag seen in one image: its id and its 4 corners in *distorted* pixels.
@@ -119,6 +154,50 @@ class Observation:
                 f"{where}: an ambiguous observation needs its alternative pose and covariance"
             )
 
+    @classmethod
+    def many(cls, rows: list[dict[str, Any]]) -> list[Observation]:
+        """Observations of ``rows`` (each the fields of one), checked as one batch: the checks,
+        errors and numbers of one at a time (:meth:`__post_init__`), numpy's per-call cost
+        shared (tests/test_observe.py::test_observations_made_in_a_batch_are_made_one_by_one)."""
+        if not rows:
+            return []
+        where = [f"frame {r['frame']}, tag {r['tag_id']}" for r in rows]
+        checked: list[dict[str, Any]] = [{} for _ in rows]
+        for name in ("T_cam_tag", "T_robot_tag"):
+            T = np.array([r[name] for r in rows], dtype=np.float64)
+            for k in np.flatnonzero(~_are_poses(T, 1e-5))[:1]:
+                raise ObservationError(f"{where[k]}: {name} is not a rigid transform")
+            T.setflags(write=False)
+            for c, t in zip(checked, T, strict=True):
+                c[name] = t
+        cov = _checked_covariances(np.array([r["covariance"] for r in rows], np.float64), where)
+        for c, m in zip(checked, cov, strict=True):
+            c["covariance"] = m
+        alt = [k for k, r in enumerate(rows) if r.get("covariance_alt") is not None]
+        if alt:
+            cov_alt = _checked_covariances(
+                np.array([rows[k]["covariance_alt"] for k in alt], np.float64),
+                [where[k] + " (alternative)" for k in alt],
+            )
+            for k, m in zip(alt, cov_alt, strict=True):
+                checked[k]["covariance_alt"] = m
+        for name in ("T_cam_tag_alt", "corners_px"):
+            for r, c in zip(rows, checked, strict=True):
+                if r.get(name) is not None:
+                    c[name] = _frozen(r[name])
+        out = []
+        for r, c in zip(rows, checked, strict=True):
+            if r.get("ambiguous") and (c.get("T_cam_tag_alt") is None or "covariance_alt" not in c):
+                raise ObservationError(
+                    f"frame {r['frame']}, tag {r['tag_id']}: an ambiguous observation needs its "
+                    "alternative pose and covariance"
+                )
+            o = object.__new__(cls)
+            for f in _OBSERVATION_FIELDS:
+                object.__setattr__(o, f.name, c.get(f.name, r.get(f.name, f.default)))
+            out.append(o)
+        return out
+
     @property
     def T_robot_tag_alt(self) -> np.ndarray | None:
         """The other IPPE solution in the robot frame (``T_robot_cam`` is the same for both)."""
@@ -151,6 +230,9 @@ class Observation:
         if not np.isfinite(self.reprojection_error_alt_px) or self.reprojection_error_alt_px <= 0:
             return 0.0
         return float(self.reprojection_error_px / self.reprojection_error_alt_px)
+
+
+_OBSERVATION_FIELDS = dataclasses.fields(Observation)
 
 
 @dataclass(frozen=True)

@@ -48,7 +48,6 @@ corners in the mirrored order give), ``reprojection_error`` (best RMS above
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -470,40 +469,49 @@ def _pose_covariance(
     return 0.5 * (C + np.swapaxes(C, 1, 2)), well
 
 
-def _build_observation(
+def _observation_fields(
     det: Detection, camera: CameraModel, tag_size: float, s: _Solved, i: int
-) -> Observation:
+) -> dict[str, object]:
+    """The fields of detection ``i``'s :class:`Observation` (``Observation.many`` makes it)."""
     T_cam_tag = s.T_cam_tag[i]
     # T_robot_tag Exp(xi) = T_robot_cam (T_cam_tag Exp(xi)): a constant left factor does not
     # change the right (tag-frame) tangent, so the covariance carries over unchanged.
     T_robot_tag = camera.T_robot_cam @ T_cam_tag
     alt = s.T_cam_tag_alt[i]
     has_alt = bool(np.isfinite(alt).all())
-    return Observation(
-        frame=det.frame,
-        tag_id=det.tag_id,
-        camera=camera.name,
-        T_cam_tag=T_cam_tag,
-        T_robot_tag=T_robot_tag,
-        covariance=s.covariance[i],
-        reprojection_error_px=float(s.error_px[i]),
-        T_cam_tag_alt=alt if has_alt else None,
-        reprojection_error_alt_px=float(s.error_alt_px[i]) if has_alt else float("inf"),
-        tag_size=float(tag_size),
-        corners_px=det.corners_px,
-        covariance_alt=s.covariance_alt[i]
+    return {
+        "frame": det.frame,
+        "tag_id": det.tag_id,
+        "camera": camera.name,
+        "T_cam_tag": T_cam_tag,
+        "T_robot_tag": T_robot_tag,
+        "covariance": s.covariance[i],
+        "reprojection_error_px": float(s.error_px[i]),
+        "T_cam_tag_alt": alt if has_alt else None,
+        "reprojection_error_alt_px": float(s.error_alt_px[i]) if has_alt else float("inf"),
+        "tag_size": float(tag_size),
+        "corners_px": det.corners_px,
+        "covariance_alt": s.covariance_alt[i]
         if has_alt and np.isfinite(s.covariance_alt[i]).all()
         else None,
-    )
+    }
 
 
-def _with_ambiguity(o: Observation, camera: CameraModel, cfg: ObservationConfig) -> Observation:
-    """Mark ``o`` ambiguous when its two IPPE solutions reproject about equally well (ratio of
-    errors >= ``cfg.ambiguity_ratio``) and the other one is a real pose (it has a covariance)."""
-    if o.covariance_alt is None or o.ambiguity_ratio < cfg.ambiguity_ratio:
-        return o
+def _build_observation(
+    det: Detection, camera: CameraModel, tag_size: float, s: _Solved, i: int
+) -> Observation:
+    return Observation(**_observation_fields(det, camera, tag_size, s, i))  # type: ignore[arg-type]
 
-    return dataclasses.replace(o, ambiguous=True)
+
+def _ambiguous(row: dict[str, object], cfg: ObservationConfig) -> bool:
+    """Whether an observation (its fields) is ambiguous: its two IPPE solutions reproject about
+    equally well (ratio of errors >= ``cfg.ambiguity_ratio``) and the other one is a real pose
+    (it has a covariance)."""
+    if row["covariance_alt"] is None:
+        return False
+    alt = float(row["reprojection_error_alt_px"])  # type: ignore[arg-type]
+    ratio = float(row["reprojection_error_px"]) / alt if np.isfinite(alt) and alt > 0 else 0.0  # type: ignore[arg-type]
+    return ratio >= cfg.ambiguity_ratio
 
 
 def _check_size(tag_id: int, tag_size: float) -> float:
@@ -587,14 +595,18 @@ def observe_frames(
         corners = np.stack([d.corners_px for d in dets])
         sizes = np.array([sizes_by_id[d.tag_id] for d in dets])
         s = _solve_batch(corners, sizes, camera, cfg)
+        rows = []
         for i, det in enumerate(dets):
             why = str(s.reason[i])
             if why:
                 rejected[why] = rejected.get(why, 0) + 1
                 log.debug("frame %d, tag %d: observation rejected (%s)", det.frame, det.tag_id, why)
                 continue
-            o = _build_observation(det, camera, sizes_by_id[det.tag_id], s, i)
-            observations[det.frame].append(_with_ambiguity(o, camera, cfg))
+            row = _observation_fields(det, camera, sizes_by_id[det.tag_id], s, i)
+            row["ambiguous"] = _ambiguous(row, cfg)
+            rows.append(row)
+        for o in Observation.many(rows):
+            observations[o.frame].append(o)
     for obs in observations.values():
         obs.sort(key=lambda o: (o.tag_id, o.camera))
     return ObservationResult(observations=observations, rejected=rejected)

@@ -21,7 +21,7 @@ import numpy as np
 from tagslam.core.errors import SequenceError
 from tagslam.core.geometry import inv_T, local
 from tagslam.core.records import Detection, Estimates, FactorError, Result, Sequence
-from tagslam.detection.observe import tag_corners
+from tagslam.detection.observe import corner_residuals
 from tagslam.io.bodies import (
     FIXED_SIGMA,
     BodyLayout,
@@ -112,25 +112,26 @@ def _tag_owners(static: list[SetupBody], default: str | None, est: Estimates) ->
     return {t: listed.get(t, fallback) for t in est.tags}
 
 
-def _tag_in_world(
-    seq: Sequence,
-    est: Estimates,
-    frame: int,
-    tag_id: int,
-    on_body: dict[int, tuple[str, np.ndarray]],
-) -> tuple[np.ndarray, float] | None:
-    """``(T_world_tag, size)`` of a map tag, or of a moving body's tag at ``frame`` (its body's
-    pose then, ``T_body_tag``); None where the result does not place it."""
-    tag = est.tags.get(tag_id)
-    if tag is not None:
-        return tag.T_world_tag, tag.size
-    if tag_id not in on_body:
-        return None
-    body, T_body_tag = on_body[tag_id]
-    T_world_body = est.body_poses.get(body, {}).get(frame)
-    if T_world_body is None:
-        return None
-    return T_world_body @ T_body_tag, seq.tags.size_of(tag_id)
+def _body_corner_residuals(
+    seq: Sequence, est: Estimates, detections: dict[int, list[Detection]]
+) -> list[tuple[Detection, np.ndarray]]:
+    """:func:`corner_residuals` of the moving bodies' tags, each at its body's pose in the
+    detection's frame (``T_world_body T_body_tag``)."""
+    on_body = {t: (b, T) for b, tags in est.body_tags.items() for t, T in tags.items()}
+    out: list[tuple[Detection, np.ndarray]] = []
+    for frame, dets in sorted(detections.items()) if on_body else ():
+        mine = [d for d in dets if d.tag_id in on_body and d.tag_id not in est.tags]
+        tags: dict[int, tuple[np.ndarray, float]] = {}
+        for d in mine:
+            body, T_body_tag = on_body[d.tag_id]
+            T_world_body = est.body_poses.get(body, {}).get(frame)
+            if T_world_body is not None:
+                tags[d.tag_id] = (T_world_body @ T_body_tag, seq.tags.size_of(d.tag_id))
+        if tags:
+            out += corner_residuals(
+                [(frame, mine)], seq, est.T_world_robot, tags, est.T_robot_cam, inv_T
+            )
+    return out
 
 
 def factor_errors(
@@ -147,39 +148,28 @@ def factor_errors(
     ``(id, T_world_tag, sigma_rot rad, sigma_trans m)``."""
     by_index = {f.index: f.stamp for f in seq.frames}
     used = est.corners_used
-    on_body = {t: (b, T) for b, tags in est.body_tags.items() for t, T in tags.items()}
     rows: list[FactorError] = []
-    for frame, dets in sorted(detections.items()):
-        T_wr = est.T_world_robot.get(frame)
-        if T_wr is None:
-            continue
-        T_rw = inv_T(T_wr)
-        for d in dets:
-            placed = _tag_in_world(seq, est, frame, d.tag_id, on_body)
-            if placed is None:
-                continue
-            T_world_tag, size = placed
-            cam = seq.camera_for(d.camera)
-            T_rc = est.T_robot_cam.get(cam.name, cam.T_robot_cam)
-            T_ct = inv_T(T_rc) @ T_rw @ T_world_tag
-            p = tag_corners(size) @ T_ct[:3, :3].T + T_ct[:3, 3]
-            uv, in_front = cam.project(p)
-            if not in_front.all():
-                continue
-            r2 = np.sum((uv - d.corners_px) ** 2, axis=1)
-            rows.append(
-                FactorError(
-                    error=float(0.5 * r2.sum() / pixel_sigma**2),
-                    stamp=by_index[frame],
-                    label=f"proj:{cam.name}-tag:{d.tag_id}",
-                    kind="projection",
-                    frame=frame,
-                    camera=cam.name,
-                    tag_id=d.tag_id,
-                    rms_px=float(np.sqrt(r2.mean())),
-                    used=None if used is None else (frame, cam.name, d.tag_id) in used,
-                )
+    tags = {t: (e.T_world_tag, e.size) for t, e in est.tags.items()}
+    found = corner_residuals(
+        sorted(detections.items()), seq, est.T_world_robot, tags, est.T_robot_cam, inv_T
+    )
+    found += _body_corner_residuals(seq, est, detections)
+    for d, res in found:
+        cam = seq.camera_for(d.camera)
+        r2 = np.sum(res**2, axis=1)
+        rows.append(
+            FactorError(
+                error=float(0.5 * r2.sum() / pixel_sigma**2),
+                stamp=by_index[d.frame],
+                label=f"proj:{cam.name}-tag:{d.tag_id}",
+                kind="projection",
+                frame=d.frame,
+                camera=cam.name,
+                tag_id=d.tag_id,
+                rms_px=float(np.sqrt(r2.mean())),
+                used=None if used is None else (d.frame, cam.name, d.tag_id) in used,
             )
+        )
     for tid, T_prior, s_rot, s_trans in priors:
         if tid not in est.tags:
             continue

@@ -375,10 +375,14 @@ def _ippe_both(corners_px: np.ndarray, size: float, K: np.ndarray) -> list[np.nd
     return out
 
 
-def bundle_adjust(obs: dict[tuple[int, int], np.ndarray], size: float, K: np.ndarray) -> np.ndarray:
+def bundle_adjust(
+    obs: dict[tuple[int, int], np.ndarray], size: float, K: np.ndarray, lens: bool = False
+) -> np.ndarray:
     """Per-corner reprojection residual norms (px) after fitting one rigid map of tags (size
     ``size``) and one pose per image to ``obs`` {(image, tag): 4x2 corners}; Huber loss (1 px)
-    so that one bad corner does not spread over the map.
+    so that one bad corner does not spread over the map. ``lens``: radial distortion (k1, k2,
+    k3 on the normalised radius, ``K`` kept) fitted with them, for a camera whose calibration
+    has none.
 
     The start is spread from the first tag; each square's two IPPE poses are told apart by
     taking, per image, the one that puts the image's tags closest to facing the first tag's way
@@ -444,8 +448,11 @@ def bundle_adjust(obs: dict[tuple[int, int], np.ndarray], size: float, K: np.nda
         return np.concatenate([Rotation.from_matrix(Tm[:3, :3]).as_rotvec(), Tm[:3, 3]])
 
     x0 = np.concatenate(
-        [pack(np.linalg.inv(T_w_cam[i])) for i in images] + [pack(T_w_tag[t]) for t in free_tags]
+        [pack(np.linalg.inv(T_w_cam[i])) for i in images]
+        + [pack(T_w_tag[t]) for t in free_tags]
+        + ([np.zeros(3)] if lens else [])
     )
+    n_pose = 6 * (len(images) + len(free_tags))
     im_index = {i: k for k, i in enumerate(images)}
     tag_index = {t: k for k, t in enumerate(free_tags)}
     meas = np.stack([obs[k] for k in keys])
@@ -461,7 +468,12 @@ def bundle_adjust(obs: dict[tuple[int, int], np.ndarray], size: float, K: np.nda
             else:
                 T_wt = np.eye(4)
             pc = (T_cw @ T_wt @ obj)[:3]
-            uv = (K @ pc)[:2] / pc[2]
+            xn = pc[:2] / pc[2]
+            if lens:
+                r2 = (xn**2).sum(axis=0)
+                k1, k2, k3 = x[n_pose : n_pose + 3]
+                xn = xn * (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3)))
+            uv = K[:2, :2] @ xn + K[:2, 2:3]
             out[n] = uv.T - meas[n]
         return out.reshape(-1)
 
@@ -499,6 +511,7 @@ def pytagmapper(configs: list[tuple[str, DetectorConfig]], repeats: int) -> dict
     for label, (f, ms) in found.items():
         obs = {key: f[key[0]][key[1]] for key in common}
         res = bundle_adjust(obs, size, K)
+        res_lens = bundle_adjust(obs, size, K, lens=True)
         rows.append(
             {
                 "config": label,
@@ -507,6 +520,8 @@ def pytagmapper(configs: list[tuple[str, DetectorConfig]], repeats: int) -> dict
                 "ba_rms_px": float(np.sqrt(np.mean(res**2))),
                 "ba_median_px": float(np.median(res)),
                 "ba_p95_px": float(np.percentile(res, 95)),
+                "ba_lens_rms_px": float(np.sqrt(np.mean(res_lens**2))),
+                "ba_lens_median_px": float(np.median(res_lens)),
             }
         )
         log.info("pytagmapper %s: %s", label, rows[-1])
@@ -747,17 +762,16 @@ def markdown(report: dict[str, Any]) -> str:
             f"{p['common_observations']} tag sightings every configuration found; residual per "
             "corner (px). camera_matrix.txt has no distortion model: most of the 1.3-1.6 px is the "
             "unmodelled lens, which hides differences between refinements below a few tenths of a "
-            "pixel.",
+            "pixel"
+            + (
+                "; lens fitted: the same with radial distortion (k1, k2, k3) fitted too, the "
+                "measure the README quotes."
+                if all("ba_lens_rms_px" in r for r in p["rows"])
+                else "."
+            ),
             "",
-            "| refinement | BA RMS px | median | p95 | tags found | ms/image |",
-            "|---|---:|---:|---:|---:|---:|",
         ]
-        for r in p["rows"]:
-            out.append(
-                f"| {r['config']} | {_f(r['ba_rms_px'])} | {_f(r['ba_median_px'])} "
-                f"| {_f(r['ba_p95_px'])} | "
-                f"{r['tags_found']} | {_f(r['ms_per_image'], 1)} |"
-            )
+        out += _pytagmapper_rows(p["rows"])
         out.append("")
     d = report["dt_apriltags"]
     out += ["## Real: dt_apriltags' photos (640x480 rectified, tag36h11)", ""]
@@ -781,6 +795,24 @@ def markdown(report: dict[str, Any]) -> str:
         out.append("")
     out += _markdown_phone(report.get("phone"))
     return "\n".join(out) + "\n" + provenance.markdown_footer(report)
+
+
+def _pytagmapper_rows(rows: list[dict[str, Any]]) -> list[str]:
+    """The table of pytagmapper's block; with the lens-fitted columns when the results have
+    them (results written before them keep their table)."""
+    lens = all("ba_lens_rms_px" in r for r in rows)
+    extra = " BA RMS, lens fitted | median |" if lens else ""
+    out = [
+        f"| refinement | BA RMS px | median | p95 |{extra} tags found | ms/image |",
+        "|---|---:|---:|---:|" + ("---:|---:|" if lens else "") + "---:|---:|",
+    ]
+    for r in rows:
+        cells = f" {_f(r['ba_lens_rms_px'])} | {_f(r['ba_lens_median_px'])} |" if lens else ""
+        out.append(
+            f"| {r['config']} | {_f(r['ba_rms_px'])} | {_f(r['ba_median_px'])} "
+            f"| {_f(r['ba_p95_px'])} |{cells} {r['tags_found']} | {_f(r['ms_per_image'], 1)} |"
+        )
+    return out
 
 
 def _markdown_640(g: dict[str, Any] | None) -> list[str]:

@@ -345,9 +345,15 @@ def corners(results: Results) -> str:
                 script.DEFAULT_GRID,
             )
         )
+    # pytagmapper's camera has no lens model: the map fit with one fitted, where the results have
+    # it (the fit without one mostly measures the lens)
+    lens = all("ba_lens_rms_px" in r for r in data["pytagmapper"].get("rows", [{}]))
+    ptm_key, ptm_measure = (
+        ("ba_lens_rms_px", "map-fit RMS, lens fitted") if lens else ("ba_rms_px", "map-fit RMS")
+    )
     for stem, key, measure, label in (
         ("dt_apriltags", "square_rms_px", "square-fit RMS", "real: dt_apriltags' photos"),
-        ("pytagmapper", "ba_rms_px", "map-fit RMS", "real: pytagmapper's table photos"),
+        ("pytagmapper", ptm_key, ptm_measure, "real: pytagmapper's table photos"),
     ):
         if "rows" in data[stem]:
             sets.append((label, measure, data[stem]["rows"], key, script.DEFAULT_RENDERED))

@@ -56,20 +56,31 @@ def refine_corners_batch(
     cells: int,
     max_half_width_px: float = 2.5,
     iterations: int = 2,
+    converged_px: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`refine_corners_from_edges` of every marker of one image at once: ``corners_px``
-    (N,4,2) -> (refined (N,4,2), ok (N,) bool); where not ok the refined corners are NaN."""
+    (N,4,2) -> (refined (N,4,2), ok (N,) bool); where not ok the refined corners are NaN.
+
+    At most ``iterations`` passes; a marker whose corners moved by at most ``converged_px`` in
+    a pass takes no more (0: every marker takes them all)."""
     image = image_gray if image_gray.dtype == np.float32 else image_gray.astype(np.float32)
     start = np.asarray(corners_px, dtype=np.float64).reshape(-1, 4, 2)
     c = start.copy()
     ok = np.ones(len(start), dtype=bool)
+    active = ok.copy()
     for _ in range(iterations):
-        c, ok_now = _refine_once(image, c, ok, cells, max_half_width_px)
-        ok &= ok_now
+        if not active.any():
+            break
+        new, ok_now = _refine_once(image, c, active, cells, max_half_width_px)
+        ok &= ~active | ok_now
+        with np.errstate(invalid="ignore"):
+            moved = np.nan_to_num(np.abs(new - c), nan=np.inf).max(axis=(1, 2))
+        c = np.where(active[:, None, None], new, c)
         # the refinement wandered off: keep the detector's corners
         ok &= ~(
             np.abs(np.nan_to_num(c, nan=np.inf) - start).max(axis=(1, 2)) > max(2.0, 0.5 * cells)
         )
+        active &= ok & (moved > converged_px)
     c[~ok] = np.nan
     return c, ok
 

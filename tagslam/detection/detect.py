@@ -143,6 +143,24 @@ def edge_cells(cfg: DetectorConfig, detector: Detector) -> int:
     return int(detector.getDictionary().markerSize) + 2 * int(cfg.marker_border_bits)
 
 
+# Edge-fit passes (at most, and the corner move in px below which a marker takes no more), per
+# engine. OpenCV's sub-pixel corners start up to 1-2 px off on blurred tags, where the fit's
+# window (a third of a cell) truncates the edge's gradient and two passes stop short: iterating
+# to convergence took the rendered sets' RMSE 0.112/0.232/0.462 -> 0.062/0.076/0.131 px
+# (corridor, room, blurred corridor; 40 frames each) with the real photos' fits unchanged
+# (benchmarks/corners.py; tests/test_corners.py). AprilTag 3's and ETH's corners start within a
+# few tenths of a pixel, where more passes only added 0.002-0.006 px: they keep two.
+OPENCV_EDGE_PASSES = (8, 0.02)
+EDGE_PASSES = (2, 0.0)
+
+
+def edge_passes(detector: Detector) -> tuple[int, float]:
+    """(passes at most, converged px) of the edge fit on this detector's corners."""
+    if isinstance(detector, AprilTag3Detector | EthDetector):
+        return EDGE_PASSES
+    return OPENCV_EDGE_PASSES
+
+
 def _raw_markers(
     detector: Detector, image: np.ndarray, offset: float
 ) -> list[tuple[int, np.ndarray]]:
@@ -165,7 +183,10 @@ def _markers(
     raw = _raw_markers(detector, image, offset)
     if not cells or not raw:
         return raw
-    refined, ok = refine_corners_batch(image, np.array([c for _, c in raw]), cells)
+    passes, converged_px = edge_passes(detector)
+    refined, ok = refine_corners_batch(
+        image, np.array([c for _, c in raw]), cells, iterations=passes, converged_px=converged_px
+    )
     return [(int(i), refined[k] if ok[k] else c) for k, (i, c) in enumerate(raw)]
 
 
@@ -391,6 +412,8 @@ def detection_settings(cfg: DetectorConfig, family: str) -> dict[str, Any]:
         return d
     d["tuned"] = dict(TUNED_PARAMETERS)
     d["apriltag_offset_px"] = APRILTAG_REFINEMENT_OFFSET_PX
+    if cfg.corner_refinement == "edges":  # iterated to convergence since cache format /2
+        d["edge_passes"] = list(OPENCV_EDGE_PASSES)
     return d
 
 

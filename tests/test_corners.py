@@ -8,7 +8,7 @@ from tagslam.core.camera import CameraModel
 from tagslam.core.config import DetectorConfig
 from tagslam.core.geometry import make_T, rot_x, rot_y, transform_points
 from tagslam.detection.corners import refine_corners_batch, refine_corners_from_edges
-from tagslam.detection.detect import detect_image, edge_cells, make_detector
+from tagslam.detection.detect import OPENCV_EDGE_PASSES, detect_image, edge_cells, make_detector
 from tagslam.sim.render import MarkerRenderer, RenderOptions
 
 CAM = CameraModel("c", 640, 480, 525.0, 525.0, 319.5, 239.5)
@@ -83,3 +83,29 @@ def test_one_image_s_markers_are_refined_at_once_as_each_alone():
     for k in range(3):
         alone = refine_corners_from_edges(img, start[k], 8)
         assert alone is not None and np.abs(alone - batch[k]).max() < 1e-9
+
+
+def test_passes_to_convergence_recover_a_start_a_pixel_off():
+    """OpenCV's corners start up to 1-2 px off on blurred tags: two passes of the edge fit stop
+    short of the edges there, passes until no corner moves 0.02 px reach them (the OpenCV
+    engine's setting, tagslam.detection.detect.OPENCV_EDGE_PASSES)."""
+    rng = np.random.default_rng(5)
+    renderer = MarkerRenderer(CAM, "tag36h11", RenderOptions(blur_sigma=1.4), seed=1)
+    h = 0.08
+    P = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]])
+    passes, converged_px = OPENCV_EDGE_PASSES
+    two, many = [], []
+    for T in scenes(rng, 20):
+        img = renderer.render(np.array([7]), np.array([0.16]), T[None], rng=rng)
+        truth, _ = CAM.project(transform_points(T, P))
+        start = truth + rng.uniform(-1.0, 1.0, truth.shape)
+        a, ok_a = refine_corners_batch(img, start[None], 8, iterations=2)
+        b, ok_b = refine_corners_batch(
+            img, start[None], 8, iterations=passes, converged_px=converged_px
+        )
+        if ok_a[0] and ok_b[0]:
+            two.append(a[0] - truth)
+            many.append(b[0] - truth)
+    assert len(many) >= 15
+    rms_two, rms_many = np.sqrt(np.mean(np.square(two))), np.sqrt(np.mean(np.square(many)))
+    assert rms_many < 0.5 * rms_two and rms_many < 0.08, (rms_two, rms_many)

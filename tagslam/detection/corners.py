@@ -9,6 +9,10 @@ the image is sampled across the edge and the edge is placed at the centroid of t
 gradient magnitude (unbiased for a blurred step whatever the blur); a total-least-squares
 line through those points is intersected with its neighbours' lines.
 
+Each pass samples around the previous pass's lines; how many passes each engine's corners get
+is :func:`tagslam.detection.detect.edge_passes` (OpenCV's, which start farther off: to
+convergence).
+
 Lines are fitted in the distorted image: over one tag the curvature that lens distortion gives
 a side is a small fraction of a pixel for the lenses we simulate; straight lines in the
 undistorted image would remove it (left for later).

@@ -349,15 +349,32 @@ def test_detect_sequence_records_the_engine_and_keys_the_cache_by_it(tmp_path):
     assert first.count > other.count  # measured: 34 vs 27 of the 36 in view
 
 
+# The shared AprilGrid photos up to 1920x1080 and the tags apriltags2-ethz finds in each (the
+# issue's count; the 3072x4080 phone photos, 36 tags each and 22 in phone_004.jpg, are
+# benchmarks/corners.py's: 3-4 s an image).
+GRID_PHOTOS = {
+    "1520525725372653511.png": 36,
+    "EuRoC.png": 36,
+    "TUM_VI.png": 36,
+    "r45.png": 36,
+    "right.png": 36,
+    "top.png": 36,
+    "top_right.png": 36,
+    "iphone.png": 66,
+    "two_boards.png": 72,
+}
+
+
 @needs_eth
 def test_real_aprilgrid_photos_oblique_views_are_found_whole():
-    """The oblique Kalibr-grid photos where OpenCV finds 19, 17 and 14 of the 36 tags: the
-    aprilgrid preset (engine auto: eth) finds all 36, and no id off the grid."""
+    """Every tag of the shared AprilGrid photos, the oblique views where OpenCV finds 19, 17
+    and 14 of the 36 tags included: the aprilgrid preset (engine auto: eth, quad_decimate 1)
+    finds them all, and no id off the grid (ids 0..n-1)."""
     root = shared_data("aprilgrid_photos")
     cfg = load_config("aprilgrid").detector
     det = make_detector(cfg, "tag36h11")
-    for name in ("right.png", "top.png", "top_right.png"):
+    for name, n in GRID_PHOTOS.items():
         image = cv2.imread(str(root / name), cv2.IMREAD_GRAYSCALE)
         assert image is not None
         ids = [d.tag_id for d in detect_image(det, image, 0, edge_cells(cfg, det))]
-        assert sorted(ids) == list(range(36)), (name, ids)
+        assert sorted(ids) == list(range(n)), (name, ids)

@@ -103,7 +103,8 @@ def resolve_engine(cfg: DetectorConfig, family: str) -> str:
     Measured on the 14 shared AprilGrid photos (docs/configuration.md): OpenCV found 13-19 of 36
     tags on the oblique views where ETH found all, and on a rendered grid ETH's corners were
     0.06 px from the truth (median) against OpenCV's 0.3 px. 1-bit AprilTags and ArUco families
-    stay with OpenCV (the engine the benchmarks were measured with).
+    stay with OpenCV: with the edge fit to convergence its corners trail AprilTag 3's by at most
+    0.03 px on the rendered and real sets, at 2-5x less time (docs/configuration.md).
     """
     global _warned_no_eth
     if cfg.engine != "auto":

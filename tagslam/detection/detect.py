@@ -148,8 +148,10 @@ def edge_cells(cfg: DetectorConfig, detector: Detector) -> int:
 # engine. OpenCV's sub-pixel corners start up to 1-2 px off on blurred tags, where the fit's
 # window (a third of a cell) truncates the edge's gradient and two passes stop short: iterating
 # to convergence took the rendered sets' RMSE 0.112/0.232/0.462 -> 0.062/0.076/0.131 px
-# (corridor, room, blurred corridor; 40 frames each) with the real photos' fits unchanged
-# (benchmarks/corners.py; tests/test_corners.py). AprilTag 3's and ETH's corners start within a
+# (corridor, room, blurred corridor; 40 frames each) and dt_apriltags' real square fit 0.843 ->
+# 0.845 px, but pytagmapper's real ArUco map fit (lens fitted, edges and contour alone) 0.835 ->
+# 0.916 px (contour: 0.708): the smaller worst deficit over all the sets (docs/configuration.md;
+# benchmarks/corners.py; tests/test_corners.py). AprilTag 3's and ETH's corners start within a
 # few tenths of a pixel, where more passes only added 0.002-0.006 px: they keep two.
 OPENCV_EDGE_PASSES = (8, 0.02)
 EDGE_PASSES = (2, 0.0)

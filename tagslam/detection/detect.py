@@ -105,7 +105,8 @@ def resolve_engine(cfg: DetectorConfig, family: str) -> str:
     Measured on the 14 shared AprilGrid photos (docs/configuration.md): OpenCV found 13-19 of 36
     tags on the oblique views where ETH found all, and on a rendered grid ETH's corners were
     0.06 px from the truth (median) against OpenCV's 0.3 px. 1-bit AprilTags and ArUco families
-    stay with OpenCV (the engine the benchmarks were measured with).
+    stay with OpenCV plus the edge fit: AprilTag 3 trails it on none of the real sets by more
+    than 0.01 px, and takes 2-5x its time (docs/configuration.md).
     """
     global _warned_no_eth
     if cfg.engine != "auto":
@@ -145,6 +146,24 @@ def edge_cells(cfg: DetectorConfig, detector: Detector) -> int:
     return int(detector.getDictionary().markerSize) + 2 * int(cfg.marker_border_bits)
 
 
+# Edge-fit passes (at most, and the corner move in px below which a marker takes no more), per
+# engine: two for every engine. Iterating to convergence on OpenCV's corners (8, 0.02) took the
+# rendered sets' RMSE 0.112/0.232/0.462 -> 0.062/0.076/0.131 px (corridor, room, blurred
+# corridor) but made both real sets worse: dt_apriltags' square fit 0.843 -> 0.845 px and
+# pytagmapper's ArUco map fit (lens fitted) 0.835 -> 0.916 px. A gain on rendered images that
+# loses on real photos is not taken (docs/configuration.md; tests/test_corners.py keeps the
+# converged fit's own test). On AprilTag 3's and ETH's corners more passes added 0.002-0.006 px.
+OPENCV_EDGE_PASSES = (2, 0.0)
+EDGE_PASSES = (2, 0.0)
+
+
+def edge_passes(detector: Detector) -> tuple[int, float]:
+    """(passes at most, converged px) of the edge fit on this detector's corners."""
+    if isinstance(detector, AprilTag3Detector | EthDetector):
+        return EDGE_PASSES
+    return OPENCV_EDGE_PASSES
+
+
 def _raw_markers(
     detector: Detector, image: np.ndarray, offset: float
 ) -> list[tuple[int, np.ndarray]]:
@@ -167,7 +186,10 @@ def _markers(
     raw = _raw_markers(detector, image, offset)
     if not cells or not raw:
         return raw
-    refined, ok = refine_corners_batch(image, np.array([c for _, c in raw]), cells)
+    passes, converged_px = edge_passes(detector)
+    refined, ok = refine_corners_batch(
+        image, np.array([c for _, c in raw]), cells, iterations=passes, converged_px=converged_px
+    )
     return [(int(i), refined[k] if ok[k] else c) for k, (i, c) in enumerate(raw)]
 
 
@@ -447,6 +469,8 @@ def detection_settings(cfg: DetectorConfig, family: str) -> dict[str, Any]:
         return d
     d["tuned"] = dict(TUNED_PARAMETERS)
     d["apriltag_offset_px"] = APRILTAG_REFINEMENT_OFFSET_PX
+    if cfg.corner_refinement == "edges":  # the passes of the edge fit on OpenCV's corners
+        d["edge_passes"] = list(OPENCV_EDGE_PASSES)
     return d
 
 

@@ -18,6 +18,7 @@ The builder is in parts, one module each, over its state (:mod:`~tagslam.backend
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 from collections.abc import Callable, Iterator
 from typing import Any, NamedTuple
@@ -128,22 +129,61 @@ class GraphBuilder(RobotPlacement, CameraVariables, NewTags, EndOfRun):
     def revisit(self, estimate: Callable[[int], np.ndarray]) -> Iterator[tuple[int, FrameFactors]]:
         """Factors of kept frames that a tag of the map now places, one frame at a time (the
         caller solves between two, so that each starts from the current estimate); the tags they
-        add may place more. Their odometry is not used: the frames around them may be missing."""
-        placed = True
-        while placed and self.pending:
-            placed = False
-            for frame in sorted(self.pending):
-                inp, reason = self.pending[frame]
-                if not any(o.tag_id in self.tags_in_graph for o in inp.observations):
-                    continue
-                del self.pending[frame]
-                self._count(reason, -len(inp.observations))
-                ff = self._frame_factors(inp, estimate, odometry=False)
-                if ff.T_world_robot_init is None:  # its known tags do not place it yet (ambiguous)
-                    self.pending[frame] = (inp, ff.status)
-                    continue
-                placed = True
-                yield frame, ff
+        add may place more. Their odometry is not used: the frames around them may be missing.
+
+        The next frame is the one nearest in time to a frame of the graph among those that two
+        or more agreeing tags of the map place; only when none is left, the nearest that one
+        observation places. The map so grows from where it is known, by views like those that
+        placed its tags, and a frame placed from one view alone, whose best-fitting solution
+        can be the mirror, comes last (test_5: frame 96, 810 frames from any placed one and
+        placed 95 degrees off from one view of tag 15, seeded 8 tags 90 degrees off and through
+        them two cameras' extrinsics; ``tests/test_revisit.py``)."""
+        unconfirmed: dict[int, frozenset[int]] = {}  # frame -> its map tags when last checked
+        failed: set[int] = set()  # not placed since the last frame placed
+        placed = sorted(self.frames_in_graph)
+        while self.pending:
+            frame = self._next_to_revisit(estimate, placed, unconfirmed, failed)
+            if frame is None:
+                return
+            inp, reason = self.pending.pop(frame)
+            self._count(reason, -len(inp.observations))
+            ff = self._frame_factors(inp, estimate, odometry=False)
+            if ff.T_world_robot_init is None:  # its known tags do not place it yet (ambiguous)
+                self.pending[frame] = (inp, ff.status)
+                failed.add(frame)
+                continue
+            failed.clear()
+            bisect.insort(placed, frame)
+            yield frame, ff
+
+    def _next_to_revisit(
+        self,
+        estimate: Callable[[int], np.ndarray],
+        placed: list[int],
+        unconfirmed: dict[int, frozenset[int]],
+        failed: set[int],
+    ) -> int | None:
+        """The kept frame :meth:`revisit` places next (None: none sees a tag of the map); a
+        frame found unconfirmed is checked again only once it sees more tags of the map."""
+
+        def gap(frame: int) -> int:
+            i = bisect.bisect_left(placed, frame)
+            near = placed[max(i - 1, 0) : i + 1]
+            return min((abs(frame - f) for f in near), default=0)
+
+        candidates = []
+        for frame, (inp, _) in self.pending.items():
+            seen = frozenset(o.tag_id for o in inp.observations) & self.tags_in_graph
+            if seen and frame not in failed:
+                candidates.append((gap(frame), frame, seen))
+        candidates.sort(key=lambda c: c[:2])
+        for _, frame, seen in candidates:
+            if unconfirmed.get(frame) == seen:
+                continue
+            if self._confirmed_by_tags(self.pending[frame][0], estimate):
+                return frame
+            unconfirmed[frame] = seen
+        return candidates[0][1] if candidates else None
 
     def _frame_factors(
         self, inp: FrameInput, estimate: Callable[[int], np.ndarray], odometry: bool

@@ -102,6 +102,29 @@ class RobotPlacement(BuilderState):
                 )
         return None, np.zeros((6, 6)), None, False
 
+    def _confirmed_by_tags(self, inp: FrameInput, estimate: Callable[[int], np.ndarray]) -> bool:
+        """Whether two or more of the frame's observations of map tags agree on its robot pose
+        (their consensus holds two sources or more); changes nothing. One view's best-fitting
+        solution alone can be the mirror: such a frame is revisited after those the map
+        confirms (:meth:`~tagslam.backends.graph.GraphBuilder.revisit`)."""
+        in_map = [o for o in inp.observations if o.tag_id in self.tags_in_graph]
+        if len(in_map) < 2:
+            return False
+        hyps = []
+        for i, o in enumerate(in_map):
+            hyps += self._robot_hypotheses(
+                o, estimate, i, o.covariance_alt is not None and (o.ambiguous or self._gate_on)
+            )
+        b = self.cfg.backend
+        c = consensus(
+            hyps,
+            self._chi2,
+            b.gate_max_slip_m,
+            b.gate_max_slip_deg,
+            prefer_best=not any(o.ambiguous for o in in_map),
+        )
+        return c is not None and len(c.solutions) >= 2
+
     def _pose_by_continuity(
         self, ambiguous: list[Observation], stamp: float, estimate: Callable[[int], np.ndarray]
     ) -> Hypothesis | None:

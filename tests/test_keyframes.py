@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from tagslam.backends import FrameInput, make_backend
-from tagslam.backends.keyframes import fuse_poses
+from tagslam.backends.keyframes import fuse_poses, place
 from tagslam.core.config import load_config
-from tagslam.core.geometry import inv_T, local, make_T, rot_z, se3_exp
+from tagslam.core.geometry import inv_T, local, make_T, rot_x, rot_z, se3_exp
 from tagslam.core.records import Observation, TagSpec
 
 COV = np.diag([1e-4] * 3 + [1e-5] * 3)
@@ -85,6 +85,42 @@ def test_a_robot_standing_still_adds_a_keyframe_per_interval():
     est, _ = run(frames_of(tags, traj, None), keyframe_interval_s=2.0)
     # the first 5 frames (the tags' keyframe_tag_observations), then one every 2 s
     assert 5 <= est.polish["keyframes"]["keyframes"] <= 5 + 5
+
+
+def test_a_robot_standing_long_stops_adding_keyframes_once_the_map_holds_its_tags():
+    # keyframe_interval_observations: the interval forces keyframes only while a tag of the
+    # frame has fewer observations in the graph (3 tags in view, one observation each a keyframe)
+    tags = wall()
+    traj = {f: make_T(np.eye(3), [1.0, 0.0, 0.0]) for f in range(600)}  # 60 s at 10 Hz
+    frames = frames_of(tags, traj, None)
+    est, outs = run(frames, keyframe_interval_s=2.0, keyframe_interval_observations=10)
+    assert 8 <= est.polish["keyframes"]["keyframes"] <= 10
+    assert all(o.T_world_robot is not None for o in outs[2:])  # from the anchor on
+    est, _ = run(frames, keyframe_interval_s=2.0, keyframe_interval_observations=0)
+    assert 5 + 28 <= est.polish["keyframes"]["keyframes"] <= 5 + 30  # 0: one every 2 s
+
+
+def test_a_far_tag_read_by_its_wrong_ipee_solution_is_taken_by_the_other_one():
+    # the wrong solution is the tightest view, so the mean starts at it and a test of each view
+    # against the mean would find all three off: the gate's consensus of both solutions tells
+    tags = wall(3)
+    T_world_robot = make_T(rot_z(0.1), [0.6, 0.0, 0.0])
+    obs = []
+    for tid, T_wt in tags.items():
+        M = inv_T(T_world_robot) @ T_wt
+        if tid == 3:
+            wrong = M @ make_T(rot_x(0.4), [0, 0, 0])  # turned 23 deg about the tag's x axis
+            obs.append(Observation(0, tid, "cam0", wrong, wrong, COV / 4, 0.1, M, 0.12, 0.16, COV))
+        else:
+            obs.append(Observation(0, tid, "cam0", M, M, COV, 0.1))
+    placed = place(
+        tuple(obs), tags.get, lambda o: o.T_robot_tag, lambda _: np.zeros((6, 6)), 27.86
+    )
+    assert placed is not None
+    T, used, d2, _ = placed
+    assert np.abs(local(T_world_robot, T)).max() < 1e-9
+    assert np.allclose(used[0].T_cam_tag, inv_T(T_world_robot) @ tags[3])  # taken by the other
+    assert d2.max() < 1e-9
 
 
 def test_online_poses_know_no_future_and_keyframes_off_every_frame_joins():

@@ -2,21 +2,25 @@
 
 A frame joins the graph (is a keyframe) unless all of these hold (:meth:`Keyframes.skip`):
 
-* a keyframe came before it, less than ``backend.keyframe_interval_s`` ago;
+* a keyframe came before it, less than ``backend.keyframe_interval_s`` ago, or every tag it
+  sees has ``backend.keyframe_interval_observations`` observations in the graph (the map holds
+  them well: a place driven again adds nothing then, however long the run);
 * every tag it sees is in the map, with at least ``backend.keyframe_tag_observations``
   observations in the graph, and no camera of it is one being calibrated that is not in the
   graph yet;
 * its unambiguous observations of map tags place it (:func:`place`: each within the gate's
   chi-square, ``backend.gate_chi2``, of their weighted mean, under the observation's covariance
-  plus the tag's as the gate last read it; odometry from the last keyframe when it sees none),
-  and odometry, where the run has it, agrees within the gate's slip;
+  plus the tag's as the gate last read it, each by the IPPE solution the gate's consensus
+  takes; odometry from the last keyframe when it sees none), and odometry from the last frame,
+  where the run has it, agrees within the gate's slip;
 * the pose is within ``backend.keyframe_distance_m`` and ``backend.keyframe_angle_deg`` of a
   keyframe of the run (any, not only the last: driving a place again adds no keyframes there).
 
 So the graph grows with what the robot has not seen yet (new tags, new viewpoints, anything the
-cheap pose cannot settle, which the graph's gate then decides) and with time at most one keyframe
-per ``keyframe_interval_s``, not with frames. A skipped frame's online pose is that cheap pose,
-from the map as it is then (no look-ahead). At the end the skipped frames join the final solve
+cheap pose cannot settle, which the graph's gate then decides) and, while the map's tags are
+seen little, with time at most one keyframe per ``keyframe_interval_s``; not with frames. A
+skipped frame's online pose is that cheap pose, from the map as it is then (no look-ahead).
+At the end the skipped frames join the final solve
 (:meth:`Keyframes.join_at_end`), so the final graph is the one of every frame; beyond
 ``backend.keyframe_polish_max_factors`` only an even sample of them does, and the others are
 placed against the final map (:meth:`Keyframes.complete`). ``tests/test_keyframes.py``.
@@ -39,7 +43,7 @@ from tagslam.backends.factors import (
     pose3,
     robust,
 )
-from tagslam.backends.gate import robot_from_tag, within_slip
+from tagslam.backends.gate import Hypothesis, consensus, robot_from_tag, within_slip
 from tagslam.backends.graph import GraphBuilder
 from tagslam.core.config import Config
 from tagslam.core.geometry import adjoint, inv_T, local, se3_exp, se3_log_batch
@@ -49,13 +53,15 @@ from tagslam.core.records import Estimates, Observation
 @dataclass(frozen=True)
 class Skipped:
     """A frame that did not join the graph: its input, the last keyframe before it, its pose
-    relative to that keyframe as the run knew them then, and the observations that placed it (as
-    taken: the other IPPE solution where that one agreed)."""
+    relative to that keyframe as the run knew them then, the observations that placed it (as
+    taken: the other IPPE solution where that one agreed), and its pose relative to the tag of
+    the tightest of them, ``(tag_id, T_tag_robot)``, as the run knew them then."""
 
     inp: FrameInput
     keyframe: int
     T_keyframe_robot: np.ndarray
     used: tuple[Observation, ...] = ()
+    T_tag_robot: tuple[int, np.ndarray] | None = None
 
 
 def fuse_poses(
@@ -83,64 +89,56 @@ def place(
     T_world_tag: Callable[[int], np.ndarray | None],
     T_robot_tag: Callable[[Observation], np.ndarray | None],
     tag_cov: Callable[[int], np.ndarray],
+    chi2: float,
     strict: bool = True,
     iterations: int = 1,
 ) -> tuple[np.ndarray, list[Observation], np.ndarray, np.ndarray] | None:
     """The robot pose the unambiguous observations give (:func:`fuse_poses`, each observation's
     covariance plus its tag's ``tag_cov(tag_id)``), the observations as taken, their squared
-    Mahalanobis distances from it and the pose's covariance. An observation far from the pose
-    whose other IPPE solution is nearer takes that one (flipped), as in the graph's gate (far
-    views often fit the wrong one best). None when none is unambiguous or, ``strict``, one
-    cannot be used (its tag or camera not known; else it is left out)."""
+    Mahalanobis distances from it and the pose's covariance. When the best-fitting solutions do
+    not all agree within ``chi2``, each observation is taken by the IPPE solution the graph's
+    gate would take (:func:`~tagslam.backends.gate.consensus` of both solutions of each: far
+    views often fit the wrong one best, and that one can pull the mean off the others, so a
+    test against the mean does not find it); one outside the consensus keeps its best-fitting
+    one, whose distance then tells that the tags disagree (``tests/test_keyframes.py``).
+    None when none is unambiguous or, ``strict``, one cannot be used (its tag or camera not
+    known; else it is left out)."""
     used: list[Observation] = []
-    hyps: list[tuple[np.ndarray, np.ndarray]] = []
-    T_rts: list[np.ndarray] = []
+    hyps: list[Hypothesis] = []
+    alts: list[Hypothesis] = []
     for o in obs:
         T_tag, T_rt = T_world_tag(o.tag_id), T_robot_tag(o)
         if T_tag is None or T_rt is None:
             if strict and not o.ambiguous:
                 return None
             continue
-        if not o.ambiguous:
-            used.append(o)
-            T_rts.append(T_rt)
-            hyps.append(robot_from_tag(T_tag, tag_cov(o.tag_id), T_rt, o.covariance))
+        if o.ambiguous:
+            continue
+        i, C_tag = len(used), tag_cov(o.tag_id)
+        used.append(o)
+        hyps.append(Hypothesis(*robot_from_tag(T_tag, C_tag, T_rt, o.covariance), o.tag_id, i, 0))
+        if o.T_cam_tag_alt is not None and o.covariance_alt is not None:
+            T_rt_alt = T_rt @ inv_T(o.T_cam_tag) @ o.T_cam_tag_alt  # through the extrinsic used
+            T_alt, C_alt = robot_from_tag(T_tag, C_tag, T_rt_alt, o.covariance_alt)
+            alts.append(Hypothesis(T_alt, C_alt, o.tag_id, i, 1))
     if not hyps:
         return None
-    T_all, C_all = np.array([h[0] for h in hyps]), np.array([h[1] for h in hyps])
-    T, C, d2 = fuse_poses(T_all, C_all, iterations)
-    # beyond the mean of a chi-square of 6: would the other solution fit better?
-    far = [
-        i
-        for i in np.flatnonzero(d2 > 6.0)
-        if used[i].T_cam_tag_alt is not None and used[i].covariance_alt is not None
-    ]
-    if not far:
+    T, C, d2 = _fuse(hyps, iterations)
+    if bool(np.all(d2 <= chi2)) or not alts:  # the best-fitting solutions agree: the gate's too
         return T, used, d2, C
-    alt = [_robot_pose_alt(used[i], T_all[i] @ T_rts[i], T_rts[i], tag_cov) for i in far]
-    T_alt, C_alt = np.array([a[0] for a in alt]), np.array([a[1] for a in alt])
-    xi = se3_log_batch(inv_T(T)[None] @ T_alt)
-    d2_alt = np.einsum("ni,nij,nj->n", xi, np.linalg.inv(C_alt), xi)
-    flips = [(k, i) for k, i in enumerate(far) if d2_alt[k] < d2[i]]
-    for k, i in flips:
-        used[i], T_all[i], C_all[i] = used[i].flipped(), T_alt[k], C_alt[k]
-    if flips:
-        T, C, d2 = fuse_poses(T_all, C_all, iterations)
-    return T, used, d2, C
+    agree = consensus([*hyps, *alts], chi2, np.inf, 180.0)
+    flip = {i for i, s in agree.solutions.items() if s == 1} if agree is not None else set()
+    if not flip:
+        return T, used, d2, C
+    alt_of = {a.index: a for a in alts}
+    T, C, d2 = _fuse([alt_of[h.index] if h.index in flip else h for h in hyps], iterations)
+    return T, [o.flipped() if i in flip else o for i, o in enumerate(used)], d2, C
 
 
-def _robot_pose_alt(
-    o: Observation,
-    T_world_tag: np.ndarray,
-    T_robot_tag: np.ndarray,
-    tag_cov: Callable[[int], np.ndarray],
-) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`~tagslam.backends.gate.robot_from_tag` of ``o``'s other IPPE solution
-    (``T_robot_tag``: its measured one in the robot, through the extrinsic used), without making
-    the flipped observation."""
-    assert o.T_cam_tag_alt is not None and o.covariance_alt is not None
-    T_rt_alt = T_robot_tag @ inv_T(o.T_cam_tag) @ o.T_cam_tag_alt
-    return robot_from_tag(T_world_tag, tag_cov(o.tag_id), T_rt_alt, o.covariance_alt)
+def _fuse(hyps: list[Hypothesis], iterations: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`fuse_poses` of robot-pose hypotheses."""
+    T = np.array([h.T_world_robot for h in hyps])
+    return fuse_poses(T, np.array([h.covariance for h in hyps]), iterations)
 
 
 class Keyframes:
@@ -166,7 +164,10 @@ class Keyframes:
         # the keyframes' positions (K,3) and rotations (K,3,3) as they joined
         self._P, self._R = np.zeros((0, 3)), np.zeros((0, 3, 3))
         self._last: tuple[int, float] | None = None  # (frame, stamp) of the last keyframe
-        self._last_odom: tuple[int, np.ndarray] | None = None  # its (frame, T_odom_robot)
+        # the last frame with odometry and an online pose: (frame, T_world_robot if skipped,
+        # None for a keyframe (read from the graph now), T_odom_robot)
+        self._last_odom: tuple[int, np.ndarray | None, np.ndarray] | None = None
+        self._last_odom_keyframe: tuple[int, np.ndarray | None, np.ndarray] | None = None
         self._keyframe_odom: dict[int, np.ndarray | None] = {}  # keyframe -> its T_odom_robot
         self._odom_of: dict[int, np.ndarray | None] = {}  # the same of every frame in the graph
         self._now: dict[int, np.ndarray] = {}  # estimates read since the graph last changed
@@ -199,7 +200,7 @@ class Keyframes:
             return None
         read = self._cached(estimate)
         got: tuple[np.ndarray, tuple[Observation, ...]] | str = "interval"
-        if inp.stamp - self._last[1] < self._b.keyframe_interval_s:
+        if inp.stamp - self._last[1] < self._b.keyframe_interval_s or self._settled(inp, builder):
             got = self._cheap_pose(inp, builder, read)
         if not isinstance(got, str) and not self._near_keyframe(got[0]):
             got = "new_viewpoint"
@@ -208,8 +209,25 @@ class Keyframes:
             return None
         T, used = got
         kf = self._last[0]
-        self.skipped[inp.frame] = Skipped(inp, kf, inv_T(read(X(kf))) @ T, used)
+        if inp.T_odom_robot is not None:
+            self._last_odom = (inp.frame, T, inp.T_odom_robot)
+        near = None
+        if used:
+            tag = min(used, key=lambda o: float(np.trace(o.covariance[3:, 3:]))).tag_id
+            near = (tag, inv_T(read(L(tag))) @ T)
+        self.skipped[inp.frame] = Skipped(inp, kf, inv_T(read(X(kf))) @ T, used, near)
         return T
+
+    def _settled(self, inp: FrameInput, builder: GraphBuilder) -> bool:
+        """Whether the map holds every tag of the frame (it sees some) from at least
+        ``backend.keyframe_interval_observations`` observations: then the interval forces no
+        keyframe (a place driven again, placed well by the map, brings it no information)."""
+        n_min = self._b.keyframe_interval_observations
+        return (
+            n_min > 0
+            and bool(inp.observations)
+            and all(builder.n_obs.get(o.tag_id, 0) >= n_min for o in inp.observations)
+        )
 
     def joined(self, inp: FrameInput, T_world_robot: np.ndarray) -> None:
         """A live frame joined the graph at ``T_world_robot``: it is the last keyframe."""
@@ -217,7 +235,7 @@ class Keyframes:
         self._keyframe_odom[inp.frame] = inp.T_odom_robot
         self._odom_of[inp.frame] = inp.T_odom_robot
         if inp.T_odom_robot is not None:
-            self._last_odom = (inp.frame, inp.T_odom_robot)
+            self._last_odom = self._last_odom_keyframe = (inp.frame, None, inp.T_odom_robot)
         self._P = np.concatenate([self._P, T_world_robot[None, :3, 3]])
         self._R = np.concatenate([self._R, T_world_robot[None, :3, :3]])
 
@@ -232,10 +250,12 @@ class Keyframes:
         n_min = self._b.keyframe_tag_observations
         if any(builder.n_obs.get(o.tag_id, 0) < n_min for o in obs):
             return "tag_little_seen"
-        if not obs:
-            T_odo = self._by_odometry(inp, estimate)
+        if not obs:  # carried from the last keyframe, as the graph smooths it
+            T_odo = self._by_odometry(inp, estimate, from_keyframe=True)
             return "not_placed" if T_odo is None else (T_odo, ())
-        placed = place(obs, *_live_views(builder, estimate), self._map_covariance(builder))
+        placed = place(
+            obs, *_live_views(builder, estimate), self._map_covariance(builder), self._chi2
+        )
         if placed is None:  # only ambiguous views, or a camera not calibrated yet
             return "not_placed"
         T, used, d2, _ = placed
@@ -259,12 +279,23 @@ class Keyframes:
         return cov
 
     def _by_odometry(
-        self, inp: FrameInput, estimate: Callable[[int], np.ndarray]
+        self, inp: FrameInput, estimate: Callable[[int], np.ndarray], from_keyframe: bool = False
     ) -> np.ndarray | None:
-        if inp.T_odom_robot is None or self._last_odom is None:
+        """The pose odometry gives the frame from the last keyframe with odometry (its estimate
+        now) or, not ``from_keyframe``, from the last frame with odometry and an online pose (a
+        skipped frame's as it was placed), None without odometry. The check of a frame's tags
+        against odometry takes the last frame: steps composed since a keyframe long ago drift
+        past the slip, and every frame of a place driven again would be a keyframe (the 10,000
+        frame loop: 14 of them with keyframe_interval_observations, 2 this way)."""
+        if inp.T_odom_robot is None:
             return None
-        kf, T_odom_kf = self._last_odom
-        return estimate(X(kf)) @ inv_T(T_odom_kf) @ inp.T_odom_robot
+        last = self._last_odom_keyframe if from_keyframe else self._last_odom
+        if last is None:
+            return None
+        frame, T_world_last, T_odom_last = last
+        if T_world_last is None:  # a keyframe
+            T_world_last = estimate(X(frame))
+        return T_world_last @ inv_T(T_odom_last) @ inp.T_odom_robot
 
     def _near_keyframe(self, T: np.ndarray) -> bool:
         """Whether a keyframe of the run is within the distance and angle of pose ``T``."""
@@ -325,12 +356,14 @@ class Keyframes:
     def _placed_at_end(
         self, sk: Skipped, builder: GraphBuilder, estimate: Callable[[int], np.ndarray]
     ) -> tuple[np.ndarray, list[Observation]] | None:
-        """A skipped frame's pose now (carried from its keyframe as it was online) and its
-        observations for the final solve: those that placed it online, and the ambiguous ones
-        that agree with it (None: no observation placed it)."""
-        if not sk.used:
+        """A skipped frame's pose now (carried from the tag of its tightest observation as it
+        was online: its keyframe may be a lap back, and the map's turn since then, carried over
+        that lever, put the 10,000-frame loop's frames 22 px off their corners, 2.6 px from their
+        tags) and its observations for the final solve: those that placed it online, and the
+        ambiguous ones that agree with it (None: no observation placed it)."""
+        if not sk.used or sk.T_tag_robot is None:
             return None
-        T = estimate(X(sk.keyframe)) @ sk.T_keyframe_robot
+        T = estimate(L(sk.T_tag_robot[0])) @ sk.T_tag_robot[1]
         flagged = tuple(o for o in sk.inp.observations if o.ambiguous)
         views = _live_views(builder, estimate)
         return T, [*sk.used, *_agreeing(flagged, T, *views, self._floor, self._chi2)]
@@ -408,7 +441,13 @@ class Keyframes:
         for frame, sk in self.skipped.items():
             odo = odometry(sk.inp.T_odom_robot, frame)
             placed = place(
-                sk.inp.observations, T_world_tag, T_robot_tag, lambda _: self._floor, False, 2
+                sk.inp.observations,
+                T_world_tag,
+                T_robot_tag,
+                lambda _: self._floor,
+                self._chi2,
+                False,
+                2,
             )
             T = None
             if placed is not None and bool(np.all(placed[2] <= self._chi2)):

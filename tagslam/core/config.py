@@ -372,6 +372,7 @@ class BackendConfig:
     keyframe_angle_deg: float = 15.0
     keyframe_interval_s: float = 3.0
     keyframe_tag_observations: int = 5
+    keyframe_interval_observations: int = 10  # tags seen so often force no keyframe by interval
     keyframe_polish_max_factors: int = 300000  # the final solve with skipped frames, at most
 
 

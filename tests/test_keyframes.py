@@ -113,9 +113,7 @@ def test_a_far_tag_read_by_its_wrong_ipee_solution_is_taken_by_the_other_one():
             obs.append(Observation(0, tid, "cam0", wrong, wrong, COV / 4, 0.1, M, 0.12, 0.16, COV))
         else:
             obs.append(Observation(0, tid, "cam0", M, M, COV, 0.1))
-    placed = place(
-        tuple(obs), tags.get, lambda o: o.T_robot_tag, lambda _: np.zeros((6, 6)), 27.86
-    )
+    placed = place(tuple(obs), tags.get, lambda o: o.T_robot_tag, lambda _: np.zeros((6, 6)), 27.86)
     assert placed is not None
     T, used, d2, _ = placed
     assert np.abs(local(T_world_robot, T)).max() < 1e-9

@@ -69,15 +69,10 @@ def rendered(
 
 def camera_yaml(seq_dir: Path, path: Path) -> Path:
     """A ROS camera_info YAML of the sequence's camera (radtan)."""
+    from tagslam.io.calibration import camera_info_text
     from tagslam.io.sequence import read_sequence
 
-    cam = read_sequence(seq_dir).camera
-    K = [cam.fx, 0, cam.cx, 0, cam.fy, cam.cy, 0, 0, 1]
-    path.write_text(
-        f"image_width: {cam.width}\nimage_height: {cam.height}\ncamera_name: cam0\n"
-        f"camera_matrix: {{rows: 3, cols: 3, data: {K}}}\ndistortion_model: plumb_bob\n"
-        f"distortion_coefficients: {{rows: 1, cols: 5, data: {list(cam.distortion)}}}\n"
-    )
+    path.write_text(camera_info_text(read_sequence(seq_dir).camera))
     return path
 
 

@@ -14,17 +14,13 @@ import pytest
 
 from conftest import one_line_error, run_cli, shared_data
 from tagslam.core.geometry import local
+from tagslam.io.calibration import camera_info_text
 from tagslam.io.formats import read_tags_yaml, read_tum
 
 
 def camera_info_yaml(cam, path: Path) -> Path:
     """A ROS camera_info YAML of a CameraModel (radtan)."""
-    K = [cam.fx, 0, cam.cx, 0, cam.fy, cam.cy, 0, 0, 1]
-    path.write_text(
-        f"image_width: {cam.width}\nimage_height: {cam.height}\ncamera_name: cam0\n"
-        f"camera_matrix: {{rows: 3, cols: 3, data: {K}}}\ndistortion_model: plumb_bob\n"
-        f"distortion_coefficients: {{rows: 1, cols: 5, data: {list(cam.distortion)}}}\n"
-    )
+    path.write_text(camera_info_text(cam))
     return path
 
 

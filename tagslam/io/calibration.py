@@ -228,6 +228,17 @@ def read_calibration_details(path: Path) -> dict[str, CameraCalibration]:
     raise CalibrationError(f"{path}: {_UNKNOWN_LAYOUT}")
 
 
+def camera_info_text(cam: CameraModel, name: str = "cam0") -> str:
+    """A ROS ``camera_info`` YAML of a radtan (plumb_bob) ``cam``, as :func:`read_calibration`
+    reads it back (tests/test_images_video.py)."""
+    K = [cam.fx, 0, cam.cx, 0, cam.fy, cam.cy, 0, 0, 1]
+    return (
+        f"image_width: {cam.width}\nimage_height: {cam.height}\ncamera_name: {name}\n"
+        f"camera_matrix: {{rows: 3, cols: 3, data: {K}}}\ndistortion_model: plumb_bob\n"
+        f"distortion_coefficients: {{rows: 1, cols: 5, data: {list(cam.distortion)}}}\n"
+    )
+
+
 def camera_from_matrix_txt(path: Path, width: int, height: int, name: str = "cam0") -> CameraModel:
     """A distortion-free camera from a plain-text 3x3 ``K`` (3 rows of 3 numbers) and a size.
 

@@ -425,6 +425,25 @@ def bodies(results: Results) -> str:
     return "\n".join([*_paragraph(text), "", *_source("bodies", data)]) + "\n"
 
 
+def long_sweep(results: Results) -> str:
+    """The long suite's frames sweep: each method's exponents and its largest run."""
+    data = results["long"]
+    rows = [r for r in data["rows"] if r.get("sweep") == "frames" and "error" not in r]
+    parts = []
+    for e in (e for e in data["scaling_fit"] if e["sweep"] == "frames"):
+        top = max((r for r in rows if r["method"] == e["method"]), key=lambda r: r["size"])
+        parts.append(
+            f"{e['method']} to {top['size']:,} frames: total time n^{e['exponent_total_s']:.2f}, "
+            f"update p99 n^{e['exponent_update_p99']:.2f} ({top['update_ms_p99']:.1f} ms, "
+            f"total {top['total_s']:.0f} s at {top['size']:,})"
+        )
+    text = (
+        "The loop (72 tags) driven as many laps as it takes, one job at a time "
+        "(`python benchmarks/run.py --suite long --blocks scaling`): " + "; ".join(parts) + "."
+    )
+    return "\n".join([*_paragraph(text), "", *_source("long", data)]) + "\n"
+
+
 # The results files of the repository, in the order docs/benchmarks.md lists them.
 RESULTS_STEMS = (
     "standard",
@@ -437,6 +456,7 @@ RESULTS_STEMS = (
     "viewer",
     "tagslam_suite",
     "bodies",
+    "long",
 )
 # Results whose script exists but which are still to be made at a clean commit: their blocks and
 # rows say so until then (move a stem into RESULTS_STEMS once its results are committed).
@@ -477,6 +497,7 @@ GENERATORS: dict[str, Callable[[Results], str]] = {
     "tagslam_suite": tagslam_suite,
     "corners": corners,
     "bodies": bodies,
+    "long": long_sweep,
     "benchmark-runs": benchmark_runs,
 }
 

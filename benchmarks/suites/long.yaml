@@ -1,8 +1,8 @@
 # Long runs (issue 19): the loop's frames sweep to 50,000 frames, isam2 (keyframes) against the
-# chain, and batch to 10,000. Hours on 2 cores, not part of the standard suite's 15 minutes:
+# chain, and batch to 10,000. 12.5 min on 2 quiet cores (at 4f5fe37), not part of the standard suite:
 #   python benchmarks/run.py --suite long --blocks scaling
-# Measured (isam2 with keyframes, 2 shared cores, the 10,000-frame loop of issue 19): CPU 283 ->
-# 52 s, tag map 0.484 -> 0.483 cm; see docs/design.md, "Keyframes".
+# Results: benchmarks/results/long.md (isam2 total time n^0.92, update p99 n^-0.37, 2.7 ms at
+# 50,000 frames); see docs/design.md, "Keyframes".
 name: long
 seeds: [1]
 jobs: 1

@@ -135,9 +135,8 @@ class GraphBuilder(RobotPlacement, CameraVariables, NewTags, EndOfRun):
         or more agreeing tags of the map place; only when none is left, the nearest that one
         observation places. The map so grows from where it is known, by views like those that
         placed its tags, and a frame placed from one view alone, whose best-fitting solution
-        can be the mirror, comes last (test_5: frame 96, 810 frames from any placed one and
-        placed 95 degrees off from one view of tag 15, seeded 8 tags 90 degrees off and through
-        them two cameras' extrinsics; ``tests/test_revisit.py``)."""
+        can be the mirror, comes last (``tests/test_revisit.py``; TagSLAM's test_5 in
+        ``benchmarks/tagslam_suite.py``)."""
         unconfirmed: dict[int, frozenset[int]] = {}  # frame -> its map tags when last checked
         failed: set[int] = set()  # not placed since the last frame placed
         placed = sorted(self.frames_in_graph)

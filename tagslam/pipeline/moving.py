@@ -107,7 +107,8 @@ def add_bodies(
                 "covariance": sol.T_rig_cam_covariance.get(name),
             }
     est.polish = {**est.polish, "bodies": sol.info}
-    est.corners_used = (est.corners_used or set()) | sol.used
+    if est.corners_used is not None or not est.tags:  # else the map's part is not known
+        est.corners_used = (est.corners_used or set()) | sol.used
 
 
 def moving_report(est: Estimates) -> dict[str, Any] | None:

@@ -113,7 +113,7 @@ def optimize(
             backend.cameras = {c.name: c for c in seq.cameras}
         if front is not None and small_tags and hasattr(backend, "small_tags"):
             backend.small_tags = small_tag_detections(front.detections, seq.tags, cfg.observation)
-        steep_moving = _steep_views(backend, seq, cfg, front) if front is not None else {}
+        steep_moving = _steep_views(backend, seq, cfg, front, moving) if front is not None else {}
         frames = fs.frames() if front is None else _frames_of(front, seq)
         run = _run_backend(backend, seq, cfg, frames, stream, progress)
         front = front if front is not None else fs.front
@@ -144,19 +144,26 @@ def optimize(
         raise
 
 
-def _steep_views(backend: Any, seq: Sequence, cfg: Config, front: FrontEnd) -> dict[int, list[Any]]:
+def _steep_views(
+    backend: Any, seq: Sequence, cfg: Config, front: FrontEnd, moving: dict[int, list[Any]]
+) -> dict[int, list[Any]]:
     """``backend.corners_steep_views``: the steep views of map tags join the backend's corner
     refinement (with the small tags, placing nothing); those of moving bodies' tags are
     returned, for the body graph."""
     if not cfg.backend.corners_steep_views:
         return {}
-    observed = {(o.frame, o.camera, o.tag_id) for v in front.obs.observations.values() for o in v}
+    observed = {  # the map's observations and the moving bodies' (split off the front end's)
+        (o.frame, o.camera, o.tag_id)
+        for obs in (front.obs.observations, moving)
+        for v in obs.values()
+        for o in v
+    }
     rejected = {  # only these can be steep views: the others are not observed again
         f: [d for d in v if (d.frame, d.camera, d.tag_id) not in observed]
         for f, v in front.detections.items()
     }
     steep = steep_view_observations(rejected, seq, cfg.observation)
-    main, moving = split_observations(cfg, steep) if has_bodies(cfg) else (steep, {})
+    main, steep_moving = split_observations(cfg, steep) if has_bodies(cfg) else (steep, {})
     if hasattr(backend, "small_tags"):
         by_key = {(d.frame, d.camera, d.tag_id): d for v in front.detections.values() for d in v}
         keys = [(o.frame, o.camera, o.tag_id) for v in main.values() for o in v]
@@ -164,7 +171,7 @@ def _steep_views(backend: Any, seq: Sequence, cfg: Config, front: FrontEnd) -> d
         backend.small_tags = list(backend.small_tags) + [
             (by_key[k], size) for k, size in zip(keys, sizes, strict=True) if k in by_key
         ]
-    return moving
+    return steep_moving
 
 
 def _front_end(

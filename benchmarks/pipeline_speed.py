@@ -15,22 +15,25 @@ every repeat, so that a drift of the machine's load falls on both):
   evaluation against ground truth (``timings.evaluation_s``: a real run has none). No result
   folder is written (``--write`` adds a third timing that writes one, plots included).
 
-Inputs (made in ``--scratch`` on the first run, reused after): the rendered corridor
+Inputs (made in ``--data`` on the first run, reused after; default
+``benchmarks/data/pipeline_speed``, which git ignores): the rendered corridor
 (``tagslam simulate corridor --seed 1``, 640x480, 571 frames), the same at 1280x720, and a ROS1
 bag of the 640x480 images as ``sensor_msgs/Image`` mono8 (rosbags' writer; no image bag of a
 real camera is in ../shared/data) read with a camera file and the tag size.
 
-    PYTHONPATH=$PWD python benchmarks/pipeline_speed.py --scratch /tmp/pipeline-speed
+    python benchmarks/pipeline_speed.py                           # a clean commit's results
+    python benchmarks/pipeline_speed.py --scratch /tmp/ps --cases 640x480 --frames 100  # a check
 
-writes ``pipeline_speed.json`` and ``pipeline_speed.md`` into ``--scratch`` (``--out`` to put
-them elsewhere). The ratio is optimize's wall time over bare's, per repeat; medians and the
-spread (min-max) are reported, with frames/s of both.
+writes ``pipeline_speed.json`` and ``pipeline_speed.md`` through ``provenance`` (into
+``benchmarks/results/`` from a clean tree, else into ``--scratch``; ``--frames`` only with
+``--scratch``: a cut sequence is a check, not the measurement). The ratio is optimize's wall
+time over bare's, per repeat; medians and the spread (min-max) are reported, with frames/s of
+both.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import shutil
@@ -44,6 +47,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+import provenance
+
 log = logging.getLogger("pipeline_speed")
 
 T0_NS = 1_700_000_000 * 10**9
@@ -56,11 +61,12 @@ CASES = ("640x480", "1280x720", "bag")
 
 
 def rendered(
-    scratch: Path, name: str, overrides: dict[str, Any] | None, frames: int | None
+    data_dir: Path, name: str, overrides: dict[str, Any] | None, frames: int | None
 ) -> Path:
     from tagslam.sim.simulate import simulate
 
-    out = scratch / name
+    # named by what made it, the simulator's source included: a changed simulator renders anew
+    out = data_dir / f"{name}-{provenance.cache_key(name, overrides, frames)}"
     if not (out / "sequence.yaml").is_file():
         log.info("rendering %s", out)
         simulate("corridor", out, seed=1, frames=frames, overrides=overrides, progress=False)
@@ -182,16 +188,16 @@ def time_optimize(
 # --- the run ---------------------------------------------------------------------------------
 
 
-def case_inputs(case: str, scratch: Path, frames: int | None) -> tuple[Any, Any]:
+def case_inputs(case: str, data_dir: Path, frames: int | None) -> tuple[Any, Any]:
     """(bare images, optimize's sequence and config opener) of a case."""
     from tagslam.core.config import load_config
     from tagslam.io.sequence import read_sequence
     from tagslam.io.sources import SourceOptions, open_source
 
     if case == "bag":
-        seq_dir = rendered(scratch, "corridor-640x480", None, frames)
-        bag = image_bag(seq_dir, scratch / "corridor-640x480.bag")
-        cam = camera_yaml(seq_dir, scratch / "camera.yaml")
+        seq_dir = rendered(data_dir, "corridor-640x480", None, frames)
+        bag = image_bag(seq_dir, seq_dir.parent / f"{seq_dir.name}.bag")
+        cam = camera_yaml(seq_dir, seq_dir.parent / f"{seq_dir.name}-camera.yaml")
 
         def open_bag() -> tuple[Any, Any]:
             cfg = load_config("default", extra={"tags": {"size": TAG_SIZE}})
@@ -199,13 +205,13 @@ def case_inputs(case: str, scratch: Path, frames: int | None) -> tuple[Any, Any]
             return seq, cfg
 
         return _bag_images(bag), open_bag
-    seq_dir = rendered(scratch, f"corridor-{case}", HD if case == "1280x720" else None, frames)
+    seq_dir = rendered(data_dir, f"corridor-{case}", HD if case == "1280x720" else None, frames)
     return _png_images(seq_dir), lambda: (read_sequence(seq_dir), load_config("corridor"))
 
 
-def run_case(case: str, scratch: Path, repeats: int, frames: int | None, write: bool) -> dict:
-    images, open_seq = case_inputs(case, scratch, frames)
-    cache = scratch / "cache" / case
+def run_case(case: str, data_dir: Path, repeats: int, frames: int | None, write: bool) -> dict:
+    images, open_seq = case_inputs(case, data_dir, frames)
+    cache = data_dir / "cache" / case
     time_bare(images)  # warm-up: the page cache, OpenCV's pools, imports
     reps = []
     for k in range(repeats):
@@ -216,7 +222,7 @@ def run_case(case: str, scratch: Path, repeats: int, frames: int | None, write: 
                 time_bare(images) if what == "bare" else time_optimize(open_seq, cache, None)
             )
         if write:
-            rep["optimize_write"] = time_optimize(open_seq, cache, scratch / "out" / case)
+            rep["optimize_write"] = time_optimize(open_seq, cache, data_dir / "out" / case)
         rep["ratio"] = rep["optimize"]["wall_s"] / rep["bare"]["wall_s"]
         log.info(
             "%s repeat %d: bare %.1f frames/s, optimize %.1f frames/s, ratio %.2f",
@@ -260,7 +266,9 @@ def _fmt(s: dict[str, float], nd: int = 1) -> str:
     return f"{s['median']:.{nd}f} ({s['min']:.{nd}f}-{s['max']:.{nd}f})"
 
 
-def markdown(results: list[dict], meta: dict[str, Any]) -> str:
+def markdown(data: dict[str, Any]) -> str:
+    """The tables of a run's results (``pipeline_speed.json``)."""
+    results, meta = data["results"], data["meta"]
     lines = [
         "# The image pipeline against bare OpenCV detection",
         "",
@@ -291,54 +299,55 @@ def markdown(results: list[dict], meta: dict[str, Any]) -> str:
                 lines.append(
                     f"- {r['case']}: {_fmt(r['summary']['optimize_write']['frames_per_s'])}"
                 )
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines) + "\n\n" + provenance.markdown_footer(data)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scratch", required=True, type=Path, help="inputs, caches, results")
-    ap.add_argument("--out", type=Path, help="where the JSON and Markdown go (default: scratch)")
+    ap.add_argument(
+        "--data",
+        type=Path,
+        default=provenance.ROOT / "benchmarks" / "data" / "pipeline_speed",
+        help="the rendered inputs and detection caches (made on the first run, reused after)",
+    )
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--cases", default=",".join(CASES), help=f"of {', '.join(CASES)}")
-    ap.add_argument("--frames", type=int, help="render only this many frames (a quick check)")
+    ap.add_argument("--frames", type=int, help="render only this many frames (with --scratch)")
     ap.add_argument("--write", action="store_true", help="also time a run writing its result")
-    ap.add_argument("--from-json", type=Path, help="only rewrite the tables of an earlier run")
+    provenance.add_arguments(ap)
     args = ap.parse_args(argv)
-    if args.from_json:
-        done = json.loads(args.from_json.read_text())
-        for r in done["results"]:
-            r["summary"] = summarise(r["repeats"])
-        print(markdown(done["results"], done["meta"]))
-        return 0
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
-    for name in ("tagslam",):
-        logging.getLogger(name).setLevel(logging.WARNING)
+    if args.tables_only:
+        return provenance.tables_only(args.scratch, "pipeline_speed", markdown)
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]
     bad = [c for c in cases if c not in CASES]
     if bad:
         ap.error(f"unknown case(s) {', '.join(bad)}; cases: {', '.join(CASES)}")
-    args.scratch.mkdir(parents=True, exist_ok=True)
-    import tagslam
-
+    if args.frames is not None and args.scratch is None:
+        ap.error("--frames cuts the sequences: a check, not the measurement; pass --scratch DIR")
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    logging.getLogger("tagslam").setLevel(logging.WARNING)
+    run = provenance.start(__file__, argv, args.scratch)
+    data_dir = args.data / f"frames-{args.frames}" if args.frames else args.data
+    data_dir.mkdir(parents=True, exist_ok=True)
     meta = {
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-        "tagslam": tagslam.__version__,
-        "tagslam_path": str(Path(tagslam.__file__).parent),
+        "tagslam": _tagslam_version(),
         "opencv": cv2.__version__,
         "cpus": os.cpu_count(),
         "repeats": args.repeats,
         "load_start": os.getloadavg()[0],
     }
-    results = [run_case(c, args.scratch, args.repeats, args.frames, args.write) for c in cases]
+    results = [run_case(c, data_dir, args.repeats, args.frames, args.write) for c in cases]
     meta["load_end"] = os.getloadavg()[0]
-    out = args.out or args.scratch
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "pipeline_speed.json").write_text(
-        json.dumps({"meta": meta, "results": results}, indent=2) + "\n"
-    )
-    (out / "pipeline_speed.md").write_text(markdown(results, meta))
-    print(markdown(results, meta))
+    _, md = provenance.write(run, "pipeline_speed", {"meta": meta, "results": results}, markdown)
+    print(md, end="")
     return 0
+
+
+def _tagslam_version() -> str:
+    import tagslam
+
+    return str(tagslam.__version__)
 
 
 if __name__ == "__main__":

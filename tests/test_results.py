@@ -250,3 +250,16 @@ def test_results_of_a_tree_changed_during_the_run_are_kept_apart(
     data = _load(tmp_path / "rejected" / "nees.json")
     assert data["provenance"]["clean"] is False
     assert data["provenance"]["changes"] == ["tagslam/sim/world.py"]
+
+
+def test_compare_puts_two_results_side_by_side() -> None:
+    compare = figures.load_script("benchmarks/compare.py")
+    std = _load(RESULTS / "standard.json")
+    text = compare.standard(std, std, 0.05)
+    assert "Runs worse by more than 5 % and 0.01 (the unit shown): 0." in text
+    worse = json.loads(json.dumps(std))
+    row = next(r for r in worse["rows"] if r.get("block") == "accuracy")
+    row["tag_map_rmse_m"] *= 2
+    assert "tag map (cm)" in compare.standard(std, worse, 0.05).split("Runs worse")[1]
+    suite = _load(RESULTS / "tagslam_suite.json")
+    assert "| test_1 |" in compare.tagslam_suite(suite, suite, 0.05)

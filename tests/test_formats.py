@@ -8,7 +8,7 @@ import pytest
 from tagslam.core.camera import CameraModel
 from tagslam.core.errors import CalibrationError, DetectionError, ResultError, SequenceError
 from tagslam.core.geometry import make_T, rot_z, se3_exp
-from tagslam.core.records import Detection, FrameInfo, TagEstimate, TagSpec
+from tagslam.core.records import Detection, FrameInfo, Odometry, TagEstimate, TagSpec
 from tagslam.io.formats import read_tags_yaml, read_tum, write_tags_yaml, write_tum
 from tagslam.io.sequence import (
     odometry_at,
@@ -100,6 +100,19 @@ def test_sequence_roundtrip(tmp_path):
     assert T is not None
     assert np.allclose(T[:3, 3], [0.5, 0, 0])
     assert odometry_at(seq.odometry, 9.0) is None
+
+
+def test_odometry_near_a_message_in_a_long_gap():
+    """Inside a gap longer than max_gap_s, a stamp within max_gap_s / 2 of a message keeps its
+    odometry (interpolated), one farther from both ends has none; a short gap interpolates."""
+    stamps = np.array([0.0, 0.2, 1.2])
+    odo = Odometry(stamps, np.array([make_T(np.eye(3), [x, 0, 0]) for x in (0.0, 1.0, 6.0)]))
+    assert np.allclose(odometry_at(odo, 0.1)[:3, 3], [0.5, 0, 0])  # type: ignore[index]
+    near = odometry_at(odo, 0.21)  # 10 ms into a 1 s gap
+    assert near is not None and np.allclose(near[:3, 3], [1.05, 0, 0])
+    assert odometry_at(odo, 1.0) is not None  # 0.2 s before its end
+    assert odometry_at(odo, 0.5) is None and odometry_at(odo, 0.9) is None
+    assert odometry_at(odo, 1.3) is None  # outside the span
 
 
 def test_missing_and_malformed_sequence_yaml(tmp_path):

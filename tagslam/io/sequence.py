@@ -271,7 +271,15 @@ def write_odometry_csv(
 
 
 def odometry_at(odometry: Odometry, stamp: float, max_gap_s: float = 0.5) -> np.ndarray | None:
-    """``T_odom_robot`` interpolated at ``stamp``; None outside the odometry's span or in a gap."""
+    """``T_odom_robot`` interpolated at ``stamp`` between the messages around it; None outside
+    the odometry's span or farther than ``max_gap_s / 2`` from the nearer message.
+
+    The interpolation's error grows with the distance to the nearer message, not with the gap:
+    inside a gap of ``max_gap_s`` no stamp is farther than half of it from a message, and inside
+    a longer gap (a dropped stretch) the stamps that near one end keep their odometry too
+    (``tests/test_formats.py::test_odometry_near_a_message_in_a_long_gap``; TagSLAM's test_22,
+    whose frame 29 is 11 ms from a message in a gap of 0.69 s).
+    """
     ts = odometry.stamps
     if stamp < ts[0] - 1e-9 or stamp > ts[-1] + 1e-9:
         return None
@@ -280,7 +288,7 @@ def odometry_at(odometry: Odometry, stamp: float, max_gap_s: float = 0.5) -> np.
         return odometry.T_odom_robot[i].copy()
     i = min(max(i, 1), len(ts) - 1)
     t0, t1 = ts[i - 1], ts[i]
-    if t1 - t0 > max_gap_s:
+    if min(stamp - t0, t1 - stamp) > max_gap_s / 2:
         return None
     alpha = (stamp - t0) / (t1 - t0)
     return interpolate_pose(odometry.T_odom_robot[i - 1], odometry.T_odom_robot[i], float(alpha))

@@ -65,6 +65,29 @@ def test_one_tag_solved_two_ways_against_odometry_is_judged_by_the_slip():
     assert c is not None and c.solutions == {0: 1} and not c.odometry
 
 
+def test_odometry_that_agrees_with_both_solutions_picks_the_nearer():
+    # a far tag alone (TagSLAM's test_14: weak perspective) fits its mirror as well as the
+    # truth, 3 m apart; loose odometry (1 m per step) agrees with both and tells which is nearer
+    loose = np.eye(6)
+    odo = Hypothesis(make_T(np.eye(3), [0.0, 0.0, 0.0]), loose, None)
+
+    def pair(m1: float | None) -> list[Hypothesis]:
+        return [
+            Hypothesis(make_T(np.eye(3), [3.0, 0, 0]), C, 1, 0, 0, 0.0 if m1 is not None else None),
+            Hypothesis(make_T(np.eye(3), [0.05, 0, 0]), C, 1, 0, 1, m1),
+            odo,
+        ]
+
+    c = consensus(pair(0.01), CHI2, 0.5, 30.0)
+    assert c is not None and c.solutions == {0: 1} and c.odometry
+    # a solution that fits its corners clearly worse (chi-square 30 more) loses to the distance
+    c = consensus(pair(30.0), CHI2, 0.5, 30.0)
+    assert c is not None and c.solutions == {0: 0} and c.odometry
+    # misfits not known: the best-fitting solution, as before
+    c = consensus(pair(None), CHI2, 0.5, 30.0)
+    assert c is not None and c.solutions == {0: 0}
+
+
 def test_two_tags_that_disagree_alone_cannot_be_told_apart():
     assert consensus([hyp(0.0, 1, 0), hyp(1.0, 2, 1)], CHI2, 0.5, 30.0) is None
 

@@ -45,13 +45,16 @@ if TYPE_CHECKING:
 class Hypothesis:
     """A robot pose one source implies: solution ``solution`` (0: the best-fitting IPPE pose,
     1: the other) of the frame's observation ``index`` of tag ``tag_id``, or odometry
-    (``tag_id`` None, ``index`` -1)."""
+    (``tag_id`` None, ``index`` -1). ``misfit``: how much worse this solution fits the detected
+    corners than the observation's other one (the excess of its summed squared corner errors
+    over ``pixel_sigma^2``, a chi-square; 0 for the better one; None: not known)."""
 
     T_world_robot: np.ndarray
     covariance: np.ndarray
     tag_id: int | None
     index: int = -1
     solution: int = 0
+    misfit: float | None = None
 
 
 def mahalanobis2(T_a: np.ndarray, C_a: np.ndarray, T_b: np.ndarray, C_b: np.ndarray) -> float:
@@ -174,16 +177,19 @@ def _common_frame(
 ) -> Consensus | None:
     """The consensus when every best-fitting solution and odometry agree (the other solutions
     could only tie with them, and best-fitting ones win ties), else None. Without
-    ``prefer_best``, an other solution agreeing too makes it a tie: None."""
+    ``prefer_best``, an other solution agreeing too makes it a tie: None; with it, an other
+    solution agreeing with odometry too does (odometry tells the nearer, :func:`_least_cost`)."""
     n = len(hyps)
     first = np.array([h.solution == 0 for h in hyps])
     if not D[np.ix_(first, first)].max(initial=0.0) < chi2:
         return None
     tags = [j for j in range(n) if first[j] and hyps[j].tag_id is not None]
-    odo = any(h.tag_id is None for h in hyps)
-    if not tags or not (
-        prefer_best or not any(D[j, k] < chi2 for j in tags for k in range(n) if not first[k])
-    ):
+    odos = [j for j in range(n) if hyps[j].tag_id is None]
+    odo = bool(odos)
+    others = [k for k in range(n) if not first[k]]
+    if not tags or not (prefer_best or not any(D[j, k] < chi2 for j in tags for k in others)):
+        return None
+    if any(D[j, k] < chi2 for j in odos for k in others):
         return None
     best = min(tags, key=lambda j: trace[j])
     return Consensus(
@@ -250,7 +256,45 @@ def _break_tie(
             return o
         # more best-fitting solutions (if prefer_best), then the nearer
         return min(near, key=lambda t: (-_best_fitting(sup[t], prefer_best), float(D[t, o])))
+    if len(odo_sets) == len(reps) and len({frozenset(sup[i][0]) for i in reps}) == 1:
+        w = _least_cost(hyps, D, sup, reps)
+        if w is not None:
+            return w
     return _better_fitting_set(hyps, D, sup, reps, prefer_best)
+
+
+def _least_cost(
+    hyps: list[Hypothesis], D: np.ndarray, sup: list[Support], reps: list[int]
+) -> int | None:
+    """Of the same observations solved two ways, each way agreeing with odometry: the way of
+    least total cost, its solutions' ``misfit`` plus the squared Mahalanobis distances between
+    its members (odometry's to the tags' among them), both chi-squares; None when a misfit is
+    not known or the two least tie. Odometry agreeing with both still tells which is nearer: a
+    far tag seen alone (weak perspective) fits its mirror as well as the truth, metres away
+    (``tests/test_gate.py::test_odometry_that_agrees_with_both_solutions_picks_the_nearer``;
+    TagSLAM's test_14, frame 206, where the best-fitting one by 0.001 px jumps 4.6 m)."""
+    misfit = {(h.index, h.solution): h.misfit for h in hyps if h.tag_id is not None}
+    costs = []
+    for i in reps:
+        m = [misfit.get((k, v)) for k, v in sup[i][0].items()]
+        if any(x is None for x in m):
+            return None
+        costs.append((sum(m) + _spread(hyps, D, sup, i), i))  # type: ignore[arg-type]
+    costs.sort()
+    if costs[1][0] - costs[0][0] < 1e-9:
+        return None
+    return costs[0][1]
+
+
+def _spread(hyps: list[Hypothesis], D: np.ndarray, sup: list[Support], i: int) -> float:
+    """The summed squared Mahalanobis distance between the members of ``i``'s agreeing set."""
+    members = [
+        j
+        for j, h in enumerate(hyps)
+        if (h.tag_id is None and sup[i][1])
+        or (h.tag_id is not None and sup[i][0].get(h.index) == h.solution)
+    ]
+    return float(sum(D[a, b] for a in members for b in members if a < b))
 
 
 def _best_fitting(s: Support, prefer_best: bool) -> int:
@@ -268,13 +312,7 @@ def _better_fitting_set(
     another, or an ambiguous tag alone: nothing tells)."""
 
     def spread(i: int) -> float:
-        members = [
-            j
-            for j, h in enumerate(hyps)
-            if (h.tag_id is None and sup[i][1])
-            or (h.tag_id is not None and sup[i][0].get(h.index) == h.solution)
-        ]
-        return float(sum(D[a, b] for a in members for b in members if a < b))
+        return _spread(hyps, D, sup, i)
 
     ranked = sorted(reps, key=lambda i: (-_best_fitting(sup[i], prefer_best), spread(i)))
     a, b = ranked[0], ranked[1]

@@ -58,14 +58,20 @@ class RobotPlacement(BuilderState):
         """The robot pose ``o``'s measured solution implies (and with ``both`` its other one's,
         where it has one); ``index`` is ``o``'s in the frame's observations of map tags."""
         T_tag, C_tag = self._tag_estimate(o.tag_id, estimate), self._tag_covariance(o.tag_id)
+        # each solution's excess chi-square over the other's: 4 corners, pixel_sigma each
+        excess = 4.0 * (o.reprojection_error_alt_px**2 - o.reprojection_error_px**2)
+        excess /= self.cfg.observation.pixel_sigma**2
+        m0, m1 = (max(-excess, 0.0), max(excess, 0.0)) if np.isfinite(excess) else (0.0, None)
         out = [
             Hypothesis(
-                *robot_from_tag(T_tag, C_tag, o.T_robot_tag, o.covariance), o.tag_id, index, 0
+                *robot_from_tag(T_tag, C_tag, o.T_robot_tag, o.covariance), o.tag_id, index, 0, m0
             )
         ]
         T_alt, C_alt = (o.T_robot_tag_alt, o.covariance_alt) if both else (None, None)
         if T_alt is not None and C_alt is not None:
-            out.append(Hypothesis(*robot_from_tag(T_tag, C_tag, T_alt, C_alt), o.tag_id, index, 1))
+            out.append(
+                Hypothesis(*robot_from_tag(T_tag, C_tag, T_alt, C_alt), o.tag_id, index, 1, m1)
+            )
         return out
 
     def _place_robot(

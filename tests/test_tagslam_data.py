@@ -123,13 +123,15 @@ AGREEMENT: dict[str, dict[str, float]] = {
         "trajectory": 0.005,
         "coverage": 0.95,
     },
-    # measured: 0.06 cm (one free tag), 0.07 deg; trajectory 7.4 cm, with the setup's odometry
-    # noise (0.02 m / 0.02 rad per step, 6-DoF) where tagslam's planar model gave 22.8 cm
+    # measured: 0.06 cm (one free tag), 0.04 deg; trajectory 5.8 cm, the odometry interpolated
+    # at the frames' stamps with the setup's noise (0.02 m / 0.02 rad per step, 6-DoF), frame 29
+    # 11 ms from a message in a 0.69 s gap with its odometry (7.4 cm without, 22.8 cm with
+    # tagslam's planar model); 0.44 cm paired as TagSLAM pairs it (docs/real-data.md)
     "test_22": {
         "median": 0.002,
         "max": 0.002,
         "rot_deg": 0.2,
-        "trajectory": 0.15,
+        "trajectory": 0.065,
         "coverage": 0.9,
     },
 }

@@ -61,6 +61,7 @@ input:                      # recordings: bags, TagSLAM setups, image folders, v
   corner_order: auto        # of recorded detections: auto (by message type) | opencv | apriltag | apriltag3
   frame_rate: null          # Hz, image folders and videos without stamps
   allow_unsupported: false  # TagSLAM setups: run without the settings tagslam does not implement (false: stop, naming them)
+  tagslam_odometry_pairing: false  # TagSLAM setups: odometry paired with the frames as TagSLAM's sync pairs it (true) or interpolated at their stamps
 backend:
   name: isam2               # isam2 | chain | batch | odometry
   robust_kernel: huber      # none | huber | cauchy | tukey | geman_mcclure

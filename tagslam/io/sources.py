@@ -66,6 +66,7 @@ from tagslam.io.calibration import (
 from tagslam.io.formats import parse_float, read_csv
 from tagslam.io.images import read_gray
 from tagslam.io.sequence import read_sequence
+from tagslam.io.tagslam_odometry import paired_odometry
 from tagslam.io.tagslam_settings import describe, format_findings
 from tagslam.io.tagslam_setup import (
     TagslamSetup,
@@ -283,6 +284,8 @@ def sequence_from_bag(
     frames, detections = _detection_frames(bag, msgs, cameras, spec, tolerance, setup is None)
     cams = tuple({cameras[t].name: cameras[t] for t in tag_topics}.values())
     odometry = _odometry(bag, info, cfg, setup)
+    if odometry is not None and setup is not None and cfg.input.tagslam_odometry_pairing:
+        odometry = paired_odometry(np.array([f.stamp for f in frames]), odometry)
     if odometry is None and setup is not None and setup.fake_odometry and len(frames) > 1:
         # TagSLAM's fake odometry: the rig at rest between every two frames (its sigmas are
         # the setup's odometry config)

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import shared_data
 from tagslam.backends.gate import (
     Hypothesis,
     Sighting,
@@ -86,6 +87,31 @@ def test_odometry_that_agrees_with_both_solutions_picks_the_nearer():
     # misfits not known: the best-fitting solution, as before
     c = consensus(pair(None), CHI2, 0.5, 30.0)
     assert c is not None and c.solutions == {0: 0}
+
+
+def test_tagslam_test_14_single_tag_frame_follows_the_fake_odometry_not_the_mirror():
+    # frames 150-259 of TagSLAM's test_14: frame 206 sees tag 44 alone (cam0, 2.37 m, small in
+    # the image: both solutions fit at 0.566 px); the fake odometry (1 m, 1 rad per step) agrees
+    # with both. The best-fitting one was 4.59 m from TagSLAM's rig; the nearer is 6 cm
+    import dataclasses
+
+    from tagslam.io.sources import open_source
+    from tagslam.io.tagslam_reference import read_reference, reference_bag
+
+    src = shared_data("tagslam_more", "test_14")
+    seq, setup_cfg = open_source(src, load_config("default"))
+    keep = range(150, 260)
+    seq = dataclasses.replace(
+        seq,
+        frames=tuple(f for f in seq.frames if f.index in keep),
+        detections={k: v for k, v in (seq.detections or {}).items() if k in keep},
+    )
+    est = optimize(seq, load_config("default", extra=setup_cfg), plots=False).estimates
+    ref = reference_bag(src)
+    assert ref is not None
+    t_ref, T_ref = read_reference(ref).tracks["rig"]
+    k = int(np.argmin(np.abs(t_ref - seq.frames[206 - 150].stamp)))
+    assert np.linalg.norm(est.T_world_robot[206][:3, 3] - T_ref[k][:3, 3]) < 0.2
 
 
 def test_two_tags_that_disagree_alone_cannot_be_told_apart():

@@ -151,7 +151,7 @@ def tagslam_suite(before: dict[str, Any], after: dict[str, Any], tolerance: floa
     """Per TagSLAM setup, the default run's figures of both results, before over after."""
     del tolerance  # every figure is shown
 
-    def runs(d: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    def runs(d: dict[str, Any]) -> dict[str, dict[str, Any] | None]:
         return {r["setup"]: next(iter(r["runs"]), None) for r in d["rows"]}
 
     rb, ra = runs(before), runs(after)

@@ -21,7 +21,10 @@ from tagslam.backends import make_backend
 from tagslam.core.config import load_config
 from tagslam.core.geometry import T_to_pos_quat, inv_T, make_T, rot_z
 from tagslam.core.records import Observation
+from tagslam.io.sequence import read_sequence
+from tagslam.pipeline.optimize import optimize
 from tagslam.sim.rig import RigWorld, extrinsic_error, rig_world
+from tagslam.sim.simulate import simulate
 
 KNOWN = 2  # the anchor
 BAD_FRAMES = (0, 1)
@@ -91,3 +94,23 @@ def test_a_frame_placed_from_one_mirrored_view_seeds_no_tags(world):
     r = est.extrinsics["cam1"]
     err = extrinsic_error(world.cameras[1].T_robot_cam, r["T_robot_cam"], r["covariance"])
     assert err["trans_mm"] < 4.0 and err["rot_deg"] < 0.1, err
+
+
+@pytest.mark.parametrize("backend", ["isam2", "batch"])
+def test_a_kept_frame_one_view_would_place_waits_for_its_other_tags(backend, tmp_path):
+    """The room at 1 px (seed 3, dense tags, 40 frames): the map is anchored at frame 1 by one
+    of its ten tags, and frame 0, kept before the anchor, sees that tag and nine not in the map
+    yet. Placed then from that one view, it took the mirror 2.5 m off, which batch's solve never
+    left (ATE 176 cm here, 12.5 cm over the whole run); waiting for its other tags it is placed
+    by them (graph.py ``revisit``)."""
+    seq_dir = simulate(
+        "room",
+        tmp_path / "room",
+        seed=3,
+        frames=40,
+        detections_only=True,
+        overrides={"detections": {"pixel_sigma": 1.0}, "tags": {"spacing": "dense"}},
+    )
+    cfg = load_config("room", overrides=["observation.pixel_sigma=1", f"backend.name={backend}"])
+    res = optimize(read_sequence(seq_dir), cfg, cache_dir=tmp_path / "cache")
+    assert res.report["groundtruth"]["ate"]["rmse_m"] < 0.03

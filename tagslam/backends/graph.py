@@ -126,7 +126,9 @@ class GraphBuilder(RobotPlacement, CameraVariables, NewTags, EndOfRun):
         self._calibrate_cameras(inp, held, ff, estimate)
         return ff
 
-    def revisit(self, estimate: Callable[[int], np.ndarray]) -> Iterator[tuple[int, FrameFactors]]:
+    def revisit(
+        self, estimate: Callable[[int], np.ndarray], final: bool = False
+    ) -> Iterator[tuple[int, FrameFactors]]:
         """Factors of kept frames that a tag of the map now places, one frame at a time (the
         caller solves between two, so that each starts from the current estimate); the tags they
         add may place more. Their odometry is not used: the frames around them may be missing.
@@ -136,12 +138,15 @@ class GraphBuilder(RobotPlacement, CameraVariables, NewTags, EndOfRun):
         observation places. The map so grows from where it is known, by views like those that
         placed its tags, and a frame placed from one view alone, whose best-fitting solution
         can be the mirror, comes last (``tests/test_revisit.py``; TagSLAM's test_5 in
-        ``benchmarks/tagslam_suite.py``)."""
+        ``benchmarks/tagslam_suite.py``). A frame that one view would place but that sees tags
+        not in the map yet waits for them until the run's end (``final``, after the last
+        flush): one view of the anchor placed the first frame of the room's 1 px run the mirror,
+        2.5 m off, which batch's solve never left (``tests/test_revisit.py``)."""
         unconfirmed: dict[int, frozenset[int]] = {}  # frame -> its map tags when last checked
         failed: set[int] = set()  # not placed since the last frame placed
         placed = sorted(self.frames_in_graph)
         while self.pending:
-            frame = self._next_to_revisit(estimate, placed, unconfirmed, failed)
+            frame = self._next_to_revisit(estimate, placed, unconfirmed, failed, final)
             if frame is None:
                 return
             inp, reason = self.pending.pop(frame)
@@ -161,9 +166,11 @@ class GraphBuilder(RobotPlacement, CameraVariables, NewTags, EndOfRun):
         placed: list[int],
         unconfirmed: dict[int, frozenset[int]],
         failed: set[int],
+        final: bool,
     ) -> int | None:
-        """The kept frame :meth:`revisit` places next (None: none sees a tag of the map); a
-        frame found unconfirmed is checked again only once it sees more tags of the map."""
+        """The kept frame :meth:`revisit` places next (None: none to place now); a frame found
+        unconfirmed is checked again only once it sees more tags of the map, and, unless
+        ``final``, placed from one view only if it sees no tag outside the map."""
 
         def gap(frame: int) -> int:
             i = bisect.bisect_left(placed, frame)
@@ -172,17 +179,18 @@ class GraphBuilder(RobotPlacement, CameraVariables, NewTags, EndOfRun):
 
         candidates = []
         for frame, (inp, _) in self.pending.items():
-            seen = frozenset(o.tag_id for o in inp.observations) & self.tags_in_graph
+            tags = frozenset(o.tag_id for o in inp.observations)
+            seen = tags & self.tags_in_graph
             if seen and frame not in failed:
-                candidates.append((gap(frame), frame, seen))
+                candidates.append((gap(frame), frame, seen, seen == tags))
         candidates.sort(key=lambda c: c[:2])
-        for _, frame, seen in candidates:
+        for _, frame, seen, _ in candidates:
             if unconfirmed.get(frame) == seen:
                 continue
             if self._confirmed_by_tags(self.pending[frame][0], estimate):
                 return frame
             unconfirmed[frame] = seen
-        return candidates[0][1] if candidates else None
+        return next((c[1] for c in candidates if final or c[3]), None)
 
     def _frame_factors(
         self, inp: FrameInput, estimate: Callable[[int], np.ndarray], odometry: bool

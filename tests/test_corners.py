@@ -7,7 +7,11 @@ import numpy as np
 from tagslam.core.camera import CameraModel
 from tagslam.core.config import DetectorConfig
 from tagslam.core.geometry import make_T, rot_x, rot_y, transform_points
-from tagslam.detection.corners import refine_corners_batch, refine_corners_from_edges
+from tagslam.detection.corners import (
+    edge_width_px,
+    refine_corners_batch,
+    refine_corners_from_edges,
+)
 from tagslam.detection.detect import detect_image, edge_cells, make_detector
 from tagslam.sim.render import MarkerRenderer, RenderOptions
 
@@ -109,3 +113,36 @@ def test_passes_to_convergence_recover_a_start_a_pixel_off():
     assert len(many) >= 15
     rms_two, rms_many = np.sqrt(np.mean(np.square(two))), np.sqrt(np.mean(np.square(many)))
     assert rms_many < 0.5 * rms_two and rms_many < 0.08, (rms_two, rms_many)
+
+
+def test_the_window_widens_to_a_blurred_edge():
+    """Edges blurred wider than the 2.5 px window (large tags in soft photos: pytagmapper's
+    table photos measure 2-4 px) truncate the gradient and leave the fit between the start and
+    the edge; the window then takes 1.5 times the measured width (``blur_widths``) and the corners
+    reach the edges. On sharp edges the window, and so every corner, stays as it was."""
+    rng = np.random.default_rng(11)
+    h = 0.08
+    P = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]])
+    for blur, widths in ((3.0, (2.7, 3.6)), (0.7, (0.6, 1.2))):
+        renderer = MarkerRenderer(CAM, "tag36h11", RenderOptions(blur_sigma=blur), seed=1)
+        fixed, wide = [], []
+        for _ in range(6):
+            T = make_T(
+                rot_x(np.pi) @ rot_y(rng.uniform(-0.4, 0.4)) @ rot_x(rng.uniform(-0.3, 0.3)),
+                [rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), rng.uniform(0.4, 0.5)],
+            )
+            img = renderer.render(np.array([7]), np.array([0.16]), T[None], rng=rng)
+            truth, _ = CAM.project(transform_points(T, P))
+            start = truth + rng.uniform(-1.5, 1.5, truth.shape)
+            width = edge_width_px(img, start[None], 8)[0]
+            assert widths[0] < width < widths[1], (blur, width)
+            a, ok_a = refine_corners_batch(img, start[None], 8, blur_widths=0.0)
+            b, ok_b = refine_corners_batch(img, start[None], 8)
+            assert ok_a[0] and ok_b[0]
+            fixed.append(a[0] - truth)
+            wide.append(b[0] - truth)
+        rms_fixed, rms_wide = np.sqrt(np.mean(np.square(fixed))), np.sqrt(np.mean(np.square(wide)))
+        if blur > 2:
+            assert rms_wide < 0.5 * rms_fixed, (rms_fixed, rms_wide)
+        else:
+            assert np.array_equal(np.array(fixed), np.array(wide))

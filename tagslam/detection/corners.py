@@ -10,12 +10,22 @@ gradient magnitude (unbiased for a blurred step whatever the blur); a total-leas
 line through those points is intersected with its neighbours' lines.
 
 Each pass samples around the previous pass's lines; how many passes each engine's corners get
-is :func:`tagslam.detection.detect.edge_passes` (OpenCV's, which start farther off: to
-convergence).
+is :func:`tagslam.detection.detect.edge_passes`.
 
-Lines are fitted in the distorted image: over one tag the curvature that lens distortion gives
-a side is a small fraction of a pixel for the lenses we simulate; straight lines in the
-undistorted image would remove it (left for later).
+The window across an edge must hold the edge's blur: a window narrower than the blur truncates
+the gradient and leaves the edge between the start and the true edge. It is 2.5 px on either
+side (``max_half_width_px``) where that holds the blur, and 1.5 times (``blur_widths``) the
+marker's measured edge width (:func:`edge_width_px`, the blur's sigma) where its edges are
+blurred wider, always within a third of a cell
+(``tests/test_corners.py::test_the_window_widens_to_a_blurred_edge``). 1.5 widths hold 87 % of
+a Gaussian edge's gradient; wider windows gather more noise and neighbouring structure, and
+fitted the real photos worse (docs/configuration.md).
+
+Lines are fitted in the distorted image, each along the middle 70 % of its side: over one tag
+the curvature that lens distortion gives a side is a small fraction of a pixel for the lenses
+we simulate, and on pytagmapper's large markers (lens fitted in the map fit) lines fitted to the
+part of each side nearest the corner gained nothing there and lost elsewhere
+(docs/configuration.md).
 """
 
 from __future__ import annotations
@@ -26,6 +36,9 @@ import numpy as np
 # Sample positions along each side (fractions of its length): away from the corners, where the
 # neighbouring side's edge would pollute the profile.
 _T = np.linspace(0.15, 0.85, 16)
+# The widest window (px either side) in which an edge's width is measured, and its samples.
+_WIDTH_WINDOW_PX = 12.0
+_WIDTH_SAMPLES = 49
 
 
 def refine_corners_from_edges(
@@ -34,6 +47,7 @@ def refine_corners_from_edges(
     cells: int,
     max_half_width_px: float = 2.5,
     iterations: int = 2,
+    blur_widths: float = 1.5,
 ) -> np.ndarray | None:
     """Refined 4x2 corners (OpenCV order), or None when an edge profile is unusable.
 
@@ -50,6 +64,7 @@ def refine_corners_from_edges(
         cells,
         max_half_width_px,
         iterations,
+        blur_widths=blur_widths,
     )
     return out[0] if ok[0] else None
 
@@ -61,21 +76,31 @@ def refine_corners_batch(
     max_half_width_px: float = 2.5,
     iterations: int = 2,
     converged_px: float = 0.0,
+    blur_widths: float = 1.5,
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`refine_corners_from_edges` of every marker of one image at once: ``corners_px``
     (N,4,2) -> (refined (N,4,2), ok (N,) bool); where not ok the refined corners are NaN.
 
     At most ``iterations`` passes; a marker whose corners moved by at most ``converged_px`` in
-    a pass takes no more (0: every marker takes them all)."""
+    a pass takes no more (0: every marker takes them all). The window: ``max_half_width_px``
+    or, wider where the marker's edges are blurred wider, ``blur_widths`` times their width
+    (0: never wider); a third of a cell at most."""
     image = image_gray if image_gray.dtype == np.float32 else image_gray.astype(np.float32)
     start = np.asarray(corners_px, dtype=np.float64).reshape(-1, 4, 2)
+    half_px = np.full(len(start), float(max_half_width_px))
+    if blur_widths > 0:
+        room = 0.35 * _shortest_side(start) / cells  # NaN for a failed start
+        wide = np.flatnonzero(room > max_half_width_px)  # room for a wider window
+        if len(wide):
+            width = edge_width_px(image, start[wide], cells)
+            half_px[wide] = np.fmax(half_px[wide], blur_widths * width)
     c = start.copy()
     ok = np.ones(len(start), dtype=bool)
     active = ok.copy()
     for _ in range(iterations):
         if not active.any():
             break
-        new, ok_now = _refine_once(image, c, active, cells, max_half_width_px)
+        new, ok_now = _refine_once(image, c, active, cells, half_px)
         ok &= ~active | ok_now
         with np.errstate(invalid="ignore"):
             moved = np.nan_to_num(np.abs(new - c), nan=np.inf).max(axis=(1, 2))
@@ -96,16 +121,46 @@ _NEXT = np.array([1, 2, 3, 0])
 _PREV = np.array([3, 0, 1, 2])
 
 
+def _shortest_side(c: np.ndarray) -> np.ndarray:
+    """(N,): each marker's shortest side (px), NaN where its corners are."""
+    v = c[:, _NEXT] - c
+    return np.sqrt((v * v).sum(axis=2)).min(axis=1)
+
+
+def edge_width_px(image: np.ndarray, corners_px: np.ndarray, cells: int) -> np.ndarray:
+    """(N,): how wide the edges of each marker (N,4,2) are blurred, px: the median over its
+    profiles of the gradient's standard deviation across the edge, each profile in a window a
+    third of a cell (at most 12 px) either side of the side's line; NaN without a profile.
+
+    Noise and texture in the window add to it (a flat window reads as its uniform width)."""
+    image = image if image.dtype == np.float32 else image.astype(np.float32)
+    c = np.asarray(corners_px, dtype=np.float64).reshape(-1, 4, 2)
+    h = np.minimum(_WIDTH_WINDOW_PX, 0.35 * _shortest_side(c) / cells)
+    offsets = np.linspace(-1.0, 1.0, _WIDTH_SAMPLES)[None, :] * np.nan_to_num(h)[:, None]
+    grad, mid = _gradients(image, c, offsets)
+    # weighted by the squared gradient, where noise weighs little against the edge: for a
+    # Gaussian blur that weight is a Gaussian sqrt(2) narrower than the gradient
+    grad *= grad
+    mass = grad.sum(axis=3)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = (grad * mid).sum(axis=3) / mass
+        var = 2.0 * (grad * (mid - mean[..., None]) ** 2).sum(axis=3) / mass
+    sd = np.sqrt(var).reshape(len(c), -1)
+    sd[~np.isfinite(sd)] = np.inf  # no gradient: no width; a marker without any: NaN
+    med = np.median(sd, axis=1)
+    return np.where(np.isfinite(med), med, np.nan)
+
+
 def _refine_once(
-    image: np.ndarray, c: np.ndarray, ok: np.ndarray, cells: int, max_half_width_px: float
+    image: np.ndarray, c: np.ndarray, ok: np.ndarray, cells: int, half_px: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """One pass over the markers still ``ok``: (new corners (N,4,2), ok (N,))."""
+    """One pass over the markers still ``ok``: (new corners (N,4,2), ok (N,)); ``half_px``
+    (N,) each marker's window before the cell's limit."""
     out = np.full_like(c, np.nan)
     ok = ok.copy()
-    v = c[:, _NEXT] - c
-    side = np.sqrt((v * v).sum(axis=2)).min(axis=1)  # (N,): the shortest side, NaN if failed
+    side = _shortest_side(c)  # (N,): NaN if failed
     ok &= side >= 8.0
-    half = np.minimum(max_half_width_px, 0.35 * np.where(np.isnan(side), 0.0, side) / cells)
+    half = np.minimum(half_px, 0.35 * np.where(np.isnan(side), 0.0, side) / cells)
     ok &= half >= 0.75
     idx = np.flatnonzero(ok)
     if len(idx):
@@ -128,30 +183,14 @@ def _refine_group(
     image: np.ndarray, c: np.ndarray, offsets: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """The markers ``c`` (n,4,2) sampled at ``offsets`` (n,W) px across their edges."""
-    n, w = len(c), offsets.shape[1]
-    a = c
-    ab = c[:, _NEXT] - a
-    side = np.sqrt((ab * ab).sum(axis=2))
-    d = ab / side[..., None]
-    # Outward normal: corners run clockwise on screen (y down), so the outside is to the left
-    # of each side's direction, i.e. (dy, -dx).
-    nrm = np.empty_like(d)
-    nrm[..., 0], nrm[..., 1] = d[..., 1], -d[..., 0]
-    base = a[:, :, None, :] + ab[:, :, None, :] * _T[None, None, :, None]  # (n,4,S,2)
-    pts = (
-        base[:, :, :, None, :] + offsets[:, None, None, :, None] * nrm[:, :, None, None, :]
-    )  # (n,4,S,W,2)
-    map_xy = pts.reshape(-1, w, 2).astype(np.float32)
-    prof = cv2.remap(image, map_xy, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    prof = prof.reshape(n, 4, len(_T), w)
-    grad = prof[..., 1:] - prof[..., :-1]
-    np.maximum(grad, 0.0, out=grad)  # dark inside -> bright outside: positive
+    n = len(c)
+    grad, mid = _gradients(image, c, offsets)
     mass = grad.sum(axis=3)  # (n,4,S)
     med = _median_of_positive(mass.reshape(n, -1))
     strong = mass > 0.25 * med[:, None, None]
-    mid = 0.5 * (offsets[:, 1:] + offsets[:, :-1])  # (n, W-1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        s = (grad * mid[:, None, None, :]).sum(axis=3) / mass  # centroid of the gradient, px
+        s = (grad * mid).sum(axis=3) / mass  # centroid of the gradient, px
+    base, nrm = _samples(c)
     edge = base + s[..., None] * nrm[:, :, None, :]  # (n,4,S,2)
     use = strong & np.isfinite(s)
     good = (use.sum(axis=2) >= 4).all(axis=1)
@@ -174,6 +213,38 @@ def _refine_group(
     out = p1 + t[..., :1] * d1
     out[~good] = np.nan
     return out, good
+
+
+def _samples(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The sample points along each side of the markers ``c`` (n,4,2) (n,4,S,2) and the sides'
+    outward normals (n,4,2)."""
+    ab = c[:, _NEXT] - c
+    d = ab / np.sqrt((ab * ab).sum(axis=2))[..., None]
+    # Outward normal: corners run clockwise on screen (y down), so the outside is to the left
+    # of each side's direction, i.e. (dy, -dx).
+    nrm = np.empty_like(d)
+    nrm[..., 0], nrm[..., 1] = d[..., 1], -d[..., 0]
+    return c[:, :, None, :] + ab[:, :, None, :] * _T[None, None, :, None], nrm
+
+
+def _gradients(
+    image: np.ndarray, c: np.ndarray, offsets: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The dark-to-bright gradient across the edges of the markers ``c`` (n,4,2), sampled at
+    ``offsets`` (n,W) px along the outward normals: (n,4,S,W-1), and where each value sits
+    (n,1,1,W-1)."""
+    n, w = len(c), offsets.shape[1]
+    base, nrm = _samples(c)
+    pts = (
+        base[:, :, :, None, :] + offsets[:, None, None, :, None] * nrm[:, :, None, None, :]
+    )  # (n,4,S,W,2)
+    map_xy = pts.reshape(-1, w, 2).astype(np.float32)
+    prof = cv2.remap(image, map_xy, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    prof = prof.reshape(n, 4, len(_T), w)
+    grad = prof[..., 1:] - prof[..., :-1]
+    np.maximum(grad, 0.0, out=grad)  # dark inside -> bright outside: positive
+    mid = 0.5 * (offsets[:, 1:] + offsets[:, :-1])  # (n, W-1)
+    return grad, mid[:, None, None, :]
 
 
 def _zero_nan(x: np.ndarray) -> np.ndarray:

@@ -38,7 +38,7 @@ import numpy as np
 _T = np.linspace(0.15, 0.85, 16)
 # The widest window (px either side) in which an edge's width is measured, and its samples.
 _WIDTH_WINDOW_PX = 12.0
-_WIDTH_SAMPLES = 49
+_WIDTH_UNIT = np.linspace(-1.0, 1.0, 49)
 
 
 def refine_corners_from_edges(
@@ -136,8 +136,8 @@ def edge_width_px(image: np.ndarray, corners_px: np.ndarray, cells: int) -> np.n
     image = image if image.dtype == np.float32 else image.astype(np.float32)
     c = np.asarray(corners_px, dtype=np.float64).reshape(-1, 4, 2)
     h = np.minimum(_WIDTH_WINDOW_PX, 0.35 * _shortest_side(c) / cells)
-    offsets = np.linspace(-1.0, 1.0, _WIDTH_SAMPLES)[None, :] * np.nan_to_num(h)[:, None]
-    grad, mid = _gradients(image, c, offsets)
+    offsets = _WIDTH_UNIT[None, :] * np.where(np.isnan(h), 0.0, h)[:, None]
+    grad, mid, _ = _gradients(image, c, offsets)
     # weighted by the squared gradient, where noise weighs little against the edge: for a
     # Gaussian blur that weight is a Gaussian sqrt(2) narrower than the gradient
     grad *= grad
@@ -184,13 +184,12 @@ def _refine_group(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The markers ``c`` (n,4,2) sampled at ``offsets`` (n,W) px across their edges."""
     n = len(c)
-    grad, mid = _gradients(image, c, offsets)
+    grad, mid, (base, nrm) = _gradients(image, c, offsets)
     mass = grad.sum(axis=3)  # (n,4,S)
     med = _median_of_positive(mass.reshape(n, -1))
     strong = mass > 0.25 * med[:, None, None]
     with np.errstate(invalid="ignore", divide="ignore"):
         s = (grad * mid).sum(axis=3) / mass  # centroid of the gradient, px
-    base, nrm = _samples(c)
     edge = base + s[..., None] * nrm[:, :, None, :]  # (n,4,S,2)
     use = strong & np.isfinite(s)
     good = (use.sum(axis=2) >= 4).all(axis=1)
@@ -229,10 +228,10 @@ def _samples(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _gradients(
     image: np.ndarray, c: np.ndarray, offsets: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]]:
     """The dark-to-bright gradient across the edges of the markers ``c`` (n,4,2), sampled at
-    ``offsets`` (n,W) px along the outward normals: (n,4,S,W-1), and where each value sits
-    (n,1,1,W-1)."""
+    ``offsets`` (n,W) px along the outward normals: (n,4,S,W-1), where each value sits
+    (n,1,1,W-1), and :func:`_samples`' points and normals."""
     n, w = len(c), offsets.shape[1]
     base, nrm = _samples(c)
     pts = (
@@ -244,7 +243,7 @@ def _gradients(
     grad = prof[..., 1:] - prof[..., :-1]
     np.maximum(grad, 0.0, out=grad)  # dark inside -> bright outside: positive
     mid = 0.5 * (offsets[:, 1:] + offsets[:, :-1])  # (n, W-1)
-    return grad, mid[:, None, None, :]
+    return grad, mid[:, None, None, :], (base, nrm)
 
 
 def _zero_nan(x: np.ndarray) -> np.ndarray:

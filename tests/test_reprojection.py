@@ -18,6 +18,7 @@ from tagslam.backends.batch import BatchBackend
 from tagslam.backends.isam2 import ISAM2Backend
 from tagslam.backends.reprojection import (
     CornerSet,
+    _read_jointly,
     corner_residuals,
     refine_with_corners,
     split_graph,
@@ -271,6 +272,32 @@ def test_marginals_of_a_gaussian_graph_are_the_inverse_hessian_blocks():
     # hessian() orders the variables by key: l2 < x1
     assert np.allclose(m.marginalCovariance(k2), C[:6, :6], atol=1e-9)
     assert np.allclose(m.marginalCovariance(k1), C[6:, 6:], atol=1e-9)
+
+
+def test_marginals_read_jointly_are_each_variables_own():
+    """The marginals of the tags and sampled frames from one joint marginal (the final solve's,
+    ``_read_jointly``) are those one at a time gives; a frame not sampled is asked alone."""
+    rng = np.random.default_rng(5)
+    tags = [gtsam.symbol("l", t) for t in (1, 2, 3)]
+    frames = [gtsam.symbol("x", f) for f in range(6)]
+    g = gtsam.GaussianFactorGraph()
+    unit = gtsam.noiseModel.Unit.Create(8)
+    for f, x in enumerate(frames):
+        for lk in (tags[f % 3], tags[(f + 1) % 3]):
+            A_x, A_l = rng.normal(size=(8, 6)), rng.normal(size=(8, 6))
+            g.push_back(gtsam.JacobianFactor(x, A_x, lk, A_l, rng.normal(size=8), unit))
+    g.push_back(
+        gtsam.JacobianFactor(
+            tags[0], 10.0 * np.eye(6), np.zeros(6), gtsam.noiseModel.Unit.Create(6)
+        )
+    )
+    values = gtsam.Values()
+    for k in [*tags, *frames]:
+        values.insert(k, gtsam.Pose3())
+    m = gtsam.Marginals(g, values)
+    marginal = _read_jointly(m, [*tags, frames[0], frames[4]])
+    for k in [*tags, *frames]:
+        assert np.allclose(marginal(k), m.marginalCovariance(k), rtol=1e-8, atol=1e-12)
 
 
 def test_a_tag_settled_in_its_mirror_pose_is_turned_over():

@@ -43,10 +43,18 @@ from tagslam.backends.factors import (
     pose3,
     robust,
 )
-from tagslam.backends.gate import Hypothesis, consensus, robot_from_tag, within_slip
+from tagslam.backends.gate import Hypothesis, consensus, within_slip
 from tagslam.backends.graph import GraphBuilder
 from tagslam.core.config import Config
-from tagslam.core.geometry import adjoint, inv_T, local, se3_exp, se3_log_batch
+from tagslam.core.geometry import (
+    adjoint,
+    adjoint_batch,
+    inv_T,
+    inv_T_batch,
+    local,
+    se3_exp,
+    se3_log_batch,
+)
 from tagslam.core.records import Estimates, Observation
 
 
@@ -104,8 +112,7 @@ def place(
     None when none is unambiguous or, ``strict``, one cannot be used (its tag or camera not
     known; else it is left out)."""
     used: list[Observation] = []
-    hyps: list[Hypothesis] = []
-    alts: list[Hypothesis] = []
+    rows: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # T_world_tag, T_robot_tag, C_tag
     for o in obs:
         T_tag, T_rt = T_world_tag(o.tag_id), T_robot_tag(o)
         if T_tag is None or T_rt is None:
@@ -114,25 +121,40 @@ def place(
             continue
         if o.ambiguous:
             continue
-        i, C_tag = len(used), tag_cov(o.tag_id)
         used.append(o)
-        hyps.append(Hypothesis(*robot_from_tag(T_tag, C_tag, T_rt, o.covariance), o.tag_id, i, 0))
-        if o.T_cam_tag_alt is not None and o.covariance_alt is not None:
-            T_rt_alt = T_rt @ inv_T(o.T_cam_tag) @ o.T_cam_tag_alt  # through the extrinsic used
-            T_alt, C_alt = robot_from_tag(T_tag, C_tag, T_rt_alt, o.covariance_alt)
-            alts.append(Hypothesis(T_alt, C_alt, o.tag_id, i, 1))
-    if not hyps:
+        rows.append((T_tag, T_rt, tag_cov(o.tag_id)))
+    if not used:
         return None
-    T, C, d2 = _fuse(hyps, iterations)
-    if bool(np.all(d2 <= chi2)) or not alts:  # the best-fitting solutions agree: the gate's too
-        return T, used, d2, C
+    T_tag, T_rt, C_tag = (np.array(a) for a in zip(*rows))
+    C_obs = np.array([o.covariance for o in used])
+    T, C_r = _robots_from_tags(T_tag, T_rt, C_tag + C_obs)  # gate.robot_from_tag, in a batch
+    T_mean, C_mean, d2 = fuse_poses(T, C_r, iterations)
+    alt = [i for i, o in enumerate(used) if o.T_cam_tag_alt is not None]
+    alt = [i for i in alt if used[i].covariance_alt is not None]
+    if bool(np.all(d2 <= chi2)) or not alt:  # the best-fitting solutions agree: the gate's too
+        return T_mean, used, d2, C_mean
+    # through the extrinsic used: T_robot_tag T_cam_tag^-1 T_cam_tag_alt
+    T_rt_alt = np.array([T_rt[i] @ inv_T(used[i].T_cam_tag) @ used[i].T_cam_tag_alt for i in alt])
+    C_alt = np.array([C_tag[i] + used[i].covariance_alt for i in alt])
+    T_a, C_a = _robots_from_tags(T_tag[alt], T_rt_alt, C_alt)
+    hyps = [Hypothesis(T[i], C_r[i], o.tag_id, i, 0) for i, o in enumerate(used)]
+    alts = [Hypothesis(T_a[j], C_a[j], used[i].tag_id, i, 1) for j, i in enumerate(alt)]
     agree = consensus([*hyps, *alts], chi2, np.inf, 180.0)
     flip = {i for i, s in agree.solutions.items() if s == 1} if agree is not None else set()
     if not flip:
-        return T, used, d2, C
+        return T_mean, used, d2, C_mean
     alt_of = {a.index: a for a in alts}
     T, C, d2 = _fuse([alt_of[h.index] if h.index in flip else h for h in hyps], iterations)
     return T, [o.flipped() if i in flip else o for i, o in enumerate(used)], d2, C
+
+
+def _robots_from_tags(
+    T_world_tag: np.ndarray, T_robot_tag: np.ndarray, C: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`~tagslam.backends.gate.robot_from_tag` of (n,4,4) tags and observations, ``C``
+    (n,6,6) each tag's covariance plus its observation's: the robot poses and covariances."""
+    Ad = adjoint_batch(T_robot_tag)
+    return T_world_tag @ inv_T_batch(T_robot_tag), Ad @ C @ np.swapaxes(Ad, 1, 2)
 
 
 def _fuse(hyps: list[Hypothesis], iterations: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

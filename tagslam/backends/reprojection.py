@@ -49,6 +49,7 @@ import numpy as np
 
 from tagslam.backends.camera_factors import camera_factor_keys
 from tagslam.backends.factors import L, X, explain_gtsam_error, observation_factor_keys
+from tagslam.backends.graph_end import sample_frames
 from tagslam.backends.wiggle import add_wiggle, without
 from tagslam.core.camera import CameraModel
 from tagslam.core.config import BackendConfig, Config
@@ -243,9 +244,10 @@ def _same(T: np.ndarray | None, measured: np.ndarray) -> bool:
 def _take_match(candidates: list[Observation], measured: np.ndarray) -> Observation | None:
     """The first of ``candidates`` whose ``T_robot_tag`` (or its other IPPE solution) is the
     factor's ``measured``, taken out of the list; None if none is."""
-    for j, o in enumerate(candidates):
-        flipped = o.T_cam_tag_alt is not None and _same(o.T_robot_tag_alt, measured)
-        if _same(o.T_robot_tag, measured) or flipped:
+    for j, o in enumerate(candidates):  # the other solution formed only where needed
+        if _same(o.T_robot_tag, measured) or (
+            o.T_cam_tag_alt is not None and _same(o.T_robot_tag_alt, measured)
+        ):
             return candidates.pop(j)
     return None
 
@@ -545,6 +547,7 @@ def _turn_mirrored_tags(
     T = prob.poses(values)
     T_x, T_l = T[prob.xi], T[prob.li]
     T_cr = prob.cam_robot(T)
+    other, has_alt = _other_tag_poses(cs.observations, T_x, T_l)
     out = None
     turned = []
     for key in np.unique(cs.l_keys):
@@ -552,20 +555,11 @@ def _turn_mirrored_tags(
         if len(idx) < MIRROR_MIN_DETECTIONS:
             continue
         T_tag = T_l[idx[0]]
-        others = []
-        for i in idx:
-            if i >= len(cs.observations):  # a small tag's corners (no observation of it)
-                continue
-            o = cs.observations[i]
-            if o.T_cam_tag_alt is None:
-                continue
-            a, b = T_x[i] @ o.T_robot_tag, T_x[i] @ o.T_robot_tag_alt
-            da = rotation_angle(a[:3, :3].T @ T_tag[:3, :3])
-            db = rotation_angle(b[:3, :3].T @ T_tag[:3, :3])
-            others.append(b if db > da else a)
-        if len(others) < MIRROR_MIN_DETECTIONS:
+        idx_obs = idx[idx < len(has_alt)]  # the others: small tags' corners, no observation
+        with_alt = idx_obs[has_alt[idx_obs]]
+        if len(with_alt) < MIRROR_MIN_DETECTIONS:
             continue
-        M = mean_pose(others)
+        M = mean_pose(list(other[with_alt]))
         if np.degrees(rotation_angle(M[:3, :3].T @ T_tag[:3, :3])) < MIRROR_MIN_DEG:
             continue
         sub = _subset(cs, cs.l_keys == key)
@@ -587,6 +581,38 @@ def _turn_mirrored_tags(
                 there,
             )
     return (out, turned) if out is not None else None
+
+
+def _other_tag_poses(
+    observations: Sequence[Observation], T_x: np.ndarray, T_l: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """For the first ``len(observations)`` detections (the others are small tags' corners, no
+    observation of them): the tag pose each observation's IPPE solution farther in rotation
+    from the tag's estimate ``T_l`` gives from its robot pose ``T_x`` (n,4,4), and whether the
+    observation has two solutions (n,); for :func:`_turn_mirrored_tags`, in one batch."""
+    n = len(observations)
+    has_alt = np.array([o.T_cam_tag_alt is not None for o in observations], dtype=bool)
+    other = np.zeros((n, 4, 4))
+    k = np.flatnonzero(has_alt)
+    if not len(k):
+        return other, has_alt
+    obs = [observations[int(i)] for i in k]
+    T_rt = np.array([o.T_robot_tag for o in obs])
+    T_ct = np.array([o.T_cam_tag for o in obs])
+    T_ct_alt = np.array([o.T_cam_tag_alt for o in obs])
+    a = T_x[k] @ T_rt
+    b = T_x[k] @ (T_rt @ np.linalg.inv(T_ct) @ T_ct_alt)  # Observation.T_robot_tag_alt
+    R_tag = T_l[k, :3, :3]
+    da = _angles(np.swapaxes(a[:, :3, :3], 1, 2) @ R_tag)
+    db = _angles(np.swapaxes(b[:, :3, :3], 1, 2) @ R_tag)
+    other[k] = np.where((db > da)[:, None, None], b, a)
+    return other, has_alt
+
+
+def _angles(R: np.ndarray) -> np.ndarray:
+    """:func:`~tagslam.core.geometry.rotation_angle` of rotations (n,3,3)."""
+    vee = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)
+    return np.arctan2(0.5 * np.linalg.norm(vee, axis=1), 0.5 * (np.trace(R, axis1=1, axis2=2) - 1))
 
 
 def _tag_cost(
@@ -814,10 +840,40 @@ def _final_marginals(prob: _Problem, values: gtsam.Values) -> Callable[[int], np
             # numerically indeterminate (a 1000-tag corridor): a whisper of damping, a prior of
             # 1000 sigma on every variable, conditions it without moving the marginals
             marginals = gtsam.Marginals(_damped(lin, [int(k) for k in values.keys()], 1e-6), values)
-        return marginals.marginalCovariance
     except RuntimeError as exc:
         log.warning("corner refinement: no marginals (%s)", explain_gtsam_error(exc))
         return None
+    keys = [int(k) for k in values.keys()]
+    x_keys = sample_frames([k for k in keys if _symbol(k) == "x"])
+    return _read_jointly(marginals, [k for k in keys if _symbol(k) == "l"] + x_keys)
+
+
+def _symbol(key: int) -> str:
+    return chr(gtsam.Symbol(key).chr())
+
+
+def _read_jointly(marginals: gtsam.Marginals, keys: list[int]) -> Callable[[int], np.ndarray]:
+    """``marginals.marginalCovariance``, where ``keys`` (the tags, and the robot at the frames
+    the result keeps a covariance of, :func:`~tagslam.backends.graph_end.sample_frames`) are
+    read from their joint marginal, computed once at the first of them asked: the same blocks
+    to ~1e-9, from one elimination with them last, where one at a time reads the Bayes tree
+    anew (the 3,000-frame loop: 3.5 s for the 72 tags and 100 frames, 0.55 s jointly;
+    ``tests/test_reprojection.py``). Where the joint cannot be computed, each is asked alone
+    (and raises where GTSAM cannot give it)."""
+    joint: dict[int, np.ndarray] = {}
+    wanted = set(keys)
+
+    def marginal(key: int) -> np.ndarray:
+        if not joint and key in wanted:
+            try:
+                J = marginals.jointMarginalCovariance(keys)
+                joint.update({k: np.asarray(J.at(k, k)) for k in keys})
+            except RuntimeError:
+                joint[-1] = np.zeros(0)  # tried: one at a time from now on
+        c = joint.get(key)
+        return c if c is not None else np.asarray(marginals.marginalCovariance(key))
+
+    return marginal
 
 
 def refine_if_corners(

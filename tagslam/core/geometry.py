@@ -186,6 +186,16 @@ def adjoint(T: np.ndarray) -> np.ndarray:
     return Ad
 
 
+def adjoint_batch(T: np.ndarray) -> np.ndarray:
+    """:func:`adjoint` of poses (n,4,4) -> (n,6,6)."""
+    R = T[:, :3, :3]
+    Ad = np.zeros((len(T), 6, 6))
+    Ad[:, :3, :3] = R
+    Ad[:, 3:, 3:] = R
+    Ad[:, 3:, :3] = skew_batch(T[:, :3, 3]) @ R
+    return Ad
+
+
 def covariance_left_to_right(T: np.ndarray, cov_left: np.ndarray) -> np.ndarray:
     """Carry a pose covariance from the left (world/parent) tangent to the right (body) tangent.
 

@@ -52,7 +52,6 @@ from tagslam.core.geometry import (
     inv_T,
     inv_T_batch,
     local,
-    se3_exp,
     se3_log_batch,
 )
 from tagslam.core.records import Estimates, Observation
@@ -87,7 +86,7 @@ def fuse_poses(
     for _ in range(iterations):
         xi = se3_log_batch(inv_T(T_mean)[None] @ T)
         step = C_mean @ np.einsum("nij,nj->i", W, xi)
-        T_mean = T_mean @ se3_exp(step)
+        T_mean = T_mean @ gtsam.Pose3.Expmap(step).matrix()  # se3_exp, in C++
     r = xi - step
     return T_mean, C_mean, np.einsum("ni,nij,nj->n", r, W, r)
 

@@ -333,7 +333,8 @@ def _take_camera(candidates: list[Observation], camera: str) -> Observation | No
 
 
 def _subset(cs: CornerSet, keep: np.ndarray) -> CornerSet:
-    obs = tuple(o for o, k in zip(cs.observations, keep) if k) if cs.observations else ()
+    n = len(cs.observations)  # the first n detections' (small tags' corners come after)
+    obs = tuple(cs.observations[int(i)] for i in np.flatnonzero(keep) if i < n)
     return CornerSet(
         cs.x_keys[keep],
         cs.l_keys[keep],

@@ -36,6 +36,12 @@ def test_exp_log_match_gtsam_pose3(rng):
         assert np.allclose(g.retract(A, xi), gtsam.Pose3(A).retract(xi).matrix(), atol=1e-10)
 
 
+def test_batched_adjoints_are_each_poses_own(rng):
+    """adjoint_batch (keyframes.place's hypotheses in one batch) is adjoint pose by pose."""
+    T = np.array(random_poses(rng, 5))
+    assert np.array_equal(g.adjoint_batch(T), np.array([g.adjoint(t) for t in T]))
+
+
 @pytest.mark.parametrize(
     "angle", [0.0, 1e-9, 1e-5, 0.5, np.pi / 2, np.pi - 1e-3, np.pi - 1e-7, np.pi]
 )

@@ -187,7 +187,7 @@ def adjoint(T: np.ndarray) -> np.ndarray:
 
 
 def adjoint_batch(T: np.ndarray) -> np.ndarray:
-    """:func:`adjoint` of poses (n,4,4) -> (n,6,6)."""
+    """:func:`adjoint` of poses (n,4,4) -> (n,6,6), the same numbers (tests/test_geometry.py)."""
     R = T[:, :3, :3]
     Ad = np.zeros((len(T), 6, 6))
     Ad[:, :3, :3] = R

@@ -15,6 +15,7 @@ import pytest
 
 from tagslam.backends import FrameInput, make_backend
 from tagslam.backends.batch import BatchBackend
+from tagslam.backends.graph import GraphBuilder
 from tagslam.backends.isam2 import ISAM2Backend
 from tagslam.backends.reprojection import (
     CornerSet,
@@ -26,7 +27,7 @@ from tagslam.core.camera import CameraModel
 from tagslam.core.config import load_config
 from tagslam.core.errors import ConfigError
 from tagslam.core.geometry import inv_T, make_T, rot_z, se3_exp
-from tagslam.core.records import Detection, TagSpec
+from tagslam.core.records import Detection, Observation, TagSpec
 from tagslam.detection.observe import observe_detection, tag_corners
 
 SIZE = 0.16
@@ -331,3 +332,32 @@ def test_the_room_that_settled_a_tag_in_its_mirror_now_maps_right(tmp_path):
     r = optimize(seq, load_config("default"))
     tm = r.report["groundtruth"]["tag_map"]
     assert tm["rotation_max_deg"] < 3.0 and r.report["groundtruth"]["tag_nees"]["mean"] < 12.0
+
+
+def test_switched_views_keep_their_pose_factor_unless_corners_switched_views():
+    """A view that took its other IPPE solution and fits it worse than 2 px (a flipped or
+    misread quad) is left out of the corner refinement, its pose factor kept; with
+    ``backend.corners_switched_views`` (TagSLAM setups: every detection a corner factor) it
+    joins with the others."""
+
+    def obs(frame: int, err: float, alt: float) -> Observation:
+        T = make_T(np.eye(3), [0.0, 0.0, 1.0])
+        return Observation(
+            frame,
+            3,
+            "cam0",
+            T,
+            T,
+            np.eye(6) * 1e-4,
+            err,
+            T_cam_tag_alt=T,
+            reprojection_error_alt_px=alt,
+            tag_size=0.16,
+        )
+
+    good, close, misread = obs(0, 0.3, 0.5), obs(1, 1.5, 1.2), obs(2, 6.0, 1.0)
+    for on, expected in ((False, [good, close]), (True, [good, close, misread])):
+        cfg = load_config("default", overrides=[f"backend.corners_switched_views={on}"])
+        builder = GraphBuilder(cfg, TagSpec("tag36h11", 0.16))
+        builder.used_observations.extend([good, close, misread])
+        assert builder.corner_observations() == expected

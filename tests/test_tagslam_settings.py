@@ -146,8 +146,12 @@ def test_setups_that_flex_squash_and_fake_odometry_read_as_they_are(caplog):
     assert cfg["observation"] == {"pixel_sigma": 1.0, "min_view_angle_deg": 12.0}
     assert load_config("default", extra=cfg).calibration.wiggle[1].sigma_trans == 0.01
     # TagSLAM's corner factors are plain Gaussian: no robust kernel; its steep views join the
-    # graph once their poses are placed
-    assert cfg["backend"] == {"robust_kernel": "none", "corners_steep_views": True}
+    # graph once their poses are placed; every detection is a corner factor, a misread quad too
+    assert cfg["backend"] == {
+        "robust_kernel": "none",
+        "corners_steep_views": True,
+        "corners_switched_views": True,
+    }
     # test_21: odom_acceleration 1, odom_angular_acceleration 1 (max 10 x min, TagSLAM's)
     odo = read_tagslam_setup(shared_data("tagslam_more", "test_21")).config["odometry"]
     assert odo["adaptive"] is True and odo["planar"] is False
@@ -184,6 +188,7 @@ def test_ids_of_a_setup_are_not_checked_against_a_family(caplog):
     assert cfg["backend"] == {
         "robust_kernel": "none",
         "corners_steep_views": True,
+        "corners_switched_views": True,
         "corners_small_tags": True,
     }
 

@@ -152,7 +152,11 @@ class EndOfRun(BuilderState):
         those that took their other IPPE solution and fit it worse than 2 ``pixel_sigma`` RMS (or
         twice the median fit, if that is larger)
         (corners that fit a pose the frame disagreed with better than the one it agreed with: a
-        flipped or misread quad); their pose factor stays."""
+        flipped or misread quad); their pose factor stays. With ``backend.corners_switched_views``
+        (TagSLAM's model: every detection a corner factor) all of them
+        (``tests/test_reprojection.py``)."""
+        if self.cfg.backend.corners_switched_views:
+            return list(self.used_observations)
         errors = [o.reprojection_error_px for o in self.used_observations]
         sigma = max(self.cfg.observation.pixel_sigma, float(np.median(errors)) if errors else 0.0)
         return [

@@ -371,6 +371,11 @@ class BackendConfig:
     # estimated, as TagSLAM's minimum_viewing_angle does (graph_updater.cpp init_from_proj_factor
     # refuses the view to initialise a pose only); a TagSLAM setup turns it on
     corners_steep_views: bool = False
+    # corners_switched_views: an observation that took its other IPPE solution and fits it worse
+    # than 2 pixel_sigma RMS (a flipped or misread quad) joins the final corner solve with its
+    # corners, as every detection is a corner factor in TagSLAM; off, its pose factor stays
+    # (backends/graph_end.py corner_observations); a TagSLAM setup turns it on
+    corners_switched_views: bool = False
     # isam2: a frame joins the graph only when it brings something new (backends/keyframes.py)
     keyframes: bool = True
     keyframe_distance_m: float = 0.3

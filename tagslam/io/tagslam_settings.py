@@ -180,7 +180,8 @@ def _parameter_rows() -> list[Setting]:
             HONOURED,
             "observation.pixel_sigma: corner sigma (px) per image coordinate; absent: TagSLAM's "
             "1; TagSLAM's corner factors have no robust kernel, so a setup runs with "
-            "backend.robust_kernel none",
+            "backend.robust_kernel none, and every detection is one, a flipped or misread quad "
+            "too (backend.corners_switched_views)",
         ),
         Setting(
             t,

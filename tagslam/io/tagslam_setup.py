@@ -381,7 +381,14 @@ def _setup_config(doc: dict, found: _Bodies, measurements: dict[str, Any]) -> di
         # 0.03 / 0.06 without)
         # TagSLAM refuses a steep view to initialise a pose, not as a factor of poses placed
         # (graph_updater.cpp init_from_proj_factor): backend.corners_steep_views
-        "backend": {"robust_kernel": "none", "corners_steep_views": True},
+        # Every detection of TagSLAM's graph is a corner factor (tagslam.cpp processTags), a
+        # flipped or misread quad too: backend.corners_switched_views (test_5: frames 979 and
+        # 1759, 0.5 deg off TagSLAM's rig pose by such a quad's pose factor)
+        "backend": {
+            "robust_kernel": "none",
+            "corners_steep_views": True,
+            "corners_switched_views": True,
+        },
         "observation": {
             "pixel_sigma": float(params.get("pixel_noise", DEFAULT_PIXEL_NOISE)),
             "min_view_angle_deg": float(

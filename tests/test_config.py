@@ -68,3 +68,12 @@ def test_malformed_yaml(tmp_path):
 
 def test_config_dir_is_the_repo_configs():
     assert (CONFIG_DIR / "default.yaml").is_file()
+
+
+def test_a_float_in_exponent_notation_is_a_number():
+    """YAML 1.1 reads ``1e-7`` (no dot) as a string; a float setting takes it as the number, in
+    --set and in a file alike. A word is still an error naming the key."""
+    cfg = load_config("default", overrides=["backend.corners_relative_tolerance=1e-7"])
+    assert cfg.backend.corners_relative_tolerance == 1e-7
+    with pytest.raises(ConfigError, match="corners_relative_tolerance"):
+        load_config("default", overrides=["backend.corners_relative_tolerance=small"])

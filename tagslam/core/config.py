@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import types
 import typing
 from collections.abc import Collection
@@ -611,6 +612,11 @@ def _check_known_tag(k: KnownTag, where: str) -> None:
         raise ConfigError(f"{where}: sigma_rot and sigma_trans must be positive")
 
 
+# a number in exponent notation without a dot (1e-7, 5E3), which YAML 1.1 reads as a string
+# (tests/test_config.py::test_a_float_in_exponent_notation_is_a_number)
+_YAML11_EXPONENT = re.compile(r"[-+]?\d+(\.\d*)?[eE][-+]?\d+")
+
+
 def _coerce(value: Any, tp: Any, path: str) -> Any:
     """Check ``value`` against the annotation ``tp``; errors name the key's path."""
     origin = typing.get_origin(tp)
@@ -655,6 +661,8 @@ def _coerce(value: Any, tp: Any, path: str) -> Any:
             return value
         raise ConfigError(f"{path}: expected true or false, got {value!r}")
     if tp is float:
+        if isinstance(value, str) and _YAML11_EXPONENT.fullmatch(value.strip()):
+            value = float(value)  # YAML 1.1 (PyYAML) reads 1e-7 as a string: it is the number
         if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
             return float(value)
         raise ConfigError(f"{path}: expected a finite number, got {value!r}")

@@ -89,6 +89,20 @@ def test_odometry_that_agrees_with_both_solutions_picks_the_nearer():
     assert c is not None and c.solutions == {0: 0}
 
 
+def test_two_solutions_that_agree_keep_the_best_fitting_one_whatever_odometry_says():
+    # a frontal view: both solutions a few millimetres apart, each within the gate of the other
+    # and of odometry, the other one nearer to odometry. The best-fitting one stays (taking the
+    # nearer to odometry here made the 10,000-frame loop's tag map 0.48 -> 0.68 cm)
+    odo = Hypothesis(make_T(np.eye(3), [0.004, 0.0, 0.0]), C, None)
+    hyps = [
+        Hypothesis(make_T(np.eye(3), [0.0, 0, 0]), C, 1, 0, 0, 0.0),
+        Hypothesis(make_T(np.eye(3), [0.003, 0, 0]), C, 1, 0, 1, 0.01),
+        odo,
+    ]
+    c = consensus(hyps, CHI2, 0.5, 30.0)
+    assert c is not None and c.solutions == {0: 0} and c.odometry
+
+
 def test_tagslam_test_14_single_tag_frame_follows_the_fake_odometry_not_the_mirror():
     # frames 150-259 of TagSLAM's test_14: frame 206 sees tag 44 alone (cam0, 2.37 m, small in
     # the image: both solutions fit at 0.566 px); the fake odometry (1 m, 1 rad per step) agrees

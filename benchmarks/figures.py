@@ -457,6 +457,7 @@ RESULTS_STEMS = (
     "tagslam_suite",
     "bodies",
     "long",
+    "pipeline_speed",
 )
 # Results whose script exists but which are still to be made at a clean commit: their blocks and
 # rows say so until then (move a stem into RESULTS_STEMS once its results are committed).

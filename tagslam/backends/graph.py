@@ -139,9 +139,8 @@ class GraphBuilder(RobotPlacement, CameraVariables, NewTags, EndOfRun):
         placed its tags, and a frame placed from one view alone, whose best-fitting solution
         can be the mirror, comes last (``tests/test_revisit.py``; TagSLAM's test_5 in
         ``benchmarks/tagslam_suite.py``). A frame that one view would place but that sees tags
-        not in the map yet waits for them until the run's end (``final``, after the last
-        flush): one view of the anchor placed the first frame of the room's 1 px run the mirror,
-        2.5 m off, which batch's solve never left (``tests/test_revisit.py``)."""
+        not in the map yet waits for them, at the latest until the run's end (``final``, after
+        the last flush; ``tests/test_revisit.py``, the room's frame 0)."""
         unconfirmed: dict[int, frozenset[int]] = {}  # frame -> its map tags when last checked
         failed: set[int] = set()  # not placed since the last frame placed
         placed = sorted(self.frames_in_graph)

@@ -107,21 +107,10 @@ class BatchBackend:
             raise explain_gtsam_error(exc) from None
 
     def _flush(self) -> None:
-        """Tags seen from one frame only join at the end, with the kept frames they place; then
-        the kept frames that waited for more of their tags, and what those bring, again."""
-        placed = True
-        while placed:
-            while (ff := self._builder.flush(self._estimate)) is not None:
-                self._graph.push_back(ff.graph)
-                self._initial.insert(ff.values)
-                for _, old in self._builder.revisit(self._estimate):
-                    self._graph.push_back(old.graph)
-                    self._initial.insert(old.values)
-            placed = False
-            for _, old in self._builder.revisit(self._estimate, final=True):
-                self._graph.push_back(old.graph)
-                self._initial.insert(old.values)
-                placed = True
+        """What joins at the end of the run (:meth:`GraphBuilder.end_of_run`)."""
+        for _, ff in self._builder.end_of_run(self._estimate):
+            self._graph.push_back(ff.graph)
+            self._initial.insert(ff.values)
 
     def finish(self) -> Estimates:
         self._flush()

@@ -126,6 +126,23 @@ class GraphBuilder(RobotPlacement, CameraVariables, NewTags, EndOfRun):
         self._calibrate_cameras(inp, held, ff, estimate)
         return ff
 
+    def end_of_run(
+        self, estimate: Callable[[int], np.ndarray]
+    ) -> Iterator[tuple[int, FrameFactors]]:
+        """What joins at the end, in order, each to be added before the next is asked for
+        (frame -1: tags that :meth:`flush` lets join): the tags seen from one frame only, with
+        the kept frames they place; then the kept frames that waited for more of their tags
+        (:meth:`revisit` ``final``), and what those bring, again."""
+        placed = True
+        while placed:
+            while (ff := self.flush(estimate)) is not None:
+                yield -1, ff
+                yield from self.revisit(estimate)
+            placed = False
+            for frame, ff in self.revisit(estimate, final=True):
+                placed = True
+                yield frame, ff
+
     def revisit(
         self, estimate: Callable[[int], np.ndarray], final: bool = False
     ) -> Iterator[tuple[int, FrameFactors]]:

@@ -211,18 +211,9 @@ class ISAM2Backend:
         return float(self._isam.getFactorsUnsafe().error(self._isam.calculateEstimate()))
 
     def _flush(self) -> None:
-        """Tags seen from one frame only join at the end, with the kept frames they place; then
-        the kept frames that waited for more of their tags, and what those bring, again."""
-        placed = True
-        while placed:
-            while (ff := self._builder.flush(self._estimate)) is not None:
-                self._update(-1, ff)
-                for frame, old in self._builder.revisit(self._estimate):
-                    self._update(frame, old)
-            placed = False
-            for frame, old in self._builder.revisit(self._estimate, final=True):
-                self._update(frame, old)
-                placed = True
+        """What joins at the end of the run (:meth:`GraphBuilder.end_of_run`)."""
+        for frame, ff in self._builder.end_of_run(self._estimate):
+            self._update(frame, ff)
 
     def finish(self) -> Estimates:
         """The smoothed estimate; with ``backend.polish``, re-solved once more with

@@ -114,6 +114,79 @@ def test_amnesia_solves_each_frame_from_the_priors_alone() -> None:
     assert max(err) < 0.06  # measured 3.8 cm: one 8 cm tag at 1.5 m, its depth
 
 
+def _moving_rig_scene(n_frames: int, rig_error_m: float):
+    """cam0 on a rig swaying 0.1 m, four map tags 1.8-2.4 m away around the block 1.5 m
+    away: the observations, the rig's true poses and those a backend left ``rig_error_m`` off,
+    and the map tags' poses."""
+    from tagslam.core.records import Detection, FrameInfo, Sequence, TagSpec
+    from tagslam.detection.observe import make_observations, tag_corners
+    from tagslam.sim.bodies import OBJECT_TAG_SIZE
+
+    rng = np.random.default_rng(5)
+    cam = object_camera("cam0")
+    facing = T_BODY_TAG[0][:3, :3]  # z towards the camera
+    spots = ([-0.6, -0.4, 2.0], [0.6, -0.4, 2.4], [0.0, 0.5, 1.8], [0.6, 0.45, 2.1])
+    T_world_map = {10 + i: make_T(facing, p) for i, p in enumerate(spots)}
+    scene = object_scene(n_frames, 0.0)
+    rig: dict[int, np.ndarray] = {}
+    rig_off: dict[int, np.ndarray] = {}
+    dets: dict[int, list[Detection]] = {}
+    for f in range(n_frames):
+        a = 2 * np.pi * f / n_frames
+        rig[f] = se3_exp(np.array([0.02 * np.sin(a), 0.03 * np.cos(a), 0, 0.05 * np.cos(a), 0, 0]))
+        rig_off[f] = rig[f] @ se3_exp(np.array([0, 0, 0, rig_error_m, -rig_error_m, 0]))
+        tags = {**T_world_map, 0: scene.T_world_body[f] @ T_BODY_TAG[0]}
+        for t, T_wt in tags.items():
+            T_ct = inv_T(rig[f]) @ T_wt
+            uv, _ = cam.project(tag_corners(OBJECT_TAG_SIZE) @ T_ct[:3, :3].T + T_ct[:3, 3])
+            uv = uv + rng.normal(scale=0.3, size=(4, 2))
+            dets.setdefault(f, []).append(Detection(f, t, uv, "cam0"))
+    seq = Sequence(
+        root=Path("rig"),
+        name="rig",
+        camera=cam,
+        tags=TagSpec("tag36h11", OBJECT_TAG_SIZE),
+        frames=tuple(FrameInfo(f, 0.1 * f) for f in range(n_frames)),
+        frame_rate=10.0,
+        cameras=(cam,),
+    )
+    obs = make_observations(dets, seq, load_config("default").observation).observations
+    return cam, obs, rig, rig_off, T_world_map
+
+
+def test_amnesia_with_a_moving_rig_solves_its_pose_and_the_map_tags_every_frame() -> None:
+    """With amnesia TagSLAM restarts the map's tags from their priors every frame too: a moving
+    rig's pose of a frame then rests on that frame's views of them and of the block, solved here
+    (``amnesia_map``), not on the backend's pose (given 1 cm off); each map tag's copy stays
+    within its 0.1 mm prior (TagSLAM's test_18 in benchmarks/tagslam_suite.py)."""
+    from tagslam.core.geometry import T_to_pos_quat
+
+    cam, obs, rig, rig_off, T_world_map = _moving_rig_scene(8, 0.01)
+    p0, q0 = T_to_pos_quat(T_BODY_TAG[0])
+    tag0 = {"id": 0, "position": p0.tolist(), "orientation": q0.tolist()}
+    known = []
+    for t, T in T_world_map.items():
+        p, q = T_to_pos_quat(T)
+        known.append({"id": t, "position": p.tolist(), "orientation": q.tolist()})
+    extra = {
+        "tags": {"known": [{**k, "sigma_rot": 1e-5, "sigma_trans": 1e-4} for k in known]},
+        "bodies": {"amnesia": True, "moving": [{"name": "block", "tags": [tag0]}]},
+    }
+    cfg = load_config("default", extra=extra)
+    moving = {f: [o for o in v if o.tag_id == 0] for f, v in obs.items()}
+    on_map = {f: [o for o in v if o.tag_id != 0] for f, v in obs.items()}
+    priors = {t: (T, 1e-5, 1e-4) for t, T in T_world_map.items()}
+    owner = {0: "block"}.get
+    args = (cfg, moving, {"cam0": cam}, {"cam0": np.eye(4)}, rig_off, owner)
+    sol = solve_bodies(*args, amnesia_map=(on_map, priors))
+    assert set(sol.T_world_rig_frames) == set(rig) and set(sol.map_tags) == set(T_world_map)
+    err = [np.linalg.norm(sol.T_world_rig_frames[f][:3, 3] - rig[f][:3, 3]) for f in rig]
+    assert max(err) < 6e-3  # measured 3.6 mm (8 cm tags 2 m away), the backend's 14 mm
+    for t, T in sol.map_tags.items():
+        assert np.linalg.norm(T[:3, 3] - T_world_map[t][:3, 3]) < 3e-4
+    assert solve_bodies(*args).T_world_rig_frames == {}  # without: the backend's rig stays
+
+
 def test_bodies_config_errors_name_the_entry() -> None:
     with pytest.raises(ConfigError, match=r"bodies.moving\[0\] \(b\): needs a tag with a pose"):
         load_config("default", extra={"bodies": {"moving": [{"name": "b", "tags": [{"id": 1}]}]}})

@@ -17,7 +17,9 @@ Variables: ``r`` the static rig, ``c`` a calibrated camera's ``T_world_cam`` (it
 With TagSLAM's ``amnesia`` (its ``copyPosesAndReset``: every frame starts again from the initial
 graph, the priors) the static ones are copies per frame, each with its prior: every frame is
 solved alone, frame after frame as TagSLAM does, each body's pose tied to its last one's
-solution by the fake odometry where it has one. Initialised as TagSLAM does (priors first,
+solution by the fake odometry where it has one; with a moving rig, its pose of the frame
+(``q``, from the backend's) and a copy of each map tag with a prior it sees (``m``) join that
+frame's solve (``solve_bodies(..., amnesia_map=...)``). Initialised as TagSLAM does (priors first,
 then a frame's best observation of a tag already placed; a tag with a prior from the IPPE
 solution nearer it); solved by Levenberg-Marquardt
 (:func:`tagslam.backends.reprojection.levenberg_marquardt`) over the priors and every
@@ -85,6 +87,10 @@ class BodiesSolution:
     info: dict[str, Any] = field(default_factory=dict)
     T_rig_cam_covariance: dict[str, np.ndarray] = field(default_factory=dict)
     used: set[tuple[int, str, int]] = field(default_factory=set)  # (frame, camera, tag) solved
+    # amnesia with the map (solve_bodies' amnesia_map): the moving rig's pose of each frame
+    # solved here, and each map tag's copy of the last frame that saw it
+    T_world_rig_frames: dict[int, np.ndarray] = field(default_factory=dict)
+    map_tags: dict[int, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass
@@ -95,20 +101,26 @@ class Chain:
     o: Observation
     keys: tuple[int, int, int, int]
     const: tuple[np.ndarray | None, np.ndarray | None]
+    on_map: bool = False  # a map tag's (amnesia: the rig's frame and the tag's copy, no body)
 
 
 class BodyGraph:
     """The body graph of one run (see the module docstring). ``T_rig_cam``: every camera's
     extrinsic as the run holds it; ``T_world_rig``: the moving rig's pose per frame (ignored
-    with ``bodies.static_rig``)."""
+    with ``bodies.static_rig``); ``map_priors``: with amnesia and a moving rig, the map's tags
+    with a prior, ``T_world_tag`` and its sigmas (rad, m), whose observations
+    (:meth:`map_chain`) join each frame's solve (see :func:`solve_bodies`)."""
 
     def __init__(
         self,
         cfg: Config,
         T_rig_cam: dict[str, np.ndarray],
         T_world_rig: dict[int, np.ndarray],
+        map_priors: dict[int, tuple[np.ndarray, float, float]] | None = None,
     ) -> None:
         self.cfg, self.T_rig_cam, self.T_world_rig = cfg, dict(T_rig_cam), T_world_rig
+        self.map_priors = map_priors or {}
+        self.rig_frames: set[int] = set()  # amnesia: frames whose rig pose is solved here
         b = cfg.bodies
         self.static, self.amnesia = b.static_rig, b.amnesia
         self.body_index = {m.name: i for i, m in enumerate(b.moving)}
@@ -181,6 +193,37 @@ class BodyGraph:
             self._prior(key, gtsam.PriorFactorPose3(key, pose3(T), noise))
         return key
 
+    def moving_rig_key(self, frame: int) -> int:
+        """Amnesia: the moving rig's pose of ``frame``, a variable of that frame's solve from
+        the backend's pose (no prior: TagSLAM's reset leaves the rig only its views)."""
+        key = int(gtsam.symbol("q", frame))
+        if not self.values.exists(key):
+            self.values.insert(key, pose3(self.T_world_rig[frame]))
+        return key
+
+    def map_tag_key(self, tag: int, frame: int) -> int:
+        """Amnesia: a map tag's copy of ``frame``, from its prior, with its prior."""
+        key = int(gtsam.symbol("m", self._copy(frame) * _TAG_STRIDE + tag))
+        if not self.values.exists(key):
+            T, sigma_rot, sigma_trans = self.map_priors[tag]
+            self.values.insert(key, pose3(T))
+            noise = noise_from_sigmas(sigma_rot, sigma_trans)
+            self._prior(key, gtsam.PriorFactorPose3(key, pose3(T), noise))
+        return key
+
+    def map_chain(self, o: Observation) -> Chain | None:
+        """Amnesia, a moving rig: a map tag's observation in its frame's solve (TagSLAM's reset
+        restarts the static tags from their priors every frame); None for a tag without a
+        prior, a frame without the rig's pose or a camera without an extrinsic."""
+        f = o.frame
+        if o.tag_id not in self.map_priors or f not in self.T_world_rig:
+            return None
+        if o.camera not in self.T_rig_cam:
+            return None
+        self.rig_frames.add(f)
+        keys = (self.moving_rig_key(f), -1, -1, self.map_tag_key(o.tag_id, f))
+        return Chain(o, keys, (None, self.T_rig_cam[o.camera]), on_map=True)
+
     def camera_key(self, name: str, frame: int) -> int:
         i, T_rc, noise = self.calibrated[name]
         key = int(gtsam.symbol("c", self._copy(frame) * _CAM_STRIDE + i))
@@ -216,6 +259,8 @@ class BodyGraph:
             return None
         elif self.static:
             rig, cam, const = self.rig_key(f), -1, (None, self.T_rig_cam[o.camera])
+        elif f in self.rig_frames:  # amnesia: solved with the map's tags of this frame
+            rig, cam, const = self.moving_rig_key(f), -1, (None, self.T_rig_cam[o.camera])
         elif f in self.T_world_rig:
             rig, cam, const = -1, -1, (self.T_world_rig[f], self.T_rig_cam[o.camera])
         else:
@@ -251,6 +296,7 @@ class BodyGraph:
             chains,
             key=lambda c: (not v.exists(c.keys[3]), bool(c.o.ambiguous), c.o.reprojection_error_px),
         )
+        order = [c for c in order if not c.on_map]  # the map's are placed already
         for c in order:  # body poses from placed tags (or a loose prior)
             kb, kt = c.keys[2], c.keys[3]
             if v.exists(kb):
@@ -422,17 +468,29 @@ def solve_bodies(
     body_of: Callable[[int], str | None] | None = None,
     late: dict[int, list[Observation]] | None = None,
     marginals: bool = False,
+    amnesia_map: tuple[dict[int, list[Observation]], dict[int, tuple[np.ndarray, float, float]]]
+    | None = None,
 ) -> BodiesSolution:
     """The body graph of a run: ``observations`` (frame -> those of moving bodies' tags), the
     cameras, their extrinsics and the moving rig's poses as the backend left them;
     ``body_of``: the moving body of a tag id (default: ``cfg.bodies.body_of`` of no map tag);
     ``late``: observations that place nothing (``backend.corners_steep_views``) and join the
     solve where their frame has other chains and their body and tag are placed;
-    ``marginals``: the covariances too (:class:`BodiesSolution`; none with amnesia)."""
+    ``marginals``: the covariances too (:class:`BodiesSolution`; none with amnesia);
+    ``amnesia_map``: with amnesia and a moving rig, the map tags' observations the backend used
+    and the priors of the map's tags: each frame's solve then holds the rig's pose of that
+    frame and a copy of each map tag it sees, from its prior, as TagSLAM's reset does
+    (:attr:`BodiesSolution.T_world_rig_frames`, :attr:`BodiesSolution.map_tags`;
+    tests/test_graph_bodies.py)."""
     t0 = time.perf_counter()
-    bg = BodyGraph(cfg, T_rig_cam, T_world_rig)
+    use_map = amnesia_map is not None and cfg.bodies.amnesia and not cfg.bodies.static_rig
+    bg = BodyGraph(cfg, T_rig_cam, T_world_rig, amnesia_map[1] if use_map and amnesia_map else None)
     owner = body_of or (lambda t: cfg.bodies.body_of(t, set()))
     by_frame: dict[int, list[Chain]] = {}
+    for obs in (amnesia_map[0] if use_map and amnesia_map else {}).values():
+        for o in obs:  # first: the rig's pose of these frames is a variable of their solve
+            if (c := bg.map_chain(o)) is not None:
+                by_frame.setdefault(o.frame, []).append(c)
     skipped = 0
     for frame, obs in observations.items():
         for o in obs:
@@ -455,7 +513,7 @@ def solve_bodies(
         if all(k < 0 or bg.values.exists(k) for k in c.keys)
     ]
     frames: dict[int, list[int]] = {}
-    for c in placed:
+    for c in (c for c in placed if not c.on_map):
         i = bg.body_index[owner(c.o.tag_id) or ""]
         if c.o.frame not in frames.setdefault(i, []):
             frames[i].append(c.o.frame)
@@ -546,7 +604,7 @@ def _solve_frame_by_frame(
         keys = {int(k) for c in cs for k in c.keys if k >= 0}
         keys |= {bg.rig_key(frame)} if bg.static else set()  # a calibrated camera's prior
         kept = bg.priors_within(keys)
-        bodies = {bg.body_index[owner(c.o.tag_id) or ""] for c in cs}
+        bodies = {bg.body_index[owner(c.o.tag_id) or ""] for c in cs if not c.on_map}
         for i in bodies & set(last):
             m = bg.cfg.bodies.moving[i]
             if m.motion_sigma_rot > 0 and m.motion_sigma_trans > 0:
@@ -570,7 +628,13 @@ def _solution(
 ) -> BodiesSolution:
     v = bg.values
     bodies = {m.name: BodyTrack(m.name) for m in bg.cfg.bodies.moving}
+    sol_map: dict[int, np.ndarray] = {}
+    rig: dict[int, np.ndarray] = {}
     for c in sorted(placed, key=lambda c: c.o.frame):
+        if c.on_map:  # the rig's pose of its frame, and the map tag's copy (the last kept)
+            sol_map[c.o.tag_id] = v.atPose3(c.keys[3]).matrix()
+            rig[c.o.frame] = v.atPose3(c.keys[0]).matrix()
+            continue
         track = bodies[owner(c.o.tag_id) or ""]
         track.observations += 1
         track.T_body_tag[c.o.tag_id] = v.atPose3(c.keys[3]).matrix()
@@ -579,7 +643,7 @@ def _solution(
         bodies[m.name].T_world_body = {
             f: v.atPose3(B(i, f)).matrix() for f in sorted(frames.get(i, []))
         }
-    sol = BodiesSolution(bodies, info=info)
+    sol = BodiesSolution(bodies, info=info, T_world_rig_frames=rig, map_tags=sol_map)
     if bg.static:
         last = max((c.o.frame for c in placed), default=0)
         r = int(gtsam.symbol("r", bg._copy(last)))

@@ -241,9 +241,11 @@ def _top_rows() -> list[Setting]:
             HONOURED,
             "true (bodies.amnesia): as TagSLAM's reset to the priors every frame, the body "
             "graph solves each frame from its observations and the priors (tags on moving bodies, "
-            "a static rig and its cameras), and the fake odometry from the body's last pose; the "
-            "map stays one graph over the run (TagSLAM's when the map is given); false, TagSLAM's "
-            "default: one graph over the whole run",
+            "a static rig and its cameras), and the fake odometry from the body's last pose; with "
+            "a moving rig without odometry, the rig's pose of each frame and a copy of each map "
+            "tag with a prior it sees are solved in that frame too (tags.yaml: each tag's copy "
+            "of the last frame that saw it, TagSLAM's last graph); false, TagSLAM's default: one "
+            "graph over the whole run",
         ),
         Setting(
             t,

@@ -7,7 +7,10 @@ are solved in the body graph (:func:`tagslam.backends.graph_bodies.solve_bodies`
 poses and the extrinsics as the backend left them (:func:`add_bodies`). With a static rig the
 backend sees no observation at all (a static camera seeing a map tag would only calibrate the
 camera, which the body graph does not do: those are left out with one warning) and every frame
-has the rig's one pose.
+has the rig's one pose. With ``bodies.amnesia`` and a moving rig without odometry the map tags'
+observations join the body graph's frame-by-frame solve too (:func:`amnesia_map`): every frame
+restarts from the priors, as TagSLAM's does, and its rig pose and the map's tags are that
+frame's solve.
 """
 
 from __future__ import annotations
@@ -15,6 +18,8 @@ from __future__ import annotations
 import dataclasses
 import logging
 from typing import Any
+
+import numpy as np
 
 from tagslam.backends.graph_bodies import solve_bodies
 from tagslam.core.config import CalibrationConfig, Config
@@ -74,10 +79,12 @@ def add_bodies(
     est: Estimates,
     moving: dict[int, list[Observation]],
     late: dict[int, list[Observation]] | None = None,
+    map_observations: dict[int, list[Observation]] | None = None,
 ) -> None:
     """Solve the body graph after the backend and put it into ``est``: the bodies' poses and
     tags, and with a static rig its pose at every frame and the cameras it calibrated;
-    ``late``: moving bodies' observations that place nothing (``backend.corners_steep_views``)."""
+    ``late``: moving bodies' observations that place nothing (``backend.corners_steep_views``);
+    ``map_observations``: the backend's, for :func:`amnesia_map`."""
     if not has_bodies(cfg):
         return
     cameras = {c.name: c for c in seq.cameras}
@@ -93,7 +100,12 @@ def add_bodies(
         lambda t: cfg.bodies.body_of(t, map_tags),
         late,
         marginals=cfg.bodies.static_rig,  # camera_poses.yaml's R of the cameras it calibrates
+        amnesia_map=amnesia_map(cfg, seq, est, map_observations),
     )
+    est.T_world_robot.update(sol.T_world_rig_frames)
+    for tid, T in sol.map_tags.items():
+        if tid in est.tags:
+            est.tags[tid] = dataclasses.replace(est.tags[tid], T_world_tag=T)
     est.body_poses = {n: t.T_world_body for n, t in sol.bodies.items()}
     est.body_tags = {n: t.T_body_tag for n, t in sol.bodies.items()}
     if sol.T_world_rig is not None:
@@ -109,6 +121,37 @@ def add_bodies(
     est.polish = {**est.polish, "bodies": sol.info}
     if est.corners_used is not None or not est.tags:  # else the map's part is not known
         est.corners_used = (est.corners_used or set()) | sol.used
+
+
+def amnesia_map(
+    cfg: Config,
+    seq: Sequence,
+    est: Estimates,
+    observations: dict[int, list[Observation]] | None,
+) -> tuple[dict[int, list[Observation]], dict[int, tuple[np.ndarray, float, float]]] | None:
+    """With ``bodies.amnesia`` and a moving rig without odometry: the map tags' observations
+    the backend's final solve used (all it had where it ran none) and the priors of the map's
+    known tags, for the body graph's frame-by-frame solve (TagSLAM restarts every frame from
+    the priors: the rig's pose of a frame and the map's tags then rest on that frame's views
+    and the priors alone; tags.yaml holds each tag's copy of the last frame that saw it, as
+    TagSLAM's result is its last graph). None otherwise: the backend's rig and map stay."""
+    if not cfg.bodies.amnesia or cfg.bodies.static_rig or not observations:
+        return None
+    if seq.odometry is not None and cfg.odometry.use:
+        log.info("amnesia with odometry: the rig's track and the map stay the backend's")
+        return None
+    used = est.corners_used
+    obs = {
+        f: [o for o in v if used is None or (o.frame, o.camera, o.tag_id) in used]
+        for f, v in observations.items()
+    }
+    poses = cfg.known_tag_poses()
+    priors = {
+        int(k.id): (poses[int(k.id)], k.sigma_rot, k.sigma_trans)
+        for k in cfg.tags.known
+        if k.id is not None
+    }
+    return obs, priors
 
 
 def moving_report(est: Estimates) -> dict[str, Any] | None:

@@ -517,7 +517,9 @@ def solve_bodies(
         i = bg.body_index[owner(c.o.tag_id) or ""]
         if c.o.frame not in frames.setdefault(i, []):
             frames[i].append(c.o.frame)
-    info: dict[str, Any] = {"observations": len(placed), "left_out": skipped}
+    on_map = sum(1 for c in placed if c.on_map)  # the backend's too: not counted as bodies'
+    info: dict[str, Any] = {"observations": len(placed) - on_map, "left_out": skipped}
+    info |= {"map_observations": on_map} if on_map else {}
     info["not_placed"] = sum(len(v) for v in by_frame.values()) + len(late_chains) - len(placed)
     if placed and bg.amnesia:  # frames apart: one damping per frame, not one for the run
         info["cost_after"] = _solve_frame_by_frame(bg, placed, cameras, owner, info)

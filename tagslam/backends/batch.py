@@ -28,6 +28,7 @@ from tagslam.backends.graph_views import (
 )
 from tagslam.backends.reprojection import refine_if_corners
 from tagslam.backends.singular import check_map_frame
+from tagslam.backends.solve import solve_graph
 from tagslam.core.config import Config
 from tagslam.core.records import Estimates, Observation, TagSpec
 
@@ -99,10 +100,8 @@ class BatchBackend:
         return float(self._graph.error(self._initial)) if self._initial.size() else None
 
     def _solve(self) -> gtsam.Values:
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(self._cfg.backend.batch_max_iterations)
         try:
-            return gtsam.LevenbergMarquardtOptimizer(self._graph, self._initial, params).optimize()
+            return solve_graph(self._graph, self._initial, self._cfg.backend)
         except RuntimeError as exc:
             raise explain_gtsam_error(exc) from None
 

@@ -44,6 +44,7 @@ from tagslam.backends.singular import (
     tag_keys,
     undetermined,
 )
+from tagslam.backends.solve import solve_graph
 from tagslam.core.config import Config
 from tagslam.core.errors import GraphError
 from tagslam.core.records import Estimates, Observation, TagSpec
@@ -328,12 +329,10 @@ class ISAM2Backend:
     def _solve_whole_graph(self, start: gtsam.Values) -> tuple[gtsam.Values | None, float | None]:
         """Levenberg-Marquardt over all factors from ``start``: the result and its graph error,
         or (None, None) with a warning when GTSAM fails."""
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(self._cfg.backend.batch_max_iterations)
         try:
-            out = gtsam.LevenbergMarquardtOptimizer(self._all_factors, start, params).optimize()
+            out = solve_graph(self._all_factors, start, self._cfg.backend)
             return out, float(self._all_factors.error(out))
-        except RuntimeError as exc:
+        except (RuntimeError, GraphError) as exc:
             log.warning(
                 "final polish failed (%s): keeping the iSAM2 estimate", explain_gtsam_error(exc)
             )

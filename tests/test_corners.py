@@ -11,6 +11,7 @@ from tagslam.detection.corners import (
     edge_width_px,
     refine_corners_batch,
     refine_corners_from_edges,
+    wander_limit_px,
 )
 from tagslam.detection.detect import detect_image, edge_cells, make_detector
 from tagslam.sim.render import MarkerRenderer, RenderOptions
@@ -146,3 +147,35 @@ def test_the_window_widens_to_a_blurred_edge():
             assert rms_wide < 0.5 * rms_fixed, (rms_fixed, rms_wide)
         else:
             assert np.array_equal(np.array(fixed), np.array(wide))
+
+
+def test_a_large_tag_s_corner_far_off_is_refined_not_refused():
+    """A large blurred tag (180-210 px a side, as pytagmapper's photos' 150-390 px) whose
+    detector corner is 7 px off: the fit moves it more than the old fixed limit
+    (max(2, cells / 2) = 4 px) and keeps it, within half a cell (``wander_limit_px``); on
+    small tags the limit stays that fixed one."""
+    rng = np.random.default_rng(3)
+    renderer = MarkerRenderer(CAM, "tag36h11", RenderOptions(blur_sigma=2.5), seed=1)
+    h = 0.08
+    P = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]])
+    moved = []
+    for trial in range(6):
+        T = make_T(
+            rot_x(np.pi) @ rot_y(rng.uniform(-0.4, 0.4)) @ rot_x(rng.uniform(-0.3, 0.3)),
+            [rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), rng.uniform(0.38, 0.45)],
+        )
+        img = renderer.render(np.array([7]), np.array([0.16]), T[None], rng=rng)
+        truth, _ = CAM.project(transform_points(T, P))
+        start = truth + rng.uniform(-0.5, 0.5, truth.shape)
+        k = trial % 4
+        out = truth[k] - truth.mean(axis=0)
+        start[k] += 7.0 * out / np.linalg.norm(out)
+        refined, ok = refine_corners_batch(img, start[None], 8)
+        assert ok[0], trial
+        err_start, err = np.abs(start - truth).max(), np.abs(refined[0] - truth).max()
+        assert err < 0.3 * err_start, (trial, err_start, err)
+        moved.append(np.abs(refined[0] - start).max())
+    assert max(moved) > 4.0, moved
+    small = np.array([[[0.0, 0], [40, 0], [40, 40], [0, 40]]])
+    assert np.allclose(wander_limit_px(small, 8), 4.0)
+    assert np.allclose(wander_limit_px(5 * small, 8), 0.5 * 200 / 8)

@@ -23,9 +23,12 @@ fitted the real photos worse (docs/configuration.md).
 
 Lines are fitted in the distorted image, each along the middle 70 % of its side: over one tag
 the curvature that lens distortion gives a side is a small fraction of a pixel for the lenses
-we simulate, and on pytagmapper's large markers (lens fitted in the map fit) lines fitted to the
-part of each side nearest the corner gained nothing there and lost elsewhere
-(docs/configuration.md).
+we simulate (0.12 px at the middle of pytagmapper's 150-390 px sides, median), and curved sides,
+or lines fitted to the part of each side nearest the corner, gained on pytagmapper's markers and
+lost on the phone AprilGrid photos and the rendered sets (docs/configuration.md).
+
+A fit that moves a corner more than :func:`wander_limit_px` from the detector's is refused and
+the detector's corners kept: half a cell, at least ``max(2, cells / 2)`` px.
 """
 
 from __future__ import annotations
@@ -97,6 +100,7 @@ def refine_corners_batch(
     c = start.copy()
     ok = np.ones(len(start), dtype=bool)
     active = ok.copy()
+    limit = wander_limit_px(start, cells)
     for _ in range(iterations):
         if not active.any():
             break
@@ -106,12 +110,28 @@ def refine_corners_batch(
             moved = np.nan_to_num(np.abs(new - c), nan=np.inf).max(axis=(1, 2))
         c = np.where(active[:, None, None], new, c)
         # the refinement wandered off: keep the detector's corners
-        ok &= ~(
-            np.abs(np.nan_to_num(c, nan=np.inf) - start).max(axis=(1, 2)) > max(2.0, 0.5 * cells)
-        )
+        ok &= ~(np.abs(np.nan_to_num(c, nan=np.inf) - start).max(axis=(1, 2)) > limit)
         active &= ok & (moved > converged_px)
     c[~ok] = np.nan
     return c, ok
+
+
+# How far a corner may move from the detector's before the fit counts as wandered off, in
+# cells of the marker: see wander_limit_px.
+_WANDER_CELLS = 0.5
+
+
+def wander_limit_px(start: np.ndarray, cells: int) -> np.ndarray:
+    """(N,): how far (px, either coordinate) the fit may move a corner of each marker (N,4,2)
+    from the detector's before it counts as wandered off (the detector's corners are kept):
+    half a cell, or ``max(2, cells / 2)`` px where that is more (small markers).
+
+    Beyond half a cell a corner is nearer the next edge parallel to a side (the border's inner
+    edge, a bit's edge, a cell away) than its own. A fixed limit in px refused the fit on large
+    markers whose detector corner was a few px off
+    (``tests/test_corners.py::test_a_large_tag_s_corner_far_off_is_refined_not_refused``)."""
+    cell = np.nan_to_num(_shortest_side(start)) / cells
+    return np.fmax(max(2.0, 0.5 * cells), _WANDER_CELLS * cell)
 
 
 # Each corner's neighbours: corner k's side runs to corner k+1; corner k joins sides k-1 and k.

@@ -562,12 +562,13 @@ def dt_apriltags(configs: list[tuple[str, DetectorConfig]], repeats: int) -> dic
 
 PHONE_NAMES = [f"phone_00{i}.jpg" for i in range(5)]
 # (label, detector settings over the aprilgrid preset): ETH's corners with and without tagslam's
-# edge fit, OpenCV's refinements, AprilTag 3 (which reads 1-bit borders only: on these 2-bit
-# tags it finds none, shown so).
+# edge fit and searched whole, OpenCV's refinements, AprilTag 3 (which reads 1-bit borders only:
+# on these 2-bit tags it finds none, shown so).
 PHONE_VARIANTS: list[tuple[str, dict[str, Any]]] = [
     (DEFAULT_GRID, {}),
     ("aprilgrid preset, auto / none (ETH's own corners)", {"corner_refinement": "none"}),
-    ("aprilgrid preset, auto / edges, quad_decimate 2", {"quad_decimate": 2.0}),
+    # the preset's quad_decimate 0 searches these 12.5 MP photos at half size: the whole image
+    ("aprilgrid preset, auto / edges, quad_decimate 1", {"quad_decimate": 1.0}),
     ("aprilgrid preset, opencv / edges", {"engine": "opencv"}),
     ("aprilgrid preset, opencv / subpix", {"engine": "opencv", "corner_refinement": "subpix"}),
     ("aprilgrid preset, opencv / none", {"engine": "opencv", "corner_refinement": "none"}),

@@ -301,7 +301,7 @@ def test_auto_picks_eth_for_kalibr_tags_and_opencv_for_the_rest(monkeypatch, cap
         ({"family": "tag25h9"}, ("tag25h9",)),
         ({"corner_refinement": "subpix"}, ("subpix", "edges or none")),
         ({"corner_refinement": "none", "quad_decimate": 2.0}, ("quad_decimate", "edges")),
-        ({"quad_decimate": 0.5}, ("quad_decimate", "at least 1")),
+        ({"quad_decimate": 0.5}, ("quad_decimate", "at least 1", "or 0")),
     ],
 )
 def test_bad_eth_settings_are_one_line_errors(settings, words):
@@ -329,6 +329,43 @@ def test_eth_corners_come_in_tagslams_order_and_pixels(refinement, decimate):
     errs = [np.abs(d.corners_px - truth[d.tag_id]).max() for d in found if d.tag_id in truth]
     assert len(errs) >= 0.9 * len(truth)
     assert np.median(errs) < 0.2 and max(errs) < 1.0, np.round(errs, 2)
+
+
+def test_quad_decimate_0_decimates_by_image_size(tmp_path):
+    """``quad_decimate: 0`` (the aprilgrid preset's) searches images up to 1920x1080 whole and
+    larger ones at the largest whole factor that keeps 2 MP; its cache key is its own."""
+    from tagslam.detection.eth import search_decimation
+
+    sizes = [(640, 480), (1024, 1024), (1920, 1080), (3840, 2160), (3072, 4080), (6000, 4000)]
+    assert [search_decimation(w, h) for w, h in sizes] == [1, 1, 1, 2, 2, 3]
+    grid = load_config("aprilgrid").detector
+    assert grid.quad_decimate == 0.0
+    seq = image_sequence(tmp_path, [np.zeros((8, 8), np.uint8)])
+    one = dataclasses.replace(grid, engine="eth", quad_decimate=1.0)
+    assert cache_key(seq, dataclasses.replace(one, quad_decimate=0.0)) != cache_key(seq, one)
+
+
+@needs_eth
+def test_eth_by_image_size_finds_a_large_image_s_tags_as_decimate_2():
+    """A 960x720 grid view in a 3000x3000 image: searched at half size (9 MP), the corners
+    edge-fitted on the full image, the same as ``quad_decimate: 2``; on the 960x720 view alone,
+    the same as 1 (not decimated)."""
+    image, truth = aprilgrid_view(960, 720)
+    big = np.full((3000, 3000), 255, np.uint8)
+    big[1000:1720, 1000:1960] = image
+    found = {}
+    for decimate, img in ((0.0, big), (2.0, big), (0.0, image), (1.0, image)):
+        cfg = DetectorConfig(engine="eth", marker_border_bits=2, quad_decimate=decimate)
+        det = make_detector(cfg, "tag36h11")
+        dets = detect_image(det, img, 0, edge_cells(cfg, det))
+        found[(decimate, img.shape)] = {d.tag_id: d.corners_px for d in dets}
+    a, b = found[(0.0, big.shape)], found[(2.0, big.shape)]
+    assert len(a) >= 0.9 * len(truth) and a.keys() == b.keys()
+    assert all(np.array_equal(a[t], b[t]) for t in a)
+    c, d = found[(0.0, image.shape)], found[(1.0, image.shape)]
+    assert c.keys() == d.keys() and all(np.array_equal(c[t], d[t]) for t in c)
+    errs = [np.abs(a[t] - truth[t] - 1000).max() for t in a if t in truth]
+    assert np.median(errs) < 0.2, np.round(errs, 2)
 
 
 @needs_eth
@@ -368,8 +405,8 @@ GRID_PHOTOS = {
 @needs_eth
 def test_real_aprilgrid_photos_oblique_views_are_found_whole():
     """Every tag of the shared AprilGrid photos, the oblique views where OpenCV finds 19, 17
-    and 14 of the 36 tags included: the aprilgrid preset (engine auto: eth, quad_decimate 1)
-    finds them all, and no id off the grid (ids 0..n-1)."""
+    and 14 of the 36 tags included: the aprilgrid preset (engine auto: eth, quad_decimate 0:
+    these, up to 1920x1080, searched whole) finds them all, and no id off the grid (ids 0..n-1)."""
     root = shared_data("aprilgrid_photos")
     cfg = load_config("aprilgrid").detector
     det = make_detector(cfg, "tag36h11")

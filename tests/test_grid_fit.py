@@ -3,7 +3,6 @@ corner measure of benchmarks/corners.py, and the shared phone photos' grid mappe
 
 from __future__ import annotations
 
-import dataclasses
 import importlib.util
 
 import cv2
@@ -66,9 +65,10 @@ def test_a_view_with_too_few_tags_is_one_line():
 
 def phone_detections() -> list[dict[int, np.ndarray]]:
     """The aprilgrid preset's detections (engine auto: eth, edges) on the five phone photos,
-    tags searched at half size (the corners, fitted on the full image, move < 0.02 px)."""
+    tags searched at half size by the preset's quad_decimate 0 (the corners, fitted on the full
+    image, move < 0.02 px)."""
     root = shared_data("aprilgrid_photos")
-    cfg = dataclasses.replace(load_config("aprilgrid").detector, quad_decimate=2.0)
+    cfg = load_config("aprilgrid").detector
     det = make_detector(cfg, "tag36h11")
     out = []
     for name in PHONES:

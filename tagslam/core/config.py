@@ -130,9 +130,10 @@ class DetectorConfig:
                 f"detector.corner_refinement: '{self.corner_refinement}' is OpenCV's; with "
                 f"detector.engine eth use {' or '.join(ETH_REFINEMENTS)}"
             )
-        if not self.quad_decimate >= 1.0:
+        if not (self.quad_decimate >= 1.0 or self.quad_decimate == 0.0):
             raise ConfigError(
-                f"detector.quad_decimate: must be at least 1, got {self.quad_decimate}"
+                "detector.quad_decimate: must be at least 1, or 0 (by image size), got "
+                f"{self.quad_decimate}"
             )
         if self.quad_decimate > 1.0 and self.corner_refinement != "edges":
             raise ConfigError(

@@ -48,6 +48,7 @@ from tagslam.detection.apriltag3 import library_version as apriltag3_version
 from tagslam.detection.aruco import aruco_dictionary
 from tagslam.detection.corners import refine_corners_batch
 from tagslam.detection.eth import ORDER as ETH_ORDER
+from tagslam.detection.eth import SEARCH_MIN_PIXELS as ETH_SEARCH_MIN_PIXELS
 from tagslam.detection.eth import EthDetector
 from tagslam.detection.eth import available as eth_available
 from tagslam.detection.eth import library_version as eth_version
@@ -456,6 +457,8 @@ def detection_settings(cfg: DetectorConfig, family: str) -> dict[str, Any]:
             d.pop(name, None)
         d["engine"] = engine
         d["quad_decimate"] = cfg.quad_decimate
+        if cfg.quad_decimate == 0.0:  # by image size: the rule's constant
+            d["search_min_pixels"] = ETH_SEARCH_MIN_PIXELS
         d["eth_version"] = eth_version()
         d["eth_order"] = list(CORNER_ORDERS[ETH_ORDER] or ())
         return d

@@ -151,7 +151,8 @@ def edge_cells(cfg: DetectorConfig, detector: Detector) -> int:
 # engine: two for every engine. Iterating to convergence on OpenCV's corners (8, 0.02) took the
 # rendered sets' RMSE 0.112/0.232/0.462 -> 0.062/0.076/0.131 px (corridor, room, blurred
 # corridor) but made both real sets worse: dt_apriltags' square fit 0.843 -> 0.845 px and
-# pytagmapper's ArUco map fit (lens fitted) 0.835 -> 0.916 px. A gain on rendered images that
+# pytagmapper's ArUco map fit (lens fitted) 0.647 -> 0.672 px (0.835 -> 0.916 before the fit's
+# half-cell limit, 2a55edb). A gain on rendered images that
 # loses on real photos is not taken (docs/configuration.md; tests/test_corners.py keeps the
 # converged fit's own test). On AprilTag 3's and ETH's corners more passes added 0.002-0.006 px.
 OPENCV_EDGE_PASSES = (2, 0.0)

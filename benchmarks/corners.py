@@ -509,7 +509,7 @@ def pytagmapper(configs: list[tuple[str, DetectorConfig]], repeats: int) -> dict
         *({(k, i) for k, d in enumerate(f) for i in d} for f, _ in found.values())
     )
     for label, (f, ms) in found.items():
-        obs = {key: f[key[0]][key[1]] for key in common}
+        obs = {key: f[key[0]][key[1]] for key in sorted(common)}
         res = bundle_adjust(obs, size, K)
         res_lens = bundle_adjust(obs, size, K, lens=True)
         rows.append(
@@ -522,6 +522,9 @@ def pytagmapper(configs: list[tuple[str, DetectorConfig]], repeats: int) -> dict
                 "ba_p95_px": float(np.percentile(res, 95)),
                 "ba_lens_rms_px": float(np.sqrt(np.mean(res_lens**2))),
                 "ba_lens_median_px": float(np.median(res_lens)),
+                # per sighting (sorted (image, tag)), its 4 corners' squared residuals summed:
+                # figures.py resamples them for the default - best interval
+                "ba_lens_sighting_ss": (res_lens**2).reshape(-1, 4).sum(axis=1).tolist(),
             }
         )
         log.info("pytagmapper %s: %s", label, rows[-1])
@@ -552,6 +555,7 @@ def dt_apriltags(configs: list[tuple[str, DetectorConfig]], repeats: int) -> dic
                 "ms_per_image": ms,
                 "square_rms_px": float(np.sqrt(np.mean(res**2))),
                 "square_median_px": float(np.median(res)),
+                "square_sighting_ss": (res**2).tolist(),  # per sighting, sorted (image, tag)
             }
         )
         log.info("dt_apriltags %s: %s", label, rows[-1])

@@ -26,6 +26,8 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
+import numpy as np
+
 import provenance
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -297,9 +299,30 @@ def tagslam_suite(results: Results) -> str:
     return "\n".join(lines) + "\n"
 
 
+# the real sets' per-sighting squared residuals, by the RMS key they sum to (corners.py)
+SIGHTING_SS = {"ba_lens_rms_px": "ba_lens_sighting_ss", "square_rms_px": "square_sighting_ss"}
+RESAMPLES = 2000
+
+
+def resampled_interval(ss_a: list[float], ss_b: list[float]) -> tuple[float, float] | None:
+    """The 95 % interval of ``RMS(a) - RMS(b)`` over the same sightings resampled with
+    replacement (paired: both fits' residuals of each drawn sighting; seeded), None when the
+    two do not list the same number of sightings."""
+    a, b = np.asarray(ss_a, np.float64), np.asarray(ss_b, np.float64)
+    if len(a) != len(b) or len(a) == 0:
+        return None
+    idx = np.random.default_rng(0).integers(0, len(a), size=(RESAMPLES, len(a)))
+    d = np.sqrt(a[idx].mean(axis=1)) - np.sqrt(b[idx].mean(axis=1))
+    lo, hi = np.percentile(d, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
 def _default_vs_best(rows: list[dict[str, Any]], key: str, default: str) -> list[str] | None:
-    """``[default's value, best config, best's value, default - best]`` over ``rows`` by ``key``
-    (lower is better; rows without it are left out); None when the default's row is absent."""
+    """``[default's value, best config, best's value, default - best, its 95 % interval]`` over
+    ``rows`` by ``key`` (lower is better; rows without it are left out; the interval over the
+    sightings resampled where the rows list them, else ``-``); None when the default's row is
+    absent. The RMS over corners differs from the per-sighting resampling's centre only by the
+    weights of the sightings (equal here)."""
     scored = [r for r in rows if r.get(key) is not None]
     mine = next((r for r in scored if r["config"] == default), None)
     if mine is None or not scored:
@@ -307,7 +330,12 @@ def _default_vs_best(rows: list[dict[str, Any]], key: str, default: str) -> list
     best = min(scored, key=lambda r: r[key])
     same = best["config"] == default or best[key] == mine[key]
     name = "the default" if same else str(best["config"])
-    return [f"{mine[key]:.3f}", name, f"{best[key]:.3f}", f"+{mine[key] - best[key]:.3f}"]
+    ss = SIGHTING_SS.get(key)
+    ci = None
+    if ss and not same and ss in mine and ss in best:
+        ci = resampled_interval(mine[ss], best[ss])
+    interval = f"{ci[0]:+.3f} to {ci[1]:+.3f}" if ci else "-"
+    return [f"{mine[key]:.3f}", name, f"{best[key]:.3f}", f"+{mine[key] - best[key]:.3f}", interval]
 
 
 def corners(results: Results) -> str:
@@ -374,12 +402,16 @@ def corners(results: Results) -> str:
         "best measured",
         "its value",
         "default - best",
+        "95 % interval",
     ]
     lines = [
         *_paragraph(
             "Corner error of the default detector (`detector.engine: auto`, `corner_refinement: "
             "edges`) against the best engine or refinement measured on the same images "
-            "([corners.md](benchmarks/results/corners.md)); lower is better:"
+            "([corners.md](benchmarks/results/corners.md)); lower is better. On the real sets, "
+            "whose measure is a fit over sightings, the 95 % interval of default - best over the "
+            "sightings resampled with replacement (2,000 draws): an interval holding 0 is a "
+            "difference the photos cannot tell from none:"
         ),
         "",
         *_table(header, rows),

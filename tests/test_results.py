@@ -22,6 +22,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -263,3 +264,12 @@ def test_compare_puts_two_results_side_by_side() -> None:
     assert "tag map (cm)" in compare.standard(std, worse, 0.05).split("Runs worse")[1]
     suite = _load(RESULTS / "tagslam_suite.json")
     assert "| test_1 |" in compare.tagslam_suite(suite, suite, 0.05)
+
+
+def test_the_resampled_interval_holds_zero_for_equal_fits_and_not_for_a_clear_gap() -> None:
+    rng = np.random.default_rng(1)
+    ss = list(rng.uniform(0.5, 2.0, 40))
+    assert figures.resampled_interval(ss, ss) == (0.0, 0.0)
+    lo, hi = figures.resampled_interval([s * 1.5 for s in ss], ss)  # type: ignore[misc]
+    assert 0.0 < lo < hi
+    assert figures.resampled_interval(ss, ss[:-1]) is None

@@ -15,8 +15,10 @@ measured pose; TagSLAM (Pfrommer & Daniilidis 2019) puts the corners themselves 
 * Levenberg-Marquardt from the backend's estimate: each iteration computes every residual and
   its two 8x6 Jacobians in numpy, vectorised over the detections, and hands GTSAM's sparse
   multifrontal solver ``kept.linearize(values)`` plus one ``JacobianFactor(x, A_x, l, A_l, b)``
-  per detection and a ``sqrt(lambda) I`` damping factor per variable; the step is retracted
-  with ``Values.retract`` (``T Exp(xi)``, xi = [rot; trans] in the body frame, GTSAM's tangent).
+  per detection and a ``sqrt(lambda) I`` damping factor per variable; the step, xi = [rot;
+  trans] in the body frame (GTSAM's tangent), moves a pose by ``(R Exp(omega), t + R v)``
+  (:func:`~tagslam.backends.retraction.retract_split`: ``T Exp(xi)`` to first order, and the
+  bend of a long corridor is taken in a few steps instead of a few percent per step).
 
 Jacobians, right perturbations ``T_world_robot Exp(xi_x)`` and ``T_world_tag Exp(xi_l)``, with
 ``p_r = T_robot_tag p`` (robot frame) and ``p_c = T_cam_robot p_r`` (camera frame)::
@@ -50,6 +52,7 @@ import numpy as np
 from tagslam.backends.camera_factors import camera_factor_keys
 from tagslam.backends.factors import L, X, explain_gtsam_error, observation_factor_keys
 from tagslam.backends.graph_end import sample_frames
+from tagslam.backends.retraction import retract_split
 from tagslam.backends.wiggle import add_wiggle, without
 from tagslam.core.camera import CameraModel
 from tagslam.core.config import BackendConfig, Config
@@ -74,6 +77,9 @@ _MIN_DEPTH_M = 1e-6
 _LAMBDA_INITIAL = 1e-5  # GTSAM's LevenbergMarquardtParams defaults (whitened units)
 _LAMBDA_MIN = 1e-9
 _LAMBDA_MAX = 1e10
+# the corner refinement's steps count towards convergence once this little damped
+# (:func:`_levenberg_marquardt`): the 300-tag corridor reaches 1e-9 when let run
+_SETTLED_LAMBDA = 1e-6
 
 
 @dataclass
@@ -468,10 +474,17 @@ def _levenberg_marquardt(
     all_keys: list[int],
     b: BackendConfig,
     info: dict,
+    retract: Callable[[gtsam.Values, gtsam.VectorValues], gtsam.Values] | None = None,
+    settled_lambda: float = _LAMBDA_MAX,
 ) -> tuple[gtsam.Values, float, bool, float]:
     """Levenberg-Marquardt as GTSAM's (lambda I, from 1e-5, x10 per rejected step, /10 per
     accepted one). Some damping is needed even where Gauss-Newton would converge: undamped, the
-    weakly constrained directions of a long corridor make its steps overshoot."""
+    weakly constrained directions of a long corridor make its steps overshoot. ``retract``
+    moves the values by a step (default ``Values.retract``); a relative decrease under
+    ``backend.corners_relative_tolerance`` ends it only for a step taken with lambda at most
+    ``settled_lambda``: a heavily damped step is small because of the damping, not because the
+    minimum is near (the 1000-tag corridor stopped at lambda 1e-4, its bend left in)."""
+    step = retract or (lambda v, d: v.retract(d))
     lam = _LAMBDA_INITIAL
     ordering = None
     converged = False
@@ -487,7 +500,7 @@ def _levenberg_marquardt(
                 except RuntimeError:  # too little damping for a poorly conditioned system
                     lam *= 10.0
                     continue
-                trial = values.retract(delta)
+                trial = step(values, delta)
                 new_cost = prob.cost(trial)
                 if np.isfinite(new_cost) and new_cost <= cost:
                     accepted = True
@@ -506,8 +519,9 @@ def _levenberg_marquardt(
                 lam,
             )
             values, cost = trial, new_cost
+            settled = lam <= settled_lambda
             lam = max(lam / 10.0, _LAMBDA_MIN)
-            if rel < b.corners_relative_tolerance:
+            if rel < b.corners_relative_tolerance and settled:
                 converged = True
                 break
     except RuntimeError as exc:
@@ -810,11 +824,20 @@ def _solve(
     cost = prob.cost(values)
     c0, r0 = prob.corner_cost(values)
     info.update(ran=True, cost_before=cost, corner_rms_px_before=_rms(r0))
-    values, cost, converged, lam = _levenberg_marquardt(prob, values, cost, all_keys, b, info)
+    values, cost, converged, lam = _levenberg_marquardt(
+        prob, values, cost, all_keys, b, info, retract_split, _SETTLED_LAMBDA
+    )
     mirrored = _turn_mirrored_tags(prob, values)
     if mirrored:
         values, cost, converged, lam = _levenberg_marquardt(
-            prob, mirrored[0], prob.cost(mirrored[0]), all_keys, b, info
+            prob,
+            mirrored[0],
+            prob.cost(mirrored[0]),
+            all_keys,
+            b,
+            info,
+            retract_split,
+            _SETTLED_LAMBDA,
         )
         info["tags_mirrored"] = mirrored[1]
     c1, r1 = prob.corner_cost(values)

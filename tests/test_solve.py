@@ -57,3 +57,27 @@ def test_a_graph_with_python_factors_reaches_gtsams_solution() -> None:
     for i in range(30):
         d = gtsam.Pose3.Logmap(ours.atPose3(i).between(theirs.atPose3(i)))
         assert np.abs(d).max() < 1e-5
+
+
+def test_a_damped_small_step_does_not_end_the_refinement() -> None:
+    # x0 between two priors 2 m apart (a cost nothing lowers), x1 1 m from a prior of sigma
+    # 1000 m (Hessian 1e-6, below the first lambda): its damped steps lower the cost by less
+    # than the relative tolerance, and only a step taken with lambda down to 1e-6 ends it
+    from tagslam.backends.reprojection import _SETTLED_LAMBDA, levenberg_marquardt
+    from tagslam.backends.solve import _GraphProblem
+
+    g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    tight = gtsam.noiseModel.Isotropic.Sigma(6, 0.01)
+    for x in (-1.0, 1.0):
+        g.add(gtsam.PriorFactorPose3(0, gtsam.Pose3(gtsam.Rot3(), np.array([x, 0, 0])), tight))
+    g.add(gtsam.PriorFactorPose3(1, gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1000.0)))
+    v.insert(0, gtsam.Pose3())
+    v.insert(1, gtsam.Pose3(gtsam.Rot3(), np.array([1.0, 0, 0])))
+    b = load_config("default").backend
+    prob = _GraphProblem(g)
+    ends = {}
+    for settled in (1e10, _SETTLED_LAMBDA):
+        out, *_ = levenberg_marquardt(prob, v, prob.cost(v), [0, 1], b, {}, settled_lambda=settled)  # type: ignore[arg-type]
+        ends[settled] = float(np.linalg.norm(out.atPose3(1).translation()))
+    assert ends[1e10] > 0.5  # stopped a few damped steps in
+    assert ends[_SETTLED_LAMBDA] < 0.05

@@ -15,10 +15,8 @@ measured pose; TagSLAM (Pfrommer & Daniilidis 2019) puts the corners themselves 
 * Levenberg-Marquardt from the backend's estimate: each iteration computes every residual and
   its two 8x6 Jacobians in numpy, vectorised over the detections, and hands GTSAM's sparse
   multifrontal solver ``kept.linearize(values)`` plus one ``JacobianFactor(x, A_x, l, A_l, b)``
-  per detection and a ``sqrt(lambda) I`` damping factor per variable; the step, xi = [rot;
-  trans] in the body frame (GTSAM's tangent), moves a pose by ``(R Exp(omega), t + R v)``
-  (:func:`~tagslam.backends.retraction.retract_split`: ``T Exp(xi)`` to first order, and the
-  bend of a long corridor is taken in a few steps instead of a few percent per step).
+  per detection and a ``sqrt(lambda) I`` damping factor per variable; the step is retracted
+  with ``Values.retract`` (``T Exp(xi)``, xi = [rot; trans] in the body frame, GTSAM's tangent).
 
 Jacobians, right perturbations ``T_world_robot Exp(xi_x)`` and ``T_world_tag Exp(xi_l)``, with
 ``p_r = T_robot_tag p`` (robot frame) and ``p_c = T_cam_robot p_r`` (camera frame)::
@@ -52,7 +50,6 @@ import numpy as np
 from tagslam.backends.camera_factors import camera_factor_keys
 from tagslam.backends.factors import L, X, explain_gtsam_error, observation_factor_keys
 from tagslam.backends.graph_end import sample_frames
-from tagslam.backends.retraction import retract_split
 from tagslam.backends.wiggle import add_wiggle, without
 from tagslam.core.camera import CameraModel
 from tagslam.core.config import BackendConfig, Config
@@ -474,17 +471,15 @@ def _levenberg_marquardt(
     all_keys: list[int],
     b: BackendConfig,
     info: dict,
-    retract: Callable[[gtsam.Values, gtsam.VectorValues], gtsam.Values] | None = None,
     settled_lambda: float = _LAMBDA_MAX,
 ) -> tuple[gtsam.Values, float, bool, float]:
     """Levenberg-Marquardt as GTSAM's (lambda I, from 1e-5, x10 per rejected step, /10 per
     accepted one). Some damping is needed even where Gauss-Newton would converge: undamped, the
-    weakly constrained directions of a long corridor make its steps overshoot. ``retract``
-    moves the values by a step (default ``Values.retract``); a relative decrease under
-    ``backend.corners_relative_tolerance`` ends it only for a step taken with lambda at most
-    ``settled_lambda``: a heavily damped step is small because of the damping, not because the
-    minimum is near (the 1000-tag corridor stopped at lambda 1e-4, its bend left in)."""
-    step = retract or (lambda v, d: v.retract(d))
+    weakly constrained directions of a long corridor make its steps overshoot. A relative
+    decrease under ``backend.corners_relative_tolerance`` ends it only for a step taken with
+    lambda at most ``settled_lambda``: a heavily damped step is small because of the damping,
+    not because the minimum is near (the 300-tag corridor stopped at lambda 1e-2, its bend left
+    in; ``tests/test_solve.py::test_a_damped_small_step_does_not_end_the_refinement``)."""
     lam = _LAMBDA_INITIAL
     ordering = None
     converged = False
@@ -500,7 +495,7 @@ def _levenberg_marquardt(
                 except RuntimeError:  # too little damping for a poorly conditioned system
                     lam *= 10.0
                     continue
-                trial = step(values, delta)
+                trial = values.retract(delta)
                 new_cost = prob.cost(trial)
                 if np.isfinite(new_cost) and new_cost <= cost:
                     accepted = True
@@ -825,7 +820,7 @@ def _solve(
     c0, r0 = prob.corner_cost(values)
     info.update(ran=True, cost_before=cost, corner_rms_px_before=_rms(r0))
     values, cost, converged, lam = _levenberg_marquardt(
-        prob, values, cost, all_keys, b, info, retract_split, _SETTLED_LAMBDA
+        prob, values, cost, all_keys, b, info, settled_lambda=_SETTLED_LAMBDA
     )
     mirrored = _turn_mirrored_tags(prob, values)
     if mirrored:
@@ -836,8 +831,7 @@ def _solve(
             all_keys,
             b,
             info,
-            retract_split,
-            _SETTLED_LAMBDA,
+            settled_lambda=_SETTLED_LAMBDA,
         )
         info["tags_mirrored"] = mirrored[1]
     c1, r1 = prob.corner_cost(values)

@@ -116,24 +116,33 @@ def test_passes_to_convergence_recover_a_start_a_pixel_off():
     assert rms_many < 0.5 * rms_two and rms_many < 0.08, (rms_two, rms_many)
 
 
+def _tag_in_view(
+    renderer: MarkerRenderer, rng: np.random.Generator, offset: float, depth: tuple[float, float]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Tag 7 (16 cm) rendered facing the camera, turned up to 0.4 / 0.3 rad, ``offset`` m off
+    the axis at ``depth`` m: the image and its true corners (px)."""
+    h = 0.08
+    P = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]])
+    T = make_T(
+        rot_x(np.pi) @ rot_y(rng.uniform(-0.4, 0.4)) @ rot_x(rng.uniform(-0.3, 0.3)),
+        [rng.uniform(-offset, offset), rng.uniform(-offset, offset), rng.uniform(*depth)],
+    )
+    img = renderer.render(np.array([7]), np.array([0.16]), T[None], rng=rng)
+    truth, _ = CAM.project(transform_points(T, P))
+    return img, truth
+
+
 def test_the_window_widens_to_a_blurred_edge():
     """Edges blurred wider than the 2.5 px window (large tags in soft photos: pytagmapper's
     table photos measure 2-4 px) truncate the gradient and leave the fit between the start and
     the edge; the window then takes 1.5 times the measured width (``blur_widths``) and the corners
     reach the edges. On sharp edges the window, and so every corner, stays as it was."""
     rng = np.random.default_rng(11)
-    h = 0.08
-    P = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]])
     for blur, widths in ((3.0, (2.7, 3.6)), (0.7, (0.6, 1.2))):
         renderer = MarkerRenderer(CAM, "tag36h11", RenderOptions(blur_sigma=blur), seed=1)
         fixed, wide = [], []
         for _ in range(6):
-            T = make_T(
-                rot_x(np.pi) @ rot_y(rng.uniform(-0.4, 0.4)) @ rot_x(rng.uniform(-0.3, 0.3)),
-                [rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), rng.uniform(0.4, 0.5)],
-            )
-            img = renderer.render(np.array([7]), np.array([0.16]), T[None], rng=rng)
-            truth, _ = CAM.project(transform_points(T, P))
+            img, truth = _tag_in_view(renderer, rng, 0.03, (0.4, 0.5))
             start = truth + rng.uniform(-1.5, 1.5, truth.shape)
             width = edge_width_px(img, start[None], 8)[0]
             assert widths[0] < width < widths[1], (blur, width)
@@ -156,16 +165,9 @@ def test_a_large_tag_s_corner_far_off_is_refined_not_refused():
     small tags the limit stays that fixed one."""
     rng = np.random.default_rng(3)
     renderer = MarkerRenderer(CAM, "tag36h11", RenderOptions(blur_sigma=2.5), seed=1)
-    h = 0.08
-    P = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]])
     moved = []
     for trial in range(6):
-        T = make_T(
-            rot_x(np.pi) @ rot_y(rng.uniform(-0.4, 0.4)) @ rot_x(rng.uniform(-0.3, 0.3)),
-            [rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), rng.uniform(0.38, 0.45)],
-        )
-        img = renderer.render(np.array([7]), np.array([0.16]), T[None], rng=rng)
-        truth, _ = CAM.project(transform_points(T, P))
+        img, truth = _tag_in_view(renderer, rng, 0.02, (0.38, 0.45))
         start = truth + rng.uniform(-0.5, 0.5, truth.shape)
         k = trial % 4
         out = truth[k] - truth.mean(axis=0)

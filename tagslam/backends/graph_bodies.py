@@ -484,10 +484,11 @@ def solve_bodies(
     tests/test_graph_bodies.py)."""
     t0 = time.perf_counter()
     use_map = amnesia_map is not None and cfg.bodies.amnesia and not cfg.bodies.static_rig
-    bg = BodyGraph(cfg, T_rig_cam, T_world_rig, amnesia_map[1] if use_map and amnesia_map else None)
+    map_obs, map_priors = amnesia_map if amnesia_map is not None and use_map else ({}, None)
+    bg = BodyGraph(cfg, T_rig_cam, T_world_rig, map_priors)
     owner = body_of or (lambda t: cfg.bodies.body_of(t, set()))
     by_frame: dict[int, list[Chain]] = {}
-    for obs in (amnesia_map[0] if use_map and amnesia_map else {}).values():
+    for obs in map_obs.values():
         for o in obs:  # first: the rig's pose of these frames is a variable of their solve
             if (c := bg.map_chain(o)) is not None:
                 by_frame.setdefault(o.frame, []).append(c)

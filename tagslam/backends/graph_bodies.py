@@ -117,6 +117,7 @@ class BodyGraph:
         T_rig_cam: dict[str, np.ndarray],
         T_world_rig: dict[int, np.ndarray],
         map_priors: dict[int, tuple[np.ndarray, float, float]] | None = None,
+        odometry: dict[str, dict[int, np.ndarray]] | None = None,
     ) -> None:
         self.cfg, self.T_rig_cam, self.T_world_rig = cfg, dict(T_rig_cam), T_world_rig
         self.map_priors = map_priors or {}
@@ -124,6 +125,10 @@ class BodyGraph:
         b = cfg.bodies
         self.static, self.amnesia = b.static_rig, b.amnesia
         self.body_index = {m.name: i for i, m in enumerate(b.moving)}
+        # body index -> frame -> T_odom_body (the body's odometry at the frame's stamp)
+        self.odometry = {
+            self.body_index[n]: T for n, T in (odometry or {}).items() if n in self.body_index
+        }
         self.map_tags: set[int] = set()
         self.values = gtsam.Values()
         self.priors = gtsam.NonlinearFactorGraph()  # and zero-motion factors
@@ -341,20 +346,43 @@ class BodyGraph:
 
     def has_motion(self) -> bool:
         return any(
-            m.motion_sigma_rot > 0 and m.motion_sigma_trans > 0 for m in self.cfg.bodies.moving
+            (m.motion_sigma_rot > 0 and m.motion_sigma_trans > 0) or m.has_odometry()
+            for m in self.cfg.bodies.moving
         )
 
+    def odometry_step(
+        self, body: int, a: int, b: int, pinned: float = 0.0
+    ) -> tuple[np.ndarray, float, float] | None:
+        """The body's odometry step ``T_body(a)_body(b)`` from frame ``a`` to ``b`` and its
+        sigmas (rad, m): each frame's step of ``odom_sigma_*`` (with ``pinned`` added in
+        quadrature, amnesia's pin of every frame's pose), ``b - a`` of them as TagSLAM chains
+        them through the frames between; None where either frame has no odometry."""
+        T = self.odometry.get(body, {})
+        if a not in T or b not in T:
+            return None
+        m = self.cfg.bodies.moving[body]
+        k = float(np.sqrt(max(b - a, 1)))
+        rot = float(np.hypot(m.odom_sigma_rot, pinned)) * k
+        trans = float(np.hypot(m.odom_sigma_trans, pinned)) * k
+        return inv_T(T[a]) @ T[b], rot, trans
+
     def motion_factors(self, frames: dict[int, list[int]]) -> None:
-        """TagSLAM's fake odometry: a zero-motion factor between a body's consecutive placed
-        poses (``frames``: body index -> its frames), where both its sigmas are > 0 (with
-        amnesia, :func:`_solve_frame_by_frame`)."""
+        """Between a body's consecutive placed poses (``frames``: body index -> its frames) its
+        odometry step (:meth:`odometry_step`) where both frames have one, else TagSLAM's fake
+        odometry, a zero-motion factor, where both its sigmas are > 0 (with amnesia,
+        :func:`_solve_frame_by_frame`)."""
         for i, m in enumerate(self.cfg.bodies.moving):
-            if not (m.motion_sigma_rot > 0 and m.motion_sigma_trans > 0):
-                continue
-            noise = noise_from_sigmas(m.motion_sigma_rot, m.motion_sigma_trans)
-            fs = sorted(frames.get(i, []))
-            for a, b in itertools.pairwise(fs):
-                self.priors.add(gtsam.BetweenFactorPose3(B(i, a), B(i, b), gtsam.Pose3(), noise))
+            fake = m.motion_sigma_rot > 0 and m.motion_sigma_trans > 0
+            noise = noise_from_sigmas(m.motion_sigma_rot, m.motion_sigma_trans) if fake else None
+            for a, b in itertools.pairwise(sorted(frames.get(i, []))):
+                step = self.odometry_step(i, a, b)
+                if step is not None:
+                    odo = noise_from_sigmas(step[1], step[2])
+                    self.priors.add(gtsam.BetweenFactorPose3(B(i, a), B(i, b), pose3(step[0]), odo))
+                elif noise is not None:
+                    self.priors.add(
+                        gtsam.BetweenFactorPose3(B(i, a), B(i, b), gtsam.Pose3(), noise)
+                    )
 
 
 class BodyProblem:
@@ -470,6 +498,7 @@ def solve_bodies(
     marginals: bool = False,
     amnesia_map: tuple[dict[int, list[Observation]], dict[int, tuple[np.ndarray, float, float]]]
     | None = None,
+    odometry: dict[str, dict[int, np.ndarray]] | None = None,
 ) -> BodiesSolution:
     """The body graph of a run: ``observations`` (frame -> those of moving bodies' tags), the
     cameras, their extrinsics and the moving rig's poses as the backend left them;
@@ -481,11 +510,12 @@ def solve_bodies(
     and the priors of the map's tags: each frame's solve then holds the rig's pose of that
     frame and a copy of each map tag it sees, from its prior, as TagSLAM's reset does
     (:attr:`BodiesSolution.T_world_rig_frames`, :attr:`BodiesSolution.map_tags`;
-    tests/test_graph_bodies.py)."""
+    tests/test_graph_bodies.py); ``odometry``: per body, frame -> ``T_odom_body`` at the
+    frame's stamp (:meth:`BodyGraph.odometry_step`; tests/test_body_odometry.py)."""
     t0 = time.perf_counter()
     use_map = amnesia_map is not None and cfg.bodies.amnesia and not cfg.bodies.static_rig
     map_obs, map_priors = amnesia_map if amnesia_map is not None and use_map else ({}, None)
-    bg = BodyGraph(cfg, T_rig_cam, T_world_rig, map_priors)
+    bg = BodyGraph(cfg, T_rig_cam, T_world_rig, map_priors, odometry)
     owner = body_of or (lambda t: cfg.bodies.body_of(t, set()))
     by_frame: dict[int, list[Chain]] = {}
     for obs in map_obs.values():
@@ -594,13 +624,14 @@ def _solve_frame_by_frame(
     owner: Callable[[int], str | None],
     info: dict[str, Any],
 ) -> float:
-    """Amnesia with fake odometry, as TagSLAM runs it: frame after frame, each alone from its
-    priors, a body's pose tied to its last frame's solution, pinned (1 mm, 1 mrad), by the
-    fake odometry (sigmas added in quadrature)."""
+    """Amnesia, as TagSLAM runs it: frame after frame, each alone from its priors, a body's
+    pose tied to its last frame's solution, pinned (1 mm, 1 mrad), by its odometry's step
+    from that frame where both have odometry (the pin added in quadrature per frame between,
+    as TagSLAM pins every frame's), else by the fake odometry (sigmas added in quadrature)."""
     by_frame: dict[int, list[Chain]] = {}
     for c in chains:
         by_frame.setdefault(c.o.frame, []).append(c)
-    last: dict[int, np.ndarray] = {}
+    last: dict[int, tuple[int, np.ndarray]] = {}  # body -> its last solved frame and pose
     total = 0.0
     for frame in sorted(by_frame):
         cs = by_frame[frame]
@@ -610,15 +641,20 @@ def _solve_frame_by_frame(
         bodies = {bg.body_index[owner(c.o.tag_id) or ""] for c in cs if not c.on_map}
         for i in bodies & set(last):
             m = bg.cfg.bodies.moving[i]
-            if m.motion_sigma_rot > 0 and m.motion_sigma_trans > 0:
+            f0, T0 = last[i]
+            step = bg.odometry_step(i, f0, frame, PINNED)
+            if step is not None:
+                noise = noise_from_sigmas(step[1], step[2])
+                kept.add(gtsam.PriorFactorPose3(B(i, frame), pose3(T0 @ step[0]), noise))
+            elif m.motion_sigma_rot > 0 and m.motion_sigma_trans > 0:
                 noise = noise_from_sigmas(
                     float(np.hypot(m.motion_sigma_rot, PINNED)),
                     float(np.hypot(m.motion_sigma_trans, PINNED)),
                 )
-                kept.add(gtsam.PriorFactorPose3(B(i, frame), pose3(last[i]), noise))
+                kept.add(gtsam.PriorFactorPose3(B(i, frame), pose3(T0), noise))
         total += _solve_together(bg, kept, cs, cameras, info)
         for i in bodies:
-            last[i] = bg.values.atPose3(B(i, frame)).matrix()
+            last[i] = (frame, bg.values.atPose3(B(i, frame)).matrix())
     return total
 
 

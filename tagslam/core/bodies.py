@@ -11,7 +11,11 @@ this section adds the others:
   which gives the body a pose ``T_world_body`` per frame it is seen in and each of its tags one
   ``T_body_tag`` shared by all frames (a prior where the tag has a ``position``). Between frames
   the body has no motion model unless ``motion_sigma_rot``/``motion_sigma_trans`` are both > 0
-  (TagSLAM's ``fake_odom_*_noise``: a zero-motion factor between its consecutive poses).
+  (TagSLAM's ``fake_odom_*_noise``: a zero-motion factor between its consecutive poses), or
+  its own odometry (``odometry_topic`` of the run's bag or ``odometry_file``, TagSLAM's
+  ``odom_topic``; ``odom_position``/``odom_orientation`` its ``T_body_odom``): the step between
+  two consecutive poses, at ``odom_sigma_rot``/``odom_sigma_trans`` per frame, in place of the
+  zero-motion factor wherever both frames have odometry.
 * ``bodies.amnesia`` (TagSLAM's ``amnesia``): every frame starts again from the priors, as
   TagSLAM's ``copyPosesAndReset`` does; the static poses of the body graph (the tags on their
   bodies, a static rig and its cameras) are copies per frame, each with its prior, so that a
@@ -50,12 +54,26 @@ class KnownTag:
 @dataclass
 class MovingBodyConfig:
     """A dynamic body: its name, its tags, and its motion model between frames (off unless
-    both sigmas are > 0: a zero-motion factor of these sigmas, rad and m)."""
+    both sigmas are > 0: a zero-motion factor of these sigmas, rad and m). With odometry
+    (``odometry_topic``: a nav_msgs/Odometry topic of the run's bag; or ``odometry_file``: a
+    CSV ``stamp,x,y,z,qx,qy,qz,qw`` of ``T_odom_child``, relative to the sequence's folder), the
+    body's poses are tied by its steps ``T_body_odom dT T_body_odom^-1`` (``odom_position``,
+    ``odom_orientation``: ``T_body_odom``, the odometry's child frame on the body), each frame's
+    step of ``odom_sigma_rot`` (rad) / ``odom_sigma_trans`` (m), TagSLAM's fixed noises."""
 
     name: str = ""
     tags: list[KnownTag] = field(default_factory=list)
     motion_sigma_rot: float = 0.0
     motion_sigma_trans: float = 0.0
+    odometry_topic: str = ""
+    odometry_file: str = ""
+    odom_position: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    odom_orientation: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 1.0])
+    odom_sigma_rot: float = 0.0
+    odom_sigma_trans: float = 0.0
+
+    def has_odometry(self) -> bool:
+        return bool(self.odometry_topic or self.odometry_file)
 
 
 @dataclass
@@ -95,6 +113,7 @@ def check_bodies(b: BodiesConfig, ignore: list[int], map_tags: set[int]) -> None
         if not body.name or body.name in names:
             raise ConfigError(f"{where}: needs a 'name', once per body")
         names.add(body.name)
+        _check_odometry(body, where)
         if not any(t.position is not None for t in body.tags):
             raise ConfigError(
                 f"{where} ({body.name}): needs a tag with a pose on the body, or nothing fixes "
@@ -118,3 +137,19 @@ def check_bodies(b: BodiesConfig, ignore: list[int], map_tags: set[int]) -> None
         raise ConfigError("bodies.rig_position needs 3 numbers and rig_orientation 4")
     if not (b.rig_sigma_rot > 0 and b.rig_sigma_trans > 0):
         raise ConfigError("bodies.rig_sigma_rot and rig_sigma_trans must be positive")
+
+
+def _check_odometry(body: MovingBodyConfig, where: str) -> None:
+    if not body.has_odometry():
+        return
+    if body.odometry_topic and body.odometry_file:
+        raise ConfigError(f"{where} ({body.name}): odometry_topic or odometry_file, not both")
+    if len(body.odom_position) != 3 or len(body.odom_orientation) != 4:
+        raise ConfigError(
+            f"{where} ({body.name}): odom_position needs 3 numbers and odom_orientation 4"
+        )
+    if not (body.odom_sigma_rot > 0 and body.odom_sigma_trans > 0):
+        raise ConfigError(
+            f"{where} ({body.name}): odometry needs odom_sigma_rot and odom_sigma_trans > 0 "
+            "(rad and m per frame)"
+        )

@@ -430,7 +430,10 @@ def _odometry_rows() -> list[Setting]:
             HONOURED,
             "the rig's odometry (nav_msgs/Odometry): a 6-DoF step between consecutive frames "
             "(odometry.planar false), of the fixed noises or else TagSLAM's adaptive one "
-            "(odometry.adaptive); a setup without it uses no odometry",
+            "(odometry.adaptive); a setup without it uses no odometry. On a moving body with "
+            "tags, its own odometry (bodies.moving[].odometry_topic): the step between its "
+            "consecutive poses in place of the fake odometry's, of the fixed noises per frame",
+            unless="a moving body other than the rig without both fixed noises",
         ),
         Setting(
             t,
@@ -452,7 +455,8 @@ def _odometry_rows() -> list[Setting]:
             f"{b}.odom_translation_noise",
             HONOURED,
             "m per step, with odom_rotation_noise (both > 0): odometry.min_sigma_trans, alphas 0; "
-            "tagslam's lateral sigma adds step length x rotation sigma",
+            "tagslam's lateral sigma adds step length x rotation sigma; on a moving body with "
+            "tags, bodies.moving[].odom_sigma_trans",
         ),
         Setting(t, f"{b}.odom_rotation_noise", HONOURED, "rad per step: odometry.min_sigma_rot"),
         *(
@@ -767,14 +771,23 @@ def _assess_body(a: Assessment, name: str, body: dict, is_rig: bool) -> None:
 
 def _assess_moving_body(a: Assessment, b: str, body: dict) -> None:
     """A moving body with tags (bodies.moving): its fake odometry is its motion model, its
-    own odometry is not implemented."""
+    own odometry (fixed noises) ties its consecutive poses; TagSLAM's adaptive noise for it is
+    not implemented."""
     t = TAGSLAM_YAML
     if not all(_as_float(body.get(k)) > 0 for k in FAKE_ODOMETRY_KEYS):
         for k in FAKE_ODOMETRY_KEYS:
             if k in body:
                 a.no_effect(t, f"{b}.{k}", "both must be > 0: TagSLAM's fake odometry is off")
-    if body.get("odom_topic"):
-        a.add(t, f"{b}.odom_topic", "odometry of a moving body other than the rig", b)
+    if not body.get("odom_topic"):
+        return
+    fixed = ("odom_translation_noise", "odom_rotation_noise")
+    if all(_as_float(body.get(k)) > 0 for k in fixed):
+        for k in ADAPTIVE_ODOMETRY_KEYS:
+            if k in body:
+                a.no_effect(t, f"{b}.{k}", "the fixed odometry noises win")
+    else:
+        keys = [f"{b}.odom_topic", *(f"{b}.{k}" for k in fixed if k in body)]
+        a.add(t, keys, "adaptive odometry noise of a moving body other than the rig", b)
 
 
 def _assess_static_body(a: Assessment, name: str, body: dict) -> None:

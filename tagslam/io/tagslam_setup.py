@@ -583,7 +583,7 @@ def _read_bodies(bodies: dict[str, dict], doc: dict, ts_path: Path, rig: str | N
                 _read_odometry(out, bname, body, ts_path)
                 out.ignore += [tid for tid, _, _ in tags]
             elif tags or bname == default:
-                _moving_body(out, bname, body, tags, bname == default)
+                _moving_body(out, bname, body, tags, bname == default, ts_path)
             continue
         if "default_tag_size" in body and (out.default_size is None or bname == default):
             out.default_size = float(body["default_tag_size"])
@@ -602,6 +602,7 @@ def _moving_body(
     body: dict,
     tags: list[tuple[int, float | None, tuple[np.ndarray, float, float] | None]],
     is_default: bool,
+    ts_path: Path,
 ) -> None:
     """A moving body with tags: a ``bodies.moving`` entry (:mod:`tagslam.core.bodies`), its tag
     sizes, and as TagSLAM's default_body the tags no body lists (of its default_tag_size)."""
@@ -623,11 +624,33 @@ def _moving_body(
     s_rot = float(body.get("fake_odom_rotation_noise", -1.0))
     if s_trans > 0 and s_rot > 0:
         entry.update(motion_sigma_trans=s_trans, motion_sigma_rot=s_rot)
+    odo = _body_odometry(bname, body, ts_path) if body.get("odom_topic") else {}
+    if odo and odo["odom_sigma_trans"] > 0 and odo["odom_sigma_rot"] > 0:
+        entry.update(odo)  # else TagSLAM's adaptive noise: not implemented (tagslam_settings)
     out.bodies.setdefault("moving", []).append(entry)
     if is_default:
         out.bodies["default"] = bname
         if "default_tag_size" in body:
             out.default_size = float(body["default_tag_size"])
+
+
+def _body_odometry(bname: str, body: dict, ts_path: Path) -> dict[str, Any]:
+    """A moving body's own odometry (TagSLAM's odometry_processor.cpp): its topic, its
+    ``T_body_odom`` and its fixed per-step noises (without both, TagSLAM's adaptive noise,
+    the settings assessment stops the setup or, allowed, it runs without the odometry)."""
+    T = (
+        _pose(body["T_body_odom"], f"bodies.{bname}.T_body_odom", ts_path)[0]
+        if "T_body_odom" in body
+        else np.eye(4)
+    )
+    p, q = T_to_pos_quat(T)
+    return {
+        "odometry_topic": str(body["odom_topic"]),
+        "odom_position": [float(x) for x in p],
+        "odom_orientation": [float(x) for x in q],
+        "odom_sigma_trans": float(body.get("odom_translation_noise", -1.0)),
+        "odom_sigma_rot": float(body.get("odom_rotation_noise", -1.0)),
+    }
 
 
 def _static_rig(bname: str, body: dict, ts_path: Path) -> dict[str, Any]:

@@ -4,7 +4,8 @@ Before the backend, the observations of moving bodies' tags are taken out of wha
 (:func:`split_observations`): the map graph holds the static tags and the rig only, so a tag
 moving with its body is never gated as a moved tag or a second tag of its id. After it, they
 are solved in the body graph (:func:`tagslam.backends.graph_bodies.solve_bodies`) with the rig's
-poses and the extrinsics as the backend left them (:func:`add_bodies`). With a static rig the
+poses and the extrinsics as the backend left them (:func:`add_bodies`), and each body's own
+odometry where it has one (:func:`tagslam.io.body_odometry.body_odometry`). With a static rig the
 backend sees no observation at all (a static camera seeing a map tag would only calibrate the
 camera, which the body graph does not do: those are left out with one warning) and every frame
 has the rig's one pose. With ``bodies.amnesia`` and a moving rig without odometry the map tags'
@@ -25,6 +26,7 @@ from tagslam.backends.graph_bodies import solve_bodies
 from tagslam.core.config import CalibrationConfig, Config
 from tagslam.core.geometry import T_to_pos_quat
 from tagslam.core.records import Estimates, Observation, Sequence
+from tagslam.io.body_odometry import body_odometry
 
 log = logging.getLogger(__name__)
 
@@ -101,6 +103,7 @@ def add_bodies(
         late,
         marginals=cfg.bodies.static_rig,  # camera_poses.yaml's R of the cameras it calibrates
         amnesia_map=amnesia_map(cfg, seq, est, map_observations),
+        odometry=body_odometry(cfg, seq),
     )
     est.T_world_robot.update(sol.T_world_rig_frames)
     for tid, T in sol.map_tags.items():

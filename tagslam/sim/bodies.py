@@ -13,9 +13,11 @@ benchmarks/bodies.py run it through the body graph (:mod:`tagslam.backends.graph
 
 from __future__ import annotations
 
+import itertools
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -57,28 +59,76 @@ def object_camera(name: str = "cam0", T_robot_cam: np.ndarray | None = None) -> 
     )
 
 
+# the block's odometry frame on it (T_body_odom) and the odometry's world (T_odom_world)
+T_BODY_ODOM = make_T(_rot([0.3, -0.2, 0.5]), [0.02, -0.01, 0.03])
+T_ODOM_WORLD = make_T(_rot([0.0, 0.0, 1.1]), [2.0, -1.0, 0.5])
+FAR_CAMERA = "cam2"  # 3 m behind cam0: the block 4.5 m away, its tags 16 px wide
+
+
 @dataclass(frozen=True)
 class ObjectScene:
-    """The truth of a simulated object run and its observations (frame -> observations)."""
+    """The truth of a simulated object run and its observations (frame -> observations);
+    with odometry, the block's odometry stream ``T_odom_child`` at each frame's stamp
+    (``stamps``), its child frame at :data:`T_BODY_ODOM` on the block."""
 
     cameras: dict[str, CameraModel]  # the true extrinsics T_rig_cam
     observations: dict[int, list[Observation]]
     T_world_body: dict[int, np.ndarray]  # the rig frame is the world's
+    stamps: dict[int, float] = field(default_factory=dict)
+    T_odom_child: dict[int, np.ndarray] = field(default_factory=dict)
+
+    def T_odom_body(self) -> dict[int, np.ndarray]:
+        """The odometry per frame through ``T_body_odom``, as the body graph takes it."""
+        return {f: T @ inv_T(T_BODY_ODOM) for f, T in self.T_odom_child.items()}
 
 
-def object_scene(n_frames: int, pixel_noise: float, seed: int = 0) -> ObjectScene:
-    """The block's run of ``n_frames`` (one turn of its sway), ``pixel_noise`` px on corners."""
+def _block_pose(f: int, n_frames: int) -> np.ndarray:
+    a = 2 * np.pi * f / n_frames
+    rot = _rot([0.5 + 0.3 * np.cos(a), 0.5 + 0.4 * np.sin(a), 0.2 * np.sin(2 * a)])
+    return make_T(rot, [0.15 * np.cos(a), 0.1 * np.sin(a), 1.5])
+
+
+def block_odometry(
+    truth: dict[int, np.ndarray], sigma_rot: float, sigma_trans: float, seed: int
+) -> dict[int, np.ndarray]:
+    """The block's odometry ``T_odom_child`` per frame: each true step of its child frame
+    (:data:`T_BODY_ODOM`) perturbed by Gaussian ``sigma_rot`` (rad) / ``sigma_trans`` (m) per
+    axis on the right, accumulated from the truth at the first frame."""
+    rng = np.random.default_rng(1000 + seed)
+    frames = sorted(truth)
+    T = T_ODOM_WORLD @ truth[frames[0]] @ T_BODY_ODOM
+    out = {frames[0]: T}
+    for a, b in itertools.pairwise(frames):
+        step = inv_T(T_BODY_ODOM) @ inv_T(truth[a]) @ truth[b] @ T_BODY_ODOM
+        xi = np.r_[rng.normal(size=3) * sigma_rot, rng.normal(size=3) * sigma_trans]
+        T = T @ step @ se3_exp(xi)
+        out[b] = T
+    return out
+
+
+def object_scene(
+    n_frames: int,
+    pixel_noise: float,
+    seed: int = 0,
+    odometry: tuple[float, float] | None = None,
+    far_frames: frozenset[int] = frozenset(),
+) -> ObjectScene:
+    """The block's run of ``n_frames`` (one turn of its sway), ``pixel_noise`` px on corners;
+    ``odometry``: its odometry's (sigma_rot rad, sigma_trans m) per step (:func:`block_odometry`);
+    ``far_frames``: frames in which the two near cameras do not see the block and only the
+    far camera :data:`FAR_CAMERA` does (it sees nothing in the others)."""
     rng = np.random.default_rng(seed)
     T_rig_cam1 = make_T(_rot([0, -0.25, 0]), [0.4, 0.0, 0.0])
     cams = {"cam0": object_camera("cam0"), "cam1": object_camera("cam1", T_rig_cam1)}
+    if far_frames:
+        cams[FAR_CAMERA] = object_camera(FAR_CAMERA, make_T(np.eye(3), [0.0, 0.0, -3.0]))
     truth: dict[int, np.ndarray] = {}
     detections: dict[int, list[Detection]] = {}
     for f in range(n_frames):
-        a = 2 * np.pi * f / n_frames
-        rot = _rot([0.5 + 0.3 * np.cos(a), 0.5 + 0.4 * np.sin(a), 0.2 * np.sin(2 * a)])
-        T_wb = make_T(rot, [0.15 * np.cos(a), 0.1 * np.sin(a), 1.5])
-        truth[f] = T_wb
+        T_wb = truth[f] = _block_pose(f, n_frames)
         for cam in cams.values():
+            if (cam.name == FAR_CAMERA) != (f in far_frames):
+                continue
             for t, T_bt in T_BODY_TAG.items():
                 T_ct = inv_T(cam.T_robot_cam) @ T_wb @ T_bt
                 if T_ct[2, 2] > -0.2:  # facing away or grazing: not seen
@@ -100,16 +150,21 @@ def object_scene(n_frames: int, pixel_noise: float, seed: int = 0) -> ObjectScen
     )
     obs = make_observations(detections, seq, load_config("default").observation).observations
     observations = {f: v for f, v in obs.items() if v}
-    return ObjectScene(cams, observations, truth)
+    if odometry is None:
+        return ObjectScene(cams, observations, truth)
+    stamps = {f.index: f.stamp for f in seq.frames}
+    return ObjectScene(cams, observations, truth, stamps, block_odometry(truth, *odometry, seed))
 
 
 def object_config(
     amnesia: bool = False,
     calibrated: dict[str, tuple[np.ndarray, float, float]] | None = None,
     overrides: list[str] | None = None,
+    block: dict[str, Any] | None = None,
 ) -> Config:
-    """The run's config: the block (tag 0 known to 10 um / 10 urad), a static rig, and
-    ``calibrated``: camera -> (prior ``T_rig_cam``, sigma_rot rad, sigma_trans m)."""
+    """The run's config: the block (tag 0 known to 10 um / 10 urad; ``block``: more keys of
+    its ``bodies.moving`` entry), a static rig, and ``calibrated``: camera -> (prior
+    ``T_rig_cam``, sigma_rot rad, sigma_trans m)."""
     p0, q0 = T_to_pos_quat(T_BODY_TAG[0])
     tag0 = {"id": 0, "position": p0.tolist(), "orientation": q0.tolist()}
     tag0 |= {"sigma_rot": 1e-5, "sigma_trans": 1e-5}
@@ -137,6 +192,7 @@ def object_config(
                         {"id": 1},
                         {"id": 2},
                     ],
+                    **(block or {}),
                 }
             ],
         },

@@ -15,6 +15,10 @@ Per seed (every generator seeded):
   calibrated from a rough guess (2 deg / 3 cm per axis off, prior 1 rad / 1 m). The block's ATE
   (RMS position error, no alignment: the world is the static rig's) of each, their ratio
   (target at most 1.5), cam1's error, marginal and NEES, the block's mean pose NEES.
+* ``odometry``: the block with odometry of seeded noise (2 mrad / 1 mm a frame, 120 frames,
+  0.5 px), every 4th frame seen only by a third camera 4.5 m away (16 px tags), the extrinsics
+  known, solved without and with the odometry, with and without amnesia: the block's ATE and
+  that of the far frames.
 * ``wall``: 16 tags on a 7.5 m wall (tagslam/sim/wall.py, 150 frames, 0.5 px) walked along
   by one camera, isam2, without measurements, with four taped corner distances (TagSLAM's
   ``distance_measurements``, 2 mm) and with the tapes plus TagSLAM's ``plane_measurements`` of
@@ -41,11 +45,11 @@ import provenance
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tagslam.sim.bodies import run_object  # noqa: E402
+from tagslam.sim.bodies import run_object, run_object_odometry  # noqa: E402
 from tagslam.sim.rig import run_rig  # noqa: E402
 from tagslam.sim.wall import run_wall  # noqa: E402
 
-SCENARIOS = ("rig", "object", "wall")
+SCENARIOS = ("rig", "object", "odometry", "wall")
 SIZE_SCALES = (1.0, 0.99)
 
 
@@ -55,6 +59,8 @@ def job(scenario: str, seed: int) -> list[dict[str, Any]]:
         return [{"scenario": "rig", "seed": seed, **run_rig(seed)}]
     if scenario == "object":
         return [{"scenario": "object", "seed": seed, **run_object(seed)}]
+    if scenario == "odometry":
+        return [{"scenario": "odometry", "seed": seed, **run_object_odometry(seed)}]
     return [
         {"scenario": "wall", "seed": seed, "size_scale": s, **run_wall(seed, size_scale=s)}
         for s in SIZE_SCALES
@@ -115,6 +121,7 @@ def markdown(data: dict[str, Any]) -> str:
             ("body graph, calibrated, s", "calibrated_seconds", ".1f"),
         ):
             lines.append(f"| {label} | {_mean(obj, key, fmt)} |")
+    lines += _odometry_lines([r for r in rows if r["scenario"] == "odometry"])
     wall = [r for r in rows if r["scenario"] == "wall"]
     if wall:
         lines += ["", "## A wall with taped distances (isam2; map error after a rigid fit)", ""]
@@ -127,6 +134,23 @@ def markdown(data: dict[str, Any]) -> str:
                 cells = [_mean(rs, f"{m}.{k}", ".1f") for k in keys]
                 lines.append(f"| {s:.2f} x | {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n\n" + provenance.markdown_footer(data)
+
+
+def _odometry_lines(rows: list[dict[str, Any]]) -> list[str]:
+    """The block with odometry: ATE of all frames and of the far ones, without -> with."""
+    if not rows:
+        return []
+    lines = ["", "## The tracked object with its own odometry (body graph)", ""]
+    lines += ["| solve | ATE, mm | far frames, mm |", "|---|---|---|"]
+    for key, label in (
+        ("none", "no odometry"),
+        ("odometry", "odometry"),
+        ("amnesia_none", "amnesia, no odometry"),
+        ("amnesia_odometry", "amnesia, odometry"),
+    ):
+        cells = [_mean(rows, f"{key}_{k}", ".2f") for k in ("ate_mm", "far_mm")]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 import yaml
 
-from tagslam.backends.graph_bodies import solve_bodies
 from tagslam.cli.main import main
 from tagslam.core.config import load_config
 from tagslam.core.errors import ConfigError, SequenceError
@@ -32,6 +31,7 @@ from tagslam.sim.bodies import (
     T_BODY_TAG,
     ObjectScene,
     object_config,
+    object_errors_mm,
     object_scene,
 )
 
@@ -40,19 +40,7 @@ ODO_KEYS = {"odom_sigma_rot": ODO[0], "odom_sigma_trans": ODO[1]}
 
 
 def _errors_mm(scene: ObjectScene, amnesia: bool, odometry: bool) -> dict[int, float]:
-    """The block's position error per frame placed (mm), solved with or without odometry."""
-    block = {"odometry_file": "odometry.csv", **ODO_KEYS} if odometry else None
-    cfg = object_config(amnesia, None, block=block)
-    T_rig_cam = {c: m.T_robot_cam for c, m in scene.cameras.items()}
-    odo = {"block": scene.T_odom_body()} if odometry else None
-    sol = solve_bodies(
-        cfg, scene.observations, scene.cameras, T_rig_cam, {}, lambda t: "block", odometry=odo
-    )
-    track = sol.bodies["block"].T_world_body
-    return {
-        f: 1000 * float(np.linalg.norm(T[:3, 3] - scene.T_world_body[f][:3, 3]))
-        for f, T in track.items()
-    }
+    return object_errors_mm(scene, amnesia, ODO if odometry else None)
 
 
 def _rms(e: list[float]) -> float:
@@ -75,6 +63,16 @@ def test_odometry_places_the_frames_only_a_far_camera_sees(amnesia: bool) -> Non
     assert _rms(list(with_odo.values())) <= _rms(list(without.values()))
     far_with = _rms([with_odo[f] for f in far])
     assert far_with < 5.0 and far_with < 0.2 * _rms([without[f] for f in far])
+
+
+def test_a_track_initialised_from_poor_views_settles_before_the_odometry_ties_it() -> None:
+    """120 frames, seed 2: initialised frame by frame from single views (some mirrored, some
+    far: up to 30 cm off), the whole track tied at once by the odometry's tight steps stayed in
+    a wrong minimum (38.6 mm ATE); each frame first solved on its own views, then tied: 1.18 mm
+    (seeds 0-4: 0.99 / 1.10 / 1.18 / 0.99 / 1.15, benchmarks/bodies.py odometry)."""
+    far = frozenset(range(2, 120, 4))
+    scene = object_scene(120, 0.5, seed=2, odometry=ODO, far_frames=far)
+    assert _rms(list(_errors_mm(scene, False, odometry=True).values())) < 2.5
 
 
 def test_odometry_is_no_worse_where_the_near_cameras_see_every_frame() -> None:

@@ -555,6 +555,8 @@ def solve_bodies(
     if placed and bg.amnesia:  # frames apart: one damping per frame, not one for the run
         info["cost_after"] = _solve_frame_by_frame(bg, placed, cameras, owner, info)
     elif placed:
+        if bg.odometry:  # each frame settles on its own views before the odometry ties them
+            _solve_together(bg, bg.kept(), placed, cameras, {})  # (tests/test_body_odometry.py)
         bg.motion_factors(frames)
         info["cost_after"] = _solve_together(bg, bg.kept(), placed, cameras, info)
     info["seconds"] = time.perf_counter() - t0

@@ -259,3 +259,49 @@ def run_object(
     out |= {f"cam1_{k}": v for k, v in {**err, **marginal_sigmas(cov)}.items()}
     out["ate_ratio"] = out["calibrated_ate_mm"] / out["known_ate_mm"]
     return out
+
+
+def object_errors_mm(
+    scene: ObjectScene, amnesia: bool, odometry: tuple[float, float] | None
+) -> dict[int, float]:
+    """The block's position error per frame placed (mm), the extrinsics known, solved with its
+    odometry of ``odometry`` (sigma_rot rad, sigma_trans m per frame) or without."""
+    block = None
+    if odometry is not None:
+        block = {"odometry_file": "odometry.csv", "odom_sigma_rot": odometry[0]}  # not read
+        block["odom_sigma_trans"] = odometry[1]
+    cfg = object_config(amnesia, None, block=block)
+    T_rig_cam = {c: m.T_robot_cam for c, m in scene.cameras.items()}
+    odo = {"block": scene.T_odom_body()} if odometry is not None else None
+    sol = solve_bodies(
+        cfg, scene.observations, scene.cameras, T_rig_cam, {}, lambda t: "block", odometry=odo
+    )
+    return {
+        f: 1000 * float(np.linalg.norm(T[:3, 3] - scene.T_world_body[f][:3, 3]))
+        for f, T in sol.bodies["block"].T_world_body.items()
+    }
+
+
+def run_object_odometry(
+    seed: int,
+    n_frames: int = 120,
+    pixel_noise: float = 0.5,
+    odometry: tuple[float, float] = (0.002, 0.001),
+    far_every: int = 4,
+) -> dict[str, float]:
+    """The block with odometry (:func:`object_scene`, every ``far_every``-th frame seen only
+    by the far camera), solved without and with it, with and without amnesia: the RMS
+    position error (mm) of all frames and of the far ones. benchmarks/bodies.py,
+    tests/test_body_odometry.py."""
+    far = frozenset(range(far_every // 2, n_frames, far_every))
+    scene = object_scene(n_frames, pixel_noise, seed, odometry=odometry, far_frames=far)
+    out: dict[str, float] = {}
+    for amnesia in (False, True):
+        for odo in (None, odometry):
+            e = object_errors_mm(scene, amnesia, odo)
+            key = f"{'amnesia_' if amnesia else ''}{'odometry' if odo else 'none'}"
+            out[f"{key}_ate_mm"] = float(np.sqrt(np.mean(np.square(list(e.values())))))
+            fe = [e[f] for f in far if f in e]
+            out[f"{key}_far_mm"] = float(np.sqrt(np.mean(np.square(fe)))) if fe else float("nan")
+            out[f"{key}_frames"] = len(e)
+    return out

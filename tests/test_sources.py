@@ -207,3 +207,22 @@ def test_ids_outside_the_family_are_skipped_with_a_warning(folder_run, tmp_path,
         "not in tag36h11" in r.getMessage() and "9999 (1x)" in r.getMessage()
         for r in caplog.records
     )
+
+
+def test_a_moving_bodys_odometry_topic_is_not_taken_for_the_rigs(tmp_path, folder_run):
+    """A bag's only odometry topic is the rig's by default, unless a moving body names it as
+    its own (``bodies.moving[].odometry_topic``): then the rig has none."""
+    import dataclasses
+
+    from tagslam.core.bodies import MovingBodyConfig
+    from tagslam.core.config import Config
+    from tagslam.io.bags import inspect_bag
+    from tagslam.io.sources import _odometry
+
+    seq, _ = folder_run
+    bag = write_sequence_bag(seq, tmp_path / "run.bag", "ros1")
+    info, cfg = inspect_bag(bag), Config()
+    assert _odometry(bag, info, cfg, None) is not None
+    body = MovingBodyConfig(name="cube", odometry_topic="/odom")
+    cfg = dataclasses.replace(cfg, bodies=dataclasses.replace(cfg.bodies, moving=[body]))
+    assert _odometry(bag, info, cfg, None) is None

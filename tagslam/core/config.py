@@ -229,7 +229,8 @@ class InputConfig:
     Empty lists and nulls choose automatically (``tagslam inspect`` says what it would use).
     ``tag_topics``: recorded detections (every tag-detection topic when empty; images are then
     not detected); ``image_topics``: images tagslam detects itself, used when there is no tag
-    topic; ``odometry_topic``: null takes the bag's only odometry topic, "" none;
+    topic; ``odometry_topic``: null takes the bag's only odometry topic
+    that no moving body names as its own, "" none;
     ``baseline_topics``: pose tracks recorded with the data (e.g. ``/amcl_pose``), evaluated
     beside tagslam's (null: every pose topic, [] none); ``robot_frame``: the frame /tf_static
     camera extrinsics and odometry are expressed in; ``sync_tolerance_s``: messages of several

@@ -458,8 +458,11 @@ def _rate(frames: list[FrameInfo]) -> float:
 def _odometry(bag: Path, info: Any, cfg: Config, setup: Any) -> Odometry | None:
 
     inp = cfg.input
+    bodies = {b.odometry_topic for b in cfg.bodies.moving if b.odometry_topic}
     topics = [t.topic for t in info.by_role("odometry")]
     topic = inp.odometry_topic
+    if topic is None:  # a moving body's odometry is never the rig's by default
+        topics = [t for t in topics if t not in bodies]
     if topic == "":
         return None
     if topic is None and setup is not None:  # a TagSLAM setup: its rig's odom_topic or none

@@ -346,7 +346,9 @@ def aprilgrid_640(preset: DetectorConfig, repeats: int) -> dict[str, Any]:
 def _ippe(
     corners_px: np.ndarray, size: float, K: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, float]:
-    """Camera-from-tag (rvec, tvec) of the best IPPE_SQUARE solution and its reprojection RMS."""
+    """Camera-from-tag (rvec, tvec) of the best IPPE_SQUARE solution and its reprojection RMS
+    as OpenCV's ``reprojectionError`` gives it: over the 8 coordinates (the corner distances'
+    RMS / sqrt 2; the dt_apriltags rows' unit, named so in their table)."""
     s = size / 2
     obj = np.array([[-s, s, 0], [s, s, 0], [s, -s, 0], [-s, -s, 0]], np.float64)
     _n, rvecs, tvecs, errs = cv2.solvePnPGeneric(
@@ -555,7 +557,8 @@ def dt_apriltags(configs: list[tuple[str, DetectorConfig]], repeats: int) -> dic
                 "ms_per_image": ms,
                 "square_rms_px": float(np.sqrt(np.mean(res**2))),
                 "square_median_px": float(np.median(res)),
-                "square_sighting_ss": (res**2).tolist(),  # per sighting, sorted (image, tag)
+                # per sighting (sorted (image, tag)), its mean squared coordinate residual
+                "square_sighting_ss": (res**2).tolist(),
             }
         )
         log.info("dt_apriltags %s: %s", label, rows[-1])

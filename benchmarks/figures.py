@@ -26,9 +26,8 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-import numpy as np
-
 import provenance
+from tagslam.eval.metrics import resampled_interval
 
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "benchmarks"
@@ -300,21 +299,12 @@ def tagslam_suite(results: Results) -> str:
 
 
 # the real sets' per-sighting squared residuals, by the RMS key they sum to (corners.py)
-SIGHTING_SS = {"ba_lens_rms_px": "ba_lens_sighting_ss", "square_rms_px": "square_sighting_ss"}
-RESAMPLES = 2000
-
-
-def resampled_interval(ss_a: list[float], ss_b: list[float]) -> tuple[float, float] | None:
-    """The 95 % interval of ``RMS(a) - RMS(b)`` over the same sightings resampled with
-    replacement (paired: both fits' residuals of each drawn sighting; seeded), None when the
-    two do not list the same number of sightings."""
-    a, b = np.asarray(ss_a, np.float64), np.asarray(ss_b, np.float64)
-    if len(a) != len(b) or len(a) == 0:
-        return None
-    idx = np.random.default_rng(0).integers(0, len(a), size=(RESAMPLES, len(a)))
-    d = np.sqrt(a[idx].mean(axis=1)) - np.sqrt(b[idx].mean(axis=1))
-    lo, hi = np.percentile(d, [2.5, 97.5])
-    return float(lo), float(hi)
+# and how many squared residuals each sighting's entry sums: ba_lens 4 corner distances,
+# square (OpenCV's reprojectionError, over coordinates) their mean, one
+SIGHTING_SS = {
+    "ba_lens_rms_px": ("ba_lens_sighting_ss", 4),
+    "square_rms_px": ("square_sighting_ss", 1),
+}
 
 
 def _default_vs_best(rows: list[dict[str, Any]], key: str, default: str) -> list[str] | None:
@@ -332,8 +322,8 @@ def _default_vs_best(rows: list[dict[str, Any]], key: str, default: str) -> list
     name = "the default" if same else str(best["config"])
     ss = SIGHTING_SS.get(key)
     ci = None
-    if ss and not same and ss in mine and ss in best:
-        ci = resampled_interval(mine[ss], best[ss])
+    if ss and not same and ss[0] in mine and ss[0] in best:
+        ci = resampled_interval(mine[ss[0]], best[ss[0]], ss[1])
     interval = f"{ci[0]:+.3f} to {ci[1]:+.3f}" if ci else "-"
     return [f"{mine[key]:.3f}", name, f"{best[key]:.3f}", f"+{mine[key] - best[key]:.3f}", interval]
 
@@ -384,7 +374,12 @@ def corners(results: Results) -> str:
         ("ba_lens_rms_px", "map-fit RMS, lens fitted") if lens else ("ba_rms_px", "map-fit RMS")
     )
     for stem, key, measure, label in (
-        ("dt_apriltags", "square_rms_px", "square-fit RMS", "real: dt_apriltags' photos"),
+        (
+            "dt_apriltags",
+            "square_rms_px",
+            "square-fit RMS per coordinate",
+            "real: dt_apriltags' photos",
+        ),
         ("pytagmapper", ptm_key, ptm_measure, "real: pytagmapper's table photos"),
     ):
         if "rows" in data[stem]:

@@ -232,6 +232,8 @@ def compare(src: Path, out: Path) -> dict[str, Any]:
     )
     ours, theirs = _with_body_tags(ours, theirs, out, ref, setup, frame_stamps, report)
     dets = [d for f in sorted(seq.detections or {}) for d in (seq.detections or {})[f]]
+    every_frame = shared_reprojection(dets, {"tagslam": ours, "reference": theirs})
+    dets = last_graph(dets, setup.config, theirs.T_world_robot)
     c = report["counts"]
     moving = (report.get("polish") or {}).get("bodies") or {}
     return {
@@ -251,7 +253,21 @@ def compare(src: Path, out: Path) -> dict[str, Any]:
             kept_detections(dets, out), {"tagslam": ours, "reference": theirs}
         ),
         "report_reprojection_rms_px": report["reprojection"]["rms_px"],
+        # with amnesia, the reprojection above is over the last graph's frame only
+        "reprojection_every_frame": every_frame,
     }
+
+
+def last_graph(dets: list[Any], config: dict[str, Any], T_ref: dict[int, Any]) -> list[Any]:
+    """The detections both results can be compared on. With ``amnesia`` TagSLAM restarts every
+    frame from the priors and its result (``reference.bag``'s ``/tf``) holds the tags of its last
+    graph, the last frame's: an earlier frame projected through them measures neither tool's
+    solve of that frame, so only the last frame with a reference pose is compared (test_18:
+    frame 1084; tests/test_tagslam_suite.py). Without amnesia, every detection."""
+    if not (config.get("bodies") or {}).get("amnesia") or not T_ref:
+        return dets
+    last = max(T_ref)
+    return [d for d in dets if d.frame == last]
 
 
 def kept_detections(dets: list[Any], out: Path) -> list[Any]:
@@ -396,7 +412,7 @@ def summary(run: dict[str, Any]) -> dict[str, str]:
             if ok
             else "-"
         ),
-        "reproj_kept": _rms_pair(cmp.get("reprojection_kept")) if ok else "-",
+        "reproj_kept": _rms_pair(cmp.get("reprojection_kept"), interval=True) if ok else "-",
         "reproj_median": (
             f"{fmt((rep.get('tagslam') or {}).get('median_px'), digits=3)} / "
             f"{fmt((rep.get('reference') or {}).get('median_px'), digits=3)}"
@@ -407,14 +423,17 @@ def summary(run: dict[str, Any]) -> dict[str, str]:
     }
 
 
-def _rms_pair(rep: dict[str, Any] | None) -> str:
-    """``tagslam / TagSLAM`` RMS (px) of a shared reprojection, ``-`` where there is none."""
+def _rms_pair(rep: dict[str, Any] | None, interval: bool = False) -> str:
+    """``tagslam / TagSLAM`` RMS (px) of a shared reprojection, ``-`` where there is none;
+    ``interval``: with the 95 % interval of their difference over the detections resampled."""
     if not rep or not rep.get("corners"):
         return "-"
-    return (
+    out = (
         f"{fmt((rep.get('tagslam') or {}).get('rms_px'), digits=3)} / "
         f"{fmt((rep.get('reference') or {}).get('rms_px'), digits=3)}"
     )
+    ci = rep.get("difference_interval_px")
+    return f"{out} ({ci[0]:+.3f} to {ci[1]:+.3f})" if interval and ci else out
 
 
 def status_text(run: dict[str, Any]) -> str:
@@ -444,7 +463,10 @@ def markdown(data: dict[str, Any]) -> str:
         "and median of tagslam / of TagSLAM over the same compared corners (TagSLAM's rig poses "
         "are its `/tagslam/odom` track as recorded); the RMS again over the compared corners "
         "tagslam's final solves used (`factor_errors.csv` `used`: what its gate rejected left "
-        "out of both).",
+        "out of both), with the 95 % interval of tagslam's less TagSLAM's over those "
+        "detections resampled (paired, seeded). With `amnesia` (test_18) TagSLAM's result "
+        "holds its last graph's tags, so both are compared on that graph's frame; every "
+        "frame's figures follow the table.",
         "",
         "| setup | run | status | tags | median / max (cm) | rot (deg) | missing | prior max (cm) "
         "| cameras (cm / deg) | tracks RMS / max (cm) | frames with a pose | corners "
@@ -452,10 +474,14 @@ def markdown(data: dict[str, Any]) -> str:
         "| reproj. median tagslam / TagSLAM (px) | wall (s) |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    messages = []
+    messages, amnesia = [], []
     for row in data["rows"]:
         for run in row["runs"]:
             c = summary(run)
+            comp = run.get("comparison") or {}
+            every = comp.get("reprojection_every_frame")
+            if every and every.get("corners") != (comp.get("reprojection") or {}).get("corners"):
+                amnesia.append(f"- {row['setup']}: {_rms_pair(every)} px over {every['corners']}")
             mode = "--allow-unsupported" if run["mode"] == "allow_unsupported" else "as is"
             lines.append(
                 f"| {row['setup']} | {mode} | {status_text(run)} | {c['tags']} "
@@ -466,6 +492,9 @@ def markdown(data: dict[str, Any]) -> str:
             err = (run.get("comparison") or {}).get("error")
             if run.get("message") or err:
                 messages.append(f"- {row['setup']} ({mode}): {run.get('message') or err}")
+    if amnesia:
+        head = "Reprojection RMS tagslam / TagSLAM over every frame's corners:"
+        lines += ["", head, "", *amnesia]
     if messages:
         lines += ["", "Messages of the runs that stopped:", "", *messages]
     if data.get("skipped"):

@@ -32,6 +32,7 @@ RESULTS = BENCH / "results"
 sys.path.insert(0, str(BENCH))  # the scripts import their siblings (provenance, run)
 import figures  # noqa: E402 - benchmarks/ is not a package: its folder goes on the path first
 import provenance  # noqa: E402
+from tagslam.eval.metrics import resampled_interval  # noqa: E402
 
 RESULT_FILES = sorted(RESULTS.glob("*.json"))
 PREDATES = "results predate provenance: rerun the benchmarks"
@@ -269,7 +270,9 @@ def test_compare_puts_two_results_side_by_side() -> None:
 def test_the_resampled_interval_holds_zero_for_equal_fits_and_not_for_a_clear_gap() -> None:
     rng = np.random.default_rng(1)
     ss = list(rng.uniform(0.5, 2.0, 40))
-    assert figures.resampled_interval(ss, ss) == (0.0, 0.0)
-    lo, hi = figures.resampled_interval([s * 1.5 for s in ss], ss)  # type: ignore[misc]
+    assert resampled_interval(ss, ss) == (0.0, 0.0)
+    lo, hi = resampled_interval([s * 1.5 for s in ss], ss)  # type: ignore[misc]
     assert 0.0 < lo < hi
-    assert figures.resampled_interval(ss, ss[:-1]) is None
+    assert resampled_interval(ss, ss[:-1]) is None
+    # in px of the corner distances' RMS: every corner 2 px off against every corner 1 px off
+    assert resampled_interval([16.0] * 10, [4.0] * 10) == pytest.approx((1.0, 1.0))

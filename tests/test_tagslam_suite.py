@@ -218,6 +218,8 @@ def test_both_solutions_are_scored_on_the_same_corners_only():
     assert got["tagslam"]["rms_px"] == pytest.approx(0.0, abs=1e-9)
     # 2 cm at 2 m with f = 500 px: 5 px at every corner
     assert got["reference"]["rms_px"] == pytest.approx(5.0, rel=1e-6)
+    # tagslam's RMS less TagSLAM's, its 95 % interval over the one detection resampled
+    assert got["difference_interval_px"] == pytest.approx((-5.0, -5.0), rel=1e-6)
     empty = shared_reprojection([], {"tagslam": ours})
     assert empty["corners"] == 0 and empty["tagslam"]["rms_px"] is None
 
@@ -230,6 +232,17 @@ def test_a_moving_bodys_tags_are_projected_at_their_frames_pose():
     moved = dataclasses.replace(static, frame_tags={(1, 5): (T_at(0.02, 0.0, 2.0), 0.2)})
     e = corner_errors(dets, moved)
     assert np.allclose(e[0], 0.0) and np.allclose(e[1], 5.0)
+
+
+def test_with_amnesia_only_the_last_graphs_frame_is_compared():
+    """TagSLAM's result under ``amnesia`` holds the tags of its last graph (the last frame's):
+    earlier frames are left out of the comparison, without amnesia none is."""
+    dets = [Detection(f, 5, np.zeros((4, 2)), "cam0") for f in (3, 7, 7, 9)]
+    T_ref = {3: np.eye(4), 7: np.eye(4)}  # TagSLAM's poses: frame 9 has none
+    got = suite.last_graph(dets, {"bodies": {"amnesia": True}}, T_ref)
+    assert [d.frame for d in got] == [7, 7]
+    assert suite.last_graph(dets, {"bodies": {"amnesia": False}}, T_ref) == dets
+    assert suite.last_graph(dets, {}, T_ref) == dets
 
 
 # --- the runs and their table ------------------------------------------------------------------

@@ -28,7 +28,7 @@ import numpy as np
 from tagslam.core.camera import CameraModel
 from tagslam.core.geometry import inv_T, rotation_angle
 from tagslam.core.records import Detection
-from tagslam.eval.metrics import associate, tag_corner_points
+from tagslam.eval.metrics import associate, resampled_interval, tag_corner_points
 
 
 def pose_difference(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
@@ -132,7 +132,9 @@ def shared_reprojection(
     detections: Iterable[Detection], solutions: dict[str, Solution]
 ) -> dict[str, Any]:
     """Each solution's reprojection error (px: RMS, median, max) over the same corners, those
-    every solution can project; ``detections`` and ``corners``: how many."""
+    every solution can project; ``detections`` and ``corners``: how many; with two solutions,
+    ``difference_interval_px``: the 95 % interval of the first's RMS less the second's over the
+    detections resampled (:func:`~tagslam.eval.metrics.resampled_interval`)."""
     dets = list(detections)
     errs = {name: corner_errors(dets, sol) for name, sol in solutions.items()}
     both = np.ones(len(dets), bool)
@@ -146,4 +148,7 @@ def shared_reprojection(
             "median_px": float(np.median(x)) if x.size else None,
             "max_px": float(x.max()) if x.size else None,
         }
+    if len(errs) == 2 and both.any():
+        a, b = ((e[both] ** 2).sum(axis=1) for e in errs.values())
+        out["difference_interval_px"] = resampled_interval(a, b)
     return out

@@ -399,3 +399,22 @@ def paper_drift(
 def apply_alignment(T_true_est: np.ndarray, poses: np.ndarray) -> np.ndarray:
     """Express Nx4x4 poses of the estimate's frame in the ground truth's frame."""
     return np.einsum("ij,njk->nik", T_true_est, np.asarray(poses).reshape(-1, 4, 4))
+
+
+RESAMPLES = 2000  # draws of resampled_interval
+
+
+def resampled_interval(
+    ss_a: list[float] | np.ndarray, ss_b: list[float] | np.ndarray, corners: int = 4
+) -> tuple[float, float] | None:
+    """The 95 % interval of ``RMS(a) - RMS(b)`` (px, over corner distances) with the same
+    sightings resampled with replacement (paired: both fits' residuals of each drawn sighting;
+    seeded). ``ss_*``: per sighting, its ``corners`` corners' squared distances summed. None when
+    the two do not list the same number of sightings (tests/test_results.py)."""
+    a, b = np.asarray(ss_a, np.float64), np.asarray(ss_b, np.float64)
+    if len(a) != len(b) or len(a) == 0:
+        return None
+    idx = np.random.default_rng(0).integers(0, len(a), size=(RESAMPLES, len(a)))
+    d = np.sqrt(a[idx].mean(axis=1) / corners) - np.sqrt(b[idx].mean(axis=1) / corners)
+    lo, hi = np.percentile(d, [2.5, 97.5])
+    return float(lo), float(hi)

@@ -107,10 +107,10 @@ def refine_corners_batch(
         new, ok_now = _refine_once(image, c, active, cells, half_px)
         ok &= ~active | ok_now
         with np.errstate(invalid="ignore"):
-            moved = np.nan_to_num(np.abs(new - c), nan=np.inf).max(axis=(1, 2))
-        c = np.where(active[:, None, None], new, c)
-        # the refinement wandered off: keep the detector's corners
-        ok &= ~(np.abs(np.nan_to_num(c, nan=np.inf) - start).max(axis=(1, 2)) > limit)
+            moved = _inf_nan(np.abs(new - c)).max(axis=(1, 2))
+            c = np.where(active[:, None, None], new, c)
+            # the refinement wandered off: keep the detector's corners
+            ok &= ~(_inf_nan(np.abs(c - start)).max(axis=(1, 2)) > limit)
         active &= ok & (moved > converged_px)
     c[~ok] = np.nan
     return c, ok
@@ -264,6 +264,15 @@ def _gradients(
     np.maximum(grad, 0.0, out=grad)  # dark inside -> bright outside: positive
     mid = 0.5 * (offsets[:, 1:] + offsets[:, :-1])  # (n, W-1)
     return grad, mid[:, None, None, :], (base, nrm)
+
+
+def _inf_nan(x: np.ndarray) -> np.ndarray:
+    """``x`` with its NaNs set to inf, in place: for comparisons, as ``np.nan_to_num(x,
+    nan=np.inf)`` (which also turns inf into the largest float: the same comparisons with a
+    finite bound) without its per-call overhead, ~15 us, twice a pass in the detection
+    threads, where it holds the GIL."""
+    x[np.isnan(x)] = np.inf
+    return x
 
 
 def _zero_nan(x: np.ndarray) -> np.ndarray:

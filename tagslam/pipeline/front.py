@@ -57,8 +57,10 @@ def run_front_end(
 
 # Frames observed in one batch as they come from detection: the observation stage's cost per
 # call is mostly numpy's per-call overhead, which a batch shares (measured on the rendered
-# corridor: frame by frame 3.6 s, all at once 0.55 s); the backend follows this far behind.
-OBSERVE_BATCH = 16
+# corridor: frame by frame 3.6 s, all at once 0.55 s; on pipeline_speed's bag, per frame,
+# batches of 16 0.86 ms, 32 0.65 ms, 64 0.62 ms: at 32 most of it, in the thread that holds the
+# GIL against the detection threads); the backend follows this far behind (~1 s at 30 Hz).
+OBSERVE_BATCH = 32
 
 
 class FrontStream:

@@ -388,3 +388,43 @@ def test_switched_views_keep_their_pose_factor_unless_corners_switched_views():
         builder = GraphBuilder(cfg, TagSpec("tag36h11", 0.16))
         builder.used_observations.extend([good, close, misread])
         assert builder.corner_observations() == expected
+
+
+def test_a_switched_view_the_estimate_turned_back_joins_with_its_corners():
+    """A view the gate switched to its worse-fitting IPPE solution (6 px against 0.3) keeps its
+    pose factor only while the estimate the refinement starts from agrees with that solution; one
+    whose frame and tag the estimate puts at its best-fitting solution joins with its corners.
+    The room (medium noise, sparse tags, seed 3, batch): its tag 102 entered the map as the
+    mirror of frame 2's view, frames 7-9, 190 and 195 switched to agree with it, and with their
+    corners left out the refinement ended at 5740.4 over all corners against 5720.7 with them
+    (tag map 0.225 against 0.214 cm)."""
+    from tagslam.backends.factors import L, X, pose3
+    from tagslam.core.geometry import rot_x
+
+    T_chosen = make_T(rot_x(np.radians(200.0)), [0.0, 0.0, 1.0])  # tilted 20 deg one way
+    T_best = make_T(rot_x(np.radians(160.0)), [0.0, 0.0, 1.0])  # and the other
+
+    def obs(frame: int, err: float, alt: float) -> Observation:
+        return Observation(
+            frame,
+            3,
+            "cam0",
+            T_chosen,
+            T_chosen,
+            np.eye(6) * 1e-4,
+            err,
+            T_cam_tag_alt=T_best,
+            reprojection_error_alt_px=alt,
+            tag_size=0.16,
+        )
+
+    agreed, turned_back = obs(0, 6.0, 0.3), obs(1, 6.0, 0.3)
+    good = [obs(f, 0.3, 0.5) for f in (2, 3, 4)]  # the median fit: 0.3 px
+    values = gtsam.Values()
+    values.insert(L(3), pose3(T_chosen))
+    values.insert(X(0), pose3(np.eye(4)))  # sees tag 3 at the solution it took
+    values.insert(X(1), pose3(T_chosen @ inv_T(T_best)))  # sees it at the other
+    builder = GraphBuilder(load_config("default"), TagSpec("tag36h11", 0.16))
+    builder.used_observations.extend([agreed, turned_back, *good])
+    assert builder.corner_observations(values) == [turned_back, *good]
+    assert builder.corner_observations() == good  # without an estimate: as the gate chose

@@ -148,7 +148,7 @@ class BatchBackend:
             self._cfg,
             self._graph,
             result,
-            self._builder.corner_observations(),
+            self._builder.corner_observations(result),
             self.cameras,
             self._builder.extrinsics.keys(),
             self.small_tags,

@@ -20,7 +20,7 @@ import numpy as np
 from tagslam.backends.camera_factors import observation_keys
 from tagslam.backends.factors import L, X, pose3
 from tagslam.backends.graph_state import BuilderState
-from tagslam.core.geometry import inv_T, se3_log
+from tagslam.core.geometry import inv_T, rotation_angle, se3_log
 from tagslam.core.records import Estimates, Observation, TagEstimate
 
 log = logging.getLogger(__name__)
@@ -147,14 +147,18 @@ class EndOfRun(BuilderState):
     """The decisions at the end of a run and the result (a mixin of
     :class:`~tagslam.backends.graph.GraphBuilder`)."""
 
-    def corner_observations(self) -> list[Observation]:
+    def corner_observations(self, values: gtsam.Values | None = None) -> list[Observation]:
         """The observations in the graph whose corners the corner refinement may use: all but
-        those that took their other IPPE solution and fit it worse than 2 ``pixel_sigma`` RMS (or
-        twice the median fit, if that is larger)
+        those that took their other IPPE solution, fit it worse than 2 ``pixel_sigma`` RMS (or
+        twice the median fit, if that is larger) and still agree with ``values``, the estimate
+        the refinement starts from (:meth:`_estimate_agrees`)
         (corners that fit a pose the frame disagreed with better than the one it agreed with: a
-        flipped or misread quad); their pose factor stays. With ``backend.corners_switched_views``
-        (TagSLAM's model: every detection a corner factor) all of them
-        (``tests/test_reprojection.py``)."""
+        flipped or misread quad); their pose factor stays. The gate chose against the map of its
+        moment: a view switched to agree with a tag that entered the map as its mirror, which
+        the whole run's estimate then corrected, joins with its corners
+        (``tests/test_reprojection.py::test_a_switched_view_the_estimate_turned_back_joins_with_its_corners``).
+        With ``backend.corners_switched_views`` (TagSLAM's model: every detection a corner
+        factor) all of them (``tests/test_reprojection.py``)."""
         if self.cfg.backend.corners_switched_views:
             return list(self.used_observations)
         errors = [o.reprojection_error_px for o in self.used_observations]
@@ -165,8 +169,29 @@ class EndOfRun(BuilderState):
             if not (
                 o.reprojection_error_px > o.reprojection_error_alt_px
                 and o.reprojection_error_px > 2.0 * sigma
+                and self._estimate_agrees(o, values)
             )
         ]
+
+    def _estimate_agrees(self, o: Observation, values: gtsam.Values | None) -> bool:
+        """Whether the pose of tag ``o.tag_id`` in ``o``'s camera at ``values`` (the frame's,
+        the tag's and a calibrated camera's extrinsic) is nearer in rotation to ``o``'s
+        solution than to its other IPPE solution; True where ``values`` lacks one of them."""
+        if (
+            values is None
+            or o.T_cam_tag_alt is None
+            or not (values.exists(X(o.frame)) and values.exists(L(o.tag_id)))
+        ):
+            return True
+        cam = self.extrinsics.variable(o.camera)
+        if cam is not None and values.exists(cam.key):
+            T_robot_cam = values.atPose3(cam.key).matrix()
+        else:
+            T_robot_cam = o.T_robot_tag @ inv_T(o.T_cam_tag)
+        T_world_cam = values.atPose3(X(o.frame)).matrix() @ T_robot_cam
+        R = (inv_T(T_world_cam) @ values.atPose3(L(o.tag_id)).matrix())[:3, :3]
+        here = rotation_angle(o.T_cam_tag[:3, :3].T @ R)
+        return here <= rotation_angle(o.T_cam_tag_alt[:3, :3].T @ R)
 
     def turned_over(
         self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values

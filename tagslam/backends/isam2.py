@@ -255,7 +255,7 @@ class ISAM2Backend:
             self._cfg,
             self._all_factors,
             values,
-            self._builder.corner_observations(),
+            self._builder.corner_observations(values),
             self.cameras,
             self._builder.extrinsics.keys(),
             self.small_tags,

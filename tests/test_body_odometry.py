@@ -170,7 +170,7 @@ def _write_bag(path: Path, scene: ObjectScene) -> None:
     from rosbags.rosbag1 import Writer
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-    from tagslam.core.corner_orders import from_opencv
+    from bag_writer import apriltag_msg
     from test_bags import APRILTAG_ARRAY_STAMPED_MD5, APRILTAG_ARRAY_STAMPED_ROS1, TAGS_ROS1
 
     ts = get_typestore(Stores.ROS1_NOETIC)
@@ -207,18 +207,8 @@ def _write_bag(path: Path, scene: ObjectScene) -> None:
         for f, stamp in sorted(scene.stamps.items()):
             ns = T0 * 10**9 + round(stamp * 1e9)
             for c, conn in tags.items():
-                pt = lambda x, y: vec("geometry_msgs/msg/Point", [x, y, 0.0])  # noqa: E731
                 found = [
-                    m(
-                        "apriltag_msgs/msg/Apriltag",
-                        id=o.tag_id,
-                        family="",
-                        hamming=0,
-                        border=1,
-                        bits=6,
-                        center=pt(*o.corners_px.mean(axis=0)),
-                        corners=[pt(x, y) for x, y in from_opencv(o.corners_px, "apriltag")],
-                    )
+                    apriltag_msg(m, o.tag_id, o.corners_px)
                     for o in scene.observations.get(f, [])
                     if o.camera == c and o.corners_px is not None
                 ]

@@ -44,6 +44,7 @@ INIT_SIGMA_TRANS = 0.03
 # single observation's.
 WEAK_SIGMA_ROT = 3.0
 WEAK_SIGMA_TRANS = 10.0
+_FIELDS = dataclasses.fields(Observation)
 
 
 def C(index: int) -> int:
@@ -88,6 +89,11 @@ def camera_factor(
         return e
 
     return gtsam.CustomFactor(noise, [x_key, c_key, l_key], error)
+
+
+def _allclose(a: np.ndarray, b: np.ndarray) -> bool:
+    """``np.allclose(a, b)`` of finite arrays (its tolerances), without its per-call cost."""
+    return bool((np.abs(a - b) <= 1e-8 + 1e-5 * np.abs(b)).all())
 
 
 def observation_keys(f: Any) -> tuple[int, int] | None:
@@ -178,6 +184,24 @@ class Extrinsics:
         """``o`` through the camera's extrinsic now: ``T_robot_tag = T_robot_cam T_cam_tag``,
         its covariance widened by the extrinsic's (carried into the tag's right tangent), so the
         gate allows for it. The detection's own is kept for the factor."""
+        return dataclasses.replace(o, **self._in_robot_fields(o, cam, T_robot_cam))
+
+    def in_robot_many(
+        self, obs: list[Observation], cam: CameraState, T_robot_cam: np.ndarray
+    ) -> list[Observation]:
+        """:meth:`in_robot` of each of ``obs``, checked as one batch (``Observation.many``: the
+        same numbers and checks, numpy's per-call cost shared)."""
+        rows = [
+            {f.name: getattr(o, f.name) for f in _FIELDS}
+            | self._in_robot_fields(o, cam, T_robot_cam)
+            for o in obs
+        ]
+        return Observation.many(rows)
+
+    def _in_robot_fields(
+        self, o: Observation, cam: CameraState, T_robot_cam: np.ndarray
+    ) -> dict[str, Any]:
+        """The fields :meth:`in_robot` replaces (and ``o`` kept as the raw measurement)."""
         self._raw[(o.frame, o.tag_id, o.camera)] = o
         C_ext = cam.cov if cam.cov is not None else np.zeros((6, 6))
 
@@ -189,19 +213,18 @@ class Extrinsics:
         alt = None
         if o.T_cam_tag_alt is not None and o.covariance_alt is not None:
             alt = widened(o.T_cam_tag_alt, o.covariance_alt)
-        return dataclasses.replace(
-            o,
-            T_robot_tag=T_robot_cam @ o.T_cam_tag,
-            covariance=widened(o.T_cam_tag, o.covariance),
-            covariance_alt=alt,
-        )
+        return {
+            "T_robot_tag": T_robot_cam @ o.T_cam_tag,
+            "covariance": widened(o.T_cam_tag, o.covariance),
+            "covariance_alt": alt,
+        }
 
     def measurement_covariance(self, o: Observation) -> np.ndarray:
         """The detection's own covariance of ``o``'s measured solution (``o`` may be flipped)."""
         raw = self._raw.get((o.frame, o.tag_id, o.camera))
         if raw is None:
             return o.covariance
-        if np.allclose(raw.T_cam_tag, o.T_cam_tag) or raw.covariance_alt is None:
+        if _allclose(raw.T_cam_tag, o.T_cam_tag) or raw.covariance_alt is None:
             return raw.covariance
         return raw.covariance_alt
 

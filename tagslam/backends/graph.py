@@ -103,6 +103,7 @@ class GraphBuilder(RobotPlacement, CameraVariables, NewTags, EndOfRun):
         self.measurements = PendingMeasurements(cfg.measurements, tags.size_of)
         self._odometry_noise = OdometryNoise(cfg.odometry)
         self._last_odom_stamp: float | None = None  # s, the stamp of the last odometry frame
+        self._pending_tags: dict[int, tuple[FrameInput, frozenset[int]]] = {}  # _tags_seen's
 
     def flush(self, estimate: Callable[[int], np.ndarray]) -> FrameFactors | None:
         ff = super().flush(estimate)
@@ -173,6 +174,7 @@ class GraphBuilder(RobotPlacement, CameraVariables, NewTags, EndOfRun):
                 failed.add(frame)
                 continue
             failed.clear()
+            self._pending_tags.pop(frame, None)
             bisect.insort(placed, frame)
             yield frame, ff
 
@@ -187,18 +189,16 @@ class GraphBuilder(RobotPlacement, CameraVariables, NewTags, EndOfRun):
         """The kept frame :meth:`revisit` places next (None: none to place now); a frame found
         unconfirmed is checked again only once it sees more tags of the map, and, unless
         ``final``, placed from one view only if it sees no tag outside the map."""
-
-        def gap(frame: int) -> int:
-            i = bisect.bisect_left(placed, frame)
-            near = placed[max(i - 1, 0) : i + 1]
-            return min((abs(frame - f) for f in near), default=0)
-
         candidates = []
+        in_map = self.tags_in_graph
         for frame, (inp, _) in self.pending.items():
-            tags = frozenset(o.tag_id for o in inp.observations)
-            seen = tags & self.tags_in_graph
-            if seen and frame not in failed:
-                candidates.append((gap(frame), frame, seen, seen == tags))
+            if frame in failed:
+                continue
+            tags = self._tags_seen(frame, inp)
+            if tags.isdisjoint(in_map):
+                continue
+            seen = tags & in_map
+            candidates.append((_gap(placed, frame), frame, seen, seen == tags))
         candidates.sort(key=lambda c: c[:2])
         for _, frame, seen, _ in candidates:
             if unconfirmed.get(frame) == seen:
@@ -207,6 +207,14 @@ class GraphBuilder(RobotPlacement, CameraVariables, NewTags, EndOfRun):
                 return frame
             unconfirmed[frame] = seen
         return next((c[1] for c in candidates if final or c[3]), None)
+
+    def _tags_seen(self, frame: int, inp: FrameInput) -> frozenset[int]:
+        """The tags a kept frame's observations name, remembered while ``inp`` is the same."""
+        cached = self._pending_tags.get(frame)
+        if cached is None or cached[0] is not inp:
+            cached = (inp, frozenset(o.tag_id for o in inp.observations))
+            self._pending_tags[frame] = cached
+        return cached[1]
 
     def _frame_factors(
         self, inp: FrameInput, estimate: Callable[[int], np.ndarray], odometry: bool
@@ -313,3 +321,15 @@ class GraphBuilder(RobotPlacement, CameraVariables, NewTags, EndOfRun):
             self.gate["frames_inconsistent"] += 1
         self._count(status, n_obs)
         return FrameFactors(graph, values, None, status=status)
+
+
+def _gap(placed: list[int], frame: int) -> int:
+    """How many frames ``frame`` is from the nearest of ``placed`` (sorted; 0 if empty)."""
+    if not placed:
+        return 0
+    i = bisect.bisect_left(placed, frame)
+    if i == 0:
+        return abs(placed[0] - frame)
+    if i == len(placed):
+        return abs(frame - placed[-1])
+    return min(abs(frame - placed[i - 1]), abs(placed[i] - frame))

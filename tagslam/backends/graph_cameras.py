@@ -161,8 +161,8 @@ class CameraVariables(NewTags):
         assert cam.T is not None
         placed = set(self.frames_in_graph)
         ex = self.extrinsics
-        for stamp, raw in cam.held:
-            o = ex.in_robot(raw, cam, cam.T)
+        seen = ex.in_robot_many([raw for _, raw in cam.held], cam, cam.T)
+        for (stamp, _), o in zip(cam.held, seen, strict=True):
             if o.frame not in placed:
                 if self.cfg.backend.revisit_unplaced:
                     old = self.pending.get(o.frame)

@@ -77,6 +77,7 @@ class ISAM2Backend:
         self._keyframes = Keyframes(cfg)  # which frames join the graph (backends/keyframes.py)
         self._factorization = cfg.backend.factorization
         self._isam = self._make_isam(self._factorization)
+        self._estimates: dict[int, np.ndarray] = {}  # _estimate's, since the last update
         # Everything added so far, to re-seed a QR iSAM2 if Cholesky fails.
         self._all_factors = gtsam.NonlinearFactorGraph()
         self._all_initial = gtsam.Values()
@@ -96,7 +97,12 @@ class ISAM2Backend:
         return gtsam.ISAM2(params)
 
     def _estimate(self, key: int) -> np.ndarray:
-        return self._isam.calculateEstimatePose3(key).matrix()
+        """A variable's estimate now, each computed once between two updates: a copy in the
+        memory order GTSAM gives (column-major; numpy's products round by it)."""
+        T = self._estimates.get(key)
+        if T is None:
+            T = self._estimates[key] = self._isam.calculateEstimatePose3(key).matrix()
+        return T.copy(order="K")
 
     def _marginal(self, key: int) -> np.ndarray:
         return np.asarray(self._isam.marginalCovariance(key))
@@ -137,6 +143,7 @@ class ISAM2Backend:
 
     def _update(self, frame: int, ff: FrameFactors) -> None:
         self._keyframes.graph_changed()
+        self._estimates.clear()
         self._all_factors.push_back(ff.graph)
         self._all_initial.insert(ff.values)
         try:

@@ -263,7 +263,7 @@ def last_graph(dets: list[Any], config: dict[str, Any], T_ref: dict[int, Any]) -
     frame from the priors and its result (``reference.bag``'s ``/tf``) holds the tags of its last
     graph, the last frame's: an earlier frame projected through them measures neither tool's
     solve of that frame, so only the last frame with a reference pose is compared (test_18:
-    frame 1084; tests/test_tagslam_suite.py). Without amnesia, every detection."""
+    frame 1084, test_15 likewise; tests/test_tagslam_suite.py). Without amnesia, every detection."""
     if not (config.get("bodies") or {}).get("amnesia") or not T_ref:
         return dets
     last = max(T_ref)
@@ -464,9 +464,9 @@ def markdown(data: dict[str, Any]) -> str:
         "are its `/tagslam/odom` track as recorded); the RMS again over the compared corners "
         "tagslam's final solves used (`factor_errors.csv` `used`: what its gate rejected left "
         "out of both), with the 95 % interval of tagslam's less TagSLAM's over those "
-        "detections resampled (paired, seeded). With `amnesia` (test_18) TagSLAM's result "
-        "holds its last graph's tags, so both are compared on that graph's frame; every "
-        "frame's figures follow the table.",
+        "detections resampled (paired, seeded). With `amnesia` (test_15, test_18) TagSLAM's "
+        "result holds its last graph's tags, so both are compared on that graph's frame; "
+        "every frame's figures follow the table.",
         "",
         "| setup | run | status | tags | median / max (cm) | rot (deg) | missing | prior max (cm) "
         "| cameras (cm / deg) | tracks RMS / max (cm) | frames with a pose | corners "

@@ -6,10 +6,8 @@ from __future__ import annotations
 import concurrent.futures as cf
 import dataclasses
 import random
-import sys
 import threading
 import time
-from collections.abc import Generator
 
 import numpy as np
 import pytest
@@ -64,22 +62,6 @@ def test_threads_give_the_detections_of_one_thread(rendered, tmp_path):
     assert frames == [f.index for f in seq.frames]
     assert stream.result is not None
     _same_detections(one.detections, stream.result.detections)
-
-
-def test_the_switch_interval_is_short_while_the_threads_detect_and_restored_after(rendered):
-    seq = read_sequence(rendered)
-    cfg = dataclasses.replace(load_config("corridor").detector, workers=2, cache=False)
-    before = sys.getswitchinterval()
-    during = [sys.getswitchinterval() for _ in DetectionStream(seq, cfg)]
-    short = min(before, det_mod._SWITCH_INTERVAL_S)
-    assert during[0] == short  # the last frames come once the threads are done
-    assert set(during) <= {short, before}
-    assert sys.getswitchinterval() == before
-    it = iter(DetectionStream(seq, cfg))
-    assert isinstance(it, Generator)
-    next(it)
-    it.close()  # a consumer that stops early restores it too
-    assert sys.getswitchinterval() == before
 
 
 def test_observations_in_batches_are_those_of_all_at_once(rendered):

@@ -25,7 +25,6 @@ import json
 import logging
 import os
 import queue
-import sys
 import threading
 import time
 from collections.abc import Callable, Generator, Iterable, Iterator
@@ -308,13 +307,6 @@ _Raw = tuple[int, str, "list[tuple[int, np.ndarray]] | None", str]  # frame, cam
 # A detection job: (frame, camera, image file path or decoded greyscale image or None, why None).
 _Job = tuple[int, str, "str | np.ndarray | None", str]
 _CHUNK = 64  # images decoded ahead of the detectors: bounds memory on a long bag or video
-# CPython's switch interval while the detection threads run (its default: 5 ms). A detection
-# thread back from detectMarkers (which releases the GIL) waits for the GIL while the caller runs
-# the backend, which holds it as long as results are ready, and takes it only when the interval
-# forces a switch: up to 5 ms a frame, its core idle meanwhile, against ~1.5 ms of detection.
-# At 0.5 ms that wait is a tenth; switching costs microseconds. The same results whatever the
-# threads' timing (tests/test_front_stream.py); measured in benchmarks/pipeline_speed.py (bag).
-_SWITCH_INTERVAL_S = 0.0005
 
 
 def _detect_job(detector: Detector, job: _Job, offset: float = 0.0, cells: int = 0) -> _Raw:
@@ -391,8 +383,6 @@ def _iter_detection(
     # nested inside them only adds contention (measured: 2 workers, 5.3 -> 2.7 ms/frame).
     previous = cv2.getNumThreads()
     cv2.setNumThreads(1)
-    switch = sys.getswitchinterval()
-    sys.setswitchinterval(min(switch, _SWITCH_INTERVAL_S))
     try:
         with (
             cf.ThreadPoolExecutor(max_workers=workers) as pool,
@@ -404,7 +394,6 @@ def _iter_detection(
                 yield raw
     finally:
         cv2.setNumThreads(previous)
-        sys.setswitchinterval(switch)
 
 
 _END = object()  # the feeder's last item

@@ -26,25 +26,10 @@ from test_bags import (
     APRILTAG_ROS2,
     TAGS_ROS1,
     TAGS_ROS2,
+    apriltag_msg,
 )
 
 T0 = 1_700_000_000  # a plausible epoch for the header stamps
-
-
-def apriltag_msg(m: Any, tag_id: int, corners_px: np.ndarray) -> Any:
-    """An ``apriltag_msgs/msg/Apriltag`` of a detection's OpenCV-ordered corners (``m``: the
-    typestore's message constructor, ``m(name, **fields)``)."""
-    pt = lambda x, y: m("geometry_msgs/msg/Point", x=float(x), y=float(y), z=0.0)  # noqa: E731
-    return m(
-        "apriltag_msgs/msg/Apriltag",
-        id=tag_id,
-        family="",
-        hamming=0,
-        border=1,
-        bits=6,
-        center=pt(*corners_px.mean(axis=0)),
-        corners=[pt(x, y) for x, y in from_opencv(corners_px, "apriltag")],
-    )
 
 
 def _ns(stamp: float) -> int:
@@ -91,7 +76,7 @@ def write_sequence_bag(
         ns = _ns(f.stamp)
         found = dets.get(f.index, [])
         if ros1:
-            tags = [apriltag_msg(m, d.tag_id, d.corners_px) for d in found]
+            tags = [apriltag_msg(m, d.tag_id, from_opencv(d.corners_px, "apriltag")) for d in found]
             msgs.append(
                 (
                     "/cam0/tags",

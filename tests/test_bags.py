@@ -95,6 +95,22 @@ TAGS_ROS2 = "apriltag_msgs/msg/AprilTagDetectionArray"
 RECORD_DELAY_NS = 250_000_000  # record time = header stamp + 0.25 s
 
 
+def apriltag_msg(m: Any, tag_id: int, corners: np.ndarray, family: str = "") -> Any:
+    """An ROS1 ``apriltag_msgs/msg/Apriltag`` of ``corners`` (4x2, in the message's order;
+    ``m``: the typestore's message constructor, ``m(name, **fields)``)."""
+    pt = lambda x, y: m("geometry_msgs/msg/Point", x=float(x), y=float(y), z=0.0)  # noqa: E731
+    return m(
+        "apriltag_msgs/msg/Apriltag",
+        id=tag_id,
+        family=family,
+        hamming=0,
+        border=1,
+        bits=6,
+        center=pt(*np.asarray(corners).mean(axis=0)),
+        corners=[pt(x, y) for x, y in corners],
+    )
+
+
 def stamp_of(i: int) -> tuple[int, int]:
     return 1_600_000_000 + i, 123_456_789 + 1000 * i
 
@@ -373,20 +389,7 @@ class Content:
 
     def tag_msg(self, i: int, dets: list[tuple[int, np.ndarray]]) -> Any:
         if self.ros1:
-            pt = lambda x, y: self.m("geometry_msgs/msg/Point", x=x, y=y, z=0.0)  # noqa: E731
-            tags = [
-                self.m(
-                    "apriltag_msgs/msg/Apriltag",
-                    id=tid,
-                    family="tag36h11",
-                    hamming=0,
-                    border=1,
-                    bits=6,
-                    center=pt(*c.mean(axis=0)),
-                    corners=[pt(x, y) for x, y in c],
-                )
-                for tid, c in dets
-            ]
+            tags = [apriltag_msg(self.m, tid, c, "tag36h11") for tid, c in dets]
             return self.m(TAGS_ROS1, header=self.header(i, "cam0"), apriltags=tags)
         pt = lambda x, y: self.m("apriltag_msgs/msg/Point", x=x, y=y)  # noqa: E731
         tags = [

@@ -170,8 +170,13 @@ def _write_bag(path: Path, scene: ObjectScene) -> None:
     from rosbags.rosbag1 import Writer
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-    from bag_writer import apriltag_msg
-    from test_bags import APRILTAG_ARRAY_STAMPED_MD5, APRILTAG_ARRAY_STAMPED_ROS1, TAGS_ROS1
+    from tagslam.core.corner_orders import from_opencv
+    from test_bags import (
+        APRILTAG_ARRAY_STAMPED_MD5,
+        APRILTAG_ARRAY_STAMPED_ROS1,
+        TAGS_ROS1,
+        apriltag_msg,
+    )
 
     ts = get_typestore(Stores.ROS1_NOETIC)
     ts.register(get_types_from_msg(APRILTAG_ARRAY_STAMPED_ROS1, TAGS_ROS1))
@@ -208,7 +213,7 @@ def _write_bag(path: Path, scene: ObjectScene) -> None:
             ns = T0 * 10**9 + round(stamp * 1e9)
             for c, conn in tags.items():
                 found = [
-                    apriltag_msg(m, o.tag_id, o.corners_px)
+                    apriltag_msg(m, o.tag_id, from_opencv(o.corners_px, "apriltag"))
                     for o in scene.observations.get(f, [])
                     if o.camera == c and o.corners_px is not None
                 ]

@@ -16,9 +16,11 @@ Per seed (every generator seeded):
   (RMS position error, no alignment: the world is the static rig's) of each, their ratio
   (target at most 1.5), cam1's error, marginal and NEES, the block's mean pose NEES.
 * ``odometry``: the block with odometry of seeded noise (2 mrad / 1 mm a frame, 120 frames,
-  0.5 px), every 4th frame seen only by a third camera 4.5 m away (16 px tags), the extrinsics
-  known, solved without and with the odometry, with and without amnesia: the block's ATE and
-  that of the far frames.
+  0.5 px), every 4th frame seen only by a third camera 4.5 m away (16 px tags), frames 50-59
+  and 114-119 seen by none, the extrinsics known, solved without and with the odometry, with
+  and without amnesia (and of TagSLAM's adaptive noise, 1-10 mm and 2-20 mrad a step, without
+  it): the block's ATE over the frames with a pose, that of the far frames and of the unseen
+  ones, and the frames with a pose.
 * ``wall``: 16 tags on a 7.5 m wall (tagslam/sim/wall.py, 150 frames, 0.5 px) walked along
   by one camera, isam2, without measurements, with four taped corner distances (TagSLAM's
   ``distance_measurements``, 2 mm) and with the tapes plus TagSLAM's ``plane_measurements`` of
@@ -141,14 +143,17 @@ def _odometry_lines(rows: list[dict[str, Any]]) -> list[str]:
     if not rows:
         return []
     lines = ["", "## The tracked object with its own odometry (body graph)", ""]
-    lines += ["| solve | ATE, mm | far frames, mm |", "|---|---|---|"]
+    lines += ["| solve | ATE, mm | far frames, mm | unseen frames, mm | frames with a pose |"]
+    lines += ["|---|---|---|---|---|"]
     for key, label in (
         ("none", "no odometry"),
         ("odometry", "odometry"),
+        ("odometry_adaptive", "odometry, TagSLAM's adaptive noise"),
         ("amnesia_none", "amnesia, no odometry"),
         ("amnesia_odometry", "amnesia, odometry"),
     ):
-        cells = [_mean(rows, f"{key}_{k}", ".2f") for k in ("ate_mm", "far_mm")]
+        cells = [_mean(rows, f"{key}_{k}", ".2f") for k in ("ate_mm", "far_mm", "unseen_mm")]
+        cells.append(_mean(rows, f"{key}_frames", ".0f"))
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return lines
 

@@ -16,15 +16,18 @@ import numpy as np
 import pytest
 import yaml
 
+from tagslam.backends.factors import covariance_of
+from tagslam.backends.graph_bodies import BodyGraph, body_odometry_config
+from tagslam.backends.odometry_noise import OdometryNoise
 from tagslam.cli.main import main
-from tagslam.core.config import load_config
-from tagslam.core.errors import ConfigError, SequenceError
+from tagslam.core.config import OdometryConfig, load_config
+from tagslam.core.errors import ConfigError
 from tagslam.core.geometry import T_to_pos_quat, inv_T, se3_log
 from tagslam.core.records import FrameInfo, Sequence, TagSpec
 from tagslam.io.body_odometry import body_odometry
 from tagslam.io.formats import read_tum
 from tagslam.io.sequence import write_odometry_csv
-from tagslam.io.tagslam_setup import read_tagslam_setup
+from tagslam.io.tagslam_setup import adaptive_odometry, read_tagslam_setup
 from tagslam.sim.bodies import (
     OBJECT_TAG_SIZE,
     T_BODY_ODOM,
@@ -262,16 +265,104 @@ def test_a_tagslam_setup_with_a_bodys_odom_topic_runs_honoured(tmp_path: Path) -
     assert _rms([err[f] for f in far]) < 5.0 and _rms(list(err.values())) < 5.0
 
 
-def test_a_bodys_odometry_without_fixed_noises_is_not_implemented(tmp_path: Path) -> None:
-    """TagSLAM's adaptive noise for a body's odometry (no odom_*_noise): one finding that
-    names it; allowed, the body runs without its odometry."""
-    scene = object_scene(4, 0.5, odometry=ODO)
-    src = _write_setup(tmp_path / "setup", scene, odometry=True)
+# TagSLAM's adaptive noise: bounds (m/s^2, rad/s^2) of 1 mm to 1 cm and 2 to 20 mrad a step at
+# 10 Hz, about the block's departures from constant velocity over 40 frames (2-18 mm, 5-84 mrad)
+ADAPTIVE = {
+    "odom_acceleration_noise_min": 0.1,
+    "odom_acceleration_noise_max": 1.0,
+    "odom_angular_acceleration_noise_min": 0.2,
+    "odom_angular_acceleration_noise_max": 2.0,
+}
+
+
+def _adaptive_setup(root: Path, scene: ObjectScene) -> Path:
+    """The block's TagSLAM setup with its odom_topic but no fixed noises, ADAPTIVE's bounds."""
+    src = _write_setup(root, scene, odometry=True)
     doc = yaml.safe_load((src / "tagslam.yaml").read_text())
+    block = doc["bodies"][1]["block"]
     for k in ("odom_rotation_noise", "odom_translation_noise"):
-        del doc["bodies"][1]["block"][k]
+        del block[k]
+    block |= ADAPTIVE
     (src / "tagslam.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
-    with pytest.raises(SequenceError, match="adaptive odometry noise of a moving body"):
-        read_tagslam_setup(src, allow_unsupported=False)
-    (entry,) = read_tagslam_setup(src, allow_unsupported=True).config["bodies"]["moving"]
-    assert "odometry_topic" not in entry
+    return src
+
+
+def test_a_bodys_adaptive_step_sigmas_are_the_rigs(tmp_path: Path) -> None:
+    """A TagSLAM body's odom_topic without fixed noises: TagSLAM's adaptive noise, read with
+    the rig's bounds (adaptive_odometry) and each step's sigmas the rig's OdometryNoise gives
+    for the same odometry in the same order (the body graph's odometry_step)."""
+    scene = object_scene(40, 0.5, seed=0, odometry=ODO)
+    src = _adaptive_setup(tmp_path / "setup", scene)
+    setup = read_tagslam_setup(src, allow_unsupported=False)
+    assert setup.findings == ()
+    (entry,) = setup.config["bodies"]["moving"]
+    assert entry["odom_adaptive"] is True and "odom_sigma_rot" not in entry
+    cfg = load_config("default", extra=setup.config)
+    rig = OdometryConfig(**{"planar": False, **adaptive_odometry(ADAPTIVE, "rig", src)})
+    assert rig == body_odometry_config(cfg.bodies.moving[0])
+    T = scene.T_odom_body()
+    bg = BodyGraph(cfg, {}, {}, odometry={"block": T}, stamps=scene.stamps)
+    noise = OdometryNoise(rig)  # the rig's, as graph.py calls it frame after frame
+    ratios = []
+    for a, b in zip(range(39), range(1, 40), strict=True):
+        step = bg.odometry_step(0, a, b)
+        assert step is not None
+        C = covariance_of(noise(inv_T(T[a]) @ T[b], scene.stamps[a], scene.stamps[b]))
+        assert np.allclose([step[1] ** 2, step[2] ** 2], [C[0, 0], C[3, 3]], rtol=1e-12)
+        ratios.append(step[2] / 1e-3)  # against the floor, 0.1 m/s^2 x (0.1 s)^2
+    assert 1.0 < min(ratios) < 9.0 and max(ratios) == pytest.approx(10.0)  # some at the ceiling
+    # a chain of steps: their variances summed, as the frames between tie them
+    three = bg.odometry_step(0, 4, 7)
+    assert three is not None
+    singles = [bg.odometry_step(0, a, a + 1) for a in (4, 5, 6)]
+    assert np.isclose(three[2] ** 2, sum(s[2] ** 2 for s in singles if s is not None))
+
+
+def test_a_tagslam_setup_with_a_bodys_adaptive_odometry_runs(tmp_path: Path) -> None:
+    """The adaptive setup runs (every 4th of 40 frames seen only by the far camera, frames
+    20-25 and 36-39 by none): its track has every frame, the far and unseen ones within a few
+    mm (measured: far 2.15, unseen 1.74, all 1.62 mm RMS), and its export's body topic has a
+    message per frame."""
+    from rosbags.highlevel import AnyReader
+
+    far = frozenset(range(2, 40, 4)) - UNSEEN
+    scene = object_scene(40, 0.5, seed=0, odometry=ODO, far_frames=far, unseen_frames=UNSEEN)
+    src = _adaptive_setup(tmp_path / "setup", scene)
+    out = tmp_path / "out"
+    assert main(["-q", "optimize", str(src), "--out", str(out), "--no-progress", "--no-plots"]) == 0
+    err = _tum_errors_mm(out / "bodies" / "block.tum", scene)
+    assert set(err) == set(range(40))
+    assert _rms([err[f] for f in far]) < 5.0 and _rms([err[f] for f in UNSEEN]) < 8.0
+    assert _rms(list(err.values())) < 5.0
+    bag = tmp_path / "export.bag"
+    assert main(["-q", "export", str(out), "--format", "ros1", "--out", str(bag)]) == 0
+    with AnyReader([bag]) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+    assert counts["/tagslam/odom/body_block"] == 40
+
+
+UNSEEN = frozenset(range(20, 26)) | frozenset(range(36, 40))
+
+
+def _tum_errors_mm(path: Path, scene: ObjectScene) -> dict[int, float]:
+    stamps, T = read_tum(path)
+    frame_of = {round(T0 + s, 3): f for f, s in scene.stamps.items()}
+    out = {}
+    for t, P in zip(stamps, T, strict=True):
+        f = frame_of[round(float(t), 3)]
+        out[f] = 1000 * float(np.linalg.norm(P[:3, 3] - scene.T_world_body[f][:3, 3]))
+    return out
+
+
+@pytest.mark.parametrize("amnesia", [False, True])
+def test_a_body_with_odometry_has_a_pose_where_no_camera_sees_it(amnesia: bool) -> None:
+    """Frames 20-25 and 36-39 of 40 seen by no camera: with odometry the body graph gives them
+    poses (without amnesia variables tied by the odometry's steps, with amnesia the odometry
+    from the nearest solved frame), within a few mm (measured 1.92 mm RMS, amnesia 2.41; the
+    frames seen 0.89 mm, amnesia 1.81, against 1.45 and 29.4 without odometry); without
+    odometry no pose there."""
+    scene = object_scene(40, 0.5, seed=0, odometry=ODO, unseen_frames=UNSEEN)
+    without = _errors_mm(scene, amnesia, odometry=False)
+    with_odo = _errors_mm(scene, amnesia, odometry=True)
+    assert set(without) == set(range(40)) - UNSEEN and set(with_odo) == set(range(40))
+    assert _rms([with_odo[f] for f in UNSEEN]) < 5.0

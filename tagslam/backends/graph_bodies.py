@@ -29,6 +29,7 @@ factor) or its pose. tests/test_graph_bodies.py.
 
 from __future__ import annotations
 
+import bisect
 import itertools
 import logging
 import time
@@ -40,10 +41,12 @@ import gtsam
 import numpy as np
 
 from tagslam.backends.body_factors import chain_batch, corner_residuals, pose_residuals
-from tagslam.backends.factors import noise_from_covariance, noise_from_sigmas, pose3
+from tagslam.backends.factors import covariance_of, noise_from_covariance, noise_from_sigmas, pose3
+from tagslam.backends.odometry_noise import OdometryNoise
 from tagslam.backends.reprojection import levenberg_marquardt, robust_weights
+from tagslam.core.bodies import MovingBodyConfig
 from tagslam.core.camera import CameraModel
-from tagslam.core.config import Config
+from tagslam.core.config import Config, OdometryConfig
 from tagslam.core.errors import ConfigError
 from tagslam.core.geometry import T_from_pos_quat, inv_T, rotation_angle
 from tagslam.core.records import Observation
@@ -118,6 +121,7 @@ class BodyGraph:
         T_world_rig: dict[int, np.ndarray],
         map_priors: dict[int, tuple[np.ndarray, float, float]] | None = None,
         odometry: dict[str, dict[int, np.ndarray]] | None = None,
+        stamps: dict[int, float] | None = None,
     ) -> None:
         self.cfg, self.T_rig_cam, self.T_world_rig = cfg, dict(T_rig_cam), T_world_rig
         self.map_priors = map_priors or {}
@@ -128,6 +132,11 @@ class BodyGraph:
         # body index -> frame -> T_odom_body (the body's odometry at the frame's stamp)
         self.odometry = {
             self.body_index[n]: T for n, T in (odometry or {}).items() if n in self.body_index
+        }
+        # body index -> frame b -> the variances (rad^2, m^2) of the step into b from the
+        # body's odometry frame before it
+        self.step_var = {
+            i: step_variances(b.moving[i], T, stamps) for i, T in self.odometry.items()
         }
         self.map_tags: set[int] = set()
         self.values = gtsam.Values()
@@ -354,17 +363,35 @@ class BodyGraph:
         self, body: int, a: int, b: int, pinned: float = 0.0
     ) -> tuple[np.ndarray, float, float] | None:
         """The body's odometry step ``T_body(a)_body(b)`` from frame ``a`` to ``b`` and its
-        sigmas (rad, m): each frame's step of ``odom_sigma_*`` (with ``pinned`` added in
-        quadrature, amnesia's pin of every frame's pose), ``b - a`` of them as TagSLAM chains
-        them through the frames between; None where either frame has no odometry."""
+        sigmas (rad, m): the steps of the odometry's frames between chained as TagSLAM chains
+        them, their variances summed (:func:`step_variances`), with ``pinned`` added in
+        quadrature per frame (amnesia's pin of every frame's pose); None where either frame
+        has no odometry."""
         T = self.odometry.get(body, {})
         if a not in T or b not in T:
             return None
-        m = self.cfg.bodies.moving[body]
-        k = float(np.sqrt(max(b - a, 1)))
-        rot = float(np.hypot(m.odom_sigma_rot, pinned)) * k
-        trans = float(np.hypot(m.odom_sigma_trans, pinned)) * k
-        return inv_T(T[a]) @ T[b], rot, trans
+        var = self.step_var[body]
+        v_rot = sum(var[f][0] for f in var if a < f <= b) + pinned**2 * max(b - a, 1)
+        v_trans = sum(var[f][1] for f in var if a < f <= b) + pinned**2 * max(b - a, 1)
+        return inv_T(T[a]) @ T[b], float(np.sqrt(v_rot)), float(np.sqrt(v_trans))
+
+    def carried(self, frames: dict[int, list[int]]) -> dict[int, list[int]]:
+        """Per body with odometry and a placed frame that has it, ``frames`` (body index ->
+        its placed frames) and every other frame of its odometry, each initialised from the
+        nearest placed frame with odometry (the earlier of two as near) through the odometry's
+        step (TagSLAM gives a body with odometry a pose at every frame)."""
+        out = {i: list(fs) for i, fs in frames.items()}
+        for i, T in self.odometry.items():
+            anchors = sorted(f for f in frames.get(i, []) if f in T)
+            if not anchors:
+                continue
+            for f in sorted(set(T) - set(frames[i])):
+                k = bisect.bisect(anchors, f)
+                a = min(anchors[max(k - 1, 0) : k + 1], key=lambda g: (abs(g - f), g))
+                T_world_a = self.values.atPose3(B(i, a)).matrix()
+                self.values.insert(B(i, f), pose3(T_world_a @ inv_T(T[a]) @ T[f]))
+                out[i].append(f)
+        return out
 
     def motion_factors(self, frames: dict[int, list[int]]) -> None:
         """Between a body's consecutive placed poses (``frames``: body index -> its frames) its
@@ -383,6 +410,42 @@ class BodyGraph:
                     self.priors.add(
                         gtsam.BetweenFactorPose3(B(i, a), B(i, b), gtsam.Pose3(), noise)
                     )
+
+
+def body_odometry_config(m: MovingBodyConfig) -> OdometryConfig:
+    """The rig's odometry config of TagSLAM's adaptive noise with a moving body's bounds."""
+    return OdometryConfig(
+        adaptive=True,
+        acceleration_min=m.odom_acceleration_min,
+        acceleration_max=m.odom_acceleration_max,
+        angular_acceleration_min=m.odom_angular_acceleration_min,
+        angular_acceleration_max=m.odom_angular_acceleration_max,
+        planar=False,
+    )
+
+
+def step_variances(
+    m: MovingBodyConfig, T_odom_body: dict[int, np.ndarray], stamps: dict[int, float] | None
+) -> dict[int, tuple[float, float]]:
+    """Per frame ``b`` of a body's odometry but its first, the variances (rad^2, m^2) of the
+    step into it from the odometry's frame ``a`` before it: TagSLAM's fixed ``odom_sigma_*``
+    per frame, ``b - a`` of them; with ``odom_adaptive`` the rig's adaptive noise of the step
+    (:class:`~tagslam.backends.odometry_noise.OdometryNoise`, over the frames' ``stamps``, in
+    frame order; tests/test_body_odometry.py checks they are the rig's)."""
+    frames = sorted(T_odom_body)
+    out: dict[int, tuple[float, float]] = {}
+    if not m.odom_adaptive:
+        for a, b in itertools.pairwise(frames):
+            out[b] = (m.odom_sigma_rot**2 * (b - a), m.odom_sigma_trans**2 * (b - a))
+        return out
+    if stamps is None or any(f not in stamps for f in frames):
+        raise ConfigError(f"bodies.moving ({m.name}): adaptive odometry needs the frames' stamps")
+    noise = OdometryNoise(body_odometry_config(m))
+    for a, b in itertools.pairwise(frames):
+        step = inv_T(T_odom_body[a]) @ T_odom_body[b]
+        C = covariance_of(noise(step, stamps[a], stamps[b]))
+        out[b] = (float(C[0, 0]), float(C[3, 3]))
+    return out
 
 
 class BodyProblem:
@@ -499,6 +562,7 @@ def solve_bodies(
     amnesia_map: tuple[dict[int, list[Observation]], dict[int, tuple[np.ndarray, float, float]]]
     | None = None,
     odometry: dict[str, dict[int, np.ndarray]] | None = None,
+    stamps: dict[int, float] | None = None,
 ) -> BodiesSolution:
     """The body graph of a run: ``observations`` (frame -> those of moving bodies' tags), the
     cameras, their extrinsics and the moving rig's poses as the backend left them;
@@ -511,11 +575,13 @@ def solve_bodies(
     frame and a copy of each map tag it sees, from its prior, as TagSLAM's reset does
     (:attr:`BodiesSolution.T_world_rig_frames`, :attr:`BodiesSolution.map_tags`;
     tests/test_graph_bodies.py); ``odometry``: per body, frame -> ``T_odom_body`` at the
-    frame's stamp (:meth:`BodyGraph.odometry_step`; tests/test_body_odometry.py)."""
+    frame's stamp (:meth:`BodyGraph.odometry_step`; tests/test_body_odometry.py): such a
+    body has a pose at every frame of its odometry (:meth:`BodyGraph.carried`); ``stamps``:
+    frame -> stamp (s), for TagSLAM's adaptive odometry noise (``odom_adaptive``)."""
     t0 = time.perf_counter()
     use_map = amnesia_map is not None and cfg.bodies.amnesia and not cfg.bodies.static_rig
     map_obs, map_priors = amnesia_map if amnesia_map is not None and use_map else ({}, None)
-    bg = BodyGraph(cfg, T_rig_cam, T_world_rig, map_priors, odometry)
+    bg = BodyGraph(cfg, T_rig_cam, T_world_rig, map_priors, odometry, stamps)
     owner = body_of or (lambda t: cfg.bodies.body_of(t, set()))
     by_frame: dict[int, list[Chain]] = {}
     for obs in map_obs.values():
@@ -552,19 +618,36 @@ def solve_bodies(
     info: dict[str, Any] = {"observations": len(placed) - on_map, "left_out": skipped}
     info |= {"map_observations": on_map} if on_map else {}
     info["not_placed"] = sum(len(v) for v in by_frame.values()) + len(late_chains) - len(placed)
-    if placed and bg.amnesia:  # frames apart: one damping per frame, not one for the run
-        info["cost_after"] = _solve_frame_by_frame(bg, placed, cameras, owner, info)
-    elif placed:
-        if bg.odometry:  # each frame settles on its own views before the odometry ties them
-            _solve_together(bg, bg.kept(), placed, cameras, {})  # (tests/test_body_odometry.py)
-        bg.motion_factors(frames)
-        info["cost_after"] = _solve_together(bg, bg.kept(), placed, cameras, info)
+    if placed:
+        frames = _solve(bg, placed, frames, cameras, owner, info)
     info["seconds"] = time.perf_counter() - t0
     sol = _solution(bg, placed, frames, owner, info)
     sol.used = {(c.o.frame, c.o.camera, c.o.tag_id) for c in placed}
     if marginals and placed and not bg.amnesia:
         _add_marginals(sol, bg, placed, cameras)
     return sol
+
+
+def _solve(
+    bg: BodyGraph,
+    placed: list[Chain],
+    frames: dict[int, list[int]],
+    cameras: dict[str, CameraModel],
+    owner: Callable[[int], str | None],
+    info: dict[str, Any],
+) -> dict[int, list[int]]:
+    """Solve the placed chains (frame by frame with amnesia, else together); per body its
+    frames with a pose: ``frames``, and with odometry every frame of it
+    (:meth:`BodyGraph.carried`)."""
+    if bg.amnesia:  # frames apart: one damping per frame, not one for the run
+        info["cost_after"] = _solve_frame_by_frame(bg, placed, cameras, owner, info)
+        return bg.carried(frames)  # the frames unseen: the odometry from the nearest solved
+    if bg.odometry:  # each frame settles on its own views before the odometry ties them
+        _solve_together(bg, bg.kept(), placed, cameras, {})  # (tests/test_body_odometry.py)
+        frames = bg.carried(frames)  # the frames unseen: variables tied by the odometry
+    bg.motion_factors(frames)
+    info["cost_after"] = _solve_together(bg, bg.kept(), placed, cameras, info)
+    return frames
 
 
 def _add_marginals(

@@ -59,7 +59,13 @@ class MovingBodyConfig:
     CSV ``stamp,x,y,z,qx,qy,qz,qw`` of ``T_odom_child``, relative to the sequence's folder), the
     body's poses are tied by its steps ``T_body_odom dT T_body_odom^-1`` (``odom_position``,
     ``odom_orientation``: ``T_body_odom``, the odometry's child frame on the body), each frame's
-    step of ``odom_sigma_rot`` (rad) / ``odom_sigma_trans`` (m), TagSLAM's fixed noises."""
+    step of ``odom_sigma_rot`` (rad) / ``odom_sigma_trans`` (m), TagSLAM's fixed noises; with
+    ``odom_adaptive`` each step's noise is TagSLAM's adaptive one instead, as the rig's
+    ``odometry.adaptive`` (:mod:`tagslam.backends.odometry_noise`), clamped to
+    ``[odom_acceleration_min, odom_acceleration_max] dt^2`` (m/s^2) and the angular ones
+    (rad/s^2). A body with odometry has a pose at every frame its odometry covers (the
+    frames no camera sees it in carried by the odometry), without odometry at the frames it
+    is seen in only."""
 
     name: str = ""
     tags: list[KnownTag] = field(default_factory=list)
@@ -71,6 +77,11 @@ class MovingBodyConfig:
     odom_orientation: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 1.0])
     odom_sigma_rot: float = 0.0
     odom_sigma_trans: float = 0.0
+    odom_adaptive: bool = False
+    odom_acceleration_min: float = 5.0
+    odom_acceleration_max: float = 50.0
+    odom_angular_acceleration_min: float = 5.0
+    odom_angular_acceleration_max: float = 50.0
 
     def has_odometry(self) -> bool:
         return bool(self.odometry_topic or self.odometry_file)
@@ -148,8 +159,17 @@ def _check_odometry(body: MovingBodyConfig, where: str) -> None:
         raise ConfigError(
             f"{where} ({body.name}): odom_position needs 3 numbers and odom_orientation 4"
         )
-    if not (body.odom_sigma_rot > 0 and body.odom_sigma_trans > 0):
+    if body.odom_adaptive:
+        for kind in ("", "angular_"):
+            low = getattr(body, f"odom_{kind}acceleration_min")
+            high = getattr(body, f"odom_{kind}acceleration_max")
+            if not 0 < low <= high:
+                raise ConfigError(
+                    f"{where} ({body.name}): odom_{kind}acceleration_min {low:g} and _max "
+                    f"{high:g} must be 0 < min <= max"
+                )
+    elif not (body.odom_sigma_rot > 0 and body.odom_sigma_trans > 0):
         raise ConfigError(
             f"{where} ({body.name}): odometry needs odom_sigma_rot and odom_sigma_trans > 0 "
-            "(rad and m per frame)"
+            "(rad and m per frame), or odom_adaptive"
         )

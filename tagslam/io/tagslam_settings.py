@@ -418,7 +418,8 @@ def _odometry_rows() -> list[Setting]:
     )
     adaptive = (
         "odometry.adaptive (TagSLAM's noise: the step's deviation from constant velocity, "
-        "clamped to [min, max] dt^2); unused when odom_translation_noise and "
+        "clamped to [min, max] dt^2; on a moving body with tags bodies.moving[].odom_adaptive "
+        "and odom_<name> of the same model); unused when odom_translation_noise and "
         "odom_rotation_noise are both > 0"
     )
     return [
@@ -432,8 +433,10 @@ def _odometry_rows() -> list[Setting]:
             "(odometry.planar false), of the fixed noises or else TagSLAM's adaptive one "
             "(odometry.adaptive); a setup without it uses no odometry. On a moving body with "
             "tags, its own odometry (bodies.moving[].odometry_topic): the step between its "
-            "consecutive poses in place of the fake odometry's, of the fixed noises per frame",
-            unless="a moving body other than the rig without both fixed noises",
+            "poses at consecutive frames in place of the fake odometry's, of the fixed noises "
+            "per frame or else TagSLAM's adaptive one (bodies.moving[].odom_adaptive, the "
+            "rig's model); the body then has a pose at every frame its odometry covers, "
+            "those where no camera sees it carried by the odometry",
         ),
         Setting(
             t,
@@ -771,8 +774,7 @@ def _assess_body(a: Assessment, name: str, body: dict, is_rig: bool) -> None:
 
 def _assess_moving_body(a: Assessment, b: str, body: dict) -> None:
     """A moving body with tags (bodies.moving): its fake odometry is its motion model, its
-    own odometry (fixed noises) ties its consecutive poses; TagSLAM's adaptive noise for it is
-    not implemented."""
+    own odometry (fixed noises, else TagSLAM's adaptive noise) ties its consecutive poses."""
     t = TAGSLAM_YAML
     if not all(_as_float(body.get(k)) > 0 for k in FAKE_ODOMETRY_KEYS):
         for k in FAKE_ODOMETRY_KEYS:
@@ -785,9 +787,6 @@ def _assess_moving_body(a: Assessment, b: str, body: dict) -> None:
         for k in ADAPTIVE_ODOMETRY_KEYS:
             if k in body:
                 a.no_effect(t, f"{b}.{k}", "the fixed odometry noises win")
-    else:
-        keys = [f"{b}.odom_topic", *(f"{b}.{k}" for k in fixed if k in body)]
-        a.add(t, keys, "adaptive odometry noise of a moving body other than the rig", b)
 
 
 def _assess_static_body(a: Assessment, name: str, body: dict) -> None:

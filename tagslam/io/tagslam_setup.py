@@ -624,9 +624,8 @@ def _moving_body(
     s_rot = float(body.get("fake_odom_rotation_noise", -1.0))
     if s_trans > 0 and s_rot > 0:
         entry.update(motion_sigma_trans=s_trans, motion_sigma_rot=s_rot)
-    odo = _body_odometry(bname, body, ts_path) if body.get("odom_topic") else {}
-    if odo and odo["odom_sigma_trans"] > 0 and odo["odom_sigma_rot"] > 0:
-        entry.update(odo)  # else TagSLAM's adaptive noise: not implemented (tagslam_settings)
+    if body.get("odom_topic"):
+        entry.update(_body_odometry(bname, body, ts_path))
     out.bodies.setdefault("moving", []).append(entry)
     if is_default:
         out.bodies["default"] = bname
@@ -636,21 +635,26 @@ def _moving_body(
 
 def _body_odometry(bname: str, body: dict, ts_path: Path) -> dict[str, Any]:
     """A moving body's own odometry (TagSLAM's odometry_processor.cpp): its topic, its
-    ``T_body_odom`` and its fixed per-step noises (without both, TagSLAM's adaptive noise,
-    the settings assessment stops the setup or, allowed, it runs without the odometry)."""
+    ``T_body_odom`` and its fixed per-step noises where both are > 0, else TagSLAM's adaptive
+    noise (``odom_adaptive`` and the bounds of :func:`adaptive_odometry`, as the rig's)."""
     T = (
         _pose(body["T_body_odom"], f"bodies.{bname}.T_body_odom", ts_path)[0]
         if "T_body_odom" in body
         else np.eye(4)
     )
     p, q = T_to_pos_quat(T)
-    return {
+    out: dict[str, Any] = {
         "odometry_topic": str(body["odom_topic"]),
         "odom_position": [float(x) for x in p],
         "odom_orientation": [float(x) for x in q],
-        "odom_sigma_trans": float(body.get("odom_translation_noise", -1.0)),
-        "odom_sigma_rot": float(body.get("odom_rotation_noise", -1.0)),
     }
+    s_trans = float(body.get("odom_translation_noise", -1.0))
+    s_rot = float(body.get("odom_rotation_noise", -1.0))
+    if s_trans > 0 and s_rot > 0:
+        return out | {"odom_sigma_trans": s_trans, "odom_sigma_rot": s_rot}
+    noise = adaptive_odometry(body, f"bodies.{bname}", ts_path)
+    out["odom_adaptive"] = noise.pop("adaptive")
+    return out | {f"odom_{k}": v for k, v in noise.items()}
 
 
 def _static_rig(bname: str, body: dict, ts_path: Path) -> dict[str, Any]:

@@ -104,6 +104,7 @@ def add_bodies(
         marginals=cfg.bodies.static_rig,  # camera_poses.yaml's R of the cameras it calibrates
         amnesia_map=amnesia_map(cfg, seq, est, map_observations),
         odometry=body_odometry(cfg, seq),
+        stamps={f.index: f.stamp for f in seq.frames},
     )
     est.T_world_robot.update(sol.T_world_rig_frames)
     for tid, T in sol.map_tags.items():

@@ -62,6 +62,16 @@ def object_camera(name: str = "cam0", T_robot_cam: np.ndarray | None = None) -> 
 # the block's odometry frame on it (T_body_odom) and the odometry's world (T_odom_world)
 T_BODY_ODOM = make_T(_rot([0.3, -0.2, 0.5]), [0.02, -0.01, 0.03])
 T_ODOM_WORLD = make_T(_rot([0.0, 0.0, 1.1]), [2.0, -1.0, 0.5])
+# TagSLAM's adaptive odometry noise in the odometry scenario: 1 to 10 mm and 2 to 20 mrad a step
+# at 10 Hz (m/s^2, rad/s^2 x dt^2)
+ADAPTIVE_BOUNDS = {
+    "odom_acceleration_min": 0.1,
+    "odom_acceleration_max": 1.0,
+    "odom_angular_acceleration_min": 0.2,
+    "odom_angular_acceleration_max": 2.0,
+}
+# the odometry scenario's frames (of 120) no camera sees: 1 s in the middle and the last 0.6 s
+UNSEEN_FRAMES = frozenset(range(50, 60)) | frozenset(range(114, 120))
 FAR_CAMERA = "cam2"  # 3 m behind cam0: the block 4.5 m away, its tags 16 px wide
 
 
@@ -112,11 +122,13 @@ def object_scene(
     seed: int = 0,
     odometry: tuple[float, float] | None = None,
     far_frames: frozenset[int] = frozenset(),
+    unseen_frames: frozenset[int] = frozenset(),
 ) -> ObjectScene:
     """The block's run of ``n_frames`` (one turn of its sway), ``pixel_noise`` px on corners;
     ``odometry``: its odometry's (sigma_rot rad, sigma_trans m) per step (:func:`block_odometry`);
     ``far_frames``: frames in which the two near cameras do not see the block and only the
-    far camera :data:`FAR_CAMERA` does (it sees nothing in the others)."""
+    far camera :data:`FAR_CAMERA` does (it sees nothing in the others); ``unseen_frames``:
+    frames in which no camera sees it (its odometry still runs)."""
     rng = np.random.default_rng(seed)
     T_rig_cam1 = make_T(_rot([0, -0.25, 0]), [0.4, 0.0, 0.0])
     cams = {"cam0": object_camera("cam0"), "cam1": object_camera("cam1", T_rig_cam1)}
@@ -126,6 +138,8 @@ def object_scene(
     detections: dict[int, list[Detection]] = {}
     for f in range(n_frames):
         T_wb = truth[f] = _block_pose(f, n_frames)
+        if f in unseen_frames:
+            continue
         for cam in cams.values():
             if (cam.name == FAR_CAMERA) != (f in far_frames):
                 continue
@@ -262,24 +276,40 @@ def run_object(
 
 
 def object_errors_mm(
-    scene: ObjectScene, amnesia: bool, odometry: tuple[float, float] | None
+    scene: ObjectScene,
+    amnesia: bool,
+    odometry: tuple[float, float] | None,
+    adaptive: dict[str, float] | None = None,
 ) -> dict[int, float]:
     """The block's position error per frame placed (mm), the extrinsics known, solved with its
-    odometry of ``odometry`` (sigma_rot rad, sigma_trans m per frame) or without."""
-    block = None
+    odometry of ``odometry`` (sigma_rot rad, sigma_trans m per frame) or without; ``adaptive``:
+    TagSLAM's adaptive noise instead, of these ``odom_*acceleration_min/max``."""
+    block: dict[str, Any] | None = None
     if odometry is not None:
         block = {"odometry_file": "odometry.csv", "odom_sigma_rot": odometry[0]}  # not read
         block["odom_sigma_trans"] = odometry[1]
+        block |= {"odom_adaptive": True, **adaptive} if adaptive else {}
     cfg = object_config(amnesia, None, block=block)
     T_rig_cam = {c: m.T_robot_cam for c, m in scene.cameras.items()}
     odo = {"block": scene.T_odom_body()} if odometry is not None else None
     sol = solve_bodies(
-        cfg, scene.observations, scene.cameras, T_rig_cam, {}, lambda t: "block", odometry=odo
+        cfg,
+        scene.observations,
+        scene.cameras,
+        T_rig_cam,
+        {},
+        lambda t: "block",
+        odometry=odo,
+        stamps=scene.stamps,
     )
     return {
         f: 1000 * float(np.linalg.norm(T[:3, 3] - scene.T_world_body[f][:3, 3]))
         for f, T in sol.bodies["block"].T_world_body.items()
     }
+
+
+def _rms_mm(e: list[float]) -> float:
+    return float(np.sqrt(np.mean(np.square(e)))) if e else float("nan")
 
 
 def run_object_odometry(
@@ -288,20 +318,25 @@ def run_object_odometry(
     pixel_noise: float = 0.5,
     odometry: tuple[float, float] = (0.002, 0.001),
     far_every: int = 4,
+    unseen: frozenset[int] = UNSEEN_FRAMES,
 ) -> dict[str, float]:
     """The block with odometry (:func:`object_scene`, every ``far_every``-th frame seen only
-    by the far camera), solved without and with it, with and without amnesia: the RMS
-    position error (mm) of all frames and of the far ones. benchmarks/bodies.py,
+    by the far camera, ``unseen`` by none), solved without and with it (of its fixed noise,
+    and without amnesia of TagSLAM's adaptive noise too, :data:`ADAPTIVE_BOUNDS`), with and
+    without amnesia: the RMS position error (mm) of the frames placed, of the far ones and of the
+    unseen ones (NaN where none has a pose), and the frames placed. benchmarks/bodies.py,
     tests/test_body_odometry.py."""
-    far = frozenset(range(far_every // 2, n_frames, far_every))
-    scene = object_scene(n_frames, pixel_noise, seed, odometry=odometry, far_frames=far)
+    far = frozenset(range(far_every // 2, n_frames, far_every)) - unseen
+    scene = object_scene(n_frames, pixel_noise, seed, odometry, far, unseen)
     out: dict[str, float] = {}
-    for amnesia in (False, True):
-        for odo in (None, odometry):
-            e = object_errors_mm(scene, amnesia, odo)
-            key = f"{'amnesia_' if amnesia else ''}{'odometry' if odo else 'none'}"
-            out[f"{key}_ate_mm"] = float(np.sqrt(np.mean(np.square(list(e.values())))))
-            fe = [e[f] for f in far if f in e]
-            out[f"{key}_far_mm"] = float(np.sqrt(np.mean(np.square(fe)))) if fe else float("nan")
-            out[f"{key}_frames"] = len(e)
+    runs = [(False, None, None), (False, odometry, None), (False, odometry, ADAPTIVE_BOUNDS)]
+    runs += [(True, None, None), (True, odometry, None)]
+    for amnesia, odo, adaptive in runs:
+        e = object_errors_mm(scene, amnesia, odo, adaptive)
+        key = f"{'amnesia_' if amnesia else ''}{'odometry' if odo else 'none'}"
+        key += "_adaptive" if adaptive else ""
+        out[f"{key}_ate_mm"] = _rms_mm(list(e.values()))
+        out[f"{key}_far_mm"] = _rms_mm([e[f] for f in far if f in e])
+        out[f"{key}_unseen_mm"] = _rms_mm([e[f] for f in unseen if f in e])
+        out[f"{key}_frames"] = len(e)
     return out

@@ -358,7 +358,8 @@ def _tum_errors_mm(path: Path, scene: ObjectScene) -> dict[int, float]:
 def test_a_body_with_odometry_has_a_pose_where_no_camera_sees_it(amnesia: bool) -> None:
     """Frames 20-25 and 36-39 of 40 seen by no camera: with odometry the body graph gives them
     poses (without amnesia variables tied by the odometry's steps, with amnesia the odometry
-    from the nearest solved frame), within a few mm (measured 1.92 mm RMS, amnesia 2.41; the
+    from the last solved frame, no look-ahead), within a few mm (measured 1.92 mm RMS, amnesia
+    3.53 from the last, 2.41 from the nearest; the
     frames seen 0.89 mm, amnesia 1.81, against 1.45 and 29.4 without odometry); without
     odometry no pose there."""
     scene = object_scene(40, 0.5, seed=0, odometry=ODO, unseen_frames=UNSEEN)

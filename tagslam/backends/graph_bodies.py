@@ -133,11 +133,15 @@ class BodyGraph:
         self.odometry = {
             self.body_index[n]: T for n, T in (odometry or {}).items() if n in self.body_index
         }
-        # body index -> frame b -> the variances (rad^2, m^2) of the step into b from the
-        # body's odometry frame before it
-        self.step_var = {
-            i: step_variances(b.moving[i], T, stamps) for i, T in self.odometry.items()
-        }
+        # body index -> frame -> the variances (rad^2, m^2) of the odometry's steps summed from
+        # its first frame to this one: a chain a -> b's is the difference (O(1) a step)
+        self.cum_var: dict[int, dict[int, tuple[float, float]]] = {}
+        for i, T in self.odometry.items():
+            var, r, t = step_variances(b.moving[i], T, stamps), 0.0, 0.0
+            self.cum_var[i] = {}
+            for f in sorted(T):
+                r, t = r + var.get(f, (0.0, 0.0))[0], t + var.get(f, (0.0, 0.0))[1]
+                self.cum_var[i][f] = (r, t)
         self.map_tags: set[int] = set()
         self.values = gtsam.Values()
         self.priors = gtsam.NonlinearFactorGraph()  # and zero-motion factors
@@ -370,16 +374,18 @@ class BodyGraph:
         T = self.odometry.get(body, {})
         if a not in T or b not in T:
             return None
-        var = self.step_var[body]
-        v_rot = sum(var[f][0] for f in var if a < f <= b) + pinned**2 * max(b - a, 1)
-        v_trans = sum(var[f][1] for f in var if a < f <= b) + pinned**2 * max(b - a, 1)
+        cum = self.cum_var[body]
+        v_rot = cum[b][0] - cum[a][0] + pinned**2 * max(b - a, 1)
+        v_trans = cum[b][1] - cum[a][1] + pinned**2 * max(b - a, 1)
         return inv_T(T[a]) @ T[b], float(np.sqrt(v_rot)), float(np.sqrt(v_trans))
 
     def carried(self, frames: dict[int, list[int]]) -> dict[int, list[int]]:
         """Per body with odometry and a placed frame that has it, ``frames`` (body index ->
         its placed frames) and every other frame of its odometry, each initialised from the
         nearest placed frame with odometry (the earlier of two as near) through the odometry's
-        step (TagSLAM gives a body with odometry a pose at every frame)."""
+        step (TagSLAM gives a body with odometry a pose at every frame). With amnesia only from
+        an earlier frame, as TagSLAM's frame-by-frame solve carries it: no pose before the
+        first (tests/test_body_odometry.py)."""
         out = {i: list(fs) for i, fs in frames.items()}
         for i, T in self.odometry.items():
             anchors = sorted(f for f in frames.get(i, []) if f in T)
@@ -387,7 +393,10 @@ class BodyGraph:
                 continue
             for f in sorted(set(T) - set(frames[i])):
                 k = bisect.bisect(anchors, f)
-                a = min(anchors[max(k - 1, 0) : k + 1], key=lambda g: (abs(g - f), g))
+                if self.amnesia and k == 0:
+                    continue
+                near = anchors[k - 1 : k] if self.amnesia else anchors[max(k - 1, 0) : k + 1]
+                a = min(near, key=lambda g: (abs(g - f), g))
                 T_world_a = self.values.atPose3(B(i, a)).matrix()
                 self.values.insert(B(i, f), pose3(T_world_a @ inv_T(T[a]) @ T[f]))
                 out[i].append(f)
@@ -641,7 +650,7 @@ def _solve(
     (:meth:`BodyGraph.carried`)."""
     if bg.amnesia:  # frames apart: one damping per frame, not one for the run
         info["cost_after"] = _solve_frame_by_frame(bg, placed, cameras, owner, info)
-        return bg.carried(frames)  # the frames unseen: the odometry from the nearest solved
+        return bg.carried(frames)  # the frames unseen: the odometry from the last solved
     if bg.odometry:  # each frame settles on its own views before the odometry ties them
         _solve_together(bg, bg.kept(), placed, cameras, {})  # (tests/test_body_odometry.py)
         frames = bg.carried(frames)  # the frames unseen: variables tied by the odometry

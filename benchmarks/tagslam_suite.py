@@ -86,12 +86,16 @@ def status_of(returncode: int, message: str, allow_unsupported: bool) -> str:
     return UNSUPPORTED if UNSUPPORTED_MARK in message and not allow_unsupported else FAILED
 
 
-def run_tagslam(src: Path, out: Path, allow_unsupported: bool, timeout_s: float) -> dict[str, Any]:
-    """One ``tagslam optimize`` process: status, its error's last line, wall time."""
+def run_tagslam(
+    src: Path, out: Path, allow_unsupported: bool, timeout_s: float, sets: tuple[str, ...] = ()
+) -> dict[str, Any]:
+    """One ``tagslam optimize`` process (``sets``: its ``--set KEY=VALUE``): status, its
+    error's last line, wall time."""
     if out.exists():
         shutil.rmtree(out)
     cmd = [sys.executable, "-m", "tagslam", "-q", "optimize", str(src), "--out", str(out)]
     cmd += ["--no-progress", "--no-plots", *(["--allow-unsupported"] if allow_unsupported else [])]
+    cmd += [a for kv in sets for a in ("--set", kv)]
     t0 = time.perf_counter()
     try:
         p = subprocess.run(cmd, capture_output=True, text=True, check=False, timeout=timeout_s)
@@ -143,8 +147,9 @@ def camera_names(cameras_yaml: Any) -> list[str]:
     return sorted(str(k) for k, v in cameras_yaml.items() if isinstance(v, dict))
 
 
-def compare(src: Path, out: Path) -> dict[str, Any]:
-    """tagslam's result in ``out`` against TagSLAM's ``reference.bag`` beside the setup."""
+def compare(src: Path, out: Path, sets: tuple[str, ...] = ()) -> dict[str, Any]:
+    """tagslam's result in ``out`` against TagSLAM's ``reference.bag`` beside the setup (the
+    setup read with the run's ``--set`` values ``sets``: its frames are the run's)."""
     from tagslam.core.config import load_config
     from tagslam.eval.agreement import (
         Solution,
@@ -170,7 +175,7 @@ def compare(src: Path, out: Path) -> dict[str, Any]:
         return {"error": "no reference.bag"}
     ref = read_reference(bag)
     setup = read_tagslam_setup(src)
-    cfg = load_config("default", overrides=["input.allow_unsupported=true"])
+    cfg = load_config("default", overrides=["input.allow_unsupported=true", *sets])
     seq, _ = open_source(src, cfg, SourceOptions())
     report = json.loads((out / "report.json").read_text())
     est = read_tags_yaml(out / "tags.yaml")
@@ -324,7 +329,9 @@ def _with_body_tags(
     )
 
 
-def run_setup(name: str, src: Path, work: Path, timeout_s: float) -> list[dict[str, Any]]:
+def run_setup(
+    name: str, src: Path, work: Path, timeout_s: float, sets: tuple[str, ...] = ()
+) -> list[dict[str, Any]]:
     """The runs of one setup: as it is, and when that stops for a setting tagslam does not
     implement, again with ``--allow-unsupported``; each compared with TagSLAM's where it ended
     with a result."""
@@ -332,10 +339,10 @@ def run_setup(name: str, src: Path, work: Path, timeout_s: float) -> list[dict[s
     for allow in (False, True):
         out = work / (name + ("-allow-unsupported" if allow else ""))
         r: dict[str, Any] = {"mode": "allow_unsupported" if allow else "default"}
-        r.update(run_tagslam(src, out, allow, timeout_s))
+        r.update(run_tagslam(src, out, allow, timeout_s, sets))
         if r["status"] == OK:
             try:
-                r["comparison"] = compare(src, out)
+                r["comparison"] = compare(src, out, sets)
             except Exception as exc:  # a comparison that fails is a row, not the end of the suite
                 log.exception("%s: comparison failed", name)
                 r["comparison"] = {"error": f"{type(exc).__name__}: {exc}"}
@@ -443,13 +450,20 @@ def status_text(run: dict[str, Any]) -> str:
     return s
 
 
+def _sets_text(data: dict[str, Any]) -> str:
+    """The runs' ``--set`` values, as the tables' header names them (none: empty)."""
+    sets = data.get("sets") or []
+    return "".join(f" `--set {kv}`" for kv in sets)
+
+
 def markdown(data: dict[str, Any]) -> str:
     """tagslam_suite.md from tagslam_suite.json."""
     lines = [
         "# TagSLAM regression suite",
         "",
         f"{provenance.machine_line(data)}. Every shared TagSLAM setup, one `tagslam optimize "
-        f"SETUP` process each (isam2, default config, at most {data['timeout_s']:g} s), against "
+        f"SETUP` process each (isam2, default config{_sets_text(data)}, at most "
+        f"{data['timeout_s']:g} s), against "
         "TagSLAM's own result (`reference.bag`, not ground truth). A setup that needs a setting "
         "tagslam does not implement stops (`unsupported`) and is run again with "
         "`--allow-unsupported` (rows marked so).",
@@ -509,6 +523,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--setups", nargs="+", help="only these setups (e.g. test_1 test_21)")
     p.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S, help="s per run")
     p.add_argument("--work", default=str(ROOT / "benchmarks" / "data" / "tagslam_suite"))
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="passed to every run (e.g. input.tagslam_sync=true); the tables name them",
+    )
     provenance.add_arguments(p)
     args = p.parse_args(argv)
     if args.tables_only:
@@ -520,11 +541,12 @@ def main(argv: list[str] | None = None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     found = setups(DATA, args.setups)
     skipped = [f"{s}: {DATA / s} is absent" for s in SETS if not (DATA / s).is_dir()]
+    sets = tuple(args.set)
     rows = [
-        {"setup": src.name, "set": s, "runs": run_setup(src.name, src, work, args.timeout)}
+        {"setup": src.name, "set": s, "runs": run_setup(src.name, src, work, args.timeout, sets)}
         for s, src in found
     ]
-    data = {"timeout_s": args.timeout, "rows": rows, "skipped": skipped}
+    data = {"timeout_s": args.timeout, "rows": rows, "skipped": skipped, "sets": list(sets)}
     _, md = provenance.write(bench_run, "tagslam_suite", data, markdown)
     print(md, end="")
     return 0 if rows else 1

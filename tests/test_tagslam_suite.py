@@ -369,6 +369,13 @@ def test_markdown_has_a_row_per_run_with_the_stopped_runs_messages():
     assert "- test_20 (as is): killed after 300 s" in md
 
 
+def test_the_header_names_the_runs_set_values():
+    data = made_up_results()
+    assert "default config, at most" in suite.markdown(data)
+    data["sets"] = ["input.tagslam_sync=true"]
+    assert "default config `--set input.tagslam_sync=true`, at most" in suite.markdown(data)
+
+
 def test_the_readme_block_quotes_the_table_or_says_it_is_not_measured(tmp_path):
     import json
 

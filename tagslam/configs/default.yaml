@@ -62,6 +62,7 @@ input:                      # recordings: bags, TagSLAM setups, image folders, v
   frame_rate: null          # Hz, image folders and videos without stamps
   allow_unsupported: false  # TagSLAM setups: run without the settings tagslam does not implement (false: stop, naming them)
   tagslam_odometry_pairing: false  # TagSLAM setups: odometry paired with the frames as TagSLAM's sync pairs it (true) or interpolated at their stamps
+  tagslam_sync: false       # TagSLAM setups: only the frames with a message of every tag topic, as TagSLAM's synchroniser (true), or every frame
 backend:
   name: isam2               # isam2 | chain | batch | odometry
   robust_kernel: huber      # none | huber | cauchy | tukey | geman_mcclure

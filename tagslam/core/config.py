@@ -242,7 +242,9 @@ class InputConfig:
     ``tagslam_odometry_pairing``: a TagSLAM setup's odometry paired with its frames as TagSLAM's
     sync pairs it (``tagslam.io.tagslam_odometry``: test_22's track to 0.44 cm of TagSLAM's, where
     interpolating gives 5.8 cm and the better corner fit); false: interpolated at the frames'
-    stamps, as any other recording's.
+    stamps, as any other recording's; ``tagslam_sync``: a TagSLAM setup's frames only where
+    every tag topic has a message (TagSLAM's synchroniser, ``tagslam.cpp`` ``subscribe``); false:
+    every frame, those of some cameras' messages too.
     """
 
     tag_topics: list[str] = field(default_factory=list)
@@ -255,6 +257,7 @@ class InputConfig:
     frame_rate: float | None = None
     allow_unsupported: bool = False
     tagslam_odometry_pairing: bool = False
+    tagslam_sync: bool = False
 
 
 @dataclass

@@ -279,6 +279,8 @@ def sequence_from_bag(
     else:
         msgs = _detection_messages(bag, info, tag_topics, cfg.input.corner_order)
     tolerance = cfg.input.sync_tolerance_s or (setup.sync_tolerance_s if setup else 0.0)
+    if setup is not None and cfg.input.tagslam_sync:
+        msgs = tagslam_synced(bag, msgs, tag_topics, tolerance, setup.sync_tolerance_s > 0)
     # a TagSLAM setup's ids are TagSLAM's (any family, even several: test_24's circle boards
     # are ids 2080-2113), so they are not checked against the family
     frames, detections = _detection_frames(bag, msgs, cameras, spec, tolerance, setup is None)
@@ -396,6 +398,45 @@ def _setup_detection_messages(
             ", ".join(f"{what[k]}: {n}" for k, n in sorted(counts.items())),
         )
     return msgs
+
+
+def tagslam_synced(
+    bag: Path,
+    msgs: list[_TagMessage],
+    tag_topics: list[str],
+    tolerance_s: float,
+    approximate: bool = False,
+) -> list[_TagMessage]:
+    """``input.tagslam_sync``: the messages of the frames (:func:`group_stamps`) that hold a
+    message of every one of ``tag_topics``, as TagSLAM's exact-time synchroniser hands it only
+    such sets (``tagslam.cpp`` ``subscribe``); the others are dropped with one info line
+    (``tests/test_tagslam_sync.py``). With ``approximate`` (the setup's
+    ``use_approximate_sync``) every message is kept, with a warning: ROS's approximate-time
+    policy makes a set of one message of each topic by their span, however wide, which these
+    frames do not model (test_21: 367 of its 495 frames would be kept, 111 of the 174
+    TagSLAM placed)."""
+    if approximate:
+        log.warning(
+            "%s: input.tagslam_sync: the setup uses use_approximate_sync, whose sets tagslam "
+            "does not model; every frame is kept",
+            bag,
+        )
+        return msgs
+    need = set(tag_topics)
+    groups = group_stamps([m[0] for m in msgs], tolerance_s)
+    full = [g for g in groups if {msgs[i][1] for i in g} >= need]
+    kept = sorted(i for g in full for i in g)
+    dropped = sum(len(m[2]) for m in msgs) - sum(len(msgs[i][2]) for i in kept)
+    log.info(
+        "%s: input.tagslam_sync: %d of %d frames have a message of every tag topic; the other "
+        "%d (%d detections) are left out, as TagSLAM's synchroniser leaves them",
+        bag,
+        len(full),
+        len(groups),
+        len(groups) - len(full),
+        dropped,
+    )
+    return [msgs[i] for i in kept]
 
 
 def _detection_frames(

@@ -329,28 +329,61 @@ def _with_body_tags(
     )
 
 
+SYNC = "input.tagslam_sync=true"
+MODE_TEXT = {"allow_unsupported": "--allow-unsupported", "tagslam_sync": "TagSLAM's frames"}
+
+
 def run_setup(
     name: str, src: Path, work: Path, timeout_s: float, sets: tuple[str, ...] = ()
 ) -> list[dict[str, Any]]:
     """The runs of one setup: as it is, and when that stops for a setting tagslam does not
-    implement, again with ``--allow-unsupported``; each compared with TagSLAM's where it ended
-    with a result."""
-    runs = []
-    for allow in (False, True):
-        out = work / (name + ("-allow-unsupported" if allow else ""))
-        r: dict[str, Any] = {"mode": "allow_unsupported" if allow else "default"}
-        r.update(run_tagslam(src, out, allow, timeout_s, sets))
-        if r["status"] == OK:
-            try:
-                r["comparison"] = compare(src, out, sets)
-            except Exception as exc:  # a comparison that fails is a row, not the end of the suite
-                log.exception("%s: comparison failed", name)
-                r["comparison"] = {"error": f"{type(exc).__name__}: {exc}"}
-        runs.append(r)
-        log.info("%s %s: %s %.1f s %s", name, r["mode"], r["status"], r["wall_s"], r["message"])
-        if r["status"] != UNSUPPORTED:
-            break
+    implement, again with ``--allow-unsupported``; where TagSLAM's synchroniser drops frames
+    (:func:`sync_drops_frames`), again on TagSLAM's frames alone; each compared with TagSLAM's
+    where it ended with a result."""
+    runs = [_run(name, src, work / name, "default", False, timeout_s, sets)]
+    if runs[-1]["status"] == UNSUPPORTED:
+        out = work / (name + "-allow-unsupported")
+        runs.append(_run(name, src, out, "allow_unsupported", True, timeout_s, sets))
+    if runs[-1]["status"] == OK and sync_drops_frames(src, sets):
+        out = work / (name + "-tagslam-sync")  # the same input as TagSLAM's
+        allow = len(runs) > 1
+        runs.append(_run(name, src, out, "tagslam_sync", allow, timeout_s, (*sets, SYNC)))
     return runs
+
+
+def _run(
+    name: str,
+    src: Path,
+    out: Path,
+    mode: str,
+    allow: bool,
+    timeout_s: float,
+    sets: tuple[str, ...],
+) -> dict[str, Any]:
+    """One run of ``mode`` (:data:`MODE_TEXT`; ``allow``: with ``--allow-unsupported``) and,
+    where it ended with a result, its comparison with TagSLAM's."""
+    r: dict[str, Any] = {"mode": mode} | run_tagslam(src, out, allow, timeout_s, sets)
+    if r["status"] == OK:
+        try:
+            r["comparison"] = compare(src, out, sets)
+        except Exception as exc:  # a comparison that fails is a row, not the end of the suite
+            log.exception("%s: comparison failed", name)
+            r["comparison"] = {"error": f"{type(exc).__name__}: {exc}"}
+    log.info("%s %s: %s %.1f s %s", name, mode, r["status"], r["wall_s"], r["message"])
+    return r
+
+
+def sync_drops_frames(src: Path, sets: tuple[str, ...] = ()) -> bool:
+    """Whether TagSLAM's exact-time synchroniser (``input.tagslam_sync``) leaves out frames
+    tagslam reads from the setup (test_2: 333 of 1,111; tests/test_tagslam_suite.py)."""
+    from tagslam.core.config import load_config
+    from tagslam.io.sources import SourceOptions, open_source
+
+    n = []
+    for extra in ((), (SYNC,)):
+        cfg = load_config("default", overrides=["input.allow_unsupported=true", *sets, *extra])
+        n.append(len(open_source(src, cfg, SourceOptions())[0].frames))
+    return n[1] < n[0]
 
 
 # --- the report ----------------------------------------------------------------------------------
@@ -466,7 +499,10 @@ def markdown(data: dict[str, Any]) -> str:
         f"{data['timeout_s']:g} s), against "
         "TagSLAM's own result (`reference.bag`, not ground truth). A setup that needs a setting "
         "tagslam does not implement stops (`unsupported`) and is run again with "
-        "`--allow-unsupported` (rows marked so).",
+        "`--allow-unsupported` (rows marked so). Where TagSLAM's exact-time synchroniser "
+        "leaves out frames tagslam uses (a frame without a message of every tag topic), the "
+        "setup runs again on TagSLAM's frames alone (`--set input.tagslam_sync=true`, rows "
+        "\"TagSLAM's frames\"): the same input as TagSLAM's.",
         "",
         "Tags: static tags compared (without prior + with prior / TagSLAM's static tags); "
         "median / max position difference (cm) and max rotation (deg) over the tags without a "
@@ -496,7 +532,7 @@ def markdown(data: dict[str, Any]) -> str:
             every = comp.get("reprojection_every_frame")
             if every and every.get("corners") != (comp.get("reprojection") or {}).get("corners"):
                 amnesia.append(f"- {row['setup']}: {_rms_pair(every)} px over {every['corners']}")
-            mode = "--allow-unsupported" if run["mode"] == "allow_unsupported" else "as is"
+            mode = MODE_TEXT.get(run["mode"], "as is")
             lines.append(
                 f"| {row['setup']} | {mode} | {status_text(run)} | {c['tags']} "
                 f"| {c['median_max']} | {c['rot']} | {c['missing']} | {c['prior']} "

@@ -388,3 +388,17 @@ def test_the_readme_block_quotes_the_table_or_says_it_is_not_measured(tmp_path):
     row = f"| test_1 | ok | 0.42 / 3.10 | 1 (9) | 0.00 / 0.00 | {tracks} | {reproj} | 1.7 |"
     assert row in block
     assert "| test_4 | unsupported; with --allow-unsupported: ok (comparison failed) |" in block
+
+
+SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "tagslam_test"
+
+
+@pytest.mark.skipif(not (SHARED / "test_2").is_dir(), reason="the shared TagSLAM data is absent")
+def test_a_setup_runs_again_on_tagslams_frames_only_where_its_synchroniser_drops_some():
+    """test_2's 333 frames without both cameras' messages: a second run on TagSLAM's frames;
+    test_1 (one camera): none, so no second run."""
+    assert suite.sync_drops_frames(SHARED / "test_2")
+    assert not suite.sync_drops_frames(SHARED / "test_1")
+    data = made_up_results()
+    data["rows"][0]["runs"].append(dict(data["rows"][0]["runs"][0], mode="tagslam_sync"))
+    assert "| test_1 | TagSLAM's frames | ok |" in suite.markdown(data)

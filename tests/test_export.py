@@ -228,7 +228,12 @@ def test_export_bad_inputs_are_one_line_errors_and_write_nothing(
         )
         == 2
     )
-    assert "tag 999 is not on body 'world'" in one_line_error(capsys)
+    assert f"{result.out}: tag 999 is not on body 'world'" in one_line_error(capsys)
+    # a bag holds every body: --body (or --master) with a bag format is refused, not ignored
+    assert run_cli("export", result.out, "--format", "ros1", "--body", "x", "--out", taken) == 2
+    assert "--body and --master apply to --format apriltag-bundle, not ros1" in one_line_error(
+        capsys
+    )
     # an export that fails half-way leaves neither the output nor its temporary
     import tagslam.io.export as export
 

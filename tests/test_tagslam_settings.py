@@ -272,7 +272,6 @@ def test_tag_id_remap_and_no_default_body(tmp_path):
                 "remaps": [
                     {"remap_id": 501, "start_time": 0.0, "end_time": 2e9},
                     {"remap_id": 502, "camera": "cam0", "start_time": 0.0, "end_time": 2e9},
-                    {"remap_id": 503, "camera": "cam9", "start_time": 0.0, "end_time": 2e9},
                 ],
             },
             {"id": 2, "remaps": [{"remap_id": 7, "start_time": 0.0, "end_time": 1.0}]},
@@ -280,8 +279,10 @@ def test_tag_id_remap_and_no_default_body(tmp_path):
 
     base = _ids(_setup_like_test_1(tmp_path / "a", lambda d: None))
     ids = _ids(_setup_like_test_1(tmp_path / "b", edit))
-    # later entries win; another camera's entry does not apply; a window that misses keeps the id
-    assert 1 not in ids and ids.count(502) == base.count(1) and 501 not in ids and 503 not in ids
+    # later entries win; a window that misses keeps the id (another camera's entry does not
+    # apply: test_select_detections_in_tagslams_order; a camera cameras.yaml lacks is an error:
+    # tests/test_tagslam_setup_errors.py)
+    assert 1 not in ids and ids.count(502) == base.count(1) and 501 not in ids
     assert ids.count(2) == base.count(2) and 7 not in ids
 
     def no_default(doc: dict) -> None:

@@ -66,3 +66,13 @@ def test_test_2_keeps_the_frames_tagslam_processed() -> None:
         counts[sync] = (len(seq.frames), n)
     assert counts[False] == (1111, 5712)
     assert counts[True] == (778, 5712 - 1436)
+
+
+def test_no_frame_with_every_topic_is_one_line_error_not_an_empty_result() -> None:
+    """Cameras that never publish together (/a alone at 2.0, /b alone at 4.0): TagSLAM would
+    process no frame; an empty result that looks complete would hide it."""
+    from tagslam.core.errors import SequenceError
+
+    alone = [m for m in _msgs() if m[0] in (2.0, 4.0)]
+    with pytest.raises(SequenceError, match=r"x.bag: input.tagslam_sync: none of its 2 frames"):
+        tagslam_synced(Path("x.bag"), alone, ["/a", "/b"], 0.0)

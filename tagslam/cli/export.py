@@ -47,12 +47,20 @@ def run(args: argparse.Namespace) -> int:
 
     if args.format not in FORMATS:
         raise ResultError(f"--format: '{args.format}' is not one of {', '.join(FORMATS)}")
+    if args.format != "apriltag-bundle" and (args.body is not None or args.master is not None):
+        # a bag holds every body: an option that would choose one is a mistake, not ignored
+        raise ResultError(
+            f"--body and --master apply to --format apriltag-bundle, not {args.format}"
+        )
     folder = Path(args.result)
     layout = read_result_layout(folder)
     out = Path(args.out) if args.out else folder / DEFAULT_NAMES[args.format]
     if args.format == "apriltag-bundle":
-        body = bundle_body(layout, args.body)
-        text = format_tag_bundle(body, args.master)
+        try:
+            body = bundle_body(layout, args.body)
+            text = format_tag_bundle(body, args.master)
+        except ResultError as exc:  # the library's message, with the result it is about
+            raise ResultError(f"{folder}: {exc}") from None
         with replacing(out, args.force) as tmp:
             tmp.write_text(text, encoding="utf-8")
         print(f"wrote {out} (bundle '{body.name}': {len(body.tags)} tags)")

@@ -425,6 +425,14 @@ def tagslam_synced(
     need = set(tag_topics)
     groups = group_stamps([m[0] for m in msgs], tolerance_s)
     full = [g for g in groups if {msgs[i][1] for i in g} >= need]
+    if not full:
+        # nothing to solve: an error, not an empty result (tests/test_tagslam_sync.py)
+        counts = {t: sum(m[1] == t for m in msgs) for t in tag_topics}
+        raise SequenceError(
+            f"{bag}: input.tagslam_sync: none of its {len(groups)} frames has a message of "
+            f"every tag topic ({', '.join(f'{t}: {n}' for t, n in counts.items())} messages); "
+            "TagSLAM's synchroniser would process no frame (leave input.tagslam_sync off)"
+        )
     kept = sorted(i for g in full for i in g)
     dropped = sum(len(m[2]) for m in msgs) - sum(len(msgs[i][2]) for i in kept)
     log.info(

@@ -282,7 +282,7 @@ def read_tagslam_setup(root: Path, allow_unsupported: bool | None = None) -> Tag
         approximate_sync=bool(_parameters(doc).get("use_approximate_sync", False)),
         sync_tolerance_s=_sync_tolerance(doc, len(cameras)),
         max_hamming=_max_hamming(doc, ts_path),
-        remaps=tuple(_remaps(doc, ts_path)),
+        remaps=tuple(_remaps(doc, ts_path, set(calib))),
         squash=tuple(_squash(doc, ts_path, set(calib))),
         listed_ids=found.listed_ids,
         rig_body=rig,
@@ -437,24 +437,50 @@ def _stamp(value: Any, where: str, path: Path) -> float:
         raise SequenceError(f"{path}: {where}: expected a time in s, got {value!r}") from None
 
 
-def _remaps(doc: dict, path: Path) -> Iterable[Remap]:
-    """``tag_id_remap``, in list order (a later match wins)."""
+def _tag_id(value: Any, where: str, path: Path) -> int:
+    """A tag id: an integer (a YAML int, or text of one), else an error naming ``where``."""
+    try:
+        if isinstance(value, bool) or float(value) != int(value):
+            raise ValueError
+        return int(value)
+    except (TypeError, ValueError):
+        raise SequenceError(
+            f"{path}: {where}: expected a tag id (an integer), got {value!r}"
+        ) from None
+
+
+def _remaps(doc: dict, path: Path, cameras: set[str]) -> Iterable[Remap]:
+    """``tag_id_remap``, in list order (a later match wins). A window that ends before it
+    starts, or a camera cameras.yaml does not name, would never match: an error, as are ids
+    that are not integers (``tests/test_tagslam_setup_errors.py``)."""
     for i, entry in enumerate(doc.get("tag_id_remap") or []):
         where = f"tag_id_remap[{i}]"
         if not isinstance(entry, dict) or "id" not in entry:
             raise SequenceError(f"{path}: {where}: expected {{id: N, remaps: [...]}}")
         for j, r in enumerate(entry.get("remaps") or []):
             at = f"{where}.remaps[{j}]"
-            missing = [k for k in ("remap_id", "start_time", "end_time") if k not in (r or {})]
+            if not isinstance(r, dict):
+                raise SequenceError(f"{path}: {at}: expected {{remap_id, start_time, end_time}}")
+            missing = [k for k in ("remap_id", "start_time", "end_time") if k not in r]
             if missing:
                 raise SequenceError(f"{path}: {at}: needs {', '.join(missing)}")
-            yield Remap(
-                id=int(entry["id"]),
-                remap_id=int(r["remap_id"]),
+            remap = Remap(
+                id=_tag_id(entry["id"], f"{where}.id", path),
+                remap_id=_tag_id(r["remap_id"], f"{at}.remap_id", path),
                 start=_stamp(r["start_time"], f"{at}.start_time", path),
                 end=_stamp(r["end_time"], f"{at}.end_time", path),
                 camera=str(r["camera"]) if r.get("camera") else None,
             )
+            if remap.end < remap.start:
+                raise SequenceError(
+                    f"{path}: {at}: end_time {r['end_time']} is before start_time "
+                    f"{r['start_time']}: the window is empty"
+                )
+            if remap.camera is not None and remap.camera not in cameras:
+                raise SequenceError(
+                    f"{path}: {at}.camera: no camera '{remap.camera}' in cameras.yaml"
+                )
+            yield remap
 
 
 def _squash(doc: dict, path: Path, cameras: set[str]) -> Iterable[Squash]:
@@ -573,7 +599,10 @@ def _read_bodies(bodies: dict[str, dict], doc: dict, ts_path: Path, rig: str | N
     out = _Bodies()
     default = doc.get("default_body") or None
     for bname, body in bodies.items():
-        out.ignore += [int(t) for t in body.get("ignore_tags") or []]
+        out.ignore += [
+            _tag_id(t, f"bodies.{bname}.ignore_tags", ts_path)
+            for t in body.get("ignore_tags") or []
+        ]
         tags = _body_tags(bname, body, ts_path)
         out.listed |= {tid for tid, _, _ in tags}
         if bname == rig and body.get("is_static", False):
@@ -700,7 +729,7 @@ def _body_tags(
     for tag in body.get("tags") or []:
         if not isinstance(tag, dict) or "id" not in tag:
             raise SequenceError(f"{path}: bodies.{bname}.tags: every tag needs an 'id'")
-        tid = int(tag["id"])
+        tid = _tag_id(tag["id"], f"bodies.{bname}.tags", path)
         tag_size = tag.get("size", default_size)
         where = f"bodies.{bname}.tags[id {tid}].pose"
         pose = _pose(tag["pose"], where, path) if "pose" in tag else None
@@ -726,6 +755,13 @@ def board_layout(kind: str, spec: dict, where: str, path: Path) -> list[tuple[in
         cols = int(_required(spec, "tag_columns", where, path))
     except (TypeError, ValueError):
         raise SequenceError(f"{path}: {where}: expected numbers in the layout") from None
+    # a board of no tag, or of tags of no size, would leave its tags to the default body
+    # silently (tests/test_tagslam_setup_errors.py)
+    if rows < 1 or cols < 1 or not size > 0 or not spacing >= 0:
+        raise SequenceError(
+            f"{path}: {where}: tag_rows {rows} and tag_columns {cols} must be at least 1, "
+            f"tag_size {size:g} positive and tag_spacing {spacing:g} not negative"
+        )
     return grid_layout(start, rows, cols, size, spacing, staggered=kind == "staggered_board")
 
 

@@ -1,0 +1,73 @@
+"""A TagSLAM setup's bad values are one line naming tagslam.yaml and the key, and write nothing.
+
+A ``tag_id_remap`` window that ends before it starts, or names a camera cameras.yaml lacks,
+would never match; a board of zero rows would hand its tags to the default body; an id that is
+not an integer was a traceback. Each copies a shared setup and breaks one value.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+from conftest import one_line_error, run_cli, shared_data
+
+REMAP = """
+tag_id_remap:
+  - id: {id}
+    remaps:
+      - remap_id: 420
+        camera: {camera}
+        start_time: {start}
+        end_time: 1533224459.5
+"""
+
+
+def _copy(tmp_path: Path, *setup: str) -> Path:
+    out = Path(shutil.copytree(shared_data(*setup), tmp_path / "setup"))
+    for p in out.iterdir():
+        p.chmod(0o644)
+    return out
+
+
+def _optimize(setup: Path, tmp_path: Path) -> int:
+    return run_cli("optimize", setup, "--out", tmp_path / "o", "--no-progress", "--no-plots")
+
+
+@pytest.mark.parametrize(
+    ("values", "error"),
+    [
+        (
+            {"id": 0, "camera": "cam0", "start": 1540000000.0},
+            "tag_id_remap[0].remaps[0]: end_time 1533224459.5 is before start_time 1540000000.0",
+        ),
+        (
+            {"id": 0, "camera": "cam9", "start": 0},
+            "tag_id_remap[0].remaps[0].camera: no camera 'cam9' in cameras.yaml",
+        ),
+        (
+            {"id": "twenty", "camera": "cam0", "start": 0},
+            "tag_id_remap[0].id: expected a tag id (an integer), got 'twenty'",
+        ),
+    ],
+)
+def test_bad_tag_id_remap_is_one_line_naming_the_entry(tmp_path, capsys, values, error):
+    setup = _copy(tmp_path, "tagslam_test", "test_1")
+    with (setup / "tagslam.yaml").open("a") as f:
+        f.write(REMAP.format(**values))
+    assert _optimize(setup, tmp_path) == 2
+    assert f"{setup / 'tagslam.yaml'}: {error}" in one_line_error(capsys)
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_board_of_zero_rows_is_one_line_naming_the_body(tmp_path, capsys):
+    setup = _copy(tmp_path, "tagslam_more", "test_23")
+    ts = setup / "tagslam.yaml"
+    assert "tag_rows: 3" in ts.read_text()
+    ts.write_text(ts.read_text().replace("tag_rows: 3", "tag_rows: 0"))
+    assert _optimize(setup, tmp_path) == 2
+    line = one_line_error(capsys)
+    assert f"{ts}: bodies.tag_board.board: tag_rows 0 and tag_columns 3 must be at least 1" in line
+    assert not (tmp_path / "o").exists()

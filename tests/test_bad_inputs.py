@@ -1,6 +1,8 @@
 """Bad inputs end in one line naming the file and exit 2: text that is not UTF-8, no readable image.
 
-Unreadable images in a sequence that has some readable ones are one warning, not one a frame.
+Unreadable images in a sequence that has some readable ones are one warning, not one a frame;
+likewise detections.csv rows skipped (NaN corners, a frame frames.csv lacks), and none usable
+is an error.
 """
 
 from __future__ import annotations
@@ -88,3 +90,40 @@ def test_some_unreadable_images_are_one_warning(rendered, tmp_path, capsys, capl
     assert f"frame 2: images/{images[2].name}: not an image OpenCV can decode" in w
     report = json.loads((tmp_path / "o" / "report.json").read_text())
     assert report["counts"]["unreadable_frames"] == 2
+
+
+@pytest.fixture(scope="module")
+def projected(tmp_path_factory) -> Path:
+    """A few frames of the corridor, detections only (no images)."""
+    from tagslam.sim.simulate import simulate
+
+    out = tmp_path_factory.mktemp("det") / "corridor"
+    return simulate("corridor", out, seed=3, frames=20, detections_only=True)
+
+
+def test_detections_of_frames_frames_csv_lacks_are_one_warning(projected, tmp_path, caplog):
+    """A frames.csv cut short: one warning with the count and the first row, not a line a row."""
+    seq = copy_of(projected, tmp_path)
+    frames = (seq / "frames.csv").read_text().splitlines()
+    (seq / "frames.csv").write_text("\n".join(frames[:11]) + "\n")  # frames 0-9
+    rows = (seq / "detections.csv").read_text().splitlines()[1:]
+    beyond = [i + 2 for i, r in enumerate(rows) if int(r.split(",")[0]) >= 10]
+    with caplog.at_level(logging.WARNING, logger="tagslam.io.sequence"):
+        assert optimize(seq, tmp_path) == 0
+    (w,) = [r.getMessage() for r in caplog.records if r.name == "tagslam.io.sequence"]
+    assert f"{len(beyond)} detection(s) in frames frames.csv does not list, skipped" in w
+    assert f"(first: line {beyond[0]}: tag " in w
+
+
+def test_no_usable_detection_is_one_line_and_writes_nothing(projected, tmp_path, capsys):
+    seq = copy_of(projected, tmp_path)
+    det = seq / "detections.csv"
+    header, *rows = det.read_text().splitlines()
+    det.write_text("\n".join([header] + [r.rsplit(",", 1)[0] + ",nan" for r in rows]) + "\n")
+    assert optimize(seq, tmp_path) == 2
+    line = one_line_error(capsys)
+    assert line.endswith(
+        f"{det}: none of its {len(rows)} detections is usable (first: line 2: frame 0, tag "
+        f"{rows[0].split(',')[1]}: detection has NaN or infinite corners)"
+    )
+    assert not (tmp_path / "o").exists()

@@ -164,7 +164,8 @@ def groundtruth_for(est: Estimate, groundtruth: Path | None) -> GroundTruth:
     ):
         raise ResultError(
             f"{est.path}: no --groundtruth given, and the result's sequence "
-            f"({est.sequence_path or 'unknown'}) has no groundtruth/trajectory.tum"
+            f"({est.sequence_path or 'unknown: no report.json names it'}) has no "
+            "groundtruth/trajectory.tum"
         )
     return load_groundtruth(est.sequence_path)
 

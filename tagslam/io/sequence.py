@@ -297,9 +297,13 @@ def odometry_at(odometry: Odometry, stamp: float, max_gap_s: float = 0.5) -> np.
 def read_detections_csv(
     path: Path, frame_indices: set[int] | None = None
 ) -> dict[int, list[Detection]]:
-    """Detections per frame; a row with NaN corners or an unknown frame is skipped, warned of."""
+    """Detections per frame. A row with NaN corners or of a frame frames.csv lacks is skipped:
+    one warning a kind, its count and first row (a frames.csv cut short was a line a row); when
+    rows there are and none is usable, a DetectionError, not an empty run
+    (``tests/test_bad_inputs.py``)."""
     rows = read_csv(path, DETECTION_COLUMNS, error=DetectionError)
     out: dict[int, list[Detection]] = {}
+    skipped: dict[str, list[tuple[int, str]]] = {}  # kind -> (line, what)
     for lineno, row in enumerate(rows, start=2):
         try:
             frame = int(row["frame"])
@@ -308,12 +312,8 @@ def read_detections_csv(
         except (TypeError, ValueError):
             raise DetectionError(f"{path}:{lineno}: malformed detection row") from None
         if frame_indices is not None and frame not in frame_indices:
-            log.warning(
-                "%s:%d: detection of tag %d in unknown frame %d, skipped",
-                path,
-                lineno,
-                tag_id,
-                frame,
+            skipped.setdefault("in frames frames.csv does not list", []).append(
+                (lineno, f"tag {tag_id} in frame {frame}")
             )
             continue
         try:
@@ -324,9 +324,25 @@ def read_detections_csv(
                 camera=(row.get("camera") or "").strip(),
             )
         except DetectionError as exc:
-            log.warning("%s:%d: %s, skipped", path, lineno, exc)
+            skipped.setdefault("unusable", []).append((lineno, str(exc)))
             continue
         out.setdefault(frame, []).append(det)
+    for what, where in skipped.items():
+        line, first = where[0]
+        log.warning(
+            "%s: %d detection(s) %s, skipped (first: line %d: %s)",
+            path,
+            len(where),
+            what,
+            line,
+            first,
+        )
+    if skipped and not out:
+        n = sum(map(len, skipped.values()))
+        line, first = min(ws[0] for ws in skipped.values())
+        raise DetectionError(
+            f"{path}: none of its {n} detections is usable (first: line {line}: {first})"
+        )
     return out
 
 

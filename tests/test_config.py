@@ -49,6 +49,17 @@ def test_set_overrides_and_validation():
         load_config("default", overrides=["observation.pixel_sigma=0"])
 
 
+@pytest.mark.parametrize(
+    "bounds", [["acceleration_min=-1", "acceleration_max=-0.5"], ["angular_acceleration_min=60"]]
+)
+def test_adaptive_odometry_bounds_must_be_ordered_and_positive(bounds):
+    """A negative bound was GTSAM's traceback, min > max a silent clamp to the max."""
+    on = ["odometry.adaptive=true"]
+    with pytest.raises(ConfigError, match=r"odometry\.\w*acceleration_min .* 0 < min <= max"):
+        load_config("default", overrides=on + [f"odometry.{b}" for b in bounds])
+    load_config("default", overrides=[f"odometry.{b}" for b in bounds])  # unused without adaptive
+
+
 def test_anchor_tag_id_accepts_null_and_int():
     assert load_config("default", overrides=["anchor.tag_id=7"]).anchor.tag_id == 7
     assert load_config("default", overrides=["anchor.tag_id=null"]).anchor.tag_id is None

@@ -2,7 +2,8 @@
 
 A ``tag_id_remap`` window that ends before it starts, or names a camera cameras.yaml lacks,
 would never match; a board of zero rows would hand its tags to the default body; an id that is
-not an integer was a traceback. Each copies a shared setup and breaks one value.
+not an integer, or a size or noise that is not a number, was a traceback. Each copies a shared
+setup and breaks one value.
 """
 
 from __future__ import annotations
@@ -70,4 +71,25 @@ def test_a_board_of_zero_rows_is_one_line_naming_the_body(tmp_path, capsys):
     assert _optimize(setup, tmp_path) == 2
     line = one_line_error(capsys)
     assert f"{ts}: bodies.tag_board.board: tag_rows 0 and tag_columns 3 must be at least 1" in line
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "error"),
+    [
+        ("default_tag_size: 0.225", "default_tag_size: big", "bodies.perch.default_tag_size"),
+        ("         size: 0.225", "         size: big", "bodies.perch.tags[id 0].size"),
+        ("pixel_noise: 1.0", "pixel_noise: big", "tagslam_parameters.pixel_noise"),
+        ("       - id: 0", "       - id: big", "bodies.perch.tags"),
+    ],
+)
+def test_a_value_that_is_no_number_is_one_line_naming_the_key(tmp_path, capsys, old, new, error):
+    """These were ValueError tracebacks (exit 1)."""
+    setup = _copy(tmp_path, "tagslam_test", "test_1")
+    ts = setup / "tagslam.yaml"
+    assert old in ts.read_text()
+    ts.write_text(ts.read_text().replace(old, new, 1))
+    assert _optimize(setup, tmp_path) == 2
+    line = one_line_error(capsys)
+    assert f"{ts}: {error}: expected a " in line and line.endswith("got 'big'")
     assert not (tmp_path / "o").exists()

@@ -513,6 +513,19 @@ class Config:
         for key, v in positive.items():
             if not v > 0:
                 raise ConfigError(f"{key}: must be positive, got {v}")
+        odo = self.odometry
+        for kind in ("", "angular_") if odo.adaptive else ():
+            # the bounds of TagSLAM's adaptive noise, as bodies.moving[]'s (a negative one was
+            # GTSAM's traceback; tests/test_config.py)
+            low, high = (
+                getattr(odo, f"{kind}acceleration_min"),
+                getattr(odo, f"{kind}acceleration_max"),
+            )
+            if not 0 < low <= high:
+                raise ConfigError(
+                    f"odometry.{kind}acceleration_min {low:g} and _max {high:g} must be "
+                    "0 < min <= max"
+                )
 
     def _check_tags(self) -> None:
         t = self.tags

@@ -79,6 +79,7 @@ SETUP_FILES = (TAGSLAM_YAML, CAMERAS_YAML, CAMERA_POSES_YAML)
 DEFAULT_PIXEL_NOISE = 1.0  # px
 DEFAULT_MINIMUM_VIEWING_ANGLE = 20.0  # deg
 APPROXIMATE_SYNC_TOLERANCE_S = 0.02
+PARAMS = "tagslam_parameters"
 
 
 @dataclass(frozen=True)
@@ -204,13 +205,13 @@ def read_bodies_yaml(path: Path) -> dict[str, SetupBody]:
         raise SequenceError(f"{path}: expected a mapping with a 'bodies' list")
     out: dict[str, SetupBody] = {}
     for name, body in _bodies(doc, path).items():
-        size = body.get("default_tag_size")
+        size = _tag_size(body, "default_tag_size", None, f"bodies.{name}", path)
         pose = _pose(body["pose"], f"bodies.{name}.pose", path) if "pose" in body else None
         out[name] = SetupBody(
             name=name,
             is_static=bool(body.get("is_static", False)),
             kind=str(body.get("type", "simple")),
-            default_tag_size=None if size is None else float(size),
+            default_tag_size=size,
             pose=pose,
             tags=tuple(_body_tags(name, body, path)),
         )
@@ -264,7 +265,7 @@ def read_tagslam_setup(root: Path, allow_unsupported: bool | None = None) -> Tag
     found = _read_bodies(bodies, doc, ts_path, rig)
     static_rig = rig is not None and bool(bodies.get(rig, {}).get("is_static", False))
     cameras, topics, to_calibrate = _setup_cameras(root, calib, poses, static_rig)
-    config = _setup_config(doc, found, _measurements(doc, bodies, ts_path))
+    config = _setup_config(doc, found, _measurements(doc, bodies, ts_path), ts_path)
     if to_calibrate:
         config["calibration"] = {"cameras": to_calibrate}
     wiggle = _wiggle(_mapping(docs[CAMERAS_YAML]), [c.name for c in cameras], root / CAMERAS_YAML)
@@ -370,7 +371,9 @@ def _measurements(doc: dict, bodies: dict[str, dict], ts_path: Path) -> dict[str
     return read_measurements(doc, ts_path, static, moving, has_default)
 
 
-def _setup_config(doc: dict, found: _Bodies, measurements: dict[str, Any]) -> dict[str, Any]:
+def _setup_config(
+    doc: dict, found: _Bodies, measurements: dict[str, Any], path: Path
+) -> dict[str, Any]:
     """The tagslam config the setup amounts to: tags, observation, odometry, measurements."""
     params = _parameters(doc)
     config: dict[str, Any] = {
@@ -390,16 +393,18 @@ def _setup_config(doc: dict, found: _Bodies, measurements: dict[str, Any]) -> di
             "corners_switched_views": True,
         },
         "observation": {
-            "pixel_sigma": float(params.get("pixel_noise", DEFAULT_PIXEL_NOISE)),
-            "min_view_angle_deg": float(
-                params.get("minimum_viewing_angle", DEFAULT_MINIMUM_VIEWING_ANGLE)
+            "pixel_sigma": _number(params, "pixel_noise", DEFAULT_PIXEL_NOISE, PARAMS, path),
+            "min_view_angle_deg": _number(
+                params, "minimum_viewing_angle", DEFAULT_MINIMUM_VIEWING_ANGLE, PARAMS, path
             ),
         },
     }
     if "minimum_tag_area" in params:
         # TagSLAM's tag "area" is the shoelace sum without its 1/2 (tagslam.cpp find_size_of_tag);
         # the small detections still join its graph once their poses are placed
-        config["observation"]["min_tag_area_px"] = 0.5 * float(params["minimum_tag_area"])
+        config["observation"]["min_tag_area_px"] = 0.5 * _number(
+            params, "minimum_tag_area", 0.0, PARAMS, path
+        )
         config["backend"]["corners_small_tags"] = True
     if found.default_size is not None:
         config["tags"]["size"] = found.default_size
@@ -435,6 +440,20 @@ def _stamp(value: Any, where: str, path: Path) -> float:
         return float(value)
     except (TypeError, ValueError):
         raise SequenceError(f"{path}: {where}: expected a time in s, got {value!r}") from None
+
+
+def _number(d: dict, key: str, default: float, where: str, path: Path) -> float:
+    """``d[key]`` (``default`` when absent) as a float, else an error naming ``where.key``."""
+    value = d.get(key, default)
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise SequenceError(f"{path}: {where}.{key}: expected a number, got {value!r}") from None
+
+
+def _tag_size(d: dict, key: str, default: float | None, where: str, path: Path) -> float | None:
+    """``d[key]`` as a tag size (m), :func:`_number`; ``default`` when absent or null."""
+    return default if d.get(key) is None else _number(d, key, 0.0, where, path)
 
 
 def _tag_id(value: Any, where: str, path: Path) -> int:
@@ -615,7 +634,7 @@ def _read_bodies(bodies: dict[str, dict], doc: dict, ts_path: Path, rig: str | N
                 _moving_body(out, bname, body, tags, bname == default, ts_path)
             continue
         if "default_tag_size" in body and (out.default_size is None or bname == default):
-            out.default_size = float(body["default_tag_size"])
+            out.default_size = _number(body, "default_tag_size", 0.0, f"bodies.{bname}", ts_path)
         _static_tags(out, bname, body, tags, ts_path)
     ignored = set(out.ignore)  # an ignored tag is on no board: its detections are dropped
     for board in out.boards:
@@ -649,8 +668,8 @@ def _moving_body(
                 sigma_rot=float(max(pose[2], 1e-6)),
             )
         entry["tags"].append(tag)
-    s_trans = float(body.get("fake_odom_translation_noise", -1.0))
-    s_rot = float(body.get("fake_odom_rotation_noise", -1.0))
+    s_trans = _number(body, "fake_odom_translation_noise", -1.0, f"bodies.{bname}", ts_path)
+    s_rot = _number(body, "fake_odom_rotation_noise", -1.0, f"bodies.{bname}", ts_path)
     if s_trans > 0 and s_rot > 0:
         entry.update(motion_sigma_trans=s_trans, motion_sigma_rot=s_rot)
     if body.get("odom_topic"):
@@ -659,7 +678,7 @@ def _moving_body(
     if is_default:
         out.bodies["default"] = bname
         if "default_tag_size" in body:
-            out.default_size = float(body["default_tag_size"])
+            out.default_size = _number(body, "default_tag_size", 0.0, f"bodies.{bname}", ts_path)
 
 
 def _body_odometry(bname: str, body: dict, ts_path: Path) -> dict[str, Any]:
@@ -677,8 +696,8 @@ def _body_odometry(bname: str, body: dict, ts_path: Path) -> dict[str, Any]:
         "odom_position": [float(x) for x in p],
         "odom_orientation": [float(x) for x in q],
     }
-    s_trans = float(body.get("odom_translation_noise", -1.0))
-    s_rot = float(body.get("odom_rotation_noise", -1.0))
+    s_trans = _number(body, "odom_translation_noise", -1.0, f"bodies.{bname}", ts_path)
+    s_rot = _number(body, "odom_rotation_noise", -1.0, f"bodies.{bname}", ts_path)
     if s_trans > 0 and s_rot > 0:
         return out | {"odom_sigma_trans": s_trans, "odom_sigma_rot": s_rot}
     noise = adaptive_odometry(body, f"bodies.{bname}", ts_path)
@@ -717,23 +736,23 @@ def _body_tags(
         where = f"bodies.{bname}.{kind}"
         T_board_body = _pose(spec["pose"], f"{where}.pose", path)[0] if "pose" in spec else None
         T_body_board = np.eye(4) if T_board_body is None else inv_T(T_board_body)
-        s_pos = float(spec.get("tag_position_noise", 0.0))
-        s_rot = float(spec.get("tag_rotation_noise", 0.0))
+        s_pos = _number(spec, "tag_position_noise", 0.0, where, path)
+        s_rot = _number(spec, "tag_rotation_noise", 0.0, where, path)
         size = float(_required(spec, "tag_size", where, path))
         return [
             (tid, size, (T_body_board @ T_board_tag, s_pos, s_rot))
             for tid, T_board_tag in board_layout(kind, spec, where, path)
         ]
-    default_size = body.get("default_tag_size")
+    default_size = _tag_size(body, "default_tag_size", None, f"bodies.{bname}", path)
     out: list[tuple[int, float | None, tuple[np.ndarray, float, float] | None]] = []
     for tag in body.get("tags") or []:
         if not isinstance(tag, dict) or "id" not in tag:
             raise SequenceError(f"{path}: bodies.{bname}.tags: every tag needs an 'id'")
         tid = _tag_id(tag["id"], f"bodies.{bname}.tags", path)
-        tag_size = tag.get("size", default_size)
+        tag_size = _tag_size(tag, "size", default_size, f"bodies.{bname}.tags[id {tid}]", path)
         where = f"bodies.{bname}.tags[id {tid}].pose"
         pose = _pose(tag["pose"], where, path) if "pose" in tag else None
-        out.append((tid, None if tag_size is None else float(tag_size), pose))
+        out.append((tid, tag_size, pose))
     return out
 
 
@@ -776,8 +795,8 @@ def _static_tags(
     both > 0, replace the tags' own): known tags when the body has a pose, else one board of
     them (:func:`_board_entry`; its pose is estimated)."""
     pose = _pose(body["pose"], f"bodies.{bname}.pose", ts_path) if "pose" in body else None
-    o_pos = float(body.get("override_tag_position_noise", -1.0))
-    o_rot = float(body.get("override_tag_rotation_noise", -1.0))
+    o_pos = _number(body, "override_tag_position_noise", -1.0, f"bodies.{bname}", ts_path)
+    o_rot = _number(body, "override_tag_rotation_noise", -1.0, f"bodies.{bname}", ts_path)
     if o_pos > 0 and o_rot > 0:
         tags = [(t, sz, None if tp is None else (tp[0], o_pos, o_rot)) for t, sz, tp in tags]
     for tid, size, _ in tags:
@@ -824,14 +843,14 @@ def _read_odometry(out: _Bodies, bname: str, body: dict, ts_path: Path) -> None:
     if "T_body_odom" in body:
         out.T_robot_odombody = _pose(body["T_body_odom"], f"bodies.{bname}.T_body_odom", ts_path)[0]
     out.odometry = {"planar": False}
-    s_trans = float(body.get("odom_translation_noise", -1.0))
-    s_rot = float(body.get("odom_rotation_noise", -1.0))
+    s_trans = _number(body, "odom_translation_noise", -1.0, f"bodies.{bname}", ts_path)
+    s_rot = _number(body, "odom_rotation_noise", -1.0, f"bodies.{bname}", ts_path)
     if s_trans > 0 and s_rot > 0:
         out.odometry.update(_fixed_odometry_noise(s_rot, s_trans))
     elif out.odometry_topic:
         out.odometry.update(adaptive_odometry(body, f"bodies.{bname}", ts_path))
-    f_trans = float(body.get("fake_odom_translation_noise", -1.0))
-    f_rot = float(body.get("fake_odom_rotation_noise", -1.0))
+    f_trans = _number(body, "fake_odom_translation_noise", -1.0, f"bodies.{bname}", ts_path)
+    f_rot = _number(body, "fake_odom_rotation_noise", -1.0, f"bodies.{bname}", ts_path)
     if not out.odometry_topic and f_trans > 0 and f_rot > 0:
         # TagSLAM's fake odometry (tagslam.cpp fakeOdom): every frame a rig pose, tied to the
         # previous frame's by an identity step of these sigmas (sources.py makes the stream)

@@ -93,3 +93,18 @@ def test_a_value_that_is_no_number_is_one_line_naming_the_key(tmp_path, capsys, 
     line = one_line_error(capsys)
     assert f"{ts}: {error}: expected a " in line and line.endswith("got 'big'")
     assert not (tmp_path / "o").exists()
+
+
+def test_a_missing_odometry_topic_of_a_compressed_bag_names_the_users_file(tmp_path, capsys):
+    """The error named the decompressed copy in the cache, and not whose topic it was."""
+    setup = _copy(tmp_path, "tagslam_more", "test_15")
+    ts = setup / "tagslam.yaml"
+    fake = "     fake_odom_translation_noise: 0.2\n"
+    assert fake in ts.read_text()
+    odom = "     odom_topic: /no/odom\n     odom_translation_noise: 0.01\n"
+    ts.write_text(ts.read_text().replace(fake, odom + "     odom_rotation_noise: 0.01\n" + fake))
+    assert _optimize(setup, tmp_path) == 2
+    line = one_line_error(capsys)
+    assert f"error: {setup / 'tag_detections.bag.bz2'}: no topic '/no/odom'" in line
+    assert line.endswith("(body cube's odometry_topic)")
+    assert not (tmp_path / "o").exists()

@@ -93,7 +93,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except TagslamError as exc:
-        print(f"tagslam: error: {exc}", file=sys.stderr)
+        from tagslam.io.compressed import as_given
+
+        print(f"tagslam: error: {as_given(str(exc))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("tagslam: interrupted", file=sys.stderr)

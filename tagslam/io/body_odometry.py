@@ -37,7 +37,10 @@ def _stream(body: MovingBodyConfig, root: Path) -> Odometry:
                 f"{root}: body {body.name}'s odometry_topic {body.odometry_topic} needs a run "
                 "read from a bag (a sequence folder takes odometry_file)"
             )
-        stamps, T, _, _ = read_odometry(root, body.odometry_topic)
+        try:
+            stamps, T, _, _ = read_odometry(root, body.odometry_topic)
+        except SequenceError as exc:  # the bag's message, and whose topic it was
+            raise SequenceError(f"{exc} (body {body.name}'s odometry_topic)") from None
         if len(stamps) < 2:
             raise SequenceError(
                 f"{root}: {body.odometry_topic}: body {body.name}'s odometry needs 2 messages"

@@ -22,6 +22,8 @@ log = logging.getLogger(__name__)
 
 COMPRESSED_SUFFIXES = (".bz2",)
 _CHUNK = 1 << 20
+# decompressed copy -> the file the user gave, for error messages (:func:`as_given`)
+_GIVEN: dict[str, str] = {}
 
 
 def cache_root() -> Path:
@@ -44,6 +46,7 @@ def decompressed(path: Path) -> Path:
         raise SequenceError(f"{path}: cannot be read ({exc.strerror or exc})") from None
     key = hashlib.sha1(f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}".encode()).hexdigest()
     out = cache_root() / key[:16] / path.with_suffix("").name
+    _GIVEN[str(out)] = str(path)
     if out.is_file():
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -57,3 +60,12 @@ def decompressed(path: Path) -> Path:
         part.unlink(missing_ok=True)
         raise SequenceError(f"{path}: not a readable bz2 file ({exc})") from None
     return out
+
+
+def as_given(message: str) -> str:
+    """``message`` with each decompressed copy's path replaced by the file the user gave: an
+    error names the ``.bz2`` file, not a copy in the cache (the CLI's error gate;
+    ``tests/test_tagslam_setup_errors.py``)."""
+    for copy, given in _GIVEN.items():
+        message = message.replace(copy, given)
+    return message

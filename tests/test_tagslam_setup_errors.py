@@ -108,3 +108,18 @@ def test_a_missing_odometry_topic_of_a_compressed_bag_names_the_users_file(tmp_p
     assert f"error: {setup / 'tag_detections.bag.bz2'}: no topic '/no/odom'" in line
     assert line.endswith("(body cube's odometry_topic)")
     assert not (tmp_path / "o").exists()
+
+
+def test_camera_option_on_a_folder_with_its_own_cameras_is_refused(tmp_path, capsys):
+    """--camera beside a setup's cameras.yaml was ignored without a word, even unreadable."""
+    setup = _copy(tmp_path, "tagslam_test", "test_1")
+    calib = tmp_path / "mine.yaml"
+    calib.write_text("cam0: {intrinsics: [1, 2\n")
+    code = run_cli("optimize", setup, "--camera", calib, "--out", tmp_path / "o", "--no-progress")
+    assert code == 2
+    line = one_line_error(capsys)
+    assert line.endswith(
+        f"{setup}: its cameras are in its cameras.yaml; --camera {calib} is for "
+        "recordings (a bag, a video, images)"
+    )
+    assert not (tmp_path / "o").exists()

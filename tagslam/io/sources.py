@@ -103,6 +103,14 @@ def open_source(
     path = Path(path)
     if not path.exists():
         raise SequenceError(f"{path}: not found")
+    own = "sequence.yaml" if (path / "sequence.yaml").is_file() else "cameras.yaml"
+    if options.camera is not None and (own == "sequence.yaml" or is_tagslam_setup(path)):
+        # a folder that describes its cameras would ignore --camera: refused, not ignored
+        # (tests/test_tagslam_setup_errors.py)
+        raise SequenceError(
+            f"{path}: its cameras are in its {own}; --camera {options.camera} is for recordings "
+            "(a bag, a video, images)"
+        )
     if path.is_dir() and (path / "sequence.yaml").is_file():
         return read_sequence(path), {}
     if is_tagslam_setup(path):

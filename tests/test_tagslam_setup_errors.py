@@ -115,11 +115,10 @@ def test_camera_option_on_a_folder_with_its_own_cameras_is_refused(tmp_path, cap
     setup = _copy(tmp_path, "tagslam_test", "test_1")
     calib = tmp_path / "mine.yaml"
     calib.write_text("cam0: {intrinsics: [1, 2\n")
-    code = run_cli("optimize", setup, "--camera", calib, "--out", tmp_path / "o", "--no-progress")
-    assert code == 2
-    line = one_line_error(capsys)
-    assert line.endswith(
-        f"{setup}: its cameras are in its cameras.yaml; --camera {calib} is for "
-        "recordings (a bag, a video, images)"
+    args = ("--camera", calib, "--out", tmp_path / "o", "--no-progress")
+    assert run_cli("optimize", setup, *args) == 2
+    assert one_line_error(capsys).endswith(
+        f"{setup}: its cameras are in its cameras.yaml; --camera {calib} is for recordings only "
+        "(a bag, a video, images)"
     )
     assert not (tmp_path / "o").exists()

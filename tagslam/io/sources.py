@@ -106,10 +106,10 @@ def open_source(
     own = "sequence.yaml" if (path / "sequence.yaml").is_file() else "cameras.yaml"
     if options.camera is not None and (own == "sequence.yaml" or is_tagslam_setup(path)):
         # a folder that describes its cameras would ignore --camera: refused, not ignored
-        # (tests/test_tagslam_setup_errors.py)
+        # (tests/test_tagslam_setup_errors.py; --family is honoured by detect there)
         raise SequenceError(
             f"{path}: its cameras are in its {own}; --camera {options.camera} is for recordings "
-            "(a bag, a video, images)"
+            "only (a bag, a video, images)"
         )
     if path.is_dir() and (path / "sequence.yaml").is_file():
         return read_sequence(path), {}

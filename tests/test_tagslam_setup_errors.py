@@ -122,3 +122,18 @@ def test_camera_option_on_a_folder_with_its_own_cameras_is_refused(tmp_path, cap
         "(a bag, a video, images)"
     )
     assert not (tmp_path / "o").exists()
+
+
+def test_a_bad_value_of_the_setups_config_names_its_tagslam_yaml(tmp_path, capsys):
+    """The config a setup amounts to is checked as tagslam's; its error named only the key."""
+    setup = _copy(tmp_path, "tagslam_test", "test_1")
+    ts = setup / "tagslam.yaml"
+    with ts.open("a") as f:
+        f.write("distance_measurements:\n  - d1: {tag1: 0, tag2: 1, corner1: 0, corner2: 1, ")
+        f.write("distance: -0.2, noise: 0.01}\n")
+    assert _optimize(setup, tmp_path) == 2
+    assert one_line_error(capsys).endswith(
+        f"{ts}, as tagslam config (with the options): measurements.distances[0] (d1).distance: "
+        "must be 0 or more, got -0.2"
+    )
+    assert not (tmp_path / "o").exists()

@@ -111,6 +111,7 @@ def source_options(args: argparse.Namespace) -> SourceOptions:
 def open_input(args: argparse.Namespace) -> tuple[Sequence, Config]:
     """The sequence and the config: defaults, preset, a TagSLAM setup's own, CLI flags, --set."""
     from tagslam.core.config import load_config, merge_dicts
+    from tagslam.core.errors import ConfigError
     from tagslam.io.sources import open_source
 
     extra: dict[str, Any] = {}
@@ -128,7 +129,11 @@ def open_input(args: argparse.Namespace) -> tuple[Sequence, Config]:
         if "boards" in extra.get("tags", {}):  # the target's board beside the setup's boards
             theirs = setup_cfg.get("tags", {}).get("boards", [])
             merged["tags"]["boards"] = [*theirs, *extra["tags"]["boards"]]
-        cfg = load_config(args.config, overrides=args.set, extra=merged)
+        try:
+            cfg = load_config(args.config, overrides=args.set, extra=merged)
+        except ConfigError as exc:  # a key of the setup's own config: say which setup it is
+            ts = Path(args.sequence) / "tagslam.yaml"
+            raise ConfigError(f"{ts}, as tagslam config (with the options): {exc}") from None
     return seq, cfg
 
 

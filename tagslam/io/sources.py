@@ -103,6 +103,14 @@ def open_source(
     path = Path(path)
     if not path.exists():
         raise SequenceError(f"{path}: not found")
+    own = "sequence.yaml" if (path / "sequence.yaml").is_file() else "cameras.yaml"
+    if options.camera is not None and (own == "sequence.yaml" or is_tagslam_setup(path)):
+        # a folder that describes its cameras would ignore --camera: refused, not ignored
+        # (tests/test_tagslam_setup_errors.py; --family is honoured by detect there)
+        raise SequenceError(
+            f"{path}: its cameras are in its {own}; --camera {options.camera} is for recordings "
+            "only (a bag, a video, images)"
+        )
     if path.is_dir() and (path / "sequence.yaml").is_file():
         return read_sequence(path), {}
     if is_tagslam_setup(path):
@@ -425,6 +433,14 @@ def tagslam_synced(
     need = set(tag_topics)
     groups = group_stamps([m[0] for m in msgs], tolerance_s)
     full = [g for g in groups if {msgs[i][1] for i in g} >= need]
+    if not full:
+        # nothing to solve: an error, not an empty result (tests/test_tagslam_sync.py)
+        counts = {t: sum(m[1] == t for m in msgs) for t in tag_topics}
+        raise SequenceError(
+            f"{bag}: input.tagslam_sync: none of its {len(groups)} frames has a message of "
+            f"every tag topic ({', '.join(f'{t}: {n}' for t, n in counts.items())} messages); "
+            "TagSLAM's synchroniser would process no frame (leave input.tagslam_sync off)"
+        )
     kept = sorted(i for g in full for i in g)
     dropped = sum(len(m[2]) for m in msgs) - sum(len(msgs[i][2]) for i in kept)
     log.info(

@@ -2,14 +2,9 @@
 
 from __future__ import annotations
 
-import dataclasses
-
-import gtsam
 import numpy as np
 
 from tagslam.backends import FrameInput, make_backend
-from tagslam.backends.graph import GraphBuilder
-from tagslam.backends.isam2 import ISAM2Backend
 from tagslam.backends.keyframes import fuse_poses, place
 from tagslam.core.config import load_config
 from tagslam.core.geometry import inv_T, local, make_T, rot_x, rot_z, se3_exp
@@ -174,64 +169,3 @@ def test_with_odometry_the_final_solve_is_the_graph_of_every_frame():
         assert np.abs(local(T, on.T_world_robot[f])).max() < 1e-3
     for t, e in off.tags.items():
         assert np.abs(local(e.T_world_tag, on.tags[t].T_world_tag)).max() < 1e-3
-
-
-def test_a_skipped_frames_views_pass_the_gate_a_keyframes_pass():
-    # one gate for every view: a view 8 cm off in depth, in a frame of the second lap that the
-    # keyframes skip (placed by the map, its two views within the chi-square of their mean), is
-    # rejected there by the graph's gate (odometry from the frame before, the tags' marginals
-    # scaled to the views the run kept), as it is with every frame a keyframe, and stays out of
-    # the final graph; every other view joins it in both
-    tags, traj = wall(), there_and_back(laps=2)
-    frames = [
-        FrameInput(f.frame, f.stamp, f.observations, traj[f.frame])
-        for f in frames_of(tags, traj, None, reach=0.65)
-    ]
-    F = 150
-    obs = list(frames[F].observations)
-    M = obs[1].T_cam_tag @ make_T(np.eye(3), [0.0, 0.0, 0.08])
-    obs[1] = dataclasses.replace(obs[1], T_cam_tag=M, T_robot_tag=M)
-    frames[F] = dataclasses.replace(frames[F], observations=tuple(obs))
-    used = {}
-    for on in ("true", "false"):
-        cfg = load_config("default", [f"backend.keyframes={on}", "backend.factor_model=pose"])
-        b = make_backend(cfg, SPEC)
-        assert isinstance(b, ISAM2Backend)
-        for fi in frames:
-            b.add_frame(fi)
-        est = b.finish()
-        assert est.gate["rejected"] == 1 and est.rejected.get("gate_chi2") == 1
-        used[on] = {(o.frame, o.tag_id) for o in b._builder.used_observations}
-        if on == "true":
-            kf = est.polish["keyframes"]
-            assert isinstance(kf, dict) and kf["joined_final_solve"] > 100
-            assert F not in b._keyframes._keyframe_odom  # skipped
-    assert (F, obs[1].tag_id) not in used["true"]
-    assert used["true"] == used["false"]
-
-
-def test_a_frames_hypotheses_in_one_batch_are_each_views():
-    rng = np.random.default_rng(1)
-    b = GraphBuilder(load_config("default"), SPEC)
-    T_world_tag = {t: se3_exp(rng.normal(size=6)) for t in (1, 2, 3)}
-    b.tags_in_graph = set(T_world_tag)
-    b._C_tag_init = {t: np.diag(rng.uniform(1e-6, 1e-4, 6)) for t in T_world_tag}
-
-    def estimate(key: int) -> np.ndarray:
-        return T_world_tag[gtsam.Symbol(key).index()]
-
-    obs = []
-    for t in (1, 2, 3):
-        M = se3_exp(rng.normal(size=6))
-        A = rng.normal(size=(6, 6))
-        C = A @ A.T * 1e-4
-        alt = (M @ se3_exp(rng.normal(size=6) * 0.1), 0.35, 0.2, 1.1 * C) if t != 2 else ()
-        obs.append(Observation(0, t, "cam0", M, M, C, 0.3, *alt))
-    each = [h for i, o in enumerate(obs) for h in b._robot_hypotheses(o, estimate, i, True)]
-    batch = b._frame_hypotheses(obs, estimate)
-    assert [(h.tag_id, h.index, h.solution, h.misfit) for h in each] == [
-        (h.tag_id, h.index, h.solution, h.misfit) for h in batch
-    ]
-    for h, g in zip(each, batch):
-        np.testing.assert_allclose(h.T_world_robot, g.T_world_robot, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(h.covariance, g.covariance, rtol=0, atol=1e-15)

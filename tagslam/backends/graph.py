@@ -104,9 +104,6 @@ class GraphBuilder(RobotPlacement, CameraVariables, NewTags, EndOfRun):
         self._odometry_noise = OdometryNoise(cfg.odometry)
         self._last_odom_stamp: float | None = None  # s, the stamp of the last odometry frame
         self._pending_tags: dict[int, tuple[FrameInput, frozenset[int]]] = {}  # _tags_seen's
-        # (T_world_robot, its covariance, T_odom_robot) of the last frame with odometry placed
-        # outside the graph since the last that joined it (keyframes.py; odometry_hypothesis)
-        self.skipped_odometry: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def flush(self, estimate: Callable[[int], np.ndarray]) -> FrameFactors | None:
         ff = super().flush(estimate)
@@ -278,7 +275,6 @@ class GraphBuilder(RobotPlacement, CameraVariables, NewTags, EndOfRun):
             self._last_placed = (inp.frame, inp.stamp)
             self._C_last = C_init
         if odometry and inp.T_odom_robot is not None:  # the last frame odometry can link to
-            self.skipped_odometry = None
             self._last_frame = inp.frame
             self._last_odom = inp.T_odom_robot
             self._last_odom_stamp = inp.stamp
@@ -296,38 +292,12 @@ class GraphBuilder(RobotPlacement, CameraVariables, NewTags, EndOfRun):
             return None
         T_prev_cur = inv_T(T_odom_prev) @ T_odom_cur
         noise = self._odometry_noise(T_prev_cur, self._last_odom_stamp, inp.stamp)
-        hyp = None
-        if self.skipped_odometry is not None:
-            hyp = self.odometry_hypothesis(T_odom_cur, estimate)
-        if hyp is None:
-            C_last = self._C_last if self._C_last is not None else np.zeros((6, 6))
-            Ad = adjoint(inv_T(T_prev_cur))
-            hyp = Hypothesis(
-                estimate(X(prev)) @ T_prev_cur, Ad @ C_last @ Ad.T + covariance_of(noise), None
-            )
-        return OdometryStep(prev, T_prev_cur, noise, hyp)
-
-    def odometry_hypothesis(
-        self, T_odom_cur: np.ndarray | None, estimate: Callable[[int], np.ndarray]
-    ) -> Hypothesis | None:
-        """The robot pose odometry gives a frame (the gate's hypothesis) from the last frame
-        with odometry, placed in the graph or, later, outside it (``skipped_odometry``, set by
-        :mod:`~tagslam.backends.keyframes`: a frame of the graph is judged against its
-        predecessor whatever that one's role), with that one's placement covariance moved by
-        the step plus the step's noise; None without odometry."""
-        if not self.cfg.odometry.use or T_odom_cur is None:
-            return None
-        if self.skipped_odometry is not None:
-            T_world_prev, C_prev, T_odom_prev = self.skipped_odometry
-        elif self._last_frame is not None and self._last_odom is not None:
-            T_world_prev, T_odom_prev = estimate(X(self._last_frame)), self._last_odom
-            C_prev = self._C_last if self._C_last is not None else np.zeros((6, 6))
-        else:
-            return None
-        T_prev_cur = inv_T(T_odom_prev) @ T_odom_cur
+        C_last = self._C_last if self._C_last is not None else np.zeros((6, 6))
         Ad = adjoint(inv_T(T_prev_cur))
-        C = Ad @ C_prev @ Ad.T + covariance_of(odometry_noise(T_prev_cur, self.cfg.odometry))
-        return Hypothesis(T_world_prev @ T_prev_cur, C, None)
+        hyp = Hypothesis(
+            estimate(X(prev)) @ T_prev_cur, Ad @ C_last @ Ad.T + covariance_of(noise), None
+        )
+        return OdometryStep(prev, T_prev_cur, noise, hyp)
 
     def _frame_not_placed(
         self,

@@ -18,7 +18,7 @@ from tagslam.backends.base import FrameInput
 from tagslam.backends.factors import L, X
 from tagslam.backends.gate import Consensus, Hypothesis, consensus, robot_from_tag
 from tagslam.backends.graph_state import BuilderState, camera_in_world
-from tagslam.core.geometry import adjoint_batch, inv_T_batch, rotation_angle
+from tagslam.core.geometry import rotation_angle
 from tagslam.core.records import Observation
 
 log = logging.getLogger(__name__)
@@ -29,17 +29,6 @@ class RobotPlacement(BuilderState):
     :class:`~tagslam.backends.graph.GraphBuilder`)."""
 
     def _tag_covariance(self, tag_id: int) -> np.ndarray:
-        """:meth:`_tag_marginal`, less the floor, scaled by the tag's observations in the graph
-        over those with the views kept outside it (``views_outside``, keyframes.py), plus the
-        floor: the graph of every frame would hold them too."""
-        C = self._tag_marginal(tag_id)
-        k = self.views_outside.get(tag_id, 0)
-        if not k:
-            return C
-        n = self.n_obs.get(tag_id, 0)
-        return (C - self._floor) * (n / (n + k)) + self._floor
-
-    def _tag_marginal(self, tag_id: int) -> np.ndarray:
         """A tag's marginal covariance (refreshed every ``marginal_refresh_frames``), its prior's
         for a known tag, or what was carried to it when it was placed; never below the floor."""
         if tag_id == self.anchor_tag and tag_id not in self._known:
@@ -84,43 +73,6 @@ class RobotPlacement(BuilderState):
                 Hypothesis(*robot_from_tag(T_tag, C_tag, T_alt, C_alt), o.tag_id, index, 1, m1)
             )
         return out
-
-    def _frame_hypotheses(
-        self, in_map: list[Observation], estimate: Callable[[int], np.ndarray]
-    ) -> list[Hypothesis]:
-        """:meth:`_robot_hypotheses` of each of a frame's observations of map tags (both
-        solutions where it has two and the gate is on or it is ambiguous), in one batch: the
-        same hypotheses, in the same order (``tests/test_keyframes.py``)."""
-        if not in_map:
-            return []
-        n = len(in_map)
-        T_tag = np.array([self._tag_estimate(o.tag_id, estimate) for o in in_map])
-        C_tag = np.array([self._tag_covariance(o.tag_id) for o in in_map])
-        both = [o.covariance_alt is not None and (o.ambiguous or self._gate_on) for o in in_map]
-        alt = [i for i in range(n) if both[i] and in_map[i].T_cam_tag_alt is not None]
-        M = np.array([o.T_robot_tag for o in in_map])
-        C_obs = np.array([o.covariance for o in in_map])
-        if alt:
-            M_alt = M[alt] @ np.linalg.inv(np.array([in_map[i].T_cam_tag for i in alt]))
-            M_alt = M_alt @ np.array([in_map[i].T_cam_tag_alt for i in alt])
-            M = np.concatenate([M, M_alt])
-            T_tag, C_tag = np.concatenate([T_tag, T_tag[alt]]), np.concatenate([C_tag, C_tag[alt]])
-            C_alt = np.array([in_map[i].covariance_alt for i in alt])
-            C_obs = np.concatenate([C_obs, C_alt])
-        Ad = adjoint_batch(M)
-        T = T_tag @ inv_T_batch(M)
-        C = Ad @ (C_tag + C_obs) @ np.swapaxes(Ad, 1, 2)
-        sigma2 = self.cfg.observation.pixel_sigma**2
-        hyps: list[list[Hypothesis]] = [[] for _ in range(n)]
-        for k, i in enumerate([*range(n), *alt]):
-            o = in_map[i]
-            excess = 4.0 * (o.reprojection_error_alt_px**2 - o.reprojection_error_px**2) / sigma2
-            finite = bool(np.isfinite(excess))
-            m0, m1 = (max(-excess, 0.0), max(excess, 0.0)) if finite else (0.0, None)
-            solution = int(k >= n)
-            misfit = m1 if solution else m0
-            hyps[i].append(Hypothesis(T[k], C[k], o.tag_id, i, solution, misfit))
-        return [h for hs in hyps for h in hs]
 
     def _place_robot(
         self,
@@ -178,41 +130,6 @@ class RobotPlacement(BuilderState):
             prefer_best=not any(o.ambiguous for o in in_map),
         )
         return c is not None and len(c.solutions) >= 2
-
-    def gate_frame(
-        self,
-        inp: FrameInput,
-        estimate: Callable[[int], np.ndarray],
-        odometry: Hypothesis | None,
-    ) -> tuple[list[Observation], np.ndarray] | None:
-        """The gate of a frame that does not join the graph (a keyframe-skipped frame,
-        :mod:`~tagslam.backends.keyframes`): the test a frame of the graph's observations pass
-        (their hypotheses and ``odometry``'s, the consensus, the misread ids), counted and
-        remembered alike. Returns the observations kept, each as ``inp`` has it (flipped where
-        the other solution agrees), and the covariance the frame was placed with; None when the
-        consensus does not place it (the graph decides it then)."""
-        ex = self.extrinsics
-        pairs = []  # (the observation, as the gate sees it: through its camera's extrinsic now)
-        for o in (o for o in inp.observations if o.tag_id in self.tags_in_graph):
-            cam = ex.get(o.camera) if ex else None
-            if cam is not None and cam.T is None:
-                return None  # a camera not calibrated yet
-            pairs.append((o, o if cam is None else ex.in_robot(o, cam, ex.current(cam, estimate))))
-        in_map = [s for _, s in pairs]
-        hyps = self._frame_hypotheses(in_map, estimate)
-        if odometry is not None:
-            hyps.append(odometry)
-        T_init, C_init, agree, _ = self._place_robot(hyps, in_map, inp, estimate, False)
-        if T_init is None or agree is None or not agree.solutions:
-            return None  # not placed, or by odometry alone
-        gated = self._gate_observations(in_map, agree, T_init, inp.frame)
-        index = {id(o): i for i, o in gated}
-        kept, _ = self._drop_misread_ids(gated, hyps, agree, T_init, estimate)
-        out = []
-        for o in kept:
-            i = index[id(o)]
-            out.append(pairs[i][0].flipped() if agree.solutions.get(i) == 1 else pairs[i][0])
-        return out, C_init
 
     def _pose_by_continuity(
         self, ambiguous: list[Observation], stamp: float, estimate: Callable[[int], np.ndarray]
@@ -299,12 +216,13 @@ class RobotPlacement(BuilderState):
             if others:
                 T_world_robot = hyps[best_of(others)].T_world_robot
                 p = (T_world_robot @ o.T_robot_tag)[:3, 3]
+                other = self._tag_at(p, o.tag_size, estimate, camera_in_world(T_world_robot, o))
                 own = float(np.linalg.norm(self._tag_estimate(o.tag_id, estimate)[:3, 3] - p))
-                other = None  # only looked for a tag or more from its own id's place
-                if own > max(o.tag_size, self.tagspec.size_of(o.tag_id)):
-                    camera = camera_in_world(T_world_robot, o)
-                    other = self._tag_at(p, o.tag_size, estimate, camera)
-                if other is not None and other != o.tag_id:
+                if (
+                    other is not None
+                    and other != o.tag_id
+                    and own > max(o.tag_size, self.tagspec.size_of(o.tag_id))
+                ):
                     self._count("same_place_as_other_tag")
                     self.gate["rejected"] += 1
                     dropped.add(i)

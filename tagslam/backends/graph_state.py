@@ -139,7 +139,6 @@ class BuilderState:
         self._T_new: dict[int, np.ndarray] = {}
         self._places = TagPlaces(tags)
         self._tag_cov: dict[int, tuple[int, np.ndarray]] = {}  # tag -> (frames placed then, cov)
-        self.views_outside: dict[int, int] = {}  # tag -> views kept by frames outside the graph
         self._C_tag_init: dict[int, np.ndarray] = {}  # carried from where a tag was placed
         # sightings of tags not in the map yet: (observation, its candidate tag poses)
         self.probation: dict[int, list[tuple[Observation, Sighting]]] = {}

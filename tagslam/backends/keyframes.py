@@ -19,9 +19,7 @@ A frame joins the graph (is a keyframe) unless all of these hold (:meth:`Keyfram
 So the graph grows with what the robot has not seen yet (new tags, new viewpoints, anything the
 cheap pose cannot settle, which the graph's gate then decides) and, while the map's tags are
 seen little, with time at most one keyframe per ``keyframe_interval_s``; not with frames. A
-skipped frame's online pose is that cheap pose, from the map as it is then (no look-ahead),
-and its views pass the graph's gate as a keyframe's do (:meth:`Keyframes._gate`: one gate for
-every view, whatever the frame's role).
+skipped frame's online pose is that cheap pose, from the map as it is then (no look-ahead).
 At the end the skipped frames join the final solve
 (:meth:`Keyframes.join_at_end`), so the final graph is the one of every frame; beyond
 ``backend.keyframe_polish_max_factors`` only an even sample of them does, and the others are
@@ -49,9 +47,11 @@ from tagslam.backends.gate import Hypothesis, consensus, within_slip
 from tagslam.backends.graph import GraphBuilder
 from tagslam.core.config import Config
 from tagslam.core.geometry import (
+    adjoint,
     adjoint_batch,
     inv_T,
     inv_T_batch,
+    local,
     se3_log_batch,
 )
 from tagslam.core.records import Estimates, Observation
@@ -60,9 +60,9 @@ from tagslam.core.records import Estimates, Observation
 @dataclass(frozen=True)
 class Skipped:
     """A frame that did not join the graph: its input, the last keyframe before it, its pose
-    relative to that keyframe as the run knew them then, the observations the graph's gate kept
-    (as taken: the other IPPE solution where that one agreed), and its pose relative to the tag
-    of the tightest of them, ``(tag_id, T_tag_robot)``, as the run knew them then."""
+    relative to that keyframe as the run knew them then, the observations that placed it (as
+    taken: the other IPPE solution where that one agreed), and its pose relative to the tag of
+    the tightest of them, ``(tag_id, T_tag_robot)``, as the run knew them then."""
 
     inp: FrameInput
     keyframe: int
@@ -229,16 +229,6 @@ class Keyframes:
             self.why[got] = self.why.get(got, 0) + 1
             return None
         T, used = got
-        if inp.observations:  # every view passes the graph's gate, whatever the frame's role
-            gated = self._gate(inp, T, used, builder, read)
-            if gated is None:
-                self.why["gate_undecided"] = self.why.get("gate_undecided", 0) + 1
-                return None
-            T, used = gated
-        elif inp.T_odom_robot is not None:  # carried by odometry: as uncertain as its step
-            hyp = builder.odometry_hypothesis(inp.T_odom_robot, read)
-            C = hyp.covariance if hyp is not None else np.zeros((6, 6))
-            builder.skipped_odometry = (T, C, inp.T_odom_robot)
         kf = self._last[0]
         if inp.T_odom_robot is not None:
             self._last_odom = (inp.frame, T, inp.T_odom_robot)
@@ -248,34 +238,6 @@ class Keyframes:
             near = (tag, inv_T(read(L(tag))) @ T)
         self.skipped[inp.frame] = Skipped(inp, kf, inv_T(read(X(kf))) @ T, used, near)
         return T
-
-    def _gate(
-        self,
-        inp: FrameInput,
-        T: np.ndarray,
-        used: tuple[Observation, ...],
-        builder: GraphBuilder,
-        estimate: Callable[[int], np.ndarray],
-    ) -> tuple[np.ndarray, tuple[Observation, ...]] | None:
-        """The frame's views through the graph's gate (:meth:`GraphBuilder.gate_frame`, with
-        odometry from the last frame as a frame of the graph has it): the pose (``T``, the
-        placement's, unless the gate rejected a view that placed it: then the kept views'
-        mean) and the views kept, each as the solution the gate takes; None when the gate does
-        not place the frame (the graph decides it: a keyframe)."""
-        odometry = builder.odometry_hypothesis(inp.T_odom_robot, estimate)
-        gated = builder.gate_frame(inp, estimate, odometry)
-        if gated is None:
-            return None
-        kept, C = gated
-        if {_key(o) for o in used} != {_key(o) for o in kept if not o.ambiguous}:
-            views = _live_views(builder, estimate)
-            placed = place(tuple(kept), *views, self._map_covariance(builder), np.inf, False)
-            T = placed[0] if placed is not None else T
-        if inp.T_odom_robot is not None:  # the next frame's odometry hypothesis starts here
-            builder.skipped_odometry = (T, C, inp.T_odom_robot)
-        for o in kept:
-            builder.views_outside[o.tag_id] = builder.views_outside.get(o.tag_id, 0) + 1
-        return T, tuple(kept)
 
     def _settled(self, inp: FrameInput, builder: GraphBuilder) -> bool:
         """Whether the map holds every tag of the frame (it sees some) from at least
@@ -330,14 +292,10 @@ class Keyframes:
         """A map tag's covariance as the graph's gate last read it (its marginal, floored at the
         gate's floor; the floor alone where it has none): never computed here."""
         cached = builder._tag_cov  # read only, as graph_views.cached_tag_covariances does
-        floor, outside, n_obs = self._floor, builder.views_outside, builder.n_obs
 
         def cov(tag_id: int) -> np.ndarray:
             c = cached.get(tag_id)
-            if c is None:
-                return floor
-            k, n = outside.get(tag_id, 0), n_obs.get(tag_id, 0)
-            return (c[1] - floor) * (n / (n + k)) + floor if k else c[1]
+            return c[1] if c is not None else self._floor
 
         return cov
 
@@ -422,11 +380,14 @@ class Keyframes:
         """A skipped frame's pose now (carried from the tag of its tightest observation as it
         was online: its keyframe may be a lap back, and the map's turn since then, carried over
         that lever, put the 10,000-frame loop's frames 22 px off their corners, 2.6 px from their
-        tags) and its observations for the final solve: those the graph's gate kept online, as
-        it took them (None: no observation placed it)."""
+        tags) and its observations for the final solve: those that placed it online, and the
+        ambiguous ones that agree with it (None: no observation placed it)."""
         if not sk.used or sk.T_tag_robot is None:
             return None
-        return estimate(L(sk.T_tag_robot[0])) @ sk.T_tag_robot[1], list(sk.used)
+        T = estimate(L(sk.T_tag_robot[0])) @ sk.T_tag_robot[1]
+        flagged = tuple(o for o in sk.inp.observations if o.ambiguous)
+        views = _live_views(builder, estimate)
+        return T, [*sk.used, *_agreeing(flagged, T, *views, self._floor, self._chi2)]
 
     def _odometry_chain(
         self,
@@ -592,9 +553,37 @@ def _live_views(
     return T_world_tag, T_robot_tag
 
 
-def _key(o: Observation) -> tuple[int, str, bytes]:
-    """An observation of a frame as taken: its tag, camera and IPPE solution."""
-    return o.tag_id, o.camera, o.T_cam_tag.tobytes()
+def _agreeing(
+    obs: tuple[Observation, ...],
+    T_world_robot: np.ndarray,
+    T_world_tag: Callable[[int], np.ndarray | None],
+    T_robot_tag: Callable[[Observation], np.ndarray | None],
+    floor: np.ndarray,
+    chi2: float,
+) -> list[Observation]:
+    """Of ``obs`` (ambiguous ones), those that agree with the robot pose within ``chi2``, each
+    as the IPPE solution that does (the better one when both do)."""
+    out = []
+    for o in obs:
+        T_tag = T_world_tag(o.tag_id)
+        if T_tag is None:
+            continue
+        choices = [o]
+        if o.T_cam_tag_alt is not None and o.covariance_alt is not None:
+            choices.append(o.flipped())
+        best: tuple[float, Observation] | None = None
+        for c in choices:
+            T_rt = T_robot_tag(c)
+            if T_rt is None:
+                continue
+            Ad = adjoint(T_rt)
+            xi = local(T_world_robot, T_tag @ inv_T(T_rt))
+            d2 = float(xi @ np.linalg.solve(Ad @ (c.covariance + floor) @ Ad.T, xi))
+            if d2 <= chi2 and (best is None or d2 < best[0]):
+                best = (d2, c)
+        if best is not None:
+            out.append(best[1])
+    return out
 
 
 def _odometry_factors(graph: gtsam.NonlinearFactorGraph) -> dict[tuple[int, int], int]:

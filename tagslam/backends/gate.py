@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from tagslam.backends.gate_mutual import mutual_support
 from tagslam.core.geometry import (
     adjoint,
     inv_T,
@@ -125,6 +126,7 @@ def consensus(
     max_slip_m: float,
     max_slip_deg: float,
     prefer_best: bool = True,
+    mutual: bool = False,
 ) -> Consensus | None:
     """The largest set of mutually consistent sources (observations, each with one of its
     solutions, and odometry), or None when two sets of tags of equal size disagree and nothing
@@ -146,7 +148,7 @@ def consensus(
     common = _common_frame(hyps, D, trace, chi2, prefer_best)
     if common is not None:
         return common
-    sup = [_support(hyps, D, chi2, i) for i in range(n)]
+    sup = [_support(hyps, D, chi2, i, mutual) for i in range(n)]
     size = np.array([len(s) + int(o) for s, o in sup])
     reps = _largest_sets(sup, size, trace)
     if len(reps) > 1:
@@ -207,8 +209,12 @@ def _common_frame(
     )
 
 
-def _support(hyps: list[Hypothesis], D: np.ndarray, chi2: float, i: int) -> Support:
-    """Per source, the hypothesis of it that agrees best with ``i`` (its own for ``i``)."""
+def _support(
+    hyps: list[Hypothesis], D: np.ndarray, chi2: float, i: int, mutual: bool = False
+) -> Support:
+    """Per source, the hypothesis of it that agrees best with ``i`` (its own for ``i``); with
+    ``mutual`` (``backend.gate_mutual``) those that disagree with another left out
+    (:func:`~tagslam.backends.gate_mutual.mutual_support`)."""
     sol: dict[int, tuple[float, int]] = {}
     odo = hyps[i].tag_id is None
     for j, h in enumerate(hyps):
@@ -220,7 +226,8 @@ def _support(hyps: list[Hypothesis], D: np.ndarray, chi2: float, i: int) -> Supp
             sol[h.index] = (-1.0, hyps[i].solution)
         elif h.index not in sol or D[i, j] < sol[h.index][0]:
             sol[h.index] = (D[i, j], h.solution)
-    return {k: v[1] for k, v in sol.items()}, odo
+    sup = ({k: v[1] for k, v in sol.items()}, odo)
+    return mutual_support(hyps, D, chi2, i, sup) if mutual else sup
 
 
 def _largest_sets(sup: list[Support], size: np.ndarray, trace: np.ndarray) -> list[int]:

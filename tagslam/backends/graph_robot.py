@@ -89,7 +89,12 @@ class RobotPlacement(BuilderState):
         flagged = [o for o in in_map if o.ambiguous]
         if hyps:
             c = consensus(
-                hyps, self._chi2, b.gate_max_slip_m, b.gate_max_slip_deg, prefer_best=not flagged
+                hyps,
+                self._chi2,
+                b.gate_max_slip_m,
+                b.gate_max_slip_deg,
+                prefer_best=not flagged,
+                mutual=b.gate_mutual,
             )
             if c is not None:
                 return hyps[c.best].T_world_robot, hyps[c.best].covariance, c, False
@@ -128,6 +133,7 @@ class RobotPlacement(BuilderState):
             b.gate_max_slip_m,
             b.gate_max_slip_deg,
             prefer_best=not any(o.ambiguous for o in in_map),
+            mutual=b.gate_mutual,
         )
         return c is not None and len(c.solutions) >= 2
 

@@ -82,6 +82,7 @@ backend:
   gate_min_sigma_trans: 5.0e-3  # m
   gate_max_slip_m: 0.5      # one tag against odometry: a disagreement up to this is an odometry slip (the tag wins)
   gate_max_slip_deg: 30.0
+  gate_mutual: false        # true: an observation joins a frame's agreeing set only if it agrees with every other observation of it
   new_tag_sightings: 2      # a new tag joins the map once this many sightings from different frames agree
   marginal_refresh_frames: 50   # isam2: a tag's marginal covariance in the gate is recomputed this often
   polish: true              # isam2: re-solve the whole graph with LM from its estimate at the end

@@ -361,6 +361,8 @@ class BackendConfig:
     gate_min_sigma_trans: float = 5.0e-3
     gate_max_slip_m: float = 0.5
     gate_max_slip_deg: float = 30.0
+    # each agreeing set's observations pairwise consistent (backends/gate_mutual.py)
+    gate_mutual: bool = False
     new_tag_sightings: int = 2
     marginal_refresh_frames: int = 50
     polish: bool = True

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import statistics
 import sys
 import time
@@ -78,6 +79,8 @@ def _mean(rows: list[dict[str, Any]], key: str, fmt: str = ".2f") -> str:
         return float(r)  # type: ignore[arg-type]
 
     v = [get(r) for r in rows]
+    if v and all(math.isnan(x) for x in v):  # e.g. the unseen frames of a solve without odometry
+        return "no pose"
     per = " / ".join(f"{x:{fmt}}" for x in v)
     return f"{statistics.mean(v):{fmt}} ({per})" if v else "-"
 

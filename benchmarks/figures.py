@@ -243,7 +243,8 @@ def key_results_real(results: Results) -> str:
 def _suite_status(runs: list[dict[str, Any]], suite: ModuleType) -> str:
     """A setup's status as is, and with --allow-unsupported where it was run so."""
     text = suite.status_text(runs[0])
-    return text + "".join(f"; with --allow-unsupported: {suite.status_text(r)}" for r in runs[1:])
+    allowed = [r for r in runs[1:] if r["mode"] == "allow_unsupported"]
+    return text + "".join(f"; with --allow-unsupported: {suite.status_text(r)}" for r in allowed)
 
 
 def tagslam_suite(results: Results) -> str:
@@ -263,11 +264,17 @@ def tagslam_suite(results: Results) -> str:
         )
     data, suite = results["tagslam_suite"], load_script(script)
     rows = []
+    keys = ("median_max", "missing", "cameras", "track", "reproj", "reproj_kept", "wall")
     for row in data["rows"]:
-        last = suite.summary(row["runs"][-1])
-        keys = ("median_max", "missing", "cameras", "track", "reproj", "reproj_kept", "wall")
-        cells = [last[k] for k in keys]
-        rows.append([row["setup"], _suite_status(row["runs"], suite), *cells])
+        # the run as is (or with --allow-unsupported), then any on TagSLAM's frames alone
+        main = [r for r in row["runs"] if r["mode"] != "tagslam_sync"]
+        last = suite.summary(main[-1])
+        rows.append([row["setup"], _suite_status(main, suite), *[last[k] for k in keys]])
+        for r in row["runs"]:
+            if r["mode"] == "tagslam_sync":
+                c = suite.summary(r)
+                label = f"{row['setup']}, TagSLAM's frames"
+                rows.append([label, suite.status_text(r), *[c[k] for k in keys]])
     header = [
         "setup",
         "status",
@@ -288,7 +295,9 @@ def tagslam_suite(results: Results) -> str:
             "are calibrated by tagslam too); each moving body's track against TagSLAM's "
             "`/tagslam/odom/body_<name>`; reprojection of both results over the same corners, "
             "and over those of them tagslam's final solves used (its gate's rejections out; "
-            "`-` until measured):"
+            "`-` until measured). Where TagSLAM's synchroniser leaves out frames tagslam uses, "
+            "a second row gives the run on TagSLAM's frames alone (`input.tagslam_sync`), the "
+            "same input as TagSLAM's:"
         ),
         "",
         *_table(header, rows),

@@ -402,3 +402,19 @@ def test_a_setup_runs_again_on_tagslams_frames_only_where_its_synchroniser_drops
     data = made_up_results()
     data["rows"][0]["runs"].append(dict(data["rows"][0]["runs"][0], mode="tagslam_sync"))
     assert "| test_1 | TagSLAM's frames | ok |" in suite.markdown(data)
+
+
+def test_the_readme_gives_the_run_on_tagslams_frames_a_row_of_its_own(tmp_path):
+    import json
+
+    data = made_up_results()
+    sync = dict(data["rows"][0]["runs"][0], mode="tagslam_sync", wall_s=0.9)
+    data["rows"][0]["runs"].append(sync)
+    (tmp_path / "tagslam_suite.json").write_text(json.dumps(data))
+    block = figures.tagslam_suite(figures.Results(tmp_path))
+    assert "| test_1 | ok | 0.42 / 3.10 |" in block  # the run as is, not the last
+    assert "| test_1, TagSLAM's frames | ok | 0.42 / 3.10 |" in block
+    assert (
+        "--allow-unsupported"
+        not in block.split("| test_1, TagSLAM's frames")[0].split("| test_1 |")[1]
+    )

@@ -344,7 +344,8 @@ def run_setup(
     if runs[-1]["status"] == UNSUPPORTED:
         out = work / (name + "-allow-unsupported")
         runs.append(_run(name, src, out, "allow_unsupported", True, timeout_s, sets))
-    if runs[-1]["status"] == OK and sync_drops_frames(src, sets):
+    last = work / (name + ("-allow-unsupported" if len(runs) > 1 else ""))
+    if runs[-1]["status"] == OK and sync_drops_frames(src, last, sets):
         out = work / (name + "-tagslam-sync")  # the same input as TagSLAM's
         allow = len(runs) > 1
         runs.append(_run(name, src, out, "tagslam_sync", allow, timeout_s, (*sets, SYNC)))
@@ -373,17 +374,16 @@ def _run(
     return r
 
 
-def sync_drops_frames(src: Path, sets: tuple[str, ...] = ()) -> bool:
-    """Whether TagSLAM's exact-time synchroniser (``input.tagslam_sync``) leaves out frames
-    tagslam reads from the setup (test_2: 333 of 1,111; tests/test_tagslam_suite.py)."""
+def sync_drops_frames(src: Path, out: Path, sets: tuple[str, ...] = ()) -> bool:
+    """Whether TagSLAM's exact-time synchroniser (``input.tagslam_sync``) leaves out frames of
+    the run in ``out`` (its report's frame count; test_2: 333 of 1,111;
+    tests/test_tagslam_suite.py)."""
     from tagslam.core.config import load_config
     from tagslam.io.sources import SourceOptions, open_source
 
-    n = []
-    for extra in ((), (SYNC,)):
-        cfg = load_config("default", overrides=["input.allow_unsupported=true", *sets, *extra])
-        n.append(len(open_source(src, cfg, SourceOptions())[0].frames))
-    return n[1] < n[0]
+    frames = json.loads((out / "report.json").read_text())["counts"]["frames"]
+    cfg = load_config("default", overrides=["input.allow_unsupported=true", *sets, SYNC])
+    return len(open_source(src, cfg, SourceOptions())[0].frames) < int(frames)
 
 
 # --- the report ----------------------------------------------------------------------------------

@@ -394,11 +394,17 @@ SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "tagsl
 
 
 @pytest.mark.skipif(not (SHARED / "test_2").is_dir(), reason="the shared TagSLAM data is absent")
-def test_a_setup_runs_again_on_tagslams_frames_only_where_its_synchroniser_drops_some():
+def test_a_setup_runs_again_on_tagslams_frames_only_where_its_synchroniser_drops_some(tmp_path):
     """test_2's 333 frames without both cameras' messages: a second run on TagSLAM's frames;
-    test_1 (one camera): none, so no second run."""
-    assert suite.sync_drops_frames(SHARED / "test_2")
-    assert not suite.sync_drops_frames(SHARED / "test_1")
+    test_1 (one camera): none, so no second run. The runs' frame counts from their reports."""
+    import json
+
+    for name, frames in (("test_2", 1111), ("test_1", 269)):
+        (tmp_path / name).mkdir()
+        report = {"counts": {"frames": frames}}
+        (tmp_path / name / "report.json").write_text(json.dumps(report))
+    assert suite.sync_drops_frames(SHARED / "test_2", tmp_path / "test_2")
+    assert not suite.sync_drops_frames(SHARED / "test_1", tmp_path / "test_1")
     data = made_up_results()
     data["rows"][0]["runs"].append(dict(data["rows"][0]["runs"][0], mode="tagslam_sync"))
     assert "| test_1 | TagSLAM's frames | ok |" in suite.markdown(data)

@@ -1,5 +1,5 @@
-# Long runs (issue 19): the loop's frames sweep to 50,000 frames, isam2 (keyframes) against the
-# chain, and batch to 10,000. 12.5 min on 2 quiet cores (at 4f5fe37), not part of the standard suite:
+# Long runs (issue 19): the loop's frames sweep to 50,000 frames, isam2 (keyframes) and batch
+# against the chain; not part of the standard suite:
 #   python benchmarks/run.py --suite long --blocks scaling
 # Results: benchmarks/results/long.md (isam2 total time n^0.92, update p99 n^-0.37, 2.7 ms at
 # 50,000 frames); see docs/design.md, "Keyframes".
@@ -16,4 +16,3 @@ scaling:
     scenario: loop
     sizes: [1000, 2000, 5000, 10000, 20000, 50000]
     methods: [isam2, chain, batch]
-    max_size: {batch: 10000}      # batch re-solves the whole graph as it grows: ~n^2

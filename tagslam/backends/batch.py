@@ -26,7 +26,7 @@ from tagslam.backends.graph_views import (
     live_robot_poses,
     live_tags,
 )
-from tagslam.backends.reprojection import refine_if_corners
+from tagslam.backends.reprojection import CornerRefinement, refine_if_corners
 from tagslam.backends.singular import check_map_frame
 from tagslam.backends.solve import solve_graph
 from tagslam.core.config import Config
@@ -51,6 +51,7 @@ class BatchBackend:
         # the corner refinement at the end (backends/reprojection.py)
         self.cameras: dict = {}
         self.small_tags: list = []  # (Detection, size m): backend.corners_small_tags
+        self.refined: CornerRefinement | None = None  # the corner refinement (bodies.joint)
         # FrameOutput.used/rejected filled in (the pipeline sets it when a viewer streams)
         self.report_decisions = False
         self.corner_refinement: dict = {}
@@ -153,6 +154,7 @@ class BatchBackend:
             self._builder.extrinsics.keys(),
             self.small_tags,
         )
+        self.refined = refined
         if refined is None:
             return self._builder.estimates(result, float(self._graph.error(result)), cov)
         self.corner_refinement = refined.info

@@ -42,6 +42,7 @@ import numpy as np
 
 from tagslam.backends.body_factors import chain_batch, corner_residuals, pose_residuals
 from tagslam.backends.factors import covariance_of, noise_from_covariance, noise_from_sigmas, pose3
+from tagslam.backends.graph_joint import JointMap, JointResult, solve_joint
 from tagslam.backends.odometry_noise import OdometryNoise
 from tagslam.backends.reprojection import levenberg_marquardt, robust_weights
 from tagslam.core.bodies import MovingBodyConfig
@@ -61,7 +62,8 @@ TIGHT_TAG_PRIOR = 0.01  # m and rad: a tag prior up to this is the tag's initial
 
 
 def B(body: int, frame: int) -> int:
-    return int(gtsam.symbol("b", body * BODY_STRIDE + frame))
+    """A body's pose of a frame: ``o`` keys (``b`` is a board's, and the joint solve holds both)."""
+    return int(gtsam.symbol("o", body * BODY_STRIDE + frame))
 
 
 @dataclass
@@ -126,6 +128,7 @@ class BodyGraph:
         self.cfg, self.T_rig_cam, self.T_world_rig = cfg, dict(T_rig_cam), T_world_rig
         self.map_priors = map_priors or {}
         self.rig_frames: set[int] = set()  # amnesia: frames whose rig pose is solved here
+        self.joint: JointResult | None = None  # what the joint solve moved of the map's
         b = cfg.bodies
         self.static, self.amnesia = b.static_rig, b.amnesia
         self.body_index = {m.name: i for i, m in enumerate(b.moving)}
@@ -550,7 +553,19 @@ class BodyProblem:
 def _jacobian_factor(
     terms: list[tuple[int, np.ndarray]], b: np.ndarray, unit: gtsam.noiseModel.Diagonal
 ) -> gtsam.JacobianFactor:
-    """A JacobianFactor of one to three (key, A) terms (a chain has at most three variables)."""
+    """A JacobianFactor of one to four (key, A) terms (four in the joint solve: rig, camera,
+    body and tag; GTSAM's Python constructors stop at three, a CustomFactor linearises to it)."""
+    if len(terms) == 4:
+        A = [a for _, a in terms]
+
+        def error(_: Any, __: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
+            if H is not None:
+                for i, a in enumerate(A):
+                    H[i] = a
+            return -b
+
+        keys = gtsam.KeyVector([k for k, _ in terms])
+        return gtsam.JacobianFactor(gtsam.CustomFactor(unit, keys, error).linearize(gtsam.Values()))
     if len(terms) == 1:
         return gtsam.JacobianFactor(terms[0][0], terms[0][1], b, unit)
     if len(terms) == 2:
@@ -572,6 +587,7 @@ def solve_bodies(
     | None = None,
     odometry: dict[str, dict[int, np.ndarray]] | None = None,
     stamps: dict[int, float] | None = None,
+    joint: JointMap | None = None,
 ) -> BodiesSolution:
     """The body graph of a run: ``observations`` (frame -> those of moving bodies' tags), the
     cameras, their extrinsics and the moving rig's poses as the backend left them;
@@ -586,7 +602,8 @@ def solve_bodies(
     tests/test_graph_bodies.py); ``odometry``: per body, frame -> ``T_odom_body`` at the
     frame's stamp (:meth:`BodyGraph.odometry_step`; tests/test_body_odometry.py): such a
     body has a pose at every frame of its odometry (:meth:`BodyGraph.carried`); ``stamps``:
-    frame -> stamp (s), for TagSLAM's adaptive odometry noise (``odom_adaptive``)."""
+    frame -> stamp (s), for TagSLAM's adaptive odometry noise (``odom_adaptive``); ``joint``:
+    the map's corner problem, for the joint solve (:mod:`~tagslam.backends.graph_joint`)."""
     t0 = time.perf_counter()
     use_map = amnesia_map is not None and cfg.bodies.amnesia and not cfg.bodies.static_rig
     map_obs, map_priors = amnesia_map if amnesia_map is not None and use_map else ({}, None)
@@ -628,7 +645,7 @@ def solve_bodies(
     info |= {"map_observations": on_map} if on_map else {}
     info["not_placed"] = sum(len(v) for v in by_frame.values()) + len(late_chains) - len(placed)
     if placed:
-        frames = _solve(bg, placed, frames, cameras, owner, info)
+        frames = _solve(bg, placed, frames, cameras, owner, info, joint)
     info["seconds"] = time.perf_counter() - t0
     sol = _solution(bg, placed, frames, owner, info)
     sol.used = {(c.o.frame, c.o.camera, c.o.tag_id) for c in placed}
@@ -644,9 +661,11 @@ def _solve(
     cameras: dict[str, CameraModel],
     owner: Callable[[int], str | None],
     info: dict[str, Any],
+    joint: JointMap | None = None,
 ) -> dict[int, list[int]]:
-    """Solve the placed chains (frame by frame with amnesia, else together); per body its
-    frames with a pose: ``frames``, and with odometry every frame of it
+    """Solve the placed chains (frame by frame with amnesia, else together; then with
+    ``joint`` the map's problem with them, :func:`~tagslam.backends.graph_joint.solve_joint`);
+    per body its frames with a pose: ``frames``, and with odometry every frame of it
     (:meth:`BodyGraph.carried`)."""
     if bg.amnesia:  # frames apart: one damping per frame, not one for the run
         info["cost_after"] = _solve_frame_by_frame(bg, placed, cameras, owner, info)
@@ -656,6 +675,9 @@ def _solve(
         frames = bg.carried(frames)  # the frames unseen: variables tied by the odometry
     bg.motion_factors(frames)
     info["cost_after"] = _solve_together(bg, bg.kept(), placed, cameras, info)
+    if joint is not None:
+        problem = lambda kept, chains: BodyProblem(kept, chains, cameras, bg.cfg)  # noqa: E731
+        bg.joint = solve_joint(bg, placed, problem, joint, info)
     return frames
 
 
@@ -777,6 +799,9 @@ def _solution(
             f: v.atPose3(B(i, f)).matrix() for f in sorted(frames.get(i, []))
         }
     sol = BodiesSolution(bodies, info=info, T_world_rig_frames=rig, map_tags=sol_map)
+    if bg.joint is not None:  # the map's variables the joint solve moved
+        sol.T_world_rig_frames, sol.map_tags = bg.joint.T_world_rig, bg.joint.T_world_tag
+        sol.T_rig_cam = dict(bg.joint.T_robot_cam)
     if bg.static:
         last = max((c.o.frame for c in placed), default=0)
         r = int(gtsam.symbol("r", bg._copy(last)))

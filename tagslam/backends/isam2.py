@@ -35,7 +35,7 @@ from tagslam.backends.graph_views import (
     live_tags,
 )
 from tagslam.backends.keyframes import Keyframes
-from tagslam.backends.reprojection import refine_if_corners
+from tagslam.backends.reprojection import CornerRefinement, refine_if_corners
 from tagslam.backends.singular import (
     check_map_frame,
     evidence,
@@ -86,6 +86,7 @@ class ISAM2Backend:
         # the corner refinement at the end (backends/reprojection.py)
         self.cameras: dict = {}
         self.small_tags: list = []  # (Detection, size m): backend.corners_small_tags
+        self.refined: CornerRefinement | None = None  # the corner refinement (bodies.joint)
         # FrameOutput.used/rejected filled in (the pipeline sets it when a viewer streams)
         self.report_decisions = False
 
@@ -267,6 +268,7 @@ class ISAM2Backend:
             self._builder.extrinsics.keys(),
             self.small_tags,
         )
+        self.refined = refined
         if refined is not None:
             values, error = refined.values, refined.error
             self.polish["corner_refinement"] = refined.info

@@ -120,6 +120,10 @@ class CornerRefinement:
     info: dict = field(default_factory=dict)
     marginal_covariance: Callable[[int], np.ndarray] | None = None
     used: frozenset[tuple[int, str, int]] = frozenset()  # (frame, camera, tag) of cs solved
+    # for a solve that adds to it (backends/graph_joint.py, :func:`map_problem`): the problem
+    # solved and its solution with every variable (a flexing camera's per-frame ones too)
+    problem: _Problem | None = None
+    solved: gtsam.Values | None = None
 
 
 def detections_of(cs: CornerSet) -> frozenset[tuple[int, str, int]]:
@@ -711,7 +715,7 @@ def refine_with_corners(
     values, cost = _solve(prob, values, b, info)
     info["solve_s"] = time.perf_counter() - t0
     marginal = _final_marginals(prob, values) if covariances else None
-    values = without(values, e_keys)
+    solved, values = values, without(values, e_keys)
     info["seconds"] = time.perf_counter() - t0
     log.info(
         "corner refinement: %d detections, %d iterations, corner RMS %.3f -> %.3f px, %.2f s",
@@ -721,7 +725,18 @@ def refine_with_corners(
         info["corner_rms_px_after"] or float("nan"),
         info["seconds"],
     )
-    return CornerRefinement(values, cost, info, marginal, detections_of(cs))
+    return CornerRefinement(values, cost, info, marginal, detections_of(cs), prob, solved)
+
+
+def map_problem(refined: CornerRefinement) -> tuple[_Problem, gtsam.Values] | None:
+    """A fresh copy of the problem ``refined`` solved (its kept factors: the gauge's and known
+    tags' priors, the rig's odometry, boards, cameras' priors; its corners) and its solution
+    with every variable, for a solve that adds residual blocks to it
+    (:mod:`tagslam.backends.graph_joint`); None where the refinement did not run."""
+    p = refined.problem
+    if p is None or refined.solved is None:
+        return None
+    return _Problem(p.kept, p.cs, p.sigma, p.kernel, p.k), refined.solved
 
 
 def _with_small_tags(

@@ -20,6 +20,10 @@ this section adds the others:
   TagSLAM's ``copyPosesAndReset`` does; the static poses of the body graph (the tags on their
   bodies, a static rig and its cameras) are copies per frame, each with its prior, so that a
   frame's body poses rest on that frame's observations alone (and the fake odometry).
+* ``bodies.joint``: with a moving rig (no amnesia, ``backend.factor_model: corners``), the
+  last solve is one: the map's corner refinement and the body graph together, the rig's poses,
+  the map's tags and the calibrated extrinsics shared (:mod:`tagslam.backends.graph_joint`);
+  off, the body graph holds the rig and the extrinsics at the backend's estimate.
 * ``bodies.static_rig``: the cameras are on a static body (TagSLAM's ``rig_body`` with
   ``is_static``): the rig has one pose ``T_world_rig`` (``rig_position``, ``rig_orientation``,
   a prior of ``rig_sigma_rot``/``rig_sigma_trans``), every frame's; the cameras of
@@ -99,6 +103,9 @@ class BodiesConfig:
     rig_orientation: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 1.0])
     rig_sigma_rot: float = 1e-6
     rig_sigma_trans: float = 1e-6
+    # the last solve the map's corner refinement and the body graph's together (a moving rig,
+    # no amnesia): backends/graph_joint.py
+    joint: bool = False
 
     def tag_owner(self) -> dict[int, str]:
         """Tag id -> the moving body that lists it."""

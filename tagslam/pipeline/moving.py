@@ -23,6 +23,8 @@ from typing import Any
 import numpy as np
 
 from tagslam.backends.graph_bodies import solve_bodies
+from tagslam.backends.graph_joint import joint_map
+from tagslam.backends.reprojection import CornerRefinement
 from tagslam.core.config import CalibrationConfig, Config
 from tagslam.core.geometry import T_to_pos_quat
 from tagslam.core.records import Estimates, Observation, Sequence
@@ -82,11 +84,14 @@ def add_bodies(
     moving: dict[int, list[Observation]],
     late: dict[int, list[Observation]] | None = None,
     map_observations: dict[int, list[Observation]] | None = None,
+    refined: CornerRefinement | None = None,
 ) -> None:
     """Solve the body graph after the backend and put it into ``est``: the bodies' poses and
     tags, and with a static rig its pose at every frame and the cameras it calibrated;
     ``late``: moving bodies' observations that place nothing (``backend.corners_steep_views``);
-    ``map_observations``: the backend's, for :func:`amnesia_map`."""
+    ``map_observations``: the backend's, for :func:`amnesia_map`; ``refined``: the backend's
+    corner refinement, for ``bodies.joint`` (the rig's poses, the map's tags and the calibrated
+    extrinsics then the joint solve's, :mod:`tagslam.backends.graph_joint`)."""
     if not has_bodies(cfg):
         return
     cameras = {c.name: c for c in seq.cameras}
@@ -105,6 +110,7 @@ def add_bodies(
         amnesia_map=amnesia_map(cfg, seq, est, map_observations),
         odometry=body_odometry(cfg, seq),
         stamps={f.index: f.stamp for f in seq.frames},
+        joint=joint_map(refined) if cfg.bodies.joint else None,
     )
     est.T_world_robot.update(sol.T_world_rig_frames)
     for tid, T in sol.map_tags.items():
@@ -112,6 +118,9 @@ def add_bodies(
             est.tags[tid] = dataclasses.replace(est.tags[tid], T_world_tag=T)
     est.body_poses = {n: t.T_world_body for n, t in sol.bodies.items()}
     est.body_tags = {n: t.T_body_tag for n, t in sol.bodies.items()}
+    for name, T in sol.T_rig_cam.items() if sol.T_world_rig is None else ():  # the joint's
+        if name in est.extrinsics:
+            est.extrinsics[name] = {**est.extrinsics[name], "T_robot_cam": T}
     if sol.T_world_rig is not None:
         est.T_world_robot = {f.index: sol.T_world_rig for f in seq.frames}
         for name, T in sol.T_rig_cam.items():

@@ -119,7 +119,8 @@ def optimize(
         front = front if front is not None else fs.front
         assert front is not None
         assert run.est is not None
-        add_bodies(cfg, seq, run.est, moving, steep_moving, front.obs.observations)
+        refined = getattr(backend, "refined", None)  # bodies.joint solves with it
+        add_bodies(cfg, seq, run.est, moving, steep_moving, front.obs.observations, refined)
         _warn_left_out(run.est, cfg)
         seq = calibrated_sequence(seq, run.est)  # cameras the run calibrated, where it put them
         report = build_report(seq, cfg, front, run, t_start)

@@ -1,0 +1,204 @@
+"""The joint final solve (``bodies.joint``): the map, the moving rig and the moving bodies at once.
+
+The body graph (:mod:`~tagslam.backends.graph_bodies`) solves the moving bodies with the moving
+rig's poses and the cameras' extrinsics held at the backend's estimate. A body with a motion
+model (its own odometry, or TagSLAM's fake odometry) carries its pose from frame to frame, so
+its observations say where the rig was; a body seen through a calibrated camera says where
+that camera is on the rig; held, the rig and the extrinsics hear none of it. The joint solve
+takes both solutions as its start and solves, by the corner refinement's Levenberg-Marquardt
+(:func:`~tagslam.backends.reprojection.levenberg_marquardt`), the sum of two problems:
+
+* the map's final corner refinement as the backend solved it
+  (:func:`~tagslam.backends.reprojection.map_problem`): its kept factors (the gauge's and the
+  known tags' priors, the rig's odometry steps, boards, cameras' priors) and the corners of
+  every observation it used;
+* the body graph's: its priors and motion factors and every body observation placed, each
+  chain's rig pose now the map's variable ``x`` of its frame and its camera's extrinsic the
+  map's ``c`` (a flexing camera's ``e`` of that frame) where the map has it.
+
+So the rig has one pose per frame and each map tag one pose, shared by both problems. Without
+a motion model a body's pose of a frame is free and absorbs any change of the rig's: its
+residuals depend on ``T_world_rig^-1 T_world_body`` alone, and through fixed extrinsics the
+joint optimum is the sequential one (tests/test_graph_joint.py checks it); the solve is then
+skipped (``info["joint"]["why"]``). The marginals (the tags' covariances) stay the map
+refinement's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, cast
+
+import gtsam
+import numpy as np
+
+from tagslam.backends.factors import X
+from tagslam.backends.reprojection import CornerRefinement, levenberg_marquardt, map_problem
+
+# the body graph's types (graph_bodies.BodyGraph, Chain, BodyProblem), which import this module
+BodyGraph = Any
+Chain = Any
+
+log = logging.getLogger(__name__)
+
+JOINT_SETTLED_LAMBDA = 1e-6  # the map refinement's: small steps end it only when this little damped
+
+
+@dataclass
+class JointMap:
+    """The map's side of the joint solve: its problem (``cost``, ``linearize``) and solution
+    with every variable; per camera name its extrinsic's key where the map calibrated it, and
+    per (frame key, camera) the key of that frame's (a flexing camera's per-frame one)."""
+
+    problem: Any
+    values: gtsam.Values
+    camera_key: dict[str, int] = field(default_factory=dict)
+    frame_camera_key: dict[tuple[int, str], int] = field(default_factory=dict)
+
+
+@dataclass
+class JointResult:
+    """What the joint solve moved: the rig's pose per frame, the map's tags and the calibrated
+    extrinsics ``T_robot_cam`` (the bodies' poses and tags are written into the body graph's
+    values)."""
+
+    T_world_rig: dict[int, np.ndarray]
+    T_world_tag: dict[int, np.ndarray]
+    T_robot_cam: dict[str, np.ndarray]
+
+
+def joint_map(refined: CornerRefinement | None) -> JointMap | None:
+    """The map's side from the backend's corner refinement; None where it did not run (the
+    pose factor model, no camera models): the joint solve needs the map's corner problem."""
+    got = map_problem(refined) if refined is not None else None
+    if got is None:
+        return None
+    prob, values = got
+    cs = prob.cs
+    jm = JointMap(prob, values)
+    c_keys = cs.c_keys if cs.c_keys is not None else np.full(len(cs), -1, dtype=np.int64)
+    for x, c, k in zip(cs.x_keys.tolist(), cs.camera_index.tolist(), c_keys.tolist(), strict=True):
+        if k < 0:
+            continue
+        name = cs.cameras[int(c)].name
+        jm.frame_camera_key[(int(x), name)] = int(k)
+        if chr(gtsam.Symbol(int(k)).chr()) == "c":  # a calibrated camera's (not a flex's)
+            jm.camera_key[name] = int(k)
+    return jm
+
+
+class JointProblem:
+    """The sum of problems over one set of values, for Levenberg-Marquardt."""
+
+    def __init__(self, parts: list[Any]) -> None:
+        self.parts = parts
+
+    def cost(self, values: gtsam.Values) -> float:
+        return float(sum(p.cost(values) for p in self.parts))
+
+    def linearize(self, values: gtsam.Values) -> gtsam.GaussianFactorGraph:
+        lin = self.parts[0].linearize(values)
+        for p in self.parts[1:]:
+            lin.push_back(p.linearize(values))
+        return lin
+
+
+def joint_chains(chains: list[Chain], jm: JointMap) -> list[Chain]:
+    """The body observations' chains with the rig's pose of their frame and their camera's
+    extrinsic the map's variables, where the map has them (else held, as before)."""
+    out = []
+    for c in chains:
+        keys, const = list(c.keys), list(c.const)
+        x = int(X(c.o.frame))
+        if keys[0] < 0 and jm.values.exists(x):
+            keys[0], const[0] = x, None
+            k = jm.frame_camera_key.get((x, c.o.camera), jm.camera_key.get(c.o.camera, -1))
+            if keys[1] < 0 and k >= 0 and jm.values.exists(k):
+                keys[1], const[1] = k, None
+        k4, c2 = (keys[0], keys[1], keys[2], keys[3]), (const[0], const[1])
+        out.append(dataclasses.replace(c, keys=k4, const=c2))
+    return out
+
+
+def why_not(bg: BodyGraph, kept: gtsam.NonlinearFactorGraph, chains: list[Chain]) -> str:
+    """Why the joint solve would change nothing ('' if it may): a static rig (no rig pose to
+    move), amnesia (TagSLAM's frame-by-frame solve, the map's tags with it), no body chain
+    with a variable rig pose, or no motion factor and no calibrated camera among them."""
+    if bg.static or bg.amnesia:
+        return "static rig" if bg.static else "amnesia"
+    if not any(c.keys[0] >= 0 for c in chains):
+        return "no body observation from a rig pose of the map"
+    motion = any(isinstance(kept.at(i), gtsam.BetweenFactorPose3) for i in range(kept.size()))
+    if not motion and not any(c.keys[1] >= 0 for c in chains):
+        return "no motion model and no calibrated camera: the sequential solve is the optimum"
+    return ""
+
+
+def solve_joint(
+    bg: BodyGraph,
+    placed: list[Chain],
+    body_problem: Callable[[gtsam.NonlinearFactorGraph, list[Chain]], Any],
+    jm: JointMap,
+    info: dict[str, Any],
+) -> JointResult | None:
+    """The joint solve (see the module docstring) from the body graph's solution ``bg.values``
+    (its ``placed`` chains; ``body_problem(kept, chains)`` their problem) and the map's ``jm``;
+    the bodies' variables written back into ``bg.values``. None (``info["joint"]`` says why)
+    where it would change nothing."""
+    t0 = time.perf_counter()
+    kept = bg.kept()
+    chains = joint_chains([c for c in placed if not c.on_map], jm)
+    why = why_not(bg, kept, chains)
+    if why:
+        info["joint"] = {"ran": False, "why": why}
+        return None
+    values = gtsam.Values(jm.values)
+    body_keys = {int(k) for c in chains for k in c.keys[2:] if k >= 0}
+    body_keys |= {int(k) for i in range(kept.size()) for k in kept.at(i).keys()}
+    for k in sorted(body_keys - set(values.keys())):
+        values.insert(k, bg.values.atPose3(k))
+    prob = JointProblem([jm.problem, body_problem(kept, chains)])
+    cost = prob.cost(values)
+    out: dict[str, Any] = {"ran": True, "cost_before": cost, "iterations": 0}
+    keys = [int(k) for k in values.keys()]
+    lm = cast(Any, levenberg_marquardt)  # it needs only cost() and linearize()
+    solved, out["cost_after"], out["converged"], _ = lm(
+        prob, values, cost, keys, bg.cfg.backend, out, settled_lambda=JOINT_SETTLED_LAMBDA
+    )
+    for k in body_keys:
+        bg.values.update(k, solved.atPose3(k))
+    result = _result(solved, jm)
+    before = {f: jm.values.atPose3(X(f)).matrix() for f in result.T_world_rig}
+    shift = [np.linalg.norm(T[:3, 3] - before[f][:3, 3]) for f, T in result.T_world_rig.items()]
+    out["max_rig_shift_m"] = float(max(shift, default=0.0))
+    out["seconds"] = time.perf_counter() - t0
+    info["joint"] = out
+    log.info(
+        "joint solve: %d body observations with the map, cost %.6g -> %.6g, %d iterations, "
+        "rig moved up to %.2f mm (%.1f s)",
+        len(chains),
+        out["cost_before"],
+        out["cost_after"],
+        out["iterations"],
+        1000 * out["max_rig_shift_m"],
+        out["seconds"],
+    )
+    return result
+
+
+def _result(values: gtsam.Values, jm: JointMap) -> JointResult:
+    """The map's variables at ``values``: the rig's poses, the tags, the calibrated cameras."""
+    rig: dict[int, np.ndarray] = {}
+    tags: dict[int, np.ndarray] = {}
+    for k in jm.values.keys():
+        s = gtsam.Symbol(int(k))
+        if chr(s.chr()) == "x":
+            rig[int(s.index())] = values.atPose3(int(k)).matrix()
+        elif chr(s.chr()) == "l":
+            tags[int(s.index())] = values.atPose3(int(k)).matrix()
+    cams = {n: values.atPose3(k).matrix() for n, k in jm.camera_key.items() if values.exists(k)}
+    return JointResult(rig, tags, cams)

@@ -1,0 +1,89 @@
+"""The joint final solve (``bodies.joint``, backends/graph_joint.py) against simulated truth.
+
+A moving rig carrying a block with its own odometry past a wall of tags, the wall out of sight
+for 40 of 100 frames (tagslam/sim/joint.py): the joint solve carries the rig on the block's
+odometry there; without a motion model it is skipped, and a motion model that says next to
+nothing moves nothing (the sequential solve is then the joint optimum); a static rig is
+untouched.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gtsam
+import numpy as np
+import pytest
+
+from tagslam.backends.graph_bodies import _jacobian_factor, solve_bodies
+from tagslam.backends.graph_joint import joint_map
+from tagslam.sim.bodies import object_config, object_scene
+from tagslam.sim.joint import (
+    JointScene,
+    block_odometry_keys,
+    joint_config,
+    joint_scene,
+    map_run,
+    solve_scene,
+)
+
+
+@pytest.fixture(scope="module")
+def mapped() -> tuple[JointScene, Any, Any]:
+    scene = joint_scene(0)
+    est, refined = map_run(scene, joint_config(False))
+    return scene, est, refined
+
+
+def test_the_joint_solve_carries_the_rig_on_the_blocks_odometry(mapped: Any) -> None:
+    scene, est, refined = mapped
+    cfg = {j: joint_config(j, block_odometry_keys()) for j in (False, True)}
+    seq = solve_scene(scene, est, refined, cfg[False], odometry=True)
+    joint = solve_scene(scene, est, refined, cfg[True], odometry=True)
+    assert joint["joint"]["ran"] and joint["joint"]["converged"]
+    # seed 0: blind frames 31.8 -> 15.0 mm, every frame 20.8 -> 10.1, the block 13.4 -> 3.3
+    assert joint["rig_blind_mm"] < 0.6 * seq["rig_blind_mm"]
+    assert joint["rig_mm"] < 0.7 * seq["rig_mm"]
+    assert joint["block_mm"] < 0.5 * seq["block_mm"]
+    assert joint["tags_max_mm"] < seq["tags_max_mm"] + 0.5  # the map no worse
+
+
+def test_without_a_motion_model_the_joint_solve_is_skipped(mapped: Any) -> None:
+    scene, est, refined = mapped
+    r = solve_scene(scene, est, refined, joint_config(True), odometry=False)
+    assert r["joint"] == {"ran": False, "why": r["joint"]["why"]}
+    assert "no motion model" in r["joint"]["why"]
+
+
+def test_a_motion_model_that_says_next_to_nothing_moves_nothing(mapped: Any) -> None:
+    """The body's residuals depend on T_world_rig^-1 T_world_body alone: with its pose per
+    frame free the joint optimum is the sequential one, which the skip above relies on."""
+    scene, est, refined = mapped
+    loose = {"motion_sigma_rot": 1e3, "motion_sigma_trans": 1e3}
+    r = solve_scene(scene, est, refined, joint_config(True, loose), odometry=False)
+    assert r["joint"]["ran"]
+    # 0.066 mm: the map refinement's own tolerance (its solve run again from its solution, the
+    # block left out, moves the rig as much); the block's odometry moves it 55 mm
+    assert r["joint"]["max_rig_shift_m"] < 1e-4
+
+
+def test_a_static_rig_is_untouched_by_the_joint_solve(mapped: Any) -> None:
+    scene = object_scene(20, 0.5, seed=0)
+    T_rig_cam = {c: m.T_robot_cam for c, m in scene.cameras.items()}
+    cfg = object_config(block={"motion_sigma_rot": 0.1, "motion_sigma_trans": 0.1})
+    obs, cams = scene.observations, scene.cameras
+    before = solve_bodies(cfg, obs, cams, T_rig_cam, {}, lambda t: "block")
+    sol = solve_bodies(cfg, obs, cams, T_rig_cam, {}, lambda t: "block", joint=joint_map(mapped[2]))
+    assert sol.info["joint"] == {"ran": False, "why": "static rig"}
+    assert sol.T_world_rig_frames == {} and sol.map_tags == {}
+    for f, T in before.bodies["block"].T_world_body.items():
+        assert np.array_equal(T, sol.bodies["block"].T_world_body[f])
+
+
+def test_a_four_variable_chain_linearises_to_one_factor() -> None:
+    rng = np.random.default_rng(0)
+    terms = [(int(gtsam.symbol(c, 1)), rng.normal(size=(8, 6))) for c in "xcot"]
+    b = rng.normal(size=8)
+    f = gtsam.JacobianFactor(_jacobian_factor(terms, b, gtsam.noiseModel.Unit.Create(8)))
+    assert list(f.keys()) == [k for k, _ in terms]
+    assert np.allclose(f.getA(), np.hstack([A for _, A in terms])) and np.allclose(f.getb(), b)

@@ -21,6 +21,13 @@ Per seed (every generator seeded):
   and without amnesia (and of TagSLAM's adaptive noise, 1-10 mm and 2-20 mrad a step, without
   it): the block's ATE over the frames with a pose, that of the far frames and of the unseen
   ones, and the frames with a pose.
+* ``joint``: a moving rig (planar odometry of 1 cm / 5 mrad a step) past a wall of tags, the
+  wall out of sight in 40 of 100 frames, carrying a block with its own odometry (2 mrad / 1 mm
+  a step) 1 m in front of its camera (tagslam/sim/joint.py), the map by isam2 and its corner
+  refinement, the block by the body graph after it (sequential, the rig held) and with
+  ``bodies.joint``; with the block's odometry and with TagSLAM's fake odometry instead: the
+  rig's RMS position error over every frame and the blind ones, the block's ATE and the wall
+  tags' RMS and largest error (mm).
 * ``wall``: 16 tags on a 7.5 m wall (tagslam/sim/wall.py, 150 frames, 0.5 px) walked along
   by one camera, isam2, without measurements, with four taped corner distances (TagSLAM's
   ``distance_measurements``, 2 mm) and with the tapes plus TagSLAM's ``plane_measurements`` of
@@ -49,10 +56,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from tagslam.sim.bodies import run_object, run_object_odometry  # noqa: E402
+from tagslam.sim.joint import run_joint  # noqa: E402
 from tagslam.sim.rig import run_rig  # noqa: E402
 from tagslam.sim.wall import run_wall  # noqa: E402
 
-SCENARIOS = ("rig", "object", "odometry", "wall")
+SCENARIOS = ("rig", "object", "odometry", "joint", "wall")
 SIZE_SCALES = (1.0, 0.99)
 
 
@@ -64,6 +72,8 @@ def job(scenario: str, seed: int) -> list[dict[str, Any]]:
         return [{"scenario": "object", "seed": seed, **run_object(seed)}]
     if scenario == "odometry":
         return [{"scenario": "odometry", "seed": seed, **run_object_odometry(seed)}]
+    if scenario == "joint":
+        return [{"scenario": "joint", "seed": seed, **run_joint(seed)}]
     return [
         {"scenario": "wall", "seed": seed, "size_scale": s, **run_wall(seed, size_scale=s)}
         for s in SIZE_SCALES
@@ -127,6 +137,7 @@ def markdown(data: dict[str, Any]) -> str:
         ):
             lines.append(f"| {label} | {_mean(obj, key, fmt)} |")
     lines += _odometry_lines([r for r in rows if r["scenario"] == "odometry"])
+    lines += _joint_lines([r for r in rows if r["scenario"] == "joint"])
     wall = [r for r in rows if r["scenario"] == "wall"]
     if wall:
         lines += ["", "## A wall with taped distances (isam2; map error after a rigid fit)", ""]
@@ -158,6 +169,22 @@ def _odometry_lines(rows: list[dict[str, Any]]) -> list[str]:
         cells = [_mean(rows, f"{key}_{k}", ".2f") for k in ("ate_mm", "far_mm", "unseen_mm")]
         cells.append(_mean(rows, f"{key}_frames", ".0f"))
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _joint_lines(rows: list[dict[str, Any]]) -> list[str]:
+    """The moving rig with the block: sequential against joint, per motion model."""
+    if not rows:
+        return []
+    lines = ["", "## A moving rig carrying a block with odometry (sequential vs bodies.joint)", ""]
+    lines += ["| block's motion model | solve | rig, mm | rig, wall unseen, mm | block, mm |"]
+    lines[-1] += " wall tags, mm | wall tags max, mm | body graph, s |"
+    lines += ["|---|---|---|---|---|---|---|---|"]
+    for model, label in (("odometry", "its odometry"), ("fake", "TagSLAM's fake odometry")):
+        for solve in ("sequential", "joint"):
+            keys = ("rig_mm", "rig_blind_mm", "block_mm", "tags_mm", "tags_max_mm", "seconds")
+            cells = [_mean(rows, f"{model}_{solve}_{k}", ".1f") for k in keys]
+            lines.append(f"| {label} | {solve} | " + " | ".join(cells) + " |")
     return lines
 
 

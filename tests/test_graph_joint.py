@@ -9,14 +9,16 @@ untouched.
 
 from __future__ import annotations
 
+from types import SimpleNamespace
 from typing import Any
 
 import gtsam
 import numpy as np
 import pytest
 
-from tagslam.backends.graph_bodies import _jacobian_factor, solve_bodies
-from tagslam.backends.graph_joint import joint_map
+from tagslam.backends.factors import X
+from tagslam.backends.graph_bodies import Chain, _jacobian_factor, solve_bodies
+from tagslam.backends.graph_joint import JointMap, joint_chains, joint_map
 from tagslam.sim.bodies import object_config, object_scene
 from tagslam.sim.joint import (
     JointScene,
@@ -87,3 +89,30 @@ def test_a_four_variable_chain_linearises_to_one_factor() -> None:
     f = gtsam.JacobianFactor(_jacobian_factor(terms, b, gtsam.noiseModel.Unit.Create(8)))
     assert list(f.keys()) == [k for k, _ in terms]
     assert np.allclose(f.getA(), np.hstack([A for _, A in terms])) and np.allclose(f.getb(), b)
+
+
+def test_a_body_chain_takes_the_maps_rig_pose_and_calibrated_camera() -> None:
+    """Where the map has the frame's rig pose it becomes the chain's variable; a calibrated
+    camera's key (or a flexing camera's of that frame) too; elsewhere both stay held."""
+    values = gtsam.Values()
+    for k in (X(3), int(gtsam.symbol("c", 0)), int(gtsam.symbol("e", 7))):
+        values.insert(k, gtsam.Pose3())
+    jm = JointMap(None, values, {"cam1": int(gtsam.symbol("c", 0))})
+    jm.frame_camera_key[(X(3), "cam2")] = int(gtsam.symbol("e", 7))
+    T = np.eye(4)
+    chains = [
+        Chain(_obs(3, "cam0"), (-1, -1, 11, 12), (T, T)),
+        Chain(_obs(3, "cam1"), (-1, -1, 11, 12), (T, T)),
+        Chain(_obs(3, "cam2"), (-1, -1, 11, 12), (T, T)),
+        Chain(_obs(4, "cam1"), (-1, -1, 13, 12), (T, T)),
+    ]
+    out = joint_chains(chains, jm)
+    assert out[0].keys == (X(3), -1, 11, 12) and out[0].const[0] is None
+    assert out[0].const[1] is T
+    assert out[1].keys == (X(3), int(gtsam.symbol("c", 0)), 11, 12) and out[1].const == (None, None)
+    assert out[2].keys == (X(3), int(gtsam.symbol("e", 7)), 11, 12)
+    assert out[3].keys == (-1, -1, 13, 12) and out[3].const == (T, T)  # frame 4: not the map's
+
+
+def _obs(frame: int, camera: str) -> Any:
+    return SimpleNamespace(frame=frame, camera=camera)

@@ -131,9 +131,22 @@ def add_bodies(
                 "observations": n,
                 "covariance": sol.T_rig_cam_covariance.get(name),
             }
+    if cfg.bodies.joint and "joint" not in sol.info:
+        sol.info["joint"] = {"ran": False, "why": _joint_skipped(cfg, refined)}
     est.polish = {**est.polish, "bodies": sol.info}
     if est.corners_used is not None or not est.tags:  # else the map's part is not known
         est.corners_used = (est.corners_used or set()) | sol.used
+
+
+def _joint_skipped(cfg: Config, refined: CornerRefinement | None) -> str:
+    """Why ``bodies.joint`` did not run where the body graph did not say."""
+    if cfg.bodies.static_rig:
+        return "static rig"
+    if cfg.bodies.amnesia:
+        return "amnesia"
+    if refined is None or refined.problem is None:
+        return "no corner refinement of the map (backend.factor_model: corners)"
+    return "no body observation placed"
 
 
 def amnesia_map(

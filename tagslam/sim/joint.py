@@ -42,6 +42,7 @@ BLOCK_TAG_SIZE = 0.08
 BLOCK_TAG = 100  # the block's tag ids: 100 + those of sim.bodies' T_BODY_TAG
 RIG_ODOMETRY = (0.005, 0.01)  # rad, m per step (planar: yaw and x, y)
 BLOCK_ODOMETRY = (0.002, 0.001)
+FAKE_ODOMETRY = (0.2, 0.2)  # rad, m: TagSLAM's fake_odom_*_noise of test_15's cube
 KNOWN_TAGS = (0, 9)  # the wall's ends: one tag seen obliquely from a few frames is a weak gauge
 
 
@@ -190,7 +191,8 @@ def solve_scene(
     scene: JointScene, est: Estimates, refined: Any, cfg: Config, odometry: bool
 ) -> dict[str, Any]:
     """The body graph on the block's observations after the map (``cfg.bodies.joint``: with
-    it): the rig's and the block's errors (mm), the wall tags' largest, and the joint's info."""
+    it): the rig's and the block's errors (mm), the wall tags' RMS and largest (mm), and the
+    joint's info."""
     sol = solve_bodies(
         cfg,
         scene.block,
@@ -210,21 +212,21 @@ def solve_scene(
     return {
         **rig_errors_mm(rig, scene),
         "block_mm": 1000 * float(np.sqrt(np.mean(np.square(e_b)))),
+        "tags_mm": 1000 * float(np.sqrt(np.mean(np.square(e_t)))),
         "tags_max_mm": 1000 * float(max(e_t)),
         "joint": sol.info.get("joint", {}),
     }
 
 
 def run_joint(seed: int) -> dict[str, float]:
-    """The scene of ``seed`` solved sequentially and jointly, with the block's odometry, with
-    TagSLAM's fake odometry (a zero-motion factor of 1 rad / 1 m: next to nothing) and
-    without a motion model: per solve the rig's RMS error (mm) over all frames and the blind
-    ones, the block's ATE, the wall tags' largest error, and the joint's seconds.
-    benchmarks/bodies.py, tests/test_graph_joint.py."""
+    """The scene of ``seed`` solved sequentially and jointly, with the block's odometry and
+    with TagSLAM's fake odometry instead (a zero-motion factor of :data:`FAKE_ODOMETRY`): per
+    solve the rig's RMS error (mm) over all frames and the blind ones, the block's ATE, the
+    wall tags' RMS and largest error, and the body graph's seconds. benchmarks/bodies.py."""
     scene = joint_scene(seed)
     est, refined = map_run(scene, joint_config(False))
     out: dict[str, float] = {}
-    fake = {"motion_sigma_rot": 1.0, "motion_sigma_trans": 1.0}
+    fake = {"motion_sigma_rot": FAKE_ODOMETRY[0], "motion_sigma_trans": FAKE_ODOMETRY[1]}
     for model, block, odo in (("odometry", block_odometry_keys(), True), ("fake", fake, False)):
         for joint in (False, True):
             t0 = time.perf_counter()

@@ -27,7 +27,8 @@ Per seed (every generator seeded):
   refinement, the block by the body graph after it (sequential, the rig held) and with
   ``bodies.joint``; with the block's odometry and with TagSLAM's fake odometry instead: the
   rig's RMS position error over every frame and the blind ones, the block's ATE and the wall
-  tags' RMS and largest error (mm).
+  tags' RMS and largest error (mm), the rig's pose NEES under its marginals (the map
+  refinement's, or the joint solve's).
 * ``wall``: 16 tags on a 7.5 m wall (tagslam/sim/wall.py, 150 frames, 0.5 px) walked along
   by one camera, isam2, without measurements, with four taped corner distances (TagSLAM's
   ``distance_measurements``, 2 mm) and with the tapes plus TagSLAM's ``plane_measurements`` of
@@ -178,11 +179,12 @@ def _joint_lines(rows: list[dict[str, Any]]) -> list[str]:
         return []
     lines = ["", "## A moving rig carrying a block with odometry (sequential vs bodies.joint)", ""]
     lines += ["| block's motion model | solve | rig, mm | rig, wall unseen, mm | block, mm |"]
-    lines[-1] += " wall tags, mm | wall tags max, mm | body graph, s |"
-    lines += ["|---|---|---|---|---|---|---|---|"]
+    lines[-1] += " wall tags, mm | wall tags max, mm | rig NEES | body graph, s |"
+    lines += ["|---|---|---|---|---|---|---|---|---|"]
     for model, label in (("odometry", "its odometry"), ("fake", "TagSLAM's fake odometry")):
         for solve in ("sequential", "joint"):
-            keys = ("rig_mm", "rig_blind_mm", "block_mm", "tags_mm", "tags_max_mm", "seconds")
+            keys = ["rig_mm", "rig_blind_mm", "block_mm", "tags_mm", "tags_max_mm", "rig_nees"]
+            keys.append("seconds")
             cells = [_mean(rows, f"{model}_{solve}_{k}", ".1f") for k in keys]
             lines.append(f"| {label} | {solve} | " + " | ".join(cells) + " |")
     return lines

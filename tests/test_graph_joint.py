@@ -48,6 +48,10 @@ def test_the_joint_solve_carries_the_rig_on_the_blocks_odometry(mapped: Any) -> 
     assert joint["rig_mm"] < 0.7 * seq["rig_mm"]
     assert joint["block_mm"] < 0.5 * seq["block_mm"]
     assert joint["tags_max_mm"] < seq["tags_max_mm"] + 0.5  # the map no worse
+    # its marginals read again at the joint solution: the blind frames' rig sigma 26.8 -> 9.4
+    # mm, the rig's pose NEES 5.0 -> 5.3 (6 if consistent)
+    assert joint["rig_blind_sigma_mm"] < 0.5 * seq["rig_blind_sigma_mm"]
+    assert 2.0 < joint["rig_nees"] < 12.0
 
 
 def test_without_a_motion_model_the_joint_solve_is_skipped(mapped: Any) -> None:

@@ -96,6 +96,7 @@ class BodiesSolution:
     # solved here, and each map tag's copy of the last frame that saw it
     T_world_rig_frames: dict[int, np.ndarray] = field(default_factory=dict)
     map_tags: dict[int, np.ndarray] = field(default_factory=dict)
+    joint: JointResult | None = None  # bodies.joint: what it moved of the map's, the marginals
 
 
 @dataclass
@@ -801,7 +802,7 @@ def _solution(
     sol = BodiesSolution(bodies, info=info, T_world_rig_frames=rig, map_tags=sol_map)
     if bg.joint is not None:  # the map's variables the joint solve moved
         sol.T_world_rig_frames, sol.map_tags = bg.joint.T_world_rig, bg.joint.T_world_tag
-        sol.T_rig_cam = dict(bg.joint.T_robot_cam)
+        sol.T_rig_cam, sol.joint = dict(bg.joint.T_robot_cam), bg.joint
     if bg.static:
         last = max((c.o.frame for c in placed), default=0)
         r = int(gtsam.symbol("r", bg._copy(last)))

@@ -20,8 +20,8 @@ So the rig has one pose per frame and each map tag one pose, shared by both prob
 a motion model a body's pose of a frame is free and absorbs any change of the rig's: its
 residuals depend on ``T_world_rig^-1 T_world_body`` alone, and through fixed extrinsics the
 joint optimum is the sequential one (tests/test_graph_joint.py checks it); the solve is then
-skipped (``info["joint"]["why"]``). The marginals (the tags' covariances) stay the map
-refinement's.
+skipped (``info["joint"]["why"]``). The marginals (the tags', the rig's sampled frames', the
+calibrated cameras') are read again from the joint problem at its solution.
 """
 
 from __future__ import annotations
@@ -36,8 +36,14 @@ from typing import Any, cast
 import gtsam
 import numpy as np
 
-from tagslam.backends.factors import X
-from tagslam.backends.reprojection import CornerRefinement, levenberg_marquardt, map_problem
+from tagslam.backends.factors import X, safe_marginal
+from tagslam.backends.graph_end import sample_frames
+from tagslam.backends.reprojection import (
+    CornerRefinement,
+    final_marginals,
+    levenberg_marquardt,
+    map_problem,
+)
 
 # the body graph's types (graph_bodies.BodyGraph, Chain, BodyProblem), which import this module
 BodyGraph = Any
@@ -64,11 +70,16 @@ class JointMap:
 class JointResult:
     """What the joint solve moved: the rig's pose per frame, the map's tags and the calibrated
     extrinsics ``T_robot_cam`` (the bodies' poses and tags are written into the body graph's
-    values)."""
+    values); with ``backend.covariances`` their marginals at the joint solution (6x6, right
+    tangent [rot; trans]): every tag's, the rig's at the frames the map refinement samples
+    (:func:`~tagslam.backends.graph_end.sample_frames`) and each calibrated camera's."""
 
     T_world_rig: dict[int, np.ndarray]
     T_world_tag: dict[int, np.ndarray]
     T_robot_cam: dict[str, np.ndarray]
+    tag_covariance: dict[int, np.ndarray] = field(default_factory=dict)
+    rig_covariance: dict[int, np.ndarray] = field(default_factory=dict)
+    camera_covariance: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def joint_map(refined: CornerRefinement | None) -> JointMap | None:
@@ -172,6 +183,8 @@ def solve_joint(
     for k in body_keys:
         bg.values.update(k, solved.atPose3(k))
     result = _result(solved, jm)
+    if bg.cfg.backend.covariances:
+        _covariances(result, prob, solved, jm)
     before = {f: jm.values.atPose3(X(f)).matrix() for f in result.T_world_rig}
     shift = [np.linalg.norm(T[:3, 3] - before[f][:3, 3]) for f, T in result.T_world_rig.items()]
     out["max_rig_shift_m"] = float(max(shift, default=0.0))
@@ -188,6 +201,26 @@ def solve_joint(
         out["seconds"],
     )
     return result
+
+
+def _covariances(
+    result: JointResult, prob: JointProblem, values: gtsam.Values, jm: JointMap
+) -> None:
+    """The marginals of the joint problem linearised at ``values`` (see :class:`JointResult`);
+    none where GTSAM cannot factor it (a warning)."""
+    fn = cast(Any, final_marginals)(prob, values)  # it needs only linearize()
+    if fn is None:
+        return
+    for tid in result.T_world_tag:
+        if (C := safe_marginal(fn, int(gtsam.symbol("l", tid)), f"tag {tid}")) is not None:
+            result.tag_covariance[tid] = C
+    frames = sample_frames(sorted(result.T_world_rig))
+    for f in frames:
+        if (C := safe_marginal(fn, X(f), f"the robot at frame {f}")) is not None:
+            result.rig_covariance[f] = C
+    for name, k in jm.camera_key.items():
+        if (C := safe_marginal(fn, k, f"camera {name}'s extrinsic")) is not None:
+            result.camera_covariance[name] = C
 
 
 def _result(values: gtsam.Values, jm: JointMap) -> JointResult:

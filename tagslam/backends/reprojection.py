@@ -528,7 +528,8 @@ def _levenberg_marquardt(
     return values, cost, converged, lam
 
 
-# the same iteration for another problem with cost() and linearize() (backends/graph_bodies.py)
+# the same iteration for another problem with cost() and linearize() (backends/graph_bodies.py),
+# and its marginals (backends/graph_joint.py)
 levenberg_marquardt = _levenberg_marquardt
 
 MIRROR_MIN_DETECTIONS = 6
@@ -879,6 +880,9 @@ def _final_marginals(prob: _Problem, values: gtsam.Values) -> Callable[[int], np
     keys = [int(k) for k in values.keys()]
     x_keys = sample_frames([k for k in keys if _symbol(k) == "x"])
     return _read_jointly(marginals, [k for k in keys if _symbol(k) == "l"] + x_keys)
+
+
+final_marginals = _final_marginals
 
 
 def _symbol(key: int) -> str:

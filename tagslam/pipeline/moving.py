@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from tagslam.backends.graph_bodies import solve_bodies
-from tagslam.backends.graph_joint import joint_map
+from tagslam.backends.graph_joint import JointResult, joint_map
 from tagslam.backends.reprojection import CornerRefinement
 from tagslam.core.config import CalibrationConfig, Config
 from tagslam.core.geometry import T_to_pos_quat
@@ -118,9 +118,8 @@ def add_bodies(
             est.tags[tid] = dataclasses.replace(est.tags[tid], T_world_tag=T)
     est.body_poses = {n: t.T_world_body for n, t in sol.bodies.items()}
     est.body_tags = {n: t.T_body_tag for n, t in sol.bodies.items()}
-    for name, T in sol.T_rig_cam.items() if sol.T_world_rig is None else ():  # the joint's
-        if name in est.extrinsics:
-            est.extrinsics[name] = {**est.extrinsics[name], "T_robot_cam": T}
+    if sol.joint is not None:
+        _joint_into(est, sol.joint)
     if sol.T_world_rig is not None:
         est.T_world_robot = {f.index: sol.T_world_rig for f in seq.frames}
         for name, T in sol.T_rig_cam.items():
@@ -136,6 +135,20 @@ def add_bodies(
     est.polish = {**est.polish, "bodies": sol.info}
     if est.corners_used is not None or not est.tags:  # else the map's part is not known
         est.corners_used = (est.corners_used or set()) | sol.used
+
+
+def _joint_into(est: Estimates, joint: JointResult) -> None:
+    """The calibrated extrinsics the joint solve moved and its marginals, into ``est`` (its
+    rig poses and tags are ``T_world_rig_frames`` and ``map_tags``)."""
+    for tid, C in joint.tag_covariance.items():
+        if tid in est.tags:
+            est.tags[tid] = dataclasses.replace(est.tags[tid], covariance=C)
+    if joint.rig_covariance:
+        est.robot_covariances = dict(joint.rig_covariance)
+    for name, T in joint.T_robot_cam.items():
+        if name in est.extrinsics:
+            cov = joint.camera_covariance.get(name, est.extrinsics[name].get("covariance"))
+            est.extrinsics[name] = {**est.extrinsics[name], "T_robot_cam": T, "covariance": cov}
 
 
 def _joint_skipped(cfg: Config, refined: CornerRefinement | None) -> str:

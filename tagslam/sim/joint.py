@@ -29,7 +29,7 @@ from tagslam.backends.graph_bodies import solve_bodies
 from tagslam.backends.graph_joint import joint_map
 from tagslam.core.camera import CameraModel
 from tagslam.core.config import Config, load_config
-from tagslam.core.geometry import T_to_pos_quat, inv_T, make_T, rot_z, se3_exp
+from tagslam.core.geometry import T_to_pos_quat, inv_T, make_T, rot_z, se3_exp, se3_log
 from tagslam.core.records import Detection, Estimates, FrameInfo, Observation, Sequence, TagSpec
 from tagslam.detection.observe import make_observations, tag_corners
 from tagslam.sim.bodies import T_BODY_ODOM, T_BODY_TAG, block_odometry
@@ -187,6 +187,23 @@ def rig_errors_mm(T_world_rig: dict[int, np.ndarray], scene: JointScene) -> dict
     }
 
 
+def rig_consistency(
+    T_world_rig: dict[int, np.ndarray], covariance: dict[int, np.ndarray], scene: JointScene
+) -> dict[str, float]:
+    """The rig's mean pose NEES over the frames with a marginal (6 if consistent) and its mean
+    position sigma (mm, the root of the trace's third) over the blind ones."""
+    nees = [
+        float(d @ np.linalg.solve(C, d))
+        for f, C in covariance.items()
+        for d in [se3_log(inv_T(scene.T_world_rig[f]) @ T_world_rig[f])]
+    ]
+    sigma = [np.sqrt(np.trace(C[3:, 3:]) / 3) for f, C in covariance.items() if f in BLIND_FRAMES]
+    return {
+        "rig_nees": float(np.mean(nees)) if nees else float("nan"),
+        "rig_blind_sigma_mm": 1000 * float(np.mean(sigma)) if sigma else float("nan"),
+    }
+
+
 def solve_scene(
     scene: JointScene, est: Estimates, refined: Any, cfg: Config, odometry: bool
 ) -> dict[str, Any]:
@@ -205,12 +222,14 @@ def solve_scene(
         joint=joint_map(refined) if cfg.bodies.joint else None,
     )
     rig = {**est.T_world_robot, **sol.T_world_rig_frames}
+    cov = sol.joint.rig_covariance if sol.joint is not None else est.robot_covariances
     tags = {t: e.T_world_tag for t, e in est.tags.items()} | sol.map_tags
     track = sol.bodies["block"].T_world_body
     e_b = [np.linalg.norm(T[:3, 3] - scene.T_world_block[f][:3, 3]) for f, T in track.items()]
     e_t = [np.linalg.norm(T[:3, 3] - scene.T_world_tag[t][:3, 3]) for t, T in tags.items()]
     return {
         **rig_errors_mm(rig, scene),
+        **rig_consistency(rig, cov, scene),
         "block_mm": 1000 * float(np.sqrt(np.mean(np.square(e_b)))),
         "tags_mm": 1000 * float(np.sqrt(np.mean(np.square(e_t)))),
         "tags_max_mm": 1000 * float(max(e_t)),

@@ -30,6 +30,7 @@ factor) or its pose. tests/test_graph_bodies.py.
 from __future__ import annotations
 
 import bisect
+import functools
 import itertools
 import logging
 import time
@@ -677,7 +678,7 @@ def _solve(
     bg.motion_factors(frames)
     info["cost_after"] = _solve_together(bg, bg.kept(), placed, cameras, info)
     if joint is not None:
-        problem = lambda kept, chains: BodyProblem(kept, chains, cameras, bg.cfg)  # noqa: E731
+        problem = functools.partial(BodyProblem, cameras=cameras, cfg=bg.cfg)
         bg.joint = solve_joint(bg, placed, problem, joint, info)
     return frames
 

@@ -9,6 +9,9 @@ untouched.
 
 from __future__ import annotations
 
+import json
+import shutil
+from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
@@ -16,9 +19,11 @@ import gtsam
 import numpy as np
 import pytest
 
+from conftest import shared_data
 from tagslam.backends.factors import X
 from tagslam.backends.graph_bodies import Chain, _jacobian_factor, solve_bodies
 from tagslam.backends.graph_joint import JointMap, joint_chains, joint_map
+from tagslam.cli.main import main
 from tagslam.sim.bodies import object_config, object_scene
 from tagslam.sim.joint import (
     JointScene,
@@ -120,3 +125,30 @@ def test_a_body_chain_takes_the_maps_rig_pose_and_calibrated_camera() -> None:
 
 def _obs(frame: int, camera: str) -> Any:
     return SimpleNamespace(frame=frame, camera=camera)
+
+
+def test_a_tagslam_setup_with_a_moving_rig_and_a_body_with_fake_odometry(tmp_path: Path) -> None:
+    """test_18 (a tumbling block seen from a moving rig) without amnesia and with TagSLAM's
+    fake odometry (0.2 / 0.2) on the block, through ``tagslam optimize``: the joint solve runs,
+    lowers the cost a little (7074.88 -> 7074.77) and moves the rig by at most 2.9 mm; the
+    reprojection RMS stays 1.807 px to 1e-4."""
+    src = shared_data("tagslam_more", "test_18")
+    setup = tmp_path / "test_18"
+    shutil.copytree(src, setup)
+    text = (setup / "tagslam.yaml").read_text().replace("amnesia: true", "amnesia: false", 1)
+    block = " - block:\n     is_static: false\n     type: simple\n"
+    assert text.count(block) == 1
+    fake = "     fake_odom_translation_noise: 0.2\n     fake_odom_rotation_noise: 0.2\n"
+    (setup / "tagslam.yaml").write_text(text.replace(block, block + fake))
+    reports = {}
+    for joint in ("false", "true"):
+        out = tmp_path / f"joint_{joint}"
+        args = ["-q", "optimize", str(setup), "--out", str(out), "--no-progress", "--no-plots"]
+        assert main([*args, "--set", f"bodies.joint={joint}"]) == 0
+        reports[joint] = json.loads((out / "report.json").read_text())
+    info = reports["true"]["polish"]["bodies"]["joint"]
+    assert info["ran"] and info["cost_after"] < info["cost_before"]
+    assert 0 < info["max_rig_shift_m"] < 0.01
+    assert "joint" not in reports["false"]["polish"]["bodies"]
+    rms = [reports[j]["reprojection"]["rms_px"] for j in ("false", "true")]
+    assert abs(rms[1] - rms[0]) < 1e-3

@@ -1,0 +1,154 @@
+"""The joint final solve (``bodies.joint``, backends/graph_joint.py) against simulated truth.
+
+A moving rig carrying a block with its own odometry past a wall of tags, the wall out of sight
+for 40 of 100 frames (tagslam/sim/joint.py): the joint solve carries the rig on the block's
+odometry there; without a motion model it is skipped, and a motion model that says next to
+nothing moves nothing (the sequential solve is then the joint optimum); a static rig is
+untouched.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import gtsam
+import numpy as np
+import pytest
+
+from conftest import shared_data
+from tagslam.backends.factors import X
+from tagslam.backends.graph_bodies import Chain, _jacobian_factor, solve_bodies
+from tagslam.backends.graph_joint import JointMap, joint_chains, joint_map
+from tagslam.cli.main import main
+from tagslam.sim.bodies import object_config, object_scene
+from tagslam.sim.joint import (
+    JointScene,
+    block_odometry_keys,
+    joint_config,
+    joint_scene,
+    map_run,
+    solve_scene,
+)
+
+
+@pytest.fixture(scope="module")
+def mapped() -> tuple[JointScene, Any, Any]:
+    scene = joint_scene(0)
+    est, refined = map_run(scene, joint_config(False))
+    return scene, est, refined
+
+
+def test_the_joint_solve_carries_the_rig_on_the_blocks_odometry(mapped: Any) -> None:
+    scene, est, refined = mapped
+    cfg = {j: joint_config(j, block_odometry_keys()) for j in (False, True)}
+    seq = solve_scene(scene, est, refined, cfg[False], odometry=True)
+    joint = solve_scene(scene, est, refined, cfg[True], odometry=True)
+    assert joint["joint"]["ran"] and joint["joint"]["converged"]
+    # seed 0: blind frames 31.8 -> 15.0 mm, every frame 20.8 -> 10.1, the block 13.4 -> 3.3
+    assert joint["rig_blind_mm"] < 0.6 * seq["rig_blind_mm"]
+    assert joint["rig_mm"] < 0.7 * seq["rig_mm"]
+    assert joint["block_mm"] < 0.5 * seq["block_mm"]
+    assert joint["tags_max_mm"] < seq["tags_max_mm"] + 0.5  # the map no worse
+    # its marginals read again at the joint solution: the blind frames' rig sigma 26.8 -> 9.4
+    # mm, the rig's pose NEES 5.0 -> 5.3 (6 if consistent)
+    assert joint["rig_blind_sigma_mm"] < 0.5 * seq["rig_blind_sigma_mm"]
+    assert 2.0 < joint["rig_nees"] < 12.0
+
+
+def test_without_a_motion_model_the_joint_solve_is_skipped(mapped: Any) -> None:
+    scene, est, refined = mapped
+    r = solve_scene(scene, est, refined, joint_config(True), odometry=False)
+    assert r["joint"] == {"ran": False, "why": r["joint"]["why"]}
+    assert "no motion model" in r["joint"]["why"]
+
+
+def test_a_motion_model_that_says_next_to_nothing_moves_nothing(mapped: Any) -> None:
+    """The body's residuals depend on T_world_rig^-1 T_world_body alone: with its pose per
+    frame free the joint optimum is the sequential one, which the skip above relies on."""
+    scene, est, refined = mapped
+    loose = {"motion_sigma_rot": 1e3, "motion_sigma_trans": 1e3}
+    r = solve_scene(scene, est, refined, joint_config(True, loose), odometry=False)
+    assert r["joint"]["ran"]
+    # 0.066 mm: the map refinement's own tolerance (its solve run again from its solution, the
+    # block left out, moves the rig as much); the block's odometry moves it 55 mm
+    assert r["joint"]["max_rig_shift_m"] < 1e-4
+
+
+def test_a_static_rig_is_untouched_by_the_joint_solve(mapped: Any) -> None:
+    scene = object_scene(20, 0.5, seed=0)
+    T_rig_cam = {c: m.T_robot_cam for c, m in scene.cameras.items()}
+    cfg = object_config(block={"motion_sigma_rot": 0.1, "motion_sigma_trans": 0.1})
+    obs, cams = scene.observations, scene.cameras
+    before = solve_bodies(cfg, obs, cams, T_rig_cam, {}, lambda t: "block")
+    sol = solve_bodies(cfg, obs, cams, T_rig_cam, {}, lambda t: "block", joint=joint_map(mapped[2]))
+    assert sol.info["joint"] == {"ran": False, "why": "static rig"}
+    assert sol.T_world_rig_frames == {} and sol.map_tags == {}
+    for f, T in before.bodies["block"].T_world_body.items():
+        assert np.array_equal(T, sol.bodies["block"].T_world_body[f])
+
+
+def test_a_four_variable_chain_linearises_to_one_factor() -> None:
+    rng = np.random.default_rng(0)
+    terms = [(int(gtsam.symbol(c, 1)), rng.normal(size=(8, 6))) for c in "xcot"]
+    b = rng.normal(size=8)
+    f = gtsam.JacobianFactor(_jacobian_factor(terms, b, gtsam.noiseModel.Unit.Create(8)))
+    assert list(f.keys()) == [k for k, _ in terms]
+    assert np.allclose(f.getA(), np.hstack([A for _, A in terms])) and np.allclose(f.getb(), b)
+
+
+def test_a_body_chain_takes_the_maps_rig_pose_and_calibrated_camera() -> None:
+    """Where the map has the frame's rig pose it becomes the chain's variable; a calibrated
+    camera's key (or a flexing camera's of that frame) too; elsewhere both stay held."""
+    values = gtsam.Values()
+    for k in (X(3), int(gtsam.symbol("c", 0)), int(gtsam.symbol("e", 7))):
+        values.insert(k, gtsam.Pose3())
+    jm = JointMap(None, values, {"cam1": int(gtsam.symbol("c", 0))})
+    jm.frame_camera_key[(X(3), "cam2")] = int(gtsam.symbol("e", 7))
+    T = np.eye(4)
+    chains = [
+        Chain(_obs(3, "cam0"), (-1, -1, 11, 12), (T, T)),
+        Chain(_obs(3, "cam1"), (-1, -1, 11, 12), (T, T)),
+        Chain(_obs(3, "cam2"), (-1, -1, 11, 12), (T, T)),
+        Chain(_obs(4, "cam1"), (-1, -1, 13, 12), (T, T)),
+    ]
+    out = joint_chains(chains, jm)
+    assert out[0].keys == (X(3), -1, 11, 12) and out[0].const[0] is None
+    assert out[0].const[1] is T
+    assert out[1].keys == (X(3), int(gtsam.symbol("c", 0)), 11, 12) and out[1].const == (None, None)
+    assert out[2].keys == (X(3), int(gtsam.symbol("e", 7)), 11, 12)
+    assert out[3].keys == (-1, -1, 13, 12) and out[3].const == (T, T)  # frame 4: not the map's
+
+
+def _obs(frame: int, camera: str) -> Any:
+    return SimpleNamespace(frame=frame, camera=camera)
+
+
+def test_a_tagslam_setup_with_a_moving_rig_and_a_body_with_fake_odometry(tmp_path: Path) -> None:
+    """test_18 (a tumbling block seen from a moving rig) without amnesia and with TagSLAM's
+    fake odometry (0.2 / 0.2) on the block, through ``tagslam optimize``: the joint solve runs,
+    lowers the cost a little (7074.88 -> 7074.77) and moves the rig by at most 2.9 mm; the
+    reprojection RMS stays 1.807 px to 1e-4."""
+    src = shared_data("tagslam_more", "test_18")
+    setup = tmp_path / "test_18"
+    shutil.copytree(src, setup)
+    text = (setup / "tagslam.yaml").read_text().replace("amnesia: true", "amnesia: false", 1)
+    block = " - block:\n     is_static: false\n     type: simple\n"
+    assert text.count(block) == 1
+    fake = "     fake_odom_translation_noise: 0.2\n     fake_odom_rotation_noise: 0.2\n"
+    (setup / "tagslam.yaml").write_text(text.replace(block, block + fake))
+    reports = {}
+    for joint in ("false", "true"):
+        out = tmp_path / f"joint_{joint}"
+        args = ["-q", "optimize", str(setup), "--out", str(out), "--no-progress", "--no-plots"]
+        assert main([*args, "--set", f"bodies.joint={joint}"]) == 0
+        reports[joint] = json.loads((out / "report.json").read_text())
+    info = reports["true"]["polish"]["bodies"]["joint"]
+    assert info["ran"] and info["cost_after"] < info["cost_before"]
+    assert 0 < info["max_rig_shift_m"] < 0.01
+    assert "joint" not in reports["false"]["polish"]["bodies"]
+    rms = [reports[j]["reprojection"]["rms_px"] for j in ("false", "true")]
+    assert abs(rms[1] - rms[0]) < 1e-3

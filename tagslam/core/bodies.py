@@ -22,8 +22,9 @@ this section adds the others:
   frame's body poses rest on that frame's observations alone (and the fake odometry).
 * ``bodies.joint``: with a moving rig (no amnesia, ``backend.factor_model: corners``), the
   last solve is one: the map's corner refinement and the body graph together, the rig's poses,
-  the map's tags and the calibrated extrinsics shared (:mod:`tagslam.backends.graph_joint`);
-  off, the body graph holds the rig and the extrinsics at the backend's estimate.
+  the map's tags and the calibrated extrinsics shared (:mod:`tagslam.backends.graph_joint`;
+  on by default); off, the body graph holds the rig and the extrinsics at the backend's
+  estimate.
 * ``bodies.static_rig``: the cameras are on a static body (TagSLAM's ``rig_body`` with
   ``is_static``): the rig has one pose ``T_world_rig`` (``rig_position``, ``rig_orientation``,
   a prior of ``rig_sigma_rot``/``rig_sigma_trans``), every frame's; the cameras of
@@ -104,8 +105,8 @@ class BodiesConfig:
     rig_sigma_rot: float = 1e-6
     rig_sigma_trans: float = 1e-6
     # the last solve the map's corner refinement and the body graph's together (a moving rig,
-    # no amnesia): backends/graph_joint.py
-    joint: bool = False
+    # no amnesia): backends/graph_joint.py; tests/test_graph_joint.py
+    joint: bool = True
 
     def tag_owner(self) -> dict[int, str]:
         """Tag id -> the moving body that lists it."""

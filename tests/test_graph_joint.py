@@ -9,6 +9,7 @@ untouched.
 
 from __future__ import annotations
 
+import copy
 import json
 import shutil
 from pathlib import Path
@@ -24,6 +25,8 @@ from tagslam.backends.factors import X
 from tagslam.backends.graph_bodies import Chain, _jacobian_factor, solve_bodies
 from tagslam.backends.graph_joint import JointMap, joint_chains, joint_map
 from tagslam.cli.main import main
+from tagslam.eval.summary import format_summary
+from tagslam.pipeline.moving import add_bodies
 from tagslam.sim.bodies import object_config, object_scene
 from tagslam.sim.joint import (
     JointScene,
@@ -31,8 +34,11 @@ from tagslam.sim.joint import (
     joint_config,
     joint_scene,
     map_run,
+    scene_sequence,
     solve_scene,
 )
+
+FAKE = {"motion_sigma_rot": 0.2, "motion_sigma_trans": 0.2}  # TagSLAM's fake odometry
 
 
 @pytest.fixture(scope="module")
@@ -57,6 +63,31 @@ def test_the_joint_solve_carries_the_rig_on_the_blocks_odometry(mapped: Any) -> 
     # mm, the rig's pose NEES 5.0 -> 5.3 (6 if consistent)
     assert joint["rig_blind_sigma_mm"] < 0.5 * seq["rig_blind_sigma_mm"]
     assert 2.0 < joint["rig_nees"] < 12.0
+
+
+def test_the_report_describes_the_joint_solution(mapped: Any) -> None:
+    """Through the pipeline's stage (``add_bodies``), fake odometry on the block: ``graph_error``
+    is the map's cost at the joint solution; ``polish.bodies.joint`` has the map's corner RMS at
+    the refinement's solution (``polish.corner_refinement``'s after) and at the joint one, the
+    joint cost split into the map's and the body graph's; the summary prints it."""
+    scene, est0, refined = mapped
+    est = copy.deepcopy(est0)
+    seq = scene_sequence((scene.camera,), scene.tags)
+    add_bodies(joint_config(True, FAKE), seq, est, scene.block, refined=refined)
+    j = est.polish["bodies"]["joint"]
+    assert j["ran"] and j["cost_after"] < j["cost_before"]
+    assert est.graph_error == j["map_cost_after"] != est0.graph_error
+    assert est0.graph_error == pytest.approx(refined.error)
+    assert j["map_cost_after"] + j["body_cost_after"] == pytest.approx(j["cost_after"])
+    before = est.polish["corner_refinement"]["corner_rms_px_after"]
+    assert j["map_corner_rms_px_before"] == pytest.approx(before, rel=1e-9)
+    # seed 0: the map's corners 0.65739 -> 0.65740 px, graph_error 1279.0643 -> 1279.0647
+    assert abs(j["map_corner_rms_px_after"] - before) < 0.01
+    text = format_summary(
+        {"polish": est.polish, "moving_bodies": {"block": {"frames": 1, "tags": {}}}}
+    )
+    assert "joint final solve (bodies.joint)" in text
+    assert f"{j['map_corner_rms_px_after']:.3f} px" in text
 
 
 def test_without_a_motion_model_the_joint_solve_is_skipped(mapped: Any) -> None:
@@ -149,6 +180,7 @@ def test_a_tagslam_setup_with_a_moving_rig_and_a_body_with_fake_odometry(tmp_pat
     info = reports["true"]["polish"]["bodies"]["joint"]
     assert info["ran"] and info["cost_after"] < info["cost_before"]
     assert 0 < info["max_rig_shift_m"] < 0.01
+    assert reports["true"]["graph_error"] == pytest.approx(info["map_cost_after"])
     assert "joint" not in reports["false"]["polish"]["bodies"]
     rms = [reports[j]["reprojection"]["rms_px"] for j in ("false", "true")]
     assert abs(rms[1] - rms[0]) < 1e-3

@@ -40,6 +40,7 @@ from tagslam.backends.factors import X, safe_marginal
 from tagslam.backends.graph_end import sample_frames
 from tagslam.backends.reprojection import (
     CornerRefinement,
+    corner_rms_px,
     final_marginals,
     levenberg_marquardt,
     map_problem,
@@ -182,6 +183,7 @@ def solve_joint(
     )
     for k in body_keys:
         bg.values.update(k, solved.atPose3(k))
+    out |= _map_figures(jm, solved, out["cost_after"])
     result = _result(solved, jm)
     if bg.cfg.backend.covariances:
         _covariances(result, prob, solved, jm)
@@ -201,6 +203,22 @@ def solve_joint(
         out["seconds"],
     )
     return result
+
+
+def _map_figures(jm: JointMap, solved: gtsam.Values, cost_after: float) -> dict[str, Any]:
+    """The map's figures of the final solution for the report: its problem's cost (the
+    pipeline's ``graph_error``) and its corners' RMS (px) at the map refinement's solution and at
+    the joint one, and the body graph's share of the joint cost (the rest)."""
+    start = gtsam.Values(solved)  # the problem reads the joint's keys (it caches their rows)
+    start.update(jm.values)
+    rms = [corner_rms_px(jm.problem.corner_cost(v)[1]) for v in (start, solved)]
+    map_cost = jm.problem.cost(solved)
+    return {
+        "map_cost_after": map_cost,
+        "body_cost_after": cost_after - map_cost,
+        "map_corner_rms_px_before": rms[0],
+        "map_corner_rms_px_after": rms[1],
+    }
 
 
 def _covariances(

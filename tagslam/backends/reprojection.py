@@ -531,6 +531,7 @@ def _levenberg_marquardt(
 # the same iteration for another problem with cost() and linearize() (backends/graph_bodies.py),
 # and its marginals (backends/graph_joint.py)
 levenberg_marquardt = _levenberg_marquardt
+corner_rms_px = _rms
 
 MIRROR_MIN_DETECTIONS = 6
 MIRROR_MIN_DEG = 5.0

@@ -153,7 +153,25 @@ def moving_body_lines(report: dict[str, Any]) -> list[str]:
         f"{name} {b['frames']} frames with a pose, {len(b['tags'])} tags on it"
         for name, b in sorted(bodies.items())
     )
-    return [f"moving bodies: {text} ({n_obs} observations, bodies/<name>.tum)"]
+    return [
+        f"moving bodies: {text} ({n_obs} observations, bodies/<name>.tum)",
+        *joint_lines(report),
+    ]
+
+
+def joint_lines(report: dict[str, Any]) -> list[str]:
+    """The joint final solve (``polish.bodies.joint``), where it ran: its cost, the map's corner
+    RMS before and after it and how far it moved the rig (none where it was skipped)."""
+    j = ((report.get("polish") or {}).get("bodies") or {}).get("joint") or {}
+    if not j.get("ran"):
+        return []
+    return [
+        f"joint final solve (bodies.joint): cost {j['cost_before']:.6g} -> {j['cost_after']:.6g} "
+        f"in {j['iterations']} iterations, the map's corner RMS "
+        f"{_fmt(j.get('map_corner_rms_px_before'), digits=3)} -> "
+        f"{_fmt(j.get('map_corner_rms_px_after'), digits=3)} px, "
+        f"the rig moved up to {1000 * j['max_rig_shift_m']:.1f} mm"
+    ]
 
 
 MEASUREMENT_ROWS_SHOWN = 20  # rows of the measurement table printed; report.json has them all

@@ -119,7 +119,7 @@ def add_bodies(
     est.body_poses = {n: t.T_world_body for n, t in sol.bodies.items()}
     est.body_tags = {n: t.T_body_tag for n, t in sol.bodies.items()}
     if sol.joint is not None:
-        _joint_into(est, sol.joint)
+        _joint_into(est, sol.joint, sol.info["joint"])
     if sol.T_world_rig is not None:
         est.T_world_robot = {f.index: sol.T_world_rig for f in seq.frames}
         for name, T in sol.T_rig_cam.items():
@@ -137,9 +137,14 @@ def add_bodies(
         est.corners_used = (est.corners_used or set()) | sol.used
 
 
-def _joint_into(est: Estimates, joint: JointResult) -> None:
+def _joint_into(est: Estimates, joint: JointResult, info: dict[str, Any]) -> None:
     """The calibrated extrinsics the joint solve moved and its marginals, into ``est`` (its
-    rig poses and tags are ``T_world_rig_frames`` and ``map_tags``)."""
+    rig poses and tags are ``T_world_rig_frames`` and ``map_tags``), and ``graph_error`` the
+    map's cost at the joint solution: report.json's final figures are the final solution's
+    (``polish.corner_refinement`` stays the record of the map refinement's own solve, as
+    ``polish`` is of isam2's; ``polish.bodies.joint`` has the map's corner RMS before and after
+    the joint solve; tests/test_graph_joint.py::test_the_report_describes_the_joint_solution)."""
+    est.graph_error = info["map_cost_after"]
     for tid, C in joint.tag_covariance.items():
         if tid in est.tags:
             est.tags[tid] = dataclasses.replace(est.tags[tid], covariance=C)

@@ -114,15 +114,7 @@ def joint_scene(seed: int = 0) -> JointScene:
         dets[f] = _detect(cam, rig[f] @ cam.T_robot_cam, seen, f, rng)
     sizes = {BLOCK_TAG + t: BLOCK_TAG_SIZE for t in T_BODY_TAG}
     spec = TagSpec("tag36h11", WALL_TAG_SIZE, sizes)
-    seq = Sequence(
-        root=Path("joint"),
-        name="joint",
-        camera=cam,
-        tags=spec,
-        frames=tuple(FrameInfo(f, 0.1 * f) for f in range(N_FRAMES)),
-        frame_rate=10.0,
-        cameras=(cam,),
-    )
+    seq = scene_sequence((cam,), spec)
     obs = make_observations(dets, seq, load_config("default").observation).observations
     odo = _rig_odometry(rig, seed)
     frames = [
@@ -134,6 +126,19 @@ def joint_scene(seed: int = 0) -> JointScene:
     T_odom_block = {f: T @ inv_T(T_BODY_ODOM) for f, T in T_odom_child.items()}
     stamps = {f: 0.1 * f for f in range(N_FRAMES)}
     return JointScene(cam, wall, rig, block, frames, on_block, T_odom_block, stamps, spec)
+
+
+def scene_sequence(cameras: tuple[CameraModel, ...], tags: TagSpec) -> Sequence:
+    """The run as the pipeline's stages after the backend see it (``tagslam.pipeline``)."""
+    return Sequence(
+        root=Path("joint"),
+        name="joint",
+        camera=cameras[0],
+        tags=tags,
+        frames=tuple(FrameInfo(f, 0.1 * f) for f in range(N_FRAMES)),
+        frame_rate=10.0,
+        cameras=cameras,
+    )
 
 
 def joint_config(joint: bool, block: dict[str, Any] | None = None) -> Config:

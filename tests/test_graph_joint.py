@@ -10,6 +10,7 @@ untouched.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -25,10 +26,12 @@ from tagslam.backends.factors import X
 from tagslam.backends.graph_bodies import Chain, _jacobian_factor, solve_bodies
 from tagslam.backends.graph_joint import JointMap, joint_chains, joint_map
 from tagslam.cli.main import main
+from tagslam.core.config import CalibrationConfig, CameraWiggle
 from tagslam.eval.summary import format_summary
 from tagslam.pipeline.moving import add_bodies
 from tagslam.sim.bodies import object_config, object_scene
 from tagslam.sim.joint import (
+    BLOCK_TAG,
     JointScene,
     block_odometry_keys,
     joint_config,
@@ -88,6 +91,31 @@ def test_the_report_describes_the_joint_solution(mapped: Any) -> None:
     )
     assert "joint final solve (bodies.joint)" in text
     assert f"{j['map_corner_rms_px_after']:.3f} px" in text
+
+
+def test_a_flexing_cameras_per_frame_extrinsics_are_solved_and_not_output(mapped: Any) -> None:
+    """cam0 flexing (``calibration.wiggle``): the refinement gives each frame its own extrinsic
+    ``e`` and drops them from what it returns (wiggle.without: nothing is output per frame);
+    the joint solve's chains take them as variables and its result has the rig, the tags and
+    the calibrated cameras only (none here): nothing per frame, so nothing stale, is written."""
+    scene = mapped[0]
+    flex = CalibrationConfig(wiggle=[CameraWiggle("cam0", 0.002, 0.002)])
+    cfg = dataclasses.replace(joint_config(True, FAKE), calibration=flex)
+    est0, refined = map_run(scene, cfg)
+    assert refined.info["wiggle_variables"] > 0
+    assert not any(chr(gtsam.Symbol(int(k)).chr()) == "e" for k in refined.values.keys())
+    jm = joint_map(refined)
+    assert jm is not None and not jm.camera_key
+    assert {chr(gtsam.Symbol(k).chr()) for k in jm.frame_camera_key.values()} == {"e"}
+    T_rig_cam = {"cam0": scene.camera.T_robot_cam}
+    cams = {"cam0": scene.camera}
+    body = lambda t: "block" if t >= BLOCK_TAG else None  # noqa: E731
+    sol = solve_bodies(cfg, scene.block, cams, T_rig_cam, est0.T_world_robot, body, joint=jm)
+    assert sol.info["joint"]["ran"] and sol.joint is not None
+    assert sol.joint.T_robot_cam == {} and sol.joint.camera_covariance == {}
+    est = copy.deepcopy(est0)
+    add_bodies(cfg, scene_sequence((scene.camera,), scene.tags), est, scene.block, refined=refined)
+    assert est.polish["bodies"]["joint"]["ran"] and est.extrinsics == est0.extrinsics == {}
 
 
 def test_without_a_motion_model_the_joint_solve_is_skipped(mapped: Any) -> None:

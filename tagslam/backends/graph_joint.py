@@ -73,7 +73,10 @@ class JointResult:
     extrinsics ``T_robot_cam`` (the bodies' poses and tags are written into the body graph's
     values); with ``backend.covariances`` their marginals at the joint solution (6x6, right
     tangent [rot; trans]): every tag's, the rig's at the frames the map refinement samples
-    (:func:`~tagslam.backends.graph_end.sample_frames`) and each calibrated camera's."""
+    (:func:`~tagslam.backends.graph_end.sample_frames`) and each calibrated camera's. A flexing
+    camera's per-frame extrinsics (``e``) are variables of the joint solve but, as the map
+    refinement drops them from its result (:func:`~tagslam.backends.wiggle.without`), nothing
+    per frame is output: none is here (tests/test_graph_joint.py, the flexing camera)."""
 
     T_world_rig: dict[int, np.ndarray]
     T_world_tag: dict[int, np.ndarray]

@@ -28,7 +28,9 @@ Per seed (every generator seeded):
   ``bodies.joint``; with the block's odometry and with TagSLAM's fake odometry instead: the
   rig's RMS position error over every frame and the blind ones, the block's ATE and the wall
   tags' RMS and largest error (mm), the rig's pose NEES under its marginals (the map
-  refinement's, or the joint solve's).
+  refinement's, or the joint solve's); and with a second camera on the rig (cam1, seeing the
+  wall and the block, its extrinsic calibrated from identity, the block's odometry): those and
+  cam1's error, marginal sigmas and NEES.
 * ``wall``: 16 tags on a 7.5 m wall (tagslam/sim/wall.py, 150 frames, 0.5 px) walked along
   by one camera, isam2, without measurements, with four taped corner distances (TagSLAM's
   ``distance_measurements``, 2 mm) and with the tapes plus TagSLAM's ``plane_measurements`` of
@@ -181,12 +183,22 @@ def _joint_lines(rows: list[dict[str, Any]]) -> list[str]:
     lines += ["| block's motion model | solve | rig, mm | rig, wall unseen, mm | block, mm |"]
     lines[-1] += " wall tags, mm | wall tags max, mm | rig NEES | body graph, s |"
     lines += ["|---|---|---|---|---|---|---|---|---|"]
-    for model, label in (("odometry", "its odometry"), ("fake", "TagSLAM's fake odometry")):
+    models = [("odometry", "its odometry"), ("fake", "TagSLAM's fake odometry")]
+    models.append(("calibrated", "its odometry, cam1 calibrated"))
+    for model, label in models:
         for solve in ("sequential", "joint"):
             keys = ["rig_mm", "rig_blind_mm", "block_mm", "tags_mm", "tags_max_mm", "rig_nees"]
             keys.append("seconds")
             cells = [_mean(rows, f"{model}_{solve}_{k}", ".1f") for k in keys]
             lines.append(f"| {label} | {solve} | " + " | ".join(cells) + " |")
+    lines += ["", "cam1 calibrated (given as identity), seeing the wall and the block:", ""]
+    lines += ["| solve | error, mm | error, deg | sigma, mm | sigma, deg | NEES |"]
+    lines += ["|---|---|---|---|---|---|"]
+    for solve in ("sequential", "joint"):
+        cols = [("trans_mm", ".2f"), ("rot_deg", ".3f"), ("sigma_trans_mm", ".2f")]
+        cols += [("sigma_rot_deg", ".3f"), ("nees", ".1f")]
+        cells = [_mean(rows, f"calibrated_{solve}_cam1_{k}", fmt) for k, fmt in cols]
+        lines.append(f"| {solve} | " + " | ".join(cells) + " |")
     return lines
 
 

@@ -15,7 +15,7 @@ import json
 import shutil
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any
+from typing import Any, cast
 
 import gtsam
 import numpy as np
@@ -28,6 +28,8 @@ from tagslam.backends.graph_joint import JointMap, joint_chains, joint_map
 from tagslam.cli.main import main
 from tagslam.core.config import CalibrationConfig, CameraWiggle
 from tagslam.eval.summary import format_summary
+from tagslam.io.sequence import write_odometry_csv
+from tagslam.pipeline.extrinsics import extrinsics_report
 from tagslam.pipeline.moving import add_bodies
 from tagslam.sim.bodies import object_config, object_scene
 from tagslam.sim.joint import (
@@ -40,6 +42,7 @@ from tagslam.sim.joint import (
     scene_sequence,
     solve_scene,
 )
+from tagslam.sim.rig import extrinsic_error, marginal_sigmas
 
 FAKE = {"motion_sigma_rot": 0.2, "motion_sigma_trans": 0.2}  # TagSLAM's fake odometry
 
@@ -115,7 +118,54 @@ def test_a_flexing_cameras_per_frame_extrinsics_are_solved_and_not_output(mapped
     assert sol.joint.T_robot_cam == {} and sol.joint.camera_covariance == {}
     est = copy.deepcopy(est0)
     add_bodies(cfg, scene_sequence((scene.camera,), scene.tags), est, scene.block, refined=refined)
-    assert est.polish["bodies"]["joint"]["ran"] and est.extrinsics == est0.extrinsics == {}
+    info = cast(dict[str, Any], est.polish["bodies"])["joint"]
+    assert info["ran"] and est.extrinsics == est0.extrinsics == {}
+
+
+@pytest.fixture(scope="module")
+def calibrated() -> tuple[JointScene, Any, Any]:
+    scene = joint_scene(0, cam1=True)
+    est, refined = map_run(scene, joint_config(False, calibrate=True))
+    return scene, est, refined
+
+
+def test_a_calibrated_camera_seeing_the_body_is_recovered_by_the_joint_solve(
+    calibrated: Any, tmp_path: Path
+) -> None:
+    """cam1 calibrated (given as identity) on the moving rig, seeing the wall and the block,
+    through the pipeline's stage with the block's odometry from its file: the joint solve's
+    chains of four variables (rig, cam1's extrinsic, block, tag) recover cam1 better than the
+    map alone (bodies.joint=false keeps the map's), and its marginal in the report (and
+    camera_poses.yaml's R, both est.extrinsics') is the joint problem's."""
+    scene, est0, refined = calibrated
+    frames = sorted(scene.T_odom_block)
+    odometry = [scene.T_odom_block[f] for f in frames]
+    write_odometry_csv(tmp_path / "odometry.csv", [scene.stamps[f] for f in frames], odometry)
+    seq = dataclasses.replace(scene_sequence(scene.given, scene.tags), root=tmp_path)
+    err, cov = {}, {}
+    for joint in (False, True):
+        est = copy.deepcopy(est0)
+        cfg = joint_config(joint, block_odometry_keys(), calibrate=True)
+        add_bodies(cfg, seq, est, scene.block, refined=refined)
+        r = est.extrinsics["cam1"]
+        err[joint] = extrinsic_error(scene.T_robot_cam["cam1"], r["T_robot_cam"], r["covariance"])
+        cov[joint] = r["covariance"]
+        report = extrinsics_report(est)
+        assert report is not None
+        sigma = np.sqrt(np.diag(r["covariance"])[3:])
+        assert np.allclose(report["cam1"]["sigma_trans_m"], sigma)
+    assert np.array_equal(cov[False], est0.extrinsics["cam1"]["covariance"])  # the map's
+    # seed 0: 1.99 -> 0.13 mm, 0.055 -> 0.003 deg, NEES 4.7 -> 1.0
+    assert err[True]["trans_mm"] < 0.3 * err[False]["trans_mm"]
+    assert err[True]["rot_deg"] < 0.3 * err[False]["rot_deg"]
+    assert err[True]["nees"] < 16.8  # chi-square, 6 dof, 99 %
+    # the marginal: the joint problem's (the direct solve's), 1.21 -> 0.28 mm largest sigma
+    cfg = joint_config(True, block_odometry_keys(), calibrate=True)
+    direct = solve_scene(scene, est0, refined, cfg, odometry=True)
+    sigmas = marginal_sigmas(cov[True])
+    assert direct["joint"]["ran"]
+    assert sigmas["sigma_trans_mm"] == pytest.approx(direct["cam1_sigma_trans_mm"], rel=1e-6)
+    assert sigmas["sigma_trans_mm"] < 0.5 * marginal_sigmas(cov[False])["sigma_trans_mm"]
 
 
 def test_without_a_motion_model_the_joint_solve_is_skipped(mapped: Any) -> None:

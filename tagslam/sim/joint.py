@@ -15,6 +15,7 @@ benchmarks/bodies.py (``joint``).
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import time
 from dataclasses import dataclass
@@ -26,14 +27,14 @@ import numpy as np
 from tagslam.backends import make_backend
 from tagslam.backends.base import FrameInput
 from tagslam.backends.graph_bodies import solve_bodies
-from tagslam.backends.graph_joint import joint_map
+from tagslam.backends.graph_joint import JointResult, joint_map
 from tagslam.core.camera import CameraModel
 from tagslam.core.config import Config, load_config
-from tagslam.core.geometry import T_to_pos_quat, inv_T, make_T, rot_z, se3_exp, se3_log
+from tagslam.core.geometry import T_to_pos_quat, inv_T, make_T, rot_y, rot_z, se3_exp, se3_log
 from tagslam.core.records import Detection, Estimates, FrameInfo, Observation, Sequence, TagSpec
 from tagslam.detection.observe import make_observations, tag_corners
 from tagslam.sim.bodies import T_BODY_ODOM, T_BODY_TAG, block_odometry
-from tagslam.sim.rig import R_FORWARD, rig_camera
+from tagslam.sim.rig import R_FORWARD, extrinsic_error, marginal_sigmas, rig_camera
 
 N_FRAMES = 100
 BLIND_FRAMES = frozenset(range(30, 70))  # the wall out of sight
@@ -43,6 +44,9 @@ BLOCK_TAG = 100  # the block's tag ids: 100 + those of sim.bodies' T_BODY_TAG
 RIG_ODOMETRY = (0.005, 0.01)  # rad, m per step (planar: yaw and x, y)
 BLOCK_ODOMETRY = (0.002, 0.001)
 FAKE_ODOMETRY = (0.2, 0.2)  # rad, m: TagSLAM's fake_odom_*_noise of test_15's cube
+# cam1 (joint_scene(cam1=True)): 5 cm ahead of cam0, 30 cm left, 2 cm up, turned 11 deg right
+# and 3 deg down
+T_ROBOT_CAM1 = make_T(rot_z(-0.2) @ rot_y(0.05) @ R_FORWARD, [0.05, 0.3, 0.02])
 KNOWN_TAGS = (0, 9)  # the wall's ends: one tag seen obliquely from a few frames is a weak gauge
 
 
@@ -59,6 +63,9 @@ class JointScene:
     T_odom_block: dict[int, np.ndarray]  # the block's odometry, T_odom_body
     stamps: dict[int, float]
     tags: TagSpec
+    # the cameras as the run is given them (cam1's extrinsic unknown: identity) and the truth
+    given: tuple[CameraModel, ...] = ()
+    T_robot_cam: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
 
 
 def _wall() -> dict[int, np.ndarray]:
@@ -96,10 +103,13 @@ def _detect(
     return out
 
 
-def joint_scene(seed: int = 0) -> JointScene:
-    """The run of ``seed`` (every generator seeded), 0.5 px corner noise, 10 Hz."""
+def joint_scene(seed: int = 0, cam1: bool = False) -> JointScene:
+    """The run of ``seed`` (every generator seeded), 0.5 px corner noise, 10 Hz; ``cam1``: a
+    second camera on the rig (:data:`T_ROBOT_CAM1`) that sees the wall and the block too, its
+    extrinsic given as identity (``joint_config(..., calibrate=True)`` calibrates it)."""
     rng = np.random.default_rng(seed)
     cam = rig_camera("cam0", make_T(R_FORWARD, [0.0, 0.0, 0.0]))
+    second = rig_camera("cam1", T_ROBOT_CAM1) if cam1 else None
     wall = _wall()
     rig, block, dets = {}, {}, {}
     for f in range(N_FRAMES):
@@ -112,9 +122,15 @@ def joint_scene(seed: int = 0) -> JointScene:
         seen = {} if f in BLIND_FRAMES else {t: (T, WALL_TAG_SIZE) for t, T in wall.items()}
         seen |= {BLOCK_TAG + t: (block[f] @ T, BLOCK_TAG_SIZE) for t, T in T_BODY_TAG.items()}
         dets[f] = _detect(cam, rig[f] @ cam.T_robot_cam, seen, f, rng)
+        if second is not None:
+            dets[f] += _detect(second, rig[f] @ second.T_robot_cam, seen, f, rng)
     sizes = {BLOCK_TAG + t: BLOCK_TAG_SIZE for t in T_BODY_TAG}
     spec = TagSpec("tag36h11", WALL_TAG_SIZE, sizes)
-    seq = scene_sequence((cam,), spec)
+    truth = (cam,) if second is None else (cam, second)
+    given = tuple(
+        dataclasses.replace(c, T_robot_cam=np.eye(4)) if c.name == "cam1" else c for c in truth
+    )
+    seq = scene_sequence(given, spec)
     obs = make_observations(dets, seq, load_config("default").observation).observations
     odo = _rig_odometry(rig, seed)
     frames = [
@@ -125,7 +141,10 @@ def joint_scene(seed: int = 0) -> JointScene:
     T_odom_child = block_odometry(block, *BLOCK_ODOMETRY, seed)
     T_odom_block = {f: T @ inv_T(T_BODY_ODOM) for f, T in T_odom_child.items()}
     stamps = {f: 0.1 * f for f in range(N_FRAMES)}
-    return JointScene(cam, wall, rig, block, frames, on_block, T_odom_block, stamps, spec)
+    T_true = {c.name: c.T_robot_cam for c in truth}
+    return JointScene(
+        cam, wall, rig, block, frames, on_block, T_odom_block, stamps, spec, given, T_true
+    )
 
 
 def scene_sequence(cameras: tuple[CameraModel, ...], tags: TagSpec) -> Sequence:
@@ -141,11 +160,13 @@ def scene_sequence(cameras: tuple[CameraModel, ...], tags: TagSpec) -> Sequence:
     )
 
 
-def joint_config(joint: bool, block: dict[str, Any] | None = None) -> Config:
+def joint_config(
+    joint: bool, block: dict[str, Any] | None = None, calibrate: bool = False
+) -> Config:
     """The run's config: :data:`KNOWN_TAGS` known at their true poses (0.1 mm, 0.1 mrad), the
     rig's odometry of :data:`RIG_ODOMETRY` (planar), the block (tag 100 known on it, 10 um / 10
     urad; ``block``: more keys of its ``bodies.moving`` entry, its motion model),
-    ``bodies.joint``."""
+    ``bodies.joint``; ``calibrate``: cam1's extrinsic unknown (``calibration.cameras``)."""
     p_b, q_b = T_to_pos_quat(T_BODY_TAG[0])
     s_rot, s_trans = RIG_ODOMETRY
     sigmas = {"sigma_rot": 1e-4, "sigma_trans": 1e-4}
@@ -164,6 +185,8 @@ def joint_config(joint: bool, block: dict[str, Any] | None = None) -> Config:
         "odometry": odometry,
         "bodies": {"joint": joint, "moving": [{"name": "block", "tags": tags, **(block or {})}]},
     }
+    if calibrate:
+        extra["calibration"] = {"cameras": [{"name": "cam1"}]}
     return load_config("default", extra=extra)
 
 
@@ -176,7 +199,7 @@ def block_odometry_keys() -> dict[str, Any]:
 def map_run(scene: JointScene, cfg: Config) -> tuple[Estimates, Any]:
     """The map backend's run on the wall's observations: its estimate and corner refinement."""
     b = make_backend(cfg, scene.tags)
-    b.cameras = {scene.camera.name: scene.camera}  # type: ignore[attr-defined]
+    b.cameras = {c.name: c for c in scene.given or (scene.camera,)}  # type: ignore[attr-defined]
     for f in scene.frames:
         b.add_frame(f)
     return b.finish(), getattr(b, "refined", None)
@@ -213,13 +236,16 @@ def solve_scene(
     scene: JointScene, est: Estimates, refined: Any, cfg: Config, odometry: bool
 ) -> dict[str, Any]:
     """The body graph on the block's observations after the map (``cfg.bodies.joint``: with
-    it): the rig's and the block's errors (mm), the wall tags' RMS and largest (mm), and the
-    joint's info."""
+    it), the extrinsics the map calibrated held in it as the pipeline holds them: the rig's and
+    the block's errors (mm), the wall tags' RMS and largest (mm), the joint's info and, where
+    the map calibrated cam1, its error and marginal (:func:`cam1_errors`)."""
+    cams = {c.name: c for c in scene.given or (scene.camera,)}
+    T_rig_cam = {n: c.T_robot_cam for n, c in cams.items()} | est.T_robot_cam
     sol = solve_bodies(
         cfg,
         scene.block,
-        {scene.camera.name: scene.camera},
-        {scene.camera.name: scene.camera.T_robot_cam},
+        cams,
+        T_rig_cam,
         est.T_world_robot,
         lambda t: "block" if t >= BLOCK_TAG else None,
         odometry={"block": scene.T_odom_block} if odometry else None,
@@ -239,22 +265,46 @@ def solve_scene(
         "tags_mm": 1000 * float(np.sqrt(np.mean(np.square(e_t)))),
         "tags_max_mm": 1000 * float(max(e_t)),
         "joint": sol.info.get("joint", {}),
+        **cam1_errors(scene, est, sol.joint),
     }
+
+
+def cam1_errors(scene: JointScene, est: Estimates, joint: JointResult | None) -> dict[str, float]:
+    """cam1's extrinsic (the joint solve's where it ran, else the map's) against the truth:
+    :func:`~tagslam.sim.rig.extrinsic_error` and :func:`~tagslam.sim.rig.marginal_sigmas`, keys
+    prefixed ``cam1_``; empty where the map did not calibrate it."""
+    r = est.extrinsics.get("cam1")
+    if r is None or "cam1" not in scene.T_robot_cam:
+        return {}
+    T, cov = r["T_robot_cam"], r["covariance"]
+    if joint is not None and "cam1" in joint.T_robot_cam:
+        T, cov = joint.T_robot_cam["cam1"], joint.camera_covariance.get("cam1", cov)
+    got = extrinsic_error(scene.T_robot_cam["cam1"], T, cov) | marginal_sigmas(cov)
+    return {f"cam1_{k}": v for k, v in got.items()}
 
 
 def run_joint(seed: int) -> dict[str, float]:
     """The scene of ``seed`` solved sequentially and jointly, with the block's odometry and
-    with TagSLAM's fake odometry instead (a zero-motion factor of :data:`FAKE_ODOMETRY`): per
-    solve the rig's RMS error (mm) over all frames and the blind ones, the block's ATE, the
-    wall tags' RMS and largest error, and the body graph's seconds. benchmarks/bodies.py."""
-    scene = joint_scene(seed)
-    est, refined = map_run(scene, joint_config(False))
+    with TagSLAM's fake odometry instead (a zero-motion factor of :data:`FAKE_ODOMETRY`), and
+    the scene with cam1 (its extrinsic calibrated, the block's odometry): per solve the rig's
+    RMS error (mm) over all frames and the blind ones, the block's ATE, the wall tags' RMS and
+    largest error, the body graph's seconds and cam1's error (:func:`cam1_errors`).
+    benchmarks/bodies.py."""
+    mapped = {}
+    for cam1 in (False, True):
+        scene = joint_scene(seed, cam1=cam1)
+        mapped[cam1] = (scene, *map_run(scene, joint_config(False, calibrate=cam1)))
     out: dict[str, float] = {}
     fake = {"motion_sigma_rot": FAKE_ODOMETRY[0], "motion_sigma_trans": FAKE_ODOMETRY[1]}
-    for model, block, odo in (("odometry", block_odometry_keys(), True), ("fake", fake, False)):
+    for model, block, odo, cam1 in (
+        ("odometry", block_odometry_keys(), True, False),
+        ("fake", fake, False, False),
+        ("calibrated", block_odometry_keys(), True, True),
+    ):
+        scene, est, refined = mapped[cam1]
         for joint in (False, True):
             t0 = time.perf_counter()
-            r = solve_scene(scene, est, refined, joint_config(joint, block), odo)
+            r = solve_scene(scene, est, refined, joint_config(joint, block, cam1), odo)
             key = f"{model}_{'joint' if joint else 'sequential'}"
             out |= {f"{key}_{k}": v for k, v in r.items() if k != "joint"}
             out[f"{key}_seconds"] = time.perf_counter() - t0

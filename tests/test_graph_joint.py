@@ -25,8 +25,10 @@ from conftest import shared_data
 from tagslam.backends.factors import X
 from tagslam.backends.graph_bodies import Chain, _jacobian_factor, solve_bodies
 from tagslam.backends.graph_joint import JointMap, joint_chains, joint_map
+from tagslam.backends.reprojection import MIRROR_MIN_DEG, _turn_mirrored_tags, map_problem
 from tagslam.cli.main import main
 from tagslam.core.config import CalibrationConfig, CameraWiggle
+from tagslam.core.geometry import inv_T, rotation_angle
 from tagslam.eval.summary import format_summary
 from tagslam.io.sequence import write_odometry_csv
 from tagslam.pipeline.extrinsics import extrinsics_report
@@ -166,6 +168,49 @@ def test_a_calibrated_camera_seeing_the_body_is_recovered_by_the_joint_solve(
     assert direct["joint"]["ran"]
     assert sigmas["sigma_trans_mm"] == pytest.approx(direct["cam1_sigma_trans_mm"], rel=1e-6)
     assert sigmas["sigma_trans_mm"] < 0.5 * marginal_sigmas(cov[False])["sigma_trans_mm"]
+
+
+@pytest.mark.parametrize("cam1", [False, True])
+def test_the_mirror_check_need_not_run_again_after_the_joint_solve(
+    mapped: Any, calibrated: Any, cam1: bool
+) -> None:
+    """The mirror check (reprojection._turn_mirrored_tags) weighs each tag's two planar poses,
+    at least MIRROR_MIN_DEG apart, against the views that see it; the joint solve, the block's
+    odometry moving the rig 55 mm where the wall is unseen, moves every view of a map tag
+    (T_rig_tag of each detection) by under a degree, and the check at its solution turns none,
+    as at the refinement's (graph_joint.solve_joint's comment)."""
+    scene, est, refined = calibrated if cam1 else mapped
+    jm = joint_map(refined)
+    assert jm is not None
+    cams = {c.name: c for c in scene.given}
+    T_rig_cam = {n: c.T_robot_cam for n, c in cams.items()} | est.T_robot_cam
+    cfg = joint_config(True, block_odometry_keys(), cam1)
+    body = lambda t: "block" if t >= BLOCK_TAG else None  # noqa: E731
+    odometry = {"block": scene.T_odom_block}
+    sol = solve_bodies(
+        cfg, scene.block, cams, T_rig_cam, est.T_world_robot, body, odometry=odometry,
+        stamps=scene.stamps, joint=jm,
+    )  # fmt: skip
+    j = sol.joint
+    assert j is not None and sol.info["joint"]["max_rig_shift_m"] > 0.04
+    after = gtsam.Values(jm.values)
+    for f, T in j.T_world_rig.items():
+        after.update(X(f), gtsam.Pose3(T))
+    for t, T in j.T_world_tag.items():
+        after.update(int(gtsam.symbol("l", t)), gtsam.Pose3(T))
+    for name, T in j.T_robot_cam.items():
+        after.update(jm.camera_key[name], gtsam.Pose3(T))
+    cs = jm.problem.cs
+    moved = []
+    for x, lk in zip(cs.x_keys.tolist(), cs.l_keys.tolist(), strict=True):
+        before = inv_T(jm.values.atPose3(x).matrix()) @ jm.values.atPose3(lk).matrix()
+        now = inv_T(after.atPose3(x).matrix()) @ after.atPose3(lk).matrix()
+        moved.append(np.degrees(rotation_angle(before[:3, :3].T @ now[:3, :3])))
+    assert max(moved) < 0.2 * MIRROR_MIN_DEG  # seed 0: 0.40 deg, with cam1 0.24
+    for values in (jm.values, after):
+        problem = map_problem(refined)
+        assert problem is not None
+        assert _turn_mirrored_tags(problem[0], values) is None
 
 
 def test_without_a_motion_model_the_joint_solve_is_skipped(mapped: Any) -> None:

@@ -181,6 +181,13 @@ def solve_joint(
     out: dict[str, Any] = {"ran": True, "cost_before": cost, "iterations": 0}
     keys = [int(k) for k in values.keys()]
     lm = cast(Any, levenberg_marquardt)  # it needs only cost() and linearize()
+    # No mirror check after it (reprojection._turn_mirrored_tags, run by the map refinement at
+    # this start): it weighs each tag's two planar poses, >= MIRROR_MIN_DEG apart, against the
+    # views that see it, with those views held; this descent from the refinement's minimum
+    # moves a view of a map tag only as far as the map's corners give way (the simulated joint
+    # scene, the rig 55 mm off in the frames without the wall: T_rig_tag of every detection
+    # within 0.4 deg and 4 mm), and the check at its solution turns nothing
+    # (tests/test_graph_joint.py::test_the_mirror_check_need_not_run_again_after_the_joint_solve).
     solved, out["cost_after"], out["converged"], _ = lm(
         prob, values, cost, keys, bg.cfg.backend, out, settled_lambda=JOINT_SETTLED_LAMBDA
     )

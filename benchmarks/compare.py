@@ -405,54 +405,75 @@ def _run_row(name: str, label: str, a: float, d: float, iv: list[Any], verdict: 
     )
 
 
+def _figure_rows(
+    pairs: list[Pair], f: int, tolerance: float, blocks_m: tuple[float, ...], seed: int
+) -> tuple[list[str], str | None]:
+    """``RUN_FIGURES[f]``'s table rows (each pair, pooled, t over the pairs) and, with several
+    pairs, the note comparing the pairs' spread with the intervals within each run."""
+    label, diff, ref, _, m_per = RUN_FIGURES[f]
+    a = [float(ref(p)) for p in pairs]
+    d = [float(diff(p, slice(None))) for p in pairs]
+    per_block = [
+        np.array([draws_of(p, i, f, b, seed) for i, p in enumerate(pairs)]) for b in blocks_m
+    ]
+    rows = [(p.name, a[i], d[i], [x[i] for x in per_block]) for i, p in enumerate(pairs)]
+    pooled = f"pooled ({len(pairs)} pairs)"
+    if len(pairs) > 1:
+        rows.append(
+            (pooled, statistics.mean(a), statistics.mean(d), [x.mean(0) for x in per_block])
+        )
+    lines, halves = [], []
+    for name, va, vd, xs in rows:
+        iv: list[Any] = [np.percentile(x, [2.5, 97.5]) for x in xs]
+        if m_per(pairs[0]) is None:  # tags: one by one, the block columns do not apply
+            iv = [iv[0]] + [None] * (len(iv) - 1)
+        lo = min(i[0] for i in iv if i is not None)
+        hi = max(i[1] for i in iv if i is not None)
+        halves.append(0.5 * (hi - lo))
+        lines.append(_run_row(name, label, va, vd, iv, _verdict(lo, hi, va, tolerance)))
+    spread = between_pairs(d)
+    if spread is None:
+        return lines, None
+    iv = [spread] + [None] * (len(blocks_m) - 1)
+    verdict = _verdict(*spread, statistics.mean(a), tolerance)
+    ma, md = statistics.mean(a), statistics.mean(d)
+    lines.append(_run_row(f"{pooled}, t over the pairs", label, ma, md, iv, verdict))
+    # a 95 % interval's half-width is about 1.96 standard errors: compare like with like
+    within = statistics.mean(halves[: len(pairs)]) / 1.96
+    sd = statistics.stdev(d)
+    note = (
+        f"- {label}: the pairs' B - A spread by {sd:.4f} (standard deviation), the standard "
+        f"error within a run (half its widest interval / 1.96) {within:.4f} on average: "
+        f"{sd / within if within > 0 else float('inf'):.1f}x"
+    )
+    return lines, note
+
+
 def runs(pairs: list[Pair], tolerance: float, blocks_m: tuple[float, ...], seed: int) -> str:
     """Per pair and pooled (the mean over the pairs, each pair resampled on its own), B - A of
     drift, ATE and tag map RMSE with seeded 95 % moving-block bootstrap intervals; with more
-    than one pair also the t interval of the mean over the pairs (:func:`between_pairs`)."""
+    than one pair also the t interval of the mean over the pairs (:func:`between_pairs`) and how
+    the pairs' spread compares with the intervals within each run (docs/benchmarks.md)."""
     cols = " | ".join(f"95 % interval, {b:g} m blocks" for b in blocks_m)
     lines = [
         f"| pair | figure | A | B | B - A | {cols} | verdict (widest interval) |",
         "|---" * (6 + len(blocks_m)) + "|",
     ]
-    pooled = f"pooled ({len(pairs)} pairs)"
-    for f, (label, diff, ref, _, m_per) in enumerate(RUN_FIGURES):
-        a = [float(ref(p)) for p in pairs]
-        d = [float(diff(p, slice(None))) for p in pairs]
-        per_block = [
-            np.array([draws_of(p, i, f, b, seed) for i, p in enumerate(pairs)]) for b in blocks_m
+    notes = []
+    for f in range(len(RUN_FIGURES)):
+        rows, note = _figure_rows(pairs, f, tolerance, blocks_m, seed)
+        lines += rows
+        notes += [note] if note else []
+    if notes:
+        notes = [
+            "",
+            "Where the seed, not the path, sets the difference, a pair's interval (its own run "
+            "resampled) cannot see it. About 1x: the within-run intervals hold what changes with "
+            "the seed; well above: they are too narrow for that figure, read the t interval over "
+            "the pairs:",
+            *notes,
         ]
-        rows = [(p.name, a[i], d[i], [x[i] for x in per_block]) for i, p in enumerate(pairs)]
-        if len(pairs) > 1:
-            rows.append(
-                (
-                    pooled,
-                    statistics.mean(a),
-                    statistics.mean(d),
-                    [x.mean(axis=0) for x in per_block],
-                )
-            )
-        for name, va, vd, xs in rows:
-            iv: list[Any] = [np.percentile(x, [2.5, 97.5]) for x in xs]
-            if m_per(pairs[0]) is None:  # tags: one by one, the block columns do not apply
-                iv = [iv[0]] + [None] * (len(iv) - 1)
-            lo = min(i[0] for i in iv if i is not None)
-            hi = max(i[1] for i in iv if i is not None)
-            lines.append(_run_row(name, label, va, vd, iv, _verdict(lo, hi, va, tolerance)))
-        spread = between_pairs(d)
-        if spread is not None:
-            iv = [spread] + [None] * (len(blocks_m) - 1)
-            verdict = _verdict(*spread, statistics.mean(a), tolerance)
-            lines.append(
-                _run_row(
-                    f"{pooled}, t over the pairs",
-                    label,
-                    statistics.mean(a),
-                    statistics.mean(d),
-                    iv,
-                    verdict,
-                )
-            )
-    return "\n".join([_runs_head(pairs, blocks_m, seed), "", *lines, ""]) + "\n"
+    return "\n".join([_runs_head(pairs, blocks_m, seed), "", *lines, *notes, ""]) + "\n"
 
 
 def _runs_head(pairs: list[Pair], blocks_m: tuple[float, ...], seed: int) -> str:

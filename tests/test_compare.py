@@ -98,6 +98,7 @@ def test_runs_gives_zero_for_a_result_against_itself_and_worse_for_a_noisier_one
     assert len(worse) == 6 and all("| worse; not within 5 % |" in r for r in worse)
     assert text.count("| pooled (2 pairs) |") == 3
     assert text.count("| pooled (2 pairs), t over the pairs |") == 3
+    assert "- drift (cm/m): the pairs' B - A spread by 0.0000 (standard deviation)" in text
     assert compare.runs(pairs, 0.05, (1.0, 3.0), 0) == text  # seeded
 
 

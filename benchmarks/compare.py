@@ -400,7 +400,8 @@ def between_pairs(d: list[float]) -> tuple[float, float] | None:
 def _run_row(name: str, label: str, a: float, d: float, iv: list[Any], verdict: str) -> str:
     cells = " | ".join(f"{i[0]:+.4f} .. {i[1]:+.4f}" if i is not None else "-" for i in iv)
     return (
-        f"| {name} | {label} | {a:.4f} | {a + d:.4f} | {d:+.4f} ({100 * d / a:+.2f} %) | "
+        f"| {name} | {label} | {a:.4f} | {a + d:.4f} | {d:+.4f} "
+        f"({100 * d / a if a else float('nan'):+.2f} %) | "
         f"{cells} | {verdict} |"
     )
 
@@ -410,7 +411,10 @@ def _figure_rows(
 ) -> tuple[list[str], str | None]:
     """``RUN_FIGURES[f]``'s table rows (each pair, pooled, t over the pairs) and, with several
     pairs, the note comparing the pairs' spread with the intervals within each run."""
-    label, diff, ref, _, m_per = RUN_FIGURES[f]
+    label, diff, ref, length, m_per = RUN_FIGURES[f]
+    if any(length(p) < 2 for p in pairs):  # e.g. a truth without tags: no tag map to compare
+        cells = " | ".join(["-"] * (4 + len(blocks_m)))
+        return [f"| all | {label} | {cells} | not compared: a pair has fewer than 2 |"], None
     a = [float(ref(p)) for p in pairs]
     d = [float(diff(p, slice(None))) for p in pairs]
     per_block = [

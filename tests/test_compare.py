@@ -102,6 +102,16 @@ def test_runs_gives_zero_for_a_result_against_itself_and_worse_for_a_noisier_one
     assert compare.runs(pairs, 0.05, (1.0, 3.0), 0) == text  # seeded
 
 
+def test_runs_leaves_out_a_figure_the_truth_cannot_give(tmp_path: Path) -> None:
+    compare = _compare()
+    world = _world(tmp_path)
+    (world[0] / "groundtruth" / "tags.yaml").unlink()  # aligned by the trajectory, no tag map
+    a = _result(tmp_path / "a", world[0], world, 0.01, 1)
+    text = compare.runs([compare.load_pair(a, a)], 0.05, (1.0,), 0)
+    assert "| all | tag map RMSE (cm) | - | - | - | - | - | not compared" in text
+    assert "| a -> a | ATE RMSE (cm) |" in text
+
+
 def test_runs_refuses_results_of_another_sequence(tmp_path: Path) -> None:
     compare = _compare()
     world = _world(tmp_path)

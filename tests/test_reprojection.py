@@ -8,6 +8,7 @@ the observations come from them through :func:`tagslam.detection.observe.observe
 from __future__ import annotations
 
 import logging
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -428,3 +429,46 @@ def test_a_switched_view_the_estimate_turned_back_joins_with_its_corners():
     builder.used_observations.extend([agreed, turned_back, *good])
     assert builder.corner_observations(values) == [turned_back, *good]
     assert builder.corner_observations() == good  # without an estimate: as the gate chose
+
+
+def test_views_switched_to_a_mirrored_tag_join_once_it_is_turned(monkeypatch) -> None:
+    """Where the refinement turned a tag over, the backend's choice of the views with corners is
+    asked again at the refined estimate; the views it now gives (switched views of the turned
+    tag, which no longer agree with it) join, and the refinement runs again from the refined
+    estimate. Where nothing was turned, or nothing joins, the first refinement stands."""
+    from tagslam.backends import reprojection
+
+    cfg = load_config("default")
+    start, turned = gtsam.Values(), gtsam.Values()
+    start.insert(gtsam.symbol("x", 0), gtsam.Pose3())
+    turned.insert(gtsam.symbol("x", 0), gtsam.Pose3(gtsam.Rot3(), np.array([0.1, 0.0, 0.0])))
+    first_obs: list[Any] = [object(), object()]
+    switched: Any = object()
+    calls: list[tuple[gtsam.Values, list]] = []
+
+    def fake(graph, values, observations, cameras, cfg, **kw):
+        calls.append((values, list(observations)))
+        mirrored = [7] if len(calls) == 1 else []
+        info = {"tags_mirrored": mirrored, "pose_factors_kept": 3 - len(calls), "seconds": 1.0}
+        return reprojection.CornerRefinement(turned if len(calls) == 1 else values, 1.0, info)
+
+    monkeypatch.setattr(reprojection, "refine_with_corners", fake)
+    graph = gtsam.NonlinearFactorGraph()
+    cams: Any = {"cam0": 0}
+    asked: list[gtsam.Values] = []
+
+    def reselect(values: gtsam.Values) -> list[Any]:
+        asked.append(values)
+        return [*first_obs, switched]
+
+    res = reprojection.refine_if_corners(cfg, graph, start, first_obs, cams, reselect=reselect)
+    assert res is not None and len(calls) == 2 and asked[0] is turned
+    assert calls[1][0] is turned and switched in calls[1][1]
+    assert res.info["joined_after_mirror"] == 1 and res.info["tags_mirrored"] == [7]
+    assert res.info["pose_factors_kept_before_mirror"] == 2
+
+    calls.clear()
+    res = reprojection.refine_if_corners(
+        cfg, graph, start, first_obs, cams, reselect=lambda v: list(first_obs)
+    )
+    assert res is not None and len(calls) == 1 and "joined_after_mirror" not in res.info

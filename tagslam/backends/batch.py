@@ -153,6 +153,7 @@ class BatchBackend:
             self.cameras,
             self._builder.extrinsics.keys(),
             self.small_tags,
+            reselect=self._builder.corner_observations,
         )
         self.refined = refined
         if refined is None:

@@ -267,6 +267,7 @@ class ISAM2Backend:
             self.cameras,
             self._builder.extrinsics.keys(),
             self.small_tags,
+            reselect=self._builder.corner_observations,
         )
         self.refined = refined
         if refined is not None:

@@ -922,10 +922,15 @@ def refine_if_corners(
     cameras: Mapping[str, CameraModel],
     camera_keys: Mapping[int, str] | None = None,
     small_tags: Sequence[tuple[Detection, float]] = (),
+    reselect: Callable[[gtsam.Values], list[Observation]] | None = None,
 ) -> CornerRefinement | None:
     """The isam2/batch hook: :func:`refine_with_corners` when ``backend.factor_model`` is
     ``corners``, else None. The backend must have been given the camera models (its
     ``cameras`` attribute, by name); without them the pose-factor solution stays, with a warning.
+    ``reselect``: the backend's choice of the observations with corners at an estimate
+    (``corner_observations``); where the refinement turned a tag over, it is asked again at the
+    refined estimate and, if it now gives more, the refinement runs again from there
+    (:func:`_again_after_mirror`).
     """
     model = cfg.backend.factor_model
     if model not in FACTOR_MODELS:
@@ -940,7 +945,8 @@ def refine_if_corners(
             "(its 'cameras' attribute): keeping the pose-factor solution"
         )
         return None
-    return refine_with_corners(
+    observations = list(observations)
+    refined = refine_with_corners(
         graph,
         values,
         observations,
@@ -950,3 +956,47 @@ def refine_if_corners(
         camera_keys=camera_keys,
         small_tags=small_tags,
     )
+    if reselect is None or not refined.info.get("tags_mirrored"):
+        return refined
+    again = reselect(refined.values)
+    before = {id(o) for o in observations}
+    joined = sum(1 for o in again if id(o) not in before)
+    if not joined:
+        return refined
+    return _again_after_mirror(
+        refined,
+        joined,
+        lambda: refine_with_corners(
+            graph,
+            refined.values,
+            again,
+            cameras,
+            cfg,
+            covariances=cfg.backend.covariances,
+            camera_keys=camera_keys,
+            small_tags=small_tags,
+        ),
+    )
+
+
+def _again_after_mirror(
+    first: CornerRefinement, joined: int, solve: Callable[[], CornerRefinement]
+) -> CornerRefinement:
+    """The refinement run again after it turned tags over (``first.info["tags_mirrored"]``):
+    the views switched to agree with such a tag's mirror kept their pose factors because the
+    estimate the refinement started from agreed with them (``EndOfRun.corner_observations``);
+    at the turned estimate they no longer do, so by the same rule their ``joined`` corners join
+    (``tests/test_reprojection.py::test_views_switched_to_a_mirrored_tag_join_once_it_is_turned``).
+    ``info`` keeps the first solve's ``tags_mirrored`` and start, and says how many joined."""
+    second = solve()
+    info = second.info
+    info["tags_mirrored"] = sorted(
+        set(first.info["tags_mirrored"]) | set(info.get("tags_mirrored", []))
+    )
+    info["joined_after_mirror"] = joined
+    info["cost_before"] = first.info.get("cost_before")
+    info["corner_rms_px_before"] = first.info.get("corner_rms_px_before")
+    info["pose_factors_kept_before_mirror"] = first.info.get("pose_factors_kept")
+    info["seconds"] = first.info.get("seconds", 0.0) + info.get("seconds", 0.0)
+    log.info("corner refinement again after turning tags over: %d views joined", joined)
+    return second

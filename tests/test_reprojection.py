@@ -435,7 +435,8 @@ def test_views_switched_to_a_mirrored_tag_join_once_it_is_turned(monkeypatch) ->
     """Where the refinement turned a tag over, the backend's choice of the views with corners is
     asked again at the refined estimate; the views it now gives (switched views of the turned
     tag, which no longer agree with it) join, and the refinement runs again from the refined
-    estimate. Where nothing was turned, or nothing joins, the first refinement stands."""
+    estimate. Where nothing was turned, or fewer than MIRROR_MIN_DETECTIONS join, the first
+    refinement stands."""
     from tagslam.backends import reprojection
 
     cfg = load_config("default")
@@ -443,7 +444,7 @@ def test_views_switched_to_a_mirrored_tag_join_once_it_is_turned(monkeypatch) ->
     start.insert(gtsam.symbol("x", 0), gtsam.Pose3())
     turned.insert(gtsam.symbol("x", 0), gtsam.Pose3(gtsam.Rot3(), np.array([0.1, 0.0, 0.0])))
     first_obs: list[Any] = [object(), object()]
-    switched: Any = object()
+    switched: list[Any] = [object() for _ in range(reprojection.MIRROR_MIN_DETECTIONS)]
     calls: list[tuple[gtsam.Values, list]] = []
 
     def fake(graph, values, observations, cameras, cfg, **kw):
@@ -459,12 +460,12 @@ def test_views_switched_to_a_mirrored_tag_join_once_it_is_turned(monkeypatch) ->
 
     def reselect(values: gtsam.Values) -> list[Any]:
         asked.append(values)
-        return [*first_obs, switched]
+        return [*first_obs, *switched]
 
     res = reprojection.refine_if_corners(cfg, graph, start, first_obs, cams, reselect=reselect)
     assert res is not None and len(calls) == 2 and asked[0] is turned
-    assert calls[1][0] is turned and switched in calls[1][1]
-    assert res.info["joined_after_mirror"] == 1 and res.info["tags_mirrored"] == [7]
+    assert calls[1][0] is turned and all(o in calls[1][1] for o in switched)
+    assert res.info["joined_after_mirror"] == len(switched) and res.info["tags_mirrored"] == [7]
     assert res.info["pose_factors_kept_before_mirror"] == 2
 
     calls.clear()
@@ -472,3 +473,9 @@ def test_views_switched_to_a_mirrored_tag_join_once_it_is_turned(monkeypatch) ->
         cfg, graph, start, first_obs, cams, reselect=lambda v: list(first_obs)
     )
     assert res is not None and len(calls) == 1 and "joined_after_mirror" not in res.info
+
+    calls.clear()  # fewer than the mirror check's count: they stay pose factors
+    res = reprojection.refine_if_corners(
+        cfg, graph, start, first_obs, cams, reselect=lambda v: [*first_obs, *switched[:2]]
+    )
+    assert res is not None and len(calls) == 1 and res.info["left_after_mirror"] == 2

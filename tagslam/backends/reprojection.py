@@ -930,7 +930,10 @@ def refine_if_corners(
     ``reselect``: the backend's choice of the observations with corners at an estimate
     (``corner_observations``); where the refinement turned a tag over, it is asked again at the
     refined estimate and, if it now gives more, the refinement runs again from there
-    (:func:`_again_after_mirror`).
+    (:func:`_again_after_mirror`), where ``MIRROR_MIN_DETECTIONS`` or more join: as many as the
+    mirror check needs to judge a tag (a tag that entered the map as its mirror has many views
+    switched to it; one or two left beside a turned tag each fit their switched solution badly
+    and were judged against their frame's other views).
     """
     model = cfg.backend.factor_model
     if model not in FACTOR_MODELS:
@@ -961,7 +964,9 @@ def refine_if_corners(
     again = reselect(refined.values)
     before = {id(o) for o in observations}
     joined = sum(1 for o in again if id(o) not in before)
-    if not joined:
+    if joined < MIRROR_MIN_DETECTIONS:  # a few views: their own choice stays in doubt
+        if joined:
+            refined.info["left_after_mirror"] = joined
         return refined
     return _again_after_mirror(
         refined,

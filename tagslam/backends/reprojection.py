@@ -39,6 +39,7 @@ pose model's they are 6x6 in the right tangent of ``T_world_tag``, [rot; trans].
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -955,19 +956,21 @@ def refine_if_corners(
         observations,
         cameras,
         cfg,
-        covariances=cfg.backend.covariances,
+        covariances=cfg.backend.covariances and reselect is None,
         camera_keys=camera_keys,
         small_tags=small_tags,
     )
-    if reselect is None or not refined.info.get("tags_mirrored"):
+    if reselect is None:
         return refined
-    again = reselect(refined.values)
+    again: list[Observation] = []
+    if refined.info.get("tags_mirrored"):
+        again = reselect(refined.values)
     before = {id(o) for o in observations}
     joined = sum(1 for o in again if id(o) not in before)
     if joined < MIRROR_MIN_DETECTIONS:  # a few views: their own choice stays in doubt
         if joined:
             refined.info["left_after_mirror"] = joined
-        return refined
+        return _with_marginals(refined, cfg.backend.covariances)
     return _again_after_mirror(
         refined,
         joined,
@@ -982,6 +985,17 @@ def refine_if_corners(
             small_tags=small_tags,
         ),
     )
+
+
+def _with_marginals(refined: CornerRefinement, covariances: bool) -> CornerRefinement:
+    """``refined`` with the marginals of the problem it solved, read at its solution: the
+    refinement ran without them while it was not known whether it would run again."""
+    if not covariances or refined.problem is None or refined.solved is None:
+        return refined
+    t0 = time.perf_counter()
+    marginal = _final_marginals(refined.problem, refined.solved)
+    refined.info["seconds"] = refined.info.get("seconds", 0.0) + time.perf_counter() - t0
+    return dataclasses.replace(refined, marginal_covariance=marginal)
 
 
 def _again_after_mirror(

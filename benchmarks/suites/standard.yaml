@@ -1,5 +1,6 @@
 # The standard benchmark suite (issue 3): python benchmarks/run.py --suite standard
-# Sized to finish in under 15 minutes on 2 cores from an empty benchmarks/data/ (cold).
+# Target: under 15 minutes on 2 cores from an empty benchmarks/data/ (cold); the frames sweep
+# to 50,000 frames (issue 19) puts it over (standard.md's targets say by how much).
 name: standard
 seeds: [1, 2, 3]            # --seeds overrides
 jobs: 2                     # accuracy-block workers; --jobs overrides
@@ -39,8 +40,7 @@ scaling:
     family: 6x6_1000              # tag36h11 has only 587 ids
   frames:                         # the loop (72 tags), as many laps as needed, cut at n frames
     scenario: loop
-    sizes: [1000, 2000, 5000, 10000, 50000]
-    methods: [isam2, chain]
-    # isam2 on the loop costs ~n^1.8 in total: 5,000 frames ~40 s, 10,000 ~90-120 s, 50,000 would
-    # be ~2,000 s. 5,000 is what fits the 15-minute budget with the other blocks (measured cold).
-    max_size: {isam2: 5000}
+    sizes: [1000, 2000, 5000, 10000, 20000, 50000]
+    methods: [isam2, chain, batch]
+    # issue 19: isam2 (keyframes) and batch to 50,000 frames, ~140 s and ~260 s there; the
+    # sweep adds ~10 minutes to the suite (long.md at 8566ac2: 14.9 min for this block alone)

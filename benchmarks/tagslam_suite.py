@@ -330,7 +330,12 @@ def _with_body_tags(
 
 
 SYNC = "input.tagslam_sync=true"
-MODE_TEXT = {"allow_unsupported": "--allow-unsupported", "tagslam_sync": "TagSLAM's frames"}
+PAIRING = "input.tagslam_odometry_pairing=true"
+MODE_TEXT = {
+    "allow_unsupported": "--allow-unsupported",
+    "tagslam_sync": "TagSLAM's frames",
+    "tagslam_pairing": "TagSLAM's odometry pairing",
+}
 
 
 def run_setup(
@@ -338,8 +343,9 @@ def run_setup(
 ) -> list[dict[str, Any]]:
     """The runs of one setup: as it is, and when that stops for a setting tagslam does not
     implement, again with ``--allow-unsupported``; where TagSLAM's synchroniser drops frames
-    (:func:`sync_drops_frames`), again on TagSLAM's frames alone; each compared with TagSLAM's
-    where it ended with a result."""
+    (:func:`sync_drops_frames`), again on TagSLAM's frames alone; where the rig has an odometry
+    topic, again with its messages paired with the frames as TagSLAM's sync pairs them
+    (:func:`has_odometry_topic`); each compared with TagSLAM's where it ended with a result."""
     runs = [_run(name, src, work / name, "default", False, timeout_s, sets)]
     if runs[-1]["status"] == UNSUPPORTED:
         out = work / (name + "-allow-unsupported")
@@ -349,7 +355,19 @@ def run_setup(
         out = work / (name + "-tagslam-sync")  # the same input as TagSLAM's
         allow = len(runs) > 1
         runs.append(_run(name, src, out, "tagslam_sync", allow, timeout_s, (*sets, SYNC)))
+    if runs[0]["status"] in (OK, UNSUPPORTED) and has_odometry_topic(src):
+        out = work / (name + "-tagslam-pairing")  # the odometry TagSLAM's frames were given
+        allow = runs[0]["status"] == UNSUPPORTED
+        runs.append(_run(name, src, out, "tagslam_pairing", allow, timeout_s, (*sets, PAIRING)))
     return runs
+
+
+def has_odometry_topic(src: Path) -> bool:
+    """Whether the setup's rig has an odometry topic (``odom_topic``; not fake odometry), whose
+    messages TagSLAM pairs one per frame (``input.tagslam_odometry_pairing``)."""
+    from tagslam.io.tagslam_setup import read_tagslam_setup
+
+    return bool(read_tagslam_setup(src, allow_unsupported=True).odometry_topic)
 
 
 def _run(
@@ -502,7 +520,12 @@ def markdown(data: dict[str, Any]) -> str:
         "`--allow-unsupported` (rows marked so). Where TagSLAM's exact-time synchroniser "
         "leaves out frames tagslam uses (a frame without a message of every tag topic), the "
         "setup runs again on TagSLAM's frames alone (`--set input.tagslam_sync=true`, rows "
-        "\"TagSLAM's frames\"): the same input as TagSLAM's.",
+        "\"TagSLAM's frames\"): the same input as TagSLAM's. Where the rig has an odometry "
+        "topic, tagslam interpolates it at each frame's stamp, TagSLAM's sync hands each frame "
+        "one message and takes its pose at the frame's stamp: the setup runs again with the "
+        "odometry paired as TagSLAM pairs it (`--set input.tagslam_odometry_pairing=true`, rows "
+        '"TagSLAM\'s odometry pairing"; docs/real-data.md, test_22, says which is nearer the '
+        "data).",
         "",
         "Tags: static tags compared (without prior + with prior / TagSLAM's static tags); "
         "median / max position difference (cm) and max rotation (deg) over the tags without a "

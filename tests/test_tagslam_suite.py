@@ -424,3 +424,15 @@ def test_the_readme_gives_the_run_on_tagslams_frames_a_row_of_its_own(tmp_path):
         "--allow-unsupported"
         not in block.split("| test_1, TagSLAM's frames")[0].split("| test_1 |")[1]
     )
+
+
+@pytest.mark.skipif(not (SHARED / "test_22").is_dir(), reason="the shared TagSLAM data is absent")
+def test_a_setup_runs_again_with_tagslams_odometry_pairing_only_where_its_rig_has_a_topic():
+    """test_22's rig has an odometry topic (/camera/odom/sample): a run with TagSLAM's pairing;
+    test_1 and test_7 (no odometry topic): none."""
+    assert suite.has_odometry_topic(SHARED / "test_22")
+    assert not suite.has_odometry_topic(SHARED / "test_1")
+    assert not suite.has_odometry_topic(SHARED / "test_7")
+    data = made_up_results()
+    data["rows"][0]["runs"].append(dict(data["rows"][0]["runs"][0], mode="tagslam_pairing"))
+    assert "| test_1 | TagSLAM's odometry pairing | ok |" in suite.markdown(data)

@@ -461,10 +461,14 @@ def bodies(results: Results) -> str:
     return "\n".join([*_paragraph(text), "", *_source("bodies", data)]) + "\n"
 
 
-def long_sweep(results: Results) -> str:
-    """The long suite's frames sweep: each method's exponents and its largest run."""
-    data = results["long"]
-    rows = [r for r in data["rows"] if r.get("sweep") == "frames" and "error" not in r]
+def frames_sweep(results: Results) -> str:
+    """The standard suite's frames sweep: each method's exponents and its largest run."""
+    data = results["standard"]
+    rows = [
+        r
+        for r in data["rows"]
+        if r.get("block") == "scaling" and r.get("sweep") == "frames" and "error" not in r
+    ]
     parts = []
     for e in (e for e in data["scaling_fit"] if e["sweep"] == "frames"):
         top = max((r for r in rows if r["method"] == e["method"]), key=lambda r: r["size"])
@@ -474,10 +478,12 @@ def long_sweep(results: Results) -> str:
             f"total {top['total_s']:.0f} s at {top['size']:,})"
         )
     text = (
-        "The loop (72 tags) driven as many laps as it takes, one job at a time "
-        "(`python benchmarks/run.py --suite long --blocks scaling`): " + "; ".join(parts) + "."
+        "The loop (72 tags) driven as many laps as it takes, one job at a time (the standard "
+        "suite's frames sweep, `python benchmarks/run.py --suite standard`): "
+        + "; ".join(parts)
+        + "."
     )
-    return "\n".join([*_paragraph(text), "", *_source("long", data)]) + "\n"
+    return "\n".join([*_paragraph(text), "", *_source("standard", data)]) + "\n"
 
 
 # The results files of the repository, in the order docs/benchmarks.md lists them.
@@ -492,7 +498,6 @@ RESULTS_STEMS = (
     "viewer",
     "tagslam_suite",
     "bodies",
-    "long",
     "pipeline_speed",
 )
 # Results whose script exists but which are still to be made at a clean commit: their blocks and
@@ -534,7 +539,7 @@ GENERATORS: dict[str, Callable[[Results], str]] = {
     "tagslam_suite": tagslam_suite,
     "corners": corners,
     "bodies": bodies,
-    "long": long_sweep,
+    "frames-sweep": frames_sweep,
     "benchmark-runs": benchmark_runs,
 }
 

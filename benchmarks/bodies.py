@@ -13,14 +13,17 @@ Per seed (every generator seeded):
 * ``object``: the tagged block of tagslam/sim/bodies.py turning in front of two static cameras
   (120 frames, 0.5 px), solved by the body graph twice: every extrinsic known, then cam1's
   calibrated from a rough guess (2 deg / 3 cm per axis off, prior 1 rad / 1 m). The block's ATE
-  (RMS position error, no alignment: the world is the static rig's) of each, their ratio
+  (RMS position error, no alignment: the world is the static rig's) of each and of its online
+  track (``bodies.online``: each frame's pose as known right after that frame), their ratio
   (target at most 1.5), cam1's error, marginal and NEES, the block's mean pose NEES.
 * ``odometry``: the block with odometry of seeded noise (2 mrad / 1 mm a frame, 120 frames,
   0.5 px), every 4th frame seen only by a third camera 4.5 m away (16 px tags), frames 50-59
   and 114-119 seen by none, the extrinsics known, solved without and with the odometry, with
   and without amnesia (and of TagSLAM's adaptive noise, 1-10 mm and 2-20 mrad a step, without
   it): the block's ATE over the frames with a pose, that of the far frames and of the unseen
-  ones, and the frames with a pose.
+  ones, and the frames with a pose; without amnesia also those of its online track
+  (``bodies.online``, tagslam/backends/bodies_online.py: each frame's pose as known right after
+  that frame; the online graph remembers under amnesia too, so its rows would repeat these).
 * ``joint``: a moving rig (planar odometry of 1 cm / 5 mrad a step) past a wall of tags, the
   wall out of sight in 40 of 100 frames, carrying a block with its own odometry (2 mrad / 1 mm
   a step) 1 m in front of its camera (tagslam/sim/joint.py), the map by isam2 and its corner
@@ -127,7 +130,9 @@ def markdown(data: dict[str, Any]) -> str:
         lines += ["| quantity | value |", "|---|---|"]
         for label, key, fmt in (
             ("ATE, every extrinsic known, mm", "known_ate_mm", ".2f"),
+            ("online ATE (bodies.online), every extrinsic known, mm", "known_online_ate_mm", ".2f"),
             ("ATE, cam1 calibrated, mm", "calibrated_ate_mm", ".2f"),
+            ("online ATE, cam1 calibrated, mm", "calibrated_online_ate_mm", ".2f"),
             ("ATE ratio (target <= 1.5)", "ate_ratio", ".2f"),
             ("block pose NEES, known", "known_pose_nees", ".1f"),
             ("block pose NEES, cam1 calibrated", "calibrated_pose_nees", ".1f"),
@@ -172,6 +177,11 @@ def _odometry_lines(rows: list[dict[str, Any]]) -> list[str]:
         cells = [_mean(rows, f"{key}_{k}", ".2f") for k in ("ate_mm", "far_mm", "unseen_mm")]
         cells.append(_mean(rows, f"{key}_frames", ".0f"))
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        if f"{key}_online_ate_mm" in rows[0]:  # bodies.online: its track as the run knew it
+            keys = ("ate_mm", "far_mm", "unseen_mm")
+            cells = [_mean(rows, f"{key}_online_{k}", ".2f") for k in keys]
+            cells.append(_mean(rows, f"{key}_online_frames", ".0f"))
+            lines.append(f"| {label}, online | " + " | ".join(cells) + " |")
     return lines
 
 

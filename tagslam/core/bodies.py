@@ -107,6 +107,9 @@ class BodiesConfig:
     # the last solve the map's corner refinement and the body graph's together (a moving rig,
     # no amnesia): backends/graph_joint.py; tests/test_graph_joint.py
     joint: bool = True
+    # the moving bodies tracked during the run too, in an iSAM2 graph of their own (no
+    # look-ahead; bodies/<name>_online.tum): backends/bodies_online.py; tests/test_bodies_online.py
+    online: bool = True
 
     def tag_owner(self) -> dict[int, str]:
         """Tag id -> the moving body that lists it."""

@@ -524,6 +524,8 @@ class Result(Generic[ConfigT]):
     has_online: bool = True
     # the final graph's factors and their errors (error_map.txt, factor_errors.csv); optimize's
     factor_errors: list[FactorError] = field(default_factory=list)
+    # bodies.online: each moving body's poses as the run knew them, body -> frame -> T_world_body
+    body_poses_online: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)
 
     def stamps(self, frames: list[int]) -> np.ndarray:
         by_index = {f.index: f.stamp for f in self.sequence.frames}

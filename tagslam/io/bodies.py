@@ -262,6 +262,11 @@ def body_file(name: str) -> str:
     return f"{BODIES_DIR}/{name}.tum"
 
 
+def body_online_file(name: str) -> str:
+    """``bodies/<name>_online.tum``: a moving body's online track (``bodies.online``)."""
+    return body_file(name)[: -len(".tum")] + "_online.tum"
+
+
 # --- reading back -------------------------------------------------------------------------------
 
 

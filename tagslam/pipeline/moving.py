@@ -11,7 +11,8 @@ camera, which the body graph does not do: those are left out with one warning) a
 has the rig's one pose. With ``bodies.amnesia`` and a moving rig without odometry the map tags'
 observations join the body graph's frame-by-frame solve too (:func:`amnesia_map`): every frame
 restarts from the priors, as TagSLAM's does, and its rig pose and the map's tags are that
-frame's solve.
+frame's solve. With ``bodies.online`` the moving bodies are also tracked during the run, frame
+by frame after the backend's (:func:`online_bodies`, :mod:`tagslam.backends.bodies_online`).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from tagslam.backends.bodies_online import OnlineBodies
 from tagslam.backends.graph_bodies import solve_bodies
 from tagslam.backends.graph_joint import JointResult, joint_map
 from tagslam.backends.reprojection import CornerRefinement
@@ -68,6 +70,23 @@ def split_observations(
             ", ".join(map(str, sorted(left_out))),
         )
     return main, moving
+
+
+def online_bodies(cfg: Config, seq: Sequence) -> OnlineBodies | None:
+    """``bodies.online``: the moving bodies' online graph of the run (the cameras' extrinsics
+    as the sequence gives them, each body's odometry), None without moving bodies or with it
+    off."""
+    if not (cfg.bodies.online and cfg.bodies.moving):
+        return None
+    T_rig_cam = {c.name: c.T_robot_cam for c in seq.cameras}
+    map_tags = map_tag_ids(cfg)
+    return OnlineBodies(
+        cfg,
+        T_rig_cam,
+        lambda t: cfg.bodies.body_of(t, map_tags),
+        body_odometry(cfg, seq),
+        {f.index: f.stamp for f in seq.frames},
+    )
 
 
 def backend_config(cfg: Config) -> Config:

@@ -25,6 +25,7 @@ from tqdm import tqdm
 from tagslam import __version__
 from tagslam.backends import FrameInput, make_backend
 from tagslam.backends.base import covisibility_groups
+from tagslam.backends.bodies_online import OnlineBodies
 from tagslam.core.config import Config
 from tagslam.core.errors import ConfigError
 from tagslam.core.measurements import diagnostics
@@ -53,6 +54,7 @@ from tagslam.pipeline.moving import (
     backend_config,
     has_bodies,
     moving_report,
+    online_bodies,
     split_observations,
 )
 from tagslam.pipeline.results import write_result
@@ -69,6 +71,7 @@ class _Run:
     update_ms: list[float] = field(default_factory=list)
     est: Estimates | None = None
     finish_s: float = 0.0
+    bodies: OnlineBodies | None = None  # bodies.online: the moving bodies tracked as it ran
 
 
 def optimize(
@@ -115,7 +118,7 @@ def optimize(
             backend.small_tags = small_tag_detections(front.detections, seq.tags, cfg.observation)
         steep_moving = _steep_views(backend, seq, cfg, front, moving) if front is not None else {}
         frames = fs.frames() if front is None else _frames_of(front, seq)
-        run = _run_backend(backend, seq, cfg, frames, stream, progress)
+        run = _run_backend(backend, seq, cfg, frames, stream, progress, moving)
         front = front if front is not None else fs.front
         assert front is not None
         assert run.est is not None
@@ -127,6 +130,7 @@ def optimize(
         if stream.sink is not None:
             report["timings"]["viewer"] = stream.sink.stats.as_dict()
         result = Result(seq, cfg, run.est, run.online, report, frame_status=run.status)
+        result.body_poses_online = run.bodies.tracks if run.bodies is not None else {}
         result.factor_errors = factor_errors(
             seq, run.est, front.detections, cfg.observation.pixel_sigma, _priors(cfg)
         )
@@ -289,10 +293,18 @@ def _frames_of(front: FrontEnd, seq: Sequence) -> _Frames:
 
 
 def _run_backend(
-    backend: Any, seq: Sequence, cfg: Config, frames: _Frames, stream: _Stream, progress: bool
+    backend: Any,
+    seq: Sequence,
+    cfg: Config,
+    frames: _Frames,
+    stream: _Stream,
+    progress: bool,
+    moving: dict[int, list[Observation]],
 ) -> _Run:
-    """Every frame through the backend in order (online), then its final solve."""
-    run = _Run()
+    """Every frame through the backend in order (online), and with ``bodies.online`` its
+    ``moving`` bodies' observations through their online graph after it; then its final
+    solve."""
+    run = _Run(bodies=online_bodies(cfg, seq))
     use_odo = cfg.odometry.use and seq.odometry is not None
     info = {f.index: f for f in seq.frames}
     bar = tqdm(
@@ -311,9 +323,14 @@ def _run_backend(
             run.status[f.index] = o.status
             if o.T_world_robot is not None:
                 run.online[f.index] = o.T_world_robot
+            if run.bodies is not None:  # a static rig's pose is the body graph's own
+                T_rig = None if cfg.bodies.static_rig else o.T_world_robot
+                bodies = run.bodies.add_frame(f.index, T_rig, moving.get(f.index, []))
             if stream.sink is not None:
                 why = rejected_detections(dets, observations, seq, cfg) if dets else None
                 stream.sink.log_frame(f, o, dets, why, backend)
+                if run.bodies is not None:
+                    stream.sink.log_bodies(bodies.poses)
             bar.update(1)
     t_finish = time.perf_counter()
     run.est = backend.finish()
@@ -384,6 +401,8 @@ def build_report(
         "cameras": extrinsics_report(est),
         # moving bodies of the body graph: frames with a pose, their tags' T_body_tag
         "moving_bodies": moving_report(est),
+        # bodies.online: the moving bodies' online graph, per body its frames with a pose
+        **({"bodies_online": run.bodies.report()} if run.bodies is not None else {}),
         "timings": _timings(seq, front, run, t_start),
         "graph_error": finite_or_none(est.graph_error),
         "least_constrained_tags": least_constrained(est, 5),
@@ -445,8 +464,19 @@ def _timings(seq: Sequence, front: FrontEnd, run: _Run, t_start: float) -> dict[
         "update_ms_median": percentile(run.update_ms, 50),
         "update_ms_p99": percentile(run.update_ms, 99),
         "update_ms_max": max(run.update_ms) if run.update_ms else None,
+        # bodies.online: the bodies' graph's updates (frames it updated), after the backend's
+        **(_bodies_timings(run.bodies) if run.bodies is not None else {}),
         "finish_s": run.finish_s,
         "total_s": time.perf_counter() - t_start,
+    }
+
+
+def _bodies_timings(bodies: OnlineBodies) -> dict[str, Any]:
+    ms = bodies.update_ms
+    return {
+        "bodies_online_update_ms_median": percentile(ms, 50),
+        "bodies_online_update_ms_p99": percentile(ms, 99),
+        "bodies_online_update_ms_max": max(ms) if ms else None,
     }
 
 

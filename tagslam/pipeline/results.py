@@ -4,7 +4,8 @@ A result folder holds ``tags.yaml``, ``trajectory.tum``, ``trajectory_online.tum
 laser baseline's), ``report.json`` (read back by :func:`tagslam.io.results.read_report`) and
 ``config.resolved.yaml``, with the evaluation and plots when the sequence has ground truth;
 and TagSLAM's files (:mod:`tagslam.io.bodies`): ``camera_poses.yaml``, ``poses.yaml``,
-``bodies/<name>.tum`` and, for optimize, ``error_map.txt`` and ``factor_errors.csv``.
+``bodies/<name>.tum`` (with ``bodies.online``, each moving body's ``bodies/<name>_online.tum``)
+and, for optimize, ``error_map.txt`` and ``factor_errors.csv``.
 It is written all at once.
 """
 
@@ -25,6 +26,7 @@ from tagslam.io.bodies import (
     FACTOR_ERRORS_FILE,
     POSES_FILE,
     body_file,
+    body_online_file,
     factor_error_rows,
     format_camera_poses,
     format_error_map,
@@ -121,6 +123,10 @@ def _write_bodies(result: Result, stage: Path) -> set[str]:
     atomic_write_text(stage / POSES_FILE, format_poses_yaml(layout))
     for body in layout.dynamic:
         write_tum(stage / body_file(body.name), body.stamps, body.T_world_body)
+    for name, poses in result.body_poses_online.items():  # bodies.online
+        frames = sorted(poses)
+        T = np.array([poses[f] for f in frames]).reshape(-1, 4, 4)
+        write_tum(stage / body_online_file(name), result.stamps(frames), T)
     if not result.factor_errors:
         return set()
     atomic_write_text(stage / ERROR_MAP_FILE, format_error_map(result.factor_errors))

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from tagslam.backends.bodies_online import OnlineBodies
 from tagslam.backends.graph_bodies import BodiesSolution, solve_bodies
 from tagslam.core.camera import CameraModel
 from tagslam.core.config import Config, load_config
@@ -268,6 +269,8 @@ def run_object(
         )
         out[f"{mode}_seconds"] = time.perf_counter() - t0
         out |= {f"{mode}_{k}": v for k, v in track_error(sol, scene).items()}
+        online = online_errors_mm(scene, object_config(False, cal), {"cam1": T_cam1})
+        out[f"{mode}_online_ate_mm"] = _rms_mm(list(online.values()))
     cov = sol.T_rig_cam_covariance.get("cam1")
     err = extrinsic_error(T_true, sol.T_rig_cam["cam1"], cov)
     out |= {f"cam1_{k}": v for k, v in {**err, **marginal_sigmas(cov)}.items()}
@@ -280,10 +283,12 @@ def object_errors_mm(
     amnesia: bool,
     odometry: tuple[float, float] | None,
     adaptive: dict[str, float] | None = None,
+    online: bool = False,
 ) -> dict[int, float]:
     """The block's position error per frame placed (mm), the extrinsics known, solved with its
     odometry of ``odometry`` (sigma_rot rad, sigma_trans m per frame) or without; ``adaptive``:
-    TagSLAM's adaptive noise instead, of these ``odom_*acceleration_min/max``."""
+    TagSLAM's adaptive noise instead, of these ``odom_*acceleration_min/max``; ``online``: of
+    its online track instead (:func:`online_errors_mm`)."""
     block: dict[str, Any] | None = None
     if odometry is not None:
         block = {"odometry_file": "odometry.csv", "odom_sigma_rot": odometry[0]}  # not read
@@ -292,6 +297,8 @@ def object_errors_mm(
     cfg = object_config(amnesia, None, block=block)
     T_rig_cam = {c: m.T_robot_cam for c, m in scene.cameras.items()}
     odo = {"block": scene.T_odom_body()} if odometry is not None else None
+    if online:
+        return online_errors_mm(scene, cfg, None, odo)
     sol = solve_bodies(
         cfg,
         scene.observations,
@@ -305,6 +312,25 @@ def object_errors_mm(
     return {
         f: 1000 * float(np.linalg.norm(T[:3, 3] - scene.T_world_body[f][:3, 3]))
         for f, T in sol.bodies["block"].T_world_body.items()
+    }
+
+
+def online_errors_mm(
+    scene: ObjectScene,
+    cfg: Config,
+    T_rig_cam: dict[str, np.ndarray] | None = None,
+    odometry: dict[str, dict[int, np.ndarray]] | None = None,
+) -> dict[int, float]:
+    """The block's online track (:class:`~tagslam.backends.bodies_online.OnlineBodies`, the
+    frames added in order, each pose as known right after its frame): its position error per
+    frame with a pose (mm); ``T_rig_cam``: extrinsics other than the true ones."""
+    T_rc = {c: m.T_robot_cam for c, m in scene.cameras.items()} | (T_rig_cam or {})
+    ob = OnlineBodies(cfg, T_rc, lambda t: "block", odometry, scene.stamps or None)
+    for f in sorted(scene.T_world_body):
+        ob.add_frame(f, None, scene.observations.get(f, []))
+    return {
+        f: 1000 * float(np.linalg.norm(T[:3, 3] - scene.T_world_body[f][:3, 3]))
+        for f, T in ob.tracks["block"].items()
     }
 
 
@@ -339,4 +365,10 @@ def run_object_odometry(
         out[f"{key}_far_mm"] = _rms_mm([e[f] for f in far if f in e])
         out[f"{key}_unseen_mm"] = _rms_mm([e[f] for f in unseen if f in e])
         out[f"{key}_frames"] = len(e)
+        if not amnesia:  # the online graph remembers with amnesia too: the same track
+            e = object_errors_mm(scene, amnesia, odo, adaptive, online=True)
+            out[f"{key}_online_ate_mm"] = _rms_mm(list(e.values()))
+            out[f"{key}_online_far_mm"] = _rms_mm([e[f] for f in far if f in e])
+            out[f"{key}_online_unseen_mm"] = _rms_mm([e[f] for f in unseen if f in e])
+            out[f"{key}_online_frames"] = len(e)
     return out

@@ -196,6 +196,12 @@ class RerunSink:
         self.stats.frames += 1
         self.stats.ms += (time.perf_counter() - t0) * 1e3
 
+    def log_bodies(self, poses: dict[str, np.ndarray]) -> None:
+        """The moving bodies' online poses of the frame (``bodies.online``): ``world/bodies/
+        <name>``, the frame's time as :meth:`log_frame` set it."""
+        for name, T in poses.items():
+            self.rec.log(self.path("world", "bodies", name), transform(T))
+
     def _append_online(self, p: np.ndarray) -> None:
         self._online.append(np.asarray(p, dtype=np.float64))
         piece = self.path("world", "trajectory", "online", str(self._piece))

@@ -9,8 +9,9 @@ each body tag's ``T_body_tag`` (``t``: one per tag, shared by the frames; a tag 
 ``position`` has its prior, and a prior up to :data:`~.graph_bodies.TIGHT_TAG_PRIOR` is also its
 initial pose: the posed tags fix the body's gauge), with ``bodies.static_rig`` the rig's one
 pose (``r``, its prior) and the calibrated cameras' ``T_world_cam`` (``c``, each tied to ``r`` by
-its prior on ``T_rig_cam``). A moving rig's pose of a frame is the map backend's online pose of
-that frame, a constant: what the run knew then. Factors: one per observation of a body tag,
+its prior on ``T_rig_cam``), each a constant at its prior where that is tight
+(:meth:`OnlineBodies._fixed_rig`). A moving rig's pose of a frame is the map backend's online
+pose of that frame, a constant: what the run knew then. Factors: one per observation of a body tag,
 ``T_world_rig T_rig_cam T_cam_tag = T_world_body T_body_tag`` under the observation's covariance
 (:func:`chain_factor`, a ``gtsam.CustomFactor`` of up to three variables), in the robust kernel
 the map's graph is built with; between a body's consecutive poses its odometry's step
@@ -18,12 +19,17 @@ the map's graph is built with; between a body's consecutive poses its odometry's
 :meth:`~.graph_bodies.BodyGraph.motion_factors`. A body with odometry has a pose at every frame
 its odometry covers once it was placed (the frames no camera sees it in carried by the step).
 
-Initialised as the body graph is: a frame's body pose from its best observation of a tag already
-placed (else of a tag with a loose prior, placed at its prior; else carried by the odometry),
-then the new tags from it. Of an observation's two IPPE solutions the one that agrees with the
-body's prediction (the body's pose predicted by its motion model, the placed tags through it) is
-taken, else the better-fitting one. With ``bodies.amnesia`` this graph still remembers: its tags'
-poses are shared over the run (the final body graph restarts every frame as TagSLAM does).
+Initialised as the body graph is: a frame's body pose from its observations of tags already
+placed, of the poses they give (each view's two IPPE solutions) the one the frame's other views
+of placed tags agree with best (a Cauchy cost of their Mahalanobis distances), ties to a view
+through a camera whose pose is a constant, then the unambiguous and better-fitting one; with no
+placed tag in view, a body none of whose tags has a tight prior from a tag's loose prior (a body
+with one waits for it), else the body's odometry carries it. New tags are then placed from it,
+and of each view the IPPE solution whose rotation is nearer the prediction is taken. Each frame
+is one iSAM2 update and one more Gauss-Newton step (the new poses start one view off: on the
+simulated block 1.63 -> 1.55 mm, with odometry 3.92 -> 2.02 mm). With ``bodies.amnesia`` this
+graph still remembers: its tags' poses are shared over the run (the final body graph restarts
+every frame as TagSLAM does).
 
 The map's graph is not touched: a body without a motion model tells the rig nothing (its pose of
 each frame is free), and one with a motion model is joined with the map in the final joint
@@ -57,8 +63,9 @@ from tagslam.core.records import Observation
 
 log = logging.getLogger(__name__)
 
-# chi-square 6 dof at 0.1 %: a placed tag's observation that disagrees more counts as this much
-DISAGREE_CAP = 22.5
+# chi-square 6 dof at 0.1 %: the scale of the Cauchy cost of a placed tag's disagreement (a
+# view that disagrees counts little more than one that disagrees a little, but still more)
+DISAGREE_SCALE = 22.5
 
 
 def chain_factor(
@@ -176,6 +183,7 @@ class OnlineBodies:
         self._all.values.insert(fr.values)
         try:
             self.isam.update(fr.graph, fr.values)
+            self.isam.update()  # a second Gauss-Newton step: the new poses start one view off
             return
         except RuntimeError as exc:
             if self.factorization == "qr":
@@ -189,6 +197,7 @@ class OnlineBodies:
         self.factorization = "qr"
         self.isam = self._make_isam()
         self.isam.update(self._all.graph, values)
+        self.isam.update()
 
     def estimate(self, key: int) -> np.ndarray:
         T = self._estimates.get(key)
@@ -363,20 +372,24 @@ class OnlineBodies:
                 if (T_bt := self._tag(o.tag_id, fr, loose=True)) is not None:
                     placed = [(o, link, T_bt)]
                     break
+        # ties go to a camera whose pose is a constant, then to the unambiguous, better view
+        placed.sort(key=lambda p: (p[1].key >= 0, bool(p[0].ambiguous), p[0].reprojection_error_px))
         seen = [(o, self._T_world_cam(link, fr), T_bt) for o, link, T_bt in placed]
         cands = np.array([T_wc @ M @ inv_T(T_bt) for o, T_wc, T_bt in seen for M in _solutions(o)])
         if not len(cands):
             return None
         d = _disagreement([o for o, _, _ in seen], [(T_wc, T_bt) for _, T_wc, T_bt in seen], cands)
-        if predicted is not None:  # a tie broken by the nearer turn from the prediction
-            turn = [rotation_angle(predicted[:3, :3].T @ T[:3, :3]) for T in cands]
-            return cands[min(range(len(cands)), key=lambda n: (d[n], turn[n]))]
-        return cands[int(np.argmin(d))]
+        turn = [  # a tie broken by the nearer turn from the prediction, then the better view
+            0.0 if predicted is None else rotation_angle(predicted[:3, :3].T @ T[:3, :3])
+            for T in cands
+        ]
+        return cands[min(range(len(cands)), key=lambda n: (d[n], turn[n], n))]
 
     def _observe(self, o: Observation, link: _Link, key: int, T_wb: np.ndarray, fr: _Frame) -> None:
-        """One observation's factor, of the IPPE solution nearer the tag's prediction; a new
-        tag placed from the body's pose (the better-fitting solution, or the one nearer its
-        loose prior)."""
+        """One observation's factor: of its IPPE solutions the one whose rotation is nearer the
+        tag's prediction (the body's initial pose of the frame and the tag's placed pose); a
+        new tag placed from the body's pose (the better-fitting
+        solution, or the one nearer its loose prior)."""
         T_wc = self._T_world_cam(link, fr)
         T_bt = self._tag(o.tag_id, fr)
         sols = _solutions(o)
@@ -416,12 +429,14 @@ def _disagreement(
     """(N,) how far N candidate body poses are from the observations: per observation the
     squared Mahalanobis distance of its predicted ``T_cam_tag = T_world_cam^-1 T_world_body
     T_body_tag`` (``chains``: its ``(T_world_cam, T_body_tag)``) from its nearer IPPE solution,
-    under that solution's covariance, capped at :data:`DISAGREE_CAP` (one wrong tag counts no
-    more than a clear disagreement), summed over the observations."""
+    under that solution's covariance, in a Cauchy cost of scale :data:`DISAGREE_SCALE` (one
+    wrong tag or camera outvoted by the others, yet a view a camera's rough extrinsic puts 2
+    degrees off outweighed by one 100 degrees off, the other IPPE solution: the simulated block's
+    seed 3 with cam1 calibrated from a rough guess), summed over the observations."""
     T_cw = inv_T_batch(np.array([T_wc for T_wc, _ in chains]))  # (S,4,4)
     T_bt = np.array([T for _, T in chains])
     Z = T_cw[None] @ T_world_body[:, None] @ T_bt[None]  # (N,S,4,4)
-    best = np.full((len(T_world_body), len(obs)), DISAGREE_CAP)
+    best = np.full((len(T_world_body), len(obs)), np.inf)
     for s, o in enumerate(obs):
         for M, C in ((o.T_cam_tag, o.covariance), (o.T_cam_tag_alt, o.covariance_alt)):
             if M is None:
@@ -429,7 +444,7 @@ def _disagreement(
             r = se3_log_batch(inv_T(M)[None] @ Z[:, s])  # (N,6)
             W = np.linalg.inv(C if C is not None else o.covariance)
             best[:, s] = np.minimum(best[:, s], np.einsum("ni,ij,nj->n", r, W, r))
-    return best.sum(axis=1)
+    return (DISAGREE_SCALE * np.log1p(best / DISAGREE_SCALE)).sum(axis=1)
 
 
 def _tight(noise: gtsam.noiseModel.Gaussian) -> bool:

@@ -182,7 +182,7 @@ class OnlineBodies:
         self._all.graph.push_back(fr.graph)
         self._all.values.insert(fr.values)
         try:
-            self.isam.update(fr.graph, fr.values)
+            self.isam.update(fr.graph, fr.values, constrainedKeys=self._shared_last(fr))
             self.isam.update()  # a second Gauss-Newton step: the new poses start one view off
             return
         except RuntimeError as exc:
@@ -196,8 +196,19 @@ class OnlineBodies:
             values.insert(key, T)
         self.factorization = "qr"
         self.isam = self._make_isam()
-        self.isam.update(self._all.graph, values)
+        self.isam.update(self._all.graph, values, constrainedKeys=self._shared_last(fr))
         self.isam.update()
+
+    def _shared_last(self, fr: _Frame) -> gtsam.KeyGroupMap:
+        """The variables every frame shares (tags, a static rig and its cameras) eliminated
+        last, at the root of the Bayes tree: iSAM2's default puts the newest last, and a tag
+        eliminated before the body poses that see it joins them all into one clique (TagSLAM's
+        test_18, 1,085 frames of a block with 10 tags: 60 ms an update, growing)."""
+        groups = gtsam.KeyGroupMap()
+        for key in self.placed | set(fr.initial):
+            if chr(gtsam.Symbol(key).chr()) in "trc":
+                groups.insert2(key, 1)
+        return groups
 
     def estimate(self, key: int) -> np.ndarray:
         T = self._estimates.get(key)

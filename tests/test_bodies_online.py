@@ -22,6 +22,9 @@ from tagslam.core.geometry import inv_T, se3_exp
 from tagslam.io.formats import read_tum
 from tagslam.sim.bodies import object_config, object_errors_mm, object_scene, online_errors_mm
 
+rerun = pytest.importorskip("rerun")
+from rerun.chunk import RrdReader  # noqa: E402
+
 TEST_4 = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "tagslam_more" / "test_4"
 
 
@@ -88,10 +91,13 @@ def test_the_online_track_of_the_simulated_block_is_near_the_truth() -> None:
 def test_test_4_writes_the_online_track_and_leaves_every_other_file_as_it_was(
     tmp_path: Path,
 ) -> None:
-    on, off = tmp_path / "on", tmp_path / "off"
+    """The run with bodies.online streams to a rerun recording too: each frame's online pose of
+    the wand is logged at ``world/bodies/wand`` as the frame comes."""
+    on, off, rrd = tmp_path / "on", tmp_path / "off", tmp_path / "on.rrd"
     for out, flag in ((on, "true"), (off, "false")):
         args = ["-q", "optimize", str(TEST_4), "--out", str(out), "--no-progress", "--no-plots"]
-        assert main([*args, "--set", f"bodies.online={flag}"]) == 0
+        stream = ["--rerun", "save", str(rrd)] if flag == "true" else []
+        assert main([*args, "--set", f"bodies.online={flag}", *stream]) == 0
     report = json.loads((on / "report.json").read_text())
     stamps, T = read_tum(on / "bodies" / "wand_online.tum")
     assert len(stamps) == report["bodies_online"]["frames"]["wand"] > 90
@@ -100,6 +106,15 @@ def test_test_4_writes_the_online_track_and_leaves_every_other_file_as_it_was(
     # measured: 4.2 mm median, 6.2 mm largest from the final track (its corner refinement)
     d = [np.linalg.norm(Ti[:3, 3] - final[t][:3, 3]) for t, Ti in zip(stamps, T, strict=True)]
     assert float(np.median(d)) < 0.01
+    logged = [
+        np.asarray(v[0])
+        for chunk in RrdReader(rrd).stream()
+        if chunk.entity_path.endswith("world/bodies/wand")
+        for v in chunk.to_record_batch().to_pydict().get("Transform3D:translation", [])
+        if v is not None
+    ]
+    assert len(logged) == len(stamps)
+    assert np.allclose(logged[-1], T[-1][:3, 3], atol=1e-6)
     assert "bodies_online" not in json.loads((off / "report.json").read_text())
     assert not (off / "bodies" / "wand_online.tum").exists()
     files = {p.relative_to(off) for p in off.rglob("*") if p.is_file()}

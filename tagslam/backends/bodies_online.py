@@ -319,7 +319,9 @@ class OnlineBodies:
 
     def _prediction(self, i: int, frame: int) -> tuple[np.ndarray | None, Any]:
         """The body's pose of ``frame`` predicted from its last one, and the motion factor's
-        ``(step, noise)`` (None, None without a motion model or a last pose)."""
+        ``(step, noise)``: without a motion model the last pose itself and no factor (it only
+        breaks a tie between a single view's two IPPE solutions, :meth:`_place`: TagSLAM's
+        test_18, a tumbling block seen by one camera); None, None without a last pose."""
         m = self.cfg.bodies.moving[i]
         if i not in self.last:
             return None, None
@@ -330,7 +332,7 @@ class OnlineBodies:
             return T_a @ step[0], (step[0], noise_from_sigmas(step[1], step[2]))
         if m.motion_sigma_rot > 0 and m.motion_sigma_trans > 0:
             return T_a, (np.eye(4), noise_from_sigmas(m.motion_sigma_rot, m.motion_sigma_trans))
-        return None, None
+        return T_a, None
 
     def _add_body(
         self, i: int, frame: int, obs: list[tuple[Observation, _Link]], fr: _Frame
@@ -394,7 +396,8 @@ class OnlineBodies:
             0.0 if predicted is None else rotation_angle(predicted[:3, :3].T @ T[:3, :3])
             for T in cands
         ]
-        return cands[min(range(len(cands)), key=lambda n: (d[n], turn[n], n))]
+        tied = np.floor(d)  # within one unit of chi-square: as good (a single view's two poses)
+        return cands[min(range(len(cands)), key=lambda n: (tied[n], turn[n], n))]
 
     def _observe(self, o: Observation, link: _Link, key: int, T_wb: np.ndarray, fr: _Frame) -> None:
         """One observation's factor: of its IPPE solutions the one whose rotation is nearer the

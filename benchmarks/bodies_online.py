@@ -76,17 +76,17 @@ def compare_bodies(src: Path, out: Path) -> dict[str, Any]:
 def _cell(a: dict[str, Any] | None) -> str:
     if not a or a.get("rms_m") is None:
         return "-"
-    cov = 100 * (a.get("coverage") or 0.0)
     rms, top = 100 * a["rms_m"], 100 * a["max_m"]
-    return f"{rms:.2f} / {top:.2f} cm, {a['max_deg']:.1f} deg ({cov:.0f}%)"
+    n = f"{a['poses']} of {a['reference_poses']}"
+    return f"{rms:.2f} / {top:.2f} cm, {a['max_deg']:.1f} deg ({n})"
 
 
 def markdown(data: dict[str, Any]) -> str:
     lines = [
         "# Moving bodies online vs final vs TagSLAM (`benchmarks/bodies_online.py`)",
         "",
-        "Position RMS / max, rotation max, coverage of the second track. TagSLAM's track is its",
-        "own estimate as it ran (`/tagslam/odom/body_<name>`), not truth.",
+        "Position RMS / max, rotation max (poses compared of the second track's). TagSLAM's track",
+        "is its own estimate as it ran (`/tagslam/odom/body_<name>`), not truth.",
         "",
         "| setup | body | frames online / final | online vs TagSLAM | final vs TagSLAM |"
         " online vs final | bodies' update ms median / p99 / max | map update ms median |",

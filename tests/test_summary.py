@@ -93,6 +93,13 @@ def test_moving_bodies_are_named_with_their_frames_and_tags():
     )
     assert "moving bodies: wand 101 frames with a pose, 2 tags on it (612 observations" in text
     assert "moving bodies" not in format_summary(REPORT)
+    assert "online:" not in text
+    online = {
+        "bodies_online": {"frames": {"wand": 99}},
+        "timings": {"bodies_online_update_ms_median": 4.2},
+    }
+    text = format_summary({**REPORT, "moving_bodies": bodies, **online})
+    assert "online: wand 99 frames, update median 4.2 ms (bodies/<name>_online.tum)" in text
 
 
 def test_the_measurement_table_is_tagslams_diagnostics():

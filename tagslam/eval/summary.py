@@ -153,8 +153,14 @@ def moving_body_lines(report: dict[str, Any]) -> list[str]:
         f"{name} {b['frames']} frames with a pose, {len(b['tags'])} tags on it"
         for name, b in sorted(bodies.items())
     )
+    online = report.get("bodies_online")
+    ms = (report.get("timings") or {}).get("bodies_online_update_ms_median") or 0.0
+    per = "; ".join(f"{n} {k} frames" for n, k in sorted((online or {}).get("frames", {}).items()))
+    where = "bodies/<name>_online.tum"
+    online_lines = [f"online: {per}, update median {ms:.1f} ms ({where})"] if online else []
     return [
         f"moving bodies: {text} ({n_obs} observations, bodies/<name>.tum)",
+        *online_lines,
         *joint_lines(report),
     ]
 

@@ -27,9 +27,9 @@ placed tag in view, a body none of whose tags has a tight prior from a tag's loo
 with one waits for it), else the body's odometry carries it. New tags are then placed from it,
 and of each view the IPPE solution whose rotation is nearer the prediction is taken. Each frame
 is one iSAM2 update and one more Gauss-Newton step (the new poses start one view off: on the
-simulated block 1.63 -> 1.55 mm, with odometry 3.92 -> 2.02 mm). With ``bodies.amnesia`` this
-graph still remembers: its tags' poses are shared over the run (the final body graph restarts
-every frame as TagSLAM does).
+simulated block's seed 0, 1.63 -> 1.42 mm, with odometry 4.86 -> 2.07 mm). With
+``bodies.amnesia`` this graph still remembers: its tags' poses are shared over the run (the
+final body graph restarts every frame as TagSLAM does).
 
 The map's graph is not touched: a body without a motion model tells the rig nothing (its pose of
 each frame is free), and one with a motion model is joined with the map in the final joint

@@ -143,7 +143,8 @@ def markdown(data: dict[str, Any]) -> str:
             ("cam1 NEES", "cam1_nees", ".1f"),
             ("body graph, calibrated, s", "calibrated_seconds", ".1f"),
         ):
-            lines.append(f"| {label} | {_mean(obj, key, fmt)} |")
+            if key in obj[0]:  # the online rows: results written before bodies.online lack them
+                lines.append(f"| {label} | {_mean(obj, key, fmt)} |")
     lines += _odometry_lines([r for r in rows if r["scenario"] == "odometry"])
     lines += _joint_lines([r for r in rows if r["scenario"] == "joint"])
     wall = [r for r in rows if r["scenario"] == "wall"]

@@ -73,6 +73,24 @@ def test_an_online_pose_does_not_change_when_later_frames_follow() -> None:
         assert np.array_equal(T, full[f]), f
 
 
+def test_a_graph_gtsam_cannot_solve_stops_the_online_graph_not_the_run(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    scene = object_scene(20, 0.5, seed=2)
+    T_rig_cam = {c: m.T_robot_cam for c, m in scene.cameras.items()}
+    ob = OnlineBodies(object_config(), T_rig_cam, lambda t: "block")
+    for f in range(10):
+        ob.add_frame(f, None, scene.observations.get(f, []))
+
+    def fail(*_: object, **__: object) -> None:
+        raise RuntimeError("Indeterminant linear system")
+
+    monkeypatch.setattr(ob, "_update", fail)
+    assert ob.add_frame(10, None, scene.observations[10]).poses == {}
+    assert ob.add_frame(11, None, scene.observations[11]).poses == {}
+    assert len(ob.tracks["block"]) == 10 and ob.report()["stopped_at_frame"] == 10
+
+
 def test_the_online_track_of_the_simulated_block_is_near_the_truth() -> None:
     """Measured (seeds 0-4, benchmarks/bodies.py): online ATE 1.6-1.7 mm against the body
     graph's 1.4-1.5 mm after the run; bound 3 mm. With its odometry (2 mrad / 1 mm a step) every

@@ -167,6 +167,7 @@ class OnlineBodies:
             if any(t.id in self.bg.tag_priors and self.bg.tag_priors[t.id][2] for t in m.tags)
         }
         self.counts = {"observations": 0, "not_placed": 0, "left_out": 0, "carried": 0}
+        self.stopped: int | None = None  # the frame GTSAM could not solve, if one
 
     def _make_isam(self) -> gtsam.ISAM2:
         params = gtsam.ISAM2Params()
@@ -227,8 +228,12 @@ class OnlineBodies:
         self, frame: int, T_world_rig: np.ndarray | None, observations: list[Observation]
     ) -> OnlineFrame:
         """One frame: its observations of body tags (``T_world_rig``: the moving rig's online
-        pose of it, None if the map backend has none), the bodies' motion, one iSAM2 update."""
+        pose of it, None if the map backend has none), the bodies' motion, one iSAM2 update.
+        A graph GTSAM cannot solve (after the QR re-factorisation) stops the online graph with a
+        warning and no pose from then on: the run and its final answer go on without it."""
         t0 = time.perf_counter()
+        if self.stopped is not None:
+            return OnlineFrame({}, 0.0)
         fr = _Frame()
         by_body: dict[int, list[tuple[Observation, _Link]]] = {}
         for o in observations:
@@ -244,7 +249,12 @@ class OnlineBodies:
                 posed.append((m.name, B(i, frame)))
         updated = bool(fr.graph.size() or fr.values.size())
         if updated:
-            self._update(frame, fr)
+            try:
+                self._update(frame, fr)
+            except RuntimeError as exc:
+                log.warning("frame %d: the bodies' online graph stops here: %s", frame, exc)
+                self.stopped = frame
+                return OnlineFrame({}, (time.perf_counter() - t0) * 1e3)
             self.placed |= set(fr.initial)
             self._estimates = {}
         poses = {name: self.estimate(k) for name, k in posed}
@@ -434,6 +444,7 @@ class OnlineBodies:
             "frames": {n: len(t) for n, t in self.tracks.items()},
             **self.counts,
             "update_s": float(np.sum(self.update_ms)) / 1e3,
+            **({"stopped_at_frame": self.stopped} if self.stopped is not None else {}),
         }
 
 

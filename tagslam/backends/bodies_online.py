@@ -21,13 +21,14 @@ its odometry covers once it was placed (the frames no camera sees it in carried 
 
 Initialised as the body graph is: a frame's body pose from its observations of tags already
 placed, of the poses they give (each view's two IPPE solutions) the one the frame's other views
-of placed tags agree with best (a Cauchy cost of their Mahalanobis distances), ties to a view
-through a camera whose pose is a constant, then the unambiguous and better-fitting one; with no
-placed tag in view, a body none of whose tags has a tight prior from a tag's loose prior (a body
-with one waits for it), else the body's odometry carries it. New tags are then placed from it,
+of placed tags agree with best (a Cauchy cost of their Mahalanobis distances), a tie to the one
+nearer the body's predicted pose (its motion model's, else its last), then to a view through a
+camera whose pose is a constant, unambiguous and better-fitting; with no placed tag in view from
+a tag's loose prior, else the body's odometry carries it. New tags are then placed from it,
 and of each view the IPPE solution whose rotation is nearer the prediction is taken. Each frame
-is one iSAM2 update and one more Gauss-Newton step (the new poses start one view off: on the
-simulated block's seed 0, 1.63 -> 1.42 mm, with odometry 4.86 -> 2.07 mm). With
+is one iSAM2 update (QR, the shared variables at the root) and one more Gauss-Newton step (the
+new poses start one view off: on the simulated block's seed 0, 1.63 -> 1.42 mm, with odometry
+4.86 -> 2.07 mm). With
 ``bodies.amnesia`` this graph still remembers: its tags' poses are shared over the run (the
 final body graph restarts every frame as TagSLAM does).
 
@@ -151,9 +152,7 @@ class OnlineBodies:
         # the body graph's priors, keys, odometry steps and motion model, nothing of its solve
         self.bg = BodyGraph(cfg, T_rig_cam, {}, None, odometry, stamps)
         self.cfg, self.body_of = cfg, body_of
-        self.factorization = cfg.backend.factorization
         self.isam = self._make_isam()
-        self._all = _Frame()  # everything added, to re-seed a QR iSAM2 if Cholesky fails
         self.kernel = building_kernel(cfg.backend.robust_kernel, cfg.backend.robust_param)
         self.placed: set[int] = set()
         self.priors_in: set[int] = set()  # the tags whose prior is in the graph
@@ -161,43 +160,25 @@ class OnlineBodies:
         self.last: dict[int, int] = {}  # body index -> its last frame with a pose
         self.tracks: dict[str, dict[int, np.ndarray]] = {m.name: {} for m in cfg.bodies.moving}
         self.update_ms: list[float] = []
-        self.tight_bodies = {  # the bodies with a tag whose prior is tight: they fix its gauge
-            i
-            for i, m in enumerate(cfg.bodies.moving)
-            if any(t.id in self.bg.tag_priors and self.bg.tag_priors[t.id][2] for t in m.tags)
-        }
         self.counts = {"observations": 0, "not_placed": 0, "left_out": 0, "carried": 0}
         self.stopped: int | None = None  # the frame GTSAM could not solve, if one
 
     def _make_isam(self) -> gtsam.ISAM2:
+        """iSAM2 with the map's relinearisation settings and QR: a body placed from its tags'
+        loose priors (TagSLAM's setups write 1 m and 1 rad for a rough guess) has its gauge
+        fixed by them alone until a tightly posed tag joins, 1e6 times weaker than a view, and
+        Cholesky finds that system indeterminate (TagSLAM's test_15 at frame 5, test_18); QR
+        solves it, at the same cost here (test_18's median update 8.7 ms against Cholesky's
+        13.4 ms, one run each) as the shared variables sit at the root (:meth:`_shared_last`)."""
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(self.cfg.backend.relinearize_threshold)
         params.relinearizeSkip = self.cfg.backend.relinearize_skip
-        params.setFactorization(self.factorization.upper())
+        params.setFactorization("QR")
         return gtsam.ISAM2(params)
 
-    def _update(self, frame: int, fr: _Frame) -> None:
-        """One iSAM2 update; where Cholesky reports an indeterminate system, the graph so far
-        handed to a fresh QR iSAM2 from the last linearisation point, once, as the map
-        backend does (:class:`~tagslam.backends.isam2.Isam2Backend`)."""
-        self._all.graph.push_back(fr.graph)
-        self._all.values.insert(fr.values)
-        try:
-            self.isam.update(fr.graph, fr.values, constrainedKeys=self._shared_last(fr))
-            self.isam.update()  # a second Gauss-Newton step: the new poses start one view off
-            return
-        except RuntimeError as exc:
-            if self.factorization == "qr":
-                raise
-            log.warning("frame %d: the bodies' online graph: %s; going on with QR", frame, exc)
-        theta = self.isam.getLinearizationPoint()
-        values = gtsam.Values()
-        for key in self._all.values.keys():
-            T = theta.atPose3(key) if theta.exists(key) else self._all.values.atPose3(key)
-            values.insert(key, T)
-        self.factorization = "qr"
-        self.isam = self._make_isam()
-        self.isam.update(self._all.graph, values, constrainedKeys=self._shared_last(fr))
+    def _update(self, fr: _Frame) -> None:
+        """One iSAM2 update and a second Gauss-Newton step (the new poses start one view off)."""
+        self.isam.update(fr.graph, fr.values, constrainedKeys=self._shared_last(fr))
         self.isam.update()
 
     def _shared_last(self, fr: _Frame) -> gtsam.KeyGroupMap:
@@ -229,8 +210,8 @@ class OnlineBodies:
     ) -> OnlineFrame:
         """One frame: its observations of body tags (``T_world_rig``: the moving rig's online
         pose of it, None if the map backend has none), the bodies' motion, one iSAM2 update.
-        A graph GTSAM cannot solve (after the QR re-factorisation) stops the online graph with a
-        warning and no pose from then on: the run and its final answer go on without it."""
+        A graph GTSAM cannot solve stops the online graph with a warning and no pose from then
+        on: the run and its final answer go on without it."""
         t0 = time.perf_counter()
         if self.stopped is not None:
             return OnlineFrame({}, 0.0)
@@ -250,7 +231,7 @@ class OnlineBodies:
         updated = bool(fr.graph.size() or fr.values.size())
         if updated:
             try:
-                self._update(frame, fr)
+                self._update(fr)
             except RuntimeError as exc:
                 log.warning("frame %d: the bodies' online graph stops here: %s", frame, exc)
                 self.stopped = frame
@@ -350,7 +331,7 @@ class OnlineBodies:
         """Body ``i``'s pose of ``frame``, its observations and its motion factor into ``fr``;
         whether it has a pose of this frame."""
         predicted, motion = self._prediction(i, frame)
-        T_wb = self._place(obs, predicted, fr, loose=i not in self.tight_bodies)
+        T_wb = self._place(obs, predicted, fr)
         carried = (
             T_wb is None
             and motion is not None
@@ -378,18 +359,14 @@ class OnlineBodies:
         obs: list[tuple[Observation, _Link]],
         predicted: np.ndarray | None,
         fr: _Frame,
-        loose: bool,
     ) -> np.ndarray | None:
         """The body's initial pose of the frame: of the poses its observations of placed tags
         give (each of its two IPPE solutions), the one the frame's other observations of placed
-        tags agree with best (:func:`_disagreement`), the prediction breaking a tie; else, with
-        ``loose`` (a body none of whose tags has a tight prior), from the best observation of a
-        tag with a loose prior, placed at it. A body with a tightly posed tag waits for it: its
-        tags' loose priors (TagSLAM's setups write 1 m and 1 rad for a rough guess) would be
-        all that fixes its gauge, 1e6 times weaker than a view, and iSAM2's Cholesky finds such
-        a system indeterminate (TagSLAM's test_15, whose first frames miss its posed tag 0)."""
+        tags agree with best (:func:`_disagreement`), the prediction breaking a tie; else from
+        the best observation of a tag with a loose prior, placed at it (TagSLAM's test_15, whose
+        first frames miss its posed tag 0: 139 -> 233 of its frames placed)."""
         placed = [(o, link, T) for o, link in obs if (T := self._tag(o.tag_id, fr)) is not None]
-        if not placed and loose:
+        if not placed:
             order = sorted(obs, key=lambda ol: (bool(ol[0].ambiguous), ol[0].reprojection_error_px))
             for o, link in order:
                 if (T_bt := self._tag(o.tag_id, fr, loose=True)) is not None:

@@ -33,7 +33,8 @@ Per seed (every generator seeded):
   tags' RMS and largest error (mm), the rig's pose NEES under its marginals (the map
   refinement's, or the joint solve's); and with a second camera on the rig (cam1, seeing the
   wall and the block, its extrinsic calibrated from identity, the block's odometry): those and
-  cam1's error, marginal sigmas and NEES.
+  cam1's error, marginal sigmas and NEES; and the block's online track (``bodies.online``, on
+  the map backend's online rig poses) with the rig's online error.
 * ``wall``: 16 tags on a 7.5 m wall (tagslam/sim/wall.py, 150 frames, 0.5 px) walked along
   by one camera, isam2, without measurements, with four taped corner distances (TagSLAM's
   ``distance_measurements``, 2 mm) and with the tapes plus TagSLAM's ``plane_measurements`` of
@@ -202,6 +203,10 @@ def _joint_lines(rows: list[dict[str, Any]]) -> list[str]:
             keys.append("seconds")
             cells = [_mean(rows, f"{model}_{solve}_{k}", ".1f") for k in keys]
             lines.append(f"| {label} | {solve} | " + " | ".join(cells) + " |")
+        if f"{model}_online_block_mm" in rows[0]:  # bodies.online, on the map's online rig
+            keys = ["rig_mm", "rig_blind_mm", "block_mm"]
+            cells = [_mean(rows, f"{model}_online_{k}", ".1f") for k in keys] + ["-"] * 4
+            lines.append(f"| {label} | online | " + " | ".join(cells) + " |")
     lines += ["", "cam1 calibrated (given as identity), seeing the wall and the block:", ""]
     lines += ["| solve | error, mm | error, deg | sigma, mm | sigma, deg | NEES |"]
     lines += ["|---|---|---|---|---|---|"]

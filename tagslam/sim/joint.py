@@ -26,6 +26,7 @@ import numpy as np
 
 from tagslam.backends import make_backend
 from tagslam.backends.base import FrameInput
+from tagslam.backends.bodies_online import OnlineBodies
 from tagslam.backends.graph_bodies import solve_bodies
 from tagslam.backends.graph_joint import JointResult, joint_map
 from tagslam.core.camera import CameraModel
@@ -196,13 +197,40 @@ def block_odometry_keys() -> dict[str, Any]:
     return {"odometry_file": "odometry.csv", "odom_sigma_rot": s_rot, "odom_sigma_trans": s_trans}
 
 
-def map_run(scene: JointScene, cfg: Config) -> tuple[Estimates, Any]:
-    """The map backend's run on the wall's observations: its estimate and corner refinement."""
+def map_run(
+    scene: JointScene, cfg: Config, online: dict[int, np.ndarray] | None = None
+) -> tuple[Estimates, Any]:
+    """The map backend's run on the wall's observations: its estimate and corner refinement;
+    ``online``: filled with the rig's online pose of each frame."""
     b = make_backend(cfg, scene.tags)
     b.cameras = {c.name: c for c in scene.given or (scene.camera,)}  # type: ignore[attr-defined]
     for f in scene.frames:
-        b.add_frame(f)
+        o = b.add_frame(f)
+        if online is not None and o.T_world_robot is not None:
+            online[f.frame] = o.T_world_robot
     return b.finish(), getattr(b, "refined", None)
+
+
+def online_block(
+    scene: JointScene, cfg: Config, online: dict[int, np.ndarray], odometry: bool
+) -> dict[str, float]:
+    """The block tracked during the run (``bodies.online``,
+    :class:`~tagslam.backends.bodies_online.OnlineBodies`) on the rig's online poses: its ATE
+    (mm) and frames, and the rig's online errors (:func:`rig_errors_mm`)."""
+    T_rig_cam = {c.name: c.T_robot_cam for c in scene.given or (scene.camera,)}
+    odo = {"block": scene.T_odom_block} if odometry else None
+    ob = OnlineBodies(
+        cfg, T_rig_cam, lambda t: "block" if t >= BLOCK_TAG else None, odo, scene.stamps
+    )
+    for f in scene.frames:
+        ob.add_frame(f.frame, online.get(f.frame), scene.block.get(f.frame, []))
+    track = ob.tracks["block"]
+    e = [np.linalg.norm(T[:3, 3] - scene.T_world_block[f][:3, 3]) for f, T in track.items()]
+    return {
+        **rig_errors_mm(online, scene),
+        "block_mm": 1000 * float(np.sqrt(np.mean(np.square(e)))) if e else float("nan"),
+        "block_frames": len(e),
+    }
 
 
 def rig_errors_mm(T_world_rig: dict[int, np.ndarray], scene: JointScene) -> dict[str, float]:
@@ -291,9 +319,11 @@ def run_joint(seed: int) -> dict[str, float]:
     largest error, the body graph's seconds and cam1's error (:func:`cam1_errors`).
     benchmarks/bodies.py."""
     mapped = {}
+    online: dict[int, np.ndarray] = {}  # the rig's online poses, without cam1
     for cam1 in (False, True):
         scene = joint_scene(seed, cam1=cam1)
-        mapped[cam1] = (scene, *map_run(scene, joint_config(False, calibrate=cam1)))
+        rig = None if cam1 else online
+        mapped[cam1] = (scene, *map_run(scene, joint_config(False, calibrate=cam1), rig))
     out: dict[str, float] = {}
     fake = {"motion_sigma_rot": FAKE_ODOMETRY[0], "motion_sigma_trans": FAKE_ODOMETRY[1]}
     for model, block, odo, cam1 in (
@@ -308,4 +338,7 @@ def run_joint(seed: int) -> dict[str, float]:
             key = f"{model}_{'joint' if joint else 'sequential'}"
             out |= {f"{key}_{k}": v for k, v in r.items() if k != "joint"}
             out[f"{key}_seconds"] = time.perf_counter() - t0
+        if not cam1:  # bodies.online: the block as the run knew it, on the rig's online poses
+            r = online_block(scene, joint_config(False, block, cam1), online, odo)
+            out |= {f"{model}_online_{k}": v for k, v in r.items()}
     return out

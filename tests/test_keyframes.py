@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from tagslam.backends import FrameInput, make_backend
-from tagslam.backends.keyframes import fuse_poses, place
+from tagslam.backends.factors import X, odometry_noise
+from tagslam.backends.keyframes import _odometry_factors, fuse_poses, place
 from tagslam.core.config import load_config
 from tagslam.core.geometry import inv_T, local, make_T, rot_x, rot_z, se3_exp
 from tagslam.core.records import Observation, TagSpec
@@ -169,3 +172,42 @@ def test_with_odometry_the_final_solve_is_the_graph_of_every_frame():
         assert np.abs(local(T, on.T_world_robot[f])).max() < 1e-3
     for t, e in off.tags.items():
         assert np.abs(local(e.T_world_tag, on.tags[t].T_world_tag)).max() < 1e-3
+
+
+def test_odometry_over_frames_skipped_is_the_chain_of_their_steps():
+    # planar odometry drawn from the motion model; laps driven again are skipped. A tag first
+    # seen at frame 400 is seen again after the robot drove on and came back: keyframe 436's
+    # odometry step from keyframe 403, composed over the 33 steps skipped, is 2.3 m driven for
+    # ~0 net, whose motion-model noise (its floor, 1 mrad / 2 mm) called the steps' drift (0.05
+    # rad, 13 cm) a slip, and the final graph then had no step into frame 436 (727b85a). The
+    # steps' noise composed agrees with it, and the final graph links every frame from the one
+    # before, as the graph of every frame does
+    rng = np.random.default_rng(2)
+    tags, traj = wall(), there_and_back(laps=4)
+    tags[20] = make_T(R_WALL, [2.1, 1.6, 0.9])
+    cfg = load_config("default", overrides=["backend.factor_model=pose"])
+    T_odom = [np.eye(4)]
+    for f in range(1, len(traj)):
+        step = inv_T(traj[f - 1]) @ traj[f]
+        sigmas = np.sqrt(np.diag(odometry_noise(step, cfg.odometry).covariance()))
+        noise = np.zeros(6)
+        noise[[2, 3, 4]] = rng.normal(size=3) * sigmas[[2, 3, 4]]  # planar: yaw, x, y
+        T_odom.append(T_odom[-1] @ step @ se3_exp(noise))
+    frames = []
+    for fi in frames_of(tags, traj, rng, sigma=0.002):
+        obs = tuple(o for o in fi.observations if o.tag_id != 20 or fi.frame >= 400)
+        frames.append(FrameInput(fi.frame, fi.stamp, obs, T_odom[fi.frame]))
+    b: Any = make_backend(  # its final graph read below
+        load_config(
+            "default", overrides=["backend.factor_model=pose", "backend.keyframe_interval_s=1000"]
+        ),
+        SPEC,
+    )
+    outs = [b.add_frame(fi) for fi in frames]
+    est = b.finish()
+    kf = est.polish["keyframes"]
+    assert kf["skipped_frames"] > 200 and kf["why"]["new_tag"] >= 1
+    assert est.gate["odometry_rejected"] == 0
+    first = next(o.frame for o in outs if o.T_world_robot is not None)  # frame 0 waits
+    linked = {(X(f - 1), X(f)) for f in range(first + 1, len(frames))}
+    assert set(_odometry_factors(b._all_factors)) == linked

@@ -86,7 +86,7 @@ class OdometryStep(NamedTuple):
 
     prev_frame: int
     T_prev_cur: np.ndarray
-    noise: gtsam.noiseModel.Diagonal
+    noise: gtsam.noiseModel.Gaussian
     hypothesis: Hypothesis
 
 
@@ -104,6 +104,9 @@ class GraphBuilder(RobotPlacement, CameraVariables, NewTags, EndOfRun):
         self._odometry_noise = OdometryNoise(cfg.odometry)
         self._last_odom_stamp: float | None = None  # s, the stamp of the last odometry frame
         self._pending_tags: dict[int, tuple[FrameInput, frozenset[int]]] = {}  # _tags_seen's
+        # set by the backend before a live frame: (the frame odometry links it to, the covariance
+        # of the step composed over the frames the keyframes skipped between them)
+        self.composed_odometry: tuple[int, np.ndarray] | None = None
 
     def flush(self, estimate: Callable[[int], np.ndarray]) -> FrameFactors | None:
         ff = super().flush(estimate)
@@ -291,7 +294,12 @@ class GraphBuilder(RobotPlacement, CameraVariables, NewTags, EndOfRun):
         if not self.cfg.odometry.use or T_odom_cur is None or T_odom_prev is None or prev is None:
             return None
         T_prev_cur = inv_T(T_odom_prev) @ T_odom_cur
-        noise = self._odometry_noise(T_prev_cur, self._last_odom_stamp, inp.stamp)
+        noise: gtsam.noiseModel.Gaussian = self._odometry_noise(
+            T_prev_cur, self._last_odom_stamp, inp.stamp
+        )
+        composed = self.composed_odometry  # over skipped frames (Keyframes.composed_odometry)
+        if composed is not None and composed[0] == prev:
+            noise = noise_from_covariance(composed[1])
         C_last = self._C_last if self._C_last is not None else np.zeros((6, 6))
         Ad = adjoint(inv_T(T_prev_cur))
         hyp = Hypothesis(

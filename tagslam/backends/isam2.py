@@ -173,6 +173,7 @@ class ISAM2Backend:
             seen = inp.observations if self.report_decisions else ()
             return FrameOutput(inp.frame, T_skip, _ms(t0), [], status, seen)
         n_used = len(self._builder.used_observations)
+        self._builder.composed_odometry = self._keyframes.composed_odometry(inp)
         ff = self._builder.add_frame(inp, self._estimate)
         used: tuple[Observation, ...] = ()
         rejected: tuple[tuple[Observation, str], ...] = ()

@@ -191,6 +191,10 @@ class Keyframes:
         self._last_odom_keyframe: tuple[int, np.ndarray | None, np.ndarray] | None = None
         self._keyframe_odom: dict[int, np.ndarray | None] = {}  # keyframe -> its T_odom_robot
         self._odom_of: dict[int, np.ndarray | None] = {}  # the same of every frame in the graph
+        # the odometry composed since the last keyframe with odometry over the frames skipped
+        # since (:meth:`composed_odometry`): (that keyframe, the last T_odom_robot composed, the
+        # composed step's covariance, how many steps)
+        self._composed: tuple[int, np.ndarray, np.ndarray, int] | None = None
         self._now: dict[int, np.ndarray] = {}  # estimates read since the graph last changed
         self.skipped: dict[int, Skipped] = {}
         self.relocalised = 0
@@ -232,6 +236,7 @@ class Keyframes:
         kf = self._last[0]
         if inp.T_odom_robot is not None:
             self._last_odom = (inp.frame, T, inp.T_odom_robot)
+            self._composed = self._compose(inp.T_odom_robot)
         near = None
         if used:
             tag = min(used, key=lambda o: float(np.trace(o.covariance[3:, 3:]))).tag_id
@@ -257,8 +262,37 @@ class Keyframes:
         self._odom_of[inp.frame] = inp.T_odom_robot
         if inp.T_odom_robot is not None:
             self._last_odom = self._last_odom_keyframe = (inp.frame, None, inp.T_odom_robot)
+            self._composed = (inp.frame, inp.T_odom_robot, np.zeros((6, 6)), 0)
         self._P = np.concatenate([self._P, T_world_robot[None, :3, 3]])
         self._R = np.concatenate([self._R, T_world_robot[None, :3, :3]])
+
+    def _compose(self, T_odom_robot: np.ndarray) -> tuple[int, np.ndarray, np.ndarray, int] | None:
+        """The odometry composed since the last keyframe with odometry, one step more (to the
+        frame at ``T_odom_robot``): each step's noise (the motion model's) carried through the
+        steps after it, as a chain of every frame's odometry factors gives it."""
+        if self._composed is None:
+            return None
+        frame, T_odom_last, C, n = self._composed
+        step = inv_T(T_odom_last) @ T_odom_robot
+        Ad = adjoint(inv_T(step))
+        C_step = np.asarray(odometry_noise(step, self._odometry).covariance())
+        return frame, T_odom_robot, Ad @ C @ Ad.T + C_step, n + 1
+
+    def composed_odometry(self, inp: FrameInput) -> tuple[int, np.ndarray] | None:
+        """For a frame that goes to the graph: the last keyframe with odometry and the covariance
+        of the odometry step from it, where frames with odometry were skipped between them (their
+        steps' noise composed, :meth:`_compose`); None where none was (the step's own noise).
+        The noise of the composed step itself (the motion model's of the net motion) is that of a
+        straight drive: over a lap or more skipped, a few metres net of hundreds driven, it was
+        too sure by far (the 10,000-frame loop, seed 3: frame 8606's step from keyframe 4378,
+        338 m driven, 4.3 m net, 9 m and 1 rad off its tags at 2 m and 0.5 rad sigma, rejected
+        as a slip; ``tests/test_keyframes.py``)."""
+        if inp.T_odom_robot is None:
+            return None
+        c = self._compose(inp.T_odom_robot)
+        if c is None or c[3] < 2:
+            return None
+        return c[0], c[2]
 
     def _cheap_pose(
         self, inp: FrameInput, builder: GraphBuilder, estimate: Callable[[int], np.ndarray]
@@ -402,7 +436,8 @@ class Keyframes:
         it). Where every frame between two keyframes is so linked, the last to the keyframe too,
         and the keyframes' own odometry factor (the same steps composed) is returned (its index
         in ``all_factors``) to be dropped; else the chain hangs from the keyframe before it, so
-        no step counts twice."""
+        no step counts twice. A keyframe without that factor (the gate rejected it) is linked by
+        its last step too (``tests/test_keyframes.py``)."""
         if not self._odometry.use:
             return set()
         T_odom = dict(self._keyframe_odom)
@@ -426,13 +461,16 @@ class Keyframes:
                     T_now = joined[f] = T_pred
                 key = (X(start), X(f)) if start is not None else None
                 closes = is_kf and whole and prev[0] != start and key in composite
-                linked = (closes or not is_kf) and within_slip(
+                # a keyframe whose composed step the gate rejected (a slip of the steps composed
+                # over frames skipped): each of those steps is judged on its own, as here
+                unlinked = is_kf and prev[0] != start and key not in composite
+                linked = (closes or unlinked or not is_kf) and within_slip(
                     T_pred, T_now, b.gate_max_slip_m, b.gate_max_slip_deg
                 )
                 if linked:
                     noise = robust(odometry_noise(step, self._odometry), *kernel)
                     graph.add(gtsam.BetweenFactorPose3(X(prev[0]), X(f), pose3(step), noise))
-                if linked and is_kf and key is not None:
+                if linked and is_kf and key is not None and key in composite:
                     drop.add(composite[key])
             if T_now is None:
                 continue

@@ -21,9 +21,9 @@ Per seed (every generator seeded):
   and 114-119 seen by none, the extrinsics known, solved without and with the odometry, with
   and without amnesia (and of TagSLAM's adaptive noise, 1-10 mm and 2-20 mrad a step, without
   it): the block's ATE over the frames with a pose, that of the far frames and of the unseen
-  ones, and the frames with a pose; without amnesia also those of its online track
-  (``bodies.online``, tagslam/backends/bodies_online.py: each frame's pose as known right after
-  that frame; the online graph remembers under amnesia too, so its rows would repeat these).
+  ones, and the frames with a pose; also those of its online track (``bodies.online``,
+  tagslam/backends/bodies_online.py: each frame's pose as known right after that frame; under
+  amnesia each frame from the priors alone, as the final frame-by-frame solve).
 * ``joint``: a moving rig (planar odometry of 1 cm / 5 mrad a step) past a wall of tags, the
   wall out of sight in 40 of 100 frames, carrying a block with its own odometry (2 mrad / 1 mm
   a step) 1 m in front of its camera (tagslam/sim/joint.py), the map by isam2 and its corner

@@ -18,7 +18,7 @@ import pytest
 
 from tagslam.backends.bodies_online import OnlineBodies, chain_factor
 from tagslam.cli.main import main
-from tagslam.core.geometry import inv_T, se3_exp
+from tagslam.core.geometry import inv_T, rotation_angle, se3_exp
 from tagslam.io.formats import read_tum
 from tagslam.sim.bodies import object_config, object_errors_mm, object_scene, online_errors_mm
 
@@ -141,3 +141,25 @@ def test_test_4_writes_the_online_track_and_leaves_every_other_file_as_it_was(
     }
     for rel in files - {Path("report.json"), Path("config.resolved.yaml")}:
         assert (on / rel).read_bytes() == (off / rel).read_bytes(), rel
+
+
+TEST_15 = TEST_4.parent / "test_15"
+
+
+@pytest.mark.skipif(not TEST_15.is_dir(), reason="the shared TagSLAM data is absent")
+def test_with_amnesia_the_online_track_forgets_as_the_final_one_does(tmp_path: Path) -> None:
+    """TagSLAM's test_15 (a cube seen by static cameras, amnesia): every frame starts from the
+    priors alone in the online graph too, so the online track is the final frame-by-frame
+    solve's (which is as causal) but where a single view's two IPPE solutions are decided
+    otherwise (the final reprojects corners, the online graph weighs poses). Measured: median
+    0.03 cm / 0.02 deg from the final (with the online graph remembering its tags: 7.3 deg)."""
+    out = tmp_path / "t15"
+    args = ["-q", "optimize", str(TEST_15), "--out", str(out), "--no-progress", "--no-plots"]
+    assert main(args) == 0
+    online = dict(zip(*read_tum(out / "bodies" / "cube_online.tum"), strict=True))
+    final = dict(zip(*read_tum(out / "bodies" / "cube.tum"), strict=True))
+    assert set(online) == set(final)
+    d = [np.linalg.norm(online[t][:3, 3] - final[t][:3, 3]) for t in final]
+    rot = [rotation_angle(online[t][:3, :3].T @ final[t][:3, :3]) for t in final]
+    assert float(np.median(d)) < 0.002
+    assert float(np.degrees(np.median(rot))) < 0.5

@@ -29,8 +29,11 @@ and of each view the IPPE solution whose rotation is nearer the prediction is ta
 is one iSAM2 update (QR, the shared variables at the root) and one more Gauss-Newton step (the
 new poses start one view off: on the simulated block's seed 0, 1.63 -> 1.42 mm, with odometry
 4.86 -> 2.07 mm). With
-``bodies.amnesia`` this graph still remembers: its tags' poses are shared over the run (the
-final body graph restarts every frame as TagSLAM does).
+``bodies.amnesia`` it forgets as TagSLAM does and as the final body graph's frame-by-frame solve
+does: every frame starts again from the priors alone (a fresh graph), each body's pose tied to
+its last frame's online pose, pinned (:data:`~.graph_bodies.PINNED`), by its odometry's step or
+the fake odometry, a prior (``tests/test_bodies_online.py``: with a static rig, whose final
+solve is as causal, the online track is the final one).
 
 The map's graph is not touched: a body without a motion model tells the rig nothing (its pose of
 each frame is free), and one with a motion model is joined with the map in the final joint
@@ -57,7 +60,7 @@ from tagslam.backends.factors import (
     pose3,
     robust,
 )
-from tagslam.backends.graph_bodies import TIGHT_TAG_PRIOR, B, BodyGraph
+from tagslam.backends.graph_bodies import PINNED, TIGHT_TAG_PRIOR, B, BodyGraph
 from tagslam.core.config import Config
 from tagslam.core.geometry import inv_T, inv_T_batch, rotation_angle, se3_log_batch
 from tagslam.core.records import Observation
@@ -215,6 +218,13 @@ class OnlineBodies:
         t0 = time.perf_counter()
         if self.stopped is not None:
             return OnlineFrame({}, 0.0)
+        if self.cfg.bodies.amnesia and observations:  # every frame from the priors alone
+            self.isam, self.placed, self.priors_in, self._estimates = (
+                self._make_isam(),
+                set(),
+                set(),
+                {},
+            )
         fr = _Frame()
         by_body: dict[int, list[tuple[Observation, _Link]]] = {}
         for o in observations:
@@ -317,12 +327,14 @@ class OnlineBodies:
         if i not in self.last:
             return None, None
         a = self.last[i]
-        T_a = self.estimate(B(i, a))
-        step = self.bg.odometry_step(i, a, frame)
+        pin = PINNED if self.cfg.bodies.amnesia else 0.0  # amnesia: a prior on the last pose
+        T_a = self.tracks[m.name][a] if pin else self.estimate(B(i, a))
+        step = self.bg.odometry_step(i, a, frame, pin)
         if step is not None:
             return T_a @ step[0], (step[0], noise_from_sigmas(step[1], step[2]))
         if m.motion_sigma_rot > 0 and m.motion_sigma_trans > 0:
-            return T_a, (np.eye(4), noise_from_sigmas(m.motion_sigma_rot, m.motion_sigma_trans))
+            sigmas = np.hypot(m.motion_sigma_rot, pin), np.hypot(m.motion_sigma_trans, pin)
+            return T_a, (np.eye(4), noise_from_sigmas(float(sigmas[0]), float(sigmas[1])))
         return T_a, None
 
     def _add_body(
@@ -342,7 +354,9 @@ class OnlineBodies:
             return False
         key = B(i, frame)
         fr.insert(key, T_wb if T_wb is not None else predicted)  # type: ignore[arg-type]
-        if motion is not None:
+        if motion is not None and self.cfg.bodies.amnesia:  # the last pose is not in the graph
+            fr.graph.add(gtsam.PriorFactorPose3(key, pose3(predicted), motion[1]))  # type: ignore[arg-type]
+        elif motion is not None:
             step, noise = motion
             fr.graph.add(gtsam.BetweenFactorPose3(B(i, self.last[i]), key, pose3(step), noise))
         self.last[i] = frame

@@ -365,10 +365,9 @@ def run_object_odometry(
         out[f"{key}_far_mm"] = _rms_mm([e[f] for f in far if f in e])
         out[f"{key}_unseen_mm"] = _rms_mm([e[f] for f in unseen if f in e])
         out[f"{key}_frames"] = len(e)
-        if not amnesia:  # the online graph remembers with amnesia too: the same track
-            e = object_errors_mm(scene, amnesia, odo, adaptive, online=True)
-            out[f"{key}_online_ate_mm"] = _rms_mm(list(e.values()))
-            out[f"{key}_online_far_mm"] = _rms_mm([e[f] for f in far if f in e])
-            out[f"{key}_online_unseen_mm"] = _rms_mm([e[f] for f in unseen if f in e])
-            out[f"{key}_online_frames"] = len(e)
+        e = object_errors_mm(scene, amnesia, odo, adaptive, online=True)
+        out[f"{key}_online_ate_mm"] = _rms_mm(list(e.values()))
+        out[f"{key}_online_far_mm"] = _rms_mm([e[f] for f in far if f in e])
+        out[f"{key}_online_unseen_mm"] = _rms_mm([e[f] for f in unseen if f in e])
+        out[f"{key}_online_frames"] = len(e)
     return out

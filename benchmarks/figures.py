@@ -266,14 +266,16 @@ def tagslam_suite(results: Results) -> str:
     rows = []
     keys = ("median_max", "missing", "cameras", "track", "reproj", "reproj_kept", "wall")
     for row in data["rows"]:
-        # the run as is (or with --allow-unsupported), then any on TagSLAM's frames alone
-        main = [r for r in row["runs"] if r["mode"] != "tagslam_sync"]
+        # the run as is (or with --allow-unsupported), then any on TagSLAM's frames alone or
+        # with TagSLAM's odometry pairing
+        again = ("tagslam_sync", "tagslam_pairing")
+        main = [r for r in row["runs"] if r["mode"] not in again]
         last = suite.summary(main[-1])
         rows.append([row["setup"], _suite_status(main, suite), *[last[k] for k in keys]])
         for r in row["runs"]:
-            if r["mode"] == "tagslam_sync":
+            if r["mode"] in again:
                 c = suite.summary(r)
-                label = f"{row['setup']}, TagSLAM's frames"
+                label = f"{row['setup']}, {suite.MODE_TEXT[r['mode']]}"
                 rows.append([label, suite.status_text(r), *[c[k] for k in keys]])
     header = [
         "setup",
@@ -297,7 +299,9 @@ def tagslam_suite(results: Results) -> str:
             "and over those of them tagslam's final solves used (its gate's rejections out; "
             "`-` until measured). Where TagSLAM's synchroniser leaves out frames tagslam uses, "
             "a second row gives the run on TagSLAM's frames alone (`input.tagslam_sync`), the "
-            "same input as TagSLAM's:"
+            "same input as TagSLAM's; where the rig has an odometry topic, another with its "
+            "messages paired with the frames as TagSLAM pairs them "
+            "(`input.tagslam_odometry_pairing`; docs/real-data.md, test_22):"
         ),
         "",
         *_table(header, rows),

@@ -436,3 +436,17 @@ def test_a_setup_runs_again_with_tagslams_odometry_pairing_only_where_its_rig_ha
     data = made_up_results()
     data["rows"][0]["runs"].append(dict(data["rows"][0]["runs"][0], mode="tagslam_pairing"))
     assert "| test_1 | TagSLAM's odometry pairing | ok |" in suite.markdown(data)
+
+
+def test_the_readme_block_gives_the_run_as_is_first_and_the_pairing_run_labelled(tmp_path):
+    """A pairing run (test_22's) is a row of its own, named, under the run as is."""
+    import json
+
+    data = made_up_results()
+    first = data["rows"][0]["runs"][0]
+    data["rows"][0]["runs"].append(dict(first, mode="tagslam_pairing", wall_s=9.9))
+    (tmp_path / "tagslam_suite.json").write_text(json.dumps(data))
+    block = figures.tagslam_suite(figures.Results(tmp_path))
+    assert "| test_1 | ok | 0.42 / 3.10 |" in block
+    assert "| test_1, TagSLAM's odometry pairing | ok |" in block
+    assert block.index("| test_1 | ok") < block.index("| test_1, TagSLAM's odometry pairing")

@@ -502,6 +502,7 @@ RESULTS_STEMS = (
     "viewer",
     "tagslam_suite",
     "bodies",
+    "bodies_online",
     "pipeline_speed",
 )
 # Results whose script exists but which are still to be made at a clean commit: their blocks and

@@ -43,4 +43,4 @@ scaling:
     sizes: [1000, 2000, 5000, 10000, 20000, 50000]
     methods: [isam2, chain, batch]
     # issue 19: isam2 (keyframes) and batch to 50,000 frames, ~140 s and ~260 s there; the
-    # sweep adds ~15 minutes to the suite (42.5 min in all at 53371d7, two helpers beside it)
+    # sweep adds ~15 minutes to the suite (37.8 min in all at c08a372)

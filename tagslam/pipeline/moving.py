@@ -72,10 +72,12 @@ def split_observations(
     return main, moving
 
 
-def online_bodies(cfg: Config, seq: Sequence) -> OnlineBodies | None:
+def online_bodies(
+    cfg: Config, seq: Sequence, odometry: dict[str, dict[int, np.ndarray]]
+) -> OnlineBodies | None:
     """``bodies.online``: the moving bodies' online graph of the run (the cameras' extrinsics
-    as the sequence gives them, each body's odometry), None without moving bodies or with it
-    off."""
+    as the sequence gives them, each body's ``odometry``, :func:`body_odometry`), None without
+    moving bodies or with it off."""
     if not (cfg.bodies.online and cfg.bodies.moving):
         return None
     T_rig_cam = {c.name: c.T_robot_cam for c in seq.cameras}
@@ -84,7 +86,7 @@ def online_bodies(cfg: Config, seq: Sequence) -> OnlineBodies | None:
         cfg,
         T_rig_cam,
         lambda t: cfg.bodies.body_of(t, map_tags),
-        body_odometry(cfg, seq),
+        odometry,
         {f.index: f.stamp for f in seq.frames},
     )
 
@@ -104,6 +106,7 @@ def add_bodies(
     late: dict[int, list[Observation]] | None = None,
     map_observations: dict[int, list[Observation]] | None = None,
     refined: CornerRefinement | None = None,
+    odometry: dict[str, dict[int, np.ndarray]] | None = None,
 ) -> None:
     """Solve the body graph after the backend and put it into ``est``: the bodies' poses and
     tags, and with a static rig its pose at every frame and the cameras it calibrated;
@@ -127,7 +130,7 @@ def add_bodies(
         late,
         marginals=cfg.bodies.static_rig,  # camera_poses.yaml's R of the cameras it calibrates
         amnesia_map=amnesia_map(cfg, seq, est, map_observations),
-        odometry=body_odometry(cfg, seq),
+        odometry=body_odometry(cfg, seq) if odometry is None else odometry,
         stamps={f.index: f.stamp for f in seq.frames},
         joint=joint_map(refined) if cfg.bodies.joint else None,
     )

@@ -40,6 +40,7 @@ from tagslam.eval.evaluate import (
     sequence_digest,
 )
 from tagslam.eval.metrics import percentile
+from tagslam.io.body_odometry import body_odometry
 from tagslam.io.formats import (
     check_output_dir,
     finite_or_none,
@@ -72,6 +73,8 @@ class _Run:
     est: Estimates | None = None
     finish_s: float = 0.0
     bodies: OnlineBodies | None = None  # bodies.online: the moving bodies tracked as it ran
+    # the moving bodies' odometry (body -> frame -> T_odom_body), read once for both graphs
+    body_odometry: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)
 
 
 def optimize(
@@ -123,7 +126,8 @@ def optimize(
         assert front is not None
         assert run.est is not None
         refined = getattr(backend, "refined", None)  # bodies.joint solves with it
-        add_bodies(cfg, seq, run.est, moving, steep_moving, front.obs.observations, refined)
+        obs, odo = front.obs.observations, run.body_odometry
+        add_bodies(cfg, seq, run.est, moving, steep_moving, obs, refined, odometry=odo)
         _warn_left_out(run.est, cfg)
         seq = calibrated_sequence(seq, run.est)  # cameras the run calibrated, where it put them
         report = build_report(seq, cfg, front, run, t_start)
@@ -304,7 +308,8 @@ def _run_backend(
     """Every frame through the backend in order (online), and with ``bodies.online`` its
     ``moving`` bodies' observations through their online graph after it; then its final
     solve."""
-    run = _Run(bodies=online_bodies(cfg, seq))
+    odo = body_odometry(cfg, seq) if cfg.bodies.moving else {}
+    run = _Run(bodies=online_bodies(cfg, seq, odo), body_odometry=odo)
     use_odo = cfg.odometry.use and seq.odometry is not None
     info = {f.index: f for f in seq.frames}
     bar = tqdm(

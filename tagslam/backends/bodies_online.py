@@ -60,7 +60,7 @@ from tagslam.backends.factors import (
     pose3,
     robust,
 )
-from tagslam.backends.graph_bodies import PINNED, TIGHT_TAG_PRIOR, B, BodyGraph
+from tagslam.backends.graph_bodies import PINNED, TIGHT_TAG_PRIOR, B, BodyGraph, tag_on_body
 from tagslam.core.config import Config
 from tagslam.core.geometry import inv_T, inv_T_batch, rotation_angle, se3_log_batch
 from tagslam.core.records import Observation
@@ -410,11 +410,7 @@ class OnlineBodies:
         sols = _solutions(o)
         if T_bt is None:
             prior = self.bg.tag_priors.get(o.tag_id)
-            cand = [inv_T(T_wb) @ T_wc @ M for M in sols]
-            T_bt = cand[0]
-            if prior is not None and len(sols) > 1:
-                P = prior[0][:3, :3].T
-                T_bt = min(cand, key=lambda T: rotation_angle(P @ T[:3, :3]))
+            T_bt = tag_on_body(inv_T(T_wb) @ T_wc, o, None if prior is None else prior[0])
             fr.insert(int(gtsam.symbol("t", o.tag_id)), T_bt)
             self._tag(o.tag_id, fr)  # its loose prior joins, if it has one
         R_pred = (inv_T(T_wc) @ T_wb @ T_bt)[:3, :3]

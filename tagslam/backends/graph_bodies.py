@@ -341,17 +341,9 @@ class BodyGraph:
         return changed
 
     def _tag_on_body(self, c: Chain, T_world_body: np.ndarray) -> np.ndarray:
-        """A tag's ``T_body_tag`` from its observation in a placed frame: of the two IPPE
-        solutions, the one nearer its (loose) prior where it has one (a small tag through a
-        long lens fits both alike, and a mirrored tag would turn its body with it)."""
-        T_bw_c = inv_T(T_world_body) @ self.T_world_cam(c)
-        T = T_bw_c @ c.o.T_cam_tag
         prior = self.tag_priors.get(c.o.tag_id)
-        if prior is None or c.o.T_cam_tag_alt is None:
-            return T
-        alt = T_bw_c @ c.o.T_cam_tag_alt
-        P = prior[0][:3, :3].T
-        return alt if rotation_angle(P @ alt[:3, :3]) < rotation_angle(P @ T[:3, :3]) else T
+        T_body_cam = inv_T(T_world_body) @ self.T_world_cam(c)
+        return tag_on_body(T_body_cam, c.o, None if prior is None else prior[0])
 
     def kept(self) -> gtsam.NonlinearFactorGraph:
         """The priors (and motion factors) on placed variables only."""
@@ -424,6 +416,21 @@ class BodyGraph:
                     self.priors.add(
                         gtsam.BetweenFactorPose3(B(i, a), B(i, b), gtsam.Pose3(), noise)
                     )
+
+
+def tag_on_body(
+    T_body_cam: np.ndarray, o: Observation, T_body_tag_prior: np.ndarray | None
+) -> np.ndarray:
+    """A tag's ``T_body_tag`` from its observation ``o`` through a camera at ``T_body_cam``: of
+    the two IPPE solutions, the one whose rotation is nearer its (loose) prior where it has one
+    (a small tag through a long lens fits both alike, and a mirrored tag would turn its body
+    with it), else the better-fitting one. The body graph's and the online graph's rule."""
+    T = T_body_cam @ o.T_cam_tag
+    if T_body_tag_prior is None or o.T_cam_tag_alt is None:
+        return T
+    alt = T_body_cam @ o.T_cam_tag_alt
+    P = T_body_tag_prior[:3, :3].T
+    return alt if rotation_angle(P @ alt[:3, :3]) < rotation_angle(P @ T[:3, :3]) else T
 
 
 def body_odometry_config(m: MovingBodyConfig) -> OdometryConfig:
